@@ -1,0 +1,126 @@
+"""Recording throughput: recorded steps/s against bare stepping of the same policy, and
+2 workers against 1, all in one run. Ends with one JSON line.
+
+Goals (issue 3): recorded / bare >= 0.95; 2 workers / 1 worker >= 1.7x. The worker
+pool is warmed up before timing, so the figures are steady-state throughput; the pool's
+one-off start-up is reported separately.
+
+This VM's wall clock is noisy (runs of a few seconds vary by 10-20%), so variants
+alternate over several rounds and the best of each is kept. Recorded and bare both run
+in this process, so their ratio is also given in CPU time, which steal does not touch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+MODEL = ROOT / "data" / "models" / "dqn_paper.zip"
+
+
+def bare(drives: int, seed: int) -> tuple[int, float]:
+    import gymnasium as gym
+    import torch
+
+    import recorder  # noqa: F401
+    from recorder.names import ENV_ID
+    from recorder.policies import DQNPolicy
+    from recorder.qnet import load_qnet
+    from recorder.rollout import rollout
+    from recorder.seeding import episode_seeds
+
+    torch.set_num_threads(1)
+    env = gym.make(ENV_ID, config=load_qnet(MODEL).meta["env_config"])
+    policy = DQNPolicy(MODEL)
+    t0, c0 = time.perf_counter(), time.process_time()
+    steps = sum(1 for s in episode_seeds(seed, drives) for _ in rollout(env, policy, s))
+    return steps, time.perf_counter() - t0, time.process_time() - c0
+
+
+def recorded(drives: int, seed: int, workers: int, out: Path) -> tuple[int, float, float, float]:
+    from recorder.record import LocalExecutor, RecordConfig, record
+
+    t_start = time.perf_counter()
+    with LocalExecutor(workers) as ex:
+        record(
+            RecordConfig(
+                model=MODEL, out=out / "warm", drives=workers, seed=seed + 1, workers=workers
+            ),
+            executor=ex,
+        )
+        startup = time.perf_counter() - t_start
+        t0, c0 = time.perf_counter(), time.process_time()
+        results = record(
+            RecordConfig(
+                model=MODEL, out=out / f"w{workers}", drives=drives, seed=seed, workers=workers
+            ),
+            executor=ex,
+        )
+        dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return sum(r.steps for r in results), dt, startup, cpu
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--drives", type=int, default=60, help="drives per timed run")
+    ap.add_argument("--rounds", type=int, default=3, help="alternating rounds; best is kept")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    best = {"bare": float("inf"), "w1": float("inf"), "w2": float("inf")}
+    cpu = {"bare": float("inf"), "w1": float("inf")}
+    steps: dict[str, int] = {}
+    startup = 0.0
+    with tempfile.TemporaryDirectory() as tmp:
+        for r in range(args.rounds):  # alternate, so that machine noise hits every variant
+            n, t, c = bare(args.drives, args.seed)
+            steps["bare"], best["bare"], cpu["bare"] = n, min(best["bare"], t), min(cpu["bare"], c)
+            for w in (1, 2):
+                n, t, s0, c = recorded(args.drives, args.seed, w, Path(tmp) / f"r{r}")
+                steps[f"w{w}"], best[f"w{w}"] = n, min(best[f"w{w}"], t)
+                if w == 1:
+                    cpu["w1"] = min(cpu["w1"], c)
+                else:
+                    startup = max(startup, s0)
+        size = sum(p.stat().st_size for p in (Path(tmp) / "r0" / "w1").glob("*.mcap"))
+    assert len(set(steps.values())) == 1, steps
+    n = steps["bare"]
+    sps_bare, sps1, sps2 = (n / best[k] for k in ("bare", "w1", "w2"))
+    print(f"bare stepping      : {sps_bare:8.1f} steps/s ({n} steps, best of {args.rounds})")
+    cpu_ratio = cpu["bare"] / cpu["w1"]
+    print(
+        f"recorded, 1 worker : {sps1:8.1f} steps/s   ratio vs bare {sps1 / sps_bare:.3f} "
+        f"(wall), {cpu_ratio:.3f} (CPU time)"
+    )
+    print(
+        f"recorded, 2 workers: {sps2:8.1f} steps/s   ratio vs 1 worker {sps2 / sps1:.2f}x"
+        f"   (pool start-up {startup:.1f} s, not timed)"
+    )
+    print(f"file size          : {size / n:.0f} bytes/step incl. the model attachment")
+    print(
+        json.dumps(
+            {
+                "bench": "record_speed",
+                "steps": n,
+                "rounds": args.rounds,
+                "cpus": os.cpu_count(),
+                "bare_steps_per_s": round(sps_bare, 1),
+                "recorded_steps_per_s_1": round(sps1, 1),
+                "recorded_steps_per_s_2": round(sps2, 1),
+                "ratio_recorded_vs_bare": round(sps1 / sps_bare, 3),
+                "ratio_recorded_vs_bare_cpu": round(cpu_ratio, 3),
+                "ratio_2_workers_vs_1": round(sps2 / sps1, 3),
+                "pool_startup_s": round(startup, 2),
+                "bytes_per_step": round(size / n, 1),
+                "goals": {"ratio_recorded_vs_bare": 0.95, "ratio_2_workers_vs_1": 1.7},
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,223 @@
+"""``shapdrive train`` and ``shapdrive evaluate``: thin wrappers over the library.
+
+Imports stay light here so that ``shapdrive --help`` is instant; each handler imports
+what it needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from recorder.names import REWARD_VARIANTS
+
+
+def _progress(total: int, desc: str, unit: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, file=sys.stderr)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from recorder.train import TrainConfig, train
+
+    cfg = TrainConfig(
+        reward=args.reward, total_timesteps=args.timesteps, seed=args.seed, n_envs=args.envs
+    )
+    with _progress(cfg.total_timesteps, f"train {args.reward}", "step") as bar:
+        result = train(cfg, args.out, progress=bar.update)
+    print(
+        f"model    {result.model}\nlog      {result.log_csv}\nfigure   {result.figure}\n"
+        f"episodes {result.episodes}, {result.seconds:.0f} s"
+    )
+    return 0
+
+
+def _speeds(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated speeds in m/s, got {text!r}"
+        ) from None
+
+
+def _env_override(text: str) -> tuple[str, object]:
+    import json
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=JSON, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        raise argparse.ArgumentTypeError(f"the value of {key} is not JSON: {value!r}") from None
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from recorder.evaluate import EvalConfig, evaluate_policy, markdown_table, summarise, to_json
+    from recorder.policies import make_policy
+
+    env_config: dict = dict(args.env or {})
+    if args.target_speeds:
+        from recorder.env import CarFollowingEnv
+
+        action = CarFollowingEnv.default_config()["action"]
+        env_config["action"] = {**action, "target_speeds": args.target_speeds}
+    cfg = EvalConfig(
+        episodes=args.episodes, seed=args.seed, workers=args.workers, env_config=env_config
+    )
+    for spec in args.policy:  # fail before any work on a bad name or file
+        make_policy(spec)
+    results = {}
+    for spec in args.policy:
+        name = Path(spec).stem if spec.endswith(".zip") else spec
+        with _progress(cfg.episodes, f"evaluate {name}", "episode") as bar:
+            results[name] = summarise(evaluate_policy(spec, cfg, progress=bar.update))
+    table = markdown_table(results)
+    print(table)
+    if args.json:
+        _atomic_write(Path(args.json), to_json(cfg, results) + "\n")
+    if args.markdown:
+        _atomic_write(Path(args.markdown), table + "\n")
+    return 0
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".part")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from recorder.record import RecordConfig, record
+
+    cfg = RecordConfig(
+        model=Path(args.model),
+        out=Path(args.out),
+        drives=args.drives,
+        seed=args.seed,
+        workers=args.workers,
+        epsilon=args.epsilon,
+        name=args.name,
+        overwrite=args.overwrite,
+    )
+    with _progress(cfg.drives, "record", "drive") as bar:
+        steps = [0]
+
+        def on_progress(drives: int, n: int) -> None:
+            steps[0] += n
+            bar.update(drives)
+            bar.set_postfix(steps=steps[0], refresh=False)
+
+        results = record(cfg, progress=on_progress)
+    for r in results:
+        print(f"{r.path}  {r.drives} drives, {r.steps} steps, {r.status}")
+    return 0 if all(r.status == "complete" for r in results) else 130
+
+
+def cmd_drives(args: argparse.Namespace) -> int:
+    from recorder.reader import find_drive_files, read_session
+
+    for path in find_drive_files(args.inputs):
+        s = read_session(path)
+        crashes = sum(d.outcome == "collision" for d in s.drives)
+        print(
+            f"{path}: {s.status}, model {s.model_sha256[:12]}, reward {s.reward}, seed "
+            f"{s.seed}, {len(s.drives)} drives, {s.steps} steps, {crashes} collisions"
+        )
+        print(f"  {'drive':<24} {'seed':>10} {'steps':>5}  {'outcome':<12} {'return':>7}")
+        for d in s.drives:
+            print(
+                f"  {d.id:<24} {d.seed:>10} {d.steps:>5}  {d.outcome:<12} {d.episode_return:>7.3f}"
+            )
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train the DQN (Table I) on car-following-v0",
+        description="Train an SB3 DQN with the paper's Table I on both cores. "
+        "Writes OUT (.zip), OUT.csv (training log) and OUT.png (Fig. 3).",
+    )
+    p.add_argument(
+        "--reward",
+        choices=REWARD_VARIANTS,
+        default="paper",
+        help="reward variant: Eq. 5 as published, or safe-gap (default: paper)",
+    )
+    p.add_argument("--timesteps", type=int, default=50_000, help="env steps (Table I: 50000)")
+    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument("--envs", type=int, default=2, help="vectorised env processes (default 2)")
+    p.add_argument("--out", required=True, help="model path, ending in .zip")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="driving quality of policies on seeded episodes",
+        description="Run N seeded episodes per policy (the same seeds for each) "
+        "and report return, collisions, speed, gap and time headway, and "
+        "action shares, as a Markdown table and optionally JSON.",
+    )
+    p.add_argument(
+        "--policy",
+        nargs="+",
+        required=True,
+        help="DQN .zip paths and/or idm, idle, random, slower, faster",
+    )
+    p.add_argument("--episodes", type=int, default=100, help="episodes per policy (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    p.add_argument(
+        "--target-speeds",
+        type=_speeds,
+        default=None,
+        help="override the ego's target speeds, e.g. 20,25,30 (highway-env's default)",
+    )
+    p.add_argument(
+        "--env",
+        type=_env_override,
+        action="append",
+        metavar="KEY=JSON",
+        help="override a car-following-v0 config key, e.g. other_speed_range=[12,18]",
+    )
+    p.add_argument("--json", help="write the figures as JSON here")
+    p.add_argument("--markdown", help="write the table as Markdown here")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser(
+        "record",
+        help="roll a DQN out and write each drive to MCAP",
+        description="Record N seeded drives of a DQN into DIR, one MCAP file per "
+        "worker session: states, Q-values, actions, rewards, the scene, the "
+        "model itself. Files are written as .part and renamed when complete.",
+    )
+    p.add_argument("--model", required=True, help="SB3 DQN .zip (shipped: data/models/*.zip)")
+    p.add_argument("--drives", type=int, default=40, help="drives to record (default 40)")
+    p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--epsilon",
+        type=float,
+        default=0.0,
+        help="rate of random actions, for wider state coverage (default 0)",
+    )
+    p.add_argument("--name", help="session file stem (default <model sha8>-s<seed>)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing session files")
+    p.set_defaults(func=cmd_record)
+
+    p = sub.add_parser(
+        "drives",
+        help="list the drives in MCAP files or folders",
+        description="For each session file: its drives with step counts, "
+        "outcomes and returns, and its model hash.",
+    )
+    p.add_argument("inputs", nargs="+", metavar="DIR", help="folders or .mcap/.part files")
+    p.set_defaults(func=cmd_drives)
+
+
+__all__ = ["register"]

@@ -1,0 +1,135 @@
+"""The DQN's Q-network as plain torch, loaded from an SB3 zip without unpickling.
+
+stable-baselines3's ``DQN.load`` unpickles the zip's ``data`` entry (cloudpickle), so
+loading a file a user hands us that way would run arbitrary code. Instead we read the
+JSON part of ``data`` for the architecture and ``policy.pth`` with
+``torch.load(weights_only=True)``, which only rebuilds tensors.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from recorder.names import ACTIONS, FEATURES
+
+_PREFIX = "q_net.q_net."
+
+
+class QNetwork(nn.Module):
+    """The paper's 5x64x64x3 ReLU MLP (Table I): state [FEATURES] -> Q [ACTIONS]."""
+
+    def __init__(self, sizes: tuple[int, ...] = (len(FEATURES), 64, 64, len(ACTIONS))) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(itertools.pairwise(sizes)):
+            layers.append(nn.Linear(a, b))
+            if i < len(sizes) - 2:
+                layers.append(nn.ReLU())
+        self.q_net = nn.Sequential(*layers)
+        self.sizes = tuple(sizes)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.q_net(obs)
+
+    def linears(self) -> list[nn.Linear]:
+        return [m for m in self.q_net if isinstance(m, nn.Linear)]
+
+    @torch.inference_mode()
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """Q-values, float32, shape ``(..., n_actions)``, for float32 states ``(..., 5)``."""
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        return self.q_net(x).numpy()
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A Q-network, the sha256 of the zip it came from and the metadata we stored in it."""
+
+    qnet: QNetwork
+    sha256: str
+    path: Path
+    meta: dict
+
+
+class ModelFileError(ValueError):
+    """The file is not an SB3 DQN zip with a ReLU MLP Q-network that shapdrive can load."""
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def load_qnet(path: str | Path) -> LoadedModel:
+    """Load the online Q-network of an SB3 DQN zip, safely.
+
+    Raises :class:`ModelFileError` with what is wrong and what to do.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(
+            f"model file {path} does not exist; pass the .zip written by "
+            "`shapdrive train` (shipped: data/models/dqn_paper.zip)"
+        )
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = set(z.namelist())
+            missing = {"data", "policy.pth"} - names
+            if missing:
+                raise ModelFileError(
+                    f"{path} is a zip but not a stable-baselines3 model: it lacks {sorted(missing)}"
+                )
+            data = json.loads(z.read("data"))
+            with z.open("policy.pth") as f:
+                try:
+                    state = torch.load(f, map_location="cpu", weights_only=True)
+                except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
+                    raise ModelFileError(
+                        f"{path}: policy.pth holds something other than plain tensors, so it "
+                        f"was not loaded ({str(e).splitlines()[0]})"
+                    ) from None
+            meta = json.loads(z.read("shapdrive.json")) if "shapdrive.json" in names else {}
+    except zipfile.BadZipFile as e:
+        raise ModelFileError(f"{path} is not a zip file ({e}); pass an SB3 DQN .zip") from None
+    except (json.JSONDecodeError, RuntimeError, KeyError) as e:
+        raise ModelFileError(f"{path} is a damaged SB3 model zip: {e}") from None
+
+    module = str(data.get("policy_class", {}).get("__module__", ""))
+    if not module.startswith("stable_baselines3.dqn"):
+        raise ModelFileError(f"{path} is not an SB3 DQN model (its policy comes from {module!r})")
+    activation = str(data.get("policy_kwargs", {}).get("activation_fn", "ReLU"))
+    if "ReLU" not in activation:
+        raise ModelFileError(f"{path} uses activation {activation}; shapdrive needs a ReLU MLP")
+
+    weights = sorted(k for k in state if k.startswith(_PREFIX) and k.endswith(".weight"))
+    if not weights:
+        raise ModelFileError(f"{path} has no q_net weights; is it a DQN with an MlpPolicy?")
+    weights.sort(key=lambda k: int(k[len(_PREFIX) :].split(".")[0]))
+    shapes = [tuple(state[k].shape) for k in weights]
+    sizes = (shapes[0][1], *(s[0] for s in shapes))
+    if sizes[0] != len(FEATURES) or sizes[-1] != len(ACTIONS):
+        raise ModelFileError(
+            f"{path} maps {sizes[0]} inputs to {sizes[-1]} outputs; shapdrive needs "
+            f"{len(FEATURES)} features {list(FEATURES)} -> {len(ACTIONS)} actions {list(ACTIONS)}"
+        )
+    qnet = QNetwork(sizes)
+    ours = {k[len("q_net.") :]: v for k, v in state.items() if k.startswith(_PREFIX)}
+    try:
+        qnet.load_state_dict(ours, strict=True)
+    except RuntimeError as e:
+        raise ModelFileError(f"{path}: the q_net weights do not form an MLP: {e}") from None
+    qnet.eval()
+    return LoadedModel(qnet=qnet, sha256=sha256_file(path), path=path, meta=meta)

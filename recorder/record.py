@@ -1,0 +1,460 @@
+"""``shapdrive record``: roll a DQN out and write each drive to MCAP.
+
+Drive ``i`` of seed ``S`` is always the same drive: its env seed is
+``episode_seeds(S, N)[i]`` and its id ``<sha8>-<S>-<i>``, whatever the number of
+workers. Worker ``k`` of ``K`` records drives ``k, k + K, ...`` into its own session file.
+
+Workers run behind :class:`Executor`, a ``map`` seam: the local process pool is the
+default, and a distributed engine can take its place by providing the same method.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import signal
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Protocol
+
+from recorder.names import ACTIONS, ENV_ID, FEATURES, REWARD_TERMS
+from recorder.schema import SCHEMA_VERSION, q_field
+from recorder.seeding import episode_seeds
+
+log = logging.getLogger(__name__)
+
+DRIVE_GAP_NS = 1_000_000_000
+"""Simulated time between two drives of a session on its log_time clock [ns]."""
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    """What to record. Not in the paper; it used 1000 recorded steps (Sec. IV)."""
+
+    model: Path
+    """SB3 DQN zip written by ``shapdrive train``."""
+    out: Path
+    """Output folder; one ``<session>.mcap`` per worker."""
+    drives: int = 40
+    """Episodes to record."""
+    seed: int = 0
+    """Root seed; drive i gets ``episode_seeds(seed, drives)[i]``."""
+    workers: int = 1
+    """Worker processes, each writing its own session file."""
+    epsilon: float = 0.0
+    """Rate of uniformly random actions, for wider coverage of the state space."""
+    name: str | None = None
+    """Session file stem; default ``<sha8>-s<seed>``, with ``-w<k>`` per worker if K > 1."""
+    env_config: Mapping[str, Any] = field(default_factory=dict)
+    """Overrides of the env config the model was trained in."""
+    flush_steps: int = 10
+    """Steps per chunk at most; bounds what a SIGKILL can lose."""
+    overwrite: bool = False
+
+    def __post_init__(self) -> None:
+        if self.drives < 1:
+            raise ValueError(f"--drives must be >= 1, got {self.drives}")
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"--epsilon must be in [0, 1], got {self.epsilon}")
+        if self.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        if self.name is not None:
+            from recorder.ids import validate_id
+
+            validate_id(self.name, "--name")
+
+
+@dataclass(frozen=True)
+class SessionTask:
+    path: Path
+    model: Path
+    drive_indices: tuple[int, ...]
+    drive_seeds: tuple[int, ...]
+    drive_ids: tuple[str, ...]
+    env_config: dict[str, Any]
+    metadata: dict[str, str]
+    epsilon: float
+    flush_steps: int
+
+
+@dataclass(frozen=True)
+class SessionResult:
+    path: Path
+    drives: int
+    steps: int
+    status: str
+
+
+ProgressFn = Callable[[int, int], None]
+"""``progress(drives, steps)``: called as each drive is finished."""
+
+
+SessionFn = Callable[["SessionTask"], "SessionResult"]
+
+
+class Executor(Protocol):
+    """Runs session tasks; ``map`` yields one result per task, in any order.
+
+    ``on_progress(1, steps)`` must be called as each drive finishes, and ``request_stop``
+    asks every running session to end its drive and finish its file.
+    """
+
+    def map(
+        self,
+        fn: Callable[[SessionTask], SessionResult],
+        tasks: Sequence[SessionTask],
+        on_progress: ProgressFn | None = None,
+    ) -> Iterator[SessionResult]: ...
+
+    def request_stop(self) -> None: ...
+
+
+# The worker's channel to the parent: set by _init_worker in a pool process, or by
+# LocalExecutor when it runs a session inline.
+_report: ProgressFn | None = None
+_stop_event: Any = None
+
+
+def _init_worker(queue: Any, stop: Any) -> None:
+    global _report, _stop_event
+    _report = queue.put if queue is not None else None
+    _stop_event = stop
+
+
+class LocalExecutor:
+    """Local worker processes (forkserver: no inherited torch or signal state).
+
+    With one worker the session runs in this process. Used as a context manager, the pool
+    outlives one ``map`` call, so its start-up (about 2 s of imports) is paid once.
+    """
+
+    def __init__(self, workers: int) -> None:
+        import threading
+
+        self.workers = workers
+        self._pool: ProcessPoolExecutor | None = None
+        self._queue: Any = None
+        self._stop: Any = threading.Event()
+
+    def __enter__(self) -> LocalExecutor:
+        if self.workers > 1 and self._pool is None:
+            ctx = get_context("forkserver")
+            self._queue, self._stop = ctx.Queue(), ctx.Event()
+            self._pool = ProcessPoolExecutor(
+                self.workers,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(self._queue, self._stop),
+            )
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def request_stop(self) -> None:
+        self._stop.set()
+
+    def map(
+        self,
+        fn: Callable[[SessionTask], SessionResult],
+        tasks: Sequence[SessionTask],
+        on_progress: ProgressFn | None = None,
+    ) -> Iterator[SessionResult]:
+        if self.workers == 1 or len(tasks) == 1:
+            return iter(self._map_inline(fn, tasks, on_progress))
+        if self._pool is not None:
+            return iter(self._map_pool(fn, tasks, on_progress))
+        with self:
+            return iter(self._map_pool(fn, tasks, on_progress))
+
+    def _map_inline(
+        self, fn: SessionFn, tasks: Sequence[SessionTask], on_progress: ProgressFn | None
+    ) -> list[SessionResult]:
+        global _report, _stop_event
+        saved = (_report, _stop_event)
+        _report = (lambda item: on_progress(*item)) if on_progress else None
+        _stop_event = self._stop
+        try:
+            return [fn(t) for t in tasks]
+        finally:
+            _report, _stop_event = saved
+
+    def _map_pool(
+        self, fn: SessionFn, tasks: Sequence[SessionTask], on_progress: ProgressFn | None
+    ) -> list[SessionResult]:
+        import queue
+        import threading
+
+        assert self._pool is not None
+        done = threading.Event()
+
+        def drain(timeout: float) -> bool:
+            try:
+                d, n = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                return False
+            if on_progress:
+                on_progress(d, n)
+            return True
+
+        def pump() -> None:
+            while not done.is_set():
+                drain(0.05)
+
+        pumper = threading.Thread(target=pump, daemon=True)
+        pumper.start()
+        try:
+            results = list(self._pool.map(fn, tasks))
+        finally:
+            done.set()
+            pumper.join()
+            while drain(0.1):  # what the workers reported last
+                pass
+        return results
+
+
+class RecordError(OSError):
+    """Recording failed; the message says where the partial file is and what to do."""
+
+
+def package_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for pkg in (
+        "shapdrive",
+        "highway-env",
+        "gymnasium",
+        "stable-baselines3",
+        "torch",
+        "numpy",
+        "mcap",
+        "protobuf",
+    ):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "not installed"
+    return out
+
+
+def session_metadata(
+    cfg: RecordConfig, env_config: Mapping[str, Any], sha256: str, session: str
+) -> dict[str, str]:
+    """The ``shapdrive`` MCAP metadata record: what was driven, by which model, how."""
+    return {
+        "schema_version": SCHEMA_VERSION,
+        "features": json.dumps(list(FEATURES)),
+        "actions": json.dumps(list(ACTIONS)),
+        "reward_terms": json.dumps(list(REWARD_TERMS)),
+        "env_id": ENV_ID,
+        "env_config": json.dumps(env_config, sort_keys=True),
+        "reward": str(env_config.get("reward", "paper")),
+        "seed": str(cfg.seed),
+        "drives_total": str(cfg.drives),
+        "epsilon": repr(cfg.epsilon),
+        "session": session,
+        "model_sha256": sha256,
+        "model_name": cfg.model.name,
+        "log_time": "ns of simulated time since the session start; drives 1 s apart",
+        "package_versions": json.dumps(package_versions(), sort_keys=True),
+    }
+
+
+def plan(cfg: RecordConfig) -> list[SessionTask]:
+    """Check the inputs and the output folder, and split the drives into sessions."""
+    from recorder.env import CarFollowingEnv
+    from recorder.qnet import load_qnet
+
+    model = load_qnet(cfg.model)
+    env_config = {
+        **CarFollowingEnv.default_config(),
+        **model.meta.get("env_config", {}),
+        **dict(cfg.env_config),
+    }
+    env_config = {k: env_config[k] for k in sorted(env_config)}
+    CarFollowingEnv(config=env_config).close()  # validate here, not in a worker
+    out = Path(cfg.out)
+    _check_writable(out)
+    sha8 = model.sha256[:8]
+    seeds = episode_seeds(cfg.seed, cfg.drives)
+    stem = cfg.name or f"{sha8}-s{cfg.seed}"
+    tasks = []
+    for k in range(min(cfg.workers, cfg.drives)):
+        idx = tuple(range(k, cfg.drives, cfg.workers))
+        session = stem if cfg.workers == 1 else f"{stem}-w{k}"
+        path = out / f"{session}.mcap"
+        for p in (path, path.with_name(path.name + ".part")):
+            if p.exists() and not cfg.overwrite:
+                raise FileExistsError(
+                    f"{p} exists; choose another --out or --name, or pass --overwrite"
+                )
+        tasks.append(
+            SessionTask(
+                path=path,
+                model=Path(cfg.model),
+                drive_indices=idx,
+                drive_seeds=tuple(seeds[i] for i in idx),
+                drive_ids=tuple(f"{sha8}-{cfg.seed}-{i:04d}" for i in idx),
+                env_config=env_config,
+                metadata=session_metadata(cfg, env_config, model.sha256, session),
+                epsilon=cfg.epsilon,
+                flush_steps=cfg.flush_steps,
+            )
+        )
+    return tasks
+
+
+def _check_writable(out: Path) -> None:
+    import tempfile
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".probe-"):
+            pass
+    except OSError as e:
+        raise PermissionError(
+            f"cannot write to {out}: {e.strerror or e}; choose a writable --out folder"
+        ) from None
+
+
+def record_session(task: SessionTask) -> SessionResult:
+    """Record one session's drives into ``task.path``; runs in a worker process."""
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    import recorder  # noqa: F401  (registers the env)
+    from recorder.policies import DQNPolicy
+    from recorder.rollout import rollout
+    from recorder.scene import scene_update, snapshot
+    from recorder.schema import message_classes
+    from recorder.writer import DriveFileWriter
+
+    torch.set_num_threads(1)
+    stopping = {"flag": False}
+
+    def _stop(signum: int, frame: Any) -> None:
+        stopping["flag"] = True
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    Step, Event = message_classes()
+    policy = DQNPolicy(task.model)
+    env = gym.make(ENV_ID, config=task.env_config)
+    dt_ns = round(1e9 / task.env_config["policy_frequency"])
+    clock = 0
+    steps_total = drives_done = 0
+    status = "complete"
+
+    def stop_requested() -> bool:
+        return stopping["flag"] or bool(_stop_event is not None and _stop_event.is_set())
+
+    try:
+        with DriveFileWriter(
+            task.path, task.metadata, task.model.read_bytes(), flush_steps=task.flush_steps
+        ) as w:
+            for index, seed, drive in zip(
+                task.drive_indices, task.drive_seeds, task.drive_ids, strict=True
+            ):
+                if stop_requested():
+                    status = "interrupted"
+                    break
+                w.event(Event(drive=drive, kind=0, index=index, seed=seed, t=0.0), clock)
+                ret, last, n = 0.0, None, 0
+                for s in rollout(env, policy, seed, epsilon=task.epsilon, capture=snapshot):
+                    t_ns = clock + round(s.t * 1e9)
+                    msg = Step(
+                        drive=drive,
+                        step=s.index,
+                        t=s.t,
+                        action=s.action,
+                        greedy=s.greedy,
+                        reward=s.reward,
+                        collision=s.crashed,
+                        terminated=s.terminated,
+                        truncated=s.truncated,
+                    )
+                    for name, value in zip(FEATURES, s.state.tolist(), strict=True):
+                        setattr(msg, name, value)
+                    for a, value in zip(ACTIONS, s.q.tolist(), strict=True):
+                        setattr(msg, q_field(a), value)
+                    for term in REWARD_TERMS:
+                        setattr(msg, term, s.terms[term])
+                    w.step(msg, scene_update(s.scene, t_ns), t_ns)
+                    ret += s.reward
+                    last, n = s, n + 1
+                    if stop_requested():
+                        break
+                assert last is not None
+                end_t = last.t + dt_ns / 1e9
+                finished = last.terminated or last.truncated
+                outcome = (
+                    ("collision" if last.crashed else "truncated") if finished else "interrupted"
+                )
+                end = Event(
+                    drive=drive,
+                    kind=1,
+                    index=index,
+                    seed=seed,
+                    t=end_t,
+                    outcome=outcome,
+                    collision=last.crashed,
+                    truncated=last.truncated,
+                    length=n,
+                    episode_return=ret,
+                )
+                for name, value in zip(FEATURES, np.asarray(last.next_state).tolist(), strict=True):
+                    setattr(end, f"final_{name}", value)
+                w.event(end, clock + round(end_t * 1e9))
+                w.flush()
+                clock += round(end_t * 1e9) + DRIVE_GAP_NS
+                steps_total += n
+                drives_done += 1
+                if _report is not None:
+                    _report((1, n))
+                if not finished:
+                    status = "interrupted"
+                    break
+            w.finish({"status": status, "drives": drives_done, "steps": steps_total})
+    except OSError as e:
+        raise RecordError(
+            f"writing {task.path} failed: {e.strerror or e}. What was flushed is kept in "
+            f"{task.path.name}.part ({drives_done} complete drives); free space or choose "
+            "another --out, then record again"
+        ) from None
+    finally:
+        env.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    return SessionResult(task.path, drives_done, steps_total, status)
+
+
+def record(
+    cfg: RecordConfig,
+    executor: Executor | None = None,
+    progress: ProgressFn | None = None,
+) -> list[SessionResult]:
+    """Record ``cfg.drives`` drives; ``progress(drives, steps)`` is called as they finish.
+
+    SIGINT and SIGTERM ask every session to end its drive and finish its file.
+    """
+    tasks = plan(cfg)
+    executor = executor or LocalExecutor(cfg.workers)
+
+    def _stop(signum: int, frame: Any) -> None:
+        executor.request_stop()
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        results = list(executor.map(record_session, tasks, on_progress=progress))
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return sorted(results, key=lambda r: str(r.path))

@@ -1,0 +1,95 @@
+"""Protobuf schemas of the MCAP drive files, built from :mod:`recorder.names`.
+
+The step message has one named field per feature and per action's Q-value, so the
+schema is generated from the single source of truth rather than kept in a ``.proto``
+file beside it. The compiled descriptors are embedded in each MCAP file as its schema
+(``FileDescriptorSet``), so any MCAP reader can decode the file without this package.
+
+Bump :data:`SCHEMA_VERSION` whenever a field changes meaning or number.
+"""
+
+from __future__ import annotations
+
+from functools import cache
+from typing import Any
+
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from recorder.names import ACTIONS, FEATURES, REWARD_TERMS
+
+SCHEMA_VERSION = "1"
+PACKAGE = "shapdrive"
+STEP_TOPIC = "/drive/step"
+EVENT_TOPIC = "/drive/event"
+SCENE_TOPIC = "/scene"
+METADATA_NAME = "shapdrive"
+END_METADATA_NAME = "shapdrive.session_end"
+MODEL_ATTACHMENT = "model.zip"
+
+_F = descriptor_pb2.FieldDescriptorProto
+
+
+def q_field(action: str) -> str:
+    """The step message's field (and Parquet column) holding Q(s, action)."""
+    return f"q_{action}"
+
+
+def _field(msg: Any, name: str, number: int, ftype: int, type_name: str = "") -> None:
+    f = msg.field.add(name=name, number=number, type=ftype, label=_F.LABEL_OPTIONAL)
+    if type_name:
+        f.type_name = type_name
+
+
+def _file_proto() -> descriptor_pb2.FileDescriptorProto:
+    fp = descriptor_pb2.FileDescriptorProto(
+        name="shapdrive/drive.proto", package=PACKAGE, syntax="proto3"
+    )
+    action = fp.enum_type.add(name="Action")
+    for i, a in enumerate(ACTIONS):
+        action.value.add(name=a, number=i)
+
+    step = fp.message_type.add(name="DriveStep")
+    n = iter(range(1, 1000))
+    _field(step, "drive", next(n), _F.TYPE_STRING)
+    _field(step, "step", next(n), _F.TYPE_UINT32)
+    _field(step, "t", next(n), _F.TYPE_DOUBLE)  # simulation time of the state [s]
+    for name in FEATURES:  # float: the observation is float32, stored exactly
+        _field(step, name, next(n), _F.TYPE_FLOAT)
+    for a in ACTIONS:
+        _field(step, q_field(a), next(n), _F.TYPE_FLOAT)
+    _field(step, "action", next(n), _F.TYPE_ENUM, f".{PACKAGE}.Action")
+    _field(step, "greedy", next(n), _F.TYPE_BOOL)  # False: an epsilon-random action
+    _field(step, "reward", next(n), _F.TYPE_DOUBLE)
+    for term in REWARD_TERMS:
+        _field(step, term, next(n), _F.TYPE_DOUBLE)
+    for flag in ("collision", "terminated", "truncated"):
+        _field(step, flag, next(n), _F.TYPE_BOOL)
+
+    event = fp.message_type.add(name="DriveEvent")
+    kind = event.enum_type.add(name="Kind")
+    for i, k in enumerate(("START", "END")):
+        kind.value.add(name=k, number=i)
+    n = iter(range(1, 1000))
+    _field(event, "drive", next(n), _F.TYPE_STRING)
+    _field(event, "kind", next(n), _F.TYPE_ENUM, f".{PACKAGE}.DriveEvent.Kind")
+    _field(event, "index", next(n), _F.TYPE_UINT32)  # drive index i within the recording
+    _field(event, "seed", next(n), _F.TYPE_UINT32)  # env seed of the drive
+    _field(event, "t", next(n), _F.TYPE_DOUBLE)
+    _field(event, "outcome", next(n), _F.TYPE_STRING)  # collision | truncated | interrupted
+    _field(event, "collision", next(n), _F.TYPE_BOOL)
+    _field(event, "truncated", next(n), _F.TYPE_BOOL)
+    _field(event, "length", next(n), _F.TYPE_UINT32)  # policy steps
+    _field(event, "episode_return", next(n), _F.TYPE_DOUBLE)
+    for name in FEATURES:  # the state after the last action (END only)
+        _field(event, f"final_{name}", next(n), _F.TYPE_FLOAT)
+    return fp
+
+
+@cache
+def message_classes() -> tuple[type, type]:
+    """``(DriveStep, DriveEvent)`` message classes, from a private descriptor pool."""
+    pool = descriptor_pool.DescriptorPool()
+    pool.Add(_file_proto())
+    step = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.DriveStep"))
+    event = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.DriveEvent"))
+    return step, event

@@ -1,0 +1,241 @@
+"""DQN training per the paper's Table I, on both cores.
+
+Table I fixes gamma 0.5, the 5x64x64x3 ReLU network, learning rate 2e-4, a target
+update every 50 steps and 50,000 steps. Everything else is passed explicitly (SB3's
+defaults drift between releases) and marked "not in the paper"; where the authors'
+published code set it, that value is used.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import tempfile
+import time
+import zipfile
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any
+
+from recorder.names import REWARD_VARIANTS
+
+log = logging.getLogger(__name__)
+
+TRAINING_LOG_COLUMNS = ("episode", "timesteps", "return", "length", "collision")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """DQN hyperparameters. Defaults cite Table I or say "not in the paper"."""
+
+    reward: str = "paper"
+    """Reward variant of the env: ``paper`` (Eq. 5) or ``safe-gap``."""
+    total_timesteps: int = 50_000
+    """Table I: 50,000 env steps (summed over the vectorised envs)."""
+    seed: int = 0
+    """Seeds torch, numpy, the action space and env i (with ``seed + i``)."""
+    gamma: float = 0.5
+    """Table I: discount factor; looks about 1 / (1 - 0.5) = 2 steps (2 s) ahead."""
+    learning_rate: float = 2e-4
+    """Table I."""
+    net_arch: tuple[int, ...] = (64, 64)
+    """Table I: two hidden layers of 64 ReLU units (the 5x64x64x3 network)."""
+    target_update_interval: int = 50
+    """Table I: env steps between target-network updates."""
+    buffer_size: int = 15_000
+    """Not in the paper: the authors' published code."""
+    batch_size: int = 64
+    """Not in the paper: the authors' published code."""
+    learning_starts: int = 50
+    """Not in the paper: the authors' published code."""
+    train_freq: int = 1
+    """Not in the paper: one update round per vectorised env step."""
+    gradient_steps: int = -1
+    """Not in the paper: -1 = as many gradient steps as transitions collected (n_envs)."""
+    exploration_fraction: float = 0.3
+    """Not in the paper (SB3's default is 0.1): measured here, 0.3 removed the early
+    crashes that initial spacing causes."""
+    exploration_initial_eps: float = 1.0
+    """Not in the paper."""
+    exploration_final_eps: float = 0.05
+    """Not in the paper."""
+    tau: float = 1.0
+    """Not in the paper: hard target updates."""
+    max_grad_norm: float = 10.0
+    """Not in the paper."""
+    n_envs: int = 2
+    """Not in the paper: vectorised envs, one per core."""
+    env_config: Mapping[str, Any] = field(default_factory=dict)
+    """Extra ``car-following-v0`` config (``reward`` is set from :attr:`reward`)."""
+
+    def __post_init__(self) -> None:
+        if self.reward not in REWARD_VARIANTS:
+            raise ValueError(
+                f"unknown reward {self.reward!r}; choose one of {list(REWARD_VARIANTS)}"
+            )
+        if self.total_timesteps <= 0:
+            raise ValueError(f"total_timesteps must be > 0, got {self.total_timesteps}")
+        if self.n_envs < 1:
+            raise ValueError(f"n_envs must be >= 1, got {self.n_envs}")
+
+    def full_env_config(self) -> dict[str, Any]:
+        return {**dict(self.env_config), "reward": self.reward}
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    model: Path
+    log_csv: Path
+    figure: Path
+    seconds: float
+    episodes: int
+
+
+def _make_env(config: dict[str, Any]) -> Any:
+    from recorder.env import CarFollowingEnv
+
+    return CarFollowingEnv(config=config)
+
+
+def train(
+    cfg: TrainConfig, out: str | Path, progress: Callable[[int], None] | None = None
+) -> TrainResult:
+    """Train, then write ``out`` (the model zip), ``<out>.csv`` and ``<out>.png`` (Fig. 3).
+
+    Files appear complete or not at all: each is written beside its target and renamed.
+    """
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    out = Path(out)
+    if out.suffix != ".zip":
+        raise ValueError(f"--out must end in .zip, got {out}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    env_config = cfg.full_env_config()
+    _make_env(env_config).close()  # validate the config here, not in a subprocess
+
+    torch.set_num_threads(1)  # a 64-unit MLP gains nothing from threads; workers need the cores
+    vec_cls = SubprocVecEnv if cfg.n_envs > 1 else DummyVecEnv
+    vec_kwargs = {"start_method": "forkserver"} if cfg.n_envs > 1 else {}
+    venv = make_vec_env(
+        partial(_make_env, env_config),
+        n_envs=cfg.n_envs,
+        seed=cfg.seed,
+        vec_env_cls=vec_cls,
+        vec_env_kwargs=vec_kwargs,
+    )
+    rows: list[tuple[int, int, float, int, int]] = []
+
+    class _Log(BaseCallback):
+        def _on_step(self) -> bool:
+            for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+                if done:
+                    ep = info["episode"]
+                    rows.append(
+                        (
+                            len(rows),
+                            self.num_timesteps,
+                            float(ep["r"]),
+                            int(ep["l"]),
+                            int(bool(info["crashed"])),
+                        )
+                    )
+            if progress:
+                progress(self.training_env.num_envs)
+            return True
+
+    model = DQN(
+        "MlpPolicy",
+        venv,
+        learning_rate=cfg.learning_rate,
+        buffer_size=cfg.buffer_size,
+        learning_starts=cfg.learning_starts,
+        batch_size=cfg.batch_size,
+        tau=cfg.tau,
+        gamma=cfg.gamma,
+        train_freq=cfg.train_freq,
+        gradient_steps=cfg.gradient_steps,
+        target_update_interval=cfg.target_update_interval,
+        exploration_fraction=cfg.exploration_fraction,
+        exploration_initial_eps=cfg.exploration_initial_eps,
+        exploration_final_eps=cfg.exploration_final_eps,
+        max_grad_norm=cfg.max_grad_norm,
+        optimize_memory_usage=False,
+        policy_kwargs={"net_arch": list(cfg.net_arch), "activation_fn": torch.nn.ReLU},
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+    )
+    t0 = time.perf_counter()
+    try:
+        model.learn(total_timesteps=cfg.total_timesteps, callback=_Log(), progress_bar=False)
+    finally:
+        venv.close()
+    seconds = time.perf_counter() - t0
+
+    meta = {
+        "shapdrive_train_config": {**asdict(cfg), "env_config": dict(cfg.env_config)},
+        "env_id": "car-following-v0",
+        "env_config": env_config,
+        "train_seconds": round(seconds, 1),
+        "episodes": len(rows),
+    }
+    with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
+        tmp_zip = Path(tmp) / out.name
+        model.save(tmp_zip)
+        with zipfile.ZipFile(tmp_zip, "a") as z:
+            z.writestr("shapdrive.json", json.dumps(meta, indent=2, sort_keys=True))
+        tmp_csv = Path(tmp) / "log.csv"
+        write_training_log(rows, tmp_csv)
+        tmp_png = Path(tmp) / "fig3.png"
+        plot_training_curve(rows, tmp_png, title=f"DQN, {cfg.reward} reward, seed {cfg.seed}")
+        tmp_zip.replace(out)
+        tmp_csv.replace(out.with_suffix(".csv"))
+        tmp_png.replace(out.with_suffix(".png"))
+    log.info("trained %d steps in %.0f s: %s", cfg.total_timesteps, seconds, out)
+    return TrainResult(out, out.with_suffix(".csv"), out.with_suffix(".png"), seconds, len(rows))
+
+
+def write_training_log(rows: list[tuple[int, int, float, int, int]], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(TRAINING_LOG_COLUMNS)
+        w.writerows(rows)
+
+
+def plot_training_curve(
+    rows: list[tuple[int, int, float, int, int]], path: Path, title: str, window: int = 100
+) -> None:
+    """Fig. 3: the reward per episode against timesteps, with its running mean over the
+    last ``window`` episodes (SB3's ``ep_rew_mean``, the curve the paper plots)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    fig, ax = plt.subplots(figsize=(7, 4.4), dpi=100)
+    if rows:
+        steps = np.array([r[1] for r in rows])
+        avg = np.array([r[2] for r in rows])
+        ax.plot(steps, avg, color="0.75", lw=0.8, label="per episode")
+        running = np.cumsum(avg)
+        running[window:] = running[window:] - running[:-window]
+        smooth = running / np.minimum(np.arange(1, len(avg) + 1), window)
+        ax.plot(steps, smooth, color="C0", lw=2, label=f"mean of the last {window} episodes")
+        crashes = np.array([r[4] for r in rows], dtype=bool)
+        ax.scatter(steps[crashes], avg[crashes], s=6, color="C3", label="collision", zorder=3)
+    ax.set_xlabel("timesteps")
+    ax.set_ylabel("reward per episode (return)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=3, frameon=False)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)

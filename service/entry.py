@@ -1,0 +1,50 @@
+"""The ``shapdrive`` console script: one subcommand per stage.
+
+Each package registers its own subcommands from its ``cli.py``. The dispatcher lives in
+``service`` because the service is the end of the one-way data flow (recorder, then
+analyzer, then service), the one package allowed to know all three.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from recorder import cli as recorder_cli
+
+    parser = argparse.ArgumentParser(
+        prog="shapdrive",
+        description="Make a DQN car-following policy explain itself: train, record, "
+        "analyze (exact SHAP + random-forest rules), serve and view.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    recorder_cli.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        return int(args.func(args) or 0)
+    except BrokenPipeError:  # output piped into `head`
+        return 0
+    except (ValueError, OSError) as e:
+        print(f"shapdrive {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"shapdrive {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

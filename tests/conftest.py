@@ -1,0 +1,26 @@
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT / "data"
+
+
+@pytest.fixture(scope="session")
+def paper_model() -> Path:
+    path = DATA / "models" / "dqn_paper.zip"
+    assert path.is_file(), f"the shipped model {path} is missing; run `make models`"
+    return path
+
+
+@pytest.fixture(scope="session")
+def safe_gap_model() -> Path:
+    path = DATA / "models" / "dqn_safe_gap.zip"
+    assert path.is_file(), f"the shipped model {path} is missing; run `make models`"
+    return path

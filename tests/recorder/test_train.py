@@ -1,0 +1,102 @@
+"""Smoke training with a tiny budget; seeded determinism; the files it writes."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from recorder.names import ENV_ID
+from recorder.qnet import load_qnet
+from recorder.train import TRAINING_LOG_COLUMNS, TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def two_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    out = tmp_path_factory.mktemp("train")
+    cfg = TrainConfig(total_timesteps=300, seed=7)
+    a = train(cfg, out / "a.zip").model
+    b = train(cfg, out / "b.zip").model
+    return a, b
+
+
+def test_writes_model_log_and_figure(two_runs: tuple[Path, Path]) -> None:
+    a, _ = two_runs
+    assert a.is_file() and a.with_suffix(".png").stat().st_size > 1000
+    with open(a.with_suffix(".csv")) as f:
+        rows = list(csv.reader(f))
+    assert tuple(rows[0]) == TRAINING_LOG_COLUMNS
+    assert len(rows) > 1
+    steps = [int(r[1]) for r in rows[1:]]
+    assert steps == sorted(steps) and steps[-1] <= 300
+    assert {r[4] for r in rows[1:]} <= {"0", "1"}
+    assert not list(a.parent.glob("tmp*")), "no temporary files may remain"
+
+
+def test_table_one_hyperparameters(two_runs: tuple[Path, Path]) -> None:
+    from stable_baselines3 import DQN
+
+    model = DQN.load(two_runs[0], device="cpu")  # our own file: SB3's loader is fine here
+    assert model.gamma == 0.5
+    assert model.learning_rate == 2e-4
+    assert model.target_update_interval == 50
+    assert model.batch_size == 64 and model.buffer_size == 15_000 and model.learning_starts == 50
+    layers = [m for m in model.q_net.q_net if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in layers] == [(5, 64), (64, 64), (64, 3)]
+    assert sum(isinstance(m, torch.nn.ReLU) for m in model.q_net.q_net) == 2
+
+
+def test_safe_loader_matches_sb3(two_runs: tuple[Path, Path]) -> None:
+    from stable_baselines3 import DQN
+
+    sb3 = DQN.load(two_runs[0], device="cpu")
+    ours = load_qnet(two_runs[0])
+    assert ours.meta["env_config"]["reward"] == "paper"
+    obs = np.random.default_rng(0).uniform([0, 0, -1, 0, -1], [100, 30, 1, 30, 1], (256, 5))
+    obs = obs.astype(np.float32)
+    with torch.no_grad():
+        want = sb3.q_net(torch.as_tensor(obs)).numpy()
+    np.testing.assert_array_equal(ours.qnet.q_values(obs), want)
+    actions, _ = sb3.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(np.argmax(want, axis=1), actions)
+
+
+def test_same_seed_same_weights_and_actions(two_runs: tuple[Path, Path]) -> None:
+    a, b = (load_qnet(p).qnet for p in two_runs)
+    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
+        assert ka == kb and torch.equal(va, vb)
+    env = gym.make(ENV_ID)
+    for model in (a, b):
+        obs, _ = env.reset(seed=3)
+        acts = []
+        for _ in range(15):
+            act = int(np.argmax(model.q_values(obs)))
+            acts.append(act)
+            obs, _, term, trunc, _ = env.step(act)
+            if term or trunc:
+                break
+        model.actions = acts  # type: ignore[attr-defined]
+    assert a.actions == b.actions  # type: ignore[attr-defined]
+
+
+def test_different_seed_different_weights(tmp_path: Path, two_runs: tuple[Path, Path]) -> None:
+    c = train(TrainConfig(total_timesteps=100, seed=8, n_envs=1), tmp_path / "c.zip").model
+    w_a = load_qnet(two_runs[0]).qnet.state_dict()
+    w_c = load_qnet(c).qnet.state_dict()
+    assert not torch.equal(w_a["q_net.0.weight"], w_c["q_net.0.weight"])
+
+
+def test_bad_train_config() -> None:
+    with pytest.raises(ValueError, match="unknown reward"):
+        TrainConfig(reward="nope")
+    with pytest.raises(ValueError, match="total_timesteps"):
+        TrainConfig(total_timesteps=0)
+
+
+def test_out_must_be_zip(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"\.zip"):
+        train(TrainConfig(total_timesteps=10), tmp_path / "model.pt")

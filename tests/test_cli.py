@@ -1,0 +1,43 @@
+"""Every subcommand's --help works, in-process and through the installed console script."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from service.entry import build_parser, main
+
+
+def subcommands() -> list[str]:
+    parser = build_parser()
+    action = next(a for a in parser._actions if a.dest == "command")
+    return sorted(action.choices)
+
+
+def test_expected_subcommands() -> None:
+    assert {"train", "evaluate"} <= set(subcommands())
+
+
+@pytest.mark.parametrize("command", subcommands())
+def test_help(command: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: shapdrive {command}")
+
+
+def test_console_script() -> None:
+    exe = Path(sys.executable).with_name("shapdrive")
+    assert exe.is_file(), "the shapdrive console script is not installed beside python"
+    out = subprocess.run([str(exe), "--help"], capture_output=True, text=True, check=True).stdout
+    for command in subcommands():
+        assert command in out
+
+
+def test_bad_policy_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["evaluate", "--policy", "nonsense", "--episodes", "1"]) == 2
+    assert "unknown policy 'nonsense'" in capsys.readouterr().err
