@@ -50,8 +50,8 @@ class RecordConfig:
     """Session file stem; default ``<sha8>-s<seed>``, with ``-w<k>`` per worker if K > 1."""
     env_config: Mapping[str, Any] = field(default_factory=dict)
     """Overrides of the env config the model was trained in."""
-    flush_steps: int = 10
-    """Steps per chunk at most; bounds what a SIGKILL can lose."""
+    flush_steps: int = 200
+    """Steps per chunk at most; bounds what a SIGKILL can lose (about 0.7 s of recording)."""
     overwrite: bool = False
 
     def __post_init__(self) -> None:
@@ -413,7 +413,6 @@ def record_session(task: SessionTask) -> SessionResult:
                 for name, value in zip(FEATURES, np.asarray(last.next_state).tolist(), strict=True):
                     setattr(end, f"final_{name}", value)
                 w.event(end, clock + round(end_t * 1e9))
-                w.flush()
                 clock += round(end_t * 1e9) + DRIVE_GAP_NS
                 steps_total += n
                 drives_done += 1

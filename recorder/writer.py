@@ -1,10 +1,12 @@
 """A crash-safe MCAP writer for one recording session.
 
 The file is written as ``<name>.mcap.part`` and renamed to ``<name>.mcap`` only after a
-clean ``finish``: a file named ``.mcap`` is always complete. Chunks are flushed to the OS
-at the end of each drive and every ``flush_steps`` steps, so a SIGKILL loses at most the
-open chunk (by default 10 policy steps, about 50 ms of recording at 200 steps/s), and
-what was flushed reads back (see :mod:`recorder.reader`).
+clean ``finish``: a file named ``.mcap`` is always complete. A chunk is closed and
+handed to the OS every ``flush_steps`` steps (default 200, about 0.7 s of recording at
+this machine's 300 steps/s per worker), so a SIGKILL loses at most that open chunk, and
+what was flushed reads back (see :mod:`recorder.reader`). Chunks of a few hundred steps
+keep readers fast: rerun's MCAP reader pays a fixed cost per chunk, and ingest with
+10-step chunks ran at a fifth of the speed of 200-step chunks.
 
 ``log_time`` is integer nanoseconds of *simulated* time since the session's start: the
 drives of a session follow one another on one clock, each starting 1 s after the
@@ -55,7 +57,7 @@ class DriveFileWriter:
         model_bytes: bytes,
         *,
         chunk_size: int = 256 * 1024,
-        flush_steps: int = 10,
+        flush_steps: int = 200,
     ) -> None:
         self.path = Path(path)
         if self.path.suffix != ".mcap":
