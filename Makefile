@@ -32,6 +32,7 @@ demo: install
 	$(BIN)/shapdrive record --model $(MODELS)/dqn_paper.zip --drives 40 --seed 0 \
 		--workers 2 --out $(DEMO)/drives --overwrite
 	$(BIN)/shapdrive drives $(DEMO)/drives
+	$(BIN)/shapdrive analyze $(DEMO)/drives --out $(DEMO)/analysis --seed 0 --overwrite
 
 # The shipped sample drive file (tests and the demo use it).
 sample: install

@@ -51,6 +51,10 @@ class EpisodeStats:
     actions: list[int]
     crash_at_speed_floor: bool
     min_target_speed: float | None
+    agree: int = 0
+    """Steps whose action equals the argmax of the Q-values the policy reported."""
+    judged: int = 0
+    """Steps with both an action and Q-values (the denominator of agreement)."""
 
 
 def _percentile(values: Sequence[float], q: float) -> float | None:
@@ -75,6 +79,8 @@ def episode_stats(
                 headways.append(d / v)
         if s.action is not None:
             actions.append(int(s.action))
+    judged = [s for s in steps if s.action is not None and s.q is not None]
+    agree = sum(int(s.action) == int(np.argmax(s.q)) for s in judged)
     crashed = bool(steps[-1].crashed)
     return EpisodeStats(
         seed,
@@ -87,11 +93,18 @@ def episode_stats(
         actions,
         crashed and floor,
         min_target,
+        agree,
+        len(judged),
     )
 
 
+PolicySpec = str | Callable[[], Any]
+"""A policy name or DQN path (see :func:`recorder.policies.make_policy`), or a picklable
+factory returning a policy (e.g. ``functools.partial`` of a module-level class)."""
+
+
 def run_episodes(
-    policy_spec: str,
+    policy_spec: PolicySpec,
     seeds: Sequence[int],
     env_config: Mapping[str, Any],
     progress: Callable[[int], None] | None = None,
@@ -107,7 +120,7 @@ def run_episodes(
 
     torch.set_num_threads(1)
     env = gym.make(ENV_ID, config=dict(env_config))
-    policy = make_policy(policy_spec)
+    policy = make_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec()
     base = env.unwrapped
     out = []
     for seed in seeds:
@@ -130,12 +143,12 @@ def run_episodes(
     return out
 
 
-def _chunk_worker(args: tuple[str, list[int], dict]) -> list[EpisodeStats]:
+def _chunk_worker(args: tuple[PolicySpec, list[int], dict]) -> list[EpisodeStats]:
     return run_episodes(*args)
 
 
 def evaluate_policy(
-    policy_spec: str, cfg: EvalConfig, progress: Callable[[int], None] | None = None
+    policy_spec: PolicySpec, cfg: EvalConfig, progress: Callable[[int], None] | None = None
 ) -> list[EpisodeStats]:
     """All episodes of one policy, in seed order, on ``cfg.workers`` processes."""
     seeds = episode_seeds(cfg.seed, cfg.episodes)
@@ -183,6 +196,11 @@ def summarise(episodes: Sequence[EpisodeStats]) -> dict[str, Any]:
             {a: acts.count(i) / len(acts) for i, a in enumerate(ACTIONS)} if acts else None
         ),
         "crash_seeds": [e.seed for e in episodes if e.crashed],
+        "agreement": (
+            sum(e.agree for e in episodes) / sum(e.judged for e in episodes)
+            if sum(e.judged for e in episodes)
+            else None
+        ),
     }
     return out
 

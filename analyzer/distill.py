@@ -1,0 +1,153 @@
+"""Distil the DQN into a random forest on the selected features D* (Sec. IV-C), and say
+how faithful the forest is.
+
+- **Open loop**: train on some drives, test on the others (split by drive, not by step,
+  so that a test state never has its neighbour in training). Accuracy, per-class
+  precision and recall, and the confusion matrix, for the forest on D* and for a forest
+  on all features, which shows what the selection cost.
+- **Closed loop**: the forest drives seeded episodes in the recorded env config, beside
+  the DQN on the same seeds. Agreement is measured along the forest's own trajectory:
+  at each state the forest visits, would the DQN have chosen the same action?
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class ForestConfig:
+    """The surrogate forest. Not in the paper, which gives no hyperparameters."""
+
+    n_estimators: int = 100
+    """Trees; 100 is scikit-learn's default."""
+    max_depth: int = 8
+    """Deep enough to imitate the DQN (see fidelity.json), shallow enough that a path is
+    a readable rule of at most 8 tests."""
+    min_samples_leaf: int = 3
+    """No leaf rests on one or two steps."""
+    max_features: float | None = None
+    """All D* features at every split: with 3 features, sqrt would leave one, at random."""
+    test_size: float = 0.25
+    """Share of drives held out for the open-loop test."""
+
+    def sklearn_params(self, seed: int) -> dict[str, Any]:
+        return {
+            "n_estimators": self.n_estimators,
+            "max_depth": self.max_depth,
+            "min_samples_leaf": self.min_samples_leaf,
+            "max_features": self.max_features,
+            "bootstrap": True,
+            "criterion": "gini",
+            "random_state": seed,
+            "n_jobs": 1,
+        }
+
+
+def split_by_drive(drives: np.ndarray, test_size: float, seed: int) -> np.ndarray:
+    """Boolean mask of test rows: whole drives, chosen with ``seed``."""
+    unique = np.unique(drives)
+    if len(unique) < 2:
+        raise ValueError(
+            f"the open-loop test needs at least 2 drives, got {len(unique)}; record more"
+        )
+    rng = np.random.default_rng([seed, 11])
+    n_test = min(len(unique) - 1, max(1, round(test_size * len(unique))))
+    test = set(rng.choice(unique, size=n_test, replace=False).tolist())
+    return np.array([d in test for d in drives])
+
+
+def fit_forest(x: np.ndarray, y: np.ndarray, cfg: ForestConfig, seed: int) -> Any:
+    from sklearn.ensemble import RandomForestClassifier
+
+    return RandomForestClassifier(**cfg.sklearn_params(seed)).fit(x, y)
+
+
+def open_loop(y_true: np.ndarray, y_pred: np.ndarray, actions: Sequence[str]) -> dict[str, Any]:
+    """Accuracy, per-class precision and recall, confusion matrix (rows: the DQN)."""
+    from sklearn.metrics import confusion_matrix, precision_recall_fscore_support
+
+    labels = list(range(len(actions)))
+    p, r, _, support = precision_recall_fscore_support(
+        y_true, y_pred, labels=labels, zero_division=0
+    )
+    return {
+        "accuracy": float(np.mean(y_true == y_pred)) if len(y_true) else None,
+        "n": len(y_true),
+        "precision": {a: float(v) for a, v in zip(actions, p, strict=True)},
+        "recall": {a: float(v) for a, v in zip(actions, r, strict=True)},
+        "support": {a: int(v) for a, v in zip(actions, support, strict=True)},
+        "confusion": confusion_matrix(y_true, y_pred, labels=labels).tolist(),
+        "confusion_axes": "rows: the DQN's action; columns: the forest's",
+    }
+
+
+class ForestPolicy:
+    """The forest drives; it also reports the DQN's Q-values at each state it visits, so
+    that :mod:`recorder.evaluate` can measure agreement along the forest's trajectory."""
+
+    name = "surrogate"
+
+    def __init__(self, forest_npz: str, model_zip: str, columns: Sequence[int]) -> None:
+        from analyzer.forest import FlatForest
+        from recorder.qnet import load_qnet
+
+        self.forest = FlatForest.load_npz(forest_npz)
+        self.qnet = load_qnet(model_zip).qnet
+        self.columns = list(columns)
+        self.classes = np.asarray(self.forest.classes)
+
+    def reset(self, env: object, seed: int) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
+        x = np.asarray(obs, dtype=np.float64)[self.columns]
+        action = int(self.classes[int(self.forest.predict(x[None, :])[0])])
+        return action, self.qnet.q_values(obs)
+
+
+def closed_loop(
+    forest_npz: Path,
+    model_zip: Path,
+    columns: Sequence[int],
+    env_config: Mapping[str, Any],
+    episodes: int,
+    seed: int,
+    workers: int,
+    progress: Any = None,
+) -> dict[str, Any]:
+    """The forest and the DQN on the same seeded episodes (:func:`recorder.evaluate`)."""
+    from functools import partial
+
+    from recorder.evaluate import EvalConfig, evaluate_policy, summarise
+
+    cfg = EvalConfig(episodes=episodes, seed=seed, workers=workers, env_config=dict(env_config))
+    factory = partial(ForestPolicy, str(forest_npz), str(model_zip), tuple(columns))
+    forest = summarise(evaluate_policy(factory, cfg, progress=progress))
+    dqn = summarise(evaluate_policy(str(model_zip), cfg, progress=progress))
+    keys = (
+        "episodes",
+        "collision_rate",
+        "collisions",
+        "mean_return",
+        "mean_speed",
+        "gap_p5",
+        "gap_median",
+        "thw_p5",
+        "thw_median",
+        "action_share",
+        "agreement",
+    )
+    return {
+        "episodes": episodes,
+        "seed": seed,
+        "surrogate": {k: forest[k] for k in keys},
+        "dqn": {k: dqn[k] for k in keys},
+        "agreement": forest["agreement"],
+        "config": asdict(cfg) | {"env_config": dict(env_config)},
+    }

@@ -1,0 +1,522 @@
+"""The paper's figures (Cui et al.): Fig. 3 copied, Fig. 4-6 drawn from SHAP values and the forest.
+
+Fig. 4 a-f: per action, the importance bars (mean |SHAP|) over the beeswarm of every
+state's SHAP values; Fig. 5: SHAP dependence plots for Q(Faster), each coloured by the
+feature it interacts with most; Fig. 6: one tree of the distilled forest with an instance's
+decision path highlighted.
+
+The drawing is shap's (``shap.plots.bar``, ``beeswarm``, ``scatter``) and scikit-learn's
+(``sklearn.tree.plot_tree``); this module only lays the panels out, picks what to show and
+writes the files. Every figure is a PNG at :data:`DPI`, written to a temporary name in the
+target folder and renamed into place, so a reader never sees half a file and a crash leaves
+no file under the final name. matplotlib's headless Agg backend is selected inside each
+function, never at import time, so importing this module changes nobody's backend.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+import string
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Final
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+    from matplotlib.text import Annotation
+    from sklearn.tree import DecisionTreeClassifier
+
+DPI: Final[int] = 120
+"""One resolution for every figure, so the PNGs' pixel sizes are predictable."""
+
+PATH_COLOR: Final[str] = "#d62728"
+"""Edge colour of the nodes and arrows on the highlighted decision path (Fig. 6)."""
+
+PLOT_SEED: Final[int] = 0
+"""shap jitters and shuffles points with numpy's global generator; seeding it (and restoring
+it afterwards) makes the same data give the same picture."""
+
+_LETTERS: Final[str] = string.ascii_lowercase
+
+
+# ----------------------------------------------------------------------------------------
+# plumbing
+
+
+def _pyplot() -> Any:
+    """pyplot on the Agg backend: the machine is headless, and selecting the backend here
+    rather than at import keeps other modules' (and the user's) choice untouched until a
+    figure is actually drawn."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _check_png(path: Path) -> Path:
+    """Every figure is a PNG; a different suffix would name the file's content wrongly."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"figures are written as PNG; give a path ending in .png, got {path}")
+    return path
+
+
+def _temp_beside(path: Path) -> Path:
+    """A fresh hidden name in ``path``'s folder (same file system, so the final rename is
+    atomic); unique per process and call so concurrent writers never share it. Unlike
+    ``mkstemp`` the file is created by its writer, with the usual umask permissions."""
+    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.part")
+
+
+def _save_atomic(fig: Figure, path: Path) -> Path:
+    """Write ``fig`` as a PNG to a temporary file beside ``path``, then rename it into place
+    (``os.replace`` is atomic within a folder), and always close the figure so long runs do
+    not accumulate open figures."""
+    plt = _pyplot()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = _temp_beside(path)
+        try:
+            fig.savefig(tmp, format="png", dpi=DPI)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+    finally:
+        plt.close(fig)
+    return path
+
+
+@contextmanager
+def _seeded_global_rng(seed: int = PLOT_SEED) -> Iterator[None]:
+    """Seed numpy's global generator for shap's jitter, then put the caller's state back."""
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(state)
+
+
+def _as_matrix(values: np.ndarray, name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """A float (n, M) matrix, checked against ``shape`` so mismatched inputs fail here with
+    their names, not deep inside shap."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be 2-D (states x features), got shape {arr.shape}")
+    if shape is not None and arr.shape != shape:
+        raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
+    return arr
+
+
+def _check_names(feature_names: Sequence[str], m: int) -> list[str]:
+    """Feature names as a list, one per column."""
+    names = [str(f) for f in feature_names]
+    if len(names) != m:
+        raise ValueError(f"{len(names)} feature names for {m} columns: {names}")
+    return names
+
+
+def _panel_title(ax: Axes, letter: str, text: str) -> None:
+    """Panel letter in bold, then the title, left-aligned as in the paper's panels."""
+    ax.set_title(f"$\\bf{{({letter})}}$  {text}", loc="left", fontsize=13)
+
+
+# ----------------------------------------------------------------------------------------
+# Fig. 3
+
+
+def fig3_training(src_png: Path | None, path: Path) -> Path | None:
+    """Fig. 3 is drawn by ``shapdrive train`` next to the model (``<model>.png``); copy it
+    into the figure set so all figures sit together. ``None`` when there is none to copy
+    (a model trained elsewhere has no training curve)."""
+    if src_png is None:
+        return None
+    src = Path(src_png)
+    if not src.is_file():
+        return None
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_beside(path)
+    try:
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+# ----------------------------------------------------------------------------------------
+# Fig. 4
+
+
+def _mean_base_value(base_values: Mapping[str, np.ndarray] | None, action: str) -> float | None:
+    """The mean expected Q-value of one action, shown in the beeswarm's axis label: SHAP
+    values are offsets from it."""
+    if base_values is None or action not in base_values:
+        return None
+    return float(np.mean(np.asarray(base_values[action], dtype=np.float64)))
+
+
+def fig4_importance(
+    phi: Mapping[str, np.ndarray],
+    X: np.ndarray,
+    feature_names: Sequence[str],
+    path: Path,
+    base_values: Mapping[str, np.ndarray] | None = None,
+) -> Path:
+    """Fig. 4 a-f: for each action (one column, in mapping order), the global importance of
+    each feature for Q(action) as mean |SHAP| bars (top row) and every state's SHAP value
+    coloured by the feature's value (bottom row).
+
+    All features are shown (``max_display`` = M), so a dummy feature that is 0 everywhere
+    (``ego_vy`` on one lane) appears with a 0 bar and a single column of dots at 0 rather
+    than being folded into "Sum of other features". Panels are lettered row by row: a-c are
+    the bars, d-f the beeswarms.
+    """
+    import shap
+
+    path = _check_png(path)
+    actions = list(phi)
+    if not actions:
+        raise ValueError("phi is empty: no action to plot")
+    x = _as_matrix(X, "X")
+    names = _check_names(feature_names, x.shape[1])
+    if 2 * len(actions) > len(_LETTERS):
+        raise ValueError(f"too many actions for panel letters: {len(actions)}")
+    values = {a: _as_matrix(phi[a], f"phi[{a!r}]", x.shape) for a in actions}
+
+    plt = _pyplot()
+    k = len(actions)
+    fig, axes = plt.subplots(
+        2, k, figsize=(6.0 * k, 9.0), dpi=DPI, squeeze=False, layout="constrained"
+    )
+    try:
+        with _seeded_global_rng():
+            for col, action in enumerate(actions):
+                base = _mean_base_value(base_values, action)
+                exp = shap.Explanation(
+                    values=values[action],
+                    base_values=None if base is None else np.full(x.shape[0], base),
+                    data=x,
+                    feature_names=names,
+                )
+                top, bottom = axes[0, col], axes[1, col]
+                shap.plots.bar(exp, max_display=len(names), ax=top, show=False)
+                top.set_xlabel(f"mean |SHAP value| of Q({action})", fontsize=12)
+                _panel_title(top, _LETTERS[col], f"Q({action}): mean |SHAP|")
+
+                shap.plots.beeswarm(
+                    exp, max_display=len(names), ax=bottom, show=False, plot_size=None, s=10
+                )
+                label = f"SHAP value of Q({action})"
+                if base is not None:
+                    label += f"\n(offset from E[Q({action})] = {base:.3g})"
+                bottom.set_xlabel(label, fontsize=12)
+                _panel_title(bottom, _LETTERS[k + col], f"Q({action}): SHAP per state")
+        fig.suptitle(
+            f"Fig. 4: SHAP feature importance per action ({x.shape[0]} states)", fontsize=15
+        )
+    except BaseException:
+        plt.close(fig)
+        raise
+    return _save_atomic(fig, path)
+
+
+# ----------------------------------------------------------------------------------------
+# Fig. 5
+
+
+def strongest_interaction(interactions: np.ndarray, i: int) -> int | None:
+    """The feature j != i with the largest mean |interaction(i, j)|: the one whose value
+    best explains the vertical spread in feature i's dependence plot, so it colours the
+    points. ``None`` when feature i interacts with nothing (all off-diagonal means are 0);
+    ties go to the lowest index."""
+    inter = np.asarray(interactions, dtype=np.float64)
+    if inter.ndim != 3 or inter.shape[1] != inter.shape[2]:
+        raise ValueError(f"interactions must have shape (n, M, M), got {inter.shape}")
+    m = inter.shape[1]
+    if not 0 <= i < m:
+        raise IndexError(f"feature index {i} out of range for {m} features")
+    strength = np.abs(inter[:, i, :]).mean(axis=0)
+    strength[i] = -np.inf
+    j = int(np.argmax(strength))
+    if not strength[j] > 0:
+        return None
+    return j
+
+
+def _colorbar_of(ax: Axes) -> Any | None:
+    """The colour bar shap attached to a scatter panel, found through its mappable (shap
+    does not return it)."""
+    for coll in ax.collections:
+        cb = getattr(coll, "colorbar", None)
+        if cb is not None:
+            return cb
+    return None
+
+
+def fig5_dependence(
+    phi: np.ndarray,
+    X: np.ndarray,
+    interactions: np.ndarray,
+    feature_names: Sequence[str],
+    path: Path,
+    action: str = "Faster",
+    features: Sequence[str] | None = None,
+) -> Path:
+    """Fig. 5: how Q(action) depends on each feature: the feature's SHAP value against its
+    value, one panel per feature, coloured by the feature it interacts with most
+    (:func:`strongest_interaction` on the exact interaction values, not shap's heuristic
+    guess), named on the colour bar.
+
+    ``features`` defaults to those with mean |SHAP| > 0: a dummy feature's panel would be a
+    flat line at 0. ``interactions`` must belong to the same action as ``phi`` (its rows sum
+    to ``phi``); a mismatch is refused.
+    """
+    import shap
+
+    path = _check_png(path)
+    p = _as_matrix(phi, "phi")
+    n, m = p.shape
+    x = _as_matrix(X, "X", (n, m))
+    names = _check_names(feature_names, m)
+    inter = np.asarray(interactions, dtype=np.float64)
+    if inter.shape != (n, m, m):
+        raise ValueError(f"interactions has shape {inter.shape}, expected {(n, m, m)}")
+    scale = max(1.0, float(np.abs(p).max(initial=0.0)))
+    if not np.allclose(inter.sum(axis=2), p, rtol=0.0, atol=1e-3 * scale):
+        raise ValueError(
+            "interaction rows do not sum to phi: are they for the same action and states?"
+        )
+
+    importance = np.abs(p).mean(axis=0)
+    if features is None:
+        chosen = [f for f, v in zip(names, importance, strict=True) if v > 0]
+    else:
+        unknown = [f for f in features if f not in names]
+        if unknown:
+            raise ValueError(f"unknown features {unknown}; the features are {names}")
+        chosen = list(features)
+    if not chosen:
+        raise ValueError(f"no feature of Q({action}) has a non-zero SHAP value to plot")
+    if len(chosen) > len(_LETTERS):
+        raise ValueError(f"too many panels: {len(chosen)}")
+
+    plt = _pyplot()
+    ncols = min(3, len(chosen))
+    nrows = -(-len(chosen) // ncols)
+    fig, axes = plt.subplots(
+        nrows,
+        ncols,
+        figsize=(5.6 * ncols, 4.6 * nrows + 0.6),
+        dpi=DPI,
+        squeeze=False,
+        layout="constrained",
+    )
+    try:
+        with _seeded_global_rng():
+            for k, name in enumerate(chosen):
+                ax = axes.flat[k]
+                i = names.index(name)
+                j = strongest_interaction(inter, i)
+                exp_i = shap.Explanation(values=p[:, i], data=x[:, i], feature_names=name)
+                color: Any = "#1E88E5"
+                if j is not None:
+                    color = shap.Explanation(values=p[:, j], data=x[:, j], feature_names=names[j])
+                shap.plots.scatter(exp_i, color=color, ax=ax, show=False)
+                ax.set_ylabel(f"SHAP value of {name}\nfor Q({action})", fontsize=12)
+                if j is None:
+                    _panel_title(ax, _LETTERS[k], f"{name} (no interaction)")
+                else:
+                    _panel_title(ax, _LETTERS[k], f"{name}, coloured by {names[j]}")
+                    cb = _colorbar_of(ax)
+                    if cb is not None:
+                        cb.set_label(f"{names[j]} (strongest interaction)", size=12)
+            for ax in axes.flat[len(chosen) :]:
+                ax.set_axis_off()
+        fig.suptitle(f"Fig. 5: SHAP dependence for Q({action})", fontsize=15)
+    except BaseException:
+        plt.close(fig)
+        raise
+    return _save_atomic(fig, path)
+
+
+# ----------------------------------------------------------------------------------------
+# Fig. 6
+
+
+def _decision_path(tree: DecisionTreeClassifier, x: np.ndarray) -> list[int]:
+    """Root-to-leaf node ids for one sample, walked on the fitted arrays the way sklearn's
+    ``apply`` does: the sample is compared as float32 (sklearn's input dtype) against the
+    float64 threshold, and a NaN goes where the split sends missing values."""
+    t = tree.tree_
+    xs = np.asarray(x, dtype=np.float32).reshape(-1)
+    if xs.shape[0] != t.n_features:
+        raise ValueError(f"the tree has {t.n_features} features, got a sample of {xs.shape[0]}")
+    missing_left = getattr(t, "missing_go_to_left", None)
+    node = 0
+    path = [0]
+    while t.children_left[node] != -1:
+        value = xs[t.feature[node]]
+        if np.isnan(value):
+            go_left = bool(missing_left[node]) if missing_left is not None else True
+        else:
+            go_left = bool(value <= t.threshold[node])
+        node = int(t.children_left[node] if go_left else t.children_right[node])
+        path.append(node)
+    return path
+
+
+def highlighted_nodes(
+    tree: DecisionTreeClassifier, x: np.ndarray, max_depth: int | None
+) -> list[int]:
+    """The node ids of ``x``'s decision path that ``plot_tree(max_depth=max_depth)`` draws
+    with their own box: root (depth 0) to depth ``max_depth`` (the whole path if None).
+    Deeper path nodes are hidden behind a grey "(...)" box in the figure."""
+    if max_depth is not None and max_depth < 0:
+        raise ValueError(f"max_depth must be >= 0 or None, got {max_depth}")
+    path = _decision_path(tree, x)
+    return path if max_depth is None else path[: max_depth + 1]
+
+
+def _preorder_boxes(tree: DecisionTreeClassifier, max_depth: int | None) -> list[int]:
+    """Node ids in the order ``plot_tree`` creates their boxes.
+
+    sklearn builds its layout tree recursively (left child, then right) and annotates it
+    in pre-order; a node's children are included when it is a split and its depth is
+    ``<= max_depth``. So nodes down to depth ``max_depth + 1`` get a box: those at depth
+    ``<= max_depth`` a labelled one, those at ``max_depth + 1`` the grey "(...)" stand-in for
+    the hidden subtree. Nothing deeper is drawn.
+    """
+    t = tree.tree_
+    order: list[int] = []
+    stack = [(0, 0)]
+    while stack:
+        node, depth = stack.pop()
+        order.append(node)
+        if t.children_left[node] != -1 and (max_depth is None or depth <= max_depth):
+            stack.append((int(t.children_right[node]), depth + 1))
+            stack.append((int(t.children_left[node]), depth + 1))
+    return order
+
+
+def _node_boxes(
+    anns: Sequence[Annotation], tree: DecisionTreeClassifier, max_depth: int | None
+) -> dict[int, Annotation]:
+    """Map node ids to plot_tree's annotations. Its list also holds the "True"/"False"
+    labels on the root's two arrows, which have no box; dropping those leaves one boxed
+    annotation per node in pre-order. A count mismatch means sklearn changed how it draws,
+    and is an error rather than a silently wrong highlight."""
+    boxes = [a for a in anns if a.get_bbox_patch() is not None]
+    order = _preorder_boxes(tree, max_depth)
+    if len(boxes) != len(order):
+        raise RuntimeError(
+            f"plot_tree drew {len(boxes)} node boxes, expected {len(order)}: "
+            "its drawing order changed, cannot map nodes to boxes"
+        )
+    return dict(zip(order, boxes, strict=True))
+
+
+def _format_instance(names: Sequence[str], x: np.ndarray) -> str:
+    """``d = 11.56, ego_vx = 20.00, ...`` for the title."""
+    return ", ".join(f"{n} = {v:.2f}" for n, v in zip(names, x, strict=True))
+
+
+def fig6_tree(
+    tree: DecisionTreeClassifier,
+    feature_names: Sequence[str],
+    class_names: Sequence[str],
+    instance: Mapping[str, float],
+    path: Path,
+    max_depth: int | None = 4,
+    tree_index: int = 0,
+) -> Path:
+    """Fig. 6: one tree of the distilled forest (e.g. ``rf.estimators_[0]``) as readable
+    rules, with ``instance``'s decision path outlined in :data:`PATH_COLOR` (thick box edges
+    and arrows), the way the paper follows the example state d = 11.56, ego_vx = 20.00,
+    front_vx = 21.17 to its action.
+
+    ``feature_names`` are the tree's features in training order (the forest uses a subset
+    of the state); ``instance`` gives a value for each of them by name (other keys are
+    ignored). Trees are drawn down to ``max_depth``; when the path goes deeper, the grey
+    "(...)" box it passes through is outlined dashed, and the title still names the action
+    of the leaf the full path reaches. ``class_names`` follow the tree's class order (for a
+    forest's tree, ``rf.classes_``), as in ``plot_tree``. ``tree_index`` only labels the
+    title.
+    """
+    from sklearn.tree import plot_tree
+
+    path = _check_png(path)
+    names = [str(f) for f in feature_names]
+    n_features = int(tree.tree_.n_features)
+    if len(names) != n_features:
+        raise ValueError(f"{len(names)} feature names for a tree of {n_features} features")
+    missing = [f for f in names if f not in instance]
+    if missing:
+        raise ValueError(f"instance lacks {missing}; the tree's features are {names}")
+    x = np.array([float(instance[f]) for f in names], dtype=np.float64)
+    full_path = _decision_path(tree, x)
+    on_path = set(full_path)
+    shown = set(highlighted_nodes(tree, x, max_depth))
+    leaf = full_path[-1]
+    classes = list(class_names)
+    label = int(np.argmax(tree.tree_.value[leaf][0]))
+    if label >= len(classes):
+        raise ValueError(f"{len(classes)} class names for a tree of {tree.tree_.n_classes[0]}")
+    verdict = classes[label]
+
+    plt = _pyplot()
+    drawn_depth = tree.get_depth() if max_depth is None else min(max_depth + 1, tree.get_depth())
+    width = float(np.clip(2.2 * 2 ** min(drawn_depth, 5), 12.0, 24.0))
+    height = float(np.clip(1.6 * (drawn_depth + 1), 6.0, 12.0))
+    fig, ax = plt.subplots(figsize=(width, height), dpi=DPI)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.92)
+    try:
+        anns = plot_tree(
+            tree,
+            max_depth=max_depth,
+            feature_names=names,
+            class_names=classes,
+            filled=True,
+            rounded=True,
+            impurity=False,
+            proportion=True,
+            precision=2,
+            ax=ax,
+        )
+        for node, ann in _node_boxes(anns, tree, max_depth).items():
+            if node not in on_path:
+                continue
+            dashed = node not in shown
+            box = ann.get_bbox_patch()
+            box.set_edgecolor(PATH_COLOR)
+            box.set_linewidth(3.0)
+            if dashed:
+                box.set_linestyle("--")
+            if ann.arrow_patch is not None:
+                ann.arrow_patch.set_color(PATH_COLOR)
+                ann.arrow_patch.set_linewidth(2.5)
+        note = "red outline: the instance's decision path"
+        if len(shown) < len(full_path):
+            note += f"; dashed: it continues below the drawn depth to a {verdict} leaf"
+        fig.text(0.01, 0.01, note, color=PATH_COLOR, fontsize=12, ha="left", va="bottom")
+        depth_note = "" if max_depth is None else f" (drawn to depth {max_depth})"
+        ax.set_title(
+            f"Fig. 6: tree {tree_index}, path of {_format_instance(names, x)} -> {verdict}"
+            f"{depth_note}",
+            fontsize=15,
+        )
+    except BaseException:
+        plt.close(fig)
+        raise
+    return _save_atomic(fig, path)

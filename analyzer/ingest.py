@@ -1,0 +1,337 @@
+"""Drive files into one Arrow table, one row per recorded step, checked before use.
+
+Complete ``.mcap`` files are decoded by rerun's Rust MCAP reader (``rerun.chunk.McapReader``)
+straight into Arrow, using the protobuf schema embedded in the file; large files are read
+as time slices on several threads. A ``.part`` file left by a killed recorder is decoded
+by :mod:`recorder.reader`, which keeps every complete chunk (rerun's recovery also drops
+a last chunk whose index was cut off).
+
+Feature and action names come from each file's ``shapdrive`` metadata record, never
+from this package's constants: the file says what it holds.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import logging
+from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from recorder.reader import DriveFileError, find_drive_files, is_part, read_raw
+from recorder.schema import (
+    END_METADATA_NAME,
+    EVENT_TOPIC,
+    METADATA_NAME,
+    MODEL_ATTACHMENT,
+    SCHEMA_VERSION,
+    STEP_TOPIC,
+    message_classes,
+    q_field,
+)
+
+log = logging.getLogger(__name__)
+
+SLICE_STEPS = 20_000
+"""Files with more steps than this are read as several time slices in parallel."""
+
+
+@dataclass(frozen=True)
+class Source:
+    """One input file: where it is, what it holds, how it ended."""
+
+    path: Path
+    sha256: str
+    steps: int
+    drives: int
+    status: str
+    recovered: bool
+    metadata: dict[str, str]
+
+
+@dataclass
+class Dataset:
+    """The recorded steps of one model, sorted by ``(drive, step)``."""
+
+    steps: pa.Table
+    features: tuple[str, ...]
+    actions: tuple[str, ...]
+    model: bytes
+    model_sha256: str
+    env_config: dict[str, Any]
+    sources: list[Source]
+    events: pa.Table
+    warnings: list[str] = field(default_factory=list)
+
+    def states(self) -> np.ndarray:
+        """``(n, M)`` float64 feature matrix, in :attr:`features` order."""
+        return np.column_stack(
+            [self.steps.column(f).to_numpy().astype(np.float64) for f in self.features]
+        )
+
+    def q_values(self) -> np.ndarray:
+        """``(n, A)`` recorded Q-values, in :attr:`actions` order."""
+        return np.column_stack(
+            [self.steps.column(q_field(a)).to_numpy().astype(np.float64) for a in self.actions]
+        )
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def read_header(path: Path) -> tuple[dict[str, str], bytes | None, dict[str, Any] | None]:
+    """The ``shapdrive`` metadata, the attached model and, for a finished file, the
+    session-end record. Raises :class:`DriveFileError` for a foreign or unknown file."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+    from mcap.records import Attachment, Chunk, Message, Metadata
+    from mcap.stream_reader import StreamReader
+
+    meta: dict[str, str] | None = None
+    model: bytes | None = None
+    try:
+        with open(path, "rb") as f:
+            # the recorder writes metadata and model before the first chunk
+            for rec in StreamReader(f, emit_chunks=True).records:
+                if isinstance(rec, Metadata) and rec.name == METADATA_NAME:
+                    meta = dict(rec.metadata)
+                elif isinstance(rec, Attachment) and rec.name == MODEL_ATTACHMENT:
+                    model = bytes(rec.data)
+                elif isinstance(rec, Chunk | Message):
+                    break
+    except McapError as e:
+        raise DriveFileError(
+            f"{path} is not a readable MCAP file ({e!r}); is it a shapdrive drive file?"
+        ) from None
+    except Exception as e:
+        raise DriveFileError(f"{path} is damaged before its first chunk ({e!r})") from None
+    if meta is None:
+        raise DriveFileError(
+            f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file, but not one "
+            "written by `shapdrive record`"
+        )
+    if meta.get("schema_version") != SCHEMA_VERSION:
+        raise DriveFileError(
+            f"{path} has drive schema version {meta.get('schema_version')!r}; this shapdrive "
+            f"reads version {SCHEMA_VERSION!r}. Re-record it, or use the release that wrote it"
+        )
+    end = None
+    if not is_part(path):
+        try:
+            with open(path, "rb") as f:
+                for m in make_reader(f).iter_metadata():
+                    if m.name == END_METADATA_NAME:
+                        end = {k: json.loads(v) for k, v in m.metadata.items()}
+        except Exception as e:
+            raise DriveFileError(
+                f"{path} is named .mcap but its summary is damaged ({e!r}); "
+                "rename it to .mcap.part to recover what it holds"
+            ) from None
+    return meta, model, end
+
+
+def _struct_table(batches: list[pa.RecordBatch], column: str) -> pa.Table:
+    arrays = [b.column(column) for b in batches if b.num_rows]
+    if not arrays:
+        return pa.table({})
+    flat = pc.list_flatten(pa.chunked_array(arrays))
+    return pa.Table.from_struct_array(flat.combine_chunks())
+
+
+def _read_rerun(path: Path, topic: str, schema_name: str, slices: int) -> pa.Table:
+    import rerun.chunk as rc
+
+    def read(bounds: tuple[int, int] | None) -> list[pa.RecordBatch]:
+        kw: dict[str, Any] = {}
+        if bounds is not None:
+            kw = {"start_time_ns": bounds[0], "end_time_ns": bounds[1]}
+        reader = rc.McapReader(
+            str(path),
+            include_topic_regex=[f"^{topic}$"],
+            decoders=["protobuf"],
+            timeline_type="duration_ns",
+            **kw,
+        )
+        return [chunk.to_record_batch() for chunk in reader.stream()]
+
+    if slices > 1:
+        lo, hi = rc.McapReader(str(path)).time_bounds()
+        # half-open [start, end) slices that cover [lo, hi] exactly once
+        edges = np.linspace(lo, hi + 1, slices + 1).astype(np.int64)
+        ranges = [(int(a), int(b)) for a, b in itertools.pairwise(edges) if b > a]
+        with ThreadPoolExecutor(slices) as ex:  # the Rust reader releases the GIL
+            parts = [b for batch in ex.map(read, ranges) for b in batch]
+    else:
+        parts = read(None)
+    table = _struct_table(parts, f"{schema_name}:message")
+    for name in ("action", "kind"):  # protobuf enums arrive as {name, value}
+        if name in table.column_names:
+            idx = table.column_names.index(name)
+            values = pc.struct_field(table.column(name), "value").cast(pa.int32())
+            table = table.set_column(idx, name, values)
+    if table.num_columns == 0:
+        return arrow_schema(topic).empty_table()
+    return table.select(arrow_schema(topic).names).cast(arrow_schema(topic))
+
+
+def arrow_schema(topic: str) -> pa.Schema:
+    """The Arrow schema of a topic's table, from the protobuf descriptor (enums as int32)."""
+    cls = message_classes()[0 if topic == STEP_TOPIC else 1]
+    return pa.schema(
+        [pa.field(f.name, _arrow_type(f), nullable=False) for f in cls.DESCRIPTOR.fields]
+    )
+
+
+def _read_python(path: Path, topic: str) -> pa.Table:
+    """Decode with the protobuf classes; keeps every complete chunk of a truncated file."""
+    raw = read_raw(path, topics=(topic,))
+    cls = message_classes()[0 if topic == STEP_TOPIC else 1]
+    fields = [f.name for f in cls.DESCRIPTOR.fields]
+    cols: dict[str, list[Any]] = {f: [] for f in fields}
+    for _, data in raw.messages[topic]:
+        msg = cls.FromString(data)
+        for f in fields:
+            cols[f].append(getattr(msg, f))
+    schema = arrow_schema(topic)
+    return pa.table(
+        {f: pa.array(cols[f], type=schema.field(f).type) for f in fields}, schema=schema
+    )
+
+
+def _arrow_type(field_desc: Any) -> pa.DataType:
+    from google.protobuf.descriptor import FieldDescriptor as F
+
+    return {
+        F.TYPE_STRING: pa.string(),
+        F.TYPE_UINT32: pa.uint32(),
+        F.TYPE_DOUBLE: pa.float64(),
+        F.TYPE_FLOAT: pa.float32(),
+        F.TYPE_BOOL: pa.bool_(),
+        F.TYPE_ENUM: pa.int32(),
+    }[field_desc.type]
+
+
+def load(
+    inputs: Sequence[str | Path], *, workers: int = 1, progress: Callable[[int], None] | None = None
+) -> Dataset:
+    """Read and check every drive file under ``inputs``; refuse mixed or damaged inputs."""
+    paths = find_drive_files(list(inputs))
+    if not paths:
+        raise FileNotFoundError("no drive files given")
+    step_tables, event_tables, sources, warnings = [], [], [], []
+    first: tuple[dict[str, str], bytes | None] | None = None
+    for path in paths:
+        meta, model, end = read_header(path)
+        if first is None:
+            first = (meta, model)
+        elif meta["model_sha256"] != first[0]["model_sha256"]:
+            raise DriveFileError(
+                f"{path} was recorded by model {meta['model_sha256'][:12]}, but "
+                f"{paths[0]} by {first[0]['model_sha256'][:12]}: analyze one model at a time"
+            )
+        for key in ("features", "actions", "env_config"):
+            if meta[key] != first[0][key]:
+                raise DriveFileError(f"{path} differs from {paths[0]} in its {key}")
+        recovered = is_part(path)
+        if recovered:
+            steps, events = _read_python(path, STEP_TOPIC), _read_python(path, EVENT_TOPIC)
+        else:
+            slices = workers if workers > 1 and _step_count(end) > SLICE_STEPS else 1
+            steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices)
+            events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1)
+        if recovered:
+            msg = f"{path}: recovered {steps.num_rows} steps from an unfinished recording"
+            log.warning(msg)
+            warnings.append(msg)
+        status = end.get("status", "complete") if end else "partial (recovered)"
+        n_drives = len(set(steps.column("drive").to_pylist())) if steps.num_rows else 0
+        sources.append(
+            Source(path, _sha256(path), steps.num_rows, n_drives, str(status), recovered, meta)
+        )
+        step_tables.append(steps)
+        event_tables.append(events)
+        if progress:
+            progress(steps.num_rows)
+    assert first is not None
+    meta, model = first
+    features = tuple(json.loads(meta["features"]))
+    actions = tuple(json.loads(meta["actions"]))
+    if model is None:
+        raise DriveFileError(f"{paths[0]} carries no model attachment ({MODEL_ATTACHMENT})")
+    if hashlib.sha256(model).hexdigest() != meta["model_sha256"]:
+        raise DriveFileError(
+            f"{paths[0]}: the attached model does not match the recorded "
+            f"sha256 {meta['model_sha256'][:12]}; the file was altered"
+        )
+    steps = (
+        pa.concat_tables([t for t in step_tables if t.num_rows], promote_options="none")
+        if any(t.num_rows for t in step_tables)
+        else None
+    )
+    if steps is None:
+        raise DriveFileError("the inputs hold no recorded steps")
+    missing = [
+        c for c in (*features, *(q_field(a) for a in actions)) if c not in steps.column_names
+    ]
+    if missing:
+        raise DriveFileError(f"the step messages lack the fields {missing} that the metadata names")
+    steps = steps.sort_by([("drive", "ascending"), ("step", "ascending")])
+    _check_unique(steps)
+    _check_finite(steps, features, actions)
+    events = (
+        pa.concat_tables([t for t in event_tables if t.num_rows])
+        if any(t.num_rows for t in event_tables)
+        else pa.table({})
+    )
+    return Dataset(
+        steps,
+        features,
+        actions,
+        model,
+        meta["model_sha256"],
+        json.loads(meta["env_config"]),
+        sources,
+        events,
+        warnings,
+    )
+
+
+def _step_count(end: dict[str, Any] | None) -> int:
+    return int(end.get("steps", 0)) if end else 0
+
+
+def _check_unique(steps: pa.Table) -> None:
+    drive = steps.column("drive").to_numpy(zero_copy_only=False)
+    step = steps.column("step").to_numpy()
+    same = (drive[1:] == drive[:-1]) & (step[1:] == step[:-1])
+    if same.any():
+        i = int(np.flatnonzero(same)[0])
+        raise DriveFileError(
+            f"drive {drive[i]} step {step[i]} appears twice: the same drive "
+            "is in two inputs (is a file given twice?)"
+        )
+
+
+def _check_finite(steps: pa.Table, features: Sequence[str], actions: Sequence[str]) -> None:
+    for name in (*features, *(q_field(a) for a in actions)):
+        col = steps.column(name).to_numpy()
+        bad = ~np.isfinite(col)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise DriveFileError(
+                f"non-finite {name} = {col[i]} at drive {steps.column('drive')[i]} step "
+                f"{steps.column('step')[i]}; the recording is damaged"
+            )

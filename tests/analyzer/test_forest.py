@@ -1,0 +1,475 @@
+"""The flat forest equals scikit-learn's, its rules are its paths, its counterfactuals are
+minimal, and its files load without unpickling anything."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import skops.io as sio
+from sklearn.ensemble import RandomForestClassifier
+
+from analyzer import forest
+from analyzer.forest import (
+    Counterfactual,
+    FlatForest,
+    RuleStep,
+    load_skops,
+    rule_text,
+    save_skops,
+)
+from recorder.names import ACTIONS, FEATURES
+
+FEATURES_3 = ("d", "ego_vx", "front_vx")
+
+
+def _states(names: tuple[str, ...], n: int, seed: int) -> np.ndarray:
+    """Car-following states on the env's scales: gaps 0-100 m, speeds 0-30 m/s."""
+    rng = np.random.default_rng(seed)
+    cols = {
+        "d": rng.uniform(0, 100, n),
+        "ego_vx": rng.uniform(0, 30, n),
+        "front_vx": rng.uniform(0, 30, n),
+        "ego_vy": rng.uniform(-1, 1, n),
+        "front_vy": rng.uniform(-1, 1, n),
+    }
+    return np.column_stack([cols[k] for k in names])
+
+
+def _labels(X: np.ndarray, names: tuple[str, ...], seed: int) -> np.ndarray:
+    """Slower when the gap is short for the closing speed, Faster when it is long."""
+    rng = np.random.default_rng(seed)
+    d, ego, front = (X[:, names.index(k)] for k in ("d", "ego_vx", "front_vx"))
+    y = np.ones(len(X), dtype=int)
+    y[d < 10 + 2 * (ego - front)] = 0
+    y[(d > 30) & (ego < 25)] = 2
+    noisy = rng.random(len(X)) < 0.1
+    y[noisy] = rng.integers(0, 3, noisy.sum())
+    return y
+
+
+@dataclasses.dataclass(frozen=True)
+class Case:
+    rf: RandomForestClassifier
+    ff: FlatForest
+    X: np.ndarray
+    names: tuple[str, ...]
+
+
+@pytest.fixture(scope="module", params=[FEATURES_3, FEATURES], ids=["3-features", "5-features"])
+def case(request: pytest.FixtureRequest) -> Case:
+    names = request.param
+    X = _states(names, 3000, seed=1)
+    rf = RandomForestClassifier(n_estimators=50, max_depth=8, random_state=0)
+    rf.fit(X, _labels(X, names, seed=2))
+    return Case(rf, FlatForest.from_sklearn(rf, names, ACTIONS), _states(names, 4000, 3), names)
+
+
+def _boundary_rows(c: Case, per_feature: int = 150) -> np.ndarray:
+    """Rows whose one feature sits on, or one float64/float32 step around, a threshold."""
+    rng = np.random.default_rng(4)
+    rows = []
+    for j in range(len(c.names)):
+        t = np.unique(c.ff.threshold[c.ff.feature == j])
+        t = rng.choice(t, size=min(per_feature, t.size), replace=False)
+        t32 = t.astype(np.float32)
+        values = [
+            t,
+            np.nextafter(t, np.inf),
+            np.nextafter(t, -np.inf),
+            t32.astype(np.float64),
+            np.nextafter(t32, np.float32(np.inf)).astype(np.float64),
+            np.nextafter(t32, np.float32(-np.inf)).astype(np.float64),
+        ]
+        for v in values:
+            base = c.X[rng.integers(0, len(c.X), v.size)].copy()
+            base[:, j] = v
+            rows.append(base)
+    return np.concatenate(rows)
+
+
+# -- inference ------------------------------------------------------------------------------
+
+
+def test_proba_matches_sklearn_on_many_rows(case: Case) -> None:
+    got = case.ff.proba(case.X)
+    assert got.shape == (len(case.X), 3)
+    np.testing.assert_allclose(got, case.rf.predict_proba(case.X), rtol=0, atol=1e-12)
+
+
+def test_proba_matches_sklearn_on_single_rows(case: Case) -> None:
+    for x in case.X[:200]:
+        got = case.ff.proba(x)
+        assert got.shape == (1, 3)
+        np.testing.assert_allclose(got, case.rf.predict_proba(x[None]), rtol=0, atol=1e-12)
+
+
+def test_boundary_rows_follow_the_float32_cast(case: Case) -> None:
+    rows = _boundary_rows(case)
+    # The set must hold values whose float32 cast crosses a threshold, or it proves nothing.
+    crossings = 0
+    for j in range(len(case.names)):
+        t = case.ff.threshold[case.ff.feature == j]
+        v = rows[:, j]
+        k = np.clip(np.searchsorted(np.sort(t), v), 0, t.size - 1)
+        near = np.sort(t)[k]
+        crossings += int(((v <= near) != (v.astype(np.float32).astype(np.float64) <= near)).sum())
+    assert crossings > 0
+    np.testing.assert_allclose(case.ff.proba(rows), case.rf.predict_proba(rows), rtol=0, atol=1e-12)
+    for x in rows[::37]:
+        np.testing.assert_allclose(
+            case.ff.proba(x), case.rf.predict_proba(x[None]), rtol=0, atol=1e-12
+        )
+
+
+def test_predict_matches_sklearn(case: Case) -> None:
+    rows = np.concatenate([case.X, _boundary_rows(case)])
+    labels = np.asarray(case.ff.classes)[case.ff.predict(rows)]
+    np.testing.assert_array_equal(labels, case.rf.predict(rows))
+
+
+def test_nan_goes_where_sklearn_sends_it(case: Case) -> None:
+    rows = case.X[:500].copy()
+    rows[::3, 0] = np.nan
+    rows[1::3, -1] = np.nan
+    np.testing.assert_allclose(case.ff.proba(rows), case.rf.predict_proba(rows), rtol=0, atol=1e-12)
+
+
+def test_numpy_fallback_matches_sklearn(case: Case) -> None:
+    rows = np.concatenate([case.X[:1000], _boundary_rows(case, 30)])
+    got = forest._proba_numpy(case.ff, rows.astype(np.float32))
+    np.testing.assert_allclose(got, case.rf.predict_proba(rows), rtol=0, atol=1e-12)
+
+
+def test_bad_input_is_refused(case: Case) -> None:
+    with pytest.raises(ValueError, match="shape"):
+        case.ff.proba(np.zeros((2, len(case.names) + 1)))
+    with pytest.raises(ValueError, match="infinite"):
+        case.ff.proba(np.full(len(case.names), np.inf))
+
+
+def test_labels_that_are_not_0_to_n(case: Case) -> None:
+    y = np.where(_labels(case.X, case.names, 5) == 1, 0, 2)
+    rf = RandomForestClassifier(n_estimators=10, max_depth=4, random_state=0).fit(case.X, y)
+    ff = FlatForest.from_sklearn(rf, case.names, ("Slower", "Faster"))
+    assert ff.classes == (0, 2)
+    np.testing.assert_array_equal(np.asarray(ff.classes)[ff.predict(case.X)], rf.predict(case.X))
+
+
+def test_from_sklearn_checks_names(case: Case) -> None:
+    with pytest.raises(ValueError, match="features"):
+        FlatForest.from_sklearn(case.rf, case.names[:-1], ACTIONS)
+    with pytest.raises(ValueError, match="class names"):
+        FlatForest.from_sklearn(case.rf, case.names, ACTIONS[:2])
+
+
+def test_forest_is_immutable(case: Case) -> None:
+    assert not case.ff.threshold.flags.writeable
+    with pytest.raises(ValueError):
+        case.ff.threshold[0] = 0.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        case.ff.n_trees = 1  # type: ignore[misc]
+
+
+def test_warm_up_compiles_the_kernels() -> None:
+    forest.warm_up()
+    if forest._HAVE_NUMBA:
+        assert forest._proba_one.signatures and forest._proba_many.signatures
+
+
+# -- rules ----------------------------------------------------------------------------------
+
+
+def test_node_path_is_decision_path(case: Case) -> None:
+    rows = np.concatenate([case.X[:150], _boundary_rows(case, 10)])
+    for tree in (0, 3):
+        est = case.rf.estimators_[tree]
+        for x in rows:
+            want = est.decision_path(x[None]).indices.tolist()
+            assert case.ff.node_path(x, tree) == want
+
+
+def test_path_reproduces_the_leaf(case: Case) -> None:
+    for tree in (0, 3, case.ff.n_trees - 1):
+        t = case.rf.estimators_[tree].tree_
+        for x in np.concatenate([case.X[:100], _boundary_rows(case, 5)]):
+            steps = case.ff.path(x, tree)
+            # Follow the steps through sklearn's own tree arrays.
+            node = 0
+            for s in steps:
+                f = case.names.index(s.feature)
+                assert t.feature[node] == f and s.threshold == t.threshold[node]
+                assert s.value == float(np.float32(x[f]))
+                assert (s.value <= s.threshold) == (s.op == "<=")
+                node = t.children_left[node] if s.op == "<=" else t.children_right[node]
+            assert t.children_left[node] == -1  # the steps end at a leaf
+            assert node == case.rf.estimators_[tree].apply(x[None])[0]
+            assert case.ff.leaf_class(x, tree) == int(np.argmax(t.value[node, 0]))
+            assert len(steps) == len(case.ff.node_path(x, tree)) - 1
+
+
+def test_path_checks_the_tree_index(case: Case) -> None:
+    with pytest.raises(ValueError, match="tree"):
+        case.ff.path(case.X[0], case.ff.n_trees)
+
+
+def test_rule_text() -> None:
+    steps = [
+        RuleStep("front_vx", "<=", 22.666, 21.1712),
+        RuleStep("d", ">", 10.7349, 11.5561),
+        RuleStep("ego_vx", "<=", 22.5399, 20.0),
+    ]
+    assert rule_text("Slower", steps) == (
+        "Slower because front_vx = 21.17 <= 22.67, d = 11.56 > 10.73 and ego_vx = 20.00 <= 22.54"
+    )
+    assert rule_text("Idle", steps[:2]) == (
+        "Idle because front_vx = 21.17 <= 22.67 and d = 11.56 > 10.73"
+    )
+    assert rule_text("Slower", [RuleStep("d", "<=", 5.0, 3.0)]) == "Slower because d = 3.00 <= 5.00"
+    assert rule_text("Slower", []) == "Slower (the tree is a single leaf)"
+
+
+def test_repeated_feature_tests_are_kept(case: Case) -> None:
+    """Deep paths test one feature several times; every test is reported."""
+    found = False
+    for x in case.X[:300]:
+        steps = case.ff.path(x, 0)
+        names = [s.feature for s in steps]
+        if len(set(names)) < len(names):
+            found = True
+            assert len(steps) == len(case.ff.node_path(x, 0)) - 1
+            break
+    assert found
+
+
+# -- counterfactuals ------------------------------------------------------------------------
+
+
+def _with(x: np.ndarray, j: int, v: float) -> np.ndarray:
+    y = x.copy()
+    y[j] = v
+    return y
+
+
+def _predict_label(c: Case, rows: np.ndarray) -> np.ndarray:
+    return c.rf.predict(np.atleast_2d(rows))
+
+
+def _check_minimal(c: Case, x: np.ndarray, target: int, cf: Counterfactual) -> None:
+    """The change works, and no smaller single-feature change on a fine grid does."""
+    label = c.ff.classes[target]
+    j = c.names.index(cf.feature)
+    assert cf.from_value == x[j] and cf.delta == cf.to_value - cf.from_value
+    assert _predict_label(c, _with(x, j, cf.to_value))[0] == label
+    # One float32 step back towards x crosses the threshold: the target is lost.
+    back = np.nextafter(np.float32(cf.to_value), np.float32(x[j]))
+    if abs(float(back) - x[j]) < abs(cf.delta):
+        assert _predict_label(c, _with(x, j, float(back)))[0] != label
+    radius = abs(cf.delta)
+    for k in range(len(c.names)):
+        grid = x[k] + np.linspace(-radius, radius, 4001)
+        grid = grid[np.abs(grid - x[k]) < radius]
+        rows = np.repeat(x[None], grid.size, axis=0)
+        rows[:, k] = grid
+        assert not (_predict_label(c, rows) == label).any(), c.names[k]
+
+
+def test_counterfactual_flips_and_is_minimal(case: Case) -> None:
+    found = 0
+    for x in case.X[:12]:
+        now = int(case.ff.predict(x)[0])
+        for target in range(3):
+            if target == now:
+                continue
+            cf = case.ff.counterfactual(x, target)
+            if cf is None:
+                # No single feature does it: a coarse scan of every feature agrees.
+                for k in range(len(case.names)):
+                    rows = np.repeat(x[None], 2001, axis=0)
+                    rows[:, k] = np.linspace(-20, 120, 2001)
+                    assert not (_predict_label(case, rows) == case.ff.classes[target]).any()
+                continue
+            found += 1
+            _check_minimal(case, x, target, cf)
+    assert found >= 10
+
+
+def test_counterfactual_none_when_already_target(case: Case) -> None:
+    x = case.X[0]
+    assert case.ff.counterfactual(x, int(case.ff.predict(x)[0])) is None
+
+
+def test_counterfactual_features_are_respected(case: Case) -> None:
+    x = case.X[1]
+    target = (int(case.ff.predict(x)[0]) + 1) % 3
+    for name in case.names:
+        cf = case.ff.counterfactual(x, target, features=[name])
+        assert cf is None or cf.feature == name
+
+
+def test_counterfactual_bounds_are_respected(case: Case) -> None:
+    checked = 0
+    for x in case.X[:10]:
+        target = (int(case.ff.predict(x)[0]) + 1) % 3
+        free = case.ff.counterfactual(x, target)
+        if free is None:
+            continue
+        j = case.names.index(free.feature)
+        # Forbid the free answer's value: whatever comes back lies inside the bounds.
+        half = x[j] + free.delta / 2
+        lo, hi = (x[j] - 1000.0, half) if free.delta > 0 else (half, x[j] + 1000.0)
+        bounds = {name: (x[k] - 5.0, x[k] + 5.0) for k, name in enumerate(case.names)}
+        bounds[free.feature] = (lo, hi)
+        cf = case.ff.counterfactual(x, target, bounds=bounds)
+        if cf is not None:
+            blo, bhi = bounds[cf.feature]
+            assert blo <= cf.to_value <= bhi
+            assert abs(cf.delta) >= abs(free.delta)
+            moved = _with(x, case.names.index(cf.feature), cf.to_value)
+            assert _predict_label(case, moved)[0] == case.ff.classes[target]
+        # A bound that cuts into the target's interval: its end is the answer.
+        lo = free.to_value + 1e-3 * np.sign(free.delta)
+        lo32 = float(np.float32(lo))
+        if np.sign(free.delta) * (lo32 - lo) < 0:
+            lo32 = float(np.nextafter(np.float32(lo), np.float32(np.sign(free.delta) * np.inf)))
+        if _predict_label(case, _with(x, j, lo32))[0] == case.ff.classes[target]:
+            band = (lo, lo + 1e6) if free.delta > 0 else (lo - 1e6, lo)
+            cut = case.ff.counterfactual(
+                x, target, features=[free.feature], bounds={free.feature: band}
+            )
+            assert cut is not None and cut.to_value == lo32
+            checked += 1
+    assert checked >= 1
+
+
+def test_counterfactual_checks_arguments(case: Case) -> None:
+    x = case.X[0]
+    with pytest.raises(ValueError, match="unknown feature"):
+        case.ff.counterfactual(x, 0, features=["speed"])
+    with pytest.raises(ValueError, match="target"):
+        case.ff.counterfactual(x, 3)
+    with pytest.raises(ValueError, match="lo <= hi"):
+        case.ff.counterfactual(x, (int(case.ff.predict(x)[0]) + 1) % 3, bounds={"d": (5.0, 1.0)})
+
+
+# -- persistence ----------------------------------------------------------------------------
+
+
+def _npz_arrays(ff: FlatForest) -> dict[str, np.ndarray]:
+    return {
+        "format": np.asarray(forest.NPZ_FORMAT),
+        "children_left": ff.children_left,
+        "children_right": ff.children_right,
+        "feature": ff.feature,
+        "threshold": ff.threshold,
+        "missing_go_to_left": ff.missing_go_to_left,
+        "value": ff.value,
+        "roots": ff.roots,
+        "feature_names": np.asarray(ff.feature_names),
+        "class_names": np.asarray(ff.class_names),
+        "classes": np.asarray(ff.classes),
+    }
+
+
+def test_npz_round_trip(case: Case, tmp_path: Path) -> None:
+    path = case.ff.save_npz(tmp_path / "forest.npz")
+    assert [p.name for p in tmp_path.iterdir()] == ["forest.npz"]  # no temporary left
+    back = FlatForest.load_npz(path)
+    assert back.feature_names == case.ff.feature_names and back.class_names == ACTIONS
+    assert back.classes == case.ff.classes and back.n_trees == case.ff.n_trees
+    np.testing.assert_array_equal(back.proba(case.X), case.ff.proba(case.X))
+    with np.load(path, allow_pickle=False) as z:
+        assert all(z[k].dtype != object for k in z.files)
+
+
+class _Boom:
+    """Unpickling this would create a marker file."""
+
+    def __init__(self, marker: Path) -> None:
+        self.marker = marker
+
+    def __reduce__(self):  # type: ignore[no-untyped-def]
+        return (Path.touch, (self.marker,))
+
+
+def test_npz_with_object_array_is_refused(case: Case, tmp_path: Path) -> None:
+    marker = tmp_path / "pwned"
+    arrays = _npz_arrays(case.ff)
+    arrays["feature_names"] = np.array([_Boom(marker), "x"], dtype=object)
+    np.savez(tmp_path / "evil.npz", **arrays)  # np.savez pickles object arrays
+    with pytest.raises(ValueError, match="not a valid FlatForest file"):
+        FlatForest.load_npz(tmp_path / "evil.npz")
+    assert not marker.exists()
+
+
+def test_damaged_npz_is_refused(case: Case, tmp_path: Path) -> None:
+    good = case.ff.save_npz(tmp_path / "good.npz")
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(good.read_bytes()[:1000])
+    with pytest.raises(ValueError, match="not a valid FlatForest file"):
+        FlatForest.load_npz(cut)
+
+    arrays = _npz_arrays(case.ff)
+    left = arrays["children_left"].copy()
+    left[0] = len(left) + 5  # a child outside the arrays would crash the kernel
+    np.savez(tmp_path / "oob.npz", **{**arrays, "children_left": left})
+    with pytest.raises(ValueError, match="child index"):
+        FlatForest.load_npz(tmp_path / "oob.npz")
+
+    loop = arrays["children_left"].copy()
+    inner = int(np.nonzero(loop != -1)[0][1])
+    loop[inner] = 0  # back to the root: an endless walk
+    np.savez(tmp_path / "loop.npz", **{**arrays, "children_left": loop})
+    with pytest.raises(ValueError, match="child index"):
+        FlatForest.load_npz(tmp_path / "loop.npz")
+
+    np.savez(tmp_path / "short.npz", **{**arrays, "threshold": arrays["threshold"][:-1]})
+    with pytest.raises(ValueError, match="threshold"):
+        FlatForest.load_npz(tmp_path / "short.npz")
+
+    del arrays["value"]
+    np.savez(tmp_path / "missing.npz", **arrays)
+    with pytest.raises(ValueError, match="missing arrays"):
+        FlatForest.load_npz(tmp_path / "missing.npz")
+
+
+def test_skops_round_trip(case: Case, tmp_path: Path) -> None:
+    path = save_skops(case.rf, tmp_path / "rf.skops")
+    assert [p.name for p in tmp_path.iterdir()] == ["rf.skops"]
+    back = load_skops(path)
+    np.testing.assert_array_equal(back.predict_proba(case.X), case.rf.predict_proba(case.X))
+    again = FlatForest.from_sklearn(back, case.names, ACTIONS)
+    np.testing.assert_array_equal(again.proba(case.X), case.ff.proba(case.X))
+
+
+class Gadget:
+    """A type no allow-list knows; building it would leave a marker file."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __setstate__(self, state: dict[str, str]) -> None:
+        Path(state["marker"]).touch()
+        self.__dict__.update(state)
+
+
+def test_skops_with_unexpected_type_is_refused(case: Case, tmp_path: Path) -> None:
+    marker = tmp_path / "built"
+    path = tmp_path / "mixed.skops"
+    sio.dump({"rf": case.rf, "extra": Gadget(str(marker))}, path)
+    with pytest.raises(ValueError, match=r"Gadget.*will not be loaded"):
+        load_skops(path)
+    assert not marker.exists()
+
+
+def test_skops_that_is_not_a_forest_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "dict.skops"
+    sio.dump({"a": 1}, path)
+    with pytest.raises(ValueError, match="not a fitted RandomForestClassifier"):
+        load_skops(path)
+    junk = tmp_path / "junk.skops"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="not a readable skops file"):
+        load_skops(junk)

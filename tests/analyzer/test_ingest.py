@@ -1,0 +1,149 @@
+"""Loading drive files: two decoders agree, and bad inputs are refused with a clear error."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+from analyzer.ingest import _read_python, load
+from recorder.reader import DriveFileError
+from recorder.schema import STEP_TOPIC
+
+
+@pytest.fixture(scope="module")
+def sample() -> Path:
+    return Path(__file__).resolve().parents[2] / "data" / "drives" / "sample.mcap"
+
+
+def test_rerun_reader_equals_protobuf_decoder(sample: Path) -> None:
+    ds = load([sample])
+    ours = _read_python(sample, STEP_TOPIC).sort_by([("drive", "ascending"), ("step", "ascending")])
+    assert ds.steps.equals(ours)
+    assert ds.features == ("d", "ego_vx", "ego_vy", "front_vx", "front_vy")
+    assert ds.actions == ("Slower", "Idle", "Faster")
+    assert ds.steps.num_rows >= 1000
+    assert ds.env_config["reward"] == "paper"
+    assert ds.sources[0].status == "complete" and not ds.sources[0].recovered
+
+
+def test_sliced_reading_equals_whole(sample: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import analyzer.ingest as ingest
+
+    whole = load([sample]).steps
+    monkeypatch.setattr(ingest, "SLICE_STEPS", 10)
+    sliced = load([sample], workers=3).steps
+    assert sliced.equals(whole)
+
+
+def test_folder_input_and_sorted_rows(sample: Path, tmp_path: Path) -> None:
+    shutil.copy(sample, tmp_path / "a.mcap")
+    ds = load([tmp_path])
+    drive = np.asarray(ds.steps.column("drive").to_pylist())
+    step = ds.steps.column("step").to_numpy()
+    order = np.lexsort((step, drive))
+    assert np.array_equal(order, np.arange(len(order)))
+
+
+def test_recovers_a_part_file_with_a_warning(sample: Path, tmp_path: Path) -> None:
+    part = tmp_path / "cut.mcap.part"
+    data = sample.read_bytes()
+    part.write_bytes(data[: len(data) // 2])
+    ds = load([part])
+    assert 0 < ds.steps.num_rows < load([sample]).steps.num_rows
+    assert ds.sources[0].recovered and "recovered" in ds.warnings[0]
+    assert str(ds.steps.num_rows) in ds.warnings[0]
+
+
+def test_same_file_twice_is_refused(sample: Path, tmp_path: Path) -> None:
+    shutil.copy(sample, tmp_path / "copy.mcap")
+    with pytest.raises(DriveFileError, match="appears twice"):
+        load([sample, tmp_path / "copy.mcap"])
+
+
+def test_different_models_are_refused(tmp_path: Path, sample: Path, safe_gap_model: Path) -> None:
+    from recorder.record import RecordConfig, record
+
+    (other,) = record(RecordConfig(model=safe_gap_model, out=tmp_path, drives=1))
+    with pytest.raises(DriveFileError, match="one model at a time"):
+        load([sample, other.path])
+
+
+def test_foreign_and_corrupt_files(tmp_path: Path, sample: Path) -> None:
+    from mcap.writer import Writer
+
+    foreign = tmp_path / "foreign.mcap"
+    with open(foreign, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.finish()
+    with pytest.raises(DriveFileError, match="not one written by `shapdrive record`"):
+        load([foreign])
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"\x89MCAP0\r\n" + b"\x00" * 50)
+    with pytest.raises(DriveFileError):
+        load([junk])
+    cut = tmp_path / "cut.mcap"  # named complete, but its summary is gone
+    cut.write_bytes(sample.read_bytes()[:-5000])
+    with pytest.raises(DriveFileError, match=r"rename it to \.mcap\.part"):
+        load([cut])
+
+
+def test_unknown_schema_version(tmp_path: Path, sample: Path) -> None:
+    from mcap.writer import Writer
+
+    p = tmp_path / "future.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start()
+        w.add_metadata("shapdrive", {"schema_version": "99"})
+        w.finish()
+    with pytest.raises(DriveFileError, match="schema version '99'"):
+        load([p])
+
+
+def test_non_finite_state_names_drive_and_step(tmp_path: Path, paper_model: Path) -> None:
+    from recorder.schema import message_classes
+    from recorder.writer import DriveFileWriter
+
+    step_cls, _ = message_classes()
+    meta = _meta_of(paper_model)
+    p = tmp_path / "nan.mcap"
+    with DriveFileWriter(p, meta, paper_model.read_bytes()) as w:
+        for i, d in enumerate([10.0, float("nan")]):
+            w.step(step_cls(drive="x-0", step=i, t=float(i), d=d, ego_vx=20.0), None, i * 10**9)
+        w.finish({"status": "complete"})
+    with pytest.raises(DriveFileError, match="non-finite d = nan at drive x-0 step 1"):
+        load([p])
+
+
+def test_tampered_model_attachment(tmp_path: Path, paper_model: Path, safe_gap_model: Path) -> None:
+    from recorder.schema import message_classes
+    from recorder.writer import DriveFileWriter
+
+    step_cls, _ = message_classes()
+    p = tmp_path / "swap.mcap"
+    with DriveFileWriter(p, _meta_of(paper_model), safe_gap_model.read_bytes()) as w:
+        w.step(step_cls(drive="x-0", step=0, d=10.0, ego_vx=20.0), None, 0)
+        w.finish({"status": "complete"})
+    with pytest.raises(DriveFileError, match="does not match the recorded sha256"):
+        load([p])
+
+
+def _meta_of(model: Path) -> dict[str, str]:
+    from recorder.qnet import load_qnet
+    from recorder.record import RecordConfig, session_metadata
+
+    m = load_qnet(model)
+    cfg = RecordConfig(model=model, out=Path("unused"))
+    return session_metadata(cfg, m.meta["env_config"], m.sha256, "test")
+
+
+def test_arrow_table_types(sample: Path) -> None:
+    s = load([sample]).steps
+    assert s.schema.field("d").type == pa.float32()
+    assert s.schema.field("action").type == pa.int32()
+    assert s.schema.field("drive").type == pa.string()

@@ -1,0 +1,201 @@
+"""Exact SHAP against shap's own explainers and a float64 brute force; its invariants."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from analyzer.shapley import (
+    MLPShapley,
+    brute_force,
+    coalitions,
+    interaction_matrix,
+    shapley_matrix,
+)
+from recorder.qnet import load_qnet
+
+LO = np.array([0.0, 0.0, -1.0, 0.0, -1.0])
+HI = np.array([60.0, 30.0, 1.0, 30.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def qnet(paper_model):
+    return load_qnet(paper_model).qnet
+
+
+@pytest.fixture(scope="module")
+def general():
+    """States and background in which all 5 features vary: no dummies."""
+    rng = np.random.default_rng(0)
+    return rng.uniform(LO, HI, (40, 5)), rng.uniform(LO, HI, (100, 5))
+
+
+def f64(qnet):
+    net = type(qnet)(qnet.sizes).double()
+    net.load_state_dict({k: v.double() for k, v in qnet.state_dict().items()})
+
+    def f(z: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net(torch.as_tensor(z, dtype=torch.float64)).numpy()
+
+    return f
+
+
+def f32(qnet):
+    def f(z: np.ndarray) -> np.ndarray:
+        return qnet.q_values(np.asarray(z, dtype=np.float32)).astype(np.float64)
+
+    return f
+
+
+def test_weight_matrices() -> None:
+    for m in range(1, 7):
+        c = shapley_matrix(m)
+        # efficiency: sum_i phi_i = v(all) - v(empty) for any v
+        total = c.sum(axis=0)
+        expected = np.zeros(2**m)
+        expected[-1], expected[0] = 1.0, -1.0
+        np.testing.assert_allclose(total, expected, atol=1e-12)
+        inter = interaction_matrix(m)
+        np.testing.assert_allclose(inter.sum(axis=1), c, atol=1e-12)  # rows sum to phi
+        np.testing.assert_allclose(inter, inter.transpose(1, 0, 2), atol=1e-12)  # symmetric
+    assert coalitions(3).tolist()[5] == [True, False, True]
+
+
+def test_matches_kernel_explainer(qnet, general) -> None:
+    import shap
+
+    x, bg = general
+    ours = MLPShapley(qnet.linears(), bg).explain(x[:10])
+    kernel = shap.KernelExplainer(f32(qnet), bg)
+    ref = np.asarray(kernel.shap_values(x[:10], silent=True))  # (n, M, A) in shap 0.51
+    ref = ref.transpose(0, 2, 1) if ref.shape == (10, 5, 3) else np.moveaxis(ref, 0, 1)
+    np.testing.assert_allclose(ours.values, ref, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(ours.base, np.asarray(kernel.expected_value), atol=1e-5)
+
+
+def test_matches_exact_explainer(qnet, general) -> None:
+    import shap
+
+    x, bg = general
+    ours = MLPShapley(qnet.linears(), bg).explain(x)
+    masker = shap.maskers.Independent(bg, max_samples=len(bg))
+    exact = shap.explainers.Exact(f32(qnet), masker)(x)
+    np.testing.assert_allclose(ours.values, exact.values.transpose(0, 2, 1), atol=1e-5, rtol=0)
+    np.testing.assert_allclose(ours.base, exact.base_values[0], atol=1e-5)
+
+
+def test_matches_float64_brute_force_with_interactions(qnet, general) -> None:
+    x, bg = general
+    ours = MLPShapley(qnet.linears(), bg).explain(x[:6], interactions=True)
+    phi, inter, base = brute_force(f64(qnet), x[:6], bg)
+    np.testing.assert_allclose(ours.values, phi, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(ours.interactions, inter, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(ours.base, base, atol=1e-5)
+    # rows of the interaction matrix sum to phi; the matrix is symmetric
+    np.testing.assert_allclose(ours.interactions.sum(-1), ours.values, atol=1e-12)
+    np.testing.assert_allclose(ours.interactions, ours.interactions.swapaxes(2, 3), atol=1e-12)
+
+
+def test_float64_mode_is_exact_to_1e_10(qnet, general) -> None:
+    x, bg = general
+    ours = MLPShapley(qnet.linears(), bg, dtype=torch.float64).explain(x[:4], interactions=True)
+    phi, inter, _ = brute_force(f64(qnet), x[:4], bg)
+    np.testing.assert_allclose(ours.values, phi, atol=1e-10, rtol=0)
+    np.testing.assert_allclose(ours.interactions, inter, atol=1e-10, rtol=0)
+
+
+def test_weighted_background(qnet, general) -> None:
+    x, bg = general
+    w = np.random.default_rng(1).uniform(0.1, 2.0, len(bg))
+    ours = MLPShapley(qnet.linears(), bg, w).explain(x[:4], interactions=True)
+    phi, inter, base = brute_force(f64(qnet), x[:4], bg, w)
+    np.testing.assert_allclose(ours.values, phi, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(ours.interactions, inter, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(ours.base, base, atol=1e-5)
+
+
+def test_efficiency_on_every_row(qnet, general) -> None:
+    x, bg = general
+    exp = MLPShapley(qnet.linears(), bg).explain(x)
+    q = qnet.q_values(x.astype(np.float32)).astype(np.float64)
+    np.testing.assert_allclose(exp.base[None] + exp.values.sum(2), q, atol=1e-5)
+    assert exp.residual() < 1e-10  # f(x) itself is the full coalition
+
+
+def test_dummy_features_get_exactly_zero_and_cost_nothing(qnet, general) -> None:
+    x, bg = general
+    x, bg = x.copy(), bg.copy()
+    x[:, 2] = bg[:, 2] = 0.0  # ego_vy on one lane
+    x[:, 4] = bg[:, 4] = 0.0
+    exp = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+    assert np.all(exp.values[:, :, [2, 4]] == 0.0)
+    assert np.all(exp.interactions[:, :, [2, 4], :] == 0.0)
+    assert np.all(exp.interactions[:, :, :, [2, 4]] == 0.0)
+    # 3 live features: 2^3 - 2 coalitions need the background, instead of 2^5 - 2
+    assert exp.evaluations == len(x) * (1 + (2**3 - 2) * len(bg))
+    phi, inter, _ = brute_force(f64(qnet), x[:3], bg)
+    np.testing.assert_allclose(exp.values[:3], phi, atol=1e-5)
+    np.testing.assert_allclose(exp.interactions[:3], inter, atol=1e-5)
+
+
+def test_per_state_dummies(qnet) -> None:
+    """A feature can be a dummy for one state and not another (a one-row reference)."""
+    ref = np.array([[20.0, 20.0, 0.0, 20.0, 0.0]])
+    x = np.array([[15.0, 20.0, 0.0, 22.0, 0.0], [15.0, 25.0, 0.0, 20.0, 0.0]])
+    exp = MLPShapley(qnet.linears(), ref).explain(x)
+    assert exp.values[0, :, 1].tolist() == [0.0, 0.0, 0.0]  # ego_vx equals the reference
+    assert exp.values[1, :, 3].tolist() == [0.0, 0.0, 0.0]  # front_vx equals the reference
+    phi, _, _ = brute_force(f64(qnet), x, ref)
+    np.testing.assert_allclose(exp.values, phi, atol=1e-5)
+
+
+def test_thread_count_does_not_change_a_bit(qnet, general) -> None:
+    x, bg = general
+    old = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        a = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+        torch.set_num_threads(2)
+        b = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+    finally:
+        torch.set_num_threads(old)
+    assert np.array_equal(a.values, b.values) and np.array_equal(a.interactions, b.interactions)
+
+
+def test_chunking_changes_only_rounding(qnet, general) -> None:
+    """The GEMM kernel may depend on the chunk's row count: float32 rounding, no more."""
+    x, bg = general
+    a = MLPShapley(qnet.linears(), bg, chunk=1).explain(x)
+    b = MLPShapley(qnet.linears(), bg, chunk=16).explain(x)
+    np.testing.assert_allclose(a.values, b.values, atol=1e-6, rtol=0)
+
+
+def test_same_inputs_same_bits(qnet, general) -> None:
+    x, bg = general
+    a = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+    b = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+    assert np.array_equal(a.values, b.values) and np.array_equal(a.interactions, b.interactions)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"background": np.zeros((0, 5))}, "at least one row"),
+        ({"background": np.zeros((3, 4))}, r"\(B, 5\)"),
+        ({"background": np.zeros((3, 5)), "weights": np.array([1.0, -1.0, 1.0])}, ">= 0"),
+    ],
+)
+def test_bad_background(qnet, kwargs, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        MLPShapley(qnet.linears(), **kwargs)
+
+
+def test_bad_states(qnet, general) -> None:
+    _, bg = general
+    ex = MLPShapley(qnet.linears(), bg)
+    with pytest.raises(ValueError, match="finite"):
+        ex.explain(np.full((1, 5), np.nan))
+    with pytest.raises(ValueError, match=r"\(n, 5\)"):
+        ex.explain(np.zeros((2, 3)))
