@@ -272,7 +272,7 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None
         "fidelity": fidelity,
         "timings": {k: round(v, 3) for k, v in timings.items()},
         "package_versions": _versions(),
-        "files": [*sorted(p.name for p in tmp.iterdir()), "manifest.json"],
+        "artefacts": _artefact_hashes(tmp),
     }
     (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
@@ -432,6 +432,18 @@ def _training_figure(ds: Any) -> Path | None:
             if sha256_file(zip_) == ds.model_sha256:
                 return png
     return None
+
+
+def _artefact_hashes(folder: Path) -> dict[str, str]:
+    """sha256 of every file written so far, by path relative to the folder; the service
+    refuses to start if one does not match."""
+    from recorder.qnet import sha256_file
+
+    return {
+        p.relative_to(folder).as_posix(): sha256_file(p)
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def _versions() -> dict[str, str]:

@@ -24,6 +24,9 @@ Why it is fast, for the ReLU MLP ``f = L_n o relu o ... o relu o L_1``:
   on one lane) changes no coalition's value; it gets exactly 0 and is left out of the
   enumeration, halving the work for each such feature.
 - Chunks of states keep the activations in cache, under ``torch.inference_mode``.
+- **Batch-invariant**: the big GEMM is row-invariant for its large shapes (tested), and
+  the small products go through :func:`recorder.qnet.affine`, so a state's values are the
+  same bits alone, in any batch, at any thread count: in the analyzer and the service.
 
 This was measured against shap's own explainers (``bench/shap_speed.py``); a loop over
 shap calls is 5-17x slower at the same exactness.
@@ -49,6 +52,8 @@ from math import factorial
 import numpy as np
 import torch
 from torch import nn
+
+from recorder.qnet import affine
 
 MAX_FEATURES = 14
 """2^14 coalitions per state is the practical limit of exact enumeration."""
@@ -141,7 +146,7 @@ class MLPShapley:
     ) -> None:
         if not layers:
             raise ValueError("the network needs at least one linear layer")
-        bg = np.asarray(background, dtype=np.float64)
+        bg = np.array(background, dtype=np.float64)  # a private, writable copy
         if bg.ndim != 2 or bg.shape[1] != layers[0].in_features:
             raise ValueError(f"background must be (B, {layers[0].in_features}), got {bg.shape}")
         if len(bg) == 0:
@@ -167,19 +172,20 @@ class MLPShapley:
             self._bw = torch.as_tensor(self.weights, dtype=dtype)
             self._bg_pre = self._bg @ self._w[0].T  # (B, H1): sum_j W1_j b_j
             self._buffers: dict[str, torch.Tensor] = {}
-            self._base = self._mean_output((self._bg_pre + self._b[0])[None, None].clone())[0, 0]
+            # v(empty) = sum_b w_b f(b), with the same batch-invariant forward as f(x)
+            self._base = (self._forward(self._bg).double() * self._bw.double()[:, None]).sum(0)
         self._plans: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor]] = {}
 
     @property
     def base(self) -> np.ndarray:
         """v(empty) for every output: the background's weighted mean output."""
-        return self._base.double().numpy()
+        return self._base.numpy()
 
-    def _forward_rest(self, pre1: torch.Tensor) -> torch.Tensor:
-        """Layers 2..n from the first layer's pre-activation."""
-        h = pre1
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        """f(x), batch-invariant: the same bits as :meth:`QNetwork.q_values`."""
+        h = affine(x, self._w[0], self._b[0])
         for w, b in zip(self._w[1:], self._b[1:], strict=True):
-            h = torch.relu(h) @ w.T + b
+            h = affine(torch.relu(h), w, b)
         return h
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:
@@ -216,7 +222,7 @@ class MLPShapley:
             mean = h.sum(dim=1).mul_(1.0 / nb)
         else:
             mean = h.mul_(self._bw[None, :, None]).sum(dim=1)
-        return torch.addmm(self._b[-1], mean, self._w[-1].T).view(c, k, -1)
+        return affine(mean, self._w[-1], self._b[-1]).view(c, k, -1)
 
     def _plan(self, active: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
         """For the middle coalitions over ``active`` features: their masks ``(K-2, m)`` and
@@ -280,15 +286,16 @@ class MLPShapley:
         """``v (c, 2^k, A)`` in float64 for states ``x (c, M)`` over ``active`` features."""
         xt = torch.as_tensor(x, dtype=self.dtype)
         c, k = len(x), len(active)
-        full = self._forward_rest(xt @ self._w[0].T + self._b[0])  # f(x): no background
+        full = self._forward(xt)  # f(x): no background
         v = torch.empty((c, 2**k, full.shape[1]), dtype=torch.float64)
-        v[:, 0] = self._base.double()
+        v[:, 0] = self._base
         v[:, -1] = full.double()
         evals = c
         if k >= 2:
             masks, y = self._plan(active)
             xw = xt[:, list(active)][:, :, None] * self._w[0][:, list(active)].T[None]
-            z = torch.einsum("km,cmh->ckh", masks, xw)  # in S: from the state
+            # in S: from the state; summed feature by feature, the same for any chunk
+            z = (masks[None, :, :, None] * xw[:, None, :, :]).sum(dim=2)
             # explicit contiguous output: a broadcast add may pick a permuted layout, and
             # the 2-D view below would then copy (measured: half the run time)
             pre1 = self._buffer("pre1", (c, *y.shape))

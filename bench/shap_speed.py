@@ -55,7 +55,9 @@ def shap_figures(n_states: int, n_bg: int, threads: int) -> dict:
     x, bg = general[:n_states], general[n_states:]
 
     def f(z: np.ndarray) -> np.ndarray:
-        return qnet.q_values(np.asarray(z, dtype=np.float32)).astype(np.float64)
+        # shap's explainers get the plain GEMM forward, their fastest way to call the net
+        with torch.inference_mode():
+            return qnet.q_net(torch.as_tensor(np.asarray(z, dtype=np.float32))).double().numpy()
 
     truth = MLPShapley(qnet.linears(), bg, dtype=torch.float64).explain(x).values
     torch.set_num_threads(threads)
@@ -67,7 +69,7 @@ def shap_figures(n_states: int, n_bg: int, threads: int) -> dict:
     kern_t, kern = timed(lambda: np.asarray(kernel.shap_values(x, silent=True)), repeat=2)
     kern = kern.transpose(0, 2, 1)
     exact = shap.explainers.Exact(f, shap.maskers.Independent(bg, max_samples=len(bg)))
-    ex_t, ex = timed(lambda: exact(x).values, repeat=2)
+    ex_t, ex = timed(lambda: exact(x, silent=True).values, repeat=2)
     ex = ex.transpose(0, 2, 1)
 
     # dummies: the recorded states as they are (ego_vy = front_vy = 0 everywhere)

@@ -25,6 +25,17 @@ from recorder.names import ACTIONS, FEATURES
 _PREFIX = "q_net.q_net."
 
 
+def affine(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``h @ w.T + b`` whose every row is the same bits whatever the batch around it.
+
+    A GEMM picks its kernel by matrix shape, so one state's Q-values differ in the last
+    bit between a batch of 1 and a batch of 1000 (measured: up to 7e-7 here). A multiply
+    and a sum over the contiguous last axis reduce every row in the same order, so a
+    state's Q and SHAP values do not depend on what else is computed with it.
+    """
+    return (h.unsqueeze(-2) * w).sum(-1) + b
+
+
 class QNetwork(nn.Module):
     """The paper's 5x64x64x3 ReLU MLP (Table I): state [FEATURES] -> Q [ACTIONS]."""
 
@@ -46,9 +57,24 @@ class QNetwork(nn.Module):
 
     @torch.inference_mode()
     def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Q-values, float32, shape ``(..., n_actions)``, for float32 states ``(..., 5)``."""
+        """Q-values, float32, shape ``(..., n_actions)``, for float32 states ``(..., 5)``.
+
+        Batch-invariant (see :func:`affine`): a state gets the same bits alone or in a
+        batch, in the recorder, the analyzer and the service. Equal to SB3's ``q_net``
+        within float32 rounding (1e-6).
+        """
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
-        return self.q_net(x).numpy()
+        flat = x.reshape(-1, x.shape[-1])
+        layers = self.linears()
+        out = []
+        for start in range(0, max(len(flat), 1), 4096):  # bounds the (n, out, in) temporary
+            h = flat[start : start + 4096]
+            for i, layer in enumerate(layers):
+                h = affine(h, layer.weight, layer.bias)
+                if i < len(layers) - 1:
+                    h = torch.relu(h)
+            out.append(h)
+        return torch.cat(out).reshape(*x.shape[:-1], -1).numpy()
 
 
 @dataclass(frozen=True)

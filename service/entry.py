@@ -16,6 +16,7 @@ from collections.abc import Sequence
 def build_parser() -> argparse.ArgumentParser:
     from analyzer import cli as analyzer_cli
     from recorder import cli as recorder_cli
+    from service import cli as service_cli
 
     parser = argparse.ArgumentParser(
         prog="shapdrive",
@@ -26,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     recorder_cli.register(sub)
     analyzer_cli.register(sub)
+    service_cli.register(sub)
     return parser
 
 

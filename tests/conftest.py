@@ -24,3 +24,19 @@ def safe_gap_model() -> Path:
     path = DATA / "models" / "dqn_safe_gap.zip"
     assert path.is_file(), f"the shipped model {path} is missing; run `make models`"
     return path
+
+
+@pytest.fixture(scope="session")
+def analysis_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One small analysis of the shipped sample, shared by the service tests."""
+    from analyzer.analyze import AnalyzeConfig, analyze
+
+    out = tmp_path_factory.mktemp("shared") / "analysis"
+    return analyze(
+        AnalyzeConfig(
+            inputs=(DATA / "drives" / "sample.mcap",),
+            out=out,
+            background="40",
+            closed_loop_episodes=2,
+        )
+    )

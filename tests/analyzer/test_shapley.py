@@ -164,12 +164,24 @@ def test_thread_count_does_not_change_a_bit(qnet, general) -> None:
     assert np.array_equal(a.values, b.values) and np.array_equal(a.interactions, b.interactions)
 
 
-def test_chunking_changes_only_rounding(qnet, general) -> None:
-    """The GEMM kernel may depend on the chunk's row count: float32 rounding, no more."""
+@pytest.mark.parametrize("chunk", [1, 3, 5, 16])
+def test_batch_invariant(qnet, general, chunk: int) -> None:
+    """A state's values are the same bits alone, in any chunk, in any position."""
     x, bg = general
-    a = MLPShapley(qnet.linears(), bg, chunk=1).explain(x)
-    b = MLPShapley(qnet.linears(), bg, chunk=16).explain(x)
-    np.testing.assert_allclose(a.values, b.values, atol=1e-6, rtol=0)
+    ref = MLPShapley(qnet.linears(), bg, chunk=8).explain(x, interactions=True)
+    perm = np.random.default_rng(chunk).permutation(len(x))
+    got = MLPShapley(qnet.linears(), bg, chunk=chunk).explain(x[perm], interactions=True)
+    inv = np.argsort(perm)
+    assert np.array_equal(got.values[inv], ref.values)
+    assert np.array_equal(got.interactions[inv], ref.interactions)
+    alone = MLPShapley(qnet.linears(), bg).explain(x[3:4])
+    assert np.array_equal(alone.values[0], ref.values[3])
+
+
+def test_full_coalition_is_the_q_network(qnet, general) -> None:
+    x, bg = general
+    exp = MLPShapley(qnet.linears(), bg).explain(x)
+    assert np.array_equal(exp.output, qnet.q_values(x.astype(np.float32)).astype(np.float64))
 
 
 def test_same_inputs_same_bits(qnet, general) -> None:

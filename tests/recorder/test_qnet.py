@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from recorder.qnet import ModelFileError, load_qnet, sha256_file
 
@@ -66,3 +67,15 @@ def test_non_dqn_model(tmp_path: Path, paper_model: Path) -> None:
         dst.writestr("policy.pth", src.read("policy.pth"))
     with pytest.raises(ModelFileError, match="not an SB3 DQN"):
         load_qnet(p)
+
+
+def test_q_values_are_batch_invariant(paper_model: Path) -> None:
+    qnet = load_qnet(paper_model).qnet
+    x = np.random.default_rng(0).uniform(0, 30, (5000, 5)).astype(np.float32)
+    batch = qnet.q_values(x)
+    alone = np.stack([qnet.q_values(row) for row in x[:50]])
+    assert np.array_equal(batch[:50], alone)
+    assert np.array_equal(qnet.q_values(x[:4097])[4000:], batch[4000:4097])  # across chunks
+    with torch.no_grad():
+        gemm = qnet.q_net(torch.as_tensor(x)).numpy()
+    np.testing.assert_allclose(batch, gemm, atol=1e-6, rtol=0)

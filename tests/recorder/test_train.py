@@ -60,7 +60,8 @@ def test_safe_loader_matches_sb3(two_runs: tuple[Path, Path]) -> None:
     obs = obs.astype(np.float32)
     with torch.no_grad():
         want = sb3.q_net(torch.as_tensor(obs)).numpy()
-    np.testing.assert_array_equal(ours.qnet.q_values(obs), want)
+    # different summation order than the GEMM: float32 rounding on sums of size ~100
+    np.testing.assert_allclose(ours.qnet.q_values(obs), want, atol=1e-5, rtol=1e-5)
     actions, _ = sb3.predict(obs, deterministic=True)
     np.testing.assert_array_equal(np.argmax(want, axis=1), actions)
 

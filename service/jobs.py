@@ -1,0 +1,85 @@
+"""The work behind each endpoint, as plain functions of a loaded analysis that return JSON
+bytes. The event loop's process and the compute process run the same functions, so an
+answer does not depend on where it was computed."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import orjson
+
+from service.analysis import Analysis
+
+StateJob = tuple[Sequence[float], tuple[float, ...] | None, str | None, bool]
+"""(state in FEATURES order, reference baseline or None, contrast action, counterfactual?)"""
+
+
+def _dumps(obj: Any) -> bytes:
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
+
+
+def explain_states(analysis: Analysis, jobs: Sequence[StateJob]) -> list[bytes]:
+    """One JSON explanation per job; states that share a baseline are computed together."""
+    out: list[bytes | None] = [None] * len(jobs)
+    groups: dict[Any, list[int]] = {}
+    for i, (_, baseline, _, _) in enumerate(jobs):
+        groups.setdefault(baseline, []).append(i)
+    prov = analysis.provenance(None)
+    for baseline, idx in groups.items():
+        name, explainer = analysis.explainer(baseline)
+        x = np.asarray([jobs[i][0] for i in idx], dtype=np.float64)
+        c = analysis.compute(x, explainer)
+        for k, i in enumerate(idx):
+            _, _, contrast, cf = jobs[i]
+            d = analysis.describe(c, k, contrast=contrast, counterfactual=cf)
+            d["baseline"] = name
+            d["provenance"] = prov
+            out[i] = _dumps(d)
+    return out  # type: ignore[return-value]
+
+
+def explain_recorded(
+    analysis: Analysis,
+    row: int,
+    baseline: tuple[float, ...] | None,
+    contrast: str | None,
+    counterfactual: bool,
+) -> bytes:
+    """A recorded step: with the default baseline, the analyzer's own stored values."""
+    name, explainer = analysis.explainer(baseline)
+    c = (
+        analysis.recorded_computed([row])
+        if baseline is None
+        else analysis.compute(analysis.x[[row]], explainer)
+    )
+    d = analysis.describe(c, 0, contrast=contrast, counterfactual=counterfactual)
+    d["baseline"] = name
+    d["provenance"] = analysis.provenance(row)
+    d["recorded"] = analysis.recorded_context(row)
+    return _dumps(d)
+
+
+def explain_batch(
+    analysis: Analysis,
+    states: Sequence[Sequence[float]],
+    baseline: tuple[float, ...] | None,
+    contrast: str | None,
+    counterfactual: bool,
+) -> bytes:
+    """The whole ``/explain/batch`` response, ``{"explanations": [...]}``."""
+    name, explainer = analysis.explainer(baseline)
+    x = np.asarray(states, dtype=np.float64)
+    c = analysis.compute(x, explainer)
+    prov = analysis.provenance(None)
+    items = []
+    for i in range(len(x)):
+        d = analysis.describe(c, i, contrast=contrast, counterfactual=counterfactual)
+        d["baseline"] = name
+        d["provenance"] = prov
+        items.append(d)
+    return _dumps({"explanations": items})
+
+
+JOBS = {"states": explain_states, "recorded": explain_recorded, "batch": explain_batch}

@@ -1,0 +1,107 @@
+"""The FastAPI app: built by :func:`create_app`, the analysis loaded in the lifespan."""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from prometheus_client import CollectorRegistry
+
+from service.analysis import Analysis
+from service.compute import InlineCompute, make_compute
+from service.middleware import ApiKey, BodyLimit, Metrics
+from service.routes import drives, explain, meta
+from service.settings import Settings, get_settings
+
+log = logging.getLogger(__name__)
+
+
+def create_app(settings: Settings | None = None, analysis: Analysis | None = None) -> FastAPI:
+    """The service. ``analysis`` may be given preloaded (tests, and ``shapdrive serve``,
+    which loads it before binding the port); else the lifespan loads ``settings.analysis``
+    and the app refuses to start if it is missing or altered."""
+    settings = settings or get_settings()
+    settings.require_key_off_loopback()
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        # the app built below, not the argument: FastAPI may hand its lifespan a wrapper
+        state = app.state
+        if state.analysis is None:
+            state.analysis = Analysis(settings.analysis)
+        if state.compute is None:
+            state.compute = make_compute(
+                settings.compute, state.analysis, state.analysis.folder, settings.shap_threads
+            )
+        await state.compute.start()
+        log.info(
+            "serving analysis %s from %s (compute: %s)",
+            state.analysis.analysis_id,
+            state.analysis.folder,
+            settings.compute,
+        )
+        try:
+            yield
+        finally:
+            await state.compute.close()
+
+    app = FastAPI(
+        title="shapdrive",
+        summary="Why did the car-following DQN do this? Exact SHAP, a surrogate forest's "
+        "rules and counterfactuals, for any state or recorded step.",
+        version=_version(),
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.analysis = analysis
+    app.state.compute = None
+    if analysis is not None and settings.compute == "inline":
+        app.state.compute = InlineCompute(analysis)  # usable without the lifespan (tests)
+    app.state.registry = CollectorRegistry()
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.include_router(explain.router)
+    app.include_router(drives.router)
+    app.include_router(meta.router)
+    if settings.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=settings.cors_origins,
+            allow_methods=["GET", "POST"],
+            allow_headers=["*"],
+        )
+    if settings.api_key is not None:
+        app.add_middleware(ApiKey, key=settings.api_key.get_secret_value())
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(Metrics, registry=app.state.registry)
+    return app
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    """422 with FastAPI's usual body, made JSON-safe: a NaN or inf input is echoed as text."""
+
+    def safe(v: Any) -> Any:
+        if isinstance(v, float) and not math.isfinite(v):
+            return repr(v)
+        if isinstance(v, dict):
+            return {k: safe(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [safe(x) for x in v]
+        return v
+
+    detail = [safe(jsonable_encoder(e, custom_encoder={float: lambda f: f})) for e in exc.errors()]
+    return JSONResponse(status_code=422, content={"detail": detail})
+
+
+def _version() -> str:
+    from importlib.metadata import version
+
+    return version("shapdrive")

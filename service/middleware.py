@@ -1,0 +1,131 @@
+"""ASGI middleware: request-size limit, API key, Prometheus metrics."""
+
+from __future__ import annotations
+
+import hmac
+import time
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Counter, Histogram
+
+Scope = dict[str, Any]
+ASGIApp = Callable[[Scope, Callable, Callable], Awaitable[None]]
+
+OPEN_PATHS = frozenset({"/healthz"})
+
+
+async def _send_json(send: Callable, status: int, body: bytes) -> None:
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+            ],
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+class BodyLimit:
+    """413 for a body over ``limit`` bytes, by its Content-Length or as it streams in."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for name, value in scope.get("headers", []):
+            if name == b"content-length" and value.isdigit() and int(value) > self.limit:
+                return await _send_json(send, 413, self._message())
+        seen = 0
+
+        async def limited() -> dict:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge
+            return msg
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await _send_json(send, 413, self._message())
+
+    def _message(self) -> bytes:
+        return (
+            b'{"detail":"request body over the limit of '
+            + str(self.limit).encode()
+            + b' bytes; send fewer states per call"}'
+        )
+
+
+class _TooLarge(Exception):
+    pass
+
+
+class ApiKey:
+    """Every path but ``/healthz`` needs the key, as ``X-API-Key`` or ``Authorization:
+    Bearer``; compared in constant time."""
+
+    def __init__(self, app: ASGIApp, key: str) -> None:
+        self.app, self.key = app, key.encode()
+
+    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
+            return await self.app(scope, receive, send)
+        given = b""
+        for name, value in scope.get("headers", []):
+            if name == b"x-api-key":
+                given = value
+            elif name == b"authorization" and value.lower().startswith(b"bearer "):
+                given = value[7:].strip()
+        if not given or not hmac.compare_digest(given, self.key):
+            return await _send_json(
+                send,
+                401,
+                b'{"detail":"missing or wrong API key: send it '
+                b'as X-API-Key or Authorization: Bearer"}',
+            )
+        return await self.app(scope, receive, send)
+
+
+class Metrics:
+    """Request counts and latencies by route template and status."""
+
+    def __init__(self, app: ASGIApp, registry: CollectorRegistry) -> None:
+        self.app = app
+        self.requests = Counter(
+            "shapdrive_requests", "HTTP requests", ["method", "route", "status"], registry=registry
+        )
+        self.latency = Histogram(
+            "shapdrive_request_seconds",
+            "HTTP request latency",
+            ["route"],
+            registry=registry,
+            buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.05, 0.25, 1, 5),
+        )
+
+    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        start = time.perf_counter()
+        status = [500]
+
+        async def capture(msg: dict) -> None:
+            if msg["type"] == "http.response.start":
+                status[0] = msg["status"]
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, capture)
+        finally:
+            route = scope.get("route")
+            name = getattr(route, "path", None) or "unmatched"
+            self.requests.labels(scope["method"], name, str(status[0])).inc()
+            self.latency.labels(name).observe(time.perf_counter() - start)

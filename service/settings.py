@@ -1,0 +1,52 @@
+"""Service settings: one ``BaseSettings`` class, from flags or ``SHAPDRIVE_*`` variables."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+LOOPBACK = frozenset({"127.0.0.1", "::1", "localhost"})
+
+
+class Settings(BaseSettings):
+    """How the service runs. Secure by default: loopback, no CORS, size limits."""
+
+    model_config = SettingsConfigDict(env_prefix="SHAPDRIVE_", extra="ignore")
+
+    analysis: Path = Path("out/demo/analysis")
+    """The analysis folder written by ``shapdrive analyze``."""
+    host: str = "127.0.0.1"
+    """Bind address. Anything but loopback requires :attr:`api_key`."""
+    port: int = Field(8000, ge=1, le=65535)
+    api_key: SecretStr | None = None
+    """Checked on every request but ``/healthz`` (header ``X-API-Key`` or ``Authorization:
+    Bearer``). Env: ``SHAPDRIVE_API_KEY``."""
+    batch_cap: int = Field(1024, ge=1, le=100_000)
+    """Most states in one ``/explain/batch`` call."""
+    max_body_bytes: int = Field(1 << 20, ge=1024)
+    """Largest request body [bytes]; larger gets 413."""
+    cors_origins: list[str] = Field(default_factory=list)
+    """Origins allowed by CORS; empty (the default) turns CORS off."""
+    compute: Literal["process", "inline"] = "process"
+    """Where explanations are computed: a compute process beside the event loop (both
+    cores), or on the event loop itself."""
+    shap_threads: int = Field(1, ge=1, le=64)
+    """torch threads for the exact SHAP computation in the compute process. One: the event
+    loop has the other core, and an OpenMP region whose second thread is descheduled waits
+    a whole time slice at its barrier (measured: 48 ms instead of 0.5 ms a state)."""
+
+    def require_key_off_loopback(self) -> None:
+        if self.host not in LOOPBACK and self.api_key is None:
+            raise ValueError(
+                f"binding {self.host} exposes the service beyond this machine: give an API key "
+                "with --api-key or SHAPDRIVE_API_KEY, or bind 127.0.0.1"
+            )
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,307 @@
+"""The HTTP API: values against the analyzer's own code and files, every error, security."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import shutil
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from fastapi.testclient import TestClient
+
+from analyzer.analyze import base_column, shap_column
+from analyzer.forest import FlatForest, load_skops
+from analyzer.shapley import MLPShapley
+from recorder.names import ACTIONS, FEATURES
+from recorder.qnet import load_qnet
+from service.analysis import Analysis, AnalysisError
+from service.main import create_app
+from service.settings import Settings
+
+PAPER_STATE = {"d": 11.56, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 21.17, "front_vy": 0.0}
+
+
+@pytest.fixture(scope="module")
+def analysis(analysis_dir: Path) -> Analysis:
+    return Analysis(analysis_dir)
+
+
+@pytest.fixture(scope="module")
+def client(analysis: Analysis, analysis_dir: Path):
+    with TestClient(create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def steps(analysis_dir: Path):
+    return pq.read_table(analysis_dir / "steps.parquet").to_pandas()
+
+
+def random_states(n: int, seed: int = 0) -> list[dict[str, float]]:
+    rng = np.random.default_rng(seed)
+    cols = [
+        rng.uniform(1, 60, n),
+        rng.uniform(10, 30, n),
+        rng.uniform(-1, 1, n),
+        rng.uniform(10, 30, n),
+        rng.uniform(-1, 1, n),
+    ]
+    return [dict(zip(FEATURES, map(float, row), strict=True)) for row in zip(*cols, strict=True)]
+
+
+def test_health_model_docs(client: TestClient, analysis: Analysis) -> None:
+    assert client.get("/healthz").json() == {"status": "ok", "analysis_id": analysis.analysis_id}
+    m = client.get("/model").json()
+    assert m["features"] == list(FEATURES) and m["selection"]["selected"] == [
+        "d",
+        "ego_vx",
+        "front_vx",
+    ]
+    assert "open_loop" in m["fidelity"] and m["importance"]["Faster"]["d"] > 0
+    assert client.get("/docs").status_code == 200
+    spec = client.get("/openapi.json").json()
+    assert set(spec["components"]["schemas"]["State"]["properties"]) == set(FEATURES)
+
+
+def test_what_if_against_the_analyzer_code(client: TestClient, analysis_dir: Path) -> None:
+    r = client.post("/explain", json={"state": PAPER_STATE, "contrast": "Slower"})
+    assert r.status_code == 200
+    e = r.json()
+    x = np.array([[PAPER_STATE[f] for f in FEATURES]])
+    q = load_qnet(analysis_dir / "model.zip").qnet.q_values(x.astype(np.float32))[0]
+    assert [e["q_values"][a] for a in ACTIONS] == q.astype(np.float64).tolist()
+    assert e["action"] == ACTIONS[int(np.argmax(q))]
+    bg = pq.read_table(analysis_dir / "background.parquet").to_pandas()
+    ref = MLPShapley(
+        load_qnet(analysis_dir / "model.zip").qnet.linears(),
+        bg[list(FEATURES)].to_numpy(),
+        bg.weight.to_numpy(),
+    ).explain(x)
+    for k, a in enumerate(ACTIONS):
+        assert [e["shap"][a][f] for f in FEATURES] == ref.values[0, k].tolist()
+        total = e["base_values"][a] + sum(e["shap"][a].values())
+        assert total == pytest.approx(e["q_values"][a], abs=1e-9)
+    c = e["contrast"]
+    assert c["other"] == "Slower" and c["action"] == e["action"]
+    for f in FEATURES:
+        assert c["shap"][f] == pytest.approx(e["shap"][e["action"]][f] - e["shap"]["Slower"][f])
+    assert e["provenance"]["source"] is None and len(e["provenance"]["model_sha256"]) == 64
+
+
+def test_surrogate_against_sklearn(client: TestClient, analysis_dir: Path) -> None:
+    e = client.post("/explain", json={"state": PAPER_STATE}).json()
+    rf = load_skops(analysis_dir / "surrogate.skops")
+    xs = np.array([[PAPER_STATE[f] for f in ("d", "ego_vx", "front_vx")]])
+    proba = rf.predict_proba(xs)[0]
+    s = e["surrogate"]
+    assert [s["votes"][ACTIONS[c]] for c in rf.classes_] == pytest.approx(proba.tolist(), abs=1e-12)
+    assert s["action"] == ACTIONS[rf.classes_[int(np.argmax(proba))]]
+    assert s["agrees"] == (s["action"] == e["action"])
+    tree = rf.estimators_[0].tree_
+    path = rf.estimators_[0].decision_path(xs).indices[:-1]  # internal nodes
+    names = ["d", "ego_vx", "front_vx"]
+    assert [r["feature"] for r in s["rule"]] == [names[tree.feature[n]] for n in path]
+    assert [r["threshold"] for r in s["rule"]] == pytest.approx([tree.threshold[n] for n in path])
+    assert s["text"].startswith(s["rule_action"] + " because ")
+    assert "d = 11.56" in s["text"]
+
+
+def test_counterfactuals_flip_the_forest(client: TestClient, analysis_dir: Path) -> None:
+    rf = load_skops(analysis_dir / "surrogate.skops")
+    e = client.post("/explain", json={"state": PAPER_STATE}).json()
+    assert set(e["counterfactual"]) == set(ACTIONS) - {e["surrogate"]["action"]}
+    for action, cf in e["counterfactual"].items():
+        if cf is None:
+            continue
+        moved = dict(PAPER_STATE, **{cf["feature"]: cf["to_value"]})
+        xs = np.array([[moved[f] for f in ("d", "ego_vx", "front_vx")]])
+        assert ACTIONS[rf.predict(xs)[0]] == action
+        assert cf["delta"] == pytest.approx(cf["to_value"] - cf["from_value"])
+
+
+def test_recorded_step_equals_steps_parquet(client: TestClient, steps, analysis_dir) -> None:
+    row = steps.iloc[123]
+    e = client.post("/explain", json={"drive": row.drive, "step": int(row.step)}).json()
+    for a in ACTIONS:
+        assert e["q_values"][a] == pytest.approx(float(row[f"q_{a}"]), abs=0)
+        assert e["base_values"][a] == float(row[base_column(a)])
+        for f in FEATURES:
+            assert e["shap"][a][f] == float(row[shap_column(a, f)])
+    assert e["recorded"]["action"] == row.action and e["recorded"]["t"] == row.t
+    assert e["surrogate"]["action"] == row.surrogate_action
+    p = e["provenance"]
+    assert (p["drive"], p["step"]) == (row.drive, int(row.step)) and "sample.mcap" in p["source"]
+    # the same state as a what-if gets the same bits: one implementation, batch-invariant
+    what_if = client.post("/explain", json={"state": e["state"]}).json()
+    assert what_if["shap"] == e["shap"] and what_if["base_values"] == e["base_values"]
+
+
+def test_batch_equals_single_calls(client: TestClient) -> None:
+    states = random_states(25)
+    batch = client.post("/explain/batch", json={"states": states}).json()["explanations"]
+    assert len(batch) == 25
+    for s, b in zip(states[:5], batch, strict=False):
+        single = client.post("/explain", json={"state": s, "counterfactual": False}).json()
+        assert single == b
+    assert client.post("/explain/batch", json={"states": []}).json() == {"explanations": []}
+
+
+def test_batch_cap(analysis: Analysis, analysis_dir: Path) -> None:
+    app = create_app(Settings(analysis=analysis_dir, batch_cap=3, compute="inline"), analysis)
+    with TestClient(app) as c:
+        r = c.post("/explain/batch", json={"states": random_states(4)})
+    assert r.status_code == 413 and "cap of 3" in r.json()["detail"]
+
+
+def test_reference_baseline(client: TestClient, analysis_dir: Path) -> None:
+    ref = {"d": 20.0, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 20.0, "front_vy": 0.0}
+    e = client.post("/explain", json={"state": PAPER_STATE, "baseline": {"reference": ref}})
+    e = e.json()
+    q_ref = load_qnet(analysis_dir / "model.zip").qnet.q_values(
+        np.array([[ref[f] for f in FEATURES]], dtype=np.float32)
+    )[0]
+    assert [e["base_values"][a] for a in ACTIONS] == q_ref.astype(np.float64).tolist()
+    assert e["baseline"].startswith("reference (d = 20")
+    assert e["shap"]["Faster"]["ego_vx"] == 0.0  # equal to the reference: a dummy
+
+
+@pytest.mark.parametrize(
+    ("body", "field"),
+    [
+        ({"state": {k: v for k, v in PAPER_STATE.items() if k != "d"}}, "d"),
+        ({"state": {**PAPER_STATE, "speed": 3.0}}, "speed"),
+        ({"state": {**PAPER_STATE, "ego_vx": "20"}}, "ego_vx"),
+        ({"state": {**PAPER_STATE, "d": 1e9}}, "d"),
+        ({"state": {**PAPER_STATE, "front_vx": -99.0}}, "front_vx"),
+        ({"state": {**PAPER_STATE, "d": True}}, "d"),
+        ({"drive": "../../etc/passwd", "step": 1}, "drive"),
+        ({"drive": "x", "step": -1}, "step"),
+        ({"state": PAPER_STATE, "contrast": "Brake"}, "contrast"),
+    ],
+)
+def test_bad_input_is_422_naming_the_field(client: TestClient, body: dict, field: str) -> None:
+    r = client.post("/explain", json=body)
+    assert r.status_code == 422, r.text
+    assert any(field in map(str, err["loc"]) for err in r.json()["detail"]), r.text
+
+
+def test_non_finite_is_422(client: TestClient) -> None:
+    raw = json.dumps({"state": PAPER_STATE}).replace("11.56", "NaN")
+    r = client.post("/explain", content=raw, headers={"content-type": "application/json"})
+    assert r.status_code == 422 and "d" in r.text
+
+
+@pytest.mark.parametrize(
+    "body", [{}, {"state": PAPER_STATE, "drive": "a", "step": 1}, {"drive": "a"}]
+)
+def test_one_form_only(client: TestClient, body: dict) -> None:
+    assert client.post("/explain", json=body).status_code == 422
+
+
+def test_unknown_drive_or_step_is_404(client: TestClient, steps) -> None:
+    assert client.post("/explain", json={"drive": "nope", "step": 0}).status_code == 404
+    r = client.post("/explain", json={"drive": steps.drive[0], "step": 10_000})
+    assert r.status_code == 404 and "has no step 10000" in r.json()["detail"]
+    assert client.get("/drives/nope").status_code == 404
+    assert client.get("/drives/..%2F..%2Fetc").status_code in (404, 422)
+
+
+def test_body_limit_is_413(analysis: Analysis, analysis_dir: Path) -> None:
+    app = create_app(
+        Settings(analysis=analysis_dir, max_body_bytes=2048, compute="inline"), analysis
+    )
+    with TestClient(app) as c:
+        r = c.post("/explain/batch", json={"states": random_states(40)})
+        assert r.status_code == 413 and "limit of 2048 bytes" in r.text
+        assert c.post("/explain", json={"state": PAPER_STATE}).status_code == 200
+
+
+def test_drives(client: TestClient, steps) -> None:
+    listed = client.get("/drives").json()
+    assert len(listed) == steps.drive.nunique()
+    first = listed[0]
+    assert first["steps"] == int((steps.drive == first["id"]).sum())
+    d = client.get(f"/drives/{first['id']}").json()
+    sub = steps[steps.drive == first["id"]]
+    assert [s["step"] for s in d["steps"]] == sub.step.tolist()
+    assert d["steps"][3]["shap"]["Idle"]["d"] == float(sub.iloc[3][shap_column("Idle", "d")])
+
+
+def test_metrics(client: TestClient) -> None:
+    client.get("/healthz")
+    text = client.get("/metrics").text
+    assert "shapdrive_requests_total" in text and 'route="/healthz"' in text
+
+
+def test_loopback_by_default_and_key_required_elsewhere(analysis_dir: Path) -> None:
+    assert Settings().host == "127.0.0.1"
+    with pytest.raises(ValueError, match="API key"):
+        create_app(Settings(analysis=analysis_dir, host="0.0.0.0"))
+
+
+def test_api_key(analysis: Analysis, analysis_dir: Path) -> None:
+    app = create_app(
+        Settings(analysis=analysis_dir, host="0.0.0.0", api_key="s3cret", compute="inline"),
+        analysis,
+    )
+    with TestClient(app) as c:
+        assert c.get("/healthz").status_code == 200
+        assert c.get("/model").status_code == 401
+        assert c.post("/explain", json={"state": PAPER_STATE}).status_code == 401
+        assert c.get("/model", headers={"X-API-Key": "wrong"}).status_code == 401
+        assert c.get("/model", headers={"X-API-Key": "s3cret"}).status_code == 200
+        assert c.get("/model", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+
+
+def test_cors_off_by_default(client: TestClient, analysis: Analysis, analysis_dir) -> None:
+    h = {"Origin": "http://evil.example"}
+    assert "access-control-allow-origin" not in client.get("/healthz", headers=h).headers
+    app = create_app(
+        Settings(analysis=analysis_dir, cors_origins=["http://ok.example"], compute="inline"),
+        analysis,
+    )
+    with TestClient(app) as c:
+        r = c.get("/healthz", headers={"Origin": "http://ok.example"})
+        assert r.headers["access-control-allow-origin"] == "http://ok.example"
+
+
+def test_concurrent_answers_equal_sequential(analysis: Analysis, analysis_dir: Path) -> None:
+    app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+    states = random_states(60, seed=3)
+
+    async def run() -> tuple[list, list]:
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
+            seq = [(await c.post("/explain", json={"state": s})).json() for s in states]
+            conc = await asyncio.gather(*(c.post("/explain", json={"state": s}) for s in states))
+            return seq, [r.json() for r in conc]
+
+    seq, conc = asyncio.run(run())
+    assert all("shap" in r for r in conc)
+    assert seq == conc
+
+
+def test_fails_fast_on_a_missing_or_altered_analysis(tmp_path: Path, analysis_dir: Path) -> None:
+    with pytest.raises(AnalysisError, match="does not exist"):
+        Analysis(tmp_path / "nothing")
+    bad = tmp_path / "bad"
+    shutil.copytree(analysis_dir, bad)
+    (bad / "surrogate_trees.npz").unlink()
+    with pytest.raises(AnalysisError, match="lacks"):
+        Analysis(bad)
+    shutil.rmtree(bad)
+    shutil.copytree(analysis_dir, bad)
+    with open(bad / "steps.parquet", "r+b") as f:
+        f.seek(100)
+        f.write(b"\x00\x01\x02")
+    with pytest.raises(AnalysisError, match="sha256"):
+        Analysis(bad)
+
+
+def test_flat_forest_is_what_the_service_uses(analysis: Analysis, analysis_dir: Path) -> None:
+    ff = FlatForest.load_npz(analysis_dir / "surrogate_trees.npz")
+    assert ff.feature_names == analysis.forest.feature_names
