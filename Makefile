@@ -27,12 +27,7 @@ test: lint
 DEMO := out/demo
 
 demo: install
-	$(BIN)/shapdrive evaluate --episodes 100 --seed 0 \
-		--policy $(MODELS)/dqn_paper.zip $(MODELS)/dqn_safe_gap.zip idm idle random
-	$(BIN)/shapdrive record --model $(MODELS)/dqn_paper.zip --drives 40 --seed 0 \
-		--workers 2 --out $(DEMO)/drives --overwrite
-	$(BIN)/shapdrive drives $(DEMO)/drives
-	$(BIN)/shapdrive analyze $(DEMO)/drives --out $(DEMO)/analysis --seed 0 --overwrite
+	$(BIN)/shapdrive demo --out $(DEMO)
 
 # The shipped sample drive file (tests and the demo use it).
 sample: install

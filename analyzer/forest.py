@@ -21,8 +21,10 @@ itself through ``skops.io`` behind an allow-list of types.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import logging
+import math
 import os
 import tempfile
 import zipfile
@@ -282,6 +284,18 @@ class FlatForest:
         self.proba(row)
         self.proba(np.stack([row, row]))
         _reachable_splits(*self._tree_arrays(), self.roots, row, 0)
+        feats = np.arange(self.n_features, dtype=np.int64)
+        ends = np.full(self.n_features, np.inf)
+        targets = np.arange(self.n_classes, dtype=np.int64)
+        _sweep_counterfactuals(
+            *self._arrays(),
+            *self._sweep_index,
+            row.astype(np.float64),
+            feats,
+            -ends,
+            ends,
+            targets,
+        )
 
     # -- rules -----------------------------------------------------------------------------
 
@@ -345,14 +359,197 @@ class FlatForest:
     ) -> Counterfactual | None:
         """The smallest change of one feature that makes ``predict`` return ``target``.
 
-        Exact: along one feature, with the others fixed, the forest is constant between
+        Exact: the smallest ``|delta|`` wins, ties going to the first feature in
+        ``features`` (default: all, in order) and then to the lower value. ``bounds`` maps
+        a feature to the closed range ``[lo, hi]`` its new value must lie in. The new value
+        is always a float32 value (as a float), the one scikit-learn sees. None if ``x``
+        already predicts ``target`` or no single-feature change does it.
+        ``counterfactuals`` answers several targets at the price of one.
+        """
+        return self.counterfactuals(x, [target], features, bounds)[target]
+
+    def counterfactuals(
+        self,
+        x: Any,
+        targets: Sequence[int] | None = None,
+        features: Sequence[str] | None = None,
+        bounds: Mapping[str, tuple[float, float]] | None = None,
+    ) -> dict[int, Counterfactual | None]:
+        """``counterfactual(x, t, features, bounds)`` for every ``t`` in ``targets``, at once.
+
+        ``targets`` defaults to every class index but the one ``x`` predicts; the dict has
+        one entry per target, in their order (None for the predicted class itself, or when
+        no single-feature change reaches the target).
+
+        How: along one feature ``j``, with the others fixed, the forest is piecewise
+        constant. Every tree is walked once per feature, both ways at its splits on ``j``
+        (``float32(v) <= threshold`` on the float32 values ``v``) and the row's way at the
+        others; the leaves reached cover intervals of ``v``, which a sweep over the sorted
+        float32 breakpoints merges into the summed class distribution on each elementary
+        interval. The sweep sums in another order than scikit-learn, so it only *selects*
+        the intervals whose argmax can be ``target`` (with a rounding margin, so exact ties
+        are kept); their points nearest ``x[j]`` (cut by ``bounds``) are then checked with
+        the exact kernel in order of ``|delta|`` until one predicts ``target``. The result
+        equals evaluating the forest at every threshold (``_counterfactual_reference``).
+        """
+        row = self._counterfactual_row(x)
+        if targets is None:
+            keys: list[Any] = list(range(self.n_classes))
+            asked = self._sweep_defaults[0]
+        else:
+            keys = list(dict.fromkeys(targets))
+            for t in keys:
+                self._check_target(t)
+            asked = np.array([int(t) for t in keys], dtype=np.int64)
+        if features is None and not bounds:
+            names, feats, lo, hi = self._sweep_defaults[1:]
+        else:
+            names, feats, lo, hi = self._sweep_features(features, bounds)
+
+        now, pos, val, tie = _sweep_counterfactuals(
+            *self._arrays(), *self._sweep_index, row, feats, lo, hi, asked
+        )
+        if now < 0:
+            raise ValueError("X holds infinite values (or values beyond float32's range)")
+        out: dict[int, Counterfactual | None] = {}
+        for t, p, to, tied in zip(keys, pos.tolist(), val.tolist(), tie.tolist(), strict=True):
+            if p < 0:
+                if targets is not None or t != now:
+                    out[t] = None
+                continue
+            j = int(feats[p])
+            if tied:
+                to = self._lowest_tied(row, j, int(t), to, (bounds or {}).get(names[p]))
+            out[t] = Counterfactual(names[p], float(row[j]), to, to - float(row[j]))
+        return out
+
+    def _lowest_tied(
+        self, row: np.ndarray, j: int, target: int, to: float, bound: tuple[float, float] | None
+    ) -> float:
+        """The lowest value the reference would pick at ``to``'s rounded ``|delta|``.
+
+        The kernel asks when float64 cannot tell ``to``'s ``|delta|`` from that of the
+        float32 just below it: ``|delta|`` beyond about 2**29 times ``|to|`` (a row far
+        outside the data), or ``to`` zero. The reference then takes the lowest of its
+        candidates at that ``|delta|`` that predicts ``target``, which may lie inside the
+        sweep's interval or further down. ``to`` (below ``row[j]``) is one of them; the
+        others come from the reference's own candidate set, checked exactly.
+        """
+        row32 = row.astype(np.float32)
+        reach = _reachable_splits(*self._tree_arrays(), self.roots, row32, j)
+        cands = _candidates(self.threshold[reach], bound)
+        tied = cands[(np.abs(cands - row[j]) == abs(to - row[j])) & (cands <= to)]
+        if tied.size == 0:  # pragma: no cover - ``to`` is always a candidate
+            return to
+        hits = tied[self.predict(_with_column(row, j, tied)) == target]
+        return float(hits[0]) if hits.size else to
+
+    def _sweep_features(
+        self,
+        features: Sequence[str] | None,
+        bounds: Mapping[str, tuple[float, float]] | None,
+    ) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+        """The features to move (each once, in order), their indices and float32 bounds.
+
+        Remembered per forest (a service asks with the same ones every time); only
+        arguments that passed the checks are.
+        """
+        names = tuple(self.feature_names if features is None else features)
+        bounds = dict(bounds or {})
+        try:
+            key: Any = (names, tuple((k, float(b[0]), float(b[1])) for k, b in bounds.items()))
+            hit = self._sweep_cache.get(key)
+        except (TypeError, ValueError, IndexError):  # the checks below say what is wrong
+            key = hit = None
+        if hit is not None:
+            return hit
+        names = tuple(dict.fromkeys(names))
+        for name in (*names, *bounds):
+            if name not in self.feature_names:
+                raise ValueError(f"unknown feature {name!r}; the features are {self.feature_names}")
+        ends = {name: _bound_ends(b) for name, b in bounds.items()}
+        feats = np.array([self.feature_names.index(n) for n in names], dtype=np.int64)
+        lo = np.full(feats.size, -np.inf)
+        hi = np.full(feats.size, np.inf)
+        for i, name in enumerate(names):
+            if name in ends:
+                lo[i], hi[i] = ends[name]
+        out = (names, feats, lo, hi)
+        if key is not None:
+            if len(self._sweep_cache) >= 256:
+                self._sweep_cache.clear()
+            self._sweep_cache[key] = out
+        return out
+
+    @functools.cached_property
+    def _sweep_cache(self) -> dict[Any, tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]]:
+        return {}
+
+    @functools.cached_property
+    def _sweep_defaults(self) -> tuple[Any, ...]:
+        """``counterfactuals``' arguments without targets, features or bounds (never written)."""
+        return (np.arange(self.n_classes, dtype=np.int64), *self._sweep_features(None, None))
+
+    def _check_target(self, target: Any) -> None:
+        if not 0 <= target < self.n_classes or target != int(target):
+            raise ValueError(f"target must be a class index in [0, {self.n_classes}), got {target}")
+
+    def _counterfactual_row(self, x: Any) -> np.ndarray:
+        # A fresh writable C-ordered copy: the one array layout the kernel is compiled for.
+        row = np.array(x, dtype=np.float64).reshape(-1)
+        if row.shape != (self.n_features,):
+            raise ValueError(f"x must have {self.n_features} values, got shape {np.shape(x)}")
+        values = row.tolist()
+        if not all(map(math.isfinite, values)):
+            raise ValueError(f"x must be finite for a counterfactual, got {values}")
+        return row
+
+    @functools.cached_property
+    def _sweep_index(self) -> tuple[np.ndarray | int, ...]:
+        """The float32 breakpoints of every feature, sorted, and each split's rank among them.
+
+        Feature ``j``'s breakpoints are ``last[offset[j]:offset[j + 1]]``: the distinct
+        largest float32 values ``<= threshold`` of its splits (a float32 ``v`` goes left iff
+        ``v <= last[rank]``); ``first`` holds the next float32 up of each (the smallest
+        value going right). Slot ``i`` of feature ``j`` is the float32 values in
+        ``(last[i - 1], last[i]]``: a split of rank ``r`` sends slots ``<= r`` left. Also the
+        largest tree's node count, which bounds the sweep's stack.
+        """
+        node_slot = np.zeros(self.n_nodes, dtype=np.int64)
+        inner = self.children_left != LEAF
+        lasts, offset = [], [0]
+        for j in range(self.n_features):
+            (nodes,) = np.nonzero(inner & (self.feature == j))
+            last, rank = np.unique(_float32_below(self.threshold[nodes]), return_inverse=True)
+            node_slot[nodes] = rank
+            lasts.append(last)
+            offset.append(offset[-1] + last.size)
+        last32 = np.concatenate(lasts).astype(np.float32)
+        first = np.nextafter(last32, np.float32(np.inf)).astype(np.float64)
+        sizes = np.diff(np.append(self.roots, self.n_nodes))
+        return (
+            _frozen(node_slot, np.int64),
+            _frozen(last32, np.float64),
+            _frozen(first, np.float64),
+            _frozen(offset, np.int64),
+            int(sizes.max()),
+        )
+
+    def _counterfactual_reference(
+        self,
+        x: Any,
+        target: int,
+        features: Sequence[str] | None = None,
+        bounds: Mapping[str, tuple[float, float]] | None = None,
+    ) -> Counterfactual | None:
+        """The former ``counterfactual``, kept as the tests' reference: slow, plainly exact.
+
+        Along one feature, with the others fixed, the forest is constant between
         consecutive thresholds of that feature on the nodes ``x`` can reach by moving it, so
         the nearest point of every such interval is one of its ends (the float32 values
         just at or just above a threshold) or a bound. All candidates are evaluated in one
         batch; the smallest ``|delta|`` wins, ties going to the first feature in
         ``features`` (default: all, in order) and then to the lower value.
-        ``bounds`` maps a feature to the closed range ``[lo, hi]`` its new value must lie in.
-        None if ``x`` already predicts ``target`` or no single-feature change does it.
         """
         row = np.asarray(x, dtype=np.float64).reshape(-1)
         if row.shape != (self.n_features,):
@@ -549,6 +746,21 @@ def _candidates(thresholds: np.ndarray, bound: tuple[float, float] | None) -> np
         c = np.concatenate([c, ends])
         c = c[(c >= lo) & (c <= hi)]
     return np.unique(c[np.isfinite(c)])
+
+
+def _bound_ends(bound: tuple[float, float]) -> tuple[float, float]:
+    """The smallest and the largest float32 values (as floats) inside ``[lo, hi]``.
+
+    Infinite when the bound is (then it cuts nothing); ``lo > hi`` once no float32 lies
+    inside.
+    """
+    lo, hi = float(bound[0]), float(bound[1])
+    if not lo <= hi:
+        raise ValueError(f"a bound must satisfy lo <= hi, got {bound}")
+    return (
+        float(-_float32_below(np.array([-lo]))[0]),
+        float(_float32_below(np.array([hi]))[0]),
+    )
 
 
 def _with_column(row: np.ndarray, j: int, values: np.ndarray) -> np.ndarray:
@@ -767,15 +979,351 @@ def _reachable_splits_py(
     return mask
 
 
+_F32_MAX = float(np.finfo(np.float32).max)
+"""The ends of every feature's range: the finite float32 values are all a row can hold."""
+
+_SWEEP_ULP = 2.0**-48
+"""``2**5`` units of float64 roundoff: the sweep's margin per operation and tree."""
+
+
+def _sweep_runs_py(
+    left: np.ndarray,
+    right: np.ndarray,
+    feature: np.ndarray,
+    threshold: np.ndarray,
+    missing_left: np.ndarray,
+    value: np.ndarray,
+    roots: np.ndarray,
+    node_slot: np.ndarray,
+    slot_last: np.ndarray,
+    slot_first: np.ndarray,
+    slot_offset: np.ndarray,
+    stack_size: int,
+    row32: np.ndarray,
+    feats: np.ndarray,
+) -> tuple[np.ndarray, ...]:
+    """The forest along each feature in ``feats``: its runs and their summed distributions.
+
+    A run is a maximal range of feature ``j``'s slots (see ``FlatForest._sweep_index``)
+    on which every tree reaches the same leaf, the others at ``row32``; runs are
+    numbered across the features, ``start[f]`` being feature ``feats[f]``'s first. Returns
+    per run its smallest and largest float32 value (``first``, ``last``) and the sum of its
+    leaves' distributions (``total``, in no particular order: not bit-exact), per feature
+    the run holding ``row32`` (``own``) and a bound on ``total``'s rounding error together
+    with the exact sum's and the division's (``tol``).
+
+    Each tree is walked once per feature: at splits on ``j`` both ways, the slot range
+    narrowing, at the others the row's way. The walk meets a tree's leaves in slot order
+    and their ranges tile the slots, so each leaf enters a difference array at its first
+    slot as its distribution minus the previous leaf's.
+    """
+    n_trees, n_classes, n_feats = roots.shape[0], value.shape[1], feats.shape[0]
+    cap = 0
+    for f in range(n_feats):
+        cap += slot_offset[feats[f] + 1] - slot_offset[feats[f]] + 1
+    first = np.empty(cap)
+    last = np.empty(cap)
+    total = np.empty((cap, n_classes))
+    start = np.empty(n_feats + 1, dtype=np.int64)
+    own = np.empty(n_feats, dtype=np.int64)
+    tol = np.empty(n_feats)
+    st_node = np.empty(stack_size, dtype=np.int64)  # a node is pushed at most once per tree
+    st_lo = np.empty(stack_size, dtype=np.int64)
+    st_hi = np.empty(stack_size, dtype=np.int64)
+    acc = np.empty(n_classes)
+    n_runs = 0
+    for f in range(n_feats):
+        j = feats[f]
+        base = slot_offset[j]
+        top_slot = slot_offset[j + 1] - base  # slots 0 .. top_slot
+        diff = np.zeros((top_slot + 1, n_classes))
+        edge = np.zeros(top_slot + 1, dtype=np.bool_)
+        n_leaves = 0
+        for k in range(n_trees):
+            prev = -1
+            st_node[0] = roots[k]
+            st_lo[0] = 0
+            st_hi[0] = top_slot
+            top = 1
+            while top > 0:
+                top -= 1
+                node, a, b = st_node[top], st_lo[top], st_hi[top]
+                while left[node] != -1:
+                    fj = feature[node]
+                    lc, rc = left[node], right[node]
+                    if fj == j:
+                        r = node_slot[node]  # slots <= r go left
+                        if r < a:
+                            node = rc
+                        elif r >= b:
+                            node = lc
+                        else:  # both ways: the right part waits, the left goes first
+                            st_node[top], st_lo[top], st_hi[top] = rc, r + 1, b
+                            top += 1
+                            node, b = lc, r
+                    else:  # the row's way, as in _leaf_py
+                        v = np.float64(row32[fj])
+                        t = threshold[node]
+                        if v <= t:
+                            node = lc
+                        elif v > t:
+                            node = rc
+                        else:
+                            node = lc if missing_left[node] else rc
+                if prev < 0:
+                    for c in range(n_classes):
+                        diff[a, c] += value[node, c]
+                else:
+                    for c in range(n_classes):
+                        diff[a, c] += value[node, c] - value[prev, c]
+                edge[a] = True
+                prev = node
+                n_leaves += 1
+
+        # The row's slot: the first whose last value is >= its own.
+        x = np.float64(row32[j])
+        lo, hi = 0, top_slot
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if slot_last[base + mid] < x:
+                lo = mid + 1
+            else:
+                hi = mid
+        own_slot = lo
+
+        start[f] = n_runs
+        run = n_runs - 1
+        acc[:] = 0.0
+        for i in range(top_slot + 1):
+            if edge[i]:  # slot 0 always is: every tree has a leaf there
+                if i > 0:
+                    last[run] = slot_last[base + i - 1]
+                run += 1
+                first[run] = -_F32_MAX if i == 0 else slot_first[base + i - 1]
+                for c in range(n_classes):
+                    acc[c] += diff[i, c]
+                    total[run, c] = acc[c]
+            if i == own_slot:
+                own[f] = run
+        last[run] = _F32_MAX
+        n_runs = run + 1
+        # Each operation above (two per leaf, one per run) errs by at most an ulp of
+        # n_trees, and so does each of the exact kernel's n_trees additions and its
+        # division: 2**5 ulps per operation bound both sums' distance with room to spare.
+        tol[f] = _SWEEP_ULP * n_trees * (2 * n_leaves + top_slot + n_trees + 4)
+    start[n_feats] = n_runs
+    return first[:n_runs], last[:n_runs], total[:n_runs], start, own, tol
+
+
+def _may_win_py(total: np.ndarray, run: int, target: int, tol: float) -> bool:
+    """Whether ``target`` can be the exact argmax where the swept sums are ``total[run]``."""
+    best_other = -np.inf
+    for c in range(total.shape[1]):
+        if c != target and total[run, c] > best_other:
+            best_other = total[run, c]
+    return total[run, target] >= best_other - tol
+
+
+def _stream_head_py(
+    below: bool,
+    run: int,
+    r0: int,
+    r1: int,
+    target: int,
+    x: float,
+    lo: float,
+    hi: float,
+    tol: float,
+    first: np.ndarray,
+    last: np.ndarray,
+    total: np.ndarray,
+    known: np.ndarray,
+) -> tuple[int, float]:
+    """The next candidate of one feature on one side of the row: the nearest run left.
+
+    Scans runs from ``run`` away from the row (down if ``below``) within ``[r0, r1)``,
+    skipping those empty inside ``[lo, hi]`` (float32 ends), those the sweep rules out and
+    those already found (``known``) to predict another class. A run's point nearest ``x``
+    is its last value cut by ``hi`` below the row, its first cut by ``lo`` above it; that
+    point's ``|delta|`` never decreases along the scan. Returns the run (-1 when none is
+    left) and the ``|delta|``.
+    """
+    step = -1 if below else 1
+    while r0 <= run < r1:
+        if below:
+            point = min(last[run], hi)
+            if point < lo:
+                break  # every run further down is below lo too
+            inside = point >= first[run]
+        else:
+            point = max(first[run], lo)
+            if point > hi:
+                break
+            inside = point <= last[run]
+        if (
+            inside
+            and (known[run] < 0 or known[run] == target)
+            and _may_win(total, run, target, tol)
+        ):
+            return run, abs(point - x)
+        run += step
+    return -1, 0.0
+
+
+def _sweep_counterfactuals_py(
+    left: np.ndarray,
+    right: np.ndarray,
+    feature: np.ndarray,
+    threshold: np.ndarray,
+    missing_left: np.ndarray,
+    value: np.ndarray,
+    roots: np.ndarray,
+    node_slot: np.ndarray,
+    slot_last: np.ndarray,
+    slot_first: np.ndarray,
+    slot_offset: np.ndarray,
+    stack_size: int,
+    row: np.ndarray,
+    feats: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    targets: np.ndarray,
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+    """The class ``row`` predicts and, per target, where the nearest change to it lies.
+
+    ``row`` is the float64 row (``|delta|`` is measured from it; the trees see its
+    float32 cast); ``lo``/``hi`` are the float32 ends of each feature's bound (infinite if
+    none). Returns the predicted class (-1 if the cast overflows), and per target the
+    position in ``feats`` of the feature to move (-1 when no single-feature change works,
+    or the target is the predicted class), its new value, and whether a lower value might
+    have the same rounded ``|delta|`` (see ``FlatForest._lowest_tied``).
+
+    Candidates come, per feature and side of the row, in order of ``|delta|``; the
+    streams are merged by ``(|delta|, feature, side)`` and each head is checked with the
+    exact kernel (once per run, shared by the targets) until one predicts the target.
+    """
+    n_classes, n_feats, n_targets = value.shape[1], feats.shape[0], targets.shape[0]
+    out_pos = np.full(n_targets, -1, dtype=np.int64)
+    out_val = np.zeros(n_targets)
+    out_tie = np.zeros(n_targets, dtype=np.bool_)
+    row32 = np.empty(row.shape[0], dtype=np.float32)
+    for i in range(row.shape[0]):
+        row32[i] = np.float32(row[i])
+        if np.isinf(row32[i]):
+            return -1, out_pos, out_val, out_tie
+    p = _proba_one(left, right, feature, threshold, missing_left, value, roots, row32)
+    now = 0
+    for c in range(1, n_classes):
+        if p[c] > p[now]:
+            now = c
+    first, last, total, start, own, tol = _sweep_runs(
+        left,
+        right,
+        feature,
+        threshold,
+        missing_left,
+        value,
+        roots,
+        node_slot,
+        slot_last,
+        slot_first,
+        slot_offset,
+        stack_size,
+        row32,
+        feats,
+    )
+    known = np.full(first.shape[0], -1, dtype=np.int64)  # exact class per run, once checked
+    work = row32.copy()
+    n_streams = 2 * n_feats  # stream 2f looks below the row along feats[f], 2f + 1 above
+    head = np.empty(n_streams, dtype=np.int64)
+    dist = np.empty(n_streams)
+    for ti in range(n_targets):
+        target = targets[ti]
+        if target == now:
+            continue
+        for s in range(n_streams):
+            f = s // 2
+            below = s % 2 == 0
+            from_run = own[f] - 1 if below else own[f] + 1
+            head[s], dist[s] = _stream_head(
+                below,
+                from_run,
+                start[f],
+                start[f + 1],
+                target,
+                row[feats[f]],
+                lo[f],
+                hi[f],
+                tol[f],
+                first,
+                last,
+                total,
+                known,
+            )
+        while True:
+            best = -1
+            for s in range(n_streams):  # ties: the first feature, then below before above
+                if head[s] >= 0 and (best < 0 or dist[s] < dist[best]):
+                    best = s
+            if best < 0:
+                break
+            f = best // 2
+            below = best % 2 == 0
+            run = head[best]
+            point = min(last[run], hi[f]) if below else max(first[run], lo[f])
+            if known[run] < 0:
+                j = feats[f]
+                work[j] = np.float32(point)
+                p = _proba_one(left, right, feature, threshold, missing_left, value, roots, work)
+                work[j] = row32[j]
+                cls = 0
+                for c in range(1, n_classes):
+                    if p[c] > p[cls]:
+                        cls = c
+                known[run] = cls
+            if known[run] == target:
+                out_pos[ti] = f
+                out_val[ti] = point
+                # Far from x, |delta| rounds alike for neighbouring values. Above the row
+                # the lowest of those is the nearest, found here; below it the reference
+                # would take the lowest candidate of all at that |delta|: the caller looks.
+                if below:
+                    down = np.float64(np.nextafter(np.float32(point), np.float32(-np.inf)))
+                    out_tie[ti] = abs(down - row[feats[f]]) == dist[best]
+                break
+            head[best], dist[best] = _stream_head(
+                below,
+                run,
+                start[f],
+                start[f + 1],
+                target,
+                row[feats[f]],
+                lo[f],
+                hi[f],
+                tol[f],
+                first,
+                last,
+                total,
+                known,
+            )
+    return now, out_pos, out_val, out_tie
+
+
 if _HAVE_NUMBA:
     # No fastmath: the sums must round exactly as numpy's do in scikit-learn.
     _leaf = numba.njit(cache=True)(_leaf_py)
     _proba_one = numba.njit(cache=True)(_proba_one_py)
     _proba_many = numba.njit(cache=True)(_proba_many_py)
     _reachable_splits = numba.njit(cache=True)(_reachable_splits_py)
+    _sweep_runs = numba.njit(cache=True)(_sweep_runs_py)
+    _may_win = numba.njit(cache=True)(_may_win_py)
+    _stream_head = numba.njit(cache=True)(_stream_head_py)
+    _sweep_counterfactuals = numba.njit(cache=True)(_sweep_counterfactuals_py)
 else:  # pragma: no cover
     _leaf, _proba_one, _proba_many = _leaf_py, _proba_one_py, _proba_many_py
     _reachable_splits = _reachable_splits_py
+    _sweep_runs, _may_win, _stream_head = _sweep_runs_py, _may_win_py, _stream_head_py
+    _sweep_counterfactuals = _sweep_counterfactuals_py
 
 
 def warm_up() -> None:

@@ -63,3 +63,106 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--log-level", default="warning", help="uvicorn log level")
     p.set_defaults(func=cmd_serve)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """The whole pipeline on the shipped defaults: evaluate, record, analyze, serve."""
+    import sys
+
+    from tqdm import tqdm
+
+    from analyzer.analyze import AnalyzeConfig, analyze
+    from recorder.evaluate import EvalConfig, evaluate_policy, markdown_table, summarise
+    from recorder.record import RecordConfig, record
+
+    root = Path(__file__).resolve().parents[1]
+    models = root / "data" / "models"
+    out = Path(args.out)
+    paper, safe = models / "dqn_paper.zip", models / "dqn_safe_gap.zip"
+    for m in (paper, safe):
+        if not m.is_file():
+            raise FileNotFoundError(f"the shipped model {m} is missing; run `make models`")
+
+    print(f"1/3 evaluate: the shipped models against IDM, {args.episodes} seeded episodes each")
+    cfg = EvalConfig(episodes=args.episodes, seed=0, workers=2)
+    results = {}
+    for spec in (str(paper), str(safe), "idm"):
+        name = Path(spec).stem if spec.endswith(".zip") else spec
+        with tqdm(
+            total=cfg.episodes, desc=f"evaluate {name}", unit="episode", file=sys.stderr
+        ) as bar:
+            results[name] = summarise(evaluate_policy(spec, cfg, progress=bar.update))
+    print(markdown_table(results))
+
+    drives = out / "drives"
+    print(f"2/3 record: {args.drives} drives of {paper.name} -> {drives}")
+    with tqdm(total=args.drives, desc="record", unit="drive", file=sys.stderr) as bar:
+        sessions = record(
+            RecordConfig(
+                model=paper, out=drives, drives=args.drives, seed=0, workers=2, overwrite=True
+            ),
+            progress=lambda d, n: bar.update(d),
+        )
+    for s in sessions:
+        print(f"  {s.path}: {s.drives} drives, {s.steps} steps")
+
+    analysis = out / "analysis"
+    print(f"3/3 analyze -> {analysis}")
+    bars: dict[str, tqdm] = {}
+
+    def progress(stage: str, done: int, total: int) -> None:
+        bar = bars.get(stage) or bars.setdefault(
+            stage, tqdm(total=total, desc=stage, file=sys.stderr)
+        )
+        bar.update(done - bar.n)
+        if done >= total:
+            bar.close()
+
+    analyze(
+        AnalyzeConfig(
+            inputs=(drives,),
+            out=analysis,
+            seed=0,
+            overwrite=True,
+            closed_loop_episodes=args.episodes,
+        ),
+        progress=progress,
+    )
+    m = json.loads((analysis / "manifest.json").read_text())
+    fid = m["fidelity"]
+    print(
+        f"  selected {m['selection']['selected']}; forest held-out accuracy "
+        f"{fid['open_loop']['accuracy']:.3f}; closed-loop agreement "
+        f"{fid['closed_loop']['agreement']:.3f}"
+    )
+    print(f"  figures: {analysis / 'figures'}")
+    if args.no_serve:
+        print(f"done; serve it with: shapdrive serve --analysis {analysis}")
+        return 0
+    args.analysis = str(analysis)
+    return cmd_serve(args)
+
+
+def register_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="evaluate, record, analyze and serve, on the shipped models",
+        description="The main job on the shipped defaults: evaluate the shipped "
+        "models, record drives of the paper model, analyze them, then serve "
+        "the analysis until Ctrl-C.",
+    )
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    p.add_argument(
+        "--episodes",
+        type=int,
+        default=100,
+        help="episodes per policy, in the evaluation and the closed loop (default 100)",
+    )
+    p.add_argument("--drives", type=int, default=40, help="drives to record (default 40)")
+    p.add_argument("--no-serve", action="store_true", help="stop after the analysis")
+    p.add_argument("--host", default="127.0.0.1")
+    p.add_argument("--port", type=int, default=8000)
+    p.add_argument("--api-key", help=argparse.SUPPRESS)
+    p.add_argument("--cors-origin", action="append", help=argparse.SUPPRESS)
+    p.add_argument("--log-level", default="warning", help=argparse.SUPPRESS)
+    p.set_defaults(func=cmd_demo)

@@ -61,14 +61,14 @@ def explain_recorded(
     return _dumps(d)
 
 
-def explain_batch(
+def explain_items(
     analysis: Analysis,
     states: Sequence[Sequence[float]],
     baseline: tuple[float, ...] | None,
     contrast: str | None,
     counterfactual: bool,
-) -> bytes:
-    """The whole ``/explain/batch`` response, ``{"explanations": [...]}``."""
+) -> list[bytes]:
+    """One JSON explanation per state, all with the same options."""
     name, explainer = analysis.explainer(baseline)
     x = np.asarray(states, dtype=np.float64)
     c = analysis.compute(x, explainer)
@@ -78,8 +78,29 @@ def explain_batch(
         d = analysis.describe(c, i, contrast=contrast, counterfactual=counterfactual)
         d["baseline"] = name
         d["provenance"] = prov
-        items.append(d)
-    return _dumps({"explanations": items})
+        items.append(_dumps(d))
+    return items
 
 
-JOBS = {"states": explain_states, "recorded": explain_recorded, "batch": explain_batch}
+def join_batch(items: Sequence[bytes]) -> bytes:
+    """The ``/explain/batch`` response from its items."""
+    return b'{"explanations":[' + b",".join(items) + b"]}"
+
+
+def explain_batch(
+    analysis: Analysis,
+    states: Sequence[Sequence[float]],
+    baseline: tuple[float, ...] | None,
+    contrast: str | None,
+    counterfactual: bool,
+) -> bytes:
+    """The whole ``/explain/batch`` response, ``{"explanations": [...]}``."""
+    return join_batch(explain_items(analysis, states, baseline, contrast, counterfactual))
+
+
+JOBS = {
+    "states": explain_states,
+    "recorded": explain_recorded,
+    "batch": explain_batch,
+    "items": explain_items,
+}

@@ -33,6 +33,9 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         # the app built below, not the argument: FastAPI may hand its lifespan a wrapper
+        import torch
+
+        torch.set_num_threads(settings.shap_threads)
         state = app.state
         if state.analysis is None:
             state.analysis = Analysis(settings.analysis)

@@ -31,9 +31,12 @@ class Settings(BaseSettings):
     """Largest request body [bytes]; larger gets 413."""
     cors_origins: list[str] = Field(default_factory=list)
     """Origins allowed by CORS; empty (the default) turns CORS off."""
-    compute: Literal["process", "inline"] = "process"
-    """Where explanations are computed: a compute process beside the event loop (both
-    cores), or on the event loop itself."""
+    compute: Literal["hybrid", "process", "inline"] = "hybrid"
+    """Where explanations are computed (see :mod:`service.compute`): ``hybrid`` (the event
+    loop and one compute process share the work), ``process`` (compute processes only) or
+    ``inline`` (the event loop only)."""
+    compute_workers: int = Field(2, ge=1, le=64)
+    """Compute processes with ``compute = "process"`` (hybrid uses one beside the loop)."""
     shap_threads: int = Field(1, ge=1, le=64)
     """torch threads for the exact SHAP computation in the compute process. One: the event
     loop has the other core, and an OpenMP region whose second thread is descheduled waits

@@ -177,6 +177,7 @@ def test_warm_up_compiles_the_kernels() -> None:
     forest.warm_up()
     if forest._HAVE_NUMBA:
         assert forest._proba_one.signatures and forest._proba_many.signatures
+        assert forest._sweep_counterfactuals.signatures
 
 
 # -- rules ----------------------------------------------------------------------------------
@@ -257,33 +258,46 @@ def _predict_label(c: Case, rows: np.ndarray) -> np.ndarray:
     return c.rf.predict(np.atleast_2d(rows))
 
 
-def _check_minimal(c: Case, x: np.ndarray, target: int, cf: Counterfactual) -> None:
+def _check_minimal(
+    c: Case,
+    x: np.ndarray,
+    target: int,
+    cf: Counterfactual,
+    bounds: dict[str, tuple[float, float]] | None = None,
+) -> None:
     """The change works, and no smaller single-feature change on a fine grid does."""
+    bounds = bounds or {}
     label = c.ff.classes[target]
     j = c.names.index(cf.feature)
     assert cf.from_value == x[j] and cf.delta == cf.to_value - cf.from_value
+    assert float(np.float32(cf.to_value)) == cf.to_value  # the value the trees see
+    lo, hi = bounds.get(cf.feature, (-np.inf, np.inf))
+    assert lo <= cf.to_value <= hi
     assert _predict_label(c, _with(x, j, cf.to_value))[0] == label
-    # One float32 step back towards x crosses the threshold: the target is lost.
+    # One float32 step back towards x crosses the threshold (or a bound): the target is lost.
     back = np.nextafter(np.float32(cf.to_value), np.float32(x[j]))
-    if abs(float(back) - x[j]) < abs(cf.delta):
+    if abs(float(back) - x[j]) < abs(cf.delta) and lo <= back <= hi:
         assert _predict_label(c, _with(x, j, float(back)))[0] != label
+    # The values are compared as the trees see them: as float32 (a float64 half a float32
+    # step short of the answer would be seen as the answer).
     radius = abs(cf.delta)
     for k in range(len(c.names)):
-        grid = x[k] + np.linspace(-radius, radius, 4001)
-        grid = grid[np.abs(grid - x[k]) < radius]
-        rows = np.repeat(x[None], grid.size, axis=0)
-        rows[:, k] = grid
-        assert not (_predict_label(c, rows) == label).any(), c.names[k]
+        grid = (x[k] + np.linspace(-radius, radius, 4001)).astype(np.float32).astype(np.float64)
+        lo, hi = bounds.get(c.names[k], (-np.inf, np.inf))
+        grid = grid[(np.abs(grid - x[k]) < radius) & (grid >= lo) & (grid <= hi)]
+        if grid.size:
+            rows = np.repeat(x[None], grid.size, axis=0)
+            rows[:, k] = grid
+            assert not (_predict_label(c, rows) == label).any(), c.names[k]
 
 
 def test_counterfactual_flips_and_is_minimal(case: Case) -> None:
     found = 0
-    for x in case.X[:12]:
+    rows = np.concatenate([case.X[:12], _boundary_rows(case, 2)[::3]])
+    for x in rows:
         now = int(case.ff.predict(x)[0])
-        for target in range(3):
-            if target == now:
-                continue
-            cf = case.ff.counterfactual(x, target)
+        for target, cf in case.ff.counterfactuals(x).items():
+            assert target != now
             if cf is None:
                 # No single feature does it: a coarse scan of every feature agrees.
                 for k in range(len(case.names)):
@@ -293,6 +307,21 @@ def test_counterfactual_flips_and_is_minimal(case: Case) -> None:
                 continue
             found += 1
             _check_minimal(case, x, target, cf)
+    assert found >= 20
+
+
+def test_counterfactual_with_bounds_flips_and_is_minimal(case: Case) -> None:
+    rng = np.random.default_rng(5)
+    found = 0
+    for x in case.X[20:50]:
+        bounds = {
+            n: (x[k] - rng.uniform(0, 25), x[k] + rng.uniform(0, 25))
+            for k, n in enumerate(case.names)
+        }
+        for target, cf in case.ff.counterfactuals(x, bounds=bounds).items():
+            if cf is not None:
+                found += 1
+                _check_minimal(case, x, target, cf, bounds)
     assert found >= 10
 
 
@@ -352,6 +381,266 @@ def test_counterfactual_checks_arguments(case: Case) -> None:
         case.ff.counterfactual(x, 3)
     with pytest.raises(ValueError, match="lo <= hi"):
         case.ff.counterfactual(x, (int(case.ff.predict(x)[0]) + 1) % 3, bounds={"d": (5.0, 1.0)})
+
+
+# -- counterfactuals: the sweep equals the exhaustive reference -----------------------------
+
+
+def _same_as_reference(ff: FlatForest, x: np.ndarray, **kw: object) -> int:
+    """Assert every target's answer equals ``_counterfactual_reference``; count the found."""
+    many = ff.counterfactuals(x, range(ff.n_classes), **kw)
+    assert list(many) == list(range(ff.n_classes))
+    found = 0
+    for target in range(ff.n_classes):
+        want = ff._counterfactual_reference(x, target, **kw)
+        got = ff.counterfactual(x, target, **kw)
+        assert got == want, (x.tolist(), target, kw)
+        assert many[target] == want
+        found += want is not None
+    return found
+
+
+def _reference_rows(c: Case, n: int, seed: int) -> np.ndarray:
+    """Random rows, rows on (and one float64/float32 step around) thresholds, and rows of
+    float32-exact round values, where a change up and one down can tie on ``|delta|``."""
+    rng = np.random.default_rng(seed)
+    random = c.X[rng.choice(len(c.X), n // 2, replace=False)]
+    boundary = _boundary_rows(c, 30)
+    boundary = boundary[rng.choice(len(boundary), n // 3, replace=False)]
+    rounded = np.round(c.X[rng.choice(len(c.X), n - len(random) - len(boundary))] * 2) / 2
+    return np.concatenate([random, boundary, rounded])
+
+
+def test_counterfactuals_equal_the_reference(case: Case) -> None:
+    rows = _reference_rows(case, 300, seed=10)
+    found = sum(_same_as_reference(case.ff, x) for x in rows)
+    assert found >= 300  # about two targets of three per row are reachable
+
+
+def _random_bounds(
+    c: Case, x: np.ndarray, rng: np.random.Generator
+) -> dict[str, tuple[float, float]]:
+    """Bounds of every kind: loose, tight, ending on a threshold (or a float32 step off
+    it), cutting into the free answer's interval, excluding x, a single point."""
+    bounds: dict[str, tuple[float, float]] = {}
+    free = c.ff.counterfactual(x, (int(c.ff.predict(x)[0]) + 1) % 3)
+    for j, name in enumerate(c.names):
+        kind = rng.integers(0, 7)
+        t = np.unique(c.ff.threshold[c.ff.feature == j])
+        near = t[np.argsort(np.abs(t - x[j]))[:6]]
+        if kind == 0:
+            continue
+        if kind == 1:
+            bounds[name] = (x[j] - rng.uniform(0, 30), x[j] + rng.uniform(0, 30))
+        elif kind == 2:
+            a, b = rng.choice(near, 2, replace=False)
+            a32 = float(np.float32(a))
+            step = rng.choice([-np.inf, 0.0, np.inf])
+            if step:
+                a32 = float(np.nextafter(np.float32(a), np.float32(step)))
+            bounds[name] = (min(a32, b), max(a32, b))
+        elif kind == 3 and free is not None and free.feature == name:
+            # A bound just past the free answer: the answer moves to the bound, or beyond.
+            cut = free.to_value + np.sign(free.delta) * rng.uniform(0, 1e-3)
+            bounds[name] = (cut, cut + 50) if free.delta > 0 else (cut - 50, cut)
+        elif kind == 4:
+            side = rng.choice([-1, 1])
+            a, b = sorted(x[j] + side * rng.uniform(0.01, 20, 2))
+            bounds[name] = (a, b)  # x lies outside
+        elif kind == 5:
+            v = float(np.float32(rng.choice(near)))
+            bounds[name] = (v, v)
+        else:
+            bounds[name] = (-np.inf, x[j] + rng.uniform(-5, 5))
+    return bounds
+
+
+def test_counterfactuals_with_bounds_equal_the_reference(case: Case) -> None:
+    rng = np.random.default_rng(11)
+    rows = _reference_rows(case, 300, seed=12)
+    found = changed = 0
+    for x in rows:
+        bounds = _random_bounds(case, x, rng)
+        found += _same_as_reference(case.ff, x, bounds=bounds)
+        changed += case.ff.counterfactuals(x) != case.ff.counterfactuals(x, bounds=bounds)
+    assert found >= 150 and changed >= 100  # the bounds do cut
+
+
+def test_counterfactuals_with_features_equal_the_reference(case: Case) -> None:
+    rng = np.random.default_rng(13)
+    for x in _reference_rows(case, 60, seed=14):
+        k = int(rng.integers(1, len(case.names) + 1))
+        names = [str(s) for s in rng.choice(case.names, k, replace=False)]
+        _same_as_reference(case.ff, x, features=names)
+        _same_as_reference(case.ff, x, features=[*names, names[0]])  # repeats change nothing
+
+
+def test_counterfactuals_far_out_rows_equal_the_reference(case: Case) -> None:
+    """Rows far outside the data, where ``|delta|`` rounds to one float64 for many values
+    (the lowest value wins, as in the reference), and at float32's ends."""
+    found = 0
+    tied = []
+    lowest = FlatForest._lowest_tied
+
+    def spy(self: FlatForest, row: np.ndarray, j: int, target: int, to: float, bound: object):
+        got = lowest(self, row, j, target, to, bound)  # type: ignore[arg-type]
+        tied.append(got != to)
+        return got
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(FlatForest, "_lowest_tied", spy)
+        for i, x in enumerate(case.X[:30]):
+            for j in range(len(case.names)):
+                for far in (1e17, -1e17, 1e30, -3.3e38, 3.3e38):
+                    y = _with(x, j, far * (1 + i / 1000))
+                    found += _same_as_reference(case.ff, y)
+                    bounds = {case.names[j]: (-1e35, 1e35)}
+                    found += _same_as_reference(case.ff, y, bounds=bounds)
+    # Ties were looked into, and some moved the answer to a lower value.
+    assert found >= 100 and len(tied) >= 50 and sum(tied) >= 10
+
+
+def _tie_forest(seed: int, n_trees: int) -> FlatForest:
+    """Depth-2 trees on 2 features, thresholds on a coarse grid (some a float64 step
+    apart: one float32 breakpoint), leaves from decimal distributions whose sums tie in
+    exact arithmetic and round differently in different orders."""
+    rng = np.random.default_rng(seed)
+    grid = np.array([1.0, 1.5, 2.0, 2.5, 3.0, np.nextafter(2.0, 3.0), np.nextafter(1.5, 0.0)])
+    palette = np.array(
+        [
+            [0.1, 0.2, 0.7],
+            [0.2, 0.1, 0.7],
+            [0.3, 0.3, 0.4],
+            [0.7, 0.2, 0.1],
+            [0.2, 0.7, 0.1],
+            [0.6, 0.3, 0.1],
+            [0.3, 0.6, 0.1],
+            [0.5, 0.5, 0.0],
+            [0.0, 0.5, 0.5],
+            [0.4, 0.3, 0.3],
+        ]
+    )
+    left, right, feature, threshold, value, roots = [], [], [], [], [], []
+    for _ in range(n_trees):
+        o = len(left)
+        roots.append(o)
+        # 0: root, 1 and 2: inner, 3-6: leaves.
+        left += [o + 1, o + 3, o + 5, -1, -1, -1, -1]
+        right += [o + 2, o + 4, o + 6, -1, -1, -1, -1]
+        feature += [*rng.integers(0, 2, 3).tolist(), -2, -2, -2, -2]
+        threshold += [*rng.choice(grid, 3).tolist(), -2.0, -2.0, -2.0, -2.0]
+        inner = palette[rng.integers(0, len(palette), 3)]
+        value += [*inner, *palette[rng.integers(0, len(palette), 4)]]
+    n = len(left)
+    return FlatForest(
+        children_left=np.array(left),
+        children_right=np.array(right),
+        feature=np.array(feature),
+        threshold=np.array(threshold),
+        missing_go_to_left=np.zeros(n, dtype=np.uint8),
+        value=np.array(value),
+        roots=np.array(roots),
+        feature_names=("a", "b"),
+        class_names=ACTIONS,
+        classes=(0, 1, 2),
+        n_trees=n_trees,
+    )
+
+
+def test_counterfactuals_are_exact_where_sums_tie() -> None:
+    """The sweep sums in another order than the exact kernel: where that flips a tie, the
+    exact check decides, and the answer still equals the reference's."""
+    grid = np.array([0.5, 1.0, 1.25, 1.5, 1.75, 2.0, 2.25, 2.5, 3.0, 3.5])
+    rows = np.array([[a, b] for a in grid for b in grid])
+    found = flipped = 0
+    for seed in range(24):
+        ff = _tie_forest(seed, n_trees=3 + seed % 5)
+        for x in rows:
+            found += _same_as_reference(ff, x)
+            found += _same_as_reference(ff, x, bounds={"a": (1.1, 2.6), "b": (2.0, 9.0)})
+            # Where the swept sums' argmax differs from the exact one, verification mattered.
+            first, _, total, start, _, _ = forest._sweep_runs(
+                *ff._arrays(), *ff._sweep_index, x.astype(np.float32), np.arange(2)
+            )
+            for f in range(2):
+                j_runs = range(start[f], start[f + 1])
+                for r in j_runs:
+                    y = x.copy()
+                    y[f] = first[r]
+                    flipped += int(np.argmax(total[r])) != int(ff.predict(y)[0])
+    assert found >= 1000 and flipped >= 10
+
+
+def test_counterfactuals_default_targets(case: Case) -> None:
+    for x in case.X[:20]:
+        now = int(case.ff.predict(x)[0])
+        many = case.ff.counterfactuals(x)
+        assert list(many) == [t for t in range(3) if t != now]
+        for t, cf in many.items():
+            assert cf == case.ff.counterfactual(x, t)
+        assert case.ff.counterfactuals(x, [now]) == {now: None}
+        assert case.ff.counterfactuals(x, [2, 0, 2]) == {
+            2: case.ff.counterfactual(x, 2),
+            0: case.ff.counterfactual(x, 0),
+        }
+        assert case.ff.counterfactuals(x, []) == {}
+        assert case.ff.counterfactuals(x, features=[]) == dict.fromkeys(many)
+
+
+def test_counterfactuals_take_any_row_layout(case: Case) -> None:
+    """Lists, float32 and read-only rows give the same answers, with no new compilation."""
+    x = case.X[5].copy()
+    want = case.ff.counterfactuals(x)
+    n = len(forest._sweep_counterfactuals.signatures) if forest._HAVE_NUMBA else 0
+    frozen = x.copy()
+    frozen.flags.writeable = False
+    assert case.ff.counterfactuals(frozen) == want
+    assert case.ff.counterfactuals(x.tolist()) == want
+    assert case.ff.counterfactuals(x[None, :]) == want
+    x32 = x.astype(np.float32)
+    assert case.ff.counterfactuals(x32) == case.ff.counterfactuals(x32.astype(np.float64))
+    if forest._HAVE_NUMBA:
+        assert len(forest._sweep_counterfactuals.signatures) == n
+
+
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
+def test_counterfactuals_check_arguments(case: Case) -> None:
+    x = case.X[0]
+    with pytest.raises(ValueError, match="target"):
+        case.ff.counterfactuals(x, [0, 3])
+    with pytest.raises(ValueError, match="target"):
+        case.ff.counterfactuals(x, [0.5])
+    with pytest.raises(ValueError, match="unknown feature"):
+        case.ff.counterfactuals(x, bounds={"speed": (0.0, 1.0)})
+    for _ in range(2):  # a refusal is not remembered as an answer
+        with pytest.raises(ValueError, match="lo <= hi"):  # even where it cuts nothing
+            case.ff.counterfactuals(x, features=["d"], bounds={"ego_vx": (5.0, 1.0)})
+    with pytest.raises(ValueError, match="finite"):
+        case.ff.counterfactuals(_with(x, 0, np.nan))
+    with pytest.raises(ValueError, match="values"):
+        case.ff.counterfactuals(x[:-1])
+    with pytest.raises(ValueError, match="infinite") as err:
+        case.ff.counterfactuals(_with(x, 0, 1e39))  # finite, but not as a float32
+    with pytest.raises(ValueError, match="infinite") as ref:
+        case.ff._counterfactual_reference(_with(x, 0, 1e39), 0)
+    assert str(err.value) == str(ref.value)
+
+
+def test_counterfactual_kernel_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The pure-Python kernels (numba's fallback) give the compiled ones' answers."""
+    ff = _tie_forest(3, n_trees=6)
+    rows = np.array([[a, b] for a in (0.5, 1.5, 2.0, 2.75) for b in (1.0, 2.5, 3.0)])
+    args = (*ff._sweep_defaults[2:], ff._sweep_defaults[0])
+    compiled = [
+        forest._sweep_counterfactuals(*ff._arrays(), *ff._sweep_index, x, *args) for x in rows
+    ]
+    for name in ("_leaf", "_proba_one", "_sweep_runs", "_may_win", "_stream_head"):
+        monkeypatch.setattr(forest, name, getattr(forest, f"{name}_py"))
+    for x, want in zip(rows, compiled, strict=True):
+        got = forest._sweep_counterfactuals_py(*ff._arrays(), *ff._sweep_index, x, *args)
+        assert got[0] == want[0]
+        for a, b in zip(got[1:], want[1:], strict=True):
+            np.testing.assert_array_equal(a, b)
 
 
 # -- persistence ----------------------------------------------------------------------------

@@ -101,3 +101,38 @@ def test_refuses_a_public_address_without_a_key(analysis_dir: Path) -> None:
         env={"PATH": "/usr/bin:/bin"},
     )
     assert r.returncode == 2 and "API key" in r.stderr
+
+
+def _states(n: int, seed: int) -> list[dict[str, float]]:
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    names = ("d", "ego_vx", "ego_vy", "front_vx", "front_vy")
+    lo, hi = [1, 10, -1, 10, -1], [60, 30, 1, 30, 1]
+    return [dict(zip(names, map(float, rng.uniform(lo, hi)), strict=True)) for _ in range(n)]
+
+
+def test_split_batch_and_concurrency_give_the_inline_answers(server, analysis_dir: Path) -> None:
+    """The live service shares work between its event loop and a compute process; the
+    answers must be those of the plain inline computation, bit for bit."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from fastapi.testclient import TestClient
+
+    from service.analysis import Analysis
+    from service.main import create_app
+    from service.settings import Settings
+
+    url, _ = server
+    states = _states(100, seed=11)
+    live = httpx.post(f"{url}/explain/batch", json={"states": states}, timeout=60).json()
+    app = create_app(Settings(analysis=analysis_dir, compute="inline"), Analysis(analysis_dir))
+    with TestClient(app) as c:
+        inline = c.post("/explain/batch", json={"states": states}).json()
+        singles = [c.post("/explain", json={"state": s}).json() for s in states[:40]]
+    assert live == inline
+    with httpx.Client(timeout=60) as client, ThreadPoolExecutor(16) as pool:
+        concurrent = list(
+            pool.map(lambda s: client.post(f"{url}/explain", json={"state": s}).json(), states[:40])
+        )
+    assert concurrent == singles
