@@ -68,6 +68,8 @@ class AnalyzeConfig:
     """Threads for SHAP and ingest, processes for the closed loop (2 cores here)."""
     instance: Mapping[str, float] = field(default_factory=lambda: dict(PAPER_INSTANCE))
     """The state whose tree path Fig. 6 highlights."""
+    timelines: bool = True
+    """Write a Rerun timeline per drive, ``timelines/<drive>.rrd``."""
     overwrite: bool = False
 
 
@@ -214,7 +216,18 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None
     _write_parquet(_importance_table(imp, features, actions, selection), tmp / "importance.parquet")
     _write_parquet(_interactions_table(ds, exp, features, actions), tmp / "interactions.parquet")
     (tmp / "fidelity.json").write_text(json.dumps(fidelity, indent=2, sort_keys=True) + "\n")
+    scene = ds.scene.drop_columns(["log_time"]) if ds.scene is not None else None
+    if scene is not None:
+        _write_parquet(scene, tmp / "scene.parquet")
     timings["write_s"] = time.perf_counter() - t0
+
+    aid = analysis_id(ds.model_sha256, [s.sha256 for s in ds.sources], cfg)
+    if cfg.timelines:
+        from analyzer.timeline import write_all
+
+        t0 = time.perf_counter()
+        write_all(steps, scene, features, actions, tmp / "timelines", aid)
+        timings["timelines_s"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
     _figures(cfg, tmp, ds, exp, x, rf, flat, sel_idx, imp)
@@ -222,7 +235,7 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None
 
     manifest = {
         "analysis_version": ANALYSIS_VERSION,
-        "analysis_id": analysis_id(ds.model_sha256, [s.sha256 for s in ds.sources], cfg),
+        "analysis_id": aid,
         "inputs": [
             {
                 "path": str(s.path),

@@ -113,3 +113,144 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="threads/processes (default 2)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     p.set_defaults(func=cmd_analyze)
+
+
+def _load_tables(folder: Path) -> tuple:
+    import json
+
+    import pyarrow.parquet as pq
+
+    manifest_path = folder / "manifest.json"
+    if not manifest_path.is_file():
+        raise FileNotFoundError(
+            f"{folder} is not an analysis folder (no manifest.json); make "
+            "one with `shapdrive analyze DRIVES --out DIR`"
+        )
+    m = json.loads(manifest_path.read_text())
+    steps = pq.read_table(folder / "steps.parquet")
+    scene = (
+        pq.read_table(folder / "scene.parquet") if (folder / "scene.parquet").is_file() else None
+    )
+    return m, steps, scene
+
+
+def cmd_timeline(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from analyzer.timeline import write_timeline
+    from recorder.ids import validate_id
+
+    folder = Path(args.analysis)
+    m, steps, scene = _load_tables(folder)
+    known = sorted(set(steps.column("drive").to_pylist()))
+    drives = args.drive or known
+    for d in drives:
+        validate_id(d, "--drive")
+        if d not in known:
+            raise ValueError(
+                f"unknown drive {d!r}; the analysis has {len(known)} drives, e.g. {known[:3]}"
+            )
+    out = Path(args.out) if args.out else folder / "timelines"
+    for d in tqdm(drives, desc="timelines", unit="drive", file=sys.stderr):
+        path = write_timeline(
+            steps,
+            scene,
+            d,
+            m["features"],
+            m["actions"],
+            out / f"{d}.rrd",
+            recording_id=f"{m['analysis_id']}-{d}",
+        )
+    print(f"{len(drives)} timeline(s) in {out}" + (f", e.g. {path}" if drives else ""))
+    return 0
+
+
+def timeline_path(folder: Path, drive: str | None) -> Path:
+    """The drive's ``.rrd``, written on first use; the first drive if none is named."""
+    from analyzer.timeline import write_timeline
+    from recorder.ids import validate_id
+
+    m, steps, scene = _load_tables(folder)
+    known = sorted(set(steps.column("drive").to_pylist()))
+    drive = drive or known[0]
+    validate_id(drive, "--drive")
+    if drive not in known:
+        raise ValueError(f"unknown drive {drive!r}; e.g. {known[:3]}")
+    path = folder / "timelines" / f"{drive}.rrd"
+    if not path.is_file():
+        write_timeline(
+            steps,
+            scene,
+            drive,
+            m["features"],
+            m["actions"],
+            path,
+            recording_id=f"{m['analysis_id']}-{drive}",
+        )
+    return path
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    import os
+    import shutil
+    import subprocess
+
+    path = timeline_path(Path(args.analysis), args.drive)
+    rerun = Path(sys.executable).with_name("rerun")
+    if args.save:
+        shutil.copyfile(path, args.save)
+        print(f"saved {args.save}; open it with: rerun {args.save}")
+        return 0
+    if args.web:
+        url = f"http://127.0.0.1:{args.port}"
+        print(
+            f"serving {path.name} in Rerun's web viewer at {url} (loopback only; Ctrl-C stops)",
+            flush=True,
+        )
+        return subprocess.call(
+            [
+                str(rerun),
+                "--serve-web",
+                "--bind",
+                "127.0.0.1",
+                "--web-viewer-port",
+                str(args.port),
+                str(path),
+            ]
+        )
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        print(
+            f"shapdrive view: no display here (DISPLAY and WAYLAND_DISPLAY are unset), so the "
+            f"Rerun viewer cannot open. Use --web to serve the web viewer on loopback, or "
+            f"--save PATH to copy the recording ({path}) and open it elsewhere.",
+            file=sys.stderr,
+        )
+        return 2
+    print(f"opening {path} in the Rerun viewer")
+    return subprocess.call([str(rerun), str(path)])
+
+
+def register_timelines(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "timeline",
+        help="write Rerun timelines (.rrd) of an analysis' drives",
+        description="Write DIR/timelines/<drive>.rrd: the scene, features, "
+        "Q-values, action and SHAP of every step on one timeline.",
+    )
+    p.add_argument("analysis", metavar="DIR", help="analysis folder")
+    p.add_argument("--drive", action="append", help="drive id (repeatable; default: all)")
+    p.add_argument("--out", help="folder for the .rrd files (default DIR/timelines)")
+    p.set_defaults(func=cmd_timeline)
+
+    p = sub.add_parser(
+        "view",
+        help="open a drive's timeline in the Rerun viewer",
+        description="Spawn the Rerun viewer on a drive of an analysis; with no "
+        "display, use --web (Rerun's web viewer on loopback) or --save.",
+    )
+    p.add_argument("analysis", metavar="DIR", help="analysis folder")
+    p.add_argument("--drive", help="drive id (default: the first)")
+    p.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1")
+    p.add_argument("--port", type=int, default=9090, help="web viewer port (default 9090)")
+    p.add_argument("--save", metavar="PATH", help="write the .rrd to PATH instead of viewing")
+    p.set_defaults(func=cmd_view)

@@ -32,6 +32,7 @@ from recorder.schema import (
     EVENT_TOPIC,
     METADATA_NAME,
     MODEL_ATTACHMENT,
+    SCENE_TOPIC,
     SCHEMA_VERSION,
     STEP_TOPIC,
     message_classes,
@@ -70,6 +71,8 @@ class Dataset:
     sources: list[Source]
     events: pa.Table
     warnings: list[str] = field(default_factory=list)
+    scene: pa.Table | None = None
+    """Vehicle boxes per step (:data:`SCENE_SCHEMA` plus ``drive``, ``step``)."""
 
     def states(self) -> np.ndarray:
         """``(n, M)`` float64 feature matrix, in :attr:`features` order."""
@@ -177,6 +180,11 @@ def _read_rerun(path: Path, topic: str, schema_name: str, slices: int) -> pa.Tab
     else:
         parts = read(None)
     table = _struct_table(parts, f"{schema_name}:message")
+    if table.num_columns:
+        times = pa.chunked_array(
+            [b.column("message_log_time").cast(pa.int64()) for b in parts if b.num_rows]
+        )
+        table = table.append_column("log_time", times.combine_chunks())
     for name in ("action", "kind"):  # protobuf enums arrive as {name, value}
         if name in table.column_names:
             idx = table.column_names.index(name)
@@ -191,7 +199,8 @@ def arrow_schema(topic: str) -> pa.Schema:
     """The Arrow schema of a topic's table, from the protobuf descriptor (enums as int32)."""
     cls = message_classes()[0 if topic == STEP_TOPIC else 1]
     return pa.schema(
-        [pa.field(f.name, _arrow_type(f), nullable=False) for f in cls.DESCRIPTOR.fields]
+        [pa.field("log_time", pa.int64(), nullable=False)]
+        + [pa.field(f.name, _arrow_type(f), nullable=False) for f in cls.DESCRIPTOR.fields]
     )
 
 
@@ -200,14 +209,109 @@ def _read_python(path: Path, topic: str) -> pa.Table:
     raw = read_raw(path, topics=(topic,))
     cls = message_classes()[0 if topic == STEP_TOPIC else 1]
     fields = [f.name for f in cls.DESCRIPTOR.fields]
-    cols: dict[str, list[Any]] = {f: [] for f in fields}
-    for _, data in raw.messages[topic]:
+    cols: dict[str, list[Any]] = {f: [] for f in ("log_time", *fields)}
+    for log_time, data in raw.messages[topic]:
         msg = cls.FromString(data)
+        cols["log_time"].append(log_time)
         for f in fields:
             cols[f].append(getattr(msg, f))
     schema = arrow_schema(topic)
+    return pa.table({f: pa.array(cols[f], type=schema.field(f).type) for f in cols}, schema=schema)
+
+
+SCENE_SCHEMA = pa.schema(
+    [
+        ("log_time", pa.int64()),
+        ("vehicle", pa.string()),
+        ("role", pa.string()),
+        ("x", pa.float64()),
+        ("y", pa.float64()),
+        ("heading", pa.float64()),
+        ("length", pa.float64()),
+        ("width", pa.float64()),
+        ("speed", pa.float64()),
+    ]
+)
+"""One row per vehicle per step: the ``foxglove.SceneUpdate`` cubes, flattened [m, rad,
+m/s]. The role is the entity id's stem: ``ego``, ``leader``, ``other``."""
+
+
+def _scene_rerun(path: Path) -> pa.Table:
+    import rerun.chunk as rc
+
+    reader = rc.McapReader(
+        str(path),
+        include_topic_regex=[f"^{SCENE_TOPIC}$"],
+        decoders=["protobuf"],
+        timeline_type="duration_ns",
+    )
+    batches = [c.to_record_batch() for c in reader.stream()]
+    batches = [b for b in batches if b.num_rows]
+    if not batches:
+        return SCENE_SCHEMA.empty_table()
+    updates = pc.list_flatten(
+        pa.chunked_array([b.column("foxglove.SceneUpdate:message") for b in batches])
+    ).combine_chunks()
+    times = pa.chunked_array(
+        [b.column("message_log_time").cast(pa.int64()) for b in batches]
+    ).combine_chunks()
+    entities = pc.struct_field(updates, "entities")
+    owner = pc.list_parent_indices(entities)
+    ent = pc.list_flatten(entities)
+    cube = pc.list_element(pc.struct_field(ent, "cubes"), 0)
+    pose = pc.struct_field(cube, "pose")
+    pos, quat = pc.struct_field(pose, "position"), pc.struct_field(pose, "orientation")
+    size = pc.struct_field(cube, "size")
+    speed = pc.list_element(pc.struct_field(ent, "metadata"), 1)
+    ids = pc.struct_field(ent, "id")
+    qz, qw = (pc.struct_field(quat, k).to_numpy() for k in ("z", "w"))
     return pa.table(
-        {f: pa.array(cols[f], type=schema.field(f).type) for f in fields}, schema=schema
+        {
+            "log_time": pc.take(times, owner),
+            "vehicle": ids,
+            "role": pa.array([i.split("_")[0] for i in ids.to_pylist()]),
+            "x": pc.struct_field(pos, "x"),
+            "y": pc.struct_field(pos, "y"),
+            "heading": pa.array(2.0 * np.arctan2(qz, qw)),
+            "length": pc.struct_field(size, "x"),
+            "width": pc.struct_field(size, "y"),
+            "speed": pc.cast(pc.struct_field(speed, "value"), pa.float64()),
+        },
+        schema=SCENE_SCHEMA,
+    )
+
+
+def _scene_python(path: Path) -> pa.Table:
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    raw = read_raw(path, topics=(SCENE_TOPIC,))
+    rows: dict[str, list[Any]] = {f: [] for f in SCENE_SCHEMA.names}
+    for log_time, data in raw.messages[SCENE_TOPIC]:
+        for e in SceneUpdate.FromString(data).entities:
+            c = e.cubes[0]
+            rows["log_time"].append(log_time)
+            rows["vehicle"].append(e.id)
+            rows["role"].append(e.id.split("_")[0])
+            rows["x"].append(c.pose.position.x)
+            rows["y"].append(c.pose.position.y)
+            rows["heading"].append(
+                2.0 * float(np.arctan2(c.pose.orientation.z, c.pose.orientation.w))
+            )
+            rows["length"].append(c.size.x)
+            rows["width"].append(c.size.y)
+            rows["speed"].append(float(e.metadata[1].value))
+    return pa.table(rows, schema=SCENE_SCHEMA)
+
+
+def _attach_steps(scene: pa.Table, steps: pa.Table) -> pa.Table:
+    """Give each scene row its drive and step, by the log_time they share in one file."""
+    index = {t: i for i, t in enumerate(steps.column("log_time").to_pylist())}
+    rows = [index.get(t, -1) for t in scene.column("log_time").to_pylist()]
+    keep = np.array([r >= 0 for r in rows], dtype=bool)
+    take = pa.array([r for r in rows if r >= 0], type=pa.int64())
+    scene = scene.filter(pa.array(keep))
+    return scene.append_column("drive", pc.take(steps.column("drive"), take)).append_column(
+        "step", pc.take(steps.column("step"), take)
     )
 
 
@@ -225,13 +329,17 @@ def _arrow_type(field_desc: Any) -> pa.DataType:
 
 
 def load(
-    inputs: Sequence[str | Path], *, workers: int = 1, progress: Callable[[int], None] | None = None
+    inputs: Sequence[str | Path],
+    *,
+    workers: int = 1,
+    progress: Callable[[int], None] | None = None,
+    with_scene: bool = True,
 ) -> Dataset:
     """Read and check every drive file under ``inputs``; refuse mixed or damaged inputs."""
     paths = find_drive_files(list(inputs))
     if not paths:
         raise FileNotFoundError("no drive files given")
-    step_tables, event_tables, sources, warnings = [], [], [], []
+    step_tables, event_tables, scene_tables, sources, warnings = [], [], [], [], []
     first: tuple[dict[str, str], bytes | None] | None = None
     for path in paths:
         meta, model, end = read_header(path)
@@ -248,10 +356,13 @@ def load(
         recovered = is_part(path)
         if recovered:
             steps, events = _read_python(path, STEP_TOPIC), _read_python(path, EVENT_TOPIC)
+            scene = _scene_python(path)
         else:
             slices = workers if workers > 1 and _step_count(end) > SLICE_STEPS else 1
             steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices)
             events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1)
+            scene = _scene_rerun(path) if with_scene else SCENE_SCHEMA.empty_table()
+        scene_tables.append(_attach_steps(scene, steps))
         if recovered:
             msg = f"{path}: recovered {steps.num_rows} steps from an unfinished recording"
             log.warning(msg)
@@ -296,6 +407,9 @@ def load(
         if any(t.num_rows for t in event_tables)
         else pa.table({})
     )
+    scene = pa.concat_tables(scene_tables).sort_by(
+        [("drive", "ascending"), ("step", "ascending"), ("vehicle", "ascending")]
+    )
     return Dataset(
         steps,
         features,
@@ -306,6 +420,7 @@ def load(
         sources,
         events,
         warnings,
+        scene,
     )
 
 

@@ -393,6 +393,21 @@ class Analysis:
             "steps": steps,
         }
 
+    def timeline(self, drive: str) -> Path:
+        """The drive's ``.rrd`` inside this analysis (the id is checked before any path is
+        formed, and the path must stay inside the folder)."""
+        validate_id(drive, "drive")
+        if drive not in self.drive_rows:
+            raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
+        folder = (self.folder / "timelines").resolve()
+        path = (folder / f"{drive}.rrd").resolve()
+        if path.parent != folder or not path.is_file():
+            raise NotFound(
+                f"no timeline for drive {drive!r}; write it with "
+                f"`shapdrive timeline {self.folder} --drive {drive}`"
+            )
+        return path
+
     def summary(self) -> dict[str, Any]:
         m = self.manifest
         return {

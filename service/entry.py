@@ -27,6 +27,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     recorder_cli.register(sub)
     analyzer_cli.register(sub)
+    analyzer_cli.register_timelines(sub)
     service_cli.register(sub)
     service_cli.register_demo(sub)
     return parser

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Path
+from fastapi.responses import FileResponse
 
 from recorder.ids import _ID
 from service.analysis import NotFound
@@ -25,3 +26,17 @@ async def drive(analysis: AnalysisDep, drive_id: str = DriveId) -> Drive:
         return analysis.drive(drive_id)  # type: ignore[return-value]
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
+
+
+@router.get(
+    "/drives/{drive_id}/timeline.rrd",
+    response_class=FileResponse,
+    responses={200: {"content": {"application/octet-stream": {}}}},
+)
+async def timeline(analysis: AnalysisDep, drive_id: str = DriveId) -> FileResponse:
+    """The drive's Rerun timeline: ``rerun http://127.0.0.1:8000/drives/<id>/timeline.rrd``."""
+    try:
+        path = analysis.timeline(drive_id)
+    except NotFound as e:
+        raise HTTPException(404, str(e)) from None
+    return FileResponse(path, media_type="application/octet-stream", filename=f"{drive_id}.rrd")

@@ -305,3 +305,12 @@ def test_fails_fast_on_a_missing_or_altered_analysis(tmp_path: Path, analysis_di
 def test_flat_forest_is_what_the_service_uses(analysis: Analysis, analysis_dir: Path) -> None:
     ff = FlatForest.load_npz(analysis_dir / "surrogate_trees.npz")
     assert ff.feature_names == analysis.forest.feature_names
+
+
+def test_timeline_rrd(client: TestClient, analysis_dir: Path, steps) -> None:
+    drive = steps.drive.iloc[0]
+    r = client.get(f"/drives/{drive}/timeline.rrd")
+    assert r.status_code == 200
+    assert r.content == (analysis_dir / "timelines" / f"{drive}.rrd").read_bytes()
+    assert client.get("/drives/nope/timeline.rrd").status_code == 404
+    assert client.get("/drives/..%2Fmanifest/timeline.rrd").status_code in (404, 422)

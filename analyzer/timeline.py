@@ -1,0 +1,364 @@
+"""Rerun timelines: one ``.rrd`` per drive, to scrub with the scene, the features, the
+Q-values, the action and its SHAP explanation on one time axis.
+
+Everything is sent column-wise with ``send_columns`` (measured: a 10k-step drive in well
+under a second, against tens of seconds logged step by step) on two timelines: ``step``
+(policy steps) and ``sim_time`` (simulated seconds). The blueprint is saved with the data.
+
+Entity paths come from :mod:`recorder.names`: ``features/<feature>``, ``q/<Action>``,
+``shap/<Action>`` (bars over the features), ``shap/chosen`` (the bars of the action taken).
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from analyzer.analyze import shap_column
+from recorder.ids import validate_id
+from recorder.schema import q_field
+
+ROLE_COLORS = {"ego": (41, 121, 242), "leader": (242, 140, 26), "other": (150, 150, 150)}
+ACTION_COLORS = {"Slower": (214, 39, 40), "Idle": (127, 127, 127), "Faster": (44, 160, 44)}
+FEATURE_COLORS = [
+    (31, 119, 180),
+    (255, 127, 14),
+    (44, 160, 44),
+    (214, 39, 40),
+    (148, 103, 189),
+    (140, 86, 75),
+    (227, 119, 194),
+]
+APP_ID = "shapdrive"
+
+
+class _ArrowBatch:
+    """A prebuilt Arrow array as a component batch (``ComponentBatchLike``)."""
+
+    def __init__(self, array: pa.Array, descriptor: Any) -> None:
+        self.array, self.descriptor = array, descriptor
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+    def component_descriptor(self) -> Any:
+        return self.descriptor
+
+
+def _tensor_column(descriptor: Any, rows: np.ndarray) -> Any:
+    """One float64 tensor per row, as a column.
+
+    ``BarChart.columns(values=2-D)`` drops the data in rerun 0.41, and building one
+    ``TensorData`` per row took 10 s for 40k rows here; the Arrow array is assembled
+    directly instead, in the exact layout rerun's own encoder produces (tested by reading
+    it back).
+    """
+    import rerun as rr
+
+    rows = np.ascontiguousarray(rows, dtype=np.float64)
+    n, m = rows.shape
+    template = rr.components.TensorDataBatch(rr.TensorData(array=np.zeros(1))).as_arrow_array()
+    struct_type = template.type
+    union_type = struct_type.field("buffer").type
+    shape = pa.ListArray.from_arrays(
+        pa.array(np.arange(n + 1, dtype=np.int32)),
+        pa.array(np.full(n, m, dtype=np.uint64)),
+        type=struct_type.field("shape").type,
+    )
+    names = pa.nulls(n, type=struct_type.field("names").type)
+    children = []
+    for i, fld in enumerate(union_type):
+        if fld.name == "F64":
+            offsets = pa.array(np.arange(0, n * m + 1, m, dtype=np.int32))
+            children.append(
+                pa.ListArray.from_arrays(offsets, pa.array(rows.ravel()), type=fld.type)
+            )
+        elif i == 0:
+            children.append(pa.nulls(0, type=fld.type))
+        else:
+            children.append(pa.array([], type=fld.type))
+    f64 = union_type.type_codes[[f.name for f in union_type].index("F64")]
+    type_ids = pa.py_buffer(np.full(n, f64, dtype=np.int8).tobytes())
+    offsets_buf = pa.py_buffer(np.arange(n, dtype=np.int32).tobytes())
+    buffer = pa.Array.from_buffers(union_type, n, [None, type_ids, offsets_buf], children=children)
+    array = pa.StructArray.from_arrays([shape, names, buffer], fields=list(struct_type))
+    return rr.ComponentColumn(descriptor, _ArrowBatch(array, descriptor))
+
+
+def _color_column(colors: Sequence[tuple[int, int, int]]) -> Any:
+    """The bar colour per row (``BarChart.columns`` cannot be called without values)."""
+    import rerun as rr
+
+    return rr.ComponentColumn(rr.BarChart.descriptor_color(), rr.components.ColorBatch(colors))
+
+
+def blueprint(features: Sequence[str], actions: Sequence[str]) -> Any:
+    import rerun.blueprint as rrb
+
+    bars = ", ".join(features)
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial2DView(name="scene (top-down, m)", origin="scene"),
+                rrb.TimeSeriesView(name="Q-values", origin="q"),
+                rrb.TimeSeriesView(name="action (0 Slower, 1 Idle, 2 Faster)", origin="action"),
+                row_shares=[2, 2, 1],
+            ),
+            rrb.Vertical(
+                rrb.BarChartView(
+                    name=f"SHAP of the chosen action's Q ({bars})", origin="shap/chosen"
+                ),
+                rrb.Tabs(
+                    *[
+                        rrb.BarChartView(name=f"SHAP of Q({a}) ({bars})", origin=f"shap/{a}")
+                        for a in actions
+                    ]
+                ),
+                rrb.TimeSeriesView(name="features", origin="features"),
+                rrb.TextLogView(name="decisions", origin="log"),
+                row_shares=[2, 2, 2, 1],
+            ),
+            column_shares=[1, 1],
+        ),
+        rrb.TimePanel(timeline="step"),
+        collapse_panels=True,
+    )
+
+
+def write_timeline(
+    steps: pa.Table,
+    scene: pa.Table | None,
+    drive: str,
+    features: Sequence[str],
+    actions: Sequence[str],
+    path: Path,
+    recording_id: str,
+) -> Path:
+    """Write ``drive``'s timeline to ``path`` (atomically) and return it.
+
+    ``steps`` has the analyzer's ``steps.parquet`` columns; ``scene`` its ``scene.parquet``
+    rows (vehicle boxes per step), or None.
+    """
+    import pyarrow.compute as pc
+    import rerun as rr
+
+    validate_id(drive, "drive")
+    d = steps.filter(pc.equal(steps.column("drive"), drive))
+    if d.num_rows == 0:
+        raise ValueError(f"drive {drive!r} has no steps in this analysis")
+    d = d.sort_by("step")
+    n = d.num_rows
+    step = d.column("step").to_numpy().astype(np.int64)
+    t = d.column("t").to_numpy().astype(np.float64)
+    idx = [rr.TimeColumn("step", sequence=step), rr.TimeColumn("sim_time", duration=t)]
+    x = np.column_stack([d.column(f).to_numpy().astype(np.float64) for f in features])
+    q = np.column_stack([d.column(q_field(a)).to_numpy().astype(np.float64) for a in actions])
+    action = np.asarray(d.column("action").to_pylist())
+    act_idx = np.array([list(actions).index(a) for a in action])
+    phi = np.stack(
+        [
+            np.column_stack([d.column(shap_column(a, f)).to_numpy() for f in features])
+            for a in actions
+        ],
+        axis=1,
+    )  # (n, A, M)
+    surrogate = np.asarray(d.column("surrogate_action").to_pylist())
+    disagree = surrogate != action
+
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    os.close(fd)
+    try:
+        rec.save(tmp, default_blueprint=blueprint(features, actions))
+        for j, f in enumerate(features):
+            rec.log(
+                f"features/{f}",
+                rr.SeriesLines(colors=[FEATURE_COLORS[j % 7]], names=[f]),
+                static=True,
+            )
+            rec.send_columns(
+                f"features/{f}", indexes=idx, columns=rr.Scalars.columns(scalars=x[:, j])
+            )
+        for k, a in enumerate(actions):
+            rec.log(
+                f"q/{a}",
+                rr.SeriesLines(colors=[ACTION_COLORS.get(a, (0, 0, 0))], names=[f"Q({a})"]),
+                static=True,
+            )
+            rec.send_columns(f"q/{a}", indexes=idx, columns=rr.Scalars.columns(scalars=q[:, k]))
+            rec.send_columns(
+                f"shap/{a}",
+                indexes=idx,
+                columns=[
+                    _tensor_column(rr.BarChart.descriptor_values(), phi[:, k]),
+                    _color_column([ACTION_COLORS.get(a, (0, 0, 0))] * n),
+                ],
+            )
+        chosen = phi[np.arange(n), act_idx]
+        rec.send_columns(
+            "shap/chosen",
+            indexes=idx,
+            columns=[
+                _tensor_column(rr.BarChart.descriptor_values(), chosen),
+                _color_column([ACTION_COLORS.get(a, (0, 0, 0)) for a in action]),
+            ],
+        )
+        rec.log(
+            "action/dqn",
+            rr.SeriesPoints(
+                names=["DQN"], colors=[(20, 20, 20)], markers=["circle"], marker_sizes=[4.0]
+            ),
+            static=True,
+        )
+        rec.send_columns(
+            "action/dqn",
+            indexes=idx,
+            columns=rr.Scalars.columns(scalars=act_idx.astype(np.float64)),
+        )
+        sur_idx = np.array([list(actions).index(a) for a in surrogate], dtype=np.float64)
+        rec.log(
+            "action/forest",
+            rr.SeriesPoints(
+                names=["forest"], colors=[(230, 159, 0)], markers=["cross"], marker_sizes=[3.0]
+            ),
+            static=True,
+        )
+        rec.send_columns("action/forest", indexes=idx, columns=rr.Scalars.columns(scalars=sur_idx))
+        # the decisions as text, with the forest's disagreements as warnings
+        text = [
+            f"{a}: "
+            + ", ".join(f"{f} {v:+.3f}" for f, v in zip(features, c, strict=True))
+            + (f"  | forest: {s}" if bad else "")
+            for a, c, s, bad in zip(action, chosen, surrogate, disagree, strict=True)
+        ]
+        levels = ["WARN" if bad else "INFO" for bad in disagree]
+        rec.send_columns("log", indexes=idx, columns=rr.TextLog.columns(text=text, level=levels))
+        if disagree.any():
+            rows = np.flatnonzero(disagree)
+            rec.log(
+                "action/disagree",
+                rr.SeriesPoints(
+                    names=["forest disagrees"],
+                    colors=[(220, 0, 0)],
+                    markers=["diamond"],
+                    marker_sizes=[7.0],
+                ),
+                static=True,
+            )
+            rec.send_columns(
+                "action/disagree",
+                indexes=[
+                    rr.TimeColumn("step", sequence=step[rows]),
+                    rr.TimeColumn("sim_time", duration=t[rows]),
+                ],
+                columns=rr.Scalars.columns(scalars=act_idx[rows].astype(float)),
+            )
+        if scene is not None and scene.num_rows:
+            _send_scene(
+                rec,
+                scene.filter(pc.equal(scene.column("drive"), drive)),
+                step,
+                t,
+                x[:, list(features).index("d")] if "d" in features else None,
+            )
+        rec.flush()
+        rec.disconnect()
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _send_scene(
+    rec: Any, scene: pa.Table, step: np.ndarray, t: np.ndarray, gap: np.ndarray | None
+) -> None:
+    """Vehicle boxes per step, and the ego-to-leader gap as a labelled line."""
+    import rerun as rr
+
+    scene = scene.sort_by([("step", "ascending"), ("vehicle", "ascending")])
+    s_step = scene.column("step").to_numpy().astype(np.int64)
+    keep = np.isin(s_step, step)
+    if not keep.any():
+        return
+    cols = {
+        c: scene.column(c).to_numpy(zero_copy_only=False)[keep]
+        for c in ("x", "y", "length", "width", "role", "vehicle", "speed")
+    }
+    s_step = s_step[keep]
+    steps_with, counts = np.unique(s_step, return_counts=True)
+    t_of = dict(zip(step.tolist(), t.tolist(), strict=True))
+    idx = [
+        rr.TimeColumn("step", sequence=steps_with),
+        rr.TimeColumn("sim_time", duration=[t_of[s] for s in steps_with.tolist()]),
+    ]
+    centers = np.column_stack([cols["x"], cols["y"]])
+    half = np.column_stack([cols["length"], cols["width"]]) / 2.0
+    colors = np.array([ROLE_COLORS.get(r, (0, 0, 0)) for r in cols["role"]], dtype=np.uint8)
+    labels = [f"{v} {sp:.1f} m/s" for v, sp in zip(cols["vehicle"], cols["speed"], strict=True)]
+    rec.send_columns(
+        "scene/vehicles",
+        indexes=idx,
+        columns=rr.Boxes2D.columns(
+            centers=centers, half_sizes=half, colors=colors, labels=labels
+        ).partition(counts),
+    )
+    # the gap: from the ego's front bumper to the leader's rear bumper
+    by_step: dict[int, dict[str, tuple[float, float, float]]] = {}
+    for s, r, x, y, ln in zip(
+        s_step, cols["role"], cols["x"], cols["y"], cols["length"], strict=True
+    ):
+        by_step.setdefault(int(s), {})[r] = (float(x), float(y), float(ln))
+    g_steps, strips, labels = [], [], []
+    gap_of = dict(zip(step.tolist(), gap.tolist(), strict=True)) if gap is not None else {}
+    for s in steps_with.tolist():
+        cars = by_step.get(s, {})
+        if "ego" in cars and "leader" in cars:
+            ex, ey, el = cars["ego"]
+            lx, ly, ll = cars["leader"]
+            g_steps.append(s)
+            strips.append([[ex + el / 2, ey], [lx - ll / 2, ly]])
+            labels.append(f"d = {gap_of.get(s, lx - ll / 2 - ex - el / 2):.1f} m")
+    if g_steps:
+        rec.send_columns(
+            "scene/gap",
+            indexes=[
+                rr.TimeColumn("step", sequence=g_steps),
+                rr.TimeColumn("sim_time", duration=[t_of[s] for s in g_steps]),
+            ],
+            columns=rr.LineStrips2D.columns(
+                strips=strips, labels=labels, colors=[(220, 0, 0)] * len(strips)
+            ),
+        )
+
+
+def write_all(
+    steps: pa.Table,
+    scene: pa.Table | None,
+    features: Sequence[str],
+    actions: Sequence[str],
+    folder: Path,
+    analysis_id: str,
+) -> list[Path]:
+    """A timeline for every drive, ``folder/<drive>.rrd``."""
+    drives = sorted(set(steps.column("drive").to_pylist()))
+    return [
+        write_timeline(
+            steps,
+            scene,
+            d,
+            features,
+            actions,
+            folder / f"{d}.rrd",
+            recording_id=f"{analysis_id}-{d}",
+        )
+        for d in drives
+    ]
