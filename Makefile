@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 MODELS := data/models
 
-.PHONY: install test lint demo bench models sample clean
+.PHONY: install test lint demo bench models sample docs clean
 
 install: $(STAMP)
 
@@ -34,8 +34,12 @@ sample: install
 	$(BIN)/shapdrive record --model $(MODELS)/dqn_paper.zip --drives 40 --seed 0 \
 		--out data/drives --name sample --overwrite
 
+# Every bench/*.py, through bench/report.py, which writes BENCHMARKS.md. wrk drives the
+# service load test; without it (apt failing) service_load.py uses its Python generator.
 bench: install
-	@for f in bench/*.py; do echo "== $$f"; $(BIN)/python $$f || exit 1; done
+	command -v wrk >/dev/null || apt-get install -y wrk || \
+		echo "bench: wrk not installed; service_load.py falls back to a Python load generator"
+	$(BIN)/python bench/report.py
 
 # Re-create the shipped models and their evaluation table (about 4 min a model).
 models: install
@@ -44,6 +48,16 @@ models: install
 	$(BIN)/shapdrive evaluate --episodes 100 --seed 0 \
 		--policy $(MODELS)/dqn_paper.zip $(MODELS)/dqn_safe_gap.zip idm idle random \
 		--json $(MODELS)/evaluation.json --markdown $(MODELS)/evaluation.md
+
+# The shipped analyses of both models, their comparison, and the figures under docs/.
+DOCS := out/docs
+docs: install
+	$(BIN)/shapdrive record --model $(MODELS)/dqn_safe_gap.zip --drives 40 --seed 0 \
+		--out $(DOCS)/drives_safe_gap --name safe_gap --overwrite
+	$(BIN)/shapdrive analyze data/drives/sample.mcap --out $(DOCS)/paper --seed 0 --overwrite
+	$(BIN)/shapdrive analyze $(DOCS)/drives_safe_gap --out $(DOCS)/safe_gap --seed 0 --overwrite
+	$(BIN)/shapdrive compare $(DOCS)/paper $(DOCS)/safe_gap --out $(DOCS)/compare
+	$(BIN)/python -m analyzer.docs $(DOCS) docs
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

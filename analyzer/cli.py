@@ -254,3 +254,26 @@ def register_timelines(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port", type=int, default=9090, help="web viewer port (default 9090)")
     p.add_argument("--save", metavar="PATH", help="write the .rrd to PATH instead of viewing")
     p.set_defaults(func=cmd_view)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from analyzer.compare import write_report
+
+    report = write_report(args.a, args.b, args.out)
+    print(f"comparison -> {report}")
+    return 0
+
+
+def register_compare(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "compare",
+        help="compare two analyses (e.g. two rewards' DQNs)",
+        description="What changes in the policy's reasoning between two "
+        "analyses: importance, selection, fidelity, the forests' rules and "
+        "decision regions, and the driving outcomes. Writes Markdown, JSON and "
+        "figures to --out.",
+    )
+    p.add_argument("a", metavar="ANALYSIS_A")
+    p.add_argument("b", metavar="ANALYSIS_B")
+    p.add_argument("--out", required=True, help="report folder")
+    p.set_defaults(func=cmd_compare)

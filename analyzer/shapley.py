@@ -175,6 +175,7 @@ class MLPShapley:
             # v(empty) = sum_b w_b f(b), with the same batch-invariant forward as f(x)
             self._base = (self._forward(self._bg).double() * self._bw.double()[:, None]).sum(0)
         self._plans: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor]] = {}
+        self._packed: dict[int, torch.Tensor] = {}
 
     @property
     def base(self) -> np.ndarray:
@@ -200,7 +201,16 @@ class MLPShapley:
     def _linear_relu(
         self, i: int, h: torch.Tensor, w: torch.Tensor, b: torch.Tensor
     ) -> torch.Tensor:
-        """``relu(h @ w.T + b)`` into a reused buffer."""
+        """``relu(h @ w.T + b)``.
+
+        oneDNN's fused GEMM + bias + ReLU (the kernel torch's own compiler emits) saves
+        two passes over the chunk's activations; ``addmm`` where that op is missing.
+        """
+        if FUSED and self.dtype == torch.float32:
+            packed = self._packed.get(i)
+            if packed is None:
+                packed = self._packed[i] = torch.ops.mkldnn._reorder_linear_weight(w, None)
+            return torch.ops.mkldnn._linear_pointwise(h, packed, b, "relu", [], "")
         out = self._buffer(f"h{i}", (h.shape[0], w.shape[0]))
         return torch.addmm(b, h, w.T, out=out).relu_()
 
@@ -303,6 +313,21 @@ class MLPShapley:
             v[:, 1:-1] = self._mean_output(pre1).double()
             evals += c * (2**k - 2) * len(self.background)
         return v.numpy(), evals
+
+
+def _fused_available() -> bool:
+    """Whether torch has oneDNN's fused linear + ReLU, and it computes what it should."""
+    try:
+        w = torch.ops.mkldnn._reorder_linear_weight(torch.eye(2), None)
+        out = torch.ops.mkldnn._linear_pointwise(
+            torch.tensor([[1.0, -2.0]]), w, torch.zeros(2), "relu", [], ""
+        )
+        return bool(torch.equal(out, torch.tensor([[1.0, 0.0]])))
+    except (AttributeError, RuntimeError):
+        return False
+
+
+FUSED = _fused_available()
 
 
 def _chunks(idx: np.ndarray, size: int) -> Iterator[np.ndarray]:

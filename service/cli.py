@@ -61,6 +61,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="ORIGIN",
         help="allow this origin by CORS (default: CORS off); repeatable",
     )
+    p.add_argument("--compare-with", metavar="DIR", help="a second analysis, for GET /compare")
     p.add_argument("--log-level", default="warning", help="uvicorn log level")
     p.set_defaults(func=cmd_serve)
 

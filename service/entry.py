@@ -28,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     recorder_cli.register(sub)
     analyzer_cli.register(sub)
     analyzer_cli.register_timelines(sub)
+    analyzer_cli.register_compare(sub)
     service_cli.register(sub)
     service_cli.register_demo(sub)
     return parser

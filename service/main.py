@@ -43,6 +43,10 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
             state.compute = make_compute(
                 settings.compute, state.analysis, state.analysis.folder, settings.shap_threads
             )
+        if settings.compare_with is not None and state.comparison is None:
+            from analyzer.compare import compare
+
+            state.comparison = compare(state.analysis.folder, settings.compare_with)
         await state.compute.start()
         log.info(
             "serving analysis %s from %s (compute: %s)",
@@ -65,6 +69,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     app.state.settings = settings
     app.state.analysis = analysis
     app.state.compute = None
+    app.state.comparison = None
     if analysis is not None and settings.compute == "inline":
         app.state.compute = InlineCompute(analysis)  # usable without the lifespan (tests)
     app.state.registry = CollectorRegistry()

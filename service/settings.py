@@ -19,6 +19,8 @@ class Settings(BaseSettings):
 
     analysis: Path = Path("out/demo/analysis")
     """The analysis folder written by ``shapdrive analyze``."""
+    compare_with: Path | None = None
+    """A second analysis; ``GET /compare`` then answers how the two differ."""
     host: str = "127.0.0.1"
     """Bind address. Anything but loopback requires :attr:`api_key`."""
     port: int = Field(8000, ge=1, le=65535)

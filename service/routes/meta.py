@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request, Response
+from fastapi import APIRouter, HTTPException, Request, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from service.deps import AnalysisDep
@@ -17,6 +17,18 @@ router = APIRouter(tags=["meta"])
 async def model(analysis: AnalysisDep) -> dict[str, Any]:
     """The manifest's summary: features, selection, importance, fidelity."""
     return analysis.summary()
+
+
+@router.get("/compare")
+async def compare(request: Request) -> dict[str, Any]:
+    """How this analysis differs from the one given with ``--compare-with``: importance,
+    selection, fidelity, the forests' thresholds and decision regions, driving."""
+    result = request.app.state.comparison
+    if result is None:
+        raise HTTPException(
+            404, "no second analysis loaded; start the service with --compare-with ANALYSIS_B"
+        )
+    return result
 
 
 @router.get("/healthz", response_model=Health)

@@ -211,3 +211,15 @@ def test_bad_states(qnet, general) -> None:
         ex.explain(np.full((1, 5), np.nan))
     with pytest.raises(ValueError, match=r"\(n, 5\)"):
         ex.explain(np.zeros((2, 3)))
+
+
+def test_fused_kernel_and_fallback_agree_bit_for_bit(qnet, general, monkeypatch) -> None:
+    import analyzer.shapley as shapley
+
+    x, bg = general
+    monkeypatch.setattr(shapley, "FUSED", False)
+    plain = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+    monkeypatch.setattr(shapley, "FUSED", shapley._fused_available())
+    fused = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+    assert np.array_equal(plain.values, fused.values)
+    assert np.array_equal(plain.interactions, fused.interactions)

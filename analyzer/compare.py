@@ -1,0 +1,455 @@
+"""``shapdrive compare``: what changes in a policy's reasoning when its reward changes.
+
+Given two analyses (say the paper-reward DQN and the safe-gap DQN, recorded on the same
+seeds), it reports, as Markdown with figures and as JSON:
+
+- the change in mean |SHAP| of each feature, for each action;
+- the change in the selected features;
+- the fidelity of each surrogate forest;
+- how the rules differ: the split thresholds each forest uses on every feature, and where
+  in state space the two forests choose differently, on a grid over the selected
+  features (a decision-region plot);
+- the driving outcomes: collision rate, return, speed, gap and time-headway.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from analyzer.forest import FlatForest
+
+GRID = 120
+"""Points per axis of the decision-region grid."""
+
+
+class Analysis:
+    """The parts of an analysis folder a comparison reads."""
+
+    def __init__(self, folder: str | Path) -> None:
+        self.folder = Path(folder)
+        path = self.folder / "manifest.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{self.folder} is not an analysis folder (no manifest.json)")
+        self.manifest = json.loads(path.read_text())
+        self.forest = FlatForest.load_npz(self.folder / "surrogate_trees.npz")
+        self.name = str(self.manifest["env_config"].get("reward", "?")) + " reward"
+        self.features = list(self.manifest["features"])
+        self.actions = list(self.manifest["actions"])
+        self.selected = list(self.manifest["selection"]["selected"])
+
+    def label(self) -> str:
+        return f"{self.name} ({self.manifest['model_sha256'][:8]})"
+
+    def predict(self, states: np.ndarray) -> np.ndarray:
+        """Action indexes the forest chooses for full states ``(n, M)``."""
+        cols = [self.features.index(f) for f in self.forest.feature_names]
+        classes = np.asarray(self.forest.classes)
+        return classes[self.forest.predict(states[:, cols])]
+
+    def thresholds(self) -> dict[str, np.ndarray]:
+        """Every split threshold of the forest, by feature."""
+        internal = self.forest.children_left >= 0
+        out = {}
+        for j, f in enumerate(self.forest.feature_names):
+            out[f] = np.sort(self.forest.threshold[internal & (self.forest.feature == j)])
+        return out
+
+
+def _median_state(a: Analysis) -> np.ndarray:
+    import pyarrow.parquet as pq
+
+    steps = pq.read_table(a.folder / "steps.parquet", columns=a.features)
+    return np.array([float(np.median(steps.column(f).to_numpy())) for f in a.features])
+
+
+def _ranges(a: Analysis, b: Analysis, features: Sequence[str]) -> dict[str, tuple[float, float]]:
+    """The 1st-99th percentile of each feature over both analyses' recorded states."""
+    import pyarrow.parquet as pq
+
+    out = {}
+    for f in features:
+        v = np.concatenate(
+            [
+                pq.read_table(x.folder / "steps.parquet", columns=[f]).column(f).to_numpy()
+                for x in (a, b)
+            ]
+        )
+        lo, hi = np.percentile(v, [1, 99])
+        if hi - lo < 1e-6:
+            lo, hi = lo - 1, hi + 1
+        out[f] = (float(lo), float(hi))
+    return out
+
+
+def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
+    """The comparison as a JSON-ready dict (no figures)."""
+    a, b = Analysis(a_dir), Analysis(b_dir)
+    if a.features != b.features or a.actions != b.actions:
+        raise ValueError(
+            f"the two analyses explain different features or actions: {a.features} vs {b.features}"
+        )
+    imp = {}
+    for act in a.actions:
+        imp[act] = {
+            f: {
+                "a": a.manifest["importance"][act][f],
+                "b": b.manifest["importance"][act][f],
+                "change": b.manifest["importance"][act][f] - a.manifest["importance"][act][f],
+            }
+            for f in a.features
+        }
+    sel = {
+        "a": a.selected,
+        "b": b.selected,
+        "added": [f for f in b.selected if f not in a.selected],
+        "removed": [f for f in a.selected if f not in b.selected],
+        "share": {
+            f: {"a": a.manifest["selection"]["share"][f], "b": b.manifest["selection"]["share"][f]}
+            for f in a.features
+        },
+    }
+    fidelity = {}
+    for key, x in (("a", a), ("b", b)):
+        fid = x.manifest["fidelity"]
+        cl = fid.get("closed_loop", {})
+        fidelity[key] = {
+            "open_loop_accuracy": fid["open_loop"]["accuracy"],
+            "open_loop_accuracy_all_features": fid["open_loop"]["accuracy_all_features"],
+            "closed_loop_agreement": cl.get("agreement"),
+            "closed_loop_surrogate_collision_rate": cl.get("surrogate", {}).get("collision_rate"),
+        }
+    driving = {}
+    for key, x in (("a", a), ("b", b)):
+        dqn = x.manifest["fidelity"].get("closed_loop", {}).get("dqn", {})
+        driving[key] = {
+            k: dqn.get(k)
+            for k in (
+                "episodes",
+                "collision_rate",
+                "mean_return",
+                "mean_return_by_reward",
+                "mean_speed",
+                "gap_p5",
+                "gap_median",
+                "thw_p5",
+                "thw_median",
+                "action_share",
+            )
+        }
+    thr = {}
+    ta, tb = a.thresholds(), b.thresholds()
+    for f in sorted(set(ta) | set(tb)):
+        thr[f] = {k: _summary(t.get(f)) for k, t in (("a", ta), ("b", tb))}
+    union = [f for f in a.features if f in set(a.selected) | set(b.selected)]
+    regions = _disagreement(a, b, union)
+    return {
+        "a": {
+            "label": a.label(),
+            "folder": str(a.folder),
+            "analysis_id": a.manifest["analysis_id"],
+            "model_sha256": a.manifest["model_sha256"],
+        },
+        "b": {
+            "label": b.label(),
+            "folder": str(b.folder),
+            "analysis_id": b.manifest["analysis_id"],
+            "model_sha256": b.manifest["model_sha256"],
+        },
+        "importance": imp,
+        "selection": sel,
+        "fidelity": fidelity,
+        "driving": driving,
+        "thresholds": thr,
+        "decision_regions": regions,
+    }
+
+
+def _summary(t: np.ndarray | None) -> dict[str, Any] | None:
+    if t is None or len(t) == 0:
+        return None
+    q = np.percentile(t, [10, 50, 90])
+    return {"splits": len(t), "p10": float(q[0]), "median": float(q[1]), "p90": float(q[2])}
+
+
+def _pairs(features: Sequence[str]) -> list[tuple[str, str]]:
+    return [
+        (features[i], features[j])
+        for i in range(len(features))
+        for j in range(i + 1, len(features))
+    ]
+
+
+def _grid(
+    a: Analysis,
+    b: Analysis,
+    fx: str,
+    fy: str,
+    ranges: dict[str, tuple[float, float]],
+    base: np.ndarray,
+) -> tuple:
+    gx = np.linspace(*ranges[fx], GRID)
+    gy = np.linspace(*ranges[fy], GRID)
+    xx, yy = np.meshgrid(gx, gy)
+    states = np.tile(base, (xx.size, 1))
+    states[:, a.features.index(fx)] = xx.ravel()
+    states[:, a.features.index(fy)] = yy.ravel()
+    return gx, gy, a.predict(states).reshape(xx.shape), b.predict(states).reshape(xx.shape)
+
+
+def _disagreement(a: Analysis, b: Analysis, features: Sequence[str]) -> list[dict[str, Any]]:
+    """Per pair of features (others at the median recorded state): the share of the grid
+    where the two forests choose differently."""
+    ranges = _ranges(a, b, features)
+    base = (_median_state(a) + _median_state(b)) / 2
+    out = []
+    for fx, fy in _pairs(features):
+        _, _, pa_, pb = _grid(a, b, fx, fy, ranges, base)
+        fixed = {f: float(base[a.features.index(f)]) for f in features if f not in (fx, fy)}
+        out.append(
+            {
+                "x": fx,
+                "y": fy,
+                "fixed": fixed,
+                "range_x": ranges[fx],
+                "range_y": ranges[fy],
+                "disagreement": float(np.mean(pa_ != pb)),
+            }
+        )
+    return out
+
+
+def figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
+    """Decision regions of both forests and where they differ, one row per feature pair."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import ListedColormap
+
+    a, b = Analysis(a_dir), Analysis(b_dir)
+    features = [f for f in a.features if f in set(a.selected) | set(b.selected)]
+    ranges = _ranges(a, b, features)
+    base = (_median_state(a) + _median_state(b)) / 2
+    pairs = _pairs(features)
+    colors = {"Slower": "#d62728", "Idle": "#bbbbbb", "Faster": "#2ca02c"}
+    cmap = ListedColormap([colors.get(x, "#444444") for x in a.actions])
+    fig, axes = plt.subplots(len(pairs), 3, figsize=(12, 3.4 * len(pairs)), dpi=110, squeeze=False)
+    for r, (fx, fy) in enumerate(pairs):
+        gx, gy, pa_, pb = _grid(a, b, fx, fy, ranges, base)
+        fixed = ", ".join(
+            f"{f} = {base[a.features.index(f)]:.1f}" for f in features if f not in (fx, fy)
+        )
+        for c, (title, z) in enumerate(((a.label(), pa_), (b.label(), pb))):
+            ax = axes[r, c]
+            ax.pcolormesh(
+                gx, gy, z, cmap=cmap, vmin=-0.5, vmax=len(a.actions) - 0.5, shading="auto"
+            )
+            ax.set_title(title, fontsize=9)
+        ax = axes[r, 2]
+        ax.pcolormesh(
+            gx, gy, (pa_ != pb).astype(float), cmap="Reds", vmin=0, vmax=1.5, shading="auto"
+        )
+        ax.set_title(f"where they differ ({np.mean(pa_ != pb):.0%} of the grid)", fontsize=9)
+        for ax in axes[r]:
+            ax.set_xlabel(fx)
+            ax.set_ylabel(fy)
+        axes[r, 0].annotate(fixed, (0.01, 0.01), xycoords="axes fraction", fontsize=7)
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colors.get(x, "#444444")) for x in a.actions]
+    fig.legend(handles, a.actions, loc="upper center", ncol=len(a.actions), frameon=False)
+    fig.tight_layout(rect=(0, 0, 1, 0.97))
+    return _save(fig, path)
+
+
+def thresholds_figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
+    """Histograms of the split thresholds each forest uses, per feature."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a, b = Analysis(a_dir), Analysis(b_dir)
+    ta, tb = a.thresholds(), b.thresholds()
+    feats = [f for f in a.features if f in ta or f in tb]
+    fig, axes = plt.subplots(1, len(feats), figsize=(4 * len(feats), 3.2), dpi=110, squeeze=False)
+    for ax, f in zip(axes[0], feats, strict=True):
+        vals = [t for t in (ta.get(f), tb.get(f)) if t is not None and len(t)]
+        if not vals:
+            continue
+        bins = np.linspace(min(v.min() for v in vals), max(v.max() for v in vals), 40)
+        for t, lab, col in ((ta.get(f), a.label(), "C0"), (tb.get(f), b.label(), "C1")):
+            if t is not None and len(t):
+                ax.hist(t, bins=bins, alpha=0.55, color=col, label=f"{lab}: {len(t)} splits")
+        ax.set_xlabel(f"{f} split threshold")
+        ax.set_ylabel("splits")
+        ax.legend(fontsize=7)
+    fig.suptitle("Where the forests cut each feature", fontsize=10)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def importance_figure(result: dict[str, Any], path: Path) -> Path:
+    """Mean |SHAP| per feature and action, side by side for the two analyses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    actions = list(result["importance"])
+    feats = list(next(iter(result["importance"].values())))
+    fig, axes = plt.subplots(
+        1, len(actions), figsize=(4.2 * len(actions), 3.4), dpi=110, squeeze=False
+    )
+    y = np.arange(len(feats))
+    for ax, act in zip(axes[0], actions, strict=True):
+        va = [result["importance"][act][f]["a"] for f in feats]
+        vb = [result["importance"][act][f]["b"] for f in feats]
+        ax.barh(y + 0.2, va, 0.4, label=result["a"]["label"], color="C0")
+        ax.barh(y - 0.2, vb, 0.4, label=result["b"]["label"], color="C1")
+        ax.set_yticks(y, feats)
+        ax.invert_yaxis()
+        ax.set_title(f"Q({act}): mean |SHAP|", fontsize=10)
+    axes[0, 0].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _save(fig: Any, path: Path) -> Path:
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+    return path
+
+
+def markdown(r: dict[str, Any]) -> str:
+    """The report, with the figures written beside it."""
+    a, b = r["a"]["label"], r["b"]["label"]
+
+    def f(x: Any, nd: int = 3) -> str:
+        return "n/a" if x is None else f"{x:.{nd}f}"
+
+    lines = [
+        f"# {a} vs {b}",
+        "",
+        f"A: `{r['a']['folder']}` (analysis {r['a']['analysis_id']}); "
+        f"B: `{r['b']['folder']}` (analysis {r['b']['analysis_id']}).",
+        "",
+        "## Driving (the DQNs, closed loop, same seeds)",
+        "",
+        "| | collision rate | mean return (own reward) | mean speed m/s | gap p5 / median m "
+        "| THW p5 / median s |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for key, lab in (("a", a), ("b", b)):
+        d = r["driving"][key]
+        lines.append(
+            f"| {lab} | {f(d['collision_rate'], 2)} | {f(d['mean_return'], 2)} "
+            f"| {f(d['mean_speed'], 2)} | {f(d['gap_p5'], 1)} / "
+            f"{f(d['gap_median'], 1)} | {f(d['thw_p5'], 2)} / {f(d['thw_median'], 2)} |"
+        )
+    lines += [
+        "",
+        "## Feature importance (mean |SHAP| of each action's Q)",
+        "",
+        "![importance](importance.png)",
+        "",
+        "| action | feature | A | B | change |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for act, feats in r["importance"].items():
+        for feat, v in feats.items():
+            lines.append(f"| {act} | {feat} | {v['a']:.4f} | {v['b']:.4f} | {v['change']:+.4f} |")
+    s = r["selection"]
+    lines += [
+        "",
+        "## Selected features",
+        "",
+        f"A keeps {s['a']}; B keeps {s['b']}."
+        + (f" Added in B: {s['added']}." if s["added"] else "")
+        + (f" Dropped in B: {s['removed']}." if s["removed"] else "")
+        + (" The same features." if s["a"] == s["b"] else ""),
+        "",
+        "## Surrogate fidelity",
+        "",
+        "| | held-out accuracy (D*) | (all features) | closed-loop agreement |",
+        "| --- | --- | --- | --- |",
+    ]
+    for key, lab in (("a", a), ("b", b)):
+        fd = r["fidelity"][key]
+        lines.append(
+            f"| {lab} | {f(fd['open_loop_accuracy'])} | "
+            f"{f(fd['open_loop_accuracy_all_features'])} | "
+            f"{f(fd['closed_loop_agreement'])} |"
+        )
+    lines += [
+        "",
+        "## Rules: where the forests cut",
+        "",
+        "![thresholds](thresholds.png)",
+        "",
+        "| feature | A splits | A p10 / median / p90 | B splits | B p10 / median / p90 |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for feat, t in r["thresholds"].items():
+        cells = []
+        for key in ("a", "b"):
+            x = t[key]
+            cells.append(
+                "0 | -"
+                if x is None
+                else f"{x['splits']} | {x['p10']:.2f} / {x['median']:.2f} / {x['p90']:.2f}"
+            )
+        lines.append(f"| {feat} | {cells[0]} | {cells[1]} |")
+    lines += [
+        "",
+        "## Where the forests choose differently",
+        "",
+        "Each row: two selected features on a grid over the recorded range "
+        "(1st-99th percentile), the others at the median recorded state.",
+        "",
+        "![decision regions](decision_regions.png)",
+        "",
+        "| x | y | others fixed at | grid where A and B differ |",
+        "| --- | --- | --- | --- |",
+    ]
+    for g in r["decision_regions"]:
+        fixed = ", ".join(f"{k} = {v:.1f}" for k, v in g["fixed"].items())
+        lines.append(f"| {g['x']} | {g['y']} | {fixed} | {g['disagreement']:.0%} |")
+    return "\n".join(lines) + "\n"
+
+
+def write_report(a_dir: str | Path, b_dir: str | Path, out: str | Path) -> Path:
+    """``out/compare.md``, ``compare.json`` and the figures, written atomically as a folder."""
+    import shutil
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    try:
+        result = compare(a_dir, b_dir)
+        (tmp / "compare.json").write_text(json.dumps(result, indent=2) + "\n")
+        importance_figure(result, tmp / "importance.png")
+        thresholds_figure(a_dir, b_dir, tmp / "thresholds.png")
+        figure(a_dir, b_dir, tmp / "decision_regions.png")
+        (tmp / "compare.md").write_text(markdown(result))
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out / "compare.md"

@@ -1,0 +1,28 @@
+"""Copy the shipped analyses' figures and the comparison into ``docs/`` (``make docs``)."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+FIGURES = ("fig3_training.png", "fig4_importance.png", "fig5_dependence.png", "fig6_tree.png")
+
+
+def main(src: Path, dst: Path) -> None:
+    for name in ("paper", "safe_gap"):
+        out = dst / "figures" / name
+        out.mkdir(parents=True, exist_ok=True)
+        for fig in FIGURES:
+            f = src / name / "figures" / fig
+            if f.is_file():
+                shutil.copyfile(f, out / fig)
+    compare = dst / "compare"
+    compare.mkdir(parents=True, exist_ok=True)
+    for f in (src / "compare").iterdir():
+        shutil.copyfile(f, compare / f.name)
+    print(f"docs updated in {dst}")
+
+
+if __name__ == "__main__":
+    main(Path(sys.argv[1]), Path(sys.argv[2]))

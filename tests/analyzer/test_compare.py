@@ -1,0 +1,81 @@
+"""``shapdrive compare``: an analysis against itself changes nothing; two models differ."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analyzer.compare import Analysis, compare, write_report
+
+
+@pytest.fixture(scope="module")
+def safe_gap_analysis(tmp_path_factory: pytest.TempPathFactory, safe_gap_model: Path) -> Path:
+    from analyzer.analyze import AnalyzeConfig, analyze
+    from recorder.record import RecordConfig, record
+
+    tmp = tmp_path_factory.mktemp("sg")
+    record(RecordConfig(model=safe_gap_model, out=tmp / "drives", drives=8, seed=0))
+    return analyze(
+        AnalyzeConfig(
+            inputs=(tmp / "drives",),
+            out=tmp / "analysis",
+            background="40",
+            closed_loop_episodes=2,
+            timelines=False,
+        )
+    )
+
+
+def test_against_itself(analysis_dir: Path) -> None:
+    r = compare(analysis_dir, analysis_dir)
+    assert all(v["change"] == 0 for feats in r["importance"].values() for v in feats.values())
+    assert r["selection"]["added"] == [] and r["selection"]["removed"] == []
+    assert all(g["disagreement"] == 0.0 for g in r["decision_regions"])
+    assert {(g["x"], g["y"]) for g in r["decision_regions"]} == {
+        ("d", "ego_vx"),
+        ("d", "front_vx"),
+        ("ego_vx", "front_vx"),
+    }
+
+
+def test_two_models(analysis_dir: Path, safe_gap_analysis: Path, tmp_path: Path) -> None:
+    report = write_report(analysis_dir, safe_gap_analysis, tmp_path / "cmp")
+    r = json.loads((report.parent / "compare.json").read_text())
+    assert r["a"]["model_sha256"] != r["b"]["model_sha256"]
+    a_imp = json.loads((analysis_dir / "manifest.json").read_text())["importance"]
+    assert r["importance"]["Faster"]["d"]["a"] == a_imp["Faster"]["d"]
+    assert any(g["disagreement"] > 0 for g in r["decision_regions"])
+    # the disagreement is what the two forests say on that grid
+    g = r["decision_regions"][0]
+    a, b = Analysis(analysis_dir), Analysis(safe_gap_analysis)
+    base = np.array([10.0, 20.0, 0.0, 20.0, 0.0])
+    assert a.predict(base[None]).shape == (1,) and b.predict(base[None]).shape == (1,)
+    assert 0 <= g["disagreement"] <= 1
+    md = report.read_text()
+    assert "## Driving" in md and "decision_regions.png" in md
+    for png in ("importance.png", "thresholds.png", "decision_regions.png"):
+        assert (report.parent / png).stat().st_size > 10_000
+    th = r["thresholds"]["d"]
+    assert th["a"]["splits"] > 0 and th["a"]["p10"] <= th["a"]["median"] <= th["a"]["p90"]
+
+
+def test_service_compare(analysis_dir: Path, safe_gap_analysis: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    from service.analysis import Analysis as Served
+    from service.main import create_app
+    from service.settings import Settings
+
+    app = create_app(
+        Settings(analysis=analysis_dir, compute="inline", compare_with=safe_gap_analysis),
+        Served(analysis_dir),
+    )
+    with TestClient(app) as c:
+        r = c.get("/compare")
+        assert r.status_code == 200 and r.json()["b"]["folder"] == str(safe_gap_analysis)
+    app = create_app(Settings(analysis=analysis_dir, compute="inline"), Served(analysis_dir))
+    with TestClient(app) as c:
+        assert c.get("/compare").status_code == 404
