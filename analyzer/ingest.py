@@ -154,7 +154,8 @@ def _struct_table(batches: list[pa.RecordBatch], column: str) -> pa.Table:
     return pa.Table.from_struct_array(flat.combine_chunks())
 
 
-def _read_rerun(path: Path, topic: str, schema_name: str, slices: int) -> pa.Table:
+def _batches(path: Path, topic: str, slices: int) -> list[pa.RecordBatch]:
+    """The topic's record batches from rerun's reader, ``slices`` time ranges in parallel."""
     import rerun.chunk as rc
 
     def read(bounds: tuple[int, int] | None) -> list[pa.RecordBatch]:
@@ -179,6 +180,11 @@ def _read_rerun(path: Path, topic: str, schema_name: str, slices: int) -> pa.Tab
             parts = [b for batch in ex.map(read, ranges) for b in batch]
     else:
         parts = read(None)
+    return parts
+
+
+def _read_rerun(path: Path, topic: str, schema_name: str, slices: int) -> pa.Table:
+    parts = _batches(path, topic, slices)
     table = _struct_table(parts, f"{schema_name}:message")
     if table.num_columns:
         times = pa.chunked_array(
@@ -236,17 +242,8 @@ SCENE_SCHEMA = pa.schema(
 m/s]. The role is the entity id's stem: ``ego``, ``leader``, ``other``."""
 
 
-def _scene_rerun(path: Path) -> pa.Table:
-    import rerun.chunk as rc
-
-    reader = rc.McapReader(
-        str(path),
-        include_topic_regex=[f"^{SCENE_TOPIC}$"],
-        decoders=["protobuf"],
-        timeline_type="duration_ns",
-    )
-    batches = [c.to_record_batch() for c in reader.stream()]
-    batches = [b for b in batches if b.num_rows]
+def _scene_rerun(path: Path, slices: int = 1) -> pa.Table:
+    batches = [b for b in _batches(path, SCENE_TOPIC, slices) if b.num_rows]
     if not batches:
         return SCENE_SCHEMA.empty_table()
     updates = pc.list_flatten(
@@ -269,7 +266,7 @@ def _scene_rerun(path: Path) -> pa.Table:
         {
             "log_time": pc.take(times, owner),
             "vehicle": ids,
-            "role": pa.array([i.split("_")[0] for i in ids.to_pylist()]),
+            "role": pc.list_element(pc.split_pattern(ids, "_", max_splits=1), 0),
             "x": pc.struct_field(pos, "x"),
             "y": pc.struct_field(pos, "y"),
             "heading": pa.array(2.0 * np.arctan2(qz, qw)),
@@ -305,10 +302,12 @@ def _scene_python(path: Path) -> pa.Table:
 
 def _attach_steps(scene: pa.Table, steps: pa.Table) -> pa.Table:
     """Give each scene row its drive and step, by the log_time they share in one file."""
-    index = {t: i for i, t in enumerate(steps.column("log_time").to_pylist())}
-    rows = [index.get(t, -1) for t in scene.column("log_time").to_pylist()]
-    keep = np.array([r >= 0 for r in rows], dtype=bool)
-    take = pa.array([r for r in rows if r >= 0], type=pa.int64())
+    st = steps.column("log_time").to_numpy()
+    order = np.argsort(st, kind="stable")
+    sc = scene.column("log_time").to_numpy()
+    pos = np.clip(np.searchsorted(st[order], sc), 0, max(len(st) - 1, 0))
+    keep = (st[order][pos] == sc) if len(st) else np.zeros(len(sc), dtype=bool)
+    take = pa.array(order[pos[keep]], type=pa.int64())
     scene = scene.filter(pa.array(keep))
     return scene.append_column("drive", pc.take(steps.column("drive"), take)).append_column(
         "step", pc.take(steps.column("step"), take)
@@ -361,7 +360,7 @@ def load(
             slices = workers if workers > 1 and _step_count(end) > SLICE_STEPS else 1
             steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices)
             events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1)
-            scene = _scene_rerun(path) if with_scene else SCENE_SCHEMA.empty_table()
+            scene = _scene_rerun(path, slices) if with_scene else SCENE_SCHEMA.empty_table()
         scene_tables.append(_attach_steps(scene, steps))
         if recovered:
             msg = f"{path}: recovered {steps.num_rows} steps from an unfinished recording"

@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime as dt
+import hashlib
 import json
 import math
 import os
@@ -48,6 +49,10 @@ SELF = Path(__file__).resolve().stem
 DEFAULT_TIMEOUT = 900.0
 KILL_GRACE = 15.0  # seconds between SIGTERM and SIGKILL of a script's process group
 TAIL_LINES = 40  # output lines kept in the report of a failed script
+IDLE_SAMPLE = 2.0  # seconds over which other work on the machine is sampled, around a script
+BUSY_WARNING = 0.5  # cores busy with other work at which a script's figures are flagged
+MAX_PATHS = 12  # uncommitted paths named in the header
+DOC_SUFFIXES = (".md", ".rst", ".txt", ".png", ".svg", ".jpg")  # cannot change a figure
 PACKAGES = ("torch", "numpy", "rerun-sdk", "shap", "fastapi", "uvicorn")
 
 NONE = "—"  # shown where a row has no baseline, ratio or goal
@@ -74,6 +79,13 @@ class RunResult:
     failure: str | None
     load_before: float | None
     steal: float | None  # share of CPU time stolen by the hypervisor during the run
+    busy_before: float | None  # cores busy with other work just before the script started
+    busy_after: float | None  # and just after it ended (its processes all gone)
+    tree_changed: list[str] = field(default_factory=list)  # files edited while it ran
+
+    def contended(self) -> bool:
+        """Whether other work was using a noticeable share of the machine around the run."""
+        return any(b is not None and b >= BUSY_WARNING for b in (self.busy_before, self.busy_after))
 
 
 def discover(bench: Path = BENCH) -> list[str]:
@@ -131,8 +143,8 @@ def last_json_object(stdout: str) -> dict[str, Any] | None:
     return None
 
 
-def _cpu_times() -> tuple[int, int] | None:
-    """(total, steal) jiffies of all CPUs from /proc/stat, or None where unavailable."""
+def _cpu_times() -> tuple[int, int, int] | None:
+    """(total, steal, busy) jiffies of all CPUs from /proc/stat, or None where unavailable."""
     try:
         fields = Path("/proc/stat").read_text().splitlines()[0].split()
     except (OSError, IndexError):
@@ -140,7 +152,18 @@ def _cpu_times() -> tuple[int, int] | None:
     if fields[0] != "cpu" or len(fields) < 9:
         return None
     values = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
-    return sum(values), values[7]
+    busy = values[0] + values[1] + values[2] + values[5] + values[6]
+    return sum(values), values[7], busy
+
+
+def busy_cores(seconds: float = IDLE_SAMPLE) -> float | None:
+    """How many cores were busy (not idle, not stolen) over the next ``seconds``."""
+    a = _cpu_times()
+    time.sleep(seconds)
+    b = _cpu_times()
+    if a is None or b is None or b[0] <= a[0]:
+        return None
+    return (b[2] - a[2]) / (b[0] - a[0]) * (os.cpu_count() or 1)
 
 
 def _load1() -> float | None:
@@ -155,6 +178,7 @@ def run_script(name: str, timeout: float) -> RunResult:
     cmd = [str(PYTHON), str(Path("bench") / f"{name}.py")]
     print(f"\n== bench/{name}.py (timeout {timeout:g} s)", flush=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}  # so that progress shows through the pipe
+    busy_before = busy_cores()  # nothing of ours runs now: this is other work
     load_before, cpu0 = _load1(), _cpu_times()
     t0 = time.perf_counter()
     proc = subprocess.Popen(
@@ -192,6 +216,7 @@ def run_script(name: str, timeout: float) -> RunResult:
     steal = None
     if cpu0 is not None and cpu1 is not None and cpu1[0] > cpu0[0]:
         steal = (cpu1[1] - cpu0[1]) / (cpu1[0] - cpu0[0])
+    busy_after = busy_cores()
     stdout, stderr = out.decode(errors="replace"), err.decode(errors="replace")
     data = last_json_object(stdout)
     if failure is None and proc.returncode != 0:
@@ -213,6 +238,8 @@ def run_script(name: str, timeout: float) -> RunResult:
         failure=failure,
         load_before=load_before,
         steal=steal,
+        busy_before=busy_before,
+        busy_after=busy_after,
     )
 
 
@@ -236,24 +263,86 @@ def _git(*args: str) -> str | None:
     return r.stdout
 
 
-def git_state(out: Path) -> str:
-    """Short commit, plus "+ uncommitted changes" if the tree differs (``out`` aside)."""
-    head = _git("rev-parse", "--short", "HEAD")
-    if head is None:
+def _porcelain_paths(porcelain: str) -> list[str]:
+    paths = []
+    for line in porcelain.splitlines():
+        if len(line) > 3:
+            path = line[3:].split(" -> ")[-1].strip('"')
+            paths.append(path)
+    return paths
+
+
+def _digest(path: Path) -> str:
+    """The content of a file (or of every file under a folder), as a hash; "absent" if none."""
+    h = hashlib.sha1()
+    try:
+        if path.is_file():
+            h.update(path.read_bytes())
+        elif path.is_dir():
+            for p in sorted(path.rglob("*")):
+                if p.is_file():
+                    h.update(str(p.relative_to(path)).encode() + b"\0" + p.read_bytes())
+        else:
+            return "absent"
+    except OSError:
+        return "unreadable"
+    return h.hexdigest()
+
+
+class TreeWatch:
+    """Snapshots of the working tree, to tell which files changed while a script ran.
+
+    Other people may edit (or commit) in this tree during a run. A snapshot hashes every
+    path that ``git status`` lists, and every path it listed before, so that a file
+    committed unchanged does not count as changed. The report itself does not count.
+    """
+
+    def __init__(self, out: Path) -> None:
+        with contextlib.suppress(ValueError):
+            out = out.resolve().relative_to(ROOT)
+        self.out = str(out)
+        self.seen: set[str] = set()
+        self.failed = False
+
+    def head(self) -> str | None:
+        head = _git("rev-parse", "--short", "HEAD")
+        return head.strip() if head else None
+
+    def snapshot(self) -> dict[str, str]:
+        """Path -> content hash of every path that is, or was, uncommitted; and HEAD."""
+        porcelain = _git("status", "--porcelain", "--untracked-files=all")
+        if porcelain is None:
+            self.failed = True
+            return {}
+        dirty = [p for p in _porcelain_paths(porcelain) if p != self.out]
+        self.seen.update(dirty)
+        snap = {p: _digest(ROOT / p) for p in sorted(self.seen)}
+        snap[":dirty"] = "\n".join(sorted(dirty))
+        snap[":HEAD"] = self.head() or "unknown"
+        return snap
+
+    @staticmethod
+    def changed(a: dict[str, str], b: dict[str, str]) -> list[str]:
+        """Paths whose content differs between two snapshots (HEAD not counted)."""
+        keys = {k for k in a.keys() | b.keys() if not k.startswith(":")}
+        return sorted(k for k in keys if a.get(k) != b.get(k) and k in a and k in b) + sorted(
+            k for k in keys if (k in a) != (k in b)
+        )
+
+
+def git_state(snap: dict[str, str], watch: TreeWatch) -> str:
+    """Short commit, plus "+ uncommitted changes" if the tree differs (the report aside)."""
+    head = snap.get(":HEAD", "unknown")
+    if head == "unknown":
         return "unknown (git rev-parse failed)"
-    porcelain = _git("status", "--porcelain")
-    with contextlib.suppress(ValueError):
-        out = out.resolve().relative_to(ROOT)  # the report itself does not count
-    changed = [
-        line
-        for line in (porcelain or "").splitlines()
-        if line.strip() and line[3:].strip('"') != str(out)
-    ]
-    state = f"`{head.strip()}`"
-    if porcelain is None:
+    state = f"`{head}`"
+    if watch.failed:
         return f"{state} (git status failed)"
-    if changed:
-        state += f" + uncommitted changes ({len(changed)} paths)"
+    dirty = [p for p in snap.get(":dirty", "").split("\n") if p]
+    if dirty:
+        shown = ", ".join(f"`{p}`" for p in dirty[:MAX_PATHS])
+        more = f" and {len(dirty) - MAX_PATHS} more" if len(dirty) > MAX_PATHS else ""
+        state += f" + uncommitted changes ({len(dirty)} paths: {shown}{more})"
     return state
 
 
@@ -355,13 +444,13 @@ def num(v: float | None) -> str:
         return "n/a"
     if isinstance(v, bool) or not isinstance(v, int | float):
         return str(v)
-    if isinstance(v, int) and abs(v) >= 1000:
+    if isinstance(v, int):
         return f"{v:,}"
     a = abs(v)
     if a == 0:
         return "0"
     if a < 0.01:
-        return f"{v:.2g}" if a >= 1e-3 else f"{v:.1e}"
+        return f"{v:.2g}"
     if a >= 1000:
         return f"{v:,.0f}"
     if a >= 100:
@@ -485,6 +574,11 @@ def record_speed(f: Figures) -> list[Row]:
 
 def shap_speed(f: Figures) -> list[Row]:
     ours, one = f.get("ours_us_per_state"), f.get("ours_1_thread_us_per_state")
+    multi_n, multi = f.data.get("threads"), ours  # older scripts: ours ran on `threads`
+    for key, value in f.data.items():  # newer: ours_<n>_threads_us_per_state, and ours the best
+        m = re.fullmatch(r"ours_(\d+)_threads_us_per_state", key)
+        if m and int(m.group(1)) > 1:
+            multi_n, multi = int(m.group(1)), value
     kern, exact = f.get("kernel_us_per_state"), f.get("exact_us_per_state")
     rec = f.get("recorded_us_per_state")
     states, bg, threads = f.get("states"), f.get("background"), f.get("threads")
@@ -492,7 +586,7 @@ def shap_speed(f: Figures) -> list[Row]:
     ingest, ingest1 = f.get("ingest_steps_per_s"), f.get("ingest_steps_per_s_1_thread")
     err_goal = f.goal("max_err", "<=", 1e-5, on="measured")
     truth = "float64 enumeration (same run)"
-    setup = f"{num(states)} states, background {num(bg)}, {num(threads)} threads"
+    setup = f"{num(states)} states, background {num(bg)}, ours on {num(threads)} threads"
     return f.rows(
         [
             Row(
@@ -513,10 +607,11 @@ def shap_speed(f: Figures) -> list[Row]:
                 unit="µs/state",
             ),
             Row(
-                f"ours, {num(threads)} threads vs 1 thread (ratio = 1-thread time / ours)",
-                ours,
+                f"ours, {num(multi_n)} threads vs 1 thread "
+                f"(ratio = 1-thread time / {num(multi_n)}-thread time)",
+                multi,
                 one,
-                div(one, ours),
+                div(one, multi),
                 unit="µs/state",
             ),
             Row(
@@ -532,7 +627,7 @@ def shap_speed(f: Figures) -> list[Row]:
                 "max abs error, shap.explainers.Exact", f.get("max_err_exact"), baseline_label=truth
             ),
             Row(
-                "ours on recorded states, 2 dummy features, vs all varying (ratio = speed-up)",
+                "ours on recorded states (dummy features) vs all varying (ratio = speed-up)",
                 rec,
                 ours,
                 f.get("recorded_dummy_speedup"),
@@ -545,8 +640,7 @@ def shap_speed(f: Figures) -> list[Row]:
                 measured_text=None if saved is None else f"{saved:.1%}",
             ),
             Row(
-                f"MCAP ingest, {num(f.get('ingest_steps'))} steps with scenes, "
-                f"{num(threads)} threads vs 1",
+                f"MCAP ingest of {num(f.get('ingest_steps'))} steps, parallel vs 1 thread",
                 ingest,
                 ingest1,
                 div(ingest, ingest1),
@@ -554,6 +648,19 @@ def shap_speed(f: Figures) -> list[Row]:
                 unit="steps/s",
             ),
         ]
+        + (
+            [
+                Row(
+                    "MCAP ingest with the scene (ratio = vs without it)",
+                    scene,
+                    ingest,
+                    div(scene, ingest),
+                    unit="steps/s",
+                )
+            ]
+            if (scene := f.data.get("ingest_with_scene_steps_per_s")) is not None
+            else []
+        )
     )
 
 
@@ -562,6 +669,7 @@ def service_load(f: Figures) -> list[Row]:
     p50, p99 = f.get("service_p50_ms"), f.get("service_p99_ms")
     e50, e99 = f.get("echo_p50_ms"), f.get("echo_p99_ms")
     conns = f.get("connections")
+    batch = f.get("apps", "service", "batch") or {}
     return f.rows(
         [
             Row(
@@ -599,7 +707,8 @@ def service_load(f: Figures) -> list[Row]:
                 unit="ms",
             ),
             Row(
-                "POST /explain/batch of 1000 states, best of 3",
+                f"POST /explain/batch of {num(batch.get('states'))} states, best of "
+                f"{num(len(batch.get('all_s') or []))}",
                 f.get("service_batch_1000_s"),
                 goal=f.goal("batch_1000_s", "<=", 0.5, on="measured"),
                 unit="s",
@@ -739,7 +848,34 @@ def section(res: RunResult) -> Section:
         context += f"; 1-minute load average {res.load_before} before it started"
     if res.steal is not None:
         context += f"; CPU steal {res.steal:.1%} during the run"
+    if res.busy_before is not None and res.busy_after is not None:
+        context += (
+            f"; other work kept {res.busy_before:.2f} cores busy just before it and "
+            f"{res.busy_after:.2f} just after (each sampled over {IDLE_SAMPLE:g} s)"
+        )
     lines += [context + ".", ""]
+    code = [p for p in res.tree_changed if not p.endswith(DOC_SUFFIXES)]
+    docs = [p for p in res.tree_changed if p.endswith(DOC_SUFFIXES)]
+    if code:
+        lines += [
+            "**Warning**: these files changed in the working tree while it ran: "
+            f"{', '.join(f'`{p}`' for p in code)}; its figures may come from a mix of their "
+            "versions.",
+            "",
+        ]
+    if docs:
+        lines += [
+            f"Documentation changed in the working tree while it ran (no effect on its "
+            f"figures): {', '.join(f'`{p}`' for p in docs)}.",
+            "",
+        ]
+    if res.contended():
+        lines += [
+            f"**Warning**: other work was running on this {os.cpu_count()}-core machine "
+            "around this benchmark, so its figures (those of multi-core variants above all) "
+            "are likely depressed.",
+            "",
+        ]
     summary: list[list[str]] = []
     if res.failure:
         lines += [f"**FAILED: {res.failure}.**", ""]
@@ -797,6 +933,7 @@ def render(
     host: Machine,
     versions: dict[str, str],
     commit: str,
+    during: str,
     subset: bool,
     load: tuple[float | None, float | None],
 ) -> str:
@@ -817,6 +954,7 @@ def render(
         f"- **Python**: {versions.get('python', 'unknown')} (`{PYTHON_REL}`)",
         f"- **Packages**: {pkgs}",
         f"- **Commit**: {commit}",
+        *([f"- **Changed during the run**: {during}"] if during else []),
         f"- **Load**: 1-minute load average {num(load[0])} at the start, {num(load[1])} at the end",
         f"- **Scripts**: {scripts}" + (" (a subset, chosen with `--only`)" if subset else ""),
         "",
@@ -842,6 +980,14 @@ def render(
         + ".",
         "",
     ]
+    contended = [r.name for r in results if r.contended()]
+    if contended:
+        lines += [
+            f"Other work was running around {', '.join(f'`{n}`' for n in contended)} "
+            f"(at least {BUSY_WARNING:g} cores busy just before or after): their figures are "
+            "likely depressed; re-run them on a quiet machine.",
+            "",
+        ]
     return "\n".join(lines)
 
 
@@ -910,20 +1056,35 @@ def main(argv: Sequence[str] | None = None) -> int:
     started = dt.datetime.now().astimezone()
     t0 = time.perf_counter()
     load0 = _load1()
-    commit = git_state(out)  # before the run, so that it describes what was measured
+    watch = TreeWatch(out)
+    snap = watch.snapshot()
+    commit = git_state(snap, watch)  # before the run, so that it describes what was measured
+    first = snap
     host, versions = machine(), venv_versions()
     print(f"report: running {', '.join(names)} (timeout {args.timeout:g} s each) -> {out}")
     old = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGTERM, signal.SIGHUP)}
     results: list[RunResult] = []
     try:
         for name in names:
-            results.append(run_script(name, args.timeout))
+            res = run_script(name, args.timeout)
+            after = watch.snapshot()
+            res.tree_changed = TreeWatch.changed(snap, after)
+            if res.tree_changed:
+                print(f"report: changed while {name} ran: {', '.join(res.tree_changed)}")
+            results.append(res)
+            snap = after
     except (KeyboardInterrupt, Interrupted) as e:
         print(f"\nreport: interrupted ({e or 'SIGINT'}); no report written", file=sys.stderr)
         return 130
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+    during = []
+    if snap.get(":HEAD") != first.get(":HEAD"):
+        during.append(f"HEAD moved to `{snap.get(':HEAD')}`")
+    if changed := TreeWatch.changed(first, snap):
+        files = "file" if len(changed) == 1 else "files"
+        during.append(f"{len(changed)} {files} edited ({', '.join(f'`{p}`' for p in changed)})")
     text = render(
         results,
         started,
@@ -931,6 +1092,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         host,
         versions,
         commit,
+        "; ".join(during),
         bool(args.only),
         (load0, _load1()),
     )
