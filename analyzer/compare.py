@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from analyzer.distill import DRIVING_KEYS
 from analyzer.forest import FlatForest
 
 GRID = 120
@@ -128,21 +129,7 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
     driving = {}
     for key, x in (("a", a), ("b", b)):
         dqn = x.manifest["fidelity"].get("closed_loop", {}).get("dqn", {})
-        driving[key] = {
-            k: dqn.get(k)
-            for k in (
-                "episodes",
-                "collision_rate",
-                "mean_return",
-                "mean_return_by_reward",
-                "mean_speed",
-                "gap_p5",
-                "gap_median",
-                "thw_p5",
-                "thw_median",
-                "action_share",
-            )
-        }
+        driving[key] = {k: dqn.get(k) for k in (*DRIVING_KEYS, "mean_return_by_reward")}
     thr = {}
     ta, tb = a.thresholds(), b.thresholds()
     for f in sorted(set(ta) | set(tb)):

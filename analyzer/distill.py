@@ -111,6 +111,22 @@ class ForestPolicy:
         return action, self.qnet.q_values(obs)
 
 
+DRIVING_KEYS = (
+    "episodes",
+    "collision_rate",
+    "collisions",
+    "mean_return",
+    "mean_speed",
+    "gap_p5",
+    "gap_median",
+    "thw_p5",
+    "thw_median",
+    "action_share",
+    "agreement",
+)
+"""The evaluation figures kept for each closed-loop driver (see :mod:`recorder.evaluate`)."""
+
+
 def closed_loop(
     forest_npz: Path,
     model_zip: Path,
@@ -130,19 +146,7 @@ def closed_loop(
     factory = partial(ForestPolicy, str(forest_npz), str(model_zip), tuple(columns))
     forest = summarise(evaluate_policy(factory, cfg, progress=progress))
     dqn = summarise(evaluate_policy(str(model_zip), cfg, progress=progress))
-    keys = (
-        "episodes",
-        "collision_rate",
-        "collisions",
-        "mean_return",
-        "mean_speed",
-        "gap_p5",
-        "gap_median",
-        "thw_p5",
-        "thw_median",
-        "action_share",
-        "agreement",
-    )
+    keys = DRIVING_KEYS
     return {
         "episodes": episodes,
         "seed": seed,
