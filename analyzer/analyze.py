@@ -163,12 +163,14 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None
     flat = FlatForest.from_sklearn(rf, [features[i] for i in sel_idx], names)
     pred = np.asarray(rf.classes_)[flat.predict(x[:, sel_idx])]
     pred_all = rf_all.predict(x)
+    ol_sel = open_loop(y[test], pred[test], actions)
+    ol_all = open_loop(y[test], pred_all[test], actions)
     fidelity: dict[str, Any] = {
         "open_loop": {
-            "accuracy": open_loop(y[test], pred[test], actions)["accuracy"],
-            "accuracy_all_features": open_loop(y[test], pred_all[test], actions)["accuracy"],
-            "selected": open_loop(y[test], pred[test], actions),
-            "all_features": open_loop(y[test], pred_all[test], actions),
+            "accuracy": ol_sel["accuracy"],
+            "accuracy_all_features": ol_all["accuracy"],
+            "selected": ol_sel,
+            "all_features": ol_all,
             "train_accuracy": float(np.mean(pred[~test] == y[~test])),
             "test_drives": len(np.unique(drives[test])),
             "train_drives": len(np.unique(drives[~test])),

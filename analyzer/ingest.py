@@ -210,9 +210,9 @@ def arrow_schema(topic: str) -> pa.Schema:
     )
 
 
-def _read_python(path: Path, topic: str) -> pa.Table:
+def _read_python(path: Path, topic: str, raw: Any = None) -> pa.Table:
     """Decode with the protobuf classes; keeps every complete chunk of a truncated file."""
-    raw = read_raw(path, topics=(topic,))
+    raw = raw if raw is not None else read_raw(path, topics=(topic,))
     cls = message_classes()[0 if topic == STEP_TOPIC else 1]
     fields = [f.name for f in cls.DESCRIPTOR.fields]
     cols: dict[str, list[Any]] = {f: [] for f in ("log_time", *fields)}
@@ -278,10 +278,10 @@ def _scene_rerun(path: Path, slices: int = 1) -> pa.Table:
     )
 
 
-def _scene_python(path: Path) -> pa.Table:
+def _scene_python(path: Path, raw: Any = None) -> pa.Table:
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
-    raw = read_raw(path, topics=(SCENE_TOPIC,))
+    raw = raw if raw is not None else read_raw(path, topics=(SCENE_TOPIC,))
     rows: dict[str, list[Any]] = {f: [] for f in SCENE_SCHEMA.names}
     for log_time, data in raw.messages[SCENE_TOPIC]:
         for e in SceneUpdate.FromString(data).entities:
@@ -354,8 +354,12 @@ def load(
                 raise DriveFileError(f"{path} differs from {paths[0]} in its {key}")
         recovered = is_part(path)
         if recovered:
-            steps, events = _read_python(path, STEP_TOPIC), _read_python(path, EVENT_TOPIC)
-            scene = _scene_python(path)
+            raw = read_raw(path, topics=(STEP_TOPIC, EVENT_TOPIC, SCENE_TOPIC))
+            steps, events = (
+                _read_python(path, STEP_TOPIC, raw),
+                _read_python(path, EVENT_TOPIC, raw),
+            )
+            scene = _scene_python(path, raw)
         else:
             slices = workers if workers > 1 and _step_count(end) > SLICE_STEPS else 1
             steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices)

@@ -37,7 +37,7 @@ from highway_env.envs.common.observation import ObservationType
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.vehicle.kinematics import Vehicle
 
-from recorder.names import FEATURES, REWARD_TERMS
+from recorder.names import FEATURES
 from recorder.reward import RewardConfig, reward_terms, total_reward
 
 TARGET_SPEEDS: tuple[float, ...] = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)
@@ -106,7 +106,8 @@ class CarFollowingObservation(ObservationType):
         lane = env.road.network.get_lane(env.vehicle.lane_index)
         ego_v = road_velocity(env.vehicle, lane)
         obs = np.array([gap, ego_v[0], ego_v[1], front_v[0], front_v[1]], dtype=np.float64)
-        return np.clip(obs, self.low, self.high).astype(np.float32)
+        self.last = np.clip(obs, self.low, self.high).astype(np.float32)
+        return self.last
 
 
 class CarFollowingEnv(HighwayEnv):
@@ -225,7 +226,12 @@ class CarFollowingEnv(HighwayEnv):
         return self.observation_type.observe()
 
     def _rewards(self, action: Any) -> dict[str, float]:
-        obs = self.features()
+        # step() has just observed the state after the action: reuse it
+        obs = getattr(self.observation_type, "last", None)
+        obs = self.features() if obs is None else obs
+        return self._terms(obs)
+
+    def _terms(self, obs: np.ndarray) -> dict[str, float]:
         d, v = float(obs[0]), float(obs[1])
         return reward_terms(d, v, bool(self.vehicle.crashed), self.reward_config)
 
@@ -233,9 +239,7 @@ class CarFollowingEnv(HighwayEnv):
         return total_reward(self._rewards(action), self.reward_config)
 
     def _info(self, obs: np.ndarray, action: Any = None) -> dict:
-        terms = reward_terms(
-            float(obs[0]), float(obs[1]), bool(self.vehicle.crashed), self.reward_config
-        )
+        terms = self._terms(obs)
         info = {
             "speed": float(self.vehicle.speed),
             "crashed": bool(self.vehicle.crashed),
@@ -262,6 +266,3 @@ def validate_config_keys(config: dict, defaults: dict) -> None:
         f"unknown car-following-v0 config key(s): {', '.join(hints)}. "
         f"Known keys: {sorted(defaults)}"
     )
-
-
-assert REWARD_TERMS == ("r_c", "r_d", "r_v")

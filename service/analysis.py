@@ -104,6 +104,8 @@ class Analysis:
         self._load_background()
         self._load_steps()
         self.ranges = physical_ranges(self.manifest["env_config"])
+        self._bounds = {f: self.ranges[f] for f in self.selected}
+        self._class_pos = {int(c): k for k, c in enumerate(self.forest_classes)}
 
     # -- loading -----------------------------------------------------------------------
 
@@ -268,17 +270,11 @@ class Analysis:
     def counterfactuals(self, xs: np.ndarray, current: int) -> dict[str, Any]:
         """For each other action: the smallest change of one selected feature after which
         the forest chooses it, within the physical ranges; None where no single change does."""
-        bounds = {f: self.ranges[f] for f in self.selected}
-        pos = {int(c): k for k, c in enumerate(self.forest_classes)}
+        pos = self._class_pos
         out: dict[str, Any] = {}
         targets = [pos[a] for a in range(len(ACTIONS)) if a != current and a in pos]
-        found = (
-            self.forest.counterfactuals(xs, targets, features=self.selected, bounds=bounds)
-            if hasattr(self.forest, "counterfactuals")
-            else {
-                t: self.forest.counterfactual(xs, t, features=self.selected, bounds=bounds)
-                for t in targets
-            }
+        found = self.forest.counterfactuals(
+            xs, targets, features=self.selected, bounds=self._bounds
         )
         for a in range(len(ACTIONS)):
             if a == current:

@@ -69,17 +69,7 @@ def explain_items(
     counterfactual: bool,
 ) -> list[bytes]:
     """One JSON explanation per state, all with the same options."""
-    name, explainer = analysis.explainer(baseline)
-    x = np.asarray(states, dtype=np.float64)
-    c = analysis.compute(x, explainer)
-    prov = analysis.provenance(None)
-    items = []
-    for i in range(len(x)):
-        d = analysis.describe(c, i, contrast=contrast, counterfactual=counterfactual)
-        d["baseline"] = name
-        d["provenance"] = prov
-        items.append(_dumps(d))
-    return items
+    return explain_states(analysis, [(x, baseline, contrast, counterfactual) for x in states])
 
 
 def join_batch(items: Sequence[bytes]) -> bytes:
