@@ -100,7 +100,6 @@ def analyze(cfg: AnalyzeConfig, progress: Callable[[str, int, int], None] | None
 
 
 def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None] | None) -> None:
-    import torch
 
     from analyzer import background as bgmod
     from analyzer.distill import closed_loop, fit_forest, open_loop, split_by_drive
@@ -133,7 +132,6 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None
     # SHAP (Eq. 8-11)
     t0 = time.perf_counter()
     bg = bgmod.choose(cfg.background, x, features, cfg.seed)
-    torch.set_num_threads(max(1, cfg.workers))
     explainer = MLPShapley(model.qnet.linears(), bg.states, bg.weights)
     done = [0]
 
@@ -142,7 +140,7 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None
         if progress:
             progress("shap", done[0], len(x))
 
-    exp = explainer.explain(x, interactions=True, progress=on_states)
+    exp = explainer.explain(x, interactions=True, progress=on_states, workers=cfg.workers)
     timings["shap_s"] = time.perf_counter() - t0
     residual = float(np.max(np.abs(exp.base[None] + exp.values.sum(2) - q_model)))
     dummy_rows = explainer.dummies(x)

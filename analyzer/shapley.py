@@ -43,12 +43,15 @@ and ``Phi_ii = phi_i - sum_{j != i} Phi_ij``, so each row sums to ``phi_i``. (sh
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import cache
 from math import factorial
 
+import numba
 import numpy as np
 import torch
 from torch import nn
@@ -163,24 +166,30 @@ class MLPShapley:
         self.chunk = int(chunk)
         self.background = bg
         self.weights = w / w.sum()
-        self._uniform = bool(np.all(self.weights == self.weights[0]))
         self.m = bg.shape[1]
         with torch.inference_mode():
             self._w = [layer.weight.detach().to(dtype).clone() for layer in layers]
             self._b = [layer.bias.detach().to(dtype).clone() for layer in layers]
-            self._bg = torch.as_tensor(bg, dtype=dtype)
-            self._bw = torch.as_tensor(self.weights, dtype=dtype)
-            self._bg_pre = self._bg @ self._w[0].T  # (B, H1): sum_j W1_j b_j
-            self._buffers: dict[str, torch.Tensor] = {}
+            bgt = torch.as_tensor(bg, dtype=dtype)
             # v(empty) = sum_b w_b f(b), with the same batch-invariant forward as f(x)
-            self._base = (self._forward(self._bg).double() * self._bw.double()[:, None]).sum(0)
-        self._plans: dict[tuple[int, ...], tuple[torch.Tensor, torch.Tensor]] = {}
-        self._packed: dict[int, torch.Tensor] = {}
+            f_bg = self._forward(bgt).double().numpy()
+        self._base = (f_bg * self.weights[:, None]).sum(0)
+        self._np_dtype = np.dtype(str(dtype).removeprefix("torch."))
+        self._w1t = np.ascontiguousarray(self._w[0].numpy().T)  # (M, H1)
+        self._last = (self._w[-1].double().numpy(), self._b[-1].double().numpy())
+        self._lo, hi = bg.min(axis=0), bg.max(axis=0)
+        self._constant = self._lo == hi
+        self._mean_bg = self.weights @ bg
+        self._mid = _hidden_layers(
+            self._w[1:-1], self._b[1:-1], self._np_dtype, self._w[0].shape[0]
+        )
+        self._local = threading.local()
+        self._plans: dict[tuple[int, ...], Plan] = {}
 
     @property
     def base(self) -> np.ndarray:
         """v(empty) for every output: the background's weighted mean output."""
-        return self._base.numpy()
+        return self._base
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
         """f(x), batch-invariant: the same bits as :meth:`QNetwork.q_values`."""
@@ -189,75 +198,66 @@ class MLPShapley:
             h = affine(torch.relu(h), w, b)
         return h
 
-    def _buffer(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:
-        """A reused scratch tensor: fresh multi-MB allocations cost a page fault per page,
+    def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A reused scratch array: fresh multi-MB allocations cost a page fault per page,
         which measured here as much as the GEMM itself."""
-        buf = self._buffers.get(name)
+        buffers = getattr(self._local, "buffers", None)
+        if buffers is None:
+            buffers = self._local.buffers = {}  # one set per thread
+        buf = buffers.get(name)
         if buf is None or buf.shape != shape:
-            buf = torch.empty(shape, dtype=self.dtype)
-            self._buffers[name] = buf
+            buf = np.empty(shape, dtype=self._np_dtype)
+            buffers[name] = buf
         return buf
 
-    def _linear_relu(
-        self, i: int, h: torch.Tensor, w: torch.Tensor, b: torch.Tensor
-    ) -> torch.Tensor:
-        """``relu(h @ w.T + b)``.
-
-        oneDNN's fused GEMM + bias + ReLU (the kernel torch's own compiler emits) saves
-        two passes over the chunk's activations; ``addmm`` where that op is missing.
-        """
-        if FUSED and self.dtype == torch.float32:
-            packed = self._packed.get(i)
-            if packed is None:
-                packed = self._packed[i] = torch.ops.mkldnn._reorder_linear_weight(w, None)
-            return torch.ops.mkldnn._linear_pointwise(h, packed, b, "relu", [], "")
-        out = self._buffer(f"h{i}", (h.shape[0], w.shape[0]))
-        return torch.addmm(b, h, w.T, out=out).relu_()
-
-    def _mean_output(self, pre1: torch.Tensor) -> torch.Tensor:
-        """``sum_b w_b f(.)`` for pre-activations ``(c, K, B, H1)`` -> ``(c, K, A)``.
-
-        In place, on 2-D views: one GEMM per hidden layer over all rows of the chunk.
-        (Measured here, a 4-D ``@`` or an einsum for the background average took 2-6x
-        longer.)
-        """
-        c, k, nb, _ = pre1.shape
-        if len(self._w) == 1:
-            return torch.einsum("ckbh,b->ckh", pre1, self._bw)
-        h = pre1.view(c * k * nb, -1).relu_()
-        for i, (w, b) in enumerate(zip(self._w[1:-1], self._b[1:-1], strict=True)):
-            h = self._linear_relu(i, h, w, b)
-        h = h.view(c * k, nb, -1)
-        if self._uniform:
-            mean = h.sum(dim=1).mul_(1.0 / nb)
-        else:
-            mean = h.mul_(self._bw[None, :, None]).sum(dim=1)
-        return affine(mean, self._w[-1], self._b[-1]).view(c, k, -1)
-
-    def _plan(self, active: tuple[int, ...]) -> tuple[torch.Tensor, torch.Tensor]:
-        """For the middle coalitions over ``active`` features: their masks ``(K-2, m)`` and
-        the background part of the first layer, ``(K-2, B, H1)``."""
+    def _plan(self, active: tuple[int, ...]) -> Plan:
+        """The middle coalitions over ``active`` features, with their background rows
+        merged where they coincide (see :class:`Plan`)."""
         plan = self._plans.get(active)
-        if plan is None:
-            masks = torch.as_tensor(coalitions(len(active))[1:-1], dtype=self.dtype)
-            w1 = self._w[0][:, list(active)]  # (H1, m)
-            bw = self._bg[:, list(active)][:, :, None] * w1.T[None]  # (B, m, H1)
-            # not in S: from the background
-            y = self._bg_pre[None] - torch.einsum("km,bmh->kbh", masks, bw) + self._b[0]
-            plan = (masks, y)
-            self._plans[active] = plan
+        if plan is not None:
+            return plan
+        masks = coalitions(len(active))[1:-1]
+        w1 = self._w[0].double().numpy()  # (H1, M)
+        b1 = self._b[0].double().numpy()
+        ys, ws, offsets = [], [], [0]
+        for mask in masks:
+            rest = np.ones(self.m, dtype=bool)
+            rest[np.asarray(active)[mask]] = False
+            # rows equal on the features the background supplies are one evaluation
+            rows, inverse = np.unique(self.background[:, rest], axis=0, return_inverse=True)
+            ws.append(np.bincount(inverse.ravel(), weights=self.weights, minlength=len(rows)))
+            ys.append(b1[None, :] + rows @ w1[:, rest].T)
+            offsets.append(offsets[-1] + len(rows))
+        y = [blk.astype(self._np_dtype) for blk in ys]
+        plan = Plan(
+            cols=np.asarray(active, dtype=np.int64),
+            masks=np.ascontiguousarray(masks),
+            offsets=np.asarray(offsets, dtype=np.int64),
+            yt=np.concatenate([blk.T.ravel() for blk in y]),
+            ymax=np.stack([blk.max(axis=0) for blk in y]),
+            weights=np.concatenate(ws),
+        )
+        self._plans[active] = plan
         return plan
 
     def dummies(self, x: np.ndarray) -> np.ndarray:
         """``(n, M)``: feature j is a dummy for state i if every background row equals x_j."""
         x = np.asarray(x, dtype=np.float64)
-        lo, hi = self.background.min(axis=0), self.background.max(axis=0)
-        return (lo == hi)[None, :] & (x == lo[None, :])
+        return self._constant[None, :] & (x == self._lo[None, :])
 
     def explain(
-        self, x: np.ndarray, *, interactions: bool = False, progress: callable | None = None
-    ) -> Explanation:  # type: ignore[valid-type]
-        """Exact Shapley values (and optionally interactions) for states ``x (n, M)``."""
+        self,
+        x: np.ndarray,
+        *,
+        interactions: bool = False,
+        progress: callable | None = None,  # type: ignore[valid-type]
+        workers: int = 1,
+    ) -> Explanation:
+        """Exact Shapley values (and optionally interactions) for states ``x (n, M)``.
+
+        ``workers`` threads share the chunks (the kernel runs without the GIL); the values
+        are the same bits with any number of them.
+        """
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.m:
             raise ValueError(f"states must be (n, {self.m}), got {x.shape}")
@@ -268,66 +268,250 @@ class MLPShapley:
         values = np.zeros((n, a, m))
         inter = np.zeros((n, a, m, m)) if interactions else None
         output = np.zeros((n, a))
-        base = self.base
         evaluations = 0
         dummy = self.dummies(x)
-        groups: dict[tuple[int, ...], list[int]] = {}
-        for i, row in enumerate(dummy):
-            groups.setdefault(tuple(np.flatnonzero(~row).tolist()), []).append(i)
-        with torch.inference_mode():
-            for active, rows in groups.items():
-                for idx in _chunks(np.asarray(rows), self.chunk):
-                    v, evals = self._coalition_values(x[idx], active)
-                    evaluations += evals
-                    output[idx] = v[:, -1]
-                    k = len(active)
-                    if k:
-                        cols = list(active)
-                        phi = np.einsum("mk,cka->cam", shapley_matrix(k), v)
-                        values[np.ix_(idx, range(a), cols)] = phi
-                        if inter is not None:
-                            ph = np.einsum("ijk,cka->caij", interaction_matrix(k), v)
-                            inter[np.ix_(idx, range(a), cols, cols)] = ph
-                    if progress:
-                        progress(len(idx))
-        return Explanation(values, base, output, inter, evaluations)
+        if not dummy.any():  # the usual case: one group, no index juggling
+            groups = {tuple(range(m)): np.arange(n)}
+        else:
+            lists: dict[tuple[int, ...], list[int]] = {}
+            for i, row in enumerate(dummy):
+                lists.setdefault(tuple(np.flatnonzero(~row).tolist()), []).append(i)
+            groups = {k: np.asarray(v) for k, v in lists.items()}
+        tasks = [(act, idx) for act, rows in groups.items() for idx in _chunks(rows, self.chunk)]
+        for act in groups:
+            if len(act) >= 2:
+                self._plan(act)  # built once, before any thread needs it
+
+        def run(task: tuple[tuple[int, ...], np.ndarray]) -> tuple[np.ndarray, int]:
+            with torch.inference_mode():
+                return self._coalition_values(x[task[1]], task[0])
+
+        with contextlib.ExitStack() as stack:
+            if workers > 1 and len(tasks) > 1:
+                from concurrent.futures import ThreadPoolExecutor
+
+                from threadpoolctl import threadpool_limits
+
+                stack.enter_context(threadpool_limits(1, user_api="blas"))  # no oversubscription
+                pool = stack.enter_context(ThreadPoolExecutor(workers))
+                results = pool.map(run, tasks)
+            else:
+                results = map(run, tasks)
+            for (active, idx), (v, evals) in zip(tasks, results, strict=True):
+                k = len(active)
+                whole = k == m
+                evaluations += evals
+                output[idx] = v[:, -1]
+                if k:
+                    phi = np.einsum("mk,cka->cam", shapley_matrix(k), v)
+                    if whole:
+                        values[idx] = phi
+                    else:
+                        values[np.ix_(idx, range(a), active)] = phi
+                    if inter is not None:
+                        ph = np.einsum("ijk,cka->caij", interaction_matrix(k), v)
+                        if whole:
+                            inter[idx] = ph
+                        else:
+                            inter[np.ix_(idx, range(a), active, active)] = ph
+                if progress:
+                    progress(len(idx))
+        return Explanation(values, self.base, output, inter, evaluations)
 
     def _coalition_values(self, x: np.ndarray, active: tuple[int, ...]) -> tuple[np.ndarray, int]:
         """``v (c, 2^k, A)`` in float64 for states ``x (c, M)`` over ``active`` features."""
         xt = torch.as_tensor(x, dtype=self.dtype)
         c, k = len(x), len(active)
         full = self._forward(xt)  # f(x): no background
-        v = torch.empty((c, 2**k, full.shape[1]), dtype=torch.float64)
-        v[:, 0] = self._base
-        v[:, -1] = full.double()
+        v = np.empty((c, 2**k, full.shape[1]))
+        v[:, 0] = self.base
+        v[:, -1] = full.numpy()
         evals = c
-        if k >= 2:
-            masks, y = self._plan(active)
-            xw = xt[:, list(active)][:, :, None] * self._w[0][:, list(active)].T[None]
-            # in S: from the state; summed feature by feature, the same for any chunk
-            z = (masks[None, :, :, None] * xw[:, None, :, :]).sum(dim=2)
-            # explicit contiguous output: a broadcast add may pick a permuted layout, and
-            # the 2-D view below would then copy (measured: half the run time)
-            pre1 = self._buffer("pre1", (c, *y.shape))
-            torch.add(z[:, :, None, :], y[None], out=pre1)  # (c, K-2, B, H1)
-            v[:, 1:-1] = self._mean_output(pre1).double()
-            evals += c * (2**k - 2) * len(self.background)
-        return v.numpy(), evals
+        if k >= 2 and len(self._w) == 1:  # f is linear: f(E[z]) = E[f(z)]
+            masks = coalitions(k)[1:-1]
+            mixed = np.repeat(self._mean_bg[None, None, :], c, axis=0).repeat(len(masks), 1)
+            for s, mask in enumerate(masks):
+                cols = np.asarray(active)[mask]
+                mixed[:, s, cols] = x[:, cols]
+            w1, b1 = self._last
+            v[:, 1:-1] = mixed @ w1.T + b1
+            evals += c * len(masks)
+        elif k >= 2:
+            plan = self._plan(active)
+            widest = plan.widest
+            width = max(w.shape[0] for w in self._w[:-1])
+            _coalitions(
+                xt.numpy(),
+                plan.cols,
+                plan.masks,
+                plan.offsets,
+                plan.yt,
+                plan.ymax,
+                self._w1t,
+                *self._mid,
+                plan.weights,
+                *self._last,
+                self._buffer("at", (self._w[0].shape[0] * widest,)),
+                self._buffer("bm", (self._w[0].shape[0] * width,)),
+                self._buffer("h", (widest * width,)),
+                self._buffer("g", (widest * width,)),
+                v,
+            )
+            rows = plan.rows
+            evals += c * rows
+        return v, evals
 
 
-def _fused_available() -> bool:
-    """Whether torch has oneDNN's fused linear + ReLU, and it computes what it should."""
-    try:
-        w = torch.ops.mkldnn._reorder_linear_weight(torch.eye(2), None)
-        out = torch.ops.mkldnn._linear_pointwise(
-            torch.tensor([[1.0, -2.0]]), w, torch.zeros(2), "relu", [], ""
-        )
-        return bool(torch.equal(out, torch.tensor([[1.0, 0.0]])))
-    except (AttributeError, RuntimeError):
-        return False
+@dataclass(frozen=True)
+class Plan:
+    """The background side of the middle coalitions ``S`` over the ``active`` features.
+
+    Row block ``offsets[s]:offsets[s+1]`` holds coalition ``s``'s distinct background rows
+    ``u`` (on the features not in ``S``), merged where rows coincide, with their summed
+    ``weights`` and ``y = b1 + sum_{j not in S} W1_j u_j``, so that the first layer of
+    ``f(x_S, u)`` is ``relu(y + sum_{j in S} W1_j x_j)``. On recorded drives ``ego_vy`` and
+    ``front_vy`` are constant, so coalitions holding the other three features need one row
+    instead of B (15% fewer rows on the demo's background).
+    """
+
+    cols: np.ndarray  # (k,) the active features
+    masks: np.ndarray  # (K-2, k) bool
+    offsets: np.ndarray  # (K-1,) int64
+    yt: np.ndarray  # coalition s's y as (H1, rows), flat, from H1 * offsets[s]
+    ymax: np.ndarray  # (K-2, H1): the largest y of each unit over the coalition's rows
+    weights: np.ndarray  # (R,) float64
+
+    @property
+    def rows(self) -> int:
+        return int(self.offsets[-1])
+
+    @property
+    def widest(self) -> int:
+        return int(np.diff(self.offsets).max())
 
 
-FUSED = _fused_available()
+def _coalitions_py(  # type: ignore[no-untyped-def]
+    x,
+    cols,
+    masks,
+    offsets,
+    yt,
+    ymax,
+    w1t,
+    w2t,
+    b2,
+    extra_wt,
+    extra_b,
+    weights,
+    w_last,
+    b_last,
+    at_buf,
+    bm_buf,
+    h_buf,
+    g_buf,
+    v,
+) -> None:
+    """``v[i, 1 + s]`` for every state ``i`` and middle coalition ``s``, in one call
+    without the GIL.
+
+    Per coalition: ``z = sum_{j in S} x_j W1_j`` (in feature order); a first-layer unit is
+    *live* if ``z + y > 0`` for some row, i.e. if ``z + ymax > 0``; only live units enter
+    the second layer's GEMM (BLAS), since a dead unit's ReLU is exactly 0 on every row
+    (measured on the demo: 27% of the units are dead on all coalitions of a state, 43% on
+    a given one). Further hidden layers are full GEMMs. The last hidden layer's bias and
+    ReLU are applied as its rows are averaged, in float64, and the output layer (linear)
+    once on the average. Every sum runs in a fixed order over one coalition's rows, so a
+    state's bits do not depend on the chunk around it.
+    """
+    n_h1 = w1t.shape[1]
+    n_h2 = w2t.shape[1]
+    z = np.empty(n_h1, dtype=w1t.dtype)
+    live = np.empty(n_h1, dtype=np.int64)
+    width_last = w_last.shape[1]
+    acc = np.empty(width_last, dtype=np.float64)
+    for i in range(x.shape[0]):
+        for s in range(masks.shape[0]):
+            z[:] = 0
+            for t in range(cols.shape[0]):
+                if masks[s, t]:
+                    j = cols[t]
+                    xv = x[i, j]
+                    for h in range(n_h1):
+                        z[h] += xv * w1t[j, h]
+            n_live = 0
+            for h in range(n_h1):
+                if z[h] + ymax[s, h] > 0:
+                    live[n_live] = h
+                    n_live += 1
+            r0 = offsets[s]
+            n = offsets[s + 1] - r0
+            yts = yt[n_h1 * r0 : n_h1 * (r0 + n)].reshape(n_h1, n)
+            at = at_buf[: n_live * n].reshape(n_live, n)
+            bm = bm_buf[: n_live * n_h2].reshape(n_live, n_h2)
+            for k in range(n_live):
+                u = live[k]
+                zu = z[u]
+                for r in range(n):
+                    t = zu + yts[u, r]
+                    at[k, r] = t if t > 0 else 0
+                for q in range(n_h2):
+                    bm[k, q] = w2t[u, q]
+            if n_h2 == 0:  # one hidden layer: average its ReLU outputs directly
+                h = h_buf[: n * n_h1].reshape(n, n_h1)
+                for r in range(n):
+                    for q in range(n_h1):
+                        t = z[q] + yts[q, r]
+                        h[r, q] = t if t > 0 else 0
+            else:
+                h = h_buf[: n * n_h2].reshape(n, n_h2)
+                if n_live:
+                    np.dot(at.T, bm, h)
+                else:
+                    h[:] = 0
+            bias = b2
+            for e in range(len(extra_wt)):
+                wt = extra_wt[e]
+                for r in range(n):
+                    for q in range(h.shape[1]):
+                        t = h[r, q] + bias[q]
+                        h[r, q] = t if t > 0 else 0
+                g = g_buf[: n * wt.shape[1]].reshape(n, wt.shape[1])
+                np.dot(h, wt, g)
+                h_buf, g_buf = g_buf, h_buf
+                h = g
+                bias = extra_b[e]
+            acc[:] = 0.0
+            for r in range(n):
+                wr = weights[r0 + r]
+                for q in range(width_last):
+                    t = h[r, q] + bias[q]
+                    acc[q] += wr * max(t, 0)
+            for a in range(w_last.shape[0]):
+                t = b_last[a]
+                for q in range(width_last):
+                    t += acc[q] * w_last[a, q]
+                v[i, 1 + s, a] = t
+
+
+_coalitions = numba.njit(nogil=True, cache=True)(_coalitions_py)
+
+
+def _hidden_layers(
+    ws: list[torch.Tensor], bs: list[torch.Tensor], dtype: np.dtype, first: int
+) -> tuple:
+    """``(W2^T, b2, [W^T...], [b...])`` of the hidden layers after the first, as the kernel
+    takes them: the second layer apart (its inputs are compacted), the rest as typed lists."""
+    from numba import typed, types
+
+    scalar = types.float32 if dtype == np.float32 else types.float64
+    extra_w = typed.List.empty_list(scalar[:, ::1])
+    extra_b = typed.List.empty_list(scalar[::1])
+    for w, b in zip(ws[1:], bs[1:], strict=True):
+        extra_w.append(np.ascontiguousarray(w.numpy().T))
+        extra_b.append(b.numpy().copy())
+    if not ws:  # one hidden layer: its ReLU outputs are averaged as they are
+        return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_w, extra_b)
+    return (np.ascontiguousarray(ws[0].numpy().T), bs[0].numpy().copy(), extra_w, extra_b)
 
 
 def _chunks(idx: np.ndarray, size: int) -> Iterator[np.ndarray]:

@@ -60,15 +60,13 @@ def shap_figures(n_states: int, n_bg: int, threads: int) -> dict:
             return qnet.q_net(torch.as_tensor(np.asarray(z, dtype=np.float32))).double().numpy()
 
     truth = MLPShapley(qnet.linears(), bg, dtype=torch.float64).explain(x).values
-    torch.set_num_threads(threads)
-    multi_t, ours = timed(lambda: MLPShapley(qnet.linears(), bg).explain(x).values, repeat=3)
-    torch.set_num_threads(1)
+    multi_t, ours = timed(
+        lambda: MLPShapley(qnet.linears(), bg).explain(x, workers=threads).values, repeat=3
+    )
     one_t, _ = timed(lambda: MLPShapley(qnet.linears(), bg).explain(x).values, repeat=3)
-    # Ours is the faster of the two settings, both measured here: on a busy 2-core VM an
-    # OpenMP region whose second thread is descheduled waits at its barrier, and one
-    # thread wins. The values are the same bits either way (tested).
+    # Ours is the faster of 1 and `threads` worker threads, both measured here (on a busy
+    # 2-core VM one thread can win). The values are the same bits either way (tested).
     ours_t, best_threads = (multi_t, threads) if multi_t <= one_t else (one_t, 1)
-    torch.set_num_threads(threads)
     kernel = shap.KernelExplainer(f, bg)
     kern_t, kern = timed(lambda: np.asarray(kernel.shap_values(x, silent=True)), repeat=2)
     kern = kern.transpose(0, 2, 1)

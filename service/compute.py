@@ -113,6 +113,7 @@ def _child(conn: Any, folder: str, threads: int) -> None:
     torch.set_num_threads(threads)
     try:
         analysis = Analysis(folder, verify=False)  # the parent verified the files
+        single_threaded_blas()
     except Exception as e:
         conn.send(("failed", f"{type(e).__name__}: {e}"))
         return
@@ -312,6 +313,17 @@ class HybridCompute(ProcessCompute):
         self._dispatch()
         mine = JOBS["items"](self.analysis, states[half:], *options)
         return join_batch([*(await fut), *mine])
+
+
+def single_threaded_blas() -> None:
+    """One BLAS thread in a compute process: the exact SHAP kernel calls BLAS on one
+    coalition at a time, too little work to share, and a second thread per process would
+    only take the other core from the event loop. (The BLAS must be loaded for the limit
+    to reach it, hence the import.)"""
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")
 
 
 def make_compute(mode: str, analysis: Any, folder: Path, threads: int, workers: int = 2) -> Any:

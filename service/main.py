@@ -15,7 +15,7 @@ from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry
 
 from service.analysis import Analysis
-from service.compute import InlineCompute, make_compute
+from service.compute import InlineCompute, make_compute, single_threaded_blas
 from service.middleware import ApiKey, BodyLimit, Metrics
 from service.routes import drives, explain, meta
 from service.settings import Settings, get_settings
@@ -36,6 +36,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
         import torch
 
         torch.set_num_threads(settings.shap_threads)
+        single_threaded_blas()  # the event loop computes too (hybrid, inline)
         state = app.state
         if state.analysis is None:
             state.analysis = Analysis(settings.analysis)
@@ -86,6 +87,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
             allow_methods=["GET", "POST"],
             allow_headers=["*"],
         )
+    app.add_middleware(explain.FastExplain)  # innermost: every check below applies to it
     if settings.api_key is not None:
         app.add_middleware(ApiKey, key=settings.api_key.get_secret_value())
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)

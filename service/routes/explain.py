@@ -5,8 +5,11 @@ on the compute backend (see :mod:`service.compute`)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from types import SimpleNamespace
 from typing import Any
 
+import orjson
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.exceptions import RequestValidationError
 
@@ -18,6 +21,8 @@ from service.schemas import BatchRequest, BatchResponse, ExplainRequest, Explana
 
 router = APIRouter(tags=["explain"])
 JSON = "application/json"
+_FEATURE_SET = frozenset(FEATURES)
+_EXPLAIN_ROUTE = SimpleNamespace(path="/explain")
 
 
 def _values(states: list[Any], analysis: Analysis, loc: tuple) -> list[list[float]]:
@@ -94,3 +99,93 @@ async def explain_batch(
         request, "batch", x, _baseline(req, analysis), req.contrast, req.counterfactual
     )
     return Response(body, media_type=JSON)
+
+
+def plain_state(body: bytes, analysis: Analysis) -> list[float] | None:
+    """The state of a body that is exactly ``{"state": {<the 5 features>: number}}`` with
+    every value finite and in range, in FEATURES order; None for anything else.
+
+    This is the common what-if request. Everything it does not accept goes to the FastAPI
+    route, whose validation then answers with the usual messages, so the fast path can
+    only ever accept what the route accepts (tested, byte for byte).
+    """
+    try:
+        doc = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        return None
+    if type(doc) is not dict or len(doc) != 1:
+        return None
+    state = doc.get("state")
+    if type(state) is not dict or state.keys() != _FEATURE_SET:
+        return None
+    x = []
+    for f in FEATURES:
+        v = state[f]
+        if type(v) is not float and type(v) is not int:  # bool is neither
+            return None
+        v = float(v)
+        lo, hi = analysis.ranges[f]
+        if not lo <= v <= hi:  # NaN fails too
+            return None
+        x.append(v)
+    return x
+
+
+class FastExplain:
+    """``POST /explain`` of a plain what-if state without FastAPI's per-request machinery
+    (routing, dependency injection, pydantic, the response class): measured on the ASGI
+    app alone, about 60 us of the event loop's 90 us a request. It sits inside the
+    metrics, size-limit and API-key middleware, so those apply as to every request, and it
+    computes the same job as :func:`explain`; any other body is replayed to the route.
+    """
+
+    def __init__(self, app: Callable) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http" or scope["path"] != "/explain" or scope["method"] != "POST":
+            return await self.app(scope, receive, send)
+        if not _json_content(scope):
+            return await self.app(scope, receive, send)
+        messages = []
+        body = b""
+        while True:
+            msg = await receive()
+            messages.append(msg)
+            if msg["type"] != "http.request":
+                break
+            body += msg.get("body", b"")
+            if not msg.get("more_body", False):
+                break
+        state = scope["app"].state
+        x = plain_state(body, state.analysis) if messages[-1]["type"] == "http.request" else None
+        if x is None:
+
+            async def replay() -> dict:
+                return messages.pop(0) if messages else await receive()
+
+            return await self.app(scope, replay, send)
+        scope["route"] = _EXPLAIN_ROUTE  # the metrics label it as the route would be
+        status = 200
+        try:
+            out = await state.compute.submit("states", (x, None, None, True))
+        except ComputeError as e:
+            status, out = 503, orjson.dumps({"detail": str(e)})
+        await send(
+            {
+                "type": "http.response.start",
+                "status": status,
+                "headers": [
+                    (b"content-length", str(len(out)).encode()),
+                    (b"content-type", b"application/json"),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": out})
+
+
+def _json_content(scope: dict) -> bool:
+    for name, value in scope["headers"]:
+        if name == b"content-type":
+            return value.split(b";", 1)[0].strip().lower() == b"application/json"
+    return False

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 import torch
@@ -213,13 +215,57 @@ def test_bad_states(qnet, general) -> None:
         ex.explain(np.zeros((2, 3)))
 
 
-def test_fused_kernel_and_fallback_agree_bit_for_bit(qnet, general, monkeypatch) -> None:
-    import analyzer.shapley as shapley
+def test_blas_thread_count_does_not_change_a_bit(qnet, general) -> None:
+    from threadpoolctl import threadpool_limits
 
     x, bg = general
-    monkeypatch.setattr(shapley, "FUSED", False)
-    plain = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
-    monkeypatch.setattr(shapley, "FUSED", shapley._fused_available())
-    fused = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
-    assert np.array_equal(plain.values, fused.values)
-    assert np.array_equal(plain.interactions, fused.interactions)
+    with threadpool_limits(1, user_api="blas"):
+        a = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+    with threadpool_limits(2, user_api="blas"):
+        b = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
+    assert np.array_equal(a.values, b.values) and np.array_equal(a.interactions, b.interactions)
+
+
+def test_workers_do_not_change_a_bit(qnet, general) -> None:
+    x, bg = general
+    one = MLPShapley(qnet.linears(), bg, chunk=4).explain(x, interactions=True)
+    two = MLPShapley(qnet.linears(), bg, chunk=4).explain(x, interactions=True, workers=2)
+    assert np.array_equal(one.values, two.values)
+    assert np.array_equal(one.interactions, two.interactions)
+    assert np.array_equal(one.output, two.output)
+
+
+@pytest.mark.parametrize("hidden", [(16,), (32, 16, 8)])
+def test_other_depths_match_brute_force(hidden) -> None:
+    """One hidden layer (no second GEMM) and three (further full GEMMs) are exact too."""
+    torch.manual_seed(0)
+    sizes = (5, *hidden, 3)
+    layers = [torch.nn.Linear(a, b) for a, b in itertools.pairwise(sizes)]
+    net = torch.nn.Sequential(*[m for lin in layers for m in (lin, torch.nn.ReLU())][:-1])
+    rng = np.random.default_rng(3)
+    x, bg = rng.uniform(LO, HI, (5, 5)), rng.uniform(LO, HI, (30, 5))
+
+    def f(z: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net.double()(torch.as_tensor(z, dtype=torch.float64)).numpy()
+
+    ours = MLPShapley(layers, bg).explain(x, interactions=True)
+    net.float()
+    phi, inter, base = brute_force(f, x, bg)
+    np.testing.assert_allclose(ours.values, phi, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(ours.interactions, inter, atol=1e-5, rtol=0)
+    np.testing.assert_allclose(ours.base, base, atol=1e-5)
+
+
+def test_duplicate_background_rows_merge_without_changing_values(qnet, general) -> None:
+    """A background with constant columns (ego_vy, front_vy on one lane) merges the rows
+    of coalitions that take every varying feature from the state: fewer evaluations, the
+    same values as the float64 definition."""
+    x, bg = general
+    bg = bg.copy()
+    bg[:, [2, 4]] = 0.0  # constant in the background, not in the states
+    exp = MLPShapley(qnet.linears(), bg).explain(x[:4])
+    # coalitions holding d, ego_vx and front_vx (3 of them besides the full one) need 1 row
+    assert exp.evaluations == 4 * (1 + (2**5 - 2 - 3) * len(bg) + 3)
+    phi, _, _ = brute_force(f64(qnet), x[:4], bg)
+    np.testing.assert_allclose(exp.values, phi, atol=1e-5, rtol=0)

@@ -189,6 +189,65 @@ def test_bad_input_is_422_naming_the_field(client: TestClient, body: dict, field
     assert any(field in map(str, err["loc"]) for err in r.json()["detail"]), r.text
 
 
+def test_fast_path_answers_exactly_as_the_route(client: TestClient) -> None:
+    """A plain what-if body takes the fast path; the same request with an explicit default
+    option goes through FastAPI's route. The bytes must be the same."""
+    for state in [*random_states(12, seed=7), {**PAPER_STATE, "d": 12, "ego_vx": 20}]:
+        fast = client.post("/explain", json={"state": state})
+        routed = client.post("/explain", json={"state": state, "counterfactual": True})
+        assert fast.status_code == routed.status_code == 200
+        assert fast.content == routed.content
+        assert fast.headers["content-type"] == routed.headers["content-type"]
+        assert fast.headers["content-length"] == routed.headers["content-length"]
+    text = client.get("/metrics").text
+    assert 'route="/explain",status="200"' in text
+
+
+def test_fast_path_reads_a_body_in_pieces(analysis: Analysis, analysis_dir: Path) -> None:
+    app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+    body = json.dumps({"state": PAPER_STATE}).encode()
+    pieces = [body[:10], body[10:30], body[30:]]
+
+    async def run() -> tuple[int, bytes]:
+        out: dict = {"body": b""}
+        scope = {
+            "type": "http",
+            "asgi": {"version": "3.0"},
+            "http_version": "1.1",
+            "method": "POST",
+            "scheme": "http",
+            "path": "/explain",
+            "raw_path": b"/explain",
+            "query_string": b"",
+            "root_path": "",
+            "headers": [(b"host", b"t"), (b"content-type", b"application/json; charset=utf-8")],
+            "client": ("127.0.0.1", 1),
+            "server": ("127.0.0.1", 2),
+        }
+        queue = [
+            {"type": "http.request", "body": p, "more_body": i < len(pieces) - 1}
+            for i, p in enumerate(pieces)
+        ]
+
+        async def receive() -> dict:
+            return queue.pop(0)
+
+        async def send(msg: dict) -> None:
+            if msg["type"] == "http.response.start":
+                out["status"] = msg["status"]
+            else:
+                out["body"] += msg.get("body", b"")
+
+        async with app.router.lifespan_context(app):
+            await app(scope, receive, send)
+        return out["status"], out["body"]
+
+    status, got = asyncio.run(run())
+    with TestClient(app) as c:
+        want = c.post("/explain", json={"state": PAPER_STATE, "counterfactual": True}).content
+    assert status == 200 and got == want
+
+
 def test_non_finite_is_422(client: TestClient) -> None:
     raw = json.dumps({"state": PAPER_STATE}).replace("11.56", "NaN")
     r = client.post("/explain", content=raw, headers={"content-type": "application/json"})
