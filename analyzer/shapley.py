@@ -23,13 +23,23 @@ Why it is fast, for the ReLU MLP ``f = L_n o relu o ... o relu o L_1``:
 - **Dummy features**: a feature equal in the state and in every background row (``ego_vy``
   on one lane) changes no coalition's value; it gets exactly 0 and is left out of the
   enumeration, halving the work for each such feature.
-- Chunks of states keep the activations in cache, under ``torch.inference_mode``.
-- **Batch-invariant**: the big GEMM is row-invariant for its large shapes (tested), and
-  the small products go through :func:`recorder.qnet.affine`, so a state's values are the
-  same bits alone, in any batch, at any thread count: in the analyzer and the service.
+- **Merged background rows**: coalition ``S`` only sees the background's features outside
+  ``S``; rows equal there are one evaluation with their weights summed (on recorded
+  drives ``ego_vy`` and ``front_vy`` are constant: 15% fewer rows on the demo).
+- **Dead units skipped**: a first-layer unit whose pre-activation is <= 0 on every row of a
+  coalition contributes exactly 0; only the live ones enter the second layer's GEMM
+  (43% of the units are dead on a given coalition of the demo, 27% on all of a state's).
+- **One call without the GIL** per chunk of states (:func:`_coalitions`, numba, with BLAS
+  for the GEMMs): blocks of one coalition's rows stay in cache, the service's event loop
+  runs beside it, and ``workers`` threads share an analysis' chunks.
+- **Batch-invariant**: every sum runs in a fixed order over one coalition's rows, whose
+  number does not depend on the chunk, and ``f(x)`` goes through
+  :func:`recorder.qnet.affine`, so a state's values are the same bits alone, in any batch,
+  with any number of threads: in the analyzer and the service (tested).
+- The averages over background rows and the output layer are in float64.
 
 This was measured against shap's own explainers (``bench/shap_speed.py``); a loop over
-shap calls is 5-17x slower at the same exactness.
+shap calls is 6-30x slower at the same exactness.
 
 Interaction values are the Shapley interaction index in the convention of shap's
 ``TreeExplainer.shap_interaction_values``: for ``i != j``

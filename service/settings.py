@@ -40,9 +40,10 @@ class Settings(BaseSettings):
     compute_workers: int = Field(2, ge=1, le=64)
     """Compute processes with ``compute = "process"`` (hybrid uses one beside the loop)."""
     shap_threads: int = Field(1, ge=1, le=64)
-    """torch threads for the exact SHAP computation in the compute process. One: the event
-    loop has the other core, and an OpenMP region whose second thread is descheduled waits
-    a whole time slice at its barrier (measured: 48 ms instead of 0.5 ms a state)."""
+    """torch threads for the Q-network's forward pass in the compute process (the exact
+    SHAP kernel itself runs on one thread, with one BLAS thread). One: the event loop has
+    the other core, and an OpenMP region whose second thread is descheduled waits a whole
+    time slice at its barrier (measured: 48 ms instead of 0.5 ms a state)."""
 
     def require_key_off_loopback(self) -> None:
         if self.host not in LOOPBACK and self.api_key is None:
