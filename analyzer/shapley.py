@@ -246,6 +246,8 @@ class MLPShapley:
             yt=np.concatenate([blk.T.ravel() for blk in y]),
             ymax=np.stack([blk.max(axis=0) for blk in y]),
             weights=np.concatenate(ws),
+            rows=offsets[-1],
+            widest=int(np.diff(offsets).max()),
         )
         self._plans[active] = plan
         return plan
@@ -367,8 +369,7 @@ class MLPShapley:
                 self._buffer("g", (widest * width,)),
                 v,
             )
-            rows = plan.rows
-            evals += c * rows
+            evals += c * plan.rows
         return v, evals
 
 
@@ -390,14 +391,8 @@ class Plan:
     yt: np.ndarray  # coalition s's y as (H1, rows), flat, from H1 * offsets[s]
     ymax: np.ndarray  # (K-2, H1): the largest y of each unit over the coalition's rows
     weights: np.ndarray  # (R,) float64
-
-    @property
-    def rows(self) -> int:
-        return int(self.offsets[-1])
-
-    @property
-    def widest(self) -> int:
-        return int(np.diff(self.offsets).max())
+    rows: int  # R
+    widest: int  # the most rows of one coalition
 
 
 def _coalitions_py(  # type: ignore[no-untyped-def]
