@@ -1,5 +1,5 @@
-"""Where explanations are computed: on the event loop (``inline``) or in a compute process
-(``process``, the default for ``shapdrive serve``).
+"""Where explanations are computed: on the event loop (``inline``), in compute processes
+(``process``), or both (``hybrid``, the default for ``shapdrive serve``).
 
 Measured here, a compute *thread* beside the event loop ran at a third of its standalone
 speed: every one of the ~25 torch calls of a chunk re-takes the GIL, and the event loop
