@@ -3,8 +3,10 @@
 
 Measured here, a compute *thread* beside the event loop ran at a third of its standalone
 speed: every one of the ~25 torch calls of a chunk re-takes the GIL, and the event loop
-holds it while it parses HTTP. A process has its own interpreter, so HTTP work and
-numerical work use the two cores without waiting for each other.
+holds it while it parses HTTP. With the SHAP kernel in one call without the GIL, a thread
+still cost 1.6x the CPU a request of a process (the Q-network's torch calls, the forest
+and the JSON around the kernel hold the GIL). A process has its own interpreter, so HTTP
+work and numerical work use the two cores without waiting for each other.
 
 Both backends batch: single-state jobs that arrive while a computation runs are sent
 together as the next one, and an idle service starts at once. Batching cannot change an
