@@ -252,6 +252,11 @@ class MLPShapley:
         self._plans[active] = plan
         return plan
 
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the kernel and plan the coalitions of a
+        state with no dummy features, so that a service's first request does not wait."""
+        self.explain(self._mean_bg[None, :] + 1.0)
+
     def dummies(self, x: np.ndarray) -> np.ndarray:
         """``(n, M)``: feature j is a dummy for state i if every background row equals x_j."""
         x = np.asarray(x, dtype=np.float64)

@@ -136,6 +136,7 @@ class Analysis:
         self.baseline_spec = str(self.manifest["baseline"]["spec"])
         self._explainers: OrderedDict[Any, MLPShapley] = OrderedDict()
         self._explainers[DEFAULT_BASELINE] = MLPShapley(self.qnet.linears(), states, weights)
+        self._explainers[DEFAULT_BASELINE].warm_up()
 
     def _load_steps(self) -> None:
         import pyarrow.parquet as pq

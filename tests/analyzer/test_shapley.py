@@ -270,3 +270,10 @@ def test_duplicate_background_rows_merge_without_changing_values(qnet, general) 
     assert exp.evaluations == 4 * (1 + (2**5 - 2 - 3) * len(bg) + 3)
     phi, _, _ = brute_force(f64(qnet), x[:4], bg)
     np.testing.assert_allclose(exp.values, phi, atol=1e-5, rtol=0)
+
+
+def test_warm_up_plans_the_general_case(qnet, general) -> None:
+    _, bg = general
+    ex = MLPShapley(qnet.linears(), bg)
+    ex.warm_up()
+    assert tuple(range(5)) in ex._plans
