@@ -100,7 +100,6 @@ def analyze(cfg: AnalyzeConfig, progress: Callable[[str, int, int], None] | None
 
 
 def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None] | None) -> None:
-
     from analyzer import background as bgmod
     from analyzer.distill import closed_loop, fit_forest, open_loop, split_by_drive
     from analyzer.forest import FlatForest, save_skops

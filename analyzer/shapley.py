@@ -193,6 +193,7 @@ class MLPShapley:
         self._mid = _hidden_layers(
             self._w[1:-1], self._b[1:-1], self._np_dtype, self._w[0].shape[0]
         )
+        self._widest_layer = max((w.shape[0] for w in self._w[:-1]), default=0)  # hidden
         self._local = threading.local()
         self._plans: dict[tuple[int, ...], Plan] = {}
 
@@ -355,8 +356,7 @@ class MLPShapley:
             evals += c * len(masks)
         elif k >= 2:
             plan = self._plan(active)
-            widest = plan.widest
-            width = max(w.shape[0] for w in self._w[:-1])
+            widest, first, width = plan.widest, self._w[0].shape[0], self._widest_layer
             _coalitions(
                 xt.numpy(),
                 plan.cols,
@@ -368,8 +368,8 @@ class MLPShapley:
                 *self._mid,
                 plan.weights,
                 *self._last,
-                self._buffer("at", (self._w[0].shape[0] * widest,)),
-                self._buffer("bm", (self._w[0].shape[0] * width,)),
+                self._buffer("at", (first * widest,)),
+                self._buffer("bm", (first * width,)),
                 self._buffer("h", (widest * width,)),
                 self._buffer("g", (widest * width,)),
                 v,
@@ -448,24 +448,9 @@ def _coalitions_py(  # type: ignore[no-untyped-def]
                     xv = x[i, j]
                     for h in range(n_h1):
                         z[h] += xv * w1t[j, h]
-            n_live = 0
-            for h in range(n_h1):
-                if z[h] + ymax[s, h] > 0:
-                    live[n_live] = h
-                    n_live += 1
             r0 = offsets[s]
             n = offsets[s + 1] - r0
             yts = yt[n_h1 * r0 : n_h1 * (r0 + n)].reshape(n_h1, n)
-            at = at_buf[: n_live * n].reshape(n_live, n)
-            bm = bm_buf[: n_live * n_h2].reshape(n_live, n_h2)
-            for k in range(n_live):
-                u = live[k]
-                zu = z[u]
-                for r in range(n):
-                    t = zu + yts[u, r]
-                    at[k, r] = t if t > 0 else 0
-                for q in range(n_h2):
-                    bm[k, q] = w2t[u, q]
             if n_h2 == 0:  # one hidden layer: average its ReLU outputs directly
                 h = h_buf[: n * n_h1].reshape(n, n_h1)
                 for r in range(n):
@@ -473,6 +458,21 @@ def _coalitions_py(  # type: ignore[no-untyped-def]
                         t = z[q] + yts[q, r]
                         h[r, q] = t if t > 0 else 0
             else:
+                n_live = 0
+                for q in range(n_h1):
+                    if z[q] + ymax[s, q] > 0:
+                        live[n_live] = q
+                        n_live += 1
+                at = at_buf[: n_live * n].reshape(n_live, n)
+                bm = bm_buf[: n_live * n_h2].reshape(n_live, n_h2)
+                for k in range(n_live):
+                    u = live[k]
+                    zu = z[u]
+                    for r in range(n):
+                        t = zu + yts[u, r]
+                        at[k, r] = t if t > 0 else 0
+                    for q in range(n_h2):
+                        bm[k, q] = w2t[u, q]
                 h = h_buf[: n * n_h2].reshape(n, n_h2)
                 if n_live:
                     np.dot(at.T, bm, h)

@@ -23,6 +23,11 @@ router = APIRouter(tags=["explain"])
 JSON = "application/json"
 _FEATURE_SET = frozenset(FEATURES)
 _EXPLAIN_ROUTE = SimpleNamespace(path="/explain")
+_PLAIN_OPTIONS = tuple(
+    ExplainRequest.model_fields[k].default for k in ("baseline", "contrast", "counterfactual")
+)
+"""(baseline, contrast, counterfactual) of a body that gives only ``state``: the route's
+defaults, taken from its model."""
 
 
 def _values(states: list[Any], analysis: Analysis, loc: tuple) -> list[list[float]]:
@@ -168,7 +173,7 @@ class FastExplain:
         scope["route"] = _EXPLAIN_ROUTE  # the metrics label it as the route would be
         status = 200
         try:
-            out = await state.compute.submit("states", (x, None, None, True))
+            out = await state.compute.submit("states", (x, *_PLAIN_OPTIONS))
         except ComputeError as e:
             status, out = 503, orjson.dumps({"detail": str(e)})
         await send(
