@@ -1,5 +1,16 @@
 """``shapdrive analyze``: from recorded drives to explanations, a surrogate forest and
-its fidelity, written as one analysis folder.
+its fidelity, written as one analysis folder (its layout: :mod:`analyzer.artefacts`).
+
+The work is a sequence of named stages, each returning what it made and the manifest
+section it owns, so that every number in ``manifest.json`` can be traced to its stage:
+
+1. :func:`ingest_stage`: drives, names and the attached model, checked;
+2. :func:`shap_stage`: exact SHAP of every action's Q (Eq. 8-11);
+3. :func:`selection_stage`: the features D* (Sec. IV-B);
+4. :func:`distill_stage`: the forest and its open-loop fidelity (Sec. IV-C);
+5. :func:`closed_loop_stage`: the forest and the DQN driving the same seeded episodes;
+6. :func:`write_tables`, :func:`write_timelines`, :func:`write_figures`;
+7. :func:`build_manifest`.
 
 The folder is built under a temporary name beside ``--out`` and renamed at the end, so
 an interrupted run leaves nothing that looks complete. The same inputs and seed give the
@@ -22,27 +33,16 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
+from analyzer import artefacts as art
 from analyzer.distill import ForestConfig
 from analyzer.selection import SelectionRule
-from recorder.schema import q_field
 
 log = logging.getLogger(__name__)
 
-ANALYSIS_VERSION = "1"
 PAPER_INSTANCE = {"d": 11.56, "ego_vx": 20.00, "front_vx": 21.17}
-"""The instance whose path the paper's Fig. 6 follows."""
+"""The instance whose path the paper's Fig. 6 follows (used where the features exist)."""
 
-
-def shap_column(action: str, feature: str) -> str:
-    return f"shap_{action}_{feature}"
-
-
-def base_column(action: str) -> str:
-    return f"base_{action}"
-
-
-def interaction_column(fi: str, fj: str) -> str:
-    return f"{fi}__{fj}"
+Progress = Callable[[str, int, int], None]
 
 
 @dataclass(frozen=True)
@@ -54,7 +54,7 @@ class AnalyzeConfig:
     out: Path
     """The analysis folder to create."""
     background: str = "100"
-    """``N`` (random sample), ``kmeans:K`` or ``reference:d=..,...``; see
+    """``N`` (random sample), ``kmeans:K`` or ``reference:NAME=VALUE,...``; see
     :mod:`analyzer.background`. Not in the paper; 100 as in shap's examples."""
     seed: int = 0
     """Seeds the background sample, k-means, the drive split, the forest and the
@@ -67,13 +67,24 @@ class AnalyzeConfig:
     workers: int = 2
     """Threads for SHAP and ingest, processes for the closed loop (2 cores here)."""
     instance: Mapping[str, float] = field(default_factory=lambda: dict(PAPER_INSTANCE))
-    """The state whose tree path Fig. 6 highlights."""
+    """The state whose tree path Fig. 6 highlights (features it does not name take the
+    median recorded value)."""
     timelines: bool = True
     """Write a Rerun timeline per drive, ``timelines/<drive>.rrd``."""
     overwrite: bool = False
 
+    def id_settings(self) -> dict[str, Any]:
+        """The settings the analysis id depends on."""
+        return {
+            "background": self.background,
+            "seed": self.seed,
+            "selection": asdict(self.selection),
+            "forest": asdict(self.forest),
+            "episodes": self.closed_loop_episodes,
+        }
 
-def analyze(cfg: AnalyzeConfig, progress: Callable[[str, int, int], None] | None = None) -> Path:
+
+def analyze(cfg: AnalyzeConfig, progress: Progress | None = None) -> Path:
     """Run the whole analysis; returns the analysis folder.
 
     ``progress(stage, done, total)`` reports long stages: ``shap`` (states) and
@@ -99,225 +110,342 @@ def analyze(cfg: AnalyzeConfig, progress: Callable[[str, int, int], None] | None
     return out
 
 
-def _run(cfg: AnalyzeConfig, tmp: Path, progress: Callable[[str, int, int], None] | None) -> None:
-    from analyzer import background as bgmod
-    from analyzer.distill import closed_loop, fit_forest, open_loop, split_by_drive
-    from analyzer.forest import FlatForest, save_skops
+def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
+    timings: dict[str, float] = {}
+
+    def timed(name: str, fn: Callable[..., Any], *args: Any) -> Any:
+        t0 = time.perf_counter()
+        result = fn(*args)
+        timings[name] = time.perf_counter() - t0
+        return result
+
+    data = timed("ingest_s", ingest_stage, cfg, tmp)
+    shap = timed("shap_s", shap_stage, cfg, data, progress)
+    sel = selection_stage(cfg, data, shap)
+    forest = timed("distill_s", distill_stage, cfg, data, sel, tmp)
+    closed = timed("closed_loop_s", closed_loop_stage, cfg, data, sel, tmp, progress)
+    tables = timed("write_s", write_tables, tmp, data, shap, sel, forest, closed)
+    aid = art.analysis_id(
+        data.ds.model_sha256, [s.sha256 for s in data.ds.sources], cfg.id_settings()
+    )
+    if cfg.timelines:
+        timed("timelines_s", write_timelines, tmp, data, tables, aid)
+    timed("figures_s", write_figures, cfg, tmp, data, shap, sel, forest)
+    manifest = build_manifest(cfg, tmp, aid, data, shap, sel, forest, closed, timings)
+    (tmp / art.MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+
+
+# -- 1. ingest ---------------------------------------------------------------------------
+
+
+@dataclass
+class Ingested:
+    """The recorded steps, their scenario, and the attached model that explains them."""
+
+    ds: Any  # analyzer.ingest.Dataset
+    model_path: Path
+    qnet: Any
+    x: np.ndarray  # (n, M) float64
+    q: np.ndarray  # (n, A): the model's Q-values, float64
+    q_drift: float
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        return self.ds.features
+
+    @property
+    def actions(self) -> tuple[str, ...]:
+        return self.ds.actions
+
+    def manifest(self) -> dict[str, Any]:
+        ds, spec = self.ds, self.ds.spec
+        return {
+            "inputs": [
+                {
+                    "path": str(s.path),
+                    "sha256": s.sha256,
+                    "steps": s.steps,
+                    "drives": s.drives,
+                    "status": s.status,
+                    "recovered": s.recovered,
+                }
+                for s in ds.sources
+            ],
+            "warnings": ds.warnings,
+            "model_sha256": ds.model_sha256,
+            "env_id": spec.env_id,
+            "env_config": ds.env_config,
+            "observation": spec.observation,
+            "step_seconds": spec.dt,
+            "features": list(self.features),
+            "feature_specs": [f.to_dict() for f in spec.features],
+            "groups": spec.groups,
+            "actions": list(self.actions),
+            "reward_terms": list(spec.reward_terms),
+            "steps": len(self.x),
+            "drives": len(np.unique(ds.steps.column("drive").to_numpy(zero_copy_only=False))),
+        }
+
+
+def ingest_stage(cfg: AnalyzeConfig, tmp: Path) -> Ingested:
+    """Load the drives (:func:`analyzer.ingest.load`) and check that the attached model,
+    loaded with the recording's sizes, reproduces the recorded Q-values."""
     from analyzer.ingest import load
-    from analyzer.selection import importance, select
-    from analyzer.shapley import MLPShapley
     from recorder.qnet import load_qnet
 
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
     ds = load(cfg.inputs, workers=cfg.workers)
-    timings["ingest_s"] = time.perf_counter() - t0
-    features, actions = ds.features, ds.actions
-    model_path = tmp / "model.zip"
+    model_path = tmp / art.MODEL
     model_path.write_bytes(ds.model)
-    model = load_qnet(model_path)
+    model = load_qnet(
+        model_path,
+        inputs=len(ds.features),
+        outputs=len(ds.actions),
+        against=f"the recording ({ds.spec.env_id})",
+    )
     if model.sha256 != ds.model_sha256:
         raise ValueError("the attached model's sha256 does not match the recording")
     x = ds.states()
-    q_recorded = ds.q_values()
-    q_model = model.qnet.q_values(x.astype(np.float32)).astype(np.float64)
-    q_drift = float(np.max(np.abs(q_model - q_recorded)))
-    if q_drift > 1e-4:
+    q = model.qnet.q_values(x.astype(np.float32)).astype(np.float64)
+    drift = float(np.max(np.abs(q - ds.q_values())))
+    if drift > 1e-4:
         raise ValueError(
             f"the attached model does not reproduce the recorded Q-values (max "
-            f"difference {q_drift:.2e}); the recording or the model is damaged"
+            f"difference {drift:.2e}); the recording or the model is damaged"
         )
+    return Ingested(ds, model_path, model.qnet, x, q, drift)
 
-    # SHAP (Eq. 8-11)
-    t0 = time.perf_counter()
-    bg = bgmod.choose(cfg.background, x, features, cfg.seed)
-    explainer = MLPShapley(model.qnet.linears(), bg.states, bg.weights)
+
+# -- 2. SHAP -----------------------------------------------------------------------------
+
+
+@dataclass
+class Shap:
+    """Exact Shapley values of every action's Q for every step (Eq. 8-11)."""
+
+    background: Any  # analyzer.background.Background
+    exp: Any  # analyzer.shapley.Explanation
+    residual: float
+    dummy_rows: np.ndarray  # (n, M) bool
+
+    def manifest(self, data: Ingested) -> dict[str, Any]:
+        n, m = data.x.shape
+        bg = self.background
+        return {
+            "baseline": {
+                "kind": bg.kind,
+                "spec": bg.spec,
+                "rows": len(bg.states),
+                "file": art.BACKGROUND,
+                "base_values": dict(zip(data.actions, self.exp.base.tolist(), strict=True)),
+            },
+            "shap": {
+                "method": "exact interventional Shapley values by coalition enumeration",
+                "max_efficiency_residual": self.residual,
+                "recorded_q_max_abs_diff": data.q_drift,
+                "network_evaluations": int(self.exp.evaluations),
+                "evaluations_without_dummies": int(n * (2**m - 1) * len(bg.states)),
+                "dummy_share": {
+                    f: float(self.dummy_rows[:, i].mean()) for i, f in enumerate(data.features)
+                },
+                "interactions": "Shapley interaction index, TreeExplainer convention",
+            },
+        }
+
+
+def shap_stage(cfg: AnalyzeConfig, data: Ingested, progress: Progress | None) -> Shap:
+    from analyzer import background as bgmod
+    from analyzer.shapley import MLPShapley
+
+    bg = bgmod.choose(cfg.background, data.x, data.features, cfg.seed)
+    explainer = MLPShapley(data.qnet.linears(), bg.states, bg.weights)
     done = [0]
 
     def on_states(n: int) -> None:
         done[0] += n
         if progress:
-            progress("shap", done[0], len(x))
+            progress("shap", done[0], len(data.x))
 
-    exp = explainer.explain(x, interactions=True, progress=on_states, workers=cfg.workers)
-    timings["shap_s"] = time.perf_counter() - t0
-    residual = float(np.max(np.abs(exp.base[None] + exp.values.sum(2) - q_model)))
-    dummy_rows = explainer.dummies(x)
+    exp = explainer.explain(data.x, interactions=True, progress=on_states, workers=cfg.workers)
+    residual = float(np.max(np.abs(exp.base[None] + exp.values.sum(2) - data.q)))
+    return Shap(bg, exp, residual, explainer.dummies(data.x))
 
-    # selection
-    imp = importance(exp.values)
-    selection = select(imp, features, cfg.selection)
-    sel_idx = [features.index(f) for f in selection["selected"]]
 
-    # distillation
-    t0 = time.perf_counter()
-    drives = np.asarray(ds.steps.column("drive").to_pylist())
-    y = ds.steps.column("action").to_numpy().astype(np.int64)
+# -- 3. selection ------------------------------------------------------------------------
+
+
+@dataclass
+class Selected:
+    importance: np.ndarray  # (A, M) mean |phi|
+    selection: dict[str, Any]
+    idx: list[int]
+
+    @property
+    def features(self) -> list[str]:
+        return list(self.selection["selected"])
+
+    def manifest(self, data: Ingested) -> dict[str, Any]:
+        return {
+            "importance": {
+                a: dict(zip(data.features, self.importance[k].tolist(), strict=True))
+                for k, a in enumerate(data.actions)
+            },
+            "selection": self.selection,
+        }
+
+
+def selection_stage(cfg: AnalyzeConfig, data: Ingested, shap: Shap) -> Selected:
+    from analyzer.selection import importance, select
+
+    imp = importance(shap.exp.values)
+    selection = select(imp, data.features, cfg.selection)
+    return Selected(imp, selection, [data.features.index(f) for f in selection["selected"]])
+
+
+# -- 4. distillation ---------------------------------------------------------------------
+
+
+@dataclass
+class Distilled:
+    """The forest on D*, its flattened trees, and its open-loop fidelity."""
+
+    rf: Any
+    flat: Any
+    pred: np.ndarray  # (n,) the forest's action index for every step
+    test: np.ndarray  # (n,) bool: held-out drives
+    open_loop: dict[str, Any]
+
+    def manifest(self, cfg: AnalyzeConfig, data: Ingested, sel: Selected) -> dict[str, Any]:
+        return {
+            "forest": {
+                "type": "sklearn.ensemble.RandomForestClassifier",
+                "params": cfg.forest.sklearn_params(cfg.seed),
+                "config": asdict(cfg.forest),
+                "features": sel.features,
+                "classes": [data.actions[c] for c in self.rf.classes_],
+            }
+        }
+
+
+def distill_stage(cfg: AnalyzeConfig, data: Ingested, sel: Selected, tmp: Path) -> Distilled:
+    from analyzer.distill import fit_forest, open_loop, split_by_drive
+    from analyzer.forest import FlatForest, save_skops
+
+    x, actions = data.x, data.actions
+    steps = data.ds.steps
+    drives = np.asarray(steps.column("drive").to_pylist())
+    y = steps.column("action").to_numpy().astype(np.int64)
     test = split_by_drive(drives, cfg.forest.test_size, cfg.seed)
-    rf = fit_forest(x[~test][:, sel_idx], y[~test], cfg.forest, cfg.seed)
+    rf = fit_forest(x[~test][:, sel.idx], y[~test], cfg.forest, cfg.seed)
     rf_all = fit_forest(x[~test], y[~test], cfg.forest, cfg.seed)
-    names = [actions[c] for c in rf.classes_]
-    flat = FlatForest.from_sklearn(rf, [features[i] for i in sel_idx], names)
-    pred = np.asarray(rf.classes_)[flat.predict(x[:, sel_idx])]
-    pred_all = rf_all.predict(x)
+    flat = FlatForest.from_sklearn(rf, sel.features, [actions[c] for c in rf.classes_])
+    pred = np.asarray(rf.classes_)[flat.predict(x[:, sel.idx])]
     ol_sel = open_loop(y[test], pred[test], actions)
-    ol_all = open_loop(y[test], pred_all[test], actions)
-    fidelity: dict[str, Any] = {
-        "open_loop": {
-            "accuracy": ol_sel["accuracy"],
-            "accuracy_all_features": ol_all["accuracy"],
-            "selected": ol_sel,
-            "all_features": ol_all,
-            "train_accuracy": float(np.mean(pred[~test] == y[~test])),
-            "test_drives": len(np.unique(drives[test])),
-            "train_drives": len(np.unique(drives[~test])),
-        },
+    ol_all = open_loop(y[test], rf_all.predict(x)[test], actions)
+    fidelity = {
+        "accuracy": ol_sel["accuracy"],
+        "accuracy_all_features": ol_all["accuracy"],
+        "selected": ol_sel,
+        "all_features": ol_all,
+        "train_accuracy": float(np.mean(pred[~test] == y[~test])),
+        "test_drives": len(np.unique(drives[test])),
+        "train_drives": len(np.unique(drives[~test])),
     }
-    save_skops(rf, tmp / "surrogate.skops")
-    flat.save_npz(tmp / "surrogate_trees.npz")
-    timings["distill_s"] = time.perf_counter() - t0
+    save_skops(rf, tmp / art.SURROGATE)
+    flat.save_npz(tmp / art.SURROGATE_TREES)
+    return Distilled(rf, flat, pred, test, fidelity)
 
-    t0 = time.perf_counter()
-    if cfg.closed_loop_episodes > 0:
-        eps = [0]
 
-        def on_episode(n: int) -> None:
-            eps[0] += n
-            if progress:
-                progress("closed loop", eps[0], 2 * cfg.closed_loop_episodes)
+# -- 5. closed loop ----------------------------------------------------------------------
 
-        cl = closed_loop(
-            tmp / "surrogate_trees.npz",
-            model_path,
-            sel_idx,
-            ds.env_config,
-            cfg.closed_loop_episodes,
-            cfg.seed,
-            cfg.workers,
-            progress=on_episode,
-        )
-        reward = str(ds.env_config.get("reward", "paper"))
-        for who in ("surrogate", "dqn"):
-            by = cl[who]["mean_return"]
-            cl[who]["mean_return_by_reward"] = by
-            cl[who]["mean_return"] = by[reward]
-        fidelity["closed_loop"] = cl
-    timings["closed_loop_s"] = time.perf_counter() - t0
 
-    # artefacts
-    t0 = time.perf_counter()
-    steps = _steps_table(ds, exp, pred, test, features, actions)
-    _write_parquet(steps, tmp / "steps.parquet")
+def closed_loop_stage(
+    cfg: AnalyzeConfig, data: Ingested, sel: Selected, tmp: Path, progress: Progress | None
+) -> dict[str, Any] | None:
+    """The forest and the DQN drive the same seeded episodes in the recorded env; None
+    when no episodes are asked for."""
+    from analyzer.distill import closed_loop
+
+    if cfg.closed_loop_episodes <= 0:
+        return None
+    done = [0]
+
+    def on_episode(n: int) -> None:
+        done[0] += n
+        if progress:
+            progress("closed loop", done[0], 2 * cfg.closed_loop_episodes)
+
+    return closed_loop(
+        tmp / art.SURROGATE_TREES,
+        data.model_path,
+        sel.idx,
+        data.ds.spec.env_id,
+        data.ds.env_config,
+        cfg.closed_loop_episodes,
+        cfg.seed,
+        cfg.workers,
+        progress=on_episode,
+    )
+
+
+def fidelity_of(forest: Distilled, closed: dict[str, Any] | None) -> dict[str, Any]:
+    out: dict[str, Any] = {"open_loop": forest.open_loop}
+    if closed is not None:
+        out["closed_loop"] = closed
+    return out
+
+
+# -- 6. artefacts ------------------------------------------------------------------------
+
+
+def write_tables(
+    tmp: Path,
+    data: Ingested,
+    shap: Shap,
+    sel: Selected,
+    forest: Distilled,
+    closed: dict[str, Any] | None,
+) -> dict[str, Any]:
+    """``steps``, ``background``, ``importance``, ``interactions``, ``scene`` (Parquet) and
+    ``fidelity.json``; returns the steps and scene tables for the timelines."""
+    features, actions = data.features, data.actions
+    steps = _steps_table(data, shap, forest)
+    _write_parquet(steps, tmp / art.STEPS)
+    bg = shap.background
     bg_table = pa.table(
         {**{f: bg.states[:, i] for i, f in enumerate(features)}, "weight": bg.weights}
     )
-    _write_parquet(bg_table, tmp / "background.parquet")
-    _write_parquet(_importance_table(imp, features, actions, selection), tmp / "importance.parquet")
-    _write_parquet(_interactions_table(ds, exp, features, actions), tmp / "interactions.parquet")
-    (tmp / "fidelity.json").write_text(json.dumps(fidelity, indent=2, sort_keys=True) + "\n")
-    scene = ds.scene.drop_columns(["log_time"]) if ds.scene is not None else None
-    if scene is not None:
-        _write_parquet(scene, tmp / "scene.parquet")
-    timings["write_s"] = time.perf_counter() - t0
-
-    aid = analysis_id(ds.model_sha256, [s.sha256 for s in ds.sources], cfg)
-    if cfg.timelines:
-        from analyzer.timeline import write_all
-
-        t0 = time.perf_counter()
-        write_all(steps, scene, features, actions, tmp / "timelines", aid)
-        timings["timelines_s"] = time.perf_counter() - t0
-
-    t0 = time.perf_counter()
-    _figures(cfg, tmp, ds, exp, x, rf, flat, sel_idx, imp)
-    timings["figures_s"] = time.perf_counter() - t0
-
-    manifest = {
-        "analysis_version": ANALYSIS_VERSION,
-        "analysis_id": aid,
-        "inputs": [
-            {
-                "path": str(s.path),
-                "sha256": s.sha256,
-                "steps": s.steps,
-                "drives": s.drives,
-                "status": s.status,
-                "recovered": s.recovered,
-            }
-            for s in ds.sources
-        ],
-        "warnings": ds.warnings,
-        "model_sha256": ds.model_sha256,
-        "env_config": ds.env_config,
-        "features": list(features),
-        "actions": list(actions),
-        "steps": len(x),
-        "drives": len(np.unique(drives)),
-        "seed": cfg.seed,
-        "baseline": {
-            "kind": bg.kind,
-            "spec": bg.spec,
-            "rows": len(bg.states),
-            "file": "background.parquet",
-            "base_values": dict(zip(actions, exp.base.tolist(), strict=True)),
-        },
-        "shap": {
-            "method": "exact interventional Shapley values by coalition enumeration",
-            "max_efficiency_residual": residual,
-            "recorded_q_max_abs_diff": q_drift,
-            "network_evaluations": int(exp.evaluations),
-            "evaluations_without_dummies": int(len(x) * (2 ** len(features) - 1) * len(bg.states)),
-            "dummy_share": {f: float(dummy_rows[:, i].mean()) for i, f in enumerate(features)},
-            "interactions": "Shapley interaction index, TreeExplainer convention",
-        },
-        "importance": {
-            a: dict(zip(features, imp[k].tolist(), strict=True)) for k, a in enumerate(actions)
-        },
-        "selection": selection,
-        "forest": {
-            "type": "sklearn.ensemble.RandomForestClassifier",
-            "params": cfg.forest.sklearn_params(cfg.seed),
-            "config": asdict(cfg.forest),
-            "features": selection["selected"],
-            "classes": names,
-        },
-        "fidelity": fidelity,
-        "timings": {k: round(v, 3) for k, v in timings.items()},
-        "package_versions": _versions(),
-        "artefacts": _artefact_hashes(tmp),
-    }
-    (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-
-
-def analysis_id(model_sha: str, input_shas: list[str], cfg: AnalyzeConfig) -> str:
-    """A content id: the same model, inputs and settings give the same id."""
-    import hashlib
-
-    key = json.dumps(
-        {
-            "model": model_sha,
-            "inputs": sorted(input_shas),
-            "background": cfg.background,
-            "seed": cfg.seed,
-            "selection": asdict(cfg.selection),
-            "forest": asdict(cfg.forest),
-            "episodes": cfg.closed_loop_episodes,
-            "version": ANALYSIS_VERSION,
-        },
-        sort_keys=True,
+    _write_parquet(bg_table, tmp / art.BACKGROUND)
+    _write_parquet(
+        _importance_table(sel.importance, features, actions, sel.selection),
+        tmp / art.IMPORTANCE,
     )
-    return hashlib.sha256(key.encode()).hexdigest()[:16]
+    _write_parquet(_interactions_table(data, shap), tmp / art.INTERACTIONS)
+    fidelity = fidelity_of(forest, closed)
+    (tmp / art.FIDELITY).write_text(json.dumps(fidelity, indent=2, sort_keys=True) + "\n")
+    scene = data.ds.scene
+    scene = scene.drop_columns(["log_time"]) if scene is not None and scene.num_rows else None
+    if scene is not None:
+        _write_parquet(scene, tmp / art.SCENE)
+    return {"steps": steps, "scene": scene}
 
 
-def _steps_table(
-    ds: Any,
-    exp: Any,
-    pred: np.ndarray,
-    test: np.ndarray,
-    features: tuple[str, ...],
-    actions: tuple[str, ...],
-) -> pa.Table:
-    s = ds.steps
+def write_timelines(tmp: Path, data: Ingested, tables: dict[str, Any], aid: str) -> None:
+    from analyzer.timeline import write_all
+
+    write_all(
+        tables["steps"],
+        tables["scene"],
+        data.features,
+        data.actions,
+        tmp / art.TIMELINES,
+        aid,
+        specs=data.ds.spec.features,
+    )
+
+
+def _steps_table(data: Ingested, shap: Shap, forest: Distilled) -> pa.Table:
+    s = data.ds.steps
+    features, actions = data.features, data.actions
     cols: dict[str, Any] = {
         "drive": s.column("drive"),
         "step": s.column("step"),
@@ -326,21 +454,22 @@ def _steps_table(
     for f in features:
         cols[f] = s.column(f)
     for a in actions:
-        cols[q_field(a)] = s.column(q_field(a))
+        cols[art.q_column(a)] = s.column(art.q_column(a))
     act = s.column("action").to_numpy()
     names = np.asarray(actions)
     cols["action"] = pa.array(names[act])
     cols["greedy"] = s.column("greedy")
     cols["reward"] = s.column("reward")
     cols["collision"] = s.column("collision")
+    values = shap.exp.values
     for k, a in enumerate(actions):
         for j, f in enumerate(features):
-            cols[shap_column(a, f)] = pa.array(exp.values[:, k, j])
+            cols[art.shap_column(a, f)] = pa.array(values[:, k, j])
     for k, a in enumerate(actions):
-        cols[base_column(a)] = pa.array(np.full(len(act), exp.base[k]))
-    cols["surrogate_action"] = pa.array(names[pred])
-    cols["surrogate_agrees"] = pa.array(pred == act)
-    cols["split"] = pa.array(np.where(test, "test", "train"))
+        cols[art.base_column(a)] = pa.array(np.full(len(act), shap.exp.base[k]))
+    cols["surrogate_action"] = pa.array(names[forest.pred])
+    cols["surrogate_agrees"] = pa.array(forest.pred == act)
+    cols["split"] = pa.array(np.where(forest.test, "test", "train"))
     return pa.table(cols)
 
 
@@ -367,20 +496,21 @@ def _importance_table(
     return pa.table(rows)
 
 
-def _interactions_table(
-    ds: Any, exp: Any, features: tuple[str, ...], actions: tuple[str, ...]
-) -> pa.Table:
-    """One row per (step, action): the 5x5 interaction matrix as columns ``fi__fj``."""
+def _interactions_table(data: Ingested, shap: Shap) -> pa.Table:
+    """One row per (step, action): the M x M interaction matrix as columns ``fi__fj``."""
+    features, actions = data.features, data.actions
+    exp = shap.exp
     n, a = exp.values.shape[:2]
+    steps = data.ds.steps
     cols: dict[str, Any] = {
-        "drive": pa.array(np.repeat(np.asarray(ds.steps.column("drive").to_pylist()), a)),
-        "step": pa.array(np.repeat(ds.steps.column("step").to_numpy(), a)),
+        "drive": pa.array(np.repeat(np.asarray(steps.column("drive").to_pylist()), a)),
+        "step": pa.array(np.repeat(steps.column("step").to_numpy(), a)),
         "action": pa.array(np.tile(np.asarray(actions), n)),
     }
     inter = exp.interactions.reshape(n * a, len(features), len(features))
     for i, fi in enumerate(features):
         for j, fj in enumerate(features):
-            cols[interaction_column(fi, fj)] = pa.array(inter[:, i, j])
+            cols[art.interaction_column(fi, fj)] = pa.array(inter[:, i, j])
     return pa.table(cols)
 
 
@@ -390,46 +520,61 @@ def _write_parquet(table: pa.Table, path: Path) -> None:
     pq.write_table(table, path, compression="zstd", write_statistics=True)
 
 
-def _figures(
+def explained_action(actions: tuple[str, ...], chosen: np.ndarray) -> str:
+    """The action whose Q Fig. 5 explains: ``Faster`` as in the paper where there is one
+    (any case), else the action the DQN chose most often."""
+    for a in actions:
+        if a.lower() == "faster":
+            return a
+    counts = np.bincount(chosen, minlength=len(actions))
+    return actions[int(np.argmax(counts))]
+
+
+def example_state(cfg: AnalyzeConfig, data: Ingested) -> dict[str, float]:
+    """The paper's instance where its features exist, the median recorded state elsewhere."""
+    median = np.median(data.x, axis=0)
+    return {
+        f: float(cfg.instance[f]) if f in cfg.instance else float(median[i])
+        for i, f in enumerate(data.features)
+    }
+
+
+def write_figures(
     cfg: AnalyzeConfig,
     tmp: Path,
-    ds: Any,
-    exp: Any,
-    x: np.ndarray,
-    rf: Any,
-    flat: Any,
-    sel_idx: list[int],
-    imp: np.ndarray,
+    data: Ingested,
+    shap: Shap,
+    sel: Selected,
+    forest: Distilled,
 ) -> None:
     from analyzer import figures
 
-    figdir = tmp / "figures"
+    figdir = tmp / art.FIGURES
     figdir.mkdir()
-    features, actions = ds.features, ds.actions
+    features, actions, exp, x = data.features, data.actions, shap.exp, data.x
     phi = {a: exp.values[:, k, :] for k, a in enumerate(actions)}
     figures.fig4_importance(phi, x, features, figdir / "fig4_importance.png")
-    if "Faster" in actions:
-        k = actions.index("Faster")
-        figures.fig5_dependence(
-            exp.values[:, k, :],
-            x,
-            exp.interactions[:, k],
-            features,
-            figdir / "fig5_dependence.png",
-            action="Faster",
-            features=[features[i] for i in sel_idx],
-        )
-    sel = [features[i] for i in sel_idx]
-    instance = {f: float(cfg.instance.get(f, np.median(x[:, features.index(f)]))) for f in sel}
+    chosen = data.ds.steps.column("action").to_numpy().astype(np.int64)
+    action = explained_action(actions, chosen)
+    k = actions.index(action)
+    figures.fig5_dependence(
+        exp.values[:, k, :],
+        x,
+        exp.interactions[:, k],
+        features,
+        figdir / "fig5_dependence.png",
+        action=action,
+        features=sel.features,
+    )
+    example = example_state(cfg, data)
     figures.fig6_tree(
-        rf.estimators_[0],
-        sel,
-        [actions[c] for c in rf.classes_],
-        instance,
+        forest.rf.estimators_[0],
+        sel.features,
+        [actions[c] for c in forest.rf.classes_],
+        {f: example[f] for f in sel.features},
         figdir / "fig6_tree.png",
     )
-    src = _training_figure(ds)
-    figures.fig3_training(src, figdir / "fig3_training.png")
+    figures.fig3_training(_training_figure(data.ds), figdir / "fig3_training.png")
 
 
 def _training_figure(ds: Any) -> Path | None:
@@ -446,9 +591,40 @@ def _training_figure(ds: Any) -> Path | None:
     return None
 
 
+# -- 7. the manifest ---------------------------------------------------------------------
+
+
+def build_manifest(
+    cfg: AnalyzeConfig,
+    tmp: Path,
+    aid: str,
+    data: Ingested,
+    shap: Shap,
+    sel: Selected,
+    forest: Distilled,
+    closed: dict[str, Any] | None,
+    timings: Mapping[str, float],
+) -> dict[str, Any]:
+    """``manifest.json``: each stage's section, the settings, the timings, the package
+    versions and the sha256 of every file written (the service refuses an altered one)."""
+    return {
+        "analysis_version": art.ANALYSIS_VERSION,
+        "analysis_id": aid,
+        "seed": cfg.seed,
+        **data.manifest(),
+        **shap.manifest(data),
+        **sel.manifest(data),
+        **forest.manifest(cfg, data, sel),
+        "fidelity": fidelity_of(forest, closed),
+        "example_state": example_state(cfg, data),
+        "timings": {k: round(v, 3) for k, v in timings.items()},
+        "package_versions": _versions(),
+        "artefacts": _artefact_hashes(tmp),
+    }
+
+
 def _artefact_hashes(folder: Path) -> dict[str, str]:
-    """sha256 of every file written so far, by path relative to the folder; the service
-    refuses to start if one does not match."""
+    """sha256 of every file written so far, by path relative to the folder."""
     from recorder.qnet import sha256_file
 
     return {
@@ -459,11 +635,11 @@ def _artefact_hashes(folder: Path) -> dict[str, str]:
 
 
 def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
     from recorder.record import package_versions
 
     out = package_versions()
-    from importlib.metadata import PackageNotFoundError, version
-
     for pkg in ("shap", "scikit-learn", "pyarrow", "rerun-sdk", "skops"):
         try:
             out[pkg] = version(pkg)
@@ -472,4 +648,4 @@ def _versions() -> dict[str, str]:
     return out
 
 
-__all__ = ["AnalyzeConfig", "analyze", "base_column", "interaction_column", "shap_column"]
+__all__ = ["AnalyzeConfig", "analyze"]

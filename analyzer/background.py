@@ -41,7 +41,7 @@ def parse_spec(spec: str | int | None) -> tuple[str, str]:
         return kind, arg
     raise ValueError(
         f"unknown background {text!r}: use N (a random sample of N states), kmeans:K, or "
-        "reference:d=..,ego_vx=..,ego_vy=..,front_vx=..,front_vy=.."
+        "reference:NAME=VALUE,... (every feature)"
     )
 
 

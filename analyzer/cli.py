@@ -92,7 +92,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default="100",
         metavar="SPEC",
         help="N (random sample of N recorded states, default 100), kmeans:K, or "
-        "reference:d=..,ego_vx=..,ego_vy=..,front_vx=..,front_vy=..",
+        "reference:NAME=VALUE,... with every feature (e.g. for car-following-v0 "
+        "reference:d=20,ego_vx=20,ego_vy=0,front_vx=20,front_vy=0)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument(
@@ -115,78 +116,64 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_analyze)
 
 
-def _load_tables(folder: Path) -> tuple:
-    import json
+def _open(folder: Path) -> tuple:
+    """The analysis, its steps and its scene (through :mod:`analyzer.artefacts`)."""
+    from analyzer.artefacts import AnalysisFolder
 
-    import pyarrow.parquet as pq
-
-    manifest_path = folder / "manifest.json"
-    if not manifest_path.is_file():
-        raise FileNotFoundError(
-            f"{folder} is not an analysis folder (no manifest.json); make "
-            "one with `shapdrive analyze DRIVES --out DIR`"
-        )
-    m = json.loads(manifest_path.read_text())
-    steps = pq.read_table(folder / "steps.parquet")
-    scene = (
-        pq.read_table(folder / "scene.parquet") if (folder / "scene.parquet").is_file() else None
-    )
-    return m, steps, scene
+    a = AnalysisFolder(folder)
+    return a, a.read_steps(), a.read_scene()
 
 
-def cmd_timeline(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
-    from analyzer.timeline import write_timeline
+def _drives(steps: object, wanted: list[str] | None) -> list[str]:
     from recorder.ids import validate_id
 
-    folder = Path(args.analysis)
-    m, steps, scene = _load_tables(folder)
-    known = sorted(set(steps.column("drive").to_pylist()))
-    drives = args.drive or known
-    for d in drives:
+    known = sorted(set(steps.column("drive").to_pylist()))  # type: ignore[attr-defined]
+    for d in wanted or []:
         validate_id(d, "--drive")
         if d not in known:
             raise ValueError(
                 f"unknown drive {d!r}; the analysis has {len(known)} drives, e.g. {known[:3]}"
             )
+    return list(wanted) if wanted else known
+
+
+def _write_timeline(a: object, steps: object, scene: object, drive: str, path: Path) -> Path:
+    from analyzer.timeline import write_timeline
+
+    m = a.manifest  # type: ignore[attr-defined]
+    return write_timeline(
+        steps,
+        scene,
+        drive,
+        m.features,
+        m.actions,
+        path,
+        recording_id=f"{m.analysis_id}-{drive}",
+        units=[f.unit for f in m.feature_specs],
+    )
+
+
+def cmd_timeline(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    folder = Path(args.analysis)
+    a, steps, scene = _open(folder)
+    drives = _drives(steps, args.drive)
     out = Path(args.out) if args.out else folder / "timelines"
+    path = None
     for d in tqdm(drives, desc="timelines", unit="drive", file=sys.stderr):
-        path = write_timeline(
-            steps,
-            scene,
-            d,
-            m["features"],
-            m["actions"],
-            out / f"{d}.rrd",
-            recording_id=f"{m['analysis_id']}-{d}",
-        )
-    print(f"{len(drives)} timeline(s) in {out}" + (f", e.g. {path}" if drives else ""))
+        path = _write_timeline(a, steps, scene, d, out / f"{d}.rrd")
+    print(f"{len(drives)} timeline(s) in {out}" + (f", e.g. {path}" if path else ""))
     return 0
 
 
 def timeline_path(folder: Path, drive: str | None) -> Path:
     """The drive's ``.rrd``, written on first use; the first drive if none is named."""
-    from analyzer.timeline import write_timeline
-    from recorder.ids import validate_id
-
-    m, steps, scene = _load_tables(folder)
-    known = sorted(set(steps.column("drive").to_pylist()))
-    drive = drive or known[0]
-    validate_id(drive, "--drive")
-    if drive not in known:
-        raise ValueError(f"unknown drive {drive!r}; e.g. {known[:3]}")
-    path = folder / "timelines" / f"{drive}.rrd"
+    a, steps, scene = _open(folder)
+    (drive,) = _drives(steps, [drive] if drive else None)[:1]
+    path = a.timeline(drive)
     if not path.is_file():
-        write_timeline(
-            steps,
-            scene,
-            drive,
-            m["features"],
-            m["actions"],
-            path,
-            recording_id=f"{m['analysis_id']}-{drive}",
-        )
+        _write_timeline(a, steps, scene, drive, path)
     return path
 
 

@@ -23,8 +23,9 @@ from typing import Any
 
 import numpy as np
 
+from analyzer.artefacts import MANIFEST, SURROGATE_TREES, AnalysisFolder
+from analyzer.colors import action_colors, hex_color
 from analyzer.distill import DRIVING_KEYS
-from analyzer.forest import FlatForest
 
 GRID = 120
 """Points per axis of the decision-region grid."""
@@ -34,19 +35,18 @@ class Analysis:
     """The parts of an analysis folder a comparison reads."""
 
     def __init__(self, folder: str | Path) -> None:
-        self.folder = Path(folder)
-        path = self.folder / "manifest.json"
-        if not path.is_file():
-            raise FileNotFoundError(f"{self.folder} is not an analysis folder (no manifest.json)")
-        self.manifest = json.loads(path.read_text())
-        self.forest = FlatForest.load_npz(self.folder / "surrogate_trees.npz")
-        self.name = str(self.manifest["env_config"].get("reward", "?")) + " reward"
-        self.features = list(self.manifest["features"])
-        self.actions = list(self.manifest["actions"])
-        self.selected = list(self.manifest["selection"]["selected"])
+        self.store = AnalysisFolder(folder, require=(MANIFEST, SURROGATE_TREES))
+        self.folder = self.store.folder
+        m = self.store.manifest
+        self.manifest = m.raw
+        self.forest = self.store.read_forest()
+        self.features = list(m.features)
+        self.actions = list(m.actions)
+        self.selected = list(m.selected)
+        self._label = m.label
 
     def label(self) -> str:
-        return f"{self.name} ({self.manifest['model_sha256'][:8]})"
+        return f"{self._label} ({self.manifest['model_sha256'][:8]})"
 
     def predict(self, states: np.ndarray) -> np.ndarray:
         """Action indexes the forest chooses for full states ``(n, M)``."""
@@ -64,24 +64,15 @@ class Analysis:
 
 
 def _median_state(a: Analysis) -> np.ndarray:
-    import pyarrow.parquet as pq
-
-    steps = pq.read_table(a.folder / "steps.parquet", columns=a.features)
+    steps = a.store.read_steps(columns=a.features)
     return np.array([float(np.median(steps.column(f).to_numpy())) for f in a.features])
 
 
 def _ranges(a: Analysis, b: Analysis, features: Sequence[str]) -> dict[str, tuple[float, float]]:
     """The 1st-99th percentile of each feature over both analyses' recorded states."""
-    import pyarrow.parquet as pq
-
     out = {}
     for f in features:
-        v = np.concatenate(
-            [
-                pq.read_table(x.folder / "steps.parquet", columns=[f]).column(f).to_numpy()
-                for x in (a, b)
-            ]
-        )
+        v = np.concatenate([x.store.read_steps(columns=[f]).column(f).to_numpy() for x in (a, b)])
         lo, hi = np.percentile(v, [1, 99])
         if hi - lo < 1e-6:
             lo, hi = lo - 1, hi + 1
@@ -94,7 +85,8 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
     a, b = Analysis(a_dir), Analysis(b_dir)
     if a.features != b.features or a.actions != b.actions:
         raise ValueError(
-            f"the two analyses explain different features or actions: {a.features} vs {b.features}"
+            f"the two analyses explain different features or actions: {a.features} "
+            f"{a.actions} vs {b.features} {b.actions}; compare two policies of one scenario"
         )
     imp = {}
     for act in a.actions:
@@ -134,8 +126,7 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
     ta, tb = a.thresholds(), b.thresholds()
     for f in sorted(set(ta) | set(tb)):
         thr[f] = {k: _summary(t.get(f)) for k, t in (("a", ta), ("b", tb))}
-    union = [f for f in a.features if f in set(a.selected) | set(b.selected)]
-    regions = _disagreement(a, b, union)
+    regions = _disagreement(a, b, region_features(a, b))
     return {
         "a": {
             "label": a.label(),
@@ -156,6 +147,22 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
         "thresholds": thr,
         "decision_regions": regions,
     }
+
+
+REGION_FEATURES = 4
+"""Decision regions are drawn for pairs of at most this many features (6 pairs)."""
+
+
+def region_features(a: Analysis, b: Analysis) -> list[str]:
+    """The features selected by either analysis, the most important first (by their summed
+    share of mean |SHAP|), at most :data:`REGION_FEATURES`, in feature order."""
+    union = [f for f in a.features if f in set(a.selected) | set(b.selected)]
+    share = {
+        f: a.manifest["selection"]["share"][f] + b.manifest["selection"]["share"][f]
+        for f in union
+    }
+    keep = set(sorted(union, key=lambda f: -share[f])[:REGION_FEATURES])
+    return [f for f in union if f in keep]
 
 
 def _summary(t: np.ndarray | None) -> dict[str, Any] | None:
@@ -221,12 +228,12 @@ def figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
     from matplotlib.colors import ListedColormap
 
     a, b = Analysis(a_dir), Analysis(b_dir)
-    features = [f for f in a.features if f in set(a.selected) | set(b.selected)]
+    features = region_features(a, b)
     ranges = _ranges(a, b, features)
     base = (_median_state(a) + _median_state(b)) / 2
     pairs = _pairs(features)
-    colors = {"Slower": "#d62728", "Idle": "#bbbbbb", "Faster": "#2ca02c"}
-    cmap = ListedColormap([colors.get(x, "#444444") for x in a.actions])
+    colors = {k: hex_color(v) for k, v in action_colors(a.actions).items()}
+    cmap = ListedColormap([colors[x] for x in a.actions])
     fig, axes = plt.subplots(len(pairs), 3, figsize=(12, 3.4 * len(pairs)), dpi=110, squeeze=False)
     for r, (fx, fy) in enumerate(pairs):
         gx, gy, pa_, pb = _grid(a, b, fx, fy, ranges, base)
@@ -248,7 +255,7 @@ def figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
             ax.set_xlabel(fx)
             ax.set_ylabel(fy)
         axes[r, 0].annotate(fixed, (0.01, 0.01), xycoords="axes fraction", fontsize=7)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=colors.get(x, "#444444")) for x in a.actions]
+    handles = [plt.Rectangle((0, 0), 1, 1, color=colors[x]) for x in a.actions]
     fig.legend(handles, a.actions, loc="upper center", ncol=len(a.actions), frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     return _save(fig, path)

@@ -106,9 +106,10 @@ class ForestPolicy:
         pass
 
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
-        x = np.asarray(obs, dtype=np.float64)[self.columns]
+        flat = np.asarray(obs, dtype=np.float32).reshape(-1)
+        x = flat.astype(np.float64)[self.columns]
         action = int(self.classes[int(self.forest.predict(x[None, :])[0])])
-        return action, self.qnet.q_values(obs)
+        return action, self.qnet.q_values(flat)
 
 
 DRIVING_KEYS = (
@@ -116,6 +117,7 @@ DRIVING_KEYS = (
     "collision_rate",
     "collisions",
     "mean_return",
+    "mean_return_by_reward",
     "mean_speed",
     "gap_p5",
     "gap_median",
@@ -131,6 +133,7 @@ def closed_loop(
     forest_npz: Path,
     model_zip: Path,
     columns: Sequence[int],
+    env_id: str,
     env_config: Mapping[str, Any],
     episodes: int,
     seed: int,
@@ -142,7 +145,9 @@ def closed_loop(
 
     from recorder.evaluate import EvalConfig, evaluate_policy, summarise
 
-    cfg = EvalConfig(episodes=episodes, seed=seed, workers=workers, env_config=dict(env_config))
+    cfg = EvalConfig(
+        episodes=episodes, seed=seed, workers=workers, env_config=dict(env_config), env_id=env_id
+    )
     factory = partial(ForestPolicy, str(forest_npz), str(model_zip), tuple(columns))
     forest = summarise(evaluate_policy(factory, cfg, progress=progress))
     dqn = summarise(evaluate_policy(str(model_zip), cfg, progress=progress))

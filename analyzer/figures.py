@@ -44,6 +44,12 @@ it afterwards) makes the same data give the same picture."""
 
 _LETTERS: Final[str] = string.ascii_lowercase
 
+MAX_DISPLAY: Final[int] = 14
+"""Fig. 4 shows every feature up to this many (exact SHAP's limit)."""
+
+TOP_K: Final[int] = 10
+"""Beyond :data:`MAX_DISPLAY`, Fig. 4 shows the top k and sums the rest into one bar."""
+
 
 # ----------------------------------------------------------------------------------------
 # plumbing
@@ -178,10 +184,11 @@ def fig4_importance(
     each feature for Q(action) as mean |SHAP| bars (top row) and every state's SHAP value
     coloured by the feature's value (bottom row).
 
-    All features are shown (``max_display`` = M), so a dummy feature that is 0 everywhere
-    (``ego_vy`` on one lane) appears with a 0 bar and a single column of dots at 0 rather
-    than being folded into "Sum of other features". Panels are lettered row by row: a-c are
-    the bars, d-f the beeswarms.
+    Up to :data:`MAX_DISPLAY` features every feature is shown, so a dummy feature that is
+    0 everywhere (``ego_vy`` on one lane) appears with a 0 bar and a single column of dots
+    at 0 rather than being folded into "Sum of other features"; beyond, the top
+    :data:`TOP_K` are shown and the rest summed into one bar. Panels are lettered row by
+    row: a-c are the bars, d-f the beeswarms (for three actions).
     """
     import shap
 
@@ -197,8 +204,11 @@ def fig4_importance(
 
     plt = _pyplot()
     k = len(actions)
+    shown = len(names) if len(names) <= MAX_DISPLAY else TOP_K + 1
+    width = 6.0 if k <= 3 else 4.8
+    height = max(9.0, 2.0 * (1.6 + 0.36 * shown))
     fig, axes = plt.subplots(
-        2, k, figsize=(6.0 * k, 9.0), dpi=DPI, squeeze=False, layout="constrained"
+        2, k, figsize=(width * k, height), dpi=DPI, squeeze=False, layout="constrained"
     )
     try:
         with _seeded_global_rng():
@@ -211,12 +221,12 @@ def fig4_importance(
                     feature_names=names,
                 )
                 top, bottom = axes[0, col], axes[1, col]
-                shap.plots.bar(exp, max_display=len(names), ax=top, show=False)
+                shap.plots.bar(exp, max_display=shown, ax=top, show=False)
                 top.set_xlabel(f"mean |SHAP value| of Q({action})", fontsize=12)
                 _panel_title(top, _LETTERS[col], f"Q({action}): mean |SHAP|")
 
                 shap.plots.beeswarm(
-                    exp, max_display=len(names), ax=bottom, show=False, plot_size=None, s=10
+                    exp, max_display=shown, ax=bottom, show=False, plot_size=None, s=10
                 )
                 label = f"SHAP value of Q({action})"
                 if base is not None:

@@ -6,8 +6,9 @@ as time slices on several threads. A ``.part`` file left by a killed recorder is
 by :mod:`recorder.reader`, which keeps every complete chunk (rerun's recovery also drops
 a last chunk whose index was cut off).
 
-Feature and action names come from each file's ``shapdrive`` metadata record, never
-from this package's constants: the file says what it holds.
+Feature and action names, units and ranges come from each file's ``shapdrive`` metadata
+record (:func:`recorder.reader.scenario_of`), never from a scenario's code: the file says
+what it holds, whatever env recorded it.
 """
 
 from __future__ import annotations
@@ -26,14 +27,22 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from recorder.reader import DriveFileError, find_drive_files, is_part, read_raw
+from recorder.reader import (
+    DriveFileError,
+    check_version,
+    find_drive_files,
+    is_part,
+    message_class,
+    read_raw,
+    scenario_of,
+)
+from recorder.scenario import ScenarioSpec
 from recorder.schema import (
     END_METADATA_NAME,
     EVENT_TOPIC,
     METADATA_NAME,
     MODEL_ATTACHMENT,
     SCENE_TOPIC,
-    SCHEMA_VERSION,
     STEP_TOPIC,
     message_classes,
     q_field,
@@ -73,6 +82,8 @@ class Dataset:
     warnings: list[str] = field(default_factory=list)
     scene: pa.Table | None = None
     """Vehicle boxes per step (:data:`SCENE_SCHEMA` plus ``drive``, ``step``)."""
+    spec: ScenarioSpec | None = None
+    """The recording's scenario: names, units, ranges, groups, env id and config."""
 
     def states(self) -> np.ndarray:
         """``(n, M)`` float64 feature matrix, in :attr:`features` order."""
@@ -126,11 +137,7 @@ def read_header(path: Path) -> tuple[dict[str, str], bytes | None, dict[str, Any
             f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file, but not one "
             "written by `shapdrive record`"
         )
-    if meta.get("schema_version") != SCHEMA_VERSION:
-        raise DriveFileError(
-            f"{path} has drive schema version {meta.get('schema_version')!r}; this shapdrive "
-            f"reads version {SCHEMA_VERSION!r}. Re-record it, or use the release that wrote it"
-        )
+    check_version(path, meta)
     end = None
     if not is_part(path):
         try:
@@ -183,7 +190,9 @@ def _batches(path: Path, topic: str, slices: int) -> list[pa.RecordBatch]:
     return parts
 
 
-def _read_rerun(path: Path, topic: str, schema_name: str, slices: int) -> pa.Table:
+def _read_rerun(
+    path: Path, topic: str, schema_name: str, slices: int, spec: ScenarioSpec
+) -> pa.Table:
     parts = _batches(path, topic, slices)
     table = _struct_table(parts, f"{schema_name}:message")
     if table.num_columns:
@@ -196,32 +205,36 @@ def _read_rerun(path: Path, topic: str, schema_name: str, slices: int) -> pa.Tab
             idx = table.column_names.index(name)
             values = pc.struct_field(table.column(name), "value").cast(pa.int32())
             table = table.set_column(idx, name, values)
+    schema = arrow_schema(topic, spec)
     if table.num_columns == 0:
-        return arrow_schema(topic).empty_table()
-    return table.select(arrow_schema(topic).names).cast(arrow_schema(topic))
+        return schema.empty_table()
+    return table.select(schema.names).cast(schema)
 
 
-def arrow_schema(topic: str) -> pa.Schema:
-    """The Arrow schema of a topic's table, from the protobuf descriptor (enums as int32)."""
-    cls = message_classes()[0 if topic == STEP_TOPIC else 1]
+def arrow_schema(topic: str, spec: ScenarioSpec) -> pa.Schema:
+    """The Arrow schema of a topic's table, from the protobuf descriptor of the
+    recording's names (enums as int32)."""
+    classes = message_classes(spec.feature_names, spec.actions, spec.reward_terms)
+    cls = classes[0 if topic == STEP_TOPIC else 1]
     return pa.schema(
         [pa.field("log_time", pa.int64(), nullable=False)]
         + [pa.field(f.name, _arrow_type(f), nullable=False) for f in cls.DESCRIPTOR.fields]
     )
 
 
-def _read_python(path: Path, topic: str, raw: Any = None) -> pa.Table:
-    """Decode with the protobuf classes; keeps every complete chunk of a truncated file."""
-    raw = raw if raw is not None else read_raw(path, topics=(topic,))
-    cls = message_classes()[0 if topic == STEP_TOPIC else 1]
-    fields = [f.name for f in cls.DESCRIPTOR.fields]
+def _read_python(path: Path, topic: str, raw: Any, spec: ScenarioSpec) -> pa.Table:
+    """Decode with the file's embedded schema; keeps every complete chunk of a truncated
+    file."""
+    schema = arrow_schema(topic, spec)
+    fields = [n for n in schema.names if n != "log_time"]
     cols: dict[str, list[Any]] = {f: [] for f in ("log_time", *fields)}
-    for log_time, data in raw.messages[topic]:
-        msg = cls.FromString(data)
-        cols["log_time"].append(log_time)
-        for f in fields:
-            cols[f].append(getattr(msg, f))
-    schema = arrow_schema(topic)
+    if raw.messages.get(topic):
+        cls = message_class(raw, topic)
+        for log_time, data in raw.messages[topic]:
+            msg = cls.FromString(data)
+            cols["log_time"].append(log_time)
+            for f in fields:
+                cols[f].append(getattr(msg, f))
     return pa.table({f: pa.array(cols[f], type=schema.field(f).type) for f in cols}, schema=schema)
 
 
@@ -340,6 +353,7 @@ def load(
         raise FileNotFoundError("no drive files given")
     step_tables, event_tables, scene_tables, sources, warnings = [], [], [], [], []
     first: tuple[dict[str, str], bytes | None] | None = None
+    first_spec: ScenarioSpec | None = None
     for path in paths:
         meta, model, end = read_header(path)
         if first is None:
@@ -349,21 +363,29 @@ def load(
                 f"{path} was recorded by model {meta['model_sha256'][:12]}, but "
                 f"{paths[0]} by {first[0]['model_sha256'][:12]}: analyze one model at a time"
             )
-        for key in ("features", "actions", "env_config"):
-            if meta[key] != first[0][key]:
+        spec = scenario_of(meta)
+        if first_spec is None:
+            first_spec = spec
+        for key, a, b in (
+            ("env id", spec.env_id, first_spec.env_id),
+            ("features", spec.feature_names, first_spec.feature_names),
+            ("actions", spec.actions, first_spec.actions),
+            ("env config", spec.env_config, first_spec.env_config),
+        ):
+            if a != b:
                 raise DriveFileError(f"{path} differs from {paths[0]} in its {key}")
         recovered = is_part(path)
         if recovered:
             raw = read_raw(path, topics=(STEP_TOPIC, EVENT_TOPIC, SCENE_TOPIC))
             steps, events = (
-                _read_python(path, STEP_TOPIC, raw),
-                _read_python(path, EVENT_TOPIC, raw),
+                _read_python(path, STEP_TOPIC, raw, spec),
+                _read_python(path, EVENT_TOPIC, raw, spec),
             )
             scene = _scene_python(path, raw)
         else:
             slices = workers if workers > 1 and _step_count(end) > SLICE_STEPS else 1
-            steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices)
-            events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1)
+            steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices, spec)
+            events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1, spec)
             scene = _scene_rerun(path, slices) if with_scene else SCENE_SCHEMA.empty_table()
         scene_tables.append(_attach_steps(scene, steps))
         if recovered:
@@ -379,10 +401,9 @@ def load(
         event_tables.append(events)
         if progress:
             progress(steps.num_rows)
-    assert first is not None
+    assert first is not None and first_spec is not None
     meta, model = first
-    features = tuple(json.loads(meta["features"]))
-    actions = tuple(json.loads(meta["actions"]))
+    features, actions = first_spec.feature_names, first_spec.actions
     if model is None:
         raise DriveFileError(f"{paths[0]} carries no model attachment ({MODEL_ATTACHMENT})")
     if hashlib.sha256(model).hexdigest() != meta["model_sha256"]:
@@ -419,11 +440,12 @@ def load(
         actions,
         model,
         meta["model_sha256"],
-        json.loads(meta["env_config"]),
+        first_spec.env_config,
         sources,
         events,
         warnings,
         scene,
+        first_spec,
     )
 
 

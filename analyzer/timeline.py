@@ -5,8 +5,10 @@ Everything is sent column-wise with ``send_columns`` (measured: a 10k-step drive
 under a second, against tens of seconds logged step by step) on two timelines: ``step``
 (policy steps) and ``sim_time`` (simulated seconds). The blueprint is saved with the data.
 
-Entity paths come from :mod:`recorder.names`: ``features/<feature>``, ``q/<Action>``,
-``shap/<Action>`` (bars over the features), ``shap/chosen`` (the bars of the action taken).
+Entity paths come from the analysis' names (its manifest): ``features/<feature>``,
+``q/<Action>``, ``shap/<Action>`` (bars over the features), ``shap/chosen`` (the bars of
+the action taken). Colours are fixed for the paper's and highway-env's action names and
+generated for any others, and for any number of features.
 """
 
 from __future__ import annotations
@@ -20,21 +22,10 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from analyzer.analyze import shap_column
+from analyzer.artefacts import q_column, shap_column
+from analyzer.colors import ROLE_COLORS, action_colors, palette
 from recorder.ids import validate_id
-from recorder.schema import q_field
 
-ROLE_COLORS = {"ego": (41, 121, 242), "leader": (242, 140, 26), "other": (150, 150, 150)}
-ACTION_COLORS = {"Slower": (214, 39, 40), "Idle": (127, 127, 127), "Faster": (44, 160, 44)}
-FEATURE_COLORS = [
-    (31, 119, 180),
-    (255, 127, 14),
-    (44, 160, 44),
-    (214, 39, 40),
-    (148, 103, 189),
-    (140, 86, 75),
-    (227, 119, 194),
-]
 APP_ID = "shapdrive"
 
 
@@ -101,13 +92,14 @@ def _color_column(colors: Sequence[tuple[int, int, int]]) -> Any:
 def blueprint(features: Sequence[str], actions: Sequence[str]) -> Any:
     import rerun.blueprint as rrb
 
-    bars = ", ".join(features)
+    bars = ", ".join(features) if len(features) <= 8 else f"{len(features)} features"
+    codes = ", ".join(f"{i} {a}" for i, a in enumerate(actions))
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(name="scene (top-down, m)", origin="scene"),
                 rrb.TimeSeriesView(name="Q-values", origin="q"),
-                rrb.TimeSeriesView(name="action (0 Slower, 1 Idle, 2 Faster)", origin="action"),
+                rrb.TimeSeriesView(name=f"action ({codes})", origin="action"),
                 row_shares=[2, 2, 1],
             ),
             rrb.Vertical(
@@ -139,11 +131,12 @@ def write_timeline(
     actions: Sequence[str],
     path: Path,
     recording_id: str,
+    units: Sequence[str] | None = None,
 ) -> Path:
     """Write ``drive``'s timeline to ``path`` (atomically) and return it.
 
     ``steps`` has the analyzer's ``steps.parquet`` columns; ``scene`` its ``scene.parquet``
-    rows (vehicle boxes per step), or None.
+    rows (vehicle boxes per step), or None; ``units`` label the feature series.
     """
     import pyarrow.compute as pc
     import rerun as rr
@@ -158,7 +151,7 @@ def write_timeline(
     t = d.column("t").to_numpy().astype(np.float64)
     idx = [rr.TimeColumn("step", sequence=step), rr.TimeColumn("sim_time", duration=t)]
     x = np.column_stack([d.column(f).to_numpy().astype(np.float64) for f in features])
-    q = np.column_stack([d.column(q_field(a)).to_numpy().astype(np.float64) for a in actions])
+    q = np.column_stack([d.column(q_column(a)).to_numpy().astype(np.float64) for a in actions])
     action = np.asarray(d.column("action").to_pylist())
     act_idx = np.array([list(actions).index(a) for a in action])
     phi = np.stack(
@@ -171,6 +164,9 @@ def write_timeline(
     surrogate = np.asarray(d.column("surrogate_action").to_pylist())
     disagree = surrogate != action
 
+    colors = action_colors(actions)
+    feature_colors = palette(len(features))
+    units = list(units) if units is not None else [""] * len(features)
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -179,9 +175,10 @@ def write_timeline(
     try:
         rec.save(tmp, default_blueprint=blueprint(features, actions))
         for j, f in enumerate(features):
+            label = f"{f} [{units[j]}]" if units[j] else f
             rec.log(
                 f"features/{f}",
-                rr.SeriesLines(colors=[FEATURE_COLORS[j % 7]], names=[f]),
+                rr.SeriesLines(colors=[feature_colors[j]], names=[label]),
                 static=True,
             )
             rec.send_columns(
@@ -190,7 +187,7 @@ def write_timeline(
         for k, a in enumerate(actions):
             rec.log(
                 f"q/{a}",
-                rr.SeriesLines(colors=[ACTION_COLORS.get(a, (0, 0, 0))], names=[f"Q({a})"]),
+                rr.SeriesLines(colors=[colors[a]], names=[f"Q({a})"]),
                 static=True,
             )
             rec.send_columns(f"q/{a}", indexes=idx, columns=rr.Scalars.columns(scalars=q[:, k]))
@@ -199,7 +196,7 @@ def write_timeline(
                 indexes=idx,
                 columns=[
                     _tensor_column(rr.BarChart.descriptor_values(), phi[:, k]),
-                    _color_column([ACTION_COLORS.get(a, (0, 0, 0))] * n),
+                    _color_column([colors[a]] * n),
                 ],
             )
         chosen = phi[np.arange(n), act_idx]
@@ -208,7 +205,7 @@ def write_timeline(
             indexes=idx,
             columns=[
                 _tensor_column(rr.BarChart.descriptor_values(), chosen),
-                _color_column([ACTION_COLORS.get(a, (0, 0, 0)) for a in action]),
+                _color_column([colors[a] for a in action]),
             ],
         )
         rec.log(
@@ -262,13 +259,7 @@ def write_timeline(
                 columns=rr.Scalars.columns(scalars=act_idx[rows].astype(float)),
             )
         if scene is not None and scene.num_rows:
-            _send_scene(
-                rec,
-                scene.filter(pc.equal(scene.column("drive"), drive)),
-                step,
-                t,
-                x[:, list(features).index("d")] if "d" in features else None,
-            )
+            _send_scene(rec, scene.filter(pc.equal(scene.column("drive"), drive)), step, t)
         rec.flush()
         rec.disconnect()
         os.replace(tmp, path)
@@ -278,10 +269,9 @@ def write_timeline(
     return path
 
 
-def _send_scene(
-    rec: Any, scene: pa.Table, step: np.ndarray, t: np.ndarray, gap: np.ndarray | None
-) -> None:
-    """Vehicle boxes per step, and the ego-to-leader gap as a labelled line."""
+def _send_scene(rec: Any, scene: pa.Table, step: np.ndarray, t: np.ndarray) -> None:
+    """Vehicle boxes per step, and the ego-to-leader gap (bumper to bumper along the
+    road) as a labelled line."""
     import rerun as rr
 
     scene = scene.sort_by([("step", "ascending"), ("vehicle", "ascending")])
@@ -318,7 +308,6 @@ def _send_scene(
     ):
         by_step.setdefault(int(s), {})[r] = (float(x), float(y), float(ln))
     g_steps, strips, labels = [], [], []
-    gap_of = dict(zip(step.tolist(), gap.tolist(), strict=True)) if gap is not None else {}
     for s in steps_with.tolist():
         cars = by_step.get(s, {})
         if "ego" in cars and "leader" in cars:
@@ -326,7 +315,7 @@ def _send_scene(
             lx, ly, ll = cars["leader"]
             g_steps.append(s)
             strips.append([[ex + el / 2, ey], [lx - ll / 2, ly]])
-            labels.append(f"d = {gap_of.get(s, lx - ll / 2 - ex - el / 2):.1f} m")
+            labels.append(f"gap {lx - ll / 2 - ex - el / 2:.1f} m")
     if g_steps:
         rec.send_columns(
             "scene/gap",
@@ -347,9 +336,12 @@ def write_all(
     actions: Sequence[str],
     folder: Path,
     analysis_id: str,
+    specs: Sequence[Any] | None = None,
 ) -> list[Path]:
-    """A timeline for every drive, ``folder/<drive>.rrd``."""
+    """A timeline for every drive, ``folder/<drive>.rrd``; ``specs`` (FeatureSpec) give
+    the units."""
     drives = sorted(set(steps.column("drive").to_pylist()))
+    units = [f.unit for f in specs] if specs is not None else None
     return [
         write_timeline(
             steps,
@@ -359,6 +351,7 @@ def write_all(
             actions,
             folder / f"{d}.rrd",
             recording_id=f"{analysis_id}-{d}",
+            units=units,
         )
         for d in drives
     ]

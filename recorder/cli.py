@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from recorder.names import REWARD_VARIANTS
+from recorder.reward import REWARD_VARIANTS
 
 
 def _progress(total: int, desc: str, unit: str):
@@ -23,9 +23,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     from recorder.train import TrainConfig, train
 
     cfg = TrainConfig(
-        reward=args.reward, total_timesteps=args.timesteps, seed=args.seed, n_envs=args.envs
+        reward=args.reward,
+        total_timesteps=args.timesteps,
+        seed=args.seed,
+        n_envs=args.envs,
+        env_id=args.env,
+        env_config=args.env_config or {},
     )
-    with _progress(cfg.total_timesteps, f"train {args.reward}", "step") as bar:
+    label = args.env + (f" {args.reward}" if args.reward else "")
+    with _progress(cfg.total_timesteps, f"train {label}", "step") as bar:
         result = train(cfg, args.out, progress=bar.update)
     print(
         f"model    {result.model}\nlog      {result.log_csv}\nfigure   {result.figure}\n"
@@ -55,18 +61,82 @@ def _env_override(text: str) -> tuple[str, object]:
         raise argparse.ArgumentTypeError(f"the value of {key} is not JSON: {value!r}") from None
 
 
+def _env_id(text: str) -> str:
+    if "=" in text:
+        raise argparse.ArgumentTypeError(
+            f"--env takes an env id (e.g. highway-fast-v0), got {text!r}; "
+            "set a config key with --set KEY=JSON or --env-config JSON"
+        )
+    return text
+
+
+def env_config_arg(text: str) -> dict:
+    """``--env-config``: a JSON object, or ``@file.json``."""
+    import json
+
+    source = text
+    if text.startswith("@"):
+        path = Path(text[1:])
+        try:
+            text = path.read_text()
+        except OSError as e:
+            raise argparse.ArgumentTypeError(f"cannot read {path}: {e.strerror or e}") from None
+        source = str(path)
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise argparse.ArgumentTypeError(f"--env-config {source!r} is not JSON: {e}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(
+            f"--env-config must be a JSON object of config keys, got {type(value).__name__}"
+        )
+    return value
+
+
+def _add_env_args(p: argparse.ArgumentParser, default: str | None, what: str) -> None:
+    p.add_argument(
+        "--env",
+        type=_env_id,
+        default=default,
+        metavar="ENV_ID",
+        help=f"gymnasium env id ({what})",
+    )
+    p.add_argument(
+        "--env-config",
+        type=env_config_arg,
+        metavar="JSON|@FILE",
+        help="env config: a JSON object, e.g. '{\"lanes_count\": 2}', or @file.json",
+    )
+    p.add_argument(
+        "--set",
+        type=_env_override,
+        action="append",
+        metavar="KEY=JSON",
+        help="set one env config key, e.g. other_speed_range=[12,18] (repeatable)",
+    )
+
+
+def _config(args: argparse.Namespace) -> dict:
+    return {**(args.env_config or {}), **dict(args.set or [])}
+
+
 def cmd_evaluate(args: argparse.Namespace) -> int:
     from recorder.evaluate import EvalConfig, evaluate_policy, markdown_table, summarise, to_json
     from recorder.policies import make_policy
 
-    env_config: dict = dict(args.env or {})
+    env_config = _config(args)
     if args.target_speeds:
-        from recorder.env import CarFollowingEnv
+        from recorder.scenario import default_config
 
-        action = CarFollowingEnv.default_config()["action"]
-        env_config["action"] = {**action, "target_speeds": args.target_speeds}
+        action = dict(default_config(args.env).get("action") or {})
+        env_config["action"] = {**action, **env_config.get("action", {})}
+        env_config["action"]["target_speeds"] = args.target_speeds
     cfg = EvalConfig(
-        episodes=args.episodes, seed=args.seed, workers=args.workers, env_config=env_config
+        episodes=args.episodes,
+        seed=args.seed,
+        workers=args.workers,
+        env_config=env_config,
+        env_id=args.env,
     )
     for spec in args.policy:  # fail before any work on a bad name or file
         make_policy(spec)
@@ -103,6 +173,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         epsilon=args.epsilon,
         name=args.name,
         overwrite=args.overwrite,
+        env_id=args.env,
+        env_config=_config(args),
     )
     with _progress(cfg.drives, "record", "drive") as bar:
         steps = [0]
@@ -139,15 +211,26 @@ def cmd_drives(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
-        help="train the DQN (Table I) on car-following-v0",
+        help="train the DQN (Table I) on car-following-v0 or another env",
         description="Train an SB3 DQN with the paper's Table I on both cores. "
         "Writes OUT (.zip), OUT.csv (training log) and OUT.png (Fig. 3).",
     )
     p.add_argument(
         "--reward",
         choices=REWARD_VARIANTS,
-        default="paper",
-        help="reward variant: Eq. 5 as published, or safe-gap (default: paper)",
+        default=None,
+        help="reward variant of shapdrive's envs: Eq. 5 as published, or safe-gap "
+        "(default: the env's; car-following-v0: paper, cut-in-v0: safe-gap)",
+    )
+    p.add_argument(
+        "--env",
+        type=_env_id,
+        default="car-following-v0",
+        metavar="ENV_ID",
+        help="env to train on (default car-following-v0; also cut-in-v0, highway-fast-v0, ...)",
+    )
+    p.add_argument(
+        "--env-config", type=env_config_arg, metavar="JSON|@FILE", help="env config (JSON)"
     )
     p.add_argument("--timesteps", type=int, default=50_000, help="env steps (Table I: 50000)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
@@ -177,13 +260,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="override the ego's target speeds, e.g. 20,25,30 (highway-env's default)",
     )
-    p.add_argument(
-        "--env",
-        type=_env_override,
-        action="append",
-        metavar="KEY=JSON",
-        help="override a car-following-v0 config key, e.g. other_speed_range=[12,18]",
-    )
+    _add_env_args(p, "car-following-v0", "default car-following-v0")
     p.add_argument("--json", help="write the figures as JSON here")
     p.add_argument("--markdown", help="write the table as Markdown here")
     p.set_defaults(func=cmd_evaluate)
@@ -193,9 +270,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="roll a DQN out and write each drive to MCAP",
         description="Record N seeded drives of a DQN into DIR, one MCAP file per "
         "worker session: states, Q-values, actions, rewards, the scene, the "
-        "model itself. Files are written as .part and renamed when complete.",
+        "model itself, and the names, units and ranges of every feature. Any SB3 DQN "
+        "on a gymnasium env with a flat Box observation and Discrete actions "
+        "(e.g. highway-env's quickstart: --env highway-fast-v0). Files are written as "
+        ".part and renamed when complete.",
     )
-    p.add_argument("--model", required=True, help="SB3 DQN .zip (shipped: data/models/*.zip)")
+    p.add_argument(
+        "--model",
+        required=True,
+        help="SB3 DQN .zip: shapdrive's (data/models/*.zip) or any DQN with an MlpPolicy",
+    )
+    _add_env_args(p, None, "required for a model not trained by `shapdrive train`")
     p.add_argument("--drives", type=int, default=40, help="drives to record (default 40)")
     p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     p.add_argument("--out", required=True, help="output folder")

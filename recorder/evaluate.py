@@ -4,8 +4,11 @@ Every policy gets the same episode seeds (:func:`recorder.seeding.episode_seeds`
 differences come from the driver, not the traffic. Metrics are over the states after
 each action (s_1 .. s_T), the states Eq. 4-5 reward.
 
-Returns are reported under both reward variants: the reward does not change the
-dynamics, so the same drive can be scored by Eq. 5 as published and by ``safe-gap``.
+Returns are reported under the env's own reward and, where the env can rescore a drive
+(car-following: the reward does not change the dynamics, so the same drive can be scored
+by Eq. 5 as published and by ``safe-gap``), under each variant. Speeds and gaps are
+measured on the road (:func:`recorder.road.ego_metrics`), so every highway-env env gets
+them, whatever its observation.
 """
 
 from __future__ import annotations
@@ -20,9 +23,9 @@ from typing import Any
 
 import numpy as np
 
-from recorder.names import ACTIONS, REWARD_VARIANTS
-from recorder.reward import RewardConfig, reward_terms, total_reward
 from recorder.seeding import episode_seeds
+
+DEFAULT_ENV = "car-following-v0"
 
 
 @dataclass(frozen=True)
@@ -36,7 +39,9 @@ class EvalConfig:
     workers: int = 2
     """Worker processes (this machine has 2 cores)."""
     env_config: Mapping[str, Any] = field(default_factory=dict)
-    """Overrides of the ``car-following-v0`` config, e.g. ``{"action": {...}}``."""
+    """Overrides of the env's config, e.g. ``{"action": {...}}``."""
+    env_id: str = DEFAULT_ENV
+    """The gymnasium env id (any registered highway-env env, or shapdrive's own)."""
 
 
 @dataclass
@@ -45,6 +50,7 @@ class EpisodeStats:
     length: int
     crashed: bool
     returns: dict[str, float]
+    """``own``: the env's reward; and the env's rescored variants, if it has any."""
     speeds: list[float]
     gaps: list[float]
     headways: list[float]
@@ -55,6 +61,7 @@ class EpisodeStats:
     """Steps whose action equals the argmax of the Q-values the policy reported."""
     judged: int = 0
     """Steps with both an action and Q-values (the denominator of agreement)."""
+    action_names: tuple[str, ...] = ()
 
 
 def _percentile(values: Sequence[float], q: float) -> float | None:
@@ -62,21 +69,26 @@ def _percentile(values: Sequence[float], q: float) -> float | None:
 
 
 def episode_stats(
-    steps: list[Any], seed: int, sensor_range: float, floor: bool, min_target: float | None
+    steps: list[Any],
+    seed: int,
+    floor: bool,
+    min_target: float | None,
+    rescore: Callable[..., dict[str, float]] | None = None,
+    action_names: tuple[str, ...] = (),
 ) -> EpisodeStats:
-    """Summarise one episode's steps (:class:`recorder.rollout.Step`)."""
-    cfgs = {v: RewardConfig(variant=v) for v in REWARD_VARIANTS}
-    returns = dict.fromkeys(REWARD_VARIANTS, 0.0)
+    """Summarise one episode's steps (:class:`recorder.rollout.Step`): speeds and gaps
+    after each action, headways ``gap / speed`` where the ego moves (> 0.5 m/s)."""
+    returns = {"own": float(sum(s.reward for s in steps))}
+    if rescore is not None:
+        returns.update(rescore([s.next_state for s in steps], [s.crashed for s in steps]))
     speeds, gaps, headways, actions = [], [], [], []
     for s in steps:
-        d, v = float(s.next_state[0]), float(s.next_state[1])
-        for name, cfg in cfgs.items():
-            returns[name] += total_reward(reward_terms(d, v, s.crashed, cfg), cfg)
-        speeds.append(v)
-        if d < sensor_range:
-            gaps.append(d)
-            if v > 0.5:
-                headways.append(d / v)
+        if s.speed is not None:
+            speeds.append(s.speed)
+        if s.gap is not None:
+            gaps.append(s.gap)
+            if s.speed is not None and s.speed > 0.5:
+                headways.append(s.gap / s.speed)
         if s.action is not None:
             actions.append(int(s.action))
     judged = [s for s in steps if s.action is not None and s.q is not None]
@@ -95,6 +107,7 @@ def episode_stats(
         min_target,
         agree,
         len(judged),
+        action_names,
     )
 
 
@@ -108,33 +121,35 @@ def run_episodes(
     seeds: Sequence[int],
     env_config: Mapping[str, Any],
     progress: Callable[[int], None] | None = None,
+    env_id: str = DEFAULT_ENV,
 ) -> list[EpisodeStats]:
     """Run ``policy_spec`` on each seed in this process."""
-    import gymnasium as gym
     import torch
 
-    import recorder  # noqa: F401  (registers the env)
-    from recorder.names import ENV_ID
-    from recorder.policies import make_policy
+    from recorder.policies import env_action_names, make_policy
     from recorder.rollout import rollout
+    from recorder.scenario import make_env
 
     torch.set_num_threads(1)
-    env = gym.make(ENV_ID, config=dict(env_config))
+    env = make_env(env_id, env_config)
     policy = make_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec()
     base = env.unwrapped
+    names = env_action_names(env)
+    rescore = getattr(base, "rescore", None)
     out = []
     for seed in seeds:
         steps = list(rollout(env, policy, seed))
-        ego = base.vehicle
+        ego = base.vehicle if hasattr(base, "vehicle") else None
         speeds = getattr(ego, "target_speeds", None)
         floor = speeds is not None and float(ego.target_speed) <= float(speeds[0]) + 1e-9
         out.append(
             episode_stats(
                 steps,
                 seed,
-                base.config["sensor_range"],
                 floor,
                 float(speeds[0]) if speeds is not None else None,
+                rescore,
+                names,
             )
         )
         if progress:
@@ -143,8 +158,9 @@ def run_episodes(
     return out
 
 
-def _chunk_worker(args: tuple[PolicySpec, list[int], dict]) -> list[EpisodeStats]:
-    return run_episodes(*args)
+def _chunk_worker(args: tuple[PolicySpec, list[int], dict, str]) -> list[EpisodeStats]:
+    spec, seeds, config, env_id = args
+    return run_episodes(spec, seeds, config, env_id=env_id)
 
 
 def evaluate_policy(
@@ -153,16 +169,15 @@ def evaluate_policy(
     """All episodes of one policy, in seed order, on ``cfg.workers`` processes."""
     seeds = episode_seeds(cfg.seed, cfg.episodes)
     if cfg.workers <= 1 or cfg.episodes < 4:
-        return run_episodes(policy_spec, seeds, cfg.env_config, progress)
+        return run_episodes(policy_spec, seeds, cfg.env_config, progress, cfg.env_id)
     n = cfg.workers
     chunks = [seeds[i::n] for i in range(n)]
     # Small chunks keep the bar moving; results are re-ordered by seed below.
     small = [c[j : j + 5] for c in chunks for j in range(0, len(c), 5)]
     results: dict[int, EpisodeStats] = {}
+    jobs = [(policy_spec, c, dict(cfg.env_config), cfg.env_id) for c in small]
     with ProcessPoolExecutor(n, mp_context=get_context("forkserver")) as pool:
-        for stats in pool.map(
-            _chunk_worker, [(policy_spec, c, dict(cfg.env_config)) for c in small]
-        ):
+        for stats in pool.map(_chunk_worker, jobs):
             for s in stats:
                 results[s.seed] = s
             if progress:
@@ -171,61 +186,79 @@ def evaluate_policy(
 
 
 def summarise(episodes: Sequence[EpisodeStats]) -> dict[str, Any]:
-    """The evaluation figures of one policy (JSON-ready)."""
+    """The evaluation figures of one policy (JSON-ready).
+
+    ``mean_return`` is under the env's own reward; ``mean_return_by_reward`` under each
+    variant the env can rescore a drive by (car-following's ``paper`` and ``safe-gap``).
+    """
     speeds = [v for e in episodes for v in e.speeds]
     gaps = [g for e in episodes for g in e.gaps]
     thw = [h for e in episodes for h in e.headways]
     acts = [a for e in episodes for a in e.actions]
+    names = episodes[0].action_names if episodes else ()
     n = len(episodes)
     crashes = sum(e.crashed for e in episodes)
-    out: dict[str, Any] = {
+    variants = [k for k in episodes[0].returns if k != "own"] if episodes else []
+    judged = sum(e.judged for e in episodes)
+    return {
         "episodes": n,
-        "mean_return": {
-            k: float(np.mean([e.returns[k] for e in episodes])) for k in REWARD_VARIANTS
-        },
+        "mean_return": float(np.mean([e.returns["own"] for e in episodes])),
+        "mean_return_by_reward": (
+            {k: float(np.mean([e.returns[k] for e in episodes])) for k in variants}
+            if variants
+            else None
+        ),
         "collisions": crashes,
         "collision_rate": crashes / n,
         "crashes_at_speed_floor": sum(e.crash_at_speed_floor for e in episodes),
         "mean_length": float(np.mean([e.length for e in episodes])),
-        "mean_speed": float(np.mean(speeds)),
+        "mean_speed": float(np.mean(speeds)) if speeds else None,
         "gap_p5": _percentile(gaps, 5),
         "gap_median": _percentile(gaps, 50),
         "thw_p5": _percentile(thw, 5),
         "thw_median": _percentile(thw, 50),
         "action_share": (
-            {a: acts.count(i) / len(acts) for i, a in enumerate(ACTIONS)} if acts else None
+            {a: acts.count(i) / len(acts) for i, a in enumerate(names)} if acts else None
         ),
         "crash_seeds": [e.seed for e in episodes if e.crashed],
-        "agreement": (
-            sum(e.agree for e in episodes) / sum(e.judged for e in episodes)
-            if sum(e.judged for e in episodes)
-            else None
-        ),
+        "agreement": sum(e.agree for e in episodes) / judged if judged else None,
     }
-    return out
 
 
 def markdown_table(results: Mapping[str, Mapping[str, Any]]) -> str:
-    """One row per policy."""
+    """One row per policy: the env's return, then one column per rescored variant."""
 
     def f(x: Any, nd: int = 2) -> str:
         return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
+    variants: list[str] = []
+    actions: list[str] = []
+    for r in results.values():
+        for v in r.get("mean_return_by_reward") or {}:
+            if v not in variants:
+                variants.append(v)
+        for a in r.get("action_share") or {}:
+            if a not in actions:
+                actions.append(a)
     head = (
-        "| policy | return (paper) | return (safe-gap) | collisions | mean speed m/s "
-        "| gap p5 / median m | THW p5 / median s | Slower / Idle / Faster |"
+        "| policy | return | "
+        + "".join(f"return ({v}) | " for v in variants)
+        + "collisions | mean speed m/s | gap p5 / median m | THW p5 / median s | "
+        + (" / ".join(actions) if actions else "actions")
+        + " |"
     )
-    rows = [head, "|" + " --- |" * 8]
+    rows = [head, "|" + " --- |" * (7 + len(variants))]
     for name, r in results.items():
         share = r["action_share"]
-        acts = " / ".join(f"{share[a]:.0%}" for a in ACTIONS) if share else "n/a"
-        ret = r["mean_return"]
+        acts = " / ".join(f"{share.get(a, 0.0):.0%}" for a in actions) if share else "n/a"
+        by = r.get("mean_return_by_reward") or {}
         crashes = f"{r['collisions']}/{r['episodes']} ({r['collision_rate']:.0%})"
         gap = f"{f(r['gap_p5'], 1)} / {f(r['gap_median'], 1)}"
         thw = f"{f(r['thw_p5'])} / {f(r['thw_median'])}"
         rows.append(
-            f"| {name} | {f(ret['paper'])} | {f(ret['safe-gap'])} | {crashes} "
-            f"| {f(r['mean_speed'])} | {gap} | {thw} | {acts} |"
+            f"| {name} | {f(r['mean_return'])} | "
+            + "".join(f"{f(by.get(v))} | " for v in variants)
+            + f"{crashes} | {f(r['mean_speed'])} | {gap} | {thw} | {acts} |"
         )
     return "\n".join(rows)
 

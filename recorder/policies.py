@@ -1,58 +1,81 @@
 """The drivers that :mod:`recorder.evaluate` and :mod:`recorder.record` put in the ego's seat.
 
-A policy maps the state [FEATURES] to an action index, and may return the Q-values it
-chose by. ``idm`` swaps the ego for highway-env's IDM controller, the rule-based anchor.
+A policy maps the flattened observation to an action index, and may return the Q-values
+it chose by. ``idm`` swaps the ego for highway-env's IDM controller (with MOBIL lane
+changes where the env's actions include lane changes), the rule-based anchor.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
-from recorder.names import ACTIONS, action_index
-
-CONSTANT_POLICIES = {"idle": "Idle", "slower": "Slower", "faster": "Faster"}
+CONSTANT_POLICIES = ("idle", "slower", "faster")
 BUILTIN_POLICIES = ("idm", "random", *CONSTANT_POLICIES)
 
 
 class Policy(Protocol):
     name: str
 
-    def reset(self, env: object, seed: int) -> None:
+    def reset(self, env: Any, seed: int) -> None:
         """Called after each ``env.reset``, with the episode's seed."""
 
     def act(self, obs: np.ndarray) -> tuple[int | None, np.ndarray | None]:
         """The action index (None if the policy ignores actions) and its Q-values, if any."""
 
 
-class DQNPolicy:
-    """Greedy on the Q-network: ``argmax_a Q(s, a)``, from one forward pass."""
+def env_action_names(env: Any) -> tuple[str, ...]:
+    """The env's action names, as the recorder names them (:mod:`recorder.scenario`)."""
+    from recorder.scenario import action_names
 
-    def __init__(self, path: str | Path) -> None:
+    base = env.unwrapped
+    hook = getattr(base, "scenario_actions", None)
+    return tuple(hook()) if hook else action_names(base, int(env.action_space.n))
+
+
+class DQNPolicy:
+    """Greedy on the Q-network: ``argmax_a Q(s, a)``, from one forward pass on the
+    flattened observation (stable-baselines3 flattens row-major, as here)."""
+
+    def __init__(self, path: str | Path, inputs: int | None = None, outputs: int | None = None):
         from recorder.qnet import load_qnet
 
-        self.model = load_qnet(path)
+        self.model = load_qnet(path, inputs=inputs, outputs=outputs, against="the env")
         self.name = Path(path).stem
 
-    def reset(self, env: object, seed: int) -> None:
-        pass
+    def reset(self, env: Any, seed: int) -> None:
+        from recorder.qnet import check_sizes
+
+        inputs, outputs = int(np.prod(env.observation_space.shape)), int(env.action_space.n)
+        env_id = env.spec.id if env.spec is not None else "the env"
+        check_sizes(self.model.qnet.sizes, inputs, outputs, env_id, self.model.path)
 
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
-        q = self.model.qnet.q_values(obs)
+        q = self.model.qnet.q_values(np.asarray(obs, dtype=np.float32).reshape(-1))
         return int(np.argmax(q)), q
 
 
 class ConstantPolicy:
-    def __init__(self, action: str) -> None:
-        self.action = action_index(action)
-        self.name = action.lower()
+    """Always the same action, found by name (case-insensitive) among the env's actions."""
 
-    def reset(self, env: object, seed: int) -> None:
-        pass
+    def __init__(self, action: str) -> None:
+        self.action_name = action
+        self.name = action.lower()
+        self.action: int | None = None
+
+    def reset(self, env: Any, seed: int) -> None:
+        names = [a.lower() for a in env_action_names(env)]
+        if self.action_name.lower() not in names:
+            raise ValueError(
+                f"policy {self.name!r}: the env has no action {self.action_name!r}; "
+                f"its actions are {list(env_action_names(env))}"
+            )
+        self.action = names.index(self.action_name.lower())
 
     def act(self, obs: np.ndarray) -> tuple[int, None]:
+        assert self.action is not None, "reset() first"
         return self.action, None
 
 
@@ -63,26 +86,29 @@ class RandomPolicy:
 
     def __init__(self) -> None:
         self.rng = np.random.default_rng(0)
+        self.n = 1
 
-    def reset(self, env: object, seed: int) -> None:
+    def reset(self, env: Any, seed: int) -> None:
         self.rng = np.random.default_rng([seed, 1])
+        self.n = int(env.action_space.n)
 
     def act(self, obs: np.ndarray) -> tuple[int, None]:
-        return int(self.rng.integers(len(ACTIONS))), None
+        return int(self.rng.integers(self.n)), None
 
 
 class IDMPolicy:
-    """highway-env's IDM drives the ego; the meta action it is sent is ignored."""
+    """highway-env's IDM drives the ego, with its MOBIL lane changes on where the env's
+    actions include lane changes; the meta action it is sent is ignored."""
 
     name = "idm"
 
-    def reset(self, env: object, seed: int) -> None:
+    def reset(self, env: Any, seed: int) -> None:
         from highway_env.vehicle.behavior import IDMVehicle
 
-        base = env.unwrapped  # type: ignore[attr-defined]
+        base = env.unwrapped
         old = base.vehicle
         idm = IDMVehicle.create_from(old)
-        idm.enable_lane_change = False
+        idm.enable_lane_change = bool(getattr(base.action_type, "lateral", False))
         base.road.vehicles[base.road.vehicles.index(old)] = idm
         base.vehicle = idm
 
@@ -98,7 +124,7 @@ def make_policy(spec: str) -> Policy:
     if key == "random":
         return RandomPolicy()
     if key in CONSTANT_POLICIES:
-        return ConstantPolicy(CONSTANT_POLICIES[key])
+        return ConstantPolicy(key)
     if spec.endswith(".zip") or Path(spec).exists():
         return DQNPolicy(spec)
     raise ValueError(

@@ -20,8 +20,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from recorder.names import ACTIONS, FEATURES
-
 _PREFIX = "q_net.q_net."
 
 
@@ -37,9 +35,9 @@ def affine(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 class QNetwork(nn.Module):
-    """The paper's 5x64x64x3 ReLU MLP (Table I): state [FEATURES] -> Q [ACTIONS]."""
+    """A ReLU MLP from M features to A Q-values; the paper's is 5x64x64x3 (Table I)."""
 
-    def __init__(self, sizes: tuple[int, ...] = (len(FEATURES), 64, 64, len(ACTIONS))) -> None:
+    def __init__(self, sizes: tuple[int, ...]) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         for i, (a, b) in enumerate(itertools.pairwise(sizes)):
@@ -57,7 +55,7 @@ class QNetwork(nn.Module):
 
     @torch.inference_mode()
     def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Q-values, float32, shape ``(..., n_actions)``, for float32 states ``(..., 5)``.
+        """Q-values, float32, shape ``(..., A)``, for float32 states ``(..., M)``.
 
         Batch-invariant (see :func:`affine`): a state gets the same bits alone or in a
         batch, in the recorder, the analyzer and the service. Equal to SB3's ``q_net``
@@ -91,6 +89,26 @@ class ModelFileError(ValueError):
     """The file is not an SB3 DQN zip with a ReLU MLP Q-network that shapdrive can load."""
 
 
+def check_sizes(
+    sizes: tuple[int, ...],
+    inputs: int | None,
+    outputs: int | None,
+    against: str,
+    path: str | Path,
+) -> None:
+    """Raise :class:`ModelFileError` naming both sides if the network's input or output
+    size differs from the expected one (None: not checked)."""
+    if (inputs is not None and sizes[0] != inputs) or (
+        outputs is not None and sizes[-1] != outputs
+    ):
+        raise ModelFileError(
+            f"the network in {path} maps {sizes[0]} inputs to {sizes[-1]} Q-values, but "
+            f"{against} has {inputs if inputs is not None else '?'} features and "
+            f"{outputs if outputs is not None else '?'} actions: this model was not trained "
+            "on it; pass the env (--env, --env-config) it was trained on"
+        )
+
+
 def sha256_file(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
@@ -99,10 +117,19 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def load_qnet(path: str | Path) -> LoadedModel:
+def load_qnet(
+    path: str | Path,
+    *,
+    inputs: int | None = None,
+    outputs: int | None = None,
+    against: str = "the caller",
+) -> LoadedModel:
     """Load the online Q-network of an SB3 DQN zip, safely.
 
-    Raises :class:`ModelFileError` with what is wrong and what to do.
+    ``inputs`` and ``outputs``, where given, are the sizes the caller expects (an env's
+    flattened observation and its number of actions, or an analysis' features and
+    actions); ``against`` names what they come from in the error. Raises
+    :class:`ModelFileError` with what is wrong and what to do.
     """
     path = Path(path)
     if not path.is_file():
@@ -140,17 +167,19 @@ def load_qnet(path: str | Path) -> LoadedModel:
     if "ReLU" not in activation:
         raise ModelFileError(f"{path} uses activation {activation}; shapdrive needs a ReLU MLP")
 
+    extractor = [k for k in state if k.startswith("q_net.features_extractor.")]
+    if extractor:
+        raise ModelFileError(
+            f"{path} has a feature extractor with weights ({extractor[0]}, e.g. a CnnPolicy); "
+            "shapdrive explains an MlpPolicy, whose inputs are the flattened observation"
+        )
     weights = sorted(k for k in state if k.startswith(_PREFIX) and k.endswith(".weight"))
     if not weights:
         raise ModelFileError(f"{path} has no q_net weights; is it a DQN with an MlpPolicy?")
     weights.sort(key=lambda k: int(k[len(_PREFIX) :].split(".")[0]))
     shapes = [tuple(state[k].shape) for k in weights]
     sizes = (shapes[0][1], *(s[0] for s in shapes))
-    if sizes[0] != len(FEATURES) or sizes[-1] != len(ACTIONS):
-        raise ModelFileError(
-            f"{path} maps {sizes[0]} inputs to {sizes[-1]} outputs; shapdrive needs "
-            f"{len(FEATURES)} features {list(FEATURES)} -> {len(ACTIONS)} actions {list(ACTIONS)}"
-        )
+    check_sizes(sizes, inputs, outputs, against, path)
     qnet = QNetwork(sizes)
     ours = {k[len("q_net.") :]: v for k, v in state.items() if k.startswith(_PREFIX)}
     try:

@@ -19,13 +19,15 @@ from mcap.exceptions import McapError
 from mcap.records import Attachment, Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
+from recorder.scenario import ScenarioSpec
 from recorder.schema import (
     END_METADATA_NAME,
     EVENT_TOPIC,
     METADATA_NAME,
     MODEL_ATTACHMENT,
-    SCHEMA_VERSION,
+    READABLE_VERSIONS,
     STEP_TOPIC,
+    classes_from_schema,
 )
 from recorder.writer import PART_SUFFIX
 
@@ -48,6 +50,8 @@ class RawSession:
     truncated: bool
     recovered: bool
     extra: dict[str, Any] = field(default_factory=dict)
+    schemas: dict[str, tuple[str, bytes]] = field(default_factory=dict)
+    """``{topic: (schema name, FileDescriptorSet bytes)}``, as embedded in the file."""
 
 
 def is_part(path: Path) -> bool:
@@ -59,8 +63,8 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
-    channels: dict[int, str] = {}
-    schemas: dict[int, str] = {}
+    channels: dict[int, tuple[str, int]] = {}
+    schemas: dict[int, tuple[str, bytes]] = {}
     meta: dict[str, str] | None = None
     end: dict[str, Any] | None = None
     model: bytes | None = None
@@ -70,13 +74,13 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
         try:
             for rec in StreamReader(f, validate_crcs=False).records:
                 if isinstance(rec, Message):
-                    topic = channels.get(rec.channel_id)
+                    topic = channels.get(rec.channel_id, ("", 0))[0]
                     if topic in messages:
                         messages[topic].append((rec.log_time, rec.data))
                 elif isinstance(rec, Channel):
-                    channels[rec.id] = rec.topic
+                    channels[rec.id] = (rec.topic, rec.schema_id)
                 elif isinstance(rec, Schema):
-                    schemas[rec.id] = rec.name
+                    schemas[rec.id] = (rec.name, bytes(rec.data))
                 elif isinstance(rec, Metadata):
                     if rec.name == METADATA_NAME:
                         meta = dict(rec.metadata)
@@ -99,12 +103,7 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
             f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file, but not one "
             "written by `shapdrive record`"
         )
-    version = meta.get("schema_version")
-    if version != SCHEMA_VERSION:
-        raise DriveFileError(
-            f"{path} has drive schema version {version!r}; this shapdrive reads version "
-            f"{SCHEMA_VERSION!r}. Re-record it, or use the shapdrive release that wrote it"
-        )
+    check_version(path, meta)
     return RawSession(
         path,
         meta,
@@ -113,7 +112,42 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
         messages,
         truncated or end is None,
         recovered=is_part(path) or truncated,
+        schemas={t: schemas[s] for t, s in channels.values() if s in schemas},
     )
+
+
+def check_version(path: Path, meta: dict[str, str]) -> None:
+    """Raise :class:`DriveFileError` for a schema version this release cannot read."""
+    version = meta.get("schema_version")
+    if version not in READABLE_VERSIONS:
+        raise DriveFileError(
+            f"{path} has drive schema version {version!r}; this shapdrive reads versions "
+            f"{list(READABLE_VERSIONS)}. Re-record it, or use the shapdrive release that wrote it"
+        )
+
+
+def scenario_of(meta: dict[str, str]) -> ScenarioSpec:
+    """The recording's scenario, from its metadata record.
+
+    Version-1 files (car-following only) name their features and actions but carry no
+    units or ranges: those are completed from car-following's own description, with the
+    sensor range of the recorded config.
+    """
+    if meta.get("schema_version") == "1":
+        from recorder.envs.car_following import feature_specs
+
+        config = json.loads(meta["env_config"])
+        specs = feature_specs(float(config.get("sensor_range", 100.0)))
+        if [f.name for f in specs] != json.loads(meta["features"]):
+            raise DriveFileError("a version-1 file with features other than car-following's")
+        meta = {
+            **meta,
+            "feature_specs": json.dumps([f.to_dict() for f in specs]),
+            "observation": json.dumps({"type": "car-following", "shape": [len(specs)]}),
+            "dt": repr(1.0 / float(config.get("policy_frequency", 1))),
+            "scene": "true",
+        }
+    return ScenarioSpec.from_metadata(meta)
 
 
 @dataclass(frozen=True)
@@ -140,10 +174,17 @@ class SessionSummary:
         return sum(d.steps for d in self.drives)
 
 
-def decode(raw: RawSession, topic: str) -> Iterator[Any]:
-    from recorder.schema import message_classes
+def message_class(raw: RawSession, topic: str) -> type:
+    """The topic's message class, from the schema the file embeds."""
+    if topic not in raw.schemas:
+        raise DriveFileError(f"{raw.path} has no schema for {topic}")
+    return classes_from_schema(*raw.schemas[topic])
 
-    cls = message_classes()[0 if topic == STEP_TOPIC else 1]
+
+def decode(raw: RawSession, topic: str) -> Iterator[Any]:
+    if not raw.messages.get(topic):
+        return
+    cls = message_class(raw, topic)
     for _, data in raw.messages[topic]:
         yield cls.FromString(data)
 
@@ -189,7 +230,7 @@ def find_drive_files(inputs: list[str | Path]) -> list[Path]:
             found = sorted([*p.glob("*.mcap"), *p.glob("*.mcap" + PART_SUFFIX)])
             if not found:
                 raise FileNotFoundError(
-                    f"{p} holds no .mcap files; record some with `shapdrive record --out {{p}}`"
+                    f"{p} holds no .mcap files; record some with `shapdrive record --out {p}`"
                 )
             out.extend(found)
         elif p.is_file():

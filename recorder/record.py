@@ -20,7 +20,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any, Protocol
 
-from recorder.names import ACTIONS, ENV_ID, FEATURES, REWARD_TERMS
+from recorder.scenario import ScenarioSpec
 from recorder.schema import SCHEMA_VERSION, q_field
 from recorder.seeding import episode_seeds
 
@@ -35,7 +35,7 @@ class RecordConfig:
     """What to record. Not in the paper; it used 1000 recorded steps (Sec. IV)."""
 
     model: Path
-    """SB3 DQN zip written by ``shapdrive train``."""
+    """SB3 DQN zip: written by ``shapdrive train``, or any SB3 DQN with an MlpPolicy."""
     out: Path
     """Output folder; one ``<session>.mcap`` per worker."""
     drives: int = 40
@@ -49,7 +49,11 @@ class RecordConfig:
     name: str | None = None
     """Session file stem; default ``<sha8>-s<seed>``, with ``-w<k>`` per worker if K > 1."""
     env_config: Mapping[str, Any] = field(default_factory=dict)
-    """Overrides of the env config the model was trained in."""
+    """Overrides of the env config the model was trained in (shapdrive's models), or the
+    config of ``env_id`` (any other model)."""
+    env_id: str | None = None
+    """The gymnasium env to drive; None: the one the model's zip names (shapdrive's own
+    models carry it in ``shapdrive.json``)."""
     flush_steps: int = 200
     """Steps per chunk at most; bounds what a SIGKILL can lose (about 0.7 s of recording)."""
     overwrite: bool = False
@@ -80,6 +84,7 @@ class SessionTask:
     metadata: dict[str, str]
     epsilon: float
     flush_steps: int
+    env_id: str = "car-following-v0"
 
 
 @dataclass(frozen=True)
@@ -246,17 +251,14 @@ def package_versions() -> dict[str, str]:
 
 
 def session_metadata(
-    cfg: RecordConfig, env_config: Mapping[str, Any], sha256: str, session: str
+    cfg: RecordConfig, spec: ScenarioSpec, sha256: str, session: str
 ) -> dict[str, str]:
-    """The ``shapdrive`` MCAP metadata record: what was driven, by which model, how."""
+    """The ``shapdrive`` MCAP metadata record: what was driven, by which model, how, and
+    what every field of the step messages means (names, units, ranges)."""
     return {
         "schema_version": SCHEMA_VERSION,
-        "features": json.dumps(list(FEATURES)),
-        "actions": json.dumps(list(ACTIONS)),
-        "reward_terms": json.dumps(list(REWARD_TERMS)),
-        "env_id": ENV_ID,
-        "env_config": json.dumps(env_config, sort_keys=True),
-        "reward": str(env_config.get("reward", "paper")),
+        **spec.to_metadata(),
+        "reward": str(spec.env_config.get("reward", "env")),
         "seed": str(cfg.seed),
         "drives_total": str(cfg.drives),
         "epsilon": repr(cfg.epsilon),
@@ -268,19 +270,60 @@ def session_metadata(
     }
 
 
+def resolve_env(
+    model_meta: Mapping[str, Any], env_id: str | None, overrides: Mapping[str, Any]
+) -> tuple[str, dict[str, Any]]:
+    """The env id and config to drive a model in.
+
+    A model that ``shapdrive train`` wrote names its env and config; ``overrides`` refine
+    that config. Any other model needs ``env_id``, and ``overrides`` are its config.
+    """
+    own = model_meta.get("env_id")
+    if env_id is None:
+        if own is None:
+            raise ValueError(
+                "this model was not trained by `shapdrive train`, so its zip does not say "
+                "which env it drove: pass --env ENV_ID (and --env-config for its config, "
+                "e.g. --env highway-fast-v0)"
+            )
+        env_id = str(own)
+    base = dict(model_meta.get("env_config", {})) if env_id == own else {}
+    return env_id, {**base, **dict(overrides)}
+
+
+def describe_env(env_id: str, config: Mapping[str, Any]) -> ScenarioSpec:
+    """Build the env once (validating id, config and spaces) and name its data. The
+    config recorded is the env's full resolved config (highway-env), or the keyword
+    arguments given (other envs)."""
+    from dataclasses import replace
+
+    from recorder.scenario import describe, make_env, takes_config
+
+    env = make_env(env_id, config)
+    try:
+        env.reset(seed=0)
+        spec = describe(env, env_id)
+    finally:
+        env.close()
+    return spec if takes_config(env_id) else replace(spec, env_config=dict(config))
+
+
 def plan(cfg: RecordConfig) -> list[SessionTask]:
     """Check the inputs and the output folder, and split the drives into sessions."""
-    from recorder.env import CarFollowingEnv
+    import math
+
     from recorder.qnet import load_qnet
 
     model = load_qnet(cfg.model)
-    env_config = {
-        **CarFollowingEnv.default_config(),
-        **model.meta.get("env_config", {}),
-        **dict(cfg.env_config),
-    }
-    env_config = {k: env_config[k] for k in sorted(env_config)}
-    CarFollowingEnv(config=env_config).close()  # validate here, not in a worker
+    env_id, config = resolve_env(model.meta, cfg.env_id, cfg.env_config)
+    spec = describe_env(env_id, config)  # validate here, not in a worker
+    load_qnet(
+        cfg.model,
+        inputs=math.prod(spec.observation["shape"]),
+        outputs=len(spec.actions),
+        against=f"env {env_id}",
+    )
+    env_config = {k: spec.env_config[k] for k in sorted(spec.env_config)}
     out = Path(cfg.out)
     _check_writable(out)
     sha8 = model.sha256[:8]
@@ -304,9 +347,10 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
                 drive_seeds=tuple(seeds[i] for i in idx),
                 drive_ids=tuple(f"{sha8}-{cfg.seed}-{i:04d}" for i in idx),
                 env_config=env_config,
-                metadata=session_metadata(cfg, env_config, model.sha256, session),
+                metadata=session_metadata(cfg, spec, model.sha256, session),
                 epsilon=cfg.epsilon,
                 flush_steps=cfg.flush_steps,
+                env_id=env_id,
             )
         )
     return tasks
@@ -327,13 +371,12 @@ def _check_writable(out: Path) -> None:
 
 def record_session(task: SessionTask) -> SessionResult:
     """Record one session's drives into ``task.path``; runs in a worker process."""
-    import gymnasium as gym
     import numpy as np
     import torch
 
-    import recorder  # noqa: F401  (registers the env)
     from recorder.policies import DQNPolicy
     from recorder.rollout import rollout
+    from recorder.scenario import identifier, make_env
     from recorder.scene import scene_update, snapshot
     from recorder.schema import message_classes
     from recorder.writer import DriveFileWriter
@@ -345,10 +388,13 @@ def record_session(task: SessionTask) -> SessionResult:
         stopping["flag"] = True
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
-    Step, Event = message_classes()
+    spec = ScenarioSpec.from_metadata(task.metadata)
+    features, actions, terms = spec.feature_names, spec.actions, spec.reward_terms
+    Step, Event = message_classes(features, actions, terms)
     policy = DQNPolicy(task.model)
-    env = gym.make(ENV_ID, config=task.env_config)
-    dt_ns = round(1e9 / task.env_config["policy_frequency"])
+    env = make_env(task.env_id, task.env_config)
+    dt_ns = round(1e9 * spec.dt)
+    capture = snapshot if spec.scene else None
     clock = 0
     steps_total = drives_done = 0
     status = "complete"
@@ -368,7 +414,9 @@ def record_session(task: SessionTask) -> SessionResult:
                     break
                 w.event(Event(drive=drive, kind=0, index=index, seed=seed, t=0.0), clock)
                 ret, last, n = 0.0, None, 0
-                for s in rollout(env, policy, seed, epsilon=task.epsilon, capture=snapshot):
+                for s in rollout(
+                    env, policy, seed, epsilon=task.epsilon, capture=capture, dt=spec.dt
+                ):
                     t_ns = clock + round(s.t * 1e9)
                     msg = Step(
                         drive=drive,
@@ -381,13 +429,15 @@ def record_session(task: SessionTask) -> SessionResult:
                         terminated=s.terminated,
                         truncated=s.truncated,
                     )
-                    for name, value in zip(FEATURES, s.state.tolist(), strict=True):
+                    for name, value in zip(features, s.state.tolist(), strict=True):
                         setattr(msg, name, value)
-                    for a, value in zip(ACTIONS, s.q.tolist(), strict=True):
+                    for a, value in zip(actions, s.q.tolist(), strict=True):
                         setattr(msg, q_field(a), value)
-                    for term in REWARD_TERMS:
-                        setattr(msg, term, s.terms[term])
-                    w.step(msg, scene_update(s.scene, t_ns), t_ns)
+                    named = {identifier(k, "r"): v for k, v in s.terms.items()}
+                    for term in terms:
+                        setattr(msg, term, named.get(term, 0.0))
+                    scene = scene_update(s.scene, t_ns) if s.scene is not None else None
+                    w.step(msg, scene, t_ns)
                     ret += s.reward
                     last, n = s, n + 1
                     if stop_requested():
@@ -410,7 +460,7 @@ def record_session(task: SessionTask) -> SessionResult:
                     length=n,
                     episode_return=ret,
                 )
-                for name, value in zip(FEATURES, np.asarray(last.next_state).tolist(), strict=True):
+                for name, value in zip(features, np.asarray(last.next_state).tolist(), strict=True):
                     setattr(end, f"final_{name}", value)
                 w.event(end, clock + round(end_t * 1e9))
                 clock += round(end_t * 1e9) + DRIVE_GAP_NS

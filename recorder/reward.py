@@ -8,6 +8,10 @@
 
 The ``safe-gap`` variant applies Eq. 5b to every gap ``0 <= d < 10`` m: as published,
 gaps under 5 m go unpenalised and a DQN trained on it learns to tailgate there.
+
+``cut-in-v0`` adds a fourth term in the same spirit, ``r_l = -1`` for a lane-change
+action (else 0), weighted by ``w_lane``: a lane change is a manoeuvre with a cost, so the
+policy changes lanes only when the other terms gain from it.
 """
 
 from __future__ import annotations
@@ -16,7 +20,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from recorder.names import REWARD_TERMS, REWARD_VARIANTS
+REWARD_TERMS: tuple[str, ...] = ("r_c", "r_d", "r_v")
+"""The terms of Eq. 5: collision, distance and speed."""
+
+REWARD_VARIANTS: tuple[str, ...] = ("paper", "safe-gap")
+"""``paper`` is Eq. 5b as published (gaps under 5 m go unpenalised); ``safe-gap``
+penalises every gap ``0 <= d < 10``."""
 
 
 @dataclass(frozen=True)
@@ -31,6 +40,8 @@ class RewardConfig:
     """Weight of r_d in Eq. 4."""
     w_speed: float = 0.16
     """Weight of r_v in Eq. 4."""
+    w_lane: float = 0.0
+    """Weight of the lane-change term r_l; not in the paper (0), cut-in-v0's default 0.05."""
     gap_range: tuple[float, float] = (5.0, 10.0)
     """Eq. 5b's open gap interval [m]; ``safe-gap`` replaces its lower end by a closed 0."""
     speed_range: tuple[float, float] = (15.0, 30.0)
@@ -56,6 +67,7 @@ class RewardConfig:
             w_collision=float(w["collision"]),
             w_distance=float(w["distance"]),
             w_speed=float(w["speed"]),
+            w_lane=float(w.get("lane_change", 0.0)),
             gap_range=(float(config["gap_range"][0]), float(config["gap_range"][1])),
             speed_range=(float(config["speed_range"][0]), float(config["speed_range"][1])),
         )
@@ -79,14 +91,22 @@ def speed_term(v: float, cfg: RewardConfig) -> float:
     return (v - lo) / (hi - lo) if lo < v < hi else 0.0
 
 
+def lane_term(lane_change: bool) -> float:
+    """cut-in-v0's r_l: -1 for a lane-change action, else 0."""
+    return -1.0 if lane_change else 0.0
+
+
 def reward_terms(d: float, v: float, crashed: bool, cfg: RewardConfig) -> dict[str, float]:
-    """The three terms of Eq. 5, keyed by :data:`recorder.names.REWARD_TERMS`."""
+    """The three terms of Eq. 5, keyed by :data:`REWARD_TERMS`."""
     values = (collision_term(crashed), distance_term(d, cfg), speed_term(v, cfg))
     return dict(zip(REWARD_TERMS, values, strict=True))
 
 
 def total_reward(terms: Mapping[str, float], cfg: RewardConfig) -> float:
-    """Eq. 4: the weighted sum of the terms."""
+    """Eq. 4: the weighted sum of the terms (with ``w_lane r_l`` where there is an r_l)."""
     return (
-        cfg.w_collision * terms["r_c"] + cfg.w_distance * terms["r_d"] + cfg.w_speed * terms["r_v"]
+        cfg.w_collision * terms["r_c"]
+        + cfg.w_distance * terms["r_d"]
+        + cfg.w_speed * terms["r_v"]
+        + cfg.w_lane * terms.get("r_l", 0.0)
     )

@@ -8,17 +8,18 @@ from typing import Any
 
 import numpy as np
 
-from recorder.names import ACTIONS
-from recorder.policies import Policy
+from recorder.road import ego_metrics
 
 
 @dataclass(frozen=True)
 class Step:
     """One policy step: the state the policy saw, what it did and what followed.
 
-    ``state`` is the decision state s_t [FEATURES]; ``q`` its Q-values (None if the
-    policy has none); ``action`` the action sent (None for IDM); ``reward`` and
-    ``terms`` Eq. 4-5 on ``next_state`` s_{t+1}; ``t`` the simulation time of s_t [s].
+    ``state`` is the decision state s_t, flattened (float32); ``q`` its Q-values (None if
+    the policy has none); ``action`` the action sent (None for IDM); ``reward`` and
+    ``terms`` the env's reward on ``next_state`` s_{t+1}; ``t`` the simulation time of
+    s_t [s]; ``speed`` [m/s] and ``gap`` [m] the ego's speed along its lane and its gap to
+    the leader after the step (None without a highway-env road, or with no leader).
     """
 
     index: int
@@ -34,21 +35,35 @@ class Step:
     truncated: bool
     next_state: np.ndarray
     scene: Any = None
+    speed: float | None = None
+    gap: float | None = None
+
+
+def _idle(base: Any) -> int:
+    """The action sent for a policy that ignores actions (IDM): IDLE where it exists."""
+    indexes = getattr(getattr(base, "action_type", None), "actions_indexes", None) or {}
+    return int(indexes.get("IDLE", 0))
+
+
+def _flat(obs: Any) -> np.ndarray:
+    return np.asarray(obs, dtype=np.float32).reshape(-1)
 
 
 def rollout(
     env: Any,
-    policy: Policy,
+    policy: Any,
     seed: int,
     *,
     epsilon: float = 0.0,
     capture: Callable[[Any], Any] | None = None,
+    dt: float = 1.0,
 ) -> Iterator[Step]:
     """Run one episode from ``env.reset(seed=seed)`` and yield each step.
 
     With ``epsilon > 0`` a random action replaces the policy's at that rate, from a
     generator seeded by ``seed``; ``Step.greedy`` tells which. ``capture(env)`` is called
-    at each decision state, and its result is stored in ``Step.scene``.
+    at each decision state, and its result is stored in ``Step.scene``. ``t`` is the
+    env's own clock where it has one (highway-env), else ``index * dt``.
     """
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
@@ -56,34 +71,43 @@ def rollout(
     obs, _ = env.reset(seed=seed)
     policy.reset(env, seed)
     base = env.unwrapped
-    dt = 1.0 / base.config["policy_frequency"]
+    clock = hasattr(base, "time") and isinstance(getattr(base, "config", None), dict)
+    if clock:
+        dt = 1.0 / base.config["policy_frequency"]
+    n_actions = int(env.action_space.n)
+    idle = _idle(base)
     index = 0
     while True:
-        t = float(base.time)
+        t = float(base.time) if clock else index * dt
         scene = capture(base) if capture else None
-        action, q = policy.act(obs)
+        state = _flat(obs)
+        action, q = policy.act(state)
         greedy = True
         if epsilon > 0.0 and rng.random() < epsilon:
-            action, greedy = int(rng.integers(len(ACTIONS))), False
-        sent = 1 if action is None else action
+            action, greedy = int(rng.integers(n_actions)), False
+        sent = idle if action is None else action
         next_obs, reward, terminated, truncated, info = env.step(sent)
+        speed, gap = ego_metrics(base)
         yield Step(
             index=index,
             t=t,
-            state=obs,
+            state=state,
             q=q,
             action=action,
             greedy=greedy,
             reward=float(reward),
-            terms=dict(info["rewards"]),
-            crashed=bool(info["crashed"]),
+            terms={k: float(v) for k, v in (info.get("rewards") or {}).items()},
+            crashed=bool(info.get("crashed", False)),
             terminated=bool(terminated),
             truncated=bool(truncated),
-            next_state=next_obs,
+            next_state=_flat(next_obs),
             scene=scene,
+            speed=speed,
+            gap=gap,
         )
         index += 1
         obs = next_obs
         if terminated or truncated:
             return
-        assert abs(base.time - (t + dt)) < 1e-6
+        if clock:
+            assert abs(base.time - (t + dt)) < 1e-6

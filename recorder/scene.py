@@ -36,12 +36,13 @@ class VehicleState:
 
 
 def snapshot(env: Any) -> tuple[VehicleState, ...]:
-    """All vehicles on the road; the ego first, then the leader the ego observes, if any."""
-    from recorder.env import leader_state
+    """All vehicles on the road; the ego first, then its leader (the nearest vehicle ahead
+    in its lane, within the sensor range), if any."""
+    from recorder.road import leader_state, sensor_range
 
     base = getattr(env, "unwrapped", env)
     ego = base.vehicle
-    _, _, leader = leader_state(base, base.config["sensor_range"])
+    _, _, leader = leader_state(base, sensor_range(base))
     out = []
     others = 0
     for v in base.road.vehicles:

@@ -20,7 +20,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from recorder.names import REWARD_VARIANTS
+from recorder.reward import REWARD_VARIANTS
 
 log = logging.getLogger(__name__)
 
@@ -31,8 +31,9 @@ TRAINING_LOG_COLUMNS = ("episode", "timesteps", "return", "length", "collision")
 class TrainConfig:
     """DQN hyperparameters. Defaults cite Table I or say "not in the paper"."""
 
-    reward: str = "paper"
-    """Reward variant of the env: ``paper`` (Eq. 5) or ``safe-gap``."""
+    reward: str | None = "paper"
+    """Reward variant of shapdrive's envs: ``paper`` (Eq. 5) or ``safe-gap``; None keeps
+    the env's default (and is the only choice for envs without variants)."""
     total_timesteps: int = 50_000
     """Table I: 50,000 env steps (summed over the vectorised envs)."""
     seed: int = 0
@@ -69,10 +70,12 @@ class TrainConfig:
     n_envs: int = 2
     """Not in the paper: vectorised envs, one per core."""
     env_config: Mapping[str, Any] = field(default_factory=dict)
-    """Extra ``car-following-v0`` config (``reward`` is set from :attr:`reward`)."""
+    """Extra env config (``reward`` is set from :attr:`reward`)."""
+    env_id: str = "car-following-v0"
+    """The gymnasium env to train on (shapdrive's, or any highway-env env)."""
 
     def __post_init__(self) -> None:
-        if self.reward not in REWARD_VARIANTS:
+        if self.reward is not None and self.reward not in REWARD_VARIANTS:
             raise ValueError(
                 f"unknown reward {self.reward!r}; choose one of {list(REWARD_VARIANTS)}"
             )
@@ -82,7 +85,8 @@ class TrainConfig:
             raise ValueError(f"n_envs must be >= 1, got {self.n_envs}")
 
     def full_env_config(self) -> dict[str, Any]:
-        return {**dict(self.env_config), "reward": self.reward}
+        extra = {} if self.reward is None else {"reward": self.reward}
+        return {**dict(self.env_config), **extra}
 
 
 @dataclass(frozen=True)
@@ -94,10 +98,10 @@ class TrainResult:
     episodes: int
 
 
-def _make_env(config: dict[str, Any]) -> Any:
-    from recorder.env import CarFollowingEnv
+def _make_env(env_id: str, config: dict[str, Any]) -> Any:
+    from recorder.scenario import make_env
 
-    return CarFollowingEnv(config=config)
+    return make_env(env_id, config)
 
 
 def train(
@@ -118,13 +122,13 @@ def train(
         raise ValueError(f"--out must end in .zip, got {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
     env_config = cfg.full_env_config()
-    _make_env(env_config).close()  # validate the config here, not in a subprocess
+    _make_env(cfg.env_id, env_config).close()  # validate here, not in a subprocess
 
     torch.set_num_threads(1)  # a 64-unit MLP gains nothing from threads; workers need the cores
     vec_cls = SubprocVecEnv if cfg.n_envs > 1 else DummyVecEnv
     vec_kwargs = {"start_method": "forkserver"} if cfg.n_envs > 1 else {}
     venv = make_vec_env(
-        partial(_make_env, env_config),
+        partial(_make_env, cfg.env_id, env_config),
         n_envs=cfg.n_envs,
         seed=cfg.seed,
         vec_env_cls=vec_cls,
@@ -143,7 +147,7 @@ def train(
                             self.num_timesteps,
                             float(ep["r"]),
                             int(ep["l"]),
-                            int(bool(info["crashed"])),
+                            int(bool(info.get("crashed", False))),
                         )
                     )
             if progress:
@@ -181,7 +185,7 @@ def train(
 
     meta = {
         "shapdrive_train_config": {**asdict(cfg), "env_config": dict(cfg.env_config)},
-        "env_id": "car-following-v0",
+        "env_id": cfg.env_id,
         "env_config": env_config,
         "train_seconds": round(seconds, 1),
         "episodes": len(rows),
@@ -194,7 +198,8 @@ def train(
         tmp_csv = Path(tmp) / "log.csv"
         write_training_log(rows, tmp_csv)
         tmp_png = Path(tmp) / "fig3.png"
-        plot_training_curve(rows, tmp_png, title=f"DQN, {cfg.reward} reward, seed {cfg.seed}")
+        reward = f", {cfg.reward} reward" if cfg.reward else ""
+        plot_training_curve(rows, tmp_png, title=f"DQN on {cfg.env_id}{reward}, seed {cfg.seed}")
         tmp_zip.replace(out)
         tmp_csv.replace(out.with_suffix(".csv"))
         tmp_png.replace(out.with_suffix(".png"))

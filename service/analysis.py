@@ -9,35 +9,23 @@ bits alone, in a batch, or in ``steps.parquet``), the same
 
 from __future__ import annotations
 
-import json
 import logging
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from analyzer.analyze import base_column, shap_column
-from analyzer.forest import FlatForest, rule_text
+from analyzer.artefacts import MODEL, REQUIRED, AnalysisFileError, AnalysisFolder
+from analyzer.forest import rule_text
 from analyzer.shapley import MLPShapley
 from recorder.ids import validate_id
-from recorder.names import ACTIONS, FEATURES
-from recorder.qnet import load_qnet, sha256_file
-from recorder.schema import q_field
+from recorder.qnet import load_qnet
 
 log = logging.getLogger(__name__)
 
-REQUIRED = (
-    "manifest.json",
-    "model.zip",
-    "steps.parquet",
-    "background.parquet",
-    "surrogate_trees.npz",
-    "surrogate.skops",
-    "fidelity.json",
-)
 DEFAULT_BASELINE = "analysis"
 
 
@@ -65,103 +53,64 @@ class Analysis:
     """Everything one analysis folder serves."""
 
     def __init__(self, folder: str | Path, *, verify: bool = True) -> None:
-        self.folder = Path(folder)
-        if not self.folder.is_dir():
-            raise AnalysisError(
-                f"analysis folder {self.folder} does not exist; make one with "
-                "`shapdrive analyze DRIVES --out DIR`"
-            )
-        missing = [n for n in REQUIRED if not (self.folder / n).is_file()]
-        if missing:
-            raise AnalysisError(f"{self.folder} is not a complete analysis: it lacks {missing}")
-        self.manifest = json.loads((self.folder / "manifest.json").read_text())
-        if verify:
-            self._verify_hashes()
-        if (
-            tuple(self.manifest["features"]) != FEATURES
-            or tuple(self.manifest["actions"]) != ACTIONS
-        ):
-            raise AnalysisError(
-                f"{self.folder} explains features {self.manifest['features']} and actions "
-                f"{self.manifest['actions']}; this service serves {list(FEATURES)} and "
-                f"{list(ACTIONS)}"
-            )
-        self.analysis_id = str(self.manifest["analysis_id"])
-        self.model_sha256 = str(self.manifest["model_sha256"])
-        model = load_qnet(self.folder / "model.zip")
+        try:
+            self.store = AnalysisFolder(folder, require=REQUIRED)
+            if verify:
+                self.store.verify()
+        except AnalysisFileError as e:
+            raise AnalysisError(str(e)) from None
+        self.folder = self.store.folder
+        m = self.store.manifest
+        self.manifest = m.raw
+        self.features: tuple[str, ...] = m.features
+        self.feature_set = frozenset(self.features)
+        self.actions: tuple[str, ...] = m.actions
+        self.feature_specs = m.feature_specs
+        self.analysis_id = m.analysis_id
+        self.model_sha256 = m.model_sha256
+        model = load_qnet(
+            self.store.path(MODEL),
+            inputs=len(self.features),
+            outputs=len(self.actions),
+            against=f"analysis {self.analysis_id}",
+        )
         if model.sha256 != self.model_sha256:
             raise AnalysisError(
-                f"{self.folder / 'model.zip'} has sha256 {model.sha256[:12]}, "
+                f"{self.store.path(MODEL)} has sha256 {model.sha256[:12]}, "
                 f"the manifest says {self.model_sha256[:12]}"
             )
         self.qnet = model.qnet
-        self.forest = FlatForest.load_npz(self.folder / "surrogate_trees.npz")
+        self.forest = self.store.read_forest()
         self.forest.warm_up()
-        self.selected = tuple(self.manifest["selection"]["selected"])
-        self.sel_idx = [FEATURES.index(f) for f in self.selected]
+        self.selected = m.selected
+        self.sel_idx = [self.features.index(f) for f in self.selected]
         self.forest_classes = np.asarray(self.forest.classes)
-        self.fidelity = json.loads((self.folder / "fidelity.json").read_text())
+        self.fidelity = self.store.read_fidelity()
         self._load_background()
         self._load_steps()
-        self.ranges = physical_ranges(self.manifest["env_config"])
-        self._bounds = {f: self.ranges[f] for f in self.selected}
+        self.ranges = m.ranges
+        self._bounds = {f: _finite(self.ranges[f]) for f in self.selected}
         self._class_pos = {int(c): k for k, c in enumerate(self.forest_classes)}
 
     # -- loading -----------------------------------------------------------------------
 
-    def _verify_hashes(self) -> None:
-        expected = self.manifest.get("artefacts")
-        if not isinstance(expected, dict) or not expected:
-            raise AnalysisError(
-                f"{self.folder}/manifest.json lists no artefact hashes; "
-                "re-run `shapdrive analyze` with this version"
-            )
-        for name, sha in expected.items():
-            path = self.folder / name
-            if not path.is_file():
-                raise AnalysisError(f"{path} is listed in the manifest but missing")
-            got = sha256_file(path)
-            if got != sha:
-                raise AnalysisError(
-                    f"{path} has sha256 {got[:12]}, the manifest says "
-                    f"{sha[:12]}: the analysis was altered; re-run it"
-                )
-
     def _load_background(self) -> None:
-        import pyarrow.parquet as pq
-
-        bg = pq.read_table(self.folder / "background.parquet")
-        states = np.column_stack([bg.column(f).to_numpy().astype(np.float64) for f in FEATURES])
-        weights = bg.column("weight").to_numpy().astype(np.float64)
+        states, weights = self.store.read_background()
         self.baseline_spec = str(self.manifest["baseline"]["spec"])
         self._explainers: OrderedDict[Any, MLPShapley] = OrderedDict()
         self._explainers[DEFAULT_BASELINE] = MLPShapley(self.qnet.linears(), states, weights)
         self._explainers[DEFAULT_BASELINE].warm_up()
 
     def _load_steps(self) -> None:
-        import pyarrow.parquet as pq
-
-        t = pq.read_table(self.folder / "steps.parquet")
+        t = self.store.read_steps()
         self.steps = t
         drives = t.column("drive").to_pylist()
         steps = t.column("step").to_numpy()
         self._row = {(d, int(s)): i for i, (d, s) in enumerate(zip(drives, steps, strict=True))}
-        self.x = np.column_stack([t.column(f).to_numpy().astype(np.float64) for f in FEATURES])
-        self.q = np.column_stack(
-            [t.column(q_field(a)).to_numpy().astype(np.float64) for a in ACTIONS]
-        )
-        self.phi = np.stack(
-            [
-                np.column_stack([t.column(shap_column(a, f)).to_numpy() for f in FEATURES])
-                for a in ACTIONS
-            ],
-            axis=1,
-        )
-        self.base = (
-            np.array([t.column(base_column(a))[0].as_py() for a in ACTIONS])
-            if t.num_rows
-            else np.zeros(len(ACTIONS))
-        )
+        self.x = self.store.states(t)
+        self.q = self.store.q_values(t)
+        self.phi = self.store.shap_values(t)
+        self.base = self.store.base_values()
         self.source = {i["path"] for i in self.manifest["inputs"]}
         self.drive_rows: dict[str, list[int]] = {}
         for i, d in enumerate(drives):
@@ -191,7 +140,7 @@ class Analysis:
             self._explainers.move_to_end(key)
         name = (
             "reference ("
-            + ", ".join(f"{f} = {v:g}" for f, v in zip(FEATURES, key, strict=True))
+            + ", ".join(f"{f} = {v:g}" for f, v in zip(self.features, key, strict=True))
             + ")"
         )
         return name, ex
@@ -227,19 +176,20 @@ class Analysis:
         sur = int(c.surrogate[i])
         xs = x[self.sel_idx]
         steps = self.forest.path(xs, tree=0)
-        leaf_action = ACTIONS[int(self.forest_classes[self.forest.leaf_class(xs, tree=0)])]
+        features, actions = self.features, self.actions
+        leaf_action = actions[int(self.forest_classes[self.forest.leaf_class(xs, tree=0)])]
         out: dict[str, Any] = {
-            "state": dict(zip(FEATURES, x.tolist(), strict=True)),
-            "action": ACTIONS[act],
-            "q_values": dict(zip(ACTIONS, q.tolist(), strict=True)),
+            "state": dict(zip(features, x.tolist(), strict=True)),
+            "action": actions[act],
+            "q_values": dict(zip(actions, q.tolist(), strict=True)),
             "shap": {
-                a: dict(zip(FEATURES, phi[k].tolist(), strict=True)) for k, a in enumerate(ACTIONS)
+                a: dict(zip(features, phi[k].tolist(), strict=True)) for k, a in enumerate(actions)
             },
-            "base_values": dict(zip(ACTIONS, c.base.tolist(), strict=True)),
+            "base_values": dict(zip(actions, c.base.tolist(), strict=True)),
             "surrogate": {
-                "action": ACTIONS[sur],
+                "action": actions[sur],
                 "votes": {
-                    ACTIONS[int(k)]: float(v)
+                    actions[int(k)]: float(v)
                     for k, v in zip(self.forest_classes, c.votes[i], strict=True)
                 },
                 "agrees": sur == act,
@@ -255,12 +205,12 @@ class Analysis:
             "counterfactual": None,
         }
         if contrast is not None:
-            other = ACTIONS.index(contrast)
+            other = actions.index(contrast)
             diff = phi[act] - phi[other]
             out["contrast"] = {
-                "action": ACTIONS[act],
+                "action": actions[act],
                 "other": contrast,
-                "shap": dict(zip(FEATURES, diff.tolist(), strict=True)),
+                "shap": dict(zip(features, diff.tolist(), strict=True)),
                 "base": float(c.base[act] - c.base[other]),
                 "q_difference": float(q[act] - q[other]),
             }
@@ -273,15 +223,16 @@ class Analysis:
         the forest chooses it, within the physical ranges; None where no single change does."""
         pos = self._class_pos
         out: dict[str, Any] = {}
-        targets = [pos[a] for a in range(len(ACTIONS)) if a != current and a in pos]
+        n = len(self.actions)
+        targets = [pos[a] for a in range(n) if a != current and a in pos]
         found = self.forest.counterfactuals(
             xs, targets, features=self.selected, bounds=self._bounds
         )
-        for a in range(len(ACTIONS)):
+        for a in range(n):
             if a == current:
                 continue
             cf = found.get(pos[a]) if a in pos else None
-            out[ACTIONS[a]] = (
+            out[self.actions[a]] = (
                 None
                 if cf is None
                 else {
@@ -372,12 +323,12 @@ class Analysis:
                 {
                     "step": int(col("step")[r].as_py()),
                     "t": float(col("t")[r].as_py()),
-                    "state": dict(zip(FEATURES, self.x[r].tolist(), strict=True)),
+                    "state": dict(zip(self.features, self.x[r].tolist(), strict=True)),
                     "action": col("action")[r].as_py(),
-                    "q_values": dict(zip(ACTIONS, self.q[r].tolist(), strict=True)),
+                    "q_values": dict(zip(self.actions, self.q[r].tolist(), strict=True)),
                     "shap": {
-                        a: dict(zip(FEATURES, self.phi[r, k].tolist(), strict=True))
-                        for k, a in enumerate(ACTIONS)
+                        a: dict(zip(self.features, self.phi[r, k].tolist(), strict=True))
+                        for k, a in enumerate(self.actions)
                     },
                     "surrogate_action": col("surrogate_action")[r].as_py(),
                     "reward": float(col("reward")[r].as_py()),
@@ -386,7 +337,7 @@ class Analysis:
             )
         return {
             "id": drive,
-            "base_values": dict(zip(ACTIONS, self.base.tolist(), strict=True)),
+            "base_values": dict(zip(self.actions, self.base.tolist(), strict=True)),
             "steps": steps,
         }
 
@@ -396,9 +347,8 @@ class Analysis:
         validate_id(drive, "drive")
         if drive not in self.drive_rows:
             raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
-        folder = (self.folder / "timelines").resolve()
-        path = (folder / f"{drive}.rrd").resolve()
-        if path.parent != folder or not path.is_file():
+        path = self.store.timeline(drive)
+        if not path.is_file():
             raise NotFound(
                 f"no timeline for drive {drive!r}; write it with "
                 f"`shapdrive timeline {self.folder} --drive {drive}`"
@@ -419,22 +369,15 @@ class Analysis:
             "forest": m["forest"],
             "steps": m["steps"],
             "drives": m["drives"],
+            "env_id": m["env_id"],
             "env_config": m["env_config"],
+            "feature_specs": m["feature_specs"],
+            "groups": m.get("groups", {}),
             "ranges": {f: list(r) for f, r in self.ranges.items()},
+            "example_state": m["example_state"],
         }
 
 
-def physical_ranges(env_config: Mapping[str, Any]) -> dict[str, tuple[float, float]]:
-    """Values a what-if state may take: gaps within the sensor range [m], speeds within
-    highway-env's +-40 m/s. Outside them the network is extrapolating, not explaining."""
-    from highway_env.vehicle.kinematics import Vehicle
-
-    vmax = float(Vehicle.MAX_SPEED)
-    sensor = float(env_config.get("sensor_range", 100.0))
-    return {
-        "d": (0.0, sensor),
-        "ego_vx": (-vmax, vmax),
-        "ego_vy": (-vmax, vmax),
-        "front_vx": (-vmax, vmax),
-        "front_vy": (-vmax, vmax),
-    }
+def _finite(bound: tuple[float | None, float | None]) -> tuple[float, float]:
+    lo, hi = bound
+    return (-np.inf if lo is None else lo, np.inf if hi is None else hi)

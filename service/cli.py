@@ -22,14 +22,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         api_key=key,
         cors_origins=args.cors_origin or [],
+        compare_with=Path(args.compare_with) if getattr(args, "compare_with", None) else None,
     )
     settings.require_key_off_loopback()
     analysis = Analysis(settings.analysis)  # fail fast, before binding the port
     app = create_app(settings, analysis)
     url = f"http://{args.host}:{args.port}"
-    body = json.dumps(
-        {"state": {"d": 11.56, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 21.17, "front_vy": 0.0}}
-    )
+    example = {f: round(v, 4) for f, v in analysis.store.manifest.example.items()}
+    body = json.dumps({"state": example})
     auth = " -H 'X-API-Key: $SHAPDRIVE_API_KEY'" if key else ""
     print(
         f"serving analysis {analysis.analysis_id} ({analysis.folder}) at {url}  "

@@ -13,7 +13,7 @@ import orjson
 from service.analysis import Analysis
 
 StateJob = tuple[Sequence[float], tuple[float, ...] | None, str | None, bool]
-"""(state in FEATURES order, reference baseline or None, contrast action, counterfactual?)"""
+"""(state in feature order, reference baseline or None, contrast action, counterfactual?)"""
 
 
 def _dumps(obj: Any) -> bytes:

@@ -14,10 +14,11 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry
 
-from service.analysis import Analysis
+from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
 from service.middleware import ApiKey, BodyLimit, Metrics
 from service.routes import drives, explain, meta
+from service.schemas import build_models
 from service.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -26,9 +27,14 @@ log = logging.getLogger(__name__)
 def create_app(settings: Settings | None = None, analysis: Analysis | None = None) -> FastAPI:
     """The service. ``analysis`` may be given preloaded (tests, and ``shapdrive serve``,
     which loads it before binding the port); else the lifespan loads ``settings.analysis``
-    and the app refuses to start if it is missing or altered."""
+    and the app refuses to start if it is missing or altered.
+
+    The request models (the state's fields, the action names) are built here from the
+    analysis' manifest, so the OpenAPI schema is the analysis' own."""
     settings = settings or get_settings()
     settings.require_key_off_loopback()
+    manifest, example_drive = _manifest(settings, analysis)
+    models = build_models(manifest, example_drive)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
@@ -62,8 +68,8 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
 
     app = FastAPI(
         title="shapdrive",
-        summary="Why did the car-following DQN do this? Exact SHAP, a surrogate forest's "
-        "rules and counterfactuals, for any state or recorded step.",
+        summary=f"Why did the DQN on {manifest.env_id} do this? Exact SHAP, a "
+        "surrogate forest's rules and counterfactuals, for any state or recorded step.",
         version=_version(),
         lifespan=lifespan,
     )
@@ -75,7 +81,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
         app.state.compute = InlineCompute(analysis)  # usable without the lifespan (tests)
     app.state.registry = CollectorRegistry()
     app.add_exception_handler(RequestValidationError, _validation_error)
-    app.include_router(explain.router)
+    app.include_router(explain.make_router(models))
     app.include_router(drives.router)
     app.include_router(meta.router)
     if settings.cors_origins:
@@ -87,7 +93,8 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
             allow_methods=["GET", "POST"],
             allow_headers=["*"],
         )
-    app.add_middleware(explain.FastExplain)  # innermost: every check below applies to it
+    # innermost: every check below applies to it
+    app.add_middleware(explain.FastExplain, options=explain.plain_options(models))
     if settings.api_key is not None:
         app.add_middleware(ApiKey, key=settings.api_key.get_secret_value())
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
@@ -109,6 +116,18 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
 
     detail = [safe(jsonable_encoder(e, custom_encoder={float: lambda f: f})) for e in exc.errors()]
     return JSONResponse(status_code=422, content={"detail": detail})
+
+
+def _manifest(settings: Settings, analysis: Analysis | None) -> tuple[Any, str | None]:
+    """The manifest (and a drive id for the examples) of the analysis to serve."""
+    if analysis is not None:
+        return analysis.store.manifest, min(analysis.drive_rows, default=None)
+    from analyzer.artefacts import AnalysisFileError, AnalysisFolder
+
+    try:
+        return AnalysisFolder(settings.analysis).manifest, None
+    except AnalysisFileError as e:
+        raise AnalysisError(str(e)) from None
 
 
 def _version() -> str:

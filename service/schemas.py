@@ -1,78 +1,103 @@
-"""The API's request and response models. Feature and action names come from
-:mod:`recorder.names`, so the OpenAPI schema names exactly the fields the model reads."""
+"""The API's request and response models.
 
-from __future__ import annotations
+The request models name the analysis' own features and actions, so they are built when
+the app is created (:func:`build_models`), from the manifest: the OpenAPI schema names
+exactly the fields the model reads, with their units and ranges. Each feature is a field
+aliased to its name (``f0``, ``f1``, ... inside), so that no name can collide with
+pydantic's own attributes. The response models are the same for every analysis.
 
+No ``from __future__ import annotations`` here: the models built inside
+:func:`build_models` annotate with local names, which pydantic must see as objects.
+"""
+
+from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from recorder.ids import _ID
-from recorder.names import ACTIONS, FEATURE_UNITS, FEATURES
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
-State = create_model(
-    "State",
-    __config__=ConfigDict(extra="forbid", allow_inf_nan=False),
-    __doc__="A state of the paper's Sec. III-A: every feature, by name, in its unit.",
-    **{f: (Finite, Field(description=f"[{FEATURE_UNITS[f]}]")) for f in FEATURES},
-)
-ActionName = Literal[ACTIONS]  # type: ignore[valid-type]
+
+@dataclass(frozen=True)
+class ApiModels:
+    """The request models of one analysis, and how to read a state out of them."""
+
+    features: tuple[str, ...]
+    actions: tuple[str, ...]
+    State: type[BaseModel]
+    Reference: type[BaseModel]
+    ExplainRequest: type[BaseModel]
+    BatchRequest: type[BaseModel]
+
+    def values(self, state: BaseModel) -> list[float]:
+        """A state's values in feature order."""
+        return [getattr(state, f"f{i}") for i in range(len(self.features))]
 
 
-class Reference(BaseModel):
-    """A reference state as the baseline: phi then says why Q here differs from Q there."""
-
-    model_config = ConfigDict(extra="forbid")
-    reference: State  # type: ignore[valid-type]
-
-
-class ExplainRequest(BaseModel):
-    """Either ``state`` (a what-if) or ``drive`` and ``step`` (a recorded step)."""
-
-    model_config = ConfigDict(
-        extra="forbid",
-        json_schema_extra={
-            "examples": [
-                {
-                    "state": {
-                        "d": 11.56,
-                        "ego_vx": 20.0,
-                        "ego_vy": 0.0,
-                        "front_vx": 21.17,
-                        "front_vy": 0.0,
-                    }
-                },
-                {"drive": "4e58ccbf-0-0000", "step": 12, "contrast": "Faster"},
-            ]
-        },
+def build_models(manifest: Any, example_drive: str | None = None) -> ApiModels:
+    """The request models for an analysis' :class:`analyzer.artefacts.Manifest`."""
+    features, actions = manifest.features, manifest.actions
+    fields: dict[str, Any] = {}
+    for i, spec in enumerate(manifest.feature_specs):
+        bounds = ""
+        if spec.low is not None or spec.high is not None:
+            bounds = f", within [{spec.low}, {spec.high}]"
+        fields[f"f{i}"] = (
+            Finite,
+            Field(alias=spec.name, description=f"{spec.label()}{bounds}: {spec.description}"),
+        )
+    state_model = create_model(
+        "State",
+        __config__=ConfigDict(extra="forbid", allow_inf_nan=False),
+        __doc__=f"A state of {manifest.env_id}: every feature, by name, in its unit.",
+        **fields,
     )
-    state: State | None = None  # type: ignore[valid-type]
-    drive: Annotated[str, Field(pattern=_ID.pattern, max_length=128)] | None = None
-    step: Annotated[int, Field(ge=0, strict=True)] | None = None
-    baseline: Literal["analysis"] | Reference | None = None
-    contrast: ActionName | None = None  # type: ignore[valid-type]
-    counterfactual: bool = True
+    action_name = Literal[actions]  # type: ignore[valid-type]
 
-    @model_validator(mode="after")
-    def one_form(self) -> ExplainRequest:
-        recorded = self.drive is not None or self.step is not None
-        if self.state is not None and recorded:
-            raise ValueError("give either 'state' or 'drive' and 'step', not both")
-        if self.state is None and not recorded:
-            raise ValueError("give 'state' (a what-if) or 'drive' and 'step' (a recorded step)")
-        if recorded and (self.drive is None or self.step is None):
-            raise ValueError("a recorded step needs both 'drive' and 'step'")
-        return self
+    class Reference(BaseModel):
+        """A reference state as the baseline: phi then says why Q here differs from Q there."""
 
+        model_config = ConfigDict(extra="forbid")
+        reference: state_model  # type: ignore[valid-type]
 
-class BatchRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    states: list[State]  # type: ignore[valid-type]
-    baseline: Literal["analysis"] | Reference | None = None
-    contrast: ActionName | None = None  # type: ignore[valid-type]
-    counterfactual: bool = False
+    examples: list[dict[str, Any]] = [{"state": manifest.example}]
+    if example_drive is not None:
+        examples.append({"drive": example_drive, "step": 0, "contrast": actions[0]})
+
+    class ExplainRequest(BaseModel):
+        """Either ``state`` (a what-if) or ``drive`` and ``step`` (a recorded step)."""
+
+        model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": examples})
+        state: state_model | None = None  # type: ignore[valid-type]
+        drive: Annotated[str, Field(pattern=_ID.pattern, max_length=128)] | None = None
+        step: Annotated[int, Field(ge=0, strict=True)] | None = None
+        baseline: Literal["analysis"] | Reference | None = None
+        contrast: action_name | None = None  # type: ignore[valid-type]
+        counterfactual: bool = True
+
+        @model_validator(mode="after")
+        def one_form(self) -> "ExplainRequest":
+            recorded = self.drive is not None or self.step is not None
+            if self.state is not None and recorded:
+                raise ValueError("give either 'state' or 'drive' and 'step', not both")
+            if self.state is None and not recorded:
+                raise ValueError("give 'state' (a what-if) or 'drive' and 'step' (a recorded step)")
+            if recorded and (self.drive is None or self.step is None):
+                raise ValueError("a recorded step needs both 'drive' and 'step'")
+            return self
+
+    class BatchRequest(BaseModel):
+        model_config = ConfigDict(extra="forbid")
+        states: list[state_model]  # type: ignore[valid-type]
+        baseline: Literal["analysis"] | Reference | None = None
+        contrast: action_name | None = None  # type: ignore[valid-type]
+        counterfactual: bool = False
+
+    return ApiModels(
+        tuple(features), tuple(actions), state_model, Reference, ExplainRequest, BatchRequest
+    )
 
 
 class RuleStep(BaseModel):

@@ -1,9 +1,9 @@
 """``POST /explain`` and ``POST /explain/batch``.
 
 The event loop validates and returns bytes; the numbers come from :mod:`service.jobs`,
-on the compute backend (see :mod:`service.compute`)."""
-
-from __future__ import annotations
+on the compute backend (see :mod:`service.compute`). The routes are made per app
+(:func:`make_router`) from the analysis' request models; no ``from __future__ import
+annotations`` here, since FastAPI reads the endpoints' annotations as objects."""
 
 from collections.abc import Callable
 from types import SimpleNamespace
@@ -13,38 +13,41 @@ import orjson
 from fastapi import APIRouter, HTTPException, Request, Response
 from fastapi.exceptions import RequestValidationError
 
-from recorder.names import FEATURES
 from service.analysis import Analysis, NotFound
 from service.compute import ComputeError
 from service.deps import AnalysisDep, SettingsDep
-from service.schemas import BatchRequest, BatchResponse, ExplainRequest, Explanation, Reference
+from service.schemas import ApiModels, BatchResponse, Explanation
 
-router = APIRouter(tags=["explain"])
 JSON = "application/json"
-_FEATURE_SET = frozenset(FEATURES)
 _EXPLAIN_ROUTE = SimpleNamespace(path="/explain")
-_PLAIN_OPTIONS = tuple(
-    ExplainRequest.model_fields[k].default for k in ("baseline", "contrast", "counterfactual")
-)
-"""(baseline, contrast, counterfactual) of a body that gives only ``state``: the route's
-defaults, taken from its model."""
 
 
-def _values(states: list[Any], analysis: Analysis, loc: tuple) -> list[list[float]]:
-    """States in FEATURES order; 422 naming the field for a value outside its range."""
-    rows = [[getattr(s, f) for f in FEATURES] for s in states]
+def _g(v: float | None, none: str) -> str:
+    return none if v is None else f"{v:g}"
+
+
+def _inside(v: float, lo: float | None, hi: float | None) -> bool:
+    return (lo is None or lo <= v) and (hi is None or v <= hi)
+
+
+def _values(
+    states: list[Any], models: ApiModels, analysis: Analysis, loc: tuple
+) -> list[list[float]]:
+    """States in feature order; 422 naming the field for a value outside its range."""
+    rows = [models.values(s) for s in states]
     errors = []
     for i, row in enumerate(rows):
-        for f, v in zip(FEATURES, row, strict=True):
+        for f, v in zip(models.features, row, strict=True):
             lo, hi = analysis.ranges[f]
-            if not lo <= v <= hi:
+            if not _inside(v, lo, hi):
                 where = (*loc, i, f) if loc[-1] == "states" else (*loc, f)
                 errors.append(
                     {
                         "type": "out_of_range",
                         "loc": where,
                         "input": v,
-                        "msg": f"{f} = {v:g} is outside its physical range [{lo:g}, {hi:g}]",
+                        "msg": f"{f} = {v:g} is outside its range "
+                        f"[{_g(lo, '-inf')}, {_g(hi, 'inf')}]",
                     }
                 )
                 if len(errors) >= 20:
@@ -54,11 +57,10 @@ def _values(states: list[Any], analysis: Analysis, loc: tuple) -> list[list[floa
     return rows
 
 
-def _baseline(req: ExplainRequest | BatchRequest, analysis: Analysis) -> tuple | None:
-    if isinstance(req.baseline, Reference):
-        return tuple(
-            _values([req.baseline.reference], analysis, ("body", "baseline", "reference"))[0]
-        )
+def _baseline(req: Any, models: ApiModels, analysis: Analysis) -> tuple | None:
+    if isinstance(req.baseline, models.Reference):
+        where = ("body", "baseline", "reference")
+        return tuple(_values([req.baseline.reference], models, analysis, where)[0])
     return None
 
 
@@ -69,46 +71,67 @@ async def _submit(request: Request, kind: str, *args: Any) -> bytes:
         raise HTTPException(503, str(e)) from None
 
 
-@router.post("/explain", response_model=Explanation)
-async def explain(req: ExplainRequest, analysis: AnalysisDep, request: Request) -> Response:
-    """Why the DQN chose its action here: Q-values, exact SHAP of every action's Q, the
-    surrogate forest's vote and rule, a contrast and counterfactuals, with provenance."""
-    baseline = _baseline(req, analysis)
-    if req.state is not None:
-        x = _values([req.state], analysis, ("body", "state"))[0]
-        body = await _submit(request, "states", (x, baseline, req.contrast, req.counterfactual))
-    else:
-        try:
-            row = analysis.recorded(req.drive, req.step)
-        except NotFound as e:
-            raise HTTPException(404, str(e)) from None
-        body = await _submit(request, "recorded", row, baseline, req.contrast, req.counterfactual)
-    return Response(body, media_type=JSON)
+def make_router(models: ApiModels) -> APIRouter:
+    """The explain routes, typed with one analysis' request models."""
+    router = APIRouter(tags=["explain"])
+    ExplainRequest, BatchRequest = models.ExplainRequest, models.BatchRequest
 
+    @router.post("/explain", response_model=Explanation)
+    async def explain(req: ExplainRequest, analysis: AnalysisDep, request: Request) -> Response:
+        """Why the DQN chose its action here: Q-values, exact SHAP of every action's Q, the
+        surrogate forest's vote and rule, a contrast and counterfactuals, with provenance."""
+        baseline = _baseline(req, models, analysis)
+        if req.state is not None:
+            x = _values([req.state], models, analysis, ("body", "state"))[0]
+            job = (x, baseline, req.contrast, req.counterfactual)
+            body = await _submit(request, "states", job)
+        else:
+            try:
+                row = analysis.recorded(req.drive, req.step)
+            except NotFound as e:
+                raise HTTPException(404, str(e)) from None
+            body = await _submit(
+                request, "recorded", row, baseline, req.contrast, req.counterfactual
+            )
+        return Response(body, media_type=JSON)
 
-@router.post("/explain/batch", response_model=BatchResponse)
-async def explain_batch(
-    req: BatchRequest, analysis: AnalysisDep, settings: SettingsDep, request: Request
-) -> Response:
-    """Many what-if states in one call (counterfactuals off unless asked for)."""
-    if len(req.states) > settings.batch_cap:
-        raise HTTPException(
-            413,
-            f"{len(req.states)} states is over the cap of "
-            f"{settings.batch_cap} per call; split the batch",
+    @router.post("/explain/batch", response_model=BatchResponse)
+    async def explain_batch(
+        req: BatchRequest, analysis: AnalysisDep, settings: SettingsDep, request: Request
+    ) -> Response:
+        """Many what-if states in one call (counterfactuals off unless asked for)."""
+        if len(req.states) > settings.batch_cap:
+            raise HTTPException(
+                413,
+                f"{len(req.states)} states is over the cap of "
+                f"{settings.batch_cap} per call; split the batch",
+            )
+        if not req.states:
+            return Response(b'{"explanations":[]}', media_type=JSON)
+        x = _values(req.states, models, analysis, ("body", "states"))
+        body = await _submit(
+            request,
+            "batch",
+            x,
+            _baseline(req, models, analysis),
+            req.contrast,
+            req.counterfactual,
         )
-    if not req.states:
-        return Response(b'{"explanations":[]}', media_type=JSON)
-    x = _values(req.states, analysis, ("body", "states"))
-    body = await _submit(
-        request, "batch", x, _baseline(req, analysis), req.contrast, req.counterfactual
-    )
-    return Response(body, media_type=JSON)
+        return Response(body, media_type=JSON)
+
+    return router
+
+
+def plain_options(models: ApiModels) -> tuple:
+    """(baseline, contrast, counterfactual) of a body that gives only ``state``: the
+    route's defaults, taken from its model."""
+    fields = models.ExplainRequest.model_fields
+    return tuple(fields[k].default for k in ("baseline", "contrast", "counterfactual"))
 
 
 def plain_state(body: bytes, analysis: Analysis) -> list[float] | None:
-    """The state of a body that is exactly ``{"state": {<the 5 features>: number}}`` with
-    every value finite and in range, in FEATURES order; None for anything else.
+    """The state of a body that is exactly ``{"state": {<every feature>: number}}`` with
+    every value finite and in range, in feature order; None for anything else.
 
     This is the common what-if request. Everything it does not accept goes to the FastAPI
     route, whose validation then answers with the usual messages, so the fast path can
@@ -121,16 +144,16 @@ def plain_state(body: bytes, analysis: Analysis) -> list[float] | None:
     if type(doc) is not dict or len(doc) != 1:
         return None
     state = doc.get("state")
-    if type(state) is not dict or state.keys() != _FEATURE_SET:
+    if type(state) is not dict or state.keys() != analysis.feature_set:
         return None
     x = []
-    for f in FEATURES:
+    for f in analysis.features:
         v = state[f]
         if type(v) is not float and type(v) is not int:  # bool is neither
             return None
         v = float(v)
         lo, hi = analysis.ranges[f]
-        if not lo <= v <= hi:  # NaN fails too
+        if not (v == v and _inside(v, lo, hi)):  # NaN fails too
             return None
         x.append(v)
     return x
@@ -144,8 +167,9 @@ class FastExplain:
     computes the same job as :func:`explain`; any other body is replayed to the route.
     """
 
-    def __init__(self, app: Callable) -> None:
+    def __init__(self, app: Callable, options: tuple) -> None:
         self.app = app
+        self.options = options
 
     async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
         if scope["type"] != "http" or scope["path"] != "/explain" or scope["method"] != "POST":
@@ -173,7 +197,7 @@ class FastExplain:
         scope["route"] = _EXPLAIN_ROUTE  # the metrics label it as the route would be
         status = 200
         try:
-            out = await state.compute.submit("states", (x, *_PLAIN_OPTIONS))
+            out = await state.compute.submit("states", (x, *self.options))
         except ComputeError as e:
             status, out = 503, orjson.dumps({"detail": str(e)})
         await send(

@@ -9,7 +9,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from analyzer.analyze import AnalyzeConfig, analyze, base_column, interaction_column, shap_column
+from analyzer.analyze import AnalyzeConfig, analyze
+from analyzer.artefacts import base_column, interaction_column, shap_column
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"

@@ -20,7 +20,7 @@ from analyzer.forest import (
     rule_text,
     save_skops,
 )
-from recorder.names import ACTIONS, FEATURES
+from recorder.envs.car_following import ACTIONS, FEATURES
 
 FEATURES_3 = ("d", "ego_vx", "front_vx")
 

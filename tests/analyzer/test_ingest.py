@@ -10,7 +10,9 @@ import pyarrow as pa
 import pytest
 
 from analyzer.ingest import _read_python, load
+from recorder.envs.car_following import ACTIONS, FEATURES
 from recorder.reader import DriveFileError
+from recorder.reward import REWARD_TERMS
 from recorder.schema import STEP_TOPIC
 
 
@@ -20,9 +22,17 @@ def sample() -> Path:
 
 
 def test_rerun_reader_equals_protobuf_decoder(sample: Path) -> None:
+    """rerun's Rust reader and the protobuf classes decoded from the file's own embedded
+    schema give the same table, on the shipped version-1 sample."""
+    from recorder.reader import read_raw
+
     ds = load([sample])
-    ours = _read_python(sample, STEP_TOPIC).sort_by([("drive", "ascending"), ("step", "ascending")])
+    raw = read_raw(sample, topics=(STEP_TOPIC,))
+    ours = _read_python(sample, STEP_TOPIC, raw, ds.spec)
+    ours = ours.sort_by([("drive", "ascending"), ("step", "ascending")])
     assert ds.steps.equals(ours)
+    assert ds.sources[0].metadata["schema_version"] == "1"
+    assert [f.unit for f in ds.spec.features] == ["m", "m/s", "m/s", "m/s", "m/s"]
     assert ds.features == ("d", "ego_vx", "ego_vy", "front_vx", "front_vy")
     assert ds.actions == ("Slower", "Idle", "Faster")
     assert ds.steps.num_rows >= 1000
@@ -109,7 +119,7 @@ def test_non_finite_state_names_drive_and_step(tmp_path: Path, paper_model: Path
     from recorder.schema import message_classes
     from recorder.writer import DriveFileWriter
 
-    step_cls, _ = message_classes()
+    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS)
     meta = _meta_of(paper_model)
     p = tmp_path / "nan.mcap"
     with DriveFileWriter(p, meta, paper_model.read_bytes()) as w:
@@ -124,7 +134,7 @@ def test_tampered_model_attachment(tmp_path: Path, paper_model: Path, safe_gap_m
     from recorder.schema import message_classes
     from recorder.writer import DriveFileWriter
 
-    step_cls, _ = message_classes()
+    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS)
     p = tmp_path / "swap.mcap"
     with DriveFileWriter(p, _meta_of(paper_model), safe_gap_model.read_bytes()) as w:
         w.step(step_cls(drive="x-0", step=0, d=10.0, ego_vx=20.0), None, 0)
@@ -135,11 +145,12 @@ def test_tampered_model_attachment(tmp_path: Path, paper_model: Path, safe_gap_m
 
 def _meta_of(model: Path) -> dict[str, str]:
     from recorder.qnet import load_qnet
-    from recorder.record import RecordConfig, session_metadata
+    from recorder.record import RecordConfig, describe_env, session_metadata
 
     m = load_qnet(model)
     cfg = RecordConfig(model=model, out=Path("unused"))
-    return session_metadata(cfg, m.meta["env_config"], m.sha256, "test")
+    spec = describe_env(m.meta["env_id"], m.meta["env_config"])
+    return session_metadata(cfg, spec, m.sha256, "test")
 
 
 def test_arrow_table_types(sample: Path) -> None:

@@ -12,8 +12,8 @@ import pyarrow.parquet as pq
 import pytest
 import rerun as rr
 
-from analyzer.analyze import shap_column
-from recorder.names import ACTIONS, FEATURES
+from analyzer.artefacts import shap_column
+from recorder.envs.car_following import ACTIONS, FEATURES
 
 RERUN = Path(sys.executable).with_name("rerun")
 
@@ -88,7 +88,7 @@ def test_scene_boxes_and_gap(analysis_dir: Path) -> None:
     np.testing.assert_allclose(centers, first[["x", "y"]].to_numpy(), rtol=1e-6)
     gap_labels = cols["/scene/gap"]["LineStrips2D:labels"]
     d0 = steps[(steps.drive == drive) & (steps.step == 0)].d.iloc[0]
-    assert gap_labels[0] == [f"d = {d0:.1f} m"]
+    assert gap_labels[0] == [f"gap {d0:.1f} m"]  # the geometry agrees with the observed d
 
 
 def test_disagreements_are_marked(analysis_dir: Path) -> None:

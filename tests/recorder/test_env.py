@@ -8,8 +8,13 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import recorder
-from recorder.env import SENSOR_RANGE, TARGET_SPEEDS, CarFollowingEnv
-from recorder.names import ENV_ID, FEATURES
+from recorder.envs.car_following import (
+    ENV_ID,
+    FEATURES,
+    SENSOR_RANGE,
+    TARGET_SPEEDS,
+    CarFollowingEnv,
+)
 
 
 def make(**config) -> CarFollowingEnv:
@@ -41,9 +46,9 @@ def test_check_env_passes() -> None:
 
 
 def test_registration_is_idempotent() -> None:
-    recorder.register_env()
-    recorder.register_env()
-    assert ENV_ID in gym.registry
+    recorder.register_envs()
+    recorder.register_envs()
+    assert ENV_ID in gym.registry and "cut-in-v0" in gym.registry
 
 
 def test_spaces_and_defaults() -> None:

@@ -18,11 +18,12 @@ import torch
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from recorder.names import ACTIONS, ENV_ID, FEATURES, REWARD_TERMS
+from recorder.envs.car_following import ACTIONS, ENV_ID, FEATURES
 from recorder.policies import DQNPolicy
 from recorder.qnet import load_qnet, sha256_file
 from recorder.reader import DriveFileError, decode, read_raw, read_session
 from recorder.record import RecordConfig, record
+from recorder.reward import REWARD_TERMS
 from recorder.rollout import rollout
 from recorder.schema import EVENT_TOPIC, SCENE_TOPIC, STEP_TOPIC, q_field
 from recorder.seeding import episode_seeds
@@ -90,7 +91,7 @@ def test_events_scene_metadata_attachment(recorded: list[Path], paper_model: Pat
     md = meta["shapdrive"]
     assert json.loads(md["features"]) == list(FEATURES)
     assert json.loads(md["actions"]) == list(ACTIONS)
-    assert md["env_id"] == ENV_ID and md["seed"] == "5" and md["schema_version"] == "1"
+    assert md["env_id"] == ENV_ID and md["seed"] == "5" and md["schema_version"] == "2"
     assert json.loads(md["env_config"])["reward"] == "paper"
     assert "torch" in json.loads(md["package_versions"])
     assert md["model_sha256"] == sha256_file(paper_model)
@@ -152,7 +153,7 @@ def test_same_seed_same_messages_whatever_the_workers(
 def decode_one(data: bytes):
     from recorder.schema import message_classes
 
-    yield message_classes()[0].FromString(data)
+    yield message_classes(FEATURES, ACTIONS, REWARD_TERMS)[0].FromString(data)
 
 
 def test_epsilon_takes_random_actions(tmp_path: Path, paper_model: Path) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from recorder.names import ENV_ID
+from recorder.envs.car_following import ENV_ID
 from recorder.qnet import load_qnet
 from recorder.train import TRAINING_LOG_COLUMNS, TrainConfig, train
 

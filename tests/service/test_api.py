@@ -13,10 +13,10 @@ import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
-from analyzer.analyze import base_column, shap_column
+from analyzer.artefacts import base_column, shap_column
 from analyzer.forest import FlatForest, load_skops
 from analyzer.shapley import MLPShapley
-from recorder.names import ACTIONS, FEATURES
+from recorder.envs.car_following import ACTIONS, FEATURES
 from recorder.qnet import load_qnet
 from service.analysis import Analysis, AnalysisError
 from service.main import create_app

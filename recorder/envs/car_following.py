@@ -2,7 +2,7 @@
 
 One lane, two other vehicles, 15 Hz simulation, 1 Hz policy, 40 s episodes: the setup
 the paper's authors published. The ego observes ``[d, ego_vx, ego_vy, front_vx,
-front_vy]`` (:data:`recorder.names.FEATURES`) and chooses Slower, Idle or Faster.
+front_vy]`` (:data:`FEATURES`) and chooses Slower, Idle or Faster.
 
 Conventions:
 
@@ -26,8 +26,8 @@ Conventions:
 
 from __future__ import annotations
 
-import difflib
-from typing import Any, ClassVar
+from collections.abc import Sequence
+from typing import Any, ClassVar, Final
 
 import numpy as np
 from gymnasium import spaces
@@ -37,52 +37,49 @@ from highway_env.envs.common.observation import ObservationType
 from highway_env.envs.highway_env import HighwayEnv
 from highway_env.vehicle.kinematics import Vehicle
 
-from recorder.names import FEATURES
-from recorder.reward import RewardConfig, reward_terms, total_reward
+from recorder.envs.common import REMOVED_KEYS, check_action, check_positive, check_reward_weights
+from recorder.reward import REWARD_VARIANTS, RewardConfig, reward_terms, total_reward
+from recorder.road import SENSOR_RANGE, leader_state, road_velocity
+from recorder.scenario import FeatureSpec, check_keys
+
+ENV_ID: Final[str] = "car-following-v0"
+
+FEATURES: Final[tuple[str, ...]] = ("d", "ego_vx", "ego_vy", "front_vx", "front_vy")
+"""The state of the paper's Sec. III-A, in observation order.
+
+- ``d``: bumper-to-bumper longitudinal gap to the leader in the ego's lane [m];
+- ``ego_vx``, ``ego_vy``: the ego's longitudinal and lateral velocity in the road frame [m/s];
+- ``front_vx``, ``front_vy``: the leader's velocity in the road frame [m/s].
+"""
+
+ACTIONS: Final[tuple[str, ...]] = ("Slower", "Idle", "Faster")
+"""The discrete actions, by index: highway-env's longitudinal DiscreteMetaAction
+(``{0: "SLOWER", 1: "IDLE", 2: "FASTER"}``), named as in the paper."""
 
 TARGET_SPEEDS: tuple[float, ...] = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)
 """The ego's cruise-control set-points [m/s]: 0 to 30 in steps of 5."""
 
-SENSOR_RANGE = 100.0
-"""Default range within which a leader is seen [m]."""
 
-# highway-env keys whose meaning this env replaces; setting them is an error, not a no-op.
-_REMOVED_KEYS = (
-    "observation",
-    "collision_reward",
-    "right_lane_reward",
-    "high_speed_reward",
-    "lane_change_reward",
-    "reward_speed_range",
-    "normalize_reward",
-)
-
-
-def leader_state(env: HighwayEnv, sensor_range: float) -> tuple[float, np.ndarray, Any]:
-    """The gap [m] to the leader, its road-frame velocity [m/s] and the leader itself.
-
-    With no leader within range: ``(sensor_range, ego velocity, None)``.
-    """
-    ego = env.vehicle
-    road = env.road
-    lane = road.network.get_lane(ego.lane_index)
-    ego_v = road_velocity(ego, lane)
-    front, _ = road.neighbour_vehicles(ego, ego.lane_index)
-    if front is None:
-        return sensor_range, ego_v, None
-    s_ego = lane.local_coordinates(ego.position)[0]
-    s_front = lane.local_coordinates(front.position)[0]
-    gap = s_front - s_ego - (front.LENGTH + ego.LENGTH) / 2.0
-    if gap > sensor_range:
-        return sensor_range, ego_v, None
-    return float(gap), road_velocity(front, lane), front
-
-
-def road_velocity(vehicle: Vehicle, lane: Any) -> np.ndarray:
-    """``[vx, vy]`` of a vehicle along and across ``lane`` at its position [m/s]."""
-    s = lane.local_coordinates(vehicle.position)[0]
-    rel = vehicle.heading - lane.heading_at(s)
-    return np.array([vehicle.speed * np.cos(rel), vehicle.speed * np.sin(rel)])
+def feature_specs(sensor_range: float = SENSOR_RANGE) -> tuple[FeatureSpec, ...]:
+    """The 5 features with their units and the ranges a what-if state may take: gaps within
+    the sensor range [m], speeds within highway-env's +-40 m/s (outside them the network
+    extrapolates)."""
+    vmax = float(Vehicle.MAX_SPEED)
+    speed = {"unit": "m/s", "low": -vmax, "high": vmax}
+    return (
+        FeatureSpec(
+            "d",
+            unit="m",
+            low=0.0,
+            high=float(sensor_range),
+            description="bumper-to-bumper gap to the leader in the ego's lane "
+            "(the sensor range when none is seen; negative only in a collision)",
+        ),
+        FeatureSpec("ego_vx", **speed, description="the ego's velocity along the lane"),
+        FeatureSpec("ego_vy", **speed, description="the ego's velocity across the lane"),
+        FeatureSpec("front_vx", **speed, description="the leader's velocity along the lane"),
+        FeatureSpec("front_vy", **speed, description="the leader's velocity across the lane"),
+    )
 
 
 class CarFollowingObservation(ObservationType):
@@ -125,14 +122,10 @@ class CarFollowingEnv(HighwayEnv):
     Unknown keys raise ``ValueError``: a misspelled weight must never silently be 0.
     """
 
-    ACTION_CONFIG_KEYS: ClassVar[frozenset[str]] = frozenset(
-        {"type", "longitudinal", "lateral", "target_speeds"}
-    )
-
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        for key in _REMOVED_KEYS:
+        for key in REMOVED_KEYS:
             config.pop(key, None)
         utils.update_config(
             config,
@@ -161,7 +154,7 @@ class CarFollowingEnv(HighwayEnv):
 
     def configure(self, config: dict | None) -> None:
         if config:
-            validate_config_keys(config, self.default_config())
+            check_keys(ENV_ID, config, self.default_config())
             if "action" in config:  # a partial action dict refines the current one
                 config = {**config, "action": {**self.config["action"], **config["action"]}}
         super().configure(config)
@@ -169,37 +162,10 @@ class CarFollowingEnv(HighwayEnv):
 
     def _validate(self) -> None:
         c = self.config
-        if set(c["reward_weights"]) != {"collision", "distance", "speed"}:
-            raise ValueError(
-                "reward_weights must have exactly the keys collision, distance, speed; "
-                f"got {sorted(c['reward_weights'])}"
-            )
+        check_reward_weights(c["reward_weights"], ("collision", "distance", "speed"))
         self.reward_config = RewardConfig.from_env_config(c)
-        action = c["action"]
-        extra = set(action) - self.ACTION_CONFIG_KEYS
-        if extra:
-            raise ValueError(
-                f"unknown action config keys {sorted(extra)}; "
-                f"allowed: {sorted(self.ACTION_CONFIG_KEYS)}"
-            )
-        if (
-            action.get("type") != "DiscreteMetaAction"
-            or action.get("lateral", True)
-            or not action.get("longitudinal", True)
-        ):
-            raise ValueError(
-                "car-following-v0 takes a longitudinal-only DiscreteMetaAction "
-                "(type 'DiscreteMetaAction', lateral False)"
-            )
-        speeds = np.asarray(action.get("target_speeds", TARGET_SPEEDS), dtype=float)
-        steps = np.diff(speeds)
-        if speeds.ndim != 1 or speeds.size < 2 or not np.allclose(steps, steps[0]) or steps[0] <= 0:
-            raise ValueError(
-                "action.target_speeds must be at least 2 increasing, evenly spaced speeds [m/s] "
-                f"(highway-env assumes even spacing), got {speeds.tolist()}"
-            )
-        if not float(c["sensor_range"]) > 0:
-            raise ValueError(f"sensor_range must be > 0 m, got {c['sensor_range']}")
+        check_action(c["action"], ENV_ID, lateral=False)
+        check_positive(c, "sensor_range")
         osr = c["other_speed_range"]
         if osr is not None and not (len(osr) == 2 and 0 <= float(osr[0]) <= float(osr[1])):
             raise ValueError(f"other_speed_range must be None or [low, high] m/s, got {osr}")
@@ -224,6 +190,29 @@ class CarFollowingEnv(HighwayEnv):
     def features(self) -> np.ndarray:
         """The current state in :data:`FEATURES` order (float32)."""
         return self.observation_type.observe()
+
+    OBSERVATION_KIND: ClassVar[str] = "car-following"
+
+    def scenario_features(self) -> tuple[FeatureSpec, ...]:
+        """The names the recorder writes (see :mod:`recorder.scenario`)."""
+        return feature_specs(self.config["sensor_range"])
+
+    def scenario_actions(self) -> tuple[str, ...]:
+        return ACTIONS
+
+    @staticmethod
+    def rescore(next_states: Sequence[np.ndarray], crashed: Sequence[bool]) -> dict[str, float]:
+        """The return of a drive under each reward variant, from the states after each
+        action: the reward does not change the dynamics, so one drive can be scored by
+        Eq. 5 as published and by ``safe-gap``."""
+        out = {}
+        for variant in REWARD_VARIANTS:
+            cfg = RewardConfig(variant=variant)
+            out[variant] = sum(
+                total_reward(reward_terms(float(x[0]), float(x[1]), bool(c), cfg), cfg)
+                for x, c in zip(next_states, crashed, strict=True)
+            )
+        return out
 
     def _rewards(self, action: Any) -> dict[str, float]:
         # step() has just observed the state after the action: reuse it
@@ -251,18 +240,3 @@ class CarFollowingEnv(HighwayEnv):
 
     def _is_terminated(self) -> bool:
         return bool(self.vehicle.crashed)
-
-
-def validate_config_keys(config: dict, defaults: dict) -> None:
-    """Raise ``ValueError`` naming each unknown key and its closest known key."""
-    unknown = [k for k in config if k not in defaults]
-    if not unknown:
-        return
-    hints = []
-    for key in unknown:
-        close = difflib.get_close_matches(key, list(defaults), n=1)
-        hints.append(f"{key!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
-    raise ValueError(
-        f"unknown car-following-v0 config key(s): {', '.join(hints)}. "
-        f"Known keys: {sorted(defaults)}"
-    )

@@ -1,0 +1,275 @@
+"""The analysis folder's contract: its file names, column names, version and id, and one
+typed reader. The analyzer writes through these names; the service, ``compare``, the
+CLI and the timelines read through :class:`AnalysisFolder`, and nothing else opens the
+folder's files by name.
+
+Feature and action names are data: the manifest's ``features``, ``actions`` and
+``feature_specs`` (names, units, ranges, groups), copied from the recording's metadata.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from recorder.ids import validate_id
+from recorder.scenario import FeatureSpec
+
+ANALYSIS_VERSION = "2"
+"""Version 2 (2026-12-15): names, units and ranges in the manifest (``feature_specs``,
+``env_id``), for any scenario. Version-1 folders are refused; re-run ``analyze``."""
+
+MANIFEST = "manifest.json"
+STEPS = "steps.parquet"
+BACKGROUND = "background.parquet"
+IMPORTANCE = "importance.parquet"
+INTERACTIONS = "interactions.parquet"
+FIDELITY = "fidelity.json"
+SURROGATE = "surrogate.skops"
+SURROGATE_TREES = "surrogate_trees.npz"
+MODEL = "model.zip"
+SCENE = "scene.parquet"
+TIMELINES = "timelines"
+FIGURES = "figures"
+
+REQUIRED = (MANIFEST, MODEL, STEPS, BACKGROUND, SURROGATE_TREES, SURROGATE, FIDELITY)
+"""What every complete analysis holds (the scene, timelines and figures are optional)."""
+
+REMAKE = "shapdrive analyze DRIVES --out {folder} --overwrite"
+
+
+def q_column(action: str) -> str:
+    """Q(s, action), as recorded (the MCAP step field of the same name)."""
+    return f"q_{action}"
+
+
+def shap_column(action: str, feature: str) -> str:
+    return f"shap_{action}_{feature}"
+
+
+def base_column(action: str) -> str:
+    return f"base_{action}"
+
+
+def interaction_column(fi: str, fj: str) -> str:
+    return f"{fi}__{fj}"
+
+
+def timeline_name(drive: str) -> str:
+    return f"{TIMELINES}/{validate_id(drive, 'drive')}.rrd"
+
+
+def analysis_id(model_sha256: str, input_sha256s: Sequence[str], settings: Mapping) -> str:
+    """A content id: the same model, inputs and settings give the same id."""
+    key = json.dumps(
+        {
+            "model": model_sha256,
+            "inputs": sorted(input_sha256s),
+            **dict(settings),
+            "version": ANALYSIS_VERSION,
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+class AnalysisFileError(FileNotFoundError):
+    """A file of the analysis is missing or altered; the message names it and the
+    command that remakes the folder."""
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """A typed view of ``manifest.json``; :attr:`raw` holds all of it."""
+
+    raw: dict[str, Any]
+
+    @property
+    def analysis_id(self) -> str:
+        return str(self.raw["analysis_id"])
+
+    @property
+    def model_sha256(self) -> str:
+        return str(self.raw["model_sha256"])
+
+    @property
+    def env_id(self) -> str:
+        return str(self.raw["env_id"])
+
+    @property
+    def env_config(self) -> dict[str, Any]:
+        return dict(self.raw["env_config"])
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        return tuple(self.raw["features"])
+
+    @property
+    def actions(self) -> tuple[str, ...]:
+        return tuple(self.raw["actions"])
+
+    @cached_property
+    def feature_specs(self) -> tuple[FeatureSpec, ...]:
+        return tuple(FeatureSpec.from_dict(d) for d in self.raw["feature_specs"])
+
+    @property
+    def selected(self) -> tuple[str, ...]:
+        return tuple(self.raw["selection"]["selected"])
+
+    @property
+    def groups(self) -> dict[str, list[str]]:
+        return dict(self.raw.get("groups") or {})
+
+    @property
+    def ranges(self) -> dict[str, tuple[float | None, float | None]]:
+        """The values a what-if state may take, per feature (None: unbounded)."""
+        return {f.name: (f.low, f.high) for f in self.feature_specs}
+
+    @property
+    def units(self) -> dict[str, str]:
+        return {f.name: f.unit for f in self.feature_specs}
+
+    @property
+    def example(self) -> dict[str, float]:
+        """A state to show in examples: the paper's instance where the features are
+        car-following's, else the median recorded state."""
+        return dict(self.raw["example_state"])
+
+    @property
+    def label(self) -> str:
+        """A short human name: the env and its reward, e.g. ``car-following-v0, paper``."""
+        reward = self.env_config.get("reward")
+        return self.env_id + (f", {reward} reward" if reward else "")
+
+
+class AnalysisFolder:
+    """An analysis folder, checked on opening: its manifest has this version, and each
+    file of ``require`` is there. Errors name the file and how to remake it."""
+
+    def __init__(self, folder: str | Path, *, require: Sequence[str] = (MANIFEST,)) -> None:
+        self.folder = Path(folder)
+        if not self.folder.is_dir():
+            raise AnalysisFileError(
+                f"analysis folder {self.folder} does not exist; make one with "
+                f"`{REMAKE.format(folder=self.folder)}`"
+            )
+        for name in require:
+            self.require(name)
+        raw = json.loads((self.folder / MANIFEST).read_text())
+        version = str(raw.get("analysis_version"))
+        if version != ANALYSIS_VERSION:
+            raise AnalysisFileError(
+                f"{self.folder} was written by analysis version {version}; this shapdrive "
+                f"reads version {ANALYSIS_VERSION}. Re-run "
+                f"`{REMAKE.format(folder=self.folder)}`"
+            )
+        self.manifest = Manifest(raw)
+
+    def path(self, name: str) -> Path:
+        return self.folder / name
+
+    def require(self, name: str) -> Path:
+        path = self.folder / name
+        if not path.is_file():
+            raise AnalysisFileError(
+                f"{self.folder} is not a complete analysis: it lacks {name}; remake it with "
+                f"`{REMAKE.format(folder=self.folder)}`"
+            )
+        return path
+
+    def has(self, name: str) -> bool:
+        return (self.folder / name).is_file()
+
+    def verify(self) -> None:
+        """Every artefact the manifest lists has the sha256 it lists."""
+        from recorder.qnet import sha256_file
+
+        expected = self.manifest.raw.get("artefacts")
+        if not isinstance(expected, dict) or not expected:
+            raise AnalysisFileError(
+                f"{self.folder}/{MANIFEST} lists no artefact hashes; re-run "
+                f"`{REMAKE.format(folder=self.folder)}`"
+            )
+        for name, sha in expected.items():
+            path = self.require(name)
+            got = sha256_file(path)
+            if got != sha:
+                raise AnalysisFileError(
+                    f"{path} has sha256 {got[:12]}, the manifest says {sha[:12]}: the "
+                    f"analysis was altered; remake it with `{REMAKE.format(folder=self.folder)}`"
+                )
+
+    # -- tables --------------------------------------------------------------------------
+
+    def read_steps(self, columns: Sequence[str] | None = None) -> Any:
+        import pyarrow.parquet as pq
+
+        return pq.read_table(self.require(STEPS), columns=list(columns) if columns else None)
+
+    def read_scene(self) -> Any | None:
+        import pyarrow.parquet as pq
+
+        return pq.read_table(self.folder / SCENE) if self.has(SCENE) else None
+
+    def read_background(self) -> tuple[np.ndarray, np.ndarray]:
+        """The SHAP baseline ``(states (B, M), weights (B,))`` in feature order."""
+        import pyarrow.parquet as pq
+
+        bg = pq.read_table(self.require(BACKGROUND))
+        states = np.column_stack(
+            [bg.column(f).to_numpy().astype(np.float64) for f in self.manifest.features]
+        )
+        return states, bg.column("weight").to_numpy().astype(np.float64)
+
+    def read_fidelity(self) -> dict[str, Any]:
+        return json.loads(self.require(FIDELITY).read_text())
+
+    def read_forest(self) -> Any:
+        from analyzer.forest import FlatForest
+
+        return FlatForest.load_npz(self.require(SURROGATE_TREES))
+
+    # -- arrays of a steps table ---------------------------------------------------------
+
+    def states(self, steps: Any) -> np.ndarray:
+        """``(n, M)`` float64, in feature order."""
+        return np.column_stack(
+            [steps.column(f).to_numpy().astype(np.float64) for f in self.manifest.features]
+        )
+
+    def q_values(self, steps: Any) -> np.ndarray:
+        """``(n, A)`` float64, in action order."""
+        return np.column_stack(
+            [steps.column(q_column(a)).to_numpy().astype(np.float64) for a in self.manifest.actions]
+        )
+
+    def shap_values(self, steps: Any) -> np.ndarray:
+        """``(n, A, M)`` float64."""
+        m = self.manifest
+        return np.stack(
+            [
+                np.column_stack([steps.column(shap_column(a, f)).to_numpy() for f in m.features])
+                for a in m.actions
+            ],
+            axis=1,
+        )
+
+    def base_values(self) -> np.ndarray:
+        """``(A,)``: v(empty) of each action, from the manifest."""
+        base = self.manifest.raw["baseline"]["base_values"]
+        return np.array([float(base[a]) for a in self.manifest.actions])
+
+    def timeline(self, drive: str) -> Path:
+        """The path of a drive's timeline inside this folder (the id checked first)."""
+        folder = (self.folder / TIMELINES).resolve()
+        path = (self.folder / timeline_name(drive)).resolve()
+        if path.parent != folder:
+            raise ValueError(f"drive id {drive!r} does not name a file inside {folder}")
+        return path

@@ -1,0 +1,42 @@
+"""Colours for any set of actions and features: fixed for the paper's and highway-env's
+action names, generated for the rest. Used by the timelines, the figures and compare."""
+
+from __future__ import annotations
+
+import colorsys
+from collections.abc import Sequence
+
+RGB = tuple[int, int, int]
+
+ROLE_COLORS: dict[str, RGB] = {
+    "ego": (41, 121, 242),
+    "leader": (242, 140, 26),
+    "other": (150, 150, 150),
+}
+KNOWN_ACTION_COLORS: dict[str, RGB] = {
+    "slower": (214, 39, 40),
+    "idle": (187, 187, 187),
+    "faster": (44, 160, 44),
+    "lane_left": (31, 119, 180),
+    "lane_right": (148, 103, 189),
+}
+
+
+def palette(n: int, offset: float = 0.0) -> list[RGB]:
+    """``n`` distinct colours for any ``n``: hues a golden angle apart, so that
+    neighbours differ most."""
+    out = []
+    for i in range(n):
+        h = (offset + i * 0.618033988749895) % 1.0
+        r, g, b = colorsys.hsv_to_rgb(h, 0.65, 0.85)
+        out.append((round(r * 255), round(g * 255), round(b * 255)))
+    return out
+
+
+def action_colors(actions: Sequence[str]) -> dict[str, RGB]:
+    generated = iter(palette(len(actions), offset=0.1))
+    return {a: KNOWN_ACTION_COLORS.get(a.lower()) or next(generated) for a in actions}
+
+
+def hex_color(rgb: RGB) -> str:
+    return "#{:02x}{:02x}{:02x}".format(*rgb)

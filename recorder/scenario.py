@@ -1,0 +1,552 @@
+"""What a scenario's data means: feature and action names, units and ranges, made here.
+
+This is where names are made. A recording carries them in its metadata
+(:func:`ScenarioSpec.to_metadata`), and every later stage reads them from there, then
+from the analysis manifest; nothing past the recorder imports a scenario.
+
+:func:`describe` names the data of any env that shapdrive can explain:
+
+1. an env that describes itself (``car-following-v0``, ``cut-in-v0``: their
+   ``scenario_features()`` and ``scenario_actions()``);
+2. highway-env's ``Kinematics`` observation: one feature per (row, column) in
+   stable-baselines3's flattening order (row-major), named ``<row>_<column>`` with rows
+   ``ego, v1, v2, ...``; a normalised column carries the physical range it maps onto;
+3. any other flat ``Box``: ``obs_0, obs_1, ...``, with the Box bounds where finite.
+
+Actions are the action type's own names (highway-env's DiscreteMetaAction:
+``LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER``), else ``action_0, ...``.
+
+Names are identifiers (``[A-Za-z][A-Za-z0-9_]*``), not ``ego.x``: they become protobuf
+fields, Parquet and SQL columns, Python keyword names and Rerun entity paths, and an
+identifier needs no quoting in any of them.
+
+:func:`make_env` builds an env from an id and a config, and refuses, with the reason, an
+id that is not registered, a config key the env does not know, and spaces shapdrive
+cannot explain (an observation that is not a flat ``Box``, actions that are not
+``Discrete``).
+"""
+
+from __future__ import annotations
+
+import difflib
+import inspect
+import json
+import math
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,63}$")
+"""A feature, action or reward-term name."""
+
+RESERVED = frozenset(
+    {
+        "drive",
+        "step",
+        "t",
+        "action",
+        "greedy",
+        "reward",
+        "collision",
+        "terminated",
+        "truncated",
+        "log_time",
+        "DriveStep",
+        "DriveEvent",
+        "Action",
+    }
+)
+"""Names the step message and the tables use for themselves."""
+
+KINEMATICS_UNITS: dict[str, tuple[str, str]] = {
+    "presence": ("1", "1 if a vehicle fills this row, else 0"),
+    "x": ("m", "longitudinal position"),
+    "y": ("m", "lateral position"),
+    "vx": ("m/s", "longitudinal velocity"),
+    "vy": ("m/s", "lateral velocity"),
+    "heading": ("rad", "heading"),
+    "cos_h": ("1", "cosine of the heading"),
+    "sin_h": ("1", "sine of the heading"),
+    "cos_d": ("1", "cosine of the direction to the destination"),
+    "sin_d": ("1", "sine of the direction to the destination"),
+    "long_off": ("m", "longitudinal offset on its lane"),
+    "lat_off": ("m", "lateral offset from its lane centre"),
+    "ang_off": ("rad", "heading offset from its lane"),
+}
+"""highway-env's ``Vehicle.to_dict`` columns: their unit and meaning."""
+
+
+class ScenarioError(ValueError):
+    """The env cannot be built or explained as asked; the message says what to do."""
+
+
+@dataclass(frozen=True)
+class FeatureSpec:
+    """One feature of the state the network reads.
+
+    ``low``/``high`` bound the values a state may take [``unit``] (None: unbounded); a
+    what-if state outside them is refused. ``physical`` is set for a normalised feature:
+    the value ``low`` stands for ``physical["low"]`` and ``high`` for ``physical["high"]``,
+    in ``physical["unit"]``, linearly. ``group`` is the row (vehicle) it belongs to.
+    """
+
+    name: str
+    unit: str = "1"
+    low: float | None = None
+    high: float | None = None
+    description: str = ""
+    group: str | None = None
+    physical: dict[str, Any] | None = None
+
+    def label(self) -> str:
+        """``name [unit]``, or ``name [normalised: -1..1 = -200..200 m]``."""
+        if self.physical:
+            p = self.physical
+            return (
+                f"{self.name} [normalised: {_g(self.low)}..{_g(self.high)} = "
+                f"{_g(p['low'])}..{_g(p['high'])} {p['unit']}]"
+            )
+        return f"{self.name} [{self.unit}]"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in asdict(self).items() if v is not None}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> FeatureSpec:
+        known = {f for f in cls.__dataclass_fields__}
+        return cls(**{k: v for k, v in d.items() if k in known})
+
+
+def _g(v: float | None) -> str:
+    return "-inf" if v is None else f"{v:g}"
+
+
+@dataclass(frozen=True)
+class ScenarioSpec:
+    """Everything a recording says about its scenario (see :meth:`to_metadata`)."""
+
+    env_id: str
+    env_config: dict[str, Any]
+    features: tuple[FeatureSpec, ...]
+    actions: tuple[str, ...]
+    reward_terms: tuple[str, ...] = ()
+    dt: float = 1.0
+    """Seconds per policy step."""
+    observation: dict[str, Any] = field(default_factory=dict)
+    """``type`` (``car-following``, ``cut-in``, ``Kinematics``, ``Box``) and ``shape``."""
+    scene: bool = False
+    """Whether the env has a highway-env road whose vehicles are recorded on ``/scene``."""
+
+    def __post_init__(self) -> None:
+        check_names([f.name for f in self.features], "feature")
+        check_names(list(self.actions), "action")
+        check_names(list(self.reward_terms), "reward term")
+        names = {f.name for f in self.features}
+        q = {f"q_{a}" for a in self.actions}
+        terms = set(self.reward_terms)
+        clash = (names & q) | (terms & names) | (terms & q)
+        if clash:
+            raise ScenarioError(f"names {sorted(clash)} are used twice in the step message")
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return tuple(f.name for f in self.features)
+
+    @property
+    def groups(self) -> dict[str, list[str]]:
+        """``{group: [features]}``, in feature order; empty if no feature has a group."""
+        out: dict[str, list[str]] = {}
+        for f in self.features:
+            if f.group is not None:
+                out.setdefault(f.group, []).append(f.name)
+        return out
+
+    def to_metadata(self) -> dict[str, str]:
+        """The scenario's part of the ``shapdrive`` MCAP metadata record (JSON values)."""
+        return {
+            "features": json.dumps(list(self.feature_names)),
+            "feature_specs": json.dumps([f.to_dict() for f in self.features]),
+            "actions": json.dumps(list(self.actions)),
+            "reward_terms": json.dumps(list(self.reward_terms)),
+            "env_id": self.env_id,
+            "env_config": json.dumps(self.env_config, sort_keys=True),
+            "observation": json.dumps(self.observation, sort_keys=True),
+            "groups": json.dumps(self.groups),
+            "dt": repr(float(self.dt)),
+            "scene": json.dumps(self.scene),
+        }
+
+    @classmethod
+    def from_metadata(cls, meta: Mapping[str, str]) -> ScenarioSpec:
+        """Inverse of :meth:`to_metadata`."""
+        specs = tuple(FeatureSpec.from_dict(d) for d in json.loads(meta["feature_specs"]))
+        names = json.loads(meta["features"])
+        if [f.name for f in specs] != names:
+            raise ScenarioError("the metadata's feature_specs and features disagree")
+        return cls(
+            env_id=meta["env_id"],
+            env_config=json.loads(meta["env_config"]),
+            features=specs,
+            actions=tuple(json.loads(meta["actions"])),
+            reward_terms=tuple(json.loads(meta.get("reward_terms", "[]"))),
+            dt=float(meta.get("dt", "1.0")),
+            observation=json.loads(meta.get("observation", "{}")),
+            scene=bool(json.loads(meta.get("scene", "false"))),
+        )
+
+
+def check_names(names: Sequence[str], what: str) -> None:
+    """Raise :class:`ScenarioError` for a name that is not an identifier, reserved or twice."""
+    seen = set()
+    for n in names:
+        if not isinstance(n, str) or not NAME.match(n):
+            raise ScenarioError(
+                f"{what} name {n!r} is not an identifier: use letters, digits and '_', "
+                "starting with a letter, at most 64 characters"
+            )
+        if n in RESERVED:
+            raise ScenarioError(f"{what} name {n!r} is reserved by the step message")
+        if n in seen:
+            raise ScenarioError(f"{what} name {n!r} appears twice")
+        seen.add(n)
+
+
+def identifier(text: str, prefix: str) -> str:
+    """``text`` made into a name: other characters become '_', a leading digit is prefixed."""
+    out = re.sub(r"[^A-Za-z0-9_]", "_", str(text)).strip("_") or prefix
+    return out if out[0].isalpha() else f"{prefix}_{out}"
+
+
+# -- building envs ----------------------------------------------------------------------
+
+
+def registered(env_id: str) -> None:
+    """Raise :class:`ScenarioError` naming the closest ids if ``env_id`` is not registered."""
+    import gymnasium as gym
+
+    import recorder  # noqa: F401  (registers shapdrive's envs)
+
+    if env_id in gym.registry:
+        return
+    close = difflib.get_close_matches(env_id, list(gym.registry), n=3)
+    hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
+    raise ScenarioError(
+        f"env id {env_id!r} is not registered with gymnasium.{hint} Import the package "
+        "that registers it, or pass a registered id (e.g. highway-fast-v0, car-following-v0)"
+    )
+
+
+def takes_config(env_id: str) -> bool:
+    """Whether the env takes one ``config`` dict (highway-env's style)."""
+    import gymnasium as gym
+
+    entry = gym.spec(env_id).entry_point
+    cls = _load_entry(entry) if isinstance(entry, str) else entry
+    return hasattr(cls, "default_config")
+
+
+def _load_entry(entry: str) -> Any:
+    import importlib
+
+    module, _, attr = entry.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+def default_config(env_id: str) -> dict[str, Any]:
+    """The env's default config (highway-env style), or {} for other envs."""
+    import gymnasium as gym
+
+    if not takes_config(env_id):
+        return {}
+    entry = gym.spec(env_id).entry_point
+    cls = _load_entry(entry) if isinstance(entry, str) else entry
+    return cls.default_config()
+
+
+def validate_config(env_id: str, config: Mapping[str, Any]) -> None:
+    """Raise :class:`ScenarioError` for a key the env does not know.
+
+    highway-env's ``configure`` accepts any key silently (a misspelled weight would be 0):
+    top-level keys are checked against the env's ``default_config()``, and the keys of
+    ``observation`` and ``action`` against their type's constructor.
+    """
+    if not config:
+        return
+    defaults = default_config(env_id)
+    if not defaults:
+        return  # keyword arguments: gym.make checks them
+    check_keys(env_id, config, defaults)
+    for key, factory in (("observation", "observation_factory"), ("action", "action_factory")):
+        sub = config.get(key)
+        if not isinstance(sub, Mapping):
+            continue
+        cls = _highway_type(key, factory, {**(defaults.get(key) or {}), **sub})
+        if cls is None:
+            continue
+        params = inspect.signature(cls.__init__).parameters
+        known = {p for p in params if p not in ("self", "env", "kwargs")} | {"type"}
+        check_keys(f"{key} ({cls.__name__})", sub, known)
+
+
+def check_keys(what: str, config: Mapping[str, Any], known: Any) -> None:
+    """Raise :class:`ScenarioError` naming each unknown key and its closest known key."""
+    unknown = [k for k in config if k not in known]
+    if not unknown:
+        return
+    hints = []
+    for key in unknown:
+        close = difflib.get_close_matches(key, list(known), n=1)
+        hints.append(f"{key!r}" + (f" (did you mean {close[0]!r}?)" if close else ""))
+    raise ScenarioError(
+        f"unknown {what} config key(s): {', '.join(hints)}. Known keys: {sorted(known)}"
+    )
+
+
+def _highway_type(key: str, factory: str, config: Mapping[str, Any]) -> type | None:
+    """The highway-env observation or action class a config names, if it is one."""
+    try:
+        if key == "observation":
+            from highway_env.envs.common import observation as mod
+        else:
+            from highway_env.envs.common import action as mod
+    except ImportError:  # pragma: no cover - highway-env is a dependency
+        return None
+    name = str(config.get("type", ""))
+    candidates = {
+        "observation": {
+            "Kinematics": "KinematicObservation",
+            "TimeToCollision": "TimeToCollisionObservation",
+            "OccupancyGrid": "OccupancyGridObservation",
+            "KinematicsGoal": "KinematicsGoalObservation",
+            "AttributesObservation": "AttributesObservation",
+            "LidarObservation": "LidarObservation",
+            "ExitObservation": "ExitObservation",
+            "GrayscaleObservation": "GrayscaleObservation",
+        },
+        "action": {
+            "DiscreteMetaAction": "DiscreteMetaAction",
+            "DiscreteAction": "DiscreteAction",
+            "ContinuousAction": "ContinuousAction",
+        },
+    }[key]
+    cls_name = candidates.get(name)
+    if cls_name is None:
+        return None
+    return getattr(mod, cls_name, None)
+
+
+def make_env(env_id: str, config: Mapping[str, Any] | None = None, **kwargs: Any) -> Any:
+    """``gym.make`` with the checks :func:`describe` relies on; raises :class:`ScenarioError`.
+
+    ``config`` is the env's config dict for highway-env-style envs, else the keyword
+    arguments of ``gym.make``.
+    """
+    import gymnasium as gym
+
+    registered(env_id)
+    config = dict(config or {})
+    validate_config(env_id, config)
+    try:
+        if takes_config(env_id):
+            env = gym.make(env_id, config=config, **kwargs)
+        else:
+            env = gym.make(env_id, **config, **kwargs)
+    except TypeError as e:
+        raise ScenarioError(f"{env_id} does not take this config: {e}") from None
+    check_spaces(env, env_id)
+    return env
+
+
+def check_spaces(env: Any, env_id: str) -> None:
+    """A flat (1-D or 2-D, flattened row-major) ``Box`` observation and ``Discrete`` actions."""
+    from gymnasium import spaces
+
+    obs, act = env.observation_space, env.action_space
+    if not isinstance(obs, spaces.Box):
+        raise ScenarioError(
+            f"{env_id}'s observation space is {type(obs).__name__}, not a Box: shapdrive "
+            "explains an MLP on a flat vector of features (e.g. highway-env's Kinematics "
+            "observation); configure a Box observation"
+        )
+    if len(obs.shape) not in (1, 2):
+        raise ScenarioError(
+            f"{env_id}'s observation is a Box of shape {obs.shape}: shapdrive explains a "
+            "flat vector (1-D, or 2-D rows of features as Kinematics gives), not an image"
+        )
+    if not isinstance(act, spaces.Discrete):
+        raise ScenarioError(
+            f"{env_id}'s action space is {type(act).__name__}, not Discrete: a DQN needs "
+            "discrete actions (highway-env: DiscreteMetaAction)"
+        )
+
+
+# -- naming ------------------------------------------------------------------------------
+
+
+def describe(env: Any, env_id: str) -> ScenarioSpec:
+    """Name the data of a built (and reset) env; see the module docstring."""
+    base = env.unwrapped
+    check_spaces(env, env_id)
+    shape = tuple(int(s) for s in env.observation_space.shape)
+    n_actions = int(env.action_space.n)
+    config = json_safe(getattr(base, "config", {}) or {})
+    if hasattr(base, "scenario_features"):
+        features = tuple(base.scenario_features())
+        actions = tuple(base.scenario_actions())
+        kind = str(getattr(base, "OBSERVATION_KIND", env_id))
+    elif _is_kinematics(base):
+        features = kinematics_features(base.observation_type)
+        actions = action_names(base, n_actions)
+        kind = "Kinematics"
+    else:
+        features = box_features(env.observation_space)
+        actions = action_names(base, n_actions)
+        kind = "Box"
+    if len(features) != math.prod(shape):
+        raise ScenarioError(
+            f"{env_id} observes {math.prod(shape)} values but {len(features)} features are named"
+        )
+    if len(actions) != n_actions:
+        raise ScenarioError(f"{env_id} has {n_actions} actions but {len(actions)} are named")
+    return ScenarioSpec(
+        env_id=env_id,
+        env_config=config,
+        features=features,
+        actions=actions,
+        reward_terms=reward_terms(base),
+        dt=step_seconds(env),
+        observation={"type": kind, "shape": list(shape)},
+        scene=getattr(base, "road", None) is not None and hasattr(base, "vehicle"),
+    )
+
+
+def _is_kinematics(base: Any) -> bool:
+    try:
+        from highway_env.envs.common.observation import KinematicObservation
+    except ImportError:  # pragma: no cover
+        return False
+    return isinstance(getattr(base, "observation_type", None), KinematicObservation)
+
+
+def kinematics_features(obs_type: Any) -> tuple[FeatureSpec, ...]:
+    """One feature per (row, column) of a Kinematics observation, row-major.
+
+    Row 0 is the ego (absolute coordinates); rows ``v1..`` are the nearest vehicles,
+    relative to the ego unless ``absolute``, and all zeros where no vehicle fills the
+    row. Normalised columns (``normalize``, within ``features_range``) are in [-1, 1],
+    and carry the physical range they map onto; with ``clip`` they stay inside it.
+    """
+    ranges = _kinematics_ranges(obs_type)
+    rows = ["ego", *(f"v{i}" for i in range(1, int(obs_type.vehicles_count)))]
+    out = []
+    for r, row in enumerate(rows):
+        for col in obs_type.features:
+            unit, meaning = KINEMATICS_UNITS.get(col, ("1", col))
+            rel = "" if r == 0 or obs_type.absolute else ", relative to the ego"
+            who = "the ego" if r == 0 else f"the {_ordinal(r)} nearest vehicle"
+            desc = f"{meaning} of {who}{rel}"
+            low = high = None
+            physical = None
+            if col == "presence":
+                low, high = 0.0, 1.0
+            elif col in ("cos_h", "sin_h", "cos_d", "sin_d"):
+                low, high = -1.0, 1.0
+            if obs_type.normalize and col in ranges:
+                lo, hi = (float(v) for v in ranges[col])
+                physical = {"unit": unit, "low": lo, "high": hi}
+                unit = "1"
+                low, high = (-1.0, 1.0) if obs_type.clip else (None, None)
+            out.append(
+                FeatureSpec(
+                    name=f"{row}_{col}",
+                    unit=unit,
+                    low=low,
+                    high=high,
+                    description=desc,
+                    group=row,
+                    physical=physical,
+                )
+            )
+    return tuple(out)
+
+
+def _kinematics_ranges(obs_type: Any) -> dict[str, list[float]]:
+    """The ranges its normalisation uses: ``features_range``, or highway-env's defaults,
+    which it computes from the road on the first observation."""
+    if obs_type.features_range:
+        return {k: list(v) for k, v in obs_type.features_range.items()}
+    if obs_type.normalize and getattr(obs_type.env, "road", None) is not None:
+        import pandas as pd
+
+        obs_type.normalize_obs(pd.DataFrame({c: [0.0] for c in obs_type.features}))
+        return {k: list(v) for k, v in obs_type.features_range.items()}
+    return {}
+
+
+def _ordinal(n: int) -> str:
+    return {1: "1st", 2: "2nd", 3: "3rd"}.get(n, f"{n}th")
+
+
+def box_features(space: Any) -> tuple[FeatureSpec, ...]:
+    """``obs_0, obs_1, ...`` over the flattened Box, with its bounds where finite."""
+    low = np.asarray(space.low, dtype=np.float64).reshape(-1)
+    high = np.asarray(space.high, dtype=np.float64).reshape(-1)
+    return tuple(
+        FeatureSpec(
+            name=f"obs_{i}",
+            low=float(lo) if np.isfinite(lo) else None,
+            high=float(hi) if np.isfinite(hi) else None,
+            description=f"observation entry {i} (flattened)",
+        )
+        for i, (lo, hi) in enumerate(zip(low, high, strict=True))
+    )
+
+
+def action_names(base: Any, n: int) -> tuple[str, ...]:
+    """The action type's own names where it has them (DiscreteMetaAction), else action_i."""
+    actions = getattr(getattr(base, "action_type", None), "actions", None)
+    if isinstance(actions, Mapping) and sorted(actions) == list(range(n)):
+        return tuple(identifier(actions[i], "action") for i in range(n))
+    return tuple(f"action_{i}" for i in range(n))
+
+
+def reward_terms(base: Any) -> tuple[str, ...]:
+    """The names of the env's reward terms (highway-env's ``_rewards`` dict), if any."""
+    fn = getattr(base, "_rewards", None)
+    if fn is None or getattr(base, "road", None) is None:
+        return ()
+    try:
+        terms = fn(0)
+    except (NotImplementedError, AttributeError, TypeError, KeyError):
+        return ()
+    return tuple(identifier(k, "r") for k in terms)
+
+
+def step_seconds(env: Any) -> float:
+    """Seconds per policy step: highway-env's ``1 / policy_frequency``; else the render
+    frame time if the env states one; else 1."""
+    config = getattr(env.unwrapped, "config", None)
+    if isinstance(config, Mapping) and config.get("policy_frequency"):
+        return 1.0 / float(config["policy_frequency"])
+    fps = (getattr(env, "metadata", None) or {}).get("render_fps")
+    return 1.0 / float(fps) if fps else 1.0
+
+
+def json_safe(value: Any) -> Any:
+    """Config values as plain JSON (numpy arrays and scalars, tuples, classes as paths)."""
+    if isinstance(value, Mapping):
+        return {str(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return json_safe(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, type):
+        return f"{value.__module__}.{value.__qualname__}"
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return str(value)
