@@ -531,12 +531,19 @@ def explained_action(actions: tuple[str, ...], chosen: np.ndarray) -> str:
 
 
 def example_state(cfg: AnalyzeConfig, data: Ingested) -> dict[str, float]:
-    """The paper's instance where its features exist, the median recorded state elsewhere."""
-    median = np.median(data.x, axis=0)
-    return {
-        f: float(cfg.instance[f]) if f in cfg.instance else float(median[i])
-        for i, f in enumerate(data.features)
-    }
+    """The state Fig. 6 follows and the examples show: ``cfg.instance`` (the paper's) if
+    the analysis has every feature it names, each within its range, with the other
+    features at their median recorded value; else the median recorded state."""
+    median = {f: float(v) for f, v in zip(data.features, np.median(data.x, axis=0), strict=True)}
+    ranges = {f.name: (f.low, f.high) for f in data.ds.spec.features}
+
+    def fits(f: str, v: float) -> bool:
+        lo, hi = ranges.get(f, (None, None))
+        return f in median and (lo is None or lo <= v) and (hi is None or v <= hi)
+
+    if cfg.instance and all(fits(f, float(v)) for f, v in cfg.instance.items()):
+        return {**median, **{f: float(v) for f, v in cfg.instance.items()}}
+    return median
 
 
 def write_figures(

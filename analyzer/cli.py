@@ -46,9 +46,9 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     finally:
         for bar in bars.values():
             bar.close()
-    import json
+    from analyzer.artefacts import AnalysisFolder
 
-    m = json.loads((out / "manifest.json").read_text())
+    m = AnalysisFolder(out).manifest.raw
     fid = m["fidelity"]
     print(f"analysis {m['analysis_id']} -> {out}")
     print(

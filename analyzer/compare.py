@@ -158,8 +158,7 @@ def region_features(a: Analysis, b: Analysis) -> list[str]:
     share of mean |SHAP|), at most :data:`REGION_FEATURES`, in feature order."""
     union = [f for f in a.features if f in set(a.selected) | set(b.selected)]
     share = {
-        f: a.manifest["selection"]["share"][f] + b.manifest["selection"]["share"][f]
-        for f in union
+        f: a.manifest["selection"]["share"][f] + b.manifest["selection"]["share"][f] for f in union
     }
     keep = set(sorted(union, key=lambda f: -share[f])[:REGION_FEATURES])
     return [f for f in union if f in keep]

@@ -19,7 +19,7 @@ def _worker(args: tuple[int, int]) -> int:
     import numpy as np
 
     import recorder  # noqa: F401
-    from recorder.names import ENV_ID
+    from recorder.envs.car_following import ENV_ID
 
     steps, seed = args
     env = gym.make(ENV_ID)

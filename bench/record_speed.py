@@ -28,7 +28,7 @@ def bare(drives: int, seed: int) -> tuple[int, float]:
     import torch
 
     import recorder  # noqa: F401
-    from recorder.names import ENV_ID
+    from recorder.envs.car_following import ENV_ID
     from recorder.policies import DQNPolicy
     from recorder.qnet import load_qnet
     from recorder.rollout import rollout

@@ -69,7 +69,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pydantic import create_model
 
-from recorder.names import ACTIONS, FEATURES
+from recorder.envs.car_following import ACTIONS, FEATURES
 
 if TYPE_CHECKING:
     from fastapi import FastAPI
@@ -104,7 +104,7 @@ GOALS: dict[str, float] = {
 # -- the two baseline apps (run inside uvicorn, not in this process) ---------------------
 
 State = create_model("State", **{name: (float, ...) for name in FEATURES})
-"""The 5 features as float fields, named from ``recorder.names``."""
+"""The 5 features as float fields, named as car-following-v0 names them."""
 ExplainRequest = create_model("ExplainRequest", state=(State, ...))
 """The body of ``POST /explain``: ``{"state": {<the 5 features>: float}}``."""
 

@@ -103,18 +103,18 @@ def shap_figures(n_states: int, n_bg: int, threads: int) -> dict:
 
 def ingest_figures(steps: int, workers: int) -> dict:
     from analyzer.ingest import load
-    from recorder.names import ACTIONS, FEATURES
+    from recorder.envs.car_following import ACTIONS, FEATURES
     from recorder.qnet import load_qnet
-    from recorder.record import RecordConfig, session_metadata
+    from recorder.record import RecordConfig, describe_env, session_metadata
+    from recorder.reward import REWARD_TERMS
     from recorder.scene import VehicleState, scene_update
     from recorder.schema import message_classes, q_field
     from recorder.writer import DriveFileWriter
 
-    step_cls, _event_cls = message_classes()
+    step_cls, _event_cls = message_classes(FEATURES, ACTIONS, REWARD_TERMS)
     model = load_qnet(MODEL)
-    meta = session_metadata(
-        RecordConfig(model=MODEL, out=Path(".")), model.meta["env_config"], model.sha256, "bench"
-    )
+    spec = describe_env(model.meta["env_id"], model.meta["env_config"])
+    meta = session_metadata(RecordConfig(model=MODEL, out=Path(".")), spec, model.sha256, "bench")
     rng = np.random.default_rng(1)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "big.mcap"

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from analyzer.analyze import shap_column
-from recorder.names import ACTIONS, FEATURES
-from recorder.schema import q_field
+from analyzer.artefacts import q_column as q_field
+from analyzer.artefacts import shap_column
+from recorder.envs.car_following import ACTIONS, FEATURES
 
 
 def synthetic(n: int, seed: int = 0) -> tuple[pa.Table, pa.Table]:

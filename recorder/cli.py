@@ -29,6 +29,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         n_envs=args.envs,
         env_id=args.env,
         env_config=args.env_config or {},
+        **({"gamma": args.gamma} if args.gamma is not None else {}),
     )
     label = args.env + (f" {args.reward}" if args.reward else "")
     with _progress(cfg.total_timesteps, f"train {label}", "step") as bar:
@@ -233,6 +234,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--env-config", type=env_config_arg, metavar="JSON|@FILE", help="env config (JSON)"
     )
     p.add_argument("--timesteps", type=int, default=50_000, help="env steps (Table I: 50000)")
+    p.add_argument("--gamma", type=float, default=None, help="discount factor (Table I: 0.5)")
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
     p.add_argument("--envs", type=int, default=2, help="vectorised env processes (default 2)")
     p.add_argument("--out", required=True, help="model path, ending in .zip")

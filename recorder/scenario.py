@@ -226,6 +226,7 @@ def identifier(text: str, prefix: str) -> str:
 def registered(env_id: str) -> None:
     """Raise :class:`ScenarioError` naming the closest ids if ``env_id`` is not registered."""
     import gymnasium as gym
+    import highway_env  # noqa: F401  (registers highway-env's envs)
 
     import recorder  # noqa: F401  (registers shapdrive's envs)
 

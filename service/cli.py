@@ -129,7 +129,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
         ),
         progress=progress,
     )
-    m = json.loads((analysis / "manifest.json").read_text())
+    from analyzer.artefacts import AnalysisFolder
+
+    m = AnalysisFolder(analysis).manifest.raw
     fid = m["fidelity"]
     print(
         f"  selected {m['selection']['selected']}; forest held-out accuracy "

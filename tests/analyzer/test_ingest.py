@@ -158,3 +158,22 @@ def test_arrow_table_types(sample: Path) -> None:
     assert s.schema.field("d").type == pa.float32()
     assert s.schema.field("action").type == pa.int32()
     assert s.schema.field("drive").type == pa.string()
+
+
+def test_version_1_and_2_files_hold_the_same_drives(
+    tmp_path: Path, sample: Path, paper_model: Path
+) -> None:
+    """The shipped sample is a version-1 file; the same drives recorded today (version 2)
+    read back as the same table, with the same names, units and ranges."""
+    import pyarrow.compute as pc
+
+    from recorder.record import RecordConfig, record
+
+    (r,) = record(RecordConfig(model=paper_model, out=tmp_path, drives=2, seed=0))
+    v1, v2 = load([sample]), load([r.path])
+    assert v1.sources[0].metadata["schema_version"] == "1"
+    assert v2.sources[0].metadata["schema_version"] == "2"
+    ids = pa.array(sorted(set(v2.steps.column("drive").to_pylist())))
+    same = v1.steps.filter(pc.is_in(v1.steps.column("drive"), value_set=ids))
+    assert same.equals(v2.steps)
+    assert v1.spec.features == v2.spec.features and v1.spec.actions == v2.spec.actions
