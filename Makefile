@@ -5,7 +5,10 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 MODELS := data/models
 
-.PHONY: install test lint demo bench models sample docs clean
+.PHONY: install test lint demo bench models evaluation sample docs clean
+
+# cut-in-v0's training settings beyond Table I (see README, "cut-in-v0")
+CUT_IN_TRAIN := --gamma 0.8
 
 install: $(STAMP)
 
@@ -41,13 +44,22 @@ bench: install
 		echo "bench: wrk not installed; service_load.py falls back to a Python load generator"
 	$(BIN)/python bench/report.py
 
-# Re-create the shipped models and their evaluation table (about 4 min a model).
+# Re-create the shipped models and their evaluation tables (about 4 min a car-following
+# model, 10 min the cut-in model).
 models: install
 	$(BIN)/shapdrive train --reward paper --seed 0 --out $(MODELS)/dqn_paper.zip
 	$(BIN)/shapdrive train --reward safe-gap --seed 0 --out $(MODELS)/dqn_safe_gap.zip
+	$(BIN)/shapdrive train --env cut-in-v0 $(CUT_IN_TRAIN) --seed 0 --out $(MODELS)/dqn_cut_in.zip
+	$(MAKE) evaluation
+
+# The evaluation tables alone, on the shipped models (about 3 min).
+evaluation: install
 	$(BIN)/shapdrive evaluate --episodes 100 --seed 0 \
 		--policy $(MODELS)/dqn_paper.zip $(MODELS)/dqn_safe_gap.zip idm idle random \
 		--json $(MODELS)/evaluation.json --markdown $(MODELS)/evaluation.md
+	$(BIN)/shapdrive evaluate --env cut-in-v0 --episodes 100 --seed 0 \
+		--policy $(MODELS)/dqn_cut_in.zip idm idle random \
+		--json $(MODELS)/evaluation_cut_in.json --markdown $(MODELS)/evaluation_cut_in.md
 
 # The shipped analyses of both models, their comparison, and the figures under docs/.
 DOCS := out/docs
@@ -57,6 +69,9 @@ docs: install
 	$(BIN)/shapdrive analyze data/drives/sample.mcap --out $(DOCS)/paper --seed 0 --overwrite
 	$(BIN)/shapdrive analyze $(DOCS)/drives_safe_gap --out $(DOCS)/safe_gap --seed 0 --overwrite
 	$(BIN)/shapdrive compare $(DOCS)/paper $(DOCS)/safe_gap --out $(DOCS)/compare
+	$(BIN)/shapdrive record --model $(MODELS)/dqn_cut_in.zip --drives 40 --seed 0 --workers 2 \
+		--out $(DOCS)/drives_cut_in --name cut_in --overwrite
+	$(BIN)/shapdrive analyze $(DOCS)/drives_cut_in --out $(DOCS)/cut_in --seed 0 --overwrite
 	$(BIN)/python -m analyzer.docs $(DOCS) docs
 
 clean:

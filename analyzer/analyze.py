@@ -72,10 +72,21 @@ class AnalyzeConfig:
     timelines: bool = True
     """Write a Rerun timeline per drive, ``timelines/<drive>.rrd``."""
     overwrite: bool = False
+    shap: str = "auto"
+    """``auto`` (exact within :data:`EXACT_BUDGET`, else groups and sampled), ``exact``,
+    ``sampled`` or ``groups``. The paper enumerates its 5 features exactly."""
+    groups: str | None = None
+    """``NAME=F1+F2,...``: groups of features as players; default the recording's
+    (highway-env's Kinematics rows: ego, v1, ...)."""
+    shap_tolerance: float = 0.01
+    """Sampling stops once the largest standard error is this share of the range of Q."""
+    shap_max_rounds: int = 64
+    """The cap on sampling rounds a state (each ``2 B (M - 1)`` network evaluations)."""
 
     def id_settings(self) -> dict[str, Any]:
         """The settings the analysis id depends on."""
         return {
+            "shap": [self.shap, self.groups, self.shap_tolerance, self.shap_max_rounds],
             "background": self.background,
             "seed": self.seed,
             "selection": asdict(self.selection),
@@ -217,57 +228,221 @@ def ingest_stage(cfg: AnalyzeConfig, tmp: Path) -> Ingested:
 
 # -- 2. SHAP -----------------------------------------------------------------------------
 
+EXACT_BUDGET = 2**14 * 100
+"""``--shap auto`` enumerates exactly while 2^M x background rows is at most this many
+network evaluations a state (14 features over 100 rows); beyond, it samples, and
+enumerates the groups exactly where the features form groups."""
+
+SHAP_METHODS = ("auto", "exact", "sampled", "groups")
+
+
+def parse_groups(text: str, features: tuple[str, ...]) -> dict[str, list[str]]:
+    """``--groups name=f1+f2,name2=f3``: groups in feature order; the features no group
+    names form one more group, ``other``."""
+    from recorder.scenario import check_names
+
+    groups: dict[str, list[str]] = {}
+    seen: dict[str, str] = {}
+    for item in filter(None, (p.strip() for p in text.split(","))):
+        name, sep, members = item.partition("=")
+        if not sep or not members:
+            raise ValueError(f"--groups item {item!r} is not NAME=FEATURE+FEATURE+...")
+        names = [f.strip() for f in members.split("+")]
+        for f in names:
+            if f not in features:
+                raise ValueError(
+                    f"--groups: unknown feature {f!r}; the features are {list(features)}"
+                )
+            if f in seen:
+                raise ValueError(f"--groups: {f!r} is in both {seen[f]!r} and {name!r}")
+            seen[f] = name
+        groups[name] = names
+    rest = [f for f in features if f not in seen]
+    if rest:
+        if "other" in groups:
+            raise ValueError("--groups: 'other' holds the features no group names; rename yours")
+        groups["other"] = rest
+    check_names(list(groups), "group")
+    return {g: [f for f in features if f in set(fs)] for g, fs in groups.items()}
+
+
+def choose_method(requested: str, m: int, rows: int, has_groups: bool) -> str:
+    """The method ``--shap`` resolves to (see :data:`EXACT_BUDGET`)."""
+    if requested not in SHAP_METHODS:
+        raise ValueError(f"--shap must be one of {list(SHAP_METHODS)}, got {requested!r}")
+    if requested == "auto":
+        if 2**m * rows <= EXACT_BUDGET:
+            return "exact"
+        return "groups" if has_groups else "sampled"
+    if requested == "groups" and not has_groups:
+        raise ValueError(
+            "--shap groups needs groups of features: the recording defines none (highway-env's "
+            "Kinematics rows do); give them with --groups NAME=F1+F2,..."
+        )
+    if requested == "exact" and 2**m * rows > 64 * EXACT_BUDGET:
+        raise ValueError(
+            f"exact SHAP over {m} features and {rows} background rows takes 2^{m} x {rows} "
+            "network evaluations a state; use --shap sampled or --shap groups"
+        )
+    return requested
+
 
 @dataclass
 class Shap:
-    """Exact Shapley values of every action's Q for every step (Eq. 8-11)."""
+    """Shapley values of every action's Q for every step (Eq. 8-11): exact by enumeration,
+    or sampled with standard errors; and, where the features form groups, the groups'
+    exact values."""
 
     background: Any  # analyzer.background.Background
-    exp: Any  # analyzer.shapley.Explanation
+    method: str
+    requested: str
+    values: np.ndarray  # (n, A, M)
+    base: np.ndarray  # (A,)
+    se: np.ndarray | None  # (n, A, M), sampled only
+    interactions: np.ndarray | None  # (n, A, M, M), exact only
+    groups: dict[str, list[str]]
+    group_values: np.ndarray | None  # (n, A, G)
+    group_interactions: np.ndarray | None  # (n, A, G, G)
     residual: float
-    dummy_rows: np.ndarray  # (n, M) bool
+    group_residual: float | None
+    evaluations: int
+    dummy_rows: np.ndarray | None
+    sampling: dict[str, Any] | None
+
+    @property
+    def interaction_players(self) -> tuple[str, list[str]] | None:
+        """("features" | "groups", names) of the interactions table, if there is one."""
+        if self.interactions is not None:
+            return "features", []
+        if self.group_interactions is not None:
+            return "groups", list(self.groups)
+        return None
 
     def manifest(self, data: Ingested) -> dict[str, Any]:
         n, m = data.x.shape
         bg = self.background
+        shap: dict[str, Any] = {
+            "method": self.method,
+            "requested": self.requested,
+            "exact_budget": EXACT_BUDGET,
+            "max_efficiency_residual": self.residual,
+            "recorded_q_max_abs_diff": data.q_drift,
+            "network_evaluations": int(self.evaluations),
+            "groups": self.groups,
+        }
+        if self.method == "exact":
+            shap["description"] = "exact interventional Shapley values by coalition enumeration"
+            shap["evaluations_without_dummies"] = int(n * (2**m - 1) * len(bg.states))
+            assert self.dummy_rows is not None
+            shap["dummy_share"] = {
+                f: float(self.dummy_rows[:, i].mean()) for i, f in enumerate(data.features)
+            }
+        else:
+            shap["description"] = (
+                "sampled interventional Shapley values: antithetic permutations, one per "
+                "background row a round, efficiency exact; standard errors in shap_se_*"
+            )
+            shap["sampling"] = self.sampling
+        if self.group_values is not None:
+            shap["group_description"] = (
+                "exact Shapley values with the groups as players, by enumerating the "
+                "2^G coalitions of groups; in group_shap_*"
+            )
+            shap["max_group_efficiency_residual"] = self.group_residual
+        players = self.interaction_players
+        shap["interactions"] = (
+            "none (sampled values without groups)"
+            if players is None
+            else "Shapley interaction index between features, TreeExplainer convention"
+            if players[0] == "features"
+            else f"Shapley interaction index between the {len(self.groups)} groups (with "
+            f"{m} features a pairwise table would be {m}^2 values a step)"
+        )
+        shap["interaction_players"] = None if players is None else players[0]
         return {
             "baseline": {
                 "kind": bg.kind,
                 "spec": bg.spec,
                 "rows": len(bg.states),
                 "file": art.BACKGROUND,
-                "base_values": dict(zip(data.actions, self.exp.base.tolist(), strict=True)),
+                "base_values": dict(zip(data.actions, self.base.tolist(), strict=True)),
             },
-            "shap": {
-                "method": "exact interventional Shapley values by coalition enumeration",
-                "max_efficiency_residual": self.residual,
-                "recorded_q_max_abs_diff": data.q_drift,
-                "network_evaluations": int(self.exp.evaluations),
-                "evaluations_without_dummies": int(n * (2**m - 1) * len(bg.states)),
-                "dummy_share": {
-                    f: float(self.dummy_rows[:, i].mean()) for i, f in enumerate(data.features)
-                },
-                "interactions": "Shapley interaction index, TreeExplainer convention",
-            },
+            "shap": shap,
         }
 
 
 def shap_stage(cfg: AnalyzeConfig, data: Ingested, progress: Progress | None) -> Shap:
     from analyzer import background as bgmod
-    from analyzer.shapley import MLPShapley
+    from analyzer.explainer import Explainer
 
     bg = bgmod.choose(cfg.background, data.x, data.features, cfg.seed)
-    explainer = MLPShapley(data.qnet.linears(), bg.states, bg.weights)
+    features = data.features
+    groups = parse_groups(cfg.groups, features) if cfg.groups else dict(data.ds.spec.groups)
+    method = choose_method(cfg.shap, len(features), len(bg.states), bool(groups))
+    n = len(data.x)
+    q_range = float(data.q.max() - data.q.min()) if n else 0.0
+    explainer = Explainer(
+        data.qnet.linears(),
+        bg.states,
+        bg.weights,
+        method=method,
+        groups=[[features.index(f) for f in fs] for fs in groups.values()],
+        tolerance=cfg.shap_tolerance * q_range,
+        max_rounds=cfg.shap_max_rounds,
+        seed=cfg.seed,
+    )
+    passes = 1 + bool(explainer.groups)
     done = [0]
 
-    def on_states(n: int) -> None:
-        done[0] += n
+    def on_states(k: int) -> None:
+        done[0] += k
         if progress:
-            progress("shap", done[0], len(data.x))
+            progress("shap", done[0], passes * n)
 
-    exp = explainer.explain(data.x, interactions=True, progress=on_states, workers=cfg.workers)
-    residual = float(np.max(np.abs(exp.base[None] + exp.values.sum(2) - data.q)))
-    return Shap(bg, exp, residual, explainer.dummies(data.x))
+    e = explainer.explain(data.x, interactions=True, progress=on_states, workers=cfg.workers)
+    sampling = None
+    if explainer.sampler is not None:
+        sampler, se, rounds = explainer.sampler, e.se, e.rounds
+        assert se is not None and rounds is not None
+        sampling = {
+            "tolerance": cfg.shap_tolerance,
+            "tolerance_of": "the range of the recorded Q-values (max - min over steps and actions)",
+            "q_range": q_range,
+            "tolerance_abs": cfg.shap_tolerance * q_range,
+            "min_rounds": sampler.min_rounds,
+            "max_rounds": sampler.max_rounds,
+            "evaluations_per_round": sampler.evaluations_per_round,
+            "cap_evaluations_per_state": sampler.max_rounds * sampler.evaluations_per_round,
+            "largest_se": float(se.max()) if n else 0.0,
+            "mean_se": float(se.mean()) if n else 0.0,
+            "rounds_mean": float(rounds.mean()) if n else 0.0,
+            "rounds_max": int(rounds.max()) if n else 0,
+            "share_at_cap": float(np.mean(rounds >= sampler.max_rounds)) if n else 0.0,
+            "seed": cfg.seed,
+        }
+
+    def residual(values: np.ndarray | None) -> float | None:
+        if values is None:
+            return None
+        return float(np.max(np.abs(e.base[None] + values.sum(2) - data.q))) if n else 0.0
+
+    return Shap(
+        bg,
+        method,
+        cfg.shap,
+        e.values,
+        e.base,
+        e.se,
+        e.interactions,
+        groups if explainer.groups else {},
+        e.group_values,
+        e.group_interactions,
+        residual(e.values) or 0.0,
+        residual(e.group_values),
+        e.evaluations,
+        e.dummies,
+        sampling,
+    )
 
 
 # -- 3. selection ------------------------------------------------------------------------
@@ -296,7 +471,7 @@ class Selected:
 def selection_stage(cfg: AnalyzeConfig, data: Ingested, shap: Shap) -> Selected:
     from analyzer.selection import importance, select
 
-    imp = importance(shap.exp.values)
+    imp = importance(shap.values)
     selection = select(imp, data.features, cfg.selection)
     return Selected(imp, selection, [data.features.index(f) for f in selection["selected"]])
 
@@ -419,7 +594,9 @@ def write_tables(
         _importance_table(sel.importance, features, actions, sel.selection),
         tmp / art.IMPORTANCE,
     )
-    _write_parquet(_interactions_table(data, shap), tmp / art.INTERACTIONS)
+    interactions = _interactions_table(data, shap)
+    if interactions is not None:
+        _write_parquet(interactions, tmp / art.INTERACTIONS)
     fidelity = fidelity_of(forest, closed)
     (tmp / art.FIDELITY).write_text(json.dumps(fidelity, indent=2, sort_keys=True) + "\n")
     scene = data.ds.scene
@@ -461,12 +638,20 @@ def _steps_table(data: Ingested, shap: Shap, forest: Distilled) -> pa.Table:
     cols["greedy"] = s.column("greedy")
     cols["reward"] = s.column("reward")
     cols["collision"] = s.column("collision")
-    values = shap.exp.values
+    values = shap.values
     for k, a in enumerate(actions):
         for j, f in enumerate(features):
             cols[art.shap_column(a, f)] = pa.array(values[:, k, j])
+    if shap.se is not None:
+        for k, a in enumerate(actions):
+            for j, f in enumerate(features):
+                cols[art.shap_se_column(a, f)] = pa.array(shap.se[:, k, j])
+    if shap.group_values is not None:
+        for k, a in enumerate(actions):
+            for j, g in enumerate(shap.groups):
+                cols[art.group_shap_column(a, g)] = pa.array(shap.group_values[:, k, j])
     for k, a in enumerate(actions):
-        cols[art.base_column(a)] = pa.array(np.full(len(act), shap.exp.base[k]))
+        cols[art.base_column(a)] = pa.array(np.full(len(act), shap.base[k]))
     cols["surrogate_action"] = pa.array(names[forest.pred])
     cols["surrogate_agrees"] = pa.array(forest.pred == act)
     cols["split"] = pa.array(np.where(forest.test, "test", "train"))
@@ -496,21 +681,29 @@ def _importance_table(
     return pa.table(rows)
 
 
-def _interactions_table(data: Ingested, shap: Shap) -> pa.Table:
-    """One row per (step, action): the M x M interaction matrix as columns ``fi__fj``."""
-    features, actions = data.features, data.actions
-    exp = shap.exp
-    n, a = exp.values.shape[:2]
+def _interactions_table(data: Ingested, shap: Shap) -> pa.Table | None:
+    """One row per (step, action): the players' pairwise interaction matrix as columns
+    ``pi__pj``; the players are the features (exact SHAP) or the groups (beyond)."""
+    players = shap.interaction_players
+    if players is None:
+        return None
+    names, inter = (
+        (list(data.features), shap.interactions)
+        if players[0] == "features"
+        else (players[1], shap.group_interactions)
+    )
+    assert inter is not None
+    n, a = inter.shape[:2]
     steps = data.ds.steps
     cols: dict[str, Any] = {
         "drive": pa.array(np.repeat(np.asarray(steps.column("drive").to_pylist()), a)),
         "step": pa.array(np.repeat(steps.column("step").to_numpy(), a)),
-        "action": pa.array(np.tile(np.asarray(actions), n)),
+        "action": pa.array(np.tile(np.asarray(data.actions), n)),
     }
-    inter = exp.interactions.reshape(n * a, len(features), len(features))
-    for i, fi in enumerate(features):
-        for j, fj in enumerate(features):
-            cols[art.interaction_column(fi, fj)] = pa.array(inter[:, i, j])
+    flat = inter.reshape(n * a, len(names), len(names))
+    for i, pi in enumerate(names):
+        for j, pj in enumerate(names):
+            cols[art.interaction_column(pi, pj)] = pa.array(flat[:, i, j])
     return pa.table(cols)
 
 
@@ -558,20 +751,24 @@ def write_figures(
 
     figdir = tmp / art.FIGURES
     figdir.mkdir()
-    features, actions, exp, x = data.features, data.actions, shap.exp, data.x
-    phi = {a: exp.values[:, k, :] for k, a in enumerate(actions)}
+    features, actions, x = data.features, data.actions, data.x
+    phi = {a: shap.values[:, k, :] for k, a in enumerate(actions)}
     figures.fig4_importance(phi, x, features, figdir / "fig4_importance.png")
+    if shap.group_values is not None:
+        groups = {a: shap.group_values[:, k, :] for k, a in enumerate(actions)}
+        figures.fig4_groups(groups, list(shap.groups), figdir / "fig4_groups.png")
     chosen = data.ds.steps.column("action").to_numpy().astype(np.int64)
     action = explained_action(actions, chosen)
     k = actions.index(action)
+    ranked = sorted(sel.features, key=lambda f: -sel.importance[k, features.index(f)])
     figures.fig5_dependence(
-        exp.values[:, k, :],
+        shap.values[:, k, :],
         x,
-        exp.interactions[:, k],
+        shap.interactions[:, k] if shap.interactions is not None else None,
         features,
         figdir / "fig5_dependence.png",
         action=action,
-        features=sel.features,
+        features=[f for f in sel.features if f in set(ranked[: figures.FIG5_PANELS])],
     )
     example = example_state(cfg, data)
     figures.fig6_tree(
@@ -622,6 +819,7 @@ def build_manifest(
         **shap.manifest(data),
         **sel.manifest(data),
         **forest.manifest(cfg, data, sel),
+        "example_drive": str(data.ds.steps.column("drive")[0].as_py()) if len(data.x) else None,
         "fidelity": fidelity_of(forest, closed),
         "example_state": example_state(cfg, data),
         "timings": {k: round(v, 3) for k, v in timings.items()},

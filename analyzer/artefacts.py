@@ -54,6 +54,16 @@ def shap_column(action: str, feature: str) -> str:
     return f"shap_{action}_{feature}"
 
 
+def shap_se_column(action: str, feature: str) -> str:
+    """The standard error of a sampled ``shap_<action>_<feature>``."""
+    return f"shap_se_{action}_{feature}"
+
+
+def group_shap_column(action: str, group: str) -> str:
+    """The exact Shapley value of a group of features (groups as players)."""
+    return f"group_shap_{action}_{group}"
+
+
 def base_column(action: str) -> str:
     return f"base_{action}"
 

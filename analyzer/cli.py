@@ -24,6 +24,10 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         closed_loop_episodes=args.episodes,
         workers=args.workers,
         overwrite=args.overwrite,
+        shap=args.shap,
+        groups=args.groups,
+        shap_tolerance=args.shap_tolerance,
+        shap_max_rounds=args.shap_rounds,
     )
     bars: dict[str, tqdm] = {}
 
@@ -51,10 +55,21 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     m = AnalysisFolder(out).manifest.raw
     fid = m["fidelity"]
     print(f"analysis {m['analysis_id']} -> {out}")
+    shap = m["shap"]
     print(
-        f"  {m['steps']} steps, {m['drives']} drives; baseline {m['baseline']['spec']}; "
-        f"max |base + sum(phi) - Q| = {m['shap']['max_efficiency_residual']:.1e}"
+        f"  {m['steps']} steps, {m['drives']} drives; baseline {m['baseline']['spec']} "
+        f"({m['baseline']['rows']} rows); SHAP {shap['method']}; "
+        f"max |base + sum(phi) - Q| = {shap['max_efficiency_residual']:.1e}"
     )
+    if shap.get("sampling"):
+        smp = shap["sampling"]
+        print(
+            f"  sampled: largest standard error {smp['largest_se']:.2e} (tolerance "
+            f"{smp['tolerance_abs']:.2e} = {smp['tolerance']:g} x Q range), "
+            f"{smp['rounds_mean']:.1f} rounds a state, {smp['share_at_cap']:.0%} at the cap"
+        )
+    if shap.get("groups"):
+        print(f"  groups: {', '.join(shap['groups'])}")
     print(f"  selected {m['selection']['selected']} (dropped {m['selection']['dropped']})")
     ol = fid["open_loop"]
     print(
@@ -96,6 +111,34 @@ def register(sub: argparse._SubParsersAction) -> None:
         "reference:d=20,ego_vx=20,ego_vy=0,front_vx=20,front_vy=0)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
+    p.add_argument(
+        "--shap",
+        choices=("auto", "exact", "sampled", "groups"),
+        default="auto",
+        help="exact enumeration, sampled values with standard errors, or exact group values "
+        "plus sampled ones; auto (default): exact while 2^M x background rows <= 2^14 x 100, "
+        "else groups where the features form groups, else sampled",
+    )
+    p.add_argument(
+        "--groups",
+        metavar="NAME=F1+F2,...",
+        help="groups of features as players (default: the recording's, e.g. Kinematics "
+        "rows ego, v1, ...); features left out form the group 'other'",
+    )
+    p.add_argument(
+        "--shap-tolerance",
+        type=float,
+        default=0.01,
+        metavar="X",
+        help="sampling stops at a largest standard error of X times the range of Q (0.01)",
+    )
+    p.add_argument(
+        "--shap-rounds",
+        type=int,
+        default=64,
+        metavar="N",
+        help="the cap: at most N sampling rounds a state, 2 B (M-1) evaluations each (64)",
+    )
     p.add_argument(
         "--select-share",
         type=float,

@@ -10,7 +10,7 @@ FIGURES = ("fig3_training.png", "fig4_importance.png", "fig5_dependence.png", "f
 
 
 def main(src: Path, dst: Path) -> None:
-    for name in ("paper", "safe_gap"):
+    for name in ("paper", "safe_gap", "cut_in"):
         out = dst / "figures" / name
         out.mkdir(parents=True, exist_ok=True)
         for fig in FIGURES:

@@ -50,6 +50,9 @@ MAX_DISPLAY: Final[int] = 14
 TOP_K: Final[int] = 10
 """Beyond :data:`MAX_DISPLAY`, Fig. 4 shows the top k and sums the rest into one bar."""
 
+FIG5_PANELS: Final[int] = 6
+"""Fig. 5 shows the dependence of at most this many selected features (the strongest)."""
+
 
 # ----------------------------------------------------------------------------------------
 # plumbing
@@ -205,7 +208,7 @@ def fig4_importance(
     plt = _pyplot()
     k = len(actions)
     shown = len(names) if len(names) <= MAX_DISPLAY else TOP_K + 1
-    width = 6.0 if k <= 3 else 4.8
+    width = 6.0 if k <= 3 else 5.6
     height = max(9.0, 2.0 * (1.6 + 0.36 * shown))
     fig, axes = plt.subplots(
         2, k, figsize=(width * k, height), dpi=DPI, squeeze=False, layout="constrained"
@@ -235,6 +238,52 @@ def fig4_importance(
                 _panel_title(bottom, _LETTERS[k + col], f"Q({action}): SHAP per state")
         fig.suptitle(
             f"Fig. 4: SHAP feature importance per action ({x.shape[0]} states)", fontsize=15
+        )
+    except BaseException:
+        plt.close(fig)
+        raise
+    return _save_atomic(fig, path)
+
+
+def fig4_groups(group_phi: Mapping[str, np.ndarray], groups: Sequence[str], path: Path) -> Path:
+    """Which vehicle mattered: for each action (one panel), the mean |exact group SHAP|
+    of each group of features (a Kinematics row: the ego, the 1st nearest vehicle, ...),
+    as bars, with the spread over states (the 10th to 90th percentile of the signed
+    value) as a line through each bar."""
+    path = _check_png(path)
+    actions = list(group_phi)
+    if not actions:
+        raise ValueError("group_phi is empty: no action to plot")
+    names = [str(g) for g in groups]
+    plt = _pyplot()
+    k = len(actions)
+    fig, axes = plt.subplots(
+        1,
+        k,
+        figsize=(3.6 * k, 1.2 + 0.5 * len(names)),
+        dpi=DPI,
+        squeeze=False,
+        layout="constrained",
+        sharey=True,
+    )
+    try:
+        y = np.arange(len(names))
+        for col, action in enumerate(actions):
+            v = _as_matrix(group_phi[action], f"group_phi[{action!r}]")
+            if v.shape[1] != len(names):
+                raise ValueError(f"{v.shape[1]} group columns for {len(names)} groups")
+            ax = axes[0, col]
+            ax.barh(y, np.abs(v).mean(axis=0), color="#1E88E5", alpha=0.8)
+            lo, hi = np.percentile(v, [10, 90], axis=0) if len(v) else (np.zeros(len(names)),) * 2
+            ax.hlines(y, lo, hi, color="0.2", lw=1.5)
+            ax.axvline(0, color="0.5", lw=0.8)
+            ax.set_yticks(y, names)
+            ax.invert_yaxis()
+            ax.set_xlabel(f"group SHAP of Q({action})")
+            _panel_title(ax, _LETTERS[col], f"Q({action})")
+        fig.suptitle(
+            "Which vehicle mattered: mean |exact group SHAP| (bars) and the 10-90% range",
+            fontsize=12,
         )
     except BaseException:
         plt.close(fig)
@@ -278,7 +327,7 @@ def _colorbar_of(ax: Axes) -> Any | None:
 def fig5_dependence(
     phi: np.ndarray,
     X: np.ndarray,
-    interactions: np.ndarray,
+    interactions: np.ndarray | None,
     feature_names: Sequence[str],
     path: Path,
     action: str = "Faster",
@@ -291,7 +340,8 @@ def fig5_dependence(
 
     ``features`` defaults to those with mean |SHAP| > 0: a dummy feature's panel would be a
     flat line at 0. ``interactions`` must belong to the same action as ``phi`` (its rows sum
-    to ``phi``); a mismatch is refused.
+    to ``phi``); a mismatch is refused. Sampled values come without interactions (None):
+    the panels are then not coloured.
     """
     import shap
 
@@ -300,14 +350,16 @@ def fig5_dependence(
     n, m = p.shape
     x = _as_matrix(X, "X", (n, m))
     names = _check_names(feature_names, m)
-    inter = np.asarray(interactions, dtype=np.float64)
-    if inter.shape != (n, m, m):
-        raise ValueError(f"interactions has shape {inter.shape}, expected {(n, m, m)}")
-    scale = max(1.0, float(np.abs(p).max(initial=0.0)))
-    if not np.allclose(inter.sum(axis=2), p, rtol=0.0, atol=1e-3 * scale):
-        raise ValueError(
-            "interaction rows do not sum to phi: are they for the same action and states?"
-        )
+    inter = None
+    if interactions is not None:
+        inter = np.asarray(interactions, dtype=np.float64)
+        if inter.shape != (n, m, m):
+            raise ValueError(f"interactions has shape {inter.shape}, expected {(n, m, m)}")
+        scale = max(1.0, float(np.abs(p).max(initial=0.0)))
+        if not np.allclose(inter.sum(axis=2), p, rtol=0.0, atol=1e-3 * scale):
+            raise ValueError(
+                "interaction rows do not sum to phi: are they for the same action and states?"
+            )
 
     importance = np.abs(p).mean(axis=0)
     if features is None:
@@ -338,7 +390,7 @@ def fig5_dependence(
             for k, name in enumerate(chosen):
                 ax = axes.flat[k]
                 i = names.index(name)
-                j = strongest_interaction(inter, i)
+                j = strongest_interaction(inter, i) if inter is not None else None
                 exp_i = shap.Explanation(values=p[:, i], data=x[:, i], feature_names=name)
                 color: Any = "#1E88E5"
                 if j is not None:
@@ -346,7 +398,8 @@ def fig5_dependence(
                 shap.plots.scatter(exp_i, color=color, ax=ax, show=False)
                 ax.set_ylabel(f"SHAP value of {name}\nfor Q({action})", fontsize=12)
                 if j is None:
-                    _panel_title(ax, _LETTERS[k], f"{name} (no interaction)")
+                    why = "no interaction" if inter is not None else "sampled, no interactions"
+                    _panel_title(ax, _LETTERS[k], f"{name} ({why})")
                 else:
                     _panel_title(ax, _LETTERS[k], f"{name}, coloured by {names[j]}")
                     cb = _colorbar_of(ax)

@@ -56,10 +56,11 @@ from __future__ import annotations
 import contextlib
 import itertools
 import threading
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from functools import cache
 from math import factorial
+from typing import Any
 
 import numba
 import numpy as np
@@ -164,11 +165,6 @@ class MLPShapley:
             raise ValueError(f"background must be (B, {layers[0].in_features}), got {bg.shape}")
         if len(bg) == 0:
             raise ValueError("the background needs at least one row")
-        if bg.shape[1] > MAX_FEATURES:
-            raise ValueError(
-                f"exact enumeration takes 2^{bg.shape[1]} coalitions per state; at most "
-                f"{MAX_FEATURES} features are supported"
-            )
         w = np.full(len(bg), 1.0 / len(bg)) if weights is None else np.asarray(weights, float)
         if w.shape != (len(bg),) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
             raise ValueError("background weights must be finite, >= 0, one per row, not all 0")
@@ -195,7 +191,7 @@ class MLPShapley:
         )
         self._widest_layer = max((w.shape[0] for w in self._w[:-1]), default=0)  # hidden
         self._local = threading.local()
-        self._plans: dict[tuple[int, ...], Plan] = {}
+        self._plans: dict[Any, Plan] = {}
 
     @property
     def base(self) -> np.ndarray:
@@ -225,9 +221,24 @@ class MLPShapley:
         """The middle coalitions over ``active`` features, with their background rows
         merged where they coincide (see :class:`Plan`)."""
         plan = self._plans.get(active)
-        if plan is not None:
-            return plan
-        masks = coalitions(len(active))[1:-1]
+        if plan is None:
+            plan = self._plans[active] = self._make_plan(active, coalitions(len(active))[1:-1])
+        return plan
+
+    def _group_plan(self, groups: tuple[tuple[int, ...], ...]) -> Plan:
+        """The middle coalitions of groups as players: each group's features enter
+        together, so coalition ``s`` of the groups is the union of its groups' features."""
+        key = ("groups", groups)
+        plan = self._plans.get(key)
+        if plan is None:
+            member = np.zeros((len(groups), self.m), dtype=bool)
+            for g, cols in enumerate(groups):
+                member[g, list(cols)] = True
+            masks = (coalitions(len(groups))[1:-1].astype(np.int64) @ member) > 0
+            plan = self._plans[key] = self._make_plan(tuple(range(self.m)), masks)
+        return plan
+
+    def _make_plan(self, active: tuple[int, ...], masks: np.ndarray) -> Plan:
         w1 = self._w[0].double().numpy()  # (H1, M)
         b1 = self._b[0].double().numpy()
         ys, ws, offsets = [], [], [0]
@@ -250,7 +261,6 @@ class MLPShapley:
             rows=offsets[-1],
             widest=int(np.diff(offsets).max()),
         )
-        self._plans[active] = plan
         return plan
 
     def warm_up(self) -> None:
@@ -281,6 +291,12 @@ class MLPShapley:
             raise ValueError(f"states must be (n, {self.m}), got {x.shape}")
         if not np.isfinite(x).all():
             raise ValueError("states must be finite")
+        if self.m > MAX_FEATURES:
+            raise ValueError(
+                f"exact enumeration takes 2^{self.m} coalitions per state; at most "
+                f"{MAX_FEATURES} features are supported: sample them (--shap sampled), or "
+                "enumerate groups of them (--shap groups)"
+            )
         n, m = x.shape
         a = self._w[-1].shape[0]
         values = np.zeros((n, a, m))
@@ -304,17 +320,7 @@ class MLPShapley:
             with torch.inference_mode():
                 return self._coalition_values(x[task[1]], task[0])
 
-        with contextlib.ExitStack() as stack:
-            if workers > 1 and len(tasks) > 1:
-                from concurrent.futures import ThreadPoolExecutor
-
-                from threadpoolctl import threadpool_limits
-
-                stack.enter_context(threadpool_limits(1, user_api="blas"))  # no oversubscription
-                pool = stack.enter_context(ThreadPoolExecutor(workers))
-                results = pool.map(run, tasks)
-            else:
-                results = map(run, tasks)
+        with run_tasks(run, tasks, workers) as results:
             for (active, idx), (v, evals) in zip(tasks, results, strict=True):
                 k = len(active)
                 whole = k == m
@@ -336,26 +342,84 @@ class MLPShapley:
                     progress(len(idx))
         return Explanation(values, self.base, output, inter, evaluations)
 
+    def explain_groups(
+        self,
+        x: np.ndarray,
+        groups: Sequence[Sequence[int]],
+        *,
+        interactions: bool = False,
+        progress: callable | None = None,  # type: ignore[valid-type]
+        workers: int = 1,
+    ) -> Explanation:
+        """Exact Shapley values with groups of features as the players (Owen's
+        "Shapley values of a game between groups"): ``values (n, A, G)``, by enumerating
+        the 2^G coalitions of groups, each feature of a group present or absent with it.
+
+        ``groups`` must partition the features. ``base + sum over groups = f(x)``, and
+        ``interactions`` are the groups' pairwise Shapley interaction index (G x G).
+        """
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.m:
+            raise ValueError(f"states must be (n, {self.m}), got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError("states must be finite")
+        key = tuple(tuple(int(j) for j in g) for g in groups)
+        flat = sorted(j for g in key for j in g)
+        if flat != list(range(self.m)) or any(not g for g in key):
+            raise ValueError("groups must be non-empty and hold every feature exactly once")
+        g = len(key)
+        if g > MAX_FEATURES:
+            raise ValueError(f"{g} groups: exact enumeration takes 2^{g} coalitions a state")
+        plan = self._group_plan(key) if g >= 2 else None
+        n, a = len(x), self._w[-1].shape[0]
+        values = np.zeros((n, a, g))
+        inter = np.zeros((n, a, g, g)) if interactions else None
+        output = np.zeros((n, a))
+        evaluations = 0
+        tasks = list(_chunks(np.arange(n), self.chunk))
+
+        def run(idx: np.ndarray) -> tuple[np.ndarray, int]:
+            with torch.inference_mode():
+                return self._values_of(x[idx], plan, 2**g)
+
+        with run_tasks(run, tasks, workers) as results:
+            for idx, (v, evals) in zip(tasks, results, strict=True):
+                evaluations += evals
+                output[idx] = v[:, -1]
+                values[idx] = np.einsum("mk,cka->cam", shapley_matrix(g), v)
+                if inter is not None:
+                    inter[idx] = np.einsum("ijk,cka->caij", interaction_matrix(g), v)
+                if progress:
+                    progress(len(idx))
+        return Explanation(values, self.base, output, inter, evaluations)
+
     def _coalition_values(self, x: np.ndarray, active: tuple[int, ...]) -> tuple[np.ndarray, int]:
         """``v (c, 2^k, A)`` in float64 for states ``x (c, M)`` over ``active`` features."""
+        k = len(active)
+        plan = self._plan(active) if k >= 2 else None
+        return self._values_of(x, plan, 2**k)
+
+    def _values_of(
+        self, x: np.ndarray, plan: Plan | None, n_coalitions: int
+    ) -> tuple[np.ndarray, int]:
+        """``v (c, K, A)``: v(empty), the plan's middle coalitions, then f(x)."""
         xt = torch.as_tensor(x, dtype=self.dtype)
-        c, k = len(x), len(active)
+        c = len(x)
         full = self._forward(xt)  # f(x): no background
-        v = np.empty((c, 2**k, full.shape[1]))
+        v = np.empty((c, n_coalitions, full.shape[1]))
         v[:, 0] = self.base
         v[:, -1] = full.numpy()
         evals = c
-        if k >= 2 and len(self._w) == 1:  # f is linear: f(E[z]) = E[f(z)]
-            masks = coalitions(k)[1:-1]
+        if plan is not None and len(self._w) == 1:  # f is linear: f(E[z]) = E[f(z)]
+            masks = plan.masks
             mixed = np.repeat(self._mean_bg[None, None, :], c, axis=0).repeat(len(masks), 1)
             for s, mask in enumerate(masks):
-                cols = np.asarray(active)[mask]
+                cols = plan.cols[mask]
                 mixed[:, s, cols] = x[:, cols]
             w1, b1 = self._last
             v[:, 1:-1] = mixed @ w1.T + b1
             evals += c * len(masks)
-        elif k >= 2:
-            plan = self._plan(active)
+        elif plan is not None:
             widest, first, width = plan.widest, self._w[0].shape[0], self._widest_layer
             _coalitions(
                 xt.numpy(),
@@ -522,6 +586,23 @@ def _hidden_layers(
     if not ws:  # one hidden layer: its ReLU outputs are averaged as they are
         return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_w, extra_b)
     return (np.ascontiguousarray(ws[0].numpy().T), bs[0].numpy().copy(), extra_w, extra_b)
+
+
+@contextlib.contextmanager
+def run_tasks(fn: Any, tasks: Sequence[Any], workers: int) -> Iterator[Iterator[Any]]:
+    """``map(fn, tasks)``, on ``workers`` threads with one BLAS thread each (the kernels
+    release the GIL) when there is more than one task; results in task order."""
+    with contextlib.ExitStack() as stack:
+        if workers > 1 and len(tasks) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            from threadpoolctl import threadpool_limits
+
+            stack.enter_context(threadpool_limits(1, user_api="blas"))  # no oversubscription
+            pool = stack.enter_context(ThreadPoolExecutor(workers))
+            yield pool.map(fn, tasks)
+        else:
+            yield map(fn, tasks)
 
 
 def _chunks(idx: np.ndarray, size: int) -> Iterator[np.ndarray]:

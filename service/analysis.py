@@ -18,9 +18,16 @@ from typing import Any
 
 import numpy as np
 
-from analyzer.artefacts import MODEL, REQUIRED, AnalysisFileError, AnalysisFolder
+from analyzer.artefacts import (
+    MODEL,
+    REQUIRED,
+    AnalysisFileError,
+    AnalysisFolder,
+    group_shap_column,
+    shap_se_column,
+)
+from analyzer.explainer import Explainer
 from analyzer.forest import rule_text
-from analyzer.shapley import MLPShapley
 from recorder.ids import validate_id
 from recorder.qnet import load_qnet
 
@@ -47,6 +54,8 @@ class Computed:
     base: np.ndarray  # (A,)
     votes: np.ndarray  # (n, C) forest class shares
     surrogate: np.ndarray  # (n,) action index
+    se: np.ndarray | None = None  # (n, A, M): sampled values' standard errors
+    group_phi: np.ndarray | None = None  # (n, A, G): the groups' exact values
 
 
 class Analysis:
@@ -82,6 +91,8 @@ class Analysis:
         self.qnet = model.qnet
         self.forest = self.store.read_forest()
         self.forest.warm_up()
+        self.shap_method = str(m.raw["shap"]["method"])
+        self.groups: dict[str, list[str]] = dict(m.raw["shap"].get("groups") or {})
         self.selected = m.selected
         self.sel_idx = [self.features.index(f) for f in self.selected]
         self.forest_classes = np.asarray(self.forest.classes)
@@ -97,9 +108,13 @@ class Analysis:
     def _load_background(self) -> None:
         states, weights = self.store.read_background()
         self.baseline_spec = str(self.manifest["baseline"]["spec"])
-        self._explainers: OrderedDict[Any, MLPShapley] = OrderedDict()
-        self._explainers[DEFAULT_BASELINE] = MLPShapley(self.qnet.linears(), states, weights)
+        self._explainers: OrderedDict[Any, Explainer] = OrderedDict()
+        self._explainers[DEFAULT_BASELINE] = self._explainer_for(states, weights)
         self._explainers[DEFAULT_BASELINE].warm_up()
+
+    def _explainer_for(self, states: np.ndarray, weights: np.ndarray) -> Explainer:
+        """The analysis' own explainer (its method, groups and sampling settings)."""
+        return Explainer.from_manifest(self.qnet.linears(), states, weights, self.manifest)
 
     def _load_steps(self) -> None:
         t = self.store.read_steps()
@@ -110,15 +125,26 @@ class Analysis:
         self.x = self.store.states(t)
         self.q = self.store.q_values(t)
         self.phi = self.store.shap_values(t)
+        self.se = self._stack(t, shap_se_column, self.features)
+        self.group_phi = self._stack(t, group_shap_column, list(self.groups))
         self.base = self.store.base_values()
         self.source = {i["path"] for i in self.manifest["inputs"]}
         self.drive_rows: dict[str, list[int]] = {}
         for i, d in enumerate(drives):
             self.drive_rows.setdefault(d, []).append(i)
 
+    def _stack(self, t: Any, column: Any, names: Sequence[str]) -> np.ndarray | None:
+        """``(n, A, len(names))`` from ``column(action, name)`` columns, if the steps hold them."""
+        cols = [[column(a, f) for f in names] for a in self.actions]
+        if not names or any(c not in t.column_names for row in cols for c in row):
+            return None
+        return np.stack(
+            [np.column_stack([t.column(c).to_numpy() for c in row]) for row in cols], axis=1
+        )
+
     # -- explaining --------------------------------------------------------------------
 
-    def explainer(self, baseline: str | Sequence[float] | None) -> tuple[str, MLPShapley]:
+    def explainer(self, baseline: str | Sequence[float] | None) -> tuple[str, Explainer]:
         """The explainer for the analysis' baseline or for a reference state (LRU of 32)."""
         if baseline is None or (isinstance(baseline, str) and baseline == DEFAULT_BASELINE):
             return f"{DEFAULT_BASELINE} ({self.baseline_spec})", self._explainers[DEFAULT_BASELINE]
@@ -130,7 +156,7 @@ class Analysis:
         key = tuple(float(v) for v in baseline)
         ex = self._explainers.get(key)
         if ex is None:
-            ex = MLPShapley(self.qnet.linears(), np.asarray([key]), np.ones(1))
+            ex = self._explainer_for(np.asarray([key]), np.ones(1))
             self._explainers[key] = ex
             self._explainers.move_to_end(DEFAULT_BASELINE, last=False)
             while len(self._explainers) > 33:  # the default stays; the oldest reference goes
@@ -145,12 +171,12 @@ class Analysis:
         )
         return name, ex
 
-    def compute(self, x: np.ndarray, explainer: MLPShapley) -> Computed:
-        """Q, exact SHAP and the forest's votes for states ``x (n, M)``, in one pass."""
-        exp = explainer.explain(x)
+    def compute(self, x: np.ndarray, explainer: Explainer) -> Computed:
+        """Q, SHAP (and the groups') and the forest's votes for states ``x (n, M)``."""
+        e = explainer.explain(x)
         votes = self.forest.proba(x[:, self.sel_idx])
         surrogate = self.forest_classes[np.argmax(votes, axis=1)]
-        return Computed(x, exp.output, exp.values, exp.base, votes, surrogate)
+        return Computed(x, e.output, e.values, e.base, votes, surrogate, e.se, e.group_values)
 
     def recorded(self, drive: str, step: int) -> int:
         """The row of a recorded step; :class:`NotFound` if there is none."""
@@ -184,6 +210,18 @@ class Analysis:
             "q_values": dict(zip(actions, q.tolist(), strict=True)),
             "shap": {
                 a: dict(zip(features, phi[k].tolist(), strict=True)) for k, a in enumerate(actions)
+            },
+            "shap_se": None
+            if c.se is None
+            else {
+                a: dict(zip(features, c.se[i, k].tolist(), strict=True))
+                for k, a in enumerate(actions)
+            },
+            "group_shap": None
+            if c.group_phi is None
+            else {
+                a: dict(zip(self.groups, c.group_phi[i, k].tolist(), strict=True))
+                for k, a in enumerate(actions)
             },
             "base_values": dict(zip(actions, c.base.tolist(), strict=True)),
             "surrogate": {
@@ -288,6 +326,8 @@ class Analysis:
             self.base,
             votes,
             self.forest_classes[np.argmax(votes, axis=1)],
+            None if self.se is None else self.se[idx],
+            None if self.group_phi is None else self.group_phi[idx],
         )
 
     # -- listing -----------------------------------------------------------------------
@@ -373,6 +413,7 @@ class Analysis:
             "env_config": m["env_config"],
             "feature_specs": m["feature_specs"],
             "groups": m.get("groups", {}),
+            "shap": m["shap"],
             "ranges": {f: list(r) for f, r in self.ranges.items()},
             "example_state": m["example_state"],
         }

@@ -154,6 +154,13 @@ class Explanation(BaseModel):
     action: str = Field(description="the DQN's action: argmax of q_values")
     q_values: dict[str, float]
     shap: dict[str, dict[str, float]] = Field(description="phi of each action's Q, by feature")
+    shap_se: dict[str, dict[str, float]] | None = Field(
+        description="standard errors of sampled phi (null when exact)"
+    )
+    group_shap: dict[str, dict[str, float]] | None = Field(
+        description="exact Shapley values of each action's Q with groups of features as "
+        "players (null without groups)"
+    )
     base_values: dict[str, float]
     baseline: str
     surrogate: Surrogate

@@ -191,3 +191,58 @@ def test_bad_input_writes_nothing(
     assert code == 2
     assert re.search(message, capsys.readouterr().err)
     assert not out.exists() or not any(out.iterdir())
+
+
+@pytest.fixture(scope="module")
+def sampled(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same drives with sampled values and the rows' exact group values."""
+    from analyzer.analyze import AnalyzeConfig, analyze
+
+    out = tmp_path_factory.mktemp("byo_sampled") / "analysis"
+    cfg = AnalyzeConfig(
+        inputs=(recorded,),
+        out=out,
+        background="16",
+        closed_loop_episodes=0,
+        timelines=False,
+        shap="groups",
+        shap_tolerance=0.02,
+    )
+    return analyze(cfg)
+
+
+def test_sampled_and_group_values_served(sampled: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    from analyzer.artefacts import AnalysisFolder, group_shap_column, shap_se_column
+    from service.analysis import Analysis
+    from service.main import create_app
+    from service.settings import Settings
+
+    m = AnalysisFolder(sampled).manifest.raw
+    assert m["shap"]["method"] == "groups" and list(m["shap"]["groups"]) == ["ego", "v1", "v2"]
+    assert m["shap"]["sampling"]["tolerance"] == 0.02
+    assert m["shap"]["max_efficiency_residual"] < 1e-9
+    assert m["shap"]["max_group_efficiency_residual"] < 1e-9
+    assert "between the 3 groups" in m["shap"]["interactions"]
+    df = pq.read_table(sampled / "steps.parquet").to_pandas()
+    for a in ACTIONS:
+        assert shap_se_column(a, "v1_x") in df and group_shap_column(a, "v2") in df
+        total = df[f"base_{a}"] + sum(df[group_shap_column(a, g)] for g in ("ego", "v1", "v2"))
+        np.testing.assert_allclose(total, df[f"q_{a}"], atol=1e-5)
+    inter = pq.read_table(sampled / "interactions.parquet")
+    assert "v1__v2" in inter.column_names
+    assert (sampled / "figures" / "fig4_groups.png").is_file()
+
+    served = Analysis(sampled)
+    with TestClient(create_app(Settings(analysis=sampled, compute="inline"), served)) as c:
+        drive = served.steps.column("drive")[0].as_py()
+        rec = c.post("/explain", json={"drive": drive, "step": 1}).json()
+        assert set(rec["group_shap"]["IDLE"]) == {"ego", "v1", "v2"}
+        assert set(rec["shap_se"]["IDLE"]) == set(NAMES)
+        what_if = c.post("/explain", json={"state": rec["state"]}).json()
+        for key in ("shap", "shap_se", "group_shap", "base_values", "q_values"):
+            assert what_if[key] == rec[key], key  # the analyzer's own bits, live
+        for a in ACTIONS:
+            total = rec["base_values"][a] + sum(rec["group_shap"][a].values())
+            assert total == pytest.approx(rec["q_values"][a], abs=1e-9)

@@ -1,0 +1,253 @@
+"""Sampled interventional Shapley values with standard errors, for any number of features.
+
+Exact enumeration costs 2^M coalitions a state (:mod:`analyzer.shapley`); beyond about
+14 features the values are estimated instead, by **antithetic permutation sampling with
+the background stratified**:
+
+- A *round* draws, for every background row ``z_b`` (weight ``w_b``), one random
+  permutation ``pi_b`` of the features. Walking ``pi_b`` from ``z_b`` to ``x``, one
+  feature at a time, gives each feature's marginal contribution
+  ``Delta_i(pi_b, z_b) = f(x_{S + i}, z_rest) - f(x_S, z_rest)``; the reversed
+  permutation gives a second, negatively correlated one (antithetic). Their mean is
+  ``m_bi``, and the round's estimate is ``phi_i = sum_b w_b m_bi``.
+- **Efficiency is exact**: along a permutation the contributions telescope to
+  ``f(x) - f(z_b)``, so every round's values sum to ``f(x) - sum_b w_b f(z_b) = f(x) -
+  base``, whatever was sampled (to float64 rounding, about 1e-16).
+- **Unbiased**: each ``m_bi`` is unbiased for row b's Shapley value with ``z_b`` as the
+  baseline, and the interventional value is their weighted mean (Eq. 9).
+- **Standard errors**: rounds are independent, so ``Var(phi_i) = sum_b w_b^2 s_bi^2 / R``
+  after R rounds, with ``s_bi^2`` row b's sample variance over the rounds: a pooled
+  estimate with B(R - 1) degrees of freedom, stable from R = 2.
+- **Dummy features** (equal in the state and in every background row, like a presence
+  flag that is always 1) take no part: they get exactly 0, as in the exact kernel, and
+  the permutations run over the other features.
+- **Stopping**: after each round from the second, a state stops once its largest
+  standard error (over features and actions) is at most ``tolerance``; at the latest at
+  ``max_rounds``.
+
+One background row per permutation (Strumbelj and Kononenko's sampling, stratified so
+that efficiency holds) spends the network evaluations of one full-background permutation
+on B different permutations; measured against shap's PermutationExplainer in
+``bench/shap_speed.py``.
+
+**Vectorised**: a round of one state is one batch of ``2 B (M - 1)`` coalitions. The first
+layer is linear, so the chain of pre-activations is a cumulative sum of
+``W1[:, j] (x_j - z_bj)`` along each permutation (and along its reverse);
+the rest of the network is one GEMM per layer. **Seeded and batch-invariant**: the
+permutations depend only on the seed and the round, a state is computed alone at fixed
+shapes with one BLAS thread, so its values are the same bits in any batch, in the
+analyzer and the service.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from recorder.qnet import affine
+
+
+@dataclass(frozen=True)
+class SamplingConfig:
+    """When to stop sampling. Not in the paper (which enumerates 5 features exactly)."""
+
+    tolerance: float = 0.01
+    """Stop once the largest standard error is at most this share of the range of Q."""
+    max_rounds: int = 64
+    """The cap: at most this many rounds a state (each ``2 B (M - 1)`` evaluations)."""
+    min_rounds: int = 2
+    """Rounds before the first check (the standard error needs two)."""
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not self.tolerance >= 0:
+            raise ValueError(f"--shap-tolerance must be >= 0, got {self.tolerance}")
+        if not 2 <= self.min_rounds <= self.max_rounds:
+            raise ValueError(
+                f"need 2 <= min_rounds <= max_rounds, got {self.min_rounds}, {self.max_rounds}"
+            )
+
+
+@dataclass(frozen=True)
+class Sampled:
+    """Sampled Shapley values for ``n`` states, ``A`` outputs, ``M`` features.
+
+    ``values`` and ``se`` are ``(n, A, M)``; ``base (A,)``; ``output (n, A)`` = f(x);
+    ``rounds (n,)`` the rounds each state took; ``evaluations`` the network evaluations.
+    """
+
+    values: np.ndarray
+    se: np.ndarray
+    base: np.ndarray
+    output: np.ndarray
+    rounds: np.ndarray
+    evaluations: int
+
+    def residual(self) -> float:
+        if len(self.values) == 0:
+            return 0.0
+        return float(np.max(np.abs(self.base[None] + self.values.sum(2) - self.output)))
+
+
+@lru_cache(maxsize=256)
+def permutations(seed: int, round_: int, rows: int, m: int) -> np.ndarray:
+    """``(rows, m)``: round ``round_``'s permutation for each background row."""
+    rng = np.random.default_rng([seed, 17, round_])
+    return rng.permuted(np.tile(np.arange(m), (rows, 1)), axis=1)
+
+
+class PermutationSampler:
+    """Sampled interventional Shapley values of every output of a ReLU MLP.
+
+    ``layers`` are the ``nn.Linear`` layers in order with ReLU between them; the
+    background ``(B, M)`` and its weights as in :class:`analyzer.shapley.MLPShapley`.
+    ``tolerance`` is absolute here (the caller scales it by the range of Q).
+    """
+
+    def __init__(
+        self,
+        layers: Sequence[nn.Linear],
+        background: np.ndarray,
+        weights: np.ndarray | None = None,
+        *,
+        tolerance: float = 0.0,
+        max_rounds: int = 64,
+        min_rounds: int = 2,
+        seed: int = 0,
+    ) -> None:
+        bg = np.array(background, dtype=np.float64)
+        if bg.ndim != 2 or bg.shape[1] != layers[0].in_features or len(bg) == 0:
+            raise ValueError(f"background must be (B, {layers[0].in_features}), got {bg.shape}")
+        w = np.full(len(bg), 1.0 / len(bg)) if weights is None else np.asarray(weights, float)
+        if w.shape != (len(bg),) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
+            raise ValueError("background weights must be finite, >= 0, one per row, not all 0")
+        self.background = bg
+        self.weights = w / w.sum()
+        self.m = bg.shape[1]
+        self.tolerance = float(tolerance)
+        self.max_rounds, self.min_rounds, self.seed = int(max_rounds), int(min_rounds), int(seed)
+        with torch.inference_mode():
+            ws = [layer.weight.detach().float().clone() for layer in layers]
+            bs = [layer.bias.detach().float().clone() for layer in layers]
+            self._ws, self._bs = ws, bs
+            f_bg = self._forward(torch.as_tensor(bg, dtype=torch.float32)).double().numpy()
+        self.f_bg = f_bg  # (B, A)
+        self._constant = bg.min(axis=0) == bg.max(axis=0)
+        self._base = (f_bg * self.weights[:, None]).sum(0)
+        self._w1 = ws[0].numpy().T.astype(np.float64)  # (M, H1)
+        self._y0 = (bg @ self._w1 + bs[0].numpy().astype(np.float64)).astype(np.float32)
+        self._mid = [
+            (w.numpy().T.copy(), b.numpy().copy()) for w, b in zip(ws[1:], bs[1:], strict=True)
+        ]
+
+    @property
+    def base(self) -> np.ndarray:
+        return self._base
+
+    @property
+    def evaluations_per_round(self) -> int:
+        """At most (dummy features take no part): ``2 B (M - 1)``."""
+        return 2 * len(self.background) * max(self.m - 1, 0)
+
+    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+        """f(x), batch-invariant: the same bits as :meth:`QNetwork.q_values`."""
+        h = affine(x, self._ws[0], self._bs[0])
+        for w, b in zip(self._ws[1:], self._bs[1:], strict=True):
+            h = affine(torch.relu(h), w, b)
+        return h
+
+    def explain(self, x: np.ndarray, *, progress: Any = None, workers: int = 1) -> Sampled:
+        """Sampled values and standard errors for states ``x (n, M)``."""
+        from analyzer.shapley import run_tasks
+
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.m:
+            raise ValueError(f"states must be (n, {self.m}), got {x.shape}")
+        if not np.isfinite(x).all():
+            raise ValueError("states must be finite")
+        n = len(x)
+        with torch.inference_mode():
+            out = self._forward(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
+        a = out.shape[1]
+        values, se = np.zeros((n, a, self.m)), np.zeros((n, a, self.m))
+        rounds = np.zeros(n, dtype=np.int64)
+
+        def run(i: int) -> tuple[np.ndarray, np.ndarray, int, int]:
+            return self._one(x[i], out[i])
+
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1, user_api="blas"), run_tasks(run, range(n), workers) as results:
+            evals = n  # f(x) of each state
+            for i, (phi, err, r, k) in enumerate(results):
+                values[i], se[i], rounds[i] = phi, err, r
+                evals += k
+                if progress:
+                    progress(1)
+        return Sampled(values, se, self.base, out, rounds, evals)
+
+    def _one(self, x: np.ndarray, fx: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """One state: rounds until its largest standard error is within tolerance; returns
+        the values, their standard errors, the rounds and the network evaluations."""
+        bgr = self.background
+        b_rows, a = len(bgr), len(fx)
+        active = np.flatnonzero(~(self._constant & (x == bgr[0])))
+        m = len(active)
+        phi_all, se_all = np.zeros((a, self.m)), np.zeros((a, self.m))
+        if m <= 1:  # one feature takes all: phi = f(x) - base, exactly
+            if m == 1:
+                phi_all[:, active[0]] = fx - self.base
+            return phi_all, se_all, 0, 0
+        delta = (x[None, :] - bgr).astype(np.float64)  # (B, M)
+        s1 = np.zeros((b_rows, m, a))
+        s2 = np.zeros((b_rows, m, a))
+        w2 = self.weights**2
+        r = 0
+        while True:
+            perm = active[permutations(self.seed, r, b_rows, m)]
+            pair = self._round(delta, fx, perm)[:, active]
+            s1 += pair
+            s2 += pair * pair
+            r += 1
+            if r < self.min_rounds:
+                continue
+            var_b = np.maximum(s2 - s1 * s1 / r, 0.0) / (r - 1)  # per row, over rounds
+            err = np.sqrt(np.einsum("b,bma->am", w2, var_b) / r)
+            if err.max() <= self.tolerance or r >= self.max_rounds:
+                phi_all[:, active] = np.einsum("b,bma->am", self.weights, s1) / r
+                se_all[:, active] = err
+                return phi_all, se_all, r, r * 2 * b_rows * (m - 1)
+
+    def _round(self, delta: np.ndarray, fx: np.ndarray, perm: np.ndarray) -> np.ndarray:
+        """``(B, M, A)``: each row's antithetic mean of the contributions of the features
+        ``perm`` orders (the others' stay 0), one round."""
+        b_rows, m = perm.shape
+        rows = np.arange(b_rows)[:, None]
+        contrib = self._w1[perm] * delta[rows, perm][:, :, None]  # (B, M, H1), in order
+        # pre-activations after the first k features of the order (forward) and after the
+        # last k (reversed), k = 1 .. M-1; each its own running sum, so that a feature
+        # equal in x and z_b adds exactly 0 and gets exactly 0
+        fwd = np.cumsum(contrib[:, :-1, :], axis=1)
+        rev = np.cumsum(contrib[:, :0:-1, :], axis=1)
+        pre = np.concatenate([fwd, rev], axis=1).astype(np.float32) + self._y0[:, None, :]
+        h = pre.reshape(-1, pre.shape[-1])
+        for w, b in self._mid:
+            h = np.maximum(h, 0.0) @ w + b
+        vals = h.astype(np.float64).reshape(b_rows, 2, m - 1, -1)
+        a = vals.shape[-1]
+        ends0 = self.f_bg[:, None, :]  # v(empty) = f(z_b)
+        endm = np.broadcast_to(fx, (b_rows, 1, a))  # v(all) = f(x)
+        chain_f = np.concatenate([ends0, vals[:, 0], endm], axis=1)  # (B, M+1, A)
+        chain_r = np.concatenate([ends0, vals[:, 1], endm], axis=1)
+        d_f = np.diff(chain_f, axis=1)  # contribution of the k-th feature added
+        d_r = np.diff(chain_r, axis=1)
+        out = np.zeros((b_rows, self.m, a))
+        out[rows, perm] += d_f  # feature perm[b, k] entered k-th going forward
+        out[rows, perm[:, ::-1]] += d_r  # and k-th going backward
+        return out / 2.0
