@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 MODELS := data/models
 
-.PHONY: install test lint demo bench models evaluation sample docs clean
+.PHONY: install test lint demo bench models evaluation quickstart sample docs clean
 
 # cut-in-v0's training settings beyond Table I (see README, "cut-in-v0")
 CUT_IN_TRAIN := --gamma 0.8
@@ -52,6 +52,11 @@ models: install
 	$(BIN)/shapdrive train --env cut-in-v0 $(CUT_IN_TRAIN) --seed 0 --out $(MODELS)/dqn_cut_in.zip
 	$(MAKE) evaluation
 
+# A DQN that shapdrive did not train: highway-env's quickstart recipe on highway-fast-v0,
+# plain stable-baselines3 (about 10 min). The benches and "Your own model" use it.
+quickstart: install
+	$(BIN)/python bench/quickstart_model.py --out $(MODELS)/dqn_highway_fast.zip
+
 # The evaluation tables alone, on the shipped models (about 3 min).
 evaluation: install
 	$(BIN)/shapdrive evaluate --episodes 100 --seed 0 \
@@ -72,6 +77,9 @@ docs: install
 	$(BIN)/shapdrive record --model $(MODELS)/dqn_cut_in.zip --drives 40 --seed 0 --workers 2 \
 		--out $(DOCS)/drives_cut_in --name cut_in --overwrite
 	$(BIN)/shapdrive analyze $(DOCS)/drives_cut_in --out $(DOCS)/cut_in --seed 0 --overwrite
+	$(BIN)/shapdrive record --model $(MODELS)/dqn_highway_fast.zip --env highway-fast-v0 \
+		--drives 40 --seed 0 --workers 2 --out $(DOCS)/drives_quickstart --name quickstart --overwrite
+	$(BIN)/shapdrive analyze $(DOCS)/drives_quickstart --out $(DOCS)/quickstart --seed 0 --overwrite
 	$(BIN)/python -m analyzer.docs $(DOCS) docs
 
 clean:

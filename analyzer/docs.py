@@ -6,11 +6,17 @@ import shutil
 import sys
 from pathlib import Path
 
-FIGURES = ("fig3_training.png", "fig4_importance.png", "fig5_dependence.png", "fig6_tree.png")
+FIGURES = (
+    "fig3_training.png",
+    "fig4_importance.png",
+    "fig4_groups.png",
+    "fig5_dependence.png",
+    "fig6_tree.png",
+)
 
 
 def main(src: Path, dst: Path) -> None:
-    for name in ("paper", "safe_gap", "cut_in"):
+    for name in ("paper", "safe_gap", "cut_in", "quickstart"):
         out = dst / "figures" / name
         out.mkdir(parents=True, exist_ok=True)
         for fig in FIGURES:

@@ -88,9 +88,15 @@ class RunResult:
         return any(b is not None and b >= BUSY_WARNING for b in (self.busy_before, self.busy_after))
 
 
+NOT_BENCHES = frozenset({"quickstart_model"})
+"""Scripts in bench/ that make inputs for the benches rather than measure anything."""
+
+
 def discover(bench: Path = BENCH) -> list[str]:
-    """Every ``bench/*.py`` but this file, by name without ``.py``, sorted."""
-    return sorted(p.stem for p in bench.glob("*.py") if p.stem != SELF)
+    """Every ``bench/*.py`` but this file and :data:`NOT_BENCHES`, by name, sorted."""
+    return sorted(
+        p.stem for p in bench.glob("*.py") if p.stem != SELF and p.stem not in NOT_BENCHES
+    )
 
 
 def _pump(src: IO[bytes], sink: IO[bytes], buf: bytearray) -> None:
@@ -661,6 +667,47 @@ def shap_speed(f: Figures) -> list[Row]:
             if (scene := f.data.get("ingest_with_scene_steps_per_s")) is not None
             else []
         )
+        + [
+            Row(
+                "25 features (quickstart network): ours vs shap.PermutationExplainer to the same "
+                f"largest error ({num(f.get('target_max_err'))}; ratio = their time / ours)",
+                f.get("sampled_ms_per_state"),
+                f.get("permutation_ms_per_state"),
+                f.get("sampled_ratio_vs_permutation"),
+                f.goal("sampled_ratio_vs_permutation", ">=", 10),
+                unit="ms/state",
+            ),
+            Row(
+                "25 features: exact values of the 5 Kinematics rows as groups",
+                f.get("groups_ms_per_state"),
+                baseline_label="2^5 coalitions x background",
+                goal=f.goal("groups_ms_per_state", "<=", 10, on="measured"),
+                unit="ms/state",
+            ),
+        ]
+    )
+
+
+def explain_latency(f: Figures) -> list[Row]:
+    return f.rows(
+        [
+            Row(
+                "/explain p99 at 1 connection, 25-feature quickstart network vs the paper's "
+                "exact 5-feature network (ratio = theirs / paper's)",
+                f.get("quickstart_p99_ms"),
+                f.get("paper_p99_ms"),
+                f.get("quickstart_vs_paper_p99"),
+                f.goal("quickstart_p99_ms", "<=", 25.0, on="measured"),
+                unit="ms",
+            ),
+            Row(
+                "/explain p50 at 1 connection, quickstart vs paper",
+                f.get("quickstart_p50_ms"),
+                f.get("paper_p50_ms"),
+                div(f.get("quickstart_p50_ms"), f.get("paper_p50_ms")),
+                unit="ms",
+            ),
+        ]
     )
 
 
@@ -740,6 +787,7 @@ HEADLINES: dict[str, Callable[[Figures], list[Row]]] = {
     "shap_speed": shap_speed,
     "service_load": service_load,
     "timeline_speed": timeline_speed,
+    "explain_latency": explain_latency,
 }
 
 

@@ -10,6 +10,17 @@ states as they are. Ends with one JSON line.
 
 Goals (issue 4): >= 17x Kernel and >= 5x Exact at an error <= 1e-5; ingest >= 200k
 steps/s.
+
+Beyond exact (issue 12), on the 25-feature network of highway-env's quickstart
+(``data/models/dqn_highway_fast.zip``, MlpPolicy [256, 256], made by
+``bench/quickstart_model.py``; trained briefly here if it is missing), over states of its
+own drives and a background of 100 of them:
+
+- ``sampled_ratio_vs_permutation``: the time our sampler takes to reach a largest error of
+  ``--target`` (times the range of Q) against a high-sample reference (our sampler on
+  another seed, many rounds), against shap.PermutationExplainer reaching the same error,
+  both over the same states; goal >= 10;
+- ``groups_ms_per_state``: exact values of the 5 Kinematics rows as groups; goal <= 10 ms.
 """
 
 from __future__ import annotations
@@ -156,12 +167,118 @@ def ingest_figures(steps: int, workers: int) -> dict:
     }
 
 
+QUICKSTART = ROOT / "data" / "models" / "dqn_highway_fast.zip"
+
+
+def quickstart_states(n: int, seed: int = 0) -> tuple[Path, np.ndarray, str]:
+    """The quickstart model and ``n`` flattened observations of its own drives."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401
+
+    from recorder.policies import DQNPolicy
+
+    model, note = QUICKSTART, "shipped"
+    if not model.is_file():
+        import importlib.util
+
+        spec = importlib.util.spec_from_file_location("qs", ROOT / "bench" / "quickstart_model.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)  # type: ignore[union-attr]
+        model = Path(tempfile.mkdtemp()) / "quickstart.zip"
+        mod.train(model, 600, seed)
+        note = "missing: trained here for 600 steps"
+    policy = DQNPolicy(model)
+    env = gym.make("highway-fast-v0")
+    states = []
+    episode = 0
+    while len(states) < n:
+        obs, _ = env.reset(seed=seed + episode)
+        episode += 1
+        done = False
+        while not done and len(states) < n:
+            flat = np.asarray(obs, dtype=np.float32).reshape(-1)
+            states.append(flat)
+            action, _ = policy.act(flat)
+            obs, _, term, trunc, _ = env.step(action)
+            done = term or trunc
+    return model, np.asarray(states, dtype=np.float64), note
+
+
+def beyond_figures(n_states: int, n_bg: int, target: float) -> dict:
+    """Sampled values against shap's PermutationExplainer, and exact group values."""
+    import shap
+
+    from analyzer.sampling import PermutationSampler
+    from analyzer.shapley import MLPShapley
+    from recorder.qnet import load_qnet
+
+    model, states, note = quickstart_states(n_states + n_bg)
+    qnet = load_qnet(model).qnet
+    rng = np.random.default_rng(0)
+    order = rng.permutation(len(states))
+    x, bg = states[order[:n_states]], states[order[n_states:]]
+    q_range = float(np.ptp(qnet.q_values(states.astype(np.float32))))
+    goal = target * q_range
+    reference = PermutationSampler(qnet.linears(), bg, tolerance=0.0, max_rounds=256, seed=99)
+    truth = reference.explain(x, workers=2).values
+
+    def f(z: np.ndarray) -> np.ndarray:
+        with torch.inference_mode():
+            return qnet.q_net(torch.as_tensor(np.asarray(z, dtype=np.float32))).double().numpy()
+
+    ours = None
+    for rounds in (2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64):
+        sampler = PermutationSampler(qnet.linears(), bg, tolerance=0.0, max_rounds=rounds)
+        t, res = timed(lambda s=sampler: s.explain(x), repeat=2)
+        err = float(np.max(np.abs(res.values - truth)))
+        ours = {"rounds": rounds, "seconds": t, "max_err": err}
+        if err <= goal:
+            break
+    masker = shap.maskers.Independent(bg, max_samples=len(bg))
+    explainer = shap.explainers.Permutation(f, masker, seed=0)
+    theirs = None
+    evals = 2 * x.shape[1] + 2
+    while evals <= 2 * x.shape[1] * 4096:
+        t, out = timed(lambda e=evals: explainer(x, max_evals=e, silent=True), repeat=1)
+        err = float(np.max(np.abs(np.transpose(out.values, (0, 2, 1)) - truth)))
+        theirs = {"max_evals": evals, "seconds": t, "max_err": err}
+        if err <= goal:
+            break
+        evals *= 2
+    assert ours is not None and theirs is not None
+    reached = ours["max_err"] <= goal and theirs["max_err"] <= goal
+    groups = [list(range(i, i + 5)) for i in range(0, 25, 5)]
+    exact = MLPShapley(qnet.linears(), bg)
+    exact.explain_groups(x[:2], groups)  # compile and plan
+    g_t, g = timed(lambda: exact.explain_groups(x, groups), repeat=3)
+    return {
+        "quickstart_model": note,
+        "beyond_states": n_states,
+        "beyond_background": n_bg,
+        "q_range": q_range,
+        "target_max_err": goal,
+        "sampled_rounds": ours["rounds"],
+        "sampled_ms_per_state": round(1e3 * ours["seconds"] / n_states, 2),
+        "sampled_max_err": ours["max_err"],
+        "permutation_max_evals": theirs["max_evals"],
+        "permutation_ms_per_state": round(1e3 * theirs["seconds"] / n_states, 2),
+        "permutation_max_err": theirs["max_err"],
+        "sampled_ratio_vs_permutation": round(theirs["seconds"] / ours["seconds"], 2)
+        if reached
+        else None,
+        "groups_ms_per_state": round(1e3 * g_t / n_states, 2),
+        "groups_max_residual": g.residual(),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--states", type=int, default=1000)
     ap.add_argument("--background", type=int, default=100)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--ingest-steps", type=int, default=200_000)
+    ap.add_argument("--beyond-states", type=int, default=20)
+    ap.add_argument("--target", type=float, default=0.01, help="largest error / range of Q")
     args = ap.parse_args()
     s = shap_figures(args.states, args.background, args.threads)
     print(
@@ -181,6 +298,16 @@ def main() -> None:
         f"{s['recorded_dummy_speedup']:.1f}x faster, "
         f"{s['recorded_evaluations_saved']:.0%} fewer network evaluations"
     )
+    b = beyond_figures(args.beyond_states, args.background, args.target)
+    print(
+        f"25 features (quickstart network, {b['quickstart_model']}), largest error <= "
+        f"{b['target_max_err']:.2e}: ours {b['sampled_ms_per_state']} ms/state "
+        f"({b['sampled_rounds']} rounds, err {b['sampled_max_err']:.1e}), "
+        f"shap.PermutationExplainer {b['permutation_ms_per_state']} ms/state "
+        f"(max_evals {b['permutation_max_evals']}, err {b['permutation_max_err']:.1e}): "
+        f"{b['sampled_ratio_vs_permutation']}x\n"
+        f"exact values of 5 groups: {b['groups_ms_per_state']} ms/state"
+    )
     g = ingest_figures(args.ingest_steps, args.threads)
     print(
         f"ingest with the scene (3 vehicles a step): {g['ingest_with_scene_steps_per_s']:,} "
@@ -195,12 +322,15 @@ def main() -> None:
                 "bench": "shap_speed",
                 "cpus": os.cpu_count(),
                 **s,
+                **b,
                 **g,
                 "goals": {
                     "ratio_vs_kernel": 17,
                     "ratio_vs_exact": 5,
                     "max_err": 1e-5,
                     "ingest_steps_per_s": 200_000,
+                    "sampled_ratio_vs_permutation": 10,
+                    "groups_ms_per_state": 10,
                 },
             }
         )

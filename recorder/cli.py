@@ -198,7 +198,7 @@ def cmd_drives(args: argparse.Namespace) -> int:
         s = read_session(path)
         crashes = sum(d.outcome == "collision" for d in s.drives)
         print(
-            f"{path}: {s.status}, model {s.model_sha256[:12]}, reward {s.reward}, seed "
+            f"{path}: {s.status}, {s.env_id}, model {s.model_sha256[:12]}, reward {s.reward}, seed "
             f"{s.seed}, {len(s.drives)} drives, {s.steps} steps, {crashes} collisions"
         )
         print(f"  {'drive':<24} {'seed':>10} {'steps':>5}  {'outcome':<12} {'return':>7}")

@@ -168,6 +168,7 @@ class SessionSummary:
     reward: str
     seed: int
     drives: tuple[DriveSummary, ...]
+    env_id: str = ""
 
     @property
     def steps(self) -> int:
@@ -218,6 +219,7 @@ def read_session(path: str | Path) -> SessionSummary:
         raw.metadata.get("reward", "?"),
         int(raw.metadata["seed"]),
         tuple(drives),
+        raw.metadata.get("env_id", ""),
     )
 
 

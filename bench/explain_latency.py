@@ -1,0 +1,155 @@
+"""``/explain`` latency at one connection, for an analysis beyond exact SHAP: the
+25-feature network of highway-env's quickstart (``data/models/dqn_highway_fast.zip``,
+MlpPolicy [256, 256]), whose analysis samples the values and enumerates the 5 Kinematics
+rows exactly (``--shap auto``), against the paper model's exact analysis, served the same
+way in the same run. Ends with one JSON line.
+
+Both analyses are made here from drives recorded here (10 drives each, background 100).
+Each service runs as ``shapdrive serve`` in its own process; one client sends distinct
+what-if states one after another (each a recorded state with one feature moved within its
+range), so no answer comes from a cache and the latency is the service's own.
+
+Goal (issue 12): p99 <= 25 ms a state for the quickstart network.
+"""
+
+from __future__ import annotations
+
+import argparse
+import http.client
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+MODELS = ROOT / "data" / "models"
+BIN = Path(sys.executable).parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def make_analysis(model: Path, env: str | None, out: Path, drives: int) -> Path:
+    from analyzer.analyze import AnalyzeConfig, analyze
+    from recorder.record import RecordConfig, record
+
+    record(
+        RecordConfig(model=model, out=out / "drives", drives=drives, seed=0, workers=2, env_id=env)
+    )
+    return analyze(
+        AnalyzeConfig(
+            inputs=(out / "drives",),
+            out=out / "analysis",
+            closed_loop_episodes=0,
+            timelines=False,
+        )
+    )
+
+
+def bodies(analysis: Path, n: int, seed: int = 0) -> list[bytes]:
+    """Distinct what-if states: recorded states with one feature moved within its range."""
+    from analyzer.artefacts import AnalysisFolder
+
+    a = AnalysisFolder(analysis)
+    m = a.manifest
+    x = a.states(a.read_steps())
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        row = x[rng.integers(len(x))].copy()
+        j = int(rng.integers(len(m.features)))
+        lo, hi = m.ranges[m.features[j]]
+        lo = float(x[:, j].min()) if lo is None else lo
+        hi = float(x[:, j].max()) if hi is None else hi
+        row[j] = float(rng.uniform(lo, hi)) if hi > lo else lo
+        state = {f: float(v) for f, v in zip(m.features, row, strict=True)}
+        out.append(json.dumps({"state": state, "counterfactual": i % 2 == 0}).encode())
+    return out
+
+
+def latency(analysis: Path, requests: int) -> dict:
+    port = free_port()
+    proc = subprocess.Popen(
+        [str(BIN / "shapdrive"), "serve", "--analysis", str(analysis), "--port", str(port)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
+        for _ in range(600):
+            try:
+                conn.request("GET", "/healthz")
+                if conn.getresponse().read() and True:
+                    break
+            except OSError:
+                conn.close()
+                time.sleep(0.1)
+        payloads = bodies(analysis, requests + 20)
+        headers = {"content-type": "application/json"}
+        times = []
+        for i, body in enumerate(payloads):
+            t0 = time.perf_counter()
+            conn.request("POST", "/explain", body=body, headers=headers)
+            r = conn.getresponse()
+            data = r.read()
+            dt = time.perf_counter() - t0
+            assert r.status == 200, data[:300]
+            if i >= 20:  # the first ones warm the caches
+                times.append(dt)
+        ms = np.asarray(times) * 1e3
+        return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--requests", type=int, default=300)
+    ap.add_argument("--drives", type=int, default=10)
+    args = ap.parse_args()
+    quickstart = MODELS / "dqn_highway_fast.zip"
+    if not quickstart.is_file():
+        raise SystemExit(f"{quickstart} is missing: make it with `make quickstart`")
+    with tempfile.TemporaryDirectory() as tmp:
+        qs = make_analysis(quickstart, "highway-fast-v0", Path(tmp) / "qs", args.drives)
+        paper = make_analysis(MODELS / "dqn_paper.zip", None, Path(tmp) / "paper", args.drives)
+        from analyzer.artefacts import AnalysisFolder
+
+        method = AnalysisFolder(qs).manifest.raw["shap"]["method"]
+        a = latency(qs, args.requests)
+        b = latency(paper, args.requests)
+    print(
+        f"quickstart network (25 features, SHAP {method}): p50 {a['p50_ms']:.2f} ms, "
+        f"p99 {a['p99_ms']:.2f} ms at 1 connection\n"
+        f"paper network (5 features, exact): p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms"
+    )
+    print(
+        json.dumps(
+            {
+                "bench": "explain_latency",
+                "cpus": os.cpu_count(),
+                "requests": args.requests,
+                "quickstart_shap_method": method,
+                "quickstart_p50_ms": round(a["p50_ms"], 2),
+                "quickstart_p99_ms": round(a["p99_ms"], 2),
+                "paper_p50_ms": round(b["p50_ms"], 2),
+                "paper_p99_ms": round(b["p99_ms"], 2),
+                "quickstart_vs_paper_p99": round(a["p99_ms"] / b["p99_ms"], 2),
+                "goals": {"quickstart_p99_ms": 25.0},
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
