@@ -95,6 +95,21 @@ class Sampled:
         return float(np.max(np.abs(self.base[None] + self.values.sum(2) - self.output)))
 
 
+@lru_cache(maxsize=1)
+def _blas_controller() -> Any:
+    """threadpoolctl's controller, made once: finding the libraries costs about 2 ms, too
+    much to pay on every request."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def _one_blas_thread() -> Any:
+    """One BLAS thread while sampling: a state's GEMMs then give the same bits whatever
+    the machine's thread settings (batch invariance across processes)."""
+    return _blas_controller().limit(limits=1, user_api="blas")
+
+
 @lru_cache(maxsize=256)
 def permutations(seed: int, round_: int, rows: int, m: int) -> np.ndarray:
     """``(rows, m)``: round ``round_``'s permutation for each background row."""
@@ -140,8 +155,9 @@ class PermutationSampler:
         self.f_bg = f_bg  # (B, A)
         self._constant = bg.min(axis=0) == bg.max(axis=0)
         self._base = (f_bg * self.weights[:, None]).sum(0)
-        self._w1 = ws[0].numpy().T.astype(np.float64)  # (M, H1)
-        self._y0 = (bg @ self._w1 + bs[0].numpy().astype(np.float64)).astype(np.float32)
+        w1 = ws[0].numpy().T.astype(np.float64)  # (M, H1)
+        self._w1 = w1.astype(np.float32)
+        self._y0 = (bg @ w1 + bs[0].numpy().astype(np.float64)).astype(np.float32)
         self._mid = [
             (w.numpy().T.copy(), b.numpy().copy()) for w, b in zip(ws[1:], bs[1:], strict=True)
         ]
@@ -181,9 +197,7 @@ class PermutationSampler:
         def run(i: int) -> tuple[np.ndarray, np.ndarray, int, int]:
             return self._one(x[i], out[i])
 
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(1, user_api="blas"), run_tasks(run, range(n), workers) as results:
+        with _one_blas_thread(), run_tasks(run, range(n), workers) as results:
             evals = n  # f(x) of each state
             for i, (phi, err, r, k) in enumerate(results):
                 values[i], se[i], rounds[i] = phi, err, r
@@ -229,25 +243,32 @@ class PermutationSampler:
         ``perm`` orders (the others' stay 0), one round."""
         b_rows, m = perm.shape
         rows = np.arange(b_rows)[:, None]
-        contrib = self._w1[perm] * delta[rows, perm][:, :, None]  # (B, M, H1), in order
+        d = delta[rows, perm].astype(np.float32)[:, :, None]
+        contrib = self._w1[perm] * d  # (B, M, H1) float32, in the permutation's order
         # pre-activations after the first k features of the order (forward) and after the
-        # last k (reversed), k = 1 .. M-1; each its own running sum, so that a feature
-        # equal in x and z_b adds exactly 0 and gets exactly 0
-        fwd = np.cumsum(contrib[:, :-1, :], axis=1)
-        rev = np.cumsum(contrib[:, :0:-1, :], axis=1)
-        pre = np.concatenate([fwd, rev], axis=1).astype(np.float32) + self._y0[:, None, :]
-        h = pre.reshape(-1, pre.shape[-1])
+        # last k (reversed), k = 1 .. M-1: running sums from y0 = b1 + W1 z_b, so that a
+        # feature equal in x and z_b adds exactly 0 and gets exactly 0. A loop of M vector
+        # adds: numpy's cumsum along a middle axis measured 10x slower here.
+        h1 = contrib.shape[-1]
+        pre = np.empty((b_rows, 2, m - 1, h1), dtype=np.float32)
+        np.add(self._y0, contrib[:, 0], out=pre[:, 0, 0])
+        np.add(self._y0, contrib[:, m - 1], out=pre[:, 1, 0])
+        for k in range(1, m - 1):
+            np.add(pre[:, 0, k - 1], contrib[:, k], out=pre[:, 0, k])
+            np.add(pre[:, 1, k - 1], contrib[:, m - 1 - k], out=pre[:, 1, k])
+        h = pre.reshape(-1, h1)
         for w, b in self._mid:
-            h = np.maximum(h, 0.0) @ w + b
-        vals = h.astype(np.float64).reshape(b_rows, 2, m - 1, -1)
-        a = vals.shape[-1]
-        ends0 = self.f_bg[:, None, :]  # v(empty) = f(z_b)
-        endm = np.broadcast_to(fx, (b_rows, 1, a))  # v(all) = f(x)
-        chain_f = np.concatenate([ends0, vals[:, 0], endm], axis=1)  # (B, M+1, A)
-        chain_r = np.concatenate([ends0, vals[:, 1], endm], axis=1)
-        d_f = np.diff(chain_f, axis=1)  # contribution of the k-th feature added
-        d_r = np.diff(chain_r, axis=1)
+            np.maximum(h, 0.0, out=h)
+            h = h @ w
+            h += b
+        a = h.shape[-1]
+        vals = h.reshape(b_rows, 2, m - 1, a)
+        chain = np.empty((b_rows, 2, m + 1, a))
+        chain[:, :, 0] = self.f_bg[:, None, :]  # v(empty) = f(z_b)
+        chain[:, :, 1:m] = vals
+        chain[:, :, m] = fx  # v(all) = f(x)
+        step = np.diff(chain, axis=2)  # (B, 2, M, A): the k-th feature added's contribution
         out = np.zeros((b_rows, self.m, a))
-        out[rows, perm] += d_f  # feature perm[b, k] entered k-th going forward
-        out[rows, perm[:, ::-1]] += d_r  # and k-th going backward
+        out[rows, perm] = step[:, 0]  # feature perm[b, k] entered k-th going forward
+        out[rows, perm[:, ::-1]] += step[:, 1]  # and k-th going backward
         return out / 2.0

@@ -312,17 +312,13 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     """Check the inputs and the output folder, and split the drives into sessions."""
     import math
 
-    from recorder.qnet import load_qnet
+    from recorder.qnet import check_sizes, load_qnet
 
     model = load_qnet(cfg.model)
     env_id, config = resolve_env(model.meta, cfg.env_id, cfg.env_config)
     spec = describe_env(env_id, config)  # validate here, not in a worker
-    load_qnet(
-        cfg.model,
-        inputs=math.prod(spec.observation["shape"]),
-        outputs=len(spec.actions),
-        against=f"env {env_id}",
-    )
+    inputs, outputs = math.prod(spec.observation["shape"]), len(spec.actions)
+    check_sizes(model.qnet.sizes, inputs, outputs, f"env {env_id}", cfg.model)
     env_config = {k: spec.env_config[k] for k in sorted(spec.env_config)}
     out = Path(cfg.out)
     _check_writable(out)

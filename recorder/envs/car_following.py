@@ -31,16 +31,13 @@ from typing import Any, ClassVar, Final
 
 import numpy as np
 from gymnasium import spaces
-from highway_env import utils
-from highway_env.envs.common.action import action_factory
 from highway_env.envs.common.observation import ObservationType
-from highway_env.envs.highway_env import HighwayEnv
 from highway_env.vehicle.kinematics import Vehicle
 
-from recorder.envs.common import REMOVED_KEYS, check_action, check_positive, check_reward_weights
+from recorder.envs.common import ShapdriveEnv, check_action, check_positive, check_reward_weights
 from recorder.reward import REWARD_VARIANTS, RewardConfig, reward_terms, total_reward
 from recorder.road import SENSOR_RANGE, leader_state, road_velocity
-from recorder.scenario import FeatureSpec, check_keys
+from recorder.scenario import FeatureSpec
 
 ENV_ID: Final[str] = "car-following-v0"
 
@@ -107,7 +104,7 @@ class CarFollowingObservation(ObservationType):
         return self.last
 
 
-class CarFollowingEnv(HighwayEnv):
+class CarFollowingEnv(ShapdriveEnv):
     """The paper's car-following env; reward Eq. 4-5 on the state after the action.
 
     Config keys beyond highway-env's rendering and timing keys:
@@ -122,43 +119,31 @@ class CarFollowingEnv(HighwayEnv):
     Unknown keys raise ``ValueError``: a misspelled weight must never silently be 0.
     """
 
-    @classmethod
-    def default_config(cls) -> dict:
-        config = super().default_config()
-        for key in REMOVED_KEYS:
-            config.pop(key, None)
-        utils.update_config(
-            config,
-            {
-                "action": {
-                    "type": "DiscreteMetaAction",
-                    "longitudinal": True,
-                    "lateral": False,
-                    "target_speeds": list(TARGET_SPEEDS),
-                },
-                "lanes_count": 1,
-                "vehicles_count": 2,
-                "vehicles_density": 1,
-                "simulation_frequency": 15,
-                "policy_frequency": 1,
-                "duration": 40,
-                "reward": "paper",
-                "reward_weights": {"collision": 0.42, "distance": 0.42, "speed": 0.16},
-                "gap_range": [5.0, 10.0],
-                "speed_range": [15.0, 30.0],
-                "sensor_range": SENSOR_RANGE,
-                "other_speed_range": None,
-            },
-        )
-        return config
+    ENV_ID: ClassVar[str] = ENV_ID
+    OBSERVATION_KIND: ClassVar[str] = "car-following"
 
-    def configure(self, config: dict | None) -> None:
-        if config:
-            check_keys(ENV_ID, config, self.default_config())
-            if "action" in config:  # a partial action dict refines the current one
-                config = {**config, "action": {**self.config["action"], **config["action"]}}
-        super().configure(config)
-        self._validate()
+    @classmethod
+    def own_config(cls) -> dict:
+        return {
+            "action": {
+                "type": "DiscreteMetaAction",
+                "longitudinal": True,
+                "lateral": False,
+                "target_speeds": list(TARGET_SPEEDS),
+            },
+            "lanes_count": 1,
+            "vehicles_count": 2,
+            "vehicles_density": 1,
+            "simulation_frequency": 15,
+            "policy_frequency": 1,
+            "duration": 40,
+            "reward": "paper",
+            "reward_weights": {"collision": 0.42, "distance": 0.42, "speed": 0.16},
+            "gap_range": [5.0, 10.0],
+            "speed_range": [15.0, 30.0],
+            "sensor_range": SENSOR_RANGE,
+            "other_speed_range": None,
+        }
 
     def _validate(self) -> None:
         c = self.config
@@ -172,11 +157,8 @@ class CarFollowingEnv(HighwayEnv):
         if int(c["lanes_count"]) < 1 or int(c["vehicles_count"]) < 0:
             raise ValueError("lanes_count must be >= 1 and vehicles_count >= 0")
 
-    def define_spaces(self) -> None:
-        self.observation_type = CarFollowingObservation(self, self.config["sensor_range"])
-        self.action_type = action_factory(self, self.config["action"])
-        self.observation_space = self.observation_type.space()
-        self.action_space = self.action_type.space()
+    def make_observation(self) -> CarFollowingObservation:
+        return CarFollowingObservation(self, self.config["sensor_range"])
 
     def _create_vehicles(self) -> None:
         super()._create_vehicles()
@@ -186,12 +168,6 @@ class CarFollowingEnv(HighwayEnv):
         for v in self.road.vehicles:
             if v not in self.controlled_vehicles:
                 v.speed = v.target_speed = float(self.np_random.uniform(osr[0], osr[1]))
-
-    def features(self) -> np.ndarray:
-        """The current state in :data:`FEATURES` order (float32)."""
-        return self.observation_type.observe()
-
-    OBSERVATION_KIND: ClassVar[str] = "car-following"
 
     def scenario_features(self) -> tuple[FeatureSpec, ...]:
         """The names the recorder writes (see :mod:`recorder.scenario`)."""
@@ -214,29 +190,6 @@ class CarFollowingEnv(HighwayEnv):
             )
         return out
 
-    def _rewards(self, action: Any) -> dict[str, float]:
-        # step() has just observed the state after the action: reuse it
-        obs = getattr(self.observation_type, "last", None)
-        obs = self.features() if obs is None else obs
-        return self._terms(obs)
-
-    def _terms(self, obs: np.ndarray) -> dict[str, float]:
+    def _terms(self, obs: np.ndarray, action: Any) -> dict[str, float]:
         d, v = float(obs[0]), float(obs[1])
         return reward_terms(d, v, bool(self.vehicle.crashed), self.reward_config)
-
-    def _reward(self, action: Any) -> float:
-        return total_reward(self._rewards(action), self.reward_config)
-
-    def _info(self, obs: np.ndarray, action: Any = None) -> dict:
-        terms = self._terms(obs)
-        info = {
-            "speed": float(self.vehicle.speed),
-            "crashed": bool(self.vehicle.crashed),
-            "action": action,
-            "rewards": terms,
-        }
-        info.update(terms)
-        return info
-
-    def _is_terminated(self) -> bool:
-        return bool(self.vehicle.crashed)

@@ -4,9 +4,15 @@ never a silent default."""
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
+from highway_env import utils
+from highway_env.envs.common.action import action_factory
+from highway_env.envs.common.observation import ObservationType
+from highway_env.envs.highway_env import HighwayEnv
+
+from recorder.reward import RewardConfig, total_reward
 
 REMOVED_KEYS = (
     "observation",
@@ -61,3 +67,80 @@ def check_positive(config: Mapping[str, Any], *keys: str) -> None:
     for key in keys:
         if not float(config[key]) > 0:
             raise ValueError(f"{key} must be > 0, got {config[key]}")
+
+
+class ShapdriveEnv(HighwayEnv):
+    """What shapdrive's envs share: a validated config (unknown keys raise, a partial
+    ``action`` dict refines the current one), their own observation type, and the reward
+    as named terms (Eq. 4-5) computed once on the state after the action.
+
+    A subclass gives ``ENV_ID``, ``OBSERVATION_KIND``, :meth:`own_config`,
+    :meth:`_validate` (which sets ``self.reward_config``), :meth:`make_observation`,
+    :meth:`_terms`, :meth:`scenario_features` and :meth:`scenario_actions`.
+    """
+
+    ENV_ID: ClassVar[str] = ""
+    OBSERVATION_KIND: ClassVar[str] = ""
+    reward_config: RewardConfig
+
+    @classmethod
+    def own_config(cls) -> dict:
+        raise NotImplementedError
+
+    @classmethod
+    def default_config(cls) -> dict:
+        config = super().default_config()
+        for key in REMOVED_KEYS:
+            config.pop(key, None)
+        utils.update_config(config, cls.own_config())
+        return config
+
+    def configure(self, config: dict | None) -> None:
+        from recorder.scenario import check_keys
+
+        if config:
+            check_keys(self.ENV_ID, config, self.default_config())
+            if "action" in config:  # a partial action dict refines the current one
+                config = {**config, "action": {**self.config["action"], **config["action"]}}
+        super().configure(config)
+        self._validate()
+
+    def _validate(self) -> None:
+        raise NotImplementedError
+
+    def make_observation(self) -> ObservationType:
+        raise NotImplementedError
+
+    def define_spaces(self) -> None:
+        self.observation_type = self.make_observation()
+        self.action_type = action_factory(self, self.config["action"])
+        self.observation_space = self.observation_type.space()
+        self.action_space = self.action_type.space()
+
+    def features(self) -> np.ndarray:
+        """The current state, float32, in the env's feature order."""
+        return self.observation_type.observe()
+
+    def _terms(self, obs: np.ndarray, action: Any) -> dict[str, float]:
+        raise NotImplementedError
+
+    def _rewards(self, action: Any) -> dict[str, float]:
+        # step() has just observed the state after the action: reuse it
+        obs = getattr(self.observation_type, "last", None)
+        return self._terms(self.features() if obs is None else obs, action)
+
+    def _reward(self, action: Any) -> float:
+        return total_reward(self._rewards(action), self.reward_config)
+
+    def _info(self, obs: np.ndarray, action: Any = None) -> dict:
+        terms = self._terms(obs, action)
+        return {
+            "speed": float(self.vehicle.speed),
+            "crashed": bool(self.vehicle.crashed),
+            "action": action,
+            "rewards": terms,
+            **terms,
+        }
+
+    def _is_terminated(self) -> bool:
+        return bool(self.vehicle.crashed)

@@ -38,18 +38,15 @@ from typing import Any, ClassVar, Final
 
 import numpy as np
 from gymnasium import spaces
-from highway_env import utils
-from highway_env.envs.common.action import action_factory
 from highway_env.envs.common.observation import ObservationType
-from highway_env.envs.highway_env import HighwayEnv
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from recorder.envs.common import REMOVED_KEYS, check_action, check_positive, check_reward_weights
-from recorder.reward import RewardConfig, lane_term, reward_terms, total_reward
+from recorder.envs.common import ShapdriveEnv, check_action, check_positive, check_reward_weights
+from recorder.reward import RewardConfig, lane_term, reward_terms
 from recorder.road import SENSOR_RANGE, gap_between, road_velocity
-from recorder.scenario import FeatureSpec, check_keys
+from recorder.scenario import FeatureSpec
 
 ENV_ID: Final[str] = "cut-in-v0"
 
@@ -202,7 +199,7 @@ class CutInObservation(ObservationType):
         return self.last
 
 
-class CutInEnv(HighwayEnv):
+class CutInEnv(ShapdriveEnv):
     """Cut-ins in front of the ego on a 3-lane highway; reward Eq. 4-5 plus a lane-change
     term, on the state after the action.
 
@@ -214,50 +211,36 @@ class CutInEnv(HighwayEnv):
     ``vehicles_count`` (4), background vehicles. Unknown keys raise ``ValueError``.
     """
 
+    ENV_ID: ClassVar[str] = ENV_ID
     OBSERVATION_KIND: ClassVar[str] = "cut-in"
 
     @classmethod
-    def default_config(cls) -> dict:
-        config = super().default_config()
-        for key in REMOVED_KEYS:
-            config.pop(key, None)
-        utils.update_config(
-            config,
-            {
-                "action": {
-                    "type": "DiscreteMetaAction",
-                    "longitudinal": True,
-                    "lateral": True,
-                    "target_speeds": list(TARGET_SPEEDS),
-                },
-                "lanes_count": 3,
-                "vehicles_count": 4,
-                "simulation_frequency": 10,
-                "policy_frequency": 1,
-                "duration": 30,
-                "reward": "safe-gap",
-                "reward_weights": {
-                    "collision": 0.42,
-                    "distance": 0.42,
-                    "speed": 0.16,
-                    "lane_change": 0.05,
-                },
-                "gap_range": [5.0, 10.0],
-                "speed_range": [15.0, 30.0],
-                "sensor_range": SENSOR_RANGE,
-                "cut_in_probability": 0.75,
-                "cutter_min_gap": 8.0,
+    def own_config(cls) -> dict:
+        return {
+            "action": {
+                "type": "DiscreteMetaAction",
+                "longitudinal": True,
+                "lateral": True,
+                "target_speeds": list(TARGET_SPEEDS),
             },
-        )
-        return config
-
-    def configure(self, config: dict | None) -> None:
-        if config:
-            check_keys(ENV_ID, config, self.default_config())
-            if "action" in config:
-                config = {**config, "action": {**self.config["action"], **config["action"]}}
-        super().configure(config)
-        self._validate()
+            "lanes_count": 3,
+            "vehicles_count": 4,
+            "simulation_frequency": 10,
+            "policy_frequency": 1,
+            "duration": 30,
+            "reward": "safe-gap",
+            "reward_weights": {
+                "collision": 0.42,
+                "distance": 0.42,
+                "speed": 0.16,
+                "lane_change": 0.05,
+            },
+            "gap_range": [5.0, 10.0],
+            "speed_range": [15.0, 30.0],
+            "sensor_range": SENSOR_RANGE,
+            "cut_in_probability": 0.75,
+            "cutter_min_gap": 8.0,
+        }
 
     def _validate(self) -> None:
         c = self.config
@@ -272,11 +255,8 @@ class CutInEnv(HighwayEnv):
         if int(c["vehicles_count"]) < 0:
             raise ValueError("vehicles_count must be >= 0")
 
-    def define_spaces(self) -> None:
-        self.observation_type = CutInObservation(self, self.config["sensor_range"])
-        self.action_type = action_factory(self, self.config["action"])
-        self.observation_space = self.observation_type.space()
-        self.action_space = self.action_type.space()
+    def make_observation(self) -> CutInObservation:
+        return CutInObservation(self, self.config["sensor_range"])
 
     def _create_road(self) -> None:
         self.road = Road(
@@ -338,9 +318,6 @@ class CutInEnv(HighwayEnv):
                     other.randomize_behavior()
                     break
 
-    def features(self) -> np.ndarray:
-        return self.observation_type.observe()
-
     def scenario_features(self) -> tuple[FeatureSpec, ...]:
         """The names the recorder writes (see :mod:`recorder.scenario`)."""
         return feature_specs(self.config["sensor_range"], int(self.config["lanes_count"]))
@@ -361,27 +338,6 @@ class CutInEnv(HighwayEnv):
         terms = reward_terms(d, v, bool(self.vehicle.crashed), self.reward_config)
         terms["r_l"] = lane_term(self._lane_change(action))
         return terms
-
-    def _rewards(self, action: Any) -> dict[str, float]:
-        obs = getattr(self.observation_type, "last", None)
-        obs = self.features() if obs is None else obs
-        return self._terms(obs, action)
-
-    def _reward(self, action: Any) -> float:
-        return total_reward(self._rewards(action), self.reward_config)
-
-    def _info(self, obs: np.ndarray, action: Any = None) -> dict:
-        terms = self._terms(obs, action)
-        return {
-            "speed": float(self.vehicle.speed),
-            "crashed": bool(self.vehicle.crashed),
-            "action": action,
-            "rewards": terms,
-            **terms,
-        }
-
-    def _is_terminated(self) -> bool:
-        return bool(self.vehicle.crashed)
 
     def _is_truncated(self) -> bool:
         return self.time >= self.config["duration"]
