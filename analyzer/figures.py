@@ -1,9 +1,10 @@
 """The paper's figures (Cui et al.): Fig. 3 copied, Fig. 4-6 drawn from SHAP values and the forest.
 
 Fig. 4 a-f: per action, the importance bars (mean |SHAP|) over the beeswarm of every
-state's SHAP values; Fig. 5: SHAP dependence plots for Q(Faster), each coloured by the
-feature it interacts with most; Fig. 6: one tree of the distilled forest with an instance's
-decision path highlighted.
+state's SHAP values, and beside it the groups' importance (which vehicle mattered); Fig. 5:
+SHAP dependence plots for Q(Faster) (or the action an analysis explains), each coloured by
+the feature it interacts with most; Fig. 6: one tree of the distilled forest with an
+instance's decision path highlighted.
 
 The drawing is shap's (``shap.plots.bar``, ``beeswarm``, ``scatter``) and scikit-learn's
 (``sklearn.tree.plot_tree``); this module only lays the panels out, picks what to show and

@@ -1,10 +1,11 @@
-"""A loaded analysis: the DQN, the exact explainer, the surrogate forest and the recorded
-steps, checked against the manifest before anything is served.
+"""A loaded analysis: the DQN, its explainer, the surrogate forest and the recorded steps,
+checked against the manifest before anything is served. Its names (features, actions,
+groups), units and ranges are the manifest's.
 
 Every number the service returns comes from the analyzer's own code: the same
-:class:`analyzer.shapley.MLPShapley` (batch-invariant, so a state's values are the same
-bits alone, in a batch, or in ``steps.parquet``), the same
-:class:`analyzer.forest.FlatForest` and the same Q-network.
+:class:`analyzer.explainer.Explainer` with the analysis' settings (exact or sampled,
+batch-invariant, so a state's values are the same bits alone, in a batch, or in
+``steps.parquet``), the same :class:`analyzer.forest.FlatForest` and the same Q-network.
 """
 
 from __future__ import annotations

@@ -20,8 +20,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser = argparse.ArgumentParser(
         prog="shapdrive",
-        description="Make a DQN car-following policy explain itself: train, record, "
-        "analyze (exact SHAP + random-forest rules), serve and view.",
+        description="Make a DQN driving policy explain itself: train, record, "
+        "analyze (SHAP + random-forest rules), serve and view, for any highway-env DQN.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)

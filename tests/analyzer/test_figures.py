@@ -335,3 +335,49 @@ def test_fig3_without_a_source_is_none(tmp_path: Path) -> None:
     assert fig3_training(None, out) is None
     assert fig3_training(tmp_path / "missing.png", out) is None
     assert not out.exists()
+
+
+def test_fig4_with_many_features_shows_the_top_and_sums_the_rest(tmp_path: Path) -> None:
+    """25 features: the bars show the top 10 and one "Sum of 15 other features"."""
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(80, 25))
+    scale = np.linspace(2.0, 0.1, 25)
+    phi = {a: x * scale * s for a, s in zip(ACTIONS, (1.0, -0.5, 0.7), strict=True)}
+    names = [f"v{i}_{c}" for i in range(5) for c in ("presence", "x", "y", "vx", "vy")]
+    seen: list[str] = []
+    real_close = plt.close
+
+    def capture(fig: Any = None) -> None:  # read the labels before the figure is closed
+        if fig is not None and hasattr(fig, "axes"):
+            for ax in fig.axes:
+                seen.extend(t.get_text() for t in ax.get_yticklabels())
+        real_close(fig)
+
+    plt.close = capture
+    try:
+        out = fig4_importance(phi, x, names, tmp_path / "f4.png")
+    finally:
+        plt.close = real_close
+    assert out.is_file()
+    assert "Sum of 15 other features" in seen
+    assert names[0] in seen and names[-1] not in seen
+
+
+def test_fig4_groups(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    g = {a: rng.normal(size=(50, 5)) * np.arange(5, 0, -1) for a in ACTIONS}
+    out = figures.fig4_groups(g, ["ego", "v1", "v2", "v3", "v4"], tmp_path / "g.png")
+    img = mpimg.imread(out)
+    assert img.shape[1] > 2 * img.shape[0]  # one panel per action, side by side
+    with pytest.raises(ValueError, match="5 group columns for 4 groups"):
+        figures.fig4_groups(g, ["a", "b", "c", "d"], tmp_path / "h.png")
+
+
+def test_fig5_without_interactions(data: dict[str, Any], tmp_path: Path) -> None:
+    """Sampled values come without interaction values: the panels are not coloured."""
+    out = fig5_dependence(
+        data["phi"]["Faster"], data["X"], None, NAMES, tmp_path / "f5.png", features=["d"]
+    )
+    assert out.is_file() and out.stat().st_size > 5000
