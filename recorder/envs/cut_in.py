@@ -28,8 +28,11 @@ relative speeds 0, as in car-following; where there is no lane (the ego in the l
 lane has no left lane) gaps read 0, a lane that is blocked.
 
 The reward is Eq. 4-5 with the safe-gap distance term by default (``reward`` "paper"
-gives Eq. 5b as published), plus ``r_l = -1`` for a lane-change action, weighted 0.05:
-``r = 0.42 r_c + 0.42 r_d + 0.16 r_v + 0.05 r_l``, on the state after the action.
+gives Eq. 5b as published), plus ``r_l = -1`` for a lane-change action:
+``r = 1.0 r_c + 0.42 r_d + 0.16 r_v + 0.2 r_l``, on the state after the action. Eq. 4's
+distance and speed weights are kept; the collision weight is 1.0 instead of 0.42 and the
+lane-change weight 0.2 (with 0.42 and 0.05, DQNs weaved and crashed in 21-29% of
+episodes; see the README for every variant tried).
 """
 
 from __future__ import annotations
@@ -65,8 +68,10 @@ FEATURES: Final[tuple[str, ...]] = (
     "right_rear_d",
 )
 
-TARGET_SPEEDS: tuple[float, ...] = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)
-"""The ego's set-points [m/s], as car-following's: from 0 it can match any leader."""
+TARGET_SPEEDS: tuple[float, ...] = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0)
+"""The ego's set-points [m/s]: from 0, as car-following's, it can match any leader; up to
+25 m/s, the speed IDM/MOBIL aims at here (a speed limit). Measured: with 30 m/s allowed,
+the DQN drove at 26-28 m/s and crashed in 10-29% of episodes (README, cut-in-v0)."""
 
 LANE_ACTIONS = ("LANE_LEFT", "LANE_RIGHT")
 
@@ -230,10 +235,10 @@ class CutInEnv(ShapdriveEnv):
             "duration": 30,
             "reward": "safe-gap",
             "reward_weights": {
-                "collision": 0.42,
+                "collision": 1.0,
                 "distance": 0.42,
                 "speed": 0.16,
-                "lane_change": 0.05,
+                "lane_change": 0.2,
             },
             "gap_range": [5.0, 10.0],
             "speed_range": [15.0, 30.0],

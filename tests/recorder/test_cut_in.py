@@ -46,6 +46,7 @@ def test_spaces_names_and_defaults() -> None:
     assert env.scenario_actions() == ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
     assert [f.name for f in env.scenario_features()] == list(FEATURES)
     assert env.config["lanes_count"] == 3 and env.config["reward"] == "safe-gap"
+    assert env.vehicle.target_speeds.tolist() == [0.0, 5.0, 10.0, 15.0, 20.0, 25.0]
     assert env.vehicle.lane_index[2] == 1
 
 
@@ -83,7 +84,7 @@ def test_a_missing_lane_reads_blocked() -> None:
 
 
 def test_reward_on_hand_worked_states() -> None:
-    """r = 0.42 r_c + 0.42 r_d + 0.16 r_v + 0.05 r_l, safe-gap r_d by default."""
+    """r = 1.0 r_c + 0.42 r_d + 0.16 r_v + 0.2 r_l, safe-gap r_d by default."""
     env = make()
     place(env, (1, 100.0, 25.0, 0.0), [(1, 113.0, 25.0, 0.0)])  # gap 13 - 5 = 8 m
     env.observation_type.observe()
@@ -94,7 +95,7 @@ def test_reward_on_hand_worked_states() -> None:
     assert terms == pytest.approx(
         {"r_c": 0.0, "r_d": -1 / (d + 1), "r_v": 10 / 15, "r_l": -1.0}, abs=1e-6
     )
-    want = 0.42 * (-1 / (d + 1)) + 0.16 * (10 / 15) - 0.05
+    want = 0.42 * (-1 / (d + 1)) + 0.16 * (10 / 15) - 0.2
     assert env._reward(lane_left) == pytest.approx(want, abs=1e-6)
     assert env._rewards(idle)["r_l"] == 0.0
     paper = make(reward="paper")
