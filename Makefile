@@ -57,7 +57,7 @@ models: install
 quickstart: install
 	$(BIN)/python bench/quickstart_model.py --out $(MODELS)/dqn_highway_fast.zip
 
-# The evaluation tables alone, on the shipped models (about 3 min).
+# The evaluation tables alone, on the shipped models (about 6 min).
 evaluation: install
 	$(BIN)/shapdrive evaluate --episodes 100 --seed 0 \
 		--policy $(MODELS)/dqn_paper.zip $(MODELS)/dqn_safe_gap.zip idm idle random \
@@ -65,6 +65,9 @@ evaluation: install
 	$(BIN)/shapdrive evaluate --env cut-in-v0 --episodes 100 --seed 0 \
 		--policy $(MODELS)/dqn_cut_in.zip idm idle random \
 		--json $(MODELS)/evaluation_cut_in.json --markdown $(MODELS)/evaluation_cut_in.md
+	$(BIN)/shapdrive evaluate --env highway-fast-v0 --episodes 100 --seed 0 \
+		--policy $(MODELS)/dqn_highway_fast.zip idm \
+		--json $(MODELS)/evaluation_highway_fast.json --markdown $(MODELS)/evaluation_highway_fast.md
 
 # The shipped analyses of both models, their comparison, and the figures under docs/.
 DOCS := out/docs
