@@ -50,18 +50,26 @@ class Explainer:
         tolerance: float = 0.0,
         max_rounds: int = 64,
         seed: int = 0,
+        blas_threads: int = 1,
     ) -> None:
         if method not in ("exact", "sampled", "groups"):
             raise ValueError(f"unknown SHAP method {method!r}")
         self.method = method
         self.groups = [list(g) for g in groups] if len(groups) >= 2 else []
-        needs_enumeration = method == "exact" or bool(self.groups)
-        self.exact = MLPShapley(layers, background, weights) if needs_enumeration else None
+        # the groups of a sampled analysis are enumerated with the sampler's dense GEMMs
+        # (wide networks), those of an exact one with the exact kernel (small networks)
+        self.exact = MLPShapley(layers, background, weights) if method == "exact" else None
         self.sampler = (
             None
             if method == "exact"
             else PermutationSampler(
-                layers, background, weights, tolerance=tolerance, max_rounds=max_rounds, seed=seed
+                layers,
+                background,
+                weights,
+                tolerance=tolerance,
+                max_rounds=max_rounds,
+                seed=seed,
+                blas_threads=blas_threads,
             )
         )
 
@@ -72,6 +80,7 @@ class Explainer:
         background: np.ndarray,
         weights: np.ndarray | None,
         manifest: Mapping[str, Any],
+        blas_threads: int = 1,
     ) -> Explainer:
         """The analysis' own explainer, from its ``manifest.json`` (a dict)."""
         shap = manifest["shap"]
@@ -87,7 +96,18 @@ class Explainer:
             tolerance=float(sampling.get("tolerance_abs", 0.0)),
             max_rounds=int(sampling.get("max_rounds", 64)),
             seed=int(sampling.get("seed", manifest.get("seed", 0))),
+            blas_threads=blas_threads,
         )
+
+    def _pool(self) -> Any:
+        """Two threads for one state's answer: the sampler's pairs of rounds, then the
+        groups' coalitions in two halves (all of it in BLAS, without the GIL), so that a
+        lone request takes both cores."""
+        if getattr(self, "_executor", None) is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(2, thread_name_prefix="shapdrive-explain")
+        return self._executor
 
     @property
     def base(self) -> np.ndarray:
@@ -95,11 +115,10 @@ class Explainer:
 
     def warm_up(self) -> None:
         """Compile the kernels and plan the coalitions before a first request needs them."""
-        x = self.exact.background[:1] if self.exact is not None else None
-        if self.method == "exact" and self.exact is not None:
+        if self.exact is not None:
             self.exact.warm_up()
-        elif self.groups and x is not None:
-            self.exact.explain_groups(x + 1.0, self.groups)  # type: ignore[union-attr]
+            if self.groups:
+                self.exact.explain_groups(self.exact.background[:1] + 1.0, self.groups)
 
     def explain(
         self,
@@ -109,7 +128,8 @@ class Explainer:
         progress: Any = None,
         workers: int = 1,
     ) -> Explained:
-        se = rounds = inter = dummies = group_values = group_inter = None
+        se = rounds = inter = dummies = None
+        groups: tuple[np.ndarray | None, np.ndarray | None, int] = (None, None, 0)
         if self.method == "exact":
             assert self.exact is not None
             e = self.exact.explain(x, interactions=interactions, progress=progress, workers=workers)
@@ -121,9 +141,20 @@ class Explainer:
                 e.evaluations,
             )
             dummies = self.exact.dummies(x)
+            if self.groups:
+                g = self.exact.explain_groups(
+                    x, self.groups, interactions=interactions, progress=progress, workers=workers
+                )
+                groups = (g.values, g.interactions, g.evaluations)
         else:
+            from analyzer.sampling import _blas_threads
+
             assert self.sampler is not None
-            s = self.sampler.explain(x, progress=progress, workers=workers)
+            with _blas_threads(1):  # every thread below, the whole time
+                pool = self._pool() if workers <= 1 and len(x) == 1 else None
+                s = self.sampler.explain(x, progress=progress, workers=workers, round_pool=pool)
+                if self.groups:
+                    groups = self._dense_groups(x, interactions, progress, workers, pool)
             output, values, base, se, evals, rounds = (
                 s.output,
                 s.values,
@@ -132,12 +163,36 @@ class Explainer:
                 s.evaluations,
                 s.rounds,
             )
-        if self.groups:
-            assert self.exact is not None
-            g = self.exact.explain_groups(
-                x, self.groups, interactions=interactions, progress=progress, workers=workers
-            )
-            group_values, group_inter, evals = g.values, g.interactions, evals + g.evaluations
+        group_values, group_inter, group_evals = groups
         return Explained(
-            output, values, base, se, group_values, inter, group_inter, int(evals), rounds, dummies
+            output,
+            values,
+            base,
+            se,
+            group_values,
+            inter,
+            group_inter,
+            int(evals + group_evals),
+            rounds,
+            dummies,
         )
+
+    def _dense_groups(
+        self,
+        x: np.ndarray,
+        interactions: bool,
+        progress: Any = None,
+        workers: int = 1,
+        pool: Any = None,
+    ) -> tuple[np.ndarray, np.ndarray | None, int]:
+        assert self.sampler is not None
+        values, inter = self.sampler.explain_groups(
+            x,
+            self.groups,
+            interactions=interactions,
+            progress=progress,
+            workers=workers,
+            pool=pool,
+        )
+        evals = len(x) * (2 ** len(self.groups) - 2) * len(self.sampler.background)
+        return values, inter, evals

@@ -21,9 +21,10 @@ the background stratified**:
 - **Dummy features** (equal in the state and in every background row, like a presence
   flag that is always 1) take no part: they get exactly 0, as in the exact kernel, and
   the permutations run over the other features.
-- **Stopping**: after each round from the second, a state stops once its largest
+- **Stopping**: rounds come in pairs; after each pair, a state stops once its largest
   standard error (over features and actions) is at most ``tolerance``; at the latest at
-  ``max_rounds``.
+  ``max_rounds`` (even). The two rounds of a pair are independent, so the service computes
+  them at once on the two cores.
 
 One background row per permutation (Strumbelj and Kononenko's sampling, stratified so
 that efficiency holds) spends the network evaluations of one full-background permutation
@@ -35,12 +36,14 @@ layer is linear, so the chain of pre-activations is a cumulative sum of
 ``W1[:, j] (x_j - z_bj)`` along each permutation (and along its reverse);
 the rest of the network is one GEMM per layer. **Seeded and batch-invariant**: the
 permutations depend only on the seed and the round, a state is computed alone at fixed
-shapes with one BLAS thread, so its values are the same bits in any batch, in the
+shapes on one BLAS thread (a second measured no faster for one state's GEMMs, and the
+bits are the same either way), so its values are the same bits in any batch, in the
 analyzer and the service.
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import lru_cache
@@ -60,7 +63,7 @@ class SamplingConfig:
     tolerance: float = 0.01
     """Stop once the largest standard error is at most this share of the range of Q."""
     max_rounds: int = 64
-    """The cap: at most this many rounds a state (each ``2 B (M - 1)`` evaluations)."""
+    """The cap: at most this many rounds a state (even; each ``2 B (M - 1)`` evaluations)."""
     min_rounds: int = 2
     """Rounds before the first check (the standard error needs two)."""
     seed: int = 0
@@ -104,10 +107,11 @@ def _blas_controller() -> Any:
     return ThreadpoolController()
 
 
-def _one_blas_thread() -> Any:
-    """One BLAS thread while sampling: a state's GEMMs then give the same bits whatever
-    the machine's thread settings (batch invariance across processes)."""
-    return _blas_controller().limit(limits=1, user_api="blas")
+def _blas_threads(n: int = 1) -> Any:
+    """A set number of BLAS threads while sampling, whatever the process' settings.
+    OpenBLAS splits a GEMM's rows and columns between its threads, never a dot product,
+    so a state's values are the same bits with 1 or 2 threads (tested)."""
+    return _blas_controller().limit(limits=n, user_api="blas")
 
 
 @lru_cache(maxsize=256)
@@ -135,6 +139,7 @@ class PermutationSampler:
         max_rounds: int = 64,
         min_rounds: int = 2,
         seed: int = 0,
+        blas_threads: int = 1,
     ) -> None:
         bg = np.array(background, dtype=np.float64)
         if bg.ndim != 2 or bg.shape[1] != layers[0].in_features or len(bg) == 0:
@@ -147,6 +152,13 @@ class PermutationSampler:
         self.m = bg.shape[1]
         self.tolerance = float(tolerance)
         self.max_rounds, self.min_rounds, self.seed = int(max_rounds), int(min_rounds), int(seed)
+        if self.max_rounds < 2 or self.max_rounds % 2 or self.min_rounds % 2:
+            raise ValueError(
+                f"rounds come in pairs: the cap ({self.max_rounds}) and the minimum "
+                f"({self.min_rounds}) must be even and at least 2"
+            )
+        self.blas_threads = max(1, int(blas_threads))
+        self._local = threading.local()
         with torch.inference_mode():
             ws = [layer.weight.detach().float().clone() for layer in layers]
             bs = [layer.bias.detach().float().clone() for layer in layers]
@@ -178,8 +190,14 @@ class PermutationSampler:
             h = affine(torch.relu(h), w, b)
         return h
 
-    def explain(self, x: np.ndarray, *, progress: Any = None, workers: int = 1) -> Sampled:
-        """Sampled values and standard errors for states ``x (n, M)``."""
+    def explain(
+        self, x: np.ndarray, *, progress: Any = None, workers: int = 1, round_pool: Any = None
+    ) -> Sampled:
+        """Sampled values and standard errors for states ``x (n, M)``.
+
+        ``workers`` threads share the states; ``round_pool`` (an executor of 2 threads),
+        given for one state, computes its two rounds of each pair at once. The values are
+        the same bits either way."""
         from analyzer.shapley import run_tasks
 
         x = np.asarray(x, dtype=np.float64)
@@ -195,9 +213,10 @@ class PermutationSampler:
         rounds = np.zeros(n, dtype=np.int64)
 
         def run(i: int) -> tuple[np.ndarray, np.ndarray, int, int]:
-            return self._one(x[i], out[i])
+            return self._one(x[i], out[i], round_pool if workers <= 1 else None)
 
-        with _one_blas_thread(), run_tasks(run, range(n), workers) as results:
+        threads = self.blas_threads if workers <= 1 else 1
+        with _blas_threads(threads), run_tasks(run, range(n), workers) as results:
             evals = n  # f(x) of each state
             for i, (phi, err, r, k) in enumerate(results):
                 values[i], se[i], rounds[i] = phi, err, r
@@ -206,9 +225,97 @@ class PermutationSampler:
                     progress(1)
         return Sampled(values, se, self.base, out, rounds, evals)
 
-    def _one(self, x: np.ndarray, fx: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, int]:
-        """One state: rounds until its largest standard error is within tolerance; returns
-        the values, their standard errors, the rounds and the network evaluations."""
+    def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
+        """A float32 scratch array reused by this thread: a fresh multi-MB array costs a
+        page fault a page on first touch, measured here at a third of a round."""
+        buffers = self._local.__dict__.setdefault("buffers", {})
+        buf = buffers.get(name)
+        if buf is None or buf.shape != shape:
+            buf = buffers[name] = np.empty(shape, dtype=np.float32)
+        return buf
+
+    def explain_groups(
+        self,
+        x: np.ndarray,
+        groups: Sequence[Sequence[int]],
+        *,
+        interactions: bool = False,
+        progress: Any = None,
+        workers: int = 1,
+        pool: Any = None,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Exact Shapley values with groups of features as players, ``(n, A, G)``, and
+        their interactions ``(n, A, G, G)`` if asked: the 2^G coalitions of groups over
+        the whole background, each state's coalitions in one GEMM a layer (the exact
+        kernel's small per-coalition GEMMs are slower on wide networks). The same
+        arithmetic as the sampled values, so ``base`` is shared and efficiency exact.
+        With ``pool`` (2 threads), a state's two halves of coalitions are computed at once;
+        the bits are the same either way."""
+        from analyzer.shapley import coalitions, interaction_matrix, run_tasks, shapley_matrix
+
+        x = np.asarray(x, dtype=np.float64)
+        n, g = len(x), len(groups)
+        idx = [np.asarray(list(cols), dtype=np.int64) for cols in groups]
+        masks = coalitions(g)[1:-1].astype(np.float32)  # (K-2, G)
+        with torch.inference_mode():
+            out = self._forward(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
+        phi_m, inter_m = shapley_matrix(g), interaction_matrix(g) if interactions else None
+
+        # always two halves, one GEMM each, with or without the pool: a GEMM's rows are
+        # not the same bits when computed among other rows (OpenBLAS, measured)
+        halves = np.array_split(np.arange(len(masks)), 2)
+
+        def middle(delta: np.ndarray, part: np.ndarray) -> np.ndarray:
+            """v of the coalitions ``part`` of the middle ones: their rows in one GEMM."""
+            # per group and row: the sum over its features of W1_j (x_j - z_bj)
+            parts = np.stack([delta[:, cols] @ self._w1[cols] for cols in idx])
+            rows_b, h1 = parts.shape[1], parts.shape[2]
+            flat = self._buffer("gpre", (len(part), rows_b * h1))
+            np.matmul(masks[part], parts.reshape(g, -1), out=flat)
+            flat.reshape(len(part), rows_b, h1)[:] += self._y0
+            h = flat.reshape(-1, h1)
+            for j, (w, b) in enumerate(self._mid):
+                np.maximum(h, 0.0, out=h)
+                h = np.matmul(h, w, out=self._buffer(f"g{j}", (len(h), w.shape[1])))
+                h += b
+            rows = h.astype(np.float64).reshape(len(part), rows_b, -1)
+            return np.einsum("b,kba->ka", self.weights, rows)
+
+        def run(i: int) -> tuple[np.ndarray, np.ndarray | None]:
+            v = np.empty((2**g, out.shape[1]))
+            v[0], v[-1] = self.base, out[i]
+            if g >= 2:
+                delta = (x[i][None, :] - self.background).astype(np.float32)  # (B, M)
+                jobs = [(delta, part) for part in halves if len(part)]
+                done = (
+                    pool.map(lambda j: middle(*j), jobs)
+                    if pool
+                    else map(lambda j: middle(*j), jobs)
+                )
+                v[1:-1] = np.concatenate(list(done))
+            values = np.einsum("mk,ka->am", phi_m, v)
+            inter = None if inter_m is None else np.einsum("ijk,ka->aij", inter_m, v)
+            return values, inter
+
+        values = np.zeros((n, out.shape[1], g))
+        inter = np.zeros((n, out.shape[1], g, g)) if interactions else None
+        threads = self.blas_threads if workers <= 1 else 1
+        with _blas_threads(threads), run_tasks(run, range(n), workers) as results:
+            for i, (val, itr) in enumerate(results):
+                values[i] = val
+                if inter is not None:
+                    inter[i] = itr
+                if progress:
+                    progress(1)
+        return values, inter
+
+    def _one(
+        self, x: np.ndarray, fx: np.ndarray, pool: Any = None
+    ) -> tuple[np.ndarray, np.ndarray, int, int]:
+        """One state: pairs of rounds until its largest standard error is within tolerance;
+        returns the values, their standard errors, the rounds and the network evaluations.
+        Rounds come two at a time (on ``pool``'s two threads, if given), so a state's
+        rounds do not depend on how they were computed."""
         bgr = self.background
         b_rows, a = len(bgr), len(fx)
         active = np.flatnonzero(~(self._constant & (x == bgr[0])))
@@ -222,13 +329,18 @@ class PermutationSampler:
         s1 = np.zeros((b_rows, m, a))
         s2 = np.zeros((b_rows, m, a))
         w2 = self.weights**2
+
+        def one_round(k: int) -> np.ndarray:
+            perm = active[permutations(self.seed, k, b_rows, m)]
+            return self._round(delta, fx, perm)[:, active]
+
         r = 0
         while True:
-            perm = active[permutations(self.seed, r, b_rows, m)]
-            pair = self._round(delta, fx, perm)[:, active]
-            s1 += pair
-            s2 += pair * pair
-            r += 1
+            rounds = pool.map(one_round, (r, r + 1)) if pool else map(one_round, (r, r + 1))
+            for pair in rounds:  # in round order
+                s1 += pair
+                s2 += pair * pair
+            r += 2
             if r < self.min_rounds:
                 continue
             var_b = np.maximum(s2 - s1 * s1 / r, 0.0) / (r - 1)  # per row, over rounds
@@ -243,32 +355,35 @@ class PermutationSampler:
         ``perm`` orders (the others' stay 0), one round."""
         b_rows, m = perm.shape
         rows = np.arange(b_rows)[:, None]
-        d = delta[rows, perm].astype(np.float32)[:, :, None]
-        contrib = self._w1[perm] * d  # (B, M, H1) float32, in the permutation's order
+        order = perm.T  # (M, B): the k-th feature of each row's permutation
+        d = delta[rows, perm].T.astype(np.float32)[:, :, None]
+        h1 = self._w1.shape[1]
+        contrib = self._buffer("contrib", (m, b_rows, h1))  # position-major
+        np.multiply(self._w1[order], d, out=contrib)
         # pre-activations after the first k features of the order (forward) and after the
         # last k (reversed), k = 1 .. M-1: running sums from y0 = b1 + W1 z_b, so that a
-        # feature equal in x and z_b adds exactly 0 and gets exactly 0. A loop of M vector
-        # adds: numpy's cumsum along a middle axis measured 10x slower here.
-        h1 = contrib.shape[-1]
-        pre = np.empty((b_rows, 2, m - 1, h1), dtype=np.float32)
-        np.add(self._y0, contrib[:, 0], out=pre[:, 0, 0])
-        np.add(self._y0, contrib[:, m - 1], out=pre[:, 1, 0])
+        # feature equal in x and z_b adds exactly 0 and gets exactly 0. Position-major, a
+        # loop of 2 (M - 1) adds of contiguous blocks: numpy's cumsum along the same axis
+        # measured 10x slower here.
+        pre = self._buffer("pre", (2, m - 1, b_rows, h1))
+        np.add(self._y0, contrib[0], out=pre[0, 0])
+        np.add(self._y0, contrib[m - 1], out=pre[1, 0])
         for k in range(1, m - 1):
-            np.add(pre[:, 0, k - 1], contrib[:, k], out=pre[:, 0, k])
-            np.add(pre[:, 1, k - 1], contrib[:, m - 1 - k], out=pre[:, 1, k])
+            np.add(pre[0, k - 1], contrib[k], out=pre[0, k])
+            np.add(pre[1, k - 1], contrib[m - 1 - k], out=pre[1, k])
         h = pre.reshape(-1, h1)
-        for w, b in self._mid:
+        for i, (w, b) in enumerate(self._mid):
             np.maximum(h, 0.0, out=h)
-            h = h @ w
+            h = np.matmul(h, w, out=self._buffer(f"h{i}", (len(h), w.shape[1])))
             h += b
         a = h.shape[-1]
-        vals = h.reshape(b_rows, 2, m - 1, a)
-        chain = np.empty((b_rows, 2, m + 1, a))
-        chain[:, :, 0] = self.f_bg[:, None, :]  # v(empty) = f(z_b)
-        chain[:, :, 1:m] = vals
-        chain[:, :, m] = fx  # v(all) = f(x)
-        step = np.diff(chain, axis=2)  # (B, 2, M, A): the k-th feature added's contribution
+        vals = h.reshape(2, m - 1, b_rows, a)
+        chain = np.empty((2, m + 1, b_rows, a))
+        chain[:, 0] = self.f_bg  # v(empty) = f(z_b)
+        chain[:, 1:m] = vals
+        chain[:, m] = fx  # v(all) = f(x)
+        step = np.diff(chain, axis=1)  # (2, M, B, A): the k-th feature added's contribution
         out = np.zeros((b_rows, self.m, a))
-        out[rows, perm] = step[:, 0]  # feature perm[b, k] entered k-th going forward
-        out[rows, perm[:, ::-1]] += step[:, 1]  # and k-th going backward
+        out[rows, perm] = step[0].transpose(1, 0, 2)  # perm[b, k] entered k-th forward
+        out[rows, perm[:, ::-1]] += step[1].transpose(1, 0, 2)  # and k-th backward
         return out / 2.0

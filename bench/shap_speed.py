@@ -18,8 +18,11 @@ own drives and a background of 100 of them:
 
 - ``sampled_ratio_vs_permutation``: the time our sampler takes to reach a largest error of
   ``--target`` (times the range of Q) against a high-sample reference (our sampler on
-  another seed, many rounds), against shap.PermutationExplainer reaching the same error,
-  both over the same states; goal >= 10;
+  another seed, 256 rounds), against shap.PermutationExplainer reaching the same error
+  (its ``max_evals`` raised by 25% a try), both over the same states on both cores (ours
+  on 2 worker threads, shap's network call on torch's 2 threads). A budget reaches the
+  error when the median largest error over 3 seeds does (one seed's largest error is
+  noisy); goal >= 10;
 - ``groups_ms_per_state``: exact values of the 5 Kinematics rows as groups; goal <= 10 ms.
 """
 
@@ -226,25 +229,43 @@ def beyond_figures(n_states: int, n_bg: int, target: float) -> dict:
         with torch.inference_mode():
             return qnet.q_net(torch.as_tensor(np.asarray(z, dtype=np.float32))).double().numpy()
 
-    ours = None
-    for rounds in (2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64):
-        sampler = PermutationSampler(qnet.linears(), bg, tolerance=0.0, max_rounds=rounds)
-        t, res = timed(lambda s=sampler: s.explain(x), repeat=2)
-        err = float(np.max(np.abs(res.values - truth)))
-        ours = {"rounds": rounds, "seconds": t, "max_err": err}
-        if err <= goal:
-            break
+    seeds = (0, 1, 2)  # a budget "reaches" the error when the median over 3 seeds does
+
+    def our_error(rounds: int) -> float:
+        errs = []
+        for seed in seeds:
+            sampler = PermutationSampler(
+                qnet.linears(), bg, tolerance=0.0, max_rounds=rounds, seed=seed
+            )
+            errs.append(np.max(np.abs(sampler.explain(x, workers=2).values - truth)))
+        return float(np.median(errs))
+
+    # the fewest rounds that reach the goal (the first R rounds are the same for any cap)
+    rounds = 2
+    while (err := our_error(rounds)) > goal and rounds < 128:
+        rounds += 1 if rounds < 16 else 4
+    sampler = PermutationSampler(qnet.linears(), bg, tolerance=0.0, max_rounds=rounds)
+    t, _ = timed(lambda: sampler.explain(x, workers=2), repeat=2)
+    ours = {"rounds": rounds, "seconds": t, "max_err": err}
     masker = shap.maskers.Independent(bg, max_samples=len(bg))
-    explainer = shap.explainers.Permutation(f, masker, seed=0)
     theirs = None
     evals = 2 * x.shape[1] + 2
     while evals <= 2 * x.shape[1] * 4096:
-        t, out = timed(lambda e=evals: explainer(x, max_evals=e, silent=True), repeat=1)
-        err = float(np.max(np.abs(np.transpose(out.values, (0, 2, 1)) - truth)))
-        theirs = {"max_evals": evals, "seconds": t, "max_err": err}
+        runs = []
+        for seed in seeds:
+            explainer = shap.explainers.Permutation(f, masker, seed=seed)
+            t, out = timed(lambda e=evals, ex=explainer: ex(x, max_evals=e, silent=True))
+            err = float(np.max(np.abs(np.transpose(out.values, (0, 2, 1)) - truth)))
+            runs.append((err, t))
+        err = float(np.median([e for e, _ in runs]))
+        theirs = {
+            "max_evals": evals,
+            "seconds": float(np.median([t for _, t in runs])),
+            "max_err": err,
+        }
         if err <= goal:
             break
-        evals *= 2
+        evals = int(evals * 1.25) + 1
     assert ours is not None and theirs is not None
     reached = ours["max_err"] <= goal and theirs["max_err"] <= goal
     groups = [list(range(i, i + 5)) for i in range(0, 25, 5)]

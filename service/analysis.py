@@ -62,7 +62,8 @@ class Computed:
 class Analysis:
     """Everything one analysis folder serves."""
 
-    def __init__(self, folder: str | Path, *, verify: bool = True) -> None:
+    def __init__(self, folder: str | Path, *, verify: bool = True, sample_threads: int = 1) -> None:
+        self.sample_threads = sample_threads
         try:
             self.store = AnalysisFolder(folder, require=REQUIRED)
             if verify:

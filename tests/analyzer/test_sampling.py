@@ -76,8 +76,8 @@ def test_stops_at_the_tolerance_or_the_cap(case: tuple) -> None:
     done = s.rounds < 50
     assert done.any()
     assert (s.se[done].reshape(done.sum(), -1).max(axis=1) <= tol).all()
-    capped = PermutationSampler(net.linears(), bg, tolerance=1e-9, max_rounds=3).explain(x)
-    assert (capped.rounds == 3).all() and capped.residual() < 1e-9
+    capped = PermutationSampler(net.linears(), bg, tolerance=1e-9, max_rounds=4).explain(x)
+    assert (capped.rounds == 4).all() and capped.residual() < 1e-9
 
 
 def test_seeded_and_batch_invariant(case: tuple) -> None:
@@ -98,7 +98,7 @@ def test_dummy_features_get_exactly_zero() -> None:
     bg = rng.normal(size=(30, 6))
     x = rng.normal(size=(10, 6))
     bg[:, 2] = x[:, 2] = 1.0  # a presence flag that is always 1
-    s = PermutationSampler(net.linears(), bg, tolerance=0.0, max_rounds=3).explain(x)
+    s = PermutationSampler(net.linears(), bg, tolerance=0.0, max_rounds=4).explain(x)
     assert (s.values[:, :, 2] == 0.0).all() and (s.se[:, :, 2] == 0.0).all()
     assert s.residual() < 1e-9
 
@@ -176,3 +176,55 @@ def test_beyond_14_features_exact_enumeration_points_to_sampling() -> None:
         ex.explain(np.ones((1, 20)))
     g = ex.explain_groups(np.ones((3, 20)), [list(range(i, i + 4)) for i in range(0, 20, 4)])
     assert g.values.shape == (3, 3, 5) and g.residual() < 1e-12
+
+
+def test_same_bits_on_one_or_two_blas_threads(case: tuple) -> None:
+    net, bg, x, _ = case
+    one = PermutationSampler(net.linears(), bg, max_rounds=4, blas_threads=1).explain(x)
+    two = PermutationSampler(net.linears(), bg, max_rounds=4, blas_threads=2).explain(x)
+    assert np.array_equal(one.values, two.values) and np.array_equal(one.se, two.se)
+
+
+def test_dense_group_values_equal_a_brute_force(case: tuple) -> None:
+    """The sampler's own enumeration of the groups (one GEMM a layer, for wide networks)
+    against the definition, and its values sum with the shared base to f(x)."""
+    net, bg, x, _ = case
+    groups = [[0, 1], [2], [3, 4, 5], [6, 7]]
+    sampler = PermutationSampler(net.linears(), bg)
+    values, inter = sampler.explain_groups(x[:8], groups, interactions=True)
+    np.testing.assert_allclose(values, brute_force_groups(net, x[:8], bg, groups), atol=1e-5)
+    f = net.q_values(x[:8].astype(np.float32)).astype(np.float64)
+    assert np.abs(sampler.base[None] + values.sum(axis=2) - f).max() < 1e-12
+    np.testing.assert_allclose(inter.sum(axis=3), values, atol=1e-12)
+    alone = np.concatenate([sampler.explain_groups(x[i : i + 1], groups)[0] for i in range(3)])
+    assert np.array_equal(alone, values[:3])
+
+
+def test_rounds_on_two_threads_give_the_same_bits(case: tuple) -> None:
+    """The service computes a lone state's pairs of rounds at once; the analyzer one
+    after the other."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    net, bg, x, _ = case
+    sampler = PermutationSampler(net.linears(), bg, tolerance=0.01, max_rounds=20)
+    with ThreadPoolExecutor(2) as pool:
+        for i in range(4):
+            a = sampler.explain(x[i : i + 1])
+            b = sampler.explain(x[i : i + 1], round_pool=pool)
+            assert np.array_equal(a.values, b.values) and np.array_equal(a.se, b.se)
+            assert a.rounds[0] == b.rounds[0] and a.rounds[0] % 2 == 0
+    with pytest.raises(ValueError, match="even"):
+        PermutationSampler(net.linears(), bg, max_rounds=5)
+
+
+def test_group_halves_on_two_threads_give_the_same_bits(case: tuple) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    net, bg, x, _ = case
+    groups = [[0, 1], [2], [3, 4, 5], [6, 7]]
+    sampler = PermutationSampler(net.linears(), bg)
+    with ThreadPoolExecutor(2) as pool:
+        for i in range(3):
+            a, _ = sampler.explain_groups(x[i : i + 1], groups)
+            b, _ = sampler.explain_groups(x[i : i + 1], groups, pool=pool)
+            assert np.array_equal(a, b)
