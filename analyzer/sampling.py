@@ -49,6 +49,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
 
+import numba
 import numpy as np
 import torch
 from torch import nn
@@ -96,6 +97,34 @@ class Sampled:
         if len(self.values) == 0:
             return 0.0
         return float(np.max(np.abs(self.base[None] + self.values.sum(2) - self.output)))
+
+
+@numba.njit(nogil=True, cache=True)
+def _chains(  # type: ignore[no-untyped-def]
+    w1, perm, delta, y0, out
+) -> None:
+    """``out[0, k, b] = relu(y0_b + sum of the first k+1 contributions)`` and ``out[1, k,
+    b]`` the same over the last k+1, of row b's permutation, where feature j contributes
+    ``W1[:, j] (x_j - z_bj)``: running sums in float32, in the permutation's order, so
+    that a feature equal in x and z_b adds exactly 0 and gets exactly 0. One pass, without
+    the GIL (the numpy version of gathers and adds took a third of a round)."""
+    b_rows, m = perm.shape
+    h1 = w1.shape[1]
+    acc_f = np.empty(h1, dtype=np.float32)
+    acc_r = np.empty(h1, dtype=np.float32)
+    for b in range(b_rows):
+        acc_f[:] = y0[b]
+        acc_r[:] = y0[b]
+        for k in range(m - 1):
+            jf = perm[b, k]
+            jr = perm[b, m - 1 - k]
+            df = delta[b, jf]
+            dr = delta[b, jr]
+            for h in range(h1):
+                acc_f[h] += w1[jf, h] * df
+                acc_r[h] += w1[jr, h] * dr
+                out[0, k, b, h] = acc_f[h] if acc_f[h] > 0 else 0.0
+                out[1, k, b, h] = acc_r[h] if acc_r[h] > 0 else 0.0
 
 
 @lru_cache(maxsize=1)
@@ -355,25 +384,15 @@ class PermutationSampler:
         ``perm`` orders (the others' stay 0), one round."""
         b_rows, m = perm.shape
         rows = np.arange(b_rows)[:, None]
-        order = perm.T  # (M, B): the k-th feature of each row's permutation
-        d = delta[rows, perm].T.astype(np.float32)[:, :, None]
         h1 = self._w1.shape[1]
-        contrib = self._buffer("contrib", (m, b_rows, h1))  # position-major
-        np.multiply(self._w1[order], d, out=contrib)
-        # pre-activations after the first k features of the order (forward) and after the
-        # last k (reversed), k = 1 .. M-1: running sums from y0 = b1 + W1 z_b, so that a
-        # feature equal in x and z_b adds exactly 0 and gets exactly 0. Position-major, a
-        # loop of 2 (M - 1) adds of contiguous blocks: numpy's cumsum along the same axis
-        # measured 10x slower here.
+        # the first layer's activations after the first k features of the order (forward)
+        # and after the last k (reversed), k = 1 .. M-1 (numba, without the GIL)
         pre = self._buffer("pre", (2, m - 1, b_rows, h1))
-        np.add(self._y0, contrib[0], out=pre[0, 0])
-        np.add(self._y0, contrib[m - 1], out=pre[1, 0])
-        for k in range(1, m - 1):
-            np.add(pre[0, k - 1], contrib[k], out=pre[0, k])
-            np.add(pre[1, k - 1], contrib[m - 1 - k], out=pre[1, k])
+        _chains(self._w1, perm, delta.astype(np.float32), self._y0, pre)
         h = pre.reshape(-1, h1)
         for i, (w, b) in enumerate(self._mid):
-            np.maximum(h, 0.0, out=h)
+            if i:
+                np.maximum(h, 0.0, out=h)
             h = np.matmul(h, w, out=self._buffer(f"h{i}", (len(h), w.shape[1])))
             h += b
         a = h.shape[-1]

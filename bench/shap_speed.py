@@ -223,6 +223,7 @@ def beyond_figures(n_states: int, n_bg: int, target: float) -> dict:
     q_range = float(np.ptp(qnet.q_values(states.astype(np.float32))))
     goal = target * q_range
     reference = PermutationSampler(qnet.linears(), bg, tolerance=0.0, max_rounds=256, seed=99)
+    # seeds 0-2 below, 99 here: the reference shares no permutations with what it judges
     truth = reference.explain(x, workers=2).values
 
     def f(z: np.ndarray) -> np.ndarray:
@@ -243,7 +244,7 @@ def beyond_figures(n_states: int, n_bg: int, target: float) -> dict:
     # the fewest rounds that reach the goal (the first R rounds are the same for any cap)
     rounds = 2
     while (err := our_error(rounds)) > goal and rounds < 128:
-        rounds += 1 if rounds < 16 else 4
+        rounds += 2 if rounds < 16 else 4  # rounds come in pairs
     sampler = PermutationSampler(qnet.linears(), bg, tolerance=0.0, max_rounds=rounds)
     t, _ = timed(lambda: sampler.explain(x, workers=2), repeat=2)
     ours = {"rounds": rounds, "seconds": t, "max_err": err}
