@@ -149,8 +149,10 @@ class Manifest:
     @property
     def example(self) -> dict[str, float]:
         """A state to show in examples: the paper's instance where the features are
-        car-following's, else the median recorded state."""
-        return dict(self.raw["example_state"])
+        car-following's, else the median recorded state; in feature order (the manifest's
+        keys are sorted)."""
+        state = self.raw["example_state"]
+        return {f: float(state[f]) for f in self.features}
 
     @property
     def label(self) -> str:

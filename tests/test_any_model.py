@@ -150,6 +150,7 @@ def test_served_under_its_own_names(analysis: Path) -> None:
     served = Analysis(analysis)
     app = create_app(Settings(analysis=analysis, compute="inline"), served)
     state = dict(served.store.manifest.example)
+    assert list(state) == NAMES  # in feature order, as the examples print it
     with TestClient(app) as c:
         spec = c.get("/openapi.json").json()["components"]["schemas"]["State"]
         assert list(spec["properties"]) == NAMES
