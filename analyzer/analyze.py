@@ -69,8 +69,10 @@ class AnalyzeConfig:
     instance: Mapping[str, float] = field(default_factory=lambda: dict(PAPER_INSTANCE))
     """The state whose tree path Fig. 6 highlights (features it does not name take the
     median recorded value)."""
-    timelines: bool = True
-    """Write a Rerun timeline per drive, ``timelines/<drive>.rrd``."""
+    timelines: str | int = 10
+    """Which drives get a Rerun timeline, ``timelines/<drive>.rrd``, now: the first N (an
+    int, in the steps table's order), ``"all"`` or ``"none"``. The others are made from
+    the Parquet when first asked for (:func:`analyzer.timeline.ensure_timeline`)."""
     overwrite: bool = False
     shap: str = "auto"
     """``auto`` (exact within :data:`EXACT_BUDGET`, else groups and sampled), ``exact``,
@@ -82,6 +84,18 @@ class AnalyzeConfig:
     """Sampling stops once the largest standard error is this share of the range of Q."""
     shap_max_rounds: int = 64
     """The cap on sampling rounds a state (each ``2 B (M - 1)`` network evaluations)."""
+    executor: str = "local"
+    """``local`` (threads and processes here) or ``ray`` (:mod:`analyzer.cluster`); the
+    same bytes either way."""
+    ray_address: str | None = None
+    """The Ray cluster to join; None starts a local Ray (with ``executor="ray"``)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "timelines", timelines_policy(self.timelines))
+        if self.executor not in ("local", "ray"):
+            raise ValueError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
+        if self.ray_address is not None and self.executor != "ray":
+            raise ValueError("--ray-address needs --executor ray")
 
     def id_settings(self) -> dict[str, Any]:
         """The settings the analysis id depends on."""
@@ -93,6 +107,17 @@ class AnalyzeConfig:
             "forest": asdict(self.forest),
             "episodes": self.closed_loop_episodes,
         }
+
+
+def timelines_policy(value: str | int) -> str | int:
+    """``--timelines``: ``"all"``, ``"none"`` or a count N >= 0 (an int or its digits)."""
+    if isinstance(value, str) and value.strip().lower() in ("all", "none"):
+        return value.strip().lower()
+    if isinstance(value, str) and value.strip().isdigit():
+        return int(value.strip())
+    if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
+        return value
+    raise ValueError(f"timelines must be 'all', 'none' or a number of drives N >= 0, got {value!r}")
 
 
 def analyze(cfg: AnalyzeConfig, progress: Progress | None = None) -> Path:
@@ -123,6 +148,11 @@ def analyze(cfg: AnalyzeConfig, progress: Progress | None = None) -> Path:
 
 def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
     timings: dict[str, float] = {}
+    runner = None
+    if cfg.executor == "ray":
+        from analyzer.cluster import RayRunner
+
+        runner = RayRunner(cfg.ray_address)
 
     def timed(name: str, fn: Callable[..., Any], *args: Any) -> Any:
         t0 = time.perf_counter()
@@ -130,19 +160,19 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
         timings[name] = time.perf_counter() - t0
         return result
 
-    data = timed("ingest_s", ingest_stage, cfg, tmp)
-    shap = timed("shap_s", shap_stage, cfg, data, progress)
+    data = timed("ingest_s", ingest_stage, cfg, tmp, runner)
+    shap = timed("shap_s", shap_stage, cfg, data, progress, tmp, runner)
     sel = selection_stage(cfg, data, shap)
     forest = timed("distill_s", distill_stage, cfg, data, sel, tmp)
-    closed = timed("closed_loop_s", closed_loop_stage, cfg, data, sel, tmp, progress)
+    closed = timed("closed_loop_s", closed_loop_stage, cfg, data, sel, tmp, progress, runner)
     tables = timed("write_s", write_tables, tmp, data, shap, sel, forest, closed)
     aid = art.analysis_id(
         data.ds.model_sha256, [s.sha256 for s in data.ds.sources], cfg.id_settings()
     )
-    if cfg.timelines:
-        timed("timelines_s", write_timelines, tmp, data, tables, aid)
+    if cfg.timelines != "none":
+        timed("timelines_s", write_timelines, cfg, tmp, data, tables, aid)
     timed("figures_s", write_figures, cfg, tmp, data, shap, sel, forest)
-    manifest = build_manifest(cfg, tmp, aid, data, shap, sel, forest, closed, timings)
+    manifest = build_manifest(cfg, tmp, aid, data, shap, sel, forest, closed, timings, tables)
     (tmp / art.MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
 
@@ -198,13 +228,13 @@ class Ingested:
         }
 
 
-def ingest_stage(cfg: AnalyzeConfig, tmp: Path) -> Ingested:
+def ingest_stage(cfg: AnalyzeConfig, tmp: Path, runner: Any = None) -> Ingested:
     """Load the drives (:func:`analyzer.ingest.load`) and check that the attached model,
     loaded with the recording's sizes, reproduces the recorded Q-values."""
     from analyzer.ingest import load
     from recorder.qnet import load_qnet
 
-    ds = load(cfg.inputs, workers=cfg.workers)
+    ds = load(cfg.inputs, workers=cfg.workers, file_map=runner.file_map if runner else None)
     model_path = tmp / art.MODEL
     model_path.write_bytes(ds.model)
     model = load_qnet(
@@ -291,32 +321,38 @@ def choose_method(requested: str, m: int, rows: int, has_groups: bool) -> str:
 class Shap:
     """Shapley values of every action's Q for every step (Eq. 8-11): exact by enumeration,
     or sampled with standard errors; and, where the features form groups, the groups'
-    exact values."""
+    exact values.
+
+    The values of all steps are not held here: they are computed in batches and written
+    as they come (:class:`ShapSink`), so the stage's memory does not grow with the steps.
+    What later stages need is kept: the mean |phi| (selection), the residuals, and the
+    values of a seeded sample of at most :data:`FIGURE_STEPS` steps (the figures)."""
 
     background: Any  # analyzer.background.Background
     method: str
     requested: str
-    values: np.ndarray  # (n, A, M)
     base: np.ndarray  # (A,)
-    se: np.ndarray | None  # (n, A, M), sampled only
-    interactions: np.ndarray | None  # (n, A, M, M), exact only
     groups: dict[str, list[str]]
-    group_values: np.ndarray | None  # (n, A, G)
-    group_interactions: np.ndarray | None  # (n, A, G, G)
+    importance: np.ndarray  # (A, M) mean |phi| over all steps
     residual: float
     group_residual: float | None
     evaluations: int
-    dummy_rows: np.ndarray | None
+    dummy_share: np.ndarray | None  # (M,), exact only
     sampling: dict[str, Any] | None
+    players: tuple[str, list[str]] | None
+    """("features" | "groups", names) of the interactions table, if there is one."""
+    sample: np.ndarray  # (k,) sorted step indexes the figures draw
+    values: np.ndarray  # (k, A, M) of the sample
+    interactions: np.ndarray | None  # (k, A, M, M), exact only, of the sample
+    group_values: np.ndarray | None  # (k, A, G) of the sample
+    parts: Path  # the per-batch SHAP columns, for write_tables
+    batches: list[tuple[int, int]]  # [start, end) of each batch
+    interactions_table: str | None  # the interactions table as the manifest names it
+    executor: dict[str, Any]
 
     @property
     def interaction_players(self) -> tuple[str, list[str]] | None:
-        """("features" | "groups", names) of the interactions table, if there is one."""
-        if self.interactions is not None:
-            return "features", []
-        if self.group_interactions is not None:
-            return "groups", list(self.groups)
-        return None
+        return self.players
 
     def manifest(self, data: Ingested) -> dict[str, Any]:
         n, m = data.x.shape
@@ -333,23 +369,21 @@ class Shap:
         if self.method == "exact":
             shap["description"] = "exact interventional Shapley values by coalition enumeration"
             shap["evaluations_without_dummies"] = int(n * (2**m - 1) * len(bg.states))
-            assert self.dummy_rows is not None
-            shap["dummy_share"] = {
-                f: float(self.dummy_rows[:, i].mean()) for i, f in enumerate(data.features)
-            }
+            assert self.dummy_share is not None
+            shap["dummy_share"] = dict(zip(data.features, self.dummy_share.tolist(), strict=True))
         else:
             shap["description"] = (
                 "sampled interventional Shapley values: antithetic permutations, one per "
                 "background row a round, efficiency exact; standard errors in shap_se_*"
             )
             shap["sampling"] = self.sampling
-        if self.group_values is not None:
+        if self.group_residual is not None:
             shap["group_description"] = (
                 "exact Shapley values with the groups as players, by enumerating the "
                 "2^G coalitions of groups; in group_shap_*"
             )
             shap["max_group_efficiency_residual"] = self.group_residual
-        players = self.interaction_players
+        players = self.players
         shap["interactions"] = (
             "none (sampled values without groups)"
             if players is None
@@ -359,6 +393,7 @@ class Shap:
             f"{m} features a pairwise table would be {m}^2 values a step)"
         )
         shap["interaction_players"] = None if players is None else players[0]
+        shap["interactions_table"] = self.interactions_table
         return {
             "baseline": {
                 "kind": bg.kind,
@@ -368,10 +403,56 @@ class Shap:
                 "base_values": dict(zip(data.actions, self.base.tolist(), strict=True)),
             },
             "shap": shap,
+            "figure_sample": {
+                "steps": len(self.sample),
+                "of": n,
+                "seed": "the analysis seed",
+                "description": "the figures draw every step up to "
+                f"{FIGURE_STEPS}, beyond that a seeded sample of {FIGURE_STEPS}",
+            },
         }
 
 
-def shap_stage(cfg: AnalyzeConfig, data: Ingested, progress: Progress | None) -> Shap:
+BATCH_STEPS = 8_192
+"""States a SHAP batch: what one thread pool (local) or one Ray actor call explains at a
+time. The values do not depend on it (the kernels are batch-invariant)."""
+
+FIGURE_STEPS = 20_000
+"""The figures draw at most this many steps (a seeded sample beyond): a scatter of a
+million points says no more than one of 20,000, and takes minutes to draw."""
+
+
+def figure_sample(n: int, seed: int) -> np.ndarray:
+    """The sorted step indexes the figures draw: all of them up to :data:`FIGURE_STEPS`."""
+    if n <= FIGURE_STEPS:
+        return np.arange(n)
+    rng = np.random.default_rng([seed, 23])
+    return np.sort(rng.choice(n, FIGURE_STEPS, replace=False))
+
+
+def _explainer_settings(
+    cfg: AnalyzeConfig, data: Ingested, bg: Any, groups: dict[str, list[str]], method: str
+) -> dict[str, Any]:
+    q_range = float(data.q.max() - data.q.min()) if len(data.x) else 0.0
+    return {
+        "method": method,
+        "groups": [[data.features.index(f) for f in fs] for fs in groups.values()],
+        "tolerance": cfg.shap_tolerance * q_range,
+        "max_rounds": cfg.shap_max_rounds,
+        "seed": cfg.seed,
+    }
+
+
+def shap_stage(
+    cfg: AnalyzeConfig,
+    data: Ingested,
+    progress: Progress | None,
+    tmp: Path,
+    runner: Any = None,
+) -> Shap:
+    """Explain every step in batches of :data:`BATCH_STEPS`, on this machine's threads or
+    on a pool of Ray actors (``runner``, :class:`analyzer.cluster.RayRunner`), writing
+    each batch's values as it arrives."""
     from analyzer import background as bgmod
     from analyzer.explainer import Explainer
 
@@ -379,18 +460,13 @@ def shap_stage(cfg: AnalyzeConfig, data: Ingested, progress: Progress | None) ->
     features = data.features
     groups = parse_groups(cfg.groups, features) if cfg.groups else dict(data.ds.spec.groups)
     method = choose_method(cfg.shap, len(features), len(bg.states), bool(groups))
+    settings = _explainer_settings(cfg, data, bg, groups, method)
+    layers = data.qnet.linears()
+    explainer = Explainer(layers, bg.states, bg.weights, **settings)
+    if not explainer.groups:
+        groups = {}
     n = len(data.x)
-    q_range = float(data.q.max() - data.q.min()) if n else 0.0
-    explainer = Explainer(
-        data.qnet.linears(),
-        bg.states,
-        bg.weights,
-        method=method,
-        groups=[[features.index(f) for f in fs] for fs in groups.values()],
-        tolerance=cfg.shap_tolerance * q_range,
-        max_rounds=cfg.shap_max_rounds,
-        seed=cfg.seed,
-    )
+    batches = [(i, min(i + BATCH_STEPS, n)) for i in range(0, n, BATCH_STEPS)]
     passes = 1 + bool(explainer.groups)
     done = [0]
 
@@ -399,50 +475,223 @@ def shap_stage(cfg: AnalyzeConfig, data: Ingested, progress: Progress | None) ->
         if progress:
             progress("shap", done[0], passes * n)
 
-    e = explainer.explain(data.x, interactions=True, progress=on_states, workers=cfg.workers)
-    sampling = None
-    if explainer.sampler is not None:
-        sampler, se, rounds = explainer.sampler, e.se, e.rounds
-        assert se is not None and rounds is not None
-        sampling = {
-            "tolerance": cfg.shap_tolerance,
-            "tolerance_of": "the range of the recorded Q-values (max - min over steps and actions)",
-            "q_range": q_range,
-            "tolerance_abs": cfg.shap_tolerance * q_range,
-            "min_rounds": sampler.min_rounds,
-            "max_rounds": sampler.max_rounds,
-            "evaluations_per_round": sampler.evaluations_per_round,
-            "cap_evaluations_per_state": sampler.max_rounds * sampler.evaluations_per_round,
-            "largest_se": float(se.max()) if n else 0.0,
-            "mean_se": float(se.mean()) if n else 0.0,
-            "rounds_mean": float(rounds.mean()) if n else 0.0,
-            "rounds_max": int(rounds.max()) if n else 0,
-            "share_at_cap": float(np.mean(rounds >= sampler.max_rounds)) if n else 0.0,
-            "seed": cfg.seed,
+    if runner is None:
+
+        def results() -> Any:
+            for a, b in batches:
+                yield explainer.explain(
+                    data.x[a:b], interactions=True, progress=on_states, workers=cfg.workers
+                )
+
+        stream, executor = results(), {"kind": "local", "threads": cfg.workers}
+    else:
+        stream = runner.explain(
+            layers,
+            bg.states,
+            bg.weights,
+            settings,
+            [data.x[a:b] for a, b in batches],
+            on_batch=lambda k: on_states(passes * k),
+        )
+        executor = runner.describe()
+    sink = ShapSink(tmp, data, explainer, batches, groups, cfg.seed)
+    for (a, b), e in zip(batches, stream, strict=True):
+        sink.add(a, b, e, explainer)
+    return sink.finish(bg, method, cfg, explainer, executor)
+
+
+class ShapSink:
+    """Takes each batch's :class:`analyzer.explainer.Explained`, in order: writes its
+    per-step columns to a scratch part (joined into the steps table by
+    :func:`write_tables`) and its interactions straight into their table, and keeps the
+    sums, maxima and figure sample that later stages need."""
+
+    def __init__(
+        self,
+        tmp: Path,
+        data: Ingested,
+        explainer: Any,
+        batches: list[tuple[int, int]],
+        groups: dict[str, list[str]],
+        seed: int,
+    ) -> None:
+        n, m = data.x.shape
+        a = len(data.actions)
+        self.data, self.batches, self.groups = data, batches, groups
+        self.parts = tmp / ".shap-parts"
+        self.parts.mkdir()
+        self.abs_sum = np.zeros((a, m))
+        self.dummy_sum = np.zeros(m) if explainer.method == "exact" else None
+        self.residual = 0.0
+        self.group_residual: float | None = 0.0 if explainer.groups else None
+        self.evaluations = 0
+        self.se_max = self.se_sum = 0.0
+        self.rounds_sum, self.rounds_max, self.at_cap = 0.0, 0, 0
+        self.sample = figure_sample(n, seed)
+        self.sampled: dict[str, list[np.ndarray]] = {"values": [], "inter": [], "groups": []}
+        self.players: tuple[str, list[str]] | None = None
+        if explainer.method == "exact":
+            self.players = ("features", [])
+        elif explainer.groups:
+            self.players = ("groups", list(groups))
+        self.inter_sink: art.TableSink | None = None
+        if self.players is not None:
+            self.inter_sink = art.TableSink(tmp, art.INTERACTIONS, n * a)
+        self.base: np.ndarray | None = None
+        self.index = 0
+
+    def add(self, start: int, end: int, e: Any, explainer: Any) -> None:
+        data = self.data
+        q = data.q[start:end]
+        self.base = e.base
+        self.residual = max(self.residual, _max_residual(e.base, e.values, q))
+        if e.group_values is not None:
+            self.group_residual = max(
+                self.group_residual or 0.0, _max_residual(e.base, e.group_values, q)
+            )
+        if self.dummy_sum is not None and e.dummies is not None:
+            self.dummy_sum += e.dummies.sum(axis=0)
+        self.evaluations += int(e.evaluations)
+        if e.se is not None and e.rounds is not None and len(e.se):
+            self.se_max = max(self.se_max, float(e.se.max()))
+            self.rounds_sum += float(e.rounds.sum())
+            self.rounds_max = max(self.rounds_max, int(e.rounds.max()))
+            assert explainer.sampler is not None
+            self.at_cap += int(np.sum(e.rounds >= explainer.sampler.max_rounds))
+        lo, hi = np.searchsorted(self.sample, [start, end])
+        take = self.sample[lo:hi] - start
+        self.sampled["values"].append(e.values[take])
+        if e.interactions is not None:
+            self.sampled["inter"].append(e.interactions[take])
+        if e.group_values is not None:
+            self.sampled["groups"].append(e.group_values[take])
+        self._write_columns(e)
+        if self.inter_sink is not None:
+            self.inter_sink.write(self._interactions(start, end, e))
+        self.index += 1
+
+    def _write_columns(self, e: Any) -> None:
+        import pyarrow.parquet as pq
+
+        features, actions = self.data.features, self.data.actions
+        cols: dict[str, Any] = {}
+        for k, a in enumerate(actions):
+            for j, f in enumerate(features):
+                cols[art.shap_column(a, f)] = e.values[:, k, j]
+        if e.se is not None:
+            for k, a in enumerate(actions):
+                for j, f in enumerate(features):
+                    cols[art.shap_se_column(a, f)] = e.se[:, k, j]
+        if e.group_values is not None:
+            for k, a in enumerate(actions):
+                for j, g in enumerate(self.groups):
+                    cols[art.group_shap_column(a, g)] = e.group_values[:, k, j]
+        pq.write_table(pa.table(cols), self.parts / art.part_name(self.index), compression="none")
+
+    def _interactions(self, start: int, end: int, e: Any) -> pa.Table:
+        """One row per (step, action): the players' pairwise interaction matrix as columns
+        ``pi__pj``; the players are the features (exact SHAP) or the groups (beyond)."""
+        assert self.players is not None
+        kind, names = self.players
+        names = list(self.data.features) if kind == "features" else names
+        inter = e.interactions if kind == "features" else e.group_interactions
+        assert inter is not None
+        n, a = inter.shape[:2]
+        steps = self.data.ds.steps.slice(start, end - start)
+        cols: dict[str, Any] = {
+            "drive": pa.array(np.repeat(np.asarray(steps.column("drive").to_pylist()), a)),
+            "step": pa.array(np.repeat(steps.column("step").to_numpy(), a)),
+            "action": pa.array(np.tile(np.asarray(self.data.actions), n)),
         }
+        flat = inter.reshape(n * a, len(names), len(names))
+        for i, pi in enumerate(names):
+            for j, pj in enumerate(names):
+                cols[art.interaction_column(pi, pj)] = pa.array(flat[:, i, j])
+        return pa.table(cols)
 
-    def residual(values: np.ndarray | None) -> float | None:
-        if values is None:
-            return None
-        return float(np.max(np.abs(e.base[None] + values.sum(2) - data.q))) if n else 0.0
+    def _column_means(self, explainer: Any) -> None:
+        """Mean |phi| and mean SE over all steps, one column at a time from the parts: a
+        sum over the whole column, so the bits do not depend on the batches."""
+        import pyarrow.parquet as pq
 
-    return Shap(
-        bg,
-        method,
-        cfg.shap,
-        e.values,
-        e.base,
-        e.se,
-        e.interactions,
-        groups if explainer.groups else {},
-        e.group_values,
-        e.group_interactions,
-        residual(e.values) or 0.0,
-        residual(e.group_values),
-        e.evaluations,
-        e.dummies,
-        sampling,
-    )
+        if not self.index:
+            return
+        features, actions = self.data.features, self.data.actions
+        for k, a in enumerate(actions):
+            for j, f in enumerate(features):
+                col = pq.read_table(self.parts, columns=[art.shap_column(a, f)]).column(0)
+                self.abs_sum[k, j] = np.abs(col.to_numpy()).sum()
+                if explainer.sampler is not None:
+                    se = pq.read_table(self.parts, columns=[art.shap_se_column(a, f)])
+                    self.se_sum += float(se.column(0).to_numpy().sum())
+
+    def finish(
+        self, bg: Any, method: str, cfg: AnalyzeConfig, explainer: Any, executor: dict
+    ) -> Shap:
+        n = len(self.data.x)
+        self._column_means(explainer)
+        inter_table = None
+        if self.inter_sink is not None:
+            self.inter_sink.close()
+            inter_table = self.inter_sink.relative
+        base = self.base if self.base is not None else explainer.base
+        sampling = None
+        if explainer.sampler is not None:
+            sampler = explainer.sampler
+            cells = n * len(self.data.actions) * len(self.data.features)
+            q_range = float(self.data.q.max() - self.data.q.min()) if n else 0.0
+            sampling = {
+                "tolerance": cfg.shap_tolerance,
+                "tolerance_of": "the range of the recorded Q-values (max - min over steps "
+                "and actions)",
+                "q_range": q_range,
+                "tolerance_abs": cfg.shap_tolerance * q_range,
+                "min_rounds": sampler.min_rounds,
+                "max_rounds": sampler.max_rounds,
+                "evaluations_per_round": sampler.evaluations_per_round,
+                "cap_evaluations_per_state": sampler.max_rounds * sampler.evaluations_per_round,
+                "largest_se": self.se_max,
+                "mean_se": self.se_sum / cells if cells else 0.0,
+                "rounds_mean": self.rounds_sum / n if n else 0.0,
+                "rounds_max": self.rounds_max,
+                "share_at_cap": self.at_cap / n if n else 0.0,
+                "seed": cfg.seed,
+            }
+
+        def joined(key: str) -> np.ndarray | None:
+            parts = self.sampled[key]
+            return np.concatenate(parts) if parts else None
+
+        values = joined("values")
+        return Shap(
+            background=bg,
+            method=method,
+            requested=cfg.shap,
+            base=np.asarray(base),
+            groups=self.groups,
+            importance=self.abs_sum / max(n, 1),
+            residual=self.residual,
+            group_residual=self.group_residual,
+            evaluations=self.evaluations,
+            dummy_share=self.dummy_sum / max(n, 1) if self.dummy_sum is not None else None,
+            sampling=sampling,
+            players=self.players,
+            sample=self.sample,
+            values=values if values is not None else np.zeros((0, *self.abs_sum.shape)),
+            interactions=joined("inter"),
+            group_values=joined("groups"),
+            parts=self.parts,
+            batches=self.batches,
+            interactions_table=inter_table,
+            executor=executor,
+        )
+
+
+def _max_residual(base: np.ndarray, values: np.ndarray, q: np.ndarray) -> float:
+    """max |base + sum(phi) - Q| over a batch (efficiency, Eq. 9)."""
+    if not len(values):
+        return 0.0
+    return float(np.max(np.abs(base[None] + values.sum(2) - q)))
 
 
 # -- 3. selection ------------------------------------------------------------------------
@@ -469,9 +718,9 @@ class Selected:
 
 
 def selection_stage(cfg: AnalyzeConfig, data: Ingested, shap: Shap) -> Selected:
-    from analyzer.selection import importance, select
+    from analyzer.selection import select
 
-    imp = importance(shap.values)
+    imp = shap.importance
     selection = select(imp, data.features, cfg.selection)
     return Selected(imp, selection, [data.features.index(f) for f in selection["selected"]])
 
@@ -493,7 +742,7 @@ class Distilled:
         return {
             "forest": {
                 "type": "sklearn.ensemble.RandomForestClassifier",
-                "params": cfg.forest.sklearn_params(cfg.seed),
+                "params": cfg.forest.sklearn_params(cfg.seed, int(np.sum(~self.test))),
                 "config": asdict(cfg.forest),
                 "features": sel.features,
                 "classes": [data.actions[c] for c in self.rf.classes_],
@@ -510,8 +759,8 @@ def distill_stage(cfg: AnalyzeConfig, data: Ingested, sel: Selected, tmp: Path) 
     drives = np.asarray(steps.column("drive").to_pylist())
     y = steps.column("action").to_numpy().astype(np.int64)
     test = split_by_drive(drives, cfg.forest.test_size, cfg.seed)
-    rf = fit_forest(x[~test][:, sel.idx], y[~test], cfg.forest, cfg.seed)
-    rf_all = fit_forest(x[~test], y[~test], cfg.forest, cfg.seed)
+    rf = fit_forest(x[~test][:, sel.idx], y[~test], cfg.forest, cfg.seed, cfg.workers)
+    rf_all = fit_forest(x[~test], y[~test], cfg.forest, cfg.seed, cfg.workers)
     flat = FlatForest.from_sklearn(rf, sel.features, [actions[c] for c in rf.classes_])
     pred = np.asarray(rf.classes_)[flat.predict(x[:, sel.idx])]
     ol_sel = open_loop(y[test], pred[test], actions)
@@ -534,7 +783,12 @@ def distill_stage(cfg: AnalyzeConfig, data: Ingested, sel: Selected, tmp: Path) 
 
 
 def closed_loop_stage(
-    cfg: AnalyzeConfig, data: Ingested, sel: Selected, tmp: Path, progress: Progress | None
+    cfg: AnalyzeConfig,
+    data: Ingested,
+    sel: Selected,
+    tmp: Path,
+    progress: Progress | None,
+    runner: Any = None,
 ) -> dict[str, Any] | None:
     """The forest and the DQN drive the same seeded episodes in the recorded env; None
     when no episodes are asked for."""
@@ -559,6 +813,7 @@ def closed_loop_stage(
         cfg.seed,
         cfg.workers,
         progress=on_episode,
+        chunk_map=runner.chunk_map if runner else None,
     )
 
 
@@ -580,11 +835,19 @@ def write_tables(
     forest: Distilled,
     closed: dict[str, Any] | None,
 ) -> dict[str, Any]:
-    """``steps``, ``background``, ``importance``, ``interactions``, ``scene`` (Parquet) and
-    ``fidelity.json``; returns the steps and scene tables for the timelines."""
+    """``steps`` (joined batch by batch from the recording, the SHAP parts and the forest),
+    ``background``, ``importance``, ``scene`` (Parquet) and ``fidelity.json``; the
+    interactions were written by the SHAP stage. Returns what the manifest says of them."""
+    import pyarrow.parquet as pq
+
     features, actions = data.features, data.actions
-    steps = _steps_table(data, shap, forest)
-    _write_parquet(steps, tmp / art.STEPS)
+    sink = art.TableSink(tmp, art.STEPS, len(data.x))
+    for i, (a, b) in enumerate(shap.batches):
+        part = shap.parts / art.part_name(i)
+        sink.write(_steps_table(data, pq.read_table(part), forest, shap.base, a, b))
+        part.unlink()
+    sink.close()
+    shap.parts.rmdir()
     bg = shap.background
     bg_table = pa.table(
         {**{f: bg.states[:, i] for i, f in enumerate(features)}, "weight": bg.weights}
@@ -594,34 +857,61 @@ def write_tables(
         _importance_table(sel.importance, features, actions, sel.selection),
         tmp / art.IMPORTANCE,
     )
-    interactions = _interactions_table(data, shap)
-    if interactions is not None:
-        _write_parquet(interactions, tmp / art.INTERACTIONS)
     fidelity = fidelity_of(forest, closed)
     (tmp / art.FIDELITY).write_text(json.dumps(fidelity, indent=2, sort_keys=True) + "\n")
     scene = data.ds.scene
-    scene = scene.drop_columns(["log_time"]) if scene is not None and scene.num_rows else None
-    if scene is not None:
-        _write_parquet(scene, tmp / art.SCENE)
-    return {"steps": steps, "scene": scene}
+    scene_table = None
+    if scene is not None and scene.num_rows:
+        scene_sink = art.TableSink(tmp, art.SCENE, scene.num_rows)
+        for start in range(0, scene.num_rows, art.ROW_GROUP_ROWS):
+            scene_sink.write(scene.slice(start, art.ROW_GROUP_ROWS).drop_columns(["log_time"]))
+        scene_sink.close()
+        scene_table = scene_sink.relative
+    return {
+        "steps": sink.relative,
+        "interactions": shap.interactions_table,
+        "scene": scene_table,
+        "row_group_rows": art.ROW_GROUP_ROWS,
+        "part_rows": art.PART_ROWS,
+    }
 
 
-def write_timelines(tmp: Path, data: Ingested, tables: dict[str, Any], aid: str) -> None:
+def write_timelines(
+    cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any], aid: str
+) -> None:
+    """The timelines of the drives ``cfg.timelines`` names (the rest are made on demand)."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
     from analyzer.timeline import write_all
 
+    drives = pc.unique(data.ds.steps.column("drive")).to_pylist()
+    if cfg.timelines != "all":
+        drives = drives[: int(cfg.timelines)]
+    if not drives:
+        return
+    # only these drives' rows, read back from what write_tables wrote
+    where = [("drive", "in", drives)] if cfg.timelines != "all" else None
+    steps = pq.read_table(tmp / tables["steps"], filters=where)
+    scene = pq.read_table(tmp / tables["scene"], filters=where) if tables["scene"] else None
     write_all(
-        tables["steps"],
-        tables["scene"],
+        steps,
+        scene,
         data.features,
         data.actions,
         tmp / art.TIMELINES,
         aid,
         specs=data.ds.spec.features,
+        drives=drives,
     )
 
 
-def _steps_table(data: Ingested, shap: Shap, forest: Distilled) -> pa.Table:
-    s = data.ds.steps
+def _steps_table(
+    data: Ingested, shap_part: pa.Table, forest: Distilled, base: np.ndarray, a: int, b: int
+) -> pa.Table:
+    """Rows ``[a, b)`` of ``steps``: the recording's columns, the batch's SHAP columns, the
+    base values and the forest's action."""
+    s = data.ds.steps.slice(a, b - a)
     features, actions = data.features, data.actions
     cols: dict[str, Any] = {
         "drive": s.column("drive"),
@@ -630,31 +920,22 @@ def _steps_table(data: Ingested, shap: Shap, forest: Distilled) -> pa.Table:
     }
     for f in features:
         cols[f] = s.column(f)
-    for a in actions:
-        cols[art.q_column(a)] = s.column(art.q_column(a))
-    act = s.column("action").to_numpy()
+    for act in actions:
+        cols[art.q_column(act)] = s.column(art.q_column(act))
+    chosen = s.column("action").to_numpy()
     names = np.asarray(actions)
-    cols["action"] = pa.array(names[act])
+    cols["action"] = pa.array(names[chosen])
     cols["greedy"] = s.column("greedy")
     cols["reward"] = s.column("reward")
     cols["collision"] = s.column("collision")
-    values = shap.values
-    for k, a in enumerate(actions):
-        for j, f in enumerate(features):
-            cols[art.shap_column(a, f)] = pa.array(values[:, k, j])
-    if shap.se is not None:
-        for k, a in enumerate(actions):
-            for j, f in enumerate(features):
-                cols[art.shap_se_column(a, f)] = pa.array(shap.se[:, k, j])
-    if shap.group_values is not None:
-        for k, a in enumerate(actions):
-            for j, g in enumerate(shap.groups):
-                cols[art.group_shap_column(a, g)] = pa.array(shap.group_values[:, k, j])
-    for k, a in enumerate(actions):
-        cols[art.base_column(a)] = pa.array(np.full(len(act), shap.base[k]))
-    cols["surrogate_action"] = pa.array(names[forest.pred])
-    cols["surrogate_agrees"] = pa.array(forest.pred == act)
-    cols["split"] = pa.array(np.where(forest.test, "test", "train"))
+    for name in shap_part.column_names:
+        cols[name] = shap_part.column(name)
+    for k, act in enumerate(actions):
+        cols[art.base_column(act)] = pa.array(np.full(b - a, base[k]))
+    pred = forest.pred[a:b]
+    cols["surrogate_action"] = pa.array(names[pred])
+    cols["surrogate_agrees"] = pa.array(pred == chosen)
+    cols["split"] = pa.array(np.where(forest.test[a:b], "test", "train"))
     return pa.table(cols)
 
 
@@ -679,32 +960,6 @@ def _importance_table(
             rows["share_total"].append(selection["share"][f])
             rows["selected"].append(f in selection["selected"])
     return pa.table(rows)
-
-
-def _interactions_table(data: Ingested, shap: Shap) -> pa.Table | None:
-    """One row per (step, action): the players' pairwise interaction matrix as columns
-    ``pi__pj``; the players are the features (exact SHAP) or the groups (beyond)."""
-    players = shap.interaction_players
-    if players is None:
-        return None
-    names, inter = (
-        (list(data.features), shap.interactions)
-        if players[0] == "features"
-        else (players[1], shap.group_interactions)
-    )
-    assert inter is not None
-    n, a = inter.shape[:2]
-    steps = data.ds.steps
-    cols: dict[str, Any] = {
-        "drive": pa.array(np.repeat(np.asarray(steps.column("drive").to_pylist()), a)),
-        "step": pa.array(np.repeat(steps.column("step").to_numpy(), a)),
-        "action": pa.array(np.tile(np.asarray(data.actions), n)),
-    }
-    flat = inter.reshape(n * a, len(names), len(names))
-    for i, pi in enumerate(names):
-        for j, pj in enumerate(names):
-            cols[art.interaction_column(pi, pj)] = pa.array(flat[:, i, j])
-    return pa.table(cols)
 
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
@@ -751,7 +1006,8 @@ def write_figures(
 
     figdir = tmp / art.FIGURES
     figdir.mkdir()
-    features, actions, x = data.features, data.actions, data.x
+    features, actions = data.features, data.actions
+    x = data.x[shap.sample]  # the steps the figures draw (all, up to FIGURE_STEPS)
     phi = {a: shap.values[:, k, :] for k, a in enumerate(actions)}
     figures.fig4_importance(phi, x, features, figdir / "fig4_importance.png")
     if shap.group_values is not None:
@@ -808,6 +1064,7 @@ def build_manifest(
     forest: Distilled,
     closed: dict[str, Any] | None,
     timings: Mapping[str, float],
+    tables: Mapping[str, Any],
 ) -> dict[str, Any]:
     """``manifest.json``: each stage's section, the settings, the timings, the package
     versions and the sha256 of every file written (the service refuses an altered one)."""
@@ -823,19 +1080,33 @@ def build_manifest(
         "fidelity": fidelity_of(forest, closed),
         "example_state": example_state(cfg, data),
         "timings": {k: round(v, 3) for k, v in timings.items()},
+        "executor": {**shap.executor, "shap_batches": len(shap.batches)},
+        "tables": dict(tables),
         "package_versions": _versions(),
+        "timelines": _timelines_section(cfg, tmp),
         "artefacts": _artefact_hashes(tmp),
     }
 
 
+def _timelines_section(cfg: AnalyzeConfig, tmp: Path) -> dict[str, Any]:
+    return {
+        "written": len(list((tmp / art.TIMELINES).glob("*.rrd"))),
+        "policy": str(cfg.timelines),
+        "on_demand": True,
+        "description": f"{art.TIMELINES}/<drive>.rrd, made from {art.STEPS} and {art.SCENE} "
+        "when asked; not in artefacts (not byte-reproducible)",
+    }
+
+
 def _artefact_hashes(folder: Path) -> dict[str, str]:
-    """sha256 of every file written so far, by path relative to the folder."""
+    """sha256 of every file written so far, by path relative to the folder, but for the
+    timelines: a cache outside the hashed set (:data:`analyzer.artefacts.UNHASHED`)."""
     from recorder.qnet import sha256_file
 
     return {
-        p.relative_to(folder).as_posix(): sha256_file(p)
+        name: sha256_file(p)
         for p in sorted(folder.rglob("*"))
-        if p.is_file()
+        if p.is_file() and art.hashed(name := p.relative_to(folder).as_posix())
     }
 
 

@@ -42,7 +42,98 @@ FIGURES = "figures"
 REQUIRED = (MANIFEST, MODEL, STEPS, BACKGROUND, SURROGATE_TREES, SURROGATE, FIDELITY)
 """What every complete analysis holds (the scene, timelines and figures are optional)."""
 
+UNHASHED = (f"{TIMELINES}/",)
+"""Prefixes of derived caches outside the manifest's ``artefacts`` hashes: timelines are
+made from the Parquet on demand and are not byte-reproducible, so they may be added or
+rewritten without altering the analysis."""
+
 REMAKE = "shapdrive analyze DRIVES --out {folder} --overwrite"
+
+ROW_GROUP_ROWS = 65_536
+"""Rows per Parquet row group of the large tables, whatever the batches they were computed
+in: the layout, and so the bytes, do not depend on the executor."""
+
+PART_ROWS = 4 * ROW_GROUP_ROWS
+"""A table of more rows than this is written as a Parquet dataset folder (``steps/``, of
+``part-00000.parquet``...) of this many rows a part, not as one ``steps.parquet``.
+pandas, Polars, DuckDB and pyarrow read the folder as one table, in part order."""
+
+
+def dataset_dir(name: str) -> str:
+    """The dataset folder that stands for table ``name`` when it is large:
+    ``steps.parquet`` -> ``steps``."""
+    return name.removesuffix(".parquet")
+
+
+def part_name(index: int) -> str:
+    return f"part-{index:05d}.parquet"
+
+
+class TableSink:
+    """Writes one table in batches: row groups of :data:`ROW_GROUP_ROWS` rows, into
+    ``<name>`` when the table has at most :data:`PART_ROWS` rows, else into parts of the
+    folder ``dataset_dir(name)``. ``total`` rows are expected; the batches may have any
+    sizes, and the same rows give the same bytes."""
+
+    def __init__(self, folder: Path, name: str, total: int, compression: str = "zstd") -> None:
+        self.folder, self.name, self.total = Path(folder), name, int(total)
+        self.compression = compression
+        self.split = self.total > PART_ROWS
+        if self.split:
+            (self.folder / dataset_dir(name)).mkdir()
+        self._buffer: list[Any] = []
+        self._buffered = 0
+        self._writer: Any = None
+        self._part_rows = 0
+        self._parts = 0
+        self.written = 0
+
+    @property
+    def relative(self) -> str:
+        """What the manifest calls this table: the file, or the folder with a slash."""
+        return f"{dataset_dir(self.name)}/" if self.split else self.name
+
+    def write(self, table: Any) -> None:
+        if table.num_rows == 0:
+            return
+        self._buffer.append(table)
+        self._buffered += table.num_rows
+        while self._buffered >= ROW_GROUP_ROWS:
+            self._flush(ROW_GROUP_ROWS)
+
+    def close(self) -> None:
+        while self._buffered:
+            self._flush(min(self._buffered, ROW_GROUP_ROWS))
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+        if self.written != self.total:
+            raise RuntimeError(f"{self.name}: wrote {self.written} rows, expected {self.total}")
+
+    def _flush(self, rows: int) -> None:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        whole = pa.concat_tables(self._buffer)
+        head, rest = whole.slice(0, rows), whole.slice(rows)
+        self._buffer, self._buffered = ([rest] if rest.num_rows else []), rest.num_rows
+        if self._writer is not None and self.split and self._part_rows >= PART_ROWS:
+            self._writer.close()
+            self._writer = None
+        if self._writer is None:
+            path = (
+                self.folder / dataset_dir(self.name) / part_name(self._parts)
+                if self.split
+                else self.folder / self.name
+            )
+            self._parts += 1
+            self._part_rows = 0
+            self._writer = pq.ParquetWriter(
+                path, head.schema, compression=self.compression, write_statistics=True
+            )
+        self._writer.write_table(head.combine_chunks(), row_group_size=rows)
+        self._part_rows += rows
+        self.written += rows
 
 
 def q_column(action: str) -> str:
@@ -90,9 +181,18 @@ def analysis_id(model_sha256: str, input_sha256s: Sequence[str], settings: Mappi
     return hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
+def hashed(name: str) -> bool:
+    """Whether the manifest's ``artefacts`` hashes cover this relative path."""
+    return not name.startswith(UNHASHED)
+
+
 class AnalysisFileError(FileNotFoundError):
     """A file of the analysis is missing or altered; the message names it and the
     command that remakes the folder."""
+
+
+class UnknownDrive(LookupError, ValueError):
+    """A drive id the analysis does not hold; the message gives examples."""
 
 
 @dataclass(frozen=True)
@@ -188,7 +288,11 @@ class AnalysisFolder:
         return self.folder / name
 
     def require(self, name: str) -> Path:
+        """The file ``name``, or for a table written as a dataset, its folder of parts."""
         path = self.folder / name
+        parts = self.folder / dataset_dir(name)
+        if name.endswith(".parquet") and not path.exists() and (parts / part_name(0)).is_file():
+            return parts
         if not path.is_file():
             raise AnalysisFileError(
                 f"{self.folder} is not a complete analysis: it lacks {name}; remake it with "
@@ -197,10 +301,14 @@ class AnalysisFolder:
         return path
 
     def has(self, name: str) -> bool:
-        return (self.folder / name).is_file()
+        return (self.folder / name).is_file() or (
+            name.endswith(".parquet") and (self.folder / dataset_dir(name) / part_name(0)).is_file()
+        )
 
     def verify(self) -> None:
-        """Every artefact the manifest lists has the sha256 it lists."""
+        """Every artefact the manifest lists has the sha256 it lists. Timelines are a cache
+        (:data:`UNHASHED`): entries for them, which older manifests list, are ignored, and
+        so are extra or rewritten ``.rrd`` files."""
         from recorder.qnet import sha256_file
 
         expected = self.manifest.raw.get("artefacts")
@@ -210,6 +318,8 @@ class AnalysisFolder:
                 f"`{REMAKE.format(folder=self.folder)}`"
             )
         for name, sha in expected.items():
+            if not hashed(name):
+                continue
             path = self.require(name)
             got = sha256_file(path)
             if got != sha:
@@ -220,15 +330,44 @@ class AnalysisFolder:
 
     # -- tables --------------------------------------------------------------------------
 
-    def read_steps(self, columns: Sequence[str] | None = None) -> Any:
+    def read_steps(
+        self, columns: Sequence[str] | None = None, filters: Sequence[tuple] | None = None
+    ) -> Any:
+        """The steps table, or the rows that pass ``filters`` (pyarrow's DNF, e.g.
+        ``[("drive", "=", ID)]``, applied while reading)."""
         import pyarrow.parquet as pq
 
-        return pq.read_table(self.require(STEPS), columns=list(columns) if columns else None)
+        return pq.read_table(
+            self.require(STEPS),
+            columns=list(columns) if columns else None,
+            filters=list(filters) if filters else None,
+        )
 
-    def read_scene(self) -> Any | None:
+    def read_scene(self, filters: Sequence[tuple] | None = None) -> Any | None:
         import pyarrow.parquet as pq
 
-        return pq.read_table(self.folder / SCENE) if self.has(SCENE) else None
+        if not self.has(SCENE):
+            return None
+        return pq.read_table(self.require(SCENE), filters=list(filters) if filters else None)
+
+    def drives(self) -> list[str]:
+        """The drive ids, in the steps table's order."""
+        import pyarrow.compute as pc
+
+        return pc.unique(self.read_steps(columns=["drive"]).column("drive")).to_pylist()
+
+    def read_drive(self, drive: str) -> tuple[Any, Any | None]:
+        """One drive's ``(steps, scene or None)``, read with a filter so that the rest of
+        a large analysis stays on disk; :class:`UnknownDrive` if it has no steps."""
+        validate_id(drive, "drive")
+        where = [("drive", "=", drive)]
+        steps = self.read_steps(filters=where)
+        if steps.num_rows == 0:
+            known = self.drives()
+            raise UnknownDrive(
+                f"unknown drive {drive!r}; the analysis has {len(known)} drives, e.g. {known[:3]}"
+            )
+        return steps, self.read_scene(filters=where)
 
     def read_background(self) -> tuple[np.ndarray, np.ndarray]:
         """The SHAP baseline ``(states (B, M), weights (B,))`` in feature order."""

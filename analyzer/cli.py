@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from analyzer.artefacts import AnalysisFolder
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
@@ -28,6 +32,9 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         groups=args.groups,
         shap_tolerance=args.shap_tolerance,
         shap_max_rounds=args.shap_rounds,
+        executor=args.executor,
+        ray_address=args.ray_address,
+        timelines=args.timelines,
     )
     bars: dict[str, tqdm] = {}
 
@@ -155,69 +162,80 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="closed-loop episodes for the forest and the DQN (default 100; 0 skips)",
     )
     p.add_argument("--workers", type=int, default=2, help="threads/processes (default 2)")
+    from recorder.cli import add_executor_args
+
+    add_executor_args(p)
+    p.add_argument(
+        "--timelines",
+        type=_timelines_arg,
+        default=10,
+        metavar="all|none|N",
+        help="write the Rerun timelines of the first N drives (default 10), all or none; "
+        "the others are made when first asked for (`shapdrive timeline`, `view`, the service)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     p.set_defaults(func=cmd_analyze)
 
 
-def _open(folder: Path) -> tuple:
-    """The analysis, its steps and its scene (through :mod:`analyzer.artefacts`)."""
-    from analyzer.artefacts import AnalysisFolder
+def _timelines_arg(text: str) -> str | int:
+    from analyzer.analyze import timelines_policy
 
-    a = AnalysisFolder(folder)
-    return a, a.read_steps(), a.read_scene()
+    try:
+        return timelines_policy(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
-def _drives(steps: object, wanted: list[str] | None) -> list[str]:
+def _drives(a: AnalysisFolder, wanted: list[str] | None) -> list[str]:
+    """The drives named (each checked), or all of them, in the steps table's order."""
+    from analyzer.artefacts import UnknownDrive
     from recorder.ids import validate_id
 
-    known = sorted(set(steps.column("drive").to_pylist()))  # type: ignore[attr-defined]
+    known = a.drives()
     for d in wanted or []:
         validate_id(d, "--drive")
         if d not in known:
-            raise ValueError(
+            raise UnknownDrive(
                 f"unknown drive {d!r}; the analysis has {len(known)} drives, e.g. {known[:3]}"
             )
     return list(wanted) if wanted else known
 
 
-def _write_timeline(a: object, steps: object, scene: object, drive: str, path: Path) -> Path:
-    from analyzer.timeline import write_timeline
-
-    m = a.manifest  # type: ignore[attr-defined]
-    return write_timeline(
-        steps,
-        scene,
-        drive,
-        m.features,
-        m.actions,
-        path,
-        recording_id=f"{m.analysis_id}-{drive}",
-        units=[f.unit for f in m.feature_specs],
-    )
-
-
 def cmd_timeline(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    folder = Path(args.analysis)
-    a, steps, scene = _open(folder)
-    drives = _drives(steps, args.drive)
-    out = Path(args.out) if args.out else folder / "timelines"
-    path = None
+    from analyzer.artefacts import AnalysisFolder
+    from analyzer.timeline import ensure_timeline, find_timeline, make_timeline
+
+    a = AnalysisFolder(Path(args.analysis))
+    drives = _drives(a, args.drive)
+    out = Path(args.out) if args.out else None
+    written, path = 0, None
     for d in tqdm(drives, desc="timelines", unit="drive", file=sys.stderr):
-        path = _write_timeline(a, steps, scene, d, out / f"{d}.rrd")
-    print(f"{len(drives)} timeline(s) in {out}" + (f", e.g. {path}" if path else ""))
+        if out is None:
+            written += args.overwrite or find_timeline(a, d) is None
+            path = ensure_timeline(a, d, overwrite=args.overwrite)
+        else:
+            path = out / f"{d}.rrd"
+            if args.overwrite or not path.is_file():
+                make_timeline(a, d, path)
+                written += 1
+    where = out if out is not None else (path.parent if path else a.path("timelines"))
+    print(
+        f"{len(drives)} timeline(s) in {where} ({written} written, {len(drives) - written} "
+        "already there)" + (f", e.g. {path}" if path else "")
+    )
     return 0
 
 
 def timeline_path(folder: Path, drive: str | None) -> Path:
-    """The drive's ``.rrd``, written on first use; the first drive if none is named."""
-    a, steps, scene = _open(folder)
-    (drive,) = _drives(steps, [drive] if drive else None)[:1]
-    path = a.timeline(drive)
-    if not path.is_file():
-        _write_timeline(a, steps, scene, drive, path)
-    return path
+    """The drive's ``.rrd``, made on first use; the first drive if none is named."""
+    from analyzer.artefacts import AnalysisFolder
+    from analyzer.timeline import ensure_timeline
+
+    a = AnalysisFolder(folder)
+    (drive,) = _drives(a, [drive] if drive else None)[:1]
+    return ensure_timeline(a, drive)
 
 
 def cmd_view(args: argparse.Namespace) -> int:
@@ -263,13 +281,16 @@ def cmd_view(args: argparse.Namespace) -> int:
 def register_timelines(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "timeline",
-        help="write Rerun timelines (.rrd) of an analysis' drives",
-        description="Write DIR/timelines/<drive>.rrd: the scene, features, "
-        "Q-values, action and SHAP of every step on one timeline.",
+        help="write the missing Rerun timelines (.rrd) of an analysis' drives",
+        description="Write DIR/timelines/<drive>.rrd where it is missing: the scene, "
+        "features, Q-values, action and SHAP of every step on one timeline. Timelines are "
+        "a cache outside the manifest's hashes, so the analysis stays servable. If DIR is "
+        "not writable they go to $XDG_CACHE_HOME/shapdrive/timelines/<analysis_id>/.",
     )
     p.add_argument("analysis", metavar="DIR", help="analysis folder")
     p.add_argument("--drive", action="append", help="drive id (repeatable; default: all)")
     p.add_argument("--out", help="folder for the .rrd files (default DIR/timelines)")
+    p.add_argument("--overwrite", action="store_true", help="rewrite timelines that already exist")
     p.set_defaults(func=cmd_timeline)
 
     p = sub.add_parser(

@@ -35,8 +35,14 @@ class ForestConfig:
     """All D* features at every split: with 3 features, sqrt would leave one, at random."""
     test_size: float = 0.25
     """Share of drives held out for the open-loop test."""
+    max_samples: int | None = 100_000
+    """Rows in each tree's bootstrap sample at most (scikit-learn's default draws as many
+    as there are training rows): below it nothing changes, above it the fit stops growing
+    with the steps (a million steps would take minutes, for no measurable accuracy)."""
 
-    def sklearn_params(self, seed: int) -> dict[str, Any]:
+    def sklearn_params(self, seed: int, rows: int | None = None) -> dict[str, Any]:
+        """The forest's parameters for ``rows`` training rows."""
+        cap = self.max_samples
         return {
             "n_estimators": self.n_estimators,
             "max_depth": self.max_depth,
@@ -45,6 +51,7 @@ class ForestConfig:
             "bootstrap": True,
             "criterion": "gini",
             "random_state": seed,
+            "max_samples": cap if cap is not None and rows is not None and rows > cap else None,
             "n_jobs": 1,
         }
 
@@ -62,10 +69,13 @@ def split_by_drive(drives: np.ndarray, test_size: float, seed: int) -> np.ndarra
     return np.array([d in test for d in drives])
 
 
-def fit_forest(x: np.ndarray, y: np.ndarray, cfg: ForestConfig, seed: int) -> Any:
+def fit_forest(x: np.ndarray, y: np.ndarray, cfg: ForestConfig, seed: int, threads: int = 1) -> Any:
+    """Fit on ``threads`` threads: each tree draws its own seed first, so the trees are
+    the same whatever the threads; the saved forest says ``n_jobs=1``."""
     from sklearn.ensemble import RandomForestClassifier
 
-    return RandomForestClassifier(**cfg.sklearn_params(seed)).fit(x, y)
+    params = cfg.sklearn_params(seed, len(x)) | {"n_jobs": max(1, threads)}
+    return RandomForestClassifier(**params).fit(x, y).set_params(n_jobs=1)
 
 
 def open_loop(y_true: np.ndarray, y_pred: np.ndarray, actions: Sequence[str]) -> dict[str, Any]:
@@ -139,8 +149,10 @@ def closed_loop(
     seed: int,
     workers: int,
     progress: Any = None,
+    chunk_map: Any = None,
 ) -> dict[str, Any]:
-    """The forest and the DQN on the same seeded episodes (:func:`recorder.evaluate`)."""
+    """The forest and the DQN on the same seeded episodes (:func:`recorder.evaluate`);
+    ``chunk_map`` runs the episode chunks elsewhere (Ray tasks)."""
     from functools import partial
 
     from recorder.evaluate import EvalConfig, evaluate_policy, summarise
@@ -149,8 +161,8 @@ def closed_loop(
         episodes=episodes, seed=seed, workers=workers, env_config=dict(env_config), env_id=env_id
     )
     factory = partial(ForestPolicy, str(forest_npz), str(model_zip), tuple(columns))
-    forest = summarise(evaluate_policy(factory, cfg, progress=progress))
-    dqn = summarise(evaluate_policy(str(model_zip), cfg, progress=progress))
+    forest = summarise(evaluate_policy(factory, cfg, progress=progress, chunk_map=chunk_map))
+    dqn = summarise(evaluate_policy(str(model_zip), cfg, progress=progress, chunk_map=chunk_map))
     keys = DRIVING_KEYS
     return {
         "episodes": episodes,

@@ -17,7 +17,7 @@ import hashlib
 import itertools
 import json
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -340,69 +340,99 @@ def _arrow_type(field_desc: Any) -> pa.DataType:
     }[field_desc.type]
 
 
+@dataclass
+class FilePart:
+    """What one input file holds, read and decoded, before the files are checked together."""
+
+    source: Source
+    model: bytes | None
+    spec: ScenarioSpec
+    steps: pa.Table
+    events: pa.Table
+    scene: pa.Table
+
+
+def read_file(path: Path, slices: int = 1, with_scene: bool = True) -> FilePart:
+    """Decode one drive file: a finished ``.mcap`` with rerun's reader (``slices`` time
+    ranges on threads when it is large), a ``.part`` with :mod:`recorder.reader`. Runs
+    anywhere the file is visible: in this process, or as a Ray task."""
+    path = Path(path)
+    meta, model, end = read_header(path)
+    spec = scenario_of(meta)
+    recovered = is_part(path)
+    if recovered:
+        raw = read_raw(path, topics=(STEP_TOPIC, EVENT_TOPIC, SCENE_TOPIC))
+        steps, events = (
+            _read_python(path, STEP_TOPIC, raw, spec),
+            _read_python(path, EVENT_TOPIC, raw, spec),
+        )
+        scene = _scene_python(path, raw)
+    else:
+        slices = slices if slices > 1 and _step_count(end) > SLICE_STEPS else 1
+        steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices, spec)
+        events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1, spec)
+        scene = _scene_rerun(path, slices) if with_scene else SCENE_SCHEMA.empty_table()
+    status = end.get("status", "complete") if end else "partial (recovered)"
+    n_drives = len(set(steps.column("drive").to_pylist())) if steps.num_rows else 0
+    source = Source(path, _sha256(path), steps.num_rows, n_drives, str(status), recovered, meta)
+    return FilePart(source, model, spec, steps, events, _attach_steps(scene, steps))
+
+
+FileMap = Callable[[Callable[[Path], FilePart], Sequence[Path]], Iterable[FilePart]]
+"""``map(read, paths)``: yields each file's part in path order (here, or as Ray tasks)."""
+
+
 def load(
     inputs: Sequence[str | Path],
     *,
     workers: int = 1,
     progress: Callable[[int], None] | None = None,
     with_scene: bool = True,
+    file_map: FileMap | None = None,
 ) -> Dataset:
-    """Read and check every drive file under ``inputs``; refuse mixed or damaged inputs."""
+    """Read and check every drive file under ``inputs``; refuse mixed or damaged inputs.
+
+    Files are read one at a time (``file_map`` None) or by ``file_map``, and checked
+    against the first as each arrives, so a mixed input fails before the rest is read."""
+    from functools import partial
+
     paths = find_drive_files(list(inputs))
     if not paths:
         raise FileNotFoundError("no drive files given")
+    read = partial(read_file, slices=workers, with_scene=with_scene)
+    parts = (file_map or map)(read, paths)
     step_tables, event_tables, scene_tables, sources, warnings = [], [], [], [], []
-    first: tuple[dict[str, str], bytes | None] | None = None
-    first_spec: ScenarioSpec | None = None
-    for path in paths:
-        meta, model, end = read_header(path)
+    first: FilePart | None = None
+    for path, part in zip(paths, parts, strict=True):
+        meta, spec = part.source.metadata, part.spec
         if first is None:
-            first = (meta, model)
-        elif meta["model_sha256"] != first[0]["model_sha256"]:
+            first = part
+        elif meta["model_sha256"] != first.source.metadata["model_sha256"]:
             raise DriveFileError(
                 f"{path} was recorded by model {meta['model_sha256'][:12]}, but "
-                f"{paths[0]} by {first[0]['model_sha256'][:12]}: analyze one model at a time"
+                f"{paths[0]} by {first.source.metadata['model_sha256'][:12]}: analyze one "
+                "model at a time"
             )
-        spec = scenario_of(meta)
-        if first_spec is None:
-            first_spec = spec
         for key, a, b in (
-            ("env id", spec.env_id, first_spec.env_id),
-            ("features", spec.feature_names, first_spec.feature_names),
-            ("actions", spec.actions, first_spec.actions),
-            ("env config", spec.env_config, first_spec.env_config),
+            ("env id", spec.env_id, first.spec.env_id),
+            ("features", spec.feature_names, first.spec.feature_names),
+            ("actions", spec.actions, first.spec.actions),
+            ("env config", spec.env_config, first.spec.env_config),
         ):
             if a != b:
                 raise DriveFileError(f"{path} differs from {paths[0]} in its {key}")
-        recovered = is_part(path)
-        if recovered:
-            raw = read_raw(path, topics=(STEP_TOPIC, EVENT_TOPIC, SCENE_TOPIC))
-            steps, events = (
-                _read_python(path, STEP_TOPIC, raw, spec),
-                _read_python(path, EVENT_TOPIC, raw, spec),
-            )
-            scene = _scene_python(path, raw)
-        else:
-            slices = workers if workers > 1 and _step_count(end) > SLICE_STEPS else 1
-            steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices, spec)
-            events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1, spec)
-            scene = _scene_rerun(path, slices) if with_scene else SCENE_SCHEMA.empty_table()
-        scene_tables.append(_attach_steps(scene, steps))
-        if recovered:
-            msg = f"{path}: recovered {steps.num_rows} steps from an unfinished recording"
+        if part.source.recovered:
+            msg = f"{path}: recovered {part.steps.num_rows} steps from an unfinished recording"
             log.warning(msg)
             warnings.append(msg)
-        status = end.get("status", "complete") if end else "partial (recovered)"
-        n_drives = len(set(steps.column("drive").to_pylist())) if steps.num_rows else 0
-        sources.append(
-            Source(path, _sha256(path), steps.num_rows, n_drives, str(status), recovered, meta)
-        )
-        step_tables.append(steps)
-        event_tables.append(events)
+        sources.append(part.source)
+        step_tables.append(part.steps)
+        event_tables.append(part.events)
+        scene_tables.append(part.scene)
         if progress:
-            progress(steps.num_rows)
-    assert first is not None and first_spec is not None
-    meta, model = first
+            progress(part.steps.num_rows)
+    assert first is not None
+    meta, model, first_spec = first.source.metadata, first.model, first.spec
     features, actions = first_spec.feature_names, first_spec.actions
     if model is None:
         raise DriveFileError(f"{paths[0]} carries no model attachment ({MODEL_ATTACHMENT})")
@@ -416,6 +446,7 @@ def load(
         if any(t.num_rows for t in step_tables)
         else None
     )
+    del step_tables
     if steps is None:
         raise DriveFileError("the inputs hold no recorded steps")
     missing = [
@@ -434,6 +465,7 @@ def load(
     scene = pa.concat_tables(scene_tables).sort_by(
         [("drive", "ascending"), ("step", "ascending"), ("vehicle", "ascending")]
     )
+    del scene_tables
     return Dataset(
         steps,
         features,

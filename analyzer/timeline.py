@@ -9,12 +9,17 @@ Entity paths come from the analysis' names (its manifest): ``features/<feature>`
 ``q/<Action>``, ``shap/<Action>`` (bars over the features), ``shap/chosen`` (the bars of
 the action taken). Colours are fixed for the paper's and highway-env's action names and
 generated for any others, and for any number of features.
+
+Timelines are a cache of the Parquet, outside the manifest's hashes: ``analyze`` writes
+the first few, and :func:`ensure_timeline` makes any other when it is first asked for.
 """
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
+import threading
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,9 +27,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from analyzer.artefacts import q_column, shap_column
+from analyzer.artefacts import AnalysisFolder, q_column, shap_column
 from analyzer.colors import ROLE_COLORS, action_colors, palette
 from recorder.ids import validate_id
+
+log = logging.getLogger(__name__)
 
 APP_ID = "shapdrive"
 
@@ -337,10 +344,12 @@ def write_all(
     folder: Path,
     analysis_id: str,
     specs: Sequence[Any] | None = None,
+    drives: Sequence[str] | None = None,
 ) -> list[Path]:
-    """A timeline for every drive, ``folder/<drive>.rrd``; ``specs`` (FeatureSpec) give
-    the units."""
-    drives = sorted(set(steps.column("drive").to_pylist()))
+    """A timeline for each of ``drives`` (default: every drive), ``folder/<drive>.rrd``;
+    ``specs`` (FeatureSpec) give the units."""
+    if drives is None:
+        drives = sorted(set(steps.column("drive").to_pylist()))
     units = [f.unit for f in specs] if specs is not None else None
     return [
         write_timeline(
@@ -355,3 +364,87 @@ def write_all(
         )
         for d in drives
     ]
+
+
+# -- on demand ---------------------------------------------------------------------------
+
+
+def make_timeline(folder: AnalysisFolder, drive: str, path: Path) -> Path:
+    """Write ``drive``'s timeline to ``path`` from the analysis' Parquet, reading only
+    that drive's rows (:class:`~analyzer.artefacts.UnknownDrive` if it has none)."""
+    steps, scene = folder.read_drive(drive)
+    m = folder.manifest
+    return write_timeline(
+        steps,
+        scene,
+        drive,
+        m.features,
+        m.actions,
+        path,
+        recording_id=f"{m.analysis_id}-{drive}",
+        units=[f.unit for f in m.feature_specs],
+    )
+
+
+def cache_dir(analysis_id: str) -> Path:
+    """Where timelines go when the analysis folder is not writable:
+    ``$XDG_CACHE_HOME/shapdrive/timelines/<analysis_id>`` (default ``~/.cache``)."""
+    root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(root) / "shapdrive" / "timelines" / validate_id(analysis_id, "analysis id")
+
+
+def writable(directory: Path) -> bool:
+    """Whether files can be created in ``directory`` (made if missing)."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=directory, prefix=".probe.", suffix=".part")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError:
+        return False
+    return True
+
+
+_locks: dict[tuple[Path, str], threading.Lock] = {}
+_locks_guard = threading.Lock()
+
+
+def _lock(folder: AnalysisFolder, drive: str) -> threading.Lock:
+    key = (folder.folder.resolve(), drive)
+    with _locks_guard:
+        return _locks.setdefault(key, threading.Lock())
+
+
+def find_timeline(folder: AnalysisFolder, drive: str) -> Path | None:
+    """``drive``'s timeline if one was made: in the analysis, else in :func:`cache_dir`."""
+    inside = folder.timeline(drive)  # checks the id and that the path stays inside
+    cached = cache_dir(folder.manifest.analysis_id) / inside.name
+    return next((p for p in (inside, cached) if p.is_file()), None)
+
+
+def ensure_timeline(folder: AnalysisFolder, drive: str, *, overwrite: bool = False) -> Path:
+    """The path of ``drive``'s timeline, made from the Parquet if it is missing (or
+    remade, with ``overwrite``).
+
+    It is written to ``timelines/<drive>.rrd`` in the analysis, or, if that folder is
+    not writable, to :func:`cache_dir`. Writes are atomic (a temporary file in the same
+    folder, then ``os.replace``), so concurrent processes each leave a complete file;
+    within a process, one lock per drive keeps two requests from both computing it.
+    Raises :class:`~analyzer.artefacts.UnknownDrive` for a drive the analysis lacks.
+    """
+    inside = folder.timeline(drive)
+    with _lock(folder, drive):
+        found = None if overwrite else find_timeline(folder, drive)
+        if found is not None:
+            return found
+        if writable(inside.parent):
+            path = inside
+        else:
+            path = cache_dir(folder.manifest.analysis_id) / inside.name
+            log.info(
+                "%s is not writable; writing the timeline of drive %s to the cache %s",
+                inside.parent,
+                drive,
+                path,
+            )
+        return make_timeline(folder, drive, path)

@@ -50,7 +50,7 @@ def make_analysis(model: Path, env: str | None, out: Path, drives: int) -> Path:
             inputs=(out / "drives",),
             out=out / "analysis",
             closed_loop_episodes=0,
-            timelines=False,
+            timelines="none",
         )
     )
 

@@ -165,12 +165,22 @@ def _atomic_write(path: Path, text: str) -> None:
 def cmd_record(args: argparse.Namespace) -> int:
     from recorder.record import RecordConfig, record
 
+    workers = args.workers
+    if workers is None:
+        workers = 1
+        if args.executor == "ray":
+            from recorder.cluster import cluster_cpus, connect
+
+            connect(args.ray_address)
+            workers = cluster_cpus()
     cfg = RecordConfig(
         model=Path(args.model),
         out=Path(args.out),
         drives=args.drives,
         seed=args.seed,
-        workers=args.workers,
+        workers=workers,
+        executor=args.executor,
+        ray_address=args.ray_address,
         epsilon=args.epsilon,
         name=args.name,
         overwrite=args.overwrite,
@@ -207,6 +217,23 @@ def cmd_drives(args: argparse.Namespace) -> int:
                 f"  {d.id:<24} {d.seed:>10} {d.steps:>5}  {d.outcome:<12} {d.episode_return:>7.3f}"
             )
     return 0
+
+
+def add_executor_args(p: argparse.ArgumentParser) -> None:
+    """``--executor local|ray`` and ``--ray-address``, shared by record and analyze."""
+    p.add_argument(
+        "--executor",
+        choices=("local", "ray"),
+        default="local",
+        help="local: processes and threads on this machine (default); ray: Ray tasks and "
+        "actors, on a local Ray or the cluster at --ray-address",
+    )
+    p.add_argument(
+        "--ray-address",
+        metavar="ADDR",
+        help="join this Ray cluster (HOST:PORT from `ray start --head`, or auto); "
+        "default: start a local Ray. Paths must be on storage every node sees",
+    )
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -286,7 +313,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--drives", type=int, default=40, help="drives to record (default 40)")
     p.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        help="sessions (files) recorded in parallel: worker processes, or Ray tasks "
+        "(default 1; with --executor ray, the cluster's CPUs)",
+    )
+    add_executor_args(p)
     p.add_argument(
         "--epsilon",
         type=float,

@@ -163,25 +163,42 @@ def _chunk_worker(args: tuple[PolicySpec, list[int], dict, str]) -> list[Episode
     return run_episodes(spec, seeds, config, env_id=env_id)
 
 
+ChunkMap = Callable[[Callable[[Any], Any], Sequence[Any], Callable[[Any], None]], Any]
+"""``chunk_map(fn, jobs, on_result)``: runs ``fn`` on every job elsewhere (Ray tasks),
+calling ``on_result`` as each finishes."""
+
+
 def evaluate_policy(
-    policy_spec: PolicySpec, cfg: EvalConfig, progress: Callable[[int], None] | None = None
+    policy_spec: PolicySpec,
+    cfg: EvalConfig,
+    progress: Callable[[int], None] | None = None,
+    chunk_map: ChunkMap | None = None,
 ) -> list[EpisodeStats]:
-    """All episodes of one policy, in seed order, on ``cfg.workers`` processes."""
+    """All episodes of one policy, in seed order, on ``cfg.workers`` processes, or as
+    ``chunk_map``'s tasks. An episode depends only on its seed, so the split does not
+    change the results."""
     seeds = episode_seeds(cfg.seed, cfg.episodes)
-    if cfg.workers <= 1 or cfg.episodes < 4:
+    if chunk_map is None and (cfg.workers <= 1 or cfg.episodes < 4):
         return run_episodes(policy_spec, seeds, cfg.env_config, progress, cfg.env_id)
-    n = cfg.workers
+    n = max(1, cfg.workers)
     chunks = [seeds[i::n] for i in range(n)]
     # Small chunks keep the bar moving; results are re-ordered by seed below.
     small = [c[j : j + 5] for c in chunks for j in range(0, len(c), 5)]
     results: dict[int, EpisodeStats] = {}
     jobs = [(policy_spec, c, dict(cfg.env_config), cfg.env_id) for c in small]
-    with ProcessPoolExecutor(n, mp_context=get_context("forkserver")) as pool:
-        for stats in pool.map(_chunk_worker, jobs):
-            for s in stats:
-                results[s.seed] = s
-            if progress:
-                progress(len(stats))
+
+    def take(stats: list[EpisodeStats]) -> None:
+        for s in stats:
+            results[s.seed] = s
+        if progress:
+            progress(len(stats))
+
+    if chunk_map is not None:
+        chunk_map(_chunk_worker, jobs, take)
+    else:
+        with ProcessPoolExecutor(n, mp_context=get_context("forkserver")) as pool:
+            for stats in pool.map(_chunk_worker, jobs):
+                take(stats)
     return [results[s] for s in seeds]
 
 

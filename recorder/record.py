@@ -5,7 +5,8 @@ Drive ``i`` of seed ``S`` is always the same drive: its env seed is
 workers. Worker ``k`` of ``K`` records drives ``k, k + K, ...`` into its own session file.
 
 Workers run behind :class:`Executor`, a ``map`` seam: the local process pool is the
-default, and a distributed engine can take its place by providing the same method.
+default, and Ray (:class:`recorder.cluster.RayExecutor`, ``--executor ray``) runs one task
+a session; the same ``--workers`` gives the same files, byte for byte.
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ from recorder.schema import SCHEMA_VERSION, q_field
 from recorder.seeding import episode_seeds
 
 log = logging.getLogger(__name__)
+
+EXECUTORS = ("local", "ray")
+"""Where sessions run: worker processes on this machine, or Ray tasks (:mod:`recorder.cluster`)."""
 
 DRIVE_GAP_NS = 1_000_000_000
 """Simulated time between two drives of a session on its log_time clock [ns]."""
@@ -57,6 +61,11 @@ class RecordConfig:
     flush_steps: int = 200
     """Steps per chunk at most; bounds what a SIGKILL can lose (about 0.7 s of recording)."""
     overwrite: bool = False
+    executor: str = "local"
+    """``local`` (worker processes here) or ``ray`` (one Ray task a session; the same
+    files, byte for byte)."""
+    ray_address: str | None = None
+    """The Ray cluster to join (``ray start --head`` prints it); None starts a local Ray."""
 
     def __post_init__(self) -> None:
         if self.drives < 1:
@@ -67,6 +76,10 @@ class RecordConfig:
             raise ValueError(f"--epsilon must be in [0, 1], got {self.epsilon}")
         if self.seed < 0:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
+        if self.executor not in EXECUTORS:
+            raise ValueError(f"--executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
+        if self.ray_address is not None and self.executor != "ray":
+            raise ValueError("--ray-address needs --executor ray")
         if self.name is not None:
             from recorder.ids import validate_id
 
@@ -491,6 +504,10 @@ def record(
     SIGINT and SIGTERM ask every session to end its drive and finish its file.
     """
     tasks = plan(cfg)
+    if executor is None and cfg.executor == "ray":
+        from recorder.cluster import RayExecutor
+
+        executor = RayExecutor(cfg.ray_address)
     executor = executor or LocalExecutor(cfg.workers)
 
     def _stop(signum: int, frame: Any) -> None:

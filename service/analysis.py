@@ -384,18 +384,16 @@ class Analysis:
         }
 
     def timeline(self, drive: str) -> Path:
-        """The drive's ``.rrd`` inside this analysis (the id is checked before any path is
-        formed, and the path must stay inside the folder)."""
+        """The drive's ``.rrd``, made from the Parquet if it is missing
+        (:func:`analyzer.timeline.ensure_timeline`: cached, written atomically). The id is
+        checked before any path is formed, and the path must stay inside the folder. This
+        blocks for as long as the timeline takes to write: call it from a thread."""
+        from analyzer.timeline import ensure_timeline
+
         validate_id(drive, "drive")
         if drive not in self.drive_rows:
             raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
-        path = self.store.timeline(drive)
-        if not path.is_file():
-            raise NotFound(
-                f"no timeline for drive {drive!r}; write it with "
-                f"`shapdrive timeline {self.folder} --drive {drive}`"
-            )
-        return path
+        return ensure_timeline(self.store, drive)
 
     def summary(self) -> dict[str, Any]:
         m = self.manifest

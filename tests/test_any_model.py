@@ -205,7 +205,7 @@ def sampled(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
         out=out,
         background="16",
         closed_loop_episodes=0,
-        timelines=False,
+        timelines="none",
         shap="groups",
         shap_tolerance=0.02,
     )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Path
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from recorder.ids import _ID
@@ -34,9 +35,10 @@ async def drive(analysis: AnalysisDep, drive_id: str = DriveId) -> Drive:
     responses={200: {"content": {"application/octet-stream": {}}}},
 )
 async def timeline(analysis: AnalysisDep, drive_id: str = DriveId) -> FileResponse:
-    """The drive's Rerun timeline: ``rerun http://127.0.0.1:8000/drives/<id>/timeline.rrd``."""
+    """The drive's Rerun timeline: ``rerun http://127.0.0.1:8000/drives/<id>/timeline.rrd``.
+    A drive without one gets it made from the analysis' Parquet first, and cached."""
     try:
-        path = analysis.timeline(drive_id)
+        path = await run_in_threadpool(analysis.timeline, drive_id)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
     return FileResponse(path, media_type="application/octet-stream", filename=f"{drive_id}.rrd")

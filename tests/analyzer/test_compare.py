@@ -24,7 +24,7 @@ def safe_gap_analysis(tmp_path_factory: pytest.TempPathFactory, safe_gap_model: 
             out=tmp / "analysis",
             background="40",
             closed_loop_episodes=2,
-            timelines=False,
+            timelines="none",
         )
     )
 

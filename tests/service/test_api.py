@@ -373,3 +373,53 @@ def test_timeline_rrd(client: TestClient, analysis_dir: Path, steps) -> None:
     assert r.content == (analysis_dir / "timelines" / f"{drive}.rrd").read_bytes()
     assert client.get("/drives/nope/timeline.rrd").status_code == 404
     assert client.get("/drives/..%2Fmanifest/timeline.rrd").status_code in (404, 422)
+
+
+def test_missing_timeline_is_made_on_demand(tmp_path: Path, analysis_dir: Path, steps) -> None:
+    import subprocess
+    import sys
+
+    folder = Path(shutil.copytree(analysis_dir, tmp_path / "analysis"))
+    drive = steps.drive.iloc[-1]  # beyond the first 10, which analyze wrote
+    path = folder / "timelines" / f"{drive}.rrd"
+    assert not path.exists()
+    with TestClient(create_app(Settings(analysis=folder, compute="inline"))) as c:
+        r = c.get(f"/drives/{drive}/timeline.rrd")
+        assert r.status_code == 200
+        assert r.content == path.read_bytes()  # made, cached, and served from the cache
+        assert c.get(f"/drives/{drive}/timeline.rrd").content == r.content
+        assert c.get("/drives/nope/timeline.rrd").status_code == 404
+        assert c.get("/drives/a%20b/timeline.rrd").status_code == 422
+    rerun = Path(sys.executable).with_name("rerun")
+    v = subprocess.run([str(rerun), "rrd", "verify", str(path)], capture_output=True, text=True)
+    assert v.returncode == 0, v.stderr
+
+
+def test_documented_timeline_commands_keep_the_analysis_servable(
+    tmp_path: Path, analysis_dir: Path, steps
+) -> None:
+    """#16.2: analyze, then `shapdrive timeline DIR` (and with --overwrite), then serve."""
+    from service.entry import main
+
+    folder = Path(shutil.copytree(analysis_dir, tmp_path / "analysis"))
+    assert main(["timeline", str(folder)]) == 0
+    assert main(["timeline", str(folder), "--overwrite"]) == 0
+    assert len(list((folder / "timelines").glob("*.rrd"))) == steps.drive.nunique()
+    with TestClient(create_app(Settings(analysis=folder, compute="inline"))) as c:
+        assert c.get("/healthz").status_code == 200
+        assert c.get(f"/drives/{steps.drive.iloc[-1]}/timeline.rrd").status_code == 200
+
+
+def test_timeline_hashes_of_older_manifests_are_ignored(tmp_path: Path, analysis_dir: Path) -> None:
+    """Older manifests hashed timelines/*.rrd; they are a cache now, so a rewritten or
+    missing one does not make the analysis 'altered'."""
+    folder = Path(shutil.copytree(analysis_dir, tmp_path / "analysis"))
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["artefacts"]["timelines/rewritten.rrd"] = "0" * 64
+    manifest["artefacts"]["timelines/gone.rrd"] = "1" * 64
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    (folder / "timelines" / "rewritten.rrd").write_bytes(b"not what was hashed")
+    Analysis(folder)  # verifies every hashed file
+    (folder / "steps.parquet").write_bytes(b"altered")  # a hashed file still counts
+    with pytest.raises(AnalysisError, match="altered"):
+        Analysis(folder)
