@@ -51,8 +51,9 @@ class AnalyzeConfig:
 
     inputs: tuple[Path, ...]
     """MCAP files or folders of one model's drives."""
-    out: Path
-    """The analysis folder to create."""
+    out: Path | str
+    """The analysis folder to create: a path, or a URI (``s3://...``; built locally and
+    uploaded, :mod:`recorder.storage`)."""
     background: str = "100"
     """``N`` (random sample), ``kmeans:K`` or ``reference:NAME=VALUE,...``; see
     :mod:`analyzer.background`. Not in the paper; 100 as in shap's examples."""
@@ -121,11 +122,15 @@ def timelines_policy(value: str | int) -> str | int:
 
 
 def analyze(cfg: AnalyzeConfig, progress: Progress | None = None) -> Path:
-    """Run the whole analysis; returns the analysis folder.
+    """Run the whole analysis; returns the analysis folder (the URI, for a URI ``out``).
 
     ``progress(stage, done, total)`` reports long stages: ``shap`` (states) and
     ``closed loop`` (episodes).
     """
+    from recorder.storage import is_uri
+
+    if is_uri(cfg.out):
+        return _analyze_to_uri(cfg, progress)  # type: ignore[return-value]
     out = Path(cfg.out)
     if out.exists() and not cfg.overwrite:
         raise FileExistsError(f"{out} exists; choose another --out or pass --overwrite")
@@ -146,6 +151,22 @@ def analyze(cfg: AnalyzeConfig, progress: Progress | None = None) -> Path:
     return out
 
 
+def _analyze_to_uri(cfg: AnalyzeConfig, progress: Progress | None) -> str:
+    """Build the folder on local disk, then upload it with ``manifest.json`` last, so an
+    interrupted upload leaves a folder every reader refuses as incomplete."""
+    from dataclasses import replace
+
+    from recorder import storage
+
+    uri = str(cfg.out)
+    if storage.exists(uri) and not cfg.overwrite:
+        raise FileExistsError(f"{uri} exists; choose another --out or pass --overwrite")
+    with tempfile.TemporaryDirectory(prefix="shapdrive-out-") as d:
+        local = analyze(replace(cfg, out=Path(d) / "analysis", overwrite=False), progress)
+        storage.upload_folder(local, uri, last=art.MANIFEST, replace=cfg.overwrite)
+    return uri
+
+
 def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
     timings: dict[str, float] = {}
     runner = None
@@ -153,6 +174,12 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
         from analyzer.cluster import RayRunner
 
         runner = RayRunner(cfg.ray_address)
+        if runner.nodes > 1 and cfg.closed_loop_episodes > 0 and _is_private(tmp):
+            raise ValueError(
+                f"the analysis is being built in {tmp.parent}, on this machine's temporary "
+                "disk, which the closed-loop tasks on the cluster's other nodes cannot read: "
+                "give --out a path every node sees (or --episodes 0)"
+            )
 
     def timed(name: str, fn: Callable[..., Any], *args: Any) -> Any:
         t0 = time.perf_counter()
@@ -174,6 +201,11 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
     timed("figures_s", write_figures, cfg, tmp, data, shap, sel, forest)
     manifest = build_manifest(cfg, tmp, aid, data, shap, sel, forest, closed, timings, tables)
     (tmp / art.MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+
+
+def _is_private(tmp: Path) -> bool:
+    """Whether ``tmp`` is the local build folder of a URI ``--out``."""
+    return tmp.parent.name.startswith("shapdrive-out-")
 
 
 # -- 1. ingest ---------------------------------------------------------------------------

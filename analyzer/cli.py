@@ -17,10 +17,14 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from analyzer.analyze import AnalyzeConfig, analyze
     from analyzer.distill import ForestConfig
     from analyzer.selection import SelectionRule
+    from recorder.storage import is_uri
+
+    def place(text: str) -> Path | str:
+        return text if is_uri(text) else Path(text)  # a Path would fold s3:// to s3:/
 
     cfg = AnalyzeConfig(
-        inputs=tuple(Path(p) for p in args.inputs),
-        out=Path(args.out),
+        inputs=tuple(place(p) for p in args.inputs),
+        out=place(args.out),
         background=args.background,
         seed=args.seed,
         selection=SelectionRule(min_share=args.select_share),

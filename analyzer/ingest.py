@@ -352,10 +352,19 @@ class FilePart:
     scene: pa.Table
 
 
-def read_file(path: Path, slices: int = 1, with_scene: bool = True) -> FilePart:
+def read_file(path: Path | str, slices: int = 1, with_scene: bool = True) -> FilePart:
     """Decode one drive file: a finished ``.mcap`` with rerun's reader (``slices`` time
     ranges on threads when it is large), a ``.part`` with :mod:`recorder.reader`. Runs
-    anywhere the file is visible: in this process, or as a Ray task."""
+    anywhere the file is visible: in this process, or as a Ray task. A URI is copied to
+    a local temporary file first, by whoever reads it."""
+    from recorder.storage import is_uri, local_copy
+
+    if is_uri(path):
+        from dataclasses import replace
+
+        with local_copy(str(path)) as local:
+            part = read_file(local, slices, with_scene)
+        return replace(part, source=replace(part.source, path=str(path)))  # type: ignore[arg-type]
     path = Path(path)
     meta, model, end = read_header(path)
     spec = scenario_of(meta)

@@ -781,7 +781,47 @@ def timeline_speed(f: Figures) -> list[Row]:
     )
 
 
+def scale(f: Figures) -> list[Row]:
+    local_10k = f.get("runs", "local_10000") or {}
+    local_100k = f.get("runs", "local_100000") or {}
+    ray_100k = f.get("runs", "ray_100000") or {}
+    return f.rows(
+        [
+            Row(
+                "analyze 1M recorded steps (replicated drives), local executor, 2 cores; "
+                "baseline: 10k steps",
+                f.get("analyze_1m_s"),
+                local_10k.get("seconds"),
+                goal=f.goal("analyze_1m_s", "<=", 300, on="measured"),
+                unit="s",
+            ),
+            Row(
+                "seconds a step at 1M vs at 10k",
+                f.get("per_step_1m_vs_10k"),
+                goal=f.goal("per_step_1m_vs_10k", "<=", 1.3, on="measured"),
+                baseline_label="10k steps, same run",
+            ),
+            Row(
+                "peak RSS of analyze and its children, largest of the local runs",
+                f.get("peak_rss_gb"),
+                goal=f.goal("peak_rss_gb", "<=", 4, on="measured"),
+                unit="GB",
+            ),
+            Row(
+                "Ray executor on this one node vs the local executor, 100k steps "
+                "(ratio = local s / Ray s: throughput)",
+                ray_100k.get("seconds"),
+                local_100k.get("seconds"),
+                f.get("ray_vs_local"),
+                f.goal("ray_vs_local", ">=", 0.8),
+                unit="s",
+            ),
+        ]
+    )
+
+
 HEADLINES: dict[str, Callable[[Figures], list[Row]]] = {
+    "scale": scale,
     "env_speed": env_speed,
     "record_speed": record_speed,
     "shap_speed": shap_speed,
@@ -810,6 +850,12 @@ def notes(name: str, d: dict[str, Any]) -> list[str]:
         out.append(f"File size: {d['bytes'] / 1e6:.1f} MB.")
     if name == "shap_speed" and "file_mb" in d:
         out.append(f"Ingested file: {d['file_mb']} MB.")
+    if name == "scale":
+        out.append(f"Inputs: {d.get('inputs')}.")
+        proj = d.get("projection") or {}
+        if proj:
+            by = ", ".join(f"{k} nodes {v} s" for k, v in proj["seconds_by_nodes"].items())
+            out.append(f"{proj['label'].capitalize()}, for {num(proj['steps'])} steps: {by}.")
     return out
 
 

@@ -173,9 +173,11 @@ def cmd_record(args: argparse.Namespace) -> int:
 
             connect(args.ray_address)
             workers = cluster_cpus()
+    from recorder.storage import is_uri
+
     cfg = RecordConfig(
         model=Path(args.model),
-        out=Path(args.out),
+        out=args.out if is_uri(args.out) else Path(args.out),
         drives=args.drives,
         seed=args.seed,
         workers=workers,

@@ -224,9 +224,15 @@ def read_session(path: str | Path) -> SessionSummary:
 
 
 def find_drive_files(inputs: list[str | Path]) -> list[Path]:
-    """MCAP files (and ``.part`` files) named directly or inside the given folders, sorted."""
+    """MCAP files (and ``.part`` files) named directly or inside the given folders, sorted;
+    a URI (``s3://...``, :mod:`recorder.storage`) stays a URI string."""
+    from recorder.storage import is_uri, list_drive_files
+
     out: list[Path] = []
     for item in inputs:
+        if is_uri(item):
+            out.extend(list_drive_files(str(item)))  # type: ignore[arg-type]
+            continue
         p = Path(item)
         if p.is_dir():
             found = sorted([*p.glob("*.mcap"), *p.glob("*.mcap" + PART_SUFFIX)])

@@ -40,8 +40,9 @@ class RecordConfig:
 
     model: Path
     """SB3 DQN zip: written by ``shapdrive train``, or any SB3 DQN with an MlpPolicy."""
-    out: Path
-    """Output folder; one ``<session>.mcap`` per worker."""
+    out: Path | str
+    """Output folder; one ``<session>.mcap`` per worker. A URI (``s3://...``): each session
+    is written to a local temporary file and uploaded when finished."""
     drives: int = 40
     """Episodes to record."""
     seed: int = 0
@@ -98,11 +99,14 @@ class SessionTask:
     epsilon: float
     flush_steps: int
     env_id: str = "car-following-v0"
+    upload: str | None = None
+    """Where the finished file goes (a URI); ``path`` is then only its name, written in a
+    temporary folder of whichever machine runs the session."""
 
 
 @dataclass(frozen=True)
 class SessionResult:
-    path: Path
+    path: Path | str
     drives: int
     steps: int
     status: str
@@ -333,8 +337,12 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     inputs, outputs = math.prod(spec.observation["shape"]), len(spec.actions)
     check_sizes(model.qnet.sizes, inputs, outputs, f"env {env_id}", cfg.model)
     env_config = {k: spec.env_config[k] for k in sorted(spec.env_config)}
-    out = Path(cfg.out)
-    _check_writable(out)
+    from recorder import storage
+
+    uri = str(cfg.out).rstrip("/") if storage.is_uri(cfg.out) else None
+    out = Path("." if uri else cfg.out)
+    if uri is None:
+        _check_writable(out)
     sha8 = model.sha256[:8]
     seeds = episode_seeds(cfg.seed, cfg.drives)
     stem = cfg.name or f"{sha8}-s{cfg.seed}"
@@ -343,8 +351,9 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
         idx = tuple(range(k, cfg.drives, cfg.workers))
         session = stem if cfg.workers == 1 else f"{stem}-w{k}"
         path = out / f"{session}.mcap"
-        for p in (path, path.with_name(path.name + ".part")):
-            if p.exists() and not cfg.overwrite:
+        upload = f"{uri}/{path.name}" if uri else None
+        for p in (upload,) if upload else (path, path.with_name(path.name + ".part")):
+            if (storage.exists(p) if upload else p.exists()) and not cfg.overwrite:  # type: ignore[union-attr]
                 raise FileExistsError(
                     f"{p} exists; choose another --out or --name, or pass --overwrite"
                 )
@@ -360,6 +369,7 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
                 epsilon=cfg.epsilon,
                 flush_steps=cfg.flush_steps,
                 env_id=env_id,
+                upload=upload,
             )
         )
     return tasks
@@ -379,7 +389,24 @@ def _check_writable(out: Path) -> None:
 
 
 def record_session(task: SessionTask) -> SessionResult:
-    """Record one session's drives into ``task.path``; runs in a worker process."""
+    """Record one session's drives into ``task.path`` (or upload them to ``task.upload``);
+    runs in a worker process or a Ray task."""
+    if task.upload is None:
+        return _record_session(task)
+    import shutil
+    import tempfile
+    from dataclasses import replace
+
+    from recorder.storage import upload_file
+
+    local = Path(tempfile.mkdtemp(prefix="shapdrive-rec-")) / Path(task.path).name
+    result = _record_session(replace(task, path=local))
+    upload_file(local, task.upload)
+    shutil.rmtree(local.parent, ignore_errors=True)
+    return replace(result, path=task.upload)
+
+
+def _record_session(task: SessionTask) -> SessionResult:
     import numpy as np
     import torch
 

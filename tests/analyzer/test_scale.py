@@ -1,0 +1,139 @@
+"""Analyses past one table's worth of steps: Parquet dataset folders that pandas, Polars
+and DuckDB read as one table; SHAP whose memory does not grow with the steps; figures on
+a seeded sample; the forest's bootstrap cap."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from analyzer import analyze as an
+from analyzer import artefacts as art
+from analyzer.analyze import AnalyzeConfig, analyze
+
+ROOT = Path(__file__).resolve().parents[2]
+SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
+
+
+def config(out: Path, **kw) -> AnalyzeConfig:
+    base = {
+        "inputs": (SAMPLE,),
+        "out": out,
+        "closed_loop_episodes": 0,
+        "background": "30",
+        "timelines": "none",
+    }
+    return AnalyzeConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def whole(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return analyze(config(tmp_path_factory.mktemp("whole") / "a"))
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The same analysis with small row groups and parts, and small SHAP batches."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(art, "ROW_GROUP_ROWS", 128)
+        mp.setattr(art, "PART_ROWS", 512)
+        mp.setattr(an, "BATCH_STEPS", 100)
+        return analyze(config(tmp_path_factory.mktemp("split") / "a"))
+
+
+def test_many_steps_are_a_dataset_folder(whole: Path, split: Path) -> None:
+    m = json.loads((split / "manifest.json").read_text())
+    assert m["tables"]["steps"] == "steps/" and m["tables"]["interactions"] == "interactions/"
+    assert not (split / "steps.parquet").exists()
+    parts = sorted(p.name for p in (split / "steps").iterdir())
+    assert parts == [art.part_name(i) for i in range(len(parts))] and len(parts) == 4  # 1564 rows
+    assert all(pq.ParquetFile(split / "steps" / p).metadata.num_rows <= 512 for p in parts)
+    assert json.loads((whole / "manifest.json").read_text())["tables"]["steps"] == "steps.parquet"
+    # the split analysis holds the same values as the whole one
+    a = pq.read_table(whole / "steps.parquet")
+    b = pq.read_table(split / "steps")
+    assert a.equals(b)
+
+
+def test_pandas_polars_duckdb_read_the_folder_as_one_table(whole: Path, split: Path) -> None:
+    import duckdb
+    import pandas as pd
+    import polars as pl
+
+    expected = pd.read_parquet(whole / "steps.parquet")
+    via_pandas = pd.read_parquet(split / "steps")
+    via_polars = pl.read_parquet(split / "steps" / "*.parquet").to_pandas()
+    via_duckdb = duckdb.sql(f"SELECT * FROM read_parquet('{split / 'steps'}/*.parquet')").df()
+    for got in (via_pandas, via_polars, via_duckdb):
+        got = got.sort_values(["drive", "step"]).reset_index(drop=True)
+        assert list(got.columns) == list(expected.columns)
+        np.testing.assert_array_equal(
+            got["shap_Faster_d"].to_numpy(), expected["shap_Faster_d"].to_numpy()
+        )
+        assert (got["drive"].to_numpy() == expected["drive"].to_numpy()).all()
+
+
+def test_the_service_reads_a_split_analysis(split: Path) -> None:
+    from service.analysis import Analysis
+
+    folder = art.AnalysisFolder(split)
+    folder.verify()  # every part is hashed
+    m = json.loads((split / "manifest.json").read_text())
+    assert any(k.startswith("steps/part-") for k in m["artefacts"])
+    drive = folder.drives()[3]
+    steps, _ = folder.read_drive(drive)
+    assert steps.num_rows > 0 and set(steps.column("drive").to_pylist()) == {drive}
+    served = Analysis(split)  # verifies the hashes, loads the steps through the folder
+    assert served.features == folder.manifest.features
+
+
+def test_shap_memory_does_not_grow_with_the_steps(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Peak numpy memory of the SHAP stage at 4x the steps, in batches of 100 with a figure
+    sample of 100: what it holds is per batch, not per step (the (n, A, M, M)
+    interactions alone would be 4x)."""
+    import tempfile
+
+    monkeypatch.setattr(an, "BATCH_STEPS", 100)
+    monkeypatch.setattr(an, "FIGURE_STEPS", 100)
+    cfg = config(Path("unused"))
+    with tempfile.TemporaryDirectory() as d:
+        data = an.ingest_stage(cfg, Path(d))
+
+    def peak(n: int) -> int:
+        ds = dataclasses.replace(data.ds, steps=data.ds.steps.slice(0, n))
+        sub = an.Ingested(ds, data.model_path, data.qnet, data.x[:n], data.q[:n], 0.0)
+        with tempfile.TemporaryDirectory() as d:
+            an.shap_stage(cfg, sub, None, Path(d))  # warm: kernels compiled, plans cached
+            tracemalloc.start()
+            tracemalloc.reset_peak()
+            an.shap_stage(cfg, sub, None, Path(tempfile.mkdtemp(dir=d)))
+            size = tracemalloc.get_traced_memory()[1]
+            tracemalloc.stop()
+        return size
+
+    small, big = peak(390), peak(1560)
+    inter_bytes = (1560 - 390) * 3 * 25 * 8  # what holding the interactions would add
+    assert big - small < 0.25 * inter_bytes, (small, big)
+
+
+def test_figures_draw_a_seeded_sample() -> None:
+    a, b = an.figure_sample(10 * an.FIGURE_STEPS, 0), an.figure_sample(10 * an.FIGURE_STEPS, 0)
+    assert len(a) == an.FIGURE_STEPS and (a == b).all() and (np.diff(a) > 0).all()
+    assert not (an.figure_sample(10 * an.FIGURE_STEPS, 1) == a).all()
+    assert (an.figure_sample(50, 0) == np.arange(50)).all()
+
+
+def test_the_forest_bootstrap_is_capped_only_beyond_its_size() -> None:
+    from analyzer.distill import ForestConfig
+
+    f = ForestConfig(max_samples=1000)
+    assert f.sklearn_params(0, 999)["max_samples"] is None  # sklearn's default: all rows
+    assert f.sklearn_params(0, 1000)["max_samples"] is None
+    assert f.sklearn_params(0, 5000)["max_samples"] == 1000
+    assert ForestConfig(max_samples=None).sklearn_params(0, 10**7)["max_samples"] is None
