@@ -42,6 +42,7 @@ def connect(address: str | None = None) -> dict[str, float]:
         if address is None:
             kw["num_cpus"] = os.cpu_count() or 1
         else:
+            _probe(address)
             kw["address"] = address
         try:
             ray.init(**kw)
@@ -52,6 +53,25 @@ def connect(address: str | None = None) -> dict[str, float]:
                 "or leave --ray-address out for a local Ray"
             ) from None
     return dict(ray.cluster_resources())
+
+
+def _probe(address: str, timeout: float = 3.0) -> None:
+    """Fail in seconds, not minutes, when nothing listens at ``HOST:PORT`` (Ray itself
+    retries its connection for about two minutes). ``auto`` and ``ray://`` are left to
+    Ray."""
+    import socket
+
+    host, sep, port = address.rpartition(":")
+    if address == "auto" or "://" in address or not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise ConnectionError(
+            f"no Ray cluster answers at --ray-address {address} ({e.strerror or e}). Start "
+            "one with `ray start --head --port 6379` (and `ray start --address HEAD:6379` on "
+            "the other nodes), or leave --ray-address out for a local Ray"
+        ) from None
 
 
 def cluster_cpus() -> int:

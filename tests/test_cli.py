@@ -41,3 +41,28 @@ def test_console_script() -> None:
 def test_bad_policy_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["evaluate", "--policy", "nonsense", "--episodes", "1"]) == 2
     assert "unknown policy 'nonsense'" in capsys.readouterr().err
+
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("command", ["record", "analyze"])
+def test_executor_flags_are_checked_before_any_work(
+    command: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A Ray address nobody answers fails in seconds with what to do, and writes nothing;
+    an address without ``--executor ray`` is refused."""
+    args = (
+        ["record", "--model", str(ROOT / "data/models/dqn_paper.zip"), "--drives", "1"]
+        if command == "record"
+        else ["analyze", str(ROOT / "data/drives/sample.mcap"), "--episodes", "0"]
+    )
+    out = tmp_path / "out"
+    assert (
+        main([*args, "--out", str(out), "--executor", "ray", "--ray-address", "127.0.0.1:1"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert "no Ray cluster answers at --ray-address 127.0.0.1:1" in err and "ray start" in err
+    assert not out.exists() or not any(out.iterdir())
+    assert main([*args, "--out", str(out), "--ray-address", "127.0.0.1:1"]) == 2
+    assert "--ray-address needs --executor ray" in capsys.readouterr().err
