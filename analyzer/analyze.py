@@ -35,6 +35,7 @@ import pyarrow as pa
 
 from analyzer import artefacts as art
 from analyzer.distill import ForestConfig
+from analyzer.faithfulness import FaithfulnessConfig
 from analyzer.selection import SelectionRule
 
 log = logging.getLogger(__name__)
@@ -85,6 +86,8 @@ class AnalyzeConfig:
     """Sampling stops once the largest standard error is this share of the range of Q."""
     shap_max_rounds: int = 64
     """The cap on sampling rounds a state (each ``2 B (M - 1)`` network evaluations)."""
+    faithfulness: FaithfulnessConfig = field(default_factory=FaithfulnessConfig)
+    """Deletion/insertion AOPC, AIM, AUM, PGI, PGU (:mod:`analyzer.faithfulness`)."""
     executor: str = "local"
     """``local`` (threads and processes here) or ``ray`` (:mod:`analyzer.cluster`); the
     same bytes either way."""
@@ -107,6 +110,7 @@ class AnalyzeConfig:
             "selection": asdict(self.selection),
             "forest": asdict(self.forest),
             "episodes": self.closed_loop_episodes,
+            "faithfulness": asdict(self.faithfulness),
         }
 
 
@@ -192,6 +196,7 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
     sel = selection_stage(cfg, data, shap)
     forest = timed("distill_s", distill_stage, cfg, data, sel, tmp)
     closed = timed("closed_loop_s", closed_loop_stage, cfg, data, sel, tmp, progress, runner)
+    faith = timed("faithfulness_s", faithfulness_stage, cfg, data, shap, forest, tmp, progress)
     tables = timed("write_s", write_tables, tmp, data, shap, sel, forest, closed)
     aid = art.analysis_id(
         data.ds.model_sha256, [s.sha256 for s in data.ds.sources], cfg.id_settings()
@@ -200,6 +205,7 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
         timed("timelines_s", write_timelines, cfg, tmp, data, tables, aid)
     timed("figures_s", write_figures, cfg, tmp, data, shap, sel, forest)
     manifest = build_manifest(cfg, tmp, aid, data, shap, sel, forest, closed, timings, tables)
+    manifest["faithfulness"] = {k: v for k, v in faith.items() if k != "curves"}
     (tmp / art.MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
 
 
@@ -769,6 +775,7 @@ class Distilled:
     pred: np.ndarray  # (n,) the forest's action index for every step
     test: np.ndarray  # (n,) bool: held-out drives
     open_loop: dict[str, Any]
+    importance_all: np.ndarray  # (M,) the all-feature forest's impurity importance
 
     def manifest(self, cfg: AnalyzeConfig, data: Ingested, sel: Selected) -> dict[str, Any]:
         return {
@@ -808,7 +815,7 @@ def distill_stage(cfg: AnalyzeConfig, data: Ingested, sel: Selected, tmp: Path) 
     }
     save_skops(rf, tmp / art.SURROGATE)
     flat.save_npz(tmp / art.SURROGATE_TREES)
-    return Distilled(rf, flat, pred, test, fidelity)
+    return Distilled(rf, flat, pred, test, fidelity, np.asarray(rf_all.feature_importances_))
 
 
 # -- 5. closed loop ----------------------------------------------------------------------
@@ -854,6 +861,126 @@ def fidelity_of(forest: Distilled, closed: dict[str, Any] | None) -> dict[str, A
     if closed is not None:
         out["closed_loop"] = closed
     return out
+
+
+# -- 5b. faithfulness -------------------------------------------------------------------
+
+
+FAITH_BLOCK = 32
+"""Steps whose coalitions go through the network in one call (about 275k rows for the
+paper's network)."""
+
+
+def faithfulness_stage(
+    cfg: AnalyzeConfig,
+    data: Ingested,
+    shap: Shap,
+    forest: Distilled,
+    tmp: Path,
+    progress: Progress | None,
+) -> dict[str, Any]:
+    """Deletion and insertion AOPC for SHAP's order, random orders and the forest's
+    importance order, and AIM, AUM, PGI, PGU (:mod:`analyzer.faithfulness`), on every
+    step up to ``max_steps`` (a seeded sample beyond); ``faithfulness.parquet`` and
+    ``.json``, and Fig. 7."""
+    from analyzer import faithfulness as fm
+    from analyzer import figures
+
+    fc = cfg.faithfulness
+    n_all = len(data.x)
+    pool = shap.sample  # the steps whose phi the SHAP stage kept (all, up to FIGURE_STEPS)
+    rng = np.random.default_rng([cfg.seed, 29])
+    pick = np.arange(len(pool))
+    if len(pool) > fc.max_steps:
+        pick = np.sort(rng.choice(len(pool), fc.max_steps, replace=False))
+    steps = pool[pick]
+    m = len(data.features)
+    bg = shap.background
+    weights = np.asarray(bg.weights if bg.weights is not None else np.ones(len(bg.states)))
+    std = data.x.std(axis=0)
+
+    q = fm.mlp(data.qnet.linears())
+    forest_order = fm.order_by(forest.importance_all)
+    table = data.ds.steps
+    rows: dict[str, list[Any]] = {
+        k: []
+        for k in (
+            "drive",
+            "step",
+            "action",
+            *(f"{kind}_aopc_{o}" for kind in ("deletion", "insertion") for o in fm.ORDERS),
+            "aim",
+            "aum",
+            "pgi",
+            "pgu",
+        )
+    }
+    sums = {o: {"deletion": np.zeros(m + 1), "insertion": np.zeros(m + 1)} for o in fm.ORDERS}
+    drives, step_ids = table.column("drive"), table.column("step")
+    for start in range(0, len(steps), FAITH_BLOCK):
+        idx = steps[start : start + FAITH_BLOCK]
+        acts = [int(np.argmax(data.q[s])) for s in idx]
+        phis = np.stack([shap.values[r, a] for r, a in zip(pick[start:], acts, strict=False)])
+        orders = [
+            {
+                "shap": fm.order_by(np.abs(phi)),
+                "random": [rng.permutation(m) for _ in range(fc.random_orders)],
+                "forest": forest_order,
+            }
+            for phi in phis
+        ]
+        results = fm.block_faithfulness(
+            q, data.x[idx], phis, acts, orders, bg.states, weights, std, fc, rng
+        )
+        for step, a, r in zip(idx, acts, results, strict=True):
+            rows["drive"].append(drives[int(step)].as_py())
+            rows["step"].append(int(step_ids[int(step)].as_py()))
+            rows["action"].append(data.actions[a])
+            for o in fm.ORDERS:
+                for kind in ("deletion", "insertion"):
+                    rows[f"{kind}_aopc_{o}"].append(r.aopc(kind, o))
+                sums[o]["deletion"] += r.deletion[o][0] - r.deletion[o]
+                sums[o]["insertion"] += r.insertion[o] - r.insertion[o][0]
+            for k, v in (("aim", r.aim), ("aum", r.aum), ("pgi", r.pgi), ("pgu", r.pgu)):
+                rows[k].append(v)
+        if progress:
+            progress("faithfulness", min(start + FAITH_BLOCK, len(steps)), len(steps))
+    n = len(steps)
+    _write_parquet(pa.table(rows), tmp / art.FAITHFULNESS)
+    curves = {
+        o: {kind: (sums[o][kind] / max(n, 1)).tolist() for kind in ("deletion", "insertion")}
+        for o in fm.ORDERS
+    }
+    summary = {
+        "steps_evaluated": n,
+        "steps_total": n_all,
+        "sampled": n < n_all,
+        "selection": "every step"
+        if n == n_all
+        else f"a seeded sample of {n} steps (seed {cfg.seed}) of the {n_all}",
+        "settings": asdict(fc) | {"k": max(0, min(fc.top_k, m // 2))},
+        "value_function": "v_a(S) = sum_b w_b Q_a(x_S, z_b) over the SHAP background "
+        f"({len(bg.states)} rows), as for the SHAP values",
+        "action": "the DQN's argmax action at each step",
+        "forest_order": [data.features[j] for j in forest_order],
+        "means": {
+            k: fm.mean_se(np.asarray(v, dtype=np.float64))
+            for k, v in rows.items()
+            if k not in ("drive", "step", "action")
+        },
+        "curves": curves,
+        "how_to_read": fm.HOW_TO_READ,
+    }
+    (tmp / art.FAITHFULNESS_SUMMARY).write_text(
+        json.dumps(summary, indent=2, sort_keys=True) + "\n"
+    )
+    figdir = tmp / art.FIGURES
+    figdir.mkdir(exist_ok=True)
+    if n:
+        figures.fig7_faithfulness(
+            curves, figdir / "fig7_faithfulness.png", f"mean over {n} steps of {n_all}"
+        )
+    return summary
 
 
 # -- 6. artefacts ------------------------------------------------------------------------
@@ -1037,7 +1164,7 @@ def write_figures(
     from analyzer import figures
 
     figdir = tmp / art.FIGURES
-    figdir.mkdir()
+    figdir.mkdir(exist_ok=True)
     features, actions = data.features, data.actions
     x = data.x[shap.sample]  # the steps the figures draw (all, up to FIGURE_STEPS)
     phi = {a: shap.values[:, k, :] for k, a in enumerate(actions)}

@@ -584,3 +584,38 @@ def fig6_tree(
         plt.close(fig)
         raise
     return _save_atomic(fig, path)
+
+
+FAITH_STYLES = {
+    "shap": ("SHAP order (|phi|)", "#1f77b4", "-"),
+    "forest": ("forest importance order", "#2ca02c", "--"),
+    "random": ("random order", "#7f7f7f", ":"),
+}
+
+
+def fig7_faithfulness(
+    curves: Mapping[str, Mapping[str, Sequence[float]]], path: Path, action_note: str = ""
+) -> Path:
+    """Fig. 7 (not in the paper): deletion and insertion curves. Left: the mean drop of
+    the chosen action's value, D_0 - D_k, as the first k features of an order are removed
+    (a faithful order drops fastest); right: the mean gain I_k - I_0 as they are put back
+    (a faithful order gains fastest). The area under each is its AOPC."""
+    path = _check_png(path)
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    for ax, kind, title in (
+        (axes[0], "deletion", "Deletion: $D_0 - D_k$"),
+        (axes[1], "insertion", "Insertion: $I_k - I_0$"),
+    ):
+        for name, c in curves.items():
+            label, color, ls = FAITH_STYLES.get(name, (name, None, "-"))
+            y = np.asarray(c[kind], dtype=np.float64)
+            ax.plot(np.arange(len(y)), y, ls, color=color, marker="o", ms=3, label=label)
+        ax.set_xlabel("k: features removed" if kind == "deletion" else "k: features kept")
+        ax.set_ylabel("change in Q of the DQN's action")
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+    axes[1].legend(loc="lower right", fontsize=8)
+    if action_note:
+        fig.suptitle(action_note, fontsize=9)
+    return _save_atomic(fig, path)
