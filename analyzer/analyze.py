@@ -37,6 +37,7 @@ from analyzer import artefacts as art
 from analyzer.distill import ForestConfig
 from analyzer.faithfulness import FaithfulnessConfig
 from analyzer.selection import SelectionRule
+from analyzer.viper import ViperConfig
 
 log = logging.getLogger(__name__)
 
@@ -86,6 +87,8 @@ class AnalyzeConfig:
     """Sampling stops once the largest standard error is this share of the range of Q."""
     shap_max_rounds: int = 64
     """The cap on sampling rounds a state (each ``2 B (M - 1)`` network evaluations)."""
+    viper: ViperConfig = field(default_factory=ViperConfig)
+    """One decision tree by Q-DAgger (:mod:`analyzer.viper`); wherever the closed loop runs."""
     faithfulness: FaithfulnessConfig = field(default_factory=FaithfulnessConfig)
     """Deletion/insertion AOPC, AIM, AUM, PGI, PGU (:mod:`analyzer.faithfulness`)."""
     executor: str = "local"
@@ -111,6 +114,7 @@ class AnalyzeConfig:
             "forest": asdict(self.forest),
             "episodes": self.closed_loop_episodes,
             "faithfulness": asdict(self.faithfulness),
+            "viper": asdict(self.viper) if self.closed_loop_episodes > 0 else None,
         }
 
 
@@ -197,6 +201,9 @@ def _run(cfg: AnalyzeConfig, tmp: Path, progress: Progress | None) -> None:
     forest = timed("distill_s", distill_stage, cfg, data, sel, tmp)
     closed = timed("closed_loop_s", closed_loop_stage, cfg, data, sel, tmp, progress, runner)
     faith = timed("faithfulness_s", faithfulness_stage, cfg, data, shap, forest, tmp, progress)
+    viper = timed("viper_s", viper_stage, cfg, data, sel, forest, closed, tmp, progress, runner)
+    if viper is not None:
+        closed = {**closed, "viper": viper} if closed else None
     tables = timed("write_s", write_tables, tmp, data, shap, sel, forest, closed)
     aid = art.analysis_id(
         data.ds.model_sha256, [s.sha256 for s in data.ds.sources], cfg.id_settings()
@@ -859,8 +866,129 @@ def closed_loop_stage(
 def fidelity_of(forest: Distilled, closed: dict[str, Any] | None) -> dict[str, Any]:
     out: dict[str, Any] = {"open_loop": forest.open_loop}
     if closed is not None:
+        closed = dict(closed)
+        viper = closed.pop("viper", None)
         out["closed_loop"] = closed
+        if viper is not None:
+            out["viper"] = viper
     return out
+
+
+# -- 5c. VIPER ---------------------------------------------------------------------------
+
+
+def viper_stage(
+    cfg: AnalyzeConfig,
+    data: Ingested,
+    sel: Selected,
+    forest: Distilled,
+    closed: dict[str, Any] | None,
+    tmp: Path,
+    progress: Progress | None,
+    runner: Any = None,
+) -> dict[str, Any] | None:
+    """The VIPER tree (:mod:`analyzer.viper`), saved as ``surrogate_viper.skops`` and
+    flattened, with its open-loop accuracy on the held-out drives and its closed loop
+    beside the DQN's, the forest's and a plain tree's of the same depth (fitted on the
+    recorded steps without DAgger), on the analysis' seeded episodes."""
+    from functools import partial
+
+    from analyzer import viper as vp
+    from analyzer.distill import DRIVING_KEYS, ForestPolicy, open_loop
+    from analyzer.forest import save_tree_skops
+    from recorder.evaluate import EvalConfig, evaluate_policy, summarise
+
+    vc = cfg.viper
+    if not vc.enabled or closed is None:
+        return None
+    features, actions = sel.features, data.actions
+    steps = data.ds.steps
+    y = steps.column("action").to_numpy().astype(np.int64)
+    test = forest.test
+
+    def on_iteration(done: int, total: int) -> None:
+        if progress:
+            progress("viper", done, total)
+
+    tree, info = vp.extract(
+        data.qnet,
+        data.ds.spec.env_id,
+        data.ds.env_config,
+        sel.idx,
+        features,
+        actions,
+        vc,
+        cfg.seed,
+        on_iteration,
+        recorded=data.x[~test] if vc.start_from_recorded else None,
+    )
+    flat = vp.flatten(tree, features, actions)
+    save_tree_skops(tree, tmp / art.SURROGATE_VIPER)
+    flat.save_npz(tmp / art.SURROGATE_VIPER_TREE)
+    xs = data.x[:, sel.idx]
+    pred = np.asarray(flat.classes)[flat.predict(xs)]
+    plain = vp.fit_tree(xs[~test], y[~test], None, features, vc.max_depth, cfg.seed)
+    plain_flat = vp.flatten(plain, features, actions)
+    plain_npz = tmp / ".plain_tree.npz"
+    plain_flat.save_npz(plain_npz)
+    ev = EvalConfig(
+        episodes=cfg.closed_loop_episodes,
+        seed=cfg.seed,
+        workers=cfg.workers,
+        env_config=dict(data.ds.env_config),
+        env_id=data.ds.spec.env_id,
+    )
+    chunk_map = runner.chunk_map if runner else None
+
+    def drive(npz: Path) -> dict[str, Any]:
+        factory = partial(ForestPolicy, str(npz), str(data.model_path), tuple(sel.idx))
+        s = summarise(evaluate_policy(factory, ev, chunk_map=chunk_map))
+        return {k: s[k] for k in DRIVING_KEYS}
+
+    viper_drive = drive(tmp / art.SURROGATE_VIPER_TREE)
+    plain_drive = drive(plain_npz)
+    plain_npz.unlink()
+    plain_pred = np.asarray(plain_flat.classes)[plain_flat.predict(xs)]
+    dqn, rf = closed["dqn"], closed["surrogate"]
+
+    def within(a: float | None, b: float | None, rel: float) -> bool:
+        return a is not None and b is not None and abs(a - b) <= rel * max(abs(b), 1e-12)
+
+    goal = {
+        "depth_at_most_6": int(tree.get_depth()) <= 6,
+        "collision_rate_within_1_point": abs(viper_drive["collision_rate"] - dqn["collision_rate"])
+        <= 0.01 + 1e-12,
+        "mean_return_within_2_percent": within(
+            viper_drive["mean_return"], dqn["mean_return"], 0.02
+        ),
+        "agreement_at_least_95_percent": (viper_drive["agreement"] or 0.0) >= 0.95,
+    }
+    goal["met"] = all(goal.values())
+    return {
+        "depth": int(tree.get_depth()),
+        "leaves": int(tree.get_n_leaves()),
+        "features": list(features),
+        "files": [art.SURROGATE_VIPER, art.SURROGATE_VIPER_TREE],
+        **info,
+        "open_loop": open_loop(y[test], pred[test], actions),
+        "closed_loop": {
+            "episodes": cfg.closed_loop_episodes,
+            "seed": cfg.seed,
+            "viper": viper_drive,
+            "plain_tree": plain_drive,
+            "dqn": dqn,
+            "forest": rf,
+        },
+        "plain_tree": {
+            "description": f"a DecisionTreeClassifier of depth {vc.max_depth} fitted on the "
+            "recorded training drives, unweighted, without DAgger",
+            "depth": int(plain.get_depth()),
+            "leaves": int(plain.get_n_leaves()),
+            "open_loop": open_loop(y[test], plain_pred[test], actions),
+        },
+        "forest_open_loop_accuracy": forest.open_loop["accuracy"],
+        "goal": goal,
+    }
 
 
 # -- 5b. faithfulness -------------------------------------------------------------------
@@ -1193,6 +1321,18 @@ def write_figures(
         {f: example[f] for f in sel.features},
         figdir / "fig6_tree.png",
     )
+    if tmp.joinpath(art.SURROGATE_VIPER).is_file():
+        from analyzer.forest import load_tree_skops
+
+        vtree = load_tree_skops(tmp / art.SURROGATE_VIPER)
+        figures.fig6_tree(
+            vtree,
+            sel.features,
+            [actions[c] for c in vtree.classes_],
+            {f: example[f] for f in sel.features},
+            figdir / "fig6_viper.png",
+            title="Fig. 6b: the VIPER tree, which decides alone",
+        )
     figures.fig3_training(_training_figure(data.ds), figdir / "fig3_training.png")
 
 

@@ -36,6 +36,10 @@ FAITHFULNESS = "faithfulness.parquet"
 FAITHFULNESS_SUMMARY = "faithfulness.json"
 SURROGATE = "surrogate.skops"
 SURROGATE_TREES = "surrogate_trees.npz"
+SURROGATE_VIPER = "surrogate_viper.skops"
+"""The VIPER tree (:mod:`analyzer.viper`), where the analysis ran the closed loop."""
+SURROGATE_VIPER_TREE = "surrogate_viper_tree.npz"
+"""The same tree, flattened like the forest (served, and read for its rules)."""
 MODEL = "model.zip"
 SCENE = "scene.parquet"
 TIMELINES = "timelines"
@@ -388,6 +392,14 @@ class AnalysisFolder:
         from analyzer.forest import FlatForest
 
         return FlatForest.load_npz(self.require(SURROGATE_TREES))
+
+    def read_viper(self) -> Any | None:
+        """The VIPER tree, flattened (a one-tree :class:`FlatForest`), or None."""
+        from analyzer.forest import FlatForest
+
+        if not self.has(SURROGATE_VIPER_TREE):
+            return None
+        return FlatForest.load_npz(self.path(SURROGATE_VIPER_TREE))
 
     # -- arrays of a steps table ---------------------------------------------------------
 

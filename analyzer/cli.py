@@ -17,6 +17,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from analyzer.analyze import AnalyzeConfig, analyze
     from analyzer.distill import ForestConfig
     from analyzer.selection import SelectionRule
+    from analyzer.viper import ViperConfig
     from recorder.storage import is_uri
 
     def place(text: str) -> Path | str:
@@ -30,6 +31,12 @@ def cmd_analyze(args: argparse.Namespace) -> int:
         selection=SelectionRule(min_share=args.select_share),
         forest=ForestConfig(n_estimators=args.trees, max_depth=args.max_depth),
         closed_loop_episodes=args.episodes,
+        viper=ViperConfig(
+            enabled=args.viper,
+            iterations=args.viper_iterations,
+            rollouts=args.viper_rollouts,
+            max_depth=args.viper_depth,
+        ),
         workers=args.workers,
         overwrite=args.overwrite,
         shap=args.shap,
@@ -165,6 +172,16 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=100,
         help="closed-loop episodes for the forest and the DQN (default 100; 0 skips)",
     )
+    p.add_argument(
+        "--viper",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="extract one decision tree by Q-DAgger (VIPER), wherever the closed loop runs "
+        "(default on; --no-viper skips it)",
+    )
+    p.add_argument("--viper-iterations", type=int, default=5, help="DAgger iterations (5)")
+    p.add_argument("--viper-rollouts", type=int, default=8, help="episodes per iteration (8)")
+    p.add_argument("--viper-depth", type=int, default=6, help="the tree's depth at most (6)")
     p.add_argument("--workers", type=int, default=2, help="threads/processes (default 2)")
     from recorder.cli import add_executor_args
 

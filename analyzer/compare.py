@@ -117,6 +117,7 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
             "open_loop_accuracy_all_features": fid["open_loop"]["accuracy_all_features"],
             "closed_loop_agreement": cl.get("agreement"),
             "closed_loop_surrogate_collision_rate": cl.get("surrogate", {}).get("collision_rate"),
+            "viper": _viper_summary(fid.get("viper")),
         }
     driving = {}
     for key, x in (("a", a), ("b", b)):
@@ -151,6 +152,22 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
 
 REGION_FEATURES = 4
 """Decision regions are drawn for pairs of at most this many features (6 pairs)."""
+
+
+def _viper_summary(v: dict[str, Any] | None) -> dict[str, Any] | None:
+    """The VIPER tree's figures, for compare: None where the analysis has no tree."""
+    if not v:
+        return None
+    own = v["closed_loop"]["viper"]
+    return {
+        "depth": v["depth"],
+        "leaves": v["leaves"],
+        "open_loop_accuracy": v["open_loop"]["accuracy"],
+        "closed_loop_collision_rate": own["collision_rate"],
+        "closed_loop_mean_return": own["mean_return"],
+        "closed_loop_agreement": own["agreement"],
+        "goal_met": v["goal"]["met"],
+    }
 
 
 def region_features(a: Analysis, b: Analysis) -> list[str]:
@@ -388,6 +405,24 @@ def markdown(r: dict[str, Any]) -> str:
             f"{f(fd['open_loop_accuracy_all_features'])} | "
             f"{f(fd['closed_loop_agreement'])} |"
         )
+    if any(r["fidelity"][k].get("viper") for k in ("a", "b")):
+        lines += [
+            "",
+            "The VIPER tree (one tree, by Q-DAgger; its rule is its decision):",
+            "",
+            "| | depth | leaves | held-out accuracy | collision rate | mean return | agreement |",
+            "| --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for key, lab in (("a", a), ("b", b)):
+            v = r["fidelity"][key].get("viper")
+            if v is None:
+                lines.append(f"| {lab} | (none: no closed loop) | | | | | |")
+                continue
+            lines.append(
+                f"| {lab} | {v['depth']} | {v['leaves']} | {f(v['open_loop_accuracy'])} | "
+                f"{f(v['closed_loop_collision_rate'], 2)} | "
+                f"{f(v['closed_loop_mean_return'])} | {f(v['closed_loop_agreement'])} |"
+            )
     lines += [
         "",
         "## Rules: where the forests cut",

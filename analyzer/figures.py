@@ -504,6 +504,7 @@ def fig6_tree(
     path: Path,
     max_depth: int | None = 4,
     tree_index: int = 0,
+    title: str | None = None,
 ) -> Path:
     """Fig. 6: one tree of the distilled forest (e.g. ``rf.estimators_[0]``) as readable
     rules, with ``instance``'s decision path outlined in :data:`PATH_COLOR` (thick box edges
@@ -516,7 +517,8 @@ def fig6_tree(
     "(...)" box it passes through is outlined dashed, and the title still names the action
     of the leaf the full path reaches. ``class_names`` follow the tree's class order (for a
     forest's tree, ``rf.classes_``), as in ``plot_tree``. ``tree_index`` only labels the
-    title.
+    title, which ``title`` replaces (the VIPER tree: "Fig. 6b: the VIPER tree, which
+    decides alone").
     """
     from sklearn.tree import plot_tree
 
@@ -575,9 +577,9 @@ def fig6_tree(
             note += f"; dashed: it continues below the drawn depth to a {verdict} leaf"
         fig.text(0.01, 0.01, note, color=PATH_COLOR, fontsize=12, ha="left", va="bottom")
         depth_note = "" if max_depth is None else f" (drawn to depth {max_depth})"
+        head = title if title is not None else f"Fig. 6: tree {tree_index}"
         ax.set_title(
-            f"Fig. 6: tree {tree_index}, path of {_format_instance(names, x)} -> {verdict}"
-            f"{depth_note}",
+            f"{head}, path of {_format_instance(names, x)} -> {verdict}{depth_note}",
             fontsize=15,
         )
     except BaseException:

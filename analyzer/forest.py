@@ -807,6 +807,33 @@ def save_skops(rf: Any, path: str | os.PathLike[str]) -> Path:
     return out
 
 
+def save_tree_skops(tree: Any, path: str | os.PathLike[str]) -> Path:
+    """Write one fitted DecisionTreeClassifier (the VIPER tree) with ``skops.io``."""
+    import skops.io as sio
+    from sklearn.tree import DecisionTreeClassifier
+
+    if not isinstance(tree, DecisionTreeClassifier):
+        raise TypeError(f"expected a DecisionTreeClassifier, got {type(tree).__name__}")
+    return _atomic_write(Path(path), lambda fh: sio.dump(tree, fh))
+
+
+def load_tree_skops(path: str | os.PathLike[str]) -> Any:
+    """Load a DecisionTreeClassifier saved by :func:`save_tree_skops`, trusting only the
+    allow-list (as :func:`load_skops`)."""
+    import skops.io as sio
+    from sklearn.tree import DecisionTreeClassifier
+
+    path = Path(path)
+    untrusted = sio.get_untrusted_types(file=path)
+    unexpected = sorted(set(untrusted) - SKOPS_ALLOWED_TYPES)
+    if unexpected:
+        raise ValueError(f"{path} contains types outside the allow-list: {unexpected}")
+    obj = sio.load(path, trusted=list(untrusted))
+    if not isinstance(obj, DecisionTreeClassifier):
+        raise ValueError(f"{path} holds a {type(obj).__name__}, not a DecisionTreeClassifier")
+    return obj
+
+
 def load_skops(path: str | os.PathLike[str]) -> Any:
     """Load a RandomForestClassifier saved by ``save_skops``, trusting only what it needs.
 

@@ -92,6 +92,7 @@ class Analysis:
             )
         self.qnet = model.qnet
         self.forest = self.store.read_forest()
+        self.viper = self.store.read_viper()
         self.forest.warm_up()
         self.shap_method = str(m.raw["shap"]["method"])
         self.groups: dict[str, list[str]] = dict(m.raw["shap"].get("groups") or {})
@@ -193,6 +194,23 @@ class Analysis:
             )
         return row
 
+    def _viper_rule(self, xs: np.ndarray, dqn_action: int) -> dict[str, Any] | None:
+        """The VIPER tree's path for the selected features ``xs``: its decision."""
+        if self.viper is None:
+            return None
+        steps = self.viper.path(xs, tree=0)
+        action = int(np.asarray(self.viper.classes)[self.viper.leaf_class(xs, tree=0)])
+        name = self.actions[action]
+        return {
+            "action": name,
+            "agrees": action == dqn_action,
+            "rule": [
+                {"feature": s.feature, "op": s.op, "threshold": s.threshold, "value": s.value}
+                for s in steps
+            ],
+            "text": rule_text(name, steps),
+        }
+
     def describe(
         self, c: Computed, i: int, *, contrast: str | None = None, counterfactual: bool = True
     ) -> dict[str, Any]:
@@ -240,6 +258,7 @@ class Analysis:
                 "rule_tree": 0,
                 "rule_action": leaf_action,
                 "text": rule_text(leaf_action, steps),
+                "viper": self._viper_rule(xs, act),
             },
             "contrast": None,
             "counterfactual": None,

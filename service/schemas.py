@@ -107,6 +107,15 @@ class RuleStep(BaseModel):
     value: float
 
 
+class ViperRule(BaseModel):
+    action: str = Field(description="the VIPER tree's action: the leaf its path reaches")
+    agrees: bool = Field(description="the VIPER tree's action equals the DQN's")
+    rule: list[RuleStep] = Field(
+        description="the tree's path: the whole reason for its action (one tree decides)"
+    )
+    text: str
+
+
 class Surrogate(BaseModel):
     action: str = Field(description="the forest's action (soft vote of all trees)")
     votes: dict[str, float] = Field(description="mean class share over the trees")
@@ -115,6 +124,11 @@ class Surrogate(BaseModel):
     rule_tree: int
     rule_action: str = Field(description="the class at the end of that path")
     text: str
+    viper: ViperRule | None = Field(
+        None,
+        description="the VIPER tree's decision and rule, where the analysis has one "
+        "(surrogate_viper.skops): unlike the forest's tree 0, this rule is the decision",
+    )
 
 
 class Contrast(BaseModel):

@@ -9,6 +9,16 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 os.environ.setdefault("MPLBACKEND", "Agg")
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def _small_viper():
+    from analyzer.viper import ViperConfig
+
+    return ViperConfig(iterations=2, rollouts=2, eval_episodes=2)
+
+
+SMALL_VIPER = _small_viper()
+"""A VIPER of seconds for test analyses (the defaults take about 20 s)."""
 DATA = ROOT / "data"
 
 
@@ -38,5 +48,6 @@ def analysis_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
             out=out,
             background="40",
             closed_loop_episodes=2,
+            viper=SMALL_VIPER,
         )
     )

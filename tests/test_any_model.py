@@ -15,6 +15,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from service.entry import main
+from tests.conftest import SMALL_VIPER
 
 pytestmark = pytest.mark.xdist_group("any_model")
 
@@ -78,7 +79,9 @@ def analysis(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("byo_analysis") / "analysis"
     return analyze(
-        AnalyzeConfig(inputs=(recorded,), out=out, background="16", closed_loop_episodes=2)
+        AnalyzeConfig(
+            inputs=(recorded,), out=out, background="16", closed_loop_episodes=2, viper=SMALL_VIPER
+        )
     )
 
 

@@ -11,6 +11,7 @@ import pytest
 
 from analyzer.analyze import AnalyzeConfig, analyze
 from analyzer.artefacts import base_column, interaction_column, shap_column
+from tests.conftest import SMALL_VIPER
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
@@ -20,6 +21,7 @@ ACTIONS = ("Slower", "Idle", "Faster")
 
 def config(out: Path, **kw) -> AnalyzeConfig:
     base = {"inputs": (SAMPLE,), "out": out, "closed_loop_episodes": 4, "background": "50"}
+    base["viper"] = SMALL_VIPER
     return AnalyzeConfig(**{**base, **kw})
 
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from analyzer.compare import Analysis, compare, write_report
+from tests.conftest import SMALL_VIPER
 
 
 @pytest.fixture(scope="module")
@@ -24,6 +25,7 @@ def safe_gap_analysis(tmp_path_factory: pytest.TempPathFactory, safe_gap_model: 
             out=tmp / "analysis",
             background="40",
             closed_loop_episodes=2,
+            viper=SMALL_VIPER,
             timelines="none",
         )
     )
@@ -56,6 +58,15 @@ def test_two_models(analysis_dir: Path, safe_gap_analysis: Path, tmp_path: Path)
     assert 0 <= g["disagreement"] <= 1
     md = report.read_text()
     assert "## Driving" in md and "decision_regions.png" in md
+    # both VIPER trees, as their analyses report them
+    for key, folder in (("a", analysis_dir), ("b", safe_gap_analysis)):
+        v = json.loads((folder / "fidelity.json").read_text())["viper"]
+        assert r["fidelity"][key]["viper"]["depth"] == v["depth"]
+        assert (
+            r["fidelity"][key]["viper"]["closed_loop_collision_rate"]
+            == (v["closed_loop"]["viper"]["collision_rate"])
+        )
+    assert "The VIPER tree" in md
     for png in ("importance.png", "thresholds.png", "decision_regions.png"):
         assert (report.parent / png).stat().st_size > 10_000
     th = r["thresholds"]["d"]

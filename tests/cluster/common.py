@@ -11,6 +11,7 @@ from typing import Any
 
 from analyzer.analyze import AnalyzeConfig, analyze
 from recorder.record import RecordConfig, record
+from tests.conftest import SMALL_VIPER
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
@@ -31,14 +32,20 @@ def recorded_bytes(results: list) -> dict[str, bytes]:
 
 def analyze_cfg(out: Path, **kw: Any) -> AnalyzeConfig:
     return AnalyzeConfig(
-        inputs=(SAMPLE,), out=out, background="40", closed_loop_episodes=6, timelines=1, **kw
+        inputs=(SAMPLE,),
+        out=out,
+        background="40",
+        closed_loop_episodes=6,
+        timelines=1,
+        viper=SMALL_VIPER,
+        **kw,
     )
 
 
 def assert_same_analysis(a: Path, b: Path) -> None:
-    """Every file the manifest hashes has the same bytes, except ``surrogate.skops`` (skops
-    writes Python object ids into its schema, so two local runs differ too): its trees are
-    compared through ``surrogate_trees.npz`` (hashed) and by loading both."""
+    """Every file the manifest hashes has the same bytes, except the two ``.skops`` files
+    (skops writes Python object ids into its schema, so two local runs differ too): their
+    trees are compared through the hashed ``.npz`` files and by loading both."""
     ma, mb = (json.loads((p / "manifest.json").read_text()) for p in (a, b))
     assert {k: v for k, v in ma.items() if k not in VARIES} == {
         k: v for k, v in mb.items() if k not in VARIES
@@ -46,11 +53,12 @@ def assert_same_analysis(a: Path, b: Path) -> None:
     ha, hb = ma["artefacts"], mb["artefacts"]
     assert set(ha) == set(hb)
     different = sorted(k for k in ha if ha[k] != hb[k])
-    assert different == ["surrogate.skops"], different
-    from analyzer.forest import load_skops
+    assert different == ["surrogate.skops", "surrogate_viper.skops"], different
+    from analyzer.forest import load_skops, load_tree_skops
 
     fa, fb = load_skops(a / "surrogate.skops"), load_skops(b / "surrogate.skops")
-    for ta, tb in zip(fa.estimators_, fb.estimators_, strict=True):
+    va, vb = (load_tree_skops(p / "surrogate_viper.skops") for p in (a, b))
+    for ta, tb in zip([*fa.estimators_, va], [*fb.estimators_, vb], strict=True):
         for attr in ("feature", "threshold", "value", "children_left", "children_right"):
             assert (getattr(ta.tree_, attr) == getattr(tb.tree_, attr)).all()
 

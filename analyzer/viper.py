@@ -1,0 +1,222 @@
+"""VIPER (Bastani, Pu and Solar-Lezama, NeurIPS 2018): one decision tree that *is* the
+policy it explains, extracted by Q-weighted DAgger with the DQN as the oracle.
+
+The forest's Fig. 6 shows one of 100 voting trees, a rule that does not decide. The
+VIPER tree decides alone: its path for a state is the whole reason for its action.
+
+1. Iteration 1 rolls out the DQN; iteration i > 1 rolls out tree i - 1 (DAgger: the
+   states the student visits, not only the teacher's).
+2. Every visited state s is labelled with the DQN's action argmax_a Q(s, a) and weighted
+   by l(s) = max_a Q(s, a) - min_a Q(s, a): states where the choice matters more weigh
+   more (VIPER's Q-DAgger loss bound).
+3. Each iteration fits one ``DecisionTreeClassifier`` on all states gathered so far, on
+   the selected features D*.
+4. The tree kept is the one with the best mean closed-loop return on held-out seeds.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from analyzer.distill import ForestPolicy
+
+
+@dataclass(frozen=True)
+class ViperConfig:
+    """Q-DAgger's settings. The VIPER paper gives no fixed values for these; these keep
+    the extraction to about 10 s on car-following (40-step episodes, 2 cores)."""
+
+    enabled: bool = True
+    """``--viper`` / ``--no-viper``; it runs wherever the closed loop runs."""
+    iterations: int = 5
+    """N: DAgger iterations, one tree each."""
+    rollouts: int = 8
+    """M: episodes rolled out per iteration."""
+    max_depth: int = 6
+    """The tree's depth at most: a rule of at most 6 tests."""
+    eval_episodes: int = 10
+    """Held-out seeds on which each iteration's tree is driven, to choose the best."""
+    start_from_recorded: bool = True
+    """Start D with the recorded training drives: they are the DQN's own rollouts (with
+    ``--epsilon 0``), labelled and weighted like the rest. Measured on car-following's
+    paper model: 31% collisions in 100 episodes with them, 46% without."""
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "rollouts", "max_depth", "eval_episodes"):
+            if getattr(self, name) < 1:
+                flag = "--viper-" + name.replace("max_", "").replace("_", "-")
+                raise ValueError(f"{flag} must be >= 1, got {getattr(self, name)}")
+
+
+def q_weight(q: np.ndarray) -> np.ndarray:
+    """l(s) = max_a Q(s, a) - min_a Q(s, a), for ``q`` ``(n, A)``."""
+    return q.max(axis=1) - q.min(axis=1)
+
+
+class OneTree:
+    """A fitted ``DecisionTreeClassifier`` in the shape :class:`FlatForest` flattens."""
+
+    def __init__(self, tree: Any) -> None:
+        self.estimators_ = [tree]
+        self.classes_ = tree.classes_
+        self.n_features_in_ = tree.n_features_in_
+        self.n_outputs_ = 1
+        self.feature_names_in_ = getattr(tree, "feature_names_in_", None)
+
+
+def flatten(tree: Any, features: Sequence[str], actions: Sequence[str]) -> Any:
+    from analyzer.forest import FlatForest
+
+    return FlatForest.from_sklearn(
+        OneTree(tree), list(features), [actions[c] for c in tree.classes_]
+    )
+
+
+class TreePolicy(ForestPolicy):
+    """A flattened tree drives (in memory); reports the DQN's Q for agreement."""
+
+    name = "viper"
+
+    def __init__(self, flat: Any, qnet: Any, columns: Sequence[int]) -> None:
+        self.forest, self.qnet, self.columns = flat, qnet, list(columns)
+        self.classes = np.asarray(flat.classes)
+
+
+def fit_tree(
+    x: np.ndarray,
+    y: np.ndarray,
+    w: np.ndarray | None,
+    features: Sequence[str],
+    depth: int,
+    seed: int,
+) -> Any:
+    """A ``DecisionTreeClassifier`` with ``feature_names_in_`` (fitted on a DataFrame)."""
+    import pandas as pd
+    from sklearn.tree import DecisionTreeClassifier
+
+    frame = pd.DataFrame(np.asarray(x, dtype=np.float32), columns=list(features))
+    return DecisionTreeClassifier(max_depth=depth, random_state=seed).fit(frame, y, sample_weight=w)
+
+
+def _visit(env: Any, policy: Any, seeds: Sequence[int], qnet: Any) -> tuple[np.ndarray, ...]:
+    from recorder.rollout import rollout
+
+    states: list[np.ndarray] = []
+    returns, crashes = [], 0
+    for seed in seeds:
+        ret = 0.0
+        for s in rollout(env, policy, seed):
+            states.append(s.state)
+            ret += s.reward
+            crashes += bool(s.crashed)
+        returns.append(ret)
+    x = np.asarray(states, dtype=np.float32)
+    q = qnet.q_values(x).astype(np.float64)
+    return x, q, np.asarray(returns), np.asarray([crashes])
+
+
+def extract(
+    qnet: Any,
+    env_id: str,
+    env_config: Mapping[str, Any],
+    columns: Sequence[int],
+    features: Sequence[str],
+    actions: Sequence[str],
+    cfg: ViperConfig,
+    seed: int,
+    progress: Any = None,
+    recorded: np.ndarray | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """Q-DAgger; returns the chosen tree and a JSON-ready account of the iterations.
+    ``recorded`` states, if given, start the dataset.
+
+    Rollout seeds are drawn from the root seed's stream at offsets that the analysis'
+    closed-loop episodes (offset 0) never use."""
+    import torch
+
+    from recorder.scenario import make_env
+    from recorder.seeding import episode_seeds
+
+    torch.set_num_threads(1)
+    env = make_env(env_id, dict(env_config))
+    dqn = _QPolicy(qnet)
+    train_seeds = episode_seeds(seed + 7_919, cfg.iterations * cfg.rollouts)
+    eval_seeds = episode_seeds(seed + 104_729, cfg.eval_episodes)
+    cols = list(columns)
+    xs: list[np.ndarray] = []
+    ys: list[np.ndarray] = []
+    ws: list[np.ndarray] = []
+    history: list[dict[str, Any]] = []
+    trees: list[Any] = []
+    policy: Any = dqn
+    if recorded is not None and len(recorded):
+        # the recorded drives are the DQN's own rollouts: D starts with them
+        q0 = qnet.q_values(np.asarray(recorded, dtype=np.float32)).astype(np.float64)
+        xs.append(np.asarray(recorded, dtype=np.float32))
+        ys.append(np.argmax(q0, axis=1))
+        ws.append(q_weight(q0))
+    try:
+        for it in range(cfg.iterations):
+            seeds = train_seeds[it * cfg.rollouts : (it + 1) * cfg.rollouts]
+            x, q, _, _ = _visit(env, policy, seeds, qnet)
+            xs.append(x)
+            ys.append(np.argmax(q, axis=1))
+            ws.append(q_weight(q))
+            X, Y, W = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
+            tree = fit_tree(X[:, cols], Y, W, features, cfg.max_depth, seed)
+            flat = flatten(tree, features, actions)
+            policy = TreePolicy(flat, qnet, cols)
+            _, _, returns, crashes = _visit(env, policy, eval_seeds, qnet)
+            trees.append(tree)
+            history.append(
+                {
+                    "iteration": it + 1,
+                    "rolled_out": "DQN" if it == 0 else f"tree {it}",
+                    "states_added": len(x),
+                    "dataset": len(X),
+                    "depth": int(tree.get_depth()),
+                    "leaves": int(tree.get_n_leaves()),
+                    "held_out_mean_return": float(returns.mean()) if len(returns) else None,
+                    "held_out_collisions": int(crashes[0]),
+                }
+            )
+            if progress:
+                progress(it + 1, cfg.iterations)
+    finally:
+        env.close()
+    scores = [h["held_out_mean_return"] or -np.inf for h in history]
+    best = int(np.argmax(scores))  # the first of equal returns
+    return trees[best], {
+        "iterations": history,
+        "chosen_iteration": best + 1,
+        "held_out_seeds": len(eval_seeds),
+        "rollouts_per_iteration": cfg.rollouts,
+        "max_depth": cfg.max_depth,
+        "weighting": "l(s) = max_a Q(s, a) - min_a Q(s, a)",
+        "labels": "the DQN's argmax action at every visited state",
+        "chosen_by": "mean closed-loop return on the held-out seeds",
+        "started_from_recorded_states": 0 if recorded is None else len(recorded),
+    }
+
+
+class _QPolicy:
+    """The DQN drives, from the analysis' loaded network."""
+
+    name = "dqn"
+
+    def __init__(self, qnet: Any) -> None:
+        self.qnet = qnet
+
+    def reset(self, env: object, seed: int) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
+        q = self.qnet.q_values(np.asarray(obs, dtype=np.float32).reshape(-1))
+        return int(np.argmax(q)), q
+
+
+__all__ = ["TreePolicy", "ViperConfig", "extract", "fit_tree", "flatten", "q_weight"]
