@@ -16,11 +16,13 @@ from analyzer.forest import (
     Counterfactual,
     FlatForest,
     RuleStep,
+    kernels,
     load_skops,
     rule_text,
     save_skops,
 )
 from recorder.envs.car_following import ACTIONS, FEATURES
+from tests.analyzer.oracles import counterfactual_reference
 
 FEATURES_3 = ("d", "ego_vx", "front_vx")
 
@@ -137,10 +139,11 @@ def test_nan_goes_where_sklearn_sends_it(case: Case) -> None:
     np.testing.assert_allclose(case.ff.proba(rows), case.rf.predict_proba(rows), rtol=0, atol=1e-12)
 
 
-def test_numpy_fallback_matches_sklearn(case: Case) -> None:
-    rows = np.concatenate([case.X[:1000], _boundary_rows(case, 30)])
-    got = forest._proba_numpy(case.ff, rows.astype(np.float32))
-    np.testing.assert_allclose(got, case.rf.predict_proba(rows), rtol=0, atol=1e-12)
+def test_one_split_rule() -> None:
+    """float32(x) <= t goes left, > t right, NaN where missing_go_to_left says."""
+    t = float(np.float32(2.5))
+    assert kernels.goes_left(t, t, 0) and not kernels.goes_left(np.nextafter(t, 9), t, 1)
+    assert kernels.goes_left(float("nan"), t, 1) and not kernels.goes_left(float("nan"), t, 0)
 
 
 def test_bad_input_is_refused(case: Case) -> None:
@@ -175,9 +178,8 @@ def test_forest_is_immutable(case: Case) -> None:
 
 def test_warm_up_compiles_the_kernels() -> None:
     forest.warm_up()
-    if forest._HAVE_NUMBA:
-        assert forest._proba_one.signatures and forest._proba_many.signatures
-        assert forest._sweep_counterfactuals.signatures
+    assert kernels._proba_one.signatures and kernels._proba_many.signatures
+    assert kernels._sweep_counterfactuals.signatures
 
 
 # -- rules ----------------------------------------------------------------------------------
@@ -387,12 +389,12 @@ def test_counterfactual_checks_arguments(case: Case) -> None:
 
 
 def _same_as_reference(ff: FlatForest, x: np.ndarray, **kw: object) -> int:
-    """Assert every target's answer equals ``_counterfactual_reference``; count the found."""
+    """Assert every target's answer equals ``counterfactual_reference``; count the found."""
     many = ff.counterfactuals(x, range(ff.n_classes), **kw)
     assert list(many) == list(range(ff.n_classes))
     found = 0
     for target in range(ff.n_classes):
-        want = ff._counterfactual_reference(x, target, **kw)
+        want = counterfactual_reference(ff, x, target, **kw)
         got = ff.counterfactual(x, target, **kw)
         assert got == want, (x.tolist(), target, kw)
         assert many[target] == want
@@ -559,7 +561,7 @@ def test_counterfactuals_are_exact_where_sums_tie() -> None:
             found += _same_as_reference(ff, x)
             found += _same_as_reference(ff, x, bounds={"a": (1.1, 2.6), "b": (2.0, 9.0)})
             # Where the swept sums' argmax differs from the exact one, verification mattered.
-            first, _, total, start, _, _ = forest._sweep_runs(
+            first, _, total, start, _, _ = kernels._sweep_runs(
                 *ff._arrays(), *ff._sweep_index, x.astype(np.float32), np.arange(2)
             )
             for f in range(2):
@@ -591,7 +593,7 @@ def test_counterfactuals_take_any_row_layout(case: Case) -> None:
     """Lists, float32 and read-only rows give the same answers, with no new compilation."""
     x = case.X[5].copy()
     want = case.ff.counterfactuals(x)
-    n = len(forest._sweep_counterfactuals.signatures) if forest._HAVE_NUMBA else 0
+    n = len(kernels._sweep_counterfactuals.signatures)
     frozen = x.copy()
     frozen.flags.writeable = False
     assert case.ff.counterfactuals(frozen) == want
@@ -599,8 +601,7 @@ def test_counterfactuals_take_any_row_layout(case: Case) -> None:
     assert case.ff.counterfactuals(x[None, :]) == want
     x32 = x.astype(np.float32)
     assert case.ff.counterfactuals(x32) == case.ff.counterfactuals(x32.astype(np.float64))
-    if forest._HAVE_NUMBA:
-        assert len(forest._sweep_counterfactuals.signatures) == n
+    assert len(kernels._sweep_counterfactuals.signatures) == n
 
 
 @pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")
@@ -622,25 +623,8 @@ def test_counterfactuals_check_arguments(case: Case) -> None:
     with pytest.raises(ValueError, match="infinite") as err:
         case.ff.counterfactuals(_with(x, 0, 1e39))  # finite, but not as a float32
     with pytest.raises(ValueError, match="infinite") as ref:
-        case.ff._counterfactual_reference(_with(x, 0, 1e39), 0)
+        counterfactual_reference(case.ff, _with(x, 0, 1e39), 0)
     assert str(err.value) == str(ref.value)
-
-
-def test_counterfactual_kernel_without_numba(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The pure-Python kernels (numba's fallback) give the compiled ones' answers."""
-    ff = _tie_forest(3, n_trees=6)
-    rows = np.array([[a, b] for a in (0.5, 1.5, 2.0, 2.75) for b in (1.0, 2.5, 3.0)])
-    args = (*ff._sweep_defaults[2:], ff._sweep_defaults[0])
-    compiled = [
-        forest._sweep_counterfactuals(*ff._arrays(), *ff._sweep_index, x, *args) for x in rows
-    ]
-    for name in ("_leaf", "_proba_one", "_sweep_runs", "_may_win", "_stream_head"):
-        monkeypatch.setattr(forest, name, getattr(forest, f"{name}_py"))
-    for x, want in zip(rows, compiled, strict=True):
-        got = forest._sweep_counterfactuals_py(*ff._arrays(), *ff._sweep_index, x, *args)
-        assert got[0] == want[0]
-        for a, b in zip(got[1:], want[1:], strict=True):
-            np.testing.assert_array_equal(a, b)
 
 
 # -- persistence ----------------------------------------------------------------------------

@@ -10,12 +10,12 @@ import torch
 
 from analyzer.shapley import (
     MLPShapley,
-    brute_force,
     coalitions,
     interaction_matrix,
     shapley_matrix,
 )
 from recorder.qnet import load_qnet
+from tests.analyzer.oracles import brute_force
 
 LO = np.array([0.0, 0.0, -1.0, 0.0, -1.0])
 HI = np.array([60.0, 30.0, 1.0, 30.0, 1.0])

@@ -1,0 +1,125 @@
+"""Test oracles, straight from the definitions: slow, plainly exact, and used only to
+check the fast kernels (the exact SHAP kernel, the forest's counterfactual sweep)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from math import factorial
+from typing import Any
+
+import numpy as np
+
+from analyzer.forest import Counterfactual, FlatForest
+from analyzer.forest.counterfactuals import _candidates, _with_column
+from analyzer.forest.kernels import _reachable_splits
+from analyzer.shapley import coalitions
+
+
+def brute_force(
+    f: Callable[[np.ndarray], np.ndarray],
+    x: np.ndarray,
+    background: np.ndarray,
+    weights: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reference implementation, straight from the definitions, in float64.
+
+    ``f`` maps ``(n, M)`` float64 to ``(n, A)``. Returns ``(phi (n, A, M), Phi (n, A, M, M),
+    base (A,))``. Slow: for tests only.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    bg = np.asarray(background, dtype=np.float64)
+    w = np.full(len(bg), 1 / len(bg)) if weights is None else np.asarray(weights) / np.sum(weights)
+    n, m = x.shape
+    masks = coalitions(m)
+
+    def v(xi: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        mixed = np.where(mask[None, :], xi[None, :], bg)
+        return (np.asarray(f(mixed)) * w[:, None]).sum(axis=0)
+
+    phi = np.zeros((n, 0, m))
+    inter = np.zeros((n, 0, m, m))
+    base = v(x[0], np.zeros(m, bool)) if n else np.zeros(0)
+    a = len(base)
+    phi = np.zeros((n, a, m))
+    inter = np.zeros((n, a, m, m))
+    for r in range(n):
+        vals = {int(np.dot(mask, 1 << np.arange(m))): v(x[r], mask) for mask in masks}
+        for i in range(m):
+            for s, val in vals.items():
+                if s >> i & 1:
+                    continue
+                size = bin(s).count("1")
+                wt = factorial(size) * factorial(m - size - 1) / factorial(m)
+                phi[r, :, i] += wt * (vals[s | 1 << i] - val)
+            for j in range(m):
+                if j == i:
+                    continue
+                for s, val in vals.items():
+                    if s >> i & 1 or s >> j & 1:
+                        continue
+                    size = bin(s).count("1")
+                    wt = factorial(size) * factorial(m - size - 2) / (2 * factorial(m - 1))
+                    delta = vals[s | 1 << i | 1 << j] - vals[s | 1 << i] - vals[s | 1 << j] + val
+                    inter[r, :, i, j] += wt * delta
+            inter[r, :, i, i] = phi[r, :, i] - (inter[r, :, i].sum(axis=1) - inter[r, :, i, i])
+    return phi, inter, base
+
+
+def counterfactual_reference(
+    self: FlatForest,
+    x: Any,
+    target: int,
+    features: Sequence[str] | None = None,
+    bounds: Mapping[str, tuple[float, float]] | None = None,
+) -> Counterfactual | None:
+    """The tests' reference for ``FlatForest.counterfactual``: slow, plainly exact.
+
+    Along one feature, with the others fixed, the forest is constant between
+    consecutive thresholds of that feature on the nodes ``x`` can reach by moving it, so
+    the nearest point of every such interval is one of its ends (the float32 values
+    just at or just above a threshold) or a bound. All candidates are evaluated in one
+    batch; the smallest ``|delta|`` wins, ties going to the first feature in
+    ``features`` (default: all, in order) and then to the lower value.
+    """
+    row = np.asarray(x, dtype=np.float64).reshape(-1)
+    if row.shape != (self.n_features,):
+        raise ValueError(f"x must have {self.n_features} values, got shape {np.shape(x)}")
+    if not np.isfinite(row).all():
+        raise ValueError(f"x must be finite for a counterfactual, got {row.tolist()}")
+    if not 0 <= target < self.n_classes:
+        raise ValueError(f"target must be a class index in [0, {self.n_classes}), got {target}")
+    names = tuple(self.feature_names if features is None else features)
+    bounds = dict(bounds or {})
+    for name in (*names, *bounds):
+        if name not in self.feature_names:
+            raise ValueError(f"unknown feature {name!r}; the features are {self.feature_names}")
+    if int(self.predict(row)[0]) == target:
+        return None
+
+    owners: list[tuple[str, int, np.ndarray]] = []
+    row32 = row.astype(np.float32)
+    for name in names:
+        j = self.feature_names.index(name)
+        # Thresholds on unreachable nodes never matter; skipping them cuts the batch.
+        reach = _reachable_splits(*self._tree_arrays(), self.roots, row32, j)
+        cands = _candidates(self.threshold[reach], bounds.get(name))
+        if cands.size:
+            owners.append((name, j, cands))
+    if not owners:
+        return None
+    batch = np.concatenate([_with_column(row, j, c) for _, j, c in owners])
+    hits = self.predict(batch) == target
+
+    best: Counterfactual | None = None
+    start = 0
+    for name, j, cands in owners:
+        hit = hits[start : start + cands.size]
+        start += cands.size
+        if not hit.any():
+            continue
+        ok = cands[hit]
+        k = int(np.argmin(np.abs(ok - row[j])))
+        if best is None or abs(ok[k] - row[j]) < abs(best.delta):
+            to = float(ok[k])
+            best = Counterfactual(name, float(row[j]), to, to - float(row[j]))
+    return best
