@@ -18,6 +18,8 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet torch==2.13.0
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	command -v chromium >/dev/null || apt-get install -y --no-install-recommends chromium || \
+		(apt-get update && apt-get install -y --no-install-recommends chromium)
 	touch $(STAMP)
 
 lint: install
@@ -84,6 +86,7 @@ docs: install
 		--drives 40 --seed 0 --workers 2 --out $(DOCS)/drives_quickstart --name quickstart --overwrite
 	$(BIN)/shapdrive analyze $(DOCS)/drives_quickstart --out $(DOCS)/quickstart --seed 0 --overwrite
 	$(BIN)/python -m analyzer.docs $(DOCS) docs
+	$(BIN)/python docs/screenshot.py $(DOCS)/paper docs/page.png
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -11,6 +11,9 @@ if TYPE_CHECKING:
     from analyzer.artefacts import AnalysisFolder
 
 
+PROGRESS_UNITS = {"shap": "state", "faithfulness": "step", "viper": "iteration"}
+
+
 def cmd_analyze(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -55,7 +58,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             bar = bars[stage] = tqdm(
                 total=total,
                 desc=stage,
-                unit="state" if stage == "shap" else "episode",
+                unit=PROGRESS_UNITS.get(stage, "episode"),
                 dynamic_ncols=True,
                 file=sys.stderr,
             )
@@ -259,6 +262,25 @@ def timeline_path(folder: Path, drive: str | None) -> Path:
     return ensure_timeline(a, drive)
 
 
+def free_port() -> int:
+    """A TCP port nothing listens on now, on loopback."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+def web_viewer_url(web_port: int, grpc_port: int) -> str:
+    """The web viewer's address with the recording preselected (its ``?url=`` form, which
+    loads the data on open instead of showing the welcome page)."""
+    from urllib.parse import quote
+
+    return f"http://127.0.0.1:{web_port}/?url=" + quote(
+        f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe=""
+    )
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     import os
     import shutil
@@ -271,9 +293,11 @@ def cmd_view(args: argparse.Namespace) -> int:
         print(f"saved {args.save}; open it with: rerun {args.save}")
         return 0
     if args.web:
-        url = f"http://127.0.0.1:{args.port}"
+        grpc = free_port()  # a second viewer must not collide with the first on 9876
+        url = web_viewer_url(args.port, grpc)
         print(
-            f"serving {path.name} in Rerun's web viewer at {url} (loopback only; Ctrl-C stops)",
+            f"serving {path.name} in Rerun's web viewer (loopback only; Ctrl-C stops).\n"
+            f"open: {url}",
             flush=True,
         )
         return subprocess.call(
@@ -282,6 +306,8 @@ def cmd_view(args: argparse.Namespace) -> int:
                 "--serve-web",
                 "--bind",
                 "127.0.0.1",
+                "--port",
+                str(grpc),
                 "--web-viewer-port",
                 str(args.port),
                 str(path),

@@ -12,6 +12,8 @@ FIGURES = (
     "fig4_groups.png",
     "fig5_dependence.png",
     "fig6_tree.png",
+    "fig6_viper.png",
+    "fig7_faithfulness.png",
 )
 
 

@@ -96,6 +96,12 @@ def _color_column(colors: Sequence[tuple[int, int, int]]) -> Any:
     return rr.ComponentColumn(rr.BarChart.descriptor_color(), rr.components.ColorBatch(colors))
 
 
+SCENE_X = (-35.0, 85.0)
+SCENE_Y = (-10.0, 10.0)
+"""The scene view's window around the ego [m]: 35 m behind to 85 m ahead, 10 m either
+side. The boxes are logged relative to the ego, so the view follows it."""
+
+
 def blueprint(features: Sequence[str], actions: Sequence[str]) -> Any:
     import rerun.blueprint as rrb
 
@@ -104,7 +110,11 @@ def blueprint(features: Sequence[str], actions: Sequence[str]) -> Any:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name="scene (top-down, m)", origin="scene"),
+                rrb.Spatial2DView(
+                    name="scene (top-down, m, following the ego)",
+                    origin="scene",
+                    visual_bounds=rrb.VisualBounds2D(x_range=SCENE_X, y_range=SCENE_Y),
+                ),
                 rrb.TimeSeriesView(name="Q-values", origin="q"),
                 rrb.TimeSeriesView(name=f"action ({codes})", origin="action"),
                 row_shares=[2, 2, 1],
@@ -115,9 +125,13 @@ def blueprint(features: Sequence[str], actions: Sequence[str]) -> Any:
                 ),
                 rrb.Tabs(
                     *[
+                        rrb.TimeSeriesView(name=f"SHAP of Q({a}) by feature", origin=f"phi/{a}")
+                        for a in actions
+                    ],
+                    *[
                         rrb.BarChartView(name=f"SHAP of Q({a}) ({bars})", origin=f"shap/{a}")
                         for a in actions
-                    ]
+                    ],
                 ),
                 rrb.TimeSeriesView(name="features", origin="features"),
                 rrb.TextLogView(name="decisions", origin="log"),
@@ -198,6 +212,15 @@ def write_timeline(
                 static=True,
             )
             rec.send_columns(f"q/{a}", indexes=idx, columns=rr.Scalars.columns(scalars=q[:, k]))
+            for j, f in enumerate(features):  # named series: the bars' x axis has no names
+                rec.log(
+                    f"phi/{a}/{f}",
+                    rr.SeriesLines(colors=[feature_colors[j]], names=[f]),
+                    static=True,
+                )
+                rec.send_columns(
+                    f"phi/{a}/{f}", indexes=idx, columns=rr.Scalars.columns(scalars=phi[:, k, j])
+                )
             rec.send_columns(
                 f"shap/{a}",
                 indexes=idx,
@@ -277,8 +300,8 @@ def write_timeline(
 
 
 def _send_scene(rec: Any, scene: pa.Table, step: np.ndarray, t: np.ndarray) -> None:
-    """Vehicle boxes per step, and the ego-to-leader gap (bumper to bumper along the
-    road) as a labelled line."""
+    """Vehicle boxes per step, relative to the ego (the view follows it), and the
+    ego-to-leader gap (bumper to bumper along the road) as a labelled line."""
     import rerun as rr
 
     scene = scene.sort_by([("step", "ascending"), ("vehicle", "ascending")])
@@ -291,6 +314,12 @@ def _send_scene(rec: Any, scene: pa.Table, step: np.ndarray, t: np.ndarray) -> N
         for c in ("x", "y", "length", "width", "role", "vehicle", "speed")
     }
     s_step = s_step[keep]
+    # relative to the ego at each step, so that the view follows it
+    is_ego = cols["role"] == "ego"
+    ego_x = dict(zip(s_step[is_ego].tolist(), cols["x"][is_ego].tolist(), strict=True))
+    ego_y = dict(zip(s_step[is_ego].tolist(), cols["y"][is_ego].tolist(), strict=True))
+    cols["x"] = cols["x"] - np.array([ego_x.get(int(k), 0.0) for k in s_step])
+    cols["y"] = cols["y"] - np.array([ego_y.get(int(k), 0.0) for k in s_step])
     steps_with, counts = np.unique(s_step, return_counts=True)
     t_of = dict(zip(step.tolist(), t.tolist(), strict=True))
     idx = [

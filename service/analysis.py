@@ -59,6 +59,10 @@ class Computed:
     group_phi: np.ndarray | None = None  # (n, A, G): the groups' exact values
 
 
+SCENE_FIELDS = ("vehicle", "role", "x", "y", "heading", "length", "width", "speed")
+"""A vehicle box of ``scene.parquet`` [m, rad, m/s], as ``GET /drives/{id}/scene`` gives it."""
+
+
 class Analysis:
     """Everything one analysis folder serves."""
 
@@ -401,6 +405,21 @@ class Analysis:
             "base_values": dict(zip(self.actions, self.base.tolist(), strict=True)),
             "steps": steps,
         }
+
+    def scene(self, drive: str) -> dict[str, Any]:
+        """The drive's vehicles at every step (``scene.parquet``), for the page's top-down
+        view: ``steps[k]`` lists step k's boxes [m, rad]. Empty where the env had no road."""
+        validate_id(drive, "drive")
+        if drive not in self.drive_rows:
+            raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
+        table = self.store.read_scene(filters=[("drive", "=", drive)])
+        by_step: dict[int, list[dict[str, Any]]] = {}
+        if table is not None:
+            cols = {c: table.column(c).to_pylist() for c in table.column_names}
+            for i, step in enumerate(cols["step"]):
+                by_step.setdefault(int(step), []).append({k: cols[k][i] for k in SCENE_FIELDS})
+        n = len(self.drive_rows[drive])
+        return {"id": drive, "steps": [by_step.get(k, []) for k in range(n)]}
 
     def timeline(self, drive: str) -> Path:
         """The drive's ``.rrd``, made from the Parquet if it is missing

@@ -17,7 +17,7 @@ from prometheus_client import CollectorRegistry
 from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
 from service.middleware import ApiKey, BodyLimit, Metrics
-from service.routes import drives, explain, meta
+from service.routes import drives, explain, meta, page
 from service.schemas import build_models
 from service.settings import Settings, get_settings
 
@@ -84,6 +84,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     app.include_router(explain.make_router(models))
     app.include_router(drives.router)
     app.include_router(meta.router)
+    app.include_router(page.router)
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 

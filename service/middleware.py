@@ -12,7 +12,9 @@ from prometheus_client import CollectorRegistry, Counter, Histogram
 Scope = dict[str, Any]
 ASGIApp = Callable[[Scope, Callable, Callable], Awaitable[None]]
 
-OPEN_PATHS = frozenset({"/healthz"})
+OPEN_PATHS = frozenset({"/healthz", "/", "/static/app.js", "/static/app.css"})
+"""Paths served without the API key: the health check, and the page's static files,
+which hold no data (every call the page makes sends the key)."""
 
 
 async def _send_json(send: Callable, status: int, body: bytes) -> None:

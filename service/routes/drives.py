@@ -29,6 +29,15 @@ async def drive(analysis: AnalysisDep, drive_id: str = DriveId) -> Drive:
         raise HTTPException(404, str(e)) from None
 
 
+@router.get("/drives/{drive_id}/scene")
+async def scene(analysis: AnalysisDep, drive_id: str = DriveId) -> dict:
+    """The vehicles of every step of a drive (the page's top-down view)."""
+    try:
+        return await run_in_threadpool(analysis.scene, drive_id)
+    except NotFound as e:
+        raise HTTPException(404, str(e)) from None
+
+
 @router.get(
     "/drives/{drive_id}/timeline.rrd",
     response_class=FileResponse,

@@ -133,6 +133,9 @@ def test_read_back_equals_steps_parquet(which: str, made: AnalysisFolder) -> Non
         want = d[[shap_column(a, f) for f in FEATURES]].to_numpy()
         got = np.array([b[0]["buffer"] for b in bars], dtype=np.float64)
         assert np.array_equal(got, want)
+        for j, f in enumerate(FEATURES):  # one named series per feature, beside the bars
+            series = [v[0] for v in cols[f"/phi/{a}/{f}"]["Scalars:scalars"]]
+            assert series == want[:, j].tolist()
     chosen = np.array([b[0]["buffer"] for b in cols["/shap/chosen"]["BarChart:values"]])
     rows = [d[[shap_column(a, f) for f in FEATURES]].to_numpy()[i] for i, a in enumerate(d.action)]
     assert np.array_equal(chosen, np.array(rows))
@@ -151,7 +154,9 @@ def test_scene_boxes_and_gap(analysis_dir: Path) -> None:
     boxes = cols["/scene/vehicles"]
     first = scene[(scene.drive == drive) & (scene.step == 0)].sort_values("vehicle")
     centers = np.array(boxes["Boxes2D:centers"][0])
-    np.testing.assert_allclose(centers, first[["x", "y"]].to_numpy(), rtol=1e-6)
+    ego = first[first.role == "ego"][["x", "y"]].to_numpy()[0]
+    # relative to the ego, so that the view follows it
+    np.testing.assert_allclose(centers, first[["x", "y"]].to_numpy() - ego, atol=1e-4)
     gap_labels = cols["/scene/gap"]["LineStrips2D:labels"]
     d0 = steps[(steps.drive == drive) & (steps.step == 0)].d.iloc[0]
     assert gap_labels[0] == [f"gap {d0:.1f} m"]  # the geometry agrees with the observed d

@@ -1,0 +1,264 @@
+// shapdrive's what-if page: scrub a recorded drive, or move the features, and see why.
+// Everything it shows comes from the API (/model, /drives, /explain); names, units and
+// ranges are the analysis' own. No framework, no build step, no third-party code.
+"use strict";
+
+const KEY = "shapdrive-api-key";
+const $ = (id) => document.getElementById(id);
+const state = { model: null, drive: null, scene: null, step: 0, timer: null, values: null, pending: 0 };
+
+function fmt(v, digits = 4) {
+  return Number(v).toFixed(digits);
+}
+
+async function api(path, body) {
+  const headers = { "Content-Type": "application/json" };
+  const key = sessionStorage.getItem(KEY);
+  if (key) headers["X-API-Key"] = key;
+  const r = await fetch(path, body === undefined ? { headers } : { method: "POST", headers, body: JSON.stringify(body) });
+  if (r.status === 401) {
+    $("keyform").hidden = false;
+    throw new Error("this service needs an API key: enter it above");
+  }
+  if (!r.ok) throw new Error(`${path}: ${r.status} ${await r.text()}`);
+  return r.json();
+}
+
+function showError(e) {
+  $("error").hidden = false;
+  $("error").textContent = String(e.message || e);
+}
+
+function el(tag, attrs = {}, text) {
+  const ns = ["svg", "rect", "line", "text", "g", "polygon"].includes(tag) ? "http://www.w3.org/2000/svg" : null;
+  const node = ns ? document.createElementNS(ns, tag) : document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, v);
+  if (text !== undefined) node.textContent = text;
+  return node;
+}
+
+// -- what-if sliders ----------------------------------------------------------------------
+
+function range(spec) {
+  const [lo, hi] = state.model.ranges[spec.name] || [spec.low, spec.high];
+  return [lo ?? -100, hi ?? 100];
+}
+
+function buildSliders() {
+  const box = $("sliders");
+  box.replaceChildren();
+  for (const spec of state.model.feature_specs) {
+    const [lo, hi] = range(spec);
+    const input = el("input", { type: "range", min: lo, max: hi, step: (hi - lo) / 1000, "data-feature": spec.name });
+    const out = el("output", { "data-feature": spec.name });
+    const label = el("label", { title: spec.description || "" });
+    label.append(el("span", {}, `${spec.name}${spec.unit ? ` [${spec.unit}]` : ""}`), input, out);
+    input.addEventListener("input", () => {
+      out.textContent = fmt(input.value, 2);
+      whatIf();
+    });
+    box.append(label);
+  }
+}
+
+function setSliders(values) {
+  for (const input of $("sliders").querySelectorAll("input")) {
+    const f = input.dataset.feature;
+    input.value = values[f];
+    input.nextElementSibling.textContent = fmt(values[f], 2);
+  }
+}
+
+let debounce = null;
+function whatIf() {
+  clearTimeout(debounce);
+  stop();
+  debounce = setTimeout(async () => {
+    const values = {};
+    for (const input of $("sliders").querySelectorAll("input")) values[input.dataset.feature] = Number(input.value);
+    document.body.classList.add("whatif");
+    await explain({ state: values });
+  }, 150);
+}
+
+// -- explanations -------------------------------------------------------------------------
+
+async function explain(request) {
+  const contrast = $("contrast").value;
+  const body = { ...request, ...(contrast ? { contrast } : {}) };
+  const ticket = ++state.pending;
+  try {
+    const e = await api("/explain", body);
+    if (ticket === state.pending) render(e); // only the latest answer is drawn
+  } catch (err) {
+    showError(err);
+  }
+}
+
+function render(e) {
+  const actions = state.model.actions;
+  $("chosen").textContent = `The DQN chooses ${e.action}.`;
+  $("chosen").dataset.action = e.action;
+  const q = $("q");
+  q.replaceChildren();
+  for (const a of actions) {
+    const tr = el("tr", { class: a === e.action ? "chosen" : "", "data-action": a });
+    tr.append(el("td", {}, a), el("td", { class: "q", "data-value": e.q_values[a] }, fmt(e.q_values[a])));
+    q.append(tr);
+  }
+  $("shap-action").textContent = `Q(${e.action})`;
+  waterfall(e.shap[e.action], e.base_values[e.action], e.q_values[e.action]);
+  $("rule-forest").textContent = `Forest (tree 0 of the vote): ${e.surrogate.text}`;
+  const v = e.surrogate.viper;
+  $("rule-viper").textContent = v ? `VIPER tree (this rule decides): ${v.text}` : "No VIPER tree in this analysis.";
+  const cf = $("counterfactuals");
+  cf.replaceChildren();
+  for (const [target, c] of Object.entries(e.counterfactual || {})) {
+    const text = c
+      ? `${target}: ${c.feature} ${fmt(c.from_value, 2)} → ${fmt(c.to_value, 2)} (Δ ${fmt(c.delta, 2)})`
+      : `${target}: no single-feature change within range`;
+    cf.append(el("li", { "data-target": target }, text));
+  }
+  const menu = $("contrast");
+  const keep = menu.value;
+  menu.replaceChildren(el("option", { value: "" }, "…"));
+  for (const a of actions) if (a !== e.action) menu.append(el("option", { value: a }, a));
+  menu.value = [...menu.options].some((o) => o.value === keep) ? keep : "";
+  if (e.contrast) {
+    const top = Object.entries(e.contrast.shap).sort((x, y) => Math.abs(y[1]) - Math.abs(x[1])).slice(0, 3);
+    $("contrast-text").textContent =
+      `Q(${e.contrast.action}) − Q(${e.contrast.other}) = ${fmt(e.contrast.q_difference)}; most of it from ` +
+      top.map(([f, p]) => `${f} (${p >= 0 ? "+" : ""}${fmt(p)})`).join(", ");
+  } else {
+    $("contrast-text").textContent = "";
+  }
+  state.values = e.state;
+}
+
+function waterfall(phi, base, q) {
+  const svg = $("waterfall");
+  svg.replaceChildren();
+  const items = Object.entries(phi).sort((a, b) => Math.abs(b[1]) - Math.abs(a[1]));
+  const row = 22, left = 110, width = 300;
+  const ends = [base, q];
+  let run = base;
+  for (const [, p] of items) { run += p; ends.push(run); }
+  const lo = Math.min(...ends), hi = Math.max(...ends);
+  const x = (v) => left + ((v - lo) / (hi - lo || 1)) * width;
+  svg.setAttribute("viewBox", `0 0 ${left + width + 90} ${(items.length + 2) * row + 6}`);
+  const bar = (i, from, to, label, value, cls) => {
+    const g = el("g", { class: cls, "data-feature": label, "data-value": value });
+    g.append(el("text", { x: left - 6, y: i * row + 15, "text-anchor": "end", "font-size": 12 }, label));
+    g.append(el("rect", { x: Math.min(x(from), x(to)), y: i * row + 4, width: Math.max(1, Math.abs(x(to) - x(from))), height: row - 8,
+      fill: cls === "phi" ? (value >= 0 ? "#d9480f" : "#1971c2") : "#98a2b3" }));
+    g.append(el("text", { x: left + width + 6, y: i * row + 15, "font-size": 12 }, `${value >= 0 && cls === "phi" ? "+" : ""}${fmt(value)}`));
+    svg.append(g);
+  };
+  bar(0, lo, base, "base", base, "base");
+  run = base;
+  items.forEach(([f, p], i) => { bar(i + 1, run, run + p, f, p, "phi"); run += p; });
+  bar(items.length + 1, lo, q, "Q", q, "total");
+}
+
+// -- the scene ----------------------------------------------------------------------------
+
+function drawScene(k) {
+  const svg = $("scene");
+  svg.replaceChildren();
+  const boxes = (state.scene && state.scene.steps[k]) || [];
+  const ego = boxes.find((b) => b.role === "ego");
+  if (!ego) {
+    svg.append(el("text", { x: 0, y: 0, "font-size": 3 }, "no scene recorded for this env"));
+    return;
+  }
+  const ox = ego.x, oy = ego.y; // the view follows the ego
+  for (const y of [-6, -2, 2, 6]) svg.append(el("line", { x1: -40, x2: 120, y1: y, y2: y, stroke: "#c5ccd6", "stroke-width": 0.15, "stroke-dasharray": "2 2" }));
+  const colors = { ego: "#2f9e44", leader: "#d9480f", other: "#667085" };
+  for (const b of boxes) {
+    const cx = b.x - ox, cy = b.y - oy;
+    const g = el("g", { transform: `rotate(${(b.heading * 180) / Math.PI} ${cx} ${cy})`, "data-vehicle": b.vehicle });
+    g.append(el("rect", { x: cx - b.length / 2, y: cy - b.width / 2, width: b.length, height: b.width, rx: 0.4, fill: colors[b.role] || colors.other }));
+    svg.append(g);
+    const below = b.role === "ego"; // the ego's label under it, the others' above: no overlap
+    const ty = below ? cy + b.width / 2 + 2.2 : cy - b.width / 2 - 0.6;
+    svg.append(el("text", { x: cx, y: ty, "font-size": 1.8, "text-anchor": "middle" }, `${b.role} ${fmt(b.speed, 1)} m/s`));
+  }
+  const ahead = boxes.filter((b) => b.role !== "ego" && Math.abs(b.y - ego.y) < 2 && b.x > ego.x).sort((a, b) => a.x - b.x)[0];
+  if (ahead) {
+    const gap = ahead.x - ahead.length / 2 - (ego.x + ego.length / 2);
+    const x0 = ego.length / 2, x1 = ahead.x - ox - ahead.length / 2;
+    svg.append(el("line", { x1: x0, x2: x1, y1: 5.2, y2: 5.2, stroke: "#1d2430", "stroke-width": 0.2 }));
+    svg.append(el("text", { id: "gap", x: Math.max((x0 + x1) / 2, x0 + 6), y: 7.6, "font-size": 2, "text-anchor": "middle", "data-value": gap }, `gap ${fmt(gap, 1)} m`));
+  }
+}
+
+// -- the drive ----------------------------------------------------------------------------
+
+async function loadDrive(id) {
+  stop();
+  state.drive = await api(`/drives/${encodeURIComponent(id)}`);
+  state.scene = await api(`/drives/${encodeURIComponent(id)}/scene`);
+  $("step").max = state.drive.steps.length - 1;
+  const viewer = new URLSearchParams(location.search).get("viewer") || "9090";
+  const rrd = `${location.origin}/drives/${encodeURIComponent(id)}/timeline.rrd`;
+  $("rerun-link").href = `http://127.0.0.1:${viewer}/?url=${encodeURIComponent(rrd)}`;
+  await showStep(0);
+}
+
+async function showStep(k) {
+  state.step = k;
+  $("step").value = k;
+  $("step-label").textContent = `${k} / ${state.drive.steps.length - 1}`;
+  document.body.classList.remove("whatif");
+  drawScene(k);
+  const rec = state.drive.steps[k];
+  setSliders(rec.state);
+  await explain({ drive: state.drive.id, step: rec.step });
+}
+
+function stop() {
+  if (state.timer) clearInterval(state.timer);
+  state.timer = null;
+  $("play").textContent = "Play";
+}
+
+function play() {
+  if (state.timer) return stop();
+  $("play").textContent = "Pause";
+  state.timer = setInterval(() => {
+    const next = state.step + 1;
+    if (next >= state.drive.steps.length) return stop();
+    showStep(next);
+  }, 300);
+}
+
+async function main() {
+  try {
+    state.model = await api("/model");
+    $("label").textContent = `${state.model.env_id}: ${state.model.features.length} features, ${state.model.actions.join(" / ")}`;
+    buildSliders();
+    const drives = await api("/drives");
+    const menu = $("drive");
+    menu.replaceChildren(...drives.map((d) => el("option", { value: d.id }, `${d.id} (${d.steps} steps${d.collision ? ", collision" : ""})`)));
+    menu.onchange = () => loadDrive(menu.value).catch(showError);
+    $("step").oninput = () => { stop(); showStep(Number($("step").value)); };
+    $("play").onclick = play;
+    $("reset").onclick = () => showStep(state.step);
+    $("contrast").onchange = () => (document.body.classList.contains("whatif") ? whatIf() : showStep(state.step));
+    if (drives.length) await loadDrive(drives[0].id);
+    document.body.dataset.ready = "1";
+  } catch (err) {
+    showError(err);
+  }
+}
+
+document.addEventListener("DOMContentLoaded", () => {
+  $("keyform").addEventListener("submit", (ev) => {
+    ev.preventDefault();
+    sessionStorage.setItem(KEY, $("key").value);
+    $("keyform").hidden = true;
+    $("error").hidden = true;
+    main();
+  });
+  main();
+});

@@ -1,0 +1,204 @@
+"""The what-if page in a real browser: Debian's chromium driven by playwright. The tests
+load the page, scrub a drive, move a feature, and check every number shown against
+``/explain``'s answer for the same request."""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+pytestmark = pytest.mark.xdist_group("browser")
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+BROWSER_ARGS = [
+    "--no-sandbox",  # root in a container
+    "--use-gl=angle",  # software GL for Rerun's web viewer (wgpu on WebGL2)
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server(analysis_dir: Path) -> Iterator[str]:
+    import uvicorn
+
+    from service.main import create_app
+    from service.settings import Settings
+
+    port = _free_port()
+    app = create_app(Settings(analysis=analysis_dir, compute="inline"))
+    srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    t = threading.Thread(target=srv.run, daemon=True)
+    t.start()
+    url = f"http://127.0.0.1:{port}"
+    for _ in range(200):
+        try:
+            if httpx.get(f"{url}/healthz").status_code == 200:
+                break
+        except httpx.HTTPError:
+            time.sleep(0.05)
+    yield url
+    srv.should_exit = True
+    t.join(10)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    assert CHROMIUM, (
+        "chromium is not installed: `make install` installs it (apt-get install chromium)"
+    )
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=BROWSER_ARGS)
+        yield b
+        b.close()
+
+
+def _shown_q(page) -> dict[str, float]:
+    return page.eval_on_selector_all(
+        "#q tr",
+        "rows => Object.fromEntries(rows.map(r => [r.dataset.action, "
+        "Number(r.querySelector('.q').dataset.value)]))",
+    )
+
+
+def _shown_phi(page) -> dict[str, float]:
+    return page.eval_on_selector_all(
+        "#waterfall g.phi",
+        "gs => Object.fromEntries(gs.map(g => [g.dataset.feature, Number(g.dataset.value)]))",
+    )
+
+
+def _wait_for(page, expected_q: dict[str, float]) -> None:
+    page.wait_for_function(
+        "q => [...document.querySelectorAll('#q tr')].every(r => "
+        "Number(r.querySelector('.q').dataset.value) === q[r.dataset.action])",
+        arg=expected_q,
+        timeout=15_000,
+    )
+
+
+def test_page_is_served_with_a_strict_csp(server: str) -> None:
+    r = httpx.get(f"{server}/")
+    assert r.status_code == 200 and "text/html" in r.headers["content-type"]
+    csp = r.headers["content-security-policy"]
+    assert "default-src 'none'" in csp and "script-src 'self'" in csp and "http" not in csp
+    assert '<script src="/static/app.js"' in r.text and "cdn" not in r.text.lower()
+    assert httpx.get(f"{server}/static/app.js").status_code == 200
+    assert httpx.get(f"{server}/static/../manifest.json").status_code == 404
+
+
+def test_scrub_a_drive_and_the_numbers_are_explains(server: str, browser) -> None:
+    page = browser.new_page()
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{server}/")
+    page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+    drive = page.eval_on_selector("#drive", "s => s.value")
+    want = httpx.post(f"{server}/explain", json={"drive": drive, "step": 0}).json()
+    _wait_for(page, want["q_values"])
+    assert _shown_phi(page) == pytest.approx(want["shap"][want["action"]], abs=0)
+    assert page.text_content("#chosen") == f"The DQN chooses {want['action']}."
+    assert want["surrogate"]["text"] in page.text_content("#rule-forest")
+    assert want["surrogate"]["viper"]["text"] in page.text_content("#rule-viper")
+    assert page.locator("#scene rect").count() >= 2  # the ego and at least one other car
+    # scrub to step 5
+    page.eval_on_selector("#step", "e => { e.value = 5; e.dispatchEvent(new Event('input')); }")
+    want5 = httpx.post(f"{server}/explain", json={"drive": drive, "step": 5}).json()
+    _wait_for(page, want5["q_values"])
+    assert _shown_phi(page) == want5["shap"][want5["action"]]
+    assert page.text_content("#step-label").startswith("5 /")
+    assert not errors, errors
+
+
+def test_move_a_feature_then_reset(server: str, browser) -> None:
+    page = browser.new_page()
+    page.goto(f"{server}/")
+    page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+    page.eval_on_selector(
+        "#sliders input[data-feature='d']",
+        "e => { e.value = 4; e.dispatchEvent(new Event('input')); }",
+    )
+    page.wait_for_selector("body.whatif", timeout=15_000)
+    sent = page.eval_on_selector_all(
+        "#sliders input",
+        "xs => Object.fromEntries(xs.map(x => [x.dataset.feature, Number(x.value)]))",
+    )
+    assert sent["d"] == 4
+    want = httpx.post(f"{server}/explain", json={"state": sent}).json()
+    _wait_for(page, want["q_values"])
+    assert _shown_phi(page) == want["shap"][want["action"]]
+    # why not another action?
+    other = next(a for a in want["q_values"] if a != want["action"])
+    page.select_option("#contrast", other)
+    contrast = httpx.post(f"{server}/explain", json={"state": sent, "contrast": other}).json()
+    page.wait_for_function(
+        "t => document.querySelector('#contrast-text').textContent.includes(t)",
+        arg=f"{contrast['contrast']['q_difference']:.4f}",
+        timeout=15_000,
+    )
+    page.click("#reset")
+    page.wait_for_function("() => !document.body.classList.contains('whatif')")
+    drive = page.eval_on_selector("#drive", "s => s.value")
+    rec = httpx.post(f"{server}/explain", json={"drive": drive, "step": 0, "contrast": other})
+    _wait_for(page, rec.json()["q_values"])
+
+
+def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None:
+    """``shapdrive view --web`` prints the URL that loads the drive; Rerun's web viewer
+    renders it in headless chromium with software GL (the recording's own colours are on
+    screen, which the welcome page does not have)."""
+    import subprocess
+    import sys
+
+    import matplotlib.image as mpimg
+    import numpy as np
+
+    from analyzer.colors import action_colors
+
+    exe = Path(sys.executable).with_name("shapdrive")
+    port = _free_port()
+    proc = subprocess.Popen(
+        [str(exe), "view", str(analysis_dir), "--web", "--port", str(port)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    try:
+        lines = [proc.stdout.readline() for _ in range(2)]
+        url = next(line.split("open: ", 1)[1].strip() for line in lines if "open: " in line)
+        assert url.startswith(f"http://127.0.0.1:{port}/?url=rerun%2Bhttp")
+        assert "9876" not in url  # a free gRPC port, not the fixed one
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        for _ in range(100):
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/").status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        page.goto(url)
+        page.wait_for_timeout(12_000)
+        shot = Path(analysis_dir.parent / "viewer.png")
+        page.screenshot(path=str(shot))
+        pixels = (mpimg.imread(shot)[..., :3] * 255).astype(int)
+        colors = action_colors(["Slower", "Idle", "Faster"])
+        faster = np.array(colors["Faster"][:3])
+        near = (np.abs(pixels - faster).sum(axis=2) < 40).sum()
+        assert near > 300, f"the recording is not on screen ({near} pixels of Q(Faster)'s colour)"
+    finally:
+        proc.terminate()
+        proc.wait(10)
