@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Path
+import re
+
+from fastapi import APIRouter, HTTPException, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
@@ -12,6 +14,8 @@ from service.deps import AnalysisDep
 from service.schemas import Drive, DriveSummary
 
 router = APIRouter(tags=["drives"])
+LOOPBACK = re.compile(r"^http://(127\.0\.0\.1|localhost):\d{1,5}$")
+"""Origins of a web viewer on this machine: the only ones a timeline is shared with."""
 DriveId = Path(pattern=_ID.pattern, max_length=128, description="a drive id from GET /drives")
 
 
@@ -43,11 +47,27 @@ async def scene(analysis: AnalysisDep, drive_id: str = DriveId) -> dict:
     response_class=FileResponse,
     responses={200: {"content": {"application/octet-stream": {}}}},
 )
-async def timeline(analysis: AnalysisDep, drive_id: str = DriveId) -> FileResponse:
+async def timeline(
+    analysis: AnalysisDep, request: Request, drive_id: str = DriveId
+) -> FileResponse:
     """The drive's Rerun timeline: ``rerun http://127.0.0.1:8000/drives/<id>/timeline.rrd``.
-    A drive without one gets it made from the analysis' Parquet first, and cached."""
+    A drive without one gets it made from the analysis' Parquet first, and cached.
+
+    A Rerun web viewer served from loopback (``rerun --serve-web``, the page's link) may
+    fetch it across origins; no other origin may."""
     try:
         path = await run_in_threadpool(analysis.timeline, drive_id)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
-    return FileResponse(path, media_type="application/octet-stream", filename=f"{drive_id}.rrd")
+    origin = request.headers.get("origin", "")
+    headers = (
+        {"Access-Control-Allow-Origin": origin, "Vary": "Origin"}
+        if LOOPBACK.match(origin)
+        else {"Vary": "Origin"}
+    )
+    return FileResponse(
+        path,
+        media_type="application/octet-stream",
+        filename=f"{drive_id}.rrd",
+        headers=headers,
+    )

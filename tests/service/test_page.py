@@ -158,17 +158,82 @@ def test_move_a_feature_then_reset(server: str, browser) -> None:
     _wait_for(page, rec.json()["q_values"])
 
 
+def _recording_on_screen(page, path: Path) -> int:
+    """Pixels of Q(Faster)'s line colour in a screenshot: the recording's own colour,
+    which Rerun's welcome page does not show (0 measured there)."""
+    import matplotlib.image as mpimg
+    import numpy as np
+
+    from analyzer.colors import action_colors
+
+    page.screenshot(path=str(path))
+    pixels = (mpimg.imread(path)[..., :3] * 255).astype(int)
+    faster = np.array(action_colors(["Slower", "Idle", "Faster"])["Faster"][:3])
+    return int((np.abs(pixels - faster).sum(axis=2) < 40).sum())
+
+
+def test_the_pages_link_opens_the_drive_in_the_web_viewer(
+    server: str, browser, tmp_path: Path
+) -> None:
+    """The page links to a loopback web viewer with ``?url=`` this service's timeline; the
+    service shares the timeline with loopback origins only."""
+    import subprocess
+    import sys
+
+    port = _free_port()
+    rerun = Path(sys.executable).with_name("rerun")
+    grpc = _free_port()
+    proc = subprocess.Popen(
+        [
+            str(rerun),
+            "--serve-web",
+            "--bind",
+            "127.0.0.1",
+            "--port",
+            str(grpc),
+            "--web-viewer-port",
+            str(port),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        page = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.goto(f"{server}/?viewer={port}")
+        page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+        link = page.get_attribute("#rerun-link", "href")
+        drive = page.eval_on_selector("#drive", "s => s.value")
+        assert link.startswith(f"http://127.0.0.1:{port}/?url=") and drive in link
+        r = httpx.get(
+            f"{server}/drives/{drive}/timeline.rrd", headers={"Origin": "http://evil.example"}
+        )
+        assert "access-control-allow-origin" not in r.headers
+        r = httpx.get(
+            f"{server}/drives/{drive}/timeline.rrd", headers={"Origin": f"http://127.0.0.1:{port}"}
+        )
+        assert r.headers["access-control-allow-origin"] == f"http://127.0.0.1:{port}"
+        for _ in range(100):
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/").status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        viewer = browser.new_page(viewport={"width": 1400, "height": 900})
+        viewer.goto(link)
+        viewer.wait_for_timeout(12_000)
+        near = _recording_on_screen(viewer, tmp_path / "viewer.png")
+        assert near > 300, f"the drive is not on screen ({near} pixels of Q(Faster)'s colour)"
+    finally:
+        proc.terminate()
+        proc.wait(10)
+
+
 def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None:
     """``shapdrive view --web`` prints the URL that loads the drive; Rerun's web viewer
     renders it in headless chromium with software GL (the recording's own colours are on
     screen, which the welcome page does not have)."""
     import subprocess
     import sys
-
-    import matplotlib.image as mpimg
-    import numpy as np
-
-    from analyzer.colors import action_colors
 
     exe = Path(sys.executable).with_name("shapdrive")
     port = _free_port()
@@ -192,12 +257,7 @@ def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None
                 time.sleep(0.1)
         page.goto(url)
         page.wait_for_timeout(12_000)
-        shot = Path(analysis_dir.parent / "viewer.png")
-        page.screenshot(path=str(shot))
-        pixels = (mpimg.imread(shot)[..., :3] * 255).astype(int)
-        colors = action_colors(["Slower", "Idle", "Faster"])
-        faster = np.array(colors["Faster"][:3])
-        near = (np.abs(pixels - faster).sum(axis=2) < 40).sum()
+        near = _recording_on_screen(page, analysis_dir.parent / "viewer.png")
         assert near > 300, f"the recording is not on screen ({near} pixels of Q(Faster)'s colour)"
     finally:
         proc.terminate()
