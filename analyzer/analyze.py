@@ -1018,12 +1018,15 @@ def faithfulness_stage(
     n_all = len(data.x)
     pool = shap.sample  # the steps whose phi the SHAP stage kept (all, up to FIGURE_STEPS)
     rng = np.random.default_rng([cfg.seed, 29])
-    pick = np.arange(len(pool))
-    if len(pool) > fc.max_steps:
-        pick = np.sort(rng.choice(len(pool), fc.max_steps, replace=False))
-    steps = pool[pick]
     m = len(data.features)
     bg = shap.background
+    # coalitions a step at most: 2 (M + 1) per order, all distinct for a wide network
+    per_step = min(2 ** m, 2 * (m + 1) * (2 + fc.random_orders) + 2) * len(bg.states)
+    cap = max(1, min(fc.max_steps, fc.max_rows // per_step))
+    pick = np.arange(len(pool))
+    if len(pool) > cap:
+        pick = np.sort(rng.choice(len(pool), cap, replace=False))
+    steps = pool[pick]
     weights = np.asarray(bg.weights if bg.weights is not None else np.ones(len(bg.states)))
     std = data.x.std(axis=0)
 
@@ -1086,7 +1089,7 @@ def faithfulness_stage(
         "selection": "every step"
         if n == n_all
         else f"a seeded sample of {n} steps (seed {cfg.seed}) of the {n_all}",
-        "settings": asdict(fc) | {"k": max(0, min(fc.top_k, m // 2))},
+        "settings": asdict(fc) | {"k": max(0, min(fc.top_k, m // 2)), "step_cap": cap},
         "value_function": "v_a(S) = sum_b w_b Q_a(x_S, z_b) over the SHAP background "
         f"({len(bg.states)} rows), as for the SHAP values",
         "action": "the DQN's argmax action at each step",

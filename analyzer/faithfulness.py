@@ -53,6 +53,9 @@ class FaithfulnessConfig:
 
     max_steps: int = 500
     """Steps evaluated at most; beyond, a seeded sample of this many."""
+    max_rows: int = 5_000_000
+    """Network rows (coalitions x background rows, over all steps) at most: a wide network
+    gets fewer steps (25 features: about 140 steps, 15 s here; car-following: all 500)."""
     random_orders: int = 5
     """Seeded random orders a step, averaged into the ``*_random`` curves."""
     noise: float = 0.1

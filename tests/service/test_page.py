@@ -31,15 +31,14 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server(analysis_dir: Path) -> Iterator[str]:
+def _serve(folder: Path, **settings) -> tuple[str, object, threading.Thread]:
     import uvicorn
 
     from service.main import create_app
     from service.settings import Settings
 
     port = _free_port()
-    app = create_app(Settings(analysis=analysis_dir, compute="inline"))
+    app = create_app(Settings(analysis=folder, compute="inline", **settings))
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     t = threading.Thread(target=srv.run, daemon=True)
     t.start()
@@ -50,6 +49,12 @@ def server(analysis_dir: Path) -> Iterator[str]:
                 break
         except httpx.HTTPError:
             time.sleep(0.05)
+    return url, srv, t
+
+
+@pytest.fixture(scope="module")
+def server(analysis_dir: Path) -> Iterator[str]:
+    url, srv, t = _serve(analysis_dir)
     yield url
     srv.should_exit = True
     t.join(10)
@@ -262,3 +267,69 @@ def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_with_an_api_key_the_page_asks_for_it(analysis_dir: Path, browser) -> None:
+    url, srv, t = _serve(analysis_dir, api_key="s3cret-key")
+    try:
+        assert httpx.get(f"{url}/").status_code == 200  # the page itself holds no data
+        assert httpx.get(f"{url}/model").status_code == 401
+        page = browser.new_page()
+        page.goto(f"{url}/")
+        page.wait_for_selector("#keyform:not([hidden])", timeout=15_000)
+        page.fill("#key", "s3cret-key")
+        page.click("#keyform button")
+        page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+        drive = page.eval_on_selector("#drive", "s => s.value")
+        want = httpx.post(
+            f"{url}/explain",
+            json={"drive": drive, "step": 0},
+            headers={"X-API-Key": "s3cret-key"},
+        ).json()
+        _wait_for(page, want["q_values"])
+    finally:
+        srv.should_exit = True
+        t.join(10)
+
+
+def test_the_page_works_for_another_scenario(tmp_path: Path, browser) -> None:
+    """cut-in-v0: 12 features on 3 lanes, the shipped DQN; the page's sliders, names and
+    numbers come from that analysis alone."""
+    from analyzer.analyze import AnalyzeConfig, analyze
+    from recorder.record import RecordConfig, record
+
+    root = Path(__file__).resolve().parents[2]
+    record(
+        RecordConfig(
+            model=root / "data" / "models" / "dqn_cut_in.zip", out=tmp_path / "d", drives=2
+        )
+    )
+    folder = analyze(
+        AnalyzeConfig(
+            inputs=(tmp_path / "d",),
+            out=tmp_path / "a",
+            background="10",
+            closed_loop_episodes=0,
+            timelines="none",
+        )
+    )
+    url, srv, t = _serve(folder)
+    try:
+        model = httpx.get(f"{url}/model").json()
+        page = browser.new_page()
+        page.goto(f"{url}/")
+        page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+        labels = page.eval_on_selector_all(
+            "#sliders label span", "xs => xs.map(x => x.textContent)"
+        )
+        units = {s["name"]: s["unit"] for s in model["feature_specs"]}
+        assert labels == [f"{f} [{units[f]}]" if units[f] else f for f in model["features"]]
+        assert len(labels) == 12
+        drive = page.eval_on_selector("#drive", "s => s.value")
+        want = httpx.post(f"{url}/explain", json={"drive": drive, "step": 0}).json()
+        _wait_for(page, want["q_values"])
+        assert set(_shown_phi(page)) == set(model["features"])
+        assert page.locator("#scene rect").count() >= 2
+    finally:
+        srv.should_exit = True
+        t.join(10)
