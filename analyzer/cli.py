@@ -262,6 +262,29 @@ def timeline_path(folder: Path, drive: str | None) -> Path:
     return ensure_timeline(a, drive)
 
 
+def _run_viewer(cmd: list[str]) -> int:
+    """Run the viewer in its own process group, and stop the whole group (the ``rerun``
+    script and the binary it starts) when this process is interrupted or terminated."""
+    import os
+    import signal
+    import subprocess
+
+    proc = subprocess.Popen(cmd, start_new_session=True)
+    old = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+
+
 def free_port() -> int:
     """A TCP port nothing listens on now, on loopback."""
     import socket
@@ -300,7 +323,7 @@ def cmd_view(args: argparse.Namespace) -> int:
             f"open: {url}",
             flush=True,
         )
-        return subprocess.call(
+        return _run_viewer(
             [
                 str(rerun),
                 "--serve-web",

@@ -163,6 +163,23 @@ def test_move_a_feature_then_reset(server: str, browser) -> None:
     _wait_for(page, rec.json()["q_values"])
 
 
+def _stop_group(proc) -> None:
+    """SIGTERM the process group started with ``start_new_session``, and wait for it."""
+    import os
+    import signal
+    import subprocess
+
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    try:
+        proc.wait(10)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+
+
 def _recording_on_screen(page, path: Path) -> int:
     """Pixels of Q(Faster)'s line colour in a screenshot: the recording's own colour,
     which Rerun's welcome page does not show (0 measured there)."""
@@ -201,6 +218,7 @@ def test_the_pages_link_opens_the_drive_in_the_web_viewer(
         ],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
+        start_new_session=True,  # the rerun script runs a binary: stop them both
     )
     try:
         page = browser.new_page(viewport={"width": 1400, "height": 900})
@@ -229,8 +247,7 @@ def test_the_pages_link_opens_the_drive_in_the_web_viewer(
         near = _recording_on_screen(viewer, tmp_path / "viewer.png")
         assert near > 300, f"the drive is not on screen ({near} pixels of Q(Faster)'s colour)"
     finally:
-        proc.terminate()
-        proc.wait(10)
+        _stop_group(proc)
 
 
 def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None:
@@ -247,6 +264,7 @@ def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
         text=True,
+        start_new_session=True,  # shapdrive, the rerun script and its binary: stop them all
     )
     try:
         lines = [proc.stdout.readline() for _ in range(2)]
@@ -265,8 +283,7 @@ def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None
         near = _recording_on_screen(page, analysis_dir.parent / "viewer.png")
         assert near > 300, f"the recording is not on screen ({near} pixels of Q(Faster)'s colour)"
     finally:
-        proc.terminate()
-        proc.wait(10)
+        _stop_group(proc)
 
 
 def test_with_an_api_key_the_page_asks_for_it(analysis_dir: Path, browser) -> None:
