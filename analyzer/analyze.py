@@ -1021,7 +1021,7 @@ def faithfulness_stage(
     m = len(data.features)
     bg = shap.background
     # coalitions a step at most: 2 (M + 1) per order, all distinct for a wide network
-    per_step = min(2 ** m, 2 * (m + 1) * (2 + fc.random_orders) + 2) * len(bg.states)
+    per_step = min(2**m, 2 * (m + 1) * (2 + fc.random_orders) + 2) * len(bg.states)
     cap = max(1, min(fc.max_steps, fc.max_rows // per_step))
     pick = np.arange(len(pool))
     if len(pool) > cap:
