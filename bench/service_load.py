@@ -851,7 +851,39 @@ def signals_unwind() -> Iterator[None]:
             signal.signal(s, h)
 
 
+def bench_analysis() -> Path:
+    """The analysis the bench serves when ``make demo`` has not made one: the shipped
+    sample, analysed once into ``out/bench/analysis`` (the serving path does not depend
+    on the closed loop, VIPER or timelines, which are skipped)."""
+    out = ROOT / "out" / "bench" / "analysis"
+    if not (out / "manifest.json").is_file():
+        exe = str(Path(sys.executable).with_name("shapdrive"))
+        sample = ROOT / "data" / "drives" / "sample.mcap"
+        print(f"service_load: no {DEFAULT_ANALYSIS}; analysing {sample} into {out}", flush=True)
+        subprocess.run(
+            [
+                exe,
+                "analyze",
+                str(sample),
+                "--out",
+                str(out),
+                "--seed",
+                "0",
+                "--episodes",
+                "0",
+                "--timelines",
+                "none",
+                "--overwrite",
+            ],
+            check=True,
+            stdout=subprocess.DEVNULL,
+        )
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.analysis == DEFAULT_ANALYSIS and not (DEFAULT_ANALYSIS / "manifest.json").is_file():
+        args.analysis = bench_analysis()
     analysis = args.analysis.resolve()
     missing = [
         f

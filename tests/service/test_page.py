@@ -188,7 +188,8 @@ def _recording_on_screen(page, path: Path) -> int:
 
     from analyzer.colors import action_colors
 
-    page.screenshot(path=str(path))
+    # software GL on a busy machine: a frame of the viewer can take tens of seconds
+    page.screenshot(path=str(path), timeout=180_000)
     pixels = (mpimg.imread(path)[..., :3] * 255).astype(int)
     faster = np.array(action_colors(["Slower", "Idle", "Faster"])["Faster"][:3])
     return int((np.abs(pixels - faster).sum(axis=2) < 40).sum())
