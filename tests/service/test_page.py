@@ -180,19 +180,31 @@ def _stop_group(proc) -> None:
         proc.wait(10)
 
 
-def _recording_on_screen(page, path: Path) -> int:
-    """Pixels of Q(Faster)'s line colour in a screenshot: the recording's own colour,
-    which Rerun's welcome page does not show (0 measured there)."""
+def _recording_on_screen(page, path: Path, timeout: float = 150.0) -> int:
+    """Pixels of Q(Faster)'s line colour on screen: the recording's own colour, which
+    Rerun's welcome page does not show (0 measured there). Screenshots are taken every few
+    seconds until the drive shows, or ``timeout``: software GL on a busy 2-core machine
+    can take a minute to draw the first frames."""
     import matplotlib.image as mpimg
     import numpy as np
 
     from analyzer.colors import action_colors
 
-    # software GL on a busy machine: a frame of the viewer can take tens of seconds
-    page.screenshot(path=str(path), timeout=180_000)
-    pixels = (mpimg.imread(path)[..., :3] * 255).astype(int)
     faster = np.array(action_colors(["Slower", "Idle", "Faster"])["Faster"][:3])
-    return int((np.abs(pixels - faster).sum(axis=2) < 40).sum())
+    deadline = time.monotonic() + timeout
+    near = 0
+    from playwright.sync_api import Error
+
+    while True:
+        try:
+            page.screenshot(path=str(path), timeout=180_000)
+            pixels = (mpimg.imread(path)[..., :3] * 255).astype(int)
+            near = int((np.abs(pixels - faster).sum(axis=2) < 40).sum())
+        except Error:  # "Unable to capture screenshot" while the GPU process is busy
+            near = 0
+        if near > 300 or time.monotonic() > deadline:
+            return near
+        page.wait_for_timeout(3_000)
 
 
 def test_the_pages_link_opens_the_drive_in_the_web_viewer(
@@ -243,9 +255,10 @@ def test_the_pages_link_opens_the_drive_in_the_web_viewer(
             except httpx.HTTPError:
                 time.sleep(0.1)
         viewer = browser.new_page(viewport={"width": 1400, "height": 900})
+        page.close()  # one WebGL page at a time: software GL is slow enough
         viewer.goto(link)
-        viewer.wait_for_timeout(12_000)
         near = _recording_on_screen(viewer, tmp_path / "viewer.png")
+        viewer.close()
         assert near > 300, f"the drive is not on screen ({near} pixels of Q(Faster)'s colour)"
     finally:
         _stop_group(proc)
@@ -280,8 +293,8 @@ def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None
             except httpx.HTTPError:
                 time.sleep(0.1)
         page.goto(url)
-        page.wait_for_timeout(12_000)
         near = _recording_on_screen(page, analysis_dir.parent / "viewer.png")
+        page.close()
         assert near > 300, f"the recording is not on screen ({near} pixels of Q(Faster)'s colour)"
     finally:
         _stop_group(proc)
