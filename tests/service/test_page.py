@@ -5,7 +5,6 @@ load the page, scrub a drive, move a feature, and check every number shown again
 from __future__ import annotations
 
 import shutil
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -13,6 +12,8 @@ from pathlib import Path
 
 import httpx
 import pytest
+
+from analyzer.cli import free_port
 
 pytestmark = pytest.mark.xdist_group("browser")
 
@@ -25,10 +26,15 @@ BROWSER_ARGS = [
 ]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def _wait_until_up(url: str, tries: int = 200) -> None:
+    """Poll ``url`` until it answers 200 (a server starting in another thread or process)."""
+    for _ in range(tries):
+        try:
+            if httpx.get(url).status_code == 200:
+                return
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.05)
 
 
 def _serve(folder: Path, **settings) -> tuple[str, object, threading.Thread]:
@@ -37,18 +43,13 @@ def _serve(folder: Path, **settings) -> tuple[str, object, threading.Thread]:
     from service.main import create_app
     from service.settings import Settings
 
-    port = _free_port()
+    port = free_port()
     app = create_app(Settings(analysis=folder, compute="inline", **settings))
     srv = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     t = threading.Thread(target=srv.run, daemon=True)
     t.start()
     url = f"http://127.0.0.1:{port}"
-    for _ in range(200):
-        try:
-            if httpx.get(f"{url}/healthz").status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.05)
+    _wait_until_up(f"{url}/healthz")
     return url, srv, t
 
 
@@ -215,9 +216,9 @@ def test_the_pages_link_opens_the_drive_in_the_web_viewer(
     import subprocess
     import sys
 
-    port = _free_port()
+    port = free_port()
     rerun = Path(sys.executable).with_name("rerun")
-    grpc = _free_port()
+    grpc = free_port()
     proc = subprocess.Popen(
         [
             str(rerun),
@@ -248,12 +249,7 @@ def test_the_pages_link_opens_the_drive_in_the_web_viewer(
             f"{server}/drives/{drive}/timeline.rrd", headers={"Origin": f"http://127.0.0.1:{port}"}
         )
         assert r.headers["access-control-allow-origin"] == f"http://127.0.0.1:{port}"
-        for _ in range(100):
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/").status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
+        _wait_until_up(f"http://127.0.0.1:{port}/")
         viewer = browser.new_page(viewport={"width": 1400, "height": 900})
         page.close()  # one WebGL page at a time: software GL is slow enough
         viewer.goto(link)
@@ -272,7 +268,7 @@ def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None
     import sys
 
     exe = Path(sys.executable).with_name("shapdrive")
-    port = _free_port()
+    port = free_port()
     proc = subprocess.Popen(
         [str(exe), "view", str(analysis_dir), "--web", "--port", str(port)],
         stdout=subprocess.PIPE,
@@ -286,12 +282,7 @@ def test_the_rerun_web_viewer_loads_a_drive(analysis_dir: Path, browser) -> None
         assert url.startswith(f"http://127.0.0.1:{port}/?url=rerun%2Bhttp")
         assert "9876" not in url  # a free gRPC port, not the fixed one
         page = browser.new_page(viewport={"width": 1400, "height": 900})
-        for _ in range(100):
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/").status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
+        _wait_until_up(f"http://127.0.0.1:{port}/")
         page.goto(url)
         near = _recording_on_screen(page, analysis_dir.parent / "viewer.png")
         page.close()
