@@ -21,8 +21,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
-import shutil
+import math
 import tempfile
 import time
 from collections.abc import Callable, Mapping
@@ -38,8 +37,13 @@ from analyzer.distill import ForestConfig
 from analyzer.faithfulness import FaithfulnessConfig
 from analyzer.selection import SelectionRule
 from analyzer.viper import ViperConfig
+from recorder.files import DiskFullError, atomic_dir, is_full
 
 log = logging.getLogger(__name__)
+
+MIN_TEST_DRIVES = 5
+"""Fewer held-out drives than this and the open-loop accuracy gets a warning: one drive's
+accuracy says little about the policy."""
 
 PAPER_INSTANCE = {"d": 11.56, "ego_vx": 20.00, "front_vx": 21.17}
 """The instance whose path the paper's Fig. 6 follows (used where the features exist)."""
@@ -140,21 +144,17 @@ def analyze(cfg: AnalyzeConfig, progress: Progress | None = None) -> Path:
     if is_uri(cfg.out):
         return _analyze_to_uri(cfg, progress)  # type: ignore[return-value]
     out = Path(cfg.out)
-    if out.exists() and not cfg.overwrite:
-        raise FileExistsError(f"{out} exists; choose another --out or pass --overwrite")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        _run(cfg, tmp, progress)
-        if out.exists():
-            trash = out.with_name(f".{out.name}.old-{os.getpid()}")
-            out.rename(trash)
-            tmp.rename(out)
-            shutil.rmtree(trash)
-        else:
-            tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with atomic_dir(out, overwrite=cfg.overwrite) as tmp:
+            _run(cfg, tmp, progress)
+    except OSError as e:
+        if is_full(e):
+            raise DiskFullError(
+                f"the analysis could not be written to {out.parent}: {e.strerror or e} "
+                "(the disk, a quota or a file-size limit is full). Nothing was left behind; "
+                "free some space, or give --out a folder on another disk, and run it again",
+                e.errno,
+            ) from e
         raise
     return out
 
@@ -238,6 +238,11 @@ class Ingested:
     @property
     def features(self) -> tuple[str, ...]:
         return self.ds.features
+
+    def warn(self, message: str) -> None:
+        """Log ``message`` and keep it in the manifest's ``warnings``."""
+        log.warning(message)
+        self.ds.warnings.append(message)
 
     @property
     def actions(self) -> tuple[str, ...]:
@@ -446,6 +451,7 @@ class Shap:
                 "rows": len(bg.states),
                 "file": art.BACKGROUND,
                 "base_values": dict(zip(data.actions, self.base.tolist(), strict=True)),
+                **({"requested": bg.requested} if bg.requested else {}),
             },
             "shap": shap,
             "figure_sample": {
@@ -502,6 +508,12 @@ def shap_stage(
     from analyzer.explainer import Explainer
 
     bg = bgmod.choose(cfg.background, data.x, data.features, cfg.seed)
+    if bg.requested:
+        data.warn(
+            f"the baseline holds {len(bg.states)} states, not the {bg.requested} asked for: "
+            f"the drives hold {len(data.x)} steps ({len(np.unique(data.x, axis=0))} distinct); "
+            "record more drives for a baseline of that size"
+        )
     features = data.features
     groups = parse_groups(cfg.groups, features) if cfg.groups else dict(data.ds.spec.groups)
     method = choose_method(cfg.shap, len(features), len(bg.states), bool(groups))
@@ -646,7 +658,7 @@ class ShapSink:
         cols: dict[str, Any] = {
             "drive": pa.array(np.repeat(np.asarray(steps.column("drive").to_pylist()), a)),
             "step": pa.array(np.repeat(steps.column("step").to_numpy(), a)),
-            "action": pa.array(np.tile(np.asarray(self.data.actions), n)),
+            art.EXPLAINED_ACTION: pa.array(np.tile(np.asarray(self.data.actions), n)),
         }
         flat = inter.reshape(n * a, len(names), len(names))
         for i, pi in enumerate(names):
@@ -805,6 +817,13 @@ def distill_stage(cfg: AnalyzeConfig, data: Ingested, sel: Selected, tmp: Path) 
     drives = np.asarray(steps.column("drive").to_pylist())
     y = steps.column("action").to_numpy().astype(np.int64)
     test = split_by_drive(drives, cfg.forest.test_size, cfg.seed)
+    n_test = len(np.unique(drives[test]))
+    if n_test < MIN_TEST_DRIVES:
+        data.warn(
+            f"the held-out accuracy rests on {n_test} drive(s), {int(test.sum())} steps, of "
+            f"{len(np.unique(drives))}: record at least "
+            f"{math.ceil(MIN_TEST_DRIVES / cfg.forest.test_size)} drives for a figure to trust"
+        )
     rf = fit_forest(x[~test][:, sel.idx], y[~test], cfg.forest, cfg.seed, cfg.workers)
     rf_all = fit_forest(x[~test], y[~test], cfg.forest, cfg.seed, cfg.workers)
     flat = FlatForest.from_sklearn(rf, sel.features, [actions[c] for c in rf.classes_])

@@ -53,7 +53,28 @@ UNHASHED = (f"{TIMELINES}/",)
 made from the Parquet on demand and are not byte-reproducible, so they may be added or
 rewritten without altering the analysis."""
 
-REMAKE = "shapdrive analyze DRIVES --out {folder} --overwrite"
+EXPLAINED_ACTION = "explained_action"
+"""The action whose Q-value a row of ``interactions.parquet`` explains; ``steps.parquet``'s
+``action`` is the one the DQN chose. Distinct names let the two join on (drive, step)."""
+
+REMAKE = "shapdrive analyze {inputs} --out {folder} --overwrite"
+
+
+def remake_command(folder: Path) -> str:
+    """The command that remakes ``folder``: with the recorded inputs where its manifest
+    still reads, else with ``DRIVES`` for the user to fill in."""
+    import shlex
+
+    inputs = "DRIVES"
+    try:
+        raw = json.loads((folder / MANIFEST).read_text())
+        paths = [str(i["path"]) for i in raw["inputs"]]
+        if paths:
+            inputs = " ".join(shlex.quote(p) for p in paths)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    return REMAKE.format(inputs=inputs, folder=shlex.quote(str(folder)))
+
 
 ROW_GROUP_ROWS = 65_536
 """Rows per Parquet row group of the large tables, whatever the batches they were computed
@@ -276,7 +297,7 @@ class AnalysisFolder:
         if not self.folder.is_dir():
             raise AnalysisFileError(
                 f"analysis folder {self.folder} does not exist; make one with "
-                f"`{REMAKE.format(folder=self.folder)}`"
+                f"`{remake_command(self.folder)}`"
             )
         for name in require:
             self.require(name)
@@ -286,7 +307,7 @@ class AnalysisFolder:
             raise AnalysisFileError(
                 f"{self.folder} was written by analysis version {version}; this shapdrive "
                 f"reads version {ANALYSIS_VERSION}. Re-run "
-                f"`{REMAKE.format(folder=self.folder)}`"
+                f"`{remake_command(self.folder)}`"
             )
         self.manifest = Manifest(raw)
 
@@ -302,7 +323,7 @@ class AnalysisFolder:
         if not path.is_file():
             raise AnalysisFileError(
                 f"{self.folder} is not a complete analysis: it lacks {name}; remake it with "
-                f"`{REMAKE.format(folder=self.folder)}`"
+                f"`{remake_command(self.folder)}`"
             )
         return path
 
@@ -321,7 +342,7 @@ class AnalysisFolder:
         if not isinstance(expected, dict) or not expected:
             raise AnalysisFileError(
                 f"{self.folder}/{MANIFEST} lists no artefact hashes; re-run "
-                f"`{REMAKE.format(folder=self.folder)}`"
+                f"`{remake_command(self.folder)}`"
             )
         for name, sha in expected.items():
             if not hashed(name):
@@ -331,7 +352,7 @@ class AnalysisFolder:
             if got != sha:
                 raise AnalysisFileError(
                     f"{path} has sha256 {got[:12]}, the manifest says {sha[:12]}: the "
-                    f"analysis was altered; remake it with `{REMAKE.format(folder=self.folder)}`"
+                    f"analysis was altered; remake it with `{remake_command(self.folder)}`"
                 )
 
     # -- tables --------------------------------------------------------------------------

@@ -25,8 +25,11 @@ class Background:
 
     kind: str
     spec: str
+    """What it is: ``sample:N`` or ``kmeans:K`` with the N or K it holds."""
     states: np.ndarray
     weights: np.ndarray
+    requested: str = ""
+    """What was asked for, where the data held less (``sample:100`` of 14 steps)."""
 
 
 def parse_spec(spec: str | int | None) -> tuple[str, str]:
@@ -61,7 +64,10 @@ def choose(
     if kind == "sample":
         take = min(n, len(states))
         idx = np.sort(rng.choice(len(states), size=take, replace=False))
-        return Background(kind, text, states[idx].copy(), np.full(take, 1.0 / take))
+        asked = text if take < n else ""
+        return Background(
+            kind, f"sample:{take}", states[idx].copy(), np.full(take, 1.0 / take), asked
+        )
     from sklearn.cluster import KMeans
 
     k = min(n, len(np.unique(states, axis=0)))
@@ -72,7 +78,8 @@ def choose(
     const = states.min(axis=0) == states.max(axis=0)
     centres[:, const] = states[0, const]
     order = np.lexsort(centres.T[::-1])
-    return Background(kind, text, centres[order], counts[order] / counts.sum())
+    asked = text if k < n else ""
+    return Background(kind, f"kmeans:{k}", centres[order], counts[order] / counts.sum(), asked)
 
 
 def parse_reference(arg: str, features: Sequence[str]) -> np.ndarray:

@@ -15,8 +15,7 @@ seeds), it reports, as Markdown with figures and as JSON:
 from __future__ import annotations
 
 import json
-import os
-import tempfile
+import logging
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +25,9 @@ import numpy as np
 from analyzer.artefacts import MANIFEST, SURROGATE_TREES, AnalysisFolder
 from analyzer.colors import action_colors, hex_color
 from analyzer.distill import DRIVING_KEYS
+from recorder.files import atomic_dir, atomic_path
+
+log = logging.getLogger(__name__)
 
 GRID = 120
 """Points per axis of the decision-region grid."""
@@ -128,7 +130,13 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
     for f in sorted(set(ta) | set(tb)):
         thr[f] = {k: _summary(t.get(f)) for k, t in (("a", ta), ("b", tb))}
     regions = _disagreement(a, b, region_features(a, b))
+    baseline = {"a": _baseline(a), "b": _baseline(b)}
+    warnings = baseline_warnings(baseline["a"], baseline["b"])
+    for w in warnings:
+        log.warning(w)
     return {
+        "warnings": warnings,
+        "baseline": baseline,
         "a": {
             "label": a.label(),
             "folder": str(a.folder),
@@ -148,6 +156,34 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
         "thresholds": thr,
         "decision_regions": regions,
     }
+
+
+def _baseline(x: Analysis) -> dict[str, Any]:
+    """What one side's SHAP values are relative to: the baseline's kind, what it holds,
+    what was asked for, and the hash of its states."""
+    b = x.manifest["baseline"]
+    return {
+        "kind": b["kind"],
+        "spec": b["spec"],
+        "requested": b.get("requested", b["spec"]),
+        "rows": b["rows"],
+        "sha256": x.manifest.get("artefacts", {}).get(b.get("file", "background.parquet")),
+        "base_values": b["base_values"],
+    }
+
+
+def baseline_warnings(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+    """Why the two sides' SHAP values may not be comparable, if they may not: a Shapley
+    value measures a feature against the baseline, so a different baseline moves every
+    value (and the importance) even for one and the same policy."""
+    if (a["kind"], a["spec"]) != (b["kind"], b["spec"]):
+        return [
+            f"the analyses use different SHAP baselines (A: {a['spec']}, {a['rows']} rows; "
+            f"B: {b['spec']}, {b['rows']} rows): importance and SHAP changes mix the "
+            "policies' difference with the baselines'. Re-run one with the other's "
+            "--background for a like-for-like comparison"
+        ]
+    return []
 
 
 REGION_FEATURES = 4
@@ -333,16 +369,26 @@ def importance_figure(result: dict[str, Any], path: Path) -> Path:
 def _save(fig: Any, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
     try:
-        fig.savefig(tmp)
-        os.replace(tmp, path)
+        with atomic_path(path, suffix=".png") as tmp:
+            fig.savefig(tmp)
     finally:
         plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
     return path
+
+
+def _baseline_line(r: dict[str, Any]) -> str:
+    a, b = r["baseline"]["a"], r["baseline"]["b"]
+    if r["warnings"]:
+        how = ""
+    elif a["sha256"] == b["sha256"]:
+        how = ", the same states"
+    else:
+        how = ", each sampled from its own analysis's drives"
+    return (
+        f"SHAP baselines: A `{a['spec']}` ({a['rows']} rows), "
+        f"B `{b['spec']}` ({b['rows']} rows){how}."
+    )
 
 
 def markdown(r: dict[str, Any]) -> str:
@@ -357,6 +403,9 @@ def markdown(r: dict[str, Any]) -> str:
         "",
         f"A: `{r['a']['folder']}` (analysis {r['a']['analysis_id']}); "
         f"B: `{r['b']['folder']}` (analysis {r['b']['analysis_id']}).",
+        "",
+        *[f"> **Warning**: {w}.\n" for w in r["warnings"]],
+        _baseline_line(r),
         "",
         "## Driving (the DQNs, closed loop, same seeds)",
         "",
@@ -462,22 +511,17 @@ def markdown(r: dict[str, Any]) -> str:
 
 def write_report(a_dir: str | Path, b_dir: str | Path, out: str | Path) -> Path:
     """``out/compare.md``, ``compare.json`` and the figures, written atomically as a folder."""
-    import shutil
-
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    try:
+    if out.exists() and not (out / "compare.json").is_file() and any(out.iterdir()):
+        raise FileExistsError(
+            f"{out} exists and is not a comparison report (it has no compare.json): "
+            "choose another --out, so that nothing of yours is replaced"
+        )
+    with atomic_dir(out, overwrite=True) as tmp:
         result = compare(a_dir, b_dir)
         (tmp / "compare.json").write_text(json.dumps(result, indent=2) + "\n")
         importance_figure(result, tmp / "importance.png")
         thresholds_figure(a_dir, b_dir, tmp / "thresholds.png")
         figure(a_dir, b_dir, tmp / "decision_regions.png")
         (tmp / "compare.md").write_text(markdown(result))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out / "compare.md"

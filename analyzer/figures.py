@@ -16,8 +16,6 @@ function, never at import time, so importing this module changes nobody's backen
 
 from __future__ import annotations
 
-import os
-import secrets
 import shutil
 import string
 from collections.abc import Iterator, Mapping, Sequence
@@ -26,6 +24,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
+
+from recorder.files import atomic_path
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -79,27 +79,14 @@ def _check_png(path: Path) -> Path:
     return path
 
 
-def _temp_beside(path: Path) -> Path:
-    """A fresh hidden name in ``path``'s folder (same file system, so the final rename is
-    atomic); unique per process and call so concurrent writers never share it. Unlike
-    ``mkstemp`` the file is created by its writer, with the usual umask permissions."""
-    return path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.part")
-
-
 def _save_atomic(fig: Figure, path: Path) -> Path:
     """Write ``fig`` as a PNG to a temporary file beside ``path``, then rename it into place
     (``os.replace`` is atomic within a folder), and always close the figure so long runs do
     not accumulate open figures."""
     plt = _pyplot()
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = _temp_beside(path)
-        try:
+        with atomic_path(path) as tmp:
             fig.savefig(tmp, format="png", dpi=DPI)
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
     finally:
         plt.close(fig)
     return path
@@ -154,14 +141,8 @@ def fig3_training(src_png: Path | None, path: Path) -> Path | None:
     if not src.is_file():
         return None
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_beside(path)
-    try:
+    with atomic_path(path) as tmp:
         shutil.copyfile(src, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -29,6 +29,7 @@ import pyarrow as pa
 
 from analyzer.artefacts import AnalysisFolder, q_column, shap_column
 from analyzer.colors import ROLE_COLORS, action_colors, palette
+from recorder.files import atomic_path
 from recorder.ids import validate_id
 
 log = logging.getLogger(__name__)
@@ -190,11 +191,8 @@ def write_timeline(
     units = list(units) if units is not None else [""] * len(features)
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
-    os.close(fd)
-    try:
-        rec.save(tmp, default_blueprint=blueprint(features, actions))
+    with atomic_path(path) as tmp:
+        rec.save(str(tmp), default_blueprint=blueprint(features, actions))
         for j, f in enumerate(features):
             label = f"{f} [{units[j]}]" if units[j] else f
             rec.log(
@@ -292,10 +290,6 @@ def write_timeline(
             _send_scene(rec, scene.filter(pc.equal(scene.column("drive"), drive)), step, t)
         rec.flush()
         rec.disconnect()
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -7,11 +7,9 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 import zipfile
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import numpy as np
 
@@ -22,6 +20,7 @@ from analyzer.forest.flat import (
     NPZ_FORMAT,
     _check_kind,
 )
+from recorder.files import atomic_write
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +41,7 @@ def save_npz(ff: Any, path: str | os.PathLike[str]) -> Path:
         "class_names": np.asarray(ff.class_names, dtype=np.str_),
         "classes": np.asarray(ff.classes, dtype=np.int64),
     }
-    out = _atomic_write(Path(path), lambda fh: np.savez(fh, **arrays))
+    out = atomic_write(Path(path), lambda fh: np.savez(fh, **arrays))
     log.info("saved a forest of %d trees (%d nodes) to %s", ff.n_trees, ff.n_nodes, out)
     return out
 
@@ -83,28 +82,6 @@ def load_npz(path: str | os.PathLike[str], cls: Any = None) -> Any:
         raise ValueError(f"{path} is not a valid FlatForest file: {e}") from e
 
 
-def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> Path:
-    """Write through a temporary file in the same folder, then rename it over ``path``.
-
-    A crash leaves either the old file or the new one, never half of one.
-    """
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            write(fh)
-            fh.flush()
-            os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
-
-
 # -- the estimator itself, through skops --------------------------------------------------
 
 
@@ -115,7 +92,7 @@ def save_skops(rf: Any, path: str | os.PathLike[str]) -> Path:
 
     if not isinstance(rf, RandomForestClassifier):
         raise TypeError(f"expected a RandomForestClassifier, got {type(rf).__name__}")
-    out = _atomic_write(Path(path), lambda fh: sio.dump(rf, fh))
+    out = atomic_write(Path(path), lambda fh: sio.dump(rf, fh))
     log.info("saved %s with %d trees to %s", type(rf).__name__, len(rf.estimators_), out)
     return out
 
@@ -127,7 +104,7 @@ def save_tree_skops(tree: Any, path: str | os.PathLike[str]) -> Path:
 
     if not isinstance(tree, DecisionTreeClassifier):
         raise TypeError(f"expected a DecisionTreeClassifier, got {type(tree).__name__}")
-    return _atomic_write(Path(path), lambda fh: sio.dump(tree, fh))
+    return atomic_write(Path(path), lambda fh: sio.dump(tree, fh))
 
 
 def load_tree_skops(path: str | os.PathLike[str]) -> Any:

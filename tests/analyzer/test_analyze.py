@@ -107,7 +107,7 @@ def test_interactions_rows_sum_to_phi(analysis: Path) -> None:
     inter = pq.read_table(analysis / "interactions.parquet").to_pandas()
     assert len(inter) == 3 * len(steps)
     for a in ACTIONS:
-        sub = inter[inter.action == a].reset_index(drop=True)
+        sub = inter[inter.explained_action == a].reset_index(drop=True)
         for fi in FEATURES:
             row = sum(sub[interaction_column(fi, fj)] for fj in FEATURES)
             np.testing.assert_allclose(row, steps[shap_column(a, fi)], atol=1e-9)

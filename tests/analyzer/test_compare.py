@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from analyzer.compare import Analysis, compare, write_report
-from tests.conftest import SMALL_VIPER
+from tests.conftest import DATA, SMALL_VIPER
 
 
 @pytest.fixture(scope="module")
@@ -90,3 +90,34 @@ def test_service_compare(analysis_dir: Path, safe_gap_analysis: Path) -> None:
     app = create_app(Settings(analysis=analysis_dir, compute="inline"), Served(analysis_dir))
     with TestClient(app) as c:
         assert c.get("/compare").status_code == 404
+
+
+def test_baselines_are_recorded_and_a_difference_warned(
+    analysis_dir: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    from analyzer.analyze import AnalyzeConfig, analyze
+
+    kmeans = analyze(
+        AnalyzeConfig(
+            inputs=(DATA / "drives" / "sample.mcap",),
+            out=tmp_path / "kmeans",
+            background="kmeans:5",
+            closed_loop_episodes=0,
+            timelines="none",
+        )
+    )
+    same = compare(analysis_dir, analysis_dir)
+    assert same["warnings"] == []
+    assert same["baseline"]["a"] == same["baseline"]["b"]
+    assert same["baseline"]["a"]["spec"] == "sample:40" and same["baseline"]["a"]["rows"] == 40
+
+    with caplog.at_level("WARNING", logger="analyzer.compare"):
+        report = write_report(analysis_dir, kmeans, tmp_path / "cmp")
+    r = json.loads((report.parent / "compare.json").read_text())
+    assert r["baseline"]["b"]["spec"] == "kmeans:5" and r["baseline"]["b"]["rows"] == 5
+    (warning,) = r["warnings"]
+    assert "different SHAP baselines (A: sample:40, 40 rows; B: kmeans:5, 5 rows)" in warning
+    assert warning in caplog.text
+    md = report.read_text()
+    assert f"> **Warning**: {warning}." in md
+    assert "SHAP baselines: A `sample:40` (40 rows), B `kmeans:5` (5 rows)" in md
