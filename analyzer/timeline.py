@@ -1,9 +1,10 @@
 """Rerun timelines: one ``.rrd`` per drive, to scrub with the scene, the features, the
 Q-values, the action and its SHAP explanation on one time axis.
 
-Everything is sent column-wise with ``send_columns`` (measured: a 10k-step drive in well
-under a second, against tens of seconds logged step by step) on two timelines: ``step``
-(policy steps) and ``sim_time`` (simulated seconds). The blueprint is saved with the data.
+Everything is sent column-wise with ``send_columns``, a call per entity rather than per
+step (``bench/timeline_speed.py`` holds it to a 10k-step drive in a second), on two
+timelines: ``step`` (policy steps) and ``sim_time`` (simulated seconds). The blueprint
+is saved with the data.
 
 Entity paths come from the analysis' names (its manifest): ``features/<feature>``,
 ``q/<Action>``, ``shap/<Action>`` (bars over the features), ``shap/chosen`` (the bars of

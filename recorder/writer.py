@@ -2,11 +2,11 @@
 
 The file is written as ``<name>.mcap.part`` and renamed to ``<name>.mcap`` only after a
 clean ``finish``: a file named ``.mcap`` is always complete. A chunk is closed and
-handed to the OS every ``flush_steps`` steps (default 200, about 0.7 s of recording at
-this machine's 300 steps/s per worker), so a SIGKILL loses at most that open chunk, and
-what was flushed reads back (see :mod:`recorder.reader`). Chunks of a few hundred steps
-keep readers fast: rerun's MCAP reader pays a fixed cost per chunk, and ingest with
-10-step chunks ran at a fifth of the speed of 200-step chunks.
+handed to the OS every ``flush_steps`` steps (default 200, under a second of recording;
+``bench/record_speed.py`` measures the rate), so a SIGKILL loses at most that open chunk,
+and what was flushed reads back (see :mod:`recorder.reader`). Chunks of a few hundred
+steps keep readers fast: rerun's MCAP reader pays a fixed cost per chunk, so tiny chunks
+slow ingest many times over.
 
 ``log_time`` is integer nanoseconds of *simulated* time since the session's start: the
 drives of a session follow one another on one clock, each starting 1 s after the
