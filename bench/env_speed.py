@@ -13,6 +13,9 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
+GOALS: dict[str, dict[str, str | float]] = {}
+"""No goal: it gives the env's own speed. Empty, so that every bench's JSON has its goals."""
+
 
 def _worker(args: tuple[int, int]) -> int:
     import gymnasium as gym
@@ -58,6 +61,7 @@ def main() -> None:
                 "steps_per_s_1": round(one, 1),
                 "steps_per_s_2": round(two, 1),
                 "ratio_2_vs_1": round(two / one, 3),
+                "goals": GOALS,
             }
         )
     )

@@ -30,6 +30,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "data" / "models"
 BIN = Path(sys.executable).parent
+GOALS: dict[str, dict[str, str | float]] = {
+    "quickstart_p99_ms": {
+        "op": "<=",
+        "value": 25.0,
+        "on": "measured",
+        "what": "p99 of /explain at 1 connection, 25-feature quickstart network (issue 12)",
+    },
+}
+"""The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
 
 def free_port() -> int:
@@ -145,7 +154,7 @@ def main() -> None:
                 "paper_p50_ms": round(b["p50_ms"], 2),
                 "paper_p99_ms": round(b["p99_ms"], 2),
                 "quickstart_vs_paper_p99": round(a["p99_ms"] / b["p99_ms"], 2),
-                "goals": {"quickstart_p99_ms": 25.0},
+                "goals": GOALS,
             }
         )
     )

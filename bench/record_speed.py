@@ -21,6 +21,21 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "data" / "models" / "dqn_paper.zip"
+GOALS: dict[str, dict[str, str | float]] = {
+    "ratio_recorded_vs_bare": {
+        "op": ">=",
+        "value": 0.95,
+        "on": "ratio",
+        "what": "recording's steps/s against bare stepping of the same policy, 1 worker (issue 3)",
+    },
+    "ratio_2_workers_vs_1": {
+        "op": ">=",
+        "value": 1.7,
+        "on": "ratio",
+        "what": "recording's steps/s with 2 workers against 1 (issue 3)",
+    },
+}
+"""The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
 
 def bare(drives: int, seed: int) -> tuple[int, float]:
@@ -116,7 +131,7 @@ def main() -> None:
                 "ratio_2_workers_vs_1": round(sps2 / sps1, 3),
                 "pool_startup_s": round(startup, 2),
                 "bytes_per_step": round(size / n, 1),
-                "goals": {"ratio_recorded_vs_bare": 0.95, "ratio_2_workers_vs_1": 1.7},
+                "goals": GOALS,
             }
         )
     )

@@ -8,8 +8,17 @@ the last JSON object line of its stdout (every benchmark script ends with one).
 The report has a header (date, machine, package versions, git commit), one section per
 script (the command that reproduces it, a table of its headline figures, each against
 the baseline measured in the same run, with its goal, and the full JSON in a collapsed
-block) and a final summary table. Every figure in it comes from this run's JSON; the
-goals come from the scripts' JSON where they give them, else from the defaults below.
+block) and a final summary table. Every figure in it comes from this run's JSON, and so
+does every goal: each script sets its goals once (a module-level ``GOALS``, which
+``tests/test_bench_report.py`` also reads) and emits all of them in its JSON, as
+
+    "goals": {"<key>": {"op": ">=" | "<=", "value": <number>, "on": "ratio" | "measured",
+                        "what": "<one line: what it is a goal for>"}}
+
+``on`` names the column of the figure's row that the goal is on; ``what`` is for readers
+of the JSON. This file keeps no goal values of its own, so that a goal cannot differ
+between a script and its report: a row whose goal is missing from the JSON (or not of
+that shape) shows "—" for it and is listed as missing, in its section and the summary.
 
 A script that fails, times out or prints no JSON is recorded as failed with the reason;
 the report is still written, and this script then exits with status 1. Ctrl-C (or
@@ -414,7 +423,17 @@ def machine() -> Machine:
 class Goal:
     op: str  # ">=" or "<="
     value: float
-    on: str = "ratio"  # which column the goal applies to: "ratio" or "measured"
+    on: str  # which column the goal applies to: "ratio" or "measured"
+
+    @classmethod
+    def parse(cls, g: Any) -> Goal | None:
+        """A goal as the scripts emit it (see the module docstring), or None if it is not."""
+        if not isinstance(g, dict):
+            return None
+        op, value, on = g.get("op"), g.get("value"), g.get("on")
+        if op in (">=", "<=") and on in ("ratio", "measured") and type(value) in (int, float):
+            return cls(op, value, on)
+        return None
 
     def met(self, v: float | None) -> bool | None:
         if v is None or not isinstance(v, int | float) or math.isnan(v):
@@ -434,15 +453,12 @@ class Row:
     unit: str = ""
     baseline_label: str = ""  # where the baseline is not a number of the same unit
     measured_text: str | None = None  # a preformatted measured value (e.g. a percentage)
-    missing: list[str] = field(default_factory=list)  # JSON keys the script did not give
-
-    def target(self) -> float | None:
-        if self.goal is None:
-            return self.ratio if self.ratio is not None else self.measured
-        return self.ratio if self.goal.on == "ratio" else self.measured
 
     def met(self) -> bool | None:
-        return None if self.goal is None else self.goal.met(self.target())
+        """Whether the goal is met on the column it names; None without a goal."""
+        if self.goal is None:
+            return None
+        return self.goal.met(self.ratio if self.goal.on == "ratio" else self.measured)
 
 
 def num(v: float | None) -> str:
@@ -496,6 +512,8 @@ class Figures:
     def __init__(self, data: dict[str, Any]) -> None:
         self.data = data
         self.missing: list[str] = []
+        self.goals_asked: list[str] = []  # every goal a row asked for
+        self.missing_goals: list[str] = []  # those of them absent from the JSON, or malformed
 
     def get(self, *keys: str) -> Any:
         d: Any = self.data
@@ -506,22 +524,17 @@ class Figures:
             d = d[k]
         return d
 
-    def goal(self, key: str, op: str, default: float, on: str = "ratio") -> Goal:
-        """The script's own goal for ``key`` (number, or ">= 8.0" text) if given, else ours."""
+    def goals(self) -> dict[str, Any]:
         goals = self.data.get("goals")
-        g = goals.get(key) if isinstance(goals, dict) else None
-        if isinstance(g, int | float) and not isinstance(g, bool):
-            return Goal(op, float(g), on)
-        if isinstance(g, str):
-            m = re.fullmatch(r"\s*(>=|<=)\s*([-+0-9.eE]+)\s*", g)
-            if m:
-                return Goal(m.group(1), float(m.group(2)), on)
-        return Goal(op, default, on)
+        return goals if isinstance(goals, dict) else {}
 
-    def rows(self, rows: list[Row]) -> list[Row]:
-        for r in rows:
-            r.missing = sorted(set(self.missing))
-        return rows
+    def goal(self, key: str) -> Goal | None:
+        """The script's goal ``key``; None, noted as missing, if absent or malformed."""
+        self.goals_asked.append(key)
+        if (g := Goal.parse(self.goals().get(key))) is None:
+            self.missing.append(f"goals.{key}")
+            self.missing_goals.append(key)
+        return g
 
 
 def div(a: float | None, b: float | None) -> float | None:
@@ -531,17 +544,15 @@ def div(a: float | None, b: float | None) -> float | None:
 def env_speed(f: Figures) -> list[Row]:
     one, two = f.get("steps_per_s_1"), f.get("steps_per_s_2")
     ratio = f.get("ratio_2_vs_1")
-    return f.rows(
-        [
-            Row(
-                "env steps/s, 2 workers vs 1",
-                two,
-                one,
-                ratio if ratio is not None else div(two, one),
-                unit="steps/s",
-            )
-        ]
-    )
+    return [
+        Row(
+            "env steps/s, 2 workers vs 1",
+            two,
+            one,
+            ratio if ratio is not None else div(two, one),
+            unit="steps/s",
+        )
+    ]
 
 
 def record_speed(f: Figures) -> list[Row]:
@@ -550,33 +561,31 @@ def record_speed(f: Figures) -> list[Row]:
         f.get("recorded_steps_per_s_1"),
         f.get("recorded_steps_per_s_2"),
     )
-    return f.rows(
-        [
-            Row(
-                "recorded vs bare stepping, same policy (wall time)",
-                r1,
-                bare,
-                f.get("ratio_recorded_vs_bare"),
-                f.goal("ratio_recorded_vs_bare", ">=", 0.95),
-                unit="steps/s",
-            ),
-            Row(
-                "recorded vs bare stepping (CPU time of the process; steal does not touch it)",
-                None,
-                baseline_label="bare stepping, CPU time",
-                ratio=f.get("ratio_recorded_vs_bare_cpu"),
-                measured_text="recorded, CPU time",
-            ),
-            Row(
-                "recording, 2 workers vs 1",
-                r2,
-                r1,
-                f.get("ratio_2_workers_vs_1"),
-                f.goal("ratio_2_workers_vs_1", ">=", 1.7),
-                unit="steps/s",
-            ),
-        ]
-    )
+    return [
+        Row(
+            "recorded vs bare stepping, same policy (wall time)",
+            r1,
+            bare,
+            f.get("ratio_recorded_vs_bare"),
+            f.goal("ratio_recorded_vs_bare"),
+            unit="steps/s",
+        ),
+        Row(
+            "recorded vs bare stepping (CPU time of the process; steal does not touch it)",
+            None,
+            baseline_label="bare stepping, CPU time",
+            ratio=f.get("ratio_recorded_vs_bare_cpu"),
+            measured_text="recorded, CPU time",
+        ),
+        Row(
+            "recording, 2 workers vs 1",
+            r2,
+            r1,
+            f.get("ratio_2_workers_vs_1"),
+            f.goal("ratio_2_workers_vs_1"),
+            unit="steps/s",
+        ),
+    ]
 
 
 def shap_speed(f: Figures) -> list[Row]:
@@ -591,10 +600,9 @@ def shap_speed(f: Figures) -> list[Row]:
     states, bg, threads = f.get("states"), f.get("background"), f.get("threads")
     saved = f.get("recorded_evaluations_saved")
     ingest, ingest1 = f.get("ingest_steps_per_s"), f.get("ingest_steps_per_s_1_thread")
-    err_goal = f.goal("max_err", "<=", 1e-5, on="measured")
     truth = "float64 enumeration (same run)"
     setup = f"{num(states)} states, background {num(bg)}, ours on {num(threads)} threads"
-    return f.rows(
+    return (
         [
             Row(
                 f"ours vs shap.KernelExplainer, all features varying ({setup}; "
@@ -602,7 +610,7 @@ def shap_speed(f: Figures) -> list[Row]:
                 ours,
                 kern,
                 f.get("ratio_vs_kernel"),
-                f.goal("ratio_vs_kernel", ">=", 17),
+                f.goal("ratio_vs_kernel"),
                 unit="µs/state",
             ),
             Row(
@@ -610,7 +618,7 @@ def shap_speed(f: Figures) -> list[Row]:
                 ours,
                 exact,
                 f.get("ratio_vs_exact"),
-                f.goal("ratio_vs_exact", ">=", 5),
+                f.goal("ratio_vs_exact"),
                 unit="µs/state",
             ),
             Row(
@@ -625,7 +633,7 @@ def shap_speed(f: Figures) -> list[Row]:
                 "max abs error, ours",
                 f.get("max_err_ours"),
                 baseline_label=truth,
-                goal=err_goal,
+                goal=f.goal("max_err"),
             ),
             Row(
                 "max abs error, shap.KernelExplainer", f.get("max_err_kernel"), baseline_label=truth
@@ -651,7 +659,7 @@ def shap_speed(f: Figures) -> list[Row]:
                 ingest,
                 ingest1,
                 div(ingest, ingest1),
-                f.goal("ingest_steps_per_s", ">=", 200_000, on="measured"),
+                f.goal("ingest_steps_per_s"),
                 unit="steps/s",
             ),
         ]
@@ -675,14 +683,14 @@ def shap_speed(f: Figures) -> list[Row]:
                 f.get("sampled_ms_per_state"),
                 f.get("permutation_ms_per_state"),
                 f.get("sampled_ratio_vs_permutation"),
-                f.goal("sampled_ratio_vs_permutation", ">=", 10),
+                f.goal("sampled_ratio_vs_permutation"),
                 unit="ms/state",
             ),
             Row(
                 "25 features: exact values of the 5 Kinematics rows as groups",
                 f.get("groups_ms_per_state"),
                 baseline_label="2^5 coalitions x background",
-                goal=f.goal("groups_ms_per_state", "<=", 10, on="measured"),
+                goal=f.goal("groups_ms_per_state"),
                 unit="ms/state",
             ),
         ]
@@ -690,26 +698,24 @@ def shap_speed(f: Figures) -> list[Row]:
 
 
 def explain_latency(f: Figures) -> list[Row]:
-    return f.rows(
-        [
-            Row(
-                "/explain p99 at 1 connection, 25-feature quickstart network vs the paper's "
-                "exact 5-feature network (ratio = theirs / paper's)",
-                f.get("quickstart_p99_ms"),
-                f.get("paper_p99_ms"),
-                f.get("quickstart_vs_paper_p99"),
-                f.goal("quickstart_p99_ms", "<=", 25.0, on="measured"),
-                unit="ms",
-            ),
-            Row(
-                "/explain p50 at 1 connection, quickstart vs paper",
-                f.get("quickstart_p50_ms"),
-                f.get("paper_p50_ms"),
-                div(f.get("quickstart_p50_ms"), f.get("paper_p50_ms")),
-                unit="ms",
-            ),
-        ]
-    )
+    return [
+        Row(
+            "/explain p99 at 1 connection, 25-feature quickstart network vs the paper's "
+            "exact 5-feature network (ratio = theirs / paper's)",
+            f.get("quickstart_p99_ms"),
+            f.get("paper_p99_ms"),
+            f.get("quickstart_vs_paper_p99"),
+            f.goal("quickstart_p99_ms"),
+            unit="ms",
+        ),
+        Row(
+            "/explain p50 at 1 connection, quickstart vs paper",
+            f.get("quickstart_p50_ms"),
+            f.get("paper_p50_ms"),
+            div(f.get("quickstart_p50_ms"), f.get("paper_p50_ms")),
+            unit="ms",
+        ),
+    ]
 
 
 def service_load(f: Figures) -> list[Row]:
@@ -718,107 +724,100 @@ def service_load(f: Figures) -> list[Row]:
     e50, e99 = f.get("echo_p50_ms"), f.get("echo_p99_ms")
     conns = f.get("connections")
     batch = f.get("apps", "service", "batch") or {}
-    return f.rows(
-        [
-            Row(
-                f"POST /explain throughput at {num(conns)} connections vs naive "
-                "(shap.KernelExplainer per request)",
-                svc,
-                naive,
-                f.get("ratio_vs_naive"),
-                f.goal("ratio_vs_naive", ">=", 8),
-                unit="req/s",
-            ),
-            Row(
-                f"POST /explain throughput at {num(conns)} connections vs echo "
-                "(FastAPI parse and return)",
-                svc,
-                echo,
-                f.get("ratio_vs_echo"),
-                f.goal("ratio_vs_echo", ">=", 0.4),
-                unit="req/s",
-            ),
-            Row(
-                "p50 latency at 1 connection (baseline: echo; ratio = ours / echo)",
-                p50,
-                e50,
-                div(p50, e50),
-                f.goal("p50_ms", "<=", 1.5, on="measured"),
-                unit="ms",
-            ),
-            Row(
-                "p99 latency at 1 connection (baseline: echo; ratio = ours / echo)",
-                p99,
-                e99,
-                div(p99, e99),
-                f.goal("p99_ms", "<=", 5.0, on="measured"),
-                unit="ms",
-            ),
-            Row(
-                f"POST /explain/batch of {num(batch.get('states'))} states, best of "
-                f"{num(len(batch.get('all_s') or []))}",
-                f.get("service_batch_1000_s"),
-                goal=f.goal("batch_1000_s", "<=", 0.5, on="measured"),
-                unit="s",
-            ),
-        ]
-    )
+    return [
+        Row(
+            f"POST /explain throughput at {num(conns)} connections vs naive "
+            "(shap.KernelExplainer per request)",
+            svc,
+            naive,
+            f.get("ratio_vs_naive"),
+            f.goal("ratio_vs_naive"),
+            unit="req/s",
+        ),
+        Row(
+            f"POST /explain throughput at {num(conns)} connections vs echo "
+            "(FastAPI parse and return)",
+            svc,
+            echo,
+            f.get("ratio_vs_echo"),
+            f.goal("ratio_vs_echo"),
+            unit="req/s",
+        ),
+        Row(
+            "p50 latency at 1 connection (baseline: echo; ratio = ours / echo)",
+            p50,
+            e50,
+            div(p50, e50),
+            f.goal("p50_ms"),
+            unit="ms",
+        ),
+        Row(
+            "p99 latency at 1 connection (baseline: echo; ratio = ours / echo)",
+            p99,
+            e99,
+            div(p99, e99),
+            f.goal("p99_ms"),
+            unit="ms",
+        ),
+        Row(
+            f"POST /explain/batch of {num(batch.get('states'))} states, best of "
+            f"{num(len(batch.get('all_s') or []))}",
+            f.get("service_batch_1000_s"),
+            goal=f.goal("batch_1000_s"),
+            unit="s",
+        ),
+    ]
 
 
 def timeline_speed(f: Figures) -> list[Row]:
-    goal = f.get("goal_seconds")
-    return f.rows(
-        [
-            Row(
-                f"Rerun timeline of {num(f.get('steps'))} steps with send_columns vs per-step "
-                "rec.log (scaled; ratio = speed-up)",
-                f.get("seconds"),
-                f.get("per_step_seconds_scaled"),
-                f.get("ratio_vs_per_step"),
-                Goal("<=", float(goal) if goal is not None else 1.0, on="measured"),
-                unit="s",
-            )
-        ]
-    )
+    return [
+        Row(
+            f"Rerun timeline of {num(f.get('steps'))} steps with send_columns vs per-step "
+            "rec.log (scaled; ratio = speed-up)",
+            f.get("seconds"),
+            f.get("per_step_seconds_scaled"),
+            f.get("ratio_vs_per_step"),
+            f.goal("seconds"),
+            unit="s",
+        )
+    ]
 
 
 def scale(f: Figures) -> list[Row]:
     local_10k = f.get("runs", "local_10000") or {}
     local_100k = f.get("runs", "local_100000") or {}
     ray_100k = f.get("runs", "ray_100000") or {}
-    return f.rows(
-        [
-            Row(
-                "analyze 1M recorded steps (replicated drives), local executor, 2 cores; "
-                "baseline: 10k steps",
-                f.get("analyze_1m_s"),
-                local_10k.get("seconds"),
-                goal=f.goal("analyze_1m_s", "<=", 300, on="measured"),
-                unit="s",
-            ),
-            Row(
-                "seconds a step at 1M vs at 10k",
-                f.get("per_step_1m_vs_10k"),
-                goal=f.goal("per_step_1m_vs_10k", "<=", 1.3, on="measured"),
-                baseline_label="10k steps, same run",
-            ),
-            Row(
-                "peak RSS of analyze and its children, largest of the local runs",
-                f.get("peak_rss_gb"),
-                goal=f.goal("peak_rss_gb", "<=", 4, on="measured"),
-                unit="GB",
-            ),
-            Row(
-                "Ray executor on this one node vs the local executor, 100k steps "
-                "(ratio = local s / Ray s: throughput)",
-                ray_100k.get("seconds"),
-                local_100k.get("seconds"),
-                f.get("ray_vs_local"),
-                f.goal("ray_vs_local", ">=", 0.8),
-                unit="s",
-            ),
-        ]
-    )
+    return [
+        Row(
+            "analyze 1M recorded steps (replicated drives), local executor, 2 cores; "
+            "baseline: 10k steps",
+            f.get("analyze_1m_s"),
+            local_10k.get("seconds"),
+            goal=f.goal("analyze_1m_s"),
+            unit="s",
+        ),
+        Row(
+            "seconds a step at 1M vs at 10k",
+            f.get("per_step_1m_vs_10k"),
+            goal=f.goal("per_step_1m_vs_10k"),
+            baseline_label="10k steps, same run",
+        ),
+        Row(
+            "peak RSS of analyze and its children, largest of the local runs",
+            f.get("peak_rss_gb"),
+            goal=f.goal("peak_rss_gb"),
+            unit="GB",
+        ),
+        Row(
+            "Ray executor on this one node vs the local executor, 100k steps "
+            "(ratio = local s / Ray s: throughput)",
+            ray_100k.get("seconds"),
+            local_100k.get("seconds"),
+            f.get("ray_vs_local"),
+            f.goal("ray_vs_local"),
+            unit="s",
+        ),
+    ]
 
 
 HEADLINES: dict[str, Callable[[Figures], list[Row]]] = {
@@ -924,6 +923,7 @@ def tail(text: str, n: int = TAIL_LINES) -> str:
 class Section:
     lines: list[str]
     summary: list[list[str]]  # rows of the summary table
+    missing_goals: list[str] = field(default_factory=list)  # goals a row asked the JSON for
 
 
 def section(res: RunResult) -> Section:
@@ -972,6 +972,7 @@ def section(res: RunResult) -> Section:
             "",
         ]
     summary: list[list[str]] = []
+    missing_goals: list[str] = []
     if res.failure:
         lines += [f"**FAILED: {res.failure}.**", ""]
         summary.append([f"`{name}`", "(the run)", f"FAILED: {res.failure}", NONE, "**NO**"])
@@ -980,14 +981,18 @@ def section(res: RunResult) -> Section:
         lines.append("")
     if res.data is not None:
         if name in HEADLINES:
-            rows = HEADLINES[name](Figures(res.data))
+            f = Figures(res.data)
+            rows = HEADLINES[name](f)
             header = ["figure", "measured", "baseline in the same run", "ratio", "goal", "met?"]
             lines += table(header, [row_cells(r) for r in rows])
             lines.append("")
-            missing = sorted({k for r in rows for k in r.missing})
-            if missing:
-                lines += [f"Keys missing from its JSON: {', '.join(f'`{k}`' for k in missing)}."]
-                lines.append("")
+            if f.missing:
+                keys = ", ".join(f"`{k}`" for k in sorted(set(f.missing)))
+                lines += [f"Keys missing from its JSON: {keys}.", ""]
+            if unshown := sorted(set(f.goals()) - set(f.goals_asked)):  # no row for them here
+                keys = ", ".join(f"`goals.{k}`" for k in unshown)
+                lines += [f"Goals in its JSON that no row of this table shows: {keys}.", ""]
+            missing_goals = f.missing_goals
             for note in notes(name, res.data):
                 lines += [note, ""]
             for r in rows:
@@ -1007,7 +1012,7 @@ def section(res: RunResult) -> Section:
             )
         lines += details("Full JSON", json.dumps(res.data, indent=2), "json")
         lines.append("")
-    return Section(lines, summary)
+    return Section(lines, summary, [f"`{name}` `{k}`" for k in missing_goals])
 
 
 def script_summary(name: str) -> str:
@@ -1060,10 +1065,12 @@ def render(
         "",
     ]
     summary: list[list[str]] = []
+    missing_goals: list[str] = []
     for res in results:
         s = section(res)
         lines += s.lines
         summary += s.summary
+        missing_goals += s.missing_goals
     lines += ["## Summary", ""]
     lines += table(["script", "figure", "measured", "goal", "met"], summary)
     failed = [r.name for r in results if r.failure]
@@ -1071,6 +1078,7 @@ def render(
     lines += [
         "",
         f"Goals met: {met.count('yes')}, not met: {met.count('**NO**')}"
+        + (f"; missing from the scripts' JSON: {', '.join(missing_goals)}" if missing_goals else "")
         + (f"; failed scripts: {', '.join(failed)}" if failed else "; every script ran")
         + ".",
         "",

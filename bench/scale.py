@@ -37,6 +37,34 @@ ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
 FILE_STEPS = 65_536
 PARALLEL_STAGES = ("ingest_s", "shap_s", "closed_loop_s")
+GOALS: dict[str, dict[str, str | float]] = {
+    "analyze_1m_s": {
+        "op": "<=",
+        "value": 300,
+        "on": "measured",
+        "what": "seconds of analyze on 1M recorded steps, local executor (issue 13)",
+    },
+    "per_step_1m_vs_10k": {
+        "op": "<=",
+        "value": 1.3,
+        "on": "measured",
+        "what": "seconds a step at 1M against at 10k, same run (issue 13)",
+    },
+    "peak_rss_gb": {
+        "op": "<=",
+        "value": 4,
+        "on": "measured",
+        "what": "peak RSS of analyze and its children, largest of the local runs (issue 13)",
+    },
+    "ray_vs_local": {
+        "op": ">=",
+        "value": 0.8,
+        "on": "ratio",
+        "what": "the Ray executor's throughput on this one node against the local "
+        "executor's, at the Ray run's size (issue 13)",
+    },
+}
+"""The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
 
 def replicate(source: Path, steps: int, out: Path) -> dict[str, Any]:
@@ -218,6 +246,7 @@ def main() -> None:
         "inputs": "replicated: the shipped sample's recorded drives written again under new "
         "ids (see the docstring); not freshly recorded",
         "cpus": os.cpu_count(),
+        "goals": GOALS,
         "runs": {},
     }
     try:

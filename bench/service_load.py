@@ -92,13 +92,39 @@ CONNECTIONS = 16
 WRK_THREADS = 2
 BATCH_STATES = 1000
 BATCH_REPEAT = 3
-GOALS: dict[str, float] = {
-    "ratio_vs_naive": 8.0,  # >=
-    "ratio_vs_echo": 0.4,  # >=
-    "p50_ms": 1.5,  # <=
-    "p99_ms": 5.0,  # <=
-    "batch_1000_s": 0.5,  # <=
+GOALS: dict[str, dict[str, str | float]] = {
+    "ratio_vs_naive": {
+        "op": ">=",
+        "value": 8.0,
+        "on": "ratio",
+        "what": "POST /explain throughput at 16 connections against the naive app",
+    },
+    "ratio_vs_echo": {
+        "op": ">=",
+        "value": 0.4,
+        "on": "ratio",
+        "what": "POST /explain throughput at 16 connections against the echo app",
+    },
+    "p50_ms": {
+        "op": "<=",
+        "value": 1.5,
+        "on": "measured",
+        "what": "the service's p50 latency at 1 connection",
+    },
+    "p99_ms": {
+        "op": "<=",
+        "value": 5.0,
+        "on": "measured",
+        "what": "the service's p99 latency at 1 connection",
+    },
+    "batch_1000_s": {
+        "op": "<=",
+        "value": 0.5,
+        "on": "measured",
+        "what": "wall time of one POST /explain/batch of 1000 states, best of 3",
+    },
 }
+"""The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
 
 # -- the two baseline apps (run inside uvicorn, not in this process) ---------------------
@@ -692,6 +718,13 @@ def _ratio(a: float | None, b: float | None) -> float | None:
     return round(a / b, 3) if a is not None and b else None
 
 
+def _met(goal: dict[str, str | float], v: float | None) -> bool | None:
+    if v is None:
+        return None
+    value = float(goal["value"])
+    return v >= value if goal["op"] == ">=" else v <= value
+
+
 def summarise(apps: dict[str, dict[str, Any]], plan: Plan, seed: int) -> dict[str, Any]:
     fig: dict[str, Any] = {}
     errors: dict[str, Any] = {}
@@ -720,10 +753,7 @@ def summarise(apps: dict[str, dict[str, Any]], plan: Plan, seed: int) -> dict[st
         "p99_ms": fig["service_p99_ms"],
         "batch_1000_s": fig["service_batch_1000_s"],
     }
-    met = {
-        k: None if v is None else (v >= GOALS[k] if k.startswith("ratio") else v <= GOALS[k])
-        for k, v in values.items()
-    }
+    met = {k: _met(GOALS[k], v) for k, v in values.items()}
     total_errors = sum(
         (e.get("throughput_non_2xx") or 0)
         + sum((e.get("throughput_socket_errors") or {}).values())
@@ -744,13 +774,7 @@ def summarise(apps: dict[str, dict[str, Any]], plan: Plan, seed: int) -> dict[st
         "ratio_vs_naive": ratio_naive,
         "ratio_vs_echo": ratio_echo,
         **fig,
-        "goals": {
-            "ratio_vs_naive": f">= {GOALS['ratio_vs_naive']}",
-            "ratio_vs_echo": f">= {GOALS['ratio_vs_echo']}",
-            "p50_ms": f"<= {GOALS['p50_ms']}",
-            "p99_ms": f"<= {GOALS['p99_ms']}",
-            "batch_1000_s": f"<= {GOALS['batch_1000_s']}",
-        },
+        "goals": GOALS,
         "measured": values,
         "met": met,
         "errors_total": total_errors,
@@ -785,7 +809,8 @@ def print_table(s: dict[str, Any]) -> None:
     print()
     for k, goal in s["goals"].items():
         met = {True: "met", False: "NOT met", None: "not measured"}[s["met"][k]]
-        print(f"goal {k:15} {goal:8}  measured {_fmt(s['measured'][k], '')}  {met}")
+        text = f"{goal['op']} {goal['value']}"
+        print(f"goal {k:15} {text:8}  measured {_fmt(s['measured'][k], '')}  {met}")
     print(f"errors: {s['errors_total']}")
 
 

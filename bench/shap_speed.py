@@ -41,6 +41,48 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "data" / "models" / "dqn_paper.zip"
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
+GOALS: dict[str, dict[str, str | float]] = {
+    "ratio_vs_kernel": {
+        "op": ">=",
+        "value": 17,
+        "on": "ratio",
+        "what": "our exact SHAP's speed against shap.KernelExplainer, all features varying "
+        "(issue 4)",
+    },
+    "ratio_vs_exact": {
+        "op": ">=",
+        "value": 5,
+        "on": "ratio",
+        "what": "our exact SHAP's speed against shap.explainers.Exact (issue 4)",
+    },
+    "max_err": {
+        "op": "<=",
+        "value": 1e-5,
+        "on": "measured",
+        "what": "our largest absolute error against the float64 enumeration (issue 4)",
+    },
+    "ingest_steps_per_s": {
+        "op": ">=",
+        "value": 200_000,
+        "on": "measured",
+        "what": "MCAP ingest steps/s, parallel (issue 4)",
+    },
+    "sampled_ratio_vs_permutation": {
+        "op": ">=",
+        "value": 10,
+        "on": "ratio",
+        "what": "25 features: our sampler's speed against shap.PermutationExplainer at the "
+        "same largest error (issue 12)",
+    },
+    "groups_ms_per_state": {
+        "op": "<=",
+        "value": 10,
+        "on": "measured",
+        "what": "25 features: exact values of the 5 Kinematics rows as groups, ms a state "
+        "(issue 12)",
+    },
+}
+"""The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
 
 def timed(fn, repeat: int = 1):
@@ -346,14 +388,7 @@ def main() -> None:
                 **s,
                 **b,
                 **g,
-                "goals": {
-                    "ratio_vs_kernel": 17,
-                    "ratio_vs_exact": 5,
-                    "max_err": 1e-5,
-                    "ingest_steps_per_s": 200_000,
-                    "sampled_ratio_vs_permutation": 10,
-                    "groups_ms_per_state": 10,
-                },
+                "goals": GOALS,
             }
         )
     )

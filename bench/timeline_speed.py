@@ -18,6 +18,16 @@ from analyzer.artefacts import q_column as q_field
 from analyzer.artefacts import shap_column
 from recorder.envs.car_following import ACTIONS, FEATURES
 
+GOALS: dict[str, dict[str, str | float]] = {
+    "seconds": {
+        "op": "<=",
+        "value": 1.0,
+        "on": "measured",
+        "what": "writing the Rerun timeline of a 10k-step drive with its scene, best of 3",
+    },
+}
+"""The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
+
 
 def synthetic(n: int, seed: int = 0) -> tuple[pa.Table, pa.Table]:
     rng = np.random.default_rng(seed)
@@ -128,7 +138,7 @@ def main() -> None:
                 "bytes": size,
                 "per_step_seconds_scaled": round(scaled, 2),
                 "ratio_vs_per_step": round(scaled / best, 1),
-                "goal_seconds": 1.0,
+                "goals": GOALS,
             }
         )
     )
