@@ -30,9 +30,11 @@ test: lint
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 DEMO := out/demo
+PORT ?= 8000
 
+# `make demo PORT=8080` when 8000 is taken (checked before the pipeline runs)
 demo: install
-	$(BIN)/shapdrive demo --out $(DEMO)
+	$(BIN)/shapdrive demo --out $(DEMO) --port $(PORT)
 
 # The shipped sample drive file (tests and the demo use it).
 sample: install

@@ -3,43 +3,103 @@
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import os
+import shlex
+import socket
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
-def cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
+def bind(host: str, port: int) -> socket.socket:
+    """The service's socket, bound now, so that a busy port fails before any work is done
+    (``demo`` binds it before its pipeline) and nothing else takes the port meanwhile.
+    It listens only once uvicorn serves on it: until then a connection is refused, not
+    left waiting."""
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE
+        )[0]
+    except socket.gaierror as e:
+        raise OSError(f"cannot bind {host}: {e.strerror}") from None
+    sock = socket.socket(family, kind, proto)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as uvicorn does
+    try:
+        sock.bind(addr)
+    except OSError as e:
+        sock.close()
+        if e.errno == errno.EADDRINUSE:
+            raise OSError(f"port {port} on {host} is in use; pass --port N") from None
+        raise OSError(f"cannot bind {host}:{port}: {e.strerror}") from None
+    return sock
 
-    from service.analysis import Analysis
-    from service.main import create_app
+
+def curl_hint(url: str, body: str, key: bool) -> str:
+    """A ``curl`` command to paste: the API key, if any, comes from the environment, in
+    double quotes so that the shell expands it (and the key is never printed)."""
+    auth = ' -H "X-API-Key: $SHAPDRIVE_API_KEY"' if key else ""
+    cmd = f"curl -s {url}/explain -H 'content-type: application/json'{auth} -d {shlex.quote(body)}"
+    return cmd + ("  # the key from $SHAPDRIVE_API_KEY" if key else "")
+
+
+def _settings(args: argparse.Namespace) -> Any:
     from service.settings import Settings
 
-    key = args.api_key or os.environ.get("SHAPDRIVE_API_KEY")
     settings = Settings(
         analysis=Path(args.analysis),
         host=args.host,
         port=args.port,
-        api_key=key,
+        api_key=args.api_key or os.environ.get("SHAPDRIVE_API_KEY"),
         cors_origins=args.cors_origin or [],
         compare_with=Path(args.compare_with) if getattr(args, "compare_with", None) else None,
     )
     settings.require_key_off_loopback()
-    analysis = Analysis(settings.analysis)  # fail fast, before binding the port
-    app = create_app(settings, analysis)
-    url = f"http://{args.host}:{args.port}"
+    return settings
+
+
+def _run(app: Any, sock: socket.socket, log_level: str, started: Callable[[], None]) -> None:
+    """uvicorn on ``sock``; ``started`` runs once the lifespan is up and the socket
+    listens, so whatever it prints is true when it is read."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().startup(sockets)
+            if self.started:
+                started()
+
+    host, port = sock.getsockname()[:2]
+    config = uvicorn.Config(app, host=host, port=port, log_level=log_level, workers=1)
+    Server(config).run(sockets=[sock])
+
+
+def cmd_serve(args: argparse.Namespace, sock: socket.socket | None = None) -> int:
+    from service.analysis import Analysis
+    from service.main import create_app
+
+    settings = _settings(args)
+    sock = sock or bind(args.host, args.port)
+    try:
+        analysis = Analysis(settings.analysis)  # fail fast, before serving
+        app = create_app(settings, analysis)
+    except BaseException:
+        sock.close()
+        raise
+    host = f"[{args.host}]" if ":" in args.host else args.host
+    url = f"http://{host}:{args.port}"
     example = {f: round(v, 4) for f, v in analysis.store.manifest.example.items()}
-    body = json.dumps({"state": example})
-    auth = " -H 'X-API-Key: $SHAPDRIVE_API_KEY'" if key else ""
-    print(
-        f"serving analysis {analysis.analysis_id} ({analysis.folder}) at {url}  "
-        f"(docs: {url}/docs; Ctrl-C stops)"
-    )
-    print(
-        f"try: curl -s {url}/explain -H 'content-type: application/json'{auth} -d '{body}'",
-        flush=True,
-    )
-    uvicorn.run(app, host=args.host, port=args.port, log_level=args.log_level, workers=1)
+    hint = curl_hint(url, json.dumps({"state": example}), settings.api_key is not None)
+
+    def started() -> None:
+        print(
+            f"serving analysis {analysis.analysis_id} ({analysis.folder}) at {url}  "
+            f"(docs: {url}/docs; Ctrl-C stops)"
+        )
+        print(f"try: {hint}", flush=True)
+
+    _run(app, sock, args.log_level, started)
     return 0
 
 
@@ -68,6 +128,27 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_demo(args: argparse.Namespace) -> int:
     """The whole pipeline on the shipped defaults: evaluate, record, analyze, serve."""
+    root = Path(__file__).resolve().parents[1]
+    models = root / "data" / "models"
+    out = Path(args.out)
+    paper, safe = models / "dqn_paper.zip", models / "dqn_safe_gap.zip"
+    for m in (paper, safe):
+        if not m.is_file():
+            raise FileNotFoundError(f"the shipped model {m} is missing; run `make models`")
+    sock = None
+    if not args.no_serve:  # what would stop the service fails now, not after the pipeline
+        args.analysis = str(out / "analysis")
+        _settings(args)
+        sock = bind(args.host, args.port)
+    try:
+        return _demo(args, paper, safe, sock)
+    finally:
+        if sock is not None:
+            sock.close()  # uvicorn has closed it already, unless the pipeline failed
+
+
+def _demo(args: argparse.Namespace, paper: Path, safe: Path, sock: socket.socket | None) -> int:
+    """The pipeline, then the service on ``sock`` (None: ``--no-serve``)."""
     import sys
 
     from tqdm import tqdm
@@ -76,13 +157,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from recorder.evaluate import EvalConfig, evaluate_policy, markdown_table, summarise
     from recorder.record import RecordConfig, record
 
-    root = Path(__file__).resolve().parents[1]
-    models = root / "data" / "models"
     out = Path(args.out)
-    paper, safe = models / "dqn_paper.zip", models / "dqn_safe_gap.zip"
-    for m in (paper, safe):
-        if not m.is_file():
-            raise FileNotFoundError(f"the shipped model {m} is missing; run `make models`")
 
     print(f"1/3 evaluate: the shipped models against IDM, {args.episodes} seeded episodes each")
     cfg = EvalConfig(episodes=args.episodes, seed=0, workers=2)
@@ -142,8 +217,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
     if args.no_serve:
         print(f"done; serve it with: shapdrive serve --analysis {analysis}")
         return 0
-    args.analysis = str(analysis)
-    return cmd_serve(args)
+    return cmd_serve(args, sock)
 
 
 def register_demo(sub: argparse._SubParsersAction) -> None:

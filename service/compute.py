@@ -1,23 +1,35 @@
 """Where explanations are computed: on the event loop (``inline``), in compute processes
 (``process``), or both (``hybrid``, the default for ``shapdrive serve``).
 
-Measured here, a compute *thread* beside the event loop ran at a third of its standalone
-speed: every one of the ~25 torch calls of a chunk re-takes the GIL, and the event loop
-holds it while it parses HTTP. With the SHAP kernel in one call without the GIL, a thread
-still cost 1.6x the CPU a request of a process (the Q-network's torch calls, the forest
-and the JSON around the kernel hold the GIL). A process has its own interpreter, so HTTP
-work and numerical work use the two cores without waiting for each other.
+Processes, not threads: a compute thread beside the event loop was measured to run far
+below its standalone speed, because the Q-network's torch calls, the forest and the JSON
+around the kernel take the GIL that the event loop holds while it parses HTTP. A process
+has its own interpreter, so HTTP work and numerical work use the two cores without
+waiting for each other (the service's figures are in BENCHMARKS.md).
 
 Both backends batch: single-state jobs that arrive while a computation runs are sent
 together as the next one, and an idle service starts at once. Batching cannot change an
 answer: the explainer is batch-invariant (tested).
+
+A compute process that dies (killed, out of memory, a crash in native code) is replaced.
+Its job is computed once more, by another process or, in ``hybrid``, by the event loop:
+a job is a pure function of the analysis and its arguments, so the second attempt gives
+the answer the first would have. A job lost twice, or one waiting when no process can be
+started, fails with :class:`ComputeUnavailable`, which the routes answer with 503 and
+``Retry-After``. Every process has its own pipe and one job in flight, and echoes the
+job's sequence number, so a reply can only settle the job it answers.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import logging
+import math
 import multiprocessing as mp
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -34,35 +46,77 @@ SPLIT_BATCH = 64
 class ComputeError(RuntimeError):
     """The computation failed; the message says why."""
 
+    retry_after: int | None = None
+    """Seconds after which a retry may succeed; None when it would not help."""
+
+
+class ComputeUnavailable(ComputeError):
+    """No compute process could finish the job; one may be running again after
+    ``retry_after`` seconds (about the time a process takes to start)."""
+
+    def __init__(self, message: str, retry_after: int) -> None:
+        super().__init__(message)
+        self.retry_after = retry_after
+
+
+@dataclass(eq=False)
+class _Job:
+    """One computation and the requests waiting for it."""
+
+    kind: str
+    args: tuple
+    futures: list[asyncio.Future]
+    lost: int = 0
+    """Times a compute process died holding it."""
+
+    def waited_for(self) -> bool:
+        return not all(f.done() for f in self.futures)
+
 
 class _Queue:
     """Single-state jobs wait here; everything else runs in turn, one at a time."""
 
     def __init__(self) -> None:
         self.states: list[tuple[Any, asyncio.Future]] = []
-        self.others: list[tuple[str, tuple, asyncio.Future]] = []
+        self.others: list[_Job] = []
         self.busy = False
 
-    def next(self) -> tuple[str, Any, list[asyncio.Future]] | None:
+    def add(self, kind: str, args: tuple, fut: asyncio.Future) -> None:
+        if kind == "states":
+            self.states.append((args[0], fut))
+        else:
+            self.others.append(_Job(kind, args, [fut]))
+
+    def pending(self) -> int:
+        return len(self.states) + len(self.others)
+
+    def next(self) -> _Job | None:
         if self.others:
-            kind, args, fut = self.others.pop(0)
-            return kind, args, [fut]
+            return self.others.pop(0)
         if self.states:
             take, self.states = self.states[:MAX_STATES], self.states[MAX_STATES:]
-            return "states", ([job for job, _ in take],), [f for _, f in take]
+            return _Job("states", ([job for job, _ in take],), [f for _, f in take])
         return None
 
 
-def _settle(futures: list[asyncio.Future], kind: str, result: Any) -> None:
+def _settle(job: _Job, result: Any) -> None:
     if isinstance(result, BaseException):
-        for f in futures:
+        for f in job.futures:
             if not f.done():
                 f.set_exception(result)
         return
-    values = result if kind == "states" else [result]
-    for f, v in zip(futures, values, strict=True):
+    values = result if job.kind == "states" else [result]
+    for f, v in zip(job.futures, values, strict=True):
         if not f.done():
             f.set_result(v)
+
+
+def _run(analysis: Any, job: _Job) -> Any:
+    """The job's result, or the exception that every waiter learns of."""
+    try:
+        return JOBS[job.kind](analysis, *job.args)
+    except Exception as e:
+        return e
 
 
 class InlineCompute:
@@ -81,10 +135,7 @@ class InlineCompute:
     async def submit(self, kind: str, *args: Any) -> Any:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
-        if kind == "states":
-            self._q.states.append((args[0], fut))
-        else:
-            self._q.others.append((kind, args, fut))
+        self._q.add(kind, args, fut)
         if not self._q.busy:
             self._q.busy = True
             loop.call_soon(self._drain)  # after the requests already read have queued
@@ -93,12 +144,7 @@ class InlineCompute:
     def _drain(self) -> None:
         try:
             while (job := self._q.next()) is not None:
-                kind, args, futures = job
-                try:
-                    result: Any = JOBS[kind](self.analysis, *args)
-                except Exception as e:  # every waiter learns of it; the service goes on
-                    result = e
-                _settle(futures, kind, result)
+                _settle(job, _run(self.analysis, job))
         finally:
             self._q.busy = False
 
@@ -127,19 +173,26 @@ def _child(conn: Any, folder: str, threads: int) -> None:
             return
         if msg is None:
             return
-        kind, args = msg
+        seq, kind, args = msg
         try:
-            conn.send(("ok", JOBS[kind](analysis, *args)))
+            conn.send((seq, "ok", JOBS[kind](analysis, *args)))
         except Exception as e:
-            conn.send(("error", f"{type(e).__name__}: {e}"))
+            conn.send((seq, "error", f"{type(e).__name__}: {e}"))
 
 
 class _Worker:
-    """One compute process and the job it is working on."""
+    """One compute process, its slot, and the job it is working on."""
 
-    def __init__(self, proc: Any, conn: Any) -> None:
-        self.proc, self.conn = proc, conn
-        self.inflight: tuple[str, list[asyncio.Future]] | None = None
+    def __init__(self, slot: int, proc: Any, conn: Any) -> None:
+        self.slot, self.proc, self.conn = slot, proc, conn
+        self.inflight: tuple[int, _Job] | None = None
+
+
+def _stop(proc: Any, conn: Any) -> None:
+    if proc.is_alive():
+        proc.kill()
+    proc.join(timeout=5)
+    conn.close()
 
 
 class ProcessCompute:
@@ -149,6 +202,9 @@ class ProcessCompute:
     use both cores when the event loop leaves one free.
     """
 
+    needs_process = True
+    """Jobs cannot run without a compute process (the hybrid backend's loop can)."""
+
     def __init__(
         self, folder: Path, threads: int = 1, workers: int = 2, start_timeout: float = 300.0
     ) -> None:
@@ -156,34 +212,89 @@ class ProcessCompute:
         self.threads = threads
         self.n_workers = max(1, workers)
         self.start_timeout = start_timeout
+        self.retry_after = 1
+        """Seconds the processes took to start, rounded up: the ``Retry-After`` of a 503."""
         self._q = _Queue()
         self._workers: list[_Worker] = []
+        self._respawns: dict[int, asyncio.Task] = {}
+        self._seq = itertools.count()
+        self._running = False
+        self._retry_at = 0.0
+        self._ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited torch or locks
+
+    def _launch(self, slot: int) -> tuple[Any, Any]:
+        conn, child = self._ctx.Pipe()
+        proc = self._ctx.Process(
+            target=_child,
+            args=(child, str(self.folder), self.threads),
+            name=f"shapdrive-compute-{slot}",
+            daemon=True,
+        )
+        proc.start()
+        child.close()
+        return proc, conn
+
+    async def _ready(self, slot: int, proc: Any, conn: Any) -> _Worker:
+        """The launched process once it has loaded the analysis; killed if it does not."""
+        loop = asyncio.get_running_loop()
+        fut = loop.create_future()
+
+        def readable() -> None:
+            loop.remove_reader(conn.fileno())
+            try:
+                fut.set_result(conn.recv())
+            except Exception as e:
+                fut.set_exception(e)
+
+        loop.add_reader(conn.fileno(), readable)
+        try:
+            status, detail = await asyncio.wait_for(fut, self.start_timeout)
+            if status != "ready":
+                raise ComputeError(f"the compute process could not load the analysis: {detail}")
+        except BaseException as e:
+            with contextlib.suppress(OSError, ValueError):
+                loop.remove_reader(conn.fileno())
+            _stop(proc, conn)
+            if isinstance(e, TimeoutError):  # before OSError, of which it is one
+                raise ComputeError(
+                    f"the compute process did not load the analysis in {self.start_timeout:g} s"
+                ) from None
+            if isinstance(e, EOFError | OSError):
+                raise ComputeError(
+                    f"the compute process exited while loading the analysis "
+                    f"(exit code {proc.exitcode})"
+                ) from None
+            raise
+        return _Worker(slot, proc, conn)
+
+    def _add(self, w: _Worker) -> None:
+        self._workers.append(w)
+        asyncio.get_running_loop().add_reader(w.conn.fileno(), self._on_reply, w)
 
     async def start(self) -> None:
-        ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited torch or locks
-        loop = asyncio.get_running_loop()
-        for i in range(self.n_workers):
-            conn, child = ctx.Pipe()
-            proc = ctx.Process(
-                target=_child,
-                args=(child, str(self.folder), self.threads),
-                name=f"shapdrive-compute-{i}",
-                daemon=True,
-            )
-            proc.start()
-            child.close()
-            self._workers.append(_Worker(proc, conn))
-        for w in self._workers:
-            ready = await asyncio.wait_for(
-                loop.run_in_executor(None, w.conn.recv), self.start_timeout
-            )
-            if ready[0] != "ready":
-                await self.close()
-                raise ComputeError(f"the compute process could not load the analysis: {ready[1]}")
-            loop.add_reader(w.conn.fileno(), self._on_reply, w)
+        self._running = True
+        t0 = time.monotonic()
+        launched = [(slot, *self._launch(slot)) for slot in range(self.n_workers)]
+        ready = await asyncio.gather(
+            *(self._ready(*one) for one in launched), return_exceptions=True
+        )
+        failed = [r for r in ready if isinstance(r, BaseException)]
+        if failed:
+            self._running = False
+            for w in ready:
+                if isinstance(w, _Worker):
+                    _stop(w.proc, w.conn)
+            raise failed[0]
+        for w in ready:
+            self._add(w)  # type: ignore[arg-type]
+        self.retry_after = max(1, math.ceil(time.monotonic() - t0))
         log.info("%d compute processes ready", len(self._workers))
 
     async def close(self) -> None:
+        self._running = False
+        for task in self._respawns.values():
+            task.cancel()
+        await asyncio.gather(*self._respawns.values(), return_exceptions=True)
         loop = asyncio.get_running_loop()
         for w in self._workers:
             try:
@@ -191,78 +302,165 @@ class ProcessCompute:
                 w.conn.send(None)
             except (OSError, ValueError):
                 pass
+        error = ComputeError("the service is shutting down")
         for w in self._workers:
             w.proc.join(timeout=5)
             if w.proc.is_alive():
                 w.proc.kill()
             w.conn.close()
-        self._fail_all(ComputeError("the service is shutting down"))
+            if w.inflight is not None:
+                _settle(w.inflight[1], error)
         self._workers = []
+        self._fail_queue(error)
+
+    def _unavailable(self, why: str) -> ComputeUnavailable:
+        now = asyncio.get_running_loop().time()
+        return ComputeUnavailable(why, max(self.retry_after, math.ceil(self._retry_at - now)))
+
+    def _revive(self) -> None:
+        """Start replacements again for slots whose last start failed, at most once every
+        ``retry_after`` seconds, and only when a request needs them (no restart loop for
+        an analysis that cannot load)."""
+        if not self._running or asyncio.get_running_loop().time() < self._retry_at:
+            return
+        taken = {w.slot for w in self._workers} | set(self._respawns)
+        for slot in range(self.n_workers):
+            if slot not in taken:
+                self._respawn(slot, None)
 
     async def submit(self, kind: str, *args: Any) -> Any:
-        if not self._workers:
+        if not self._running:
             raise ComputeError("the compute process is not running")
+        self._revive()
+        if not self._workers and not self._respawns:
+            raise self._unavailable("no compute process is running; it could not be restarted")
         fut = asyncio.get_running_loop().create_future()
-        if kind == "states":
-            self._q.states.append((args[0], fut))
-        else:
-            self._q.others.append((kind, args, fut))
+        self._q.add(kind, args, fut)
         self._dispatch()
         return await fut
 
+    def _kick(self) -> None:
+        """Give queued jobs to whatever can compute them now."""
+        self._dispatch()
+
     def _dispatch(self) -> None:
-        for w in self._workers:
+        for w in list(self._workers):
             if w.inflight is not None:
                 continue
             job = self._q.next()
             if job is None:
                 return
-            kind, args, futures = job
+            seq = next(self._seq)
             try:
-                w.conn.send((kind, args))
-            except (OSError, ValueError) as e:
-                _settle(futures, kind, ComputeError(f"the compute process is gone: {e}"))
+                w.conn.send((seq, job.kind, job.args))
+            except (OSError, ValueError):
+                self._q.others.insert(0, job)  # never computed: the next process takes it
+                self._lost(w, "its pipe is closed")
                 continue
-            w.inflight = (kind, futures)
+            w.inflight = (seq, job)
 
     def _on_reply(self, w: _Worker) -> None:
         try:
-            status, payload = w.conn.recv()
+            seq, status, payload = w.conn.recv()
         except (EOFError, OSError):
-            asyncio.get_running_loop().remove_reader(w.conn.fileno())
-            self._workers.remove(w)
-            if w.inflight is not None:
-                _settle(
-                    w.inflight[1],
-                    w.inflight[0],
-                    ComputeError("a compute process died; restart the service"),
-                )
-            if not self._workers:
-                self._fail_all(ComputeError("the compute processes died; restart the service"))
+            self._lost(w, "it exited")
             return
-        assert w.inflight is not None
-        kind, futures = w.inflight
+        except Exception as e:  # a reply that cannot be read cannot be trusted either
+            self._lost(w, f"its reply could not be read ({type(e).__name__}: {e})")
+            return
+        if w.inflight is None or w.inflight[0] != seq:
+            self._lost(w, f"it answered job {seq}, which it was not computing")
+            return
+        job = w.inflight[1]
         w.inflight = None
-        _settle(futures, kind, payload if status == "ok" else ComputeError(payload))
+        _settle(job, payload if status == "ok" else ComputeError(payload))
         self._dispatch()
 
-    def _fail_all(self, error: Exception) -> None:
-        for w in self._workers:
-            if w.inflight is not None:
-                _settle(w.inflight[1], w.inflight[0], error)
-                w.inflight = None
+    def _lost(self, w: _Worker, why: str) -> None:
+        """A process that is gone, or cannot be trusted: stop it, recompute its job once
+        (or fail it, if this is its second loss), and start a replacement."""
+        loop = asyncio.get_running_loop()
+        with contextlib.suppress(OSError, ValueError):
+            loop.remove_reader(w.conn.fileno())
+        self._workers.remove(w)
+        if w.proc.is_alive():
+            w.proc.kill()
+        w.conn.close()
+        job = w.inflight[1] if w.inflight is not None else None
+        w.inflight = None
+        if job is not None and job.waited_for():
+            job.lost += 1
+            if job.lost > 1:
+                what = "failing its job, lost twice"
+                _settle(
+                    job,
+                    self._unavailable("two compute processes died computing this request"),
+                )
+            else:
+                what = "recomputing its job"
+                self._q.others.insert(0, job)
+        else:
+            what = "it held no job"
+        log.warning(
+            "compute process %s (pid %s) lost: %s; %s, starting a replacement",
+            w.proc.name,
+            w.proc.pid,
+            why,
+            what,
+        )
+        if self._running:
+            self._respawn(w.slot, w.proc)
+        loop.call_soon(self._kick)
+
+    def _respawn(self, slot: int, old: Any) -> None:
+        if slot not in self._respawns:
+            task = asyncio.get_running_loop().create_task(self._replace(slot, old))
+            self._respawns[slot] = task
+
+    async def _replace(self, slot: int, old: Any) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            if old is not None:  # reap it, for its exit code
+                await loop.run_in_executor(None, old.join, 5)
+            w = await self._ready(slot, *self._launch(slot))
+        except Exception as e:  # ComputeError, or OSError from starting a process
+            log.error("compute process %d could not be restarted: %s", slot, e)
+            self._retry_at = loop.time() + self.retry_after
+            others = [s for s in self._respawns if s != slot]
+            if self.needs_process and not self._workers and not others:
+                self._fail_queue(
+                    self._unavailable(f"the compute process could not be restarted: {e}")
+                )
+            return
+        finally:
+            self._respawns.pop(slot, None)
+        if not self._running:
+            _stop(w.proc, w.conn)
+            return
+        self._add(w)
+        log.warning(
+            "compute process %s restarted as pid %s (the one before exited with code %s)",
+            w.proc.name,
+            w.proc.pid,
+            None if old is None else old.exitcode,
+        )
+        self._kick()
+
+    def _fail_queue(self, error: Exception) -> None:
         while (job := self._q.next()) is not None:
-            _settle(job[2], job[0], error)
+            _settle(job, error)
 
 
 class HybridCompute(ProcessCompute):
     """Both cores, without giving up the event loop's low latency.
 
-    A lone job is computed on the event loop at once (no process hop: 1.4 ms against
-    2.5 ms at one connection, measured here). Under load, queued jobs go to the compute
-    process when it is free, and the event loop computes the next batch itself while the
-    process works, so neither core waits for the other.
+    A lone job is computed on the event loop at once, with no process hop. Under load,
+    queued jobs go to the compute process when it is free, and the event loop computes
+    the next batch itself while the process works, so neither core waits for the other.
+    While the process is being replaced, the event loop computes everything.
     """
+
+    needs_process = False
 
     def __init__(self, analysis: Any, folder: Path, threads: int = 1) -> None:
         super().__init__(folder, threads, workers=1)
@@ -270,49 +468,44 @@ class HybridCompute(ProcessCompute):
         self._draining = False
 
     async def submit(self, kind: str, *args: Any) -> Any:
-        if not self._workers:
+        if not self._running:
             raise ComputeError("the compute process is not running")
-        loop = asyncio.get_running_loop()
+        self._revive()
         if kind == "batch" and len(args[0]) >= SPLIT_BATCH:
             return await self._split_batch(*args)
-        fut = loop.create_future()
-        if kind == "states":
-            self._q.states.append((args[0], fut))
-        else:
-            self._q.others.append((kind, args, fut))
+        fut = asyncio.get_running_loop().create_future()
+        self._q.add(kind, args, fut)
+        self._kick()
+        return await fut
+
+    def _kick(self) -> None:
         if not self._draining:
             self._draining = True
-            loop.call_soon(self._drain)  # after the requests already read have queued
-        return await fut
+            asyncio.get_running_loop().call_soon(self._drain)  # after queued requests
 
     def _drain(self) -> None:
         self._draining = False
         worker = self._workers[0] if self._workers else None
-        pending = len(self._q.states) + len(self._q.others)
-        if worker is not None and worker.inflight is None and pending > 1:
+        if worker is not None and worker.inflight is None and self._q.pending() > 1:
             self._dispatch()  # the process takes this batch; the loop stays free
-            if not (self._q.states or self._q.others):
+            if not self._q.pending():
                 return
         job = self._q.next()  # the loop computes this one itself
         if job is None:
             return
-        kind, args, futures = job
-        try:
-            result: Any = JOBS[kind](self.analysis, *args)
-        except Exception as e:
-            result = e
-        _settle(futures, kind, result)
-        if self._q.states or self._q.others:
-            self._draining = True
-            asyncio.get_running_loop().call_soon(self._drain)
+        _settle(job, _run(self.analysis, job))
+        if self._q.pending():
+            self._kick()
 
     async def _split_batch(self, states: list, *options: Any) -> bytes:
         """Half to the compute process, half on the event loop; the same items either way
         (the explainer is batch-invariant)."""
         half = len(states) // 2
         fut = asyncio.get_running_loop().create_future()
-        self._q.others.append(("items", (states[:half], *options), fut))
+        self._q.add("items", (states[:half], *options), fut)
         self._dispatch()
+        if not self._workers:
+            self._kick()  # no process now: the loop computes that half too
         mine = JOBS["items"](self.analysis, states[half:], *options)
         return join_batch([*(await fut), *mine])
 
@@ -329,6 +522,8 @@ def single_threaded_blas() -> None:
 
 
 def make_compute(mode: str, analysis: Any, folder: Path, threads: int, workers: int = 2) -> Any:
+    """The backend for ``mode``; ``workers`` is the number of compute processes of the
+    ``process`` backend (``hybrid`` has one, beside the event loop)."""
     if mode == "inline":
         return InlineCompute(analysis)
     if mode == "hybrid":

@@ -17,7 +17,7 @@ from prometheus_client import CollectorRegistry
 from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
 from service.middleware import ApiKey, BodyLimit, Metrics
-from service.routes import drives, explain, meta, page
+from service.routes import docs, drives, explain, meta, page
 from service.schemas import build_models
 from service.settings import Settings, get_settings
 
@@ -48,7 +48,11 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
             state.analysis = Analysis(settings.analysis)
         if state.compute is None:
             state.compute = make_compute(
-                settings.compute, state.analysis, state.analysis.folder, settings.shap_threads
+                settings.compute,
+                state.analysis,
+                state.analysis.folder,
+                settings.shap_threads,
+                settings.compute_workers,
             )
         if settings.compare_with is not None and state.comparison is None:
             from analyzer.compare import compare
@@ -72,6 +76,8 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
         "surrogate forest's rules and counterfactuals, for any state or recorded step.",
         version=_version(),
         lifespan=lifespan,
+        docs_url=None,  # served by routes.docs, without a CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.analysis = analysis
@@ -85,6 +91,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     app.include_router(drives.router)
     app.include_router(meta.router)
     app.include_router(page.router)
+    app.include_router(docs.router)
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 

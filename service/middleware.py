@@ -9,12 +9,15 @@ from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
+from service.routes.docs import ASSET_PATHS
+
 Scope = dict[str, Any]
 ASGIApp = Callable[[Scope, Callable, Callable], Awaitable[None]]
 
-OPEN_PATHS = frozenset({"/healthz", "/", "/static/app.js", "/static/app.css"})
-"""Paths served without the API key: the health check, and the page's static files,
-which hold no data (every call the page makes sends the key)."""
+OPEN_PATHS = frozenset({"/healthz", "/", "/static/app.js", "/static/app.css"}) | ASSET_PATHS
+"""Paths served without the API key: the health check, and the static files of the page
+and of the docs pages, which hold no data (every call the page makes sends the key; the
+docs pages and their schema need it, as before)."""
 
 
 async def _send_json(send: Callable, status: int, body: bytes) -> None:

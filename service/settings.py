@@ -38,12 +38,13 @@ class Settings(BaseSettings):
     loop and one compute process share the work), ``process`` (compute processes only) or
     ``inline`` (the event loop only)."""
     compute_workers: int = Field(2, ge=1, le=64)
-    """Compute processes with ``compute = "process"`` (hybrid uses one beside the loop)."""
+    """Compute processes with ``compute = "process"`` (hybrid uses one beside the loop).
+    Env: ``SHAPDRIVE_COMPUTE_WORKERS``."""
     shap_threads: int = Field(1, ge=1, le=64)
     """torch threads for the Q-network's forward pass in the compute process (the exact
     SHAP kernel itself runs on one thread, with one BLAS thread). One: the event loop has
     the other core, and an OpenMP region whose second thread is descheduled waits a whole
-    time slice at its barrier (measured: 48 ms instead of 0.5 ms a state)."""
+    time slice at its barrier, which makes a state many times slower than on one thread."""
 
     def require_key_off_loopback(self) -> None:
         if self.host not in LOOPBACK and self.api_key is None:

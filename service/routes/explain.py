@@ -68,7 +68,12 @@ async def _submit(request: Request, kind: str, *args: Any) -> bytes:
     try:
         return await request.app.state.compute.submit(kind, *args)
     except ComputeError as e:
-        raise HTTPException(503, str(e)) from None
+        raise HTTPException(503, str(e), headers=_retry_after(e)) from None
+
+
+def _retry_after(e: ComputeError) -> dict[str, str] | None:
+    """``Retry-After`` when a compute process is being replaced: a retry then succeeds."""
+    return None if e.retry_after is None else {"Retry-After": str(e.retry_after)}
 
 
 def make_router(models: ApiModels) -> APIRouter:
@@ -161,8 +166,8 @@ def plain_state(body: bytes, analysis: Analysis) -> list[float] | None:
 
 class FastExplain:
     """``POST /explain`` of a plain what-if state without FastAPI's per-request machinery
-    (routing, dependency injection, pydantic, the response class): measured on the ASGI
-    app alone, about 60 us of the event loop's 90 us a request. It sits inside the
+    (routing, dependency injection, pydantic, the response class), which measured on the
+    ASGI app alone is most of the event loop's time a request. It sits inside the
     metrics, size-limit and API-key middleware, so those apply as to every request, and it
     computes the same job as :func:`explain`; any other body is replayed to the route.
     """
@@ -195,11 +200,12 @@ class FastExplain:
 
             return await self.app(scope, replay, send)
         scope["route"] = _EXPLAIN_ROUTE  # the metrics label it as the route would be
-        status = 200
+        status, extra = 200, []
         try:
             out = await state.compute.submit("states", (x, *self.options))
         except ComputeError as e:
             status, out = 503, orjson.dumps({"detail": str(e)})
+            extra = [(k.lower().encode(), v.encode()) for k, v in (_retry_after(e) or {}).items()]
         await send(
             {
                 "type": "http.response.start",
@@ -207,6 +213,7 @@ class FastExplain:
                 "headers": [
                     (b"content-length", str(len(out)).encode()),
                     (b"content-type", b"application/json"),
+                    *extra,
                 ],
             }
         )

@@ -423,3 +423,44 @@ def test_timeline_hashes_of_older_manifests_are_ignored(tmp_path: Path, analysis
     (folder / "steps.parquet").write_bytes(b"altered")  # a hashed file still counts
     with pytest.raises(AnalysisError, match="altered"):
         Analysis(folder)
+
+
+@pytest.mark.parametrize("path", ["/docs", "/redoc"])
+def test_docs_pages_need_nothing_from_elsewhere(client: TestClient, path: str) -> None:
+    """The docs pages name no http(s) URL: every script, style and icon is this server's,
+    and is served; the inline start-up script is allowed by its hash, nothing else."""
+    import base64
+    import hashlib
+    import re
+
+    r = client.get(path)
+    assert r.status_code == 200 and r.headers["content-type"].startswith("text/html")
+    assert not re.search(r"https?:", r.text), re.findall(r"https?:[^\"' ]*", r.text)
+    refs = re.findall(r'(?:src|href)="([^"]+)"', r.text)
+    assert len(refs) >= 2 and all(ref.startswith("/static/docs/") for ref in refs)
+    for ref in refs:
+        asset = client.get(ref)
+        assert asset.status_code == 200 and len(asset.content) > 1000, ref
+    csp = r.headers["content-security-policy"]
+    assert "default-src 'none'" in csp and "http" not in csp and "'unsafe-eval'" not in csp
+    scripts = re.findall(r"<script>(.*?)</script>", r.text, flags=re.S)
+    assert len(scripts) == (1 if path == "/docs" else 0)
+    for body in scripts:
+        digest = base64.b64encode(hashlib.sha256(body.encode()).digest()).decode()
+        assert f"'sha256-{digest}'" in csp
+    script_src = next(d for d in csp.split(";") if d.strip().startswith("script-src"))
+    assert "'unsafe-inline'" not in script_src
+    assert client.get("/static/docs/../manifest.json").status_code == 404
+    assert client.get("/static/docs/swagger-initializer.js").status_code == 404
+
+
+def test_docs_behind_the_api_key_as_before(analysis: Analysis, analysis_dir: Path) -> None:
+    """With a key, the docs pages and the schema need it; their static files, which hold
+    no data, do not (a browser cannot send the key for a script tag)."""
+    app = create_app(Settings(analysis=analysis_dir, api_key="s3cret", compute="inline"), analysis)
+    with TestClient(app) as c:
+        for path in ("/docs", "/redoc", "/openapi.json"):
+            assert c.get(path).status_code == 401, path
+            assert c.get(path, headers={"X-API-Key": "s3cret"}).status_code == 200, path
+        for name in ("swagger-ui-bundle.js", "swagger-ui.css", "redoc.standalone.js"):
+            assert c.get(f"/static/docs/{name}").status_code == 200, name

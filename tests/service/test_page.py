@@ -355,3 +355,78 @@ def test_the_page_works_for_another_scenario(tmp_path: Path, browser) -> None:
     finally:
         srv.should_exit = True
         t.join(10)
+
+
+def _offline(browser, server: str):
+    """A page that reaches only ``server``: any other request is aborted and listed, and
+    so is every Content-Security-Policy violation."""
+    page = browser.new_page()
+    outside: list[str] = []
+
+    def route(r) -> None:
+        if r.request.url.startswith(f"{server}/"):
+            r.continue_()
+        else:
+            outside.append(r.request.url)
+            r.abort()
+
+    page.route("**/*", route)
+    page.add_init_script(
+        "window.__csp = []; document.addEventListener('securitypolicyviolation', "
+        "e => window.__csp.push(e.violatedDirective + ' ' + e.blockedURI));"
+    )
+    return page, outside
+
+
+def _operation_ids(server: str) -> set[str]:
+    spec = httpx.get(f"{server}/openapi.json").json()
+    return {op["operationId"] for item in spec["paths"].values() for op in item.values()}
+
+
+def test_swagger_ui_renders_and_runs_offline(server: str, browser) -> None:
+    """``/docs`` with no network: every operation listed, and "Try it out" works."""
+    page, outside = _offline(browser, server)
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{server}/docs")
+    page.wait_for_selector(".opblock", timeout=30_000)
+    ids = page.eval_on_selector_all(".opblock", "xs => xs.map(x => x.id)")
+    spec = httpx.get(f"{server}/openapi.json").json()
+    want = {
+        f"operations-{op['tags'][0]}-{op['operationId']}"
+        for item in spec["paths"].values()
+        for op in item.values()
+    }
+    assert set(ids) == want and len(ids) == len(_operation_ids(server))
+    op = "#operations-meta-healthz_healthz_get"
+    page.click(f"{op} .opblock-summary")
+    page.click(f"{op} .try-out__btn")
+    page.click(f"{op} .execute")
+    status = page.wait_for_selector(
+        f"{op} .live-responses-table tr.response .response-col_status", timeout=15_000
+    )
+    assert status.text_content().strip() == "200"
+    body = page.text_content(f"{op} .live-responses-table tr.response .response-col_description")
+    assert httpx.get(f"{server}/healthz").json()["analysis_id"] in body
+    assert page.evaluate("window.__csp") == []  # its CSP allows what it runs, no more
+    assert outside == [] and not errors, (outside, errors)
+    page.close()
+
+
+def test_redoc_renders_offline(server: str, browser) -> None:
+    """``/redoc`` with no network: every operation has its section. The one thing its
+    CSP blocks is Redoc's logo from Redocly's CDN, which then hides itself."""
+    page, outside = _offline(browser, server)
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{server}/redoc")
+    page.wait_for_selector("[data-section-id^='operation/']", timeout=30_000)
+    sections = page.eval_on_selector_all(
+        "[data-section-id^='operation/']", "xs => xs.map(x => x.dataset.sectionId)"
+    )
+    assert {s.removeprefix("operation/") for s in sections} == _operation_ids(server)
+    page.wait_for_function("() => window.__csp.length > 0", timeout=15_000)
+    assert page.evaluate("window.__csp") == ["img-src https://cdn.redoc.ly/redoc/logo-mini.svg"]
+    page.wait_for_selector("img[alt='redocly logo']", state="detached", timeout=15_000)
+    assert outside == [] and not errors, (outside, errors)
+    page.close()

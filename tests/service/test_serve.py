@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import os
 import re
 import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -21,43 +24,110 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def server(analysis_dir: Path):
+def _start(analysis_dir: Path, env: dict[str, str] | None = None) -> tuple[str, Any, dict]:
+    """``shapdrive serve`` on a free port, read up to its two printed lines. The first
+    request is sent the moment it says it is serving, with no retry: it must answer."""
     port = free_port()
     proc = subprocess.Popen(
         [str(BIN / "shapdrive"), "serve", "--analysis", str(analysis_dir), "--port", str(port)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        env={**{k: v for k, v in os.environ.items() if k != "SHAPDRIVE_API_KEY"}, **(env or {})},
     )
     url = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        assert proc.poll() is None, proc.stderr.read()
-        try:
-            if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.2)
-    else:
-        proc.kill()
-        raise AssertionError("the service did not come up")
-    yield url, proc
+    serving = proc.stdout.readline()
+    if not serving:
+        proc.wait(30)
+        raise AssertionError(f"shapdrive serve exited: {proc.stderr.read()[-3000:]}")
+    first = httpx.get(f"{url}/healthz", timeout=30)
+    hint = proc.stdout.readline()
+    return url, proc, {"serving": serving, "first": first, "hint": hint}
+
+
+def _stop(proc: Any) -> None:
     proc.terminate()
-    proc.wait(timeout=30)
+    try:
+        proc.wait(timeout=30)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(timeout=30)
+
+
+@pytest.fixture(scope="module")
+def server(analysis_dir: Path):
+    url, proc, printed = _start(analysis_dir)
+    yield url, proc, printed
+    _stop(proc)
 
 
 def test_serves_and_prints_how_to_use_it(server) -> None:
-    url, _proc = server
+    url, _proc, printed = server
+    assert printed["serving"].startswith("serving analysis") and f"at {url} " in printed["serving"]
+    assert printed["first"].status_code == 200  # printed only once it listens
+    assert printed["hint"].startswith(f"try: curl -s {url}/explain ")
+    assert "X-API-Key" not in printed["hint"]  # no key, no key header
     body = {
         "state": {"d": 11.56, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 21.17, "front_vy": 0.0}
     }
     r = httpx.post(f"{url}/explain", json=body, timeout=10)
     assert r.status_code == 200 and r.json()["action"] in {"Slower", "Idle", "Faster"}
+    hinted = subprocess.run(
+        ["bash", "-c", printed["hint"].removeprefix("try: ")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert hinted.returncode == 0 and json.loads(hinted.stdout)["action"] == r.json()["action"]
+
+
+def test_the_printed_curl_hint_sends_the_key(analysis_dir: Path) -> None:
+    """With a key, the hint sends ``$SHAPDRIVE_API_KEY`` in double quotes: pasted into a
+    shell that has the key, it is answered; with another key, 401. The key itself is not
+    printed."""
+    key = "k3y-from-the-environment"
+    url, proc, printed = _start(analysis_dir, env={"SHAPDRIVE_API_KEY": key})
+    try:
+        hint = printed["hint"].removeprefix("try: ").strip()
+        assert hint.startswith(f"curl -s {url}/explain ")
+        assert ' -H "X-API-Key: $SHAPDRIVE_API_KEY"' in hint and key not in hint
+        assert printed["first"].status_code == 200  # /healthz needs no key
+
+        def paste(value: str) -> dict:
+            r = subprocess.run(
+                ["bash", "-c", hint],
+                capture_output=True,
+                text=True,
+                timeout=60,
+                env={"PATH": os.environ["PATH"], "SHAPDRIVE_API_KEY": value},
+            )
+            assert r.returncode == 0, r.stderr
+            return json.loads(r.stdout)
+
+        assert paste(key)["action"] in {"Slower", "Idle", "Faster"}
+        assert "API key" in paste("wrong")["detail"]
+    finally:
+        _stop(proc)
+
+
+def test_a_busy_port_fails_at_once_with_exit_2(analysis_dir: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        r = subprocess.run(
+            [str(BIN / "shapdrive"), "serve", "--analysis", str(analysis_dir), "--port", str(port)],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+    assert r.returncode == 2
+    assert f"port {port} on 127.0.0.1 is in use; pass --port N" in r.stderr
+    assert "serving" not in r.stdout and "try:" not in r.stdout
 
 
 def test_schemathesis_finds_no_server_error(server, tmp_path: Path) -> None:
-    url, _ = server
+    url, _, _ = server
     r = subprocess.run(
         [
             str(BIN / "schemathesis"),
@@ -123,7 +193,7 @@ def test_split_batch_and_concurrency_give_the_inline_answers(server, analysis_di
     from service.main import create_app
     from service.settings import Settings
 
-    url, _ = server
+    url, _, _ = server
     states = _states(100, seed=11)
     live = httpx.post(f"{url}/explain/batch", json={"states": states}, timeout=60).json()
     app = create_app(Settings(analysis=analysis_dir, compute="inline"), Analysis(analysis_dir))
@@ -136,3 +206,48 @@ def test_split_batch_and_concurrency_give_the_inline_answers(server, analysis_di
             pool.map(lambda s: client.post(f"{url}/explain", json={"state": s}).json(), states[:40])
         )
     assert concurrent == singles
+
+
+def _compute_children(pid: int) -> list[int]:
+    """The compute processes of the service ``pid`` (multiprocessing's spawned children,
+    not its resource tracker)."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmd = (stat.parent / "cmdline").read_bytes()
+        except (OSError, IndexError, ValueError):
+            continue
+        if ppid == pid and b"spawn_main" in cmd:
+            found.append(int(stat.parent.name))
+    return found
+
+
+def test_the_live_service_replaces_a_killed_compute_process(server, analysis_dir: Path) -> None:
+    """SIGKILL the running service's compute process: the answers stay those of the
+    inline computation, and a new compute process takes its place."""
+    import signal
+
+    from fastapi.testclient import TestClient
+
+    from service.analysis import Analysis
+    from service.main import create_app
+    from service.settings import Settings
+
+    url, proc, _ = server
+    (child,) = _compute_children(proc.pid)
+    os.kill(child, signal.SIGKILL)
+    states = _states(100, seed=5)
+    app = create_app(Settings(analysis=analysis_dir, compute="inline"), Analysis(analysis_dir))
+    with TestClient(app) as c:
+        want = c.post("/explain/batch", json={"states": states}).json()
+    for _ in range(3):  # before, while and after the replacement starts
+        r = httpx.post(f"{url}/explain/batch", json={"states": states}, timeout=60)
+        assert r.status_code == 200 and r.json() == want
+    deadline = time.monotonic() + 300
+    while not (now := _compute_children(proc.pid)) or now == [child]:
+        assert time.monotonic() < deadline and proc.poll() is None, "no replacement"
+        time.sleep(0.1)
+    assert len(now) == 1 and now != [child]
+    r = httpx.post(f"{url}/explain/batch", json={"states": states}, timeout=60)
+    assert r.status_code == 200 and r.json() == want

@@ -1,0 +1,225 @@
+"""Compute processes that die: each is replaced, and a request it held is computed again
+(the same bytes as the inline computation) or answered 503 with ``Retry-After``.
+
+The tests make a request be in flight deterministically: the compute process is stopped
+with SIGSTOP, so it holds the job without answering, and then killed with SIGKILL."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import os
+import shutil
+import signal
+from collections.abc import AsyncIterator, Callable
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from service.analysis import Analysis
+from service.compute import ComputeUnavailable, HybridCompute, ProcessCompute
+from service.jobs import explain_batch, explain_states
+from service.main import create_app
+from service.settings import Settings
+
+STATE = {"d": 11.56, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 21.17, "front_vy": 0.0}
+OTHER = {"d": 30.0, "ego_vx": 25.0, "ego_vy": 0.0, "front_vx": 18.0, "front_vy": 0.0}
+
+
+@pytest.fixture(scope="module")
+def analysis(analysis_dir: Path) -> Analysis:
+    return Analysis(analysis_dir)
+
+
+def _job(analysis: Analysis, state: dict[str, float]) -> tuple:
+    return ([state[f] for f in analysis.features], None, None, True)
+
+
+async def _until(cond: Callable[[], Any], what: str, timeout: float = 300.0) -> Any:
+    """Wait for ``cond()`` to be true (a process starting on a busy machine)."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while not (value := cond()):
+        assert loop.time() < deadline, f"gave up waiting: {what}"
+        await asyncio.sleep(0.01)
+    return value
+
+
+def _pids(compute: ProcessCompute) -> list[int]:
+    return [w.proc.pid for w in compute._workers]
+
+
+async def _hold(compute: ProcessCompute, slot: int = 0) -> Any:
+    """The job that the (stopped) process of ``slot`` holds, once it has it."""
+    return await _until(
+        lambda: next((w.inflight for w in compute._workers if w.slot == slot and w.inflight), None),
+        f"a job in flight in compute process {slot}",
+    )
+
+
+def _stop_all(compute: ProcessCompute) -> None:
+    for pid in _pids(compute):
+        os.kill(pid, signal.SIGSTOP)
+
+
+def test_a_killed_process_is_replaced_and_its_request_recomputed(
+    analysis: Analysis, analysis_dir: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    want = explain_states(analysis, [_job(analysis, STATE), _job(analysis, OTHER)])
+
+    async def run() -> tuple[list, list[int], list[int], bytes]:
+        compute = ProcessCompute(analysis_dir, workers=1)
+        await compute.start()
+        try:
+            before = _pids(compute)
+            _stop_all(compute)
+            got = asyncio.gather(
+                compute.submit("states", _job(analysis, STATE)),
+                compute.submit("states", _job(analysis, OTHER)),
+            )
+            await _hold(compute)
+            os.kill(before[0], signal.SIGKILL)
+            answers = await got
+            after = _pids(compute)
+            again = await compute.submit("batch", [analysis.x[0].tolist()], None, None, False)
+            return answers, before, after, again
+        finally:
+            await compute.close()
+
+    with caplog.at_level(logging.WARNING, logger="service.compute"):
+        answers, before, after, again = asyncio.run(run())
+    assert answers == want  # recomputed by the replacement, byte for byte
+    assert len(after) == 1 and after != before
+    assert again == explain_batch(analysis, [analysis.x[0].tolist()], None, None, False)
+    text = caplog.text
+    assert "lost: it exited; recomputing its job" in text
+    assert f"restarted as pid {after[0]}" in text and "exited with code -9" in text
+
+
+def test_hybrid_recomputes_on_the_event_loop_while_the_process_restarts(
+    analysis: Analysis, analysis_dir: Path
+) -> None:
+    states = [_job(analysis, s) for s in (STATE, OTHER)]
+    want = explain_states(analysis, states)
+    big = analysis.x[:80].tolist()  # a split batch: half to the process, half on the loop
+
+    async def run() -> tuple[list, list[int], list[int], bytes]:
+        compute = HybridCompute(analysis, analysis_dir)
+        await compute.start()
+        try:
+            before = _pids(compute)
+            _stop_all(compute)
+            got = asyncio.gather(*(compute.submit("states", j) for j in states))
+            await _hold(compute)  # two queued jobs: the loop gave them to the process
+            os.kill(before[0], signal.SIGKILL)
+            answers = await got  # the loop computes them; the process is not back yet
+            after = await _until(lambda: _pids(compute), "the replacement process")
+            split = await compute.submit("batch", big, None, None, False)
+            return answers, before, after, split
+        finally:
+            await compute.close()
+
+    answers, before, after, split = asyncio.run(run())
+    assert answers == want
+    assert after != before
+    assert split == explain_batch(analysis, big, None, None, False)
+
+
+@contextlib.asynccontextmanager
+async def _client(app: Any) -> AsyncIterator[httpx.AsyncClient]:
+    """The app with its lifespan run (its compute processes started), over ASGI."""
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
+            yield c
+
+
+def test_a_request_lost_twice_is_503_with_retry_after(
+    analysis: Analysis, analysis_dir: Path
+) -> None:
+    """Two compute processes (``compute_workers``); the request's first process dies, the
+    second takes it and dies too: 503 with Retry-After, never an answer from elsewhere.
+    The replacements then answer the same request as the inline service does."""
+    settings = Settings(analysis=analysis_dir, compute="process", compute_workers=2)
+    inline = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+
+    async def run() -> tuple[httpx.Response, httpx.Response, bytes, int]:
+        app = create_app(settings, analysis)
+        async with _client(app) as c:
+            compute = app.state.compute
+            workers = len(compute._workers)
+            _stop_all(compute)
+            pids = {w.slot: w.proc.pid for w in compute._workers}
+            got = asyncio.ensure_future(c.post("/explain", json={"state": STATE}))
+            first = await _hold(compute, 0)
+            os.kill(pids[0], signal.SIGKILL)
+            second = await _hold(compute, 1)  # the same job, in the other process
+            assert second[1] is first[1] and second[0] != first[0]
+            os.kill(pids[1], signal.SIGKILL)
+            lost = await got
+            await _until(lambda: len(compute._workers) == 2, "both replacements")
+            again = await c.post("/explain", json={"state": STATE})
+        transport = httpx.ASGITransport(app=inline)
+        async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
+            want = (await c.post("/explain", json={"state": STATE})).content
+        return lost, again, want, workers
+
+    lost, again, want, workers = asyncio.run(run())
+    assert workers == 2  # compute_workers reaches the backend
+    assert lost.status_code == 503
+    assert int(lost.headers["retry-after"]) >= 1
+    assert "two compute processes died" in lost.json()["detail"]
+    assert again.status_code == 200 and again.content == want
+
+
+def test_no_process_can_start_503_with_retry_after_then_it_recovers(
+    analysis: Analysis, analysis_dir: Path, tmp_path: Path
+) -> None:
+    """The replacement cannot load the analysis (its folder moved away): the requests it
+    held or that waited for it get 503 with Retry-After, and so does the next one until
+    Retry-After has passed; then a request starts a process again and is answered."""
+    folder = tmp_path / "analysis"
+    shutil.copytree(analysis_dir, folder)
+    served = Analysis(folder)
+    settings = Settings(analysis=folder, compute="process", compute_workers=1)
+    batch = {"states": [STATE, OTHER]}
+
+    async def run() -> dict[str, Any]:
+        app = create_app(settings, served)
+        out: dict[str, Any] = {}
+        async with _client(app) as c:
+            compute = app.state.compute
+            _stop_all(compute)
+            pid = _pids(compute)[0]
+            fast = asyncio.ensure_future(c.post("/explain", json={"state": STATE}))
+            await _hold(compute)
+            routed = asyncio.ensure_future(c.post("/explain/batch", json=batch))
+            await _until(lambda: compute._q.pending(), "the batch request queued")
+            folder.rename(tmp_path / "moved")
+            os.kill(pid, signal.SIGKILL)
+            out["fast"], out["routed"] = await fast, await routed
+            out["next"] = await c.post("/explain", json={"state": STATE})
+            (tmp_path / "moved").rename(folder)
+            compute._retry_at = 0.0  # as if Retry-After had passed
+            out["later"] = await c.post("/explain/batch", json=batch)
+        return out
+
+    out = asyncio.run(run())
+    for name in ("fast", "routed", "next"):  # the fast path, the route, a new request
+        r = out[name]
+        assert r.status_code == 503, name
+        assert int(r.headers["retry-after"]) >= 1, name
+        assert "could not be restarted" in r.json()["detail"], name
+    later = out["later"]
+    assert later.status_code == 200
+    assert later.content == explain_batch(
+        served, [[s[f] for f in served.features] for s in batch["states"]], None, None, False
+    )
+
+
+def test_unavailable_carries_retry_after() -> None:
+    e = ComputeUnavailable("down", 7)
+    assert e.retry_after == 7 and str(e) == "down"
