@@ -4,7 +4,10 @@ Complete ``.mcap`` files are decoded by rerun's Rust MCAP reader (``rerun.chunk.
 straight into Arrow, using the protobuf schema embedded in the file; large files are read
 as time slices on several threads. A ``.part`` file left by a killed recorder is decoded
 by :mod:`recorder.reader`, which keeps every complete chunk (rerun's recovery also drops
-a last chunk whose index was cut off).
+a last chunk whose index was cut off). A ``.mcap`` written by ``shapdrive recover`` reads
+like any other, and counts as recovered, as its ``.part`` did. What a file is, and
+whether a ``.mcap`` is whole, is checked by :func:`recorder.reader.read_header`, the
+check ``shapdrive drives`` makes too.
 
 Feature and action names, units and ranges come from each file's ``shapdrive`` metadata
 record (:func:`recorder.reader.scenario_of`), never from a scenario's code: the file says
@@ -15,7 +18,6 @@ from __future__ import annotations
 
 import hashlib
 import itertools
-import json
 import logging
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -29,18 +31,17 @@ import pyarrow.compute as pc
 
 from recorder.reader import (
     DriveFileError,
-    check_version,
     find_drive_files,
     is_part,
+    is_recovered,
     message_class,
+    read_header,
     read_raw,
     scenario_of,
 )
 from recorder.scenario import ScenarioSpec
 from recorder.schema import (
-    END_METADATA_NAME,
     EVENT_TOPIC,
-    METADATA_NAME,
     MODEL_ATTACHMENT,
     SCENE_TOPIC,
     STEP_TOPIC,
@@ -104,53 +105,6 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
-
-
-def read_header(path: Path) -> tuple[dict[str, str], bytes | None, dict[str, Any] | None]:
-    """The ``shapdrive`` metadata, the attached model and, for a finished file, the
-    session-end record. Raises :class:`DriveFileError` for a foreign or unknown file."""
-    from mcap.exceptions import McapError
-    from mcap.reader import make_reader
-    from mcap.records import Attachment, Chunk, Message, Metadata
-    from mcap.stream_reader import StreamReader
-
-    meta: dict[str, str] | None = None
-    model: bytes | None = None
-    try:
-        with open(path, "rb") as f:
-            # the recorder writes metadata and model before the first chunk
-            for rec in StreamReader(f, emit_chunks=True).records:
-                if isinstance(rec, Metadata) and rec.name == METADATA_NAME:
-                    meta = dict(rec.metadata)
-                elif isinstance(rec, Attachment) and rec.name == MODEL_ATTACHMENT:
-                    model = bytes(rec.data)
-                elif isinstance(rec, Chunk | Message):
-                    break
-    except McapError as e:
-        raise DriveFileError(
-            f"{path} is not a readable MCAP file ({e!r}); is it a shapdrive drive file?"
-        ) from None
-    except Exception as e:
-        raise DriveFileError(f"{path} is damaged before its first chunk ({e!r})") from None
-    if meta is None:
-        raise DriveFileError(
-            f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file, but not one "
-            "written by `shapdrive record`"
-        )
-    check_version(path, meta)
-    end = None
-    if not is_part(path):
-        try:
-            with open(path, "rb") as f:
-                for m in make_reader(f).iter_metadata():
-                    if m.name == END_METADATA_NAME:
-                        end = {k: json.loads(v) for k, v in m.metadata.items()}
-        except Exception as e:
-            raise DriveFileError(
-                f"{path} is named .mcap but its summary is damaged ({e!r}); "
-                "rename it to .mcap.part to recover what it holds"
-            ) from None
-    return meta, model, end
 
 
 def _struct_table(batches: list[pa.RecordBatch], column: str) -> pa.Table:
@@ -366,10 +320,9 @@ def read_file(path: Path | str, slices: int = 1, with_scene: bool = True) -> Fil
             part = read_file(local, slices, with_scene)
         return replace(part, source=replace(part.source, path=str(path)))  # type: ignore[arg-type]
     path = Path(path)
-    meta, model, end = read_header(path)
+    meta, model, end = read_header(path)  # the check `drives` makes too
     spec = scenario_of(meta)
-    recovered = is_part(path)
-    if recovered:
+    if is_part(path):
         raw = read_raw(path, topics=(STEP_TOPIC, EVENT_TOPIC, SCENE_TOPIC))
         steps, events = (
             _read_python(path, STEP_TOPIC, raw, spec),
@@ -382,6 +335,7 @@ def read_file(path: Path | str, slices: int = 1, with_scene: bool = True) -> Fil
         events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1, spec)
         scene = _scene_rerun(path, slices) if with_scene else SCENE_SCHEMA.empty_table()
     status = end.get("status", "complete") if end else "partial (recovered)"
+    recovered = is_part(path) or is_recovered(end)
     n_drives = len(set(steps.column("drive").to_pylist())) if steps.num_rows else 0
     source = Source(path, _sha256(path), steps.num_rows, n_drives, str(status), recovered, meta)
     return FilePart(source, model, spec, steps, events, _attach_steps(scene, steps))

@@ -1,4 +1,5 @@
-"""``shapdrive train`` and ``shapdrive evaluate``: thin wrappers over the library.
+"""``shapdrive train``, ``evaluate``, ``record``, ``drives`` and ``recover``: thin wrappers
+over the library.
 
 Imports stay light here so that ``shapdrive --help`` is instant; each handler imports
 what it needs.
@@ -204,7 +205,8 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_drives(args: argparse.Namespace) -> int:
-    from recorder.reader import find_drive_files, read_session
+    from recorder.reader import find_drive_files, is_part, read_session
+    from recorder.recover import plural
 
     for path in find_drive_files(args.inputs):
         s = read_session(path)
@@ -215,10 +217,34 @@ def cmd_drives(args: argparse.Namespace) -> int:
         )
         print(f"  {'drive':<24} {'seed':>10} {'steps':>5}  {'outcome':<12} {'return':>7}")
         for d in s.drives:
+            seed = "?" if d.seed is None else d.seed
+            print(f"  {d.id:<24} {seed:>10} {d.steps:>5}  {d.outcome:<12} {d.episode_return:>7.3f}")
+        if s.status == "recovered" and s.end:
+            e = s.end
             print(
-                f"  {d.id:<24} {d.seed:>10} {d.steps:>5}  {d.outcome:<12} {d.episode_return:>7.3f}"
+                f"  recovered from {e.get('recovered_from', '?')}: "
+                f"{plural(e.get('chunks_kept', 0), 'chunk')} kept; lost "
+                f"{plural(e.get('chunks_damaged', 0), 'damaged chunk')} and "
+                f"{plural(e.get('bytes_discarded', 0), 'byte')}"
             )
+        if is_part(Path(path)):
+            skipped = s.damaged_chunks
+            damaged = f" ({plural(skipped, 'damaged chunk')} skipped)" if skipped else ""
+            print(f"  unfinished recording{damaged}; make it a .mcap: shapdrive recover {path}")
     return 0
+
+
+def cmd_recover(args: argparse.Namespace) -> int:
+    from recorder.recover import recover
+
+    failed = False
+    for part in args.files:
+        try:
+            print(recover(Path(part), remove_part=args.remove_part).line(), flush=True)
+        except (ValueError, OSError) as e:  # refuse this file, go on with the others
+            print(f"shapdrive recover: error: {e}", file=sys.stderr)
+            failed = True
+    return 2 if failed else 0
 
 
 def add_executor_args(p: argparse.ArgumentParser) -> None:
@@ -340,6 +366,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("inputs", nargs="+", metavar="DIR", help="folders or .mcap/.part files")
     p.set_defaults(func=cmd_drives)
+
+    p = sub.add_parser(
+        "recover",
+        help="make a .mcap of the .part file a killed recording left",
+        description="Write FILE.mcap from FILE.mcap.part, as the mcap CLI's recover does: "
+        "every message of every complete chunk (damaged chunks are skipped and counted), "
+        "the metadata and the model, a summary and a chunk index, and a session-end record "
+        "saying `recovered` with what was kept and lost. Refuses if FILE.mcap exists. The "
+        ".part is kept unless --remove-part.",
+    )
+    p.add_argument("files", nargs="+", metavar="FILE.mcap.part", help=".part files to recover")
+    p.add_argument(
+        "--remove-part",
+        action="store_true",
+        help="delete each .part once its .mcap is in place",
+    )
+    p.set_defaults(func=cmd_recover)
 
 
 __all__ = ["register"]

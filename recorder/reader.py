@@ -1,23 +1,37 @@
 """Read drive files back: metadata, the model, and decoded messages, from ``.mcap`` or a
 ``.part`` left by a killed recorder.
 
-A ``.part`` file holds the chunks that were flushed before the kill; the stream reader
-yields them and stops at the truncated record. :func:`read_session` says how much came
-back.
+Every reader here walks a file with :func:`walk`, the one tolerant pass over the data
+section: each chunk is decompressed and its CRC checked, a damaged chunk is skipped and
+counted, and the walk stops at the first record cut off. ``shapdrive drives``,
+``shapdrive analyze`` (``.part`` files) and ``shapdrive recover`` thus agree on what a
+damaged file holds. :func:`read_header` is the one check of what a file is, shared by
+``drives`` and ``analyze``: a ``.mcap`` must have its summary, a ``.part`` need not, and
+a ``.mcap`` without one is refused with the way out (rename, ``shapdrive recover``).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
-from mcap.exceptions import McapError
-from mcap.records import Attachment, Channel, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import (
+    Attachment,
+    Channel,
+    Chunk,
+    DataEnd,
+    Header,
+    McapRecord,
+    Message,
+    Metadata,
+    Schema,
+)
+from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
 from recorder.scenario import ScenarioSpec
 from recorder.schema import (
@@ -33,9 +47,158 @@ from recorder.writer import PART_SUFFIX
 
 log = logging.getLogger(__name__)
 
+RECOVERED = "recovered"
+"""The session-end status ``shapdrive recover`` writes (:mod:`recorder.recover`)."""
+CUT_SHORT = "cut short"
+"""A drive's outcome when the file ends before its end event: the recorder was killed."""
+DAMAGED = "damaged"
+"""A drive's outcome when a damaged chunk took its start event or some of its steps."""
+
 
 class DriveFileError(ValueError):
     """Not a shapdrive drive file, or one this version cannot read; says what to do."""
+
+
+def damaged_mcap(path: Path, why: str) -> DriveFileError:
+    """The refusal of a ``.mcap`` that is not whole, with the way to keep what it holds;
+    ``drives``, ``analyze`` and ``recover`` all say this."""
+    part = path.with_name(path.name + PART_SUFFIX)
+    return DriveFileError(
+        f"{path} is named .mcap but is damaged ({why}); rename it to {part.name} and run "
+        f"`shapdrive recover {part}` to keep every complete chunk"
+    )
+
+
+@dataclass
+class Walk:
+    """What :func:`walk` met: how many chunks were whole, how many damaged, where and
+    why it stopped. A sound file is walked to its ``DataEnd`` with nothing damaged."""
+
+    size: int
+    """Bytes in the file."""
+    chunks: int = 0
+    """Chunks whose data decompressed and matched its CRC."""
+    damaged_chunks: int = 0
+    damaged_bytes: int = 0
+    """Bytes of the damaged chunk records, skipped."""
+    end: int = 0
+    """Offset just past the last whole record."""
+    data_end: bool = False
+    """The walk reached the ``DataEnd`` record: the data section is all there."""
+    error: Exception | None = None
+    """What stopped the walk before ``DataEnd`` (at the end of a ``.part``, usually the
+    end of the file)."""
+    header: Header | None = None
+
+    @property
+    def tail_bytes(self) -> int:
+        """Bytes after the last whole record when the walk stopped early: a record cut off."""
+        return 0 if self.data_end else self.size - self.end
+
+    @property
+    def damage(self) -> str | None:
+        """What is wrong, for a message; None when the data section is whole."""
+        problems = []
+        if self.damaged_chunks:
+            problems.append(f"damaged data in {self.damaged_chunks} of its chunks")
+        if not self.data_end:
+            problems.append(f"it ends at byte {self.end} of {self.size} ({self.error!r})")
+        return "; ".join(problems) or None
+
+
+def _chunk_data(chunk: Chunk) -> bytes | None:
+    """A chunk's records, uncompressed; None when its data does not decompress, has
+    another size than its record says, or fails its CRC."""
+    import zstandard
+
+    try:
+        if chunk.compression == "zstd":
+            data = zstandard.ZstdDecompressor().decompress(
+                chunk.data, max_output_size=chunk.uncompressed_size
+            )
+        elif chunk.compression == "":
+            data = bytes(chunk.data)
+        else:  # not written by shapdrive (lz4): the library decompresses and checks it
+            return get_chunk_data_stream(chunk, validate_crc=True)[0].read(chunk.uncompressed_size)
+    except Exception:  # a zstd error: damaged data
+        return None
+    if len(data) != chunk.uncompressed_size:
+        return None
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        return None
+    return data
+
+
+def _open_chunk(chunk: Chunk) -> list[McapRecord] | None:
+    """The records of a chunk, or None when it is damaged (:func:`_chunk_data`): damage
+    a stream reader would pass on, or choke on."""
+    data = _chunk_data(chunk)
+    if data is None:
+        return None
+    try:
+        return breakup_chunk(replace(chunk, compression="", data=data))
+    except Exception:  # a record cut off inside the chunk
+        return None
+
+
+def walk(f: IO[bytes], tally: Walk) -> Iterator[McapRecord | list[McapRecord]]:
+    """The data-section records of an open file, in order, a whole chunk as the list of
+    its records. Damaged chunks are skipped and counted in ``tally``; the walk ends at
+    ``DataEnd`` (the summary after it only repeats what came before) or at the first
+    record that cannot be read, which is where a killed recorder's file ends."""
+    # a corrupt length larger than the file is damage, not a reason to allocate it
+    records = StreamReader(f, emit_chunks=True, record_size_limit=max(tally.size, 1)).records
+    while True:
+        try:
+            rec = next(records)
+        except StopIteration:
+            return
+        except Exception as e:  # EndOfFile, a cut-off struct, a bad magic: stop here
+            tally.error = e
+            return
+        end = f.tell()
+        if isinstance(rec, Chunk):
+            inner = _open_chunk(rec)
+            start, tally.end = tally.end, end
+            if inner is None:
+                tally.damaged_chunks += 1
+                tally.damaged_bytes += end - start
+            else:
+                tally.chunks += 1
+                yield inner
+            continue
+        tally.end = end
+        if isinstance(rec, DataEnd):
+            tally.data_end = True
+            return
+        if isinstance(rec, Header):
+            tally.header = rec
+        yield rec
+
+
+def _records(items: Iterator[McapRecord | list[McapRecord]]) -> Iterator[McapRecord]:
+    for item in items:
+        if isinstance(item, list):
+            yield from item
+        else:
+            yield item
+
+
+def _file_size(path: Path) -> int:
+    return path.stat().st_size
+
+
+def _no_metadata(path: Path, tally: Walk) -> DriveFileError:
+    if tally.header is None:
+        return DriveFileError(
+            f"{path} is not a readable MCAP file ({tally.error!r}); is it a shapdrive drive file?"
+        )
+    if tally.error is not None:
+        return DriveFileError(f"{path} is damaged before its metadata ({tally.error!r})")
+    return DriveFileError(
+        f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file, but not one "
+        "written by `shapdrive record`"
+    )
 
 
 @dataclass
@@ -52,14 +215,22 @@ class RawSession:
     extra: dict[str, Any] = field(default_factory=dict)
     schemas: dict[str, tuple[str, bytes]] = field(default_factory=dict)
     """``{topic: (schema name, FileDescriptorSet bytes)}``, as embedded in the file."""
+    walk: Walk | None = None
+    """What the walk over the file met: whole and damaged chunks, a cut-off tail."""
 
 
 def is_part(path: Path) -> bool:
     return path.name.endswith(".mcap" + PART_SUFFIX)
 
 
+def is_recovered(end: dict[str, Any] | None) -> bool:
+    """Whether a session-end record is the one ``shapdrive recover`` wrote."""
+    return bool(end) and end.get("status") == RECOVERED  # type: ignore[union-attr]
+
+
 def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPIC)) -> RawSession:
-    """Stream every record of ``path``; a truncated tail is tolerated and reported."""
+    """Walk every record of ``path`` (:func:`walk`): a ``.part`` gives what its whole
+    chunks hold; a ``.mcap`` with damage in its data section is refused."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist")
@@ -69,51 +240,120 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
     end: dict[str, Any] | None = None
     model: bytes | None = None
     messages: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
-    truncated = False
+    tally = Walk(_file_size(path))
     with open(path, "rb") as f:
-        try:
-            for rec in StreamReader(f, validate_crcs=False).records:
-                if isinstance(rec, Message):
-                    topic = channels.get(rec.channel_id, ("", 0))[0]
-                    if topic in messages:
-                        messages[topic].append((rec.log_time, rec.data))
-                elif isinstance(rec, Channel):
-                    channels[rec.id] = (rec.topic, rec.schema_id)
-                elif isinstance(rec, Schema):
-                    schemas[rec.id] = (rec.name, bytes(rec.data))
-                elif isinstance(rec, Metadata):
-                    if rec.name == METADATA_NAME:
-                        meta = dict(rec.metadata)
-                    elif rec.name == END_METADATA_NAME:
-                        end = {k: json.loads(v) for k, v in rec.metadata.items()}
-                elif isinstance(rec, Attachment) and rec.name == MODEL_ATTACHMENT:
-                    model = bytes(rec.data)
-        except McapError as e:
-            if meta is None and not any(messages.values()):
-                raise DriveFileError(
-                    f"{path} is not a readable MCAP file ({e!r}); is it a shapdrive drive file?"
-                ) from None
-            truncated = True
-        except Exception as e:  # a damaged record: keep what came before it
-            if meta is None:
-                raise DriveFileError(f"{path} is damaged before its metadata ({e!r})") from None
-            truncated = True
+        for rec in _records(walk(f, tally)):
+            if isinstance(rec, Message):
+                topic = channels.get(rec.channel_id, ("", 0))[0]
+                if topic in messages:
+                    messages[topic].append((rec.log_time, rec.data))
+            elif isinstance(rec, Channel):
+                channels[rec.id] = (rec.topic, rec.schema_id)
+            elif isinstance(rec, Schema):
+                schemas[rec.id] = (rec.name, bytes(rec.data))
+            elif isinstance(rec, Metadata):
+                if rec.name == METADATA_NAME:
+                    meta = dict(rec.metadata)
+                elif rec.name == END_METADATA_NAME:
+                    end = {k: json.loads(v) for k, v in rec.metadata.items()}
+            elif isinstance(rec, Attachment) and rec.name == MODEL_ATTACHMENT:
+                model = bytes(rec.data)
     if meta is None:
-        raise DriveFileError(
-            f"{path} has no '{METADATA_NAME}' metadata record: it is an MCAP file, but not one "
-            "written by `shapdrive record`"
-        )
+        raise _no_metadata(path, tally)
     check_version(path, meta)
+    damage = tally.damage
+    if damage and not is_part(path):
+        raise damaged_mcap(path, damage)
     return RawSession(
         path,
         meta,
         end,
         model,
         messages,
-        truncated or end is None,
-        recovered=is_part(path) or truncated,
+        damage is not None or end is None,
+        recovered=is_part(path) or damage is not None or is_recovered(end),
         schemas={t: schemas[s] for t, s in channels.values() if s in schemas},
+        walk=tally,
     )
+
+
+def read_header(path: str | Path) -> tuple[dict[str, str], bytes | None, dict[str, Any] | None]:
+    """The ``shapdrive`` metadata, the attached model and, for a ``.mcap``, the session-end
+    record: what a drive file is, checked the same way for ``drives`` and ``analyze``.
+
+    Raises :class:`DriveFileError` for a foreign file, an unknown version, or a ``.mcap``
+    whose summary is missing or damaged (a file cut off, or one renamed from ``.part``):
+    seeking readers such as rerun's need that summary, and a stream reader would quietly
+    read only part of the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist")
+    meta: dict[str, str] | None = None
+    model: bytes | None = None
+    tally = Walk(_file_size(path))
+    with open(path, "rb") as f:
+        # the recorder writes metadata and model before the first chunk
+        for rec in walk(f, tally):
+            if isinstance(rec, list | Message):
+                break
+            if isinstance(rec, Metadata) and rec.name == METADATA_NAME:
+                meta = dict(rec.metadata)
+            elif isinstance(rec, Attachment) and rec.name == MODEL_ATTACHMENT:
+                model = bytes(rec.data)
+    if meta is None:
+        raise _no_metadata(path, tally)
+    check_version(path, meta)
+    end = None if is_part(path) else _summary_end(path)
+    return meta, model, end
+
+
+def _summary_end(path: Path) -> dict[str, Any] | None:
+    """The session-end record, found through the summary, after checking that the summary
+    and chunk index are whole and that every chunk they point at passes its CRC (a few
+    ms per MB: rerun's reader hangs on a damaged chunk). Raises :func:`damaged_mcap`."""
+    from mcap.reader import make_reader
+    from mcap.writer import MCAP0_MAGIC
+
+    size = _file_size(path)
+    try:
+        with open(path, "rb") as f:
+            f.seek(max(size - len(MCAP0_MAGIC), 0))
+            if f.read() != MCAP0_MAGIC:
+                raise _Damaged("it does not end with the MCAP magic: cut off, or never finished")
+            f.seek(0)
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise _Damaged("it has no summary section")
+            stats = summary.statistics
+            if stats is not None and stats.message_count and not summary.chunk_indexes:
+                raise _Damaged("its summary has no chunk index")
+            damaged = []
+            for ci in summary.chunk_indexes:
+                if ci.chunk_start_offset + ci.chunk_length > size:
+                    raise _Damaged(f"its chunk index points past its end, at byte {size}")
+                f.seek(ci.chunk_start_offset)
+                chunk = next(StreamReader(f, skip_magic=True, emit_chunks=True).records)
+                if not isinstance(chunk, Chunk) or _chunk_data(chunk) is None:
+                    damaged.append(ci.chunk_start_offset)
+            if damaged:
+                raise _Damaged(
+                    f"damaged data in {len(damaged)} of its {len(summary.chunk_indexes)} chunks, "
+                    f"the first at byte {damaged[0]}"
+                )
+            end = None
+            for m in reader.iter_metadata():
+                if m.name == END_METADATA_NAME:
+                    end = {k: json.loads(v) for k, v in m.metadata.items()}
+    except _Damaged as e:
+        raise damaged_mcap(path, str(e)) from None
+    except Exception as e:
+        raise damaged_mcap(path, f"its summary is unreadable: {e!r}") from None
+    return end
+
+
+class _Damaged(Exception):
+    """What :func:`_summary_end` found wrong, in words for :func:`damaged_mcap`."""
 
 
 def check_version(path: Path, meta: dict[str, str]) -> None:
@@ -153,11 +393,17 @@ def scenario_of(meta: dict[str, str]) -> ScenarioSpec:
 @dataclass(frozen=True)
 class DriveSummary:
     id: str
-    index: int
-    seed: int
+    index: int | None
+    """None when the drive's events were lost with a damaged chunk."""
+    seed: int | None
     steps: int
     outcome: str
+    """The end event's outcome, :data:`CUT_SHORT` or :data:`DAMAGED`."""
     episode_return: float
+
+    @property
+    def complete(self) -> bool:
+        return self.outcome not in (CUT_SHORT, DAMAGED)
 
 
 @dataclass(frozen=True)
@@ -169,6 +415,10 @@ class SessionSummary:
     seed: int
     drives: tuple[DriveSummary, ...]
     env_id: str = ""
+    end: dict[str, Any] | None = None
+    """The session-end record (a recovered file's says what recovery kept and lost)."""
+    damaged_chunks: int = 0
+    """Chunks skipped as damaged while reading a ``.part``."""
 
     @property
     def steps(self) -> int:
@@ -190,8 +440,39 @@ def decode(raw: RawSession, topic: str) -> Iterator[Any]:
         yield cls.FromString(data)
 
 
+def summarise_drives(
+    starts: dict[str, Any], ends: dict[str, Any], steps: dict[str, int]
+) -> tuple[DriveSummary, ...]:
+    """One summary a drive seen in the start events, end events or steps, in that order:
+    complete (both events, and as many steps as the end event counts), :data:`CUT_SHORT`
+    (no end event: the file ends inside the drive) or :data:`DAMAGED` (a damaged chunk
+    took some of it). ``drives`` and ``recover`` count drives with this."""
+    out = []
+    for drive in dict.fromkeys([*starts, *ends, *steps]):
+        start, end, n = starts.get(drive), ends.get(drive), steps.get(drive, 0)
+        first = start if start is not None else end
+        if end is None:
+            outcome, ret = CUT_SHORT, float("nan")
+        else:
+            ret = end.episode_return
+            outcome = end.outcome if start is not None and n == end.length else DAMAGED
+        out.append(
+            DriveSummary(
+                drive,
+                first.index if first is not None else None,
+                first.seed if first is not None else None,
+                n,
+                outcome,
+                ret,
+            )
+        )
+    return tuple(out)
+
+
 def read_session(path: str | Path) -> SessionSummary:
-    """Per-drive step counts, outcomes and returns of one session file."""
+    """Per-drive step counts, outcomes and returns of one session file, after the same
+    check ``analyze`` makes (:func:`read_header`), so both agree on a damaged file."""
+    read_header(path)
     raw = read_raw(path)
     steps: dict[str, int] = {}
     for msg in decode(raw, STEP_TOPIC):
@@ -200,14 +481,6 @@ def read_session(path: str | Path) -> SessionSummary:
     ends: dict[str, Any] = {}
     for ev in decode(raw, EVENT_TOPIC):
         (starts if ev.kind == 0 else ends)[ev.drive] = ev
-    drives = []
-    for drive, start in starts.items():
-        end = ends.get(drive)
-        outcome = end.outcome if end is not None else "lost (file truncated)"
-        ret = end.episode_return if end is not None else float("nan")
-        drives.append(
-            DriveSummary(drive, start.index, start.seed, steps.get(drive, 0), outcome, ret)
-        )
     if raw.end is not None:
         status = str(raw.end.get("status", "complete"))
     else:
@@ -218,14 +491,19 @@ def read_session(path: str | Path) -> SessionSummary:
         raw.metadata["model_sha256"],
         raw.metadata.get("reward", "?"),
         int(raw.metadata["seed"]),
-        tuple(drives),
+        summarise_drives(starts, ends, steps),
         raw.metadata.get("env_id", ""),
+        raw.end,
+        raw.walk.damaged_chunks if raw.walk else 0,
     )
 
 
 def find_drive_files(inputs: list[str | Path]) -> list[Path]:
     """MCAP files (and ``.part`` files) named directly or inside the given folders, sorted;
-    a URI (``s3://...``, :mod:`recorder.storage`) stays a URI string."""
+    a URI (``s3://...``, :mod:`recorder.storage`) stays a URI string.
+
+    In a folder, a ``.part`` beside its ``.mcap`` (kept after ``shapdrive recover``) is
+    left out: both hold the same drives."""
     from recorder.storage import is_uri, list_drive_files
 
     out: list[Path] = []
@@ -240,7 +518,12 @@ def find_drive_files(inputs: list[str | Path]) -> list[Path]:
                 raise FileNotFoundError(
                     f"{p} holds no .mcap files; record some with `shapdrive record --out {p}`"
                 )
-            out.extend(found)
+            names = {f.name for f in found}
+            for f in found:
+                if is_part(f) and f.name.removesuffix(PART_SUFFIX) in names:
+                    log.info("leaving out %s: %s is beside it", f, f.name.removesuffix(PART_SUFFIX))
+                    continue
+                out.append(f)
         elif p.is_file():
             out.append(p)
         else:

@@ -98,7 +98,9 @@ def test_foreign_and_corrupt_files(tmp_path: Path, sample: Path) -> None:
         load([junk])
     cut = tmp_path / "cut.mcap"  # named complete, but its summary is gone
     cut.write_bytes(sample.read_bytes()[:-5000])
-    with pytest.raises(DriveFileError, match=r"rename it to \.mcap\.part"):
+    with pytest.raises(
+        DriveFileError, match=r"rename it to cut\.mcap\.part and run `shapdrive recover"
+    ):
         load([cut])
 
 
