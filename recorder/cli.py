@@ -11,6 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
+from recorder.files import write_text
 from recorder.reward import REWARD_VARIANTS
 
 
@@ -150,17 +151,10 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     table = markdown_table(results)
     print(table)
     if args.json:
-        _atomic_write(Path(args.json), to_json(cfg, results) + "\n")
+        write_text(Path(args.json), to_json(cfg, results) + "\n")
     if args.markdown:
-        _atomic_write(Path(args.markdown), table + "\n")
+        write_text(Path(args.markdown), table + "\n")
     return 0
-
-
-def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".part")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def cmd_record(args: argparse.Namespace) -> int:

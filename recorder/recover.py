@@ -21,8 +21,6 @@ from __future__ import annotations
 import contextlib
 import inspect
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
@@ -31,6 +29,7 @@ from google.protobuf.message import DecodeError
 from mcap.records import Attachment, Channel, Header, McapRecord, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
+from recorder.files import atomic_path
 from recorder.reader import (
     CUT_SHORT,
     DAMAGED,
@@ -141,17 +140,6 @@ def _exists(target: Path, part: Path) -> FileExistsError:
     )
 
 
-def _umask() -> int:
-    """The process's umask, read without changing it where Linux shows it."""
-    with contextlib.suppress(OSError, ValueError):
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("Umask:"):
-                return int(line.split()[1], 8)
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
 def recover(part: str | Path, *, remove_part: bool = False) -> RecoverReport:
     """Write ``<name>.mcap`` from ``<name>.mcap.part`` (see the module docstring); the
     ``.part`` is removed only if ``remove_part`` and only once the ``.mcap`` is in place.
@@ -165,20 +153,11 @@ def recover(part: str | Path, *, remove_part: bool = False) -> RecoverReport:
     if target.exists():
         raise _exists(target, part)
     read_header(part)  # a shapdrive file, of a version this release reads
-    fd, name = tempfile.mkstemp(dir=part.parent, prefix=f".{target.name}.", suffix=".tmp")
-    tmp = Path(name)
-    try:
-        with os.fdopen(fd, "wb") as out, open(part, "rb") as src:
+    with atomic_path(target, suffix=".tmp") as tmp:
+        with open(tmp, "wb") as out, open(part, "rb") as src:
             report = _copy(src, out, part, target)
-            out.flush()
-            os.fsync(out.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp made it 0600
         if target.exists():  # appeared while we copied
             raise _exists(target, part)
-        os.replace(tmp, target)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     if remove_part:
         part.unlink()
         report = replace(report, part_removed=True)
