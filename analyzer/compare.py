@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from analyzer.artefacts import MANIFEST, SURROGATE_TREES, AnalysisFolder
+from analyzer.artefacts import BACKGROUND, MANIFEST, SURROGATE_TREES, AnalysisFolder
 from analyzer.colors import action_colors, hex_color
 from analyzer.distill import DRIVING_KEYS
 from recorder.files import atomic_dir, atomic_path
@@ -167,7 +167,7 @@ def _baseline(x: Analysis) -> dict[str, Any]:
         "spec": b["spec"],
         "requested": b.get("requested", b["spec"]),
         "rows": b["rows"],
-        "sha256": x.manifest.get("artefacts", {}).get(b.get("file", "background.parquet")),
+        "sha256": x.manifest.get("artefacts", {}).get(b.get("file", BACKGROUND)),
         "base_values": b["base_values"],
     }
 
