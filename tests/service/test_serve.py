@@ -18,18 +18,23 @@ import pytest
 BIN = Path(sys.executable).parent
 
 
+SERVE = [str(BIN / "shapdrive"), "serve", "--analysis"]
+
+
 def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-def _start(analysis_dir: Path, env: dict[str, str] | None = None) -> tuple[str, Any, dict]:
+def _start(
+    analysis_dir: Path, env: dict[str, str] | None = None, extra: tuple[str, ...] = ()
+) -> tuple[str, Any, dict]:
     """``shapdrive serve`` on a free port, read up to its two printed lines. The first
     request is sent the moment it says it is serving, with no retry: it must answer."""
     port = free_port()
     proc = subprocess.Popen(
-        [str(BIN / "shapdrive"), "serve", "--analysis", str(analysis_dir), "--port", str(port)],
+        [*SERVE, str(analysis_dir), "--port", str(port), *extra],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -79,6 +84,22 @@ def test_serves_and_prints_how_to_use_it(server) -> None:
         timeout=60,
     )
     assert hinted.returncode == 0 and json.loads(hinted.stdout)["action"] == r.json()["action"]
+
+
+def test_compare_with_on_the_command_line(server, analysis_dir: Path) -> None:
+    """``serve --compare-with B`` serves ``GET /compare``; without it, a 404."""
+    url, _proc, _printed = server
+    assert httpx.get(f"{url}/compare", timeout=10).status_code == 404
+    url, proc, _printed = _start(analysis_dir, extra=("--compare-with", str(analysis_dir)))
+    try:
+        r = httpx.get(f"{url}/compare", timeout=60)
+    finally:
+        _stop(proc)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    aid = json.loads((analysis_dir / "manifest.json").read_text())["analysis_id"]
+    assert body["a"]["analysis_id"] == body["b"]["analysis_id"] == aid
+    assert body["warnings"] == []
 
 
 def test_the_printed_curl_hint_sends_the_key(analysis_dir: Path) -> None:
