@@ -17,7 +17,9 @@ a job is a pure function of the analysis and its arguments, so the second attemp
 the answer the first would have. A job lost twice, or one waiting when no process can be
 started, fails with :class:`ComputeUnavailable`, which the routes answer with 503 and
 ``Retry-After``. Every process has its own pipe and one job in flight, and echoes the
-job's sequence number, so a reply can only settle the job it answers.
+job's sequence number, so a reply can only settle the job it answers. A process that
+holds one job longer than ``job_timeout`` is taken for hung (a deadlock, a stopped
+process) and handled as one that died.
 """
 
 from __future__ import annotations
@@ -186,6 +188,16 @@ class _Worker:
     def __init__(self, slot: int, proc: Any, conn: Any) -> None:
         self.slot, self.proc, self.conn = slot, proc, conn
         self.inflight: tuple[int, _Job] | None = None
+        self.watchdog: asyncio.TimerHandle | None = None
+        """Fires if the job in flight takes longer than the backend's ``job_timeout``."""
+
+    def done(self) -> tuple[int, _Job] | None:
+        """The job in flight, now finished or lost; the watchdog is called off."""
+        if self.watchdog is not None:
+            self.watchdog.cancel()
+            self.watchdog = None
+        job, self.inflight = self.inflight, None
+        return job
 
 
 def _stop(proc: Any, conn: Any) -> None:
@@ -206,12 +218,19 @@ class ProcessCompute:
     """Jobs cannot run without a compute process (the hybrid backend's loop can)."""
 
     def __init__(
-        self, folder: Path, threads: int = 1, workers: int = 2, start_timeout: float = 300.0
+        self,
+        folder: Path,
+        threads: int = 1,
+        workers: int = 2,
+        start_timeout: float = 300.0,
+        job_timeout: float = 300.0,
     ) -> None:
         self.folder = Path(folder)
         self.threads = threads
         self.n_workers = max(1, workers)
         self.start_timeout = start_timeout
+        self.job_timeout = job_timeout
+        """Seconds one job may take in a process before the process is taken for hung."""
         self.retry_after = 1
         """Seconds the processes took to start, rounded up: the ``Retry-After`` of a 503."""
         self._q = _Queue()
@@ -308,8 +327,8 @@ class ProcessCompute:
             if w.proc.is_alive():
                 w.proc.kill()
             w.conn.close()
-            if w.inflight is not None:
-                _settle(w.inflight[1], error)
+            if (held := w.done()) is not None:
+                _settle(held[1], error)
         self._workers = []
         self._fail_queue(error)
 
@@ -358,6 +377,13 @@ class ProcessCompute:
                 self._lost(w, "its pipe is closed")
                 continue
             w.inflight = (seq, job)
+            w.watchdog = asyncio.get_running_loop().call_later(
+                self.job_timeout, self._overdue, w, seq
+            )
+
+    def _overdue(self, w: _Worker, seq: int) -> None:
+        if w in self._workers and w.inflight is not None and w.inflight[0] == seq:
+            self._lost(w, f"it held one job for over {self.job_timeout:g} s (hung)")
 
     def _on_reply(self, w: _Worker) -> None:
         try:
@@ -371,8 +397,7 @@ class ProcessCompute:
         if w.inflight is None or w.inflight[0] != seq:
             self._lost(w, f"it answered job {seq}, which it was not computing")
             return
-        job = w.inflight[1]
-        w.inflight = None
+        job = w.done()[1]  # type: ignore[index]
         _settle(job, payload if status == "ok" else ComputeError(payload))
         self._dispatch()
 
@@ -386,15 +411,15 @@ class ProcessCompute:
         if w.proc.is_alive():
             w.proc.kill()
         w.conn.close()
-        job = w.inflight[1] if w.inflight is not None else None
-        w.inflight = None
+        held = w.done()
+        job = held[1] if held is not None else None
         if job is not None and job.waited_for():
             job.lost += 1
             if job.lost > 1:
                 what = "failing its job, lost twice"
                 _settle(
                     job,
-                    self._unavailable("two compute processes died computing this request"),
+                    self._unavailable("two compute processes were lost computing this request"),
                 )
             else:
                 what = "recomputing its job"
@@ -462,8 +487,10 @@ class HybridCompute(ProcessCompute):
 
     needs_process = False
 
-    def __init__(self, analysis: Any, folder: Path, threads: int = 1) -> None:
-        super().__init__(folder, threads, workers=1)
+    def __init__(
+        self, analysis: Any, folder: Path, threads: int = 1, job_timeout: float = 300.0
+    ) -> None:
+        super().__init__(folder, threads, workers=1, job_timeout=job_timeout)
         self.analysis = analysis
         self._draining = False
 
@@ -521,13 +548,21 @@ def single_threaded_blas() -> None:
     threadpool_limits(1, user_api="blas")
 
 
-def make_compute(mode: str, analysis: Any, folder: Path, threads: int, workers: int = 2) -> Any:
+def make_compute(
+    mode: str,
+    analysis: Any,
+    folder: Path,
+    threads: int,
+    workers: int = 2,
+    job_timeout: float = 300.0,
+) -> Any:
     """The backend for ``mode``; ``workers`` is the number of compute processes of the
-    ``process`` backend (``hybrid`` has one, beside the event loop)."""
+    ``process`` backend (``hybrid`` has one, beside the event loop); ``job_timeout`` the
+    seconds after which a process holding one job is taken for hung."""
     if mode == "inline":
         return InlineCompute(analysis)
     if mode == "hybrid":
-        return HybridCompute(analysis, folder, threads)
+        return HybridCompute(analysis, folder, threads, job_timeout)
     if mode == "process":
-        return ProcessCompute(folder, threads, workers)
+        return ProcessCompute(folder, threads, workers, job_timeout=job_timeout)
     raise ValueError(f"unknown compute mode {mode!r}; use 'hybrid', 'process' or 'inline'")

@@ -53,6 +53,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
                 state.analysis.folder,
                 settings.shap_threads,
                 settings.compute_workers,
+                settings.compute_timeout,
             )
         if settings.compare_with is not None and state.comparison is None:
             from analyzer.compare import compare

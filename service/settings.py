@@ -40,6 +40,11 @@ class Settings(BaseSettings):
     compute_workers: int = Field(2, ge=1, le=64)
     """Compute processes with ``compute = "process"`` (hybrid uses one beside the loop).
     Env: ``SHAPDRIVE_COMPUTE_WORKERS``."""
+    compute_timeout: float = Field(300.0, gt=0)
+    """Seconds a compute process may hold one job [s]. Past it the process is taken for
+    hung, killed and replaced, and its job computed once more; a job that times out twice
+    is answered 503. The default is far above the largest batch's time (BENCHMARKS.md).
+    Env: ``SHAPDRIVE_COMPUTE_TIMEOUT``."""
     shap_threads: int = Field(1, ge=1, le=64)
     """torch threads for the Q-network's forward pass in the compute process (the exact
     SHAP kernel itself runs on one thread, with one BLAS thread). One: the event loop has

@@ -128,6 +128,45 @@ def test_hybrid_recomputes_on_the_event_loop_while_the_process_restarts(
     assert split == explain_batch(analysis, big, None, None, False)
 
 
+def test_a_hung_process_is_replaced_and_its_request_recomputed(
+    analysis: Analysis, analysis_dir: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """A process that holds a job past ``job_timeout`` (here stopped, never killed) is
+    taken for hung: killed, replaced, and the job computed by the replacement."""
+    want = explain_states(analysis, [_job(analysis, STATE)])
+
+    async def run() -> tuple[list, list[int], list[int], int | None]:
+        compute = ProcessCompute(analysis_dir, workers=1, job_timeout=5.0)
+        await compute.start()
+        try:
+            before = _pids(compute)
+            old = compute._workers[0].proc
+            _stop_all(compute)
+            # without the watchdog this would wait forever: fail instead
+            answers = await asyncio.wait_for(compute.submit("states", _job(analysis, STATE)), 120)
+            await asyncio.get_running_loop().run_in_executor(None, old.join, 30)
+            return [answers], before, _pids(compute), old.exitcode
+        finally:
+            await compute.close()
+
+    with caplog.at_level(logging.WARNING, logger="service.compute"):
+        answers, before, after, exitcode = asyncio.run(run())
+    assert answers == want
+    assert len(after) == 1 and after != before
+    assert exitcode == -signal.SIGKILL  # the stopped process was killed, not left behind
+    assert "lost: it held one job for over 5 s (hung); recomputing its job" in caplog.text
+
+
+def test_compute_timeout_reaches_the_backend(analysis: Analysis, analysis_dir: Path) -> None:
+    from service.compute import make_compute
+
+    settings = Settings(analysis=analysis_dir, compute="process", compute_timeout=12.5)
+    assert settings.compute_timeout == 12.5
+    for mode in ("process", "hybrid"):
+        backend = make_compute(mode, analysis, analysis_dir, 1, 2, settings.compute_timeout)
+        assert backend.job_timeout == 12.5, mode
+
+
 @contextlib.asynccontextmanager
 async def _client(app: Any) -> AsyncIterator[httpx.AsyncClient]:
     """The app with its lifespan run (its compute processes started), over ASGI."""
@@ -171,7 +210,7 @@ def test_a_request_lost_twice_is_503_with_retry_after(
     assert workers == 2  # compute_workers reaches the backend
     assert lost.status_code == 503
     assert int(lost.headers["retry-after"]) >= 1
-    assert "two compute processes died" in lost.json()["detail"]
+    assert "two compute processes were lost" in lost.json()["detail"]
     assert again.status_code == 200 and again.content == want
 
 
