@@ -134,6 +134,9 @@ class InlineCompute:
     async def close(self) -> None:
         pass
 
+    def health(self) -> dict[str, Any]:
+        return {"mode": "inline", "processes": 0, "expected": 0, "restarts": 0}
+
     async def submit(self, kind: str, *args: Any) -> Any:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
@@ -239,6 +242,8 @@ class ProcessCompute:
         self._seq = itertools.count()
         self._running = False
         self._retry_at = 0.0
+        self.restarts = 0
+        """Compute processes lost (died or hung) since the service started."""
         self._ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited torch or locks
 
     def _launch(self, slot: int) -> tuple[Any, Any]:
@@ -332,6 +337,17 @@ class ProcessCompute:
         self._workers = []
         self._fail_queue(error)
 
+    mode = "process"
+
+    def health(self) -> dict[str, Any]:
+        """The compute processes up, of those expected, and the losses so far."""
+        return {
+            "mode": self.mode,
+            "processes": len(self._workers),
+            "expected": self.n_workers,
+            "restarts": self.restarts,
+        }
+
     def _unavailable(self, why: str) -> ComputeUnavailable:
         now = asyncio.get_running_loop().time()
         return ComputeUnavailable(why, max(self.retry_after, math.ceil(self._retry_at - now)))
@@ -408,6 +424,7 @@ class ProcessCompute:
         with contextlib.suppress(OSError, ValueError):
             loop.remove_reader(w.conn.fileno())
         self._workers.remove(w)
+        self.restarts += 1
         if w.proc.is_alive():
             w.proc.kill()
         w.conn.close()
@@ -486,6 +503,7 @@ class HybridCompute(ProcessCompute):
     """
 
     needs_process = False
+    mode = "hybrid"
 
     def __init__(
         self, analysis: Any, folder: Path, threads: int = 1, job_timeout: float = 300.0

@@ -16,7 +16,7 @@ from prometheus_client import CollectorRegistry
 
 from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
-from service.middleware import ApiKey, BodyLimit, Metrics
+from service.middleware import ApiKey, BodyLimit, ComputeCollector, Metrics
 from service.routes import docs, drives, explain, meta, page
 from service.schemas import build_models
 from service.settings import Settings, get_settings
@@ -87,6 +87,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     if analysis is not None and settings.compute == "inline":
         app.state.compute = InlineCompute(analysis)  # usable without the lifespan (tests)
     app.state.registry = CollectorRegistry()
+    app.state.registry.register(ComputeCollector(app))
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.include_router(explain.make_router(models))
     app.include_router(drives.router)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hmac
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterator
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
@@ -134,3 +134,29 @@ class Metrics:
             name = getattr(route, "path", None) or "unmatched"
             self.requests.labels(scope["method"], name, str(status[0])).inc()
             self.latency.labels(name).observe(time.perf_counter() - start)
+
+
+class ComputeCollector:
+    """The compute processes up and replaced, read from the app's backend at each scrape
+    (``shapdrive_compute_processes``, ``shapdrive_compute_restarts_total``)."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    def collect(self) -> Iterator[Any]:
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+        compute = getattr(self.app.state, "compute", None)
+        if compute is None:
+            return
+        h = compute.health()
+        up = GaugeMetricFamily(
+            "shapdrive_compute_processes", "compute processes up", labels=["mode"]
+        )
+        up.add_metric([h["mode"]], h["processes"])
+        yield up
+        lost = CounterMetricFamily(
+            "shapdrive_compute_restarts", "compute processes lost and replaced", labels=["mode"]
+        )
+        lost.add_metric([h["mode"]], h["restarts"])
+        yield lost

@@ -216,9 +216,21 @@ class Drive(BaseModel):
     steps: list[DriveStep]
 
 
+class ComputeHealth(BaseModel):
+    mode: Literal["hybrid", "process", "inline"]
+    processes: int
+    """Compute processes up now."""
+    expected: int
+    restarts: int
+    """Compute processes lost (died or hung) and replaced since the start."""
+
+
 class Health(BaseModel):
-    status: Literal["ok"]
+    status: Literal["ok", "degraded", "unavailable"]
+    """``ok``: every compute process is up; ``degraded``: some are being replaced, and
+    requests are still answered; ``unavailable`` (HTTP 503): none can compute."""
     analysis_id: str
+    compute: ComputeHealth | None = None
 
 
 ModelSummary = dict[str, Any]

@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from service.deps import AnalysisDep
@@ -31,9 +32,19 @@ async def compare(request: Request) -> dict[str, Any]:
     return result
 
 
-@router.get("/healthz", response_model=Health)
-async def healthz(analysis: AnalysisDep) -> Health:
-    return {"status": "ok", "analysis_id": analysis.analysis_id}  # type: ignore[return-value]
+@router.get("/healthz", response_model=Health, responses={503: {"model": Health}})
+async def healthz(request: Request, analysis: AnalysisDep) -> Any:
+    """Alive, with the compute processes' state: 503 when no request could be computed
+    (process mode with every process down), so a load balancer sends traffic elsewhere."""
+    compute = request.app.state.compute
+    h = compute.health() if compute is not None else None
+    status = "ok"
+    if h is not None and h["processes"] < h["expected"]:
+        status = "unavailable" if h["processes"] == 0 and h["mode"] == "process" else "degraded"
+    body = Health(status=status, analysis_id=analysis.analysis_id, compute=h)  # type: ignore[arg-type]
+    if status == "unavailable":
+        return JSONResponse(body.model_dump(), status_code=503)
+    return body
 
 
 @router.get("/metrics", response_class=Response)

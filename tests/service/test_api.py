@@ -54,7 +54,11 @@ def random_states(n: int, seed: int = 0) -> list[dict[str, float]]:
 
 
 def test_health_model_docs(client: TestClient, analysis: Analysis) -> None:
-    assert client.get("/healthz").json() == {"status": "ok", "analysis_id": analysis.analysis_id}
+    assert client.get("/healthz").json() == {
+        "status": "ok",
+        "analysis_id": analysis.analysis_id,
+        "compute": {"mode": "inline", "processes": 0, "expected": 0, "restarts": 0},
+    }
     m = client.get("/model").json()
     assert m["features"] == list(FEATURES) and m["selection"]["selected"] == [
         "d",

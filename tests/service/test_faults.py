@@ -201,12 +201,18 @@ def test_a_request_lost_twice_is_503_with_retry_after(
             lost = await got
             await _until(lambda: len(compute._workers) == 2, "both replacements")
             again = await c.post("/explain", json={"state": STATE})
+            health = (await c.get("/healthz")).json()
+            metrics = (await c.get("/metrics")).text
         transport = httpx.ASGITransport(app=inline)
         async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
             want = (await c.post("/explain", json={"state": STATE})).content
-        return lost, again, want, workers
+        return lost, again, want, workers, health, metrics
 
-    lost, again, want, workers = asyncio.run(run())
+    lost, again, want, workers, health, metrics = asyncio.run(run())
+    assert health["status"] == "ok"
+    assert health["compute"] == {"mode": "process", "processes": 2, "expected": 2, "restarts": 2}
+    assert 'shapdrive_compute_restarts_total{mode="process"} 2.0' in metrics
+    assert 'shapdrive_compute_processes{mode="process"} 2.0' in metrics
     assert workers == 2  # compute_workers reaches the backend
     assert lost.status_code == 503
     assert int(lost.headers["retry-after"]) >= 1
@@ -241,6 +247,7 @@ def test_no_process_can_start_503_with_retry_after_then_it_recovers(
             os.kill(pid, signal.SIGKILL)
             out["fast"], out["routed"] = await fast, await routed
             out["next"] = await c.post("/explain", json={"state": STATE})
+            out["health"] = await c.get("/healthz")
             (tmp_path / "moved").rename(folder)
             compute._retry_at = 0.0  # as if Retry-After had passed
             out["later"] = await c.post("/explain/batch", json=batch)
@@ -252,6 +259,9 @@ def test_no_process_can_start_503_with_retry_after_then_it_recovers(
         assert r.status_code == 503, name
         assert int(r.headers["retry-after"]) >= 1, name
         assert "could not be restarted" in r.json()["detail"], name
+    health = out["health"]
+    assert health.status_code == 503 and health.json()["status"] == "unavailable"
+    assert health.json()["compute"]["processes"] == 0
     later = out["later"]
     assert later.status_code == 200
     assert later.content == explain_batch(
@@ -262,3 +272,16 @@ def test_no_process_can_start_503_with_retry_after_then_it_recovers(
 def test_unavailable_carries_retry_after() -> None:
     e = ComputeUnavailable("down", 7)
     assert e.retry_after == 7 and str(e) == "down"
+
+
+def test_health_is_degraded_while_the_hybrid_has_no_process(
+    analysis: Analysis, analysis_dir: Path
+) -> None:
+    """Hybrid without its process still answers on the event loop: 200, ``degraded``."""
+    from fastapi.testclient import TestClient
+
+    app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+    app.state.compute = HybridCompute(analysis, analysis_dir)  # never started: no process
+    r = TestClient(app).get("/healthz")
+    assert r.status_code == 200 and r.json()["status"] == "degraded"
+    assert r.json()["compute"] == {"mode": "hybrid", "processes": 0, "expected": 1, "restarts": 0}
