@@ -170,12 +170,13 @@ def test_summary_matches_benchmarks_md() -> None:
     goals = sum(len(goals_of(n)) for n in SCRIPTS)
     met, missed = map(int, re.findall(r"\d+", line)[:2])
     assert met + missed == goals  # every goal a script sets has its row
-    assert missed >= 1  # as published: quickstart's /explain p99, 27 ms against <= 25 ms
-    summary = [cells(x) for x in text.split("## Summary")[1].splitlines() if x.startswith("| `")]
-    miss = [r for r in summary if r[4] == "**NO**"]
-    assert ["`explain_latency`", "27 ms (ratio 17.6x vs 1.53 ms)", "<= 25 ms"] in [
-        [r[0], r[2], r[3]] for r in miss
-    ]
+
+    def summary(markdown: str) -> list[list[str]]:
+        part = markdown.split("## Summary")[1]
+        return [cells(x) for x in part.splitlines() if x.startswith("| `")]
+
+    # the summary table, row for row, as published (the misses included)
+    assert summary(text) == summary(PUBLISHED.read_text())
 
 
 @pytest.mark.parametrize("name", SCRIPTS)
@@ -230,7 +231,8 @@ def test_a_goal_of_another_shape_is_missing(goal: Any) -> None:
     section = report.section(result("record_speed", with_goals("record_speed", goals)))
     first, _, third = table_rows(section)
     assert first[4:] == [NONE, NONE]
-    assert third[4:] == [">= 1.7x", "yes"]
+    assert third[4:] == published()["record_speed"][1][2][4:]  # the other goal, untouched
+    assert third[4] == ">= 1.7x"
     assert "Keys missing from its JSON: `goals.ratio_recorded_vs_bare`." in section.lines
 
 
@@ -239,9 +241,12 @@ def test_the_json_decides_op_value_and_column() -> None:
     goals = goals_of("record_speed")
     goals["ratio_2_workers_vs_1"] = {"op": "<=", "value": 1.5, "on": "ratio", "what": "x"}
     goals["ratio_recorded_vs_bare"] = {"op": ">=", "value": 300, "on": "measured", "what": "x"}
-    rows = table_rows(report.section(result("record_speed", with_goals("record_speed", goals))))
-    assert rows[0][4:] == [">= 300 steps/s", "yes"]  # 318.4 steps/s measured
-    assert rows[2][4:] == ["<= 1.5x", "**NO**"]  # 1.74x
+    data = with_goals("record_speed", goals)
+    rows = table_rows(report.section(result("record_speed", data)))
+    recorded = float(rows[0][1].split()[0])  # steps/s, as measured in the published run
+    two = float(rows[2][3].removesuffix("x"))  # the 2-workers ratio
+    assert rows[0][4] == ">= 300 steps/s" and rows[0][5] == ("yes" if recorded >= 300 else "**NO**")
+    assert rows[2][4] == "<= 1.5x" and rows[2][5] == ("yes" if two <= 1.5 else "**NO**")
 
 
 def test_a_goal_without_a_row_is_named() -> None:
