@@ -108,6 +108,29 @@ class AnalyzeConfig:
         if self.ray_address is not None and self.executor != "ray":
             raise ValueError("--ray-address needs --executor ray")
 
+    def flags(self) -> list[str]:
+        """The ``shapdrive analyze`` flags of the settings that differ from the defaults,
+        so that a message can say how to remake the folder. Settings no flag reaches (the
+        instance, faithfulness, the forest's other parameters) are not listed."""
+        d = AnalyzeConfig(inputs=(), out="")
+        pairs = (
+            ("--background", self.background, d.background),
+            ("--seed", self.seed, d.seed),
+            ("--shap", self.shap, d.shap),
+            ("--groups", self.groups, d.groups),
+            ("--shap-tolerance", self.shap_tolerance, d.shap_tolerance),
+            ("--shap-rounds", self.shap_max_rounds, d.shap_max_rounds),
+            ("--select-share", self.selection.min_share, d.selection.min_share),
+            ("--trees", self.forest.n_estimators, d.forest.n_estimators),
+            ("--max-depth", self.forest.max_depth, d.forest.max_depth),
+            ("--episodes", self.closed_loop_episodes, d.closed_loop_episodes),
+            ("--viper-iterations", self.viper.iterations, d.viper.iterations),
+            ("--viper-rollouts", self.viper.rollouts, d.viper.rollouts),
+            ("--viper-depth", self.viper.max_depth, d.viper.max_depth),
+        )
+        out = [x for flag, v, default in pairs if v != default for x in (flag, str(v))]
+        return out + ([] if self.viper.enabled else ["--no-viper"])
+
     def id_settings(self) -> dict[str, Any]:
         """The settings the analysis id depends on."""
         return {
@@ -1393,6 +1416,7 @@ def build_manifest(
         "analysis_version": art.ANALYSIS_VERSION,
         "analysis_id": aid,
         "seed": cfg.seed,
+        "flags": cfg.flags(),
         **data.manifest(),
         **shap.manifest(data),
         **sel.manifest(data),

@@ -57,23 +57,24 @@ EXPLAINED_ACTION = "explained_action"
 """The action whose Q-value a row of ``interactions.parquet`` explains; ``steps.parquet``'s
 ``action`` is the one the DQN chose. Distinct names let the two join on (drive, step)."""
 
-REMAKE = "shapdrive analyze {inputs} --out {folder} --overwrite"
+REMAKE = "shapdrive analyze {inputs} --out {folder}{flags} --overwrite"
 
 
 def remake_command(folder: Path) -> str:
-    """The command that remakes ``folder``: with the recorded inputs where its manifest
-    still reads, else with ``DRIVES`` for the user to fill in."""
+    """The command that remakes ``folder``: with the recorded inputs and flags where its
+    manifest still reads, else with ``DRIVES`` for the user to fill in."""
     import shlex
 
-    inputs = "DRIVES"
+    inputs, flags = "DRIVES", ""
     try:
         raw = json.loads((folder / MANIFEST).read_text())
         paths = [str(i["path"]) for i in raw["inputs"]]
         if paths:
             inputs = " ".join(shlex.quote(p) for p in paths)
+        flags = "".join(f" {shlex.quote(str(f))}" for f in raw.get("flags", []))
     except (OSError, ValueError, KeyError, TypeError):
         pass
-    return REMAKE.format(inputs=inputs, folder=shlex.quote(str(folder)))
+    return REMAKE.format(inputs=inputs, folder=shlex.quote(str(folder)), flags=flags)
 
 
 ROW_GROUP_ROWS = 65_536

@@ -104,15 +104,40 @@ def broken(analysis_dir: Path, tmp_path: Path) -> Path:
 def test_incomplete_folder_names_the_file_and_the_remake_command(
     broken: Path, analysis_dir: Path, tmp_path: Path, command: list[str], missing: str
 ) -> None:
+    flags = " ".join(json.loads((broken / "manifest.json").read_text())["flags"])
+    assert flags.startswith("--background 40 --episodes 2")  # as conftest made it
     (broken / missing).unlink()
     args = [c.format(a=broken, b=analysis_dir, out=tmp_path / "cmp") for c in command]
     r = subprocess.run([*SHAPDRIVE, *args], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     (line,) = r.stderr.strip().splitlines()
     assert f"{broken} is not a complete analysis: it lacks {missing}" in line
-    remake = "DRIVES" if missing == "manifest.json" else str(SAMPLE)
-    assert f"`shapdrive analyze {remake} --out {broken} --overwrite`" in line
+    if missing == "manifest.json":  # nothing left to say what it was made from
+        assert f"`shapdrive analyze DRIVES --out {broken} --overwrite`" in line
+    else:
+        assert f"`shapdrive analyze {SAMPLE} --out {broken} {flags} --overwrite`" in line
     assert not (tmp_path / "cmp").exists()
+
+
+def test_the_remake_command_remakes_the_same_analysis(tmp_path: Path) -> None:
+    """The command an incomplete folder's message gives, run as printed, makes the folder
+    again with the same id and the same steps table."""
+    import shlex
+
+    out = tmp_path / "a"
+    assert _analyze(out, "--seed", "3", "--trees", "20").returncode == 0
+    steps = (out / "steps.parquet").read_bytes()
+    aid = json.loads((out / "manifest.json").read_text())["analysis_id"]
+    (out / "steps.parquet").unlink()
+    r = subprocess.run([*SHAPDRIVE, "timeline", str(out)], capture_output=True, text=True)
+    command = r.stderr.split("remake it with `")[1].split("`")[0]
+    assert "--seed 3" in command and "--trees 20" in command and "--episodes 0" in command
+    args = shlex.split(command)
+    assert args[:2] == ["shapdrive", "analyze"]
+    again = subprocess.run([*SHAPDRIVE, *args[1:]], capture_output=True, text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    assert json.loads((out / "manifest.json").read_text())["analysis_id"] == aid
+    assert (out / "steps.parquet").read_bytes() == steps
 
 
 def _wrong_modes(folder: Path, umask: int) -> dict[str, str]:
