@@ -304,6 +304,23 @@ def web_viewer_url(web_port: int, grpc_port: int) -> str:
     )
 
 
+def serve_web_command(web_port: int, grpc_port: int, *files: Path) -> list[str]:
+    """``rerun --serve-web`` on loopback: the web viewer on ``web_port``, its data on
+    ``grpc_port``, with ``files`` loaded (none: an empty viewer that ``?url=`` fills)."""
+    rerun = Path(sys.executable).with_name("rerun")
+    return [
+        str(rerun),
+        "--serve-web",
+        "--bind",
+        "127.0.0.1",
+        "--port",
+        str(grpc_port),
+        "--web-viewer-port",
+        str(web_port),
+        *map(str, files),
+    ]
+
+
 def cmd_view(args: argparse.Namespace) -> int:
     import os
     import shutil
@@ -323,19 +340,7 @@ def cmd_view(args: argparse.Namespace) -> int:
             f"open: {url}",
             flush=True,
         )
-        return _run_viewer(
-            [
-                str(rerun),
-                "--serve-web",
-                "--bind",
-                "127.0.0.1",
-                "--port",
-                str(grpc),
-                "--web-viewer-port",
-                str(args.port),
-                str(path),
-            ]
-        )
+        return _run_viewer(serve_web_command(args.port, grpc, path))
     if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         print(
             f"shapdrive view: no display here (DISPLAY and WAYLAND_DISPLAY are unset), so the "

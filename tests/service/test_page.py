@@ -214,22 +214,12 @@ def test_the_pages_link_opens_the_drive_in_the_web_viewer(
     """The page links to a loopback web viewer with ``?url=`` this service's timeline; the
     service shares the timeline with loopback origins only."""
     import subprocess
-    import sys
+
+    from analyzer.cli import serve_web_command
 
     port = free_port()
-    rerun = Path(sys.executable).with_name("rerun")
-    grpc = free_port()
     proc = subprocess.Popen(
-        [
-            str(rerun),
-            "--serve-web",
-            "--bind",
-            "127.0.0.1",
-            "--port",
-            str(grpc),
-            "--web-viewer-port",
-            str(port),
-        ],
+        serve_web_command(port, free_port()),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,  # the rerun script runs a binary: stop them both
