@@ -35,6 +35,7 @@ import pyarrow as pa
 from analyzer import artefacts as art
 from analyzer.distill import ForestConfig
 from analyzer.faithfulness import FaithfulnessConfig
+from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, RESOLUTION
 from analyzer.selection import SelectionRule
 from analyzer.viper import ViperConfig
 from recorder.files import DiskFullError, atomic_dir, is_full
@@ -577,7 +578,23 @@ def shap_stage(
     sink = ShapSink(tmp, data, explainer, batches, groups, cfg.seed)
     for (a, b), e in zip(batches, stream, strict=True):
         sink.add(a, b, e, explainer)
-    return sink.finish(bg, method, cfg, explainer, executor)
+    shap = sink.finish(bg, method, cfg, explainer, executor)
+    if shap.sampling is not None:
+        from analyzer.calibration import calibrate, warning
+
+        assert explainer.sampler is not None
+        if explainer.sampler.min_rounds < MIN_ROUNDS:
+            data.warn(
+                f"--shap-rounds {cfg.shap_max_rounds} is under the {MIN_ROUNDS} rounds a "
+                "standard error needs to be trusted: the error bars rest on few replicates"
+            )
+        shap.sampling["calibration"] = calibrate(
+            explainer.sampler, layers, data.x, settings["groups"], cfg.seed, workers=cfg.workers
+        )
+        message = warning(shap.sampling["calibration"])
+        if message:
+            data.warn(message)
+    return shap
 
 
 class ShapSink:
@@ -726,6 +743,14 @@ class ShapSink:
                 "and actions)",
                 "q_range": q_range,
                 "tolerance_abs": cfg.shap_tolerance * q_range,
+                "estimator": ESTIMATOR,
+                "standard_error": "SE = sqrt((c(R-1) s / sqrt(R))^2 + (eps F)^2): s the "
+                "standard deviation of the R rounds' estimates (independent replicates), "
+                "c(nu) = t_{nu,0.975} / z_{0.975} the small-sample correction, eps F "
+                "float32's resolution times the state's largest |Q| or |base|",
+                "stopping_rule": "rounds in pairs; from min_rounds on, a state stops once "
+                "its largest SE is at most tolerance_abs, at the latest at max_rounds",
+                "resolution": RESOLUTION,
                 "min_rounds": sampler.min_rounds,
                 "max_rounds": sampler.max_rounds,
                 "evaluations_per_round": sampler.evaluations_per_round,

@@ -89,6 +89,14 @@ def cmd_analyze(args: argparse.Namespace) -> int:
             f"{smp['tolerance_abs']:.2e} = {smp['tolerance']:g} x Q range), "
             f"{smp['rounds_mean']:.1f} rounds a state, {smp['share_at_cap']:.0%} at the cap"
         )
+        cal = smp.get("calibration") or {}
+        if cal.get("checked"):
+            w = cal["within_se"]
+            print(
+                f"  calibration ({cal['players']}, {cal['steps']} steps, {cal['cells']} values "
+                f"against exact): {w['1']:.1%} / {w['2']:.1%} / {w['3']:.1%} within 1 / 2 / 3 "
+                "SE (68.3% / 95.4% / 99.7% if calibrated)"
+            )
     if shap.get("groups"):
         print(f"  groups: {', '.join(shap['groups'])}")
     print(f"  selected {m['selection']['selected']} (dropped {m['selection']['dropped']})")

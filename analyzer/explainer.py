@@ -12,8 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from analyzer.sampling import PermutationSampler
+from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, PermutationSampler
 from analyzer.shapley import MLPShapley
+from analyzer.threads import one_blas_thread
 
 
 @dataclass(frozen=True)
@@ -49,8 +50,8 @@ class Explainer:
         groups: Sequence[Sequence[int]] = (),
         tolerance: float = 0.0,
         max_rounds: int = 64,
+        min_rounds: int = MIN_ROUNDS,
         seed: int = 0,
-        blas_threads: int = 1,
     ) -> None:
         if method not in ("exact", "sampled", "groups"):
             raise ValueError(f"unknown SHAP method {method!r}")
@@ -68,8 +69,8 @@ class Explainer:
                 weights,
                 tolerance=tolerance,
                 max_rounds=max_rounds,
+                min_rounds=min_rounds,
                 seed=seed,
-                blas_threads=blas_threads,
             )
         )
 
@@ -80,13 +81,20 @@ class Explainer:
         background: np.ndarray,
         weights: np.ndarray | None,
         manifest: Mapping[str, Any],
-        blas_threads: int = 1,
     ) -> Explainer:
-        """The analysis' own explainer, from its ``manifest.json`` (a dict)."""
+        """The analysis' own explainer, from its ``manifest.json`` (a dict). A sampled
+        analysis made by another standard-error estimator is refused: its recorded steps
+        and the what-ifs computed now would disagree."""
         shap = manifest["shap"]
         features = list(manifest["features"])
         groups = [[features.index(f) for f in fs] for fs in (shap.get("groups") or {}).values()]
         sampling = shap.get("sampling") or {}
+        if shap["method"] != "exact" and sampling.get("estimator") != ESTIMATOR:
+            raise ValueError(
+                "this sampled analysis was made by an earlier shapdrive, whose standard "
+                f"errors were too small (estimator {sampling.get('estimator', 'pooled rows')!r}, "
+                f"now {ESTIMATOR!r})"
+            )
         return cls(
             layers,
             background,
@@ -95,8 +103,8 @@ class Explainer:
             groups=groups,
             tolerance=float(sampling.get("tolerance_abs", 0.0)),
             max_rounds=int(sampling.get("max_rounds", 64)),
+            min_rounds=int(sampling.get("min_rounds", MIN_ROUNDS)),
             seed=int(sampling.get("seed", manifest.get("seed", 0))),
-            blas_threads=blas_threads,
         )
 
     def _pool(self) -> Any:
@@ -147,10 +155,8 @@ class Explainer:
                 )
                 groups = (g.values, g.interactions, g.evaluations)
         else:
-            from analyzer.sampling import _blas_threads
-
             assert self.sampler is not None
-            with _blas_threads(1):  # every thread below, the whole time
+            with one_blas_thread():  # every thread below, the whole time
                 pool = self._pool() if workers <= 1 and len(x) == 1 else None
                 s = self.sampler.explain(x, progress=progress, workers=workers, round_pool=pool)
                 if self.groups:

@@ -1,50 +1,81 @@
-"""Sampled interventional Shapley values with standard errors, for any number of features.
+"""Sampled interventional Shapley values with honest standard errors, for any number of
+features.
 
 Exact enumeration costs 2^M coalitions a state (:mod:`analyzer.shapley`); beyond about
 14 features the values are estimated instead, by **antithetic permutation sampling with
-the background stratified**:
+the background stratified**. The players are the features, or groups of them.
 
-- A *round* draws, for every background row ``z_b`` (weight ``w_b``), one random
-  permutation ``pi_b`` of the features. Walking ``pi_b`` from ``z_b`` to ``x``, one
-  feature at a time, gives each feature's marginal contribution
-  ``Delta_i(pi_b, z_b) = f(x_{S + i}, z_rest) - f(x_S, z_rest)``; the reversed
-  permutation gives a second, negatively correlated one (antithetic). Their mean is
-  ``m_bi``, and the round's estimate is ``phi_i = sum_b w_b m_bi``.
-- **Efficiency is exact**: along a permutation the contributions telescope to
-  ``f(x) - f(z_b)``, so every round's values sum to ``f(x) - sum_b w_b f(z_b) = f(x) -
-  base``, whatever was sampled (to float64 rounding, about 1e-16).
-- **Unbiased**: each ``m_bi`` is unbiased for row b's Shapley value with ``z_b`` as the
-  baseline, and the interventional value is their weighted mean (Eq. 9).
-- **Standard errors**: rounds are independent, so ``Var(phi_i) = sum_b w_b^2 s_bi^2 / R``
-  after R rounds, with ``s_bi^2`` row b's sample variance over the rounds: a pooled
-  estimate with B(R - 1) degrees of freedom, stable from R = 2.
-- **Dummy features** (equal in the state and in every background row, like a presence
-  flag that is always 1) take no part: they get exactly 0, as in the exact kernel, and
-  the permutations run over the other features.
-- **Stopping**: rounds come in pairs; after each pair, a state stops once its largest
-  standard error (over features and actions) is at most ``tolerance``; at the latest at
-  ``max_rounds`` (even). The two rounds of a pair are independent, so the service computes
-  them at once on the two cores.
+**The estimator.** A *round* ``k`` draws, for every background row ``z_b`` (weight
+``w_b``), one random permutation ``pi_kb`` of the players. Walking ``pi_kb`` from ``z_b``
+to ``x``, one player at a time, gives each player's marginal contribution
+``Delta_i(pi, z_b) = f(x_{S+i}, z_rest) - f(x_S, z_rest)``; the reversed permutation gives
+a second, negatively correlated one (antithetic). With ``m_kbi`` their mean, the round's
+estimate is
+
+    phi_i^(k) = sum_b w_b m_kbi,
+
+an unbiased estimate of the interventional value (Eq. 9-11) by itself: each ``m_kbi`` is
+unbiased for row b's Shapley value with ``z_b`` as the baseline. After R rounds
+
+    phi_i = (1/R) sum_k phi_i^(k).
+
+- **Efficiency is exact**: along a permutation the contributions telescope to ``f(x) -
+  f(z_b)``, so every round's values sum to ``f(x) - base`` (to float64 rounding, 1e-16).
+- **Dummy players** (equal in the state and in every background row, like a presence
+  flag that is always 1) take no part: they get exactly 0 with a standard error of 0.
+
+**The standard error** comes from the rounds themselves, which are independent,
+identically distributed replicates of the whole estimator (an antithetic pair counts
+once, inside its round; the B rows of a round are one replicate, so nothing is assumed
+about how the rows' errors combine):
+
+    s_i^2 = sum_k (phi_i^(k) - phi_i)^2 / (R - 1),
+    SE_i  = sqrt( (c(R - 1) s_i / sqrt(R))^2 + (eps F)^2 ),   c(nu) = t_{nu,0.975} / z_{0.975},
+
+where ``c`` is the small-sample correction: with few rounds ``s_i`` is itself noisy, and
+``phi_i +- 1.96 SE_i`` is then the Student-t 95% interval (``c`` = 1.21 at R = 8, 1.09 at
+16, 1.02 at 64); and ``eps F`` is float32's resolution (:data:`RESOLUTION`) times the
+state's largest |f(x)| or |base|, the arithmetic's own error, which no spread between
+rounds shows. An earlier version pooled each background row's variance over R = 2
+rounds; its error bars were 1.8-4.5 times too short (issue 21).
+
+**The stopping rule**: rounds come in pairs; once ``R >= min_rounds``
+(:data:`MIN_ROUNDS`, the fewest whose SE the tests found trustworthy), after each pair a
+state stops when ``max_{i,a} SE_ia <= tolerance``, at the latest at ``max_rounds``. The two
+rounds of a pair are independent, so the service computes them at once on two cores.
 
 One background row per permutation (Strumbelj and Kononenko's sampling, stratified so
 that efficiency holds) spends the network evaluations of one full-background permutation
 on B different permutations; measured against shap's PermutationExplainer in
 ``bench/shap_speed.py``.
 
-**Vectorised**: a round of one state is one batch of ``2 B (M - 1)`` coalitions. The first
-layer is linear, so the chain of pre-activations is a cumulative sum of
-``W1[:, j] (x_j - z_bj)`` along each permutation (and along its reverse);
-the rest of the network is one GEMM per layer. **Seeded and batch-invariant**: the
-permutations depend only on the seed and the round, a state is computed alone at fixed
-shapes on one BLAS thread (a second measured no faster for one state's GEMMs, and the
-bits are the same either way), so its values are the same bits in any batch, in the
-analyzer and the service.
+**Vectorised**: a round of one state is one batch of ``2 B (P - 1)`` coalitions. The first
+layer is linear, so the chain of pre-activations is a cumulative sum of each player's
+``sum_{j in player} W1[:, j] (x_j - z_bj)`` along each permutation (and its reverse); the
+rest of the network is one GEMM per layer. Any elementwise activation between the layers
+(ReLU, Tanh, ELU, LeakyReLU, ...).
+
+**Seeded and batch-invariant**: the permutations depend only on the seed, the round and
+the state's own bits (:func:`state_key`: different states' errors are independent), and a
+state is computed alone at fixed shapes on exactly one BLAS thread, whatever the
+process' thread settings (``OMP_NUM_THREADS``, threadpoolctl, ``workers``): its values
+are the same bits alone, in any batch, in the analyzer and in the service, on one
+machine (tested under ``OMP_NUM_THREADS=1`` and ``2``). Across CPUs they agree to float32
+rounding, not to the bit: OpenBLAS picks its GEMM kernel by CPU, and on some CPUs (AMD
+EPYC, measured) its 2-thread GEMM differs from its 1-thread one in the last bits on some
+shapes. A GEMM of our own with a fixed reduction order would make these GEMMs portable,
+but it measured 2.1-2.9x slower than OpenBLAS's on one thread, 1.5-1.6x on the whole
+sampled row (``bench/shap_speed.py``: ``fixed_order_gemm_ratio``,
+``fixed_order_sampled_ratio``), and the bits would still not be portable: torch's
+reductions in ``f(x)`` and the exact kernel's BLAS are vectorised by CPU too. So the
+promise is per machine.
 """
 
 from __future__ import annotations
 
+import hashlib
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any
@@ -54,35 +85,55 @@ import numpy as np
 import torch
 from torch import nn
 
+from analyzer.shapley import coalitions, interaction_matrix, shapley_matrix
+from analyzer.threads import on_one_blas_thread, run_tasks
 from recorder.qnet import affine
 
+MIN_ROUNDS = 16
+"""The fewest rounds before the stopping rule trusts a standard error: 15 degrees of
+freedom. Measured in ``tests/analyzer/test_sampling.py`` (the calibration tests) on four
+networks: with 8, at least one of them put fewer than 99% of values within 3 SE."""
 
-@dataclass(frozen=True)
-class SamplingConfig:
-    """When to stop sampling. Not in the paper (which enumerates 5 features exactly)."""
+RESOLUTION = 2.0**-23
+"""float32's resolution, relative to a state's largest |f(x)| or |base|: the network runs in
+float32, so no value is known better than this (measured: the errors of a nearly additive
+ELU network's values after 64 rounds were 0.4-13 of these, their sampling SE 0.1)."""
 
-    tolerance: float = 0.01
-    """Stop once the largest standard error is at most this share of the range of Q."""
-    max_rounds: int = 64
-    """The cap: at most this many rounds a state (even; each ``2 B (M - 1)`` evaluations)."""
-    min_rounds: int = 2
-    """Rounds before the first check (the standard error needs two)."""
-    seed: int = 0
+ESTIMATOR = "rounds-t/1"
+"""The standard error's estimator, as the manifest names it: replicates are whole rounds,
+with the Student-t correction. An analysis made by another estimator is not served (its
+recorded steps and its what-ifs would disagree)."""
 
-    def __post_init__(self) -> None:
-        if not self.tolerance >= 0:
-            raise ValueError(f"--shap-tolerance must be >= 0, got {self.tolerance}")
-        if not 2 <= self.min_rounds <= self.max_rounds:
-            raise ValueError(
-                f"need 2 <= min_rounds <= max_rounds, got {self.min_rounds}, {self.max_rounds}"
-            )
+_TorchAct = Callable[[torch.Tensor], torch.Tensor]
+_NumpyAct = Callable[[np.ndarray], Any]
+
+ACTIVATIONS: dict[str, tuple[_TorchAct, _NumpyAct]] = {
+    "relu": (torch.relu, lambda h: np.maximum(h, 0.0, out=h)),
+    "tanh": (torch.tanh, lambda h: np.tanh(h, out=h)),
+    "elu": (torch.nn.functional.elu, lambda h: np.expm1(h, out=h, where=h < 0)),
+    "leaky_relu": (
+        torch.nn.functional.leaky_relu,
+        lambda h: np.multiply(h, np.float32(0.01), out=h, where=h < 0),
+    ),
+}
+"""The activations between layers the sampler computes, in torch (``f(x)``) and in place
+in numpy (the rounds); torch's defaults (ELU alpha 1, LeakyReLU slope 0.01)."""
+
+
+@lru_cache(maxsize=256)
+def t_correction(dof: int) -> float:
+    """``c(nu) = t_{nu, 0.975} / z_{0.975}``: the factor that makes ``phi +- 1.96 SE`` the
+    Student-t 95% interval when the SE has ``nu`` degrees of freedom."""
+    from scipy.stats import norm, t
+
+    return float(t.ppf(0.975, dof) / norm.ppf(0.975))
 
 
 @dataclass(frozen=True)
 class Sampled:
-    """Sampled Shapley values for ``n`` states, ``A`` outputs, ``M`` features.
+    """Sampled Shapley values for ``n`` states, ``A`` outputs, ``P`` players.
 
-    ``values`` and ``se`` are ``(n, A, M)``; ``base (A,)``; ``output (n, A)`` = f(x);
+    ``values`` and ``se`` are ``(n, A, P)``; ``base (A,)``; ``output (n, A)`` = f(x);
     ``rounds (n,)`` the rounds each state took; ``evaluations`` the network evaluations.
     """
 
@@ -101,15 +152,16 @@ class Sampled:
 
 @numba.njit(nogil=True, cache=True)
 def _chains(  # type: ignore[no-untyped-def]
-    w1, perm, delta, y0, out
+    contrib, perm, y0, relu, out
 ) -> None:
-    """``out[0, k, b] = relu(y0_b + sum of the first k+1 contributions)`` and ``out[1, k,
-    b]`` the same over the last k+1, of row b's permutation, where feature j contributes
-    ``W1[:, j] (x_j - z_bj)``: running sums in float32, in the permutation's order, so
-    that a feature equal in x and z_b adds exactly 0 and gets exactly 0. One pass, without
-    the GIL (the numpy version of gathers and adds took a third of a round)."""
+    """``out[0, k, b] = act(y0_b + sum of the first k+1 contributions)`` and ``out[1, k,
+    b]`` the same over the last k+1, of row b's permutation of the players, where player p
+    contributes ``contrib[b, p] = sum_{j in p} W1[:, j] (x_j - z_bj)``: running sums in
+    float32, in the permutation's order (``act`` is ReLU if ``relu``, else the identity
+    and the caller applies its activation). One pass, without the GIL (the numpy version
+    of gathers and adds took a third of a round)."""
     b_rows, m = perm.shape
-    h1 = w1.shape[1]
+    h1 = contrib.shape[2]
     acc_f = np.empty(h1, dtype=np.float32)
     acc_r = np.empty(h1, dtype=np.float32)
     for b in range(b_rows):
@@ -118,46 +170,43 @@ def _chains(  # type: ignore[no-untyped-def]
         for k in range(m - 1):
             jf = perm[b, k]
             jr = perm[b, m - 1 - k]
-            df = delta[b, jf]
-            dr = delta[b, jr]
             for h in range(h1):
-                acc_f[h] += w1[jf, h] * df
-                acc_r[h] += w1[jr, h] * dr
-                out[0, k, b, h] = acc_f[h] if acc_f[h] > 0 else 0.0
-                out[1, k, b, h] = acc_r[h] if acc_r[h] > 0 else 0.0
+                acc_f[h] += contrib[b, jf, h]
+                acc_r[h] += contrib[b, jr, h]
+                if relu:
+                    out[0, k, b, h] = acc_f[h] if acc_f[h] > 0 else 0.0
+                    out[1, k, b, h] = acc_r[h] if acc_r[h] > 0 else 0.0
+                else:
+                    out[0, k, b, h] = acc_f[h]
+                    out[1, k, b, h] = acc_r[h]
 
 
-@lru_cache(maxsize=1)
-def _blas_controller() -> Any:
-    """threadpoolctl's controller, made once: finding the libraries costs about 2 ms, too
-    much to pay on every request."""
-    from threadpoolctl import ThreadpoolController
-
-    return ThreadpoolController()
-
-
-def _blas_threads(n: int = 1) -> Any:
-    """A set number of BLAS threads while sampling, whatever the process' settings.
-    OpenBLAS splits a GEMM's rows and columns between its threads, never a dot product,
-    so a state's values are the same bits with 1 or 2 threads (tested)."""
-    return _blas_controller().limit(limits=n, user_api="blas")
+def state_key(x: np.ndarray) -> int:
+    """A 64-bit key of a state's float64 bits: each state draws its own permutations, so
+    the sampling errors of different states are independent (they average out in the mean
+    |phi|, and a calibration over steps counts independent trials), and a state's
+    permutations do not depend on the batch around it."""
+    digest = hashlib.blake2b(np.ascontiguousarray(x, dtype=np.float64).tobytes(), digest_size=8)
+    return int.from_bytes(digest.digest(), "little")
 
 
-@lru_cache(maxsize=256)
-def permutations(seed: int, round_: int, rows: int, m: int) -> np.ndarray:
-    """``(rows, m)``: round ``round_``'s permutation for each background row."""
-    rng = np.random.default_rng([seed, 17, round_])
+def permutations(seed: int, key: int, round_: int, rows: int, m: int) -> np.ndarray:
+    """``(rows, m)``: round ``round_``'s permutation for each background row, of the state
+    whose :func:`state_key` is ``key``."""
+    rng = np.random.default_rng([seed, 17, key, round_])
     return rng.permuted(np.tile(np.arange(m), (rows, 1)), axis=1)
 
 
 class PermutationSampler:
-    """Sampled interventional Shapley values of every output of a ReLU MLP.
+    """Sampled interventional Shapley values of every output of an MLP.
 
-    ``layers`` are the ``nn.Linear`` layers in order with ReLU between them; the
-    background ``(B, M)`` and its weights as in :class:`analyzer.shapley.MLPShapley`.
-    ``tolerance`` is absolute here (the caller scales it by the range of Q).
+    ``layers`` are the ``nn.Linear`` layers in order with ``activation`` (a key of
+    :data:`ACTIVATIONS`) between them; the background ``(B, M)`` and its weights as in
+    :class:`analyzer.shapley.MLPShapley`. ``tolerance`` is absolute here (the caller
+    scales it by the range of Q); ``min_rounds`` is at most ``max_rounds``.
     """
 
+    @on_one_blas_thread
     def __init__(
         self,
         layers: Sequence[nn.Linear],
@@ -166,9 +215,9 @@ class PermutationSampler:
         *,
         tolerance: float = 0.0,
         max_rounds: int = 64,
-        min_rounds: int = 2,
+        min_rounds: int = MIN_ROUNDS,
         seed: int = 0,
-        blas_threads: int = 1,
+        activation: str = "relu",
     ) -> None:
         bg = np.array(background, dtype=np.float64)
         if bg.ndim != 2 or bg.shape[1] != layers[0].in_features or len(bg) == 0:
@@ -176,17 +225,23 @@ class PermutationSampler:
         w = np.full(len(bg), 1.0 / len(bg)) if weights is None else np.asarray(weights, float)
         if w.shape != (len(bg),) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
             raise ValueError("background weights must be finite, >= 0, one per row, not all 0")
+        if activation not in ACTIVATIONS:
+            raise ValueError(
+                f"activation {activation!r} is not one the sampler computes: {list(ACTIVATIONS)}"
+            )
         self.background = bg
         self.weights = w / w.sum()
         self.m = bg.shape[1]
         self.tolerance = float(tolerance)
-        self.max_rounds, self.min_rounds, self.seed = int(max_rounds), int(min_rounds), int(seed)
-        if self.max_rounds < 2 or self.max_rounds % 2 or self.min_rounds % 2:
+        self.max_rounds, self.seed = int(max_rounds), int(seed)
+        self.min_rounds = min(int(min_rounds), self.max_rounds)
+        if self.max_rounds < 2 or self.max_rounds % 2 or self.min_rounds % 2 or self.min_rounds < 2:
             raise ValueError(
                 f"rounds come in pairs: the cap ({self.max_rounds}) and the minimum "
                 f"({self.min_rounds}) must be even and at least 2"
             )
-        self.blas_threads = max(1, int(blas_threads))
+        self.activation = activation
+        self._act_torch, self._act_np = ACTIVATIONS[activation]
         self._local = threading.local()
         with torch.inference_mode():
             ws = [layer.weight.detach().float().clone() for layer in layers]
@@ -213,39 +268,48 @@ class PermutationSampler:
         return 2 * len(self.background) * max(self.m - 1, 0)
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        """f(x), batch-invariant: the same bits as :meth:`QNetwork.q_values`."""
+        """f(x), batch-invariant: the same bits as :meth:`QNetwork.q_values` (ReLU)."""
         h = affine(x, self._ws[0], self._bs[0])
         for w, b in zip(self._ws[1:], self._bs[1:], strict=True):
-            h = affine(torch.relu(h), w, b)
+            h = affine(self._act_torch(h), w, b)
         return h
 
-    def explain(
-        self, x: np.ndarray, *, progress: Any = None, workers: int = 1, round_pool: Any = None
-    ) -> Sampled:
-        """Sampled values and standard errors for states ``x (n, M)``.
-
-        ``workers`` threads share the states; ``round_pool`` (an executor of 2 threads),
-        given for one state, computes its two rounds of each pair at once. The values are
-        the same bits either way."""
-        from analyzer.shapley import run_tasks
-
+    def _outputs(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
         if x.ndim != 2 or x.shape[1] != self.m:
             raise ValueError(f"states must be (n, {self.m}), got {x.shape}")
         if not np.isfinite(x).all():
             raise ValueError("states must be finite")
-        n = len(x)
         with torch.inference_mode():
-            out = self._forward(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
-        a = out.shape[1]
-        values, se = np.zeros((n, a, self.m)), np.zeros((n, a, self.m))
+            return self._forward(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
+
+    @on_one_blas_thread
+    def explain(
+        self,
+        x: np.ndarray,
+        *,
+        players: Sequence[Sequence[int]] | None = None,
+        progress: Any = None,
+        workers: int = 1,
+        round_pool: Any = None,
+    ) -> Sampled:
+        """Sampled values and standard errors for states ``x (n, M)``, of the features, or
+        of ``players`` (lists of feature indexes partitioning them: the groups' game).
+
+        ``workers`` threads share the states; ``round_pool`` (an executor of 2 threads),
+        given for one state, computes its two rounds of each pair at once. The values are
+        the same bits either way."""
+        x = np.asarray(x, dtype=np.float64)
+        out = self._outputs(x)
+        idx = _players(players, self.m)
+        n, a, p = len(x), out.shape[1], len(idx)
+        values, se = np.zeros((n, a, p)), np.zeros((n, a, p))
         rounds = np.zeros(n, dtype=np.int64)
 
         def run(i: int) -> tuple[np.ndarray, np.ndarray, int, int]:
-            return self._one(x[i], out[i], round_pool if workers <= 1 else None)
+            return self._one(x[i], out[i], idx, round_pool if workers <= 1 else None)
 
-        threads = self.blas_threads if workers <= 1 else 1
-        with _blas_threads(threads), run_tasks(run, range(n), workers) as results:
+        with run_tasks(run, range(n), workers) as results:
             evals = n  # f(x) of each state
             for i, (phi, err, r, k) in enumerate(results):
                 values[i], se[i], rounds[i] = phi, err, r
@@ -263,6 +327,17 @@ class PermutationSampler:
             buf = buffers[name] = np.empty(shape, dtype=np.float32)
         return buf
 
+    def _hidden(self, h: np.ndarray, prefix: str) -> np.ndarray:
+        """The layers after the first, on first-layer activations ``h (rows, H1)``, in place
+        in this thread's buffers: one GEMM a layer."""
+        for j, (w, b) in enumerate(self._mid):
+            if j:
+                self._act_np(h)
+            h = np.matmul(h, w, out=self._buffer(f"{prefix}{j}", (len(h), w.shape[1])))
+            h += b
+        return h
+
+    @on_one_blas_thread
     def explain_groups(
         self,
         x: np.ndarray,
@@ -280,14 +355,11 @@ class PermutationSampler:
         arithmetic as the sampled values, so ``base`` is shared and efficiency exact.
         With ``pool`` (2 threads), a state's two halves of coalitions are computed at once;
         the bits are the same either way."""
-        from analyzer.shapley import coalitions, interaction_matrix, run_tasks, shapley_matrix
-
         x = np.asarray(x, dtype=np.float64)
+        out = self._outputs(x)
         n, g = len(x), len(groups)
-        idx = [np.asarray(list(cols), dtype=np.int64) for cols in groups]
+        idx = _players(groups, self.m)
         masks = coalitions(g)[1:-1].astype(np.float32)  # (K-2, G)
-        with torch.inference_mode():
-            out = self._forward(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
         phi_m, inter_m = shapley_matrix(g), interaction_matrix(g) if interactions else None
 
         # always two halves, one GEMM each, with or without the pool: a GEMM's rows are
@@ -303,10 +375,8 @@ class PermutationSampler:
             np.matmul(masks[part], parts.reshape(g, -1), out=flat)
             flat.reshape(len(part), rows_b, h1)[:] += self._y0
             h = flat.reshape(-1, h1)
-            for j, (w, b) in enumerate(self._mid):
-                np.maximum(h, 0.0, out=h)
-                h = np.matmul(h, w, out=self._buffer(f"g{j}", (len(h), w.shape[1])))
-                h += b
+            self._act_np(h)
+            h = self._hidden(h, "g")
             rows = h.astype(np.float64).reshape(len(part), rows_b, -1)
             return np.einsum("b,kba->ka", self.weights, rows)
 
@@ -328,8 +398,7 @@ class PermutationSampler:
 
         values = np.zeros((n, out.shape[1], g))
         inter = np.zeros((n, out.shape[1], g, g)) if interactions else None
-        threads = self.blas_threads if workers <= 1 else 1
-        with _blas_threads(threads), run_tasks(run, range(n), workers) as results:
+        with run_tasks(run, range(n), workers) as results:
             for i, (val, itr) in enumerate(results):
                 values[i] = val
                 if inter is not None:
@@ -339,70 +408,98 @@ class PermutationSampler:
         return values, inter
 
     def _one(
-        self, x: np.ndarray, fx: np.ndarray, pool: Any = None
+        self, x: np.ndarray, fx: np.ndarray, players: list[np.ndarray], pool: Any = None
     ) -> tuple[np.ndarray, np.ndarray, int, int]:
-        """One state: pairs of rounds until its largest standard error is within tolerance;
-        returns the values, their standard errors, the rounds and the network evaluations.
-        Rounds come two at a time (on ``pool``'s two threads, if given), so a state's
-        rounds do not depend on how they were computed."""
+        """One state: pairs of rounds until the stopping rule holds; returns the values,
+        their standard errors, the rounds and the network evaluations. Each round's
+        estimate is kept, and the mean and SE are computed from all of them at the end in
+        round order, so a state's numbers do not depend on how its rounds were computed
+        (on ``pool``'s two threads or one after the other)."""
         bgr = self.background
-        b_rows, a = len(bgr), len(fx)
-        active = np.flatnonzero(~(self._constant & (x == bgr[0])))
+        b_rows, a, p = len(bgr), len(fx), len(players)
+        dummy = self._constant & (x == bgr[0])
+        active = np.asarray([k for k, cols in enumerate(players) if not dummy[cols].all()])
         m = len(active)
-        phi_all, se_all = np.zeros((a, self.m)), np.zeros((a, self.m))
-        if m <= 1:  # one feature takes all: phi = f(x) - base, exactly
+        phi_all, se_all = np.zeros((a, p)), np.zeros((a, p))
+        if m <= 1:  # one player takes all: phi = f(x) - base, exactly
             if m == 1:
                 phi_all[:, active[0]] = fx - self.base
             return phi_all, se_all, 0, 0
-        delta = (x[None, :] - bgr).astype(np.float64)  # (B, M)
-        s1 = np.zeros((b_rows, m, a))
-        s2 = np.zeros((b_rows, m, a))
-        w2 = self.weights**2
+        delta = (x[None, :] - bgr).astype(np.float32)  # (B, M)
+        contrib = self._contributions(delta, players)  # (B, P, H1)
+        estimates = np.empty((self.max_rounds, m, a))
+        key = state_key(x)
+        floor = RESOLUTION * max(float(np.abs(fx).max()), float(np.abs(self.base).max()))
 
         def one_round(k: int) -> np.ndarray:
-            perm = active[permutations(self.seed, k, b_rows, m)]
-            return self._round(delta, fx, perm)[:, active]
+            perm = active[permutations(self.seed, key, k, b_rows, m)]
+            return self._round(contrib, fx, perm, p)[active]
 
         r = 0
         while True:
-            rounds = pool.map(one_round, (r, r + 1)) if pool else map(one_round, (r, r + 1))
-            for pair in rounds:  # in round order
-                s1 += pair
-                s2 += pair * pair
+            done = pool.map(one_round, (r, r + 1)) if pool else map(one_round, (r, r + 1))
+            for k, est in enumerate(done):
+                estimates[r + k] = est
             r += 2
             if r < self.min_rounds:
                 continue
-            var_b = np.maximum(s2 - s1 * s1 / r, 0.0) / (r - 1)  # per row, over rounds
-            err = np.sqrt(np.einsum("b,bma->am", w2, var_b) / r)
+            reps = estimates[:r]
+            mean = reps.sum(axis=0) / r
+            var = ((reps - mean) ** 2).sum(axis=0) / (r - 1)
+            err = np.hypot(np.sqrt(var / r) * t_correction(r - 1), floor)
             if err.max() <= self.tolerance or r >= self.max_rounds:
-                phi_all[:, active] = np.einsum("b,bma->am", self.weights, s1) / r
-                se_all[:, active] = err
+                phi_all[:, active] = mean.T
+                se_all[:, active] = err.T
                 return phi_all, se_all, r, r * 2 * b_rows * (m - 1)
 
-    def _round(self, delta: np.ndarray, fx: np.ndarray, perm: np.ndarray) -> np.ndarray:
-        """``(B, M, A)``: each row's antithetic mean of the contributions of the features
-        ``perm`` orders (the others' stay 0), one round."""
+    def _contributions(self, delta: np.ndarray, players: list[np.ndarray]) -> np.ndarray:
+        """``(B, P, H1)`` float32: each player's first-layer contribution per background
+        row, ``sum_{j in player} W1[:, j] (x_j - z_bj)``, summed in feature order."""
+        prod = delta[:, :, None] * self._w1[None]  # (B, M, H1), float32 products
+        if all(len(cols) == 1 for cols in players) and len(players) == self.m:
+            return prod[:, np.concatenate(players)]
+        out = np.empty((len(delta), len(players), prod.shape[2]), dtype=np.float32)
+        for k, cols in enumerate(players):
+            out[:, k] = prod[:, cols[0]]
+            for j in cols[1:]:
+                out[:, k] += prod[:, j]
+        return out
+
+    def _round(self, contrib: np.ndarray, fx: np.ndarray, perm: np.ndarray, p: int) -> np.ndarray:
+        """``(P, A)``: one round's estimate, ``sum_b w_b`` of each row's antithetic mean of
+        the contributions of the players ``perm`` orders (the others' stay 0)."""
         b_rows, m = perm.shape
         rows = np.arange(b_rows)[:, None]
         h1 = self._w1.shape[1]
-        # the first layer's activations after the first k features of the order (forward)
-        # and after the last k (reversed), k = 1 .. M-1 (numba, without the GIL)
+        # the first layer's activations after the first k players of the order (forward)
+        # and after the last k (reversed), k = 1 .. m-1 (numba, without the GIL)
         pre = self._buffer("pre", (2, m - 1, b_rows, h1))
-        _chains(self._w1, perm, delta.astype(np.float32), self._y0, pre)
+        relu = self.activation == "relu"
+        _chains(contrib, perm, self._y0, relu, pre)
         h = pre.reshape(-1, h1)
-        for i, (w, b) in enumerate(self._mid):
-            if i:
-                np.maximum(h, 0.0, out=h)
-            h = np.matmul(h, w, out=self._buffer(f"h{i}", (len(h), w.shape[1])))
-            h += b
+        if not relu:
+            self._act_np(h)
+        h = self._hidden(h, "h")
         a = h.shape[-1]
         vals = h.reshape(2, m - 1, b_rows, a)
         chain = np.empty((2, m + 1, b_rows, a))
         chain[:, 0] = self.f_bg  # v(empty) = f(z_b)
         chain[:, 1:m] = vals
         chain[:, m] = fx  # v(all) = f(x)
-        step = np.diff(chain, axis=1)  # (2, M, B, A): the k-th feature added's contribution
-        out = np.zeros((b_rows, self.m, a))
+        step = np.diff(chain, axis=1)  # (2, m, B, A): the k-th player added's contribution
+        out = np.zeros((b_rows, p, a))
         out[rows, perm] = step[0].transpose(1, 0, 2)  # perm[b, k] entered k-th forward
         out[rows, perm[:, ::-1]] += step[1].transpose(1, 0, 2)  # and k-th backward
-        return out / 2.0
+        return np.einsum("b,bpa->pa", self.weights, out) / 2.0
+
+
+def _players(players: Sequence[Sequence[int]] | None, m: int) -> list[np.ndarray]:
+    """The players as index arrays (default: each feature alone), checked to partition the
+    ``m`` features."""
+    if players is None:
+        return [np.array([j]) for j in range(m)]
+    idx = [np.asarray(list(cols), dtype=np.int64) for cols in players]
+    flat = np.sort(np.concatenate(idx)) if idx else np.zeros(0, np.int64)
+    if not np.array_equal(flat, np.arange(m)) or any(len(c) == 0 for c in idx):
+        raise ValueError(f"the players must hold each of the {m} features exactly once")
+    return idx

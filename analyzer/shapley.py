@@ -34,8 +34,11 @@ Why it is fast, for the ReLU MLP ``f = L_n o relu o ... o relu o L_1``:
   runs beside it, and ``workers`` threads share an analysis' chunks.
 - **Batch-invariant**: every sum runs in a fixed order over one coalition's rows, whose
   number does not depend on the chunk, and ``f(x)`` goes through
-  :func:`recorder.qnet.affine`, so a state's values are the same bits alone, in any batch,
-  with any number of threads: in the analyzer and the service (tested).
+  :func:`recorder.qnet.affine`, and every GEMM runs on one BLAS thread
+  (:func:`one_blas_thread`), so a state's values are the same bits alone, in any batch,
+  with any number of threads, whatever ``OMP_NUM_THREADS`` says: in the analyzer and the
+  service, on one machine (tested). Across CPUs they agree to float32 rounding: OpenBLAS
+  picks its GEMM kernel by CPU.
 - The averages over background rows and the output layer are in float64.
 
 This was measured against shap's own explainers (``bench/shap_speed.py``); a loop over
@@ -53,7 +56,6 @@ and ``Phi_ii = phi_i - sum_{j != i} Phi_ij``, so each row sums to ``phi_i``. (sh
 
 from __future__ import annotations
 
-import contextlib
 import itertools
 import threading
 from collections.abc import Iterator, Sequence
@@ -67,6 +69,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from analyzer.threads import on_one_blas_thread, run_tasks
 from recorder.qnet import affine
 
 MAX_FEATURES = 14
@@ -149,6 +152,7 @@ class MLPShapley:
     ``background`` is ``(B, M)``, ``weights`` ``(B,)`` (normalised to sum to 1).
     """
 
+    @on_one_blas_thread
     def __init__(
         self,
         layers: list[nn.Linear],
@@ -273,6 +277,7 @@ class MLPShapley:
         x = np.asarray(x, dtype=np.float64)
         return self._constant[None, :] & (x == self._lo[None, :])
 
+    @on_one_blas_thread
     def explain(
         self,
         x: np.ndarray,
@@ -342,6 +347,7 @@ class MLPShapley:
                     progress(len(idx))
         return Explanation(values, self.base, output, inter, evaluations)
 
+    @on_one_blas_thread
     def explain_groups(
         self,
         x: np.ndarray,
@@ -586,23 +592,6 @@ def _hidden_layers(
     if not ws:  # one hidden layer: its ReLU outputs are averaged as they are
         return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_w, extra_b)
     return (np.ascontiguousarray(ws[0].numpy().T), bs[0].numpy().copy(), extra_w, extra_b)
-
-
-@contextlib.contextmanager
-def run_tasks(fn: Any, tasks: Sequence[Any], workers: int) -> Iterator[Iterator[Any]]:
-    """``map(fn, tasks)``, on ``workers`` threads with one BLAS thread each (the kernels
-    release the GIL) when there is more than one task; results in task order."""
-    with contextlib.ExitStack() as stack:
-        if workers > 1 and len(tasks) > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
-            from threadpoolctl import threadpool_limits
-
-            stack.enter_context(threadpool_limits(1, user_api="blas"))  # no oversubscription
-            pool = stack.enter_context(ThreadPoolExecutor(workers))
-            yield pool.map(fn, tasks)
-        else:
-            yield map(fn, tasks)
 
 
 def _chunks(idx: np.ndarray, size: int) -> Iterator[np.ndarray]:

@@ -24,6 +24,11 @@ own drives and a background of 100 of them:
   error when the median largest error over 3 seeds does (one seed's largest error is
   noisy); goal >= 10;
 - ``groups_ms_per_state``: exact values of the 5 Kinematics rows as groups; goal <= 10 ms.
+
+Why the sampler's bits are promised per machine (issue 21): ``blas_2_threads_differ_on``
+lists the GEMM shapes whose 2-thread OpenBLAS result differs from the 1-thread one on this
+CPU, and ``fixed_order_gemm_ratio`` / ``fixed_order_sampled_ratio`` what a GEMM with a
+fixed reduction order (portable bits) costs, alone and in the sampled row.
 """
 
 from __future__ import annotations
@@ -332,6 +337,85 @@ def beyond_figures(n_states: int, n_bg: int, target: float) -> dict:
         else None,
         "groups_ms_per_state": round(1e3 * g_t / n_states, 2),
         "groups_max_residual": g.residual(),
+        "_inputs": (x, bg, qnet),
+    }
+
+
+def _fixed_order_gemm():  # type: ignore[no-untyped-def]
+    """A GEMM whose every output is summed over k in order, so the same bits on any CPU
+    and vector width (numba; ReLU's zeros skipped, a saving BLAS does not make)."""
+    import numba
+
+    @numba.njit(nogil=True, cache=False)
+    def gemm(a, b, out):  # type: ignore[no-untyped-def]
+        acc = np.empty(b.shape[1], np.float32)
+        for i in range(a.shape[0]):
+            acc[:] = 0.0
+            for p in range(a.shape[1]):
+                x = a[i, p]
+                if x != 0.0:
+                    for j in range(b.shape[1]):
+                        acc[j] += x * b[p, j]
+            out[i] = acc
+        return out
+
+    return gemm
+
+
+def blas_order_figures(x: np.ndarray, bg: np.ndarray, qnet, rows: int = 4800) -> dict:  # type: ignore[no-untyped-def]
+    """Why the sampler's bits are promised per machine (analyzer/sampling.py): whether
+    OpenBLAS's 2-thread GEMM gives the 1-thread bits on this CPU's shapes, and what the
+    fixed-order GEMM costs against OpenBLAS on one thread, alone (the quickstart network's
+    (4800 x 256) x (256 x 256) of a round) and in the sampled row (16 rounds, 2 workers)."""
+    from threadpoolctl import threadpool_limits
+
+    from analyzer.sampling import PermutationSampler
+
+    gemm = _fixed_order_gemm()
+    rng = np.random.default_rng(0)
+    width = qnet.sizes[1]
+    a = np.maximum(rng.normal(size=(rows, width)), 0).astype(np.float32)
+    b = rng.normal(size=(width, width)).astype(np.float32)
+    out = np.empty((rows, width), np.float32)
+    gemm(a, b, out)  # compile
+    t_fixed, _ = timed(lambda: gemm(a, b, out), repeat=5)
+    with threadpool_limits(1, user_api="blas"):
+        t_blas, _ = timed(lambda: a @ b, repeat=5)
+    differ = []  # the sampler's GEMM shapes on the networks of the tests and the benches
+    for shape in ((560, 32, 32), (1000, 64, 64), (3000, 96, 96), (rows, width, width)):
+        u = np.maximum(rng.normal(size=shape[:2]), 0).astype(np.float32)
+        v = rng.normal(size=shape[1:]).astype(np.float32)
+        with threadpool_limits(1, user_api="blas"):
+            one = u @ v
+        with threadpool_limits(2, user_api="blas"):
+            two = u @ v
+        if not np.array_equal(one, two):
+            differ.append(list(shape))
+
+    class FixedOrder(PermutationSampler):
+        def _hidden(self, h: np.ndarray, prefix: str) -> np.ndarray:
+            for j, (w, bias) in enumerate(self._mid):
+                if j:
+                    self._act_np(h)
+                h = gemm(h, w, self._buffer(f"{prefix}{j}", (len(h), w.shape[1])))
+                h += bias
+            return h
+
+    samplers = [
+        cls(qnet.linears(), bg, tolerance=0.0, max_rounds=16)
+        for cls in (PermutationSampler, FixedOrder)
+    ]
+    times = []
+    for sampler in samplers:
+        sampler.explain(x[:2])
+        times.append(timed(lambda s=sampler: s.explain(x, workers=2), repeat=3)[0])
+    return {
+        "gemm_shape": [rows, width, width],
+        "blas_1_thread_ms": round(1e3 * t_blas, 2),
+        "fixed_order_gemm_ms": round(1e3 * t_fixed, 2),
+        "fixed_order_gemm_ratio": round(t_fixed / t_blas, 2),
+        "fixed_order_sampled_ratio": round(times[1] / times[0], 2),
+        "blas_2_threads_differ_on": differ,
     }
 
 
@@ -372,6 +456,13 @@ def main() -> None:
         f"{b['sampled_ratio_vs_permutation']}x\n"
         f"exact values of 5 groups: {b['groups_ms_per_state']} ms/state"
     )
+    o = blas_order_figures(*b.pop("_inputs"))
+    print(
+        f"GEMM {o['gemm_shape']}: OpenBLAS 1 thread {o['blas_1_thread_ms']} ms, a fixed-order "
+        f"GEMM {o['fixed_order_gemm_ms']} ms ({o['fixed_order_gemm_ratio']}x; the sampled row "
+        f"{o['fixed_order_sampled_ratio']}x slower with it); OpenBLAS's "
+        f"2-thread result differs from its 1-thread one on {o['blas_2_threads_differ_on']}"
+    )
     g = ingest_figures(args.ingest_steps, args.threads)
     print(
         f"ingest with the scene (3 vehicles a step): {g['ingest_with_scene_steps_per_s']:,} "
@@ -387,6 +478,7 @@ def main() -> None:
                 "cpus": os.cpu_count(),
                 **s,
                 **b,
+                **o,
                 **g,
                 "goals": GOALS,
             }

@@ -25,6 +25,7 @@ from analyzer.artefacts import (
     AnalysisFileError,
     AnalysisFolder,
     group_shap_column,
+    remake_command,
     shap_se_column,
 )
 from analyzer.explainer import Explainer
@@ -121,7 +122,12 @@ class Analysis:
 
     def _explainer_for(self, states: np.ndarray, weights: np.ndarray) -> Explainer:
         """The analysis' own explainer (its method, groups and sampling settings)."""
-        return Explainer.from_manifest(self.qnet.linears(), states, weights, self.manifest)
+        try:
+            return Explainer.from_manifest(self.qnet.linears(), states, weights, self.manifest)
+        except ValueError as e:
+            raise AnalysisError(
+                f"{self.folder}: {e}; remake it with `{remake_command(self.folder)}`"
+            ) from None
 
     def _load_steps(self) -> None:
         t = self.store.read_steps()

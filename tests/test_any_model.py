@@ -250,3 +250,27 @@ def test_sampled_and_group_values_served(sampled: Path) -> None:
         for a in ACTIONS:
             total = rec["base_values"][a] + sum(rec["group_shap"][a].values())
             assert total == pytest.approx(rec["q_values"][a], abs=1e-9)
+
+
+def test_sampled_analysis_checks_its_own_error_bars(sampled: Path, tmp_path: Path) -> None:
+    """The manifest carries the calibration the analysis measured (12 features: against
+    their exact values); a sampled analysis from the earlier estimator is not served."""
+    import shutil
+
+    from service.analysis import Analysis, AnalysisError
+
+    smp = json.loads((sampled / "manifest.json").read_text())["shap"]["sampling"]
+    assert smp["estimator"] == "rounds-t/1" and smp["min_rounds"] == 16
+    assert smp["rounds_mean"] >= 16
+    cal = smp["calibration"]
+    assert cal["checked"] and cal["players"] == "features" and cal["cells"] > 0
+    assert cal["within_se"]["1"] <= cal["within_se"]["2"] <= cal["within_se"]["3"]
+    old = tmp_path / "old"
+    shutil.copytree(sampled, old)
+    m = json.loads((old / "manifest.json").read_text())
+    del m["shap"]["sampling"]["estimator"]
+    (old / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(
+        AnalysisError, match=r"earlier shapdrive.*remake it with `shapdrive analyze"
+    ):
+        Analysis(old)

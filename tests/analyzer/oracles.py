@@ -123,3 +123,67 @@ def counterfactual_reference(
             to = float(ok[k])
             best = Counterfactual(name, float(row[j]), to, to - float(row[j]))
     return best
+
+
+ACTIVATIONS64: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+    "relu": lambda h: np.maximum(h, 0.0),
+    "tanh": np.tanh,
+    "elu": lambda h: np.where(h > 0, h, np.expm1(np.minimum(h, 0.0))),
+    "leaky_relu": lambda h: np.where(h > 0, h, 0.01 * h),
+}
+
+
+def mlp64(layers: Sequence[Any], activation: str) -> Callable[[np.ndarray], np.ndarray]:
+    """The MLP in float64 numpy, with ``activation`` between its layers: an oracle
+    independent of the kernels (and of torch's arithmetic)."""
+    ws = [
+        (lay.weight.detach().double().numpy(), lay.bias.detach().double().numpy()) for lay in layers
+    ]
+    act = ACTIVATIONS64[activation]
+
+    def f(x: np.ndarray) -> np.ndarray:
+        h = np.asarray(x, dtype=np.float64)
+        for i, (w, b) in enumerate(ws):
+            h = h @ w.T + b
+            if i < len(ws) - 1:
+                h = act(h)
+        return h
+
+    return f
+
+
+def exact_values(
+    f: Callable[[np.ndarray], np.ndarray],
+    x: np.ndarray,
+    background: np.ndarray,
+    weights: np.ndarray | None = None,
+    players: Sequence[Sequence[int]] | None = None,
+) -> np.ndarray:
+    """``(n, A, P)``: interventional Shapley values of ``f`` from the definition, by
+    enumerating the 2^P coalitions of the players (default: each feature) over the
+    whole background, in float64, at the float32 inputs a float32 network sees."""
+    x = np.asarray(x, dtype=np.float32).astype(np.float64)
+    bg = np.asarray(background, dtype=np.float32).astype(np.float64)
+    w = np.full(len(bg), 1 / len(bg)) if weights is None else np.asarray(weights) / np.sum(weights)
+    m = x.shape[1]
+    groups = [[j] for j in range(m)] if players is None else [list(p) for p in players]
+    p = len(groups)
+    member = np.zeros((p, m), bool)
+    for k, cols in enumerate(groups):
+        member[k, cols] = True
+    masks = coalitions(p) @ member.astype(np.int64) > 0  # (2^p, m): features present
+    c = np.zeros((p, 2**p))  # phi_i = sum_s c[i, s] v(s), straight from Eq. 10
+    for i in range(p):
+        bit = 1 << i
+        for s in range(2**p):
+            if not s & bit:
+                size = bin(s).count("1")
+                wt = factorial(size) * factorial(p - size - 1) / factorial(p)
+                c[i, s | bit] += wt
+                c[i, s] -= wt
+    out = []
+    for xi in x:
+        mixed = np.where(masks[:, None, :], xi[None, None, :], bg[None])  # (K, B, M)
+        v = np.einsum("b,kba->ka", w, f(mixed.reshape(-1, m)).reshape(len(masks), len(bg), -1))
+        out.append((c @ v).T)
+    return np.asarray(out)

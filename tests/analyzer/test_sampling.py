@@ -1,5 +1,6 @@
 """Sampled Shapley values and exact group values, against independent oracles: exact
-enumeration, a float64 brute force over the groups, and shap's PermutationExplainer."""
+enumeration, a float64 brute force over the features or the groups, and shap's
+PermutationExplainer; their standard errors against the errors they claim to bound."""
 
 from __future__ import annotations
 
@@ -10,9 +11,10 @@ import numpy as np
 import pytest
 import torch
 
-from analyzer.sampling import PermutationSampler
+from analyzer.sampling import MIN_ROUNDS, PermutationSampler, t_correction
 from analyzer.shapley import MLPShapley
 from recorder.qnet import QNetwork
+from tests.analyzer.oracles import exact_values, mlp64
 
 
 def network(sizes: tuple[int, ...], seed: int = 0) -> QNetwork:
@@ -60,7 +62,8 @@ def test_errors_shrink_like_one_over_sqrt_n(case: tuple) -> None:
     for rounds in (4, 16, 64):
         s = PermutationSampler(net.linears(), bg, tolerance=0.0, max_rounds=rounds).explain(x)
         rmse.append(float(np.sqrt(np.mean((s.values - exact.values) ** 2))))
-        se.append(float(np.sqrt(np.mean(s.se**2))))
+        # without the small-sample correction, which shrinks as the rounds grow
+        se.append(float(np.sqrt(np.mean(s.se**2))) / t_correction(rounds - 1))
     for i in range(2):  # 4x the rounds: half the error, for the errors and their estimates
         assert 1.5 < rmse[i] / rmse[i + 1] < 2.7, rmse
         assert 1.6 < se[i] / se[i + 1] < 2.5, se
@@ -70,7 +73,7 @@ def test_errors_shrink_like_one_over_sqrt_n(case: tuple) -> None:
 def test_stops_at_the_tolerance_or_the_cap(case: tuple) -> None:
     net, bg, x, _ = case
     loose = PermutationSampler(net.linears(), bg, tolerance=1.0, max_rounds=50).explain(x)
-    assert (loose.rounds == 2).all()
+    assert (loose.rounds == MIN_ROUNDS).all()  # never before the minimum
     tol = 0.02
     s = PermutationSampler(net.linears(), bg, tolerance=tol, max_rounds=50).explain(x)
     done = s.rounds < 50
@@ -178,11 +181,77 @@ def test_beyond_14_features_exact_enumeration_points_to_sampling() -> None:
     assert g.values.shape == (3, 3, 5) and g.residual() < 1e-12
 
 
-def test_same_bits_on_one_or_two_blas_threads(case: tuple) -> None:
+def test_same_bits_whatever_blas_threads_the_caller_set(case: tuple) -> None:
+    """The kernels run their GEMMs on one BLAS thread whatever the caller set (2 threads'
+    GEMM is not the same bits on every CPU), and give the caller's setting back."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
     net, bg, x, _ = case
-    one = PermutationSampler(net.linears(), bg, max_rounds=4, blas_threads=1).explain(x)
-    two = PermutationSampler(net.linears(), bg, max_rounds=4, blas_threads=2).explain(x)
-    assert np.array_equal(one.values, two.values) and np.array_equal(one.se, two.se)
+    groups = [[0, 1], [2], [3, 4, 5], [6, 7]]
+    sampler = PermutationSampler(net.linears(), bg, max_rounds=4)
+    exact = MLPShapley(net.linears(), bg)
+    runs = []
+    for threads in (1, 2):
+        with threadpool_limits(threads, user_api="blas"):
+            runs.append(
+                (
+                    sampler.explain(x),
+                    sampler.explain_groups(x, groups)[0],
+                    exact.explain(x, workers=1).values,
+                )
+            )
+            seen = {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+            assert seen == {threads}  # restored after the calls
+    (s1, g1, e1), (s2, g2, e2) = runs
+    assert np.array_equal(s1.values, s2.values) and np.array_equal(s1.se, s2.se)
+    assert np.array_equal(g1, g2) and np.array_equal(e1, e2)
+
+
+BITS_SCRIPT = """
+import hashlib, sys
+import numpy as np, torch
+from analyzer.sampling import PermutationSampler
+from analyzer.shapley import MLPShapley
+from recorder.qnet import QNetwork
+torch.manual_seed(0)
+net = QNetwork((8, 96, 96, 3))
+rng = np.random.default_rng(0)
+bg, x = rng.normal(size=(40, 8)), rng.normal(size=(12, 8))
+h = hashlib.sha256()
+s = PermutationSampler(net.linears(), bg, max_rounds=16)
+for workers in (1, 2):
+    e = s.explain(x, workers=workers)
+    h.update(e.values.tobytes()); h.update(e.se.tobytes())
+    h.update(s.explain_groups(x, [[0, 1, 2], [3, 4], [5, 6, 7]], workers=workers)[0].tobytes())
+    h.update(MLPShapley(net.linears(), bg).explain(x, workers=workers).values.tobytes())
+print(h.hexdigest())
+"""
+
+
+def test_same_bits_under_omp_num_threads_1_and_2() -> None:
+    """The promise as stated: the same bits on one machine, whatever ``OMP_NUM_THREADS``
+    (which sets every BLAS library's and torch's threads at start) and ``workers``."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    digests = set()
+    for threads in ("1", "2"):
+        env = {**os.environ, "OMP_NUM_THREADS": threads, "PYTHONPATH": str(root)}
+        env.pop("OPENBLAS_NUM_THREADS", None)
+        r = subprocess.run(
+            [sys.executable, "-c", BITS_SCRIPT],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            cwd=root,
+        )
+        assert r.returncode == 0, r.stderr
+        digests.add(r.stdout.strip())
+    assert len(digests) == 1, digests
 
 
 def test_dense_group_values_equal_a_brute_force(case: tuple) -> None:
@@ -228,3 +297,131 @@ def test_group_halves_on_two_threads_give_the_same_bits(case: tuple) -> None:
             a, _ = sampler.explain_groups(x[i : i + 1], groups)
             b, _ = sampler.explain_groups(x[i : i + 1], groups, pool=pool)
             assert np.array_equal(a, b)
+
+
+# -- calibration: do the standard errors cover the exact values? ------------------------
+
+CALIBRATION_NETS = (
+    # sizes, activation, background rows, uneven (k-means-like) weights
+    ((8, 64, 64, 5), "relu", 10, True),
+    ((8, 32, 3), "tanh", 24, False),
+    ((8, 96, 96, 4), "elu", 10, True),
+    ((8, 48, 48, 5), "leaky_relu", 16, True),
+)
+
+
+def trained(sizes: tuple[int, ...], activation: str, seed: int = 0) -> list[torch.nn.Linear]:
+    """An MLP fitted for 300 Adam steps to a non-additive function of its inputs, so that
+    its Shapley values depend on the order the features enter in."""
+    from torch import nn
+
+    torch.manual_seed(seed)
+    layers = [nn.Linear(a, b) for a, b in itertools.pairwise(sizes)]
+    act = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
+    mods: list[nn.Module] = []
+    for i, layer in enumerate(layers):
+        mods += [layer] if i == len(layers) - 1 else [layer, act[activation]()]
+    net = nn.Sequential(*mods)
+    x = torch.randn(1500, sizes[0], generator=torch.Generator().manual_seed(seed))
+    targets = [
+        torch.sin(2 * x[:, 0]) * x[:, 1],
+        torch.relu(x[:, 2] - x[:, 3]) * x[:, 4],
+        x[:, 5] * x[:, 6] + x[:, 7] ** 2,
+        torch.tanh(x[:, 0] + x[:, 2] * x[:, 5]),
+        (x[:, 1] > 0).float() * x[:, 3],
+    ]
+    y = torch.stack(targets[: sizes[-1]], 1)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(300):
+        opt.zero_grad()
+        ((net(x) - y) ** 2).mean().backward()
+        opt.step()
+    return layers
+
+
+@pytest.fixture(scope="module")
+def calibration_cases() -> list[tuple]:
+    rng = np.random.default_rng(0)
+    cases = []
+    for sizes, activation, rows, weighted in CALIBRATION_NETS:
+        layers = trained(sizes, activation)
+        x, bg = rng.normal(size=(150, sizes[0])), rng.normal(size=(rows, sizes[0]))
+        w = rng.dirichlet(np.ones(rows)) if weighted else None
+        f = mlp64(layers, activation)
+        q = f(x)
+        tolerance = 0.01 * float(q.max() - q.min())  # the analyzer's default
+        cases.append((layers, activation, x, bg, w, exact_values(f, x, bg, w), tolerance))
+    return cases
+
+
+def shares(values: np.ndarray, se: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
+    ok = se > 0
+    z = np.abs(values - truth)[ok] / se[ok]
+    return float(np.mean(z <= 2)), float(np.mean(z <= 3))
+
+
+def test_standard_errors_cover_the_exact_values(calibration_cases: list[tuple]) -> None:
+    """Issue 21's goal on four trained networks of different widths and activations: at
+    least 93% of the values within 2 SE of the exact ones and 99% within 3 (95.4% and
+    99.7% if the errors are normal and the SE exact), with the analyzer's defaults."""
+    for layers, activation, x, bg, w, truth, tol in calibration_cases:
+        s = PermutationSampler(layers, bg, w, tolerance=tol, activation=activation).explain(x)
+        two, three = shares(s.values, s.se, truth)
+        assert two >= 0.93 and three >= 0.99, (activation, two, three)
+        assert s.residual() < 1e-9 and (s.rounds >= MIN_ROUNDS).all()
+
+
+def test_fewer_rounds_than_the_minimum_are_not_trusted(calibration_cases: list[tuple]) -> None:
+    """Why MIN_ROUNDS is 16: with 8 rounds, most of the four networks put fewer than 99% of
+    their values within 3 SE (the SE, from few replicates, is too often too small)."""
+    short = 0
+    for layers, activation, x, bg, w, truth, tol in calibration_cases:
+        sampler = PermutationSampler(
+            layers, bg, w, tolerance=tol, min_rounds=8, activation=activation
+        )
+        s = sampler.explain(x)
+        short += shares(s.values, s.se, truth)[1] < 0.99
+    assert short >= 2
+
+
+def test_the_groups_game_is_sampled_and_calibrated(calibration_cases: list[tuple]) -> None:
+    """With groups as the players, the sampler estimates the groups' game (against its
+    own brute force) with the same guarantees."""
+    layers, activation, x, bg, w, _, tol = calibration_cases[0]
+    groups = [[0, 1], [2, 3, 4], [5], [6, 7]]
+    truth = exact_values(mlp64(layers, activation), x, bg, w, players=groups)
+    sampler = PermutationSampler(layers, bg, w, tolerance=tol, activation=activation)
+    s = sampler.explain(x, players=groups)
+    assert s.values.shape == (len(x), 5, 4) and s.residual() < 1e-9
+    two, three = shares(s.values, s.se, truth)
+    assert two >= 0.93 and three >= 0.99, (two, three)
+    with pytest.raises(ValueError, match="exactly once"):
+        sampler.explain(x, players=[[0, 1], [1, 2, 3, 4, 5, 6, 7]])
+
+
+def test_the_analysis_reports_its_own_calibration() -> None:
+    """analyzer.calibration measures the coverage on a seeded subset: of the features
+    (M <= 14), of the groups' game beyond, or says it could not."""
+    from analyzer.calibration import calibrate, warning
+
+    layers = trained((8, 64, 64, 5), "relu")
+    rng = np.random.default_rng(3)
+    x, bg = rng.normal(size=(300, 8)), rng.normal(size=(12, 8))
+    sampler = PermutationSampler(layers, bg, tolerance=0.0, max_rounds=16)
+    cal = calibrate(sampler, layers, x, [], seed=0)
+    assert cal["checked"] and cal["players"] == "features" and cal["steps"] == 200
+    steps = np.sort(np.random.default_rng([0, 29]).choice(300, 200, replace=False))
+    truth = exact_values(mlp64(layers, "relu"), x[steps], bg)
+    s = sampler.explain(x[steps])
+    two, three = shares(s.values, s.se, truth)
+    assert cal["within_se"]["2"] == pytest.approx(two, abs=1e-12)
+    assert cal["within_se"]["3"] == pytest.approx(three, abs=1e-12) and cal["cells"] == 200 * 40
+    assert warning(cal) is None
+    assert "too small" in warning({**cal, "within_se": {**cal["within_se"], "2": 0.85}})
+
+    wide = [torch.nn.Linear(16, 24), torch.nn.Linear(24, 3)]
+    xw, bgw = rng.normal(size=(40, 16)), rng.normal(size=(6, 16))
+    wide_sampler = PermutationSampler(wide, bgw, max_rounds=16)
+    assert not calibrate(wide_sampler, wide, xw, [], seed=0)["checked"]
+    by_group = calibrate(wide_sampler, wide, xw, [list(range(i, i + 4)) for i in (0, 4, 8, 12)], 0)
+    assert by_group["checked"] and by_group["players"] == "groups" and by_group["cells"] > 0

@@ -1,0 +1,77 @@
+"""Threads for the explainers: one BLAS thread while they compute, and a map over tasks on
+our own threads. Imports nothing of the project."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import threading
+from collections.abc import Iterator, Sequence
+from functools import lru_cache
+from typing import Any
+
+
+@lru_cache(maxsize=1)
+def _blas_controller() -> Any:
+    """threadpoolctl's controller, made once (finding the libraries costs about 2 ms), after
+    scipy's BLAS is loaded: numba's ``np.dot`` in the exact kernel calls scipy's OpenBLAS,
+    numpy's GEMMs numpy's own, and the controller only sees libraries loaded before it."""
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+_blas_lock = threading.Lock()
+_blas_users = 0
+_blas_limiter: Any = None
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """Every BLAS library on one thread while any explainer computes, whatever the
+    process' settings (``OMP_NUM_THREADS``, threadpoolctl): OpenBLAS's 2-thread GEMM is not
+    the same bits as its 1-thread one on every CPU (AMD EPYC, measured), so the kernels'
+    GEMMs always run on one, and parallelism comes from our own threads over states,
+    rounds and coalitions. Counted: concurrent explainers share one limit, and the
+    process' own settings come back when the last one leaves."""
+    global _blas_users, _blas_limiter
+    with _blas_lock:
+        if _blas_users == 0:
+            _blas_limiter = _blas_controller().limit(limits=1, user_api="blas")
+        _blas_users += 1
+    try:
+        yield
+    finally:
+        with _blas_lock:
+            _blas_users -= 1
+            if _blas_users == 0:
+                _blas_limiter.restore_original_limits()
+                _blas_limiter = None
+
+
+def on_one_blas_thread(method: Any) -> Any:
+    """A method whose whole body runs under :func:`one_blas_thread`."""
+
+    @functools.wraps(method)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        with one_blas_thread():
+            return method(*args, **kwargs)
+
+    return wrapped
+
+
+@contextlib.contextmanager
+def run_tasks(fn: Any, tasks: Sequence[Any], workers: int) -> Iterator[Iterator[Any]]:
+    """``map(fn, tasks)`` on one BLAS thread (:func:`one_blas_thread`), on ``workers``
+    threads (the kernels release the GIL) when there is more than one task; results in
+    task order."""
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(one_blas_thread())
+        if workers > 1 and len(tasks) > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            pool = stack.enter_context(ThreadPoolExecutor(workers))
+            yield pool.map(fn, tasks)
+        else:
+            yield map(fn, tasks)
