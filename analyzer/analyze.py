@@ -38,7 +38,8 @@ from analyzer.faithfulness import FaithfulnessConfig
 from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, RESOLUTION
 from analyzer.selection import SelectionRule
 from analyzer.viper import ViperConfig
-from recorder.files import DiskFullError, atomic_dir, is_full
+from infra.files import DiskFullError, atomic_dir, is_full
+from infra.versions import ANALYSIS, package_versions
 
 log = logging.getLogger(__name__)
 
@@ -60,7 +61,7 @@ class AnalyzeConfig:
     """MCAP files or folders of one model's drives."""
     out: Path | str
     """The analysis folder to create: a path, or a URI (``s3://...``; built locally and
-    uploaded, :mod:`recorder.storage`)."""
+    uploaded, :mod:`infra.storage`)."""
     background: str = "100"
     """``N`` (random sample), ``kmeans:K`` or ``reference:NAME=VALUE,...``; see
     :mod:`analyzer.background`. Not in the paper; 100 as in shap's examples."""
@@ -163,7 +164,7 @@ def analyze(cfg: AnalyzeConfig, progress: Progress | None = None) -> Path:
     ``progress(stage, done, total)`` reports long stages: ``shap`` (states) and
     ``closed loop`` (episodes).
     """
-    from recorder.storage import is_uri
+    from infra.storage import is_uri
 
     if is_uri(cfg.out):
         return _analyze_to_uri(cfg, progress)  # type: ignore[return-value]
@@ -188,7 +189,7 @@ def _analyze_to_uri(cfg: AnalyzeConfig, progress: Progress | None) -> str:
     interrupted upload leaves a folder every reader refuses as incomplete."""
     from dataclasses import replace
 
-    from recorder import storage
+    from infra import storage
 
     uri = str(cfg.out)
     if storage.exists(uri) and not cfg.overwrite:
@@ -1452,7 +1453,7 @@ def build_manifest(
         "timings": {k: round(v, 3) for k, v in timings.items()},
         "executor": {**shap.executor, "shap_batches": len(shap.batches)},
         "tables": dict(tables),
-        "package_versions": _versions(),
+        "package_versions": package_versions(ANALYSIS),
         "timelines": _timelines_section(cfg, tmp),
         "artefacts": _artefact_hashes(tmp),
     }
@@ -1478,20 +1479,6 @@ def _artefact_hashes(folder: Path) -> dict[str, str]:
         for p in sorted(folder.rglob("*"))
         if p.is_file() and art.hashed(name := p.relative_to(folder).as_posix())
     }
-
-
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    from recorder.record import package_versions
-
-    out = package_versions()
-    for pkg in ("shap", "scikit-learn", "pyarrow", "rerun-sdk", "skops"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
 
 
 __all__ = ["AnalyzeConfig", "analyze"]

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from recorder.ids import validate_id
+from infra.ids import validate_id
 from recorder.scenario import FeatureSpec
 
 ANALYSIS_VERSION = "2"

@@ -21,7 +21,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     from analyzer.distill import ForestConfig
     from analyzer.selection import SelectionRule
     from analyzer.viper import ViperConfig
-    from recorder.storage import is_uri
+    from infra.storage import is_uri
 
     def place(text: str) -> Path | str:
         return text if is_uri(text) else Path(text)  # a Path would fold s3:// to s3:/
@@ -221,7 +221,7 @@ def _timelines_arg(text: str) -> str | int:
 def _drives(a: AnalysisFolder, wanted: list[str] | None) -> list[str]:
     """The drives named (each checked), or all of them, in the steps table's order."""
     from analyzer.artefacts import UnknownDrive
-    from recorder.ids import validate_id
+    from infra.ids import validate_id
 
     known = a.drives()
     for d in wanted or []:

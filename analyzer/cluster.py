@@ -10,7 +10,7 @@ parallel parts spread over a cluster, and the same bytes as the local executor.
   ``ForestConfig.max_samples`` rows each take seconds; shipping the rows costs more).
 
 Actors and tasks whose worker process dies are restarted and retried by Ray
-(:data:`recorder.cluster.TASK_RETRIES`); a retried batch gives the same bits.
+(:data:`infra.ray_cluster.TASK_RETRIES`); a retried batch gives the same bits.
 Paths (inputs, the analysis being written) must be on storage every node sees.
 """
 
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from recorder.cluster import TASK_RETRIES, cluster_cpus, connect, task_map
+from infra.ray_cluster import TASK_RETRIES, cluster_cpus, connect, task_map
 
 
 class _ShapWorker:

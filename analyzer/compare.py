@@ -25,7 +25,7 @@ import numpy as np
 from analyzer.artefacts import BACKGROUND, MANIFEST, SURROGATE_TREES, AnalysisFolder
 from analyzer.colors import action_colors, hex_color
 from analyzer.distill import DRIVING_KEYS
-from recorder.files import atomic_dir, atomic_path
+from infra.files import atomic_dir, atomic_path
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, PermutationSampler
 from analyzer.shapley import MLPShapley
-from analyzer.threads import one_blas_thread
+from infra.threads import one_blas_thread
 
 
 @dataclass(frozen=True)

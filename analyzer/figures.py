@@ -25,7 +25,7 @@ from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
-from recorder.files import atomic_path
+from infra.files import atomic_path
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

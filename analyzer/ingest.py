@@ -311,7 +311,7 @@ def read_file(path: Path | str, slices: int = 1, with_scene: bool = True) -> Fil
     ranges on threads when it is large), a ``.part`` with :mod:`recorder.reader`. Runs
     anywhere the file is visible: in this process, or as a Ray task. A URI is copied to
     a local temporary file first, by whoever reads it."""
-    from recorder.storage import is_uri, local_copy
+    from infra.storage import is_uri, local_copy
 
     if is_uri(path):
         from dataclasses import replace

@@ -86,7 +86,7 @@ import torch
 from torch import nn
 
 from analyzer.shapley import coalitions, interaction_matrix, shapley_matrix
-from analyzer.threads import on_one_blas_thread, run_tasks
+from infra.threads import on_one_blas_thread, run_tasks
 from recorder.qnet import affine
 
 MIN_ROUNDS = 16

@@ -69,7 +69,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from analyzer.threads import on_one_blas_thread, run_tasks
+from infra.threads import on_one_blas_thread, run_tasks
 from recorder.qnet import affine
 
 MAX_FEATURES = 14

@@ -30,8 +30,8 @@ import pyarrow as pa
 
 from analyzer.artefacts import AnalysisFolder, q_column, shap_column
 from analyzer.colors import ROLE_COLORS, action_colors, palette
-from recorder.files import atomic_path
-from recorder.ids import validate_id
+from infra.files import atomic_path
+from infra.ids import validate_id
 
 log = logging.getLogger(__name__)
 

@@ -138,8 +138,8 @@ def extract(
     closed-loop episodes (offset 0) never use."""
     import torch
 
+    from infra.seeding import episode_seeds
     from recorder.scenario import make_env
-    from recorder.seeding import episode_seeds
 
     torch.set_num_threads(1)
     env = make_env(env_id, dict(env_config))

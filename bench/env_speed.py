@@ -21,9 +21,10 @@ def _worker(args: tuple[int, int]) -> int:
     import gymnasium as gym
     import numpy as np
 
-    import recorder  # noqa: F401
+    from recorder.envs import register_envs
     from recorder.envs.car_following import ENV_ID
 
+    register_envs()
     steps, seed = args
     env = gym.make(ENV_ID)
     rng = np.random.default_rng(seed)

@@ -42,14 +42,15 @@ def bare(drives: int, seed: int) -> tuple[int, float]:
     import gymnasium as gym
     import torch
 
-    import recorder  # noqa: F401
+    from infra.seeding import episode_seeds
+    from recorder.envs import register_envs
     from recorder.envs.car_following import ENV_ID
     from recorder.policies import DQNPolicy
     from recorder.qnet import load_qnet
     from recorder.rollout import rollout
-    from recorder.seeding import episode_seeds
 
     torch.set_num_threads(1)
+    register_envs()
     env = gym.make(ENV_ID, config=load_qnet(MODEL).meta["env_config"])
     policy = DQNPolicy(MODEL)
     t0, c0 = time.perf_counter(), time.process_time()

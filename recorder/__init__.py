@@ -1,13 +1,7 @@
 """Drive and record: scenarios, DQN training, evaluation and MCAP recording.
 
-Importing this package registers shapdrive's envs with gymnasium (safe to repeat):
-``car-following-v0`` (the paper's task) and ``cut-in-v0``.
+Importing it does nothing else: shapdrive's envs (``car-following-v0``, ``cut-in-v0``) are
+registered with gymnasium by :func:`recorder.envs.register_envs`, which every env this
+package builds calls first (:func:`recorder.scenario.make_env`); call it yourself before a
+bare ``gym.make``.
 """
-
-from __future__ import annotations
-
-from recorder.envs import ENV_IDS, register_envs
-
-register_envs()
-
-__all__ = ["ENV_IDS", "register_envs"]

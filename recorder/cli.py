@@ -11,7 +11,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from recorder.files import write_text
+from infra.files import write_text
 from recorder.reward import REWARD_VARIANTS
 
 
@@ -164,11 +164,11 @@ def cmd_record(args: argparse.Namespace) -> int:
     if workers is None:
         workers = 1
         if args.executor == "ray":
-            from recorder.cluster import cluster_cpus, connect
+            from infra.ray_cluster import cluster_cpus, connect
 
             connect(args.ray_address)
             workers = cluster_cpus()
-    from recorder.storage import is_uri
+    from infra.storage import is_uri
 
     cfg = RecordConfig(
         model=Path(args.model),

@@ -1,6 +1,6 @@
 """Driving quality of a policy over seeded episodes: the bar the DQN must meet.
 
-Every policy gets the same episode seeds (:func:`recorder.seeding.episode_seeds`), so
+Every policy gets the same episode seeds (:func:`infra.seeding.episode_seeds`), so
 differences come from the driver, not the traffic. Metrics are over the states after
 each action (s_1 .. s_T), the states Eq. 4-5 reward.
 
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from recorder.seeding import episode_seeds
+from infra.seeding import episode_seeds
 
 DEFAULT_ENV = "car-following-v0"
 

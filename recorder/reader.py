@@ -33,6 +33,7 @@ from mcap.records import (
 )
 from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
+from infra.files import PART_SUFFIX
 from recorder.scenario import ScenarioSpec
 from recorder.schema import (
     END_METADATA_NAME,
@@ -42,8 +43,8 @@ from recorder.schema import (
     READABLE_VERSIONS,
     STEP_TOPIC,
     classes_from_schema,
+    version1_feature_specs,
 )
-from recorder.writer import PART_SUFFIX
 
 log = logging.getLogger(__name__)
 
@@ -374,15 +375,13 @@ def scenario_of(meta: dict[str, str]) -> ScenarioSpec:
     sensor range of the recorded config.
     """
     if meta.get("schema_version") == "1":
-        from recorder.envs.car_following import feature_specs
-
         config = json.loads(meta["env_config"])
-        specs = feature_specs(float(config.get("sensor_range", 100.0)))
-        if [f.name for f in specs] != json.loads(meta["features"]):
+        specs = version1_feature_specs(float(config.get("sensor_range", 100.0)))
+        if [f["name"] for f in specs] != json.loads(meta["features"]):
             raise DriveFileError("a version-1 file with features other than car-following's")
         meta = {
             **meta,
-            "feature_specs": json.dumps([f.to_dict() for f in specs]),
+            "feature_specs": json.dumps(specs),
             "observation": json.dumps({"type": "car-following", "shape": [len(specs)]}),
             "dt": repr(1.0 / float(config.get("policy_frequency", 1))),
             "scene": "true",
@@ -500,11 +499,11 @@ def read_session(path: str | Path) -> SessionSummary:
 
 def find_drive_files(inputs: list[str | Path]) -> list[Path]:
     """MCAP files (and ``.part`` files) named directly or inside the given folders, sorted;
-    a URI (``s3://...``, :mod:`recorder.storage`) stays a URI string.
+    a URI (``s3://...``, :mod:`infra.storage`) stays a URI string.
 
     In a folder, a ``.part`` beside its ``.mcap`` (kept after ``shapdrive recover``) is
     left out: both hold the same drives."""
-    from recorder.storage import is_uri, list_drive_files
+    from infra.storage import is_uri, list_drive_files
 
     out: list[Path] = []
     for item in inputs:

@@ -4,8 +4,8 @@ Drive ``i`` of seed ``S`` is always the same drive: its env seed is
 ``episode_seeds(S, N)[i]`` and its id ``<sha8>-<S>-<i>``, whatever the number of
 workers. Worker ``k`` of ``K`` records drives ``k, k + K, ...`` into its own session file.
 
-Workers run behind :class:`Executor`, a ``map`` seam: the local process pool is the
-default, and Ray (:class:`recorder.cluster.RayExecutor`, ``--executor ray``) runs one task
+Workers run behind :class:`infra.executors.Executor`, a ``map`` seam: the local process pool is the
+default, and Ray (:class:`infra.ray_cluster.RayExecutor`, ``--executor ray``) runs one task
 a session; the same ``--workers`` gives the same files, byte for byte.
 """
 
@@ -14,21 +14,21 @@ from __future__ import annotations
 import json
 import logging
 import signal
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
+from infra.executors import Channel, Executor, LocalExecutor, ProgressFn
+from infra.seeding import episode_seeds
+from infra.versions import package_versions
 from recorder.scenario import ScenarioSpec
 from recorder.schema import SCHEMA_VERSION, q_field
-from recorder.seeding import episode_seeds
 
 log = logging.getLogger(__name__)
 
 EXECUTORS = ("local", "ray")
-"""Where sessions run: worker processes on this machine, or Ray tasks (:mod:`recorder.cluster`)."""
+"""Where sessions run: worker processes on this machine, or Ray tasks (:mod:`infra.ray_cluster`)."""
 
 DRIVE_GAP_NS = 1_000_000_000
 """Simulated time between two drives of a session on its log_time clock [ns]."""
@@ -82,7 +82,7 @@ class RecordConfig:
         if self.ray_address is not None and self.executor != "ray":
             raise ValueError("--ray-address needs --executor ray")
         if self.name is not None:
-            from recorder.ids import validate_id
+            from infra.ids import validate_id
 
             validate_id(self.name, "--name")
 
@@ -112,159 +112,8 @@ class SessionResult:
     status: str
 
 
-ProgressFn = Callable[[int, int], None]
-"""``progress(drives, steps)``: called as each drive is finished."""
-
-
-SessionFn = Callable[["SessionTask"], "SessionResult"]
-
-
-class Executor(Protocol):
-    """Runs session tasks; ``map`` yields one result per task, in any order.
-
-    ``on_progress(1, steps)`` must be called as each drive finishes, and ``request_stop``
-    asks every running session to end its drive and finish its file.
-    """
-
-    def map(
-        self,
-        fn: Callable[[SessionTask], SessionResult],
-        tasks: Sequence[SessionTask],
-        on_progress: ProgressFn | None = None,
-    ) -> Iterator[SessionResult]: ...
-
-    def request_stop(self) -> None: ...
-
-
-# The worker's channel to the parent: set by _init_worker in a pool process, or by
-# LocalExecutor when it runs a session inline.
-_report: ProgressFn | None = None
-_stop_event: Any = None
-
-
-def _init_worker(queue: Any, stop: Any) -> None:
-    global _report, _stop_event
-    _report = queue.put if queue is not None else None
-    _stop_event = stop
-
-
-class LocalExecutor:
-    """Local worker processes (forkserver: no inherited torch or signal state).
-
-    With one worker the session runs in this process. Used as a context manager, the pool
-    outlives one ``map`` call, so its start-up (about 2 s of imports) is paid once.
-    """
-
-    def __init__(self, workers: int) -> None:
-        import threading
-
-        self.workers = workers
-        self._pool: ProcessPoolExecutor | None = None
-        self._queue: Any = None
-        self._stop: Any = threading.Event()
-
-    def __enter__(self) -> LocalExecutor:
-        if self.workers > 1 and self._pool is None:
-            ctx = get_context("forkserver")
-            self._queue, self._stop = ctx.Queue(), ctx.Event()
-            self._pool = ProcessPoolExecutor(
-                self.workers,
-                mp_context=ctx,
-                initializer=_init_worker,
-                initargs=(self._queue, self._stop),
-            )
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._pool is not None:
-            self._pool.shutdown()
-            self._pool = None
-
-    def request_stop(self) -> None:
-        self._stop.set()
-
-    def map(
-        self,
-        fn: Callable[[SessionTask], SessionResult],
-        tasks: Sequence[SessionTask],
-        on_progress: ProgressFn | None = None,
-    ) -> Iterator[SessionResult]:
-        if self.workers == 1 or len(tasks) == 1:
-            return iter(self._map_inline(fn, tasks, on_progress))
-        if self._pool is not None:
-            return iter(self._map_pool(fn, tasks, on_progress))
-        with self:
-            return iter(self._map_pool(fn, tasks, on_progress))
-
-    def _map_inline(
-        self, fn: SessionFn, tasks: Sequence[SessionTask], on_progress: ProgressFn | None
-    ) -> list[SessionResult]:
-        global _report, _stop_event
-        saved = (_report, _stop_event)
-        _report = (lambda item: on_progress(*item)) if on_progress else None
-        _stop_event = self._stop
-        try:
-            return [fn(t) for t in tasks]
-        finally:
-            _report, _stop_event = saved
-
-    def _map_pool(
-        self, fn: SessionFn, tasks: Sequence[SessionTask], on_progress: ProgressFn | None
-    ) -> list[SessionResult]:
-        import queue
-        import threading
-
-        assert self._pool is not None
-        done = threading.Event()
-
-        def drain(timeout: float) -> bool:
-            try:
-                d, n = self._queue.get(timeout=timeout)
-            except queue.Empty:
-                return False
-            if on_progress:
-                on_progress(d, n)
-            return True
-
-        def pump() -> None:
-            while not done.is_set():
-                drain(0.05)
-
-        pumper = threading.Thread(target=pump, daemon=True)
-        pumper.start()
-        try:
-            results = list(self._pool.map(fn, tasks))
-        finally:
-            done.set()
-            pumper.join()
-            while drain(0.1):  # what the workers reported last
-                pass
-        return results
-
-
 class RecordError(OSError):
     """Recording failed; the message says where the partial file is and what to do."""
-
-
-def package_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for pkg in (
-        "shapdrive",
-        "highway-env",
-        "gymnasium",
-        "stable-baselines3",
-        "torch",
-        "numpy",
-        "mcap",
-        "protobuf",
-    ):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "not installed"
-    return out
 
 
 def session_metadata(
@@ -337,7 +186,7 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     inputs, outputs = math.prod(spec.observation["shape"]), len(spec.actions)
     check_sizes(model.qnet.sizes, inputs, outputs, f"env {env_id}", cfg.model)
     env_config = {k: spec.env_config[k] for k in sorted(spec.env_config)}
-    from recorder import storage
+    from infra import storage
 
     uri = str(cfg.out).rstrip("/") if storage.is_uri(cfg.out) else None
     out = Path("." if uri else cfg.out)
@@ -388,25 +237,27 @@ def _check_writable(out: Path) -> None:
         ) from None
 
 
-def record_session(task: SessionTask) -> SessionResult:
+def record_session(task: SessionTask, channel: Channel | None = None) -> SessionResult:
     """Record one session's drives into ``task.path`` (or upload them to ``task.upload``);
-    runs in a worker process or a Ray task."""
+    runs inline, in a worker process or in a Ray task. ``channel`` reports each finished
+    drive and says when to stop (:mod:`infra.executors`)."""
+    channel = channel or Channel()
     if task.upload is None:
-        return _record_session(task)
+        return _record_session(task, channel)
     import shutil
     import tempfile
     from dataclasses import replace
 
-    from recorder.storage import upload_file
+    from infra.storage import upload_file
 
     local = Path(tempfile.mkdtemp(prefix="shapdrive-rec-")) / Path(task.path).name
-    result = _record_session(replace(task, path=local))
+    result = _record_session(replace(task, path=local), channel)
     upload_file(local, task.upload)
     shutil.rmtree(local.parent, ignore_errors=True)
     return replace(result, path=task.upload)
 
 
-def _record_session(task: SessionTask) -> SessionResult:
+def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     import numpy as np
     import torch
 
@@ -436,7 +287,7 @@ def _record_session(task: SessionTask) -> SessionResult:
     status = "complete"
 
     def stop_requested() -> bool:
-        return stopping["flag"] or bool(_stop_event is not None and _stop_event.is_set())
+        return stopping["flag"] or channel.stopping()
 
     try:
         with DriveFileWriter(
@@ -502,8 +353,7 @@ def _record_session(task: SessionTask) -> SessionResult:
                 clock += round(end_t * 1e9) + DRIVE_GAP_NS
                 steps_total += n
                 drives_done += 1
-                if _report is not None:
-                    _report((1, n))
+                channel.progress(1, n)
                 if not finished:
                     status = "interrupted"
                     break
@@ -532,7 +382,7 @@ def record(
     """
     tasks = plan(cfg)
     if executor is None and cfg.executor == "ray":
-        from recorder.cluster import RayExecutor
+        from infra.ray_cluster import RayExecutor
 
         executor = RayExecutor(cfg.ray_address)
     executor = executor or LocalExecutor(cfg.workers)

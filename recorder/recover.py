@@ -29,7 +29,7 @@ from google.protobuf.message import DecodeError
 from mcap.records import Attachment, Channel, Header, McapRecord, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
-from recorder.files import atomic_path
+from infra.files import PART_SUFFIX, atomic_path
 from recorder.reader import (
     CUT_SHORT,
     DAMAGED,
@@ -43,7 +43,7 @@ from recorder.reader import (
     walk,
 )
 from recorder.schema import END_METADATA_NAME, EVENT_TOPIC, STEP_TOPIC, classes_from_schema
-from recorder.writer import PART_SUFFIX, DriveFileWriter
+from recorder.writer import DriveFileWriter
 
 CHUNK_SIZE: int = inspect.signature(DriveFileWriter).parameters["chunk_size"].default
 """The recorder's chunk size, so a chunk too big for it is split where it would have been."""

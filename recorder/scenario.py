@@ -228,7 +228,9 @@ def registered(env_id: str) -> None:
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers highway-env's envs)
 
-    import recorder  # noqa: F401  (registers shapdrive's envs)
+    from recorder.envs import register_envs
+
+    register_envs()
 
     if env_id in gym.registry:
         return

@@ -123,3 +123,29 @@ def classes_from_schema(name: str, data: bytes) -> type:
         cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
         _FROM_SCHEMA[key] = cls
     return cls
+
+
+V1_MAX_SPEED = 40.0
+"""highway-env's ``Vehicle.MAX_SPEED`` [m/s] when version-1 files were written."""
+
+
+def version1_feature_specs(sensor_range: float) -> list[dict[str, Any]]:
+    """The feature specs of a version-1 file (car-following only), which names its features
+    but carries no units or ranges: car-following-v0's as they were then, frozen here with
+    the schema that needs them (``tests/recorder/test_env.py`` checks they still match)."""
+    speed = {"unit": "m/s", "low": -V1_MAX_SPEED, "high": V1_MAX_SPEED}
+    along, across = "velocity along the lane", "velocity across the lane"
+    return [
+        {
+            "name": "d",
+            "unit": "m",
+            "low": 0.0,
+            "high": float(sensor_range),
+            "description": "bumper-to-bumper gap to the leader in the ego's lane "
+            "(the sensor range when none is seen; negative only in a collision)",
+        },
+        {"name": "ego_vx", **speed, "description": f"the ego's {along}"},
+        {"name": "ego_vy", **speed, "description": f"the ego's {across}"},
+        {"name": "front_vx", **speed, "description": f"the leader's {along}"},
+        {"name": "front_vy", **speed, "description": f"the leader's {across}"},
+    ]

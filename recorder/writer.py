@@ -25,6 +25,7 @@ from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+from infra.files import PART_SUFFIX
 from recorder.schema import (
     END_METADATA_NAME,
     EVENT_TOPIC,
@@ -33,8 +34,6 @@ from recorder.schema import (
     SCENE_TOPIC,
     STEP_TOPIC,
 )
-
-PART_SUFFIX = ".part"
 
 
 def _version() -> str:

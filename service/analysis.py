@@ -30,7 +30,7 @@ from analyzer.artefacts import (
 )
 from analyzer.explainer import Explainer
 from analyzer.forest import rule_text
-from recorder.ids import validate_id
+from infra.ids import validate_id
 from recorder.qnet import load_qnet
 
 log = logging.getLogger(__name__)

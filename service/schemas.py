@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
-from recorder.ids import _ID
+from infra.ids import _ID
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 

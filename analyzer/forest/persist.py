@@ -20,7 +20,7 @@ from analyzer.forest.flat import (
     NPZ_FORMAT,
     _check_kind,
 )
-from recorder.files import atomic_write
+from infra.files import atomic_write
 
 log = logging.getLogger(__name__)
 

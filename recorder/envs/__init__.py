@@ -1,4 +1,4 @@
-"""shapdrive's own highway-env scenarios, registered with gymnasium on ``import recorder``.
+"""shapdrive's own highway-env scenarios, registered with gymnasium by :func:`register_envs`.
 
 Each env describes its own state (``scenario_features``, ``scenario_actions``): named,
 in physical units, small enough for exact SHAP.

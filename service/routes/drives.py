@@ -8,7 +8,7 @@ from fastapi import APIRouter, HTTPException, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from recorder.ids import _ID
+from infra.ids import _ID
 from service.analysis import NotFound
 from service.deps import AnalysisDep
 from service.schemas import Drive, DriveSummary

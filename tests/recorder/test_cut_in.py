@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import recorder  # noqa: F401
+from recorder.envs import register_envs
 from recorder.envs.cut_in import ENV_ID, FEATURES, CutInEnv, CutterVehicle
+
+register_envs()
 
 
 def make(**config) -> CutInEnv:

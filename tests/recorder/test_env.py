@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 
-import recorder
+from recorder.envs import register_envs
 from recorder.envs.car_following import (
     ENV_ID,
     FEATURES,
@@ -15,6 +15,8 @@ from recorder.envs.car_following import (
     TARGET_SPEEDS,
     CarFollowingEnv,
 )
+
+register_envs()
 
 
 def make(**config) -> CarFollowingEnv:
@@ -46,9 +48,25 @@ def test_check_env_passes() -> None:
 
 
 def test_registration_is_idempotent() -> None:
-    recorder.register_envs()
-    recorder.register_envs()
+    register_envs()
+    register_envs()
     assert ENV_ID in gym.registry and "cut-in-v0" in gym.registry
+
+
+def test_importing_recorder_registers_nothing() -> None:
+    """``import recorder`` has no side effects: a fresh interpreter sees no shapdrive env
+    until :func:`register_envs` (which every env the package builds calls)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import gymnasium as gym, recorder, recorder.qnet; "
+        "assert 'car-following-v0' not in gym.registry; "
+        "from recorder.scenario import make_env; make_env('car-following-v0', {}); "
+        "assert 'car-following-v0' in gym.registry"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
 
 
 def test_spaces_and_defaults() -> None:
@@ -183,3 +201,13 @@ def test_same_seed_same_traffic() -> None:
     np.testing.assert_array_equal(oa, ob)
     for act in [0, 1, 2, 2, 1, 0]:
         np.testing.assert_array_equal(a.step(act)[0], b.step(act)[0])
+
+
+def test_version1_specs_are_car_followings() -> None:
+    """Version-1 files are completed from a frozen copy of car-following's features
+    (recorder/schema.py): it must still describe the env as it is."""
+    from recorder.envs.car_following import feature_specs
+    from recorder.schema import version1_feature_specs
+
+    for sensor in (100.0, 60.0):
+        assert version1_feature_specs(sensor) == [f.to_dict() for f in feature_specs(sensor)]

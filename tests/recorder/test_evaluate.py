@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
+from infra.seeding import episode_seeds
 from recorder.evaluate import EvalConfig, evaluate_policy, markdown_table, summarise, to_json
-from recorder.seeding import episode_seeds
 
 
 def test_episode_seeds_are_stable() -> None:

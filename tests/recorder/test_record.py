@@ -18,6 +18,7 @@ import torch
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
+from infra.seeding import episode_seeds
 from recorder.envs.car_following import ACTIONS, ENV_ID, FEATURES
 from recorder.policies import DQNPolicy
 from recorder.qnet import load_qnet, sha256_file
@@ -26,7 +27,6 @@ from recorder.record import RecordConfig, record
 from recorder.reward import REWARD_TERMS
 from recorder.rollout import rollout
 from recorder.schema import EVENT_TOPIC, SCENE_TOPIC, STEP_TOPIC, q_field
-from recorder.seeding import episode_seeds
 
 RERUN = Path(sys.executable).with_name("rerun")
 

@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from recorder.writer import PART_SUFFIX
+from infra.files import PART_SUFFIX
 
 COPY_BLOCK = 1 << 22
 

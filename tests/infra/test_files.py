@@ -1,4 +1,4 @@
-"""``recorder.files``: whole or nothing, with the umask's modes."""
+"""``infra.files``: whole or nothing, with the umask's modes."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from recorder.files import (
+from infra.files import (
     DiskFullError,
     atomic_dir,
     atomic_path,
@@ -60,7 +60,7 @@ def test_modes_follow_the_umask(tmp_path: Path, umask: int) -> None:
     code = (
         "import os, sys; from pathlib import Path; "
         f"os.umask({umask}); "
-        "from recorder.files import atomic_dir, write_text, current_umask; "
+        "from infra.files import atomic_dir, write_text, current_umask; "
         "out = Path(sys.argv[1]); "
         "assert current_umask() == os.umask(current_umask()); "
         "cm = atomic_dir(out / 'dir'); tmp = cm.__enter__(); "

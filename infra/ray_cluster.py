@@ -1,5 +1,5 @@
-"""Ray as the executor: one place that starts or joins Ray, and the recorder's sessions as
-Ray tasks.
+"""Ray as the executor: one place that starts or joins Ray, tasks with a channel back
+(:class:`RayExecutor`), and a plain ordered task map.
 
 ``connect(None)`` starts a local Ray on this machine's cores; ``connect("HOST:PORT")``
 (or ``"auto"``) joins a cluster made with ``ray start --head`` / ``ray start --address``.
@@ -7,9 +7,10 @@ Every node needs shapdrive installed in the same Python, and the input and outpu
 must be ones every node sees (a shared filesystem): a session task writes its MCAP file
 where the driver asked, on whatever node it runs.
 
-A session recorded on Ray is the same session as a local one: the same drives, ids and
-bytes (:func:`recorder.record.record_session` runs unchanged inside the task). A task whose
-worker dies is retried by Ray from the start of its session, which rewrites its ``.part``.
+A task on Ray is the same task as a local one: it gets its :class:`infra.executors.Channel`
+as an argument (the recorder's sessions run unchanged inside the task: the same drives, ids
+and bytes). A task whose worker dies is retried by Ray from its start (a recording session
+rewrites its ``.part``).
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
+
+from infra.executors import Channel
 
 log = logging.getLogger(__name__)
 
@@ -115,21 +118,15 @@ def _flag_actor() -> Any:
     return Flag.remote()
 
 
-def _run_session(fn: Callable[[Any], Any], task: Any, queue: Any, flag: Any) -> Any:
-    """Inside a Ray worker: the recorder's worker channel, then the session itself."""
-    from recorder import record as rec
-
-    saved = (rec._report, rec._stop_event)
-    rec._report = queue.put if queue is not None else None
-    rec._stop_event = _PolledFlag(flag)
-    try:
-        return fn(task)
-    finally:
-        rec._report, rec._stop_event = saved
+def _run_session(fn: Callable[[Any, Channel], Any], task: Any, queue: Any, flag: Any) -> Any:
+    """Inside a Ray worker: the task's channel (reports through the queue actor, stops on
+    the flag actor), then the task itself."""
+    report = (lambda done, amount: queue.put((done, amount))) if queue is not None else None
+    return fn(task, Channel(report, _PolledFlag(flag)))
 
 
 class RayExecutor:
-    """Session tasks on Ray, one task per session (the recorder's ``Executor`` seam).
+    """Tasks on Ray, one Ray task each (an :class:`infra.executors.Executor`).
 
     Each task takes one CPU; results are yielded in the order the tasks were given, so a
     Ray recording lists its files like a local one.
@@ -145,7 +142,7 @@ class RayExecutor:
 
     def map(
         self,
-        fn: Callable[[Any], Any],
+        fn: Callable[[Any, Channel], Any],
         tasks: Sequence[Any],
         on_progress: Callable[[int, int], None] | None = None,
     ) -> Iterator[Any]:

@@ -20,6 +20,10 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+PART_SUFFIX = ".part"
+"""The suffix of a file still being written (a recording's ``.mcap.part``): renamed away
+only once the file is complete."""
+
 FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EFBIG, errno.EDQUOT})
 """A write failed for want of room: the disk, a quota or a file-size limit."""
 

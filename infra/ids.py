@@ -11,10 +11,6 @@ import re
 _ID = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9._-]{0,127}$")
 
 
-def is_valid_id(value: str) -> bool:
-    return bool(_ID.match(value))
-
-
 def validate_id(value: str, what: str = "id") -> str:
     """Return ``value`` if it is a safe id, else raise ``ValueError`` saying why."""
     if not isinstance(value, str) or not _ID.match(value):
