@@ -164,6 +164,22 @@ class TableSink:
         self.written += rows
 
 
+def write_parquet(table: Any, path: Path) -> None:
+    """A small table in one file (background, importance, faithfulness): zstd, with
+    statistics, as the large ones."""
+    import pyarrow.parquet as pq
+
+    pq.write_table(table, path, compression="zstd", write_statistics=True)
+
+
+def write_json(data: Any, path: Path) -> None:
+    """A JSON artefact as every one is written: sorted keys, indented, one final newline,
+    so that the same data gives the same bytes."""
+    import json
+
+    Path(path).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+
+
 def q_column(action: str) -> str:
     """Q(s, action), as recorded (the MCAP step field of the same name)."""
     return f"q_{action}"

@@ -1,4 +1,4 @@
-"""``shapdrive analyze``: a thin wrapper over :func:`analyzer.analyze.analyze`."""
+"""``shapdrive analyze``: a thin wrapper over :func:`analyzer.pipeline.analyze`."""
 
 from __future__ import annotations
 
@@ -17,8 +17,8 @@ PROGRESS_UNITS = {"shap": "state", "faithfulness": "step", "viper": "iteration"}
 def cmd_analyze(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from analyzer.analyze import AnalyzeConfig, analyze
     from analyzer.distill import ForestConfig
+    from analyzer.pipeline import AnalyzeConfig, analyze
     from analyzer.selection import SelectionRule
     from analyzer.viper import ViperConfig
     from infra.storage import is_uri
@@ -210,7 +210,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _timelines_arg(text: str) -> str | int:
-    from analyzer.analyze import timelines_policy
+    from analyzer.pipeline.config import timelines_policy
 
     try:
         return timelines_policy(text)

@@ -48,7 +48,7 @@ def free_port() -> int:
 
 
 def make_analysis(model: Path, env: str | None, out: Path, drives: int) -> Path:
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
     from recorder.record import RecordConfig, record
 
     record(

@@ -153,7 +153,7 @@ def _demo(args: argparse.Namespace, paper: Path, safe: Path, sock: socket.socket
 
     from tqdm import tqdm
 
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
     from recorder.evaluate import EvalConfig, evaluate_policy, markdown_table, summarise
     from recorder.record import RecordConfig, record
 

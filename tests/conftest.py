@@ -39,7 +39,7 @@ def safe_gap_model() -> Path:
 @pytest.fixture(scope="session")
 def analysis_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """One small analysis of the shipped sample, shared by the service tests."""
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
 
     out = tmp_path_factory.mktemp("shared") / "analysis"
     return analyze(

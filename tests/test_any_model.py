@@ -75,7 +75,7 @@ def recorded(model: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def analysis(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
 
     out = tmp_path_factory.mktemp("byo_analysis") / "analysis"
     return analyze(
@@ -200,7 +200,7 @@ def test_bad_input_writes_nothing(
 @pytest.fixture(scope="module")
 def sampled(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The same drives with sampled values and the rows' exact group values."""
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
 
     out = tmp_path_factory.mktemp("byo_sampled") / "analysis"
     cfg = AnalyzeConfig(

@@ -9,8 +9,8 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from analyzer.analyze import AnalyzeConfig, analyze
 from analyzer.artefacts import base_column, interaction_column, shap_column
+from analyzer.pipeline import AnalyzeConfig, analyze
 from tests.conftest import SMALL_VIPER
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -14,7 +14,7 @@ from tests.conftest import DATA, SMALL_VIPER
 
 @pytest.fixture(scope="module")
 def safe_gap_analysis(tmp_path_factory: pytest.TempPathFactory, safe_gap_model: Path) -> Path:
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
     from recorder.record import RecordConfig, record
 
     tmp = tmp_path_factory.mktemp("sg")
@@ -95,7 +95,7 @@ def test_service_compare(analysis_dir: Path, safe_gap_analysis: Path) -> None:
 def test_baselines_are_recorded_and_a_difference_warned(
     analysis_dir: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
 
     kmeans = analyze(
         AnalyzeConfig(

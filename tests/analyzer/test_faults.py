@@ -176,7 +176,7 @@ def test_modes_follow_the_umask(analysis_dir: Path, tmp_path: Path, umask: int) 
 def test_tiny_input_names_the_real_baseline_and_warns(tmp_path: Path) -> None:
     """A baseline asked for 100 states of a 14-step input holds 14; one held-out drive
     gets a warning."""
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
     from recorder.record import RecordConfig, record
 
     record(

@@ -13,9 +13,10 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from analyzer import analyze as an
 from analyzer import artefacts as art
-from analyzer.analyze import AnalyzeConfig, analyze
+from analyzer.pipeline import AnalyzeConfig, analyze, ingest, shap_sink
+from analyzer.pipeline import shap as shap_stage
+from analyzer.pipeline.stage import Run
 
 ROOT = Path(__file__).resolve().parents[2]
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
@@ -43,7 +44,7 @@ def split(tmp_path_factory: pytest.TempPathFactory) -> Path:
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(art, "ROW_GROUP_ROWS", 128)
         mp.setattr(art, "PART_ROWS", 512)
-        mp.setattr(an, "BATCH_STEPS", 100)
+        mp.setattr(shap_stage, "BATCH_STEPS", 100)
         return analyze(config(tmp_path_factory.mktemp("split") / "a"))
 
 
@@ -99,20 +100,20 @@ def test_shap_memory_does_not_grow_with_the_steps(monkeypatch: pytest.MonkeyPatc
     interactions alone would be 4x)."""
     import tempfile
 
-    monkeypatch.setattr(an, "BATCH_STEPS", 100)
-    monkeypatch.setattr(an, "FIGURE_STEPS", 100)
+    monkeypatch.setattr(shap_stage, "BATCH_STEPS", 100)
+    monkeypatch.setattr(shap_sink, "FIGURE_STEPS", 100)
     cfg = config(Path("unused"))
     with tempfile.TemporaryDirectory() as d:
-        data = an.ingest_stage(cfg, Path(d))
+        data = ingest.run(Run(cfg, Path(d)))
 
     def peak(n: int) -> int:
         ds = dataclasses.replace(data.ds, steps=data.ds.steps.slice(0, n))
-        sub = an.Ingested(ds, data.model_path, data.qnet, data.x[:n], data.q[:n], 0.0)
+        sub = dataclasses.replace(data, ds=ds, x=data.x[:n], q=data.q[:n], q_drift=0.0)
         with tempfile.TemporaryDirectory() as d:
-            an.shap_stage(cfg, sub, None, Path(d))  # warm: kernels compiled, plans cached
+            shap_stage.run(Run(cfg, Path(d)), sub)  # warm: kernels compiled, plans cached
             tracemalloc.start()
             tracemalloc.reset_peak()
-            an.shap_stage(cfg, sub, None, Path(tempfile.mkdtemp(dir=d)))
+            shap_stage.run(Run(cfg, Path(tempfile.mkdtemp(dir=d))), sub)
             size = tracemalloc.get_traced_memory()[1]
             tracemalloc.stop()
         return size
@@ -123,10 +124,11 @@ def test_shap_memory_does_not_grow_with_the_steps(monkeypatch: pytest.MonkeyPatc
 
 
 def test_figures_draw_a_seeded_sample() -> None:
-    a, b = an.figure_sample(10 * an.FIGURE_STEPS, 0), an.figure_sample(10 * an.FIGURE_STEPS, 0)
-    assert len(a) == an.FIGURE_STEPS and (a == b).all() and (np.diff(a) > 0).all()
-    assert not (an.figure_sample(10 * an.FIGURE_STEPS, 1) == a).all()
-    assert (an.figure_sample(50, 0) == np.arange(50)).all()
+    steps, sample = shap_sink.FIGURE_STEPS, shap_sink.figure_sample
+    a, b = sample(10 * steps, 0), sample(10 * steps, 0)
+    assert len(a) == steps and (a == b).all() and (np.diff(a) > 0).all()
+    assert not (sample(10 * steps, 1) == a).all()
+    assert (sample(50, 0) == np.arange(50)).all()
 
 
 def test_the_forest_bootstrap_is_capped_only_beyond_its_size() -> None:

@@ -16,8 +16,8 @@ import pytest
 import rerun as rr
 
 from analyzer import timeline as tl
-from analyzer.analyze import AnalyzeConfig
 from analyzer.artefacts import AnalysisFolder, UnknownDrive, shap_column
+from analyzer.pipeline import AnalyzeConfig
 from recorder.envs.car_following import ACTIONS, FEATURES
 
 RERUN = Path(sys.executable).with_name("rerun")

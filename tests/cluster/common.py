@@ -9,7 +9,7 @@ import signal
 from pathlib import Path
 from typing import Any
 
-from analyzer.analyze import AnalyzeConfig, analyze
+from analyzer.pipeline import AnalyzeConfig, analyze
 from recorder.record import RecordConfig, record
 from tests.conftest import SMALL_VIPER
 

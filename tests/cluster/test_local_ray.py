@@ -60,9 +60,9 @@ def test_analyze_on_ray_writes_the_local_bytes(
 def test_a_killed_shap_actor_is_retried_and_nothing_changes(
     tmp_path: Path, local_ray: None, local_analysis: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from analyzer import analyze as an
+    from analyzer.pipeline import shap
 
-    monkeypatch.setattr(an, "BATCH_STEPS", 128)  # 13 batches: a kill lands mid-stage
+    monkeypatch.setattr(shap, "BATCH_STEPS", 128)  # 13 batches: a kill lands mid-stage
     killed: list[int | None] = []
 
     def progress(stage: str, done: int, total: int) -> None:

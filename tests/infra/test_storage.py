@@ -58,8 +58,8 @@ def test_record_to_a_uri_writes_the_local_bytes(tmp_path: Path) -> None:
 def test_analyze_from_and_to_uris(tmp_path: Path) -> None:
     import shutil
 
-    from analyzer.analyze import AnalyzeConfig, analyze
     from analyzer.artefacts import AnalysisFolder
+    from analyzer.pipeline import AnalyzeConfig, analyze
 
     (tmp_path / "in").mkdir()
     shutil.copy(SAMPLE, tmp_path / "in" / SAMPLE.name)

@@ -307,7 +307,7 @@ def test_with_an_api_key_the_page_asks_for_it(analysis_dir: Path, browser) -> No
 def test_the_page_works_for_another_scenario(tmp_path: Path, browser) -> None:
     """cut-in-v0: 12 features on 3 lanes, the shipped DQN; the page's sliders, names and
     numbers come from that analysis alone."""
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
     from recorder.record import RecordConfig, record
 
     root = Path(__file__).resolve().parents[2]

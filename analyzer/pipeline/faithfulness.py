@@ -1,0 +1,134 @@
+"""The faithfulness stage: does the explanation say what the network does? Deletion and
+insertion AOPC for SHAP's order, random orders and the forest's importance order, and AIM,
+AUM, PGI, PGU (:mod:`analyzer.faithfulness`), per step, into ``faithfulness.parquet`` and
+``faithfulness.json``."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from analyzer import artefacts as art
+from analyzer import faithfulness as fm
+from analyzer.pipeline.distill import Distilled
+from analyzer.pipeline.ingest import Ingested
+from analyzer.pipeline.shap import Shap
+from analyzer.pipeline.stage import Run, stage
+
+
+@dataclass(frozen=True)
+class Faithfulness:
+    curves: dict[str, dict[str, list[float]]]
+    """The mean deletion and insertion curves of each order (Fig. 7)."""
+    steps: int
+    """Steps evaluated."""
+    of: int
+    """Steps in the analysis."""
+    section: dict[str, Any]
+
+
+FAITH_BLOCK = 32
+"""Steps whose coalitions go through the network in one call (about 275k rows for the
+paper's network)."""
+
+
+@stage("faithfulness")
+def run(run: Run, data: Ingested, shap: Shap, forest: Distilled) -> Faithfulness:
+    """Deletion and insertion AOPC for SHAP's order, random orders and the forest's
+    importance order, and AIM, AUM, PGI, PGU (:mod:`analyzer.faithfulness`), on every
+    step up to ``max_steps`` (a seeded sample beyond); ``faithfulness.parquet`` and
+    ``.json`` (Fig. 7 is drawn by the figures stage from the curves)."""
+    cfg = run.cfg
+    fc = cfg.faithfulness
+    n_all = len(data.x)
+    pool = shap.sample  # the steps whose phi the SHAP stage kept (all, up to FIGURE_STEPS)
+    rng = np.random.default_rng([cfg.seed, 29])
+    m = len(data.features)
+    bg = shap.background
+    # coalitions a step at most: 2 (M + 1) per order, all distinct for a wide network
+    per_step = min(2**m, 2 * (m + 1) * (2 + fc.random_orders) + 2) * len(bg.states)
+    cap = max(1, min(fc.max_steps, fc.max_rows // per_step))
+    pick = np.arange(len(pool))
+    if len(pool) > cap:
+        pick = np.sort(rng.choice(len(pool), cap, replace=False))
+    steps = pool[pick]
+    weights = np.asarray(bg.weights if bg.weights is not None else np.ones(len(bg.states)))
+    std = data.x.std(axis=0)
+
+    q = fm.mlp(data.qnet.linears())
+    forest_order = fm.order_by(forest.importance_all)
+    table = data.ds.steps
+    rows: dict[str, list[Any]] = {
+        k: []
+        for k in (
+            "drive",
+            "step",
+            "action",
+            *(f"{kind}_aopc_{o}" for kind in ("deletion", "insertion") for o in fm.ORDERS),
+            "aim",
+            "aum",
+            "pgi",
+            "pgu",
+        )
+    }
+    sums = {o: {"deletion": np.zeros(m + 1), "insertion": np.zeros(m + 1)} for o in fm.ORDERS}
+    drives, step_ids = table.column("drive"), table.column("step")
+    for start in range(0, len(steps), FAITH_BLOCK):
+        idx = steps[start : start + FAITH_BLOCK]
+        acts = [int(np.argmax(data.q[s])) for s in idx]
+        phis = np.stack([shap.values[r, a] for r, a in zip(pick[start:], acts, strict=False)])
+        orders = [
+            {
+                "shap": fm.order_by(np.abs(phi)),
+                "random": [rng.permutation(m) for _ in range(fc.random_orders)],
+                "forest": forest_order,
+            }
+            for phi in phis
+        ]
+        results = fm.block_faithfulness(
+            q, data.x[idx], phis, acts, orders, bg.states, weights, std, fc, rng
+        )
+        for step, a, r in zip(idx, acts, results, strict=True):
+            rows["drive"].append(drives[int(step)].as_py())
+            rows["step"].append(int(step_ids[int(step)].as_py()))
+            rows["action"].append(data.actions[a])
+            for o in fm.ORDERS:
+                for kind in ("deletion", "insertion"):
+                    rows[f"{kind}_aopc_{o}"].append(r.aopc(kind, o))
+                sums[o]["deletion"] += r.deletion[o][0] - r.deletion[o]
+                sums[o]["insertion"] += r.insertion[o] - r.insertion[o][0]
+            for k, v in (("aim", r.aim), ("aum", r.aum), ("pgi", r.pgi), ("pgu", r.pgu)):
+                rows[k].append(v)
+        run.report("faithfulness", min(start + FAITH_BLOCK, len(steps)), len(steps))
+    n = len(steps)
+    art.write_parquet(pa.table(rows), run.folder / art.FAITHFULNESS)
+    curves = {
+        o: {kind: (sums[o][kind] / max(n, 1)).tolist() for kind in ("deletion", "insertion")}
+        for o in fm.ORDERS
+    }
+    summary = {
+        "steps_evaluated": n,
+        "steps_total": n_all,
+        "sampled": n < n_all,
+        "selection": "every step"
+        if n == n_all
+        else f"a seeded sample of {n} steps (seed {cfg.seed}) of the {n_all}",
+        "settings": asdict(fc) | {"k": max(0, min(fc.top_k, m // 2)), "step_cap": cap},
+        "value_function": "v_a(S) = sum_b w_b Q_a(x_S, z_b) over the SHAP background "
+        f"({len(bg.states)} rows), as for the SHAP values",
+        "action": "the DQN's argmax action at each step",
+        "forest_order": [data.features[j] for j in forest_order],
+        "means": {
+            k: fm.mean_se(np.asarray(v, dtype=np.float64))
+            for k, v in rows.items()
+            if k not in ("drive", "step", "action")
+        },
+        "curves": curves,
+        "how_to_read": fm.HOW_TO_READ,
+    }
+    art.write_json(summary, run.folder / art.FAITHFULNESS_SUMMARY)
+    section = {"faithfulness": {k: v for k, v in summary.items() if k != "curves"}}
+    return Faithfulness(curves, n, n_all, section)

@@ -1,0 +1,123 @@
+"""Stage 1, ingest: the recorded drives, their names, and the attached model, checked to
+reproduce the recorded Q-values. Its section names the inputs and the scenario (features,
+units, ranges, groups, actions) that every later stage and the service read as data."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from analyzer import artefacts as art
+from analyzer.ingest import Dataset, load
+from analyzer.pipeline.stage import Run, stage
+from recorder.qnet import QNetwork, load_qnet
+
+MAX_Q_DRIFT = 1e-4
+"""The attached model must reproduce every recorded Q-value to this (float32 rounding)."""
+
+
+@dataclass(frozen=True)
+class Ingested:
+    """The recorded steps, their scenario, and the attached model that explains them."""
+
+    ds: Dataset
+    model_path: Path
+    """The model, copied into the analysis folder."""
+    qnet: QNetwork
+    x: np.ndarray
+    """``(n, M)`` float64: the recorded states."""
+    q: np.ndarray
+    """``(n, A)`` float64: the model's Q-values of them."""
+    q_drift: float
+    """The largest ``|Q - recorded Q|``."""
+    example_state: dict[str, float]
+    """The state Fig. 6 follows and the service's examples show (:func:`example_state`)."""
+    section: dict[str, Any]
+
+    @property
+    def features(self) -> tuple[str, ...]:
+        return self.ds.features
+
+    @property
+    def actions(self) -> tuple[str, ...]:
+        return self.ds.actions
+
+
+@stage("ingest")
+def run(run: Run) -> Ingested:
+    """Load the drives (:func:`analyzer.ingest.load`) and check that the attached model,
+    loaded with the recording's sizes, reproduces the recorded Q-values."""
+    cfg = run.cfg
+    ds = load(cfg.inputs, workers=cfg.workers, file_map=run.ray.file_map if run.ray else None)
+    run.warnings.extend(ds.warnings)
+    model_path = run.folder / art.MODEL
+    model_path.write_bytes(ds.model)
+    model = load_qnet(
+        model_path,
+        inputs=len(ds.features),
+        outputs=len(ds.actions),
+        against=f"the recording ({ds.spec.env_id})",
+    )
+    if model.sha256 != ds.model_sha256:
+        raise ValueError("the attached model's sha256 does not match the recording")
+    x = ds.states()
+    q = model.qnet.q_values(x.astype(np.float32)).astype(np.float64)
+    drift = float(np.max(np.abs(q - ds.q_values())))
+    if drift > MAX_Q_DRIFT:
+        raise ValueError(
+            f"the attached model does not reproduce the recorded Q-values (max "
+            f"difference {drift:.2e}); the recording or the model is damaged"
+        )
+    example = example_state(ds, x, cfg.instance)
+    return Ingested(ds, model_path, model.qnet, x, q, drift, example, _section(ds, x, example))
+
+
+def _section(ds: Dataset, x: np.ndarray, example: dict[str, float]) -> dict[str, Any]:
+    spec = ds.spec
+    return {
+        "inputs": [
+            {
+                "path": str(s.path),
+                "sha256": s.sha256,
+                "steps": s.steps,
+                "drives": s.drives,
+                "status": s.status,
+                "recovered": s.recovered,
+            }
+            for s in ds.sources
+        ],
+        "model_sha256": ds.model_sha256,
+        "env_id": spec.env_id,
+        "env_config": ds.env_config,
+        "observation": spec.observation,
+        "step_seconds": spec.dt,
+        "features": list(ds.features),
+        "feature_specs": [f.to_dict() for f in spec.features],
+        "groups": spec.groups,
+        "actions": list(ds.actions),
+        "reward_terms": list(spec.reward_terms),
+        "steps": len(x),
+        "drives": len(np.unique(ds.steps.column("drive").to_numpy(zero_copy_only=False))),
+        "example_drive": str(ds.steps.column("drive")[0].as_py()) if len(x) else None,
+        "example_state": example,
+    }
+
+
+def example_state(ds: Dataset, x: np.ndarray, instance: Any) -> dict[str, float]:
+    """The state Fig. 6 follows and the service's examples show: ``instance`` (the
+    paper's, :data:`analyzer.pipeline.config.PAPER_INSTANCE`) if the analysis has every
+    feature it names, each within its range, with the other features at their median
+    recorded value; else the median recorded state."""
+    median = {f: float(v) for f, v in zip(ds.features, np.median(x, axis=0), strict=True)}
+    ranges = {f.name: (f.low, f.high) for f in ds.spec.features}
+
+    def fits(f: str, v: float) -> bool:
+        lo, hi = ranges.get(f, (None, None))
+        return f in median and (lo is None or lo <= v) and (hi is None or v <= hi)
+
+    if instance and all(fits(f, float(v)) for f, v in instance.items()):
+        return {**median, **{f: float(v) for f, v in instance.items()}}
+    return median
