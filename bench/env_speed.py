@@ -13,8 +13,25 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
+from common.figures import Figures, Row, div
+
 GOALS: dict[str, dict[str, str | float]] = {}
 """No goal: it gives the env's own speed. Empty, so that every bench's JSON has its goals."""
+
+
+def rows(f: Figures) -> list[Row]:
+    """This script's rows in bench/report.py, from its JSON alone (old runs re-render)."""
+    one, two = f.get("steps_per_s_1"), f.get("steps_per_s_2")
+    ratio = f.get("ratio_2_vs_1")
+    return [
+        Row(
+            "env steps/s, 2 workers vs 1",
+            two,
+            one,
+            ratio if ratio is not None else div(two, one),
+            unit="steps/s",
+        )
+    ]
 
 
 def _worker(args: tuple[int, int]) -> int:

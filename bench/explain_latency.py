@@ -18,18 +18,19 @@ import argparse
 import http.client
 import json
 import os
-import socket
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+from common.figures import Figures, Row, div
+from common.procs import shapdrive_exe
+from common.servers import HOST, free_port, wait_ready
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "data" / "models"
-BIN = Path(sys.executable).parent
+STARTUP_TIMEOUT = 120.0  # seconds for a service to answer GET /healthz
 GOALS: dict[str, dict[str, str | float]] = {
     "quickstart_p99_ms": {
         "op": "<=",
@@ -41,10 +42,26 @@ GOALS: dict[str, dict[str, str | float]] = {
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+def rows(f: Figures) -> list[Row]:
+    """This script's rows in bench/report.py, from its JSON alone (old runs re-render)."""
+    return [
+        Row(
+            "/explain p99 at 1 connection, 25-feature quickstart network vs the paper's "
+            "exact 5-feature network (ratio = theirs / paper's)",
+            f.get("quickstart_p99_ms"),
+            f.get("paper_p99_ms"),
+            f.get("quickstart_vs_paper_p99"),
+            f.goal("quickstart_p99_ms"),
+            unit="ms",
+        ),
+        Row(
+            "/explain p50 at 1 connection, quickstart vs paper",
+            f.get("quickstart_p50_ms"),
+            f.get("paper_p50_ms"),
+            div(f.get("quickstart_p50_ms"), f.get("paper_p50_ms")),
+            unit="ms",
+        ),
+    ]
 
 
 def make_analysis(model: Path, env: str | None, out: Path, drives: int) -> Path:
@@ -87,21 +104,16 @@ def bodies(analysis: Path, n: int, seed: int = 0) -> list[bytes]:
 
 def latency(analysis: Path, requests: int) -> dict:
     port = free_port()
-    proc = subprocess.Popen(
-        [str(BIN / "shapdrive"), "serve", "--analysis", str(analysis), "--port", str(port)],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    log = analysis.parent / "serve.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(
+            [shapdrive_exe(), "serve", "--analysis", str(analysis), "--port", str(port)],
+            stdout=out,
+            stderr=subprocess.STDOUT,
+        )
     try:
-        conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
-        for _ in range(600):
-            try:
-                conn.request("GET", "/healthz")
-                if conn.getresponse().read() and True:
-                    break
-            except OSError:
-                conn.close()
-                time.sleep(0.1)
+        wait_ready(proc, port, STARTUP_TIMEOUT, log)
+        conn = http.client.HTTPConnection(HOST, port, timeout=60)
         payloads = bodies(analysis, requests + 20)
         headers = {"content-type": "application/json"}
         times = []

@@ -1,7 +1,8 @@
 """Train the DQN most highway-env users have: highway-env's quickstart recipe on
 ``highway-fast-v0`` with plain stable-baselines3 (no shapdrive), and save it as a plain
 SB3 zip. ``make quickstart`` writes the shipped ``data/models/dqn_highway_fast.zip``;
-the benches and the README's "Your own model" section use it.
+the benches and the README's "Your own model" section use it, and the benches take
+states of its drives from :func:`quickstart_states`.
 
 The recipe: ``DQN("MlpPolicy", env, policy_kwargs=dict(net_arch=[256, 256]),
 learning_rate=5e-4, buffer_size=15000, learning_starts=200, batch_size=32, gamma=0.8,
@@ -12,8 +13,13 @@ default config (Kinematics: 5 rows x [presence, x, y, vx, vy], 5 actions). Seede
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "data" / "models" / "dqn_highway_fast.zip"
@@ -51,6 +57,36 @@ def train(out: Path, timesteps: int, seed: int) -> Path:
     tmp.replace(out)
     print(f"trained {timesteps} steps in {time.perf_counter() - t0:.0f} s -> {out}")
     return out
+
+
+def quickstart_states(n: int, seed: int = 0) -> tuple[Path, np.ndarray, str]:
+    """The quickstart model and ``n`` flattened observations of its own drives; without
+    the shipped model, one trained here for 600 steps (the note says which)."""
+    import gymnasium as gym
+    import highway_env  # noqa: F401
+    import numpy as np
+
+    from recorder.policies import DQNPolicy
+
+    model, note = OUT, "shipped"
+    if not model.is_file():
+        model = train(Path(tempfile.mkdtemp()) / "quickstart.zip", 600, seed)
+        note = "missing: trained here for 600 steps"
+    policy = DQNPolicy(model)
+    env = gym.make("highway-fast-v0")
+    states = []
+    episode = 0
+    while len(states) < n:
+        obs, _ = env.reset(seed=seed + episode)
+        episode += 1
+        done = False
+        while not done and len(states) < n:
+            flat = np.asarray(obs, dtype=np.float32).reshape(-1)
+            states.append(flat)
+            action, _ = policy.act(flat)
+            obs, _, term, trunc, _ = env.step(action)
+            done = term or trunc
+    return model, np.asarray(states, dtype=np.float64), note
 
 
 def main() -> None:

@@ -18,6 +18,9 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
+
+from common.figures import Figures, Row, num
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "data" / "models" / "dqn_paper.zip"
@@ -36,6 +39,49 @@ GOALS: dict[str, dict[str, str | float]] = {
     },
 }
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
+
+
+def rows(f: Figures) -> list[Row]:
+    """This script's rows in bench/report.py, from its JSON alone (old runs re-render)."""
+    bare, r1, r2 = (
+        f.get("bare_steps_per_s"),
+        f.get("recorded_steps_per_s_1"),
+        f.get("recorded_steps_per_s_2"),
+    )
+    return [
+        Row(
+            "recorded vs bare stepping, same policy (wall time)",
+            r1,
+            bare,
+            f.get("ratio_recorded_vs_bare"),
+            f.goal("ratio_recorded_vs_bare"),
+            unit="steps/s",
+        ),
+        Row(
+            "recorded vs bare stepping (CPU time of the process; steal does not touch it)",
+            None,
+            baseline_label="bare stepping, CPU time",
+            ratio=f.get("ratio_recorded_vs_bare_cpu"),
+            measured_text="recorded, CPU time",
+        ),
+        Row(
+            "recording, 2 workers vs 1",
+            r2,
+            r1,
+            f.get("ratio_2_workers_vs_1"),
+            f.goal("ratio_2_workers_vs_1"),
+            unit="steps/s",
+        ),
+    ]
+
+
+def notes(d: dict[str, Any]) -> list[str]:
+    """A line under the table: how the figures were taken, and the file they made."""
+    return [
+        f"Best of {num(d.get('rounds'))} alternating rounds of {num(d.get('steps'))} steps; "
+        f"pool start-up {num(d.get('pool_startup_s'))} s (not timed); "
+        f"{num(d.get('bytes_per_step'))} bytes/step on disk."
+    ]
 
 
 def bare(drives: int, seed: int) -> tuple[int, float]:

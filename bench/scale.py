@@ -33,6 +33,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from common.figures import Figures, Row, num
+from common.procs import shapdrive_exe
+
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
 FILE_STEPS = 65_536
@@ -65,6 +68,54 @@ GOALS: dict[str, dict[str, str | float]] = {
     },
 }
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
+
+
+def rows(f: Figures) -> list[Row]:
+    """This script's rows in bench/report.py, from its JSON alone (old runs re-render)."""
+    local_10k = f.get("runs", "local_10000") or {}
+    local_100k = f.get("runs", "local_100000") or {}
+    ray_100k = f.get("runs", "ray_100000") or {}
+    return [
+        Row(
+            "analyze 1M recorded steps (replicated drives), local executor, 2 cores; "
+            "baseline: 10k steps",
+            f.get("analyze_1m_s"),
+            local_10k.get("seconds"),
+            goal=f.goal("analyze_1m_s"),
+            unit="s",
+        ),
+        Row(
+            "seconds a step at 1M vs at 10k",
+            f.get("per_step_1m_vs_10k"),
+            goal=f.goal("per_step_1m_vs_10k"),
+            baseline_label="10k steps, same run",
+        ),
+        Row(
+            "peak RSS of analyze and its children, largest of the local runs",
+            f.get("peak_rss_gb"),
+            goal=f.goal("peak_rss_gb"),
+            unit="GB",
+        ),
+        Row(
+            "Ray executor on this one node vs the local executor, 100k steps "
+            "(ratio = local s / Ray s: throughput)",
+            ray_100k.get("seconds"),
+            local_100k.get("seconds"),
+            f.get("ray_vs_local"),
+            f.goal("ray_vs_local"),
+            unit="s",
+        ),
+    ]
+
+
+def notes(d: dict[str, Any]) -> list[str]:
+    """Lines under the table: where the inputs come from, and the projection to N nodes."""
+    out = [f"Inputs: {d.get('inputs')}."]
+    proj = d.get("projection") or {}
+    if proj:
+        by = ", ".join(f"{k} nodes {v} s" for k, v in proj["seconds_by_nodes"].items())
+        out.append(f"{proj['label'].capitalize()}, for {num(proj['steps'])} steps: {by}.")
+    return out
 
 
 def replicate(source: Path, steps: int, out: Path) -> dict[str, Any]:
@@ -181,7 +232,7 @@ def _tree_rss(pid: int) -> int:
 def run_analyze(inputs: Path, out: Path, executor: str) -> dict[str, Any]:
     """``shapdrive analyze`` in a child process; wall time, peak tree RSS, its timings."""
     cmd = [
-        str(Path(sys.executable).with_name("shapdrive")),
+        shapdrive_exe(),
         "analyze",
         str(inputs),
         "--out",

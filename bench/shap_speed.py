@@ -36,12 +36,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+from common.figures import Figures, Row, div, num
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "data" / "models" / "dqn_paper.zip"
@@ -88,6 +91,135 @@ GOALS: dict[str, dict[str, str | float]] = {
     },
 }
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
+
+
+def rows(f: Figures) -> list[Row]:
+    """This script's rows in bench/report.py, from its JSON alone (old runs re-render)."""
+    ours, one = f.get("ours_us_per_state"), f.get("ours_1_thread_us_per_state")
+    multi_n, multi = f.data.get("threads"), ours  # older scripts: ours ran on `threads`
+    for key, value in f.data.items():  # newer: ours_<n>_threads_us_per_state, and ours the best
+        m = re.fullmatch(r"ours_(\d+)_threads_us_per_state", key)
+        if m and int(m.group(1)) > 1:
+            multi_n, multi = int(m.group(1)), value
+    kern, exact = f.get("kernel_us_per_state"), f.get("exact_us_per_state")
+    rec = f.get("recorded_us_per_state")
+    states, bg, threads = f.get("states"), f.get("background"), f.get("threads")
+    saved = f.get("recorded_evaluations_saved")
+    ingest, ingest1 = f.get("ingest_steps_per_s"), f.get("ingest_steps_per_s_1_thread")
+    truth = "float64 enumeration (same run)"
+    setup = f"{num(states)} states, background {num(bg)}, ours on {num(threads)} threads"
+    return (
+        [
+            Row(
+                f"ours vs shap.KernelExplainer, all features varying ({setup}; "
+                "ratio = their time / ours)",
+                ours,
+                kern,
+                f.get("ratio_vs_kernel"),
+                f.goal("ratio_vs_kernel"),
+                unit="µs/state",
+            ),
+            Row(
+                "ours vs shap.explainers.Exact (ratio = their time / ours)",
+                ours,
+                exact,
+                f.get("ratio_vs_exact"),
+                f.goal("ratio_vs_exact"),
+                unit="µs/state",
+            ),
+            Row(
+                f"ours, {num(multi_n)} threads vs 1 thread "
+                f"(ratio = 1-thread time / {num(multi_n)}-thread time)",
+                multi,
+                one,
+                div(one, multi),
+                unit="µs/state",
+            ),
+            Row(
+                "max abs error, ours",
+                f.get("max_err_ours"),
+                baseline_label=truth,
+                goal=f.goal("max_err"),
+            ),
+            Row(
+                "max abs error, shap.KernelExplainer", f.get("max_err_kernel"), baseline_label=truth
+            ),
+            Row(
+                "max abs error, shap.explainers.Exact", f.get("max_err_exact"), baseline_label=truth
+            ),
+            Row(
+                "ours on recorded states (dummy features) vs all varying (ratio = speed-up)",
+                rec,
+                ours,
+                f.get("recorded_dummy_speedup"),
+                unit="µs/state",
+            ),
+            Row(
+                "network evaluations saved on recorded states",
+                saved,
+                baseline_label="every coalition evaluated",
+                measured_text=None if saved is None else f"{saved:.1%}",
+            ),
+            Row(
+                f"MCAP ingest of {num(f.get('ingest_steps'))} steps, parallel vs 1 thread",
+                ingest,
+                ingest1,
+                div(ingest, ingest1),
+                f.goal("ingest_steps_per_s"),
+                unit="steps/s",
+            ),
+        ]
+        + (
+            [
+                Row(
+                    "MCAP ingest with the scene (ratio = vs without it)",
+                    scene,
+                    ingest,
+                    div(scene, ingest),
+                    unit="steps/s",
+                )
+            ]
+            if (scene := f.data.get("ingest_with_scene_steps_per_s")) is not None
+            else []
+        )
+        + [
+            Row(
+                "25 features (quickstart network): ours vs shap.PermutationExplainer to the same "
+                f"largest error ({num(f.get('target_max_err'))}; ratio = their time / ours)",
+                f.get("sampled_ms_per_state"),
+                f.get("permutation_ms_per_state"),
+                f.get("sampled_ratio_vs_permutation"),
+                f.goal("sampled_ratio_vs_permutation"),
+                unit="ms/state",
+            ),
+            Row(
+                "25 features: exact values of the 5 Kinematics rows as groups",
+                f.get("groups_ms_per_state"),
+                baseline_label="2^5 coalitions x background",
+                goal=f.goal("groups_ms_per_state"),
+                unit="ms/state",
+            ),
+        ]
+        + (  # informational, and absent from runs before issue 21
+            [
+                Row(
+                    "25 features: the sampled row with a fixed-order GEMM (the same bits on "
+                    "any CPU) vs OpenBLAS (ratio = its time / OpenBLAS's)",
+                    None,
+                    ratio=fixed,
+                    baseline_label="OpenBLAS, 1 thread a worker",
+                    measured_text="fixed-order GEMM",
+                )
+            ]
+            if (fixed := f.data.get("fixed_order_sampled_ratio")) is not None
+            else []
+        )
+    )
+
+
+def notes(d: dict[str, Any]) -> list[str]:
+    """A line under the table: the size of the file the ingest figures read."""
+    return [f"Ingested file: {d['file_mb']} MB."] if "file_mb" in d else []
 
 
 def timed(fn, repeat: int = 1):
@@ -217,46 +349,10 @@ def ingest_figures(steps: int, workers: int) -> dict:
     }
 
 
-QUICKSTART = ROOT / "data" / "models" / "dqn_highway_fast.zip"
-
-
-def quickstart_states(n: int, seed: int = 0) -> tuple[Path, np.ndarray, str]:
-    """The quickstart model and ``n`` flattened observations of its own drives."""
-    import gymnasium as gym
-    import highway_env  # noqa: F401
-
-    from recorder.policies import DQNPolicy
-
-    model, note = QUICKSTART, "shipped"
-    if not model.is_file():
-        import importlib.util
-
-        spec = importlib.util.spec_from_file_location("qs", ROOT / "bench" / "quickstart_model.py")
-        mod = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(mod)  # type: ignore[union-attr]
-        model = Path(tempfile.mkdtemp()) / "quickstart.zip"
-        mod.train(model, 600, seed)
-        note = "missing: trained here for 600 steps"
-    policy = DQNPolicy(model)
-    env = gym.make("highway-fast-v0")
-    states = []
-    episode = 0
-    while len(states) < n:
-        obs, _ = env.reset(seed=seed + episode)
-        episode += 1
-        done = False
-        while not done and len(states) < n:
-            flat = np.asarray(obs, dtype=np.float32).reshape(-1)
-            states.append(flat)
-            action, _ = policy.act(flat)
-            obs, _, term, trunc, _ = env.step(action)
-            done = term or trunc
-    return model, np.asarray(states, dtype=np.float64), note
-
-
 def beyond_figures(n_states: int, n_bg: int, target: float) -> dict:
     """Sampled values against shap's PermutationExplainer, and exact group values."""
     import shap
+    from quickstart_model import quickstart_states  # bench/, this script's folder
 
     from analyzer.sampling import PermutationSampler
     from analyzer.shapley import MLPShapley

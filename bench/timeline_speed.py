@@ -10,9 +10,11 @@ import os
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
+from common.figures import Figures, Row, num
 
 from analyzer.artefacts import q_column as q_field
 from analyzer.artefacts import shap_column
@@ -27,6 +29,26 @@ GOALS: dict[str, dict[str, str | float]] = {
     },
 }
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
+
+
+def rows(f: Figures) -> list[Row]:
+    """This script's rows in bench/report.py, from its JSON alone (old runs re-render)."""
+    return [
+        Row(
+            f"Rerun timeline of {num(f.get('steps'))} steps with send_columns vs per-step "
+            "rec.log (scaled; ratio = speed-up)",
+            f.get("seconds"),
+            f.get("per_step_seconds_scaled"),
+            f.get("ratio_vs_per_step"),
+            f.goal("seconds"),
+            unit="s",
+        )
+    ]
+
+
+def notes(d: dict[str, Any]) -> list[str]:
+    """A line under the table: the timeline's size."""
+    return [f"File size: {d['bytes'] / 1e6:.1f} MB."] if "bytes" in d else []
 
 
 def synthetic(n: int, seed: int = 0) -> tuple[pa.Table, pa.Table]:

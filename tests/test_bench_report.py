@@ -44,6 +44,11 @@ def load(name: str) -> ModuleType:
     return module
 
 
+if str(BENCH) not in sys.path:  # as for a script run from bench/: its helpers are `common`
+    sys.path.append(str(BENCH))
+
+from common.figures import Goal  # noqa: E402
+
 report = load("report")
 SCRIPTS = report.discover()
 
@@ -129,7 +134,7 @@ def test_benchmarks_md_has_every_script() -> None:
 @pytest.mark.parametrize("name", SCRIPTS)
 def test_goals_have_the_documented_shape(name: str) -> None:
     for key, g in goals_of(name).items():
-        assert report.Goal.parse(g) is not None, (name, key, g)
+        assert Goal.parse(g) is not None, (name, key, g)
         assert set(g) == {"op", "value", "on", "what"}, (name, key)
         assert isinstance(g["what"], str) and g["what"].strip(), (name, key)
         assert "\n" not in g["what"], (name, key)
