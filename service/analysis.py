@@ -29,7 +29,8 @@ from analyzer.artefacts import (
     shap_se_column,
 )
 from analyzer.explainer import Explainer
-from analyzer.forest import rule_text
+from analyzer.forest import rule_text, warm_up
+from analyzer.forest.counterfactuals import counterfactuals
 from infra.ids import validate_id
 from recorder.qnet import load_qnet
 
@@ -98,7 +99,7 @@ class Analysis:
         self.qnet = model.qnet
         self.forest = self.store.read_forest()
         self.viper = self.store.read_viper()
-        self.forest.warm_up()
+        warm_up(self.forest)  # the kernels compiled, the forest's sweep index built
         self.shap_method = str(m.raw["shap"]["method"])
         self.groups: dict[str, list[str]] = dict(m.raw["shap"].get("groups") or {})
         self.selected = m.selected
@@ -294,8 +295,8 @@ class Analysis:
         out: dict[str, Any] = {}
         n = len(self.actions)
         targets = [pos[a] for a in range(n) if a != current and a in pos]
-        found = self.forest.counterfactuals(
-            xs, targets, features=self.selected, bounds=self._bounds
+        found = counterfactuals(
+            self.forest, xs, targets, features=self.selected, bounds=self._bounds
         )
         for a in range(n):
             if a == current:

@@ -4,6 +4,7 @@ code (its names), and the service does not import highway-env."""
 from __future__ import annotations
 
 import ast
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 
 import pytest
@@ -57,3 +58,106 @@ def test_the_analysis_folder_is_read_through_one_module() -> None:
             text = path.read_text()
             offenders += [f"{path.relative_to(ROOT)}: {n}" for n in names if n in text]
     assert not offenders
+
+
+# -- import circles ------------------------------------------------------------------------
+
+
+def module_name(path: Path, root: Path = ROOT) -> str:
+    """``analyzer/forest/flat.py`` -> ``analyzer.forest.flat``; a package's ``__init__.py``
+    is the package."""
+    parts = path.resolve().relative_to(root).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def import_graph(paths: Iterable[Path], root: Path = ROOT) -> dict[str, set[str]]:
+    """Which of the modules at ``paths`` each one imports, wherever in its body the import
+    sits: at the top, in a function, under ``if TYPE_CHECKING``, all alike.
+
+    ``from p import x`` is an edge to ``p.x`` when that is one of the modules, else to
+    ``p``; ``import p.q`` to the longest of ``p.q``, ``p`` that is one. Relative imports
+    are resolved. A parent package run before its submodules is not an edge: a module's
+    own package always is, and that is no circle unless the package imports it back
+    through another module, which the package's own edges show.
+    """
+    paths = list(paths)
+    names = {module_name(p, root): p for p in paths}
+    graph: dict[str, set[str]] = {}
+    for name, path in names.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        out: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:
+                    up = package.split(".")[: len(package.split(".")) - node.level + 1]
+                    base = ".".join([*up, *([base] if base else [])])
+                targets = [
+                    f"{base}.{a.name}" if f"{base}.{a.name}" in names else base for a in node.names
+                ]
+            else:
+                continue
+            for t in targets:
+                while t and t not in names:
+                    t = t.rpartition(".")[0]
+                if t and t != name:
+                    out.add(t)
+        graph[name] = out
+    return graph
+
+
+def find_cycle(graph: Mapping[str, Iterable[str]]) -> list[str] | None:
+    """One import circle of ``graph`` as ``[a, b, ..., a]``, or None if it is acyclic."""
+    done: set[str] = set()
+    path: list[str] = []
+    on_path: set[str] = set()
+
+    def visit(node: str) -> list[str] | None:
+        path.append(node)
+        on_path.add(node)
+        for nxt in sorted(graph.get(node, ())):
+            if nxt in on_path:
+                return [*path[path.index(nxt) :], nxt]
+            if nxt not in done and (found := visit(nxt)) is not None:
+                return found
+        path.pop()
+        on_path.discard(node)
+        done.add(node)
+        return None
+
+    for start in sorted(graph):
+        if start not in done and (found := visit(start)) is not None:
+            return found
+    return None
+
+
+def test_import_graph_sees_a_circle_through_a_function(tmp_path: Path) -> None:
+    """The helper itself: a circle closed by an import inside a function is one."""
+    pkg = tmp_path / "pkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "a.py").write_text("from pkg.b import g\n\n\ndef f():\n    return g()\n")
+    (pkg / "b.py").write_text("def g():\n    from . import a\n\n    return a\n")
+    (pkg / "c.py").write_text("import pkg.a\nfrom pkg import b\n")
+    graph = import_graph(sorted(pkg.glob("*.py")), root=tmp_path)
+    assert graph == {
+        "pkg": set(),
+        "pkg.a": {"pkg.b"},
+        "pkg.b": {"pkg.a"},
+        "pkg.c": {"pkg.a", "pkg.b"},
+    }
+    assert find_cycle(graph) == ["pkg.a", "pkg.b", "pkg.a"]
+    (pkg / "b.py").write_text("def g():\n    return 1\n")
+    assert find_cycle(import_graph(sorted(pkg.glob("*.py")), root=tmp_path)) is None
+
+
+def test_the_forest_has_no_import_circle() -> None:
+    """The forest's modules import one way: shared arrays and kernels at the bottom, the
+    counterfactual search (functions over a ``FlatForest``) at the top."""
+    graph = import_graph(sorted((ROOT / "analyzer" / "forest").glob("*.py")))
+    forest = "analyzer.forest"
+    assert {f"{forest}.arrays", f"{forest}.persist"} <= graph[f"{forest}.flat"]
+    assert f"{forest}.flat" in graph[f"{forest}.counterfactuals"]
+    assert find_cycle(graph) is None, f"an import circle: {' -> '.join(find_cycle(graph) or [])}"

@@ -17,11 +17,19 @@ Exactness, replicated from ``sklearn/tree/_tree.pyx`` (``Tree._apply_dense``) an
 
 Nothing here unpickles: a ``FlatForest`` persists as a plain ``.npz`` and the estimator
 itself through ``skops.io`` behind an allow-list of types.
+
+The modules import one way (tested: no circle): ``arrays`` (names, kinds, ``LEAF``) and
+``kernels`` at the bottom, then ``persist``, then ``flat`` (the forest), then
+``counterfactuals``, functions over a forest: ``counterfactual(ff, x, target)`` and
+``counterfactuals(ff, x)``. Import those from their module; re-exported here, the second
+would hide the module of the same name.
 """
 
-from analyzer.forest.counterfactuals import Counterfactual
-from analyzer.forest.flat import LEAF, NPZ_FORMAT, FlatForest, RuleStep, rule_text, warm_up
+from analyzer.forest.arrays import LEAF
+from analyzer.forest.counterfactuals import Counterfactual, warm_up
+from analyzer.forest.flat import FlatForest, RuleStep, rule_text
 from analyzer.forest.persist import (
+    NPZ_FORMAT,
     SKOPS_ALLOWED_TYPES,
     load_skops,
     load_tree_skops,

@@ -1,14 +1,15 @@
 """A fitted forest as flat arrays: validation, traversal, rules (Fig. 6).
 
-The arrays are those of ``sklearn.tree._tree.Tree``, concatenated over the trees; the
-kernels that walk them are in :mod:`analyzer.forest.kernels`, the counterfactual search
-in :mod:`analyzer.forest.counterfactuals`, the files in :mod:`analyzer.forest.persist`.
+The arrays are those of ``sklearn.tree._tree.Tree``, concatenated over the trees (their
+names and kinds in :mod:`analyzer.forest.arrays`); the kernels that walk them are in
+:mod:`analyzer.forest.kernels`, the files in :mod:`analyzer.forest.persist`. The
+counterfactual search (:mod:`analyzer.forest.counterfactuals`) is functions over a
+``FlatForest``: it uses this module, and this module does not know it.
 """
 
 from __future__ import annotations
 
 import itertools
-import logging
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -17,29 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from analyzer.forest.counterfactuals import CounterfactualSearch
-from analyzer.forest.kernels import (
-    _proba_many,
-    _proba_one,
-    _reachable_splits,
-    _sweep_counterfactuals,
-    goes_left,
-)
-
-log = logging.getLogger(__name__)
-
-LEAF = -1
-"""Child index of a leaf (scikit-learn's ``TREE_LEAF``)."""
-
-NPZ_FORMAT = 1
-"""Version of the ``save_npz`` layout; bumped when the keys change."""
+from analyzer.forest import persist
+from analyzer.forest.arrays import FLOAT_KEYS, INDEX_KEYS, LEAF, check_kind, frozen
+from analyzer.forest.kernels import _proba_many, _proba_one, goes_left
 
 _ROW_SUM_TOL = 1e-9
 """Rows of ``tree_.value`` whose sum is within this of 1 are taken as they are."""
-
-_INDEX_KEYS = ("children_left", "children_right", "feature", "missing_go_to_left", "roots")
-_FLOAT_KEYS = ("threshold", "value")
-_NAME_KEYS = ("feature_names", "class_names")
 
 
 @dataclass(frozen=True)
@@ -65,27 +49,13 @@ def rule_text(action: str, steps: Sequence[RuleStep]) -> str:
     return f"{action} because {joined}"
 
 
-def _frozen(a: Any, dtype: type) -> np.ndarray:
-    """A C-contiguous read-only copy: the forest cannot change under a running kernel."""
-    out = np.array(a, dtype=dtype, order="C", copy=True)
-    out.flags.writeable = False
-    return out
-
-
-def _check_kind(name: str, a: Any, kinds: str) -> None:
-    """Refuse arrays of the wrong kind before a cast hides it (floats as indices, ...)."""
-    if not isinstance(a, np.ndarray) or a.dtype.kind not in kinds:
-        got = a.dtype if isinstance(a, np.ndarray) else type(a).__name__
-        raise ValueError(f"{name} must be a numpy array of kind {kinds!r}, got {got}")
-
-
 @dataclass(frozen=True, eq=False)
-class FlatForest(CounterfactualSearch):
+class FlatForest:
     """All trees of a fitted forest, concatenated: node ``i`` of tree ``k`` is ``roots[k] + i``.
 
     Children are global node indices (-1 for leaves); leaves have ``feature == -2`` as in
     scikit-learn. ``value[i]`` is node ``i``'s class distribution (sums to 1). Class
-    *indices* (what ``predict`` returns, what ``counterfactual`` targets) index
+    *indices* (what ``predict`` returns, what a counterfactual targets) index
     ``class_names`` and ``classes``, the latter being the estimator's ``classes_`` labels.
     """
 
@@ -103,15 +73,15 @@ class FlatForest(CounterfactualSearch):
 
     def __post_init__(self) -> None:
         # The kernels do no bounds checks: every index is validated here, once.
-        for key in _INDEX_KEYS:
-            _check_kind(key, getattr(self, key), "iub")
-        for key in _FLOAT_KEYS:
-            _check_kind(key, getattr(self, key), "f")
-        for key in _INDEX_KEYS:
+        for key in INDEX_KEYS:
+            check_kind(key, getattr(self, key), "iub")
+        for key in FLOAT_KEYS:
+            check_kind(key, getattr(self, key), "f")
+        for key in INDEX_KEYS:
             dtype = np.uint8 if key == "missing_go_to_left" else np.int64
-            object.__setattr__(self, key, _frozen(getattr(self, key), dtype))
-        for key in _FLOAT_KEYS:
-            object.__setattr__(self, key, _frozen(getattr(self, key), np.float64))
+            object.__setattr__(self, key, frozen(getattr(self, key), dtype))
+        for key in FLOAT_KEYS:
+            object.__setattr__(self, key, frozen(getattr(self, key), np.float64))
         object.__setattr__(self, "feature_names", tuple(str(s) for s in self.feature_names))
         object.__setattr__(self, "class_names", tuple(str(s) for s in self.class_names))
         object.__setattr__(self, "classes", tuple(int(c) for c in self.classes))
@@ -196,8 +166,9 @@ class FlatForest(CounterfactualSearch):
 
     # -- inference -------------------------------------------------------------------------
 
-    def _tree_arrays(self) -> tuple[np.ndarray, ...]:
-        """The arrays a walk needs, in the kernels' argument order."""
+    def tree_arrays(self) -> tuple[np.ndarray, ...]:
+        """The arrays a walk needs, in the kernels' argument order (left, right, feature,
+        threshold, missing_go_to_left)."""
         return (
             self.children_left,
             self.children_right,
@@ -206,9 +177,9 @@ class FlatForest(CounterfactualSearch):
             self.missing_go_to_left,
         )
 
-    def _arrays(self) -> tuple[np.ndarray, ...]:
-        """The kernels' arguments for probabilities."""
-        return (*self._tree_arrays(), self.value, self.roots)
+    def proba_arrays(self) -> tuple[np.ndarray, ...]:
+        """The kernels' arguments for probabilities: the tree arrays, value and roots."""
+        return (*self.tree_arrays(), self.value, self.roots)
 
     def _as_float32(self, X: Any) -> np.ndarray:
         """X as scikit-learn sees it: float32, 2-D, C order, no infinities."""
@@ -231,8 +202,8 @@ class FlatForest(CounterfactualSearch):
         """
         x = self._as_float32(X)
         if x.shape[0] == 1:
-            return _proba_one(*self._arrays(), x[0])[None, :]
-        return _proba_many(*self._arrays(), x)
+            return _proba_one(*self.proba_arrays(), x[0])[None, :]
+        return _proba_many(*self.proba_arrays(), x)
 
     def predict(self, X: Any) -> np.ndarray:
         """Class indices ``(n,)``: the first maximum of ``proba``, as scikit-learn's argmax.
@@ -240,25 +211,6 @@ class FlatForest(CounterfactualSearch):
         ``np.asarray(self.classes)[predict(X)]`` equals ``rf.predict(X)``.
         """
         return np.argmax(self.proba(X), axis=1)
-
-    def warm_up(self) -> None:
-        """Run every kernel once so the first served request pays no JIT compile."""
-        row = np.zeros(self.n_features, dtype=np.float32)
-        self.proba(row)
-        self.proba(np.stack([row, row]))
-        _reachable_splits(*self._tree_arrays(), self.roots, row, 0)
-        feats = np.arange(self.n_features, dtype=np.int64)
-        ends = np.full(self.n_features, np.inf)
-        targets = np.arange(self.n_classes, dtype=np.int64)
-        _sweep_counterfactuals(
-            *self._arrays(),
-            *self._sweep_index,
-            row.astype(np.float64),
-            feats,
-            -ends,
-            ends,
-            targets,
-        )
 
     # -- rules -----------------------------------------------------------------------------
 
@@ -308,20 +260,16 @@ class FlatForest(CounterfactualSearch):
             )
         return steps
 
-    # -- counterfactuals -------------------------------------------------------------------
+    # -- files ------------------------------------------------------------------------------
 
     def save_npz(self, path: str | os.PathLike[str]) -> Path:
         """Write the arrays and names to ``path`` (:func:`analyzer.forest.persist.save_npz`)."""
-        from analyzer.forest.persist import save_npz
-
-        return save_npz(self, path)
+        return persist.save_npz(self, path)
 
     @classmethod
     def load_npz(cls, path: str | os.PathLike[str]) -> FlatForest:
         """Read what ``save_npz`` wrote; a damaged or foreign file raises ValueError."""
-        from analyzer.forest.persist import load_npz
-
-        return load_npz(path, cls)
+        return persist.load_npz(path, cls)
 
 
 def _normalised(v: np.ndarray) -> np.ndarray:
@@ -387,26 +335,3 @@ def _validate(ff: FlatForest) -> None:
         raise ValueError("class distributions must be finite and non-negative")
     if (np.abs(v.sum(axis=1) - 1.0) > 1e-6).any():
         raise ValueError("every node's class distribution must sum to 1")
-
-
-def warm_up() -> None:
-    """Compile (or load from numba's cache) the kernels on a one-split forest.
-
-    The arrays have the dtypes, layout and read-only flag every ``FlatForest`` has, so the
-    specialisation compiled here is the one real calls use.
-    """
-    stump = FlatForest(
-        children_left=np.array([1, -1, -1]),
-        children_right=np.array([2, -1, -1]),
-        feature=np.array([0, -2, -2]),
-        threshold=np.array([0.5, -2.0, -2.0]),
-        missing_go_to_left=np.array([1, 0, 0]),
-        value=np.array([[0.5, 0.5], [1.0, 0.0], [0.0, 1.0]]),
-        roots=np.array([0]),
-        feature_names=("x",),
-        class_names=("a", "b"),
-        classes=(0, 1),
-        n_trees=1,
-    )
-    stump.warm_up()
-    log.debug("forest kernels ready ")

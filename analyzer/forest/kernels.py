@@ -1,13 +1,16 @@
 """The forest's numba kernels: traversal, probabilities and the counterfactual sweep.
 
 No fastmath: the sums must round exactly as numpy's do in scikit-learn. Every kernel
-tests a split with :func:`goes_left`, scikit-learn's rule written once.
+tests a split with :func:`goes_left`, scikit-learn's rule written once; ``LEAF`` is a
+compile-time constant to numba.
 """
 
 from __future__ import annotations
 
 import numba
 import numpy as np
+
+from analyzer.forest.arrays import LEAF
 
 
 @numba.njit(cache=True, inline="always")
@@ -37,7 +40,7 @@ def _leaf(
     NaN takes :func:`goes_left`'s third branch, which saves an ``isnan`` per node.
     """
     node = root
-    while left[node] != -1:
+    while left[node] != LEAF:
         v = np.float64(row[feature[node]])
         node = left[node] if goes_left(v, threshold[node], missing_left[node]) else right[node]
     return node
@@ -115,7 +118,7 @@ def _reachable_splits(
         while top > 0:
             top -= 1
             node = stack[top]
-            if left[node] == -1:
+            if left[node] == LEAF:
                 continue
             if feature[node] == j:
                 mask[node] = True
@@ -156,10 +159,10 @@ def _sweep_runs(
 ) -> tuple[np.ndarray, ...]:
     """The forest along each feature in ``feats``: its runs and their summed distributions.
 
-    A run is a maximal range of feature ``j``'s slots (see ``FlatForest._sweep_index``)
-    on which every tree reaches the same leaf, the others at ``row32``; runs are
-    numbered across the features, ``start[f]`` being feature ``feats[f]``'s first. Returns
-    per run its smallest and largest float32 value (``first``, ``last``) and the sum of its
+    A run is a maximal range of feature ``j``'s slots (see ``counterfactuals.SweepIndex``)
+    on which every tree reaches the same leaf, the others at ``row32``; runs are numbered
+    across the features, ``start[f]`` being feature ``feats[f]``'s first. Returns per run
+    its smallest and largest float32 value (``first``, ``last``) and the sum of its
     leaves' distributions (``total``, in no particular order: not bit-exact), per feature
     the run holding ``row32`` (``own``) and a bound on ``total``'s rounding error together
     with the exact sum's and the division's (``tol``).
@@ -200,7 +203,7 @@ def _sweep_runs(
             while top > 0:
                 top -= 1
                 node, a, b = st_node[top], st_lo[top], st_hi[top]
-                while left[node] != -1:
+                while left[node] != LEAF:
                     fj = feature[node]
                     lc, rc = left[node], right[node]
                     if fj == j:
@@ -345,7 +348,7 @@ def _sweep_counterfactuals(
     none). Returns the predicted class (-1 if the cast overflows), and per target the
     position in ``feats`` of the feature to move (-1 when no single-feature change works,
     or the target is the predicted class), its new value, and whether a lower value might
-    have the same rounded ``|delta|`` (see ``FlatForest._lowest_tied``).
+    have the same rounded ``|delta|`` (see ``counterfactuals._lowest_tied``).
 
     Candidates come, per feature and side of the row, in order of ``|delta|``; the
     streams are merged by ``(|delta|, feature, side)`` and each head is checked with the

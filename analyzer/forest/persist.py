@@ -8,21 +8,21 @@ from __future__ import annotations
 import logging
 import os
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
-from analyzer.forest.flat import (
-    _FLOAT_KEYS,
-    _INDEX_KEYS,
-    _NAME_KEYS,
-    NPZ_FORMAT,
-    _check_kind,
-)
+from analyzer.forest.arrays import FLOAT_KEYS, INDEX_KEYS, NAME_KEYS, check_kind
 from infra.files import atomic_write
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
+
+NPZ_FORMAT = 1
+"""Version of the ``save_npz`` layout; bumped when the keys change."""
 
 SKOPS_ALLOWED_TYPES: frozenset[str] = frozenset({"sklearn.tree._tree.Tree"})
 """The only type a fitted RandomForestClassifier needs beyond skops' defaults.
@@ -33,12 +33,12 @@ oob scores): ``skops.io.get_untrusted_types`` lists just the Cython ``Tree``.
 
 
 def save_npz(ff: Any, path: str | os.PathLike[str]) -> Path:
-    """Write the arrays and names to ``path`` (no pickles: names are unicode arrays)."""
+    """Write a ``FlatForest``'s arrays and names to ``path`` (no pickles: names are
+    unicode arrays)."""
     arrays = {
         "format": np.asarray(NPZ_FORMAT, dtype=np.int64),
-        **{k: getattr(ff, k) for k in (*_INDEX_KEYS, *_FLOAT_KEYS)},
-        "feature_names": np.asarray(ff.feature_names, dtype=np.str_),
-        "class_names": np.asarray(ff.class_names, dtype=np.str_),
+        **{k: getattr(ff, k) for k in (*INDEX_KEYS, *FLOAT_KEYS)},
+        **{k: np.asarray(getattr(ff, k), dtype=np.str_) for k in NAME_KEYS},
         "classes": np.asarray(ff.classes, dtype=np.int64),
     }
     out = atomic_write(Path(path), lambda fh: np.savez(fh, **arrays))
@@ -46,27 +46,29 @@ def save_npz(ff: Any, path: str | os.PathLike[str]) -> Path:
     return out
 
 
-def load_npz(path: str | os.PathLike[str], cls: Any = None) -> Any:
-    """Read what ``save_npz`` wrote; a damaged or foreign file raises ValueError."""
-    if cls is None:
-        from analyzer.forest.flat import FlatForest as cls
+def load_npz(path: str | os.PathLike[str], cls: Callable[..., T]) -> T:
+    """Read what ``save_npz`` wrote and build ``cls`` (``FlatForest``) from it.
+
+    A damaged or foreign file raises ValueError, including one whose arrays ``cls``
+    refuses: its validation runs inside the same guard.
+    """
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = {"format", *_INDEX_KEYS, *_FLOAT_KEYS, *_NAME_KEYS, "classes"} - set(z.files)
+            missing = {"format", *INDEX_KEYS, *FLOAT_KEYS, *NAME_KEYS, "classes"} - set(z.files)
             if missing:
                 raise ValueError(f"missing arrays {sorted(missing)}")
             if z["format"].shape != () or int(z["format"]) != NPZ_FORMAT:
                 raise ValueError(f"format {z['format']!r}, expected {NPZ_FORMAT}")
-            data = {k: z[k] for k in (*_INDEX_KEYS, *_FLOAT_KEYS)}
+            data = {k: z[k] for k in (*INDEX_KEYS, *FLOAT_KEYS)}
             names = {}
-            for k in _NAME_KEYS:
+            for k in NAME_KEYS:
                 a = z[k]
                 if a.dtype.kind != "U" or a.ndim != 1:
                     raise ValueError(f"{k} must be a 1-D unicode array, got {a.dtype} {a.shape}")
                 names[k] = tuple(a.tolist())
             classes = z["classes"]
-            _check_kind("classes", classes, "iu")
+            check_kind("classes", classes, "iu")
             if classes.ndim != 1:
                 raise ValueError(f"classes must be 1-D, got shape {classes.shape}")
         roots = data["roots"]

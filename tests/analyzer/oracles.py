@@ -72,7 +72,7 @@ def counterfactual_reference(
     features: Sequence[str] | None = None,
     bounds: Mapping[str, tuple[float, float]] | None = None,
 ) -> Counterfactual | None:
-    """The tests' reference for ``FlatForest.counterfactual``: slow, plainly exact.
+    """The tests' reference for ``counterfactuals.counterfactual``: slow, plainly exact.
 
     Along one feature, with the others fixed, the forest is constant between
     consecutive thresholds of that feature on the nodes ``x`` can reach by moving it, so
@@ -101,7 +101,7 @@ def counterfactual_reference(
     for name in names:
         j = self.feature_names.index(name)
         # Thresholds on unreachable nodes never matter; skipping them cuts the batch.
-        reach = _reachable_splits(*self._tree_arrays(), self.roots, row32, j)
+        reach = _reachable_splits(*self.tree_arrays(), self.roots, row32, j)
         cands = _candidates(self.threshold[reach], bounds.get(name))
         if cands.size:
             owners.append((name, j, cands))

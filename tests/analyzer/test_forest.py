@@ -21,6 +21,8 @@ from analyzer.forest import (
     rule_text,
     save_skops,
 )
+from analyzer.forest import counterfactuals as search
+from analyzer.forest.counterfactuals import counterfactual, counterfactuals, sweep_index
 from recorder.envs.car_following import ACTIONS, FEATURES
 from tests.analyzer.oracles import counterfactual_reference
 
@@ -298,7 +300,7 @@ def test_counterfactual_flips_and_is_minimal(case: Case) -> None:
     rows = np.concatenate([case.X[:12], _boundary_rows(case, 2)[::3]])
     for x in rows:
         now = int(case.ff.predict(x)[0])
-        for target, cf in case.ff.counterfactuals(x).items():
+        for target, cf in counterfactuals(case.ff, x).items():
             assert target != now
             if cf is None:
                 # No single feature does it: a coarse scan of every feature agrees.
@@ -320,7 +322,7 @@ def test_counterfactual_with_bounds_flips_and_is_minimal(case: Case) -> None:
             n: (x[k] - rng.uniform(0, 25), x[k] + rng.uniform(0, 25))
             for k, n in enumerate(case.names)
         }
-        for target, cf in case.ff.counterfactuals(x, bounds=bounds).items():
+        for target, cf in counterfactuals(case.ff, x, bounds=bounds).items():
             if cf is not None:
                 found += 1
                 _check_minimal(case, x, target, cf, bounds)
@@ -329,14 +331,14 @@ def test_counterfactual_with_bounds_flips_and_is_minimal(case: Case) -> None:
 
 def test_counterfactual_none_when_already_target(case: Case) -> None:
     x = case.X[0]
-    assert case.ff.counterfactual(x, int(case.ff.predict(x)[0])) is None
+    assert counterfactual(case.ff, x, int(case.ff.predict(x)[0])) is None
 
 
 def test_counterfactual_features_are_respected(case: Case) -> None:
     x = case.X[1]
     target = (int(case.ff.predict(x)[0]) + 1) % 3
     for name in case.names:
-        cf = case.ff.counterfactual(x, target, features=[name])
+        cf = counterfactual(case.ff, x, target, features=[name])
         assert cf is None or cf.feature == name
 
 
@@ -344,7 +346,7 @@ def test_counterfactual_bounds_are_respected(case: Case) -> None:
     checked = 0
     for x in case.X[:10]:
         target = (int(case.ff.predict(x)[0]) + 1) % 3
-        free = case.ff.counterfactual(x, target)
+        free = counterfactual(case.ff, x, target)
         if free is None:
             continue
         j = case.names.index(free.feature)
@@ -353,7 +355,7 @@ def test_counterfactual_bounds_are_respected(case: Case) -> None:
         lo, hi = (x[j] - 1000.0, half) if free.delta > 0 else (half, x[j] + 1000.0)
         bounds = {name: (x[k] - 5.0, x[k] + 5.0) for k, name in enumerate(case.names)}
         bounds[free.feature] = (lo, hi)
-        cf = case.ff.counterfactual(x, target, bounds=bounds)
+        cf = counterfactual(case.ff, x, target, bounds=bounds)
         if cf is not None:
             blo, bhi = bounds[cf.feature]
             assert blo <= cf.to_value <= bhi
@@ -367,8 +369,8 @@ def test_counterfactual_bounds_are_respected(case: Case) -> None:
             lo32 = float(np.nextafter(np.float32(lo), np.float32(np.sign(free.delta) * np.inf)))
         if _predict_label(case, _with(x, j, lo32))[0] == case.ff.classes[target]:
             band = (lo, lo + 1e6) if free.delta > 0 else (lo - 1e6, lo)
-            cut = case.ff.counterfactual(
-                x, target, features=[free.feature], bounds={free.feature: band}
+            cut = counterfactual(
+                case.ff, x, target, features=[free.feature], bounds={free.feature: band}
             )
             assert cut is not None and cut.to_value == lo32
             checked += 1
@@ -378,11 +380,11 @@ def test_counterfactual_bounds_are_respected(case: Case) -> None:
 def test_counterfactual_checks_arguments(case: Case) -> None:
     x = case.X[0]
     with pytest.raises(ValueError, match="unknown feature"):
-        case.ff.counterfactual(x, 0, features=["speed"])
+        counterfactual(case.ff, x, 0, features=["speed"])
     with pytest.raises(ValueError, match="target"):
-        case.ff.counterfactual(x, 3)
+        counterfactual(case.ff, x, 3)
     with pytest.raises(ValueError, match="lo <= hi"):
-        case.ff.counterfactual(x, (int(case.ff.predict(x)[0]) + 1) % 3, bounds={"d": (5.0, 1.0)})
+        counterfactual(case.ff, x, (int(case.ff.predict(x)[0]) + 1) % 3, bounds={"d": (5.0, 1.0)})
 
 
 # -- counterfactuals: the sweep equals the exhaustive reference -----------------------------
@@ -390,12 +392,12 @@ def test_counterfactual_checks_arguments(case: Case) -> None:
 
 def _same_as_reference(ff: FlatForest, x: np.ndarray, **kw: object) -> int:
     """Assert every target's answer equals ``counterfactual_reference``; count the found."""
-    many = ff.counterfactuals(x, range(ff.n_classes), **kw)
+    many = counterfactuals(ff, x, range(ff.n_classes), **kw)
     assert list(many) == list(range(ff.n_classes))
     found = 0
     for target in range(ff.n_classes):
         want = counterfactual_reference(ff, x, target, **kw)
-        got = ff.counterfactual(x, target, **kw)
+        got = counterfactual(ff, x, target, **kw)
         assert got == want, (x.tolist(), target, kw)
         assert many[target] == want
         found += want is not None
@@ -425,7 +427,7 @@ def _random_bounds(
     """Bounds of every kind: loose, tight, ending on a threshold (or a float32 step off
     it), cutting into the free answer's interval, excluding x, a single point."""
     bounds: dict[str, tuple[float, float]] = {}
-    free = c.ff.counterfactual(x, (int(c.ff.predict(x)[0]) + 1) % 3)
+    free = counterfactual(c.ff, x, (int(c.ff.predict(x)[0]) + 1) % 3)
     for j, name in enumerate(c.names):
         kind = rng.integers(0, 7)
         t = np.unique(c.ff.threshold[c.ff.feature == j])
@@ -464,17 +466,21 @@ def test_counterfactuals_with_bounds_equal_the_reference(case: Case) -> None:
     for x in rows:
         bounds = _random_bounds(case, x, rng)
         found += _same_as_reference(case.ff, x, bounds=bounds)
-        changed += case.ff.counterfactuals(x) != case.ff.counterfactuals(x, bounds=bounds)
+        changed += counterfactuals(case.ff, x) != counterfactuals(case.ff, x, bounds=bounds)
     assert found >= 150 and changed >= 100  # the bounds do cut
 
 
 def test_counterfactuals_with_features_equal_the_reference(case: Case) -> None:
     rng = np.random.default_rng(13)
+    found = 0
     for x in _reference_rows(case, 60, seed=14):
         k = int(rng.integers(1, len(case.names) + 1))
         names = [str(s) for s in rng.choice(case.names, k, replace=False)]
-        _same_as_reference(case.ff, x, features=names)
-        _same_as_reference(case.ff, x, features=[*names, names[0]])  # repeats change nothing
+        once = _same_as_reference(case.ff, x, features=names)
+        # Repeats change nothing: the same answers (each checked), so the same count.
+        assert _same_as_reference(case.ff, x, features=[*names, names[0]]) == once
+        found += once
+    assert found >= 60  # of at most 120 (two other targets a row), fewer features moving
 
 
 def test_counterfactuals_far_out_rows_equal_the_reference(case: Case) -> None:
@@ -482,15 +488,15 @@ def test_counterfactuals_far_out_rows_equal_the_reference(case: Case) -> None:
     (the lowest value wins, as in the reference), and at float32's ends."""
     found = 0
     tied = []
-    lowest = FlatForest._lowest_tied
+    lowest = search._lowest_tied
 
-    def spy(self: FlatForest, row: np.ndarray, j: int, target: int, to: float, bound: object):
-        got = lowest(self, row, j, target, to, bound)  # type: ignore[arg-type]
+    def spy(ff: FlatForest, row: np.ndarray, j: int, target: int, to: float, bound: object):
+        got = lowest(ff, row, j, target, to, bound)  # type: ignore[arg-type]
         tied.append(got != to)
         return got
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(FlatForest, "_lowest_tied", spy)
+        mp.setattr(search, "_lowest_tied", spy)
         for i, x in enumerate(case.X[:30]):
             for j in range(len(case.names)):
                 for far in (1e17, -1e17, 1e30, -3.3e38, 3.3e38):
@@ -562,7 +568,7 @@ def test_counterfactuals_are_exact_where_sums_tie() -> None:
             found += _same_as_reference(ff, x, bounds={"a": (1.1, 2.6), "b": (2.0, 9.0)})
             # Where the swept sums' argmax differs from the exact one, verification mattered.
             first, _, total, start, _, _ = kernels._sweep_runs(
-                *ff._arrays(), *ff._sweep_index, x.astype(np.float32), np.arange(2)
+                *ff.proba_arrays(), *sweep_index(ff), x.astype(np.float32), np.arange(2)
             )
             for f in range(2):
                 j_runs = range(start[f], start[f + 1])
@@ -576,31 +582,31 @@ def test_counterfactuals_are_exact_where_sums_tie() -> None:
 def test_counterfactuals_default_targets(case: Case) -> None:
     for x in case.X[:20]:
         now = int(case.ff.predict(x)[0])
-        many = case.ff.counterfactuals(x)
+        many = counterfactuals(case.ff, x)
         assert list(many) == [t for t in range(3) if t != now]
         for t, cf in many.items():
-            assert cf == case.ff.counterfactual(x, t)
-        assert case.ff.counterfactuals(x, [now]) == {now: None}
-        assert case.ff.counterfactuals(x, [2, 0, 2]) == {
-            2: case.ff.counterfactual(x, 2),
-            0: case.ff.counterfactual(x, 0),
+            assert cf == counterfactual(case.ff, x, t)
+        assert counterfactuals(case.ff, x, [now]) == {now: None}
+        assert counterfactuals(case.ff, x, [2, 0, 2]) == {
+            2: counterfactual(case.ff, x, 2),
+            0: counterfactual(case.ff, x, 0),
         }
-        assert case.ff.counterfactuals(x, []) == {}
-        assert case.ff.counterfactuals(x, features=[]) == dict.fromkeys(many)
+        assert counterfactuals(case.ff, x, []) == {}
+        assert counterfactuals(case.ff, x, features=[]) == dict.fromkeys(many)
 
 
 def test_counterfactuals_take_any_row_layout(case: Case) -> None:
     """Lists, float32 and read-only rows give the same answers, with no new compilation."""
     x = case.X[5].copy()
-    want = case.ff.counterfactuals(x)
+    want = counterfactuals(case.ff, x)
     n = len(kernels._sweep_counterfactuals.signatures)
     frozen = x.copy()
     frozen.flags.writeable = False
-    assert case.ff.counterfactuals(frozen) == want
-    assert case.ff.counterfactuals(x.tolist()) == want
-    assert case.ff.counterfactuals(x[None, :]) == want
+    assert counterfactuals(case.ff, frozen) == want
+    assert counterfactuals(case.ff, x.tolist()) == want
+    assert counterfactuals(case.ff, x[None, :]) == want
     x32 = x.astype(np.float32)
-    assert case.ff.counterfactuals(x32) == case.ff.counterfactuals(x32.astype(np.float64))
+    assert counterfactuals(case.ff, x32) == counterfactuals(case.ff, x32.astype(np.float64))
     assert len(kernels._sweep_counterfactuals.signatures) == n
 
 
@@ -608,20 +614,20 @@ def test_counterfactuals_take_any_row_layout(case: Case) -> None:
 def test_counterfactuals_check_arguments(case: Case) -> None:
     x = case.X[0]
     with pytest.raises(ValueError, match="target"):
-        case.ff.counterfactuals(x, [0, 3])
+        counterfactuals(case.ff, x, [0, 3])
     with pytest.raises(ValueError, match="target"):
-        case.ff.counterfactuals(x, [0.5])
+        counterfactuals(case.ff, x, [0.5])
     with pytest.raises(ValueError, match="unknown feature"):
-        case.ff.counterfactuals(x, bounds={"speed": (0.0, 1.0)})
+        counterfactuals(case.ff, x, bounds={"speed": (0.0, 1.0)})
     for _ in range(2):  # a refusal is not remembered as an answer
         with pytest.raises(ValueError, match="lo <= hi"):  # even where it cuts nothing
-            case.ff.counterfactuals(x, features=["d"], bounds={"ego_vx": (5.0, 1.0)})
+            counterfactuals(case.ff, x, features=["d"], bounds={"ego_vx": (5.0, 1.0)})
     with pytest.raises(ValueError, match="finite"):
-        case.ff.counterfactuals(_with(x, 0, np.nan))
+        counterfactuals(case.ff, _with(x, 0, np.nan))
     with pytest.raises(ValueError, match="values"):
-        case.ff.counterfactuals(x[:-1])
+        counterfactuals(case.ff, x[:-1])
     with pytest.raises(ValueError, match="infinite") as err:
-        case.ff.counterfactuals(_with(x, 0, 1e39))  # finite, but not as a float32
+        counterfactuals(case.ff, _with(x, 0, 1e39))  # finite, but not as a float32
     with pytest.raises(ValueError, match="infinite") as ref:
         counterfactual_reference(case.ff, _with(x, 0, 1e39), 0)
     assert str(err.value) == str(ref.value)
