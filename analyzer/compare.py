@@ -33,7 +33,7 @@ GRID = 120
 """Points per axis of the decision-region grid."""
 
 
-class Analysis:
+class ComparedAnalysis:
     """The parts of an analysis folder a comparison reads."""
 
     def __init__(self, folder: str | Path) -> None:
@@ -65,12 +65,14 @@ class Analysis:
         return out
 
 
-def _median_state(a: Analysis) -> np.ndarray:
+def _median_state(a: ComparedAnalysis) -> np.ndarray:
     steps = a.store.read_steps(columns=a.features)
     return np.array([float(np.median(steps.column(f).to_numpy())) for f in a.features])
 
 
-def _ranges(a: Analysis, b: Analysis, features: Sequence[str]) -> dict[str, tuple[float, float]]:
+def _ranges(
+    a: ComparedAnalysis, b: ComparedAnalysis, features: Sequence[str]
+) -> dict[str, tuple[float, float]]:
     """The 1st-99th percentile of each feature over both analyses' recorded states."""
     out = {}
     for f in features:
@@ -84,7 +86,7 @@ def _ranges(a: Analysis, b: Analysis, features: Sequence[str]) -> dict[str, tupl
 
 def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
     """The comparison as a JSON-ready dict (no figures)."""
-    a, b = Analysis(a_dir), Analysis(b_dir)
+    a, b = ComparedAnalysis(a_dir), ComparedAnalysis(b_dir)
     if a.features != b.features or a.actions != b.actions:
         raise ValueError(
             f"the two analyses explain different features or actions: {a.features} "
@@ -158,7 +160,7 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
     }
 
 
-def _baseline(x: Analysis) -> dict[str, Any]:
+def _baseline(x: ComparedAnalysis) -> dict[str, Any]:
     """What one side's SHAP values are relative to: the baseline's kind, what it holds,
     what was asked for, and the hash of its states."""
     b = x.manifest["baseline"]
@@ -206,7 +208,7 @@ def _viper_summary(v: dict[str, Any] | None) -> dict[str, Any] | None:
     }
 
 
-def region_features(a: Analysis, b: Analysis) -> list[str]:
+def region_features(a: ComparedAnalysis, b: ComparedAnalysis) -> list[str]:
     """The features selected by either analysis, the most important first (by their summed
     share of mean |SHAP|), at most :data:`REGION_FEATURES`, in feature order."""
     union = [f for f in a.features if f in set(a.selected) | set(b.selected)]
@@ -233,8 +235,8 @@ def _pairs(features: Sequence[str]) -> list[tuple[str, str]]:
 
 
 def _grid(
-    a: Analysis,
-    b: Analysis,
+    a: ComparedAnalysis,
+    b: ComparedAnalysis,
     fx: str,
     fy: str,
     ranges: dict[str, tuple[float, float]],
@@ -249,7 +251,9 @@ def _grid(
     return gx, gy, a.predict(states).reshape(xx.shape), b.predict(states).reshape(xx.shape)
 
 
-def _disagreement(a: Analysis, b: Analysis, features: Sequence[str]) -> list[dict[str, Any]]:
+def _disagreement(
+    a: ComparedAnalysis, b: ComparedAnalysis, features: Sequence[str]
+) -> list[dict[str, Any]]:
     """Per pair of features (others at the median recorded state): the share of the grid
     where the two forests choose differently."""
     ranges = _ranges(a, b, features)
@@ -279,7 +283,7 @@ def figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
 
-    a, b = Analysis(a_dir), Analysis(b_dir)
+    a, b = ComparedAnalysis(a_dir), ComparedAnalysis(b_dir)
     features = region_features(a, b)
     ranges = _ranges(a, b, features)
     base = (_median_state(a) + _median_state(b)) / 2
@@ -320,7 +324,7 @@ def thresholds_figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    a, b = Analysis(a_dir), Analysis(b_dir)
+    a, b = ComparedAnalysis(a_dir), ComparedAnalysis(b_dir)
     ta, tb = a.thresholds(), b.thresholds()
     feats = [f for f in a.features if f in ta or f in tb]
     fig, axes = plt.subplots(1, len(feats), figsize=(4 * len(feats), 3.2), dpi=110, squeeze=False)

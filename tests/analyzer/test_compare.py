@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from analyzer.compare import Analysis, compare, write_report
+from analyzer.compare import ComparedAnalysis, compare, write_report
 from tests.conftest import DATA, SMALL_VIPER
 
 
@@ -52,7 +52,7 @@ def test_two_models(analysis_dir: Path, safe_gap_analysis: Path, tmp_path: Path)
     assert any(g["disagreement"] > 0 for g in r["decision_regions"])
     # the disagreement is what the two forests say on that grid
     g = r["decision_regions"][0]
-    a, b = Analysis(analysis_dir), Analysis(safe_gap_analysis)
+    a, b = ComparedAnalysis(analysis_dir), ComparedAnalysis(safe_gap_analysis)
     base = np.array([10.0, 20.0, 0.0, 20.0, 0.0])
     assert a.predict(base[None]).shape == (1,) and b.predict(base[None]).shape == (1,)
     assert 0 <= g["disagreement"] <= 1
