@@ -1,15 +1,5 @@
-"""Where explanations are computed: on the event loop (``inline``), in compute processes
-(``process``), or both (``hybrid``, the default for ``shapdrive serve``).
-
-Processes, not threads: a compute thread beside the event loop was measured to run far
-below its standalone speed, because the Q-network's torch calls, the forest and the JSON
-around the kernel take the GIL that the event loop holds while it parses HTTP. A process
-has its own interpreter, so HTTP work and numerical work use the two cores without
-waiting for each other (the service's figures are in BENCHMARKS.md).
-
-Both backends batch: single-state jobs that arrive while a computation runs are sent
-together as the next one, and an idle service starts at once. Batching cannot change an
-answer: the explainer is batch-invariant (tested).
+"""The ``process`` backend: explanations computed in child processes, fed over pipes
+that the event loop watches (and the base of the ``hybrid`` backend).
 
 A compute process that dies (killed, out of memory, a crash in native code) is replaced.
 Its job is computed once more, by another process or, in ``hybrid``, by the event loop:
@@ -31,127 +21,14 @@ import logging
 import math
 import multiprocessing as mp
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from service.jobs import JOBS, join_batch
+from service.compute.protocol import BackendHealth, ComputeError, ComputeUnavailable
+from service.compute.queue import Job, Queue, settle
+from service.jobs import JOBS
 
 log = logging.getLogger(__name__)
-
-MAX_STATES = 64
-"""Most single-state jobs in one computation."""
-SPLIT_BATCH = 64
-"""Batch requests at least this large are shared between the two cores."""
-
-
-class ComputeError(RuntimeError):
-    """The computation failed; the message says why."""
-
-    retry_after: int | None = None
-    """Seconds after which a retry may succeed; None when it would not help."""
-
-
-class ComputeUnavailable(ComputeError):
-    """No compute process could finish the job; one may be running again after
-    ``retry_after`` seconds (about the time a process takes to start)."""
-
-    def __init__(self, message: str, retry_after: int) -> None:
-        super().__init__(message)
-        self.retry_after = retry_after
-
-
-@dataclass(eq=False)
-class _Job:
-    """One computation and the requests waiting for it."""
-
-    kind: str
-    args: tuple
-    futures: list[asyncio.Future]
-    lost: int = 0
-    """Times a compute process died holding it."""
-
-    def waited_for(self) -> bool:
-        return not all(f.done() for f in self.futures)
-
-
-class _Queue:
-    """Single-state jobs wait here; everything else runs in turn, one at a time."""
-
-    def __init__(self) -> None:
-        self.states: list[tuple[Any, asyncio.Future]] = []
-        self.others: list[_Job] = []
-        self.busy = False
-
-    def add(self, kind: str, args: tuple, fut: asyncio.Future) -> None:
-        if kind == "states":
-            self.states.append((args[0], fut))
-        else:
-            self.others.append(_Job(kind, args, [fut]))
-
-    def pending(self) -> int:
-        return len(self.states) + len(self.others)
-
-    def next(self) -> _Job | None:
-        if self.others:
-            return self.others.pop(0)
-        if self.states:
-            take, self.states = self.states[:MAX_STATES], self.states[MAX_STATES:]
-            return _Job("states", ([job for job, _ in take],), [f for _, f in take])
-        return None
-
-
-def _settle(job: _Job, result: Any) -> None:
-    if isinstance(result, BaseException):
-        for f in job.futures:
-            if not f.done():
-                f.set_exception(result)
-        return
-    values = result if job.kind == "states" else [result]
-    for f, v in zip(job.futures, values, strict=True):
-        if not f.done():
-            f.set_result(v)
-
-
-def _run(analysis: Any, job: _Job) -> Any:
-    """The job's result, or the exception that every waiter learns of."""
-    try:
-        return JOBS[job.kind](analysis, *job.args)
-    except Exception as e:
-        return e
-
-
-class InlineCompute:
-    """Computes on the event loop: no second process (tests, small deployments)."""
-
-    def __init__(self, analysis: Any) -> None:
-        self.analysis = analysis
-        self._q = _Queue()
-
-    async def start(self) -> None:
-        pass
-
-    async def close(self) -> None:
-        pass
-
-    def health(self) -> dict[str, Any]:
-        return {"mode": "inline", "processes": 0, "expected": 0, "restarts": 0}
-
-    async def submit(self, kind: str, *args: Any) -> Any:
-        loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        self._q.add(kind, args, fut)
-        if not self._q.busy:
-            self._q.busy = True
-            loop.call_soon(self._drain)  # after the requests already read have queued
-        return await fut
-
-    def _drain(self) -> None:
-        try:
-            while (job := self._q.next()) is not None:
-                _settle(job, _run(self.analysis, job))
-        finally:
-            self._q.busy = False
 
 
 def _child(conn: Any, folder: str, threads: int) -> None:
@@ -190,11 +67,11 @@ class _Worker:
 
     def __init__(self, slot: int, proc: Any, conn: Any) -> None:
         self.slot, self.proc, self.conn = slot, proc, conn
-        self.inflight: tuple[int, _Job] | None = None
+        self.inflight: tuple[int, Job] | None = None
         self.watchdog: asyncio.TimerHandle | None = None
         """Fires if the job in flight takes longer than the backend's ``job_timeout``."""
 
-    def done(self) -> tuple[int, _Job] | None:
+    def done(self) -> tuple[int, Job] | None:
         """The job in flight, now finished or lost; the watchdog is called off."""
         if self.watchdog is not None:
             self.watchdog.cancel()
@@ -236,7 +113,7 @@ class ProcessCompute:
         """Seconds one job may take in a process before the process is taken for hung."""
         self.retry_after = 1
         """Seconds the processes took to start, rounded up: the ``Retry-After`` of a 503."""
-        self._q = _Queue()
+        self._q = Queue()
         self._workers: list[_Worker] = []
         self._respawns: dict[int, asyncio.Task] = {}
         self._seq = itertools.count()
@@ -333,13 +210,13 @@ class ProcessCompute:
                 w.proc.kill()
             w.conn.close()
             if (held := w.done()) is not None:
-                _settle(held[1], error)
+                settle(held[1], error)
         self._workers = []
         self._fail_queue(error)
 
     mode = "process"
 
-    def health(self) -> dict[str, Any]:
+    def health(self) -> BackendHealth:
         """The compute processes up, of those expected, and the losses so far."""
         return {
             "mode": self.mode,
@@ -363,7 +240,7 @@ class ProcessCompute:
             if slot not in taken:
                 self._respawn(slot, None)
 
-    async def submit(self, kind: str, *args: Any) -> Any:
+    async def submit(self, kind: str, *args: Any) -> bytes:
         if not self._running:
             raise ComputeError("the compute process is not running")
         self._revive()
@@ -414,7 +291,7 @@ class ProcessCompute:
             self._lost(w, f"it answered job {seq}, which it was not computing")
             return
         job = w.done()[1]  # type: ignore[index]
-        _settle(job, payload if status == "ok" else ComputeError(payload))
+        settle(job, payload if status == "ok" else ComputeError(payload))
         self._dispatch()
 
     def _lost(self, w: _Worker, why: str) -> None:
@@ -434,7 +311,7 @@ class ProcessCompute:
             job.lost += 1
             if job.lost > 1:
                 what = "failing its job, lost twice"
-                _settle(
+                settle(
                     job,
                     self._unavailable("two compute processes were lost computing this request"),
                 )
@@ -490,69 +367,7 @@ class ProcessCompute:
 
     def _fail_queue(self, error: Exception) -> None:
         while (job := self._q.next()) is not None:
-            _settle(job, error)
-
-
-class HybridCompute(ProcessCompute):
-    """Both cores, without giving up the event loop's low latency.
-
-    A lone job is computed on the event loop at once, with no process hop. Under load,
-    queued jobs go to the compute process when it is free, and the event loop computes
-    the next batch itself while the process works, so neither core waits for the other.
-    While the process is being replaced, the event loop computes everything.
-    """
-
-    needs_process = False
-    mode = "hybrid"
-
-    def __init__(
-        self, analysis: Any, folder: Path, threads: int = 1, job_timeout: float = 300.0
-    ) -> None:
-        super().__init__(folder, threads, workers=1, job_timeout=job_timeout)
-        self.analysis = analysis
-        self._draining = False
-
-    async def submit(self, kind: str, *args: Any) -> Any:
-        if not self._running:
-            raise ComputeError("the compute process is not running")
-        self._revive()
-        if kind == "batch" and len(args[0]) >= SPLIT_BATCH:
-            return await self._split_batch(*args)
-        fut = asyncio.get_running_loop().create_future()
-        self._q.add(kind, args, fut)
-        self._kick()
-        return await fut
-
-    def _kick(self) -> None:
-        if not self._draining:
-            self._draining = True
-            asyncio.get_running_loop().call_soon(self._drain)  # after queued requests
-
-    def _drain(self) -> None:
-        self._draining = False
-        worker = self._workers[0] if self._workers else None
-        if worker is not None and worker.inflight is None and self._q.pending() > 1:
-            self._dispatch()  # the process takes this batch; the loop stays free
-            if not self._q.pending():
-                return
-        job = self._q.next()  # the loop computes this one itself
-        if job is None:
-            return
-        _settle(job, _run(self.analysis, job))
-        if self._q.pending():
-            self._kick()
-
-    async def _split_batch(self, states: list, *options: Any) -> bytes:
-        """Half to the compute process, half on the event loop; the same items either way
-        (the explainer is batch-invariant)."""
-        half = len(states) // 2
-        fut = asyncio.get_running_loop().create_future()
-        self._q.add("items", (states[:half], *options), fut)
-        self._dispatch()
-        if not self._workers:
-            self._kick()  # no process now: the loop computes that half too
-        mine = JOBS["items"](self.analysis, states[half:], *options)
-        return join_batch([*(await fut), *mine])
+            settle(job, error)
 
 
 def single_threaded_blas() -> None:
@@ -564,23 +379,3 @@ def single_threaded_blas() -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1, user_api="blas")
-
-
-def make_compute(
-    mode: str,
-    analysis: Any,
-    folder: Path,
-    threads: int,
-    workers: int = 2,
-    job_timeout: float = 300.0,
-) -> Any:
-    """The backend for ``mode``; ``workers`` is the number of compute processes of the
-    ``process`` backend (``hybrid`` has one, beside the event loop); ``job_timeout`` the
-    seconds after which a process holding one job is taken for hung."""
-    if mode == "inline":
-        return InlineCompute(analysis)
-    if mode == "hybrid":
-        return HybridCompute(analysis, folder, threads, job_timeout)
-    if mode == "process":
-        return ProcessCompute(folder, threads, workers, job_timeout=job_timeout)
-    raise ValueError(f"unknown compute mode {mode!r}; use 'hybrid', 'process' or 'inline'")

@@ -10,12 +10,12 @@ from types import SimpleNamespace
 from typing import Any
 
 import orjson
-from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import APIRouter, HTTPException, Response
 from fastapi.exceptions import RequestValidationError
 
 from service.analysis import Analysis, NotFound
-from service.compute import ComputeError
-from service.deps import AnalysisDep, SettingsDep
+from service.compute import Compute, ComputeError, JobKind
+from service.deps import AnalysisDep, ComputeDep, SettingsDep
 from service.schemas import ApiModels, BatchResponse, Explanation
 
 JSON = "application/json"
@@ -64,9 +64,9 @@ def _baseline(req: Any, models: ApiModels, analysis: Analysis) -> tuple | None:
     return None
 
 
-async def _submit(request: Request, kind: str, *args: Any) -> bytes:
+async def _submit(compute: Compute, kind: JobKind, *args: Any) -> bytes:
     try:
-        return await request.app.state.compute.submit(kind, *args)
+        return await compute.submit(kind, *args)
     except ComputeError as e:
         raise HTTPException(503, str(e), headers=_retry_after(e)) from None
 
@@ -82,27 +82,27 @@ def make_router(models: ApiModels) -> APIRouter:
     ExplainRequest, BatchRequest = models.ExplainRequest, models.BatchRequest
 
     @router.post("/explain", response_model=Explanation)
-    async def explain(req: ExplainRequest, analysis: AnalysisDep, request: Request) -> Response:
+    async def explain(req: ExplainRequest, analysis: AnalysisDep, compute: ComputeDep) -> Response:
         """Why the DQN chose its action here: Q-values, exact SHAP of every action's Q, the
         surrogate forest's vote and rule, a contrast and counterfactuals, with provenance."""
         baseline = _baseline(req, models, analysis)
         if req.state is not None:
             x = _values([req.state], models, analysis, ("body", "state"))[0]
             job = (x, baseline, req.contrast, req.counterfactual)
-            body = await _submit(request, "states", job)
+            body = await _submit(compute, "states", job)
         else:
             try:
                 row = analysis.recorded(req.drive, req.step)
             except NotFound as e:
                 raise HTTPException(404, str(e)) from None
             body = await _submit(
-                request, "recorded", row, baseline, req.contrast, req.counterfactual
+                compute, "recorded", row, baseline, req.contrast, req.counterfactual
             )
         return Response(body, media_type=JSON)
 
     @router.post("/explain/batch", response_model=BatchResponse)
     async def explain_batch(
-        req: BatchRequest, analysis: AnalysisDep, settings: SettingsDep, request: Request
+        req: BatchRequest, analysis: AnalysisDep, settings: SettingsDep, compute: ComputeDep
     ) -> Response:
         """Many what-if states in one call (counterfactuals off unless asked for)."""
         if len(req.states) > settings.batch_cap:
@@ -115,7 +115,7 @@ def make_router(models: ApiModels) -> APIRouter:
             return Response(b'{"explanations":[]}', media_type=JSON)
         x = _values(req.states, models, analysis, ("body", "states"))
         body = await _submit(
-            request,
+            compute,
             "batch",
             x,
             _baseline(req, models, analysis),

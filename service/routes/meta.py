@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, HTTPException, Request, Response
+from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from service.deps import AnalysisDep
+from service.deps import AnalysisDep, BackendHealthDep, ComparisonDep, RegistryDep
 from service.schemas import Health
 
 router = APIRouter(tags=["meta"])
@@ -21,10 +21,9 @@ async def model(analysis: AnalysisDep) -> dict[str, Any]:
 
 
 @router.get("/compare")
-async def compare(request: Request) -> dict[str, Any]:
+async def compare(result: ComparisonDep) -> dict[str, Any]:
     """How this analysis differs from the one given with ``--compare-with``: importance,
     selection, fidelity, the forests' thresholds and decision regions, driving."""
-    result = request.app.state.comparison
     if result is None:
         raise HTTPException(
             404, "no second analysis loaded; start the service with --compare-with ANALYSIS_B"
@@ -33,21 +32,20 @@ async def compare(request: Request) -> dict[str, Any]:
 
 
 @router.get("/healthz", response_model=Health, responses={503: {"model": Health}})
-async def healthz(request: Request, analysis: AnalysisDep) -> Any:
+async def healthz(analysis: AnalysisDep, compute: BackendHealthDep) -> Any:
     """Alive, with the compute processes' state: 503 when no request could be computed
     (process mode with every process down), so a load balancer sends traffic elsewhere."""
-    compute = request.app.state.compute
-    h = compute.health() if compute is not None else None
     status = "ok"
-    if h is not None and h["processes"] < h["expected"]:
-        status = "unavailable" if h["processes"] == 0 and h["mode"] == "process" else "degraded"
-    body = Health(status=status, analysis_id=analysis.analysis_id, compute=h)  # type: ignore[arg-type]
+    if compute is not None and compute["processes"] < compute["expected"]:
+        down = compute["processes"] == 0 and compute["mode"] == "process"
+        status = "unavailable" if down else "degraded"
+    body = Health(status=status, analysis_id=analysis.analysis_id, compute=compute)  # type: ignore[arg-type]
     if status == "unavailable":
         return JSONResponse(body.model_dump(), status_code=503)
     return body
 
 
 @router.get("/metrics", response_class=Response)
-async def metrics(request: Request) -> Response:
+async def metrics(registry: RegistryDep) -> Response:
     """Prometheus text format."""
-    return Response(generate_latest(request.app.state.registry), media_type=CONTENT_TYPE_LATEST)
+    return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)

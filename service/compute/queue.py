@@ -1,0 +1,80 @@
+"""The jobs waiting for a backend, batched: single-state jobs that arrive while a
+computation runs are sent together as the next one, everything else runs in turn.
+
+Batching cannot change an answer: the explainer is batch-invariant (tested).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from dataclasses import dataclass
+from typing import Any
+
+from service.analysis import Analysis
+from service.jobs import JOBS
+
+MAX_STATES = 64
+"""Most single-state jobs in one computation."""
+
+
+@dataclass(eq=False)
+class Job:
+    """One computation and the requests waiting for it."""
+
+    kind: str
+    args: tuple
+    futures: list[asyncio.Future]
+    lost: int = 0
+    """Times a compute process died holding it."""
+
+    def waited_for(self) -> bool:
+        return not all(f.done() for f in self.futures)
+
+
+class Queue:
+    """Single-state jobs wait here; everything else runs in turn, one at a time."""
+
+    def __init__(self) -> None:
+        self.states: list[tuple[Any, asyncio.Future]] = []
+        self.others: list[Job] = []
+        self.busy = False
+
+    def add(self, kind: str, args: tuple, fut: asyncio.Future) -> None:
+        if kind == "states":
+            self.states.append((args[0], fut))
+        else:
+            self.others.append(Job(kind, args, [fut]))
+
+    def pending(self) -> int:
+        return len(self.states) + len(self.others)
+
+    def next(self) -> Job | None:
+        if self.others:
+            return self.others.pop(0)
+        if self.states:
+            take, self.states = self.states[:MAX_STATES], self.states[MAX_STATES:]
+            return Job("states", ([job for job, _ in take],), [f for _, f in take])
+        return None
+
+
+def settle(job: Job, result: Any) -> None:
+    """Give each waiter its answer (a batched ``states`` job has one per waiter), or the
+    exception to all of them."""
+    if isinstance(result, BaseException):
+        for f in job.futures:
+            if not f.done():
+                f.set_exception(result)
+        return
+    values = result if job.kind == "states" else [result]
+    for f, v in zip(job.futures, values, strict=True):
+        if not f.done():
+            f.set_result(v)
+
+
+def run_here(analysis: Analysis, job: Job) -> Any:
+    """The job computed in this process: its result, or the exception every waiter
+    learns of."""
+    try:
+        return JOBS[job.kind](analysis, *job.args)
+    except Exception as e:
+        return e
