@@ -1,5 +1,13 @@
-"""Past the recorder, names are data: no analyzer or service module imports a scenario's
-code (its names), and the service does not import highway-env."""
+"""The project's import rules, in one table (:data:`LAYERS`), and no import circle.
+
+- Data flows one way: infra <- recorder <- analyzer <- service. Infrastructure (atomic
+  files, ids, URIs, seeds, threads, executors, flags, versions) imports no stage.
+- Past the recorder, names are data: no analyzer or service module imports a scenario's
+  code (its names), and the service imports neither highway-env nor gymnasium.
+- Only analyzer/artefacts.py names the analysis folder's files.
+- Inside the analyzer's pipeline, a stage imports only earlier stages
+  (tests/analyzer/test_pipeline.py).
+"""
 
 from __future__ import annotations
 
@@ -10,7 +18,24 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIO_MODULES = ("recorder.envs", "recorder.names")
+SCENARIO_MODULES = ("recorder.envs",)
+
+LAYERS: dict[str, set[str]] = {
+    "infra": set(),
+    "recorder": {"infra"},
+    "analyzer": {"infra", "recorder"},
+    "service": {"infra", "recorder", "analyzer"},
+}
+"""Each package and the project packages it may import besides itself."""
+
+PACKAGES = tuple(LAYERS)
+
+MAX_LINES = 620
+"""About 600: a module past it usually does two jobs (STYLE.md)."""
+
+
+def project_files() -> list[Path]:
+    return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
 
 
 def imports(path: Path) -> set[str]:
@@ -161,3 +186,45 @@ def test_the_forest_has_no_import_circle() -> None:
     assert {f"{forest}.arrays", f"{forest}.persist"} <= graph[f"{forest}.flat"]
     assert f"{forest}.flat" in graph[f"{forest}.counterfactuals"]
     assert find_cycle(graph) is None, f"an import circle: {' -> '.join(find_cycle(graph) or [])}"
+
+
+def test_packages_import_one_way() -> None:
+    graph = import_graph(project_files())
+    bad = {
+        m: sorted(
+            t for t in targets if t.split(".")[0] not in LAYERS[m.split(".")[0]] | {m.split(".")[0]}
+        )
+        for m, targets in graph.items()
+    }
+    bad = {m: t for m, t in bad.items() if t}
+    assert not bad, f"imports against the layers {LAYERS}: {bad}"
+
+
+def test_the_project_has_no_import_circle() -> None:
+    cycle = find_cycle(import_graph(project_files()))
+    assert cycle is None, f"an import circle: {' -> '.join(cycle or [])}"
+
+
+def test_the_service_loads_without_the_simulator() -> None:
+    """What the service imports at start: none of the simulator, and its request schemas
+    not even torch (``python -c "import service.schemas"`` stays light)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, service.schemas; assert 'gymnasium' not in sys.modules, 'schemas'; "
+        "assert 'torch' not in sys.modules, 'schemas pulled torch'; "
+        "import service.main; bad = [m for m in ('gymnasium', 'highway_env') if m in sys.modules]; "
+        "assert not bad, bad"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+
+
+def test_no_module_does_two_jobs_by_length() -> None:
+    long = {
+        str(p.relative_to(ROOT)): n
+        for p in project_files()
+        if (n := len(p.read_text().splitlines())) > MAX_LINES
+    }
+    assert not long, f"modules over {MAX_LINES} lines: {long}"
