@@ -29,7 +29,7 @@ Why it is fast, for the ReLU MLP ``f = L_n o relu o ... o relu o L_1``:
 - **Dead units skipped**: a first-layer unit whose pre-activation is <= 0 on every row of a
   coalition contributes exactly 0; only the live ones enter the second layer's GEMM
   (43% of the units are dead on a given coalition of the demo, 27% on all of a state's).
-- **One call without the GIL** per chunk of states (:func:`_coalitions`, numba, with BLAS
+- **One call without the GIL** per chunk of states (:func:`analyzer.coalitions.kernel`, numba, with BLAS
   for the GEMMs): blocks of one coalition's rows stay in cache, the service's event loop
   runs beside it, and ``workers`` threads share an analysis' chunks.
 - **Batch-invariant**: every sum runs in a fixed order over one coalition's rows, whose
@@ -64,11 +64,11 @@ from functools import cache
 from math import factorial
 from typing import Any
 
-import numba
 import numpy as np
 import torch
 from torch import nn
 
+from analyzer.coalitions import Plan, hidden_layers, kernel
 from infra.threads import on_one_blas_thread, run_tasks
 from recorder.qnet import affine
 
@@ -190,9 +190,7 @@ class MLPShapley:
         self._lo, hi = bg.min(axis=0), bg.max(axis=0)
         self._constant = self._lo == hi
         self._mean_bg = self.weights @ bg
-        self._mid = _hidden_layers(
-            self._w[1:-1], self._b[1:-1], self._np_dtype, self._w[0].shape[0]
-        )
+        self._mid = hidden_layers(self._w[1:-1], self._b[1:-1], self._np_dtype, self._w[0].shape[0])
         self._widest_layer = max((w.shape[0] for w in self._w[:-1]), default=0)  # hidden
         self._local = threading.local()
         self._plans: dict[Any, Plan] = {}
@@ -399,6 +397,35 @@ class MLPShapley:
                     progress(len(idx))
         return Explanation(values, self.base, output, inter, evaluations)
 
+    @on_one_blas_thread
+    def coalition_values(
+        self, x: np.ndarray, groups: Sequence[Sequence[int]] | None = None
+    ) -> np.ndarray:
+        """``v (n, 2^P, A)`` in float64: the value (Eq. 9) of every coalition of the players,
+        the features or ``groups`` (which partition them), coalition ``k`` being bitmask
+        ``k``. What a state's Shapley values are made from, and what a coalition policy
+        ``argmax_a v_a(C)`` reads (:mod:`analyzer.outcome_shapley`)."""
+        x = np.asarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.m or not np.isfinite(x).all():
+            raise ValueError(f"states must be finite and (n, {self.m}), got {x.shape}")
+        if groups is None:
+            p = self.m
+            plan = self._plan(tuple(range(p))) if p >= 2 else None
+        else:
+            key = tuple(tuple(int(j) for j in g) for g in groups)
+            if sorted(j for g in key for j in g) != list(range(self.m)):
+                raise ValueError("groups must hold every feature exactly once")
+            p = len(key)
+            plan = self._group_plan(key) if p >= 2 else None
+        if p > MAX_FEATURES:
+            raise ValueError(f"{p} players: 2^{p} coalitions a state is past exact enumeration")
+        with torch.inference_mode():
+            parts = [
+                self._values_of(x[idx], plan, 2**p)[0]
+                for idx in _chunks(np.arange(len(x)), self.chunk)
+            ]
+        return np.concatenate(parts) if parts else np.zeros((0, 2**p, self._w[-1].shape[0]))
+
     def _coalition_values(self, x: np.ndarray, active: tuple[int, ...]) -> tuple[np.ndarray, int]:
         """``v (c, 2^k, A)`` in float64 for states ``x (c, M)`` over ``active`` features."""
         k = len(active)
@@ -427,7 +454,7 @@ class MLPShapley:
             evals += c * len(masks)
         elif plan is not None:
             widest, first, width = plan.widest, self._w[0].shape[0], self._widest_layer
-            _coalitions(
+            kernel(
                 xt.numpy(),
                 plan.cols,
                 plan.masks,
@@ -446,152 +473,6 @@ class MLPShapley:
             )
             evals += c * plan.rows
         return v, evals
-
-
-@dataclass(frozen=True)
-class Plan:
-    """The background side of the middle coalitions ``S`` over the ``active`` features.
-
-    Row block ``offsets[s]:offsets[s+1]`` holds coalition ``s``'s distinct background rows
-    ``u`` (on the features not in ``S``), merged where rows coincide, with their summed
-    ``weights`` and ``y = b1 + sum_{j not in S} W1_j u_j``, so that the first layer of
-    ``f(x_S, u)`` is ``relu(y + sum_{j in S} W1_j x_j)``. On recorded drives ``ego_vy`` and
-    ``front_vy`` are constant, so coalitions holding the other three features need one row
-    instead of B (15% fewer rows on the demo's background).
-    """
-
-    cols: np.ndarray  # (k,) the active features
-    masks: np.ndarray  # (K-2, k) bool
-    offsets: np.ndarray  # (K-1,) int64
-    yt: np.ndarray  # coalition s's y as (H1, rows), flat, from H1 * offsets[s]
-    ymax: np.ndarray  # (K-2, H1): the largest y of each unit over the coalition's rows
-    weights: np.ndarray  # (R,) float64
-    rows: int  # R
-    widest: int  # the most rows of one coalition
-
-
-def _coalitions_py(  # type: ignore[no-untyped-def]
-    x,
-    cols,
-    masks,
-    offsets,
-    yt,
-    ymax,
-    w1t,
-    w2t,
-    b2,
-    extra_wt,
-    extra_b,
-    weights,
-    w_last,
-    b_last,
-    at_buf,
-    bm_buf,
-    h_buf,
-    g_buf,
-    v,
-) -> None:
-    """``v[i, 1 + s]`` for every state ``i`` and middle coalition ``s``, in one call
-    without the GIL.
-
-    Per coalition: ``z = sum_{j in S} x_j W1_j`` (in feature order); a first-layer unit is
-    *live* if ``z + y > 0`` for some row, i.e. if ``z + ymax > 0``; only live units enter
-    the second layer's GEMM (BLAS), since a dead unit's ReLU is exactly 0 on every row
-    (measured on the demo: 27% of the units are dead on all coalitions of a state, 43% on
-    a given one). Further hidden layers are full GEMMs. The last hidden layer's bias and
-    ReLU are applied as its rows are averaged, in float64, and the output layer (linear)
-    once on the average. Every sum runs in a fixed order over one coalition's rows, so a
-    state's bits do not depend on the chunk around it.
-    """
-    n_h1 = w1t.shape[1]
-    n_h2 = w2t.shape[1]
-    z = np.empty(n_h1, dtype=w1t.dtype)
-    live = np.empty(n_h1, dtype=np.int64)
-    width_last = w_last.shape[1]
-    acc = np.empty(width_last, dtype=np.float64)
-    for i in range(x.shape[0]):
-        for s in range(masks.shape[0]):
-            z[:] = 0
-            for t in range(cols.shape[0]):
-                if masks[s, t]:
-                    j = cols[t]
-                    xv = x[i, j]
-                    for h in range(n_h1):
-                        z[h] += xv * w1t[j, h]
-            r0 = offsets[s]
-            n = offsets[s + 1] - r0
-            yts = yt[n_h1 * r0 : n_h1 * (r0 + n)].reshape(n_h1, n)
-            if n_h2 == 0:  # one hidden layer: average its ReLU outputs directly
-                h = h_buf[: n * n_h1].reshape(n, n_h1)
-                for r in range(n):
-                    for q in range(n_h1):
-                        t = z[q] + yts[q, r]
-                        h[r, q] = t if t > 0 else 0
-            else:
-                n_live = 0
-                for q in range(n_h1):
-                    if z[q] + ymax[s, q] > 0:
-                        live[n_live] = q
-                        n_live += 1
-                at = at_buf[: n_live * n].reshape(n_live, n)
-                bm = bm_buf[: n_live * n_h2].reshape(n_live, n_h2)
-                for k in range(n_live):
-                    u = live[k]
-                    zu = z[u]
-                    for r in range(n):
-                        t = zu + yts[u, r]
-                        at[k, r] = t if t > 0 else 0
-                    for q in range(n_h2):
-                        bm[k, q] = w2t[u, q]
-                h = h_buf[: n * n_h2].reshape(n, n_h2)
-                if n_live:
-                    np.dot(at.T, bm, h)
-                else:
-                    h[:] = 0
-            bias = b2
-            for e in range(len(extra_wt)):
-                wt = extra_wt[e]
-                for r in range(n):
-                    for q in range(h.shape[1]):
-                        t = h[r, q] + bias[q]
-                        h[r, q] = t if t > 0 else 0
-                g = g_buf[: n * wt.shape[1]].reshape(n, wt.shape[1])
-                np.dot(h, wt, g)
-                h_buf, g_buf = g_buf, h_buf
-                h = g
-                bias = extra_b[e]
-            acc[:] = 0.0
-            for r in range(n):
-                wr = weights[r0 + r]
-                for q in range(width_last):
-                    t = h[r, q] + bias[q]
-                    acc[q] += wr * max(t, 0)
-            for a in range(w_last.shape[0]):
-                t = b_last[a]
-                for q in range(width_last):
-                    t += acc[q] * w_last[a, q]
-                v[i, 1 + s, a] = t
-
-
-_coalitions = numba.njit(nogil=True, cache=True)(_coalitions_py)
-
-
-def _hidden_layers(
-    ws: list[torch.Tensor], bs: list[torch.Tensor], dtype: np.dtype, first: int
-) -> tuple:
-    """``(W2^T, b2, [W^T...], [b...])`` of the hidden layers after the first, as the kernel
-    takes them: the second layer apart (its inputs are compacted), the rest as typed lists."""
-    from numba import typed, types
-
-    scalar = types.float32 if dtype == np.float32 else types.float64
-    extra_w = typed.List.empty_list(scalar[:, ::1])
-    extra_b = typed.List.empty_list(scalar[::1])
-    for w, b in zip(ws[1:], bs[1:], strict=True):
-        extra_w.append(np.ascontiguousarray(w.numpy().T))
-        extra_b.append(b.numpy().copy())
-    if not ws:  # one hidden layer: its ReLU outputs are averaged as they are
-        return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_w, extra_b)
-    return (np.ascontiguousarray(ws[0].numpy().T), bs[0].numpy().copy(), extra_w, extra_b)
 
 
 def _chunks(idx: np.ndarray, size: int) -> Iterator[np.ndarray]:

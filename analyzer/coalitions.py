@@ -1,0 +1,158 @@
+"""The exact SHAP kernel's inner loop: every middle coalition's value for a chunk of states,
+in one numba call without the GIL (:class:`analyzer.shapley.MLPShapley` plans the
+coalitions and calls it). Its argument list is long because numba takes arrays, not
+objects."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import torch
+
+
+@dataclass(frozen=True)
+class Plan:
+    """The background side of the middle coalitions ``S`` over the ``active`` features.
+
+    Row block ``offsets[s]:offsets[s+1]`` holds coalition ``s``'s distinct background rows
+    ``u`` (on the features not in ``S``), merged where rows coincide, with their summed
+    ``weights`` and ``y = b1 + sum_{j not in S} W1_j u_j``, so that the first layer of
+    ``f(x_S, u)`` is ``relu(y + sum_{j in S} W1_j x_j)``. On recorded drives ``ego_vy`` and
+    ``front_vy`` are constant, so coalitions holding the other three features need one row
+    instead of B (15% fewer rows on the demo's background).
+    """
+
+    cols: np.ndarray  # (k,) the active features
+    masks: np.ndarray  # (K-2, k) bool
+    offsets: np.ndarray  # (K-1,) int64
+    yt: np.ndarray  # coalition s's y as (H1, rows), flat, from H1 * offsets[s]
+    ymax: np.ndarray  # (K-2, H1): the largest y of each unit over the coalition's rows
+    weights: np.ndarray  # (R,) float64
+    rows: int  # R
+    widest: int  # the most rows of one coalition
+
+
+def kernel_py(  # type: ignore[no-untyped-def]
+    x,
+    cols,
+    masks,
+    offsets,
+    yt,
+    ymax,
+    w1t,
+    w2t,
+    b2,
+    extra_wt,
+    extra_b,
+    weights,
+    w_last,
+    b_last,
+    at_buf,
+    bm_buf,
+    h_buf,
+    g_buf,
+    v,
+) -> None:
+    """``v[i, 1 + s]`` for every state ``i`` and middle coalition ``s``, in one call
+    without the GIL.
+
+    Per coalition: ``z = sum_{j in S} x_j W1_j`` (in feature order); a first-layer unit is
+    *live* if ``z + y > 0`` for some row, i.e. if ``z + ymax > 0``; only live units enter
+    the second layer's GEMM (BLAS), since a dead unit's ReLU is exactly 0 on every row
+    (measured on the demo: 27% of the units are dead on all coalitions of a state, 43% on
+    a given one). Further hidden layers are full GEMMs. The last hidden layer's bias and
+    ReLU are applied as its rows are averaged, in float64, and the output layer (linear)
+    once on the average. Every sum runs in a fixed order over one coalition's rows, so a
+    state's bits do not depend on the chunk around it.
+    """
+    n_h1 = w1t.shape[1]
+    n_h2 = w2t.shape[1]
+    z = np.empty(n_h1, dtype=w1t.dtype)
+    live = np.empty(n_h1, dtype=np.int64)
+    width_last = w_last.shape[1]
+    acc = np.empty(width_last, dtype=np.float64)
+    for i in range(x.shape[0]):
+        for s in range(masks.shape[0]):
+            z[:] = 0
+            for t in range(cols.shape[0]):
+                if masks[s, t]:
+                    j = cols[t]
+                    xv = x[i, j]
+                    for h in range(n_h1):
+                        z[h] += xv * w1t[j, h]
+            r0 = offsets[s]
+            n = offsets[s + 1] - r0
+            yts = yt[n_h1 * r0 : n_h1 * (r0 + n)].reshape(n_h1, n)
+            if n_h2 == 0:  # one hidden layer: average its ReLU outputs directly
+                h = h_buf[: n * n_h1].reshape(n, n_h1)
+                for r in range(n):
+                    for q in range(n_h1):
+                        t = z[q] + yts[q, r]
+                        h[r, q] = t if t > 0 else 0
+            else:
+                n_live = 0
+                for q in range(n_h1):
+                    if z[q] + ymax[s, q] > 0:
+                        live[n_live] = q
+                        n_live += 1
+                at = at_buf[: n_live * n].reshape(n_live, n)
+                bm = bm_buf[: n_live * n_h2].reshape(n_live, n_h2)
+                for k in range(n_live):
+                    u = live[k]
+                    zu = z[u]
+                    for r in range(n):
+                        t = zu + yts[u, r]
+                        at[k, r] = t if t > 0 else 0
+                    for q in range(n_h2):
+                        bm[k, q] = w2t[u, q]
+                h = h_buf[: n * n_h2].reshape(n, n_h2)
+                if n_live:
+                    np.dot(at.T, bm, h)
+                else:
+                    h[:] = 0
+            bias = b2
+            for e in range(len(extra_wt)):
+                wt = extra_wt[e]
+                for r in range(n):
+                    for q in range(h.shape[1]):
+                        t = h[r, q] + bias[q]
+                        h[r, q] = t if t > 0 else 0
+                g = g_buf[: n * wt.shape[1]].reshape(n, wt.shape[1])
+                np.dot(h, wt, g)
+                h_buf, g_buf = g_buf, h_buf
+                h = g
+                bias = extra_b[e]
+            acc[:] = 0.0
+            for r in range(n):
+                wr = weights[r0 + r]
+                for q in range(width_last):
+                    t = h[r, q] + bias[q]
+                    acc[q] += wr * max(t, 0)
+            for a in range(w_last.shape[0]):
+                t = b_last[a]
+                for q in range(width_last):
+                    t += acc[q] * w_last[a, q]
+                v[i, 1 + s, a] = t
+
+
+kernel = numba.njit(nogil=True, cache=True)(kernel_py)
+
+
+def hidden_layers(
+    ws: list[torch.Tensor], bs: list[torch.Tensor], dtype: np.dtype, first: int
+) -> tuple:
+    """``(W2^T, b2, [W^T...], [b...])`` of the hidden layers after the first, as the kernel
+    takes them: the second layer apart (its inputs are compacted), the rest as typed lists."""
+    from numba import typed, types
+
+    scalar = types.float32 if dtype == np.float32 else types.float64
+    extra_w = typed.List.empty_list(scalar[:, ::1])
+    extra_b = typed.List.empty_list(scalar[::1])
+    for w, b in zip(ws[1:], bs[1:], strict=True):
+        extra_w.append(np.ascontiguousarray(w.numpy().T))
+        extra_b.append(b.numpy().copy())
+    if not ws:  # one hidden layer: its ReLU outputs are averaged as they are
+        return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_w, extra_b)
+    return (np.ascontiguousarray(ws[0].numpy().T), bs[0].numpy().copy(), extra_w, extra_b)
