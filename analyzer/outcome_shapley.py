@@ -39,7 +39,7 @@ def local_values(v: np.ndarray, outcome: np.ndarray) -> np.ndarray:
     """Exact local outcome Shapley values ``(n, P)`` from every coalition's values
     ``v (n, 2^P, A)`` and each action's branch outcome ``outcome (n, A)``."""
     v = np.asarray(v, dtype=np.float64)
-    n, k, _ = v.shape
+    k = v.shape[1]
     p = int(np.log2(k))
     if 2**p != k:
         raise ValueError(f"v must hold 2^P coalitions, got {k}")
