@@ -30,8 +30,8 @@ Why it is fast, for the ReLU MLP ``f = L_n o relu o ... o relu o L_1``:
   coalition contributes exactly 0; only the live ones enter the second layer's GEMM
   (43% of the units are dead on a given coalition of the demo, 27% on all of a state's).
 - **One call without the GIL** per chunk of states (:func:`analyzer.coalitions.kernel`,
-  numba, with BLAS for the GEMMs): blocks of one coalition's rows stay in cache, the service's event loop
-  runs beside it, and ``workers`` threads share an analysis' chunks.
+  numba, with BLAS for the GEMMs): blocks of one coalition's rows stay in cache, the
+  service's event loop runs beside it, and ``workers`` threads share an analysis' chunks.
 - **Batch-invariant**: every sum runs in a fixed order over one coalition's rows, whose
   number does not depend on the chunk, and ``f(x)`` goes through
   :func:`recorder.qnet.affine`, and every GEMM runs on one BLAS thread
