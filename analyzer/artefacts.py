@@ -42,6 +42,12 @@ SURROGATE_VIPER_TREE = "surrogate_viper_tree.npz"
 """The same tree, flattened like the forest (served, and read for its rules)."""
 MODEL = "model.zip"
 SCENE = "scene.parquet"
+OUTCOMES = "outcomes.parquet"
+"""One row per branched (drive, step, action): what that action would have led to."""
+OUTCOME_SHAP = "outcome_shap.parquet"
+"""One row per branched (drive, step): the local outcome Shapley values."""
+CRASHES = "crashes.parquet"
+"""One row per crashed drive: its crash, its critical decision and its replay status."""
 TIMELINES = "timelines"
 FIGURES = "figures"
 
@@ -197,6 +203,16 @@ def shap_se_column(action: str, feature: str) -> str:
 def group_shap_column(action: str, group: str) -> str:
     """The exact Shapley value of a group of features (groups as players)."""
     return f"group_shap_{action}_{group}"
+
+
+def outcome_shap_column(player: str) -> str:
+    """The local outcome Shapley value of a player (feature or group) for the return-to-go."""
+    return f"outcome_shap_{player}"
+
+
+def crash_shap_column(player: str) -> str:
+    """The same for the crash indicator (1 = crashed): positive pushed it towards a crash."""
+    return f"crash_shap_{player}"
 
 
 def base_column(action: str) -> str:

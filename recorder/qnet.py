@@ -83,6 +83,8 @@ class LoadedModel:
     sha256: str
     path: Path
     meta: dict
+    gamma: float | None = None
+    """The discount factor it was trained with (SB3's ``data`` JSON), if recorded."""
 
 
 class ModelFileError(ValueError):
@@ -187,4 +189,6 @@ def load_qnet(
     except RuntimeError as e:
         raise ModelFileError(f"{path}: the q_net weights do not form an MLP: {e}") from None
     qnet.eval()
-    return LoadedModel(qnet=qnet, sha256=sha256_file(path), path=path, meta=meta)
+    gamma = data.get("gamma")
+    gamma = float(gamma) if isinstance(gamma, int | float) else None
+    return LoadedModel(qnet=qnet, sha256=sha256_file(path), path=path, meta=meta, gamma=gamma)

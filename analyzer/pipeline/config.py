@@ -62,6 +62,11 @@ class AnalyzeConfig:
     """One decision tree by Q-DAgger (:mod:`analyzer.viper`); wherever the closed loop runs."""
     faithfulness: FaithfulnessConfig = field(default_factory=FaithfulnessConfig)
     """Deletion/insertion AOPC, AIM, AUM, PGI, PGU (:mod:`analyzer.faithfulness`)."""
+    outcomes: str | int = "crashes"
+    """Which steps are branched by replay to see what every action would have led to
+    (:mod:`analyzer.pipeline.outcomes`): ``crashes`` (every step of every crashed drive),
+    ``all``, ``none``, or ``N`` (the crashes' steps plus N seeded random steps of the
+    other drives). Not in the paper."""
     executor: str = "local"
     """``local`` (threads and processes here) or ``ray`` (:mod:`analyzer.cluster`); the
     same bytes either way."""
@@ -70,6 +75,7 @@ class AnalyzeConfig:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "timelines", timelines_policy(self.timelines))
+        object.__setattr__(self, "outcomes", outcomes_policy(self.outcomes))
         if self.executor not in ("local", "ray"):
             raise ValueError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
         if self.ray_address is not None and self.executor != "ray":
@@ -109,6 +115,7 @@ class AnalyzeConfig:
             "episodes": self.closed_loop_episodes,
             "faithfulness": asdict(self.faithfulness),
             "viper": asdict(self.viper) if self.closed_loop_episodes > 0 else None,
+            "outcomes": self.outcomes,
         }
 
 
@@ -121,3 +128,20 @@ def timelines_policy(value: str | int) -> str | int:
     if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
         return value
     raise ValueError(f"timelines must be 'all', 'none' or a number of drives N >= 0, got {value!r}")
+
+
+OUTCOMES_CHOICES = ("crashes", "all", "none")
+
+
+def outcomes_policy(value: str | int) -> str | int:
+    """``--outcomes``: ``crashes``, ``all``, ``none`` or a count N >= 0 (an int or digits)."""
+    if isinstance(value, str) and value.strip().lower() in OUTCOMES_CHOICES:
+        return value.strip().lower()
+    if isinstance(value, str) and value.strip().isdigit():
+        return int(value.strip())
+    if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
+        return value
+    raise ValueError(
+        f"--outcomes must be one of {list(OUTCOMES_CHOICES)} or a number of steps N >= 0, "
+        f"got {value!r}"
+    )

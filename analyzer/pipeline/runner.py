@@ -25,6 +25,7 @@ from analyzer.pipeline import (
     figures,
     ingest,
     manifest,
+    outcomes,
     selection,
     shap,
     tables,
@@ -42,6 +43,7 @@ def build(run: Run) -> None:
     data = ingest.run(run)
     aid = manifest.analysis_id(run.cfg, data)
     values = shap.run(run, data)
+    outcomes.run(run, data, values)
     chosen = selection.run(run, data, values)
     forest = distill.run(run, data, chosen)
     driven = closed_loop.run(run, data, chosen, forest)
