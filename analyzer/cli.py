@@ -1,119 +1,36 @@
-"""``shapdrive analyze``: a thin wrapper over :func:`analyzer.analyze.analyze`."""
+"""``shapdrive analyze``, ``timeline``, ``view`` and ``compare``: thin wrappers over
+:func:`analyzer.pipeline.analyze` and the analysis folder. ``analyze``'s flags are
+:class:`analyzer.pipeline.config.AnalyzeConfig`'s fields (:mod:`infra.flags`)."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from infra.flags import flag, from_args
 
 if TYPE_CHECKING:
     from analyzer.artefacts import AnalysisFolder
 
 
-PROGRESS_UNITS = {"shap": "state", "faithfulness": "step", "viper": "iteration"}
-
-
 def cmd_analyze(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
+    from analyzer.pipeline import AnalyzeConfig, analyze
+    from analyzer.report import print_summary, stage_bars
 
-    from analyzer.analyze import AnalyzeConfig, analyze
-    from analyzer.distill import ForestConfig
-    from analyzer.selection import SelectionRule
-    from analyzer.viper import ViperConfig
-    from infra.storage import is_uri
-
-    def place(text: str) -> Path | str:
-        return text if is_uri(text) else Path(text)  # a Path would fold s3:// to s3:/
-
-    cfg = AnalyzeConfig(
-        inputs=tuple(place(p) for p in args.inputs),
-        out=place(args.out),
-        background=args.background,
-        seed=args.seed,
-        selection=SelectionRule(min_share=args.select_share),
-        forest=ForestConfig(n_estimators=args.trees, max_depth=args.max_depth),
-        closed_loop_episodes=args.episodes,
-        viper=ViperConfig(
-            enabled=args.viper,
-            iterations=args.viper_iterations,
-            rollouts=args.viper_rollouts,
-            max_depth=args.viper_depth,
-        ),
-        workers=args.workers,
-        overwrite=args.overwrite,
-        shap=args.shap,
-        groups=args.groups,
-        shap_tolerance=args.shap_tolerance,
-        shap_max_rounds=args.shap_rounds,
-        executor=args.executor,
-        ray_address=args.ray_address,
-        timelines=args.timelines,
-    )
-    bars: dict[str, tqdm] = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        bar = bars.get(stage)
-        if bar is None:
-            bar = bars[stage] = tqdm(
-                total=total,
-                desc=stage,
-                unit=PROGRESS_UNITS.get(stage, "episode"),
-                dynamic_ncols=True,
-                file=sys.stderr,
-            )
-        bar.update(done - bar.n)
-        if done >= total:
-            bar.close()
-
-    try:
+    cfg = from_args(AnalyzeConfig, args)
+    with stage_bars() as progress:
         out = analyze(cfg, progress=progress)
-    finally:
-        for bar in bars.values():
-            bar.close()
-    from analyzer.artefacts import AnalysisFolder
-
-    m = AnalysisFolder(out).manifest.raw
-    fid = m["fidelity"]
-    print(f"analysis {m['analysis_id']} -> {out}")
-    shap = m["shap"]
-    print(
-        f"  {m['steps']} steps, {m['drives']} drives; baseline {m['baseline']['spec']} "
-        f"({m['baseline']['rows']} rows); SHAP {shap['method']}; "
-        f"max |base + sum(phi) - Q| = {shap['max_efficiency_residual']:.1e}"
-    )
-    if shap.get("sampling"):
-        smp = shap["sampling"]
-        print(
-            f"  sampled: largest standard error {smp['largest_se']:.2e} (tolerance "
-            f"{smp['tolerance_abs']:.2e} = {smp['tolerance']:g} x Q range), "
-            f"{smp['rounds_mean']:.1f} rounds a state, {smp['share_at_cap']:.0%} at the cap"
-        )
-        cal = smp.get("calibration") or {}
-        if cal.get("checked"):
-            w = cal["within_se"]
-            print(
-                f"  calibration ({cal['players']}, {cal['steps']} steps, {cal['cells']} values "
-                f"against exact): {w['1']:.1%} / {w['2']:.1%} / {w['3']:.1%} within 1 / 2 / 3 "
-                "SE (68.3% / 95.4% / 99.7% if calibrated)"
-            )
-    if shap.get("groups"):
-        print(f"  groups: {', '.join(shap['groups'])}")
-    print(f"  selected {m['selection']['selected']} (dropped {m['selection']['dropped']})")
-    ol = fid["open_loop"]
-    print(
-        f"  forest open-loop accuracy {ol['accuracy']:.3f} on held-out drives "
-        f"(all features: {ol['accuracy_all_features']:.3f})"
-    )
-    if "closed_loop" in fid:
-        cl = fid["closed_loop"]
-        print(
-            f"  closed loop, {cl['episodes']} episodes: forest collisions "
-            f"{cl['surrogate']['collision_rate']:.0%}, return {cl['surrogate']['mean_return']:.2f}"
-            f"; DQN collisions {cl['dqn']['collision_rate']:.0%}, return "
-            f"{cl['dqn']['mean_return']:.2f}; agreement {cl['agreement']:.3f}"
-        )
+    print_summary(out)
     return 0
+
+
+def _analyze_flags() -> tuple[type, ...]:
+    from analyzer.pipeline.config import AnalyzeConfig
+
+    return (AnalyzeConfig,)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -123,99 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Explain every recorded step with exact Shapley values of each action's "
         "Q-value, select the features that matter, distil the DQN into a random forest on "
         "them, measure its fidelity, and write Parquet, model files and figures to --out.",
+        flags=_analyze_flags,
     )
-    p.add_argument(
-        "inputs",
-        nargs="+",
-        metavar="INPUT",
-        help="MCAP files (.mcap, .mcap.part) or folders of them, all from one model",
-    )
-    p.add_argument("--out", required=True, help="analysis folder to create")
-    p.add_argument(
-        "--background",
-        default="100",
-        metavar="SPEC",
-        help="N (random sample of N recorded states, default 100), kmeans:K, or "
-        "reference:NAME=VALUE,... with every feature (e.g. for car-following-v0 "
-        "reference:d=20,ego_vx=20,ego_vy=0,front_vx=20,front_vy=0)",
-    )
-    p.add_argument("--seed", type=int, default=0, help="seed (default 0)")
-    p.add_argument(
-        "--shap",
-        choices=("auto", "exact", "sampled", "groups"),
-        default="auto",
-        help="exact enumeration, sampled values with standard errors, or exact group values "
-        "plus sampled ones; auto (default): exact while 2^M x background rows <= 2^14 x 100, "
-        "else groups where the features form groups, else sampled",
-    )
-    p.add_argument(
-        "--groups",
-        metavar="NAME=F1+F2,...",
-        help="groups of features as players (default: the recording's, e.g. Kinematics "
-        "rows ego, v1, ...); features left out form the group 'other'",
-    )
-    p.add_argument(
-        "--shap-tolerance",
-        type=float,
-        default=0.01,
-        metavar="X",
-        help="sampling stops at a largest standard error of X times the range of Q (0.01)",
-    )
-    p.add_argument(
-        "--shap-rounds",
-        type=int,
-        default=64,
-        metavar="N",
-        help="the cap: at most N sampling rounds a state, 2 B (M-1) evaluations each (64)",
-    )
-    p.add_argument(
-        "--select-share",
-        type=float,
-        default=0.05,
-        metavar="X",
-        help="keep features holding at least this share of the total mean |SHAP| (default 0.05)",
-    )
-    p.add_argument("--trees", type=int, default=100, help="forest size (default 100)")
-    p.add_argument("--max-depth", type=int, default=8, help="tree depth (default 8)")
-    p.add_argument(
-        "--episodes",
-        type=int,
-        default=100,
-        help="closed-loop episodes for the forest and the DQN (default 100; 0 skips)",
-    )
-    p.add_argument(
-        "--viper",
-        action=argparse.BooleanOptionalAction,
-        default=True,
-        help="extract one decision tree by Q-DAgger (VIPER), wherever the closed loop runs "
-        "(default on; --no-viper skips it)",
-    )
-    p.add_argument("--viper-iterations", type=int, default=5, help="DAgger iterations (5)")
-    p.add_argument("--viper-rollouts", type=int, default=8, help="episodes per iteration (8)")
-    p.add_argument("--viper-depth", type=int, default=6, help="the tree's depth at most (6)")
-    p.add_argument("--workers", type=int, default=2, help="threads/processes (default 2)")
-    from recorder.cli import add_executor_args
-
-    add_executor_args(p)
-    p.add_argument(
-        "--timelines",
-        type=_timelines_arg,
-        default=10,
-        metavar="all|none|N",
-        help="write the Rerun timelines of the first N drives (default 10), all or none; "
-        "the others are made when first asked for (`shapdrive timeline`, `view`, the service)",
-    )
-    p.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     p.set_defaults(func=cmd_analyze)
-
-
-def _timelines_arg(text: str) -> str | int:
-    from analyzer.analyze import timelines_policy
-
-    try:
-        return timelines_policy(text)
-    except ValueError as e:
-        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _drives(a: AnalysisFolder, wanted: list[str] | None) -> list[str]:
@@ -234,24 +61,25 @@ def _drives(a: AnalysisFolder, wanted: list[str] | None) -> list[str]:
 
 
 def cmd_timeline(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from analyzer.artefacts import AnalysisFolder
     from analyzer.timeline import ensure_timeline, find_timeline, make_timeline
+    from infra.progress import bar
 
     a = AnalysisFolder(Path(args.analysis))
     drives = _drives(a, args.drive)
     out = Path(args.out) if args.out else None
     written, path = 0, None
-    for d in tqdm(drives, desc="timelines", unit="drive", file=sys.stderr):
-        if out is None:
-            written += args.overwrite or find_timeline(a, d) is None
-            path = ensure_timeline(a, d, overwrite=args.overwrite)
-        else:
-            path = out / f"{d}.rrd"
-            if args.overwrite or not path.is_file():
-                make_timeline(a, d, path)
-                written += 1
+    with bar(len(drives), "timelines", "drive") as b:
+        for d in drives:
+            if out is None:
+                written += args.overwrite or find_timeline(a, d) is None
+                path = ensure_timeline(a, d, overwrite=args.overwrite)
+            else:
+                path = out / f"{d}.rrd"
+                if args.overwrite or not path.is_file():
+                    make_timeline(a, d, path)
+                    written += 1
+            b.update()
     where = out if out is not None else (path.parent if path else a.path("timelines"))
     print(
         f"{len(drives)} timeline(s) in {where} ({written} written, {len(drives) - written} "
@@ -361,6 +189,36 @@ def cmd_view(args: argparse.Namespace) -> int:
     return subprocess.call([str(rerun), str(path)])
 
 
+@dataclass(frozen=True)
+class TimelineOptions:
+    """``shapdrive timeline``."""
+
+    analysis: str = field(metadata=flag(positional=True, metavar="DIR"))
+    """Analysis folder."""
+    drive: tuple[str, ...] | None = field(default=None, metadata=flag(repeat=True))
+    """Drive id (repeatable; default: all)."""
+    out: str | None = None
+    """Folder for the .rrd files (default DIR/timelines)."""
+    overwrite: bool = False
+    """Rewrite timelines that already exist."""
+
+
+@dataclass(frozen=True)
+class ViewOptions:
+    """``shapdrive view``."""
+
+    analysis: str = field(metadata=flag(positional=True, metavar="DIR"))
+    """Analysis folder."""
+    drive: str | None = None
+    """Drive id (default: the first)."""
+    web: bool = False
+    """Serve the web viewer on 127.0.0.1."""
+    port: int = 9090
+    """The web viewer's port."""
+    save: str | None = field(default=None, metadata=flag(metavar="PATH"))
+    """Write the .rrd to PATH instead of viewing."""
+
+
 def register_timelines(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "timeline",
@@ -369,11 +227,8 @@ def register_timelines(sub: argparse._SubParsersAction) -> None:
         "features, Q-values, action and SHAP of every step on one timeline. Timelines are "
         "a cache outside the manifest's hashes, so the analysis stays servable. If DIR is "
         "not writable they go to $XDG_CACHE_HOME/shapdrive/timelines/<analysis_id>/.",
+        flags=lambda: (TimelineOptions,),
     )
-    p.add_argument("analysis", metavar="DIR", help="analysis folder")
-    p.add_argument("--drive", action="append", help="drive id (repeatable; default: all)")
-    p.add_argument("--out", help="folder for the .rrd files (default DIR/timelines)")
-    p.add_argument("--overwrite", action="store_true", help="rewrite timelines that already exist")
     p.set_defaults(func=cmd_timeline)
 
     p = sub.add_parser(
@@ -381,12 +236,8 @@ def register_timelines(sub: argparse._SubParsersAction) -> None:
         help="open a drive's timeline in the Rerun viewer",
         description="Spawn the Rerun viewer on a drive of an analysis; with no "
         "display, use --web (Rerun's web viewer on loopback) or --save.",
+        flags=lambda: (ViewOptions,),
     )
-    p.add_argument("analysis", metavar="DIR", help="analysis folder")
-    p.add_argument("--drive", help="drive id (default: the first)")
-    p.add_argument("--web", action="store_true", help="serve the web viewer on 127.0.0.1")
-    p.add_argument("--port", type=int, default=9090, help="web viewer port (default 9090)")
-    p.add_argument("--save", metavar="PATH", help="write the .rrd to PATH instead of viewing")
     p.set_defaults(func=cmd_view)
 
 
@@ -398,6 +249,18 @@ def cmd_compare(args: argparse.Namespace) -> int:
     return 0
 
 
+@dataclass(frozen=True)
+class CompareOptions:
+    """``shapdrive compare``."""
+
+    a: str = field(metadata=flag(positional=True, metavar="ANALYSIS_A"))
+    """The first analysis folder (e.g. the paper reward's)."""
+    b: str = field(metadata=flag(positional=True, metavar="ANALYSIS_B"))
+    """The second analysis folder, compared with the first."""
+    out: str
+    """Report folder."""
+
+
 def register_compare(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "compare",
@@ -406,8 +269,6 @@ def register_compare(sub: argparse._SubParsersAction) -> None:
         "analyses: importance, selection, fidelity, the forests' rules and "
         "decision regions, and the driving outcomes. Writes Markdown, JSON and "
         "figures to --out.",
+        flags=lambda: (CompareOptions,),
     )
-    p.add_argument("a", metavar="ANALYSIS_A")
-    p.add_argument("b", metavar="ANALYSIS_B")
-    p.add_argument("--out", required=True, help="report folder")
     p.set_defaults(func=cmd_compare)

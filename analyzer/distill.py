@@ -13,29 +13,31 @@ how faithful the forest is.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from infra.flags import NO_FLAG, flag
 
 
 @dataclass(frozen=True)
 class ForestConfig:
     """The surrogate forest. Not in the paper, which gives no hyperparameters."""
 
-    n_estimators: int = 100
-    """Trees; 100 is scikit-learn's default."""
+    n_estimators: int = field(default=100, metadata=flag("--trees"))
+    """Trees in the forest; 100 is scikit-learn's default."""
     max_depth: int = 8
-    """Deep enough to imitate the DQN (see fidelity.json), shallow enough that a path is
-    a readable rule of at most 8 tests."""
-    min_samples_leaf: int = 3
+    """The trees' depth at most: deep enough to imitate the DQN (see fidelity.json),
+    shallow enough that a path is a readable rule of at most 8 tests."""
+    min_samples_leaf: int = field(default=3, metadata=NO_FLAG)
     """No leaf rests on one or two steps."""
-    max_features: float | None = None
+    max_features: float | None = field(default=None, metadata=NO_FLAG)
     """All D* features at every split: with 3 features, sqrt would leave one, at random."""
-    test_size: float = 0.25
+    test_size: float = field(default=0.25, metadata=NO_FLAG)
     """Share of drives held out for the open-loop test."""
-    max_samples: int | None = 100_000
+    max_samples: int | None = field(default=100_000, metadata=NO_FLAG)
     """Rows in each tree's bootstrap sample at most (scikit-learn's default draws as many
     as there are training rows): below it nothing changes, above it the fit stops growing
     with the steps (a million steps would take minutes, for no measurable accuracy)."""

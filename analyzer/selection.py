@@ -8,17 +8,20 @@ the total mean ``|phi|`` summed over all actions is at least ``min_share`` (defa
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
+
+from infra.flags import flag
 
 
 @dataclass(frozen=True)
 class SelectionRule:
     """Keep features holding at least ``min_share`` of the summed mean |phi|."""
 
-    min_share: float = 0.05
-    """Share of ``sum_a mean_t |phi_a(t)|`` over all features (default 5%)."""
+    min_share: float = field(default=0.05, metadata=flag("--select-share", metavar="X"))
+    """Keep the features holding at least this share of the total mean |SHAP|
+    (``sum_a mean_t |phi_a(t)|`` over all features)."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.min_share < 1.0:

@@ -17,12 +17,13 @@ VIPER tree decides alone: its path for a state is the whole reason for its actio
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from analyzer.distill import ForestPolicy
+from infra.flags import NO_FLAG, flag
 
 
 @dataclass(frozen=True)
@@ -30,17 +31,17 @@ class ViperConfig:
     """Q-DAgger's settings. The VIPER paper gives no fixed values for these; these keep
     the extraction to about 10 s on car-following (40-step episodes, 2 cores)."""
 
-    enabled: bool = True
-    """``--viper`` / ``--no-viper``; it runs wherever the closed loop runs."""
-    iterations: int = 5
+    enabled: bool = field(default=True, metadata=flag("--viper"))
+    """Extract one decision tree by Q-DAgger (VIPER), wherever the closed loop runs."""
+    iterations: int = field(default=5, metadata=flag("--viper-iterations"))
     """N: DAgger iterations, one tree each."""
-    rollouts: int = 8
+    rollouts: int = field(default=8, metadata=flag("--viper-rollouts"))
     """M: episodes rolled out per iteration."""
-    max_depth: int = 6
+    max_depth: int = field(default=6, metadata=flag("--viper-depth"))
     """The tree's depth at most: a rule of at most 6 tests."""
-    eval_episodes: int = 10
+    eval_episodes: int = field(default=10, metadata=NO_FLAG)
     """Held-out seeds on which each iteration's tree is driven, to choose the best."""
-    start_from_recorded: bool = True
+    start_from_recorded: bool = field(default=True, metadata=NO_FLAG)
     """Start D with the recorded training drives: they are the DQN's own rollouts (with
     ``--epsilon 0``), labelled and weighted like the rest. Measured on car-following's
     paper model: 31% collisions in 100 episodes with them, 46% without."""
@@ -48,8 +49,8 @@ class ViperConfig:
     def __post_init__(self) -> None:
         for name in ("iterations", "rollouts", "max_depth", "eval_episodes"):
             if getattr(self, name) < 1:
-                flag = "--viper-" + name.replace("max_", "").replace("_", "-")
-                raise ValueError(f"{flag} must be >= 1, got {getattr(self, name)}")
+                option = "--viper-" + name.replace("max_", "").replace("_", "-")
+                raise ValueError(f"{option} must be >= 1, got {getattr(self, name)}")
 
 
 def q_weight(q: np.ndarray) -> np.ndarray:

@@ -16,11 +16,40 @@ from functools import partial
 from multiprocessing import get_context
 from typing import Any, Protocol, TypeVar
 
+from infra.flags import flag
+
 T = TypeVar("T")
 R = TypeVar("R")
 
 ProgressFn = Callable[[int, int], None]
 """``progress(done, amount)``: the recorder reports ``(1 drive, its steps)``."""
+
+EXECUTORS = ("local", "ray")
+"""Where tasks run: processes and threads on this machine, or Ray (:mod:`infra.ray_cluster`)."""
+
+EXECUTOR_FLAG = flag(
+    choices=EXECUTORS,
+    result=False,
+    help="local: processes and threads on this machine; ray: Ray tasks and actors, on a local "
+    "Ray or the cluster at --ray-address; the same bytes either way",
+)
+"""``--executor``, shared by the configs of ``record`` and ``analyze``."""
+
+RAY_ADDRESS_FLAG = flag(
+    metavar="ADDR",
+    result=False,
+    help="join this Ray cluster (HOST:PORT from `ray start --head`, or auto); default: start "
+    "a local Ray. Paths must be on storage every node sees",
+)
+"""``--ray-address``, shared by the configs of ``record`` and ``analyze``."""
+
+
+def check_executor(executor: str, ray_address: str | None) -> None:
+    """Refuse an unknown executor, or a Ray address without the Ray executor."""
+    if executor not in EXECUTORS:
+        raise ValueError(f"--executor must be one of {list(EXECUTORS)}, got {executor!r}")
+    if ray_address is not None and executor != "ray":
+        raise ValueError("--ray-address needs --executor ray")
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,12 @@ def is_uri(text: str | os.PathLike[str]) -> bool:
     return bool(sep) and len(scheme) > 1 and scheme.replace("+", "").isalnum()
 
 
+def path_or_uri(text: str) -> Path | str:
+    """A command line's place: a URI kept as text (a Path would fold ``s3://`` to
+    ``s3:/``), anything else a Path."""
+    return text if is_uri(text) else Path(text)
+
+
 def filesystem(uri: str) -> tuple[Any, str]:
     """``(pyarrow FileSystem, path inside it)``; a clear error for a scheme pyarrow lacks."""
     from pyarrow import fs

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from infra.seeding import episode_seeds
+from recorder.env_flags import ENV_CONFIG_FLAG, ENV_ID_FLAG
 
 DEFAULT_ENV = "car-following-v0"
 
@@ -38,9 +39,10 @@ class EvalConfig:
     """Root seed; episode i gets ``episode_seeds(seed, episodes)[i]``."""
     workers: int = 2
     """Worker processes (this machine has 2 cores)."""
-    env_config: Mapping[str, Any] = field(default_factory=dict)
-    """Overrides of the env's config, e.g. ``{"action": {...}}``."""
-    env_id: str = DEFAULT_ENV
+    env_config: Mapping[str, Any] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
+    """Overrides of the env's config: a JSON object (e.g. ``{"lanes_count": 2}``, or
+    ``{"action": {...}}``) or ``@file.json``."""
+    env_id: str = field(default=DEFAULT_ENV, metadata=ENV_ID_FLAG)
     """The gymnasium env id (any registered highway-env env, or shapdrive's own)."""
 
 

@@ -19,16 +19,24 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from infra.executors import Channel, Executor, LocalExecutor, ProgressFn
+from infra.executors import (
+    EXECUTOR_FLAG,
+    RAY_ADDRESS_FLAG,
+    Channel,
+    Executor,
+    LocalExecutor,
+    ProgressFn,
+    check_executor,
+)
+from infra.flags import NO_FLAG, flag
 from infra.seeding import episode_seeds
+from infra.storage import path_or_uri
 from infra.versions import package_versions
+from recorder.env_flags import ENV_CONFIG_FLAG, ENV_ID_FLAG
 from recorder.scenario import ScenarioSpec
 from recorder.schema import SCHEMA_VERSION, q_field
 
 log = logging.getLogger(__name__)
-
-EXECUTORS = ("local", "ray")
-"""Where sessions run: worker processes on this machine, or Ray tasks (:mod:`infra.ray_cluster`)."""
 
 DRIVE_GAP_NS = 1_000_000_000
 """Simulated time between two drives of a session on its log_time clock [ns]."""
@@ -39,33 +47,36 @@ class RecordConfig:
     """What to record. Not in the paper; it used 1000 recorded steps (Sec. IV)."""
 
     model: Path
-    """SB3 DQN zip: written by ``shapdrive train``, or any SB3 DQN with an MlpPolicy."""
-    out: Path | str
+    """SB3 DQN zip: written by ``shapdrive train`` (data/models/*.zip), or any SB3 DQN with
+    an MlpPolicy."""
+    out: Path | str = field(metadata=flag(parse=path_or_uri, result=False))
     """Output folder; one ``<session>.mcap`` per worker. A URI (``s3://...``): each session
     is written to a local temporary file and uploaded when finished."""
     drives: int = 40
-    """Episodes to record."""
+    """Drives (episodes) to record."""
     seed: int = 0
     """Root seed; drive i gets ``episode_seeds(seed, drives)[i]``."""
-    workers: int = 1
-    """Worker processes, each writing its own session file."""
+    workers: int = field(default=1, metadata=flag(default=None, result=False))
+    """Sessions (files) recorded in parallel, each by its own worker process or Ray task;
+    on the command line the default is 1, or with ``--executor ray`` the cluster's CPUs."""
     epsilon: float = 0.0
     """Rate of uniformly random actions, for wider coverage of the state space."""
     name: str | None = None
     """Session file stem; default ``<sha8>-s<seed>``, with ``-w<k>`` per worker if K > 1."""
-    env_config: Mapping[str, Any] = field(default_factory=dict)
+    env_config: Mapping[str, Any] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
     """Overrides of the env config the model was trained in (shapdrive's models), or the
-    config of ``env_id`` (any other model)."""
-    env_id: str | None = None
+    config of ``env_id`` (any other model): a JSON object or ``@file.json``."""
+    env_id: str | None = field(default=None, metadata=ENV_ID_FLAG)
     """The gymnasium env to drive; None: the one the model's zip names (shapdrive's own
-    models carry it in ``shapdrive.json``)."""
-    flush_steps: int = 200
+    models carry it in ``shapdrive.json``), so any other model needs it."""
+    flush_steps: int = field(default=200, metadata=NO_FLAG)
     """Steps per chunk at most; bounds what a SIGKILL can lose (about 0.7 s of recording)."""
-    overwrite: bool = False
-    executor: str = "local"
+    overwrite: bool = field(default=False, metadata=flag(result=False))
+    """Replace existing session files."""
+    executor: str = field(default="local", metadata=EXECUTOR_FLAG)
     """``local`` (worker processes here) or ``ray`` (one Ray task a session; the same
     files, byte for byte)."""
-    ray_address: str | None = None
+    ray_address: str | None = field(default=None, metadata=RAY_ADDRESS_FLAG)
     """The Ray cluster to join (``ray start --head`` prints it); None starts a local Ray."""
 
     def __post_init__(self) -> None:
@@ -77,10 +88,7 @@ class RecordConfig:
             raise ValueError(f"--epsilon must be in [0, 1], got {self.epsilon}")
         if self.seed < 0:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
-        if self.executor not in EXECUTORS:
-            raise ValueError(f"--executor must be one of {list(EXECUTORS)}, got {self.executor!r}")
-        if self.ray_address is not None and self.executor != "ray":
-            raise ValueError("--ray-address needs --executor ray")
+        check_executor(self.executor, self.ray_address)
         if self.name is not None:
             from infra.ids import validate_id
 

@@ -20,6 +20,8 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+from infra.flags import NO_FLAG, flag
+from recorder.env_flags import ENV_CONFIG_FLAG, ENV_ID_FLAG
 from recorder.reward import REWARD_VARIANTS
 
 log = logging.getLogger(__name__)
@@ -31,48 +33,53 @@ TRAINING_LOG_COLUMNS = ("episode", "timesteps", "return", "length", "collision")
 class TrainConfig:
     """DQN hyperparameters. Defaults cite Table I or say "not in the paper"."""
 
-    reward: str | None = "paper"
-    """Reward variant of shapdrive's envs: ``paper`` (Eq. 5) or ``safe-gap``; None keeps
-    the env's default (and is the only choice for envs without variants)."""
-    total_timesteps: int = 50_000
+    reward: str | None = field(
+        default="paper", metadata=flag(choices=REWARD_VARIANTS, default=None)
+    )
+    """Reward variant of shapdrive's envs: ``paper`` (Eq. 5 as published) or ``safe-gap``;
+    None keeps the env's own (car-following-v0: paper, cut-in-v0: safe-gap) and is the only
+    choice for envs without variants. On the command line the default is None."""
+    total_timesteps: int = field(default=50_000, metadata=flag("--timesteps"))
     """Table I: 50,000 env steps (summed over the vectorised envs)."""
     seed: int = 0
     """Seeds torch, numpy, the action space and env i (with ``seed + i``)."""
     gamma: float = 0.5
     """Table I: discount factor; looks about 1 / (1 - 0.5) = 2 steps (2 s) ahead."""
-    learning_rate: float = 2e-4
+    learning_rate: float = field(default=2e-4, metadata=NO_FLAG)
     """Table I."""
-    net_arch: tuple[int, ...] = (64, 64)
+    net_arch: tuple[int, ...] = field(default=(64, 64), metadata=NO_FLAG)
     """Table I: two hidden layers of 64 ReLU units (the 5x64x64x3 network)."""
-    target_update_interval: int = 50
+    target_update_interval: int = field(default=50, metadata=NO_FLAG)
     """Table I: env steps between target-network updates."""
-    buffer_size: int = 15_000
+    buffer_size: int = field(default=15_000, metadata=NO_FLAG)
     """Not in the paper: the authors' published code."""
-    batch_size: int = 64
+    batch_size: int = field(default=64, metadata=NO_FLAG)
     """Not in the paper: the authors' published code."""
-    learning_starts: int = 50
+    learning_starts: int = field(default=50, metadata=NO_FLAG)
     """Not in the paper: the authors' published code."""
-    train_freq: int = 1
+    train_freq: int = field(default=1, metadata=NO_FLAG)
     """Not in the paper: one update round per vectorised env step."""
-    gradient_steps: int = -1
+    gradient_steps: int = field(default=-1, metadata=NO_FLAG)
     """Not in the paper: -1 = as many gradient steps as transitions collected (n_envs)."""
-    exploration_fraction: float = 0.3
+    exploration_fraction: float = field(default=0.3, metadata=NO_FLAG)
     """Not in the paper (SB3's default is 0.1): measured here, 0.3 removed the early
     crashes that initial spacing causes."""
-    exploration_initial_eps: float = 1.0
+    exploration_initial_eps: float = field(default=1.0, metadata=NO_FLAG)
     """Not in the paper."""
-    exploration_final_eps: float = 0.05
+    exploration_final_eps: float = field(default=0.05, metadata=NO_FLAG)
     """Not in the paper."""
-    tau: float = 1.0
+    tau: float = field(default=1.0, metadata=NO_FLAG)
     """Not in the paper: hard target updates."""
-    max_grad_norm: float = 10.0
+    max_grad_norm: float = field(default=10.0, metadata=NO_FLAG)
     """Not in the paper."""
-    n_envs: int = 2
-    """Not in the paper: vectorised envs, one per core."""
-    env_config: Mapping[str, Any] = field(default_factory=dict)
-    """Extra env config (``reward`` is set from :attr:`reward`)."""
-    env_id: str = "car-following-v0"
-    """The gymnasium env to train on (shapdrive's, or any highway-env env)."""
+    n_envs: int = field(default=2, metadata=flag("--envs"))
+    """Not in the paper: vectorised env processes, one per core."""
+    env_config: Mapping[str, Any] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
+    """Extra env config: a JSON object (e.g. ``{"lanes_count": 2}``) or ``@file.json``; its
+    ``reward`` key comes from the reward field (``--reward``)."""
+    env_id: str = field(default="car-following-v0", metadata=ENV_ID_FLAG)
+    """The gymnasium env to train on: shapdrive's car-following-v0 or cut-in-v0, or any
+    highway-env env (e.g. highway-fast-v0)."""
 
     def __post_init__(self) -> None:
         if self.reward is not None and self.reward not in REWARD_VARIANTS:

@@ -9,8 +9,55 @@ import os
 import shlex
 import socket
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from infra.flags import flag
+
+
+@dataclass(frozen=True)
+class ServiceOptions:
+    """How ``serve`` and ``demo`` run the service. The defaults are
+    :class:`service.settings.Settings`' (a test holds them equal)."""
+
+    host: str = "127.0.0.1"
+    """Bind address; anything but loopback needs an API key."""
+    port: int = 8000
+    """TCP port to serve on."""
+    api_key: str | None = None
+    """Required off loopback (header X-API-Key or Authorization: Bearer); or set
+    SHAPDRIVE_API_KEY."""
+    cors_origin: tuple[str, ...] | None = field(
+        default=None, metadata=flag(repeat=True, metavar="ORIGIN")
+    )
+    """Allow this origin by CORS (repeatable); default: CORS off."""
+    log_level: str = "warning"
+    """uvicorn's log level (critical, error, warning, info, debug, trace)."""
+
+
+@dataclass(frozen=True)
+class ServeOptions:
+    """``shapdrive serve``'s flags, beside :class:`ServiceOptions`."""
+
+    analysis: Path
+    """The analysis folder (``shapdrive analyze``)."""
+    compare_with: Path | None = field(default=None, metadata=flag(metavar="DIR"))
+    """A second analysis, for GET /compare."""
+
+
+@dataclass(frozen=True)
+class DemoOptions:
+    """``shapdrive demo``'s flags, beside :class:`ServiceOptions`."""
+
+    out: Path = Path("out/demo")
+    """Output folder: drives/ and analysis/ go in it."""
+    episodes: int = 100
+    """Episodes per policy, in the evaluation and in the analysis' closed loop."""
+    drives: int = 40
+    """Drives of the paper model to record."""
+    no_serve: bool = False
+    """Stop after the analysis."""
 
 
 def bind(host: str, port: int) -> socket.socket:
@@ -110,19 +157,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Serve explanations of any state or recorded step of an "
         "analysis over HTTP. Binds 127.0.0.1 unless told otherwise; any other "
         "address needs an API key.",
+        flags=lambda: (ServeOptions, ServiceOptions),
     )
-    p.add_argument("--analysis", required=True, help="analysis folder (shapdrive analyze)")
-    p.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8000, help="port (default 8000)")
-    p.add_argument("--api-key", help="required off loopback; or set SHAPDRIVE_API_KEY")
-    p.add_argument(
-        "--cors-origin",
-        action="append",
-        metavar="ORIGIN",
-        help="allow this origin by CORS (default: CORS off); repeatable",
-    )
-    p.add_argument("--compare-with", metavar="DIR", help="a second analysis, for GET /compare")
-    p.add_argument("--log-level", default="warning", help="uvicorn log level")
     p.set_defaults(func=cmd_serve)
 
 
@@ -149,11 +185,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace, paper: Path, safe: Path, sock: socket.socket | None) -> int:
     """The pipeline, then the service on ``sock`` (None: ``--no-serve``)."""
-    import sys
-
-    from tqdm import tqdm
-
-    from analyzer.analyze import AnalyzeConfig, analyze
+    from analyzer.pipeline import AnalyzeConfig, analyze
+    from analyzer.report import print_summary, stage_bars
+    from infra.progress import bar
     from recorder.evaluate import EvalConfig, evaluate_policy, markdown_table, summarise
     from recorder.record import RecordConfig, record
 
@@ -164,55 +198,36 @@ def _demo(args: argparse.Namespace, paper: Path, safe: Path, sock: socket.socket
     results = {}
     for spec in (str(paper), str(safe), "idm"):
         name = Path(spec).stem if spec.endswith(".zip") else spec
-        with tqdm(
-            total=cfg.episodes, desc=f"evaluate {name}", unit="episode", file=sys.stderr
-        ) as bar:
-            results[name] = summarise(evaluate_policy(spec, cfg, progress=bar.update))
+        with bar(cfg.episodes, f"evaluate {name}", "episode") as b:
+            results[name] = summarise(evaluate_policy(spec, cfg, progress=b.update))
     print(markdown_table(results))
 
     drives = out / "drives"
     print(f"2/3 record: {args.drives} drives of {paper.name} -> {drives}")
-    with tqdm(total=args.drives, desc="record", unit="drive", file=sys.stderr) as bar:
+    with bar(args.drives, "record", "drive") as b:
         sessions = record(
             RecordConfig(
                 model=paper, out=drives, drives=args.drives, seed=0, workers=2, overwrite=True
             ),
-            progress=lambda d, n: bar.update(d),
+            progress=lambda d, n: b.update(d),
         )
     for s in sessions:
         print(f"  {s.path}: {s.drives} drives, {s.steps} steps")
 
     analysis = out / "analysis"
     print(f"3/3 analyze -> {analysis}")
-    bars: dict[str, tqdm] = {}
-
-    def progress(stage: str, done: int, total: int) -> None:
-        bar = bars.get(stage) or bars.setdefault(
-            stage, tqdm(total=total, desc=stage, file=sys.stderr)
+    with stage_bars() as progress:
+        analyze(
+            AnalyzeConfig(
+                inputs=(drives,),
+                out=analysis,
+                seed=0,
+                overwrite=True,
+                closed_loop_episodes=args.episodes,
+            ),
+            progress=progress,
         )
-        bar.update(done - bar.n)
-        if done >= total:
-            bar.close()
-
-    analyze(
-        AnalyzeConfig(
-            inputs=(drives,),
-            out=analysis,
-            seed=0,
-            overwrite=True,
-            closed_loop_episodes=args.episodes,
-        ),
-        progress=progress,
-    )
-    from analyzer.artefacts import AnalysisFolder
-
-    m = AnalysisFolder(analysis).manifest.raw
-    fid = m["fidelity"]
-    print(
-        f"  selected {m['selection']['selected']}; forest held-out accuracy "
-        f"{fid['open_loop']['accuracy']:.3f}; closed-loop agreement "
-        f"{fid['closed_loop']['agreement']:.3f}"
-    )
+    print_summary(analysis)
     print(f"  figures: {analysis / 'figures'}")
     if args.no_serve:
         print(f"done; serve it with: shapdrive serve --analysis {analysis}")
@@ -227,19 +242,6 @@ def register_demo(sub: argparse._SubParsersAction) -> None:
         description="The main job on the shipped defaults: evaluate the shipped "
         "models, record drives of the paper model, analyze them, then serve "
         "the analysis until Ctrl-C.",
+        flags=lambda: (DemoOptions, ServiceOptions),
     )
-    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    p.add_argument(
-        "--episodes",
-        type=int,
-        default=100,
-        help="episodes per policy, in the evaluation and the closed loop (default 100)",
-    )
-    p.add_argument("--drives", type=int, default=40, help="drives to record (default 40)")
-    p.add_argument("--no-serve", action="store_true", help="stop after the analysis")
-    p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--api-key", help=argparse.SUPPRESS)
-    p.add_argument("--cors-origin", action="append", help=argparse.SUPPRESS)
-    p.add_argument("--log-level", default="warning", help=argparse.SUPPRESS)
     p.set_defaults(func=cmd_demo)

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 
 def build_parser() -> argparse.ArgumentParser:
     from analyzer import cli as analyzer_cli
+    from infra.flags import CommandParser
     from recorder import cli as recorder_cli
     from service import cli as service_cli
 
@@ -24,7 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
         "analyze (SHAP + random-forest rules), serve and view, for any highway-env DQN.",
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    sub = parser.add_subparsers(
+        dest="command", metavar="COMMAND", required=True, parser_class=CommandParser
+    )
     recorder_cli.register(sub)
     analyzer_cli.register(sub)
     analyzer_cli.register_timelines(sub)

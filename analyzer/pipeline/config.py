@@ -6,97 +6,114 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from analyzer.distill import ForestConfig
 from analyzer.faithfulness import FaithfulnessConfig
 from analyzer.selection import SelectionRule
 from analyzer.viper import ViperConfig
+from infra.executors import EXECUTOR_FLAG, RAY_ADDRESS_FLAG, check_executor
+from infra.flags import NO_FLAG, changed_flags, flag
+from infra.storage import path_or_uri
 
 PAPER_INSTANCE = {"d": 11.56, "ego_vx": 20.00, "front_vx": 21.17}
 """The instance whose path the paper's Fig. 6 follows (used where the features exist)."""
 
 
+def timelines_policy(value: str | int) -> str | int:
+    """``--timelines``: ``"all"``, ``"none"`` or a count N >= 0 (an int or its digits)."""
+    if isinstance(value, str) and value.strip().lower() in ("all", "none"):
+        return value.strip().lower()
+    if isinstance(value, str) and value.strip().isdigit():
+        return int(value.strip())
+    if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
+        return value
+    raise ValueError(f"timelines must be 'all', 'none' or a number of drives N >= 0, got {value!r}")
+
+
 @dataclass(frozen=True)
 class AnalyzeConfig:
-    """One analysis. Defaults follow the paper where it says, and say so where it doesn't."""
+    """One analysis. Defaults follow the paper where it says, and say so where it doesn't.
 
-    inputs: tuple[Path, ...]
-    """MCAP files or folders of one model's drives."""
-    out: Path | str
+    The fields are the flags of ``shapdrive analyze`` (:mod:`infra.flags`), in the order of
+    its ``--help``; those that change the result make the manifest's ``flags``."""
+
+    inputs: tuple[Path, ...] = field(
+        metadata=flag(positional=True, parse=path_or_uri, nargs="+", metavar="INPUT")
+    )
+    """MCAP files (.mcap, .mcap.part) or folders of them, all from one model; paths or
+    URIs."""
+    out: Path | str = field(metadata=flag(parse=path_or_uri, result=False))
     """The analysis folder to create: a path, or a URI (``s3://...``; built locally and
     uploaded, :mod:`infra.storage`)."""
-    background: str = "100"
-    """``N`` (random sample), ``kmeans:K`` or ``reference:NAME=VALUE,...``; see
-    :mod:`analyzer.background`. Not in the paper; 100 as in shap's examples."""
+    background: str = field(default="100", metadata=flag(metavar="SPEC"))
+    """``N`` (a random sample of N recorded states), ``kmeans:K``, or
+    ``reference:NAME=VALUE,...`` with every feature (e.g. for car-following-v0
+    ``reference:d=20,ego_vx=20,ego_vy=0,front_vx=20,front_vy=0``); see
+    :mod:`analyzer.background`.
+
+    Not in the paper; 100 as in shap's examples."""
     seed: int = 0
     """Seeds the background sample, k-means, the drive split, the forest and the
     closed-loop episodes."""
+    shap: Literal["auto", "exact", "sampled", "groups"] = "auto"
+    """``exact`` enumeration, ``sampled`` values with standard errors, or ``groups``:
+    exact values of groups of features plus sampled ones within; ``auto``: exact while
+    2^M x background rows <= 2^14 x 100 (:data:`analyzer.pipeline.shap.EXACT_BUDGET`), else
+    groups where the features form groups, else sampled.
+
+    The paper enumerates its 5 features exactly."""
+    groups: str | None = field(default=None, metadata=flag(metavar="NAME=F1+F2,..."))
+    """Groups of features as players, ``NAME=F1+F2,...``; default the recording's
+    (highway-env's Kinematics rows: ego, v1, ...); features left out form the group
+    ``other``."""
+    shap_tolerance: float = field(default=0.01, metadata=flag(metavar="X"))
+    """Sampling stops once the largest standard error is X times the range of Q."""
+    shap_max_rounds: int = field(default=64, metadata=flag("--shap-rounds", metavar="N"))
+    """The cap: at most N sampling rounds a state, each ``2 B (M - 1)`` network
+    evaluations."""
     selection: SelectionRule = field(default_factory=SelectionRule)
     """Which features D* keeps (the paper keeps d, ego_vx, front_vx)."""
     forest: ForestConfig = field(default_factory=ForestConfig)
-    closed_loop_episodes: int = 100
-    """Seeded episodes the forest and the DQN each drive."""
-    workers: int = 2
-    """Threads for SHAP and ingest, processes for the closed loop (2 cores here)."""
-    instance: Mapping[str, float] = field(default_factory=lambda: dict(PAPER_INSTANCE))
-    """The state whose tree path Fig. 6 highlights (features it does not name take the
-    median recorded value)."""
-    timelines: str | int = 10
-    """Which drives get a Rerun timeline, ``timelines/<drive>.rrd``, now: the first N (an
-    int, in the steps table's order), ``"all"`` or ``"none"``. The others are made from
-    the Parquet when first asked for (:func:`analyzer.timeline.ensure_timeline`)."""
-    overwrite: bool = False
-    shap: str = "auto"
-    """``auto`` (exact within :data:`analyzer.pipeline.shap.EXACT_BUDGET`, else groups and
-    sampled), ``exact``,
-    ``sampled`` or ``groups``. The paper enumerates its 5 features exactly."""
-    groups: str | None = None
-    """``NAME=F1+F2,...``: groups of features as players; default the recording's
-    (highway-env's Kinematics rows: ego, v1, ...)."""
-    shap_tolerance: float = 0.01
-    """Sampling stops once the largest standard error is this share of the range of Q."""
-    shap_max_rounds: int = 64
-    """The cap on sampling rounds a state (each ``2 B (M - 1)`` network evaluations)."""
+    """The surrogate random forest."""
+    closed_loop_episodes: int = field(default=100, metadata=flag("--episodes"))
+    """Seeded closed-loop episodes the forest and the DQN each drive; 0 skips the closed
+    loop (and VIPER)."""
     viper: ViperConfig = field(default_factory=ViperConfig)
     """One decision tree by Q-DAgger (:mod:`analyzer.viper`); wherever the closed loop runs."""
-    faithfulness: FaithfulnessConfig = field(default_factory=FaithfulnessConfig)
-    """Deletion/insertion AOPC, AIM, AUM, PGI, PGU (:mod:`analyzer.faithfulness`)."""
-    executor: str = "local"
+    workers: int = field(default=2, metadata=flag(result=False))
+    """Threads for SHAP and ingest, processes for the closed loop (2 cores here)."""
+    executor: str = field(default="local", metadata=EXECUTOR_FLAG)
     """``local`` (threads and processes here) or ``ray`` (:mod:`analyzer.cluster`); the
     same bytes either way."""
-    ray_address: str | None = None
+    ray_address: str | None = field(default=None, metadata=RAY_ADDRESS_FLAG)
     """The Ray cluster to join; None starts a local Ray (with ``executor="ray"``)."""
+    timelines: str | int = field(
+        default=10, metadata=flag(parse=timelines_policy, metavar="all|none|N", result=False)
+    )
+    """Which drives get a Rerun timeline, ``timelines/<drive>.rrd``, now: the first N (in
+    the steps table's order), ``all`` or ``none``. The others are made from the Parquet
+    when first asked for (``shapdrive timeline``, ``view``, the service)."""
+    overwrite: bool = field(default=False, metadata=flag(result=False))
+    """Replace an existing analysis folder at ``out``."""
+    instance: Mapping[str, float] = field(
+        default_factory=lambda: dict(PAPER_INSTANCE), metadata=NO_FLAG
+    )
+    """The state whose tree path Fig. 6 highlights (features it does not name take the
+    median recorded value)."""
+    faithfulness: FaithfulnessConfig = field(default_factory=FaithfulnessConfig, metadata=NO_FLAG)
+    """Deletion/insertion AOPC, AIM, AUM, PGI, PGU (:mod:`analyzer.faithfulness`)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "timelines", timelines_policy(self.timelines))
-        if self.executor not in ("local", "ray"):
-            raise ValueError(f"--executor must be 'local' or 'ray', got {self.executor!r}")
-        if self.ray_address is not None and self.executor != "ray":
-            raise ValueError("--ray-address needs --executor ray")
+        check_executor(self.executor, self.ray_address)
 
     def flags(self) -> list[str]:
         """The ``shapdrive analyze`` flags of the settings that differ from the defaults,
-        so that a message can say how to remake the folder. Settings no flag reaches (the
-        instance, faithfulness, the forest's other parameters) are not listed."""
-        d = AnalyzeConfig(inputs=(), out="")
-        pairs = (
-            ("--background", self.background, d.background),
-            ("--seed", self.seed, d.seed),
-            ("--shap", self.shap, d.shap),
-            ("--groups", self.groups, d.groups),
-            ("--shap-tolerance", self.shap_tolerance, d.shap_tolerance),
-            ("--shap-rounds", self.shap_max_rounds, d.shap_max_rounds),
-            ("--select-share", self.selection.min_share, d.selection.min_share),
-            ("--trees", self.forest.n_estimators, d.forest.n_estimators),
-            ("--max-depth", self.forest.max_depth, d.forest.max_depth),
-            ("--episodes", self.closed_loop_episodes, d.closed_loop_episodes),
-            ("--viper-iterations", self.viper.iterations, d.viper.iterations),
-            ("--viper-rollouts", self.viper.rollouts, d.viper.rollouts),
-            ("--viper-depth", self.viper.max_depth, d.viper.max_depth),
-        )
-        out = [x for flag, v, default in pairs if v != default for x in (flag, str(v))]
-        return out + ([] if self.viper.enabled else ["--no-viper"])
+        so that a message can say how to remake the folder (:func:`infra.flags.changed_flags`).
+        Settings no flag reaches (the instance, faithfulness, the forest's other
+        parameters) are not listed."""
+        return changed_flags(self)
 
     def id_settings(self) -> dict[str, Any]:
         """The settings the analysis id depends on."""
@@ -110,14 +127,3 @@ class AnalyzeConfig:
             "faithfulness": asdict(self.faithfulness),
             "viper": asdict(self.viper) if self.closed_loop_episodes > 0 else None,
         }
-
-
-def timelines_policy(value: str | int) -> str | int:
-    """``--timelines``: ``"all"``, ``"none"`` or a count N >= 0 (an int or its digits)."""
-    if isinstance(value, str) and value.strip().lower() in ("all", "none"):
-        return value.strip().lower()
-    if isinstance(value, str) and value.strip().isdigit():
-        return int(value.strip())
-    if isinstance(value, int) and not isinstance(value, bool) and value >= 0:
-        return value
-    raise ValueError(f"timelines must be 'all', 'none' or a number of drives N >= 0, got {value!r}")

@@ -1,0 +1,72 @@
+"""What the command line shows of an analysis, for ``analyze`` and ``demo`` alike: a
+progress bar per stage while it runs, and the summary of its manifest when it is done."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from infra.progress import StageBars
+
+STAGE_UNITS = {"shap": "state", "faithfulness": "step", "viper": "iteration"}
+"""What each stage counts in its ``progress(stage, done, total)`` reports; the others
+count closed-loop episodes."""
+
+
+def stage_bars() -> StageBars:
+    """The ``progress`` of :func:`analyzer.pipeline.analyze`, as tqdm bars on stderr."""
+    return StageBars(STAGE_UNITS, default_unit="episode")
+
+
+def summary(folder: Path | str, m: Mapping[str, Any]) -> list[str]:
+    """The lines that say what the analysis in ``folder`` found, from its manifest ``m``:
+    its size and baseline, SHAP's method and error (sampling's standard errors and
+    calibration, if sampled), the features selected, and the forest's fidelity."""
+    shap = m["shap"]
+    lines = [
+        f"analysis {m['analysis_id']} -> {folder}",
+        f"  {m['steps']} steps, {m['drives']} drives; baseline {m['baseline']['spec']} "
+        f"({m['baseline']['rows']} rows); SHAP {shap['method']}; "
+        f"max |base + sum(phi) - Q| = {shap['max_efficiency_residual']:.1e}",
+    ]
+    if shap.get("sampling"):
+        smp = shap["sampling"]
+        lines.append(
+            f"  sampled: largest standard error {smp['largest_se']:.2e} (tolerance "
+            f"{smp['tolerance_abs']:.2e} = {smp['tolerance']:g} x Q range), "
+            f"{smp['rounds_mean']:.1f} rounds a state, {smp['share_at_cap']:.0%} at the cap"
+        )
+        cal = smp.get("calibration") or {}
+        if cal.get("checked"):
+            w = cal["within_se"]
+            lines.append(
+                f"  calibration ({cal['players']}, {cal['steps']} steps, {cal['cells']} values "
+                f"against exact): {w['1']:.1%} / {w['2']:.1%} / {w['3']:.1%} within 1 / 2 / 3 "
+                "SE (68.3% / 95.4% / 99.7% if calibrated)"
+            )
+    if shap.get("groups"):
+        lines.append(f"  groups: {', '.join(shap['groups'])}")
+    lines.append(f"  selected {m['selection']['selected']} (dropped {m['selection']['dropped']})")
+    fid = m["fidelity"]
+    ol = fid["open_loop"]
+    lines.append(
+        f"  forest open-loop accuracy {ol['accuracy']:.3f} on held-out drives "
+        f"(all features: {ol['accuracy_all_features']:.3f})"
+    )
+    if "closed_loop" in fid:
+        cl = fid["closed_loop"]
+        lines.append(
+            f"  closed loop, {cl['episodes']} episodes: forest collisions "
+            f"{cl['surrogate']['collision_rate']:.0%}, return {cl['surrogate']['mean_return']:.2f}"
+            f"; DQN collisions {cl['dqn']['collision_rate']:.0%}, return "
+            f"{cl['dqn']['mean_return']:.2f}; agreement {cl['agreement']:.3f}"
+        )
+    return lines
+
+
+def print_summary(folder: Path | str) -> None:
+    """Print :func:`summary` of the analysis in ``folder``."""
+    from analyzer.artefacts import AnalysisFolder
+
+    print("\n".join(summary(folder, AnalysisFolder(folder).manifest.raw)))

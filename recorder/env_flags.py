@@ -1,0 +1,61 @@
+"""The env flags of ``train``, ``evaluate`` and ``record``, each defined once: ``--env`` and
+``--env-config`` for their configs' ``env_id`` and ``env_config``, and the parser of
+``--set KEY=JSON``. The parsers raise ValueError, which :mod:`infra.flags` turns into a
+usage error."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from infra.flags import flag
+
+
+def env_id(text: str) -> str:
+    """``--env``: an env id, not a config key (a common slip: ``--env lanes_count=2``)."""
+    if "=" in text:
+        raise ValueError(
+            f"--env takes an env id (e.g. highway-fast-v0), got {text!r}; "
+            "set a config key with --set KEY=JSON or --env-config JSON"
+        )
+    return text
+
+
+def env_config(text: str) -> dict[str, Any]:
+    """``--env-config``: a JSON object, or ``@file.json``."""
+    source = text
+    if text.startswith("@"):
+        path = Path(text[1:])
+        try:
+            text = path.read_text()
+        except OSError as e:
+            raise ValueError(f"cannot read {path}: {e.strerror or e}") from None
+        source = str(path)
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--env-config {source!r} is not JSON: {e}") from None
+    if not isinstance(value, dict):
+        raise ValueError(
+            f"--env-config must be a JSON object of config keys, got {type(value).__name__}"
+        )
+    return value
+
+
+def env_override(text: str) -> tuple[str, Any]:
+    """``--set KEY=JSON``: one env config key and its value."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise ValueError(f"expected KEY=JSON, got {text!r}")
+    try:
+        return key, json.loads(value)
+    except json.JSONDecodeError:
+        raise ValueError(f"the value of {key} is not JSON: {value!r}") from None
+
+
+ENV_ID_FLAG = flag("--env", parse=env_id, metavar="ENV_ID")
+"""``--env``, the flag of each config's ``env_id``."""
+
+ENV_CONFIG_FLAG = flag(parse=env_config, metavar="JSON|@FILE")
+"""``--env-config``, the flag of each config's ``env_config``."""

@@ -1,0 +1,74 @@
+"""The summary ``analyze`` and ``demo`` print: what it says for each kind of manifest,
+and that a real analysis' manifest has everything it reads."""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import pytest
+
+from analyzer.report import print_summary, summary
+
+EXACT = {
+    "analysis_id": "abc123",
+    "steps": 120,
+    "drives": 3,
+    "baseline": {"spec": "100", "rows": 100},
+    "shap": {"method": "exact", "max_efficiency_residual": 3e-7},
+    "selection": {"selected": ["d", "ego_vx"], "dropped": ["ego_vy"]},
+    "fidelity": {"open_loop": {"accuracy": 0.9512, "accuracy_all_features": 0.96}},
+}
+
+
+def test_an_exact_open_loop_analysis() -> None:
+    lines = summary("out/a", EXACT)
+    assert lines[0] == "analysis abc123 -> out/a"
+    assert "120 steps, 3 drives; baseline 100 (100 rows); SHAP exact" in lines[1]
+    assert "= 3.0e-07" in lines[1]
+    assert lines[2] == "  selected ['d', 'ego_vx'] (dropped ['ego_vy'])"
+    assert "accuracy 0.951 on held-out drives (all features: 0.960)" in lines[3]
+    assert len(lines) == 4, "no sampling, groups or closed-loop lines"
+
+
+def test_a_sampled_grouped_closed_loop_analysis() -> None:
+    m = copy.deepcopy(EXACT)
+    m["shap"].update(
+        method="groups",
+        groups=["ego", "v1"],
+        sampling={
+            "largest_se": 1e-3,
+            "tolerance_abs": 2e-3,
+            "tolerance": 0.01,
+            "rounds_mean": 20.5,
+            "share_at_cap": 0.25,
+            "calibration": {
+                "checked": True,
+                "players": "5 features",
+                "steps": 8,
+                "cells": 120,
+                "within_se": {"1": 0.7, "2": 0.95, "3": 0.998},
+            },
+        },
+    )
+    m["fidelity"]["closed_loop"] = {
+        "episodes": 10,
+        "surrogate": {"collision_rate": 0.1, "mean_return": 30.0},
+        "dqn": {"collision_rate": 0.0, "mean_return": 31.5},
+        "agreement": 0.9,
+    }
+    text = "\n".join(summary("a", m))
+    assert "rounds a state, 25% at the cap" in text
+    assert "70.0% / 95.0% / 99.8% within 1 / 2 / 3 SE" in text
+    assert "groups: ego, v1" in text
+    assert "closed loop, 10 episodes: forest collisions 10%, return 30.00" in text
+    assert "agreement 0.900" in text
+
+
+def test_the_summary_of_a_real_analysis(
+    analysis_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    print_summary(analysis_dir)
+    out = capsys.readouterr().out
+    assert out.startswith("analysis ") and f"-> {analysis_dir}\n" in out
+    assert "selected [" in out and "closed loop, 2 episodes" in out
