@@ -22,11 +22,12 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from math import factorial
 
 import numpy as np
 
 from analyzer.sampling import t_correction
-from analyzer.shapley import coalitions, shapley_matrix
+from analyzer.shapley import coalitions
 
 
 def coalition_actions(v: np.ndarray) -> np.ndarray:
@@ -44,7 +45,25 @@ def local_values(v: np.ndarray, outcome: np.ndarray) -> np.ndarray:
     if 2**p != k:
         raise ValueError(f"v must hold 2^P coalitions, got {k}")
     u = np.take_along_axis(np.asarray(outcome, float), coalition_actions(v), axis=1)  # (n, K)
-    return u @ shapley_matrix(p).T
+    return shapley_of(u)
+
+
+def shapley_of(u: np.ndarray) -> np.ndarray:
+    """``(..., P)`` Shapley values of games given by every coalition's value ``u (..., 2^P)``
+    (coalition ``k`` is bitmask ``k``), as weighted sums of marginal differences ``u(S + i)
+    - u(S)``: a player that never changes the value gets exactly 0 (a difference of equal
+    numbers), which a sum of the signed terms would leave at 1e-17."""
+    u = np.asarray(u, dtype=np.float64)
+    k = u.shape[-1]
+    p = int(np.log2(k))
+    sizes = np.array([bin(c).count("1") for c in range(k)])
+    weight = np.array([factorial(t) * factorial(p - t - 1) / factorial(p) for t in range(p)])
+    out = np.zeros((*u.shape[:-1], p))
+    for i in range(p):
+        without = np.flatnonzero((np.arange(k) >> i) & 1 == 0)
+        diff = u[..., without | (1 << i)] - u[..., without]
+        out[..., i] = diff @ weight[sizes[without]]
+    return out
 
 
 @dataclass(frozen=True)
@@ -84,8 +103,7 @@ def sampled_values(
 
 def exact_values(game: Callable[[np.ndarray], np.ndarray], players: int) -> np.ndarray:
     """Shapley values ``(P,)`` of ``game`` by enumerating its 2^P coalitions."""
-    masks = coalitions(players)
-    return shapley_matrix(players) @ np.asarray(game(masks), dtype=np.float64)
+    return shapley_of(np.asarray(game(coalitions(players)), dtype=np.float64))
 
 
 def mask_index(masks: np.ndarray) -> np.ndarray:

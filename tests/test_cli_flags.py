@@ -41,6 +41,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--viper-iterations": (5, None, None, False, None, "store"),
         "--viper-rollouts": (8, None, None, False, None, "store"),
         "--viper-depth": (6, None, None, False, None, "store"),
+        "--outcomes": ("crashes", None, None, False, "crashes|all|none|N", "store"),
         "--workers": (2, None, None, False, None, "store"),
         "--executor": ("local", ("local", "ray"), None, False, None, "store"),
         "--ray-address": (None, None, None, False, "ADDR", "store"),

@@ -359,9 +359,10 @@ def _write_outcome_shap(
     keys = [(r.drive, t) for r in exact for t in sorted(r.branches)]
     branches = {(r.drive, t): r.branches[t] for r in exact for t in r.branches}
     x = data.x[[starts[d] + t for d, t in keys]] if keys else np.zeros((0, len(data.features)))
-    rtg = np.asarray([[b.return_to_go for b in branches[k]] for k in keys]).reshape(len(keys), -1)
+    a = len(data.actions)
+    rtg = np.asarray([[b.return_to_go for b in branches[k]] for k in keys]).reshape(len(keys), a)
     crash = np.asarray([[float(b.crashed) for b in branches[k]] for k in keys]).reshape(
-        len(keys), -1
+        len(keys), a
     )
     bg = values.background
     cols: dict[str, Any] = {"drive": [k[0] for k in keys], "step": [k[1] for k in keys]}

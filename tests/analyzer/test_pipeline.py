@@ -125,11 +125,12 @@ def test_a_stage_as_the_docs_write_it(tmp_path: Path, monkeypatch: pytest.Monkey
 def test_the_sample_keeps_its_analysis_id(tmp_path: Path) -> None:
     """The id of the shipped sample's default analysis: it hashes the model, the input's
     bytes and the settings that change a result, so it is the same on every machine; a
-    change orphans every analysis and cache made before (pinned before issue 22's split
-    of the analyzer into stages, which kept it and every hashed file's bytes)."""
+    change orphans every analysis and cache made before. Issue 22's split of the analyzer
+    into stages kept it (24d24c2410e06cbc) and every hashed file's bytes; issue 23 added
+    ``--outcomes`` to the settings, and the outcome tables to the default analysis."""
     cfg = AnalyzeConfig(inputs=(SAMPLE,), out=tmp_path)
     data = ingest.run(Run(cfg, tmp_path))
-    assert manifest.analysis_id(cfg, data) == "24d24c2410e06cbc"
+    assert manifest.analysis_id(cfg, data) == "ca44afce1ae4b878"
 
 
 def test_the_runner_is_what_analyze_runs() -> None:
