@@ -246,6 +246,7 @@ def takes_config(env_id: str) -> bool:
     """Whether the env takes one ``config`` dict (highway-env's style)."""
     import gymnasium as gym
 
+    registered(env_id)  # shapdrive's and highway-env's envs, or a clear error
     entry = gym.spec(env_id).entry_point
     cls = _load_entry(entry) if isinstance(entry, str) else entry
     return hasattr(cls, "default_config")

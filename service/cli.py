@@ -5,15 +5,17 @@ from __future__ import annotations
 import argparse
 import errno
 import json
-import os
 import shlex
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from infra.flags import flag
+
+if TYPE_CHECKING:
+    from service.settings import Settings
 
 
 @dataclass(frozen=True)
@@ -91,17 +93,21 @@ def curl_hint(url: str, body: str, key: bool) -> str:
     return cmd + ("  # the key from $SHAPDRIVE_API_KEY" if key else "")
 
 
-def _settings(args: argparse.Namespace) -> Any:
+def _settings(args: argparse.Namespace) -> Settings:
+    """The service's settings: the flags given, and ``SHAPDRIVE_*`` variables (read by
+    :class:`service.settings.Settings`, nowhere else) for the rest. A flag wins over its
+    variable; an empty ``--api-key`` counts as not given."""
     from service.settings import Settings
 
-    settings = Settings(
-        analysis=Path(args.analysis),
-        host=args.host,
-        port=args.port,
-        api_key=args.api_key or os.environ.get("SHAPDRIVE_API_KEY"),
-        cors_origins=args.cors_origin or [],
-        compare_with=Path(args.compare_with) if getattr(args, "compare_with", None) else None,
-    )
+    flags = {
+        "analysis": args.analysis,
+        "host": args.host,
+        "port": args.port,
+        "api_key": args.api_key or None,
+        "cors_origins": args.cors_origin or None,
+        "compare_with": getattr(args, "compare_with", None),  # serve has it, demo not
+    }
+    settings = Settings(**{k: v for k, v in flags.items() if v is not None})
     settings.require_key_off_loopback()
     return settings
 
