@@ -5,9 +5,9 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 MODELS := data/models
 
-.PHONY: install test lint demo bench models evaluation quickstart sample docs clean
+.PHONY: install test lint docs-site demo bench models evaluation quickstart sample docs clean
 
-# cut-in-v0's training settings beyond Table I (see README, "cut-in-v0")
+# cut-in-v0's training settings beyond Table I (see docs/scenarios.md, "cut-in-v0")
 CUT_IN_TRAIN := --gamma 0.8
 
 install: $(STAMP)
@@ -26,7 +26,12 @@ lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
-test: lint
+# The manual (mkdocs.yml, docs/) into site/: --strict fails on a broken link, a missing
+# page or a docstring it cannot render. Its commands are run by tests/test_docs.py.
+docs-site: install
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
+
+test: lint docs-site
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
 
 DEMO := out/demo
@@ -91,4 +96,4 @@ docs: install
 	$(BIN)/python docs/screenshot.py $(DOCS)/paper docs/page.png
 
 clean:
-	rm -rf $(VENV) .pytest_cache .ruff_cache
+	rm -rf $(VENV) .pytest_cache .ruff_cache site
