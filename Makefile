@@ -27,9 +27,10 @@ lint: install
 	$(BIN)/ruff format --check .
 
 # The manual (mkdocs.yml, docs/) into site/: --strict fails on a broken link, a missing
-# page or a docstring it cannot render. Its commands are run by tests/test_docs.py.
+# page or a docstring it cannot render (not with --quiet: that hides the warnings from
+# --strict too). Its commands are run by tests/test_docs.py.
 docs-site: install
-	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --quiet
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
 test: lint docs-site
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup

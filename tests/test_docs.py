@@ -36,6 +36,7 @@ import signal
 import socket
 import subprocess
 import sys
+import textwrap
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -226,7 +227,7 @@ def test_commands_not_run_still_parse() -> None:
             continue
         if b.lang == "python":
             try:
-                compile(b.body, b.where, "exec")
+                compile(textwrap.dedent(b.body), b.where, "exec")  # an excerpt may be indented
             except SyntaxError as e:
                 problems.append(f"{b.where}: {e}")
             continue
@@ -250,6 +251,27 @@ def test_commands_not_run_still_parse() -> None:
             ):
                 problems.append(f"{where}: no script {words[1]}")
     assert not problems, "\n".join(problems)
+
+
+def test_the_site_build_fails_on_a_broken_link(tmp_path: Path) -> None:
+    """``make docs-site``'s own command, on a copy of the manual with a broken link and a
+    page left out of the nav, fails (``make test`` runs it before the tests)."""
+    recipe = re.search(r"^docs-site:.*\n\t(.+)$", (ROOT / "Makefile").read_text(), re.M)
+    assert recipe, "the Makefile has no docs-site recipe"
+    command = recipe[1].replace("$(BIN)/", f"{Path(sys.executable).parent}/")
+    assert "--strict" in command
+    shutil.copytree(ROOT / "docs", tmp_path / "docs", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "mkdocs.yml", tmp_path)
+    for name in ("infra", "recorder", "analyzer", "service", "BENCHMARKS.md"):
+        (tmp_path / name).symlink_to(ROOT / name)
+    with (tmp_path / "docs" / "limits.md").open("a") as f:
+        f.write("\n[a page that is not there](no-such-page.md)\n")
+    (tmp_path / "docs" / "orphan.md").write_text("# Not in the nav\n")
+    r = subprocess.run(
+        ["bash", "-c", command], cwd=tmp_path, capture_output=True, text=True, timeout=300
+    )
+    assert r.returncode != 0, f"the site built with a broken link:\n{r.stderr[-2000:]}"
+    assert "no-such-page.md" in r.stderr and "orphan.md" in r.stderr, r.stderr[-2000:]
 
 
 # Running the documents
