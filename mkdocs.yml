@@ -33,7 +33,9 @@ nav:
   - Recording: recording.md
   - Analysis:
       - analysis.md
+      - "Outcomes: why did it crash?": outcomes.md
       - The comparison report: compare/compare.md
+      - Adding a stage: pipeline.md
   - Service and page: service.md
   - Timelines: timelines.md
   - Your own model: own-model.md
