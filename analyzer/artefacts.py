@@ -215,6 +215,16 @@ def crash_shap_column(player: str) -> str:
     return f"crash_shap_{player}"
 
 
+def outcome_shap_se_column(player: str) -> str:
+    """The standard error of a sampled ``outcome_shap_<player>``."""
+    return f"{outcome_shap_column(player)}_se"
+
+
+def crash_shap_se_column(player: str) -> str:
+    """The standard error of a sampled ``crash_shap_<player>``."""
+    return f"{crash_shap_column(player)}_se"
+
+
 def base_column(action: str) -> str:
     return f"base_{action}"
 
@@ -319,6 +329,26 @@ class Manifest:
         """A short human name: the env and its reward, e.g. ``car-following-v0, paper``."""
         reward = self.env_config.get("reward")
         return self.env_id + (f", {reward} reward" if reward else "")
+
+    # -- outcomes (issue 23) -------------------------------------------------------------
+
+    @property
+    def outcomes(self) -> dict[str, Any] | None:
+        """The outcomes stage's section; None where the analysis has none (made before
+        the stage, or with ``--outcomes none``)."""
+        section = self.raw.get("outcomes")
+        return dict(section) if isinstance(section, dict) else None
+
+    @property
+    def outcome_players(self) -> tuple[str, ...]:
+        """The players of the outcome game, in the order of its columns: the groups where
+        the stage used groups, else the features; none without outcomes."""
+        section = self.outcomes
+        if section is None:
+            return ()
+        if section.get("players") == "groups":
+            return tuple((self.raw.get("shap") or {}).get("groups") or self.groups)
+        return self.features
 
 
 class AnalysisFolder:
@@ -454,6 +484,31 @@ class AnalysisFolder:
         if not self.has(SURROGATE_VIPER_TREE):
             return None
         return FlatForest.load_npz(self.path(SURROGATE_VIPER_TREE))
+
+    # -- outcomes (issue 23): absent from older analyses, so None, not an error --------
+
+    def read_outcomes(self, drive: str | None = None) -> Any | None:
+        """``outcomes.parquet`` (one row per branched drive, step and action), or one
+        drive's rows; None if the analysis has no outcomes."""
+        return self._read_outcome_table(OUTCOMES, drive)
+
+    def read_outcome_shap(self, drive: str | None = None) -> Any | None:
+        """``outcome_shap.parquet`` (one row per branched drive and step), or one drive's
+        rows; None if the analysis has no outcomes."""
+        return self._read_outcome_table(OUTCOME_SHAP, drive)
+
+    def read_crashes(self, drive: str | None = None) -> Any | None:
+        """``crashes.parquet`` (one row per crashed drive), or that drive's row (none if it
+        did not crash); None if the analysis has no outcomes."""
+        return self._read_outcome_table(CRASHES, drive)
+
+    def _read_outcome_table(self, name: str, drive: str | None) -> Any | None:
+        import pyarrow.parquet as pq
+
+        if not self.has(name):
+            return None
+        where = None if drive is None else [("drive", "=", validate_id(drive, "drive"))]
+        return pq.read_table(self.require(name), filters=where)
 
     # -- arrays of a steps table ---------------------------------------------------------
 

@@ -11,6 +11,12 @@ Entity paths come from the analysis' names (its manifest): ``features/<feature>`
 the action taken). Colours are fixed for the paper's and highway-env's action names and
 generated for any others, and for any number of features.
 
+Where the drive was branched (the outcomes stage), what each action would have led to
+goes on the same axes: ``outcomes/return_to_go/<Action>``, ``outcomes/crashed/<Action>``
+(1 = the branch crashes) and ``outcomes/min_gap/<Action>`` over the branched steps, with
+markers at the critical step and the crash (``outcomes/return_to_go/critical``,
+``.../crash``) and their text in ``outcomes/critical``.
+
 Timelines are a cache of the Parquet, outside the manifest's hashes: ``analyze`` writes
 the first few, and :func:`ensure_timeline` makes any other when it is first asked for.
 """
@@ -30,6 +36,7 @@ import pyarrow as pa
 
 from analyzer.artefacts import AnalysisFolder, q_column, shap_column
 from analyzer.colors import ROLE_COLORS, action_colors, palette
+from analyzer.outcome_timeline import of_drive, send_outcomes
 from infra.files import atomic_path
 from infra.ids import validate_id
 
@@ -104,23 +111,47 @@ SCENE_Y = (-10.0, 10.0)
 side. The boxes are logged relative to the ego, so the view follows it."""
 
 
-def blueprint(features: Sequence[str], actions: Sequence[str]) -> Any:
+def blueprint(features: Sequence[str], actions: Sequence[str], outcomes: bool = False) -> Any:
+    """The layout; with ``outcomes``, a plot of what each action would have led to under
+    the Q-values, and the critical decision among the decisions' text."""
     import rerun.blueprint as rrb
 
     bars = ", ".join(features) if len(features) <= 8 else f"{len(features)} features"
     codes = ", ".join(f"{i} {a}" for i, a in enumerate(actions))
+    left = [
+        rrb.Spatial2DView(
+            name="scene (top-down, m, following the ego)",
+            origin="scene",
+            visual_bounds=rrb.VisualBounds2D(x_range=SCENE_X, y_range=SCENE_Y),
+        ),
+        rrb.TimeSeriesView(name="Q-values", origin="q"),
+    ]
+    if outcomes:
+        left.append(
+            rrb.Tabs(
+                rrb.TimeSeriesView(
+                    name="return-to-go if this action here, then the DQN",
+                    origin="outcomes/return_to_go",
+                ),
+                rrb.TimeSeriesView(
+                    name="crashes (1) if this action here", origin="outcomes/crashed"
+                ),
+                rrb.TimeSeriesView(
+                    name="min gap if this action here [m]", origin="outcomes/min_gap"
+                ),
+            )
+        )
+    left.append(rrb.TimeSeriesView(name=f"action ({codes})", origin="action"))
+    log = (
+        rrb.TextLogView(
+            name="decisions", origin="/", contents=["+ /log/**", "+ /outcomes/critical"]
+        )
+        if outcomes
+        else rrb.TextLogView(name="decisions", origin="log")
+    )
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Vertical(
-                rrb.Spatial2DView(
-                    name="scene (top-down, m, following the ego)",
-                    origin="scene",
-                    visual_bounds=rrb.VisualBounds2D(x_range=SCENE_X, y_range=SCENE_Y),
-                ),
-                rrb.TimeSeriesView(name="Q-values", origin="q"),
-                rrb.TimeSeriesView(name=f"action ({codes})", origin="action"),
-                row_shares=[2, 2, 1],
-            ),
+            rrb.Vertical(*left, row_shares=[2, 2, 2, 1] if outcomes else [2, 2, 1]),
             rrb.Vertical(
                 rrb.BarChartView(
                     name=f"SHAP of the chosen action's Q ({bars})", origin="shap/chosen"
@@ -136,7 +167,7 @@ def blueprint(features: Sequence[str], actions: Sequence[str]) -> Any:
                     ],
                 ),
                 rrb.TimeSeriesView(name="features", origin="features"),
-                rrb.TextLogView(name="decisions", origin="log"),
+                log,
                 row_shares=[2, 2, 2, 1],
             ),
             column_shares=[1, 1],
@@ -155,11 +186,15 @@ def write_timeline(
     path: Path,
     recording_id: str,
     units: Sequence[str] | None = None,
+    outcomes: pa.Table | None = None,
+    crashes: pa.Table | None = None,
 ) -> Path:
     """Write ``drive``'s timeline to ``path`` (atomically) and return it.
 
     ``steps`` has the analyzer's ``steps.parquet`` columns; ``scene`` its ``scene.parquet``
-    rows (vehicle boxes per step), or None; ``units`` label the feature series.
+    rows (vehicle boxes per step), or None; ``units`` label the feature series;
+    ``outcomes`` and ``crashes`` are ``outcomes.parquet``'s and ``crashes.parquet``'s rows
+    (any drives'), or None where the analysis has no outcomes.
     """
     import pyarrow.compute as pc
     import rerun as rr
@@ -190,10 +225,12 @@ def write_timeline(
     colors = action_colors(actions)
     feature_colors = palette(len(features))
     units = list(units) if units is not None else [""] * len(features)
+    branched, crash = of_drive(outcomes, drive), of_drive(crashes, drive)
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
     path = Path(path)
     with atomic_path(path) as tmp:
-        rec.save(str(tmp), default_blueprint=blueprint(features, actions))
+        shown = branched is not None or crash is not None
+        rec.save(str(tmp), default_blueprint=blueprint(features, actions, outcomes=shown))
         for j, f in enumerate(features):
             label = f"{f} [{units[j]}]" if units[j] else f
             rec.log(
@@ -289,6 +326,8 @@ def write_timeline(
             )
         if scene is not None and scene.num_rows:
             _send_scene(rec, scene.filter(pc.equal(scene.column("drive"), drive)), step, t)
+        if shown:
+            send_outcomes(rec, branched, crash, actions, step, t)
         rec.flush()
         rec.disconnect()
     return path
@@ -369,9 +408,12 @@ def write_all(
     analysis_id: str,
     specs: Sequence[Any] | None = None,
     drives: Sequence[str] | None = None,
+    outcomes: pa.Table | None = None,
+    crashes: pa.Table | None = None,
 ) -> list[Path]:
     """A timeline for each of ``drives`` (default: every drive), ``folder/<drive>.rrd``;
-    ``specs`` (FeatureSpec) give the units."""
+    ``specs`` (FeatureSpec) give the units; ``outcomes`` and ``crashes`` (the outcomes
+    stage's tables, or None) add the branch outcomes of the drives that have them."""
     if drives is None:
         drives = sorted(set(steps.column("drive").to_pylist()))
     units = [f.unit for f in specs] if specs is not None else None
@@ -385,6 +427,8 @@ def write_all(
             folder / f"{d}.rrd",
             recording_id=f"{analysis_id}-{d}",
             units=units,
+            outcomes=outcomes,
+            crashes=crashes,
         )
         for d in drives
     ]
@@ -395,7 +439,8 @@ def write_all(
 
 def make_timeline(folder: AnalysisFolder, drive: str, path: Path) -> Path:
     """Write ``drive``'s timeline to ``path`` from the analysis' Parquet, reading only
-    that drive's rows (:class:`~analyzer.artefacts.UnknownDrive` if it has none)."""
+    that drive's rows (:class:`~analyzer.artefacts.UnknownDrive` if it has none), its
+    branch outcomes included where it has them."""
     steps, scene = folder.read_drive(drive)
     m = folder.manifest
     return write_timeline(
@@ -407,6 +452,8 @@ def make_timeline(folder: AnalysisFolder, drive: str, path: Path) -> Path:
         path,
         recording_id=f"{m.analysis_id}-{drive}",
         units=[f.unit for f in m.feature_specs],
+        outcomes=folder.read_outcomes(drive),
+        crashes=folder.read_crashes(drive),
     )
 
 

@@ -33,6 +33,7 @@ from analyzer.forest import rule_text, warm_up
 from analyzer.forest.counterfactuals import counterfactuals
 from infra.ids import validate_id
 from recorder.qnet import load_qnet
+from service.outcomes import Outcomes
 
 log = logging.getLogger(__name__)
 
@@ -108,6 +109,7 @@ class Analysis:
         self.fidelity = self.store.read_fidelity()
         self._load_background()
         self._load_steps()
+        self.outcomes = Outcomes.load(self.store)
         self.ranges = m.ranges
         self._bounds = {f: _finite(self.ranges[f]) for f in self.selected}
         self._class_pos = {int(c): k for k, c in enumerate(self.forest_classes)}
@@ -427,6 +429,25 @@ class Analysis:
                 by_step.setdefault(int(step), []).append({k: cols[k][i] for k in SCENE_FIELDS})
         n = len(self.drive_rows[drive])
         return {"id": drive, "steps": [by_step.get(k, []) for k in range(n)]}
+
+    def drive_outcomes(self, drive: str) -> dict[str, Any]:
+        """``GET /drives/{id}/outcomes``: the drive's crash (if it crashed), and at each
+        branched step what every action would have led to and the outcome Shapley values;
+        empty for a drive that was not branched."""
+        validate_id(drive, "drive")
+        if drive not in self.drive_rows:
+            raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
+        return {
+            "id": drive,
+            "players": list(self.outcomes.players),
+            "crash": self.outcomes.crash(drive),
+            "steps": self.outcomes.drive(drive),
+        }
+
+    def step_outcomes(self, row: int) -> dict[str, Any] | None:
+        """The branch outcomes of a recorded row, or None if its step was not branched."""
+        col = self.steps.column
+        return self.outcomes.step(col("drive")[row].as_py(), int(col("step")[row].as_py()))
 
     def timeline(self, drive: str) -> Path:
         """The drive's ``.rrd``, made from the Parquet if it is missing

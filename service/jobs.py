@@ -47,7 +47,9 @@ def explain_recorded(
     contrast: str | None,
     counterfactual: bool,
 ) -> bytes:
-    """A recorded step: with the default baseline, the analyzer's own stored values."""
+    """A recorded step: with the default baseline, the analyzer's own stored values; with
+    the step's branch outcomes where the analysis has them (they do not depend on the
+    baseline)."""
     name, explainer = analysis.explainer(baseline)
     c = (
         analysis.recorded_computed([row])
@@ -58,6 +60,7 @@ def explain_recorded(
     d["baseline"] = name
     d["provenance"] = analysis.provenance(row)
     d["recorded"] = analysis.recorded_context(row)
+    d["outcomes"] = analysis.step_outcomes(row)
     return _dumps(d)
 
 

@@ -17,7 +17,7 @@ from prometheus_client import CollectorRegistry
 from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
 from service.middleware import ApiKey, BodyLimit, ComputeCollector, Metrics
-from service.routes import docs, drives, explain, meta, page
+from service.routes import docs, drives, explain, meta, outcomes, page
 from service.schemas import build_models
 from service.settings import Settings, get_settings
 
@@ -91,6 +91,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.include_router(explain.make_router(models))
     app.include_router(drives.router)
+    app.include_router(outcomes.router)
     app.include_router(meta.router)
     app.include_router(page.router)
     app.include_router(docs.router)

@@ -163,6 +163,73 @@ class Recorded(BaseModel):
     split: str
 
 
+class BranchOutcome(BaseModel):
+    """``B(t, a)``: take action ``a`` at step ``t``, then the greedy DQN to the end of the
+    episode, from the replayed drive (``outcomes.parquet``)."""
+
+    recorded: bool = Field(description="the action the recording took at this step")
+    return_to_go: float = Field(description="undiscounted return from step t, its reward included")
+    discounted_return: float = Field(description="the same, discounted with the model's gamma")
+    crashed: bool
+    crash_step: int | None = Field(description="the step whose action the crash followed")
+    min_gap: float | None = Field(
+        description="smallest bumper-to-bumper gap to the leader [m]; null without a leader"
+    )
+    min_thw: float | None = Field(
+        description="smallest time headway, gap / speed [s]; null without a leader"
+    )
+    length: int = Field(description="steps from t to the end of the branch")
+
+
+class OutcomeShapley(BaseModel):
+    """Local outcome Shapley values of one step (``outcome_shap.parquet``): with
+    ``pi_C`` the action that seeing only the players ``C`` leads to (the analysis'
+    background for the rest), ``outcome_shap`` sums to the return-to-go of
+    ``action_seeing_all`` minus that of ``action_seeing_none``, and ``crash_shap`` to the
+    same of the crash indicator (positive: seeing it pushed towards the crash)."""
+
+    outcome_shap: dict[str, float] = Field(description="by player, for the return-to-go")
+    crash_shap: dict[str, float] = Field(description="by player, for crashed (1) or not (0)")
+    outcome_shap_se: dict[str, float] | None = Field(
+        description="standard errors where the values are sampled; null when exact"
+    )
+    crash_shap_se: dict[str, float] | None
+    action_seeing_none: str | None = Field(
+        description="pi_C for no player seen; null where the values are sampled"
+    )
+    action_seeing_all: str | None = Field(description="pi_C for every player seen")
+
+
+class StepOutcomes(BaseModel):
+    step: int
+    branches: dict[str, BranchOutcome] = Field(description="what each action led to")
+    shapley: OutcomeShapley | None
+
+
+class Crash(BaseModel):
+    """A crashed drive (``crashes.parquet``) and its critical decision."""
+
+    drive: str
+    crash_step: int = Field(description="the recorded step the crash followed")
+    critical_step: int | None = Field(
+        description="the last step at which another action avoids the crash; null if none does"
+    )
+    chosen_action: str | None = Field(description="the recorded action at the critical step")
+    avoiding_actions: list[str] = Field(description="the actions that avoid it there")
+    replay_status: str = Field(
+        description="'exact', or why the drive has no outcomes (it diverged, no seed...)"
+    )
+
+
+class DriveOutcomes(BaseModel):
+    id: str
+    players: list[str] = Field(
+        description="the outcome game's players (features, or groups); empty without outcomes"
+    )
+    crash: Crash | None = Field(description="the drive's crash; null if it did not crash")
+    steps: list[StepOutcomes] = Field(description="the branched steps; empty if none was")
+
+
 class Explanation(BaseModel):
     state: dict[str, float]
     action: str = Field(description="the DQN's action: argmax of q_values")
@@ -182,6 +249,12 @@ class Explanation(BaseModel):
     counterfactual: dict[str, Counterfactual | None] | None
     provenance: Provenance
     recorded: Recorded | None = None
+    outcomes: StepOutcomes | None = Field(
+        None,
+        description="a recorded step only: what each action would have led to, and the "
+        "outcome Shapley values (with the analysis' baseline, whatever `baseline` says); "
+        "null where the step was not branched",
+    )
 
 
 class BatchResponse(BaseModel):

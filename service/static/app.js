@@ -1,11 +1,11 @@
 // shapdrive's what-if page: scrub a recorded drive, or move the features, and see why.
-// Everything it shows comes from the API (/model, /drives, /explain); names, units and
-// ranges are the analysis' own. No framework, no build step, no third-party code.
+// Everything it shows comes from the API (/model, /drives, /explain; a drive's crash from
+// /drives/{id}/outcomes); names, units and ranges are the analysis' own. No framework, no build step, no third-party code.
 "use strict";
 
 const KEY = "shapdrive-api-key";
 const $ = (id) => document.getElementById(id);
-const state = { model: null, drive: null, scene: null, step: 0, timer: null, values: null, pending: 0 };
+const state = { model: null, drive: null, scene: null, outcomes: null, step: 0, timer: null, values: null, pending: 0 };
 
 function fmt(v, digits = 4) {
   return Number(v).toFixed(digits);
@@ -30,7 +30,7 @@ function showError(e) {
 }
 
 function el(tag, attrs = {}, text) {
-  const ns = ["svg", "rect", "line", "text", "g", "polygon"].includes(tag) ? "http://www.w3.org/2000/svg" : null;
+  const ns = ["svg", "rect", "line", "text", "g", "polygon", "title"].includes(tag) ? "http://www.w3.org/2000/svg" : null;
   const node = ns ? document.createElementNS(ns, tag) : document.createElement(tag);
   for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, v);
   if (text !== undefined) node.textContent = text;
@@ -132,7 +132,106 @@ function render(e) {
   } else {
     $("contrast-text").textContent = "";
   }
+  renderOutcomes(e.outcomes || null);
   state.values = e.state;
+}
+
+// -- what would have happened (a recorded step the analysis branched) ---------------------
+
+function renderOutcomes(o) {
+  // a what-if state, or a step that was not branched: nothing was replayed from it
+  $("outcomes").hidden = !o;
+  const body = $("branches").querySelector("tbody");
+  body.replaceChildren();
+  if (o) {
+    for (const a of state.model.actions) {
+      const b = o.branches[a];
+      if (!b) continue;
+      const tr = el("tr", { "data-action": a, "data-crashed": String(b.crashed), class: b.recorded ? "recorded" : "" });
+      const gap = b.min_gap === null ? "–" : fmt(b.min_gap, 2);
+      tr.append(
+        el("td", {}, a),
+        el("td", { class: "rtg", "data-value": b.return_to_go }, fmt(b.return_to_go, 3)),
+        el("td", { class: "crash", "data-step": b.crash_step ?? "" }, b.crashed ? `crash after step ${b.crash_step}` : "no crash"),
+        el("td", { class: "gap", "data-value": b.min_gap ?? "" }, gap),
+      );
+      body.append(tr);
+    }
+  }
+  const s = o && o.shapley;
+  $("outcome-shap").hidden = !s;
+  $("explain-panel").querySelector(".cols").classList.toggle("with-outcomes", Boolean(s));
+  if (!s) return;
+  const svg = $("outcome-bars");
+  svg.replaceChildren();
+  const row = 20, left = 90, width = 200;
+  const players = Object.keys(s.outcome_shap);
+  const groups = [["return-to-go", "outcome-phi", s.outcome_shap], ["crash (1) or not (0)", "crash-phi", s.crash_shap]];
+  let y = 0;
+  for (const [title, cls, values] of groups) {
+    const top = Math.max(1e-12, ...players.map((p) => Math.abs(values[p])));
+    svg.append(el("text", { x: 0, y: y + 14, "font-size": 12, "font-weight": 600 }, title));
+    y += row;
+    for (const p of players) {
+      const v = values[p], half = width / 2, w = (Math.abs(v) / top) * half;
+      const g = el("g", { class: cls, "data-player": p, "data-value": v });
+      g.append(el("text", { x: left - 6, y: y + 14, "text-anchor": "end", "font-size": 12 }, p));
+      g.append(el("rect", { x: v >= 0 ? left + half : left + half - w, y: y + 4, width: Math.max(1, w), height: row - 8, fill: v >= 0 ? "#d9480f" : "#1971c2" }));
+      g.append(el("text", { x: left + width + 6, y: y + 14, "font-size": 12 }, `${v >= 0 ? "+" : ""}${fmt(v, 3)}`));
+      svg.append(g);
+      y += row;
+    }
+    svg.append(el("line", { x1: left + width / 2, x2: left + width / 2, y1: y - players.length * row, y2: y, stroke: "#98a2b3", "stroke-width": 1 }));
+    y += 6;
+  }
+  svg.setAttribute("viewBox", `0 0 ${left + width + 70} ${y}`);
+  const none = s.action_seeing_none, all = s.action_seeing_all;
+  $("outcome-sum").textContent = none && all
+    ? `Seeing nothing, the DQN would choose ${none}; seeing everything, ${all}. The bars add up to ` +
+      `return-to-go(${all}) − return-to-go(${none}) = ${fmt(o.branches[all].return_to_go - o.branches[none].return_to_go, 3)}.`
+    : "Sampled values: they add up to the return-to-go of the action seen with every feature minus that with none.";
+}
+
+// -- the scrubber's marks: the crash, and the last decision that could have avoided it -----
+
+function drawMarks() {
+  const svg = $("step-marks");
+  svg.replaceChildren();
+  if (!state.drive) return;
+  const n = state.drive.steps.length;
+  const w = svg.clientWidth || 600, h = 16;
+  const thumb = 16; // the range thumb's width [px]: a mark sits under the thumb at its step
+  const x = (k) => thumb / 2 + (n > 1 ? k / (n - 1) : 0) * (w - thumb);
+  svg.setAttribute("viewBox", `0 0 ${w} ${h}`);
+  const crash = state.outcomes && state.outcomes.crash;
+  const marks = [];
+  for (const s of state.drive.steps) if (s.collision) marks.push(["crash", s.step, `crash after step ${s.step}`]);
+  if (crash && crash.critical_step !== null) {
+    marks.push(["critical", crash.critical_step,
+      `critical decision at step ${crash.critical_step}: ${crash.chosen_action}; ${crash.avoiding_actions.join(", ")} would avoid the crash`]);
+  }
+  for (const [kind, k, text] of marks) {
+    const g = el("g", { class: `mark ${kind}`, "data-step": k });
+    const cx = x(k);
+    const shape = kind === "crash"
+      ? el("polygon", { points: `${cx - 6},${h} ${cx + 6},${h} ${cx},${h - 11}`, fill: "#d92d20" })
+      : el("polygon", { points: `${cx},${h - 14} ${cx + 6},${h - 7} ${cx},${h} ${cx - 6},${h - 7}`, fill: "#1d2430" });
+    g.append(el("title", {}, text), shape);
+    g.addEventListener("click", () => { stop(); showStep(k); });
+    svg.append(g);
+  }
+  const note = $("crash-note");
+  note.hidden = !marks.length;
+  if (!crash) {
+    note.textContent = marks.length ? `${marks[0][2]}; this analysis has no replay of it (analyze with --outcomes).` : "";
+  } else if (crash.critical_step === null) {
+    note.textContent = crash.replay_status === "exact"
+      ? `Crash after step ${crash.crash_step}: no single other action at any step would have avoided it.`
+      : `Crash after step ${crash.crash_step}; no outcomes: the drive's replay is ${crash.replay_status}.`;
+  } else {
+    note.textContent = `▲ crash after step ${crash.crash_step}. ◆ critical decision at step ${crash.critical_step}: ` +
+      `${crash.chosen_action}; ${crash.avoiding_actions.join(" or ")} would have avoided the crash.`;
+  }
 }
 
 function waterfall(phi, base, q) {
@@ -198,7 +297,9 @@ async function loadDrive(id) {
   stop();
   state.drive = await api(`/drives/${encodeURIComponent(id)}`);
   state.scene = await api(`/drives/${encodeURIComponent(id)}/scene`);
+  state.outcomes = await api(`/drives/${encodeURIComponent(id)}/outcomes`);
   $("step").max = state.drive.steps.length - 1;
+  drawMarks();
   const viewer = new URLSearchParams(location.search).get("viewer") || "9090";
   const rrd = `${location.origin}/drives/${encodeURIComponent(id)}/timeline.rrd`;
   $("rerun-link").href = `http://127.0.0.1:${viewer}/?url=${encodeURIComponent(rrd)}`;
@@ -243,6 +344,7 @@ async function main() {
     menu.onchange = () => loadDrive(menu.value).catch(showError);
     $("step").oninput = () => { stop(); showStep(Number($("step").value)); };
     $("play").onclick = play;
+    window.addEventListener("resize", drawMarks);
     $("reset").onclick = () => showStep(state.step);
     $("contrast").onchange = () => (document.body.classList.contains("whatif") ? whatIf() : showStep(state.step));
     if (drives.length) await loadDrive(drives[0].id);

@@ -131,6 +131,96 @@ def test_scrub_a_drive_and_the_numbers_are_explains(server: str, browser) -> Non
     assert not errors, errors
 
 
+def _branch_rows(page) -> dict[str, dict]:
+    return page.eval_on_selector_all(
+        "#branches tbody tr",
+        "rows => Object.fromEntries(rows.map(r => [r.dataset.action, {"
+        "crashed: r.dataset.crashed === 'true', "
+        "rtg: Number(r.querySelector('.rtg').dataset.value), "
+        "crash: r.querySelector('.crash').textContent, "
+        "recorded: r.classList.contains('recorded')}]))",
+    )
+
+
+def test_a_crashed_drive_shows_what_would_have_happened(server: str, browser) -> None:
+    """The crash and its critical decision are marked on the scrubber; at the critical
+    step the page shows each action's replayed outcome and the outcome Shapley bars, the
+    numbers of ``/explain``; a step nobody branched, and a what-if, show none."""
+    (crash,) = httpx.get(f"{server}/crashes").json()
+    drive = crash["drive"]
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    errors: list[str] = []
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(f"{server}/")
+    page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+    page.select_option("#drive", drive)
+    page.wait_for_selector("#step-marks .mark.critical", timeout=15_000)
+    marks = page.eval_on_selector_all(
+        "#step-marks .mark", "gs => gs.map(g => [g.classList[1], Number(g.dataset.step)])"
+    )
+    assert sorted(marks) == [["crash", crash["crash_step"]], ["critical", 0]]
+    # the marks sit under the scrubber, the crash at its right end, the critical step left
+    box = page.locator("#step").bounding_box()
+    xs = {k: page.locator(f"#step-marks .mark.{k}").bounding_box() for k in ("crash", "critical")}
+    assert xs["critical"]["x"] < box["x"] + 30 < box["x"] + box["width"] - 30 < xs["crash"]["x"]
+    assert "Slower or Idle would have avoided the crash" in page.text_content("#crash-note")
+    # to the last step and back to step 0, the critical decision
+    last = crash["crash_step"]
+    page.eval_on_selector(
+        "#step", f"e => {{ e.value = {last}; e.dispatchEvent(new Event('input')); }}"
+    )
+    page.wait_for_function(
+        f"() => document.querySelector('#step-label').textContent.startsWith('{last} /')"
+    )
+    page.eval_on_selector("#step", "e => { e.value = 0; e.dispatchEvent(new Event('input')); }")
+    want = httpx.post(f"{server}/explain", json={"drive": drive, "step": 0}).json()
+    _wait_for(page, want["q_values"])
+    page.wait_for_function(
+        "v => [...document.querySelectorAll('#branches .rtg')].some(td => "
+        "Number(td.dataset.value) === v)",
+        arg=want["outcomes"]["branches"]["Slower"]["return_to_go"],
+        timeout=15_000,
+    )
+    shown = _branch_rows(page)
+    assert {a: r["crashed"] for a, r in shown.items()} == {
+        "Slower": False,
+        "Idle": False,
+        "Faster": True,
+    }
+    for a, r in shown.items():
+        b = want["outcomes"]["branches"][a]
+        assert r["rtg"] == b["return_to_go"] and r["recorded"] == b["recorded"]
+    assert shown["Faster"]["crash"] == f"crash after step {last}"
+    assert shown["Slower"]["crash"] == "no crash"
+    assert page.is_visible("#outcome-bars") and page.is_visible("#waterfall")
+    bars = page.eval_on_selector_all(
+        "#outcome-bars g.outcome-phi",
+        "gs => Object.fromEntries(gs.map(g => [g.dataset.player, Number(g.dataset.value)]))",
+    )
+    assert bars == want["outcomes"]["shapley"]["outcome_shap"] and bars["d"] < 0
+    assert page.locator("#outcome-bars g.crash-phi").count() == len(bars)
+    # a what-if: nothing was replayed from that state
+    page.eval_on_selector(
+        "#sliders input[data-feature='d']",
+        "e => { e.value = 40; e.dispatchEvent(new Event('input')); }",
+    )
+    page.wait_for_selector("body.whatif", timeout=15_000)
+    page.wait_for_selector("#outcomes", state="hidden", timeout=15_000)
+    assert not page.is_visible("#outcome-shap")
+    # a drive without a crash: no marks, no table
+    other = next(d["id"] for d in httpx.get(f"{server}/drives").json() if not d["collision"])
+    page.select_option("#drive", other)
+    page.wait_for_function(
+        "() => !document.body.classList.contains('whatif') && "
+        "document.querySelectorAll('#step-marks .mark').length === 0"
+    )
+    rec = httpx.post(f"{server}/explain", json={"drive": other, "step": 0}).json()
+    _wait_for(page, rec["q_values"])
+    assert not page.is_visible("#outcomes") and not page.is_visible("#crash-note")
+    assert not errors, errors
+    page.close()
+
+
 def test_move_a_feature_then_reset(server: str, browser) -> None:
     page = browser.new_page()
     page.goto(f"{server}/")

@@ -1,0 +1,32 @@
+"""``GET /crashes`` and ``GET /drives/{id}/outcomes``: what each action would have led to,
+from the analysis' replayed drives (the outcomes stage, issue 23). An analysis without
+outcomes answers with an empty list and empty drives, not an error."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException
+
+from service.analysis import NotFound
+from service.deps import AnalysisDep
+from service.routes.drives import DriveId
+from service.schemas import Crash, DriveOutcomes
+
+router = APIRouter(tags=["outcomes"])
+
+
+@router.get("/crashes", response_model=list[Crash])
+async def crashes(analysis: AnalysisDep) -> list[Crash]:
+    """Every crashed drive: its crash step, its critical step (the last at which another
+    action avoids the crash), the action chosen there, the avoiding actions and whether
+    the drive replayed exactly."""
+    return analysis.outcomes.crashes()  # type: ignore[return-value]
+
+
+@router.get("/drives/{drive_id}/outcomes", response_model=DriveOutcomes)
+async def drive_outcomes(analysis: AnalysisDep, drive_id: str = DriveId) -> DriveOutcomes:
+    """The drive's branch outcomes per step and action (``B(t, a)``: action a at step t,
+    then the greedy DQN), and its outcome Shapley values per step."""
+    try:
+        return analysis.drive_outcomes(drive_id)  # type: ignore[return-value]
+    except NotFound as e:
+        raise HTTPException(404, str(e)) from None
