@@ -1,6 +1,7 @@
 """The timelines stage: the Rerun timelines of the first drives (:mod:`analyzer.timeline`),
-made from the tables just written; the others are made when first asked for. They are a
-cache outside the manifest's hashes (not byte-reproducible)."""
+made from the tables just written (the outcomes too, where they were branched); the others
+are made when first asked for. They are a cache outside the manifest's hashes (not
+byte-reproducible)."""
 
 from __future__ import annotations
 
@@ -52,6 +53,10 @@ def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any]
     where = [("drive", "in", drives)] if cfg.timelines != "all" else None
     steps = pq.read_table(tmp / tables["steps"], filters=where)
     scene = pq.read_table(tmp / tables["scene"], filters=where) if tables["scene"] else None
+    branched = {  # the outcomes stage's tables, where it ran
+        name: pq.read_table(tmp / name) if (tmp / name).is_file() else None
+        for name in (art.OUTCOMES, art.CRASHES)
+    }
     write_all(
         steps,
         scene,
@@ -61,4 +66,6 @@ def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any]
         aid,
         specs=data.ds.spec.features,
         drives=drives,
+        outcomes=branched[art.OUTCOMES],
+        crashes=branched[art.CRASHES],
     )

@@ -121,3 +121,23 @@ def test_an_analysis_without_outcomes_still_makes_timelines(
     verify(path)
     got = entities(path)
     assert "/q/Faster" in got and not [e for e in got if e.startswith("/outcomes")]
+
+
+def test_the_analysis_own_timelines_have_the_outcomes(tmp_path: Path) -> None:
+    """The timelines ``analyze`` writes itself (``--timelines``) carry the outcomes too."""
+    from analyzer.pipeline import AnalyzeConfig, analyze
+    from tests.conftest import DATA
+
+    cfg = AnalyzeConfig(
+        inputs=(DATA / "drives" / "sample.mcap",),
+        out=tmp_path / "a",
+        background="20",
+        closed_loop_episodes=0,
+        timelines=33,  # the crashed drive is the 33rd
+    )
+    out = analyze(cfg)
+    got = entities(out / "timelines" / "4e58ccbf-0-0032.rrd")
+    assert "/outcomes/return_to_go/Faster" in got and "/outcomes/return_to_go/critical" in got
+    assert not any(
+        k.startswith("/outcomes") for k in entities(out / "timelines" / "4e58ccbf-0-0000.rrd")
+    )
