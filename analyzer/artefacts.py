@@ -48,6 +48,29 @@ OUTCOME_SHAP = "outcome_shap.parquet"
 """One row per branched (drive, step): the local outcome Shapley values."""
 CRASHES = "crashes.parquet"
 """One row per crashed drive: its crash, its critical decision and its replay status."""
+
+BRANCH_FIELDS = (
+    ("recorded", "bool"),
+    ("return_to_go", "float64"),
+    ("discounted_return", "float64"),
+    ("crashed", "bool"),
+    ("crash_step", "int64"),
+    ("min_gap", "float64"),
+    ("min_thw", "float64"),
+    ("length", "int64"),
+)
+"""What ``B(t, a)`` led to, per action: ``outcomes.parquet``'s columns after drive, step and
+action (:mod:`analyzer.replay`), with their Arrow types."""
+
+CRASH_FIELDS = (
+    ("drive", "string"),
+    ("crash_step", "int64"),
+    ("critical_step", "int64"),
+    ("chosen_action", "string"),
+    ("avoiding_actions", "list<string>"),
+    ("replay_status", "string"),
+)
+"""``crashes.parquet``'s columns, with their Arrow types."""
 TIMELINES = "timelines"
 FIGURES = "figures"
 

@@ -71,29 +71,10 @@ def rows(f: Figures) -> list[Row]:
 
 def _records(drives: int):  # type: ignore[no-untyped-def]
     from analyzer.ingest import load
-    from analyzer.replay import DriveRecord
+    from analyzer.pipeline.outcomes import drive_records
 
     ds = load([SAMPLE])
-    steps = ds.steps.to_pandas()
-    events = ds.events.to_pandas()
-    chosen = list(dict.fromkeys(steps.drive))[:drives]
-    out = []
-    for d in chosen:
-        g = steps[steps.drive == d]
-        seed = int(events[(events.drive == d) & (events.kind == 0)].seed.iloc[0])
-        out.append(
-            DriveRecord(
-                d,
-                seed,
-                g.action.to_numpy(),
-                g[list(ds.features)].to_numpy(np.float64),
-                g.terminated.to_numpy(),
-                g.truncated.to_numpy(),
-                g.reward.to_numpy(),
-                g.collision.to_numpy(),
-            )
-        )
-    return ds, out
+    return ds, list(drive_records(ds, ds.states()).values())[:drives]
 
 
 def branch_figures(drives: int, repeat: int) -> dict:

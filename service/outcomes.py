@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from analyzer import artefacts as art
 from analyzer.artefacts import (
     AnalysisFolder,
     crash_shap_column,
@@ -25,26 +26,10 @@ from analyzer.artefacts import (
     outcome_shap_se_column,
 )
 
-BRANCH_FIELDS = (
-    "recorded",
-    "return_to_go",
-    "discounted_return",
-    "crashed",
-    "crash_step",
-    "min_gap",
-    "min_thw",
-    "length",
-)
+BRANCH_FIELDS = tuple(name for name, _ in art.BRANCH_FIELDS)
 """What ``B(t, a)`` led to, per action, as ``outcomes.parquet`` holds it."""
 
-CRASH_FIELDS = (
-    "drive",
-    "crash_step",
-    "critical_step",
-    "chosen_action",
-    "avoiding_actions",
-    "replay_status",
-)
+CRASH_FIELDS = tuple(name for name, _ in art.CRASH_FIELDS)
 
 
 class _ByDrive:

@@ -23,6 +23,7 @@ import numpy as np
 import pyarrow as pa
 
 from analyzer import artefacts as art
+from analyzer.ingest import Dataset
 from analyzer.outcome_shapley import local_values, sampled_values
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import Shap
@@ -90,7 +91,7 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
     cfg = run.cfg
     if cfg.outcomes == "none":
         return None
-    records = drive_records(data)
+    records = drive_records(data.ds, data.x)
     plan = branch_plan(records, cfg.outcomes, cfg.seed)
     gamma = _gamma(data)
     jobs = [
@@ -153,12 +154,13 @@ DEFINITIONS = {
 }
 
 
-def drive_records(data: Ingested) -> dict[str, DriveRecord]:
-    """Each recorded drive's arrays, in the steps table's order (sorted by drive and step,
-    so a drive's rows are contiguous), with its seed."""
-    steps = data.ds.steps
+def drive_records(ds: Dataset, x: np.ndarray) -> dict[str, DriveRecord]:
+    """Each recorded drive's arrays (``x``: the states, ``ds.states()``), in the steps
+    table's order (sorted by drive and step, so a drive's rows are contiguous), with its
+    seed."""
+    steps = ds.steps
     seeds: dict[str, int] = {}
-    events = data.ds.events
+    events = ds.events
     if events is not None and events.num_rows:
         for d, k, s in zip(
             events.column("drive").to_pylist(),
@@ -173,12 +175,12 @@ def drive_records(data: Ingested) -> dict[str, DriveRecord]:
         for c in ("action", "terminated", "truncated", "reward", "collision")
     }
     out: dict[str, DriveRecord] = {}
-    for d, (a, b) in drive_rows(data).items():
+    for d, (a, b) in drive_rows(ds).items():
         out[d] = DriveRecord(
             d,
             seeds.get(d),
             cols["action"][a:b].astype(np.int64),
-            data.x[a:b],
+            x[a:b],
             cols["terminated"][a:b].astype(bool),
             cols["truncated"][a:b].astype(bool),
             cols["reward"][a:b].astype(np.float64),
@@ -187,9 +189,9 @@ def drive_records(data: Ingested) -> dict[str, DriveRecord]:
     return out
 
 
-def drive_rows(data: Ingested) -> dict[str, tuple[int, int]]:
+def drive_rows(ds: Dataset) -> dict[str, tuple[int, int]]:
     """``[start, end)`` of each drive's rows in the steps table."""
-    drives = np.asarray(data.ds.steps.column("drive").to_pylist(), dtype=object)
+    drives = np.asarray(ds.steps.column("drive").to_pylist(), dtype=object)
     if not len(drives):
         return {}
     starts = np.concatenate([[0], np.flatnonzero(drives[1:] != drives[:-1]) + 1])
@@ -246,7 +248,8 @@ def _map(run: Run, jobs: Sequence[ReplayJob], on_result: Any) -> list[Replayed]:
 def _write_outcomes(
     run: Run, data: Ingested, records: dict[str, DriveRecord], exact: list[Replayed]
 ) -> None:
-    rows: dict[str, list[Any]] = {k: [] for k in OUTCOME_COLUMNS}
+    fields = [name for name, _ in art.BRANCH_FIELDS]
+    rows: dict[str, list[Any]] = {k: [] for k in ("drive", "step", "action", *fields)}
     for r in exact:
         rec = records[r.drive]
         for t in sorted(r.branches):
@@ -255,44 +258,13 @@ def _write_outcomes(
                 rows["step"].append(t)
                 rows["action"].append(data.actions[b.action])
                 rows["recorded"].append(b.action == int(rec.actions[t]))
-                rows["return_to_go"].append(b.return_to_go)
-                rows["discounted_return"].append(b.discounted_return)
-                rows["crashed"].append(b.crashed)
-                rows["crash_step"].append(b.crash_step)
-                rows["min_gap"].append(b.min_gap)
-                rows["min_thw"].append(b.min_thw)
-                rows["length"].append(b.length)
+                for name in fields[1:]:
+                    rows[name].append(getattr(b, name))
     schema = pa.schema(
-        [
-            ("drive", pa.string()),
-            ("step", pa.int64()),
-            ("action", pa.string()),
-            ("recorded", pa.bool_()),
-            ("return_to_go", pa.float64()),
-            ("discounted_return", pa.float64()),
-            ("crashed", pa.bool_()),
-            ("crash_step", pa.int64()),
-            ("min_gap", pa.float64()),
-            ("min_thw", pa.float64()),
-            ("length", pa.int64()),
-        ]
+        [("drive", pa.string()), ("step", pa.int64()), ("action", pa.string())]
+        + [(name, pa.type_for_alias(kind)) for name, kind in art.BRANCH_FIELDS]
     )
     art.write_parquet(pa.table(rows, schema=schema), run.folder / art.OUTCOMES)
-
-
-OUTCOME_COLUMNS = (
-    "drive",
-    "step",
-    "action",
-    "recorded",
-    "return_to_go",
-    "discounted_return",
-    "crashed",
-    "crash_step",
-    "min_gap",
-    "min_thw",
-    "length",
-)
 
 
 def _write_crashes(
@@ -304,36 +276,22 @@ def _write_crashes(
 ) -> None:
     """Every crashed drive, explained or not (then with its replay status)."""
     told = {c.drive: c for c in crashes}
-    rows: dict[str, list[Any]] = {
-        k: []
-        for k in (
-            "drive",
-            "crash_step",
-            "critical_step",
-            "chosen_action",
-            "avoiding_actions",
-            "replay_status",
-        )
-    }
+    rows: dict[str, list[Any]] = {name: [] for name, _ in art.CRASH_FIELDS}
     for d, rec in records.items():
         if not rec.crashed:
             continue
         c = told.get(d)
+        chosen = c.chosen_action if c else None
         rows["drive"].append(d)
         rows["crash_step"].append(len(rec.actions) - 1)
         rows["critical_step"].append(c.critical_step if c else None)
-        chosen = c.chosen_action if c and c.chosen_action is not None else None
         rows["chosen_action"].append(data.actions[chosen] if chosen is not None else None)
         rows["avoiding_actions"].append([data.actions[a] for a in c.avoiding_actions] if c else [])
         rows["replay_status"].append(status[d])
     schema = pa.schema(
         [
-            ("drive", pa.string()),
-            ("crash_step", pa.int64()),
-            ("critical_step", pa.int64()),
-            ("chosen_action", pa.string()),
-            ("avoiding_actions", pa.list_(pa.string())),
-            ("replay_status", pa.string()),
+            (name, pa.list_(pa.string()) if kind == "list<string>" else pa.type_for_alias(kind))
+            for name, kind in art.CRASH_FIELDS
         ]
     )
     art.write_parquet(pa.table(rows, schema=schema), run.folder / art.CRASHES)
@@ -355,7 +313,7 @@ def _write_outcome_shap(
     players: list[str],
     kind: str,
 ) -> dict[str, Any]:
-    starts = {d: a for d, (a, _) in drive_rows(data).items()}
+    starts = {d: a for d, (a, _) in drive_rows(data.ds).items()}
     keys = [(r.drive, t) for r in exact for t in sorted(r.branches)]
     branches = {(r.drive, t): r.branches[t] for r in exact for t in r.branches}
     x = data.x[[starts[d] + t for d, t in keys]] if keys else np.zeros((0, len(data.features)))

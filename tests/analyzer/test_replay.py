@@ -152,38 +152,25 @@ def test_the_samples_crashed_drive_replays_and_branches() -> None:
     """The shipped sample's one crashed drive: it replays exactly, the recorded action's
     branch is the recording, and only braking (Slower or Idle) at step 0 avoids it."""
     from analyzer.ingest import load
+    from analyzer.pipeline.outcomes import drive_records
     from recorder.qnet import load_qnet
     from recorder.scenario import make_env
     from tests.conftest import DATA
 
     ds = load([DATA / "drives" / "sample.mcap"])
-    steps = ds.steps.to_pandas()
-    crashed = steps.groupby("drive").collision.any()
-    (drive,) = crashed[crashed].index
-    g = steps[steps.drive == drive]
-    events = ds.events.to_pandas()
-    seed = int(events[(events.drive == drive) & (events.kind == 0)].seed.iloc[0])
-    rec = DriveRecord(
-        drive,
-        seed,
-        g.action.to_numpy(),
-        g[list(ds.features)].to_numpy(np.float64),
-        g.terminated.to_numpy(),
-        g.truncated.to_numpy(),
-        g.reward.to_numpy(),
-        g.collision.to_numpy(),
-    )
+    records = drive_records(ds, ds.states())
+    (rec,) = [r for r in records.values() if r.crashed]
     qnet = load_qnet(DATA / "models" / "dqn_paper.zip").qnet
 
     def greedy(obs: np.ndarray) -> int:
         return int(np.argmax(qnet.q_values(obs)))
 
-    r = replay(make_env(ds.spec.env_id, ds.env_config), rec, greedy, 0.5, range(len(g)))
+    r = replay(make_env(ds.spec.env_id, ds.env_config), rec, greedy, 0.5, range(len(rec.actions)))
     assert r.exact
     for t, bs in r.branches.items():
         mine = bs[int(rec.actions[t])]
         assert mine.return_to_go == pytest.approx(rec.rewards[t:].sum(), abs=1e-9)
-        assert mine.crashed and mine.crash_step == len(g) - 1
+        assert mine.crashed and mine.crash_step == len(rec.actions) - 1
     crash = critical_decision(rec, r)
     assert crash.critical_step == 0
     assert [ds.actions[a] for a in crash.avoiding_actions] == ["Slower", "Idle"]
