@@ -12,13 +12,19 @@ VIPER tree decides alone: its path for a state is the whole reason for its actio
 3. Each iteration fits one ``DecisionTreeClassifier`` on all states gathered so far, on
    the selected features D*.
 4. The tree kept is the one with the best mean closed-loop return on held-out seeds.
+
+Depth by outcome: the depth cap is a choice of how long a rule may be, and VIPER's goal is
+a closed loop like the DQN's. So one tree per depth of :data:`SWEEP_DEPTHS` is fitted on
+the final aggregated, Q-weighted dataset D (:class:`Aggregated`, no DAgger rerun per
+depth), each is driven, and :func:`choose_depth` picks the smallest depth whose collisions
+and return are within the goal's margins of the DQN's (:func:`within_goal`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -51,6 +57,70 @@ class ViperConfig:
             if getattr(self, name) < 1:
                 option = "--viper-" + name.replace("max_", "").replace("_", "-")
                 raise ValueError(f"{option} must be >= 1, got {getattr(self, name)}")
+
+
+SWEEP_DEPTHS = tuple(range(2, 13))
+"""The depths of the sweep: 2 (one test under the root) to 12 (the depth of VIPER's Pong
+tree, Bastani et al. 2018)."""
+
+COLLISION_POINTS = 0.01
+"""VIPER's goal: the tree's collision rate within 1 percentage point of the DQN's."""
+
+RETURN_SHARE = 0.02
+"""VIPER's goal: the tree's mean return within 2% of the DQN's."""
+
+
+class Aggregated(NamedTuple):
+    """D after DAgger's last iteration: every state gathered (``x``, on the selected
+    features), its DQN label ``y`` and its weight ``w`` = l(s)."""
+
+    x: np.ndarray
+    y: np.ndarray
+    w: np.ndarray
+
+
+def collisions_within(rate: float | None, dqn_rate: float | None) -> bool:
+    """``|rate - dqn_rate| <= 1 point``: fidelity to the DQN, in both directions (a tree
+    that crashes less than the DQN does not imitate it either)."""
+    return (
+        rate is not None
+        and dqn_rate is not None
+        and abs(rate - dqn_rate) <= (COLLISION_POINTS + 1e-12)
+    )
+
+
+def return_within(mean: float | None, dqn_mean: float | None) -> bool:
+    """``|mean - dqn_mean| <= 2% of |dqn_mean|``."""
+    return (
+        mean is not None
+        and dqn_mean is not None
+        and abs(mean - dqn_mean) <= RETURN_SHARE * max(abs(dqn_mean), 1e-12)
+    )
+
+
+def within_goal(drive: Mapping[str, Any], dqn: Mapping[str, Any]) -> bool:
+    """Both of the goal's closed-loop margins, for one driver's summary against the
+    DQN's on the same episodes."""
+    return collisions_within(drive["collision_rate"], dqn["collision_rate"]) and return_within(
+        drive["mean_return"], dqn["mean_return"]
+    )
+
+
+def choose_depth(table: Sequence[Mapping[str, Any]]) -> int | None:
+    """The smallest ``depth`` of the sweep's rows whose ``within_goal`` is true; None when
+    no depth is: then no tree of these depths drives like the DQN on these episodes."""
+    ok = [int(r["depth"]) for r in table if r["within_goal"]]
+    return min(ok) if ok else None
+
+
+def same_tree(a: Any, b: Any) -> bool:
+    """Whether two fitted trees are the same tree: same splits, same leaves' values. A
+    tree whose depth cap is past the depth it grows to is the tree of any larger cap."""
+    ta, tb = a.tree_, b.tree_
+    return all(
+        np.array_equal(getattr(ta, k), getattr(tb, k))
+        for k in ("children_left", "children_right", "feature", "threshold", "value")
+    ) and list(a.classes_) == list(b.classes_)
 
 
 def q_weight(q: np.ndarray) -> np.ndarray:
@@ -131,9 +201,10 @@ def extract(
     seed: int,
     progress: Any = None,
     recorded: np.ndarray | None = None,
-) -> tuple[Any, dict[str, Any]]:
-    """Q-DAgger; returns the chosen tree and a JSON-ready account of the iterations.
-    ``recorded`` states, if given, start the dataset.
+) -> tuple[Any, dict[str, Any], Aggregated]:
+    """Q-DAgger; returns the chosen tree, a JSON-ready account of the iterations, and the
+    final aggregated dataset D (for the depth sweep). ``recorded`` states, if given, start
+    the dataset.
 
     Rollout seeds are drawn from the root seed's stream at offsets that the analysis'
     closed-loop episodes (offset 0) never use."""
@@ -153,6 +224,7 @@ def extract(
     ws: list[np.ndarray] = []
     history: list[dict[str, Any]] = []
     trees: list[Any] = []
+    final = Aggregated(np.zeros((0, len(cols)), np.float32), np.zeros(0, np.int64), np.zeros(0))
     policy: Any = dqn
     if recorded is not None and len(recorded):
         # the recorded drives are the DQN's own rollouts: D starts with them
@@ -168,7 +240,8 @@ def extract(
             ys.append(np.argmax(q, axis=1))
             ws.append(q_weight(q))
             X, Y, W = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
-            tree = fit_tree(X[:, cols], Y, W, features, cfg.max_depth, seed)
+            final = Aggregated(X[:, cols], Y, W)
+            tree = fit_tree(final.x, Y, W, features, cfg.max_depth, seed)
             flat = flatten(tree, features, actions)
             policy = TreePolicy(flat, qnet, cols)
             _, _, returns, crashes = _visit(env, policy, eval_seeds, qnet)
@@ -191,17 +264,21 @@ def extract(
         env.close()
     scores = [h["held_out_mean_return"] or -np.inf for h in history]
     best = int(np.argmax(scores))  # the first of equal returns
-    return trees[best], {
-        "iterations": history,
-        "chosen_iteration": best + 1,
-        "held_out_seeds": len(eval_seeds),
-        "rollouts_per_iteration": cfg.rollouts,
-        "max_depth": cfg.max_depth,
-        "weighting": "l(s) = max_a Q(s, a) - min_a Q(s, a)",
-        "labels": "the DQN's argmax action at every visited state",
-        "chosen_by": "mean closed-loop return on the held-out seeds",
-        "started_from_recorded_states": 0 if recorded is None else len(recorded),
-    }
+    return (
+        trees[best],
+        {
+            "iterations": history,
+            "chosen_iteration": best + 1,
+            "held_out_seeds": len(eval_seeds),
+            "rollouts_per_iteration": cfg.rollouts,
+            "max_depth": cfg.max_depth,
+            "weighting": "l(s) = max_a Q(s, a) - min_a Q(s, a)",
+            "labels": "the DQN's argmax action at every visited state",
+            "chosen_by": "mean closed-loop return on the held-out seeds",
+            "started_from_recorded_states": 0 if recorded is None else len(recorded),
+        },
+        final,
+    )
 
 
 class _QPolicy:
@@ -220,4 +297,16 @@ class _QPolicy:
         return int(np.argmax(q)), q
 
 
-__all__ = ["TreePolicy", "ViperConfig", "extract", "fit_tree", "flatten", "q_weight"]
+__all__ = [
+    "SWEEP_DEPTHS",
+    "Aggregated",
+    "TreePolicy",
+    "ViperConfig",
+    "choose_depth",
+    "extract",
+    "fit_tree",
+    "flatten",
+    "q_weight",
+    "same_tree",
+    "within_goal",
+]

@@ -1,12 +1,25 @@
 """Stage 6, VIPER: one decision tree that is the policy (:mod:`analyzer.viper`), saved
 beside the forest, with its open-loop accuracy and its closed loop next to the DQN's, the
-forest's and a plain tree's of the same depth."""
+forest's and a plain tree's of the same depth.
+
+Depth by outcome: one tree per depth of :data:`analyzer.viper.SWEEP_DEPTHS`, fitted on
+Q-DAgger's final aggregated, Q-weighted dataset, drives the analysis' seeded episodes;
+the table (depth, collision rate, mean return, agreement, within the goal) and the
+smallest depth within the goal go to ``fidelity.json``'s ``viper.depth_sweep``. Where such
+a depth exists its tree is the one saved (and ``viper.saved`` says so); else Q-DAgger's
+tree of ``--viper-depth``, as before. The depth is chosen on the episodes it is reported
+on: the table is a sweep, not a held-out test. A tree equal to another (a cap past the
+depth a tree grows to) is driven once. The sweep's time is ``timings.viper_depth_sweep_s``.
+"""
 
 from __future__ import annotations
 
+import time
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from functools import partial
-from pathlib import Path
+from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -20,7 +33,11 @@ from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.stage import Run, stage
-from recorder.evaluate import EvalConfig, evaluate_policy, summarise
+from infra.seeding import episode_seeds
+from recorder.evaluate import EpisodeStats, run_episodes, summarise
+
+CHUNK = 5
+"""Episodes a job: small enough to keep the bar moving and the workers even."""
 
 
 @dataclass(frozen=True)
@@ -37,8 +54,8 @@ def run(
     """The VIPER tree (:mod:`analyzer.viper`), saved as ``surrogate_viper.skops`` and
     flattened, with its open-loop accuracy on the held-out drives and its closed loop
     beside the DQN's, the forest's and a plain tree's of the same depth (fitted on the
-    recorded steps without DAgger), on the analysis' seeded episodes. None where the
-    closed loop did not run, or with ``--no-viper``."""
+    recorded steps without DAgger), on the analysis' seeded episodes; and the depth sweep
+    (module docstring). None where the closed loop did not run, or with ``--no-viper``."""
     cfg = run.cfg
     tmp = run.folder
     vc = cfg.viper
@@ -52,7 +69,7 @@ def run(
     def on_iteration(done: int, total: int) -> None:
         run.report("viper", done, total)
 
-    tree, info = vp.extract(
+    dagger, info, final = vp.extract(
         data.qnet,
         data.ds.spec.env_id,
         data.ds.env_config,
@@ -64,44 +81,63 @@ def run(
         on_iteration,
         recorded=data.x[~test] if vc.start_from_recorded else None,
     )
+    dqn, rf = closed.summary["dqn"], closed.summary["surrogate"]
+    drive = partial(_drive, run, data, sel)
+
+    t0 = time.perf_counter()
+    swept = [
+        (d, vp.fit_tree(final.x, final.y, final.w, features, d, cfg.seed)) for d in vp.SWEEP_DEPTHS
+    ]
+    distinct = _distinct([t for _, t in swept])
+    driven = drive(distinct, "viper depths")
+    table = _sweep_table(swept, distinct, driven, dqn)
+    chosen = vp.choose_depth(table)
+    run.timings["viper_depth_sweep_s"] = time.perf_counter() - t0
+
+    if chosen is not None:
+        tree = dict(swept)[chosen]
+        viper_drive = driven[_index(distinct, tree)]
+        saved = {
+            "tree": "depth_sweep",
+            "depth": chosen,
+            "text": f"the depth sweep's tree of depth cap {chosen}, fitted on Q-DAgger's final "
+            "dataset: the smallest depth within the goal's closed-loop margins (Q-DAgger's "
+            f"own tree of depth {vc.max_depth} was not saved)",
+        }
+    else:
+        tree = dagger
+        saved = {
+            "tree": "q_dagger",
+            "depth": vc.max_depth,
+            "text": f"Q-DAgger's tree of iteration {info['chosen_iteration']} (--viper-depth "
+            f"{vc.max_depth}): no depth of the sweep is within the goal's margins",
+        }
+    cap = saved["depth"]
+    xs = data.x[:, sel.idx]
+    plain = vp.fit_tree(xs[~test], y[~test], None, features, cap, cfg.seed)
+    if chosen is None:
+        known = [i for i, t in enumerate(distinct) if vp.same_tree(t, tree)]
+        todo = [plain] if known else [tree, plain]
+        got = drive(todo, "viper closed loop")
+        viper_drive = driven[known[0]] if known else got[0]
+        plain_drive = got[-1]
+    else:
+        (plain_drive,) = drive([plain], "viper closed loop")
+
     flat = vp.flatten(tree, features, actions)
     save_tree_skops(tree, tmp / art.SURROGATE_VIPER)
     flat.save_npz(tmp / art.SURROGATE_VIPER_TREE)
-    xs = data.x[:, sel.idx]
     pred = np.asarray(flat.classes)[flat.predict(xs)]
-    plain = vp.fit_tree(xs[~test], y[~test], None, features, vc.max_depth, cfg.seed)
     plain_flat = vp.flatten(plain, features, actions)
-    plain_npz = tmp / ".plain_tree.npz"
-    plain_flat.save_npz(plain_npz)
-    ev = EvalConfig(
-        episodes=cfg.closed_loop_episodes,
-        seed=cfg.seed,
-        workers=cfg.workers,
-        env_config=dict(data.ds.env_config),
-        env_id=data.ds.spec.env_id,
-    )
-    chunk_map = run.ray.chunk_map if run.ray else None
-
-    def drive(npz: Path) -> dict[str, Any]:
-        factory = partial(ForestPolicy, str(npz), str(data.model_path), tuple(sel.idx))
-        s = summarise(evaluate_policy(factory, ev, chunk_map=chunk_map))
-        return {k: s[k] for k in DRIVING_KEYS}
-
-    viper_drive = drive(tmp / art.SURROGATE_VIPER_TREE)
-    plain_drive = drive(plain_npz)
-    plain_npz.unlink()
     plain_pred = np.asarray(plain_flat.classes)[plain_flat.predict(xs)]
-    dqn, rf = closed.summary["dqn"], closed.summary["surrogate"]
-
-    def within(a: float | None, b: float | None, rel: float) -> bool:
-        return a is not None and b is not None and abs(a - b) <= rel * max(abs(b), 1e-12)
 
     goal = {
         "depth_at_most_6": int(tree.get_depth()) <= 6,
-        "collision_rate_within_1_point": abs(viper_drive["collision_rate"] - dqn["collision_rate"])
-        <= 0.01 + 1e-12,
-        "mean_return_within_2_percent": within(
-            viper_drive["mean_return"], dqn["mean_return"], 0.02
+        "collision_rate_within_1_point": vp.collisions_within(
+            viper_drive["collision_rate"], dqn["collision_rate"]
+        ),
+        "mean_return_within_2_percent": vp.return_within(
+            viper_drive["mean_return"], dqn["mean_return"]
         ),
         "agreement_at_least_95_percent": (viper_drive["agreement"] or 0.0) >= 0.95,
     }
@@ -112,6 +148,7 @@ def run(
         "features": list(features),
         "files": [art.SURROGATE_VIPER, art.SURROGATE_VIPER_TREE],
         **info,
+        "saved": saved,
         "open_loop": open_loop(y[test], pred[test], actions),
         "closed_loop": {
             "episodes": cfg.closed_loop_episodes,
@@ -122,7 +159,7 @@ def run(
             "forest": rf,
         },
         "plain_tree": {
-            "description": f"a DecisionTreeClassifier of depth {vc.max_depth} fitted on the "
+            "description": f"a DecisionTreeClassifier of depth {cap} fitted on the "
             "recorded training drives, unweighted, without DAgger",
             "depth": int(plain.get_depth()),
             "leaves": int(plain.get_n_leaves()),
@@ -130,5 +167,112 @@ def run(
         },
         "forest_open_loop_accuracy": forest.open_loop["accuracy"],
         "goal": goal,
+        "depth_sweep": {
+            "table": table,
+            "chosen_depth": chosen,
+            "choice": (
+                f"depth {chosen}: the smallest within the goal"
+                if chosen is not None
+                else f"none: no depth from {vp.SWEEP_DEPTHS[0]} to {vp.SWEEP_DEPTHS[-1]} is "
+                "within the goal"
+            ),
+            "rule": f"the smallest depth whose collision rate is within "
+            f"{vp.COLLISION_POINTS * 100:g} point of the DQN's and whose mean return is within "
+            f"{vp.RETURN_SHARE:.0%} of the DQN's, on the analysis' {cfg.closed_loop_episodes} "
+            "seeded episodes (the episodes the table reports: a sweep, not a held-out test)",
+            "fitted_on": f"Q-DAgger's final aggregated dataset: {len(final.y)} states, labelled "
+            "with the DQN's action, weighted by l(s); one tree a depth, no DAgger rerun",
+            "trees_driven": len(distinct),
+            "dqn": {k: dqn[k] for k in ("collision_rate", "mean_return")},
+        },
     }
     return Viper(summary)
+
+
+def _distinct(trees: Sequence[Any]) -> list[Any]:
+    out: list[Any] = []
+    for t in trees:
+        if not any(vp.same_tree(t, u) for u in out):
+            out.append(t)
+    return out
+
+
+def _index(distinct: Sequence[Any], tree: Any) -> int:
+    return next(i for i, t in enumerate(distinct) if vp.same_tree(t, tree))
+
+
+def _sweep_table(
+    swept: Sequence[tuple[int, Any]],
+    distinct: Sequence[Any],
+    driven: Sequence[dict[str, Any]],
+    dqn: dict[str, Any],
+) -> list[dict[str, Any]]:
+    rows: list[dict[str, Any]] = []
+    for d, t in swept:
+        s = driven[_index(distinct, t)]
+        first = next(e for e, u in swept if vp.same_tree(u, t))
+        rows.append(
+            {
+                "depth": d,
+                "tree_depth": int(t.get_depth()),
+                "leaves": int(t.get_n_leaves()),
+                "collision_rate": s["collision_rate"],
+                "mean_return": s["mean_return"],
+                "agreement": s["agreement"],
+                "within_goal": vp.within_goal(s, dqn),
+                "same_tree_as_depth": first if first != d else None,
+            }
+        )
+    return rows
+
+
+def _drive(
+    run: Run, data: Ingested, sel: Selected, trees: Sequence[Any], label: str
+) -> list[dict[str, Any]]:
+    """Each tree on the analysis' seeded episodes, every tree's episodes in one pool (or as
+    Ray tasks); the driving figures of each (:data:`DRIVING_KEYS`). An episode depends only
+    on its tree and its seed, so the split does not change the results."""
+    cfg = run.cfg
+    seeds = episode_seeds(cfg.seed, cfg.closed_loop_episodes)
+    npzs = []
+    for i, t in enumerate(trees):
+        npzs.append(run.folder / f".viper_drive_{i}.npz")
+        vp.flatten(t, sel.features, data.actions).save_npz(npzs[-1])
+    jobs = [
+        (i, str(npz), str(data.model_path), tuple(sel.idx), seeds[j : j + CHUNK])
+        for i, npz in enumerate(npzs)
+        for j in range(0, len(seeds), CHUNK)
+    ]
+    config, env_id = dict(data.ds.env_config), data.ds.spec.env_id
+    work = [(*job, config, env_id) for job in jobs]
+    results: dict[tuple[int, int], EpisodeStats] = {}
+    total = len(trees) * len(seeds)
+
+    def take(out: tuple[int, list[EpisodeStats]]) -> None:
+        i, stats = out
+        results.update({(i, s.seed): s for s in stats})
+        run.report(label, len(results), total)
+
+    try:
+        if run.ray is not None:
+            run.ray.chunk_map(_episodes, work, take)
+        elif cfg.workers <= 1 or len(work) == 1:
+            for w in work:
+                take(_episodes(w))
+        else:
+            ctx = get_context("forkserver")
+            with ProcessPoolExecutor(min(cfg.workers, len(work)), mp_context=ctx) as pool:
+                for r in pool.map(_episodes, work):
+                    take(r)
+    finally:
+        for npz in npzs:
+            npz.unlink(missing_ok=True)
+    summaries = [summarise([results[(i, seed)] for seed in seeds]) for i in range(len(trees))]
+    return [{k: s[k] for k in DRIVING_KEYS} for s in summaries]
+
+
+def _episodes(job: tuple[Any, ...]) -> tuple[int, list[EpisodeStats]]:
+    """One chunk of one tree's episodes, in whatever process runs it."""
+    i, npz, model, cols, seeds, config, env_id = job
+    factory = partial(ForestPolicy, npz, model, cols)
+    return i, run_episodes(factory, list(seeds), config, env_id=env_id)

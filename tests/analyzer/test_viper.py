@@ -37,17 +37,21 @@ def test_dagger_labels_with_the_dqn_and_keeps_the_best_tree() -> None:
     cfg = vp.ViperConfig(iterations=3, rollouts=2, eval_episodes=2, max_depth=4)
     cols = [0, 1, 3]
     sel = [FEATURES[c] for c in cols]
-    tree, info = vp.extract(
+    tree, info, final = vp.extract(
         model.qnet, "car-following-v0", model.meta["env_config"], cols, sel, ACTIONS, cfg, 0
     )
     assert tree.get_depth() <= 4 and list(tree.feature_names_in_) == sel
     its = info["iterations"]
     assert [h["rolled_out"] for h in its] == ["DQN", "tree 1", "tree 2"]
     assert all(b["dataset"] == a["dataset"] + b["states_added"] for a, b in itertools.pairwise(its))
+    # the final aggregated dataset D, for the depth sweep: every state gathered, labelled
+    # with the DQN's action, weighted by the spread of its Q
+    assert final.x.shape == (its[-1]["dataset"], 3) and len(final.y) == len(final.w)
+    assert set(np.unique(final.y)) <= {0, 1, 2} and (final.w >= 0).all()
     best = max(range(3), key=lambda i: its[i]["held_out_mean_return"])
     assert info["chosen_iteration"] == best + 1
     # the same seed gives the same tree
-    again, _ = vp.extract(
+    again, _, _ = vp.extract(
         model.qnet, "car-following-v0", model.meta["env_config"], cols, sel, ACTIONS, cfg, 0
     )
     assert (again.tree_.threshold == tree.tree_.threshold).all()
@@ -70,7 +74,7 @@ def test_every_closed_loop_analysis_has_a_viper_tree(analysis_dir: Path) -> None
     folder = AnalysisFolder(analysis_dir)
     fid = folder.read_fidelity()
     v = fid["viper"]
-    assert v["depth"] <= 6 and v["leaves"] >= 2 and len(v["iterations"]) == 2
+    assert v["depth"] <= v["saved"]["depth"] and v["leaves"] >= 2 and len(v["iterations"]) == 2
     for who in ("viper", "plain_tree", "dqn", "forest"):
         run = v["closed_loop"][who]
         assert {"collision_rate", "mean_return", "agreement"} <= set(run)
@@ -115,3 +119,96 @@ def test_explain_gives_the_viper_rule_that_decides(analysis_dir: Path) -> None:
     for s in viper["rule"]:
         v = x[list(folder.manifest.selected).index(s["feature"])]
         assert (np.float32(v) <= s["threshold"]) == (s["op"] == "<=")
+
+
+# -- depth by outcome -----------------------------------------------------------------------
+
+DQN = {"collision_rate": 0.09, "mean_return": 2.38}
+
+
+def row(depth: int, collisions: float, mean_return: float) -> dict:
+    drive = {"collision_rate": collisions, "mean_return": mean_return}
+    return {"depth": depth, **drive, "within_goal": vp.within_goal(drive, DQN)}
+
+
+def test_within_the_goal_is_one_point_of_collisions_and_two_percent_of_return() -> None:
+    assert vp.within_goal({"collision_rate": 0.10, "mean_return": 2.38}, DQN)  # 1 point
+    assert vp.within_goal({"collision_rate": 0.08, "mean_return": 2.38 * 0.981}, DQN)  # 2%
+    assert not vp.within_goal({"collision_rate": 0.11, "mean_return": 2.38}, DQN)
+    assert not vp.within_goal({"collision_rate": 0.09, "mean_return": 2.38 * 0.97}, DQN)
+    # crashing much less than the DQN is not driving like it either
+    assert not vp.within_goal({"collision_rate": 0.03, "mean_return": 2.38}, DQN)
+    assert not vp.within_goal({"collision_rate": None, "mean_return": 2.38}, DQN)
+
+
+def test_the_smallest_depth_within_the_goal_is_chosen_or_none() -> None:
+    """The paper model's figures: depth 6 crashes in 31% and depth 8 in 15% of episodes
+    against the DQN's 9%; in this made-up table depth 9 is the first within the goal."""
+    table = [
+        row(2, 0.46, 1.50),
+        row(6, 0.31, 1.93),
+        row(8, 0.15, 2.20),
+        row(12, 0.09, 2.38),
+        row(10, 0.10, 2.35),
+        row(9, 0.085, 2.37),
+        row(11, 0.30, 2.38),  # within on return only
+    ]
+    assert [r["within_goal"] for r in table] == [False, False, False, True, True, True, False]
+    assert vp.choose_depth(table) == 9
+    assert vp.choose_depth([r for r in table if r["depth"] != 9]) == 10
+    assert vp.choose_depth([r for r in table if not r["within_goal"]]) is None
+    assert vp.choose_depth([]) is None
+
+
+def test_a_cap_past_the_depth_a_tree_grows_to_gives_the_same_tree() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.uniform(0, 30, (300, 2))
+    y = (x[:, 0] > 10).astype(int) + (x[:, 1] > 20)
+    w = rng.uniform(0.1, 1, 300)
+    deep = vp.fit_tree(x, y, w, ["a", "b"], 30, 0)
+    assert deep.get_depth() < 30
+    assert vp.same_tree(deep, vp.fit_tree(x, y, w, ["a", "b"], deep.get_depth(), 0))
+    assert vp.same_tree(deep, vp.fit_tree(x, y, w, ["a", "b"], 40, 0))
+    assert not vp.same_tree(deep, vp.fit_tree(x, y, w, ["a", "b"], 2, 0))
+    assert not vp.same_tree(deep, vp.fit_tree(x, y, None, ["a", "b"], 30, 0))
+
+
+def test_the_depth_sweep_of_an_analysis(analysis_dir: Path) -> None:
+    """One tree per depth 2..12 on Q-DAgger's final dataset, each driven on the analysis'
+    episodes; the choice follows the rule, and the saved tree is the chosen one (or
+    Q-DAgger's when none is within the goal), with its figures the table's."""
+    folder = AnalysisFolder(analysis_dir)
+    v = folder.read_fidelity()["viper"]
+    sweep = v["depth_sweep"]
+    table = sweep["table"]
+    assert [r["depth"] for r in table] == list(range(2, 13)) == list(vp.SWEEP_DEPTHS)
+    dqn = v["closed_loop"]["dqn"]
+    assert sweep["dqn"] == {k: dqn[k] for k in ("collision_rate", "mean_return")}
+    for r in table:
+        assert r["tree_depth"] <= r["depth"] and r["leaves"] >= 1
+        assert r["within_goal"] == vp.within_goal(r, dqn)
+        if r["same_tree_as_depth"] is not None:  # driven once: the same figures
+            same = table[r["same_tree_as_depth"] - 2]
+            assert same["same_tree_as_depth"] is None and same["depth"] < r["depth"]
+            assert {k: same[k] for k in ("collision_rate", "leaves", "tree_depth")} == {
+                k: r[k] for k in ("collision_rate", "leaves", "tree_depth")
+            }
+    assert sweep["trees_driven"] == sum(r["same_tree_as_depth"] is None for r in table)
+    chosen = vp.choose_depth(table)
+    assert sweep["chosen_depth"] == chosen
+    tree = load_tree_skops(analysis_dir / "surrogate_viper.skops")
+    assert tree.get_depth() == v["depth"]
+    if chosen is not None:
+        mine = table[chosen - 2]
+        assert v["saved"]["tree"] == "depth_sweep" and v["saved"]["depth"] == chosen
+        assert (tree.get_depth(), tree.get_n_leaves()) == (mine["tree_depth"], mine["leaves"])
+        got = v["closed_loop"]["viper"]
+        assert (got["collision_rate"], got["mean_return"]) == (
+            mine["collision_rate"],
+            mine["mean_return"],
+        )
+    else:
+        assert v["saved"]["tree"] == "q_dagger" and tree.get_depth() <= 6
+    assert v["plain_tree"]["depth"] <= v["saved"]["depth"]
+    m = json.loads((analysis_dir / "manifest.json").read_text())
+    assert m["timings"]["viper_depth_sweep_s"] > 0
