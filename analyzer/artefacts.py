@@ -48,6 +48,11 @@ OUTCOME_SHAP = "outcome_shap.parquet"
 """One row per branched (drive, step): the local outcome Shapley values."""
 CRASHES = "crashes.parquet"
 """One row per crashed drive: its crash, its critical decision and its replay status."""
+OUTCOME_IMPORTANCE = "outcome_importance.parquet"
+"""One row per (player, kind): the global outcome Shapley values (SVERL's performance game,
+``--outcome-importance``), for the mean return and the collision rate."""
+OUTCOME_COALITIONS = "outcome_coalitions.parquet"
+"""One row per coalition driven: who it sees and its v(C), per episode and on average."""
 TIMELINES = "timelines"
 FIGURES = "figures"
 
@@ -454,6 +459,41 @@ class AnalysisFolder:
         if not self.has(SURROGATE_VIPER_TREE):
             return None
         return FlatForest.load_npz(self.path(SURROGATE_VIPER_TREE))
+
+    # -- outcomes (issue 23) -------------------------------------------------------------
+
+    def has_outcomes(self) -> bool:
+        """Whether the analysis branched its crashes (``--outcomes`` other than ``none``,
+        in an analysis made since the outcomes stage)."""
+        return "outcomes" in self.manifest.raw and self.has(CRASHES)
+
+    def _outcome_table(self, name: str, drive: str | None) -> Any:
+        import pyarrow.parquet as pq
+
+        where = [("drive", "=", validate_id(drive, "drive"))] if drive is not None else None
+        return pq.read_table(self.require(name), filters=where)
+
+    def read_crashes(self, drive: str | None = None) -> Any:
+        """``crashes.parquet``: every crashed drive (or the one named), its crash step, its
+        critical step and actions, its replay status."""
+        return self._outcome_table(CRASHES, drive)
+
+    def read_outcomes(self, drive: str | None = None) -> Any:
+        """``outcomes.parquet``: what each branched (drive, step, action) led to."""
+        return self._outcome_table(OUTCOMES, drive)
+
+    def read_outcome_shap(self, drive: str | None = None) -> Any:
+        """``outcome_shap.parquet``: the local outcome Shapley values of each branched step."""
+        return self._outcome_table(OUTCOME_SHAP, drive)
+
+    def read_outcome_importance(self) -> Any | None:
+        """``outcome_importance.parquet`` (global outcome Shapley values), or None where the
+        analysis was made without ``--outcome-importance``."""
+        import pyarrow.parquet as pq
+
+        if not self.has(OUTCOME_IMPORTANCE):
+            return None
+        return pq.read_table(self.path(OUTCOME_IMPORTANCE))
 
     # -- arrays of a steps table ---------------------------------------------------------
 

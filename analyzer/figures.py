@@ -4,44 +4,47 @@ Fig. 4 a-f: per action, the importance bars (mean |SHAP|) over the beeswarm of e
 state's SHAP values, and beside it the groups' importance (which vehicle mattered); Fig. 5:
 SHAP dependence plots for Q(Faster) (or the action an analysis explains), each coloured by
 the feature it interacts with most; Fig. 6: one tree of the distilled forest with an
-instance's decision path highlighted.
+instance's decision path highlighted; Fig. 7 (faithfulness curves) and Fig. 8 (global
+outcome Shapley values) are this project's.
 
 The drawing is shap's (``shap.plots.bar``, ``beeswarm``, ``scatter``) and scikit-learn's
 (``sklearn.tree.plot_tree``); this module only lays the panels out, picks what to show and
-writes the files. Every figure is a PNG at :data:`DPI`, written to a temporary name in the
-target folder and renamed into place, so a reader never sees half a file and a crash leaves
-no file under the final name. matplotlib's headless Agg backend is selected inside each
-function, never at import time, so importing this module changes nobody's backend.
+writes the files through :mod:`analyzer.plotting`. Every figure is a PNG at :data:`DPI`,
+written to a temporary name in the target folder and renamed into place, so a reader never
+sees half a file and a crash leaves no file under the final name. matplotlib's headless Agg
+backend is selected inside each function, never at import time, so importing this module
+changes nobody's backend.
 """
 
 from __future__ import annotations
 
 import shutil
 import string
-from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
+from analyzer.plotting import (
+    DPI,
+    as_matrix,
+    check_names,
+    check_png,
+    panel_title,
+    pyplot,
+    save_atomic,
+    seeded_global_rng,
+)
 from infra.files import atomic_path
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
-    from matplotlib.figure import Figure
     from matplotlib.text import Annotation
     from sklearn.tree import DecisionTreeClassifier
 
-DPI: Final[int] = 120
-"""One resolution for every figure, so the PNGs' pixel sizes are predictable."""
-
 PATH_COLOR: Final[str] = "#d62728"
 """Edge colour of the nodes and arrows on the highlighted decision path (Fig. 6)."""
-
-PLOT_SEED: Final[int] = 0
-"""shap jitters and shuffles points with numpy's global generator; seeding it (and restoring
-it afterwards) makes the same data give the same picture."""
 
 _LETTERS: Final[str] = string.ascii_lowercase
 
@@ -53,78 +56,6 @@ TOP_K: Final[int] = 10
 
 FIG5_PANELS: Final[int] = 6
 """Fig. 5 shows the dependence of at most this many selected features (the strongest)."""
-
-
-# ----------------------------------------------------------------------------------------
-# plumbing
-
-
-def _pyplot() -> Any:
-    """pyplot on the Agg backend: the machine is headless, and selecting the backend here
-    rather than at import keeps other modules' (and the user's) choice untouched until a
-    figure is actually drawn."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _check_png(path: Path) -> Path:
-    """Every figure is a PNG; a different suffix would name the file's content wrongly."""
-    path = Path(path)
-    if path.suffix.lower() != ".png":
-        raise ValueError(f"figures are written as PNG; give a path ending in .png, got {path}")
-    return path
-
-
-def _save_atomic(fig: Figure, path: Path) -> Path:
-    """Write ``fig`` as a PNG to a temporary file beside ``path``, then rename it into place
-    (``os.replace`` is atomic within a folder), and always close the figure so long runs do
-    not accumulate open figures."""
-    plt = _pyplot()
-    try:
-        with atomic_path(path) as tmp:
-            fig.savefig(tmp, format="png", dpi=DPI)
-    finally:
-        plt.close(fig)
-    return path
-
-
-@contextmanager
-def _seeded_global_rng(seed: int = PLOT_SEED) -> Iterator[None]:
-    """Seed numpy's global generator for shap's jitter, then put the caller's state back."""
-    state = np.random.get_state()
-    np.random.seed(seed)
-    try:
-        yield
-    finally:
-        np.random.set_state(state)
-
-
-def _as_matrix(values: np.ndarray, name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
-    """A float (n, M) matrix, checked against ``shape`` so mismatched inputs fail here with
-    their names, not deep inside shap."""
-    arr = np.asarray(values, dtype=np.float64)
-    if arr.ndim != 2:
-        raise ValueError(f"{name} must be 2-D (states x features), got shape {arr.shape}")
-    if shape is not None and arr.shape != shape:
-        raise ValueError(f"{name} has shape {arr.shape}, expected {shape}")
-    return arr
-
-
-def _check_names(feature_names: Sequence[str], m: int) -> list[str]:
-    """Feature names as a list, one per column."""
-    names = [str(f) for f in feature_names]
-    if len(names) != m:
-        raise ValueError(f"{len(names)} feature names for {m} columns: {names}")
-    return names
-
-
-def _panel_title(ax: Axes, letter: str, text: str) -> None:
-    """Panel letter in bold, then the title, left-aligned as in the paper's panels."""
-    ax.set_title(f"$\\bf{{({letter})}}$  {text}", loc="left", fontsize=13)
 
 
 # ----------------------------------------------------------------------------------------
@@ -177,17 +108,17 @@ def fig4_importance(
     """
     import shap
 
-    path = _check_png(path)
+    path = check_png(path)
     actions = list(phi)
     if not actions:
         raise ValueError("phi is empty: no action to plot")
-    x = _as_matrix(X, "X")
-    names = _check_names(feature_names, x.shape[1])
+    x = as_matrix(X, "X")
+    names = check_names(feature_names, x.shape[1])
     if 2 * len(actions) > len(_LETTERS):
         raise ValueError(f"too many actions for panel letters: {len(actions)}")
-    values = {a: _as_matrix(phi[a], f"phi[{a!r}]", x.shape) for a in actions}
+    values = {a: as_matrix(phi[a], f"phi[{a!r}]", x.shape) for a in actions}
 
-    plt = _pyplot()
+    plt = pyplot()
     k = len(actions)
     shown = len(names) if len(names) <= MAX_DISPLAY else TOP_K + 1
     width = 6.0 if k <= 3 else 5.6
@@ -196,7 +127,7 @@ def fig4_importance(
         2, k, figsize=(width * k, height), dpi=DPI, squeeze=False, layout="constrained"
     )
     try:
-        with _seeded_global_rng():
+        with seeded_global_rng():
             for col, action in enumerate(actions):
                 base = _mean_base_value(base_values, action)
                 exp = shap.Explanation(
@@ -208,7 +139,7 @@ def fig4_importance(
                 top, bottom = axes[0, col], axes[1, col]
                 shap.plots.bar(exp, max_display=shown, ax=top, show=False)
                 top.set_xlabel(f"mean |SHAP value| of Q({action})", fontsize=12)
-                _panel_title(top, _LETTERS[col], f"Q({action}): mean |SHAP|")
+                panel_title(top, _LETTERS[col], f"Q({action}): mean |SHAP|")
 
                 shap.plots.beeswarm(
                     exp, max_display=shown, ax=bottom, show=False, plot_size=None, s=10
@@ -217,14 +148,14 @@ def fig4_importance(
                 if base is not None:
                     label += f"\n(offset from E[Q({action})] = {base:.3g})"
                 bottom.set_xlabel(label, fontsize=12)
-                _panel_title(bottom, _LETTERS[k + col], f"Q({action}): SHAP per state")
+                panel_title(bottom, _LETTERS[k + col], f"Q({action}): SHAP per state")
         fig.suptitle(
             f"Fig. 4: SHAP feature importance per action ({x.shape[0]} states)", fontsize=15
         )
     except BaseException:
         plt.close(fig)
         raise
-    return _save_atomic(fig, path)
+    return save_atomic(fig, path)
 
 
 def fig4_groups(group_phi: Mapping[str, np.ndarray], groups: Sequence[str], path: Path) -> Path:
@@ -232,12 +163,12 @@ def fig4_groups(group_phi: Mapping[str, np.ndarray], groups: Sequence[str], path
     of each group of features (a Kinematics row: the ego, the 1st nearest vehicle, ...),
     as bars, with the spread over states (the 10th to 90th percentile of the signed
     value) as a line through each bar."""
-    path = _check_png(path)
+    path = check_png(path)
     actions = list(group_phi)
     if not actions:
         raise ValueError("group_phi is empty: no action to plot")
     names = [str(g) for g in groups]
-    plt = _pyplot()
+    plt = pyplot()
     k = len(actions)
     fig, axes = plt.subplots(
         1,
@@ -251,7 +182,7 @@ def fig4_groups(group_phi: Mapping[str, np.ndarray], groups: Sequence[str], path
     try:
         y = np.arange(len(names))
         for col, action in enumerate(actions):
-            v = _as_matrix(group_phi[action], f"group_phi[{action!r}]")
+            v = as_matrix(group_phi[action], f"group_phi[{action!r}]")
             if v.shape[1] != len(names):
                 raise ValueError(f"{v.shape[1]} group columns for {len(names)} groups")
             ax = axes[0, col]
@@ -262,7 +193,7 @@ def fig4_groups(group_phi: Mapping[str, np.ndarray], groups: Sequence[str], path
             ax.set_yticks(y, names)
             ax.invert_yaxis()
             ax.set_xlabel(f"group SHAP of Q({action})")
-            _panel_title(ax, _LETTERS[col], f"Q({action})")
+            panel_title(ax, _LETTERS[col], f"Q({action})")
         fig.suptitle(
             "Which vehicle mattered: mean |exact group SHAP| (bars) and the 10-90% range",
             fontsize=12,
@@ -270,7 +201,7 @@ def fig4_groups(group_phi: Mapping[str, np.ndarray], groups: Sequence[str], path
     except BaseException:
         plt.close(fig)
         raise
-    return _save_atomic(fig, path)
+    return save_atomic(fig, path)
 
 
 # ----------------------------------------------------------------------------------------
@@ -327,11 +258,11 @@ def fig5_dependence(
     """
     import shap
 
-    path = _check_png(path)
-    p = _as_matrix(phi, "phi")
+    path = check_png(path)
+    p = as_matrix(phi, "phi")
     n, m = p.shape
-    x = _as_matrix(X, "X", (n, m))
-    names = _check_names(feature_names, m)
+    x = as_matrix(X, "X", (n, m))
+    names = check_names(feature_names, m)
     inter = None
     if interactions is not None:
         inter = np.asarray(interactions, dtype=np.float64)
@@ -356,7 +287,7 @@ def fig5_dependence(
     if len(chosen) > len(_LETTERS):
         raise ValueError(f"too many panels: {len(chosen)}")
 
-    plt = _pyplot()
+    plt = pyplot()
     ncols = min(3, len(chosen))
     nrows = -(-len(chosen) // ncols)
     fig, axes = plt.subplots(
@@ -368,7 +299,7 @@ def fig5_dependence(
         layout="constrained",
     )
     try:
-        with _seeded_global_rng():
+        with seeded_global_rng():
             for k, name in enumerate(chosen):
                 ax = axes.flat[k]
                 i = names.index(name)
@@ -381,9 +312,9 @@ def fig5_dependence(
                 ax.set_ylabel(f"SHAP value of {name}\nfor Q({action})", fontsize=12)
                 if j is None:
                     why = "no interaction" if inter is not None else "sampled, no interactions"
-                    _panel_title(ax, _LETTERS[k], f"{name} ({why})")
+                    panel_title(ax, _LETTERS[k], f"{name} ({why})")
                 else:
-                    _panel_title(ax, _LETTERS[k], f"{name}, coloured by {names[j]}")
+                    panel_title(ax, _LETTERS[k], f"{name}, coloured by {names[j]}")
                     cb = _colorbar_of(ax)
                     if cb is not None:
                         cb.set_label(f"{names[j]} (strongest interaction)", size=12)
@@ -393,7 +324,7 @@ def fig5_dependence(
     except BaseException:
         plt.close(fig)
         raise
-    return _save_atomic(fig, path)
+    return save_atomic(fig, path)
 
 
 # ----------------------------------------------------------------------------------------
@@ -503,7 +434,7 @@ def fig6_tree(
     """
     from sklearn.tree import plot_tree
 
-    path = _check_png(path)
+    path = check_png(path)
     names = [str(f) for f in feature_names]
     n_features = int(tree.tree_.n_features)
     if len(names) != n_features:
@@ -522,7 +453,7 @@ def fig6_tree(
         raise ValueError(f"{len(classes)} class names for a tree of {tree.tree_.n_classes[0]}")
     verdict = classes[label]
 
-    plt = _pyplot()
+    plt = pyplot()
     drawn_depth = tree.get_depth() if max_depth is None else min(max_depth + 1, tree.get_depth())
     width = float(np.clip(2.2 * 2 ** min(drawn_depth, 5), 12.0, 24.0))
     height = float(np.clip(1.6 * (drawn_depth + 1), 6.0, 12.0))
@@ -566,7 +497,7 @@ def fig6_tree(
     except BaseException:
         plt.close(fig)
         raise
-    return _save_atomic(fig, path)
+    return save_atomic(fig, path)
 
 
 FAITH_STYLES = {
@@ -583,8 +514,8 @@ def fig7_faithfulness(
     the chosen action's value, D_0 - D_k, as the first k features of an order are removed
     (a faithful order drops fastest); right: the mean gain I_k - I_0 as they are put back
     (a faithful order gains fastest). The area under each is its AOPC."""
-    path = _check_png(path)
-    plt = _pyplot()
+    path = check_png(path)
+    plt = pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
     for ax, kind, title in (
         (axes[0], "deletion", "Deletion: $D_0 - D_k$"),
@@ -601,4 +532,58 @@ def fig7_faithfulness(
     axes[1].legend(loc="lower right", fontsize=8)
     if action_note:
         fig.suptitle(action_note, fontsize=9)
-    return _save_atomic(fig, path)
+    return save_atomic(fig, path)
+
+
+# ----------------------------------------------------------------------------------------
+# Fig. 8
+
+
+def fig8_outcome_importance(
+    players: Sequence[str],
+    games: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    path: Path,
+    note: str = "",
+) -> Path:
+    """Fig. 8 (not in the paper): global outcome Shapley values, SVERL's performance game.
+    Left: each player's share of the mean episode return; right: of the collision rate
+    (positive: seeing it made the policy crash more). ``games`` maps ``return`` and
+    ``collision`` to ``(values (P,), standard errors (P,))``; the bars are drawn in the
+    players' order, with 1 SE as error bars (none where the SE is 0 or not a number)."""
+    path = check_png(path)
+    names = [str(p) for p in players]
+    for kind in ("return", "collision"):
+        if kind not in games:
+            raise ValueError(f"games needs a {kind!r} game, got {sorted(games)}")
+        for arr in games[kind]:
+            if np.shape(arr) != (len(names),):
+                raise ValueError(f"{kind}: {np.shape(arr)} values for {len(names)} players")
+    plt = pyplot()
+    fig, axes = plt.subplots(
+        1, 2, figsize=(10, 1.6 + 0.45 * len(names)), dpi=DPI, layout="constrained", sharey=True
+    )
+    try:
+        y = np.arange(len(names))
+        for ax, letter, kind, label in (
+            (axes[0], "a", "return", "mean return (higher: drives better)"),
+            (axes[1], "b", "collision", "collision rate (higher: crashes more)"),
+        ):
+            values, se = (np.asarray(a, dtype=np.float64) for a in games[kind])
+            err = np.where(np.isfinite(se), se, 0.0)
+            colors = np.where(values >= 0, "#D81B60", "#1E88E5")
+            ax.barh(y, values, xerr=err, color=colors, alpha=0.85, capsize=3)
+            ax.axvline(0, color="0.4", lw=0.8)
+            ax.set_yticks(y, names)
+            ax.set_xlabel(f"Shapley value of seeing it: {label.split(' (')[0]}")
+            ax.grid(axis="x", alpha=0.3)
+            panel_title(ax, letter, label)
+        axes[0].invert_yaxis()
+        fig.suptitle(
+            "Fig. 8: what seeing each player does to the outcome (SVERL performance game)"
+            + (f"\n{note}" if note else ""),
+            fontsize=11,
+        )
+    except BaseException:
+        plt.close(fig)
+        raise
+    return save_atomic(fig, path)

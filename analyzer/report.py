@@ -62,6 +62,21 @@ def summary(folder: Path | str, m: Mapping[str, Any]) -> list[str]:
             f"; DQN collisions {cl['dqn']['collision_rate']:.0%}, return "
             f"{cl['dqn']['mean_return']:.2f}; agreement {cl['agreement']:.3f}"
         )
+    v = fid.get("viper") or {}
+    if v.get("depth_sweep"):
+        saved = v["saved"]["tree"].replace("_", "-")
+        lines.append(
+            f"  VIPER depth by outcome: {v['depth_sweep']['choice']}; saved the {saved} tree "
+            f"of depth {v['depth']}"
+        )
+    oi = m.get("outcome_importance")
+    if oi:
+        ranked = sorted(oi["values"]["collision"].items(), key=lambda kv: -abs(kv[1]))[:3]
+        lines.append(
+            f"  outcome importance ({oi['episodes']} episodes, {oi['coalitions_driven']} "
+            "coalitions driven), share of the collision rate: "
+            + ", ".join(f"{p} {v:+.2f}" for p, v in ranked)
+        )
     return lines
 
 

@@ -10,9 +10,13 @@ from __future__ import annotations
 import numpy as np
 
 
-def episode_seeds(seed: int, n: int) -> list[int]:
-    """``n`` independent 32-bit env seeds derived from ``seed``."""
-    if seed < 0:
-        raise ValueError(f"seed must be >= 0, got {seed}")
-    children = np.random.SeedSequence(seed).spawn(n)
+def episode_seeds(seed: int, n: int, stream: int = 0) -> list[int]:
+    """``n`` independent 32-bit env seeds derived from ``seed``. ``stream > 0`` gives another
+    family of seeds for the same ``seed`` (``SeedSequence([seed, stream])``), independent
+    of stream 0's (the closed loop's) and of every other stream's, for episodes that must
+    be held out from them."""
+    if seed < 0 or stream < 0:
+        raise ValueError(f"seed and stream must be >= 0, got {seed} and {stream}")
+    root = np.random.SeedSequence(seed if stream == 0 else [seed, stream])
+    children = root.spawn(n)
     return [int(c.generate_state(1, dtype=np.uint32)[0]) for c in children]

@@ -105,6 +105,13 @@ class AnalyzeConfig:
     (:mod:`analyzer.pipeline.outcomes`): ``crashes`` (every step of every crashed drive),
     ``all``, ``none``, or ``N`` (the crashes' steps plus N seeded random steps of the other
     drives). Not in the paper."""
+    outcome_importance: int = field(default=0, metadata=flag(metavar="K"))
+    """Global outcome Shapley values (SVERL's performance game, :mod:`analyzer.sverl`): for
+    each coalition of players, K held-out seeded episodes driven by the policy that sees
+    only them, and each player's share of the mean return and of the collision rate; 0
+    skips it. It costs 2^P x K episodes (P players: exact up to 6, sampled beyond).
+
+    Not in the paper; Beechey, Smith and Simsek (ICML 2023)."""
     workers: int = field(default=2, metadata=flag(result=False))
     """Threads for SHAP and ingest, processes for the closed loop (2 cores here)."""
     executor: str = field(default="local", metadata=EXECUTOR_FLAG)
@@ -131,6 +138,10 @@ class AnalyzeConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "timelines", timelines_policy(self.timelines))
         object.__setattr__(self, "outcomes", outcomes_policy(self.outcomes))
+        if self.outcome_importance < 0:
+            raise ValueError(
+                f"--outcome-importance must be >= 0 episodes, got {self.outcome_importance}"
+            )
         check_executor(self.executor, self.ray_address)
 
     def flags(self) -> list[str]:
@@ -152,4 +163,6 @@ class AnalyzeConfig:
             "faithfulness": asdict(self.faithfulness),
             "viper": asdict(self.viper) if self.closed_loop_episodes > 0 else None,
             "outcomes": self.outcomes,
+            # only when asked for: the ids of analyses without it stay as they were
+            **({"outcome_importance": self.outcome_importance} if self.outcome_importance else {}),
         }

@@ -1,6 +1,6 @@
 """The figures stage: every figure of the analysis, in one place, from what the earlier
-stages kept (the SHAP sample, the selection, the forest, the faithfulness curves); the
-paper's Fig. 3-7 and the VIPER tree."""
+stages kept (the SHAP sample, the selection, the forest, the faithfulness curves, the
+global outcome Shapley values); the paper's Fig. 3-6, Fig. 7, the VIPER tree and Fig. 8."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from analyzer.ingest import Dataset
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.faithfulness import Faithfulness
 from analyzer.pipeline.ingest import Ingested
+from analyzer.pipeline.outcome_importance import OutcomeImportance
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
@@ -46,6 +47,7 @@ def run(
     sel: Selected,
     forest: Distilled,
     faith: Faithfulness,
+    importance: OutcomeImportance | None = None,
 ) -> Figures:
     """Every figure of the analysis, drawn here and nowhere else."""
     tmp = run.folder
@@ -96,7 +98,21 @@ def run(
             title="Fig. 6b: the VIPER tree, which decides alone",
         )
     figures.fig3_training(_training_figure(data.ds), figdir / "fig3_training.png")
+    if importance is not None:
+        figures.fig8_outcome_importance(
+            importance.players,
+            {k: (g.values, total_se(g.se, g.episode_se)) for k, g in importance.games.items()},
+            figdir / "fig8_outcome_importance.png",
+            f"{importance.episodes} held-out episodes a coalition, "
+            f"{importance.games['return'].method}; error bars: 1 SE (episodes and sampling)",
+        )
     return Figures()
+
+
+def total_se(se: np.ndarray, episode_se: np.ndarray) -> np.ndarray:
+    """Fig. 8's error bars: the sampling and the episodes' standard errors in quadrature
+    (an episode SE that is not a number, with one episode, counts as 0)."""
+    return np.hypot(se, np.nan_to_num(episode_se, nan=0.0))
 
 
 def _training_figure(ds: Dataset) -> Path | None:

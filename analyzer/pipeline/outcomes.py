@@ -114,7 +114,7 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
     crashes = [critical_decision(records[r.drive], r) for r in exact if records[r.drive].crashed]
     _write_outcomes(run, data, records, exact)
     _write_crashes(run, data, crashes, status, records)
-    players, kind = _players(data, values)
+    players, kind = outcome_players(data, values)
     shap_info = _write_outcome_shap(run, data, values, exact, players, kind)
     section = {
         "outcomes": {
@@ -339,7 +339,7 @@ def _write_crashes(
     art.write_parquet(pa.table(rows, schema=schema), run.folder / art.CRASHES)
 
 
-def _players(data: Ingested, values: Shap) -> tuple[list[str], str]:
+def outcome_players(data: Ingested, values: Shap) -> tuple[list[str], str]:
     """The outcome game's players: the groups where the analysis uses groups, else the
     features."""
     if values.method != "exact" and values.groups:

@@ -25,6 +25,7 @@ from analyzer.pipeline import (
     figures,
     ingest,
     manifest,
+    outcome_importance,
     outcomes,
     selection,
     shap,
@@ -44,6 +45,7 @@ def build(run: Run) -> None:
     aid = manifest.analysis_id(run.cfg, data)
     values = shap.run(run, data)
     outcomes.run(run, data, values)
+    importance = outcome_importance.run(run, data, values)
     chosen = selection.run(run, data, values)
     forest = distill.run(run, data, chosen)
     driven = closed_loop.run(run, data, chosen, forest)
@@ -52,7 +54,7 @@ def build(run: Run) -> None:
     fidelity.run(run, forest, driven, tree)
     written = tables.run(run, data, values, chosen, forest)
     timelines.run(run, data, written, aid)
-    figures.run(run, data, values, chosen, forest, faith)
+    figures.run(run, data, values, chosen, forest, faith, importance)
     manifest.write(run, aid)
 
 

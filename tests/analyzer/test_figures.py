@@ -84,7 +84,7 @@ def forest() -> RandomForestClassifier:
 def spy(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
     """Figures handed to the atomic writer, to inspect what was drawn before it is closed."""
     seen: list[Any] = []
-    real: Callable[..., Path] = figures._save_atomic
+    real: Callable[..., Path] = figures.save_atomic
 
     def record(fig: Any, path: Path) -> Path:
         seen.append(
@@ -99,7 +99,7 @@ def spy(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
         )
         return real(fig, path)
 
-    monkeypatch.setattr(figures, "_save_atomic", record)
+    monkeypatch.setattr(figures, "save_atomic", record)
     return seen
 
 
@@ -381,3 +381,37 @@ def test_fig5_without_interactions(data: dict[str, Any], tmp_path: Path) -> None
         data["phi"]["Faster"], data["X"], None, NAMES, tmp_path / "f5.png", features=["d"]
     )
     assert out.is_file() and out.stat().st_size > 5000
+
+
+# ---------------------------------------------------------------------------- Fig. 8
+
+
+def test_fig8_one_bar_a_player_in_each_panel(tmp_path: Path, spy: list[Any]) -> None:
+    values = np.array([-0.33, 1.85, 0.0, 0.86, 0.0])
+    games = {
+        "return": (values, np.array([0.05, 0.0, 0.0, 0.06, 0.0])),
+        "collision": (np.array([0.67, -0.33, 0.0, -0.33, 0.0]), np.full(5, np.nan)),
+    }
+    out = figures.fig8_outcome_importance(NAMES, games, tmp_path / "fig8.png", "2 episodes")
+    _only(tmp_path, "fig8.png")
+    img = _read_png(out)
+    assert img.shape[1] > img.shape[0]  # two panels side by side
+    (seen,) = spy
+    assert seen["yticks"][0] == NAMES  # the players in their order, top to bottom
+    assert [t.split("  ")[-1] for t in seen["titles"]] == [
+        "mean return (higher: drives better)",
+        "collision rate (higher: crashes more)",
+    ]
+    assert "2 episodes" in seen["suptitle"]
+    with pytest.raises(ValueError, match="needs a 'collision' game"):
+        figures.fig8_outcome_importance(NAMES, {"return": games["return"]}, tmp_path / "x.png")
+    with pytest.raises(ValueError, match=r"return: \(4,\) values for 5 players"):
+        bad = {**games, "return": (values[:4], values[:4])}
+        figures.fig8_outcome_importance(NAMES, bad, tmp_path / "y.png")
+
+
+def test_fig8_error_bars_add_the_episodes_and_the_sampling() -> None:
+    from analyzer.pipeline.figures import total_se
+
+    got = total_se(np.array([0.3, 0.0, 0.1]), np.array([0.4, np.nan, 0.0]))
+    np.testing.assert_allclose(got, [0.5, 0.0, 0.1])
