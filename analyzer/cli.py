@@ -1,4 +1,4 @@
-"""``shapdrive analyze``, ``timeline``, ``view`` and ``compare``: thin wrappers over
+"""``shapdrive analyze``, ``why``, ``timeline``, ``view`` and ``compare``: thin wrappers over
 :func:`analyzer.pipeline.analyze` and the analysis folder. ``analyze``'s flags are
 :class:`analyzer.pipeline.config.AnalyzeConfig`'s fields (:mod:`infra.flags`)."""
 
@@ -43,6 +43,43 @@ def register(sub: argparse._SubParsersAction) -> None:
         flags=_analyze_flags,
     )
     p.set_defaults(func=cmd_analyze)
+    register_why(sub)
+
+
+@dataclass(frozen=True)
+class WhyOptions:
+    """``shapdrive why``."""
+
+    analysis: str = field(metadata=flag(positional=True, metavar="DIR"))
+    """Analysis folder."""
+    drive: str
+    """The drive whose crash to explain (an id of the analysis, e.g. 4e58ccbf-0-0032)."""
+    top: int = 3
+    """How many reasons of each kind to give (SHAP of the chosen action, outcome values)."""
+
+
+def cmd_why(args: argparse.Namespace) -> int:
+    from analyzer.artefacts import AnalysisFolder
+    from analyzer.why import crash_story
+
+    opts = from_args(WhyOptions, args)
+    story = crash_story(AnalysisFolder(Path(opts.analysis)), opts.drive, opts.top)
+    print(story.text, file=sys.stdout if story.status == 0 else sys.stderr)
+    return story.status
+
+
+def register_why(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "why",
+        help="tell a crashed drive's story: the decision that caused it, and why",
+        description="In plain words, from an analysis folder: where the drive crashed, the "
+        "critical decision (the last step at which another action avoids the crash), what "
+        "each action there would have led to, the SHAP reasons of the action chosen, and "
+        "what seeing each feature did to the outcome. Exit status 2 when the folder cannot "
+        "tell it (no outcomes, or a drive that did not replay).",
+        flags=lambda: (WhyOptions,),
+    )
+    p.set_defaults(func=cmd_why)
 
 
 def _drives(a: AnalysisFolder, wanted: list[str] | None) -> list[str]:

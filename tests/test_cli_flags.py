@@ -42,6 +42,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--viper-rollouts": (8, None, None, False, None, "store"),
         "--viper-depth": (6, None, None, False, None, "store"),
         "--outcomes": ("crashes", None, None, False, "crashes|all|none|N", "store"),
+        "--outcome-importance": (0, None, None, False, "K", "store"),
         "--workers": (2, None, None, False, None, "store"),
         "--executor": ("local", ("local", "ray"), None, False, None, "store"),
         "--ray-address": (None, None, None, False, "ADDR", "store"),
@@ -122,6 +123,11 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--seed": (0, None, None, False, None, "store"),
         "--envs": (2, None, None, False, None, "store"),
         "--out": (None, None, None, True, None, "store"),
+    },
+    "why": {
+        "analysis": (None, None, None, True, "DIR", "store"),
+        "--drive": (None, None, None, True, None, "store"),
+        "--top": (3, None, None, False, None, "store"),
     },
     "view": {
         "analysis": (None, None, None, True, "DIR", "store"),
@@ -282,6 +288,17 @@ def test_analyze_config_from_flags() -> None:
     )
     defaults = from_args(AnalyzeConfig, parse(["analyze", "a.mcap", "--out", "o"]))
     assert defaults == AnalyzeConfig(inputs=(Path("a.mcap"),), out=Path("o"))
+
+
+def test_outcome_importance_and_why_from_flags() -> None:
+    from analyzer.cli import WhyOptions
+    from analyzer.pipeline.config import AnalyzeConfig
+
+    cfg = from_args(AnalyzeConfig, parse("analyze a.mcap --out o --outcome-importance 4"))
+    assert cfg.outcome_importance == 4 and cfg.flags() == ["--outcome-importance", "4"]
+    ns = parse("why an/alysis --drive 4e58ccbf-0-0032 --top 5")
+    assert from_args(WhyOptions, ns) == WhyOptions("an/alysis", "4e58ccbf-0-0032", 5)
+    assert from_args(WhyOptions, parse("why d --drive x")).top == 3
 
 
 @pytest.mark.parametrize(
