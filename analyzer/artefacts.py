@@ -48,7 +48,11 @@ OUTCOME_SHAP = "outcome_shap.parquet"
 """One row per branched (drive, step): the local outcome Shapley values."""
 CRASHES = "crashes.parquet"
 """One row per crashed drive: its crash, its critical decision and its replay status."""
-
+OUTCOME_IMPORTANCE = "outcome_importance.parquet"
+"""One row per (player, kind): the global outcome Shapley values (SVERL's performance game,
+``--outcome-importance``), for the mean return and the collision rate."""
+OUTCOME_COALITIONS = "outcome_coalitions.parquet"
+"""One row per coalition driven: who it sees and its v(C), per episode and on average."""
 BRANCH_FIELDS = (
     ("recorded", "bool"),
     ("return_to_go", "float64"),
@@ -532,6 +536,16 @@ class AnalysisFolder:
             return None
         where = None if drive is None else [("drive", "=", validate_id(drive, "drive"))]
         return pq.read_table(self.require(name), filters=where)
+
+    def has_outcomes(self) -> bool:
+        """Whether the analysis branched its crashes (``--outcomes`` other than ``none``,
+        in an analysis made since the outcomes stage)."""
+        return "outcomes" in self.manifest.raw and self.has(CRASHES)
+
+    def read_outcome_importance(self) -> Any | None:
+        """``outcome_importance.parquet`` (global outcome Shapley values), or None where the
+        analysis was made without ``--outcome-importance``."""
+        return self._read_outcome_table(OUTCOME_IMPORTANCE, None)
 
     # -- arrays of a steps table ---------------------------------------------------------
 
