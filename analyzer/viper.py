@@ -45,6 +45,9 @@ class ViperConfig:
     """M: episodes rolled out per iteration."""
     max_depth: int = field(default=6, metadata=flag("--viper-depth"))
     """The tree's depth at most: a rule of at most 6 tests."""
+    depth_sweep: bool = field(default=True, metadata=flag("--viper-depth-sweep"))
+    """Also fit one tree per depth 2 to 12 on Q-DAgger's final dataset, drive each, and keep
+    the smallest within the closed-loop goal (about 2 min on the sample's 100 episodes)."""
     eval_episodes: int = field(default=10, metadata=NO_FLAG)
     """Held-out seeds on which each iteration's tree is driven, to choose the best."""
     start_from_recorded: bool = field(default=True, metadata=NO_FLAG)

@@ -41,6 +41,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--viper-iterations": (5, None, None, False, None, "store"),
         "--viper-rollouts": (8, None, None, False, None, "store"),
         "--viper-depth": (6, None, None, False, None, "store"),
+        "--viper-depth-sweep": (True, None, 0, False, None, "negatable"),
         "--outcomes": ("crashes", None, None, False, "crashes|all|none|N", "store"),
         "--outcome-importance": (0, None, None, False, "K", "store"),
         "--workers": (2, None, None, False, None, "store"),

@@ -85,9 +85,8 @@ def run(
     drive = partial(_drive, run, data, sel)
 
     t0 = time.perf_counter()
-    swept = [
-        (d, vp.fit_tree(final.x, final.y, final.w, features, d, cfg.seed)) for d in vp.SWEEP_DEPTHS
-    ]
+    depths = vp.SWEEP_DEPTHS if vc.depth_sweep else ()
+    swept = [(d, vp.fit_tree(final.x, final.y, final.w, features, d, cfg.seed)) for d in depths]
     distinct = _distinct([t for _, t in swept])
     driven = drive(distinct, "viper depths")
     table = _sweep_table(swept, distinct, driven, dqn)
@@ -110,7 +109,12 @@ def run(
             "tree": "q_dagger",
             "depth": vc.max_depth,
             "text": f"Q-DAgger's tree of iteration {info['chosen_iteration']} (--viper-depth "
-            f"{vc.max_depth}): no depth of the sweep is within the goal's margins",
+            f"{vc.max_depth}): "
+            + (
+                "no depth of the sweep is within the goal's margins"
+                if vc.depth_sweep
+                else "the depths were not swept"
+            ),
         }
     cap = saved["depth"]
     xs = data.x[:, sel.idx]
@@ -175,6 +179,8 @@ def run(
                 if chosen is not None
                 else f"none: no depth from {vp.SWEEP_DEPTHS[0]} to {vp.SWEEP_DEPTHS[-1]} is "
                 "within the goal"
+                if vc.depth_sweep
+                else "not swept (--no-viper-depth-sweep)"
             ),
             "rule": f"the smallest depth whose collision rate is within "
             f"{vp.COLLISION_POINTS * 100:g} point of the DQN's and whose mean return is within "
@@ -232,6 +238,8 @@ def _drive(
     """Each tree on the analysis' seeded episodes, every tree's episodes in one pool (or as
     Ray tasks); the driving figures of each (:data:`DRIVING_KEYS`). An episode depends only
     on its tree and its seed, so the split does not change the results."""
+    if not trees:
+        return []
     cfg = run.cfg
     seeds = episode_seeds(cfg.seed, cfg.closed_loop_episodes)
     npzs = []

@@ -127,10 +127,11 @@ def test_the_sample_keeps_its_analysis_id(tmp_path: Path) -> None:
     bytes and the settings that change a result, so it is the same on every machine; a
     change orphans every analysis and cache made before. Issue 22's split of the analyzer
     into stages kept it (24d24c2410e06cbc) and every hashed file's bytes; issue 23 added
-    ``--outcomes`` to the settings, and the outcome tables to the default analysis."""
+    ``--outcomes`` and ``--viper-depth-sweep`` to the settings (the outcome tables and the
+    depth sweep to the default analysis)."""
     cfg = AnalyzeConfig(inputs=(SAMPLE,), out=tmp_path)
     data = ingest.run(Run(cfg, tmp_path))
-    assert manifest.analysis_id(cfg, data) == "ca44afce1ae4b878"
+    assert manifest.analysis_id(cfg, data) == "fda657e1284c448b"
 
 
 def test_the_runner_is_what_analyze_runs() -> None:

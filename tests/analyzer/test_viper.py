@@ -212,3 +212,28 @@ def test_the_depth_sweep_of_an_analysis(analysis_dir: Path) -> None:
     assert v["plain_tree"]["depth"] <= v["saved"]["depth"]
     m = json.loads((analysis_dir / "manifest.json").read_text())
     assert m["timings"]["viper_depth_sweep_s"] > 0
+
+
+def test_the_depth_sweep_can_be_skipped(tmp_path: Path) -> None:
+    """``--no-viper-depth-sweep``: Q-DAgger's tree is kept, no sweep tree is driven, and
+    the setting is in the analysis id (the sweep can change the saved tree)."""
+    import dataclasses
+
+    from analyzer.pipeline import AnalyzeConfig, analyze
+    from tests.conftest import DATA, SMALL_VIPER
+
+    cfg = AnalyzeConfig(
+        inputs=(DATA / "drives" / "sample.mcap",),
+        out=tmp_path / "a",
+        background="20",
+        closed_loop_episodes=2,
+        timelines="none",
+        outcomes="none",
+        viper=dataclasses.replace(SMALL_VIPER, depth_sweep=False),
+    )
+    v = AnalysisFolder(analyze(cfg)).read_fidelity()["viper"]
+    assert v["depth_sweep"]["table"] == [] and v["depth_sweep"]["trees_driven"] == 0
+    assert v["saved"]["tree"] == "q_dagger" and "not swept" in v["depth_sweep"]["choice"]
+    on = dataclasses.replace(cfg, viper=SMALL_VIPER)
+    assert cfg.id_settings() != on.id_settings()
+    assert "--no-viper-depth-sweep" in cfg.flags()
