@@ -138,3 +138,10 @@ def test_the_runner_is_what_analyze_runs() -> None:
     from analyzer import pipeline
 
     assert pipeline.analyze is runner.analyze
+
+
+def test_the_docs_show_the_runner_as_it_is() -> None:
+    """docs/pipeline.md's listing of ``build`` is the runner's own source."""
+    import inspect
+
+    assert doc_blocks()[0] == inspect.getsource(runner.build)
