@@ -6,8 +6,10 @@
   on car-following-v0 with the sample's config. Goal >= 0.8: the cost must be the
   simulator, not the copying.
 - ``analysis_with_vs_without``: the wall time of ``shapdrive analyze`` of the shipped
-  sample with its defaults (``--outcomes crashes``) against ``--outcomes none``, the same
-  run otherwise. Goal <= 1.3.
+  sample with ``--outcomes crashes`` (the default) against ``--outcomes none``, the same
+  run otherwise: ``--episodes 0 --timelines none``, the quick first look, where the
+  outcomes are the largest share (a default analysis spends minutes more on its closed
+  loop and VIPER, the same with or without them). Goal <= 1.3.
 
 Every timing is the best of ``--repeat`` runs. Ends with one JSON line.
 """
@@ -29,6 +31,9 @@ from common.procs import shapdrive_exe
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
 MODEL = ROOT / "data" / "models" / "dqn_paper.zip"
+
+QUICK = ("--episodes", "0", "--timelines", "none")
+"""The analysis timed: the first look (no closed loop, no VIPER, no timelines up front)."""
 
 GOALS: dict[str, dict[str, str | float]] = {
     "branch_vs_bare": {
@@ -59,7 +64,7 @@ def rows(f: Figures) -> list[Row]:
             unit="steps/s",
         ),
         Row(
-            "the sample's analysis, --outcomes crashes vs none",
+            "the sample's analysis (--episodes 0), --outcomes crashes vs none",
             f.get("analysis_with_s"),
             f.get("analysis_without_s"),
             f.get("analysis_with_vs_without"),
@@ -131,7 +136,7 @@ def analysis_figures(repeat: int) -> dict:
             best = float("inf")
             for i in range(repeat):
                 out = Path(d) / f"{policy}-{i}"
-                cmd = [shapdrive_exe(), "analyze", str(SAMPLE), "--out", str(out)]
+                cmd = [shapdrive_exe(), "analyze", str(SAMPLE), "--out", str(out), *QUICK]
                 t0 = time.perf_counter()
                 subprocess.run([*cmd, "--outcomes", policy], check=True, capture_output=True)
                 best = min(best, time.perf_counter() - t0)

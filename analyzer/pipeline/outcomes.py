@@ -12,6 +12,7 @@ outcomes depend only on its recording, so the split does not change a byte.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
@@ -124,6 +125,7 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
             "drives": len(records),
             "replayed": len(results),
             "exact": len(exact),
+            "statuses": dict(sorted(Counter(status.values()).items())),
             "not_exact": {r.drive: r.status for r in results if not r.exact},
             "crashed_drives": sum(r.crashed for r in records.values()),
             "crashes_explained": len(crashes),

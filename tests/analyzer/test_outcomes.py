@@ -25,6 +25,7 @@ def test_the_analysis_explains_the_samples_crash(analysis_dir: Path) -> None:
     o = m["outcomes"]
     assert (o["policy"], o["drives"], o["replayed"], o["exact"]) == ("crashes", 40, 1, 1)
     assert o["crashes_explained"] == o["crashes_avoidable"] == 1
+    assert o["statuses"] == {"exact": 1, "not replayed: no branched steps": 39}
     for table in (art.OUTCOMES, art.OUTCOME_SHAP, art.CRASHES):
         assert table in m["artefacts"]
     (crash,) = pq.read_table(analysis_dir / art.CRASHES).to_pylist()
