@@ -13,6 +13,12 @@ into session files of about 64k steps. Every step message is a real recorded one
 scene messages are copied as they are. The SHAP kernels do not cache states, so repeated
 states cost what new ones would.
 
+**Two stages are left out: ``--outcomes none --no-viper-depth-sweep``.** Both cost
+episodes, not steps: the outcomes stage replays every crashed drive (the replicated inputs
+repeat the sample's crashes 640 times at 1M steps), and the depth sweep drives 11 trees on
+the closed loop's episodes (about 120 s here whatever the steps). ``bench/outcomes.py``
+measures the outcomes' cost; the sweep's is every analysis' ``timings.viper_depth_sweep_s``.
+
 The projection for N nodes is computed from the measured stage timings of the Ray run
 (``manifest.json``'s ``timings``): ingest, SHAP and the closed loop are spread over the
 nodes, the rest (forest, tables, figures, timelines) runs on the driver. It is labelled a
@@ -110,7 +116,12 @@ def rows(f: Figures) -> list[Row]:
 
 def notes(d: dict[str, Any]) -> list[str]:
     """Lines under the table: where the inputs come from, and the projection to N nodes."""
-    out = [f"Inputs: {d.get('inputs')}."]
+    out = [
+        f"Inputs: {d.get('inputs')}.",
+        "Run with `--outcomes none --no-viper-depth-sweep`: both cost episodes, not steps "
+        "(the replicated inputs repeat the sample's crashes; bench/outcomes.py measures the "
+        "replays).",
+    ]
     proj = d.get("projection") or {}
     if proj:
         by = ", ".join(f"{k} nodes {v} s" for k, v in proj["seconds_by_nodes"].items())
@@ -241,6 +252,9 @@ def run_analyze(inputs: Path, out: Path, executor: str) -> dict[str, Any]:
         "0",
         "--executor",
         executor,
+        "--outcomes",
+        "none",  # module docstring: replays cost crashes, not steps
+        "--no-viper-depth-sweep",
     ]
     peak = [0]
     t0 = time.perf_counter()
