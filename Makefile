@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 MODELS := data/models
 
-.PHONY: install test lint docs-site demo bench models evaluation quickstart sample docs clean
+.PHONY: install test lint docs-site demo bench models evaluation quickstart quickstart-ppo sample docs clean
 
 # cut-in-v0's training settings beyond Table I (see docs/scenarios.md, "cut-in-v0")
 CUT_IN_TRAIN := --gamma 0.8
@@ -67,6 +67,12 @@ models: install
 quickstart: install
 	$(BIN)/python bench/quickstart_model.py --out $(MODELS)/dqn_highway_fast.zip
 
+# A PPO on highway-fast-v0, highway-env's published recipe through `shapdrive train --algo
+# ppo` (2e4 steps, about 5 min here).
+quickstart-ppo: install
+	$(BIN)/shapdrive train --algo ppo --env highway-fast-v0 --timesteps 20000 --seed 0 \
+		--out $(MODELS)/ppo_highway_fast.zip
+
 # The evaluation tables alone, on the shipped models (about 6 min).
 evaluation: install
 	$(BIN)/shapdrive evaluate --episodes 100 --seed 0 \
@@ -76,7 +82,7 @@ evaluation: install
 		--policy $(MODELS)/dqn_cut_in.zip idm idle random \
 		--json $(MODELS)/evaluation_cut_in.json --markdown $(MODELS)/evaluation_cut_in.md
 	$(BIN)/shapdrive evaluate --env highway-fast-v0 --episodes 100 --seed 0 \
-		--policy $(MODELS)/dqn_highway_fast.zip idm \
+		--policy $(MODELS)/dqn_highway_fast.zip $(MODELS)/ppo_highway_fast.zip idm \
 		--json $(MODELS)/evaluation_highway_fast.json --markdown $(MODELS)/evaluation_highway_fast.md
 
 # The shipped analyses of both models, their comparison, and the figures under docs/.

@@ -21,10 +21,14 @@ import numpy as np
 
 from infra.ids import validate_id
 from recorder.scenario import FeatureSpec
+from recorder.schema import score_label
 
 ANALYSIS_VERSION = "2"
 """Version 2 (2026-12-15): names, units and ranges in the manifest (``feature_specs``,
-``env_id``), for any scenario. Version-1 folders are refused; re-run ``analyze``."""
+``env_id``), for any scenario. Version-1 folders are refused; re-run ``analyze``. Since
+2026-12-17 a version-2 manifest may also name the policy (``network``) and its outputs
+(``outputs``: ``q_*``, ``logit_*``, ``value``, ...), and a PPO's or A2C's folder holds
+``value_shap.parquet``; a folder without them is a DQN's, read and served as before."""
 
 MANIFEST = "manifest.json"
 STEPS = "steps.parquet"
@@ -44,6 +48,8 @@ MODEL = "model.zip"
 SCENE = "scene.parquet"
 OUTCOMES = "outcomes.parquet"
 """One row per branched (drive, step, action): what that action would have led to."""
+VALUE_SHAP = "value_shap.parquet"
+"""Shapley values of the critic's V(s) at every step (PPO, A2C; :mod:`.pipeline.value_shap`)."""
 OUTCOME_SHAP = "outcome_shap.parquet"
 """One row per branched (drive, step): the local outcome Shapley values."""
 CRASHES = "crashes.parquet"
@@ -252,6 +258,22 @@ def crash_shap_se_column(player: str) -> str:
     return f"{crash_shap_column(player)}_se"
 
 
+def value_shap_column(player: str) -> str:
+    """The Shapley value of a feature (or, in ``value_shap.parquet``'s group columns, a
+    group) for the critic's V(s)."""
+    return f"value_shap_{player}"
+
+
+def value_shap_se_column(feature: str) -> str:
+    """The standard error of a sampled ``value_shap_<feature>``."""
+    return f"value_shap_se_{feature}"
+
+
+def value_group_shap_column(group: str) -> str:
+    """The exact Shapley value of a group of features for V(s)."""
+    return f"value_group_shap_{group}"
+
+
 def base_column(action: str) -> str:
     return f"base_{action}"
 
@@ -321,6 +343,36 @@ class Manifest:
     @property
     def actions(self) -> tuple[str, ...]:
         return tuple(self.raw["actions"])
+
+    @property
+    def outputs(self) -> list[dict[str, Any]]:
+        """The policy's recorded outputs as the recording named them; an analysis made
+        before they were named is a DQN's ``q_<Action>``."""
+        if "outputs" in self.raw:
+            return list(self.raw["outputs"])
+        return [
+            {"name": q_column(a), "kind": "q", "action": a, "explained": True} for a in self.actions
+        ]
+
+    @property
+    def score_columns(self) -> list[str]:
+        """The action scores' columns (``q_*`` or ``logit_*``), in action order."""
+        return [o["name"] for o in self.outputs if o["kind"] in ("q", "logit")]
+
+    @property
+    def score_label(self) -> str:
+        """How texts name an action's score: ``Q`` (DQN, QR-DQN) or ``logit`` (PPO, A2C)."""
+        return score_label(self.outputs)
+
+    @property
+    def algo(self) -> str:
+        """The policy's algorithm (``dqn``, ``qrdqn``, ``ppo``, ``a2c``)."""
+        return str(self.raw.get("network", {}).get("algo", "dqn"))
+
+    @property
+    def policy_label(self) -> str:
+        """The algorithm as texts name it: ``DQN``, ``QR-DQN``, ``PPO``, ``A2C``."""
+        return {"qrdqn": "QR-DQN"}.get(self.algo, self.algo.upper())
 
     @cached_property
     def feature_specs(self) -> tuple[FeatureSpec, ...]:
@@ -555,10 +607,10 @@ class AnalysisFolder:
             [steps.column(f).to_numpy().astype(np.float64) for f in self.manifest.features]
         )
 
-    def q_values(self, steps: Any) -> np.ndarray:
-        """``(n, A)`` float64, in action order."""
+    def scores(self, steps: Any) -> np.ndarray:
+        """``(n, A)`` float64 action scores (Q-values or logits), in action order."""
         return np.column_stack(
-            [steps.column(q_column(a)).to_numpy().astype(np.float64) for a in self.manifest.actions]
+            [steps.column(c).to_numpy().astype(np.float64) for c in self.manifest.score_columns]
         )
 
     def shap_values(self, steps: Any) -> np.ndarray:

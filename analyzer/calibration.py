@@ -72,7 +72,9 @@ def calibrate(
     sub = x[steps]
     # the network sees float32 inputs: the exact side enumerates at the same points
     bg32 = sampler.background.astype(np.float32).astype(np.float64)
-    exact = MLPShapley(list(layers), bg32, sampler.weights, dtype=torch.float64)
+    exact = MLPShapley(
+        list(layers), bg32, sampler.weights, dtype=torch.float64, activation=sampler.activation
+    )
     sub32 = sub.astype(np.float32).astype(np.float64)
     if kind == "features":
         truth = exact.explain(sub32, workers=workers).values

@@ -11,6 +11,16 @@ import numba
 import numpy as np
 import torch
 
+from recorder.activations import scalar, tanh32
+
+TANH = 1
+"""The code of tanh (:data:`recorder.activations.CODES`): its loops take :func:`tanh32`."""
+
+
+@numba.njit(inline="always", cache=True)
+def _act(t, code):  # type: ignore[no-untyped-def]
+    return tanh32(t) if code == TANH else scalar(t, code)
+
 
 @dataclass(frozen=True)
 class Plan:
@@ -54,6 +64,8 @@ def kernel_py(  # type: ignore[no-untyped-def]
     h_buf,
     g_buf,
     v,
+    act,
+    skip_dead,
 ) -> None:
     """``v[i, 1 + s]`` for every state ``i`` and middle coalition ``s``, in one call
     without the GIL.
@@ -64,8 +76,11 @@ def kernel_py(  # type: ignore[no-untyped-def]
     (measured on the demo: 27% of the units are dead on all coalitions of a state, 43% on
     a given one). Further hidden layers are full GEMMs. The last hidden layer's bias and
     ReLU are applied as its rows are averaged, in float64, and the output layer (linear)
-    once on the average. Every sum runs in a fixed order over one coalition's rows, so a
-    state's bits do not depend on the chunk around it.
+    once on the average. ``act`` is the activation's code
+    (:data:`recorder.activations.CODES`); dead units are skipped only if ``skip_dead``
+    (ReLU, ReLU6: exactly 0 at or below 0), otherwise every unit is live. Every sum runs
+    in a fixed order over one coalition's rows, so a state's bits do not depend on the
+    chunk around it.
     """
     n_h1 = w1t.shape[1]
     n_h2 = w2t.shape[1]
@@ -85,16 +100,15 @@ def kernel_py(  # type: ignore[no-untyped-def]
             r0 = offsets[s]
             n = offsets[s + 1] - r0
             yts = yt[n_h1 * r0 : n_h1 * (r0 + n)].reshape(n_h1, n)
-            if n_h2 == 0:  # one hidden layer: average its ReLU outputs directly
+            if n_h2 == 0:  # one hidden layer: average its activations directly
                 h = h_buf[: n * n_h1].reshape(n, n_h1)
                 for r in range(n):
                     for q in range(n_h1):
-                        t = z[q] + yts[q, r]
-                        h[r, q] = t if t > 0 else 0
+                        h[r, q] = _act(z[q] + yts[q, r], act)
             else:
                 n_live = 0
                 for q in range(n_h1):
-                    if z[q] + ymax[s, q] > 0:
+                    if not skip_dead or z[q] + ymax[s, q] > 0:
                         live[n_live] = q
                         n_live += 1
                 at = at_buf[: n_live * n].reshape(n_live, n)
@@ -102,9 +116,12 @@ def kernel_py(  # type: ignore[no-untyped-def]
                 for k in range(n_live):
                     u = live[k]
                     zu = z[u]
-                    for r in range(n):
-                        t = zu + yts[u, r]
-                        at[k, r] = t if t > 0 else 0
+                    if act == TANH:  # a loop of its own, so that it vectorises
+                        for r in range(n):
+                            at[k, r] = tanh32(zu + yts[u, r])
+                    else:
+                        for r in range(n):
+                            at[k, r] = scalar(zu + yts[u, r], act)
                     for q in range(n_h2):
                         bm[k, q] = w2t[u, q]
                 h = h_buf[: n * n_h2].reshape(n, n_h2)
@@ -117,8 +134,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
                 wt = extra_wt[e]
                 for r in range(n):
                     for q in range(h.shape[1]):
-                        t = h[r, q] + bias[q]
-                        h[r, q] = t if t > 0 else 0
+                        h[r, q] = _act(h[r, q] + bias[q], act)
                 g = g_buf[: n * wt.shape[1]].reshape(n, wt.shape[1])
                 np.dot(h, wt, g)
                 h_buf, g_buf = g_buf, h_buf
@@ -127,9 +143,12 @@ def kernel_py(  # type: ignore[no-untyped-def]
             acc[:] = 0.0
             for r in range(n):
                 wr = weights[r0 + r]
-                for q in range(width_last):
-                    t = h[r, q] + bias[q]
-                    acc[q] += wr * max(t, 0)
+                if act == TANH:
+                    for q in range(width_last):
+                        acc[q] += wr * tanh32(h[r, q] + bias[q])
+                else:
+                    for q in range(width_last):
+                        acc[q] += wr * scalar(h[r, q] + bias[q], act)
             for a in range(w_last.shape[0]):
                 t = b_last[a]
                 for q in range(width_last):
@@ -147,9 +166,9 @@ def hidden_layers(
     takes them: the second layer apart (its inputs are compacted), the rest as typed lists."""
     from numba import typed, types
 
-    scalar = types.float32 if dtype == np.float32 else types.float64
-    extra_w = typed.List.empty_list(scalar[:, ::1])
-    extra_b = typed.List.empty_list(scalar[::1])
+    elem = types.float32 if dtype == np.float32 else types.float64
+    extra_w = typed.List.empty_list(elem[:, ::1])
+    extra_b = typed.List.empty_list(elem[::1])
     for w, b in zip(ws[1:], bs[1:], strict=True):
         extra_w.append(np.ascontiguousarray(w.numpy().T))
         extra_b.append(b.numpy().copy())

@@ -121,7 +121,7 @@ class ForestPolicy:
         flat = np.asarray(obs, dtype=np.float32).reshape(-1)
         x = flat.astype(np.float64)[self.columns]
         action = int(self.classes[int(self.forest.predict(x[None, :])[0])])
-        return action, self.qnet.q_values(flat)
+        return action, self.qnet.outputs(flat)
 
 
 DRIVING_KEYS = (

@@ -52,6 +52,7 @@ class Explainer:
         max_rounds: int = 64,
         min_rounds: int = MIN_ROUNDS,
         seed: int = 0,
+        activation: str = "relu",
     ) -> None:
         if method not in ("exact", "sampled", "groups"):
             raise ValueError(f"unknown SHAP method {method!r}")
@@ -59,7 +60,11 @@ class Explainer:
         self.groups = [list(g) for g in groups] if len(groups) >= 2 else []
         # the groups of a sampled analysis are enumerated with the sampler's dense GEMMs
         # (wide networks), those of an exact one with the exact kernel (small networks)
-        self.exact = MLPShapley(layers, background, weights) if method == "exact" else None
+        self.exact = (
+            MLPShapley(layers, background, weights, activation=activation)
+            if method == "exact"
+            else None
+        )
         self.sampler = (
             None
             if method == "exact"
@@ -71,6 +76,7 @@ class Explainer:
                 max_rounds=max_rounds,
                 min_rounds=min_rounds,
                 seed=seed,
+                activation=activation,
             )
         )
 
@@ -81,6 +87,7 @@ class Explainer:
         background: np.ndarray,
         weights: np.ndarray | None,
         manifest: Mapping[str, Any],
+        activation: str = "relu",
     ) -> Explainer:
         """The analysis' own explainer, from its ``manifest.json`` (a dict). A sampled
         analysis made by another standard-error estimator is refused: its recorded steps
@@ -105,6 +112,7 @@ class Explainer:
             max_rounds=int(sampling.get("max_rounds", 64)),
             min_rounds=int(sampling.get("min_rounds", MIN_ROUNDS)),
             seed=int(sampling.get("seed", manifest.get("seed", 0))),
+            activation=activation,
         )
 
     def _pool(self) -> Any:

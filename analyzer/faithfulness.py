@@ -28,6 +28,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from recorder.activations import NUMPY
+
 ORDERS = ("shap", "random", "forest")
 """The orders whose curves are measured: SHAP's, seeded random ones, the forest's."""
 
@@ -66,8 +68,9 @@ class FaithfulnessConfig:
     """k of AIM, AUM, PGI and PGU (at most M // 2)."""
 
 
-def mlp(layers: list) -> QFn:
-    """The Q-network's forward pass in float64 GEMMs (ReLU between its affine layers),
+def mlp(layers: list, activation: str = "relu") -> QFn:
+    """The Q-network's forward pass in float64 GEMMs (``activation`` between its affine
+    layers, :data:`recorder.activations.NUMPY`),
     for the many coalition rows a step needs; no batch-invariance is needed here, and
     the recorder's batch-invariant product would hold a (rows, out, in) tensor."""
     ws = [
@@ -75,12 +78,14 @@ def mlp(layers: list) -> QFn:
         for m in layers
     ]
 
+    act = NUMPY[activation]
+
     def q(states: np.ndarray) -> np.ndarray:
         h = np.asarray(states, dtype=np.float64)
         for i, (w, b) in enumerate(ws):
             h = h @ w + b
             if i < len(ws) - 1:
-                np.maximum(h, 0.0, out=h)
+                act(h)
         return h
 
     return q

@@ -35,6 +35,8 @@ from recorder.reader import (
     is_part,
     is_recovered,
     message_class,
+    outputs_of,
+    policy_of,
     read_header,
     read_raw,
     scenario_of,
@@ -46,7 +48,8 @@ from recorder.schema import (
     SCENE_TOPIC,
     STEP_TOPIC,
     message_classes,
-    q_field,
+    output_fields,
+    score_fields,
 )
 
 log = logging.getLogger(__name__)
@@ -85,6 +88,15 @@ class Dataset:
     """Vehicle boxes per step (:data:`SCENE_SCHEMA` plus ``drive``, ``step``)."""
     spec: ScenarioSpec | None = None
     """The recording's scenario: names, units, ranges, groups, env id and config."""
+    outputs: list[dict[str, Any]] = field(default_factory=list)
+    """The policy's recorded outputs (:func:`recorder.schema.policy_outputs`)."""
+    policy: dict[str, Any] = field(default_factory=dict)
+    """The recorded policy's ``algo``, ``sizes`` and ``activation``."""
+
+    @property
+    def score_fields(self) -> list[str]:
+        """The columns of the action scores (``q_*`` or ``logit_*``), in action order."""
+        return score_fields(self.outputs) if self.outputs else [f"q_{a}" for a in self.actions]
 
     def states(self) -> np.ndarray:
         """``(n, M)`` float64 feature matrix, in :attr:`features` order."""
@@ -92,10 +104,10 @@ class Dataset:
             [self.steps.column(f).to_numpy().astype(np.float64) for f in self.features]
         )
 
-    def q_values(self) -> np.ndarray:
-        """``(n, A)`` recorded Q-values, in :attr:`actions` order."""
+    def scores(self) -> np.ndarray:
+        """``(n, A)`` recorded action scores (Q-values or logits), in :attr:`actions` order."""
         return np.column_stack(
-            [self.steps.column(q_field(a)).to_numpy().astype(np.float64) for a in self.actions]
+            [self.steps.column(c).to_numpy().astype(np.float64) for c in self.score_fields]
         )
 
 
@@ -145,7 +157,12 @@ def _batches(path: Path, topic: str, slices: int) -> list[pa.RecordBatch]:
 
 
 def _read_rerun(
-    path: Path, topic: str, schema_name: str, slices: int, spec: ScenarioSpec
+    path: Path,
+    topic: str,
+    schema_name: str,
+    slices: int,
+    spec: ScenarioSpec,
+    outputs: tuple[str, ...] | None = None,
 ) -> pa.Table:
     parts = _batches(path, topic, slices)
     table = _struct_table(parts, f"{schema_name}:message")
@@ -159,16 +176,19 @@ def _read_rerun(
             idx = table.column_names.index(name)
             values = pc.struct_field(table.column(name), "value").cast(pa.int32())
             table = table.set_column(idx, name, values)
-    schema = arrow_schema(topic, spec)
+    schema = arrow_schema(topic, spec, outputs)
     if table.num_columns == 0:
         return schema.empty_table()
     return table.select(schema.names).cast(schema)
 
 
-def arrow_schema(topic: str, spec: ScenarioSpec) -> pa.Schema:
+def arrow_schema(
+    topic: str, spec: ScenarioSpec, outputs: tuple[str, ...] | None = None
+) -> pa.Schema:
     """The Arrow schema of a topic's table, from the protobuf descriptor of the
-    recording's names (enums as int32)."""
-    classes = message_classes(spec.feature_names, spec.actions, spec.reward_terms)
+    recording's names (enums as int32); ``outputs`` are the policy's recorded outputs
+    (:func:`recorder.reader.outputs_of`; default a DQN's)."""
+    classes = message_classes(spec.feature_names, spec.actions, spec.reward_terms, outputs)
     cls = classes[0 if topic == STEP_TOPIC else 1]
     return pa.schema(
         [pa.field("log_time", pa.int64(), nullable=False)]
@@ -176,10 +196,12 @@ def arrow_schema(topic: str, spec: ScenarioSpec) -> pa.Schema:
     )
 
 
-def _read_python(path: Path, topic: str, raw: Any, spec: ScenarioSpec) -> pa.Table:
+def _read_python(
+    path: Path, topic: str, raw: Any, spec: ScenarioSpec, outputs: tuple[str, ...] | None = None
+) -> pa.Table:
     """Decode with the file's embedded schema; keeps every complete chunk of a truncated
     file."""
-    schema = arrow_schema(topic, spec)
+    schema = arrow_schema(topic, spec, outputs)
     fields = [n for n in schema.names if n != "log_time"]
     cols: dict[str, list[Any]] = {f: [] for f in ("log_time", *fields)}
     if raw.messages.get(topic):
@@ -322,17 +344,18 @@ def read_file(path: Path | str, slices: int = 1, with_scene: bool = True) -> Fil
     path = Path(path)
     meta, model, end = read_header(path)  # the check `drives` makes too
     spec = scenario_of(meta)
+    fields = tuple(output_fields(outputs_of(meta)))
     if is_part(path):
         raw = read_raw(path, topics=(STEP_TOPIC, EVENT_TOPIC, SCENE_TOPIC))
         steps, events = (
-            _read_python(path, STEP_TOPIC, raw, spec),
-            _read_python(path, EVENT_TOPIC, raw, spec),
+            _read_python(path, STEP_TOPIC, raw, spec, fields),
+            _read_python(path, EVENT_TOPIC, raw, spec, fields),
         )
         scene = _scene_python(path, raw)
     else:
         slices = slices if slices > 1 and _step_count(end) > SLICE_STEPS else 1
-        steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices, spec)
-        events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1, spec)
+        steps = _read_rerun(path, STEP_TOPIC, "shapdrive.DriveStep", slices, spec, fields)
+        events = _read_rerun(path, EVENT_TOPIC, "shapdrive.DriveEvent", 1, spec, fields)
         scene = _scene_rerun(path, slices) if with_scene else SCENE_SCHEMA.empty_table()
     status = end.get("status", "complete") if end else "partial (recovered)"
     recovered = is_part(path) or is_recovered(end)
@@ -397,6 +420,8 @@ def load(
     assert first is not None
     meta, model, first_spec = first.source.metadata, first.model, first.spec
     features, actions = first_spec.feature_names, first_spec.actions
+    outputs = outputs_of(meta)
+    fields = output_fields(outputs)
     if model is None:
         raise DriveFileError(f"{paths[0]} carries no model attachment ({MODEL_ATTACHMENT})")
     if hashlib.sha256(model).hexdigest() != meta["model_sha256"]:
@@ -412,14 +437,12 @@ def load(
     del step_tables
     if steps is None:
         raise DriveFileError("the inputs hold no recorded steps")
-    missing = [
-        c for c in (*features, *(q_field(a) for a in actions)) if c not in steps.column_names
-    ]
+    missing = [c for c in (*features, *fields) if c not in steps.column_names]
     if missing:
         raise DriveFileError(f"the step messages lack the fields {missing} that the metadata names")
     steps = steps.sort_by([("drive", "ascending"), ("step", "ascending")])
     _check_unique(steps)
-    _check_finite(steps, features, actions)
+    _check_finite(steps, (*features, *fields))
     events = (
         pa.concat_tables([t for t in event_tables if t.num_rows])
         if any(t.num_rows for t in event_tables)
@@ -441,6 +464,8 @@ def load(
         warnings,
         scene,
         first_spec,
+        outputs,
+        policy_of(meta),
     )
 
 
@@ -460,8 +485,8 @@ def _check_unique(steps: pa.Table) -> None:
         )
 
 
-def _check_finite(steps: pa.Table, features: Sequence[str], actions: Sequence[str]) -> None:
-    for name in (*features, *(q_field(a) for a in actions)):
+def _check_finite(steps: pa.Table, names: Sequence[str]) -> None:
+    for name in names:
         col = steps.column(name).to_numpy()
         bad = ~np.isfinite(col)
         if bad.any():

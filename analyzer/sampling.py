@@ -87,6 +87,7 @@ from torch import nn
 
 from analyzer.shapley import coalitions, interaction_matrix, shapley_matrix
 from infra.threads import on_one_blas_thread, run_tasks
+from recorder.activations import NUMPY, TORCH
 from recorder.qnet import affine
 
 MIN_ROUNDS = 16
@@ -104,20 +105,10 @@ ESTIMATOR = "rounds-t/1"
 with the Student-t correction. An analysis made by another estimator is not served (its
 recorded steps and its what-ifs would disagree)."""
 
-_TorchAct = Callable[[torch.Tensor], torch.Tensor]
-_NumpyAct = Callable[[np.ndarray], Any]
-
-ACTIVATIONS: dict[str, tuple[_TorchAct, _NumpyAct]] = {
-    "relu": (torch.relu, lambda h: np.maximum(h, 0.0, out=h)),
-    "tanh": (torch.tanh, lambda h: np.tanh(h, out=h)),
-    "elu": (torch.nn.functional.elu, lambda h: np.expm1(h, out=h, where=h < 0)),
-    "leaky_relu": (
-        torch.nn.functional.leaky_relu,
-        lambda h: np.multiply(h, np.float32(0.01), out=h, where=h < 0),
-    ),
-}
+ACTIVATIONS: dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], Callable[[np.ndarray], Any]]]
+ACTIVATIONS = {k: (TORCH[k], NUMPY[k]) for k in TORCH}
 """The activations between layers the sampler computes, in torch (``f(x)``) and in place
-in numpy (the rounds); torch's defaults (ELU alpha 1, LeakyReLU slope 0.01)."""
+in numpy (the rounds): every one of :mod:`recorder.activations`."""
 
 
 @lru_cache(maxsize=256)
@@ -268,7 +259,7 @@ class PermutationSampler:
         return 2 * len(self.background) * max(self.m - 1, 0)
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        """f(x), batch-invariant: the same bits as :meth:`QNetwork.q_values` (ReLU)."""
+        """f(x), batch-invariant: the same bits as :meth:`MLP.outputs` (ReLU)."""
         h = affine(x, self._ws[0], self._bs[0])
         for w, b in zip(self._ws[1:], self._bs[1:], strict=True):
             h = affine(self._act_torch(h), w, b)

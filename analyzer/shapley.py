@@ -11,7 +11,8 @@ so that ``v(empty) + sum_i phi_i = v(all) = f(x)`` (efficiency). With M features
 2^M coalitions; this module evaluates all of them for every state, so the values are
 exact (to float32 rounding of the network's own arithmetic), not sampled.
 
-Why it is fast, for the ReLU MLP ``f = L_n o relu o ... o relu o L_1``:
+Why it is fast, for the MLP ``f = L_n o act o ... o act o L_1`` (any elementwise ``act``
+of :mod:`recorder.activations`; ReLU gains the dead-unit skip below):
 
 - **First layer is linear**: ``W1 (x_S, b_rest) = sum_{j in S} W1_j x_j + sum_{j not in S}
   W1_j b_j``. The first sum depends only on the state, the second only on the background
@@ -70,6 +71,7 @@ from torch import nn
 
 from analyzer.coalitions import Plan, hidden_layers, kernel
 from infra.threads import on_one_blas_thread, run_tasks
+from recorder.activations import CODES, TORCH, ZERO_BELOW
 from recorder.qnet import affine
 
 MAX_FEATURES = 14
@@ -146,10 +148,11 @@ class Explanation:
 
 
 class MLPShapley:
-    """Exact interventional Shapley values of every output of a ReLU MLP.
+    """Exact interventional Shapley values of every output of an MLP.
 
-    ``layers`` are the ``nn.Linear`` layers of ``f`` in order, with ReLU between them.
-    ``background`` is ``(B, M)``, ``weights`` ``(B,)`` (normalised to sum to 1).
+    ``layers`` are the ``nn.Linear`` layers of ``f`` in order, with ``activation`` (a key
+    of :data:`recorder.activations.CODES`) between them. ``background`` is ``(B, M)``,
+    ``weights`` ``(B,)`` (normalised to sum to 1).
     """
 
     @on_one_blas_thread
@@ -161,9 +164,16 @@ class MLPShapley:
         *,
         dtype: torch.dtype = torch.float32,
         chunk: int = 8,
+        activation: str = "relu",
     ) -> None:
         if not layers:
             raise ValueError("the network needs at least one linear layer")
+        if activation not in CODES:
+            raise ValueError(f"activation {activation!r} is not one of {list(CODES)}")
+        self.activation = activation
+        self._act = TORCH[activation]
+        self._act_code = CODES[activation]
+        self._skip_dead = activation in ZERO_BELOW
         bg = np.array(background, dtype=np.float64)  # a private, writable copy
         if bg.ndim != 2 or bg.shape[1] != layers[0].in_features:
             raise ValueError(f"background must be (B, {layers[0].in_features}), got {bg.shape}")
@@ -201,10 +211,10 @@ class MLPShapley:
         return self._base
 
     def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        """f(x), batch-invariant: the same bits as :meth:`QNetwork.q_values`."""
+        """f(x), batch-invariant: the same bits as :meth:`MLP.outputs`."""
         h = affine(x, self._w[0], self._b[0])
         for w, b in zip(self._w[1:], self._b[1:], strict=True):
-            h = affine(torch.relu(h), w, b)
+            h = affine(self._act(h), w, b)
         return h
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
@@ -470,6 +480,8 @@ class MLPShapley:
                 self._buffer("h", (widest * width,)),
                 self._buffer("g", (widest * width,)),
                 v,
+                self._act_code,
+                self._skip_dead,
             )
             evals += c * plan.rows
         return v, evals

@@ -73,7 +73,7 @@ class CoalitionPolicy:
         self._empty = int(np.argmax(self._value(self.bg)))
 
     def _value(self, rows: np.ndarray) -> np.ndarray:
-        return self.w @ self.qnet.q_values(rows).astype(np.float64)
+        return self.w @ self.qnet.outputs(rows).astype(np.float64)
 
     def reset(self, env: object, seed: int) -> None:
         pass
@@ -89,7 +89,7 @@ class CoalitionPolicy:
 
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
         x = np.asarray(obs, dtype=np.float32).reshape(-1)
-        q = self.qnet.q_values(x)
+        q = self.qnet.outputs(x)
         return self.action(x, q), q
 
 

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from analyzer.artefacts import AnalysisFolder, q_column, shap_column
+from analyzer.artefacts import AnalysisFolder, Manifest, shap_column
 from analyzer.colors import ROLE_COLORS, action_colors, palette
 from analyzer.outcome_timeline import of_drive, send_outcomes
 from infra.files import atomic_path
@@ -111,9 +111,12 @@ SCENE_Y = (-10.0, 10.0)
 side. The boxes are logged relative to the ego, so the view follows it."""
 
 
-def blueprint(features: Sequence[str], actions: Sequence[str], outcomes: bool = False) -> Any:
+def blueprint(
+    features: Sequence[str], actions: Sequence[str], outcomes: bool = False, label: str = "Q"
+) -> Any:
     """The layout; with ``outcomes``, a plot of what each action would have led to under
-    the Q-values, and the critical decision among the decisions' text."""
+    the policy, and the critical decision among the decisions' text. ``label`` names the
+    action scores (``Q`` or ``logit``)."""
     import rerun.blueprint as rrb
 
     bars = ", ".join(features) if len(features) <= 8 else f"{len(features)} features"
@@ -124,13 +127,13 @@ def blueprint(features: Sequence[str], actions: Sequence[str], outcomes: bool = 
             origin="scene",
             visual_bounds=rrb.VisualBounds2D(x_range=SCENE_X, y_range=SCENE_Y),
         ),
-        rrb.TimeSeriesView(name="Q-values", origin="q"),
+        rrb.TimeSeriesView(name="Q-values" if label == "Q" else "logits", origin="q"),
     ]
     if outcomes:
         left.append(
             rrb.Tabs(
                 rrb.TimeSeriesView(
-                    name="return-to-go if this action here, then the DQN",
+                    name="return-to-go if this action here, then the policy",
                     origin="outcomes/return_to_go",
                 ),
                 rrb.TimeSeriesView(
@@ -158,11 +161,13 @@ def blueprint(features: Sequence[str], actions: Sequence[str], outcomes: bool = 
                 ),
                 rrb.Tabs(
                     *[
-                        rrb.TimeSeriesView(name=f"SHAP of Q({a}) by feature", origin=f"phi/{a}")
+                        rrb.TimeSeriesView(
+                            name=f"SHAP of {label}({a}) by feature", origin=f"phi/{a}"
+                        )
                         for a in actions
                     ],
                     *[
-                        rrb.BarChartView(name=f"SHAP of Q({a}) ({bars})", origin=f"shap/{a}")
+                        rrb.BarChartView(name=f"SHAP of {label}({a}) ({bars})", origin=f"shap/{a}")
                         for a in actions
                     ],
                 ),
@@ -188,8 +193,13 @@ def write_timeline(
     units: Sequence[str] | None = None,
     outcomes: pa.Table | None = None,
     crashes: pa.Table | None = None,
+    scores: Sequence[str] | None = None,
+    label: str = "Q",
 ) -> Path:
     """Write ``drive``'s timeline to ``path`` (atomically) and return it.
+
+    ``scores`` are the action scores' columns (default a DQN's ``q_<Action>``), ``label``
+    their name in the views (``Q`` or ``logit``).
 
     ``steps`` has the analyzer's ``steps.parquet`` columns; ``scene`` its ``scene.parquet``
     rows (vehicle boxes per step), or None; ``units`` label the feature series;
@@ -198,6 +208,10 @@ def write_timeline(
     """
     import pyarrow.compute as pc
     import rerun as rr
+
+    score_columns = (
+        list(scores) if scores is not None else Manifest({"actions": actions}).score_columns
+    )
 
     validate_id(drive, "drive")
     d = steps.filter(pc.equal(steps.column("drive"), drive))
@@ -209,7 +223,7 @@ def write_timeline(
     t = d.column("t").to_numpy().astype(np.float64)
     idx = [rr.TimeColumn("step", sequence=step), rr.TimeColumn("sim_time", duration=t)]
     x = np.column_stack([d.column(f).to_numpy().astype(np.float64) for f in features])
-    q = np.column_stack([d.column(q_column(a)).to_numpy().astype(np.float64) for a in actions])
+    q = np.column_stack([d.column(c).to_numpy().astype(np.float64) for c in score_columns])
     action = np.asarray(d.column("action").to_pylist())
     act_idx = np.array([list(actions).index(a) for a in action])
     phi = np.stack(
@@ -230,7 +244,9 @@ def write_timeline(
     path = Path(path)
     with atomic_path(path) as tmp:
         shown = branched is not None or crash is not None
-        rec.save(str(tmp), default_blueprint=blueprint(features, actions, outcomes=shown))
+        rec.save(
+            str(tmp), default_blueprint=blueprint(features, actions, outcomes=shown, label=label)
+        )
         for j, f in enumerate(features):
             label = f"{f} [{units[j]}]" if units[j] else f
             rec.log(
@@ -244,7 +260,7 @@ def write_timeline(
         for k, a in enumerate(actions):
             rec.log(
                 f"q/{a}",
-                rr.SeriesLines(colors=[colors[a]], names=[f"Q({a})"]),
+                rr.SeriesLines(colors=[colors[a]], names=[f"{label}({a})"]),
                 static=True,
             )
             rec.send_columns(f"q/{a}", indexes=idx, columns=rr.Scalars.columns(scalars=q[:, k]))
@@ -277,7 +293,7 @@ def write_timeline(
         rec.log(
             "action/dqn",
             rr.SeriesPoints(
-                names=["DQN"], colors=[(20, 20, 20)], markers=["circle"], marker_sizes=[4.0]
+                names=["policy"], colors=[(20, 20, 20)], markers=["circle"], marker_sizes=[4.0]
             ),
             static=True,
         )
@@ -410,6 +426,8 @@ def write_all(
     drives: Sequence[str] | None = None,
     outcomes: pa.Table | None = None,
     crashes: pa.Table | None = None,
+    scores: Sequence[str] | None = None,
+    label: str = "Q",
 ) -> list[Path]:
     """A timeline for each of ``drives`` (default: every drive), ``folder/<drive>.rrd``;
     ``specs`` (FeatureSpec) give the units; ``outcomes`` and ``crashes`` (the outcomes
@@ -429,6 +447,8 @@ def write_all(
             units=units,
             outcomes=outcomes,
             crashes=crashes,
+            scores=scores,
+            label=label,
         )
         for d in drives
     ]
@@ -454,6 +474,8 @@ def make_timeline(folder: AnalysisFolder, drive: str, path: Path) -> Path:
         units=[f.unit for f in m.feature_specs],
         outcomes=folder.read_outcomes(drive),
         crashes=folder.read_crashes(drive),
+        scores=m.score_columns,
+        label=m.score_label,
     )
 
 

@@ -189,7 +189,7 @@ def _visit(env: Any, policy: Any, seeds: Sequence[int], qnet: Any) -> tuple[np.n
             crashes += bool(s.crashed)
         returns.append(ret)
     x = np.asarray(states, dtype=np.float32)
-    q = qnet.q_values(x).astype(np.float64)
+    q = qnet.outputs(x).astype(np.float64)
     return x, q, np.asarray(returns), np.asarray([crashes])
 
 
@@ -231,7 +231,7 @@ def extract(
     policy: Any = dqn
     if recorded is not None and len(recorded):
         # the recorded drives are the DQN's own rollouts: D starts with them
-        q0 = qnet.q_values(np.asarray(recorded, dtype=np.float32)).astype(np.float64)
+        q0 = qnet.outputs(np.asarray(recorded, dtype=np.float32)).astype(np.float64)
         xs.append(np.asarray(recorded, dtype=np.float32))
         ys.append(np.argmax(q0, axis=1))
         ws.append(q_weight(q0))
@@ -296,7 +296,7 @@ class _QPolicy:
         pass
 
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
-        q = self.qnet.q_values(np.asarray(obs, dtype=np.float32).reshape(-1))
+        q = self.qnet.outputs(np.asarray(obs, dtype=np.float32).reshape(-1))
         return int(np.argmax(q)), q
 
 

@@ -98,7 +98,7 @@ def _decision(
     lines = [
         f"The critical decision was at step {t_star}, {before} step{'s' if before != 1 else ''} "
         "before the crash: the last step at which another action would have avoided it.",
-        f"There the DQN chose {chosen}: {_branch(branches[chosen])}.",
+        f"There the {folder.manifest.policy_label} chose {chosen}: {_branch(branches[chosen])}.",
         "These would have avoided the crash:",
     ]
     avoid = list(crash["avoiding_actions"])
@@ -119,12 +119,15 @@ def _reasons(folder: art.AnalysisFolder, state: dict[str, Any], action: str, top
     m = folder.manifest
     phi = {f: float(state[art.shap_column(action, f)]) for f in m.features}
     ranked = [f for f in top_by_abs(phi) if phi[f] != 0.0][:top]
-    q = float(state[art.q_column(action)])
+    label, cols = m.score_label, dict(zip(m.actions, m.score_columns, strict=True))
+    q = float(state[cols[action]])
     base = float(state[art.base_column(action)])
-    qs = ", ".join(f"{a} {float(state[art.q_column(a)]):.3f}" for a in m.actions)
+    qs = ", ".join(f"{a} {float(state[cols[a]]):.3f}" for a in m.actions)
+    kind = "Q-values" if label == "Q" else "logits"
     lines = [
-        f"Why the DQN chose {action} at step {state['step']} (its Q-values: {qs}): the SHAP "
-        f"values of Q({action}) = {q:.3f}, from {base:.3f} on the background, largest first:"
+        f"Why the {m.policy_label} chose {action} at step {state['step']} (its {kind}: {qs}): "
+        f"the SHAP values of {label}({action}) = {q:.3f}, from {base:.3f} on the background, "
+        "largest first:"
     ]
     for f in ranked:
         se_col = art.shap_se_column(action, f)

@@ -94,7 +94,7 @@ def branch_figures(drives: int, repeat: int) -> dict:
     qnet = load_qnet(MODEL).qnet
 
     def greedy(obs: np.ndarray) -> int:
-        return int(np.argmax(qnet.q_values(obs)))
+        return int(np.argmax(qnet.outputs(obs)))
 
     env = make_env(ds.spec.env_id, ds.env_config)
     branch_t, branch_steps = float("inf"), 0

@@ -66,13 +66,13 @@ def quickstart_states(n: int, seed: int = 0) -> tuple[Path, np.ndarray, str]:
     import highway_env  # noqa: F401
     import numpy as np
 
-    from recorder.policies import DQNPolicy
+    from recorder.policies import ModelPolicy
 
     model, note = OUT, "shipped"
     if not model.is_file():
         model = train(Path(tempfile.mkdtemp()) / "quickstart.zip", 600, seed)
         note = "missing: trained here for 600 steps"
-    policy = DQNPolicy(model)
+    policy = ModelPolicy(model)
     env = gym.make("highway-fast-v0")
     states = []
     episode = 0

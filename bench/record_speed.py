@@ -91,14 +91,14 @@ def bare(drives: int, seed: int) -> tuple[int, float]:
     from infra.seeding import episode_seeds
     from recorder.envs import register_envs
     from recorder.envs.car_following import ENV_ID
-    from recorder.policies import DQNPolicy
+    from recorder.policies import ModelPolicy
     from recorder.qnet import load_qnet
     from recorder.rollout import rollout
 
     torch.set_num_threads(1)
     register_envs()
     env = gym.make(ENV_ID, config=load_qnet(MODEL).meta["env_config"])
-    policy = DQNPolicy(MODEL)
+    policy = ModelPolicy(MODEL)
     t0, c0 = time.perf_counter(), time.process_time()
     steps = sum(1 for s in episode_seeds(seed, drives) for _ in rollout(env, policy, s))
     return steps, time.perf_counter() - t0, time.process_time() - c0

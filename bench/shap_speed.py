@@ -89,6 +89,13 @@ GOALS: dict[str, dict[str, str | float]] = {
         "what": "25 features: exact values of the 5 Kinematics rows as groups, ms a state "
         "(issue 12)",
     },
+    "tanh_vs_relu": {
+        "op": "<=",
+        "value": 1.5,
+        "on": "ratio",
+        "what": "exact SHAP a state of a 5-feature 64x64 Tanh actor (PPO's default) against "
+        "the ReLU DQN of the same shape (issue 24)",
+    },
 }
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
@@ -200,6 +207,21 @@ def rows(f: Figures) -> list[Row]:
                 unit="ms/state",
             ),
         ]
+        + (  # absent from runs before issue 24
+            [
+                Row(
+                    "5 features, 64x64: exact SHAP of a Tanh network (PPO's default) vs the "
+                    "ReLU DQN of the same shape and weights (ratio = Tanh time / ReLU time)",
+                    f.get("tanh_us_per_state"),
+                    f.get("relu_us_per_state"),
+                    f.get("tanh_vs_relu"),
+                    f.goal("tanh_vs_relu"),
+                    unit="µs/state",
+                )
+            ]
+            if "tanh_vs_relu" in f.data
+            else []
+        )
         + (  # informational, and absent from runs before issue 21
             [
                 Row(
@@ -294,6 +316,28 @@ def shap_figures(n_states: int, n_bg: int, threads: int) -> dict:
     }
 
 
+def activation_figures(n_states: int, n_bg: int) -> dict:
+    """Exact SHAP of the paper network's weights under Tanh against the same under ReLU,
+    one thread each, all features varying: what a non-ReLU activation costs."""
+    from analyzer.shapley import MLPShapley
+    from recorder.qnet import MLP, load_qnet
+
+    relu = load_qnet(MODEL).qnet
+    tanh = MLP(relu.sizes, "tanh")
+    tanh.load_state_dict(relu.state_dict())
+    rng = np.random.default_rng(7)
+    lo, hi = np.array([0.0, 15, -1, 15, -1]), np.array([60.0, 30, 1, 30, 1])
+    x, bg = rng.uniform(lo, hi, (n_states, 5)), rng.uniform(lo, hi, (n_bg, 5))
+    out = {}
+    for net in (relu, tanh):
+        ex = MLPShapley(net.linears(), bg, activation=net.activation)
+        ex.explain(x[:2])  # compile, plan
+        t, _ = timed(lambda ex=ex: ex.explain(x), repeat=3)
+        out[f"{net.activation}_us_per_state"] = round(t * 1e6 / n_states, 1)
+    out["tanh_vs_relu"] = round(out["tanh_us_per_state"] / out["relu_us_per_state"], 3)
+    return out
+
+
 def ingest_figures(steps: int, workers: int) -> dict:
     from analyzer.ingest import load
     from recorder.envs.car_following import ACTIONS, FEATURES
@@ -363,7 +407,7 @@ def beyond_figures(n_states: int, n_bg: int, target: float) -> dict:
     rng = np.random.default_rng(0)
     order = rng.permutation(len(states))
     x, bg = states[order[:n_states]], states[order[n_states:]]
-    q_range = float(np.ptp(qnet.q_values(states.astype(np.float32))))
+    q_range = float(np.ptp(qnet.outputs(states.astype(np.float32))))
     goal = target * q_range
     reference = PermutationSampler(qnet.linears(), bg, tolerance=0.0, max_rounds=256, seed=99)
     # seeds 0-2 below, 99 here: the reference shares no permutations with what it judges
@@ -542,6 +586,11 @@ def main() -> None:
         f"{s['recorded_dummy_speedup']:.1f}x faster, "
         f"{s['recorded_evaluations_saved']:.0%} fewer network evaluations"
     )
+    a = activation_figures(args.states // 2, args.background)
+    print(
+        f"5x64x64 exact, 1 thread: Tanh {a['tanh_us_per_state']} us/state, ReLU "
+        f"{a['relu_us_per_state']} us/state ({a['tanh_vs_relu']}x)"
+    )
     b = beyond_figures(args.beyond_states, args.background, args.target)
     print(
         f"25 features (quickstart network, {b['quickstart_model']}), largest error <= "
@@ -573,6 +622,7 @@ def main() -> None:
                 "bench": "shap_speed",
                 "cpus": os.cpu_count(),
                 **s,
+                **a,
                 **b,
                 **o,
                 **g,

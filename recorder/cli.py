@@ -41,7 +41,8 @@ class EvaluateOptions:
     """``shapdrive evaluate``'s own flags, beside :class:`recorder.evaluate.EvalConfig`'s."""
 
     policy: tuple[str, ...]
-    """DQN .zip paths and/or idm, idle, random, slower, faster."""
+    """SB3 model .zip paths (DQN, QR-DQN, PPO, A2C) and/or idm, idle, random, slower,
+    faster."""
     target_speeds: tuple[float, ...] | None = field(default=None, metadata=flag(parse=_speeds))
     """Override the ego's target speeds [m/s], comma-separated, e.g. 20,25,30
     (highway-env's default)."""
@@ -217,8 +218,10 @@ def _record_flags() -> tuple[type, ...]:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "train",
-        help="train the DQN (Table I) on car-following-v0 or another env",
-        description="Train an SB3 DQN with the paper's Table I on both cores. "
+        help="train the DQN (Table I), or a QR-DQN, PPO or A2C, on car-following-v0 or another env",
+        description="Train an SB3 DQN with the paper's Table I on both cores, or "
+        "(--algo) sb3-contrib's QR-DQN with the same settings, or PPO or A2C with "
+        "highway-env's published PPO settings. "
         "Writes OUT (.zip), OUT.csv (training log) and OUT.png (Fig. 3).",
         flags=_train_flags,
     )
@@ -236,11 +239,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "record",
-        help="roll a DQN out and write each drive to MCAP",
-        description="Record N seeded drives of a DQN into DIR, one MCAP file per "
-        "worker session: states, Q-values, actions, rewards, the scene, the "
-        "model itself, and the names, units and ranges of every feature. Any SB3 DQN "
-        "on a gymnasium env with a flat Box observation and Discrete actions "
+        help="roll a policy out and write each drive to MCAP",
+        description="Record N seeded drives of a policy into DIR, one MCAP file per "
+        "worker session: states, the policy's outputs (Q-values, or logits, V(s) and "
+        "probabilities), actions, rewards, the scene, the model itself, and the names, "
+        "units and ranges of every field. Any SB3 DQN, PPO or A2C, or sb3-contrib "
+        "QR-DQN, with an MlpPolicy, on a gymnasium env with a flat Box observation and "
+        "Discrete actions "
         "(e.g. highway-env's quickstart: --env highway-fast-v0). Files are written as "
         ".part and renamed when complete.",
         flags=_record_flags,

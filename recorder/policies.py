@@ -35,15 +35,23 @@ def env_action_names(env: Any) -> tuple[str, ...]:
     return tuple(hook()) if hook else action_names(base, int(env.action_space.n))
 
 
-class DQNPolicy:
-    """Greedy on the Q-network: ``argmax_a Q(s, a)``, from one forward pass on the
-    flattened observation (stable-baselines3 flattens row-major, as here)."""
+class ModelPolicy:
+    """Greedy on an SB3 model's action scores (a DQN's Q-values, a QR-DQN's mean
+    quantiles, a PPO's or A2C's logits: what ``predict(deterministic=True)`` takes), from
+    one forward pass on the flattened observation (SB3 flattens row-major, as here)."""
 
     def __init__(self, path: str | Path, inputs: int | None = None, outputs: int | None = None):
         from recorder.qnet import load_qnet
 
         self.model = load_qnet(path, inputs=inputs, outputs=outputs, against="the env")
         self.name = Path(path).stem
+
+    def recorded(self, obs: np.ndarray) -> np.ndarray:
+        """Every recorded output of one state, float32, in the order of
+        :func:`recorder.schema.policy_outputs`: the scores, then ``V(s)`` and the
+        probabilities (PPO, A2C) or the quantiles' spread (QR-DQN)."""
+        assert self.model.policy is not None
+        return self.model.policy.recorded(np.asarray(obs, dtype=np.float32).reshape(-1))
 
     def reset(self, env: Any, seed: int) -> None:
         from recorder.qnet import check_sizes
@@ -53,7 +61,7 @@ class DQNPolicy:
         check_sizes(self.model.qnet.sizes, inputs, outputs, env_id, self.model.path)
 
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
-        q = self.model.qnet.q_values(np.asarray(obs, dtype=np.float32).reshape(-1))
+        q = self.model.qnet.outputs(np.asarray(obs, dtype=np.float32).reshape(-1))
         return int(np.argmax(q)), q
 
 
@@ -117,7 +125,7 @@ class IDMPolicy:
 
 
 def make_policy(spec: str) -> Policy:
-    """``idm``, ``random``, ``idle``, ``slower``, ``faster``, or the path of an SB3 DQN zip."""
+    """``idm``, ``random``, ``idle``, ``slower``, ``faster``, or the path of an SB3 zip."""
     key = spec.lower()
     if key == "idm":
         return IDMPolicy()
@@ -126,7 +134,7 @@ def make_policy(spec: str) -> Policy:
     if key in CONSTANT_POLICIES:
         return ConstantPolicy(key)
     if spec.endswith(".zip") or Path(spec).exists():
-        return DQNPolicy(spec)
+        return ModelPolicy(spec)
     raise ValueError(
-        f"unknown policy {spec!r}: give a DQN .zip path or one of {list(BUILTIN_POLICIES)}"
+        f"unknown policy {spec!r}: give an SB3 model .zip path or one of {list(BUILTIN_POLICIES)}"
     )

@@ -1,26 +1,35 @@
-"""The DQN's Q-network as plain torch, loaded from an SB3 zip without unpickling.
+"""A policy's networks as plain torch, loaded from an SB3 zip without unpickling
+(:mod:`recorder.sb3_zip` reads the file).
 
-stable-baselines3's ``DQN.load`` unpickles the zip's ``data`` entry (cloudpickle), so
-loading a file a user hands us that way would run arbitrary code. Instead we read the
-JSON part of ``data`` for the architecture and ``policy.pth`` with
-``torch.load(weights_only=True)``, which only rebuilds tensors.
+Every supported policy is one or two MLPs over the flattened observation:
+
+- DQN: ``q_net``, the Q-values ``Q(s, a)``.
+- QR-DQN: ``quantile_net``, ``N`` quantiles of each action's return; its greedy criterion
+  is their mean, ``Q(s, a) = (1/N) sum_k theta_k(s, a)``. The mean of a linear layer's
+  outputs is a linear layer (the mean of its rows), so ``Q`` is itself an MLP whose Shapley
+  values are the mean of the quantiles' values.
+- PPO and A2C: the actor's ``policy_net`` then ``action_net`` (the action logits, whose
+  argmax is ``predict(deterministic=True)``), and the critic's ``value_net`` then
+  ``value_net`` (``V(s)``), two MLPs from the same input.
 """
 
 from __future__ import annotations
 
-import hashlib
 import itertools
-import json
-import pickle
-import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
-_PREFIX = "q_net.q_net."
+from recorder.activations import TORCH, TORCH_CLASSES
+from recorder.sb3_zip import ModelFileError, Sb3Zip, read_zip, sha256_file
+
+__all__ = ["MLP", "LoadedModel", "ModelFileError", "PolicyNet", "load_policy", "load_qnet"]
+__all__ += ["affine", "check_sizes", "sha256_file"]
+
+CLASS_OF = {key: cls for cls, key in TORCH_CLASSES.items()}
 
 
 def affine(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -34,18 +43,23 @@ def affine(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return (h.unsqueeze(-2) * w).sum(-1) + b
 
 
-class QNetwork(nn.Module):
-    """A ReLU MLP from M features to A Q-values; the paper's is 5x64x64x3 (Table I)."""
+class MLP(nn.Module):
+    """Linear layers from M features to K outputs with ``activation`` (a key of
+    :data:`recorder.activations.CODES`) between them; the paper's Q-network is 5x64x64x3
+    with ReLU (Table I)."""
 
-    def __init__(self, sizes: tuple[int, ...]) -> None:
+    def __init__(self, sizes: tuple[int, ...], activation: str = "relu") -> None:
         super().__init__()
+        if activation not in TORCH:
+            raise ValueError(f"activation {activation!r} is not one of {list(TORCH)}")
         layers: list[nn.Module] = []
         for i, (a, b) in enumerate(itertools.pairwise(sizes)):
             layers.append(nn.Linear(a, b))
             if i < len(sizes) - 2:
-                layers.append(nn.ReLU())
+                layers.append(getattr(nn, CLASS_OF[activation])())
         self.q_net = nn.Sequential(*layers)
         self.sizes = tuple(sizes)
+        self.activation = activation
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.q_net(obs)
@@ -54,41 +68,96 @@ class QNetwork(nn.Module):
         return [m for m in self.q_net if isinstance(m, nn.Linear)]
 
     @torch.inference_mode()
-    def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Q-values, float32, shape ``(..., A)``, for float32 states ``(..., M)``.
+    def outputs(self, obs: np.ndarray) -> np.ndarray:
+        """The outputs, float32, shape ``(..., K)``, for float32 states ``(..., M)``.
 
         Batch-invariant (see :func:`affine`): a state gets the same bits alone or in a
-        batch, in the recorder, the analyzer and the service. Equal to SB3's ``q_net``
+        batch, in the recorder, the analyzer and the service. Equal to SB3's network
         within float32 rounding (1e-6).
         """
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         flat = x.reshape(-1, x.shape[-1])
-        layers = self.linears()
+        layers, act = self.linears(), TORCH[self.activation]
         out = []
         for start in range(0, max(len(flat), 1), 4096):  # bounds the (n, out, in) temporary
             h = flat[start : start + 4096]
             for i, layer in enumerate(layers):
                 h = affine(h, layer.weight, layer.bias)
                 if i < len(layers) - 1:
-                    h = torch.relu(h)
+                    h = act(h)
             out.append(h)
         return torch.cat(out).reshape(*x.shape[:-1], -1).numpy()
 
 
 @dataclass(frozen=True)
-class LoadedModel:
-    """A Q-network, the sha256 of the zip it came from and the metadata we stored in it."""
+class PolicyNet:
+    """A loaded policy: the MLP whose argmax is its deterministic action (``scores``:
+    Q-values, mean quantiles or logits), and what else it computes from the same state.
 
-    qnet: QNetwork
+    ``value`` is the critic's ``V(s)`` (PPO, A2C); ``quantiles`` the QR-DQN's full
+    quantile network, ``N * A`` outputs ordered as SB3's ``view(-1, N, A)``.
+    """
+
+    algo: str
+    scores: MLP
+    value: MLP | None = None
+    quantiles: MLP | None = None
+    n_quantiles: int = 0
+
+    @property
+    def heads(self) -> tuple[MLP, ...]:
+        """The MLPs whose outputs are explained: the scores, then ``V(s)`` if any."""
+        return (self.scores,) if self.value is None else (self.scores, self.value)
+
+    def explained(self, obs: np.ndarray) -> np.ndarray:
+        """Every explained output, ``(..., A)`` or ``(..., A + 1)`` with ``V(s)`` last."""
+        return np.concatenate([h.outputs(obs) for h in self.heads], axis=-1)
+
+    def greedy(self, obs: np.ndarray) -> np.ndarray:
+        """The action SB3's ``predict(deterministic=True)`` takes (first on ties)."""
+        return np.argmax(self.scores.outputs(obs), axis=-1)
+
+    def probabilities(self, obs: np.ndarray) -> np.ndarray:
+        """The actor's action probabilities, softmax of the logits (PPO, A2C only)."""
+        if self.algo not in ("ppo", "a2c"):
+            raise ValueError(f"a {self.algo} policy has no action probabilities")
+        z = self.scores.outputs(obs).astype(np.float64)
+        z -= z.max(axis=-1, keepdims=True)
+        e = np.exp(z)
+        return e / e.sum(axis=-1, keepdims=True)
+
+    def recorded(self, obs: np.ndarray) -> np.ndarray:
+        """Every recorded output of states ``(..., M)``, float32 ``(..., K)``, in the order of
+        :func:`recorder.schema.policy_outputs`: the scores, then ``V(s)`` and the
+        probabilities (PPO, A2C) or the quantiles' spread (QR-DQN)."""
+        parts = [self.scores.outputs(obs)]
+        if self.value is not None:
+            parts += [self.value.outputs(obs), self.probabilities(obs).astype(np.float32)]
+        if self.quantiles is not None:
+            parts.append(self.quantile_spread(obs).astype(np.float32))
+        return np.concatenate(parts, axis=-1)
+
+    def quantile_spread(self, obs: np.ndarray) -> np.ndarray:
+        """Each action's standard deviation over its quantiles (QR-DQN only), ``(..., A)``."""
+        if self.quantiles is None:
+            raise ValueError(f"a {self.algo} policy has no quantiles")
+        q = self.quantiles.outputs(obs).astype(np.float64)
+        q = q.reshape(*q.shape[:-1], self.n_quantiles, -1)
+        return q.std(axis=-2)
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    """A policy's networks, the sha256 of the zip it came from and the metadata we stored
+    in it. ``qnet`` is the MLP whose argmax the policy acts by."""
+
+    qnet: MLP
     sha256: str
     path: Path
     meta: dict
     gamma: float | None = None
     """The discount factor it was trained with (SB3's ``data`` JSON), if recorded."""
-
-
-class ModelFileError(ValueError):
-    """The file is not an SB3 DQN zip with a ReLU MLP Q-network that shapdrive can load."""
+    policy: PolicyNet | None = field(default=None, compare=False)
 
 
 def check_sizes(
@@ -104,19 +173,130 @@ def check_sizes(
         outputs is not None and sizes[-1] != outputs
     ):
         raise ModelFileError(
-            f"the network in {path} maps {sizes[0]} inputs to {sizes[-1]} Q-values, but "
+            f"the network in {path} maps {sizes[0]} inputs to {sizes[-1]} action scores, but "
             f"{against} has {inputs if inputs is not None else '?'} features and "
             f"{outputs if outputs is not None else '?'} actions: this model was not trained "
             "on it; pass the env (--env, --env-config) it was trained on"
         )
 
 
-def sha256_file(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+def _layers(state: dict[str, torch.Tensor], prefix: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """The ``(weight, bias)`` of each ``prefix<i>.weight`` in index order."""
+    idx = sorted(
+        int(k[len(prefix) :].split(".")[0])
+        for k in state
+        if k.startswith(prefix)
+        and k.endswith(".weight")
+        and k[len(prefix) :].split(".")[0].isdigit()
+    )
+    return [(state[f"{prefix}{i}.weight"], state.get(f"{prefix}{i}.bias")) for i in idx]
+
+
+def _mlp(
+    layers: list[tuple[torch.Tensor, torch.Tensor | None]], activation: str, z: Sb3Zip, what: str
+) -> MLP:
+    """An :class:`MLP` holding these layers, or a :class:`ModelFileError` if they do not
+    chain (a zip whose weights do not match its architecture)."""
+    if not layers:
+        raise ModelFileError(f"{z.path} has no {what} weights; is it an MlpPolicy?")
+    for i, (w, b) in enumerate(layers):
+        if w.ndim != 2 or b is None or b.shape != (w.shape[0],):
+            raise ModelFileError(
+                f"{z.path}: {what} layer {i} is not a linear layer with a bias "
+                f"(weight {tuple(w.shape)}, bias {None if b is None else tuple(b.shape)})"
+            )
+        if i and w.shape[1] != layers[i - 1][0].shape[0]:
+            raise ModelFileError(
+                f"{z.path}: the {what} weights do not chain: layer {i} takes {w.shape[1]} "
+                f"inputs but layer {i - 1} gives {layers[i - 1][0].shape[0]}; the zip's "
+                "weights do not match an MLP"
+            )
+    sizes = (layers[0][0].shape[1], *(w.shape[0] for w, _ in layers))
+    net = MLP(sizes, activation)
+    with torch.no_grad():
+        for lin, (w, b) in zip(net.linears(), layers, strict=True):
+            lin.weight.copy_(w.float())
+            lin.bias.copy_(b.float())
+    net.eval()
+    return net
+
+
+def _check_arch(z: Sb3Zip, what: str, hidden: list[int]) -> None:
+    """The zip's stated ``net_arch`` (where it states one) against the weights' widths."""
+    kwargs = z.data.get("policy_kwargs", {})
+    arch = kwargs.get("net_arch") if isinstance(kwargs, dict) else None
+    if arch is None:
+        return
+    key = {"actor": "pi", "critic": "vf"}.get(what)
+    stated = (arch.get(key) if key else None) if isinstance(arch, dict) else arch
+    if isinstance(stated, list) and [int(s) for s in stated] != hidden:
+        raise ModelFileError(
+            f"{z.path}: its policy_kwargs state net_arch {arch} but the {what} weights have "
+            f"hidden layers {hidden}; the zip's weights do not match its architecture"
+        )
+
+
+def policy_from_zip(z: Sb3Zip) -> PolicyNet:
+    """The :class:`PolicyNet` of a read zip (see the module docstring for each algorithm)."""
+    n_actions = z.n_actions
+    if z.algo == "dqn":
+        layers = _layers(z.state, "q_net.q_net.")
+        net = _mlp(layers, z.activation, z, "q_net")
+        _check_arch(z, "q_net", list(net.sizes[1:-1]))
+        if n_actions is not None and net.sizes[-1] != n_actions:
+            raise ModelFileError(
+                f"{z.path}: q_net has {net.sizes[-1]} outputs but the action space "
+                f"{n_actions} actions; the zip's weights do not match its architecture"
+            )
+        return PolicyNet("dqn", net)
+    if z.algo == "qrdqn":
+        layers = _layers(z.state, "quantile_net.quantile_net.")
+        full = _mlp(layers, z.activation, z, "quantile_net")
+        _check_arch(z, "quantile_net", list(full.sizes[1:-1]))
+        n = int(z.data.get("n_quantiles") or z.data.get("policy_kwargs", {}).get("n_quantiles", 0))
+        a = n_actions or 0
+        if n <= 0 or a <= 0 or full.sizes[-1] != n * a:
+            raise ModelFileError(
+                f"{z.path}: quantile_net has {full.sizes[-1]} outputs, not n_quantiles "
+                f"({n}) x actions ({a}); the zip's weights do not match its architecture"
+            )
+        w, b = layers[-1]
+        mean = [*layers[:-1], (w.reshape(n, a, -1).mean(0), b.reshape(n, a).mean(0))]
+        return PolicyNet(
+            "qrdqn", _mlp(mean, z.activation, z, "quantile_net"), quantiles=full, n_quantiles=n
+        )
+    actor = _layers(z.state, "mlp_extractor.policy_net.")
+    critic = _layers(z.state, "mlp_extractor.value_net.")
+    if any(k.startswith("mlp_extractor.shared_net.") for k in z.state):
+        raise ModelFileError(
+            f"{z.path} has shared actor-critic layers (mlp_extractor.shared_net, SB3 before "
+            "1.8); re-save it with stable-baselines3 2.x, which keeps them separate"
+        )
+    head = [(z.state.get("action_net.weight"), z.state.get("action_net.bias"))]
+    vhead = [(z.state.get("value_net.weight"), z.state.get("value_net.bias"))]
+    if head[0][0] is None or vhead[0][0] is None:
+        raise ModelFileError(f"{z.path} lacks action_net or value_net weights")
+    scores = _mlp([*actor, *head], z.activation, z, "actor")
+    value = _mlp([*critic, *vhead], z.activation, z, "critic")
+    _check_arch(z, "actor", list(scores.sizes[1:-1]))
+    _check_arch(z, "critic", list(value.sizes[1:-1]))
+    if value.sizes[0] != scores.sizes[0] or value.sizes[-1] != 1:
+        raise ModelFileError(
+            f"{z.path}: the critic maps {value.sizes[0]} inputs to {value.sizes[-1]} values, "
+            f"the actor {scores.sizes[0]} inputs; the zip's weights do not match"
+        )
+    if n_actions is not None and scores.sizes[-1] != n_actions:
+        raise ModelFileError(
+            f"{z.path}: action_net has {scores.sizes[-1]} outputs but the action space "
+            f"{n_actions} actions; the zip's weights do not match its architecture"
+        )
+    return PolicyNet(z.algo, scores, value=value)
+
+
+def load_policy(path: str | Path) -> tuple[PolicyNet, Sb3Zip]:
+    """Load any supported policy (:data:`recorder.sb3_zip.ALGOS`), safely."""
+    z = read_zip(path)
+    return policy_from_zip(z), z
 
 
 def load_qnet(
@@ -126,69 +306,21 @@ def load_qnet(
     outputs: int | None = None,
     against: str = "the caller",
 ) -> LoadedModel:
-    """Load the online Q-network of an SB3 DQN zip, safely.
+    """Load a policy's action-score network (``qnet``: the MLP it acts greedily on) and
+    the rest of it (``policy``) from any supported zip, safely.
 
     ``inputs`` and ``outputs``, where given, are the sizes the caller expects (an env's
     flattened observation and its number of actions, or an analysis' features and
     actions); ``against`` names what they come from in the error. Raises
     :class:`ModelFileError` with what is wrong and what to do.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise ModelFileError(
-            f"model file {path} does not exist; pass the .zip written by "
-            "`shapdrive train` (shipped: data/models/dqn_paper.zip)"
-        )
-    try:
-        with zipfile.ZipFile(path) as z:
-            names = set(z.namelist())
-            missing = {"data", "policy.pth"} - names
-            if missing:
-                raise ModelFileError(
-                    f"{path} is a zip but not a stable-baselines3 model: it lacks {sorted(missing)}"
-                )
-            data = json.loads(z.read("data"))
-            with z.open("policy.pth") as f:
-                try:
-                    state = torch.load(f, map_location="cpu", weights_only=True)
-                except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
-                    raise ModelFileError(
-                        f"{path}: policy.pth holds something other than plain tensors, so it "
-                        f"was not loaded ({str(e).splitlines()[0]})"
-                    ) from None
-            meta = json.loads(z.read("shapdrive.json")) if "shapdrive.json" in names else {}
-    except zipfile.BadZipFile as e:
-        raise ModelFileError(f"{path} is not a zip file ({e}); pass an SB3 DQN .zip") from None
-    except (json.JSONDecodeError, RuntimeError, KeyError) as e:
-        raise ModelFileError(f"{path} is a damaged SB3 model zip: {e}") from None
-
-    module = str(data.get("policy_class", {}).get("__module__", ""))
-    if not module.startswith("stable_baselines3.dqn"):
-        raise ModelFileError(f"{path} is not an SB3 DQN model (its policy comes from {module!r})")
-    activation = str(data.get("policy_kwargs", {}).get("activation_fn", "ReLU"))
-    if "ReLU" not in activation:
-        raise ModelFileError(f"{path} uses activation {activation}; shapdrive needs a ReLU MLP")
-
-    extractor = [k for k in state if k.startswith("q_net.features_extractor.")]
-    if extractor:
-        raise ModelFileError(
-            f"{path} has a feature extractor with weights ({extractor[0]}, e.g. a CnnPolicy); "
-            "shapdrive explains an MlpPolicy, whose inputs are the flattened observation"
-        )
-    weights = sorted(k for k in state if k.startswith(_PREFIX) and k.endswith(".weight"))
-    if not weights:
-        raise ModelFileError(f"{path} has no q_net weights; is it a DQN with an MlpPolicy?")
-    weights.sort(key=lambda k: int(k[len(_PREFIX) :].split(".")[0]))
-    shapes = [tuple(state[k].shape) for k in weights]
-    sizes = (shapes[0][1], *(s[0] for s in shapes))
-    check_sizes(sizes, inputs, outputs, against, path)
-    qnet = QNetwork(sizes)
-    ours = {k[len("q_net.") :]: v for k, v in state.items() if k.startswith(_PREFIX)}
-    try:
-        qnet.load_state_dict(ours, strict=True)
-    except RuntimeError as e:
-        raise ModelFileError(f"{path}: the q_net weights do not form an MLP: {e}") from None
-    qnet.eval()
-    gamma = data.get("gamma")
-    gamma = float(gamma) if isinstance(gamma, int | float) else None
-    return LoadedModel(qnet=qnet, sha256=sha256_file(path), path=path, meta=meta, gamma=gamma)
+    policy, z = load_policy(path)
+    check_sizes(policy.scores.sizes, inputs, outputs, against, z.path)
+    return LoadedModel(
+        qnet=policy.scores,
+        sha256=z.sha256,
+        path=z.path,
+        meta=z.meta,
+        gamma=z.gamma,
+        policy=policy,
+    )

@@ -15,7 +15,7 @@ from __future__ import annotations
 import json
 import logging
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import IO, Any
@@ -43,6 +43,7 @@ from recorder.schema import (
     READABLE_VERSIONS,
     STEP_TOPIC,
     classes_from_schema,
+    policy_outputs,
     version1_feature_specs,
 )
 
@@ -387,6 +388,22 @@ def scenario_of(meta: dict[str, str]) -> ScenarioSpec:
             "scene": "true",
         }
     return ScenarioSpec.from_metadata(meta)
+
+
+def outputs_of(meta: Mapping[str, str]) -> list[dict[str, Any]]:
+    """The policy's recorded outputs (:func:`recorder.schema.policy_outputs`), from the
+    metadata record; files before version 3 are DQN recordings of ``q_<Action>``."""
+    if "outputs" in meta:
+        return list(json.loads(meta["outputs"]))
+    return policy_outputs("dqn", json.loads(meta["actions"]))
+
+
+def policy_of(meta: Mapping[str, str]) -> dict[str, Any]:
+    """The recorded policy's ``algo``, ``sizes`` and ``activation`` (files before version 3:
+    a ReLU DQN, sizes not recorded)."""
+    if "policy" in meta:
+        return dict(json.loads(meta["policy"]))
+    return {"algo": "dqn", "sizes": [], "activation": "relu"}
 
 
 @dataclass(frozen=True)

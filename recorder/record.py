@@ -1,4 +1,4 @@
-"""``shapdrive record``: roll a DQN out and write each drive to MCAP.
+"""``shapdrive record``: roll a policy out and write each drive to MCAP.
 
 Drive ``i`` of seed ``S`` is always the same drive: its env seed is
 ``episode_seeds(S, N)[i]`` and its id ``<sha8>-<S>-<i>``, whatever the number of
@@ -33,8 +33,8 @@ from infra.seeding import episode_seeds
 from infra.storage import path_or_uri
 from infra.versions import package_versions
 from recorder.env_flags import ENV_CONFIG_FLAG, ENV_ID_FLAG
-from recorder.scenario import ScenarioSpec
-from recorder.schema import SCHEMA_VERSION, q_field
+from recorder.scenario import ScenarioError, ScenarioSpec
+from recorder.schema import SCHEMA_VERSION, output_fields, policy_outputs
 
 log = logging.getLogger(__name__)
 
@@ -47,8 +47,8 @@ class RecordConfig:
     """What to record. Not in the paper; it used 1000 recorded steps (Sec. IV)."""
 
     model: Path
-    """SB3 DQN zip: written by ``shapdrive train`` (data/models/*.zip), or any SB3 DQN with
-    an MlpPolicy."""
+    """SB3 model zip: written by ``shapdrive train`` (data/models/*.zip), or any SB3 DQN,
+    PPO or A2C, or sb3-contrib QR-DQN, with an MlpPolicy."""
     out: Path | str = field(metadata=flag(parse=path_or_uri, result=False))
     """Output folder; one ``<session>.mcap`` per worker. A URI (``s3://...``): each session
     is written to a local temporary file and uploaded when finished."""
@@ -125,13 +125,20 @@ class RecordError(OSError):
 
 
 def session_metadata(
-    cfg: RecordConfig, spec: ScenarioSpec, sha256: str, session: str
+    cfg: RecordConfig, spec: ScenarioSpec, sha256: str, session: str, policy: dict[str, Any]
 ) -> dict[str, str]:
     """The ``shapdrive`` MCAP metadata record: what was driven, by which model, how, and
-    what every field of the step messages means (names, units, ranges)."""
+    what every field of the step messages means (names, units, ranges). ``policy`` is
+    the model's ``algo``, layer ``sizes`` and ``activation``."""
+    outputs = policy_outputs(str(policy["algo"]), spec.actions)
+    clash = set(output_fields(outputs)) & (set(spec.feature_names) | set(spec.reward_terms))
+    if clash:
+        raise ScenarioError(f"names {sorted(clash)} are used twice in the step message")
     return {
         "schema_version": SCHEMA_VERSION,
         **spec.to_metadata(),
+        "policy": json.dumps(policy, sort_keys=True),
+        "outputs": json.dumps(outputs),
         "reward": str(spec.env_config.get("reward", "env")),
         "seed": str(cfg.seed),
         "drives_total": str(cfg.drives),
@@ -201,6 +208,11 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     if uri is None:
         _check_writable(out)
     sha8 = model.sha256[:8]
+    policy = {
+        "algo": model.policy.algo if model.policy is not None else "dqn",
+        "sizes": [list(h.sizes) for h in model.policy.heads] if model.policy else [],
+        "activation": model.qnet.activation,
+    }
     seeds = episode_seeds(cfg.seed, cfg.drives)
     stem = cfg.name or f"{sha8}-s{cfg.seed}"
     tasks = []
@@ -222,7 +234,7 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
                 drive_seeds=tuple(seeds[i] for i in idx),
                 drive_ids=tuple(f"{sha8}-{cfg.seed}-{i:04d}" for i in idx),
                 env_config=env_config,
-                metadata=session_metadata(cfg, spec, model.sha256, session),
+                metadata=session_metadata(cfg, spec, model.sha256, session, policy),
                 epsilon=cfg.epsilon,
                 flush_steps=cfg.flush_steps,
                 env_id=env_id,
@@ -269,7 +281,8 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     import numpy as np
     import torch
 
-    from recorder.policies import DQNPolicy
+    from recorder.policies import ModelPolicy
+    from recorder.reader import outputs_of
     from recorder.rollout import rollout
     from recorder.scenario import identifier, make_env
     from recorder.scene import scene_update, snapshot
@@ -285,8 +298,9 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     spec = ScenarioSpec.from_metadata(task.metadata)
     features, actions, terms = spec.feature_names, spec.actions, spec.reward_terms
-    Step, Event = message_classes(features, actions, terms)
-    policy = DQNPolicy(task.model)
+    fields = tuple(output_fields(outputs_of(task.metadata)))
+    Step, Event = message_classes(features, actions, terms, fields)
+    policy = ModelPolicy(task.model)
     env = make_env(task.env_id, task.env_config)
     dt_ns = round(1e9 * spec.dt)
     capture = snapshot if spec.scene else None
@@ -326,8 +340,9 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
                     )
                     for name, value in zip(features, s.state.tolist(), strict=True):
                         setattr(msg, name, value)
-                    for a, value in zip(actions, s.q.tolist(), strict=True):
-                        setattr(msg, q_field(a), value)
+                    recorded = policy.recorded(s.state)
+                    for name, value in zip(fields, recorded.tolist(), strict=True):
+                        setattr(msg, name, value)
                     named = {identifier(k, "r"): v for k, v in s.terms.items()}
                     for term in terms:
                         setattr(msg, term, named.get(term, 0.0))

@@ -8,21 +8,26 @@ so any MCAP reader decodes the file without this package, and :func:`classes_fro
 decodes it from that embedded schema alone, without knowing the names in advance.
 
 Version 1 (before 2026-12-15) held only car-following's names; version 2 adds the
-scenario's units, ranges, groups, observation and step time to the metadata record.
+scenario's units, ranges, groups, observation and step time to the metadata record;
+version 3 (2026-12-17) names the policy (``policy``: algorithm, layer sizes, activation)
+and each of its recorded outputs (``outputs``, see :func:`policy_outputs`): a DQN's
+``q_<Action>`` as before, a QR-DQN's ``q_<Action>`` (the mean of its quantiles) and
+``quantile_std_<Action>``, a PPO's or A2C's ``logit_<Action>``, ``value`` and
+``p_<Action>``. Files of versions 1 and 2 are DQN recordings and read as such.
 Bump :data:`SCHEMA_VERSION` whenever a field or metadata key changes meaning.
 """
 
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from functools import cache
 from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-SCHEMA_VERSION = "2"
-READABLE_VERSIONS = ("1", "2")
+SCHEMA_VERSION = "3"
+READABLE_VERSIONS = ("1", "2", "3")
 """Versions this release reads; version-1 metadata is completed on reading (see
 :func:`recorder.reader.scenario_of`)."""
 PACKAGE = "shapdrive"
@@ -41,6 +46,75 @@ def q_field(action: str) -> str:
     return f"q_{action}"
 
 
+OUTPUT_KINDS: dict[str, tuple[str, bool]] = {
+    "q": ("Q(s, {a}): the discounted return the network expects of {a}, then the policy", True),
+    "logit": (
+        "the actor's logit of {a}: its log-probability up to one constant per state "
+        "(additive, so its Shapley values add up; argmax is the deterministic action)",
+        True,
+    ),
+    "value": ("V(s): the critic's expected discounted return of the state", True),
+    "probability": (
+        "the actor's probability of {a}, softmax of the logits (recorded, not explained: "
+        "a softmax is not additive)",
+        False,
+    ),
+    "quantile_std": (
+        "the standard deviation of {a}'s return quantiles (QR-DQN's spread; not explained)",
+        False,
+    ),
+}
+"""Each output kind's description and whether the analysis explains it."""
+
+_ALGO_OUTPUTS = {
+    "dqn": (("q", True),),
+    "qrdqn": (("q", True), ("quantile_std", True)),
+    "ppo": (("logit", True), ("value", False), ("probability", True)),
+    "a2c": (("logit", True), ("value", False), ("probability", True)),
+}
+"""Each algorithm's outputs in recorded order: (kind, one per action?)."""
+
+_PREFIX = {"q": "q", "logit": "logit", "probability": "p", "quantile_std": "quantile_std"}
+
+
+def policy_outputs(algo: str, actions: Sequence[str]) -> list[dict[str, Any]]:
+    """The outputs a policy of ``algo`` records, named here where they are made: one dict
+    each with ``name`` (the step field and Parquet column), ``kind``, ``action`` (None for
+    ``value``), ``explained`` and ``description``. The action scores (``q`` or ``logit``)
+    come first, in action order; their argmax is the policy's deterministic action."""
+    if algo not in _ALGO_OUTPUTS:
+        raise ValueError(f"unknown algorithm {algo!r}; known: {list(_ALGO_OUTPUTS)}")
+    out = []
+    for kind, per_action in _ALGO_OUTPUTS[algo]:
+        text, explained = OUTPUT_KINDS[kind]
+        for a in actions if per_action else (None,):
+            out.append(
+                {
+                    "name": f"{_PREFIX[kind]}_{a}" if a is not None else kind,
+                    "kind": kind,
+                    "action": a,
+                    "explained": explained,
+                    "description": text.format(a=a),
+                }
+            )
+    return out
+
+
+def score_fields(outputs: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The action scores' names (``q_*`` or ``logit_*``), in action order."""
+    return [o["name"] for o in outputs if o["kind"] in ("q", "logit")]
+
+
+def score_label(outputs: Sequence[Mapping[str, Any]]) -> str:
+    """How texts name an action's score: ``Q`` (Q-values) or ``logit``, as in ``Q(IDLE)``."""
+    return "logit" if any(o["kind"] == "logit" for o in outputs) else "Q"
+
+
+def output_fields(outputs: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Every recorded output's name, in recorded order."""
+    return [o["name"] for o in outputs]
+
+
 def _field(msg: Any, name: str, number: int, ftype: int, type_name: str = "") -> None:
     f = msg.field.add(name=name, number=number, type=ftype, label=_F.LABEL_OPTIONAL)
     if type_name:
@@ -48,7 +122,10 @@ def _field(msg: Any, name: str, number: int, ftype: int, type_name: str = "") ->
 
 
 def _file_proto(
-    features: Sequence[str], actions: Sequence[str], reward_terms: Sequence[str]
+    features: Sequence[str],
+    actions: Sequence[str],
+    reward_terms: Sequence[str],
+    outputs: Sequence[str] | None,
 ) -> descriptor_pb2.FileDescriptorProto:
     fp = descriptor_pb2.FileDescriptorProto(
         name="shapdrive/drive.proto", package=PACKAGE, syntax="proto3"
@@ -64,8 +141,8 @@ def _file_proto(
     _field(step, "t", next(n), _F.TYPE_DOUBLE)  # simulation time of the state [s]
     for name in features:  # float: the observation is float32, stored exactly
         _field(step, name, next(n), _F.TYPE_FLOAT)
-    for a in actions:
-        _field(step, q_field(a), next(n), _F.TYPE_FLOAT)
+    for name in outputs if outputs is not None else [q_field(a) for a in actions]:
+        _field(step, name, next(n), _F.TYPE_FLOAT)
     _field(step, "action", next(n), _F.TYPE_ENUM, f".{PACKAGE}.Action")
     _field(step, "greedy", next(n), _F.TYPE_BOOL)  # False: an epsilon-random action
     _field(step, "reward", next(n), _F.TYPE_DOUBLE)
@@ -96,12 +173,16 @@ def _file_proto(
 
 @cache
 def message_classes(
-    features: tuple[str, ...], actions: tuple[str, ...], reward_terms: tuple[str, ...] = ()
+    features: tuple[str, ...],
+    actions: tuple[str, ...],
+    reward_terms: tuple[str, ...] = (),
+    outputs: tuple[str, ...] | None = None,
 ) -> tuple[type, type]:
     """``(DriveStep, DriveEvent)`` message classes for these names, from a private
-    descriptor pool (one per set of names)."""
+    descriptor pool (one per set of names). ``outputs`` are the policy's recorded
+    outputs' names (default: a DQN's ``q_<Action>``)."""
     pool = descriptor_pool.DescriptorPool()
-    pool.Add(_file_proto(features, actions, reward_terms))
+    pool.Add(_file_proto(features, actions, reward_terms, outputs))
     step = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.DriveStep"))
     event = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.DriveEvent"))
     return step, event

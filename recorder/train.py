@@ -1,9 +1,21 @@
-"""DQN training per the paper's Table I, on both cores.
+"""Training, on both cores: the paper's DQN (Table I), or QR-DQN, PPO or A2C.
 
 Table I fixes gamma 0.5, the 5x64x64x3 ReLU network, learning rate 2e-4, a target
 update every 50 steps and 50,000 steps. Everything else is passed explicitly (SB3's
 defaults drift between releases) and marked "not in the paper"; where the authors'
 published code set it, that value is used.
+
+The other algorithms (``--algo``) are not in the paper; their settings, in
+:data:`ALGO_SETTINGS`, are documented where they come from:
+
+- ``qrdqn``: sb3-contrib's QR-DQN with every DQN setting above (Table I's gamma, rate,
+  network and target updates), so that the two differ only in the distributional loss;
+  sb3-contrib's 200 quantiles.
+- ``ppo``: highway-env's published PPO recipe for highway-fast-v0
+  (``scripts/sb3_highway_ppo.py``): separate 256x256 actor and critic (Tanh, SB3's
+  default), 12 minibatches of 64 a rollout, 10 epochs, learning rate 5e-4, gamma 0.8.
+- ``a2c``: the same networks and gamma as PPO, SB3's A2C defaults otherwise (5-step
+  rollouts, learning rate 7e-4, RMSprop).
 """
 
 from __future__ import annotations
@@ -29,9 +41,20 @@ log = logging.getLogger(__name__)
 TRAINING_LOG_COLUMNS = ("episode", "timesteps", "return", "length", "collision")
 
 
+ALGOS = ("dqn", "qrdqn", "ppo", "a2c")
+
+ALGO_SETTINGS: dict[str, dict[str, Any]] = {
+    "dqn": {"gamma": 0.5, "net_arch": (64, 64), "learning_rate": 2e-4},
+    "qrdqn": {"gamma": 0.5, "net_arch": (64, 64), "learning_rate": 2e-4},
+    "ppo": {"gamma": 0.8, "net_arch": (256, 256), "learning_rate": 5e-4},
+    "a2c": {"gamma": 0.8, "net_arch": (256, 256), "learning_rate": 7e-4},
+}
+"""Each algorithm's defaults for the fields left None (see the module docstring)."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    """DQN hyperparameters. Defaults cite Table I or say "not in the paper"."""
+    """Training hyperparameters. Defaults cite Table I (DQN) or say where they come from."""
 
     reward: str | None = field(
         default="paper", metadata=flag(choices=REWARD_VARIANTS, default=None)
@@ -43,12 +66,16 @@ class TrainConfig:
     """Table I: 50,000 env steps (summed over the vectorised envs)."""
     seed: int = 0
     """Seeds torch, numpy, the action space and env i (with ``seed + i``)."""
-    gamma: float = 0.5
-    """Table I: discount factor; looks about 1 / (1 - 0.5) = 2 steps (2 s) ahead."""
-    learning_rate: float = field(default=2e-4, metadata=NO_FLAG)
-    """Table I."""
-    net_arch: tuple[int, ...] = field(default=(64, 64), metadata=NO_FLAG)
-    """Table I: two hidden layers of 64 ReLU units (the 5x64x64x3 network)."""
+    algo: str = field(default="dqn", metadata=flag(choices=ALGOS))
+    """The algorithm: ``dqn`` (the paper's), ``qrdqn`` (sb3-contrib), ``ppo`` or ``a2c``."""
+    gamma: float | None = None
+    """Discount factor; None: the algorithm's (Table I's 0.5 for DQN and QR-DQN, which
+    looks about 1 / (1 - 0.5) = 2 steps (2 s) ahead; highway-env's 0.8 for PPO and A2C)."""
+    learning_rate: float | None = field(default=None, metadata=NO_FLAG)
+    """None: Table I's 2e-4 (DQN, QR-DQN), 5e-4 (PPO, highway-env), 7e-4 (A2C, SB3)."""
+    net_arch: tuple[int, ...] | None = field(default=None, metadata=NO_FLAG)
+    """Hidden layers; None: Table I's 64x64 ReLU (DQN, QR-DQN), 256x256 Tanh actor and
+    critic apiece (PPO, A2C: highway-env's recipe)."""
     target_update_interval: int = field(default=50, metadata=NO_FLAG)
     """Table I: env steps between target-network updates."""
     buffer_size: int = field(default=15_000, metadata=NO_FLAG)
@@ -82,6 +109,8 @@ class TrainConfig:
     highway-env env (e.g. highway-fast-v0)."""
 
     def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"unknown algo {self.algo!r}; choose one of {list(ALGOS)}")
         if self.reward is not None and self.reward not in REWARD_VARIANTS:
             raise ValueError(
                 f"unknown reward {self.reward!r}; choose one of {list(REWARD_VARIANTS)}"
@@ -90,6 +119,11 @@ class TrainConfig:
             raise ValueError(f"total_timesteps must be > 0, got {self.total_timesteps}")
         if self.n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {self.n_envs}")
+
+    def setting(self, name: str) -> Any:
+        """``gamma``, ``learning_rate`` or ``net_arch``: the field, or the algorithm's."""
+        value = getattr(self, name)
+        return ALGO_SETTINGS[self.algo][name] if value is None else value
 
     def full_env_config(self) -> dict[str, Any]:
         extra = {} if self.reward is None else {"reward": self.reward}
@@ -119,7 +153,6 @@ def train(
     Files appear complete or not at all: each is written beside its target and renamed.
     """
     import torch
-    from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -161,28 +194,7 @@ def train(
                 progress(self.training_env.num_envs)
             return True
 
-    model = DQN(
-        "MlpPolicy",
-        venv,
-        learning_rate=cfg.learning_rate,
-        buffer_size=cfg.buffer_size,
-        learning_starts=cfg.learning_starts,
-        batch_size=cfg.batch_size,
-        tau=cfg.tau,
-        gamma=cfg.gamma,
-        train_freq=cfg.train_freq,
-        gradient_steps=cfg.gradient_steps,
-        target_update_interval=cfg.target_update_interval,
-        exploration_fraction=cfg.exploration_fraction,
-        exploration_initial_eps=cfg.exploration_initial_eps,
-        exploration_final_eps=cfg.exploration_final_eps,
-        max_grad_norm=cfg.max_grad_norm,
-        optimize_memory_usage=False,
-        policy_kwargs={"net_arch": list(cfg.net_arch), "activation_fn": torch.nn.ReLU},
-        seed=cfg.seed,
-        device="cpu",
-        verbose=0,
-    )
+    model = build_model(cfg, venv)
     t0 = time.perf_counter()
     try:
         model.learn(total_timesteps=cfg.total_timesteps, callback=_Log(), progress_bar=False)
@@ -206,12 +218,65 @@ def train(
         write_training_log(rows, tmp_csv)
         tmp_png = Path(tmp) / "fig3.png"
         reward = f", {cfg.reward} reward" if cfg.reward else ""
-        plot_training_curve(rows, tmp_png, title=f"DQN on {cfg.env_id}{reward}, seed {cfg.seed}")
+        name = {"qrdqn": "QR-DQN"}.get(cfg.algo, cfg.algo.upper())
+        title = f"{name} on {cfg.env_id}{reward}, seed {cfg.seed}"
+        plot_training_curve(rows, tmp_png, title=title)
         tmp_zip.replace(out)
         tmp_csv.replace(out.with_suffix(".csv"))
         tmp_png.replace(out.with_suffix(".png"))
     log.info("trained %d steps in %.0f s: %s", cfg.total_timesteps, seconds, out)
     return TrainResult(out, out.with_suffix(".csv"), out.with_suffix(".png"), seconds, len(rows))
+
+
+def build_model(cfg: TrainConfig, venv: Any) -> Any:
+    """The SB3 (or sb3-contrib) model of ``cfg.algo`` on ``venv``, every setting explicit."""
+    import torch
+
+    common = {
+        "learning_rate": cfg.setting("learning_rate"),
+        "gamma": cfg.setting("gamma"),
+        "seed": cfg.seed,
+        "device": "cpu",
+        "verbose": 0,
+    }
+    arch = list(cfg.setting("net_arch"))
+    if cfg.algo in ("dqn", "qrdqn"):
+        from sb3_contrib import QRDQN
+        from stable_baselines3 import DQN
+
+        q = {
+            "buffer_size": cfg.buffer_size,
+            "learning_starts": cfg.learning_starts,
+            "batch_size": cfg.batch_size,
+            "tau": cfg.tau,
+            "train_freq": cfg.train_freq,
+            "gradient_steps": cfg.gradient_steps,
+            "target_update_interval": cfg.target_update_interval,
+            "exploration_fraction": cfg.exploration_fraction,
+            "exploration_initial_eps": cfg.exploration_initial_eps,
+            "exploration_final_eps": cfg.exploration_final_eps,
+            "max_grad_norm": cfg.max_grad_norm,
+            "optimize_memory_usage": False,
+            "policy_kwargs": {"net_arch": arch, "activation_fn": torch.nn.ReLU},
+        }
+        return (DQN if cfg.algo == "dqn" else QRDQN)("MlpPolicy", venv, **q, **common)
+    policy_kwargs = {"net_arch": {"pi": arch, "vf": arch}, "activation_fn": torch.nn.Tanh}
+    if cfg.algo == "ppo":
+        from stable_baselines3 import PPO
+
+        batch = 64  # highway-env: 12 minibatches of 64 a rollout, over all envs
+        return PPO(
+            "MlpPolicy",
+            venv,
+            n_steps=max(batch * 12 // cfg.n_envs, 2),
+            batch_size=batch,
+            n_epochs=10,
+            policy_kwargs=policy_kwargs,
+            **common,
+        )
+    from stable_baselines3 import A2C
+
+    return A2C("MlpPolicy", venv, n_steps=5, policy_kwargs=policy_kwargs, **common)
 
 
 def write_training_log(rows: list[tuple[int, int, float, int, int]], path: Path) -> None:

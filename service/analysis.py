@@ -98,6 +98,9 @@ class Analysis:
                 f"the manifest says {self.model_sha256[:12]}"
             )
         self.qnet = model.qnet
+        self.policy = model.policy
+        self.score_kind = "logit" if m.score_label == "logit" else "q"
+        self.extra_outputs = [o["name"] for o in m.outputs if o["kind"] not in ("q", "logit")]
         self.forest = self.store.read_forest()
         self.viper = self.store.read_viper()
         warm_up(self.forest)  # the kernels compiled, the forest's sweep index built
@@ -126,7 +129,9 @@ class Analysis:
     def _explainer_for(self, states: np.ndarray, weights: np.ndarray) -> Explainer:
         """The analysis' own explainer (its method, groups and sampling settings)."""
         try:
-            return Explainer.from_manifest(self.qnet.linears(), states, weights, self.manifest)
+            return Explainer.from_manifest(
+                self.qnet.linears(), states, weights, self.manifest, self.qnet.activation
+            )
         except ValueError as e:
             raise AnalysisError(
                 f"{self.folder}: {e}; remake it with `{remake_command(self.folder)}`"
@@ -139,7 +144,7 @@ class Analysis:
         steps = t.column("step").to_numpy()
         self._row = {(d, int(s)): i for i, (d, s) in enumerate(zip(drives, steps, strict=True))}
         self.x = self.store.states(t)
-        self.q = self.store.q_values(t)
+        self.q = self.store.scores(t)
         self.phi = self.store.shap_values(t)
         self.se = self._stack(t, shap_se_column, self.features)
         self.group_phi = self._stack(t, group_shap_column, list(self.groups))
@@ -237,10 +242,15 @@ class Analysis:
         steps = self.forest.path(xs, tree=0)
         features, actions = self.features, self.actions
         leaf_action = actions[int(self.forest_classes[self.forest.leaf_class(xs, tree=0)])]
+        scores = dict(zip(actions, q.tolist(), strict=True))
         out: dict[str, Any] = {
             "state": dict(zip(features, x.tolist(), strict=True)),
             "action": actions[act],
-            "q_values": dict(zip(actions, q.tolist(), strict=True)),
+            "score_kind": self.score_kind,
+            "scores": scores,
+            "q_values": scores if self.score_kind == "q" else None,
+            "logits": scores if self.score_kind == "logit" else None,
+            "outputs": self.other_outputs(x),
             "shap": {
                 a: dict(zip(features, phi[k].tolist(), strict=True)) for k, a in enumerate(actions)
             },
@@ -289,6 +299,14 @@ class Analysis:
         if counterfactual:
             out["counterfactual"] = self.counterfactuals(xs, sur)
         return out
+
+    def other_outputs(self, x: np.ndarray) -> dict[str, float]:
+        """The policy's outputs besides the scores at state ``x``, by their recorded names
+        (in recorded order): what the recorder wrote for a recorded state, to the bit."""
+        if self.policy is None or not self.extra_outputs:
+            return {}
+        rest = self.policy.recorded(np.asarray(x, dtype=np.float32))[len(self.actions) :]
+        return dict(zip(self.extra_outputs, rest.tolist(), strict=True))
 
     def counterfactuals(self, xs: np.ndarray, current: int) -> dict[str, Any]:
         """For each other action: the smallest change of one selected feature after which
@@ -399,7 +417,8 @@ class Analysis:
                     "t": float(col("t")[r].as_py()),
                     "state": dict(zip(self.features, self.x[r].tolist(), strict=True)),
                     "action": col("action")[r].as_py(),
-                    "q_values": dict(zip(self.actions, self.q[r].tolist(), strict=True)),
+                    "scores": (scores := dict(zip(self.actions, self.q[r].tolist(), strict=True))),
+                    "q_values": scores if self.score_kind == "q" else None,
                     "shap": {
                         a: dict(zip(self.features, self.phi[r, k].tolist(), strict=True))
                         for k, a in enumerate(self.actions)
@@ -482,6 +501,10 @@ class Analysis:
             "shap": m["shap"],
             "ranges": {f: list(r) for f, r in self.ranges.items()},
             "example_state": m["example_state"],
+            "policy": self.store.manifest.policy_label,
+            "score_kind": self.score_kind,
+            "score_label": self.store.manifest.score_label,
+            "outputs": self.store.manifest.outputs,
         }
 
 

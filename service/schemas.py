@@ -232,9 +232,23 @@ class DriveOutcomes(BaseModel):
 
 class Explanation(BaseModel):
     state: dict[str, float]
-    action: str = Field(description="the DQN's action: argmax of q_values")
-    q_values: dict[str, float]
-    shap: dict[str, dict[str, float]] = Field(description="phi of each action's Q, by feature")
+    action: str = Field(description="the policy's deterministic action: argmax of scores")
+    score_kind: Literal["q", "logit"] = Field(
+        "q", description="what scores are: Q-values (DQN, QR-DQN) or the actor's logits (PPO, A2C)"
+    )
+    scores: dict[str, float] = Field(
+        description="each action's score (Q-value or logit), the explained outputs"
+    )
+    q_values: dict[str, float] | None = Field(description="scores, when they are Q-values")
+    logits: dict[str, float] | None = Field(
+        None, description="scores, when they are logits (null otherwise)"
+    )
+    outputs: dict[str, float] = Field(
+        default_factory=dict,
+        description="the policy's other outputs as recorded: value (V(s)) and p_<Action> "
+        "(PPO, A2C), quantile_std_<Action> (QR-DQN); empty for a DQN",
+    )
+    shap: dict[str, dict[str, float]] = Field(description="phi of each action's score, by feature")
     shap_se: dict[str, dict[str, float]] | None = Field(
         description="standard errors of sampled phi (null when exact)"
     )
@@ -276,7 +290,8 @@ class DriveStep(BaseModel):
     t: float
     state: dict[str, float]
     action: str
-    q_values: dict[str, float]
+    scores: dict[str, float]
+    q_values: dict[str, float] | None
     shap: dict[str, dict[str, float]]
     surrogate_action: str
     reward: float

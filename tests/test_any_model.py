@@ -96,7 +96,13 @@ def test_mcap_carries_the_names_for_any_reader(recorded: Path) -> None:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         meta = {m.name: m.metadata for m in reader.iter_metadata()}["shapdrive"]
         steps = [m for *_, m in reader.iter_decoded_messages(topics=["/drive/step"])]
-    assert meta["schema_version"] == "2" and meta["env_id"] == ENV
+    assert meta["schema_version"] == "3" and meta["env_id"] == ENV
+    assert [o["name"] for o in json.loads(meta["outputs"])] == [f"q_{a}" for a in ACTIONS]
+    assert json.loads(meta["policy"]) == {
+        "algo": "dqn",
+        "activation": "relu",
+        "sizes": [[12, 32, 32, 5]],
+    }
     assert json.loads(meta["features"]) == NAMES and json.loads(meta["actions"]) == ACTIONS
     specs = {s["name"]: s for s in json.loads(meta["feature_specs"])}
     assert specs["v1_x"]["physical"] == {"unit": "m", "low": -200.0, "high": 200.0}
@@ -177,7 +183,7 @@ def test_served_under_its_own_names(analysis: Path) -> None:
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
-        (["--env", "car-following-v0"], "maps 12 inputs to 5 Q-values.*5 features and 3 actions"),
+        (["--env", "car-following-v0"], "maps 12 inputs to 5 action scores.*5 features and 3"),
         ([], "not trained by `shapdrive train`.*--env"),
         (["--env", "highway-fsat-v0"], "not registered"),
         (["--env", ENV, "--env-config", '{"lanes_cont": 2}'], "did you mean 'lanes_count'"),

@@ -58,7 +58,7 @@ def run(run: Run, data: Ingested, shap: Shap, forest: Distilled) -> Faithfulness
     weights = np.asarray(bg.weights if bg.weights is not None else np.ones(len(bg.states)))
     std = data.x.std(axis=0)
 
-    q = fm.mlp(data.qnet.linears())
+    q = fm.mlp(data.qnet.linears(), data.qnet.activation)
     forest_order = fm.order_by(forest.importance_all)
     table = data.ds.steps
     rows: dict[str, list[Any]] = {

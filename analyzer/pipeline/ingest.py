@@ -13,7 +13,7 @@ import numpy as np
 from analyzer import artefacts as art
 from analyzer.ingest import Dataset, load
 from analyzer.pipeline.stage import Run, stage
-from recorder.qnet import QNetwork, load_qnet
+from recorder.qnet import MLP, load_qnet
 
 MAX_Q_DRIFT = 1e-4
 """The attached model must reproduce every recorded Q-value to this (float32 rounding)."""
@@ -26,7 +26,10 @@ class Ingested:
     ds: Dataset
     model_path: Path
     """The model, copied into the analysis folder."""
-    qnet: QNetwork
+    qnet: MLP
+    """The action scores' network: Q-values, or the actor's logits."""
+    value_net: MLP | None
+    """The critic's ``V(s)`` (PPO, A2C), else None."""
     x: np.ndarray
     """``(n, M)`` float64: the recorded states."""
     q: np.ndarray
@@ -64,18 +67,30 @@ def run(run: Run) -> Ingested:
     if model.sha256 != ds.model_sha256:
         raise ValueError("the attached model's sha256 does not match the recording")
     x = ds.states()
-    q = model.qnet.q_values(x.astype(np.float32)).astype(np.float64)
-    drift = float(np.max(np.abs(q - ds.q_values())))
+    q = model.qnet.outputs(x.astype(np.float32)).astype(np.float64)
+    drift = float(np.max(np.abs(q - ds.scores()), initial=0.0))
+    if model.policy is not None and ds.outputs and len(x):
+        # the other recorded outputs too: V(s), probabilities, quantile spreads
+        names = [o["name"] for o in ds.outputs]
+        recorded = np.column_stack([ds.steps.column(c).to_numpy() for c in names])
+        ours = model.policy.recorded(x.astype(np.float32))
+        drift = max(drift, float(np.max(np.abs(ours - recorded))))
     if drift > MAX_Q_DRIFT:
         raise ValueError(
-            f"the attached model does not reproduce the recorded Q-values (max "
+            f"the attached model does not reproduce the recorded outputs (max "
             f"difference {drift:.2e}); the recording or the model is damaged"
         )
     example = example_state(ds, x, cfg.instance)
-    return Ingested(ds, model_path, model.qnet, x, q, drift, example, _section(ds, x, example))
+    algo = model.policy.algo if model.policy is not None else "dqn"
+    network = {"algo": algo, "sizes": list(model.qnet.sizes), "activation": model.qnet.activation}
+    section = _section(ds, x, example, network)
+    value_net = model.policy.value if model.policy is not None else None
+    return Ingested(ds, model_path, model.qnet, value_net, x, q, drift, example, section)
 
 
-def _section(ds: Dataset, x: np.ndarray, example: dict[str, float]) -> dict[str, Any]:
+def _section(
+    ds: Dataset, x: np.ndarray, example: dict[str, float], network: dict[str, Any]
+) -> dict[str, Any]:
     spec = ds.spec
     return {
         "inputs": [
@@ -90,6 +105,8 @@ def _section(ds: Dataset, x: np.ndarray, example: dict[str, float]) -> dict[str,
             for s in ds.sources
         ],
         "model_sha256": ds.model_sha256,
+        "network": network,
+        "outputs": ds.outputs,
         "env_id": spec.env_id,
         "env_config": ds.env_config,
         "observation": spec.observation,

@@ -60,7 +60,7 @@ def _greedy(model: str) -> Any:
     qnet = load_qnet(model).qnet
 
     def act(obs: np.ndarray) -> int:
-        return int(np.argmax(qnet.q_values(obs)))
+        return int(np.argmax(qnet.outputs(obs)))
 
     return act
 
@@ -329,7 +329,7 @@ def _write_outcome_shap(
     info: dict[str, Any] = {}
     sampled = kind == "features" and values.method != "exact"
     if not sampled:
-        ex = MLPShapley(data.qnet.linears(), bg.states, bg.weights)
+        ex = MLPShapley(data.qnet.linears(), bg.states, bg.weights, activation=data.qnet.activation)
         groups = None
         if kind == "groups":
             groups = [[data.features.index(f) for f in values.groups[g]] for g in players]
@@ -384,7 +384,7 @@ class _CoalitionPolicy:
         if todo:
             m = len(self.x)
             mixed = np.where(np.asarray(todo)[:, None, :], self.x[None, None, :], self.bg[None])
-            q = self.qnet.q_values(mixed.reshape(-1, m).astype(np.float32)).astype(np.float64)
+            q = self.qnet.outputs(mixed.reshape(-1, m).astype(np.float32)).astype(np.float64)
             v = np.einsum("b,kba->ka", self.w, q.reshape(len(todo), len(self.bg), -1))
             for mk, a in zip(todo, np.argmax(v, axis=1).tolist(), strict=True):
                 self.seen[mk.tobytes()] = a

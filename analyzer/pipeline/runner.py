@@ -31,6 +31,7 @@ from analyzer.pipeline import (
     shap,
     tables,
     timelines,
+    value_shap,
     viper,
 )
 from analyzer.pipeline.config import AnalyzeConfig
@@ -44,6 +45,7 @@ def build(run: Run) -> None:
     data = ingest.run(run)
     aid = manifest.analysis_id(run.cfg, data)
     values = shap.run(run, data)
+    value_shap.run(run, data, values)
     outcomes.run(run, data, values)
     importance = outcome_importance.run(run, data, values)
     chosen = selection.run(run, data, values)

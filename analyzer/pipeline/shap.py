@@ -63,6 +63,9 @@ class Shap:
     """``[start, end)`` of each batch."""
     interactions_table: str | None
     """What the interactions table is called in the folder (None: there is none)."""
+    settings: dict[str, Any]
+    """The explainer's settings (method, groups as indexes, tolerance, rounds, seed,
+    activation), for explaining another output the same way."""
     section: dict[str, Any]
 
 
@@ -138,6 +141,7 @@ def run(run: Run, data: Ingested) -> Shap:
         "tolerance": cfg.shap_tolerance * q_range,
         "max_rounds": cfg.shap_max_rounds,
         "seed": cfg.seed,
+        "activation": data.qnet.activation,
     }
     layers = data.qnet.linears()
     explainer = Explainer(layers, bg.states, bg.weights, **settings)
@@ -191,6 +195,7 @@ def run(run: Run, data: Ingested) -> Shap:
         parts=sink.parts,
         batches=batches,
         interactions_table=totals.interactions_table,
+        settings=settings,
         section=_section(
             run, data, bg, method, groups, totals, sampling, executor, batches, len(sink.sample)
         ),

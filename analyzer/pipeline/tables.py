@@ -81,8 +81,8 @@ def _steps_table(
     }
     for f in features:
         cols[f] = s.column(f)
-    for act in actions:
-        cols[art.q_column(act)] = s.column(art.q_column(act))
+    for o in data.ds.outputs or art.Manifest({"actions": actions}).outputs:
+        cols[o["name"]] = s.column(o["name"])
     chosen = s.column("action").to_numpy()
     names = np.asarray(actions)
     cols["action"] = pa.array(names[chosen])

@@ -18,6 +18,7 @@ from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.stage import Run, stage
 from analyzer.pipeline.tables import Tables
 from analyzer.timeline import write_all
+from recorder.schema import score_label
 
 
 @dataclass(frozen=True)
@@ -68,4 +69,6 @@ def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any]
         drives=drives,
         outcomes=branched[art.OUTCOMES],
         crashes=branched[art.CRASHES],
+        scores=data.ds.score_fields,
+        label=score_label(data.ds.outputs),
     )

@@ -87,7 +87,7 @@ def make_naive_app() -> FastAPI:
     @torch.inference_mode()
     def f(z: np.ndarray) -> np.ndarray:
         # The Q-network's own forward pass (nn.Linear, one GEMM a layer), as one would
-        # first write it: not ``QNetwork.q_values``, whose batch-invariant kernel is far
+        # first write it: not ``MLP.q_values``, whose batch-invariant kernel is far
         # slower on shap's batches of 3000 rows and would make this baseline a straw man.
         return qnet(torch.as_tensor(np.asarray(z, dtype=np.float32))).numpy().astype(np.float64)
 

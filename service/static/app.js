@@ -97,17 +97,18 @@ async function explain(request) {
 
 function render(e) {
   const actions = state.model.actions;
-  $("chosen").textContent = `The DQN chooses ${e.action}.`;
+  const S = state.model.score_label || "Q";
+  $("chosen").textContent = `The ${state.model.policy || "DQN"} chooses ${e.action}.`;
   $("chosen").dataset.action = e.action;
   const q = $("q");
   q.replaceChildren();
   for (const a of actions) {
     const tr = el("tr", { class: a === e.action ? "chosen" : "", "data-action": a });
-    tr.append(el("td", {}, a), el("td", { class: "q", "data-value": e.q_values[a] }, fmt(e.q_values[a])));
+    tr.append(el("td", {}, a), el("td", { class: "q", "data-value": e.scores[a] }, fmt(e.scores[a])));
     q.append(tr);
   }
-  $("shap-action").textContent = `Q(${e.action})`;
-  waterfall(e.shap[e.action], e.base_values[e.action], e.q_values[e.action]);
+  $("shap-action").textContent = `${S}(${e.action})`;
+  waterfall(e.shap[e.action], e.base_values[e.action], e.scores[e.action]);
   $("rule-forest").textContent = `Forest (tree 0 of the vote): ${e.surrogate.text}`;
   const v = e.surrogate.viper;
   $("rule-viper").textContent = v ? `VIPER tree (this rule decides): ${v.text}` : "No VIPER tree in this analysis.";
@@ -127,7 +128,7 @@ function render(e) {
   if (e.contrast) {
     const top = Object.entries(e.contrast.shap).sort((x, y) => Math.abs(y[1]) - Math.abs(x[1])).slice(0, 3);
     $("contrast-text").textContent =
-      `Q(${e.contrast.action}) − Q(${e.contrast.other}) = ${fmt(e.contrast.q_difference)}; most of it from ` +
+      `${S}(${e.contrast.action}) − ${S}(${e.contrast.other}) = ${fmt(e.contrast.q_difference)}; most of it from ` +
       top.map(([f, p]) => `${f} (${p >= 0 ? "+" : ""}${fmt(p)})`).join(", ");
   } else {
     $("contrast-text").textContent = "";
@@ -187,7 +188,7 @@ function renderOutcomes(o) {
   svg.setAttribute("viewBox", `0 0 ${left + width + 70} ${y}`);
   const none = s.action_seeing_none, all = s.action_seeing_all;
   $("outcome-sum").textContent = none && all
-    ? `Seeing nothing, the DQN would choose ${none}; seeing everything, ${all}. The bars add up to ` +
+    ? `Seeing nothing, the ${state.model.policy || "DQN"} would choose ${none}; seeing everything, ${all}. The bars add up to ` +
       `return-to-go(${all}) − return-to-go(${none}) = ${fmt(o.branches[all].return_to_go - o.branches[none].return_to_go, 3)}.`
     : "Sampled values: they add up to the return-to-go of the action seen with every feature minus that with none.";
 }
@@ -336,6 +337,10 @@ function play() {
 async function main() {
   try {
     state.model = await api("/model");
+    const S = state.model.score_label || "Q";
+    $("scores-title").textContent = S === "Q" ? "Q-values" : "logits";
+    for (const n of document.querySelectorAll(".score-label")) n.textContent = S;
+    for (const n of document.querySelectorAll(".policy-label")) n.textContent = state.model.policy || "DQN";
     $("label").textContent = `${state.model.env_id}: ${state.model.features.length} features, ${state.model.actions.join(" / ")}`;
     buildSliders();
     const drives = await api("/drives");

@@ -3,6 +3,7 @@ check the fast kernels (the exact SHAP kernel, the forest's counterfactual sweep
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping, Sequence
 from math import factorial
 from typing import Any
@@ -187,3 +188,23 @@ def exact_values(
         v = np.einsum("b,kba->ka", w, f(mixed.reshape(-1, m)).reshape(len(masks), len(bg), -1))
         out.append((c @ v).T)
     return np.asarray(out)
+
+
+def _sigmoid64(h: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-h))
+
+
+ACTIVATIONS64.update(
+    {
+        "sigmoid": _sigmoid64,
+        "silu": lambda h: h * _sigmoid64(h),
+        "softplus": lambda h: np.where(h > 20, h, np.log1p(np.exp(np.minimum(h, 20.0)))),
+        "gelu": lambda h: 0.5 * h * (1.0 + np.vectorize(math.erf)(h / math.sqrt(2.0))),
+        "selu": lambda h: (
+            1.0507009873554805
+            * np.where(h > 0, h, 1.6732632423543772 * np.expm1(np.minimum(h, 0.0)))
+        ),
+        "relu6": lambda h: np.clip(h, 0.0, 6.0),
+    }
+)
+"""Written from the definitions (torch's defaults), apart from recorder.activations."""

@@ -173,7 +173,7 @@ def test_other_baselines(tmp_path: Path) -> None:
     df = pq.read_table(rf / "steps.parquet").to_pandas()
     from recorder.qnet import load_qnet
 
-    q_ref = load_qnet(rf / "model.zip").qnet.q_values(
+    q_ref = load_qnet(rf / "model.zip").qnet.outputs(
         np.array([[20, 20, 0, 20, 0]], dtype=np.float32)
     )[0]
     for k, a in enumerate(ACTIONS):  # one-row baseline: base value = Q(reference)

@@ -162,11 +162,11 @@ def test_arrow_table_types(sample: Path) -> None:
     assert s.schema.field("drive").type == pa.string()
 
 
-def test_version_1_and_2_files_hold_the_same_drives(
+def test_version_1_and_3_files_hold_the_same_drives(
     tmp_path: Path, sample: Path, paper_model: Path
 ) -> None:
-    """The shipped sample is a version-1 file; the same drives recorded today (version 2)
-    read back as the same table, with the same names, units and ranges."""
+    """The shipped sample is a version-1 file; the same drives recorded today (version 3)
+    read back as the same table, with the same names, units and ranges and outputs."""
     import pyarrow.compute as pc
 
     from recorder.record import RecordConfig, record
@@ -174,7 +174,8 @@ def test_version_1_and_2_files_hold_the_same_drives(
     (r,) = record(RecordConfig(model=paper_model, out=tmp_path, drives=2, seed=0))
     v1, v2 = load([sample]), load([r.path])
     assert v1.sources[0].metadata["schema_version"] == "1"
-    assert v2.sources[0].metadata["schema_version"] == "2"
+    assert v2.sources[0].metadata["schema_version"] == "3"
+    assert v1.outputs == v2.outputs and v1.score_fields == [f"q_{a}" for a in v1.actions]
     ids = pa.array(sorted(set(v2.steps.column("drive").to_pylist())))
     same = v1.steps.filter(pc.is_in(v1.steps.column("drive"), value_set=ids))
     assert same.equals(v2.steps)

@@ -15,7 +15,7 @@ import torch
 from analyzer.outcome_shapley import exact_values, local_values, sampled_values
 from analyzer.replay import DriveRecord, critical_decision, replay
 from analyzer.shapley import MLPShapley
-from recorder.qnet import QNetwork
+from recorder.qnet import MLP
 
 BRAKE, GO = 0, 1
 
@@ -163,7 +163,7 @@ def test_the_samples_crashed_drive_replays_and_branches() -> None:
     qnet = load_qnet(DATA / "models" / "dqn_paper.zip").qnet
 
     def greedy(obs: np.ndarray) -> int:
-        return int(np.argmax(qnet.q_values(obs)))
+        return int(np.argmax(qnet.outputs(obs)))
 
     r = replay(make_env(ds.spec.env_id, ds.env_config), rec, greedy, 0.5, range(len(rec.actions)))
     assert r.exact
@@ -179,7 +179,7 @@ def test_the_samples_crashed_drive_replays_and_branches() -> None:
 # -- local outcome Shapley ------------------------------------------------------------------
 
 
-def brute_force_outcome(net: QNetwork, x: np.ndarray, bg: np.ndarray, outcome: np.ndarray):
+def brute_force_outcome(net: MLP, x: np.ndarray, bg: np.ndarray, outcome: np.ndarray):
     """The game u(C) = outcome[argmax_a sum_b w_b Q_a(x_C, z_b)] and its Shapley values,
     from the definitions, in float64."""
     layers = net.linears()
@@ -210,7 +210,7 @@ def brute_force_outcome(net: QNetwork, x: np.ndarray, bg: np.ndarray, outcome: n
 
 def test_local_outcome_values_against_a_brute_force() -> None:
     torch.manual_seed(4)
-    net = QNetwork((4, 16, 16, 3))
+    net = MLP((4, 16, 16, 3))
     rng = np.random.default_rng(5)
     bg = rng.normal(size=(12, 4)).astype(np.float32).astype(np.float64)
     x = rng.normal(size=(6, 4)).astype(np.float32).astype(np.float64)
@@ -228,7 +228,7 @@ def test_local_outcome_values_against_a_brute_force() -> None:
 
 def test_coalition_values_of_groups_are_the_groups_game() -> None:
     torch.manual_seed(6)
-    net = QNetwork((4, 8, 2))
+    net = MLP((4, 8, 2))
     rng = np.random.default_rng(7)
     bg, x = rng.normal(size=(5, 4)), rng.normal(size=(3, 4))
     ex = MLPShapley(net.linears(), bg, dtype=torch.float64)

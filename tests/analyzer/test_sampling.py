@@ -13,20 +13,20 @@ import torch
 
 from analyzer.sampling import MIN_ROUNDS, PermutationSampler, t_correction
 from analyzer.shapley import MLPShapley
-from recorder.qnet import QNetwork
+from recorder.qnet import MLP
 from tests.analyzer.oracles import exact_values, mlp64
 
 
-def network(sizes: tuple[int, ...], seed: int = 0) -> QNetwork:
+def network(sizes: tuple[int, ...], seed: int = 0) -> MLP:
     torch.manual_seed(seed)
-    net = QNetwork(sizes)
+    net = MLP(sizes)
     with torch.no_grad():
         for layer in net.linears():  # wider weights: a clearly non-linear function
             layer.weight.mul_(2.0)
     return net
 
 
-def forward64(net: QNetwork, x: np.ndarray) -> np.ndarray:
+def forward64(net: MLP, x: np.ndarray) -> np.ndarray:
     """The network in float64 numpy: an oracle independent of both kernels."""
     h = np.asarray(x, dtype=np.float64)
     layers = net.linears()
@@ -116,7 +116,7 @@ def test_agrees_with_shap_permutation_explainer() -> None:
     ours = PermutationSampler(net.linears(), bg, tolerance=0.0, max_rounds=40).explain(x)
 
     def f(z: np.ndarray) -> np.ndarray:
-        return net.q_values(np.asarray(z, dtype=np.float32)).astype(np.float64)
+        return net.outputs(np.asarray(z, dtype=np.float32)).astype(np.float64)
 
     masker = shap.maskers.Independent(bg, max_samples=len(bg))
     theirs = shap.explainers.Permutation(f, masker, seed=0)(x, max_evals=6000)
@@ -128,7 +128,7 @@ def test_agrees_with_shap_permutation_explainer() -> None:
 
 
 def brute_force_groups(
-    net: QNetwork, x: np.ndarray, bg: np.ndarray, groups: list[list[int]]
+    net: MLP, x: np.ndarray, bg: np.ndarray, groups: list[list[int]]
 ) -> np.ndarray:
     """Shapley values of a game whose players are the groups, from the definition."""
     g = len(groups)
@@ -212,9 +212,9 @@ import hashlib, sys
 import numpy as np, torch
 from analyzer.sampling import PermutationSampler
 from analyzer.shapley import MLPShapley
-from recorder.qnet import QNetwork
+from recorder.qnet import MLP
 torch.manual_seed(0)
-net = QNetwork((8, 96, 96, 3))
+net = MLP((8, 96, 96, 3))
 rng = np.random.default_rng(0)
 bg, x = rng.normal(size=(40, 8)), rng.normal(size=(12, 8))
 h = hashlib.sha256()
@@ -262,7 +262,7 @@ def test_dense_group_values_equal_a_brute_force(case: tuple) -> None:
     sampler = PermutationSampler(net.linears(), bg)
     values, inter = sampler.explain_groups(x[:8], groups, interactions=True)
     np.testing.assert_allclose(values, brute_force_groups(net, x[:8], bg, groups), atol=1e-5)
-    f = net.q_values(x[:8].astype(np.float32)).astype(np.float64)
+    f = net.outputs(x[:8].astype(np.float32)).astype(np.float64)
     assert np.abs(sampler.base[None] + values.sum(axis=2) - f).max() < 1e-12
     np.testing.assert_allclose(inter.sum(axis=3), values, atol=1e-12)
     alone = np.concatenate([sampler.explain_groups(x[i : i + 1], groups)[0] for i in range(3)])

@@ -46,7 +46,7 @@ def f64(qnet):
 
 def f32(qnet):
     def f(z: np.ndarray) -> np.ndarray:
-        return qnet.q_values(np.asarray(z, dtype=np.float32)).astype(np.float64)
+        return qnet.outputs(np.asarray(z, dtype=np.float32)).astype(np.float64)
 
     return f
 
@@ -121,7 +121,7 @@ def test_weighted_background(qnet, general) -> None:
 def test_efficiency_on_every_row(qnet, general) -> None:
     x, bg = general
     exp = MLPShapley(qnet.linears(), bg).explain(x)
-    q = qnet.q_values(x.astype(np.float32)).astype(np.float64)
+    q = qnet.outputs(x.astype(np.float32)).astype(np.float64)
     np.testing.assert_allclose(exp.base[None] + exp.values.sum(2), q, atol=1e-5)
     assert exp.residual() < 1e-10  # f(x) itself is the full coalition
 
@@ -183,7 +183,7 @@ def test_batch_invariant(qnet, general, chunk: int) -> None:
 def test_full_coalition_is_the_q_network(qnet, general) -> None:
     x, bg = general
     exp = MLPShapley(qnet.linears(), bg).explain(x)
-    assert np.array_equal(exp.output, qnet.q_values(x.astype(np.float32)).astype(np.float64))
+    assert np.array_equal(exp.output, qnet.outputs(x.astype(np.float32)).astype(np.float64))
 
 
 def test_same_inputs_same_bits(qnet, general) -> None:
@@ -277,3 +277,49 @@ def test_warm_up_plans_the_general_case(qnet, general) -> None:
     ex = MLPShapley(qnet.linears(), bg)
     ex.warm_up()
     assert tuple(range(5)) in ex._plans
+
+
+@pytest.mark.parametrize(
+    "activation",
+    ["relu", "tanh", "elu", "leaky_relu", "sigmoid", "silu", "softplus", "gelu", "selu", "relu6"],
+)
+def test_every_activation_matches_brute_force(activation: str) -> None:
+    """Exact for any activation SB3 may use: against the definition in float64 (an
+    independent numpy network), efficiency to 1e-9, batch-invariant."""
+    from recorder.qnet import MLP
+    from tests.analyzer.oracles import exact_values, mlp64
+
+    torch.manual_seed(1)
+    net = MLP((5, 64, 64, 4), activation)
+    rng = np.random.default_rng(4)
+    scale = np.array([3.0, 1.0, 0.5, 2.0, 1.0])
+    x, bg = rng.normal(0, scale, (6, 5)), rng.normal(0, scale, (25, 5))
+    ours = MLPShapley(net.linears(), bg, activation=activation).explain(x)
+    bg32 = bg.astype(np.float32).astype(np.float64)
+    want = exact_values(mlp64(net.linears(), activation), x, bg32)
+    np.testing.assert_allclose(ours.values, want, atol=2e-5, rtol=1e-4)
+    fx = net.outputs(x.astype(np.float32)).astype(np.float64)
+    assert np.abs(ours.base + ours.values.sum(-1) - fx).max() < 1e-9
+    alone = MLPShapley(net.linears(), bg, activation=activation).explain(x[2:3])
+    assert np.array_equal(alone.values[0], ours.values[2])
+
+
+def test_relu_and_tanh_of_one_shape_are_both_exact() -> None:
+    """The same weights under ReLU and Tanh: two different functions, both exact."""
+    from recorder.qnet import MLP
+    from tests.analyzer.oracles import exact_values, mlp64
+
+    torch.manual_seed(2)
+    relu = MLP((5, 64, 64, 3), "relu")
+    tanh = MLP((5, 64, 64, 3), "tanh")
+    tanh.load_state_dict(relu.state_dict())
+    rng = np.random.default_rng(5)
+    x, bg = rng.uniform(LO, HI, (4, 5)) / 10, rng.uniform(LO, HI, (30, 5)) / 10
+    bg32 = bg.astype(np.float32).astype(np.float64)
+    got = {}
+    for net in (relu, tanh):
+        ex = MLPShapley(net.linears(), bg, activation=net.activation).explain(x)
+        want = exact_values(mlp64(net.linears(), net.activation), x, bg32)
+        np.testing.assert_allclose(ex.values, want, atol=2e-5, rtol=1e-4)
+        got[net.activation] = ex.values
+    assert np.abs(got["relu"] - got["tanh"]).max() > 1e-3  # the activation was applied

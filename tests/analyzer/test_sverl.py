@@ -12,7 +12,7 @@ from analyzer import sverl
 from analyzer.outcome_shapley import exact_values
 from analyzer.sampling import t_correction
 from analyzer.shapley import MLPShapley
-from recorder.qnet import QNetwork
+from recorder.qnet import MLP
 from tests.analyzer.test_replay import BrakeOrGo
 
 GAP, SPEED, LANE = 0, 1, 2
@@ -36,11 +36,11 @@ class LaneBrakeOrGo(BrakeOrGo):
         return np.array([self.gap, self.speed, 0.0], dtype=np.float32)
 
 
-def hand_net() -> QNetwork:
+def hand_net() -> MLP:
     """Q(brake) - Q(go) = speed - gap / 2 + 5 lane + 1/4, Q(go) = 0: brake when the gap is
     short for the speed. Linear where it is queried (every input >= 0, the ReLU is the
     identity there), so v_a(C; s) = Q_a(s_C, mean background)."""
-    net = QNetwork((3, 3, 2))
+    net = MLP((3, 3, 2))
     first, last = net.linears()
     with torch.no_grad():
         first.weight.copy_(torch.eye(3))

@@ -17,7 +17,7 @@ def test_loads_shipped_model(paper_model: Path) -> None:
     m = load_qnet(paper_model)
     assert m.qnet.sizes == (5, 64, 64, 3)
     assert m.sha256 == sha256_file(paper_model) and len(m.sha256) == 64
-    q = m.qnet.q_values(np.zeros((4, 5), dtype=np.float32))
+    q = m.qnet.outputs(np.zeros((4, 5), dtype=np.float32))
     assert q.shape == (4, 3) and q.dtype == np.float32
 
 
@@ -72,10 +72,10 @@ def test_non_dqn_model(tmp_path: Path, paper_model: Path) -> None:
 def test_q_values_are_batch_invariant(paper_model: Path) -> None:
     qnet = load_qnet(paper_model).qnet
     x = np.random.default_rng(0).uniform(0, 30, (5000, 5)).astype(np.float32)
-    batch = qnet.q_values(x)
-    alone = np.stack([qnet.q_values(row) for row in x[:50]])
+    batch = qnet.outputs(x)
+    alone = np.stack([qnet.outputs(row) for row in x[:50]])
     assert np.array_equal(batch[:50], alone)
-    assert np.array_equal(qnet.q_values(x[:4097])[4000:], batch[4000:4097])  # across chunks
+    assert np.array_equal(qnet.outputs(x[:4097])[4000:], batch[4000:4097])  # across chunks
     with torch.no_grad():
         gemm = qnet.q_net(torch.as_tensor(x)).numpy()
     np.testing.assert_allclose(batch, gemm, atol=1e-6, rtol=0)

@@ -20,7 +20,7 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from infra.seeding import episode_seeds
 from recorder.envs.car_following import ACTIONS, ENV_ID, FEATURES
-from recorder.policies import DQNPolicy
+from recorder.policies import ModelPolicy
 from recorder.qnet import load_qnet, sha256_file
 from recorder.reader import DriveFileError, decode, read_raw, read_session
 from recorder.record import RecordConfig, record
@@ -53,7 +53,7 @@ def test_round_trip_every_field(recorded: list[Path], paper_model: Path) -> None
     (path,) = recorded
     msgs = decoded(path, STEP_TOPIC)
     env = gym.make(ENV_ID, config=load_qnet(paper_model).meta["env_config"])
-    policy = DQNPolicy(paper_model)
+    policy = ModelPolicy(paper_model)
     expected = []
     for seed in episode_seeds(5, 3):
         expected.extend(rollout(env, policy, seed))
@@ -91,7 +91,7 @@ def test_events_scene_metadata_attachment(recorded: list[Path], paper_model: Pat
     md = meta["shapdrive"]
     assert json.loads(md["features"]) == list(FEATURES)
     assert json.loads(md["actions"]) == list(ACTIONS)
-    assert md["env_id"] == ENV_ID and md["seed"] == "5" and md["schema_version"] == "2"
+    assert md["env_id"] == ENV_ID and md["seed"] == "5" and md["schema_version"] == "3"
     assert json.loads(md["env_config"])["reward"] == "paper"
     assert "torch" in json.loads(md["package_versions"])
     assert md["model_sha256"] == sha256_file(paper_model)

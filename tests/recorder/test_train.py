@@ -61,7 +61,7 @@ def test_safe_loader_matches_sb3(two_runs: tuple[Path, Path]) -> None:
     with torch.no_grad():
         want = sb3.q_net(torch.as_tensor(obs)).numpy()
     # different summation order than the GEMM: float32 rounding on sums of size ~100
-    np.testing.assert_allclose(ours.qnet.q_values(obs), want, atol=1e-5, rtol=1e-5)
+    np.testing.assert_allclose(ours.qnet.outputs(obs), want, atol=1e-5, rtol=1e-5)
     actions, _ = sb3.predict(obs, deterministic=True)
     np.testing.assert_array_equal(np.argmax(want, axis=1), actions)
 
@@ -75,7 +75,7 @@ def test_same_seed_same_weights_and_actions(two_runs: tuple[Path, Path]) -> None
         obs, _ = env.reset(seed=3)
         acts = []
         for _ in range(15):
-            act = int(np.argmax(model.q_values(obs)))
+            act = int(np.argmax(model.outputs(obs)))
             acts.append(act)
             obs, _, term, trunc, _ = env.step(act)
             if term or trunc:
@@ -101,3 +101,39 @@ def test_bad_train_config() -> None:
 def test_out_must_be_zip(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"\.zip"):
         train(TrainConfig(total_timesteps=10), tmp_path / "model.pt")
+
+
+@pytest.mark.parametrize("algo", ["qrdqn", "ppo", "a2c"])
+def test_other_algorithms_train_with_their_documented_settings(tmp_path: Path, algo: str) -> None:
+    """``--algo``: the settings recorder/train.py documents, in a zip shapdrive loads and
+    acts by as SB3 does."""
+    import sb3_contrib
+    import stable_baselines3 as sb3
+
+    from recorder.qnet import load_policy
+
+    cfg = TrainConfig(algo=algo, total_timesteps=160, seed=1, n_envs=1)
+    path = train(cfg, tmp_path / f"{algo}.zip").model
+    cls = {"qrdqn": sb3_contrib.QRDQN, "ppo": sb3.PPO, "a2c": sb3.A2C}[algo]
+    model = cls.load(path, device="cpu")  # our own file: SB3's loader is fine here
+    net, z = load_policy(path)
+    assert z.algo == algo and z.meta["shapdrive_train_config"]["algo"] == algo
+    if algo == "qrdqn":
+        assert model.gamma == 0.5 and model.learning_rate == 2e-4
+        assert model.target_update_interval == 50 and net.scores.sizes == (5, 64, 64, 3)
+        assert net.scores.activation == "relu"
+    else:
+        assert model.gamma == 0.8
+        assert model.learning_rate == (5e-4 if algo == "ppo" else 7e-4)
+        assert net.scores.sizes == (5, 256, 256, 3) and net.value is not None
+        assert net.value.sizes == (5, 256, 256, 1) and net.scores.activation == "tanh"
+        if algo == "ppo":
+            assert model.n_steps == 768 and model.batch_size == 64 and model.n_epochs == 10
+    obs = np.random.default_rng(0).uniform([0, 0, -1, 0, -1], [100, 30, 1, 30, 1], (256, 5))
+    want, _ = model.predict(obs.astype(np.float32), deterministic=True)
+    assert np.array_equal(net.greedy(obs.astype(np.float32)), want)
+
+
+def test_unknown_algo() -> None:
+    with pytest.raises(ValueError, match="unknown algo 'sac'"):
+        TrainConfig(algo="sac")

@@ -76,7 +76,7 @@ def test_what_if_against_the_analyzer_code(client: TestClient, analysis_dir: Pat
     assert r.status_code == 200
     e = r.json()
     x = np.array([[PAPER_STATE[f] for f in FEATURES]])
-    q = load_qnet(analysis_dir / "model.zip").qnet.q_values(x.astype(np.float32))[0]
+    q = load_qnet(analysis_dir / "model.zip").qnet.outputs(x.astype(np.float32))[0]
     assert [e["q_values"][a] for a in ACTIONS] == q.astype(np.float64).tolist()
     assert e["action"] == ACTIONS[int(np.argmax(q))]
     bg = pq.read_table(analysis_dir / "background.parquet").to_pandas()
@@ -165,7 +165,7 @@ def test_reference_baseline(client: TestClient, analysis_dir: Path) -> None:
     ref = {"d": 20.0, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 20.0, "front_vy": 0.0}
     e = client.post("/explain", json={"state": PAPER_STATE, "baseline": {"reference": ref}})
     e = e.json()
-    q_ref = load_qnet(analysis_dir / "model.zip").qnet.q_values(
+    q_ref = load_qnet(analysis_dir / "model.zip").qnet.outputs(
         np.array([[ref[f] for f in FEATURES]], dtype=np.float32)
     )[0]
     assert [e["base_values"][a] for a in ACTIONS] == q_ref.astype(np.float64).tolist()
@@ -468,3 +468,23 @@ def test_docs_behind_the_api_key_as_before(analysis: Analysis, analysis_dir: Pat
             assert c.get(path, headers={"X-API-Key": "s3cret"}).status_code == 200, path
         for name in ("swagger-ui-bundle.js", "swagger-ui.css", "redoc.standalone.js"):
             assert c.get(f"/static/docs/{name}").status_code == 200, name
+
+
+def test_a_dqn_analysis_from_before_outputs_were_named_still_serves(
+    analysis_dir: Path, tmp_path: Path
+) -> None:
+    """A manifest without ``network`` and ``outputs`` (written before issue 24) is a
+    DQN's: it loads, and /explain answers with its Q-values as before."""
+    old = tmp_path / "old"
+    shutil.copytree(analysis_dir, old)
+    manifest = json.loads((old / "manifest.json").read_text())
+    assert manifest.pop("outputs")[0]["name"] == "q_Slower" and manifest.pop("network")
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    served = Analysis(old)
+    with TestClient(create_app(Settings(analysis=old, compute="inline"), served)) as c:
+        e = c.post("/explain", json={"drive": served.steps.column("drive")[0].as_py(), "step": 0})
+        assert e.status_code == 200, e.text
+        body = e.json()
+        assert body["score_kind"] == "q" and body["q_values"] == body["scores"]
+        assert body["logits"] is None and body["outputs"] == {}
+        assert c.get("/model").json()["policy"] == "DQN"
