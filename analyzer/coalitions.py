@@ -100,11 +100,11 @@ def kernel_py(  # type: ignore[no-untyped-def]
             r0 = offsets[s]
             n = offsets[s + 1] - r0
             yts = yt[n_h1 * r0 : n_h1 * (r0 + n)].reshape(n_h1, n)
-            if n_h2 == 0:  # one hidden layer: average its activations directly
+            if n_h2 == 0:  # one hidden layer: its pre-activations (bias in), activated below
                 h = h_buf[: n * n_h1].reshape(n, n_h1)
                 for r in range(n):
                     for q in range(n_h1):
-                        h[r, q] = _act(z[q] + yts[q, r], act)
+                        h[r, q] = z[q] + yts[q, r]
             else:
                 n_live = 0
                 for q in range(n_h1):
@@ -172,6 +172,6 @@ def hidden_layers(
     for w, b in zip(ws[1:], bs[1:], strict=True):
         extra_w.append(np.ascontiguousarray(w.numpy().T))
         extra_b.append(b.numpy().copy())
-    if not ws:  # one hidden layer: its ReLU outputs are averaged as they are
+    if not ws:  # one hidden layer: its pre-activations get a zero bias, then the activation
         return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_w, extra_b)
     return (np.ascontiguousarray(ws[0].numpy().T), bs[0].numpy().copy(), extra_w, extra_b)

@@ -144,12 +144,16 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
             "folder": str(a.folder),
             "analysis_id": a.manifest["analysis_id"],
             "model_sha256": a.manifest["model_sha256"],
+            "policy": a.store.manifest.policy_label,
+            "score_label": a.store.manifest.score_label,
         },
         "b": {
             "label": b.label(),
             "folder": str(b.folder),
             "analysis_id": b.manifest["analysis_id"],
             "model_sha256": b.manifest["model_sha256"],
+            "policy": b.store.manifest.policy_label,
+            "score_label": b.store.manifest.score_label,
         },
         "importance": imp,
         "selection": sel,
@@ -364,7 +368,7 @@ def importance_figure(result: dict[str, Any], path: Path) -> Path:
         ax.barh(y - 0.2, vb, 0.4, label=result["b"]["label"], color="C1")
         ax.set_yticks(y, feats)
         ax.invert_yaxis()
-        ax.set_title(f"Q({act}): mean |SHAP|", fontsize=10)
+        ax.set_title(f"{_score(result)}({act}): mean |SHAP|", fontsize=10)
     axes[0, 0].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     return _save(fig, path)
@@ -411,7 +415,7 @@ def markdown(r: dict[str, Any]) -> str:
         *[f"> **Warning**: {w}.\n" for w in r["warnings"]],
         _baseline_line(r),
         "",
-        "## Driving (the DQNs, closed loop, same seeds)",
+        f"## Driving (the {_policies(r)}, closed loop, same seeds)",
         "",
         "| | collision rate | mean return (own reward) | mean speed m/s | gap p5 / median m "
         "| THW p5 / median s |",
@@ -426,7 +430,7 @@ def markdown(r: dict[str, Any]) -> str:
         )
     lines += [
         "",
-        "## Feature importance (mean |SHAP| of each action's Q)",
+        f"## Feature importance (mean |SHAP| of each action's {_score(r)})",
         "",
         "![importance](importance.png)",
         "",
@@ -529,3 +533,15 @@ def write_report(a_dir: str | Path, b_dir: str | Path, out: str | Path) -> Path:
         figure(a_dir, b_dir, tmp / "decision_regions.png")
         (tmp / "compare.md").write_text(markdown(result))
     return out / "compare.md"
+
+
+def _score(r: dict[str, Any]) -> str:
+    """How the report names the explained scores: ``Q`` or ``logit`` when both analyses
+    explain the same kind, ``score`` when they differ (a DQN against a PPO)."""
+    a, b = (r[k].get("score_label", "Q") for k in ("a", "b"))
+    return a if a == b else "score"
+
+
+def _policies(r: dict[str, Any]) -> str:
+    a, b = (r[k].get("policy", "DQN") for k in ("a", "b"))
+    return f"{a}s" if a == b else f"{a} and the {b}"

@@ -87,7 +87,7 @@ from torch import nn
 
 from analyzer.shapley import coalitions, interaction_matrix, shapley_matrix
 from infra.threads import on_one_blas_thread, run_tasks
-from recorder.activations import NUMPY, TORCH
+from recorder.activations import NUMPY, TORCH, batch_invariant
 from recorder.qnet import affine
 
 MIN_ROUNDS = 16
@@ -106,9 +106,9 @@ with the Student-t correction. An analysis made by another estimator is not serv
 recorded steps and its what-ifs would disagree)."""
 
 ACTIVATIONS: dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], Callable[[np.ndarray], Any]]]
-ACTIVATIONS = {k: (TORCH[k], NUMPY[k]) for k in TORCH}
-"""The activations between layers the sampler computes, in torch (``f(x)``) and in place
-in numpy (the rounds): every one of :mod:`recorder.activations`."""
+ACTIVATIONS = {k: (batch_invariant(k), NUMPY[k]) for k in TORCH}
+"""The activations between layers the sampler computes, in torch (``f(x)``, batch-invariant)
+and in place in numpy (the rounds): every one of :mod:`recorder.activations`."""
 
 
 @lru_cache(maxsize=256)

@@ -71,7 +71,7 @@ from torch import nn
 
 from analyzer.coalitions import Plan, hidden_layers, kernel
 from infra.threads import on_one_blas_thread, run_tasks
-from recorder.activations import CODES, TORCH, ZERO_BELOW
+from recorder.activations import CODES, ZERO_BELOW, batch_invariant
 from recorder.qnet import affine
 
 MAX_FEATURES = 14
@@ -171,7 +171,7 @@ class MLPShapley:
         if activation not in CODES:
             raise ValueError(f"activation {activation!r} is not one of {list(CODES)}")
         self.activation = activation
-        self._act = TORCH[activation]
+        self._act = batch_invariant(activation)
         self._act_code = CODES[activation]
         self._skip_dead = activation in ZERO_BELOW
         bg = np.array(background, dtype=np.float64)  # a private, writable copy

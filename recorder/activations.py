@@ -183,6 +183,36 @@ def tanh32(t: float) -> float:
     return x * (p / q)
 
 
+EXACT_IN_TORCH = frozenset({"relu", "leaky_relu", "relu6"})
+"""Activations torch computes exactly (a max, one multiply, a clamp): the same bits in a
+vector lane or in the scalar tail of its loops."""
+
+
+@numba.njit(cache=True, nogil=True)
+def _apply(flat, code):  # type: ignore[no-untyped-def]
+    for i in range(flat.size):
+        flat[i] = scalar(flat[i], code)
+
+
+def batch_invariant(key: str) -> Callable[[torch.Tensor], torch.Tensor]:
+    """The activation ``key`` on a contiguous CPU tensor, every element the same bits
+    whatever the batch around it. torch computes a tensor's elements in SIMD lanes and its
+    last few in a scalar loop, with different approximations of exp and tanh, so one
+    state's ELU differed by 7e-9 between a batch of 6 and a batch of 1 (measured). Here
+    each element is one libm call (:func:`scalar`, in place, rounded once to the tensor's
+    dtype); the exact ones keep torch's kernels."""
+    if key in EXACT_IN_TORCH:
+        return TORCH[key]
+    code = CODES[key]
+
+    def act(h: torch.Tensor) -> torch.Tensor:
+        h = h.contiguous()
+        _apply(h.numpy().reshape(-1), code)
+        return h
+
+    return act
+
+
 def key_of(activation_fn: str) -> str | None:
     """Our key for SB3's recorded ``activation_fn`` (``"<class 'torch.nn...ReLU'>"`` or a
     bare class name), None if it is not one shapdrive computes. The class name is matched

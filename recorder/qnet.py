@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from recorder.activations import TORCH, TORCH_CLASSES
+from recorder.activations import TORCH, TORCH_CLASSES, batch_invariant
 from recorder.sb3_zip import ModelFileError, Sb3Zip, read_zip, sha256_file
 
 __all__ = ["MLP", "LoadedModel", "ModelFileError", "PolicyNet", "load_policy", "load_qnet"]
@@ -77,7 +77,7 @@ class MLP(nn.Module):
         """
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
         flat = x.reshape(-1, x.shape[-1])
-        layers, act = self.linears(), TORCH[self.activation]
+        layers, act = self.linears(), batch_invariant(self.activation)
         out = []
         for start in range(0, max(len(flat), 1), 4096):  # bounds the (n, out, in) temporary
             h = flat[start : start + 4096]

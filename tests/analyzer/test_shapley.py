@@ -279,18 +279,20 @@ def test_warm_up_plans_the_general_case(qnet, general) -> None:
     assert tuple(range(5)) in ex._plans
 
 
+@pytest.mark.parametrize("hidden", [(64, 64), (16,), (16, 8, 8)])
 @pytest.mark.parametrize(
     "activation",
     ["relu", "tanh", "elu", "leaky_relu", "sigmoid", "silu", "softplus", "gelu", "selu", "relu6"],
 )
-def test_every_activation_matches_brute_force(activation: str) -> None:
-    """Exact for any activation SB3 may use: against the definition in float64 (an
-    independent numpy network), efficiency to 1e-9, batch-invariant."""
+def test_every_activation_matches_brute_force(activation: str, hidden: tuple[int, ...]) -> None:
+    """Exact for any activation SB3 may use, at any depth (one hidden layer, two, three):
+    against the definition in float64 (an independent numpy network), efficiency to 1e-9,
+    batch-invariant."""
     from recorder.qnet import MLP
     from tests.analyzer.oracles import exact_values, mlp64
 
     torch.manual_seed(1)
-    net = MLP((5, 64, 64, 4), activation)
+    net = MLP((5, *hidden, 4), activation)
     rng = np.random.default_rng(4)
     scale = np.array([3.0, 1.0, 0.5, 2.0, 1.0])
     x, bg = rng.normal(0, scale, (6, 5)), rng.normal(0, scale, (25, 5))

@@ -58,14 +58,15 @@ def test_pickle_payload_is_never_executed(tmp_path: Path, paper_model: Path) -> 
     assert not (tmp_path / "pwned").exists()
 
 
-def test_non_dqn_model(tmp_path: Path, paper_model: Path) -> None:
-    p = tmp_path / "ppo.zip"
+def test_unknown_policy_class(tmp_path: Path, paper_model: Path) -> None:
+    """A DQN policy class under another module is no policy shapdrive knows."""
+    p = tmp_path / "odd.zip"
     with zipfile.ZipFile(paper_model) as src, zipfile.ZipFile(p, "w") as dst:
         data = json.loads(src.read("data"))
         data["policy_class"]["__module__"] = "stable_baselines3.common.policies"
         dst.writestr("data", json.dumps(data))
         dst.writestr("policy.pth", src.read("policy.pth"))
-    with pytest.raises(ModelFileError, match="not an SB3 DQN"):
+    with pytest.raises(ModelFileError, match="does not know.*DQNPolicy.*Supported: stable-b"):
         load_qnet(p)
 
 

@@ -41,7 +41,7 @@ def _algo_class(algo: str):  # type: ignore[no-untyped-def]
 
 
 def train(algo: str, activation: str, path: Path, steps: int = 160, **kwargs) -> Path:  # type: ignore[no-untyped-def]
-    import recorder.envs  # noqa: F401  (registers highway-env's envs)
+    import highway_env  # noqa: F401  (registers its envs)
 
     env = gym.make(ENV)
     policy_kwargs = {
@@ -81,7 +81,7 @@ def models(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[str, str], Pa
 @pytest.fixture(scope="module")
 def states() -> np.ndarray:
     """Observations of a few drives, flattened, and random states around them."""
-    import recorder.envs  # noqa: F401
+    import highway_env  # noqa: F401
 
     env = gym.make(ENV)
     rows = []
@@ -215,9 +215,9 @@ def test_unsupported_policies_are_refused(tmp_path: Path) -> None:
     from sb3_contrib import RecurrentPPO
 
     cases = [
-        (sb3.PPO("MlpPolicy", "Pendulum-v1", n_steps=16), "Box action space"),
+        (sb3.PPO("MlpPolicy", "Pendulum-v1", n_steps=16, batch_size=16), "Box action space"),
         (sb3.DQN("CnnPolicy", _Image(), buffer_size=10), "CNN policy"),
-        (sb3.PPO("MultiInputPolicy", _Dict(), n_steps=16), "multi-input"),
+        (sb3.PPO("MultiInputPolicy", _Dict(), n_steps=16, batch_size=16), "multi-input"),
         (RecurrentPPO("MlpLstmPolicy", "CartPole-v1", n_steps=16), "recurrent policy"),
         (sb3.SAC("MlpPolicy", "Pendulum-v1", buffer_size=10), "does not know"),
     ]
