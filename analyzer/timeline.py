@@ -34,8 +34,9 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from analyzer.artefacts import AnalysisFolder, Manifest, shap_column
+from analyzer.artefacts import AnalysisFolder, Manifest
 from analyzer.colors import ROLE_COLORS, action_colors, palette
+from analyzer.columns import shap_column
 from analyzer.outcome_timeline import of_drive, send_outcomes
 from infra.files import atomic_path
 from infra.ids import validate_id

@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from analyzer import artefacts as art
+from analyzer import columns
 
 
 @dataclass(frozen=True)
@@ -117,11 +118,11 @@ def _value(value: float, unit: str) -> str:
 def _reasons(folder: art.AnalysisFolder, state: dict[str, Any], action: str, top: int) -> list[str]:
     """The largest |SHAP| of Q(action) at the state, with the features' values and units."""
     m = folder.manifest
-    phi = {f: float(state[art.shap_column(action, f)]) for f in m.features}
+    phi = {f: float(state[columns.shap_column(action, f)]) for f in m.features}
     ranked = [f for f in top_by_abs(phi) if phi[f] != 0.0][:top]
     label, cols = m.score_label, dict(zip(m.actions, m.score_columns, strict=True))
     q = float(state[cols[action]])
-    base = float(state[art.base_column(action)])
+    base = float(state[columns.base_column(action)])
     qs = ", ".join(f"{a} {float(state[cols[a]]):.3f}" for a in m.actions)
     kind = "Q-values" if label == "Q" else "logits"
     lines = [
@@ -130,7 +131,7 @@ def _reasons(folder: art.AnalysisFolder, state: dict[str, Any], action: str, top
         "largest first:"
     ]
     for f in ranked:
-        se_col = art.shap_se_column(action, f)
+        se_col = columns.shap_se_column(action, f)
         se = f" (SE {float(state[se_col]):.3f})" if state.get(se_col) is not None else ""
         lines.append(f"  {f} = {_value(float(state[f]), m.units.get(f, ''))}: {phi[f]:+.3f}{se}")
     return lines
@@ -142,12 +143,12 @@ def _outcome_reasons(folder: art.AnalysisFolder, drive: str, step: int, top: int
     if not rows:
         return []
     r = rows[0]
-    prefix = art.crash_shap_column("")
+    prefix = columns.crash_shap_column("")
     names = [c[len(prefix) :] for c in r if c.startswith(prefix)]
     # a sampled game adds crash_shap_<p>_se beside crash_shap_<p>
     players = [p for p in names if not (p.endswith("_se") and p[:-3] in names)]
-    crash = {p: float(r[art.crash_shap_column(p)]) for p in players}
-    ret = {p: float(r[art.outcome_shap_column(p)]) for p in players}
+    crash = {p: float(r[columns.crash_shap_column(p)]) for p in players}
+    ret = {p: float(r[columns.outcome_shap_column(p)]) for p in players}
     ranked = [p for p in top_outcome_players(crash, ret) if crash[p] or ret[p]][:top]
     none, seen = r.get("action_seeing_none"), r.get("action_seeing_all")
     against = (

@@ -342,7 +342,7 @@ def ingest_figures(steps: int, workers: int) -> dict:
     from analyzer.ingest import load
     from recorder.envs.car_following import ACTIONS, FEATURES
     from recorder.qnet import load_qnet
-    from recorder.record import RecordConfig, describe_env, session_metadata
+    from recorder.record import RecordConfig, describe_env, policy_record, session_metadata
     from recorder.reward import REWARD_TERMS
     from recorder.scene import VehicleState, scene_update
     from recorder.schema import message_classes, q_field
@@ -351,7 +351,8 @@ def ingest_figures(steps: int, workers: int) -> dict:
     step_cls, _event_cls = message_classes(FEATURES, ACTIONS, REWARD_TERMS)
     model = load_qnet(MODEL)
     spec = describe_env(model.meta["env_id"], model.meta["env_config"])
-    meta = session_metadata(RecordConfig(model=MODEL, out=Path(".")), spec, model.sha256, "bench")
+    cfg = RecordConfig(model=MODEL, out=Path("."))
+    meta = session_metadata(cfg, spec, model.sha256, "bench", policy_record(model))
     rng = np.random.default_rng(1)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "big.mcap"

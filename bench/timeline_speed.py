@@ -16,8 +16,8 @@ import numpy as np
 import pyarrow as pa
 from common.figures import Figures, Row, num
 
-from analyzer.artefacts import q_column as q_field
-from analyzer.artefacts import shap_column
+from analyzer.columns import q_column as q_field
+from analyzer.columns import shap_column
 from recorder.envs.car_following import ACTIONS, FEATURES
 
 GOALS: dict[str, dict[str, str | float]] = {

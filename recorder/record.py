@@ -151,6 +151,17 @@ def session_metadata(
     }
 
 
+def policy_record(model: Any) -> dict[str, Any]:
+    """What the metadata says of a loaded model (:class:`recorder.qnet.LoadedModel`): its
+    ``algo``, each network's layer ``sizes`` and the ``activation``."""
+    net = model.policy
+    return {
+        "algo": net.algo if net is not None else "dqn",
+        "sizes": [list(h.sizes) for h in net.heads] if net is not None else [],
+        "activation": model.qnet.activation,
+    }
+
+
 def resolve_env(
     model_meta: Mapping[str, Any], env_id: str | None, overrides: Mapping[str, Any]
 ) -> tuple[str, dict[str, Any]]:
@@ -208,11 +219,7 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     if uri is None:
         _check_writable(out)
     sha8 = model.sha256[:8]
-    policy = {
-        "algo": model.policy.algo if model.policy is not None else "dqn",
-        "sizes": [list(h.sizes) for h in model.policy.heads] if model.policy else [],
-        "activation": model.qnet.activation,
-    }
+    policy = policy_record(model)
     seeds = episode_seeds(cfg.seed, cfg.drives)
     stem = cfg.name or f"{sha8}-s{cfg.seed}"
     tasks = []

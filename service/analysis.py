@@ -19,15 +19,8 @@ from typing import Any
 
 import numpy as np
 
-from analyzer.artefacts import (
-    MODEL,
-    REQUIRED,
-    AnalysisFileError,
-    AnalysisFolder,
-    group_shap_column,
-    remake_command,
-    shap_se_column,
-)
+from analyzer.artefacts import MODEL, REQUIRED, AnalysisFileError, AnalysisFolder, remake_command
+from analyzer.columns import group_shap_column, shap_se_column
 from analyzer.explainer import Explainer
 from analyzer.forest import rule_text, warm_up
 from analyzer.forest.counterfactuals import counterfactuals

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 
 from analyzer import artefacts as art
-from analyzer.artefacts import (
-    AnalysisFolder,
+from analyzer.artefacts import AnalysisFolder
+from analyzer.columns import (
     crash_shap_column,
     crash_shap_se_column,
     outcome_shap_column,

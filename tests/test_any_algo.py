@@ -113,7 +113,8 @@ def test_recorded_under_the_names_of_its_outputs(algo: str, recorded: Path, mode
 
 
 def test_values_add_up_and_equal_a_brute_force(algo: str, analysis: Path) -> None:
-    from analyzer.artefacts import AnalysisFolder, shap_column, value_shap_column
+    from analyzer.artefacts import AnalysisFolder
+    from analyzer.columns import shap_column, value_shap_column
     from recorder.qnet import load_policy
 
     folder = AnalysisFolder(analysis)

@@ -118,7 +118,8 @@ def test_mcap_carries_the_names_for_any_reader(recorded: Path) -> None:
 
 
 def test_analysis_under_its_own_names(analysis: Path, model: Path) -> None:
-    from analyzer.artefacts import AnalysisFolder, shap_column
+    from analyzer.artefacts import AnalysisFolder
+    from analyzer.columns import shap_column
 
     a = AnalysisFolder(analysis)
     m = a.manifest
@@ -224,7 +225,8 @@ def sampled(recorded: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 def test_sampled_and_group_values_served(sampled: Path) -> None:
     from fastapi.testclient import TestClient
 
-    from analyzer.artefacts import AnalysisFolder, group_shap_column, shap_se_column
+    from analyzer.artefacts import AnalysisFolder
+    from analyzer.columns import group_shap_column, shap_se_column
     from service.analysis import Analysis
     from service.main import create_app
     from service.settings import Settings

@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # (default, choices, nargs, required, metavar, kind) of every argument, keyed by its first
 # option string (a positional by its name), as the hand-written parsers had them, except:
-# train --gamma's default is 0.5 (it was None, standing for TrainConfig's 0.5), demo --out's
+# train --gamma's default is None (the algorithm's: Table I's 0.5 for DQN), demo --out's
 # is Path("out/demo") (it was the string), and demo --cors-origin has a metavar (it was
 # hidden, like demo --api-key and --log-level, which now show their help).
 EXPECTED: dict[str, dict[str, tuple]] = {
@@ -120,8 +120,9 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--env": ("car-following-v0", None, None, False, "ENV_ID", "store"),
         "--env-config": (None, None, None, False, "JSON|@FILE", "store"),
         "--timesteps": (50000, None, None, False, None, "store"),
-        "--gamma": (0.5, None, None, False, None, "store"),
+        "--gamma": (None, None, None, False, None, "store"),
         "--seed": (0, None, None, False, None, "store"),
+        "--algo": ("dqn", ("dqn", "qrdqn", "ppo", "a2c"), None, False, None, "store"),
         "--envs": (2, None, None, False, None, "store"),
         "--out": (None, None, None, True, None, "store"),
     },

@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 
 from analyzer import artefacts as art
+from analyzer import columns
 from analyzer.ingest import Dataset
 from analyzer.outcome_shapley import local_values, sampled_values
 from analyzer.pipeline.ingest import Ingested
@@ -343,12 +344,12 @@ def _write_outcome_shap(
     else:
         phi_r, se_r, phi_c, se_c = _sampled(data, bg, x, rtg, crash, run.cfg.seed)
         for j, p in enumerate(players):
-            cols[art.outcome_shap_column(p) + "_se"] = se_r[:, j]
-            cols[art.crash_shap_column(p) + "_se"] = se_c[:, j]
+            cols[columns.outcome_shap_column(p) + "_se"] = se_r[:, j]
+            cols[columns.crash_shap_column(p) + "_se"] = se_c[:, j]
         info["method"] = f"sampled: {OUTCOME_ROUNDS} antithetic permutations a step"
     for j, p in enumerate(players):
-        cols[art.outcome_shap_column(p)] = phi_r[:, j]
-        cols[art.crash_shap_column(p)] = phi_c[:, j]
+        cols[columns.outcome_shap_column(p)] = phi_r[:, j]
+        cols[columns.crash_shap_column(p)] = phi_c[:, j]
     art.write_parquet(pa.table(cols), run.folder / art.OUTCOME_SHAP)
     if len(x) and not sampled:
         total = np.take_along_axis(rtg, seen[:, -1:], 1) - np.take_along_axis(rtg, seen[:, :1], 1)

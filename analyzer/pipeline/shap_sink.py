@@ -14,6 +14,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
+from analyzer import columns
 from analyzer.explainer import Explained, Explainer
 
 if TYPE_CHECKING:
@@ -129,15 +130,15 @@ class ShapSink:
         cols: dict[str, Any] = {}
         for k, a in enumerate(actions):
             for j, f in enumerate(features):
-                cols[art.shap_column(a, f)] = e.values[:, k, j]
+                cols[columns.shap_column(a, f)] = e.values[:, k, j]
         if e.se is not None:
             for k, a in enumerate(actions):
                 for j, f in enumerate(features):
-                    cols[art.shap_se_column(a, f)] = e.se[:, k, j]
+                    cols[columns.shap_se_column(a, f)] = e.se[:, k, j]
         if e.group_values is not None:
             for k, a in enumerate(actions):
                 for j, g in enumerate(self.groups):
-                    cols[art.group_shap_column(a, g)] = e.group_values[:, k, j]
+                    cols[columns.group_shap_column(a, g)] = e.group_values[:, k, j]
         pq.write_table(pa.table(cols), self.parts / art.part_name(self.index), compression="none")
 
     def _interactions(self, start: int, end: int, e: Explained) -> pa.Table:
@@ -158,7 +159,7 @@ class ShapSink:
         flat = inter.reshape(n * a, len(names), len(names))
         for i, pi in enumerate(names):
             for j, pj in enumerate(names):
-                cols[art.interaction_column(pi, pj)] = pa.array(flat[:, i, j])
+                cols[columns.interaction_column(pi, pj)] = pa.array(flat[:, i, j])
         return pa.table(cols)
 
     def _column_means(self) -> None:
@@ -169,10 +170,10 @@ class ShapSink:
         features, actions = self.data.features, self.data.actions
         for k, a in enumerate(actions):
             for j, f in enumerate(features):
-                col = pq.read_table(self.parts, columns=[art.shap_column(a, f)]).column(0)
+                col = pq.read_table(self.parts, columns=[columns.shap_column(a, f)]).column(0)
                 self.abs_sum[k, j] = np.abs(col.to_numpy()).sum()
                 if self.explainer.sampler is not None:
-                    se = pq.read_table(self.parts, columns=[art.shap_se_column(a, f)])
+                    se = pq.read_table(self.parts, columns=[columns.shap_se_column(a, f)])
                     self.se_sum += float(se.column(0).to_numpy().sum())
 
     def finish(self) -> SinkTotals:

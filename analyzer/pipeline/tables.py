@@ -12,6 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
+from analyzer import columns
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
@@ -92,7 +93,7 @@ def _steps_table(
     for name in shap_part.column_names:
         cols[name] = shap_part.column(name)
     for k, act in enumerate(actions):
-        cols[art.base_column(act)] = pa.array(np.full(b - a, base[k]))
+        cols[columns.base_column(act)] = pa.array(np.full(b - a, base[k]))
     pred = forest.pred[a:b]
     cols["surrogate_action"] = pa.array(names[pred])
     cols["surrogate_agrees"] = pa.array(pred == chosen)

@@ -22,6 +22,7 @@ import numpy as np
 import pyarrow as pa
 
 from analyzer import artefacts as art
+from analyzer import columns
 from analyzer.explainer import Explainer
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import BATCH_STEPS, Shap
@@ -68,13 +69,13 @@ def run(run: Run, data: Ingested, values: Shap) -> ValueShap | None:
             "value_base": pa.array(np.full(b - a, float(e.base[0]))),
         }
         for j, f in enumerate(features):
-            cols[art.value_shap_column(f)] = pa.array(phi[:, j])
+            cols[columns.value_shap_column(f)] = pa.array(phi[:, j])
         if e.se is not None:
             for j, f in enumerate(features):
-                cols[art.value_shap_se_column(f)] = pa.array(e.se[:, 0, j])
+                cols[columns.value_shap_se_column(f)] = pa.array(e.se[:, 0, j])
         if e.group_values is not None:
             for g, name in enumerate(groups):
-                cols[art.value_group_shap_column(name)] = pa.array(e.group_values[:, 0, g])
+                cols[columns.value_group_shap_column(name)] = pa.array(e.group_values[:, 0, g])
         sink.write(pa.table(cols))
         run.report("value shap", b, n)
     sink.close()

@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from analyzer.artefacts import base_column, interaction_column, shap_column
+from analyzer.columns import base_column, interaction_column, shap_column
 from analyzer.pipeline import AnalyzeConfig, analyze
 from tests.conftest import SMALL_VIPER
 

@@ -147,12 +147,12 @@ def test_tampered_model_attachment(tmp_path: Path, paper_model: Path, safe_gap_m
 
 def _meta_of(model: Path) -> dict[str, str]:
     from recorder.qnet import load_qnet
-    from recorder.record import RecordConfig, describe_env, session_metadata
+    from recorder.record import RecordConfig, describe_env, policy_record, session_metadata
 
     m = load_qnet(model)
     cfg = RecordConfig(model=model, out=Path("unused"))
     spec = describe_env(m.meta["env_id"], m.meta["env_config"])
-    return session_metadata(cfg, spec, m.sha256, "test")
+    return session_metadata(cfg, spec, m.sha256, "test", policy_record(m))
 
 
 def test_arrow_table_types(sample: Path) -> None:

@@ -13,6 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from analyzer import artefacts as art
+from analyzer import columns
 from analyzer.pipeline import AnalyzeConfig, ingest, outcomes, shap
 from analyzer.pipeline.stage import Run
 from tests.conftest import DATA
@@ -56,18 +57,18 @@ def test_local_outcome_values_add_up(analysis_dir: Path) -> None:
     features = m["features"]
     for _, row in shapv.iterrows():
         branch = out[(out.drive == row.drive) & (out.step == row.step)].set_index("action")
-        total = sum(row[art.outcome_shap_column(f)] for f in features)
+        total = sum(row[columns.outcome_shap_column(f)] for f in features)
         want = branch.loc[row.action_seeing_all].return_to_go
         want -= branch.loc[row.action_seeing_none].return_to_go
         assert total == pytest.approx(want, abs=1e-9)
-        crash = sum(row[art.crash_shap_column(f)] for f in features)
+        crash = sum(row[columns.crash_shap_column(f)] for f in features)
         assert crash == pytest.approx(
             float(branch.loc[row.action_seeing_all].crashed)
             - float(branch.loc[row.action_seeing_none].crashed),
             abs=1e-9,
         )
         for dummy in ("ego_vy", "front_vy"):  # 0 in every state on one lane
-            assert row[art.outcome_shap_column(dummy)] == 0.0
+            assert row[columns.outcome_shap_column(dummy)] == 0.0
     assert m["outcomes"]["outcome_shap"]["max_efficiency_residual"] < 1e-9
 
 

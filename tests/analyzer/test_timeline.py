@@ -16,7 +16,8 @@ import pytest
 import rerun as rr
 
 from analyzer import timeline as tl
-from analyzer.artefacts import AnalysisFolder, UnknownDrive, shap_column
+from analyzer.artefacts import AnalysisFolder, UnknownDrive
+from analyzer.columns import shap_column
 from analyzer.pipeline import AnalyzeConfig
 from recorder.envs.car_following import ACTIONS, FEATURES
 

@@ -66,7 +66,7 @@ def test_unknown_policy_class(tmp_path: Path, paper_model: Path) -> None:
         data["policy_class"]["__module__"] = "stable_baselines3.common.policies"
         dst.writestr("data", json.dumps(data))
         dst.writestr("policy.pth", src.read("policy.pth"))
-    with pytest.raises(ModelFileError, match="does not know.*DQNPolicy.*Supported: stable-b"):
+    with pytest.raises(ModelFileError, match=r"does not know.*DQNPolicy.*Supported: stable-b"):
         load_qnet(p)
 
 

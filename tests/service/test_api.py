@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
-from analyzer.artefacts import base_column, shap_column
+from analyzer.columns import base_column, shap_column
 from analyzer.forest import FlatForest, load_skops
 from analyzer.shapley import MLPShapley
 from recorder.envs.car_following import ACTIONS, FEATURES

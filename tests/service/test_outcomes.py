@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
-from analyzer.artefacts import crash_shap_column, outcome_shap_column
+from analyzer.columns import crash_shap_column, outcome_shap_column
 from recorder.envs.car_following import ACTIONS, FEATURES
 from service.analysis import Analysis
 from service.main import create_app
