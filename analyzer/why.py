@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from analyzer import artefacts as art
+from analyzer import columns
 
 
 @dataclass(frozen=True)
@@ -98,7 +99,7 @@ def _decision(
     lines = [
         f"The critical decision was at step {t_star}, {before} step{'s' if before != 1 else ''} "
         "before the crash: the last step at which another action would have avoided it.",
-        f"There the DQN chose {chosen}: {_branch(branches[chosen])}.",
+        f"There the {folder.manifest.policy_label} chose {chosen}: {_branch(branches[chosen])}.",
         "These would have avoided the crash:",
     ]
     avoid = list(crash["avoiding_actions"])
@@ -117,17 +118,20 @@ def _value(value: float, unit: str) -> str:
 def _reasons(folder: art.AnalysisFolder, state: dict[str, Any], action: str, top: int) -> list[str]:
     """The largest |SHAP| of Q(action) at the state, with the features' values and units."""
     m = folder.manifest
-    phi = {f: float(state[art.shap_column(action, f)]) for f in m.features}
+    phi = {f: float(state[columns.shap_column(action, f)]) for f in m.features}
     ranked = [f for f in top_by_abs(phi) if phi[f] != 0.0][:top]
-    q = float(state[art.q_column(action)])
-    base = float(state[art.base_column(action)])
-    qs = ", ".join(f"{a} {float(state[art.q_column(a)]):.3f}" for a in m.actions)
+    label, cols = m.score_label, dict(zip(m.actions, m.score_columns, strict=True))
+    q = float(state[cols[action]])
+    base = float(state[columns.base_column(action)])
+    qs = ", ".join(f"{a} {float(state[cols[a]]):.3f}" for a in m.actions)
+    kind = "Q-values" if label == "Q" else "logits"
     lines = [
-        f"Why the DQN chose {action} at step {state['step']} (its Q-values: {qs}): the SHAP "
-        f"values of Q({action}) = {q:.3f}, from {base:.3f} on the background, largest first:"
+        f"Why the {m.policy_label} chose {action} at step {state['step']} (its {kind}: {qs}): "
+        f"the SHAP values of {label}({action}) = {q:.3f}, from {base:.3f} on the background, "
+        "largest first:"
     ]
     for f in ranked:
-        se_col = art.shap_se_column(action, f)
+        se_col = columns.shap_se_column(action, f)
         se = f" (SE {float(state[se_col]):.3f})" if state.get(se_col) is not None else ""
         lines.append(f"  {f} = {_value(float(state[f]), m.units.get(f, ''))}: {phi[f]:+.3f}{se}")
     return lines
@@ -139,12 +143,12 @@ def _outcome_reasons(folder: art.AnalysisFolder, drive: str, step: int, top: int
     if not rows:
         return []
     r = rows[0]
-    prefix = art.crash_shap_column("")
+    prefix = columns.crash_shap_column("")
     names = [c[len(prefix) :] for c in r if c.startswith(prefix)]
     # a sampled game adds crash_shap_<p>_se beside crash_shap_<p>
     players = [p for p in names if not (p.endswith("_se") and p[:-3] in names)]
-    crash = {p: float(r[art.crash_shap_column(p)]) for p in players}
-    ret = {p: float(r[art.outcome_shap_column(p)]) for p in players}
+    crash = {p: float(r[columns.crash_shap_column(p)]) for p in players}
+    ret = {p: float(r[columns.outcome_shap_column(p)]) for p in players}
     ranked = [p for p in top_outcome_players(crash, ret) if crash[p] or ret[p]][:top]
     none, seen = r.get("action_seeing_none"), r.get("action_seeing_all")
     against = (

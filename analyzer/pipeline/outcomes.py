@@ -24,6 +24,7 @@ import numpy as np
 import pyarrow as pa
 
 from analyzer import artefacts as art
+from analyzer import columns
 from analyzer.ingest import Dataset
 from analyzer.outcome_shapley import local_values, sampled_values
 from analyzer.pipeline.ingest import Ingested
@@ -60,7 +61,7 @@ def _greedy(model: str) -> Any:
     qnet = load_qnet(model).qnet
 
     def act(obs: np.ndarray) -> int:
-        return int(np.argmax(qnet.q_values(obs)))
+        return int(np.argmax(qnet.outputs(obs)))
 
     return act
 
@@ -329,7 +330,7 @@ def _write_outcome_shap(
     info: dict[str, Any] = {}
     sampled = kind == "features" and values.method != "exact"
     if not sampled:
-        ex = MLPShapley(data.qnet.linears(), bg.states, bg.weights)
+        ex = MLPShapley(data.qnet.linears(), bg.states, bg.weights, activation=data.qnet.activation)
         groups = None
         if kind == "groups":
             groups = [[data.features.index(f) for f in values.groups[g]] for g in players]
@@ -343,12 +344,12 @@ def _write_outcome_shap(
     else:
         phi_r, se_r, phi_c, se_c = _sampled(data, bg, x, rtg, crash, run.cfg.seed)
         for j, p in enumerate(players):
-            cols[art.outcome_shap_column(p) + "_se"] = se_r[:, j]
-            cols[art.crash_shap_column(p) + "_se"] = se_c[:, j]
+            cols[columns.outcome_shap_column(p) + "_se"] = se_r[:, j]
+            cols[columns.crash_shap_column(p) + "_se"] = se_c[:, j]
         info["method"] = f"sampled: {OUTCOME_ROUNDS} antithetic permutations a step"
     for j, p in enumerate(players):
-        cols[art.outcome_shap_column(p)] = phi_r[:, j]
-        cols[art.crash_shap_column(p)] = phi_c[:, j]
+        cols[columns.outcome_shap_column(p)] = phi_r[:, j]
+        cols[columns.crash_shap_column(p)] = phi_c[:, j]
     art.write_parquet(pa.table(cols), run.folder / art.OUTCOME_SHAP)
     if len(x) and not sampled:
         total = np.take_along_axis(rtg, seen[:, -1:], 1) - np.take_along_axis(rtg, seen[:, :1], 1)
@@ -384,7 +385,7 @@ class _CoalitionPolicy:
         if todo:
             m = len(self.x)
             mixed = np.where(np.asarray(todo)[:, None, :], self.x[None, None, :], self.bg[None])
-            q = self.qnet.q_values(mixed.reshape(-1, m).astype(np.float32)).astype(np.float64)
+            q = self.qnet.outputs(mixed.reshape(-1, m).astype(np.float32)).astype(np.float64)
             v = np.einsum("b,kba->ka", self.w, q.reshape(len(todo), len(self.bg), -1))
             for mk, a in zip(todo, np.argmax(v, axis=1).tolist(), strict=True):
                 self.seen[mk.tobytes()] = a

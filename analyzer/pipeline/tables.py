@@ -12,6 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
+from analyzer import columns
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
@@ -81,8 +82,8 @@ def _steps_table(
     }
     for f in features:
         cols[f] = s.column(f)
-    for act in actions:
-        cols[art.q_column(act)] = s.column(art.q_column(act))
+    for o in data.ds.outputs or art.Manifest({"actions": actions}).outputs:
+        cols[o["name"]] = s.column(o["name"])
     chosen = s.column("action").to_numpy()
     names = np.asarray(actions)
     cols["action"] = pa.array(names[chosen])
@@ -92,7 +93,7 @@ def _steps_table(
     for name in shap_part.column_names:
         cols[name] = shap_part.column(name)
     for k, act in enumerate(actions):
-        cols[art.base_column(act)] = pa.array(np.full(b - a, base[k]))
+        cols[columns.base_column(act)] = pa.array(np.full(b - a, base[k]))
     pred = forest.pred[a:b]
     cols["surrogate_action"] = pa.array(names[pred])
     cols["surrogate_agrees"] = pa.array(pred == chosen)
