@@ -49,10 +49,11 @@ sample: install
 
 # Every bench/*.py, through bench/report.py, which writes BENCHMARKS.md. wrk drives the
 # service load test; without it (apt failing) service_load.py uses its Python generator.
+# 30 min a script at most: scale.py's four analyses took 15 min on a slow day of this VM.
 bench: install
 	command -v wrk >/dev/null || apt-get install -y wrk || \
 		echo "bench: wrk not installed; service_load.py falls back to a Python load generator"
-	$(BIN)/python bench/report.py
+	$(BIN)/python bench/report.py --timeout 1800
 
 # Re-create the shipped models and their evaluation tables (about 4 min a car-following
 # model, 10 min the cut-in model).
