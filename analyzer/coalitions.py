@@ -13,8 +13,10 @@ import torch
 
 from recorder.activations import scalar, tanh32
 
-TANH = 1
-"""The code of tanh (:data:`recorder.activations.CODES`): its loops take :func:`tanh32`."""
+RELU, TANH = 0, 1
+"""The codes of ReLU and tanh (:data:`recorder.activations.CODES`): their loops are written
+out apart (ReLU's as before activations were general; tanh's with :func:`tanh32`), since a
+loop that switches on the code does not vectorise (measured: ReLU 1.8x slower)."""
 
 
 @numba.njit(inline="always", cache=True)
@@ -116,7 +118,11 @@ def kernel_py(  # type: ignore[no-untyped-def]
                 for k in range(n_live):
                     u = live[k]
                     zu = z[u]
-                    if act == TANH:  # a loop of its own, so that it vectorises
+                    if act == RELU:  # each activation a loop of its own, so that it vectorises
+                        for r in range(n):
+                            t = zu + yts[u, r]
+                            at[k, r] = t if t > 0 else 0
+                    elif act == TANH:
                         for r in range(n):
                             at[k, r] = tanh32(zu + yts[u, r])
                     else:
@@ -133,8 +139,13 @@ def kernel_py(  # type: ignore[no-untyped-def]
             for e in range(len(extra_wt)):
                 wt = extra_wt[e]
                 for r in range(n):
-                    for q in range(h.shape[1]):
-                        h[r, q] = _act(h[r, q] + bias[q], act)
+                    if act == RELU:
+                        for q in range(h.shape[1]):
+                            t = h[r, q] + bias[q]
+                            h[r, q] = t if t > 0 else 0
+                    else:
+                        for q in range(h.shape[1]):
+                            h[r, q] = _act(h[r, q] + bias[q], act)
                 g = g_buf[: n * wt.shape[1]].reshape(n, wt.shape[1])
                 np.dot(h, wt, g)
                 h_buf, g_buf = g_buf, h_buf
@@ -143,7 +154,11 @@ def kernel_py(  # type: ignore[no-untyped-def]
             acc[:] = 0.0
             for r in range(n):
                 wr = weights[r0 + r]
-                if act == TANH:
+                if act == RELU:
+                    for q in range(width_last):
+                        t = h[r, q] + bias[q]
+                        acc[q] += wr * max(t, 0)
+                elif act == TANH:
                     for q in range(width_last):
                         acc[q] += wr * tanh32(h[r, q] + bias[q])
                 else:
@@ -156,7 +171,9 @@ def kernel_py(  # type: ignore[no-untyped-def]
                 v[i, 1 + s, a] = t
 
 
-kernel = numba.njit(nogil=True, cache=True)(kernel_py)
+# error_model="numpy": no zero-divisor check in tanh32's division, so its loops vectorise
+# (measured: 6.3 ns an element with the check, a branch in every iteration)
+kernel = numba.njit(nogil=True, cache=True, error_model="numpy")(kernel_py)
 
 
 def hidden_layers(

@@ -173,9 +173,11 @@ _Q0, _Q1, _Q2, _Q3, _Q4 = _TANH_Q
 _NINE, _NINTH2 = np.float32(9.0), np.float32(1.0 / 81.0)
 
 
-@numba.njit(inline="always", cache=True)
+@numba.njit(inline="always", cache=True, error_model="numpy")
 def tanh32(t: float) -> float:
-    """tanh of a float32, branch-free and in float32, so that a loop of it vectorises."""
+    """tanh of a float32, branch-free and in float32, so that a loop of it vectorises (in
+    a function compiled with ``error_model="numpy"``: Python's, numba's default, checks each
+    division for a zero divisor, a branch that stops the vectorisation)."""
     x = min(max(t, -_NINE), _NINE)
     u = x * x * _NINTH2
     p = ((((_P5 * u + _P4) * u + _P3) * u + _P2) * u + _P1) * u + _P0
