@@ -68,11 +68,15 @@ models: install
 quickstart: install
 	$(BIN)/python bench/quickstart_model.py --out $(MODELS)/dqn_highway_fast.zip
 
-# A PPO on highway-fast-v0, highway-env's published recipe through `shapdrive train --algo
-# ppo` (2e4 steps, about 5 min here).
+# A PPO on highway-fast-v0, highway-env's published recipe (2e4 steps) through `shapdrive
+# train --algo ppo`; `make docs` trains it first where it is missing.
+PPO_QUICKSTART := $(MODELS)/ppo_highway_fast.zip
 quickstart-ppo: install
 	$(BIN)/shapdrive train --algo ppo --env highway-fast-v0 --timesteps 20000 --seed 0 \
-		--out $(MODELS)/ppo_highway_fast.zip
+		--out $(PPO_QUICKSTART)
+
+$(PPO_QUICKSTART): | $(STAMP)
+	$(MAKE) quickstart-ppo
 
 # The evaluation tables alone, on the shipped models (about 6 min).
 evaluation: install
@@ -83,12 +87,12 @@ evaluation: install
 		--policy $(MODELS)/dqn_cut_in.zip idm idle random \
 		--json $(MODELS)/evaluation_cut_in.json --markdown $(MODELS)/evaluation_cut_in.md
 	$(BIN)/shapdrive evaluate --env highway-fast-v0 --episodes 100 --seed 0 \
-		--policy $(MODELS)/dqn_highway_fast.zip $(MODELS)/ppo_highway_fast.zip idm \
+		--policy $(MODELS)/dqn_highway_fast.zip $(wildcard $(PPO_QUICKSTART)) idm \
 		--json $(MODELS)/evaluation_highway_fast.json --markdown $(MODELS)/evaluation_highway_fast.md
 
 # The shipped analyses of both models, their comparison, and the figures under docs/.
 DOCS := out/docs
-docs: install
+docs: install $(PPO_QUICKSTART)
 	$(BIN)/shapdrive record --model $(MODELS)/dqn_safe_gap.zip --drives 40 --seed 0 \
 		--out $(DOCS)/drives_safe_gap --name safe_gap --overwrite
 	$(BIN)/shapdrive analyze data/drives/sample.mcap --out $(DOCS)/paper --seed 0 --overwrite
@@ -100,6 +104,10 @@ docs: install
 	$(BIN)/shapdrive record --model $(MODELS)/dqn_highway_fast.zip --env highway-fast-v0 \
 		--drives 40 --seed 0 --workers 2 --out $(DOCS)/drives_quickstart --name quickstart --overwrite
 	$(BIN)/shapdrive analyze $(DOCS)/drives_quickstart --out $(DOCS)/quickstart --seed 0 --overwrite
+	$(BIN)/shapdrive record --model $(PPO_QUICKSTART) --drives 40 --seed 0 --workers 2 \
+		--out $(DOCS)/drives_ppo --name ppo --overwrite
+	$(BIN)/shapdrive analyze $(DOCS)/drives_ppo --out $(DOCS)/ppo --seed 0 --overwrite
+	$(BIN)/shapdrive compare $(DOCS)/quickstart $(DOCS)/ppo --out $(DOCS)/compare_ppo
 	$(BIN)/python -m analyzer.docs $(DOCS) docs
 	$(BIN)/python docs/screenshot.py $(DOCS)/paper docs/page.png
 

@@ -18,17 +18,20 @@ FIGURES = (
 
 
 def main(src: Path, dst: Path) -> None:
-    for name in ("paper", "safe_gap", "cut_in", "quickstart"):
+    for name in ("paper", "safe_gap", "cut_in", "quickstart", "ppo"):
         out = dst / "figures" / name
         out.mkdir(parents=True, exist_ok=True)
         for fig in FIGURES:
             f = src / name / "figures" / fig
             if f.is_file():
                 shutil.copyfile(f, out / fig)
-    compare = dst / "compare"
-    compare.mkdir(parents=True, exist_ok=True)
-    for f in (src / "compare").iterdir():
-        shutil.copyfile(f, compare / f.name)
+    for name in ("compare", "compare_ppo"):
+        if not (src / name).is_dir():
+            continue
+        out = dst / name
+        out.mkdir(parents=True, exist_ok=True)
+        for f in (src / name).iterdir():
+            shutil.copyfile(f, out / f.name)
     print(f"docs updated in {dst}")
 
 
