@@ -19,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from analyzer.columns import q_column, shap_column
+from analyzer.columns import shap_column
 from infra.ids import validate_id
 from recorder.scenario import FeatureSpec
-from recorder.schema import score_label
+from recorder.schema import policy_outputs, score_label
 
 ANALYSIS_VERSION = "2"
 """Version 2 (2026-12-15): names, units and ranges in the manifest (``feature_specs``,
@@ -288,9 +288,7 @@ class Manifest:
         before they were named is a DQN's ``q_<Action>``."""
         if "outputs" in self.raw:
             return list(self.raw["outputs"])
-        return [
-            {"name": q_column(a), "kind": "q", "action": a, "explained": True} for a in self.actions
-        ]
+        return policy_outputs("dqn", self.actions)
 
     @property
     def score_columns(self) -> list[str]:

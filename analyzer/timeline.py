@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from analyzer.artefacts import AnalysisFolder, Manifest
+from analyzer.artefacts import AnalysisFolder
 from analyzer.colors import ROLE_COLORS, action_colors, palette
-from analyzer.columns import shap_column
+from analyzer.columns import q_column, shap_column
 from analyzer.outcome_timeline import of_drive, send_outcomes
 from infra.files import atomic_path
 from infra.ids import validate_id
@@ -210,9 +210,7 @@ def write_timeline(
     import pyarrow.compute as pc
     import rerun as rr
 
-    score_columns = (
-        list(scores) if scores is not None else Manifest({"actions": actions}).score_columns
-    )
+    score_columns = list(scores) if scores is not None else [q_column(a) for a in actions]
 
     validate_id(drive, "drive")
     d = steps.filter(pc.equal(steps.column("drive"), drive))

@@ -50,7 +50,6 @@ class ModelPolicy:
         """Every recorded output of one state, float32, in the order of
         :func:`recorder.schema.policy_outputs`: the scores, then ``V(s)`` and the
         probabilities (PPO, A2C) or the quantiles' spread (QR-DQN)."""
-        assert self.model.policy is not None
         return self.model.policy.recorded(np.asarray(obs, dtype=np.float32).reshape(-1))
 
     def reset(self, env: Any, seed: int) -> None:

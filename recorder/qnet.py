@@ -16,7 +16,7 @@ Every supported policy is one or two MLPs over the flattened observation:
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -155,9 +155,9 @@ class LoadedModel:
     sha256: str
     path: Path
     meta: dict
+    policy: PolicyNet
     gamma: float | None = None
     """The discount factor it was trained with (SB3's ``data`` JSON), if recorded."""
-    policy: PolicyNet | None = field(default=None, compare=False)
 
 
 def check_sizes(

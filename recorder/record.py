@@ -156,8 +156,8 @@ def policy_record(model: Any) -> dict[str, Any]:
     ``algo``, each network's layer ``sizes`` and the ``activation``."""
     net = model.policy
     return {
-        "algo": net.algo if net is not None else "dqn",
-        "sizes": [list(h.sizes) for h in net.heads] if net is not None else [],
+        "algo": net.algo,
+        "sizes": [list(h.sizes) for h in net.heads],
         "activation": model.qnet.activation,
     }
 

@@ -296,7 +296,7 @@ class Analysis:
     def other_outputs(self, x: np.ndarray) -> dict[str, float]:
         """The policy's outputs besides the scores at state ``x``, by their recorded names
         (in recorded order): what the recorder wrote for a recorded state, to the bit."""
-        if self.policy is None or not self.extra_outputs:
+        if not self.extra_outputs:
             return {}
         rest = self.policy.recorded(np.asarray(x, dtype=np.float32))[len(self.actions) :]
         return dict(zip(self.extra_outputs, rest.tolist(), strict=True))

@@ -67,25 +67,26 @@ def run(run: Run) -> Ingested:
     if model.sha256 != ds.model_sha256:
         raise ValueError("the attached model's sha256 does not match the recording")
     x = ds.states()
-    q = model.qnet.outputs(x.astype(np.float32)).astype(np.float64)
-    drift = float(np.max(np.abs(q - ds.scores()), initial=0.0))
-    if model.policy is not None and ds.outputs and len(x):
-        # the other recorded outputs too: V(s), probabilities, quantile spreads
-        names = [o["name"] for o in ds.outputs]
-        recorded = np.column_stack([ds.steps.column(c).to_numpy() for c in names])
-        ours = model.policy.recorded(x.astype(np.float32))
-        drift = max(drift, float(np.max(np.abs(ours - recorded))))
+    # every recorded output (the scores first, then V(s), probabilities, quantile spreads)
+    ours = model.policy.recorded(x.astype(np.float32)).astype(np.float64)
+    recorded = np.column_stack(
+        [ds.steps.column(o["name"]).to_numpy().astype(np.float64) for o in ds.outputs]
+    )
+    q = ours[:, : len(ds.actions)]
+    drift = float(np.max(np.abs(ours - recorded), initial=0.0))
     if drift > MAX_Q_DRIFT:
         raise ValueError(
             f"the attached model does not reproduce the recorded outputs (max "
             f"difference {drift:.2e}); the recording or the model is damaged"
         )
     example = example_state(ds, x, cfg.instance)
-    algo = model.policy.algo if model.policy is not None else "dqn"
-    network = {"algo": algo, "sizes": list(model.qnet.sizes), "activation": model.qnet.activation}
+    network = {
+        "algo": model.policy.algo,
+        "sizes": list(model.qnet.sizes),
+        "activation": model.qnet.activation,
+    }
     section = _section(ds, x, example, network)
-    value_net = model.policy.value if model.policy is not None else None
-    return Ingested(ds, model_path, model.qnet, value_net, x, q, drift, example, section)
+    return Ingested(ds, model_path, model.qnet, model.policy.value, x, q, drift, example, section)
 
 
 def _section(

@@ -82,7 +82,7 @@ def _steps_table(
     }
     for f in features:
         cols[f] = s.column(f)
-    for o in data.ds.outputs or art.Manifest({"actions": actions}).outputs:
+    for o in data.ds.outputs:
         cols[o["name"]] = s.column(o["name"])
     chosen = s.column("action").to_numpy()
     names = np.asarray(actions)

@@ -146,7 +146,7 @@ def test_load_qnet_gives_the_action_scores(models) -> None:
     m = load_qnet(models[("qrdqn", "ELU")])
     assert m.qnet.activation == "elu" and m.qnet.sizes[-1] == 5 and m.gamma == 0.99
     ppo = load_qnet(models[("ppo", "Tanh")])
-    assert ppo.policy is not None and ppo.qnet is ppo.policy.scores and ppo.policy.value
+    assert ppo.qnet is ppo.policy.scores and ppo.policy.value is not None
 
 
 def _rewrite(src: Path, dst: Path, *, data: dict | None = None, state: dict | None = None) -> Path:
