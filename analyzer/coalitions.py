@@ -11,17 +11,12 @@ import numba
 import numpy as np
 import torch
 
-from recorder.activations import scalar, tanh32
+from recorder.activations import TANH_SATURATES, scalar, tanh32
 
 RELU, TANH = 0, 1
 """The codes of ReLU and tanh (:data:`recorder.activations.CODES`): their loops are written
 out apart (ReLU's as before activations were general; tanh's with :func:`tanh32`), since a
 loop that switches on the code does not vectorise (measured: ReLU 1.8x slower)."""
-
-
-@numba.njit(inline="always", cache=True)
-def _act(t, code):  # type: ignore[no-untyped-def]
-    return tanh32(t) if code == TANH else scalar(t, code)
 
 
 @dataclass(frozen=True)
@@ -41,6 +36,7 @@ class Plan:
     offsets: np.ndarray  # (K-1,) int64
     yt: np.ndarray  # coalition s's y as (H1, rows), flat, from H1 * offsets[s]
     ymax: np.ndarray  # (K-2, H1): the largest y of each unit over the coalition's rows
+    ymin: np.ndarray  # (K-2, H1): the smallest
     weights: np.ndarray  # (R,) float64
     rows: int  # R
     widest: int  # the most rows of one coalition
@@ -53,6 +49,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
     offsets,
     yt,
     ymax,
+    ymin,
     w1t,
     w2t,
     b2,
@@ -76,7 +73,12 @@ def kernel_py(  # type: ignore[no-untyped-def]
     *live* if ``z + y > 0`` for some row, i.e. if ``z + ymax > 0``; only live units enter
     the second layer's GEMM (BLAS), since a dead unit's ReLU is exactly 0 on every row
     (measured on the demo: 27% of the units are dead on all coalitions of a state, 43% on
-    a given one). Further hidden layers are full GEMMs. The last hidden layer's bias and
+    a given one). Under tanh a unit with ``z + ymin >= 9`` (or ``z + ymax <= -9``) on every
+    row is saturated: :func:`tanh32` is exactly ``tanh32(+-9)`` there, so its constant
+    output times its ``W2`` row joins the second layer's bias (in unit order) instead of
+    the GEMM (measured: 22% of the units of a coalition in bench/shap_speed.py's Tanh row, the
+    paper's weights on raw metres and m/s). When every unit is live, the GEMM reads ``W2``
+    in place. Further hidden layers are full GEMMs. The last hidden layer's bias and
     ReLU are applied as its rows are averaged, in float64, and the output layer (linear)
     once on the average. ``act`` is the activation's code
     (:data:`recorder.activations.CODES`); dead units are skipped only if ``skip_dead``
@@ -87,6 +89,9 @@ def kernel_py(  # type: ignore[no-untyped-def]
     n_h1 = w1t.shape[1]
     n_h2 = w2t.shape[1]
     z = np.empty(n_h1, dtype=w1t.dtype)
+    b2s = np.empty(n_h2, dtype=w1t.dtype)
+    sat = np.full(1, TANH_SATURATES, dtype=w1t.dtype)[0]  # in the kernel's dtype
+    c_hi = tanh32(sat)  # every saturated unit's value, bit for bit
     live = np.empty(n_h1, dtype=np.int64)
     width_last = w_last.shape[1]
     acc = np.empty(width_last, dtype=np.float64)
@@ -102,6 +107,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
             r0 = offsets[s]
             n = offsets[s + 1] - r0
             yts = yt[n_h1 * r0 : n_h1 * (r0 + n)].reshape(n_h1, n)
+            folded = False
             if n_h2 == 0:  # one hidden layer: its pre-activations (bias in), activated below
                 h = h_buf[: n * n_h1].reshape(n, n_h1)
                 for r in range(n):
@@ -110,32 +116,44 @@ def kernel_py(  # type: ignore[no-untyped-def]
             else:
                 n_live = 0
                 for q in range(n_h1):
-                    if not skip_dead or z[q] + ymax[s, q] > 0:
-                        live[n_live] = q
-                        n_live += 1
+                    if skip_dead and z[q] + ymax[s, q] <= 0:
+                        continue
+                    if act == TANH and (z[q] + ymin[s, q] >= sat or z[q] + ymax[s, q] <= -sat):
+                        if not folded:
+                            b2s[:] = b2
+                            folded = True
+                        c = c_hi if z[q] + ymin[s, q] >= sat else -c_hi
+                        for p in range(n_h2):
+                            b2s[p] += c * w2t[q, p]
+                        continue
+                    live[n_live] = q
+                    n_live += 1
                 at = at_buf[: n_live * n].reshape(n_live, n)
-                bm = bm_buf[: n_live * n_h2].reshape(n_live, n_h2)
+                bm = w2t if n_live == n_h1 else bm_buf[: n_live * n_h2].reshape(n_live, n_h2)
                 for k in range(n_live):
                     u = live[k]
                     zu = z[u]
+                    # flat indices: 2-d ones measured 1.6x slower in tanh's loop
+                    src, dst = n_h1 * r0 + u * n, k * n
                     if act == RELU:  # each activation a loop of its own, so that it vectorises
                         for r in range(n):
-                            t = zu + yts[u, r]
-                            at[k, r] = t if t > 0 else 0
+                            t = zu + yt[src + r]
+                            at_buf[dst + r] = t if t > 0 else 0
                     elif act == TANH:
                         for r in range(n):
-                            at[k, r] = tanh32(zu + yts[u, r])
+                            at_buf[dst + r] = tanh32(zu + yt[src + r])
                     else:
                         for r in range(n):
-                            at[k, r] = scalar(zu + yts[u, r], act)
-                    for q in range(n_h2):
-                        bm[k, q] = w2t[u, q]
+                            at_buf[dst + r] = scalar(zu + yt[src + r], act)
+                    if n_live < n_h1:
+                        for q in range(n_h2):
+                            bm[k, q] = w2t[u, q]
                 h = h_buf[: n * n_h2].reshape(n, n_h2)
                 if n_live:
                     np.dot(at.T, bm, h)
                 else:
                     h[:] = 0
-            bias = b2
+            bias = b2s if folded else b2
             for e in range(len(extra_wt)):
                 wt = extra_wt[e]
                 for r in range(n):
@@ -143,27 +161,36 @@ def kernel_py(  # type: ignore[no-untyped-def]
                         for q in range(h.shape[1]):
                             t = h[r, q] + bias[q]
                             h[r, q] = t if t > 0 else 0
+                    elif act == TANH:
+                        for q in range(h.shape[1]):
+                            h[r, q] = tanh32(h[r, q] + bias[q])
                     else:
                         for q in range(h.shape[1]):
-                            h[r, q] = _act(h[r, q] + bias[q], act)
+                            h[r, q] = scalar(h[r, q] + bias[q], act)
                 g = g_buf[: n * wt.shape[1]].reshape(n, wt.shape[1])
                 np.dot(h, wt, g)
                 h_buf, g_buf = g_buf, h_buf
                 h = g
                 bias = extra_b[e]
             acc[:] = 0.0
-            for r in range(n):
-                wr = weights[r0 + r]
-                if act == RELU:
+            if act == RELU:
+                for r in range(n):
+                    wr = weights[r0 + r]
                     for q in range(width_last):
                         t = h[r, q] + bias[q]
                         acc[q] += wr * max(t, 0)
-                elif act == TANH:
+            else:  # activated in place first: fused with the float64 sum, tanh ran 1.6x slower
+                for r in range(n):
+                    if act == TANH:
+                        for q in range(width_last):
+                            h[r, q] = tanh32(h[r, q] + bias[q])
+                    else:
+                        for q in range(width_last):
+                            h[r, q] = scalar(h[r, q] + bias[q], act)
+                for r in range(n):
+                    wr = weights[r0 + r]
                     for q in range(width_last):
-                        acc[q] += wr * tanh32(h[r, q] + bias[q])
-                else:
-                    for q in range(width_last):
-                        acc[q] += wr * scalar(h[r, q] + bias[q], act)
+                        acc[q] += wr * h[r, q]
             for a in range(w_last.shape[0]):
                 t = b_last[a]
                 for q in range(width_last):

@@ -170,7 +170,10 @@ _TANH_Q = tuple(
 )
 _P0, _P1, _P2, _P3, _P4, _P5 = _TANH_P
 _Q0, _Q1, _Q2, _Q3, _Q4 = _TANH_Q
-_NINE, _NINTH2 = np.float32(9.0), np.float32(1.0 / 81.0)
+TANH_SATURATES = 9.0
+""":func:`tanh32` clamps its argument to +-9: at or beyond, its value is exactly
+``tanh32(+-9)`` (the exact SHAP kernel folds such units into a bias)."""
+_NINE, _NINTH2 = np.float32(TANH_SATURATES), np.float32(1.0 / 81.0)
 
 
 @numba.njit(inline="always", cache=True, error_model="numpy")

@@ -325,3 +325,27 @@ def test_relu_and_tanh_of_one_shape_are_both_exact() -> None:
         np.testing.assert_allclose(ex.values, want, atol=2e-5, rtol=1e-4)
         got[net.activation] = ex.values
     assert np.abs(got["relu"] - got["tanh"]).max() > 1e-3  # the activation was applied
+
+
+def test_saturated_tanh_units_fold_into_the_bias_exactly() -> None:
+    """Raw metres and m/s drive many first-layer tanh units past +-9, where the kernel
+    folds them into the second layer's bias: still exact against the float64 definition,
+    in float32 and float64, and a state's bits do not depend on its batch."""
+    from recorder.qnet import MLP
+    from tests.analyzer.oracles import exact_values, mlp64
+
+    torch.manual_seed(3)
+    net = MLP((5, 64, 64, 3), "tanh")
+    with torch.no_grad():
+        net.linears()[0].weight.mul_(3.0)
+    rng = np.random.default_rng(6)
+    x, bg = rng.uniform(LO, HI, (5, 5)), rng.uniform(LO, HI, (30, 5))
+    w1, b1 = (t.detach().double().numpy() for t in (net.linears()[0].weight, net.linears()[0].bias))
+    pre = x @ w1.T + b1
+    assert (np.abs(pre) >= 9).mean() > 0.3  # the case under test: many saturated units
+    want = exact_values(mlp64(net.linears(), "tanh"), x, bg.astype(np.float32).astype(np.float64))
+    for dtype, atol in ((torch.float32, 5e-5), (torch.float64, 1e-6)):
+        ex = MLPShapley(net.linears(), bg, activation="tanh", dtype=dtype)
+        got = ex.explain(x)
+        np.testing.assert_allclose(got.values, want, atol=atol, rtol=1e-4)
+        assert np.array_equal(ex.explain(x[3:4]).values[0], got.values[3])
