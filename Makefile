@@ -86,6 +86,9 @@ evaluation: install
 	$(BIN)/shapdrive evaluate --env cut-in-v0 --episodes 100 --seed 0 \
 		--policy $(MODELS)/dqn_cut_in.zip idm idle random \
 		--json $(MODELS)/evaluation_cut_in.json --markdown $(MODELS)/evaluation_cut_in.md
+	$(BIN)/shapdrive evaluate --env cut-in-v0 --episodes 100 --seed 1 \
+		--policy $(MODELS)/dqn_cut_in.zip idm \
+		--json $(MODELS)/evaluation_cut_in_seed1.json --markdown $(MODELS)/evaluation_cut_in_seed1.md
 	$(BIN)/shapdrive evaluate --env highway-fast-v0 --episodes 100 --seed 0 \
 		--policy $(MODELS)/dqn_highway_fast.zip $(wildcard $(PPO_QUICKSTART)) idm \
 		--json $(MODELS)/evaluation_highway_fast.json --markdown $(MODELS)/evaluation_highway_fast.md

@@ -38,7 +38,9 @@ nav:
       - Adding a stage: pipeline.md
   - Service and page: service.md
   - Timelines: timelines.md
-  - Your own model: own-model.md
+  - Your own model:
+      - own-model.md
+      - "The DQN against the PPO": compare_ppo/compare.md
   - At scale: scale.md
   - Known limits: limits.md
   - Benchmarks:

@@ -48,7 +48,8 @@ class ComparedAnalysis:
         self._label = m.label
 
     def label(self) -> str:
-        return f"{self._label} ({self.manifest['model_sha256'][:8]})"
+        policy = self.store.manifest.policy_label
+        return f"{self._label}, {policy} ({self.manifest['model_sha256'][:8]})"
 
     def predict(self, states: np.ndarray) -> np.ndarray:
         """Action indexes the forest chooses for full states ``(n, M)``."""
@@ -133,7 +134,9 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
         thr[f] = {k: _summary(t.get(f)) for k, t in (("a", ta), ("b", tb))}
     regions = _disagreement(a, b, region_features(a, b))
     baseline = {"a": _baseline(a), "b": _baseline(b)}
-    warnings = baseline_warnings(baseline["a"], baseline["b"])
+    warnings = baseline_warnings(baseline["a"], baseline["b"]) + score_warnings(
+        a.store.manifest.score_label, b.store.manifest.score_label
+    )
     for w in warnings:
         log.warning(w)
     return {
@@ -190,6 +193,24 @@ def baseline_warnings(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
             "--background for a like-for-like comparison"
         ]
     return []
+
+
+SCORE_UNITS = {
+    "Q": "Q values, expected discounted returns in reward units",
+    "logit": "logits, log-probabilities up to a constant a state",
+}
+
+
+def score_warnings(a: str, b: str) -> list[str]:
+    """Why the importance numbers of the two sides may not be comparable: a DQN's SHAP
+    values are in reward units, a PPO's in log-odds, so only their rankings compare."""
+    if a == b:
+        return []
+    return [
+        f"A explains {SCORE_UNITS.get(a, a)}; B explains {SCORE_UNITS.get(b, b)}: their "
+        "importance and SHAP numbers are in different units. Compare each side's ranking "
+        "of the features, the forests and the driving, not the numbers"
+    ]
 
 
 REGION_FEATURES = 4

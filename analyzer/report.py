@@ -22,19 +22,25 @@ def stage_bars() -> StageBars:
 def summary(folder: Path | str, m: Mapping[str, Any]) -> list[str]:
     """The lines that say what the analysis in ``folder`` found, from its manifest ``m``:
     its size and baseline, SHAP's method and error (sampling's standard errors and
-    calibration, if sampled), the features selected, and the forest's fidelity."""
+    calibration, if sampled), the features selected, and the forest's fidelity. The
+    scores and the policy are named as the manifest names them (``Q`` of a DQN, the
+    logits of a PPO)."""
+    from analyzer.artefacts import Manifest
+
+    names = Manifest(dict(m))
+    score, policy = names.score_label, names.policy_label
     shap = m["shap"]
     lines = [
         f"analysis {m['analysis_id']} -> {folder}",
         f"  {m['steps']} steps, {m['drives']} drives; baseline {m['baseline']['spec']} "
         f"({m['baseline']['rows']} rows); SHAP {shap['method']}; "
-        f"max |base + sum(phi) - Q| = {shap['max_efficiency_residual']:.1e}",
+        f"max |base + sum(phi) - {score}| = {shap['max_efficiency_residual']:.1e}",
     ]
     if shap.get("sampling"):
         smp = shap["sampling"]
         lines.append(
             f"  sampled: largest standard error {smp['largest_se']:.2e} (tolerance "
-            f"{smp['tolerance_abs']:.2e} = {smp['tolerance']:g} x Q range), "
+            f"{smp['tolerance_abs']:.2e} = {smp['tolerance']:g} x {score} range), "
             f"{smp['rounds_mean']:.1f} rounds a state, {smp['share_at_cap']:.0%} at the cap"
         )
         cal = smp.get("calibration") or {}
@@ -59,7 +65,7 @@ def summary(folder: Path | str, m: Mapping[str, Any]) -> list[str]:
         lines.append(
             f"  closed loop, {cl['episodes']} episodes: forest collisions "
             f"{cl['surrogate']['collision_rate']:.0%}, return {cl['surrogate']['mean_return']:.2f}"
-            f"; DQN collisions {cl['dqn']['collision_rate']:.0%}, return "
+            f"; {policy} collisions {cl['dqn']['collision_rate']:.0%}, return "
             f"{cl['dqn']['mean_return']:.2f}; agreement {cl['agreement']:.3f}"
         )
     v = fid.get("viper") or {}

@@ -121,3 +121,25 @@ def test_baselines_are_recorded_and_a_difference_warned(
     md = report.read_text()
     assert f"> **Warning**: {warning}." in md
     assert "SHAP baselines: A `sample:40` (40 rows), B `kmeans:5` (5 rows)" in md
+
+
+def test_a_q_against_logits_is_warned(analysis_dir: Path, tmp_path: Path) -> None:
+    """A DQN's values are in reward units, a PPO's in log-odds: the report says the
+    numbers do not compare, and names each side's policy."""
+    import shutil
+
+    from recorder.schema import policy_outputs
+
+    other = tmp_path / "as_ppo"
+    shutil.copytree(analysis_dir, other)
+    path = other / "manifest.json"
+    m = json.loads(path.read_text())
+    m["network"] = {**m.get("network", {}), "algo": "ppo"}
+    m["outputs"] = policy_outputs("ppo", m["actions"])
+    path.write_text(json.dumps(m))
+    r = compare(analysis_dir, other)
+    (warning,) = r["warnings"]
+    assert "A explains Q values" in warning and "B explains logits" in warning
+    assert r["a"]["label"].endswith(f", DQN ({m['model_sha256'][:8]})")
+    assert ", PPO (" in r["b"]["label"]
+    assert compare(other, other)["warnings"] == []

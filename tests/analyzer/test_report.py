@@ -12,6 +12,7 @@ from analyzer.report import print_summary, summary
 
 EXACT = {
     "analysis_id": "abc123",
+    "actions": ["Slower", "Idle", "Faster"],
     "steps": 120,
     "drives": 3,
     "baseline": {"spec": "100", "rows": 100},
@@ -25,7 +26,7 @@ def test_an_exact_open_loop_analysis() -> None:
     lines = summary("out/a", EXACT)
     assert lines[0] == "analysis abc123 -> out/a"
     assert "120 steps, 3 drives; baseline 100 (100 rows); SHAP exact" in lines[1]
-    assert "= 3.0e-07" in lines[1]
+    assert "max |base + sum(phi) - Q| = 3.0e-07" in lines[1]
     assert lines[2] == "  selected ['d', 'ego_vx'] (dropped ['ego_vy'])"
     assert "accuracy 0.951 on held-out drives (all features: 0.960)" in lines[3]
     assert len(lines) == 4, "no sampling, groups or closed-loop lines"
@@ -63,6 +64,26 @@ def test_a_sampled_grouped_closed_loop_analysis() -> None:
     assert "groups: ego, v1" in text
     assert "closed loop, 10 episodes: forest collisions 10%, return 30.00" in text
     assert "agreement 0.900" in text
+    assert "DQN collisions 0%, return 31.50" in text
+
+
+def test_a_ppo_analysis_names_its_logits_and_its_algorithm() -> None:
+    """What is explained is a PPO's logits: the summary does not call them Q or it a DQN."""
+    from recorder.schema import policy_outputs
+
+    m = copy.deepcopy(EXACT)
+    m["network"] = {"algo": "ppo", "sizes": [5, 64, 64, 3], "activation": "tanh"}
+    m["outputs"] = policy_outputs("ppo", m["actions"])
+    m["fidelity"]["closed_loop"] = {
+        "episodes": 4,
+        "surrogate": {"collision_rate": 0.5, "mean_return": 1.0},
+        "dqn": {"collision_rate": 0.25, "mean_return": 2.0},
+        "agreement": 0.5,
+    }
+    text = "\n".join(summary("a", m))
+    assert "max |base + sum(phi) - logit| = 3.0e-07" in text
+    assert "PPO collisions 25%, return 2.00" in text
+    assert "DQN" not in text and " Q" not in text
 
 
 def test_the_summary_of_a_real_analysis(
