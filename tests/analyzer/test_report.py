@@ -22,6 +22,18 @@ EXACT = {
 }
 
 
+def closed_loop(
+    episodes: int, forest: tuple[float, float], policy: tuple[float, float], agreement: float
+) -> dict:
+    """A manifest's closed-loop fidelity: (collision rate, mean return) of each side."""
+    return {
+        "episodes": episodes,
+        "surrogate": {"collision_rate": forest[0], "mean_return": forest[1]},
+        "dqn": {"collision_rate": policy[0], "mean_return": policy[1]},
+        "agreement": agreement,
+    }
+
+
 def test_an_exact_open_loop_analysis() -> None:
     lines = summary("out/a", EXACT)
     assert lines[0] == "analysis abc123 -> out/a"
@@ -52,12 +64,7 @@ def test_a_sampled_grouped_closed_loop_analysis() -> None:
             },
         },
     )
-    m["fidelity"]["closed_loop"] = {
-        "episodes": 10,
-        "surrogate": {"collision_rate": 0.1, "mean_return": 30.0},
-        "dqn": {"collision_rate": 0.0, "mean_return": 31.5},
-        "agreement": 0.9,
-    }
+    m["fidelity"]["closed_loop"] = closed_loop(10, (0.1, 30.0), (0.0, 31.5), 0.9)
     text = "\n".join(summary("a", m))
     assert "rounds a state, 25% at the cap" in text
     assert "70.0% / 95.0% / 99.8% within 1 / 2 / 3 SE" in text
@@ -74,12 +81,7 @@ def test_a_ppo_analysis_names_its_logits_and_its_algorithm() -> None:
     m = copy.deepcopy(EXACT)
     m["network"] = {"algo": "ppo", "sizes": [5, 64, 64, 3], "activation": "tanh"}
     m["outputs"] = policy_outputs("ppo", m["actions"])
-    m["fidelity"]["closed_loop"] = {
-        "episodes": 4,
-        "surrogate": {"collision_rate": 0.5, "mean_return": 1.0},
-        "dqn": {"collision_rate": 0.25, "mean_return": 2.0},
-        "agreement": 0.5,
-    }
+    m["fidelity"]["closed_loop"] = closed_loop(4, (0.5, 1.0), (0.25, 2.0), 0.5)
     text = "\n".join(summary("a", m))
     assert "max |base + sum(phi) - logit| = 3.0e-07" in text
     assert "PPO collisions 25%, return 2.00" in text
