@@ -42,6 +42,23 @@ class Plan:
     widest: int  # the most rows of one coalition
 
 
+@numba.njit(inline="always", cache=True, error_model="numpy")
+def _activate(h, bias, act):  # type: ignore[no-untyped-def]
+    """``h = act(h + bias)`` in place, row by row: each activation a loop of its own, so
+    that it vectorises."""
+    for r in range(h.shape[0]):
+        if act == RELU:
+            for q in range(h.shape[1]):
+                t = h[r, q] + bias[q]
+                h[r, q] = t if t > 0 else 0
+        elif act == TANH:
+            for q in range(h.shape[1]):
+                h[r, q] = tanh32(h[r, q] + bias[q])
+        else:
+            for q in range(h.shape[1]):
+                h[r, q] = scalar(h[r, q] + bias[q], act)
+
+
 def kernel_py(  # type: ignore[no-untyped-def]
     x,
     cols,
@@ -156,17 +173,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
             bias = b2s if folded else b2
             for e in range(len(extra_wt)):
                 wt = extra_wt[e]
-                for r in range(n):
-                    if act == RELU:
-                        for q in range(h.shape[1]):
-                            t = h[r, q] + bias[q]
-                            h[r, q] = t if t > 0 else 0
-                    elif act == TANH:
-                        for q in range(h.shape[1]):
-                            h[r, q] = tanh32(h[r, q] + bias[q])
-                    else:
-                        for q in range(h.shape[1]):
-                            h[r, q] = scalar(h[r, q] + bias[q], act)
+                _activate(h, bias, act)
                 g = g_buf[: n * wt.shape[1]].reshape(n, wt.shape[1])
                 np.dot(h, wt, g)
                 h_buf, g_buf = g_buf, h_buf
@@ -180,13 +187,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
                         t = h[r, q] + bias[q]
                         acc[q] += wr * max(t, 0)
             else:  # activated in place first: fused with the float64 sum, tanh ran 1.6x slower
-                for r in range(n):
-                    if act == TANH:
-                        for q in range(width_last):
-                            h[r, q] = tanh32(h[r, q] + bias[q])
-                    else:
-                        for q in range(width_last):
-                            h[r, q] = scalar(h[r, q] + bias[q], act)
+                _activate(h, bias, act)
                 for r in range(n):
                     wr = weights[r0 + r]
                     for q in range(width_last):
