@@ -49,6 +49,9 @@ MODEL = "model.zip"
 SCENE = "scene.parquet"
 OUTCOMES = "outcomes.parquet"
 """One row per branched (drive, step, action): what that action would have led to."""
+VEHICLES = "vehicles.parquet"
+"""One row per (step, action, observation row): the row's exact group value, put on the
+vehicle that filled it (:mod:`analyzer.vehicles`); only for recordings that name them."""
 VALUE_SHAP = "value_shap.parquet"
 """Shapley values of the critic's V(s) at every step (PPO, A2C; :mod:`.pipeline.value_shap`)."""
 OUTCOME_SHAP = "outcome_shap.parquet"
@@ -310,6 +313,12 @@ class Manifest:
         """The algorithm as texts name it: ``DQN``, ``QR-DQN``, ``PPO``, ``A2C``."""
         return {"qrdqn": "QR-DQN"}.get(self.algo, self.algo.upper())
 
+    @property
+    def vehicle_rows(self) -> tuple[str, ...]:
+        """The observation rows whose vehicle each step names (``vehicle_<row>`` columns of
+        ``steps.parquet``); empty for recordings before schema version 4."""
+        return tuple(self.raw.get("vehicle_rows") or ())
+
     @cached_property
     def feature_specs(self) -> tuple[FeatureSpec, ...]:
         return tuple(FeatureSpec.from_dict(d) for d in self.raw["feature_specs"])
@@ -454,6 +463,15 @@ class AnalysisFolder:
         if not self.has(SCENE):
             return None
         return pq.read_table(self.require(SCENE), filters=list(filters) if filters else None)
+
+    def read_vehicles(self, filters: Sequence[tuple] | None = None) -> Any | None:
+        """``vehicles.parquet`` (or the rows that pass ``filters``), or None where the
+        recording named no vehicle per observation row."""
+        import pyarrow.parquet as pq
+
+        if not self.has(VEHICLES):
+            return None
+        return pq.read_table(self.require(VEHICLES), filters=list(filters) if filters else None)
 
     def drives(self) -> list[str]:
         """The drive ids, in the steps table's order."""

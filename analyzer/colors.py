@@ -40,3 +40,25 @@ def action_colors(actions: Sequence[str]) -> dict[str, RGB]:
 
 def hex_color(rgb: RGB) -> str:
     return "#{:02x}{:02x}{:02x}".format(*rgb)
+
+
+NEGATIVE: RGB = (33, 102, 172)
+"""A value below 0 (pushed the explained score down): blue, as ColorBrewer's RdBu."""
+ZERO: RGB = (247, 247, 247)
+POSITIVE: RGB = (178, 24, 43)
+"""A value above 0 (pushed the score up): red."""
+UNSEEN: RGB = (150, 150, 150)
+"""A car that fills no observation row at that step: it has no value."""
+
+
+def diverging(values: Sequence[float], scale: float) -> list[RGB]:
+    """Colours of ``values`` on a diverging map centred on 0: ``-scale`` is
+    :data:`NEGATIVE`, 0 :data:`ZERO`, ``+scale`` :data:`POSITIVE`, linear in RGB between
+    (the page's ``divergingColor`` computes the same); beyond ``scale``, clipped."""
+    out = []
+    for v in values:
+        u = 0.0 if scale <= 0 else max(-1.0, min(1.0, float(v) / scale))
+        end = POSITIVE if u > 0 else NEGATIVE
+        w = abs(u)
+        out.append(tuple(round(z + (e - z) * w) for z, e in zip(ZERO, end, strict=True)))  # type: ignore[misc]
+    return out

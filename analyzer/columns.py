@@ -24,6 +24,12 @@ def group_shap_column(action: str, group: str) -> str:
     return f"group_shap_{action}_{group}"
 
 
+def vehicle_column(row: str) -> str:
+    """The id of the vehicle filling observation row (feature group) ``row`` at the step,
+    null for none: the recording's ``vehicle_<row>`` field (schema version 4 on)."""
+    return f"vehicle_{row}"
+
+
 def outcome_shap_column(player: str) -> str:
     """The local outcome Shapley value of a player (feature or group) for the return-to-go."""
     return f"outcome_shap_{player}"

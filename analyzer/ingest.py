@@ -188,7 +188,9 @@ def arrow_schema(
     """The Arrow schema of a topic's table, from the protobuf descriptor of the
     recording's names (enums as int32); ``outputs`` are the policy's recorded outputs
     (:func:`recorder.reader.outputs_of`; default a DQN's)."""
-    classes = message_classes(spec.feature_names, spec.actions, spec.reward_terms, outputs)
+    classes = message_classes(
+        spec.feature_names, spec.actions, spec.reward_terms, outputs, spec.vehicle_rows
+    )
     cls = classes[0 if topic == STEP_TOPIC else 1]
     return pa.schema(
         [pa.field("log_time", pa.int64(), nullable=False)]
@@ -228,7 +230,9 @@ SCENE_SCHEMA = pa.schema(
     ]
 )
 """One row per vehicle per step: the ``foxglove.SceneUpdate`` cubes, flattened [m, rad,
-m/s]. The role is the entity id's stem: ``ego``, ``leader``, ``other``."""
+m/s]. ``vehicle`` is the entity id: the vehicle's id for the whole drive from schema
+version 4 on (``car_0`` the ego), before that its role at the step (``ego``, ``leader``,
+``other_k``); ``role`` is the entity's first metadata entry in every version."""
 
 
 def _scene_rerun(path: Path, slices: int = 1) -> pa.Table:
@@ -249,13 +253,14 @@ def _scene_rerun(path: Path, slices: int = 1) -> pa.Table:
     pos, quat = pc.struct_field(pose, "position"), pc.struct_field(pose, "orientation")
     size = pc.struct_field(cube, "size")
     speed = pc.list_element(pc.struct_field(ent, "metadata"), 1)
+    role = pc.list_element(pc.struct_field(ent, "metadata"), 0)
     ids = pc.struct_field(ent, "id")
     qz, qw = (pc.struct_field(quat, k).to_numpy() for k in ("z", "w"))
     return pa.table(
         {
             "log_time": pc.take(times, owner),
             "vehicle": ids,
-            "role": pc.list_element(pc.split_pattern(ids, "_", max_splits=1), 0),
+            "role": pc.struct_field(role, "value"),
             "x": pc.struct_field(pos, "x"),
             "y": pc.struct_field(pos, "y"),
             "heading": pa.array(2.0 * np.arctan2(qz, qw)),
@@ -277,7 +282,7 @@ def _scene_python(path: Path, raw: Any = None) -> pa.Table:
             c = e.cubes[0]
             rows["log_time"].append(log_time)
             rows["vehicle"].append(e.id)
-            rows["role"].append(e.id.split("_")[0])
+            rows["role"].append(e.metadata[0].value)
             rows["x"].append(c.pose.position.x)
             rows["y"].append(c.pose.position.y)
             rows["heading"].append(
@@ -404,9 +409,16 @@ def load(
             ("features", spec.feature_names, first.spec.feature_names),
             ("actions", spec.actions, first.spec.actions),
             ("env config", spec.env_config, first.spec.env_config),
+            (
+                "vehicle rows (schema 4 records vehicle ids)",
+                spec.vehicle_rows,
+                first.spec.vehicle_rows,
+            ),
         ):
             if a != b:
-                raise DriveFileError(f"{path} differs from {paths[0]} in its {key}")
+                raise DriveFileError(
+                    f"{path} differs from {paths[0]} in its {key}: analyze them separately"
+                )
         if part.source.recovered:
             msg = f"{path}: recovered {part.steps.num_rows} steps from an unfinished recording"
             log.warning(msg)
@@ -440,7 +452,9 @@ def load(
     missing = [c for c in (*features, *fields) if c not in steps.column_names]
     if missing:
         raise DriveFileError(f"the step messages lack the fields {missing} that the metadata names")
-    steps = steps.sort_by([("drive", "ascending"), ("step", "ascending")])
+    steps = _rows_as_null(
+        steps.sort_by([("drive", "ascending"), ("step", "ascending")]), first_spec
+    )
     _check_unique(steps)
     _check_finite(steps, (*features, *fields))
     events = (
@@ -467,6 +481,17 @@ def load(
         outputs,
         policy_of(meta),
     )
+
+
+def _rows_as_null(steps: pa.Table, spec: ScenarioSpec) -> pa.Table:
+    """``vehicle_<row>`` columns with null where no vehicle fills the row (recorded as "")."""
+    for row in spec.vehicle_rows:
+        name = f"vehicle_{row}"
+        col = steps.column(name)
+        steps = steps.set_column(
+            steps.column_names.index(name), name, pc.if_else(pc.equal(col, ""), None, col)
+        )
+    return steps
 
 
 def _step_count(end: dict[str, Any] | None) -> int:

@@ -35,9 +35,10 @@ import numpy as np
 import pyarrow as pa
 
 from analyzer.artefacts import AnalysisFolder
-from analyzer.colors import ROLE_COLORS, action_colors, palette
+from analyzer.colors import ROLE_COLORS, UNSEEN, action_colors, diverging, palette
 from analyzer.columns import q_column, shap_column
 from analyzer.outcome_timeline import of_drive, send_outcomes
+from analyzer.vehicles import car_values, has_vehicle_values
 from infra.files import atomic_path
 from infra.ids import validate_id
 
@@ -196,11 +197,14 @@ def write_timeline(
     crashes: pa.Table | None = None,
     scores: Sequence[str] | None = None,
     label: str = "Q",
+    vehicle_rows: Sequence[str] = (),
 ) -> Path:
     """Write ``drive``'s timeline to ``path`` (atomically) and return it.
 
     ``scores`` are the action scores' columns (default a DQN's ``q_<Action>``), ``label``
-    their name in the views (``Q`` or ``logit``).
+    their name in the views (``Q`` or ``logit``). ``vehicle_rows`` are the observation rows
+    whose vehicle each step names (``vehicle_<row>`` columns): the cars are then coloured by
+    their value for the chosen action (:func:`analyzer.vehicles.car_values`).
 
     ``steps`` has the analyzer's ``steps.parquet`` columns; ``scene`` its ``scene.parquet``
     rows (vehicle boxes per step), or None; ``units`` label the feature series;
@@ -247,10 +251,10 @@ def write_timeline(
             str(tmp), default_blueprint=blueprint(features, actions, outcomes=shown, label=label)
         )
         for j, f in enumerate(features):
-            label = f"{f} [{units[j]}]" if units[j] else f
+            series = f"{f} [{units[j]}]" if units[j] else f
             rec.log(
                 f"features/{f}",
-                rr.SeriesLines(colors=[feature_colors[j]], names=[label]),
+                rr.SeriesLines(colors=[feature_colors[j]], names=[series]),
                 static=True,
             )
             rec.send_columns(
@@ -340,7 +344,14 @@ def write_timeline(
                 columns=rr.Scalars.columns(scalars=act_idx[rows].astype(float)),
             )
         if scene is not None and scene.num_rows:
-            _send_scene(rec, scene.filter(pc.equal(scene.column("drive"), drive)), step, t)
+            values = (
+                car_values(d, vehicle_rows)
+                if has_vehicle_values(d.column_names, actions, vehicle_rows)
+                else None
+            )
+            _send_scene(
+                rec, scene.filter(pc.equal(scene.column("drive"), drive)), step, t, values, label
+            )
         if shown:
             send_outcomes(rec, branched, crash, actions, step, t)
         rec.flush()
@@ -348,9 +359,19 @@ def write_timeline(
     return path
 
 
-def _send_scene(rec: Any, scene: pa.Table, step: np.ndarray, t: np.ndarray) -> None:
+def _send_scene(
+    rec: Any,
+    scene: pa.Table,
+    step: np.ndarray,
+    t: np.ndarray,
+    values: dict[tuple[int, str], float] | None = None,
+    label: str = "Q",
+) -> None:
     """Vehicle boxes per step, relative to the ego (the view follows it), and the
-    ego-to-leader gap (bumper to bumper along the road) as a labelled line."""
+    ego-to-leader gap (bumper to bumper along the road) as a labelled line. With
+    ``values`` (``{(step, vehicle): value}`` for the chosen action) each car is coloured
+    on one diverging scale for the whole drive and labelled with its value, and a legend
+    is drawn; else by its role."""
     import rerun as rr
 
     scene = scene.sort_by([("step", "ascending"), ("vehicle", "ascending")])
@@ -377,8 +398,20 @@ def _send_scene(rec: Any, scene: pa.Table, step: np.ndarray, t: np.ndarray) -> N
     ]
     centers = np.column_stack([cols["x"], cols["y"]])
     half = np.column_stack([cols["length"], cols["width"]]) / 2.0
-    colors = np.array([ROLE_COLORS.get(r, (0, 0, 0)) for r in cols["role"]], dtype=np.uint8)
-    labels = [f"{v} {sp:.1f} m/s" for v, sp in zip(cols["vehicle"], cols["speed"], strict=True)]
+    if values:
+        val = [values.get((int(s), str(v))) for s, v in zip(s_step, cols["vehicle"], strict=True)]
+        scale = max(abs(v) for v in values.values()) or 1.0
+        colors = np.array(
+            [UNSEEN if v is None else diverging([v], scale)[0] for v in val], dtype=np.uint8
+        )
+        labels = [
+            f"{vid}{' (ego)' if r == 'ego' else ''} " + ("unseen" if v is None else f"{v:+.3f}")
+            for vid, r, v in zip(cols["vehicle"], cols["role"], val, strict=True)
+        ]
+        _send_legend(rec, scale, label)
+    else:
+        colors = np.array([ROLE_COLORS.get(r, (0, 0, 0)) for r in cols["role"]], dtype=np.uint8)
+        labels = [f"{v} {sp:.1f} m/s" for v, sp in zip(cols["vehicle"], cols["speed"], strict=True)]
     rec.send_columns(
         "scene/vehicles",
         indexes=idx,
@@ -414,6 +447,35 @@ def _send_scene(rec: Any, scene: pa.Table, step: np.ndarray, t: np.ndarray) -> N
         )
 
 
+def _send_legend(rec: Any, scale: float, label: str) -> None:
+    """The cars' colour scale, static in the scene's top-left corner: five swatches from
+    ``-scale`` to ``+scale``, and what the colour means."""
+    import rerun as rr
+
+    ticks = np.linspace(-scale, scale, 5)
+    x0, y = SCENE_X[0] + 3.0, SCENE_Y[1] - 1.5
+    centers = [[x0 + 5.0 * i, y] for i in range(len(ticks))]
+    rec.log(
+        "scene/legend",
+        rr.Boxes2D(
+            centers=centers,
+            half_sizes=[[2.2, 0.8]] * len(ticks),
+            colors=diverging(ticks.tolist(), scale),
+            labels=[f"{v:+.2g}" for v in ticks],
+        ),
+        static=True,
+    )
+    rec.log(
+        "scene/legend/title",
+        rr.TextDocument(
+            f"Cars coloured by their SHAP value for the chosen action's {label} (the exact "
+            f"value of the observation row each fills): red pushed it up, blue down, grey: "
+            f"the car fills no row. One scale for the drive: +-{scale:.3g}."
+        ),
+        static=True,
+    )
+
+
 def write_all(
     steps: pa.Table,
     scene: pa.Table | None,
@@ -427,6 +489,7 @@ def write_all(
     crashes: pa.Table | None = None,
     scores: Sequence[str] | None = None,
     label: str = "Q",
+    vehicle_rows: Sequence[str] = (),
 ) -> list[Path]:
     """A timeline for each of ``drives`` (default: every drive), ``folder/<drive>.rrd``;
     ``specs`` (FeatureSpec) give the units; ``outcomes`` and ``crashes`` (the outcomes
@@ -448,6 +511,7 @@ def write_all(
             crashes=crashes,
             scores=scores,
             label=label,
+            vehicle_rows=vehicle_rows,
         )
         for d in drives
     ]
@@ -475,6 +539,7 @@ def make_timeline(folder: AnalysisFolder, drive: str, path: Path) -> Path:
         crashes=folder.read_crashes(drive),
         scores=m.score_columns,
         label=m.score_label,
+        vehicle_rows=m.vehicle_rows,
     )
 
 

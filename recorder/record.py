@@ -14,6 +14,7 @@ from __future__ import annotations
 import json
 import logging
 import signal
+import sys
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -211,6 +212,13 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     spec = describe_env(env_id, config)  # validate here, not in a worker
     inputs, outputs = math.prod(spec.observation["shape"]), len(spec.actions)
     check_sizes(model.qnet.sizes, inputs, outputs, f"env {env_id}", cfg.model)
+    if spec.scene and not spec.vehicle_rows:
+        print(
+            f"record: {env_id}'s observation ({spec.observation.get('type')}) does not list "
+            "vehicles by row, so no vehicle ids are recorded per row (the scene keeps its ids; "
+            "the analysis has no per-vehicle values)",
+            file=sys.stderr,
+        )
     env_config = {k: spec.env_config[k] for k in sorted(spec.env_config)}
     from infra import storage
 
@@ -292,8 +300,9 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     from recorder.reader import outputs_of
     from recorder.rollout import rollout
     from recorder.scenario import identifier, make_env
-    from recorder.scene import scene_update, snapshot
+    from recorder.scene import VehicleIds, scene_update, snapshot
     from recorder.schema import message_classes
+    from recorder.vehicle_rows import row_field, row_mapper
     from recorder.writer import DriveFileWriter
 
     torch.set_num_threads(1)
@@ -306,11 +315,12 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     spec = ScenarioSpec.from_metadata(task.metadata)
     features, actions, terms = spec.feature_names, spec.actions, spec.reward_terms
     fields = tuple(output_fields(outputs_of(task.metadata)))
-    Step, Event = message_classes(features, actions, terms, fields)
+    rows = spec.vehicle_rows
+    Step, Event = message_classes(features, actions, terms, fields, rows)
     policy = ModelPolicy(task.model)
     env = make_env(task.env_id, task.env_config)
     dt_ns = round(1e9 * spec.dt)
-    capture = snapshot if spec.scene else None
+    mapper = row_mapper(env.unwrapped, rows)
     clock = 0
     steps_total = drives_done = 0
     status = "complete"
@@ -330,6 +340,7 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
                     break
                 w.event(Event(drive=drive, kind=0, index=index, seed=seed, t=0.0), clock)
                 ret, last, n = 0.0, None, 0
+                capture = _capture(VehicleIds(), mapper, snapshot) if spec.scene else None
                 for s in rollout(
                     env, policy, seed, epsilon=task.epsilon, capture=capture, dt=spec.dt
                 ):
@@ -353,7 +364,12 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
                     named = {identifier(k, "r"): v for k, v in s.terms.items()}
                     for term in terms:
                         setattr(msg, term, named.get(term, 0.0))
-                    scene = scene_update(s.scene, t_ns) if s.scene is not None else None
+                    scene = None
+                    if s.scene is not None:
+                        vehicles, in_rows = s.scene
+                        scene = scene_update(vehicles, t_ns)
+                        for row, vid in zip(rows, in_rows, strict=True):
+                            setattr(msg, row_field(row), vid or "")
                     w.step(msg, scene, t_ns)
                     ret += s.reward
                     last, n = s, n + 1
@@ -399,6 +415,19 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
         for s, h in old.items():
             signal.signal(s, h)
     return SessionResult(task.path, drives_done, steps_total, status)
+
+
+def _capture(ids: Any, mapper: Any, snapshot: Any) -> Any:
+    """One drive's capture: ``(env, observation) -> (vehicles, id in each row)``, naming
+    vehicles with ``ids`` (one :class:`recorder.scene.VehicleIds` a drive)."""
+
+    def capture(base: Any, obs: Any) -> tuple[Any, list[str | None]]:
+        vehicles = snapshot(base, ids)
+        if mapper is None:
+            return vehicles, []
+        return vehicles, [None if v is None else ids(v) for v in mapper(base, obs)]
+
+    return capture
 
 
 def record(

@@ -55,15 +55,16 @@ def rollout(
     seed: int,
     *,
     epsilon: float = 0.0,
-    capture: Callable[[Any], Any] | None = None,
+    capture: Callable[[Any, np.ndarray], Any] | None = None,
     dt: float = 1.0,
 ) -> Iterator[Step]:
     """Run one episode from ``env.reset(seed=seed)`` and yield each step.
 
     With ``epsilon > 0`` a random action replaces the policy's at that rate, from a
-    generator seeded by ``seed``; ``Step.greedy`` tells which. ``capture(env)`` is called
-    at each decision state, and its result is stored in ``Step.scene``. ``t`` is the
-    env's own clock where it has one (highway-env), else ``index * dt``.
+    generator seeded by ``seed``; ``Step.greedy`` tells which. ``capture(env, state)`` is
+    called at each decision state (``env`` unwrapped, ``state`` the flat observation), and
+    its result is stored in ``Step.scene``. ``t`` is the env's own clock where it has one
+    (highway-env), else ``index * dt``.
     """
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must be in [0, 1], got {epsilon}")
@@ -79,8 +80,8 @@ def rollout(
     index = 0
     while True:
         t = float(base.time) if clock else index * dt
-        scene = capture(base) if capture else None
         state = _flat(obs)
+        scene = capture(base, state) if capture else None
         action, q = policy.act(state)
         greedy = True
         if epsilon > 0.0 and rng.random() < epsilon:

@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from recorder.vehicle_rows import row_mapper
+
 NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,63}$")
 """A feature, action or reward-term name."""
 
@@ -139,6 +141,10 @@ class ScenarioSpec:
     """``type`` (``car-following``, ``cut-in``, ``Kinematics``, ``Box``) and ``shape``."""
     scene: bool = False
     """Whether the env has a highway-env road whose vehicles are recorded on ``/scene``."""
+    vehicle_rows: tuple[str, ...] = ()
+    """The groups (observation rows) whose vehicle's id each step records, in the step's
+    ``vehicle_<row>`` fields (:mod:`recorder.vehicle_rows`); empty where rows cannot be
+    mapped to vehicles, and in files before schema version 4."""
 
     def __post_init__(self) -> None:
         check_names([f.name for f in self.features], "feature")
@@ -147,7 +153,13 @@ class ScenarioSpec:
         names = {f.name for f in self.features}
         q = {f"q_{a}" for a in self.actions}
         terms = set(self.reward_terms)
-        clash = (names & q) | (terms & names) | (terms & q)
+        rows = {f"vehicle_{r}" for r in self.vehicle_rows}
+        clash = (names & q) | (terms & names) | (terms & q) | (rows & (names | q | terms))
+        if set(self.vehicle_rows) - set(self.groups):
+            raise ScenarioError(
+                f"vehicle rows {sorted(set(self.vehicle_rows) - set(self.groups))} are not "
+                "groups of the features"
+            )
         if clash:
             raise ScenarioError(f"names {sorted(clash)} are used twice in the step message")
 
@@ -177,6 +189,7 @@ class ScenarioSpec:
             "groups": json.dumps(self.groups),
             "dt": repr(float(self.dt)),
             "scene": json.dumps(self.scene),
+            "vehicle_rows": json.dumps(list(self.vehicle_rows)),
         }
 
     @classmethod
@@ -195,6 +208,7 @@ class ScenarioSpec:
             dt=float(meta.get("dt", "1.0")),
             observation=json.loads(meta.get("observation", "{}")),
             scene=bool(json.loads(meta.get("scene", "false"))),
+            vehicle_rows=tuple(json.loads(meta.get("vehicle_rows", "[]"))),
         )
 
 
@@ -415,6 +429,9 @@ def describe(env: Any, env_id: str) -> ScenarioSpec:
         )
     if len(actions) != n_actions:
         raise ScenarioError(f"{env_id} has {n_actions} actions but {len(actions)} are named")
+    scene = getattr(base, "road", None) is not None and hasattr(base, "vehicle")
+    groups = list(dict.fromkeys(f.group for f in features if f.group is not None))
+    mapped = scene and row_mapper(base, groups) is not None
     return ScenarioSpec(
         env_id=env_id,
         env_config=config,
@@ -423,7 +440,8 @@ def describe(env: Any, env_id: str) -> ScenarioSpec:
         reward_terms=reward_terms(base),
         dt=step_seconds(env),
         observation={"type": kind, "shape": list(shape)},
-        scene=getattr(base, "road", None) is not None and hasattr(base, "vehicle"),
+        scene=scene,
+        vehicle_rows=tuple(groups) if mapped else (),
     )
 
 

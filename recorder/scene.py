@@ -23,7 +23,10 @@ HEIGHT = 1.5  # [m], for the 3D view only
 
 @dataclass(frozen=True)
 class VehicleState:
-    """One vehicle at one instant: centre position [m], heading [rad], speed [m/s], size [m]."""
+    """One vehicle at one instant: centre position [m], heading [rad], speed [m/s], size [m].
+
+    ``id`` is the vehicle's identity for the whole drive (:class:`VehicleIds`); ``role``
+    what it is to the ego at this step (``ego``, ``leader``, ``other``)."""
 
     id: str
     role: str
@@ -35,27 +38,48 @@ class VehicleState:
     width: float
 
 
-def snapshot(env: Any) -> tuple[VehicleState, ...]:
-    """All vehicles on the road; the ego first, then its leader (the nearest vehicle ahead
-    in its lane, within the sensor range), if any."""
+class VehicleIds:
+    """Names every object on one drive's road, once: ``car_0`` is the ego, then ``car_1``,
+    ``car_2``, ... in the order they are first seen (the road's list at reset, then each
+    vehicle as it enters). One instance per drive.
+
+    Keyed by the object's ``id()``, holding the object itself so that a freed object's
+    address cannot be reused for a newcomer while the drive lasts."""
+
+    def __init__(self) -> None:
+        self._names: dict[int, tuple[Any, str]] = {}
+
+    def __call__(self, obj: Any) -> str:
+        got = self._names.get(id(obj))
+        if got is None:
+            got = (obj, f"car_{len(self._names)}")
+            self._names[id(obj)] = got
+        return got[1]
+
+    def name_all(self, base: Any) -> None:
+        """Name the ego first, then every object on the road not yet named, in road order."""
+        self(base.vehicle)
+        for v in (*base.road.vehicles, *getattr(base.road, "objects", ())):
+            self(v)
+
+
+def snapshot(env: Any, ids: VehicleIds | None = None) -> tuple[VehicleState, ...]:
+    """All vehicles on the road, named by ``ids`` (a fresh :class:`VehicleIds` if none);
+    the ego first, then its leader (the nearest vehicle ahead in its lane, within the
+    sensor range), if any, then the others in road order."""
     from recorder.road import leader_state, sensor_range
 
     base = getattr(env, "unwrapped", env)
+    ids = ids if ids is not None else VehicleIds()
+    ids.name_all(base)
     ego = base.vehicle
     _, _, leader = leader_state(base, sensor_range(base))
     out = []
-    others = 0
     for v in base.road.vehicles:
-        if v is ego:
-            role, vid = "ego", "ego"
-        elif v is leader:
-            role, vid = "leader", "leader"
-        else:
-            role, vid = "other", f"other_{others}"
-            others += 1
+        role = "ego" if v is ego else "leader" if v is leader else "other"
         out.append(
             VehicleState(
-                vid,
+                ids(v),
                 role,
                 float(v.position[0]),
                 float(v.position[1]),
@@ -70,7 +94,8 @@ def snapshot(env: Any) -> tuple[VehicleState, ...]:
 
 
 def scene_update(vehicles: tuple[VehicleState, ...], log_time_ns: int) -> Any:
-    """A ``foxglove.SceneUpdate`` with one cube entity per vehicle."""
+    """A ``foxglove.SceneUpdate`` with one cube entity per vehicle: the entity id is the
+    vehicle's id, its first metadata entry the role (in every schema version)."""
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
     update = SceneUpdate()

@@ -13,7 +13,12 @@ version 3 (2026-12-17) names the policy (``policy``: algorithm, layer sizes, act
 and each of its recorded outputs (``outputs``, see :func:`policy_outputs`): a DQN's
 ``q_<Action>`` as before, a QR-DQN's ``q_<Action>`` (the mean of its quantiles) and
 ``quantile_std_<Action>``, a PPO's or A2C's ``logit_<Action>``, ``value`` and
-``p_<Action>``. Files of versions 1 and 2 are DQN recordings and read as such.
+``p_<Action>``. Files of versions 1 and 2 are DQN recordings and read as such. Version 4
+(2026-12-17) gives every vehicle an id for the whole drive (the scene's entity id, with
+its role in the entity's first metadata entry, ``role``, as before), names in
+``vehicle_rows`` the observation rows (feature groups) it maps to vehicles, and records in
+each step's ``vehicle_<row>`` field the id of the vehicle filling that row (empty: none);
+files of versions 1-3 read without ids.
 Bump :data:`SCHEMA_VERSION` whenever a field or metadata key changes meaning.
 """
 
@@ -26,8 +31,8 @@ from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-SCHEMA_VERSION = "3"
-READABLE_VERSIONS = ("1", "2", "3")
+SCHEMA_VERSION = "4"
+READABLE_VERSIONS = ("1", "2", "3", "4")
 """Versions this release reads; version-1 metadata is completed on reading (see
 :func:`recorder.reader.scenario_of`)."""
 PACKAGE = "shapdrive"
@@ -126,6 +131,7 @@ def _file_proto(
     actions: Sequence[str],
     reward_terms: Sequence[str],
     outputs: Sequence[str] | None,
+    rows: Sequence[str] = (),
 ) -> descriptor_pb2.FileDescriptorProto:
     fp = descriptor_pb2.FileDescriptorProto(
         name="shapdrive/drive.proto", package=PACKAGE, syntax="proto3"
@@ -150,6 +156,8 @@ def _file_proto(
         _field(step, term, next(n), _F.TYPE_DOUBLE)
     for flag in ("collision", "terminated", "truncated"):
         _field(step, flag, next(n), _F.TYPE_BOOL)
+    for row in rows:  # the id of the vehicle in that observation row; "" for none
+        _field(step, f"vehicle_{row}", next(n), _F.TYPE_STRING)
 
     event = fp.message_type.add(name="DriveEvent")
     kind = event.enum_type.add(name="Kind")
@@ -177,12 +185,14 @@ def message_classes(
     actions: tuple[str, ...],
     reward_terms: tuple[str, ...] = (),
     outputs: tuple[str, ...] | None = None,
+    rows: tuple[str, ...] = (),
 ) -> tuple[type, type]:
     """``(DriveStep, DriveEvent)`` message classes for these names, from a private
     descriptor pool (one per set of names). ``outputs`` are the policy's recorded
-    outputs' names (default: a DQN's ``q_<Action>``)."""
+    outputs' names (default: a DQN's ``q_<Action>``); ``rows`` the observation rows whose
+    vehicle each step names."""
     pool = descriptor_pool.DescriptorPool()
-    pool.Add(_file_proto(features, actions, reward_terms, outputs))
+    pool.Add(_file_proto(features, actions, reward_terms, outputs, rows))
     step = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.DriveStep"))
     event = message_factory.GetMessageClass(pool.FindMessageTypeByName(f"{PACKAGE}.DriveEvent"))
     return step, event

@@ -96,7 +96,7 @@ def test_mcap_carries_the_names_for_any_reader(recorded: Path) -> None:
         reader = make_reader(f, decoder_factories=[DecoderFactory()])
         meta = {m.name: m.metadata for m in reader.iter_metadata()}["shapdrive"]
         steps = [m for *_, m in reader.iter_decoded_messages(topics=["/drive/step"])]
-    assert meta["schema_version"] == "3" and meta["env_id"] == ENV
+    assert meta["schema_version"] == "4" and meta["env_id"] == ENV
     assert [o["name"] for o in json.loads(meta["outputs"])] == [f"q_{a}" for a in ACTIONS]
     assert json.loads(meta["policy"]) == {
         "algo": "dqn",

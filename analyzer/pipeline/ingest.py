@@ -115,6 +115,7 @@ def _section(
         "features": list(ds.features),
         "feature_specs": [f.to_dict() for f in spec.features],
         "groups": spec.groups,
+        "vehicle_rows": list(spec.vehicle_rows),
         "actions": list(ds.actions),
         "reward_terms": list(spec.reward_terms),
         "steps": len(x),

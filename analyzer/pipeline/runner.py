@@ -32,6 +32,7 @@ from analyzer.pipeline import (
     tables,
     timelines,
     value_shap,
+    vehicles,
     viper,
 )
 from analyzer.pipeline.config import AnalyzeConfig
@@ -55,6 +56,7 @@ def build(run: Run) -> None:
     tree = viper.run(run, data, chosen, forest, driven)
     fidelity.run(run, forest, driven, tree)
     written = tables.run(run, data, values, chosen, forest)
+    vehicles.run(run, data, values, written)
     timelines.run(run, data, written, aid)
     figures.run(run, data, values, chosen, forest, faith, importance)
     manifest.write(run, aid)

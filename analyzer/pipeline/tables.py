@@ -90,6 +90,8 @@ def _steps_table(
     cols["greedy"] = s.column("greedy")
     cols["reward"] = s.column("reward")
     cols["collision"] = s.column("collision")
+    for row in data.ds.spec.vehicle_rows:  # which car fills each row (null: none)
+        cols[columns.vehicle_column(row)] = s.column(columns.vehicle_column(row))
     for name in shap_part.column_names:
         cols[name] = shap_part.column(name)
     for k, act in enumerate(actions):

@@ -71,4 +71,5 @@ def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any]
         crashes=branched[art.CRASHES],
         scores=data.ds.score_fields,
         label=score_label(data.ds.outputs),
+        vehicle_rows=data.ds.spec.vehicle_rows,
     )

@@ -60,7 +60,8 @@ TARGET_SPEEDS: tuple[float, ...] = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0)
 def feature_specs(sensor_range: float = SENSOR_RANGE) -> tuple[FeatureSpec, ...]:
     """The 5 features with their units and the ranges a what-if state may take: gaps within
     the sensor range [m], speeds within highway-env's +-40 m/s (outside them the network
-    extrapolates)."""
+    extrapolates). Their groups name the vehicle each describes: the gap and the leader's
+    velocity its ``leader`` row, the ego's velocity its ``ego`` row."""
     vmax = float(Vehicle.MAX_SPEED)
     speed = {"unit": "m/s", "low": -vmax, "high": vmax}
     return (
@@ -71,11 +72,20 @@ def feature_specs(sensor_range: float = SENSOR_RANGE) -> tuple[FeatureSpec, ...]
             high=float(sensor_range),
             description="bumper-to-bumper gap to the leader in the ego's lane "
             "(the sensor range when none is seen; negative only in a collision)",
+            group="leader",
         ),
-        FeatureSpec("ego_vx", **speed, description="the ego's velocity along the lane"),
-        FeatureSpec("ego_vy", **speed, description="the ego's velocity across the lane"),
-        FeatureSpec("front_vx", **speed, description="the leader's velocity along the lane"),
-        FeatureSpec("front_vy", **speed, description="the leader's velocity across the lane"),
+        FeatureSpec(
+            "ego_vx", **speed, description="the ego's velocity along the lane", group="ego"
+        ),
+        FeatureSpec(
+            "ego_vy", **speed, description="the ego's velocity across the lane", group="ego"
+        ),
+        FeatureSpec(
+            "front_vx", **speed, description="the leader's velocity along the lane", group="leader"
+        ),
+        FeatureSpec(
+            "front_vy", **speed, description="the leader's velocity across the lane", group="leader"
+        ),
     )
 
 
@@ -175,6 +185,11 @@ class CarFollowingEnv(ShapdriveEnv):
 
     def scenario_actions(self) -> tuple[str, ...]:
         return ACTIONS
+
+    def scenario_rows(self) -> dict[str, Any]:
+        """The vehicle each group of features describes now (None: no leader in range)."""
+        _, _, leader = leader_state(self, float(self.config["sensor_range"]))
+        return {"ego": self.vehicle, "leader": leader}
 
     @staticmethod
     def rescore(next_states: Sequence[np.ndarray], crashed: Sequence[bool]) -> dict[str, float]:

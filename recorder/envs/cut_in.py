@@ -83,7 +83,12 @@ def feature_specs(sensor_range: float = SENSOR_RANGE, lanes: int = 3) -> tuple[F
     lat = {"unit": "m/s", "low": -vmax, "high": vmax}
     out = [
         FeatureSpec(
-            "ego_vx", unit="m/s", low=-vmax, high=vmax, description="the ego's speed along its lane"
+            "ego_vx",
+            unit="m/s",
+            low=-vmax,
+            high=vmax,
+            description="the ego's speed along its lane",
+            group="ego",
         ),
         FeatureSpec(
             "lane",
@@ -91,23 +96,45 @@ def feature_specs(sensor_range: float = SENSOR_RANGE, lanes: int = 3) -> tuple[F
             low=0.0,
             high=float(lanes - 1),
             description="the ego's lane index (0 is the leftmost)",
+            group="ego",
         ),
-        FeatureSpec("front_d", **gap, description="gap to the nearest vehicle ahead in the lane"),
-        FeatureSpec("front_dv", **rel, description="its speed relative to the ego's (+: away)"),
+        FeatureSpec(
+            "front_d",
+            **gap,
+            description="gap to the nearest vehicle ahead in the lane",
+            group="front",
+        ),
+        FeatureSpec(
+            "front_dv",
+            **rel,
+            description="its speed relative to the ego's (+: away)",
+            group="front",
+        ),
     ]
     for side in ("left", "right"):
         out += [
             FeatureSpec(
-                f"{side}_d", **gap, description=f"gap to the nearest vehicle ahead, {side} lane"
+                f"{side}_d",
+                **gap,
+                description=f"gap to the nearest vehicle ahead, {side} lane",
+                group=side,
             ),
-            FeatureSpec(f"{side}_dv", **rel, description="its speed relative to the ego's"),
             FeatureSpec(
-                f"{side}_vy", **lat, description="its lateral speed towards the ego's lane (+: in)"
+                f"{side}_dv", **rel, description="its speed relative to the ego's", group=side
+            ),
+            FeatureSpec(
+                f"{side}_vy",
+                **lat,
+                description="its lateral speed towards the ego's lane (+: in)",
+                group=side,
             ),
         ]
     out += [
         FeatureSpec(
-            f"{side}_rear_d", **gap, description=f"gap from the nearest vehicle behind, {side} lane"
+            f"{side}_rear_d",
+            **gap,
+            description=f"gap from the nearest vehicle behind, {side} lane",
+            group=f"{side}_rear",
         )
         for side in ("left", "right")
     ]
@@ -153,6 +180,37 @@ class CutInObservation(ObservationType):
 
     def space(self) -> spaces.Box:
         return spaces.Box(low=self.low, high=self.high, shape=(len(FEATURES),), dtype=np.float32)
+
+    def _front(self, lane_index: Any) -> Any:
+        """The nearest vehicle ahead in a lane, within the sensor range, or None."""
+        env = self.env
+        front, _ = env.road.neighbour_vehicles(env.vehicle, lane_index)
+        lane = env.road.network.get_lane(lane_index)
+        if front is None or gap_between(env.vehicle, front, lane) > self.sensor_range:
+            return None
+        return front
+
+    def _rear(self, lane_index: Any) -> Any:
+        """The nearest vehicle behind in a lane, within the sensor range, or None."""
+        env = self.env
+        _, rear = env.road.neighbour_vehicles(env.vehicle, lane_index)
+        lane = env.road.network.get_lane(lane_index)
+        if rear is None or gap_between(rear, env.vehicle, lane) > self.sensor_range:
+            return None
+        return rear
+
+    def rows(self) -> dict[str, Any]:
+        """The vehicle each group of features describes (None: none in range, or no lane)."""
+        env = self.env
+        own = env.vehicle.lane_index
+        out = {"ego": env.vehicle, "front": self._front(own)}
+        for side, delta in (("left", -1), ("right", 1)):
+            k = own[2] + delta
+            inside = 0 <= k < int(env.config["lanes_count"])
+            idx = (own[0], own[1], k)
+            out[side] = self._front(idx) if inside else None
+            out[f"{side}_rear"] = self._rear(idx) if inside else None
+        return out
 
     def _ahead(self, lane_index: Any, ego_v: float, sign: float) -> tuple[float, float, float]:
         """(gap, relative speed, lateral speed towards the ego's lane) ahead in a lane."""
@@ -329,6 +387,10 @@ class CutInEnv(ShapdriveEnv):
 
     def scenario_actions(self) -> tuple[str, ...]:
         return tuple(self.action_type.actions[i] for i in range(len(self.action_type.actions)))
+
+    def scenario_rows(self) -> dict[str, Any]:
+        """The vehicle each group of features describes now (see ``CutInObservation.rows``)."""
+        return self.observation_type.rows()
 
     def _lane_change(self, action: Any) -> bool:
         if action is None:

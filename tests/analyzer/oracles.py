@@ -208,3 +208,40 @@ ACTIVATIONS64.update(
     }
 )
 """Written from the definitions (torch's defaults), apart from recorder.activations."""
+
+
+def group_brute_force(
+    f: Callable[[np.ndarray], np.ndarray],
+    x: np.ndarray,
+    background: np.ndarray,
+    weights: np.ndarray,
+    groups: Sequence[Sequence[int]],
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shapley values with the groups of features as players, from the definition, in
+    float64: ``(values (n, A, G), base (A,))``, ``v(S)`` the weighted mean over the
+    background of ``f`` with the features of S's groups from ``x``."""
+    x = np.asarray(x, dtype=np.float64)
+    bg = np.asarray(background, dtype=np.float64)
+    w = np.asarray(weights, dtype=np.float64) / np.sum(weights)
+    g = len(groups)
+
+    def v(xi: np.ndarray, members: int) -> np.ndarray:
+        mask = np.zeros(x.shape[1], bool)
+        for k in range(g):
+            if members >> k & 1:
+                mask[list(groups[k])] = True
+        mixed = np.where(mask[None, :], xi[None, :], bg)
+        return (np.asarray(f(mixed)) * w[:, None]).sum(axis=0)
+
+    base = v(x[0], 0)
+    out = np.zeros((len(x), len(base), g))
+    for r in range(len(x)):
+        vals = [v(x[r], s) for s in range(1 << g)]
+        for k in range(g):
+            for s in range(1 << g):
+                if s >> k & 1:
+                    continue
+                size = bin(s).count("1")
+                wt = factorial(size) * factorial(g - size - 1) / factorial(g)
+                out[r, :, k] += wt * (vals[s | 1 << k] - vals[s])
+    return out, base

@@ -121,7 +121,7 @@ def test_non_finite_state_names_drive_and_step(tmp_path: Path, paper_model: Path
     from recorder.schema import message_classes
     from recorder.writer import DriveFileWriter
 
-    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS)
+    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS, None, ROWS)
     meta = _meta_of(paper_model)
     p = tmp_path / "nan.mcap"
     with DriveFileWriter(p, meta, paper_model.read_bytes()) as w:
@@ -136,13 +136,17 @@ def test_tampered_model_attachment(tmp_path: Path, paper_model: Path, safe_gap_m
     from recorder.schema import message_classes
     from recorder.writer import DriveFileWriter
 
-    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS)
+    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS, None, ROWS)
     p = tmp_path / "swap.mcap"
     with DriveFileWriter(p, _meta_of(paper_model), safe_gap_model.read_bytes()) as w:
         w.step(step_cls(drive="x-0", step=0, d=10.0, ego_vx=20.0), None, 0)
         w.finish({"status": "complete"})
     with pytest.raises(DriveFileError, match="does not match the recorded sha256"):
         load([p])
+
+
+ROWS = ("leader", "ego")
+"""car-following's observation rows, whose vehicle each step names (schema version 4)."""
 
 
 def _meta_of(model: Path) -> dict[str, str]:
@@ -165,8 +169,9 @@ def test_arrow_table_types(sample: Path) -> None:
 def test_version_1_and_3_files_hold_the_same_drives(
     tmp_path: Path, sample: Path, paper_model: Path
 ) -> None:
-    """The shipped sample is a version-1 file; the same drives recorded today (version 3)
-    read back as the same table, with the same names, units and ranges and outputs."""
+    """The shipped sample is a version-1 file; the same drives recorded today (version 4)
+    read back as the same table, with the same names, units and ranges and outputs, and
+    beside them the vehicle in each observation row."""
     import pyarrow.compute as pc
 
     from recorder.record import RecordConfig, record
@@ -174,9 +179,12 @@ def test_version_1_and_3_files_hold_the_same_drives(
     (r,) = record(RecordConfig(model=paper_model, out=tmp_path, drives=2, seed=0))
     v1, v2 = load([sample]), load([r.path])
     assert v1.sources[0].metadata["schema_version"] == "1"
-    assert v2.sources[0].metadata["schema_version"] == "3"
+    assert v2.sources[0].metadata["schema_version"] == "4"
     assert v1.outputs == v2.outputs and v1.score_fields == [f"q_{a}" for a in v1.actions]
     ids = pa.array(sorted(set(v2.steps.column("drive").to_pylist())))
     same = v1.steps.filter(pc.is_in(v1.steps.column("drive"), value_set=ids))
-    assert same.equals(v2.steps)
-    assert v1.spec.features == v2.spec.features and v1.spec.actions == v2.spec.actions
+    assert v2.steps.column_names == [*same.column_names, *(f"vehicle_{r}" for r in ROWS)]
+    assert same.equals(v2.steps.select(same.column_names))
+    assert v1.spec.vehicle_rows == () and v2.spec.vehicle_rows == ROWS
+    drop_groups = [type(f)(**{**f.to_dict(), "group": None}) for f in v2.spec.features]
+    assert v1.spec.features == tuple(drop_groups) and v1.spec.actions == v2.spec.actions

@@ -205,9 +205,12 @@ def test_same_seed_same_traffic() -> None:
 
 def test_version1_specs_are_car_followings() -> None:
     """Version-1 files are completed from a frozen copy of car-following's features
-    (recorder/schema.py): it must still describe the env as it is."""
+    (recorder/schema.py): it must still describe the env as it is, but for the groups
+    (the vehicle each feature describes), which version 4 added."""
     from recorder.envs.car_following import feature_specs
     from recorder.schema import version1_feature_specs
 
     for sensor in (100.0, 60.0):
-        assert version1_feature_specs(sensor) == [f.to_dict() for f in feature_specs(sensor)]
+        now = [f.to_dict() for f in feature_specs(sensor)]
+        assert [d.pop("group") for d in now] == ["leader", "ego", "ego", "leader", "leader"]
+        assert version1_feature_specs(sensor) == now

@@ -82,7 +82,8 @@ def test_events_scene_metadata_attachment(recorded: list[Path], paper_model: Pat
         assert end.outcome == ("collision" if own[-1].collision else "truncated")
     scenes = decoded(path, SCENE_TOPIC)
     assert len(scenes) == len(steps)
-    assert [e.id for e in scenes[0].entities][:2] == ["ego", "leader"]
+    assert [e.id for e in scenes[0].entities][:2] == ["car_0", "car_1"]  # ids for the drive
+    assert [e.metadata[0].value for e in scenes[0].entities][:2] == ["ego", "leader"]
     assert all(len(s.entities) == 3 and len(s.entities[0].cubes) == 1 for s in scenes)
     with open(path, "rb") as f:
         reader = make_reader(f)
@@ -91,7 +92,8 @@ def test_events_scene_metadata_attachment(recorded: list[Path], paper_model: Pat
     md = meta["shapdrive"]
     assert json.loads(md["features"]) == list(FEATURES)
     assert json.loads(md["actions"]) == list(ACTIONS)
-    assert md["env_id"] == ENV_ID and md["seed"] == "5" and md["schema_version"] == "3"
+    assert md["env_id"] == ENV_ID and md["seed"] == "5" and md["schema_version"] == "4"
+    assert json.loads(md["vehicle_rows"]) == ["leader", "ego"]
     assert json.loads(md["env_config"])["reward"] == "paper"
     assert "torch" in json.loads(md["package_versions"])
     assert md["model_sha256"] == sha256_file(paper_model)
