@@ -4,6 +4,7 @@ action names, generated for the rest. Used by the timelines, the figures and com
 from __future__ import annotations
 
 import colorsys
+import math
 from collections.abc import Sequence
 
 RGB = tuple[int, int, int]
@@ -54,11 +55,13 @@ UNSEEN: RGB = (150, 150, 150)
 def diverging(values: Sequence[float], scale: float) -> list[RGB]:
     """Colours of ``values`` on a diverging map centred on 0: ``-scale`` is
     :data:`NEGATIVE`, 0 :data:`ZERO`, ``+scale`` :data:`POSITIVE`, linear in RGB between
-    (the page's ``divergingColor`` computes the same); beyond ``scale``, clipped."""
+    (the page's ``divergingColor`` computes the same, rounding halves up as here);
+    beyond ``scale``, clipped."""
     out = []
     for v in values:
         u = 0.0 if scale <= 0 else max(-1.0, min(1.0, float(v) / scale))
         end = POSITIVE if u > 0 else NEGATIVE
         w = abs(u)
-        out.append(tuple(round(z + (e - z) * w) for z, e in zip(ZERO, end, strict=True)))  # type: ignore[misc]
+        rgb = (math.floor(z + (e - z) * w + 0.5) for z, e in zip(ZERO, end, strict=True))
+        out.append(tuple(rgb))  # type: ignore[arg-type]
     return out

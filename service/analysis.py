@@ -55,10 +55,6 @@ class Computed:
     group_phi: np.ndarray | None = None  # (n, A, G): the groups' exact values
 
 
-SCENE_FIELDS = ("vehicle", "role", "x", "y", "heading", "length", "width", "speed")
-"""A vehicle box of ``scene.parquet`` [m, rad, m/s], as ``GET /drives/{id}/scene`` gives it."""
-
-
 class Analysis:
     """Everything one analysis folder serves."""
 
@@ -429,18 +425,17 @@ class Analysis:
 
     def scene(self, drive: str) -> dict[str, Any]:
         """The drive's vehicles at every step (``scene.parquet``), for the page's top-down
-        view: ``steps[k]`` lists step k's boxes [m, rad]. Empty where the env had no road."""
+        view: ``steps[k]`` lists step k's boxes [m, rad], with each car's values where the
+        recording names the vehicle in each row (:mod:`service.scene`). Empty where the env
+        had no road."""
+        from service.scene import drive_scene
+
         validate_id(drive, "drive")
         if drive not in self.drive_rows:
             raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
-        table = self.store.read_scene(filters=[("drive", "=", drive)])
-        by_step: dict[int, list[dict[str, Any]]] = {}
-        if table is not None:
-            cols = {c: table.column(c).to_pylist() for c in table.column_names}
-            for i, step in enumerate(cols["step"]):
-                by_step.setdefault(int(step), []).append({k: cols[k][i] for k in SCENE_FIELDS})
-        n = len(self.drive_rows[drive])
-        return {"id": drive, "steps": [by_step.get(k, []) for k in range(n)]}
+        made = (self.manifest.get("vehicles") or {}).get("table") is not None
+        rows = self.store.manifest.vehicle_rows if made else ()
+        return drive_scene(self.store, drive, len(self.drive_rows[drive]), self.actions, rows)
 
     def drive_outcomes(self, drive: str) -> dict[str, Any]:
         """``GET /drives/{id}/outcomes``: the drive's crash (if it crashed), and at each

@@ -304,6 +304,40 @@ class Drive(BaseModel):
     steps: list[DriveStep]
 
 
+class SceneVehicle(BaseModel):
+    vehicle: str = Field(
+        description="the vehicle's id for the whole drive (car_0 the ego; in recordings "
+        "before schema version 4, its role at the step: ego, leader, other_k)"
+    )
+    role: str = Field(description="what it is to the ego at this step: ego, leader, other")
+    x: float = Field(description="centre along the road [m]")
+    y: float = Field(description="centre across the road [m]")
+    heading: float = Field(description="[rad]")
+    length: float = Field(description="[m]")
+    width: float = Field(description="[m]")
+    speed: float = Field(description="[m/s]")
+    row: str | None = Field(
+        default=None, description="the observation row (feature group) it fills; null: none"
+    )
+    values: dict[str, float] | None = Field(
+        default=None,
+        description="its row's exact group SHAP value for each action; null: it fills no row",
+    )
+    value: float | None = Field(
+        default=None, description="its value for the action chosen at this step"
+    )
+
+
+class DriveScene(BaseModel):
+    id: str
+    steps: list[list[SceneVehicle]] = Field(description="steps[k]: the vehicles at step k")
+    values: bool = Field(description="whether the vehicles carry values")
+    scale: float | None = Field(
+        description="the largest |value| of the drive's cars: the colour scale's end"
+    )
+    note: str | None = Field(default=None, description="why there are no values, if so")
+
+
 class ComputeHealth(BaseModel):
     mode: Literal["hybrid", "process", "inline"]
     processes: int

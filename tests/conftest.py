@@ -51,3 +51,23 @@ def analysis_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
             viper=SMALL_VIPER,
         )
     )
+
+
+@pytest.fixture(scope="session")
+def vehicles_analysis_dir(tmp_path_factory: pytest.TempPathFactory, paper_model: Path) -> Path:
+    """A small analysis of car-following drives recorded now (schema version 4): each step
+    names the car in each observation row, so the analysis has per-vehicle values."""
+    from analyzer.pipeline import AnalyzeConfig, analyze
+    from recorder.record import RecordConfig, record
+
+    base = tmp_path_factory.mktemp("vehicles")
+    (r,) = record(RecordConfig(model=paper_model, out=base / "rec", drives=4, seed=1))
+    return analyze(
+        AnalyzeConfig(
+            inputs=(r.path,),
+            out=base / "analysis",
+            background="40",
+            closed_loop_episodes=0,
+            timelines="none",
+        )
+    )

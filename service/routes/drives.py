@@ -11,7 +11,7 @@ from fastapi.responses import FileResponse
 from infra.ids import _ID
 from service.analysis import NotFound
 from service.deps import AnalysisDep
-from service.schemas import Drive, DriveSummary
+from service.schemas import Drive, DriveScene, DriveSummary
 
 router = APIRouter(tags=["drives"])
 LOOPBACK = re.compile(r"^http://(127\.0\.0\.1|localhost):\d{1,5}$")
@@ -33,9 +33,12 @@ async def drive(analysis: AnalysisDep, drive_id: str = DriveId) -> Drive:
         raise HTTPException(404, str(e)) from None
 
 
-@router.get("/drives/{drive_id}/scene")
+@router.get("/drives/{drive_id}/scene", response_model=DriveScene)
 async def scene(analysis: AnalysisDep, drive_id: str = DriveId) -> dict:
-    """The vehicles of every step of a drive (the page's top-down view)."""
+    """The vehicles of every step of a drive (the page's top-down view): each one's id for
+    the whole drive and, where the recording names the vehicle in each observation row,
+    its SHAP value for every action and for the chosen one (``value``), which the page
+    colours it by."""
     try:
         return await run_in_threadpool(analysis.scene, drive_id)
     except NotFound as e:

@@ -262,6 +262,33 @@ function waterfall(phi, base, q) {
 
 // -- the scene ----------------------------------------------------------------------------
 
+// The cars' colours: a diverging scale centred on 0, the same as the Rerun timeline's
+// (analyzer/colors.py, diverging): blue pushed the chosen action's score down, red up.
+const ZERO = [247, 247, 247], POSITIVE = [178, 24, 43], NEGATIVE = [33, 102, 172];
+const UNSEEN = "rgb(150,150,150)";
+
+function divergingColor(v, scale) {
+  const u = scale > 0 ? Math.max(-1, Math.min(1, v / scale)) : 0;
+  const end = u > 0 ? POSITIVE : NEGATIVE, w = Math.abs(u);
+  return `rgb(${ZERO.map((z, i) => Math.floor(z + (end[i] - z) * w + 0.5)).join(",")})`;
+}
+
+function signed(v, digits = 3) {
+  return `${v >= 0 ? "+" : ""}${fmt(v, digits)}`;
+}
+
+function sceneLegend(svg, scale, action) {
+  const g = el("g", { id: "scene-legend" });
+  const ticks = [-1, -0.5, 0, 0.5, 1].map((u) => u * scale);
+  ticks.forEach((v, i) => {
+    const x = -39 + i * 5;
+    g.append(el("rect", { x, y: -11.6, width: 4.6, height: 1.4, fill: divergingColor(v, scale), "data-value": v }));
+    g.append(el("text", { x: x + 2.3, y: -8.6, "font-size": 1.5, "text-anchor": "middle" }, signed(v, 2)));
+  });
+  g.append(el("text", { x: -13.5, y: -10.4, "font-size": 1.6 }, `car colour: its SHAP value for ${action} (the chosen action); grey: fills no observation row`));
+  svg.append(g);
+}
+
 function drawScene(k) {
   const svg = $("scene");
   svg.replaceChildren();
@@ -271,18 +298,35 @@ function drawScene(k) {
     svg.append(el("text", { x: 0, y: 0, "font-size": 3 }, "no scene recorded for this env"));
     return;
   }
+  const valued = state.scene.values;
+  const scale = state.scene.scale || 0;
+  const chosen = state.drive && state.drive.steps[k] ? state.drive.steps[k].action : "";
   const ox = ego.x, oy = ego.y; // the view follows the ego
   for (const y of [-6, -2, 2, 6]) svg.append(el("line", { x1: -40, x2: 120, y1: y, y2: y, stroke: "#c5ccd6", "stroke-width": 0.15, "stroke-dasharray": "2 2" }));
   const colors = { ego: "#2f9e44", leader: "#d9480f", other: "#667085" };
   for (const b of boxes) {
     const cx = b.x - ox, cy = b.y - oy;
-    const g = el("g", { transform: `rotate(${(b.heading * 180) / Math.PI} ${cx} ${cy})`, "data-vehicle": b.vehicle });
-    g.append(el("rect", { x: cx - b.length / 2, y: cy - b.width / 2, width: b.length, height: b.width, rx: 0.4, fill: colors[b.role] || colors.other }));
+    const g = el("g", { transform: `rotate(${(b.heading * 180) / Math.PI} ${cx} ${cy})`, "data-vehicle": b.vehicle, "data-role": b.role, class: "car" });
+    const has = valued && b.value !== null && b.value !== undefined;
+    const fill = valued ? (has ? divergingColor(b.value, scale) : UNSEEN) : colors[b.role] || colors.other;
+    const rect = el("rect", { x: cx - b.length / 2, y: cy - b.width / 2, width: b.length, height: b.width, rx: 0.4, fill });
+    if (valued && b.role === "ego") {
+      rect.setAttribute("stroke", "#1d2430"); // the ego stays recognisable whatever its colour
+      rect.setAttribute("stroke-width", 0.3);
+    }
+    if (has) g.setAttribute("data-value", b.value);
+    const others = has ? Object.entries(b.values).filter(([a]) => a !== chosen).map(([a, v]) => `${a} ${signed(v)}`).join(", ") : "";
+    const hover = has
+      ? `${b.vehicle} (${b.role}, row ${b.row}): SHAP for ${chosen} ${signed(b.value)}${others ? `; ${others}` : ""}; ${fmt(b.speed, 1)} m/s`
+      : `${b.vehicle} (${b.role})${valued ? ": fills no observation row" : ""}; ${fmt(b.speed, 1)} m/s`;
+    g.append(rect, el("title", {}, hover));
     svg.append(g);
     const below = b.role === "ego"; // the ego's label under it, the others' above: no overlap
     const ty = below ? cy + b.width / 2 + 2.2 : cy - b.width / 2 - 0.6;
-    svg.append(el("text", { x: cx, y: ty, "font-size": 1.8, "text-anchor": "middle" }, `${b.role} ${fmt(b.speed, 1)} m/s`));
+    const label = has ? `${b.vehicle} ${signed(b.value)}` : valued ? b.vehicle : `${b.role} ${fmt(b.speed, 1)} m/s`;
+    svg.append(el("text", { x: cx, y: ty, "font-size": 1.8, "text-anchor": "middle" }, label));
   }
+  if (valued) sceneLegend(svg, scale, chosen);
   const ahead = boxes.filter((b) => b.role !== "ego" && Math.abs(b.y - ego.y) < 2 && b.x > ego.x).sort((a, b) => a.x - b.x)[0];
   if (ahead) {
     const gap = ahead.x - ahead.length / 2 - (ego.x + ego.length / 2);
