@@ -53,6 +53,17 @@ def summary(folder: Path | str, m: Mapping[str, Any]) -> list[str]:
             )
     if shap.get("groups"):
         lines.append(f"  groups: {', '.join(shap['groups'])}")
+    top = (m.get("vehicles") or {}).get("most_influential")
+    if top:
+        lines.append(
+            "  most influential other car: "
+            + "; ".join(
+                f"{a}: " + ", ".join(f"{k} {top[a][k]:.0%}" for k in top[a]["counts"] if top[a][k])
+                for a in m["actions"]
+                if a in top and top[a]["steps"]
+            )
+            + f" (of steps with one; {m['vehicles']['table']})"
+        )
     lines.append(f"  selected {m['selection']['selected']} (dropped {m['selection']['dropped']})")
     fid = m["fidelity"]
     ol = fid["open_loop"]

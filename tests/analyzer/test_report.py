@@ -95,3 +95,42 @@ def test_the_summary_of_a_real_analysis(
     out = capsys.readouterr().out
     assert out.startswith("analysis ") and f"-> {analysis_dir}\n" in out
     assert "selected [" in out and "closed loop, 2 episodes" in out
+
+
+def test_the_most_influential_car_line() -> None:
+    m = copy.deepcopy(EXACT)
+    counts = {"leader": 3, "adjacent": 1, "behind": 0, "ahead": 0}
+    m["vehicles"] = {
+        "table": "vehicles.parquet",
+        "most_influential": {
+            "Idle": {
+                "steps": 4,
+                "counts": counts,
+                "leader": 0.75,
+                "adjacent": 0.25,
+                "behind": 0.0,
+                "ahead": 0.0,
+            },
+            "Faster": {
+                "steps": 0,
+                "counts": dict.fromkeys(counts, 0),
+                "leader": 0.0,
+                "adjacent": 0.0,
+                "behind": 0.0,
+                "ahead": 0.0,
+            },
+        },
+    }
+    (line,) = [x for x in summary("out/a", m) if "most influential" in x]
+    assert line == (
+        "  most influential other car: Idle: leader 75%, adjacent 25% "
+        "(of steps with one; vehicles.parquet)"
+    )
+
+
+def test_the_summary_of_an_analysis_with_vehicles(
+    vehicles_analysis_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    print_summary(vehicles_analysis_dir)
+    out = capsys.readouterr().out  # in the manifest's action order
+    assert "most influential other car: Slower: leader 100%; Idle: leader 100%; Faster" in out
