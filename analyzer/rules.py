@@ -1,0 +1,132 @@
+"""A tree path read the way a driver would say it: one interval per feature.
+
+A path (:meth:`analyzer.forest.FlatForest.path`) lists its tests in the order the tree
+makes them, and a deep path tests a feature several times: ``ego_vx = 20.00 <= 22.50, d =
+0.87 <= 2.57, front_vx = 19.74 > 19.08, ego_vx = 20.00 > 19.93, ...``. A row passes every
+test of a feature exactly when its value lies in one interval: above the largest of the
+``>`` thresholds, at or below the smallest of the ``<=`` thresholds. :func:`merge_path`
+gives those intervals, one per feature in the order of the feature's first test, and
+:func:`intervals_text` reads them: ``19.93 < ego_vx <= 22.50 m/s, 0.37 < d <= 2.03 m and
+front_vx > 19.41 m/s``. The raw path stays what the tree does; the intervals are the same
+box, said shorter (tested against scikit-learn's own ``apply``).
+
+The bounds keep the trees' semantics: a lower bound is exclusive (``value > low``), an
+upper bound inclusive (``value <= high``), both in the feature's own unit (for a
+normalised feature, its normalised value), compared with the value as the tree saw it
+(float32).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Mapping, Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from analyzer.forest.flat import RuleStep
+
+if TYPE_CHECKING:
+    from recorder.scenario import FeatureSpec
+
+LOW_INCLUSIVE = False
+"""A merged lower bound is a ``>`` test: the row's value is strictly above it."""
+HIGH_INCLUSIVE = True
+"""A merged upper bound is a ``<=`` test: the row's value may equal it."""
+
+DIGITS = 2
+"""Decimals of the bounds in texts; more where two bounds would print alike."""
+MAX_DIGITS = 6
+
+
+@dataclass(frozen=True)
+class Interval:
+    """``low < feature <= high`` (either side may be open: None), the merged tests of one
+    feature on a path. ``value`` is the row's value as the tree saw it; ``unit`` the
+    threshold's unit as the manifest names it (``m``, ``m/s``; ``1`` or empty for none),
+    ``normalised`` set for a feature whose thresholds are in its normalised scale."""
+
+    feature: str
+    low: float | None
+    high: float | None
+    value: float
+    unit: str = ""
+    normalised: bool = False
+
+    def contains(self, v: float) -> bool:
+        """Whether ``v`` passes every test this interval merges."""
+        return (self.low is None or v > self.low) and (self.high is None or v <= self.high)
+
+    def text(self, digits: int = DIGITS) -> str:
+        """``19.93 < ego_vx <= 22.50 m/s``, ``front_vx > 19.41 m/s``, ``d <= 2.03 m``."""
+        while (
+            self.low is not None
+            and self.high is not None
+            and digits < MAX_DIGITS
+            and f"{self.low:.{digits}f}" == f"{self.high:.{digits}f}"
+        ):
+            digits += 1
+        if self.low is not None and self.high is not None:
+            core = f"{self.low:.{digits}f} < {self.feature} <= {self.high:.{digits}f}"
+        elif self.low is not None:
+            core = f"{self.feature} > {self.low:.{digits}f}"
+        elif self.high is not None:
+            core = f"{self.feature} <= {self.high:.{digits}f}"
+        else:  # no test: not made by merge_path, but still readable
+            core = f"any {self.feature}"
+        return core + unit_suffix(self.unit, self.normalised)
+
+
+def unit_suffix(unit: str, normalised: bool = False) -> str:
+    """What follows a number in a text: `` m/s``; nothing for a pure number (``1``)."""
+    if normalised:
+        return " (normalised)"
+    return "" if unit in ("", "1") else f" {unit}"
+
+
+def threshold_units(specs: Sequence[FeatureSpec]) -> tuple[dict[str, str], frozenset[str]]:
+    """The unit of each feature's thresholds, and the features that are normalised (their
+    thresholds are in the normalised scale, not in ``physical``'s unit), from the
+    manifest's feature specs: what :func:`merge_path` takes."""
+    units = {s.name: s.unit for s in specs}
+    return units, frozenset(s.name for s in specs if s.physical)
+
+
+def merge_path(
+    steps: Sequence[RuleStep],
+    units: Mapping[str, str] | None = None,
+    normalised: Collection[str] = (),
+) -> list[Interval]:
+    """The tightest interval of each feature a path tests, in the order of its first test.
+
+    The lower bound is the largest ``>`` threshold, the upper the smallest ``<=`` one; a
+    row satisfies the intervals exactly when it passes every step. ``units`` maps a
+    feature to its unit (missing: none); ``normalised`` names the features whose values
+    are normalised. Raises ValueError on an operator other than ``<=`` and ``>``.
+    """
+    units = units or {}
+    lows: dict[str, float | None] = {}
+    highs: dict[str, float | None] = {}
+    values: dict[str, float] = {}
+    for s in steps:
+        if s.op not in ("<=", ">"):
+            raise ValueError(f"a path step's op is '<=' or '>', got {s.op!r} on {s.feature}")
+        if s.feature not in values:
+            lows[s.feature], highs[s.feature], values[s.feature] = None, None, s.value
+        if s.op == ">":
+            lo = lows[s.feature]
+            lows[s.feature] = s.threshold if lo is None else max(lo, s.threshold)
+        else:
+            hi = highs[s.feature]
+            highs[s.feature] = s.threshold if hi is None else min(hi, s.threshold)
+    return [
+        Interval(f, lows[f], highs[f], values[f], units.get(f, ""), f in normalised) for f in values
+    ]
+
+
+def intervals_text(action: str, intervals: Sequence[Interval]) -> str:
+    """``Faster because 19.93 < ego_vx <= 22.50 m/s, 0.37 < d <= 2.03 m and front_vx >
+    19.41 m/s``; the single-leaf tree said so, as :func:`analyzer.forest.rule_text` does."""
+    if not intervals:
+        return f"{action} (the tree is a single leaf)"
+    parts = [i.text() for i in intervals]
+    joined = parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " and " + parts[-1]
+    return f"{action} because {joined}"
