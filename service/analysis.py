@@ -22,8 +22,15 @@ import numpy as np
 from analyzer.artefacts import MODEL, REQUIRED, AnalysisFileError, AnalysisFolder, remake_command
 from analyzer.columns import group_shap_column, shap_se_column
 from analyzer.explainer import Explainer
-from analyzer.forest import rule_text, warm_up
+from analyzer.forest import RuleStep, rule_text, warm_up
 from analyzer.forest.counterfactuals import counterfactuals
+from analyzer.rules import (
+    HIGH_INCLUSIVE,
+    LOW_INCLUSIVE,
+    intervals_text,
+    merge_path,
+    threshold_units,
+)
 from infra.ids import validate_id
 from recorder.qnet import load_qnet
 from service.outcomes import Outcomes
@@ -77,6 +84,7 @@ class Analysis:
         self.feature_set = frozenset(self.features)
         self.actions: tuple[str, ...] = m.actions
         self.feature_specs = m.feature_specs
+        self._units, self._normalised = threshold_units(self.feature_specs)
         self.analysis_id = m.analysis_id
         self.model_sha256 = m.model_sha256
         model = load_qnet(
@@ -212,14 +220,32 @@ class Analysis:
         steps = self.viper.path(xs, tree=0)
         action = int(np.asarray(self.viper.classes)[self.viper.leaf_class(xs, tree=0)])
         name = self.actions[action]
+        return {"action": name, "agrees": action == dqn_action, **self.rule(name, steps)}
+
+    def rule(self, action: str, steps: Sequence[RuleStep]) -> dict[str, Any]:
+        """A path's fields in an answer: the raw tests, their intervals and both texts."""
+        intervals = merge_path(steps, self._units, self._normalised)
         return {
-            "action": name,
-            "agrees": action == dqn_action,
             "rule": [
                 {"feature": s.feature, "op": s.op, "threshold": s.threshold, "value": s.value}
                 for s in steps
             ],
-            "text": rule_text(name, steps),
+            "rule_intervals": [
+                {
+                    "feature": i.feature,
+                    "low": i.low,
+                    "high": i.high,
+                    "low_inclusive": LOW_INCLUSIVE,
+                    "high_inclusive": HIGH_INCLUSIVE,
+                    "value": i.value,
+                    "unit": i.unit,
+                    "normalised": i.normalised,
+                    "text": i.text(),
+                }
+                for i in intervals
+            ],
+            "text": intervals_text(action, intervals),
+            "raw_text": rule_text(action, steps),
         }
 
     def describe(
@@ -267,13 +293,9 @@ class Analysis:
                     for k, v in zip(self.forest_classes, c.votes[i], strict=True)
                 },
                 "agrees": sur == act,
-                "rule": [
-                    {"feature": s.feature, "op": s.op, "threshold": s.threshold, "value": s.value}
-                    for s in steps
-                ],
+                **self.rule(leaf_action, steps),
                 "rule_tree": 0,
                 "rule_action": leaf_action,
-                "text": rule_text(leaf_action, steps),
                 "viper": self._viper_rule(xs, act),
             },
             "contrast": None,

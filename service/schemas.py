@@ -107,13 +107,31 @@ class RuleStep(BaseModel):
     value: float
 
 
+class RuleInterval(BaseModel):
+    """The tests of one feature on a path, merged: ``low < feature <= high``."""
+
+    feature: str
+    low: float | None = Field(description="the largest '>' threshold; null: no lower bound")
+    high: float | None = Field(description="the smallest '<=' threshold; null: no upper bound")
+    low_inclusive: bool = Field(False, description="always false: the row's value is > low")
+    high_inclusive: bool = Field(True, description="always true: the row's value is <= high")
+    value: float = Field(description="the row's value, as the tree saw it (float32)")
+    unit: str = Field(description="the thresholds' unit (the feature's; '1' for none)")
+    normalised: bool = Field(description="the thresholds are in the feature's normalised scale")
+    text: str = Field(description="e.g. '19.93 < ego_vx <= 22.50 m/s'")
+
+
 class ViperRule(BaseModel):
     action: str = Field(description="the VIPER tree's action: the leaf its path reaches")
     agrees: bool = Field(description="the VIPER tree's action equals the DQN's")
     rule: list[RuleStep] = Field(
         description="the tree's path: the whole reason for its action (one tree decides)"
     )
-    text: str
+    rule_intervals: list[RuleInterval] = Field(
+        description="the same path, one interval per feature, in the order of its first test"
+    )
+    text: str = Field(description="the rule read from its intervals, with units")
+    raw_text: str = Field(description="the rule read test by test, as the tree makes them")
 
 
 class Surrogate(BaseModel):
@@ -121,9 +139,13 @@ class Surrogate(BaseModel):
     votes: dict[str, float] = Field(description="mean class share over the trees")
     agrees: bool = Field(description="the forest's action equals the DQN's")
     rule: list[RuleStep] = Field(description="the path in tree `rule_tree` (Fig. 6)")
+    rule_intervals: list[RuleInterval] = Field(
+        description="the same path, one interval per feature, in the order of its first test"
+    )
     rule_tree: int
     rule_action: str = Field(description="the class at the end of that path")
-    text: str
+    text: str = Field(description="the rule read from its intervals, with units")
+    raw_text: str = Field(description="the rule read test by test, as the tree makes them")
     viper: ViperRule | None = Field(
         None,
         description="the VIPER tree's decision and rule, where the analysis has one "

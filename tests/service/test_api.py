@@ -111,7 +111,58 @@ def test_surrogate_against_sklearn(client: TestClient, analysis_dir: Path) -> No
     assert [r["feature"] for r in s["rule"]] == [names[tree.feature[n]] for n in path]
     assert [r["threshold"] for r in s["rule"]] == pytest.approx([tree.threshold[n] for n in path])
     assert s["text"].startswith(s["rule_action"] + " because ")
-    assert "d = 11.56" in s["text"]
+    assert s["raw_text"].startswith(s["rule_action"] + " because ")
+    assert "d = 11.56" in s["raw_text"]
+
+
+def _raw_box(rule: list[dict]) -> dict[str, tuple[float | None, float | None]]:
+    """Each feature's (largest '>', smallest '<=') threshold of a raw path, by a loop."""
+    box: dict[str, tuple[float | None, float | None]] = {}
+    for r in rule:
+        lo, hi = box.get(r["feature"], (None, None))
+        if r["op"] == ">":
+            lo = r["threshold"] if lo is None or r["threshold"] > lo else lo
+        else:
+            hi = r["threshold"] if hi is None or r["threshold"] < hi else hi
+        box[r["feature"]] = (lo, hi)
+    return box
+
+
+def test_rules_come_merged_beside_the_raw_path(client: TestClient, steps) -> None:
+    """Forest and VIPER rules: one interval per feature, in first-test order, the raw
+    path's box, holding the row's value, with the manifest's unit; ``text`` reads the
+    intervals, ``raw_text`` the tests; both are in the OpenAPI schema."""
+    units = {s["name"]: s["unit"] for s in client.get("/model").json()["feature_specs"]}
+    rows = [steps.iloc[k] for k in (0, 57, 123, 300)]
+    answers = [client.post("/explain", json={"state": PAPER_STATE}).json()] + [
+        client.post("/explain", json={"drive": r.drive, "step": int(r.step)}).json() for r in rows
+    ]
+    merged_some = False
+    for e in answers:
+        for rule in (e["surrogate"], e["surrogate"]["viper"]):
+            box = _raw_box(rule["rule"])
+            got = rule["rule_intervals"]
+            assert [i["feature"] for i in got] == list(box)  # first-test order
+            merged_some |= len(got) < len(rule["rule"])
+            for i in got:
+                assert (i["low"], i["high"]) == box[i["feature"]]
+                assert not i["low_inclusive"] and i["high_inclusive"]
+                v = float(np.float32(e["state"][i["feature"]]))
+                assert i["value"] == v
+                assert (i["low"] is None or v > i["low"]) and (i["high"] is None or v <= i["high"])
+                assert i["unit"] == units[i["feature"]] and not i["normalised"]
+                assert i["text"].endswith(f" {units[i['feature']]}")
+                assert i["feature"] in i["text"] and f"{i['feature']} =" not in i["text"]
+            action = rule.get("rule_action", rule["action"])
+            texts = [i["text"] for i in got]
+            joined = texts[0] if len(texts) == 1 else ", ".join(texts[:-1]) + " and " + texts[-1]
+            assert rule["text"] == f"{action} because {joined}"
+            assert rule["raw_text"].count(" = ") == len(rule["rule"])
+    assert merged_some  # some path tests a feature twice
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    assert {"low", "high", "unit", "text"} <= set(schemas["RuleInterval"]["properties"])
+    for model in ("Surrogate", "ViperRule"):
+        assert {"rule", "rule_intervals", "raw_text"} <= set(schemas[model]["properties"])
 
 
 def test_counterfactuals_flip_the_forest(client: TestClient, analysis_dir: Path) -> None:
