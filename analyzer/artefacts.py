@@ -117,6 +117,16 @@ def remake_command(folder: Path) -> str:
     return REMAKE.format(inputs=inputs, folder=shlex.quote(str(folder)), flags=flags)
 
 
+def recorded_ranges(features: Sequence[str], x: np.ndarray) -> dict[str, tuple[float, float]]:
+    """Each feature's smallest and largest recorded value over the states ``x (n, M)``:
+    equal for a feature that never varies (car-following's ``ego_vy``). Ingest stores them
+    in the manifest (``recorded_ranges``); a reader of an older analysis computes them."""
+    if not len(x):
+        return {}
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    return {f: (float(a), float(b)) for f, a, b in zip(features, lo, hi, strict=True)}
+
+
 ROW_GROUP_ROWS = 65_536
 """Rows per Parquet row group of the large tables, whatever the batches they were computed
 in: the layout, and so the bytes, do not depend on the executor."""
@@ -326,6 +336,15 @@ class Manifest:
     def ranges(self) -> dict[str, tuple[float | None, float | None]]:
         """The values a what-if state may take, per feature (None: unbounded)."""
         return {f.name: (f.low, f.high) for f in self.feature_specs}
+
+    @property
+    def recorded_ranges(self) -> dict[str, tuple[float, float]] | None:
+        """Each feature's ``(min, max)`` over the recorded steps, as ingest measured them;
+        None for an analysis made before ingest did (compute them from the steps)."""
+        section = self.raw.get("recorded_ranges")
+        if not isinstance(section, dict):
+            return None
+        return {f: (float(lo), float(hi)) for f, (lo, hi) in section.items()}
 
     @property
     def units(self) -> dict[str, str]:

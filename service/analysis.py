@@ -19,7 +19,14 @@ from typing import Any
 
 import numpy as np
 
-from analyzer.artefacts import MODEL, REQUIRED, AnalysisFileError, AnalysisFolder, remake_command
+from analyzer.artefacts import (
+    MODEL,
+    REQUIRED,
+    AnalysisFileError,
+    AnalysisFolder,
+    recorded_ranges,
+    remake_command,
+)
 from analyzer.columns import group_shap_column, shap_se_column
 from analyzer.explainer import Explainer
 from analyzer.forest import RuleStep, rule_text, warm_up
@@ -113,6 +120,9 @@ class Analysis:
         self.fidelity = self.store.read_fidelity()
         self._load_background()
         self._load_steps()
+        self.recorded_ranges = m.recorded_ranges or recorded_ranges(self.features, self.x)
+        self.constant = {f: lo for f, (lo, hi) in self.recorded_ranges.items() if lo == hi}
+        """Features that never vary in the recording, and their one value."""
         self.outcomes = Outcomes.load(self.store)
         self.ranges = m.ranges
         self._bounds = {f: _finite(self.ranges[f]) for f in self.selected}
@@ -515,6 +525,8 @@ class Analysis:
             "groups": m.get("groups", {}),
             "shap": m["shap"],
             "ranges": {f: list(r) for f, r in self.ranges.items()},
+            "recorded_ranges": {f: list(r) for f, r in self.recorded_ranges.items()},
+            "constant_features": self.constant,
             "example_state": m["example_state"],
             "policy": self.store.manifest.policy_label,
             "score_kind": self.score_kind,

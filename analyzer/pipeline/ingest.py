@@ -121,6 +121,7 @@ def _section(
         "drives": len(np.unique(ds.steps.column("drive").to_numpy(zero_copy_only=False))),
         "example_drive": str(ds.steps.column("drive")[0].as_py()) if len(x) else None,
         "example_state": example,
+        "recorded_ranges": art.recorded_ranges(ds.features, x),
     }
 
 

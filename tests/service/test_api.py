@@ -539,3 +539,24 @@ def test_a_dqn_analysis_from_before_outputs_were_named_still_serves(
         assert body["score_kind"] == "q" and body["q_values"] == body["scores"]
         assert body["logits"] is None and body["outputs"] == {}
         assert c.get("/model").json()["policy"] == "DQN"
+
+
+def test_model_marks_the_features_that_never_vary(
+    client: TestClient, analysis_dir: Path, steps, tmp_path: Path
+) -> None:
+    """Ingest stores each feature's recorded [min, max] in the manifest; ``/model`` gives
+    them and the constant features (car-following's lateral speeds) with their value; an
+    analysis made before ingest stored them gets the same from its steps at load."""
+    want = {f: [float(steps[f].min()), float(steps[f].max())] for f in FEATURES}
+    manifest = json.loads((analysis_dir / "manifest.json").read_text())
+    assert manifest["recorded_ranges"] == want
+    m = client.get("/model").json()
+    assert m["recorded_ranges"] == want
+    assert m["constant_features"] == {"ego_vy": 0.0, "front_vy": 0.0}
+    old = tmp_path / "old"
+    shutil.copytree(analysis_dir, old, ignore=shutil.ignore_patterns("timelines"))
+    del manifest["recorded_ranges"]
+    (old / "manifest.json").write_text(json.dumps(manifest))
+    a = Analysis(old)
+    assert a.recorded_ranges == {f: tuple(r) for f, r in want.items()}
+    assert a.constant == {"ego_vy": 0.0, "front_vy": 0.0}
