@@ -44,15 +44,30 @@ function range(spec) {
   return [lo ?? -100, hi ?? 100];
 }
 
+function unitSuffix(unit) {
+  return unit && unit !== "1" ? ` ${unit}` : "";
+}
+
 function buildSliders() {
   const box = $("sliders");
   box.replaceChildren();
+  const constant = state.model.constant_features || {};
   for (const spec of state.model.feature_specs) {
+    const label = el("label", { title: spec.description || "" });
+    const name = el("span", {}, `${spec.name}${spec.unit ? ` [${spec.unit}]` : ""}`);
+    if (spec.name in constant) {
+      // never varies in the recording: a slider would only show states the policy never saw
+      const v = constant[spec.name];
+      const input = el("input", { type: "hidden", value: v, "data-feature": spec.name });
+      const note = el("output", { class: "constant", "data-feature": spec.name }, `constant in the recording: ${fmt(v, 2)}${unitSuffix(spec.unit)}`);
+      label.append(name, input, note);
+      box.append(label);
+      continue;
+    }
     const [lo, hi] = range(spec);
     const input = el("input", { type: "range", min: lo, max: hi, step: (hi - lo) / 1000, "data-feature": spec.name });
     const out = el("output", { "data-feature": spec.name });
-    const label = el("label", { title: spec.description || "" });
-    label.append(el("span", {}, `${spec.name}${spec.unit ? ` [${spec.unit}]` : ""}`), input, out);
+    label.append(name, input, out);
     input.addEventListener("input", () => {
       out.textContent = fmt(input.value, 2);
       whatIf();
@@ -65,7 +80,7 @@ function setSliders(values) {
   for (const input of $("sliders").querySelectorAll("input")) {
     const f = input.dataset.feature;
     input.value = values[f];
-    input.nextElementSibling.textContent = fmt(values[f], 2);
+    if (input.type === "range") input.nextElementSibling.textContent = fmt(values[f], 2);
   }
 }
 
@@ -109,9 +124,8 @@ function render(e) {
   }
   $("shap-action").textContent = `${S}(${e.action})`;
   waterfall(e.shap[e.action], e.base_values[e.action], e.scores[e.action]);
-  $("rule-forest").textContent = `Forest (tree 0 of the vote): ${e.surrogate.text}`;
-  const v = e.surrogate.viper;
-  $("rule-viper").textContent = v ? `VIPER tree (this rule decides): ${v.text}` : "No VIPER tree in this analysis.";
+  showRule("rule-forest", "Forest (tree 0 of the vote)", e.surrogate);
+  showRule("rule-viper", "VIPER tree (this rule decides)", e.surrogate.viper);
   const cf = $("counterfactuals");
   cf.replaceChildren();
   for (const [target, c] of Object.entries(e.counterfactual || {})) {
@@ -135,6 +149,21 @@ function render(e) {
   }
   renderOutcomes(e.outcomes || null);
   state.values = e.state;
+}
+
+// A rule as its merged intervals, with the tree's raw path behind a toggle (kept open
+// across steps once opened).
+function showRule(id, head, rule) {
+  const box = $(id);
+  if (!rule) {
+    box.replaceChildren(el("span", { class: "rule-text" }, "No VIPER tree in this analysis."));
+    return;
+  }
+  const open = box.querySelector("details")?.open;
+  const raw = el("details", { class: "rule-raw" });
+  raw.append(el("summary", {}, "the tree's path, test by test"), el("span", {}, rule.raw_text));
+  raw.open = Boolean(open);
+  box.replaceChildren(el("span", { class: "rule-text" }, `${head}: ${rule.text}`), raw);
 }
 
 // -- what would have happened (a recorded step the analysis branched) ---------------------

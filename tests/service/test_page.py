@@ -119,14 +119,29 @@ def test_scrub_a_drive_and_the_numbers_are_explains(server: str, browser) -> Non
     _wait_for(page, want["q_values"])
     assert _shown_phi(page) == pytest.approx(want["shap"][want["action"]], abs=0)
     assert page.text_content("#chosen") == f"The DQN chooses {want['action']}."
-    assert want["surrogate"]["text"] in page.text_content("#rule-forest")
-    assert want["surrogate"]["viper"]["text"] in page.text_content("#rule-viper")
+    # the rules as merged intervals, each raw path behind a closed toggle
+    forest, viper = want["surrogate"], want["surrogate"]["viper"]
+    assert page.text_content("#rule-forest .rule-text") == (
+        f"Forest (tree 0 of the vote): {forest['text']}"
+    )
+    assert page.text_content("#rule-viper .rule-text") == (
+        f"VIPER tree (this rule decides): {viper['text']}"
+    )
+    assert " = " not in forest["text"] and " m/s" in forest["text"]
+    assert page.text_content("#rule-forest details span") == forest["raw_text"]
+    assert page.text_content("#rule-viper details span") == viper["raw_text"]
+    assert not page.is_visible("#rule-forest details span")
+    page.click("#rule-forest summary")
+    assert page.is_visible("#rule-forest details span")
     assert page.locator("#scene rect").count() >= 2  # the ego and at least one other car
     # scrub to step 5
     page.eval_on_selector("#step", "e => { e.value = 5; e.dispatchEvent(new Event('input')); }")
     want5 = httpx.post(f"{server}/explain", json={"drive": drive, "step": 5}).json()
     _wait_for(page, want5["q_values"])
     assert _shown_phi(page) == want5["shap"][want5["action"]]
+    assert page.text_content("#rule-forest .rule-text").endswith(want5["surrogate"]["text"])
+    assert page.text_content("#rule-forest details span") == want5["surrogate"]["raw_text"]
+    assert page.is_visible("#rule-forest details span")  # still open, as the reader left it
     assert page.text_content("#step-label").startswith("5 /")
     assert not errors, errors
 
@@ -225,6 +240,18 @@ def test_move_a_feature_then_reset(server: str, browser) -> None:
     page = browser.new_page()
     page.goto(f"{server}/")
     page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+    # the features that never vary in the recording get a note, not a slider
+    model = httpx.get(f"{server}/model").json()
+    assert model["constant_features"] == {"ego_vy": 0.0, "front_vy": 0.0}
+    sliders = page.eval_on_selector_all(
+        "#sliders input[type=range]", "xs => xs.map(x => x.dataset.feature)"
+    )
+    assert sliders == [f for f in model["features"] if f not in model["constant_features"]]
+    notes = page.eval_on_selector_all(
+        "#sliders output.constant",
+        "xs => Object.fromEntries(xs.map(x => [x.dataset.feature, x.textContent]))",
+    )
+    assert notes == {f: "constant in the recording: 0.00 m/s" for f in ("ego_vy", "front_vy")}
     page.eval_on_selector(
         "#sliders input[data-feature='d']",
         "e => { e.value = 4; e.dispatchEvent(new Event('input')); }",
