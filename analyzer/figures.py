@@ -18,14 +18,16 @@ changes nobody's backend.
 
 from __future__ import annotations
 
+import itertools
 import shutil
 import string
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
+from analyzer.forest.flat import RuleStep
 from analyzer.plotting import (
     DPI,
     as_matrix,
@@ -36,6 +38,7 @@ from analyzer.plotting import (
     save_atomic,
     seeded_global_rng,
 )
+from analyzer.rules import Interval, intervals_text, merge_path
 from infra.files import atomic_path
 
 if TYPE_CHECKING:
@@ -353,6 +356,27 @@ def _decision_path(tree: DecisionTreeClassifier, x: np.ndarray) -> list[int]:
     return path
 
 
+def path_intervals(
+    tree: DecisionTreeClassifier,
+    feature_names: Sequence[str],
+    x: np.ndarray,
+    units: Mapping[str, str] | None = None,
+    normalised: Collection[str] = (),
+) -> list[Interval]:
+    """``x``'s path in ``tree`` merged into one interval per feature (:mod:`analyzer.rules`)."""
+    t, xs = tree.tree_, np.asarray(x, dtype=np.float32).reshape(-1)
+    steps = [
+        RuleStep(
+            feature_names[t.feature[node]],
+            "<=" if child == t.children_left[node] else ">",
+            float(t.threshold[node]),
+            float(xs[t.feature[node]]),
+        )
+        for node, child in itertools.pairwise(_decision_path(tree, x))
+    ]
+    return merge_path(steps, units, normalised)
+
+
 def highlighted_nodes(
     tree: DecisionTreeClassifier, x: np.ndarray, max_depth: int | None
 ) -> list[int]:
@@ -417,6 +441,8 @@ def fig6_tree(
     max_depth: int | None = 4,
     tree_index: int = 0,
     title: str | None = None,
+    units: Mapping[str, str] | None = None,
+    normalised: Collection[str] = (),
 ) -> Path:
     """Fig. 6: one tree of the distilled forest (e.g. ``rf.estimators_[0]``) as readable
     rules, with ``instance``'s decision path outlined in :data:`PATH_COLOR` (thick box edges
@@ -430,7 +456,8 @@ def fig6_tree(
     of the leaf the full path reaches. ``class_names`` follow the tree's class order (for a
     forest's tree, ``rf.classes_``), as in ``plot_tree``. ``tree_index`` only labels the
     title, which ``title`` replaces (the VIPER tree: "Fig. 6b: the VIPER tree, which
-    decides alone").
+    decides alone"). Under it, the path reads as its merged rule, in ``units`` (the
+    features' own; ``normalised`` names those in a normalised scale).
     """
     from sklearn.tree import plot_tree
 
@@ -458,7 +485,7 @@ def fig6_tree(
     width = float(np.clip(2.2 * 2 ** min(drawn_depth, 5), 12.0, 24.0))
     height = float(np.clip(1.6 * (drawn_depth + 1), 6.0, 12.0))
     fig, ax = plt.subplots(figsize=(width, height), dpi=DPI)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.92)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.08, top=0.92)  # the notes below
     try:
         anns = plot_tree(
             tree,
@@ -488,6 +515,8 @@ def fig6_tree(
         if len(shown) < len(full_path):
             note += f"; dashed: it continues below the drawn depth to a {verdict} leaf"
         fig.text(0.01, 0.01, note, color=PATH_COLOR, fontsize=12, ha="left", va="bottom")
+        rule = intervals_text(verdict, path_intervals(tree, names, x, units, normalised))
+        fig.text(0.01, 0.04, f"rule: {rule}", fontsize=12, ha="left", va="bottom")
         depth_note = "" if max_depth is None else f" (drawn to depth {max_depth})"
         head = title if title is not None else f"Fig. 6: tree {tree_index}"
         ax.set_title(

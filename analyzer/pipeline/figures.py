@@ -21,6 +21,7 @@ from analyzer.pipeline.outcome_importance import OutcomeImportance
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
+from analyzer.rules import threshold_units
 from recorder.qnet import sha256_file
 
 
@@ -80,12 +81,15 @@ def run(
         features=[f for f in sel.features if f in set(ranked[: figures.FIG5_PANELS])],
     )
     example = data.example_state
+    units, normalised = threshold_units(data.ds.spec.features)
     figures.fig6_tree(
         forest.rf.estimators_[0],
         sel.features,
         [actions[c] for c in forest.rf.classes_],
         {f: example[f] for f in sel.features},
         figdir / "fig6_tree.png",
+        units=units,
+        normalised=normalised,
     )
     if tmp.joinpath(art.SURROGATE_VIPER).is_file():
         vtree = load_tree_skops(tmp / art.SURROGATE_VIPER)
@@ -96,6 +100,8 @@ def run(
             {f: example[f] for f in sel.features},
             figdir / "fig6_viper.png",
             title="Fig. 6b: the VIPER tree, which decides alone",
+            units=units,
+            normalised=normalised,
         )
     figures.fig3_training(_training_figure(data.ds), figdir / "fig3_training.png")
     if importance is not None:

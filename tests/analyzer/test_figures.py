@@ -95,6 +95,7 @@ def spy(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
                 "texts": [(t.get_text(), t.get_bbox_patch()) for ax in fig.axes for t in ax.texts],
                 "suptitle": fig._suptitle.get_text() if fig._suptitle else "",
                 "axes_title": [ax.get_title() for ax in fig.axes],
+                "fig_texts": [t.get_text() for t in fig.texts],
             }
         )
         return real(fig, path)
@@ -305,6 +306,31 @@ def test_fig6_outlines_the_path(
     title = spy[0]["axes_title"][0]
     assert title.startswith("Fig. 6: tree 0, path of d = 11.56, ego_vx = 20.00, front_vx = 21.17")
     assert f"-> {verdict}" in title
+    # under the tree, the path as its merged rule (no units given: none shown)
+    rule = next(t for t in spy[0]["fig_texts"] if t.startswith("rule: "))
+    assert rule.startswith(f"rule: {verdict} because ") and " = " not in rule
+
+
+def test_fig6_prints_the_merged_rule_with_units(
+    tmp_path: Path, forest: RandomForestClassifier, spy: list[Any]
+) -> None:
+    """The rule under Fig. 6 is the path's merged intervals, with the features' units: the
+    same as merging the flattened tree's path (analyzer.forest)."""
+    from analyzer.forest import FlatForest
+    from analyzer.rules import intervals_text, merge_path
+    from analyzer.viper import OneTree
+
+    tree = forest.estimators_[0]
+    units = {"d": "m", "ego_vx": "m/s", "front_vx": "m/s"}
+    fig6_tree(tree, TREE_FEATURES, ACTIONS, PAPER_INSTANCE, tmp_path / "f.png", units=units)
+    x = np.array([PAPER_INSTANCE[f] for f in TREE_FEATURES])
+    flat = FlatForest.from_sklearn(OneTree(tree), TREE_FEATURES, ACTIONS)
+    steps = flat.path(x)
+    merged = merge_path(steps, units)
+    verdict = ACTIONS[flat.leaf_class(x)]
+    assert figures.path_intervals(tree, TREE_FEATURES, x, units) == merged
+    assert f"rule: {intervals_text(verdict, merged)}" in spy[0]["fig_texts"]
+    assert len(merged) == len({s.feature for s in steps}) and " m" in intervals_text("", merged)
 
 
 def test_fig6_needs_every_tree_feature(tmp_path: Path, forest: RandomForestClassifier) -> None:
