@@ -56,6 +56,8 @@ class WhyOptions:
     """The drive whose crash to explain (an id of the analysis, e.g. 4e58ccbf-0-0032)."""
     top: int = 3
     """How many reasons of each kind to give (SHAP of the chosen action, outcome values)."""
+    raw_rule: bool = False
+    """Print each rule's raw path too: its tests in the tree's order, before merging."""
 
 
 def cmd_why(args: argparse.Namespace) -> int:
@@ -63,7 +65,7 @@ def cmd_why(args: argparse.Namespace) -> int:
     from analyzer.why import crash_story
 
     opts = from_args(WhyOptions, args)
-    story = crash_story(AnalysisFolder(Path(opts.analysis)), opts.drive, opts.top)
+    story = crash_story(AnalysisFolder(Path(opts.analysis)), opts.drive, opts.top, opts.raw_rule)
     print(story.text, file=sys.stdout if story.status == 0 else sys.stderr)
     return story.status
 
@@ -75,7 +77,8 @@ def register_why(sub: argparse._SubParsersAction) -> None:
         description="In plain words, from an analysis folder: where the drive crashed, the "
         "critical decision (the last step at which another action avoids the crash), what "
         "each action there would have led to, the SHAP reasons of the action chosen, and "
-        "what seeing each feature did to the outcome. Exit status 2 when the folder cannot "
+        "what seeing each feature did to the outcome, and the surrogates' rules there, each "
+        "feature's tests merged into one interval. Exit status 2 when the folder cannot "
         "tell it (no outcomes, or a drive that did not replay).",
         flags=lambda: (WhyOptions,),
     )

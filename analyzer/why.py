@@ -8,7 +8,8 @@ the DQN chose what it did (the largest |SHAP| of that action's Q at ``t*``, with
 features' values and units); and what seeing each feature did to what followed (the local
 outcome Shapley values of ``t*``, :mod:`analyzer.outcome_shapley`: the share of the crash
 and of the return-to-go that seeing it brought, against the action the policy would take
-seeing nothing).
+seeing nothing); and the surrogates' rules there, each feature's tests merged into one
+interval (:mod:`analyzer.rules`; the raw path too with ``raw_rule``).
 
 A drive that did not crash is said so (status 0: nothing to explain). A crash the folder
 cannot explain, because the analysis has no outcomes or the drive did not replay exactly,
@@ -25,6 +26,8 @@ import numpy as np
 
 from analyzer import artefacts as art
 from analyzer import columns
+from analyzer.forest import rule_text
+from analyzer.rules import intervals_text, merge_path, threshold_units
 
 
 @dataclass(frozen=True)
@@ -34,8 +37,11 @@ class Story:
     """0: told, or nothing to tell (no crash); 2: this folder cannot tell it."""
 
 
-def crash_story(folder: art.AnalysisFolder, drive: str, top: int = 3) -> Story:
-    """The story of ``drive`` (module docstring); at most ``top`` reasons of each kind."""
+def crash_story(
+    folder: art.AnalysisFolder, drive: str, top: int = 3, raw_rule: bool = False
+) -> Story:
+    """The story of ``drive`` (module docstring); at most ``top`` reasons of each kind.
+    ``raw_rule`` adds each rule's raw path (its tests in the tree's order)."""
     if top < 1:
         raise ValueError(f"--top must be >= 1, got {top}")
     steps, _ = folder.read_drive(drive)
@@ -77,6 +83,7 @@ def crash_story(folder: art.AnalysisFolder, drive: str, top: int = 3) -> Story:
     state = next(r for r in s if r["step"] == t_star)
     lines += _reasons(folder, state, crash["chosen_action"], top)
     lines += _outcome_reasons(folder, drive, t_star, top)
+    lines += _rules(folder, state, raw_rule)
     return Story("\n".join(lines), 0)
 
 
@@ -166,6 +173,27 @@ def _outcome_reasons(folder: art.AnalysisFolder, drive: str, step: int, top: int
         )
     if not ranked:
         lines.append("  none: every coalition of them takes the same action")
+    return lines
+
+
+def _rules(folder: art.AnalysisFolder, state: dict[str, Any], raw: bool) -> list[str]:
+    """The surrogates' rules at the state, merged into intervals (:mod:`analyzer.rules`):
+    the VIPER tree's, which decides alone, and the forest's tree 0, one vote of many."""
+    m = folder.manifest
+    xs = np.array([float(state[f]) for f in m.selected])
+    units, normalised = threshold_units(m.feature_specs)
+    forest = folder.read_forest()
+    trees = [(f"the forest's tree 0 (one vote of {forest.n_trees})", forest)]
+    viper = folder.read_viper()
+    if viper is not None:
+        trees.insert(0, ("the VIPER tree (it decides alone)", viper))
+    lines = [f"As rules, on the selected features at step {state['step']}:"]
+    for name, flat in trees:
+        action = m.actions[int(np.asarray(flat.classes)[flat.leaf_class(xs, tree=0)])]
+        steps = flat.path(xs, tree=0)
+        lines.append(f"  {name}: {intervals_text(action, merge_path(steps, units, normalised))}")
+        if raw:
+            lines.append(f"    its path, test by test: {rule_text(action, steps)}")
     return lines
 
 

@@ -130,6 +130,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "analysis": (None, None, None, True, "DIR", "store"),
         "--drive": (None, None, None, True, None, "store"),
         "--top": (3, None, None, False, None, "store"),
+        "--raw-rule": (False, None, 0, False, None, "switch"),
     },
     "view": {
         "analysis": (None, None, None, True, "DIR", "store"),

@@ -20,10 +20,11 @@ CRASHED = "4e58ccbf-0-0032"
 
 
 def sections(text: str) -> tuple[str, str, str]:
-    """The branches, the SHAP reasons and the outcome reasons, in that order."""
+    """The branches, the SHAP reasons and the outcome reasons, in that order (the rules,
+    last, left out)."""
     head, rest = text.split("\nWhy the DQN chose ", 1)
     reasons, outcome = rest.split("\nWhat seeing each ", 1)
-    return head, reasons, outcome
+    return head, reasons, outcome.split("\nAs rules, ", 1)[0]
 
 
 def in_order(text: str, words: list[str]) -> bool:
@@ -72,6 +73,30 @@ def test_the_samples_crash_story(analysis_dir: Path) -> None:
         assert f"{ret[f]:+.2f} of the return-to-go" in outcome
     assert f"seeing nothing it would have chosen {row.action_seeing_none}" in outcome
     assert in_order(outcome, best) and "ego_vy" not in outcome  # a dummy is no reason
+
+
+def test_the_story_ends_with_the_merged_rules(
+    analysis_dir: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """At the critical step: the VIPER tree's rule, then the forest's tree 0, each merged
+    into intervals with units, as ``/explain`` gives them for that recorded step; the raw
+    paths only with ``--raw-rule``."""
+    from service.analysis import Analysis
+
+    a = Analysis(analysis_dir)
+    e = a.describe(a.recorded_computed([a.recorded(CRASHED, 0)]), 0, counterfactual=False)
+    forest, viper = e["surrogate"], e["surrogate"]["viper"]
+    assert main(["why", str(analysis_dir), "--drive", CRASHED]) == 0
+    rules = capsys.readouterr().out.split("\nAs rules, on the selected features at step 0:\n")[1]
+    assert rules.splitlines() == [
+        f"  the VIPER tree (it decides alone): {viper['text']}",
+        f"  the forest's tree 0 (one vote of {a.forest.n_trees}): {forest['text']}",
+    ]
+    assert " m/s" in rules and " = " not in rules
+    assert main(["why", str(analysis_dir), "--drive", CRASHED, "--raw-rule"]) == 0
+    rules = capsys.readouterr().out.split("\nAs rules, ")[1].splitlines()[1:]
+    assert rules[1] == f"    its path, test by test: {viper['raw_text']}"
+    assert rules[3] == f"    its path, test by test: {forest['raw_text']}"
 
 
 def test_top_limits_the_reasons(analysis_dir: Path) -> None:
