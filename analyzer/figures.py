@@ -18,7 +18,6 @@ changes nobody's backend.
 
 from __future__ import annotations
 
-import itertools
 import shutil
 import string
 from collections.abc import Collection, Mapping, Sequence
@@ -27,7 +26,6 @@ from typing import TYPE_CHECKING, Any, Final
 
 import numpy as np
 
-from analyzer.forest.flat import RuleStep
 from analyzer.plotting import (
     DPI,
     as_matrix,
@@ -38,7 +36,7 @@ from analyzer.plotting import (
     save_atomic,
     seeded_global_rng,
 )
-from analyzer.rules import Interval, intervals_text, merge_path
+from analyzer.rules import intervals_text, merge_path, tree_path
 from infra.files import atomic_path
 
 if TYPE_CHECKING:
@@ -356,27 +354,6 @@ def _decision_path(tree: DecisionTreeClassifier, x: np.ndarray) -> list[int]:
     return path
 
 
-def path_intervals(
-    tree: DecisionTreeClassifier,
-    feature_names: Sequence[str],
-    x: np.ndarray,
-    units: Mapping[str, str] | None = None,
-    normalised: Collection[str] = (),
-) -> list[Interval]:
-    """``x``'s path in ``tree`` merged into one interval per feature (:mod:`analyzer.rules`)."""
-    t, xs = tree.tree_, np.asarray(x, dtype=np.float32).reshape(-1)
-    steps = [
-        RuleStep(
-            feature_names[t.feature[node]],
-            "<=" if child == t.children_left[node] else ">",
-            float(t.threshold[node]),
-            float(xs[t.feature[node]]),
-        )
-        for node, child in itertools.pairwise(_decision_path(tree, x))
-    ]
-    return merge_path(steps, units, normalised)
-
-
 def highlighted_nodes(
     tree: DecisionTreeClassifier, x: np.ndarray, max_depth: int | None
 ) -> list[int]:
@@ -515,7 +492,7 @@ def fig6_tree(
         if len(shown) < len(full_path):
             note += f"; dashed: it continues below the drawn depth to a {verdict} leaf"
         fig.text(0.01, 0.01, note, color=PATH_COLOR, fontsize=12, ha="left", va="bottom")
-        rule = intervals_text(verdict, path_intervals(tree, names, x, units, normalised))
+        rule = intervals_text(verdict, merge_path(tree_path(tree, names, x), units, normalised))
         fig.text(0.01, 0.04, f"rule: {rule}", fontsize=12, ha="left", va="bottom")
         depth_note = "" if max_depth is None else f" (drawn to depth {max_depth})"
         head = title if title is not None else f"Fig. 6: tree {tree_index}"

@@ -18,9 +18,12 @@ normalised feature, its normalised value), compared with the value as the tree s
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from analyzer.forest.flat import RuleStep
 
@@ -119,6 +122,24 @@ def merge_path(
             highs[s.feature] = s.threshold if hi is None else min(hi, s.threshold)
     return [
         Interval(f, lows[f], highs[f], values[f], units.get(f, ""), f in normalised) for f in values
+    ]
+
+
+def tree_path(tree: Any, feature_names: Sequence[str], x: Any) -> list[RuleStep]:
+    """A fitted scikit-learn tree's path for one row ``x``, root first, as scikit-learn's
+    own ``decision_path`` walks it (the row as float32), in the shape of
+    :meth:`analyzer.forest.FlatForest.path`; for a tree that is not flattened (Fig. 6)."""
+    t = tree.tree_
+    row = np.asarray(x, dtype=np.float32).reshape(1, -1)
+    nodes = t.decision_path(row).indices  # ascending ids: a child's id exceeds its parent's
+    return [
+        RuleStep(
+            feature_names[t.feature[node]],
+            "<=" if child == t.children_left[node] else ">",
+            float(t.threshold[node]),
+            float(row[0, t.feature[node]]),
+        )
+        for node, child in itertools.pairwise(nodes.tolist())
     ]
 
 

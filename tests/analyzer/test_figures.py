@@ -317,7 +317,7 @@ def test_fig6_prints_the_merged_rule_with_units(
     """The rule under Fig. 6 is the path's merged intervals, with the features' units: the
     same as merging the flattened tree's path (analyzer.forest)."""
     from analyzer.forest import FlatForest
-    from analyzer.rules import intervals_text, merge_path
+    from analyzer.rules import intervals_text, merge_path, tree_path
     from analyzer.viper import OneTree
 
     tree = forest.estimators_[0]
@@ -328,7 +328,7 @@ def test_fig6_prints_the_merged_rule_with_units(
     steps = flat.path(x)
     merged = merge_path(steps, units)
     verdict = ACTIONS[flat.leaf_class(x)]
-    assert figures.path_intervals(tree, TREE_FEATURES, x, units) == merged
+    assert tree_path(tree, TREE_FEATURES, x) == steps  # sklearn's walk is the flat one
     assert f"rule: {intervals_text(verdict, merged)}" in spy[0]["fig_texts"]
     assert len(merged) == len({s.feature for s in steps}) and " m" in intervals_text("", merged)
 

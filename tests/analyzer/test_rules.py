@@ -8,7 +8,7 @@ import pytest
 from sklearn.tree import DecisionTreeClassifier
 
 from analyzer.forest import RuleStep
-from analyzer.rules import Interval, intervals_text, merge_path, threshold_units
+from analyzer.rules import Interval, intervals_text, merge_path, threshold_units, tree_path
 from recorder.scenario import FeatureSpec
 
 UNITS = {"d": "m", "ego_vx": "m/s", "front_vx": "m/s"}
@@ -121,8 +121,9 @@ def test_merged_intervals_are_the_leafs_box(seed: int) -> None:
 
 
 def test_a_flat_trees_path_merges_around_its_row() -> None:
-    """``FlatForest.path`` of a row: the merged intervals hold the row's value (float32,
-    as the tree saw it), and each interval's ``value`` is it."""
+    """``FlatForest.path`` of a row is ``tree_path``'s (scikit-learn's walk); the merged
+    intervals hold the row's value (float32, as the tree saw it), and each interval's
+    ``value`` is it."""
     from analyzer.viper import flatten
 
     rng = np.random.default_rng(7)
@@ -131,6 +132,7 @@ def test_a_flat_trees_path_merges_around_its_row() -> None:
     tree = DecisionTreeClassifier(max_depth=8, random_state=0).fit(X, rng.integers(0, 3, 400))
     flat = flatten(tree, names, ["Slower", "Idle", "Faster"])
     for x in X[:50]:
+        assert tree_path(tree, names, x) == flat.path(x)
         box = merge_path(flat.path(x), UNITS)
         x32 = dict(zip(names, map(float, x.astype(np.float32)), strict=True))
         assert box and all(i.contains(x32[i.feature]) and i.value == x32[i.feature] for i in box)
