@@ -41,7 +41,10 @@ class RuleStep:
 
 
 def rule_text(action: str, steps: Sequence[RuleStep]) -> str:
-    """Fig. 6's reading of a path: "Slower because d = 3.00 <= 5.00 and ego_vx = ..."."""
+    """A path read test by test: "Slower because d = 3.00 <= 5.00 and ego_vx = ...".
+
+    The raw reading; :func:`analyzer.rules.intervals_text` reads the same path with each
+    feature's tests merged into one interval, as the API's ``text`` and Fig. 6 do."""
     if not steps:
         return f"{action} (the tree is a single leaf)"
     parts = [f"{s.feature} = {s.value:.2f} {s.op} {s.threshold:.2f}" for s in steps]
