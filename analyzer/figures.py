@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import shutil
 import string
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -36,6 +36,7 @@ from analyzer.plotting import (
     save_atomic,
     seeded_global_rng,
 )
+from analyzer.rules import intervals_text, merge_path, tree_path
 from infra.files import atomic_path
 
 if TYPE_CHECKING:
@@ -417,6 +418,8 @@ def fig6_tree(
     max_depth: int | None = 4,
     tree_index: int = 0,
     title: str | None = None,
+    units: Mapping[str, str] | None = None,
+    normalised: Collection[str] = (),
 ) -> Path:
     """Fig. 6: one tree of the distilled forest (e.g. ``rf.estimators_[0]``) as readable
     rules, with ``instance``'s decision path outlined in :data:`PATH_COLOR` (thick box edges
@@ -430,7 +433,8 @@ def fig6_tree(
     of the leaf the full path reaches. ``class_names`` follow the tree's class order (for a
     forest's tree, ``rf.classes_``), as in ``plot_tree``. ``tree_index`` only labels the
     title, which ``title`` replaces (the VIPER tree: "Fig. 6b: the VIPER tree, which
-    decides alone").
+    decides alone"). Under it, the path reads as its merged rule, in ``units`` (the
+    features' own; ``normalised`` names those in a normalised scale).
     """
     from sklearn.tree import plot_tree
 
@@ -458,7 +462,7 @@ def fig6_tree(
     width = float(np.clip(2.2 * 2 ** min(drawn_depth, 5), 12.0, 24.0))
     height = float(np.clip(1.6 * (drawn_depth + 1), 6.0, 12.0))
     fig, ax = plt.subplots(figsize=(width, height), dpi=DPI)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.01, top=0.92)
+    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.08, top=0.92)  # the notes below
     try:
         anns = plot_tree(
             tree,
@@ -488,6 +492,8 @@ def fig6_tree(
         if len(shown) < len(full_path):
             note += f"; dashed: it continues below the drawn depth to a {verdict} leaf"
         fig.text(0.01, 0.01, note, color=PATH_COLOR, fontsize=12, ha="left", va="bottom")
+        rule = intervals_text(verdict, merge_path(tree_path(tree, names, x), units, normalised))
+        fig.text(0.01, 0.04, f"rule: {rule}", fontsize=12, ha="left", va="bottom")
         depth_note = "" if max_depth is None else f" (drawn to depth {max_depth})"
         head = title if title is not None else f"Fig. 6: tree {tree_index}"
         ax.set_title(
