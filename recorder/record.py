@@ -212,13 +212,9 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     spec = describe_env(env_id, config)  # validate here, not in a worker
     inputs, outputs = math.prod(spec.observation["shape"]), len(spec.actions)
     check_sizes(model.qnet.sizes, inputs, outputs, f"env {env_id}", cfg.model)
-    if spec.scene and not spec.vehicle_rows:
-        print(
-            f"record: {env_id}'s observation ({spec.observation.get('type')}) does not list "
-            "vehicles by row, so no vehicle ids are recorded per row (the scene keeps its ids; "
-            "the analysis has no per-vehicle values)",
-            file=sys.stderr,
-        )
+    notice = ids_notice(spec)
+    if notice:
+        print(notice, file=sys.stderr)
     env_config = {k: spec.env_config[k] for k in sorted(spec.env_config)}
     from infra import storage
 
@@ -257,6 +253,17 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
             )
         )
     return tasks
+
+
+def ids_notice(spec: ScenarioSpec) -> str | None:
+    """The one line said when a road's observation rows cannot be mapped to vehicles."""
+    if not spec.scene or spec.vehicle_rows:
+        return None
+    return (
+        f"record: {spec.env_id}'s observation ({spec.observation.get('type')}) does not list "
+        "vehicles by row, so no vehicle ids are recorded per row (the scene keeps its ids; "
+        "the analysis has no per-vehicle values)"
+    )
 
 
 def _check_writable(out: Path) -> None:

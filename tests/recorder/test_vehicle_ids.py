@@ -204,3 +204,15 @@ def test_kinematics_rows_are_the_observed_vehicles(kinematics: Any) -> None:
     assert check_drives(kinematics) == 5 * kinematics.steps.num_rows
     ids = {v for g in rows[1:] for v in kinematics.steps.column(f"vehicle_{g}").to_pylist()}
     assert len(ids - {None}) >= 4  # rows are filled by several different cars over time
+
+
+def test_a_lidar_records_no_row_ids() -> None:
+    """A lidar's rows are angular sectors, not vehicles (an occupancy grid is refused
+    outright, as an image): no ids per row, said once, the scene kept."""
+    from recorder.record import describe_env, ids_notice
+
+    spec = describe_env("highway-fast-v0", {"observation": {"type": "LidarObservation"}})
+    assert spec.scene and spec.vehicle_rows == ()
+    notice = ids_notice(spec)
+    assert notice is not None and "does not list vehicles by row" in notice
+    assert ids_notice(describe_env("car-following-v0", {})) is None
