@@ -339,9 +339,10 @@ function drawScene(k) {
     const has = valued && b.value !== null && b.value !== undefined;
     const fill = valued ? (has ? divergingColor(b.value, scale) : UNSEEN) : colors[b.role] || colors.other;
     const rect = el("rect", { x: cx - b.length / 2, y: cy - b.width / 2, width: b.length, height: b.width, rx: 0.4, fill });
-    if (valued && b.role === "ego") {
-      rect.setAttribute("stroke", "#1d2430"); // the ego stays recognisable whatever its colour
-      rect.setAttribute("stroke-width", 0.3);
+    if (valued) {
+      // an outline: a value near 0 is near white; the ego's thicker, whatever its colour
+      rect.setAttribute("stroke", "#1d2430");
+      rect.setAttribute("stroke-width", b.role === "ego" ? 0.45 : 0.15);
     }
     if (has) g.setAttribute("data-value", b.value);
     const others = has ? Object.entries(b.values).filter(([a]) => a !== chosen).map(([a, v]) => `${a} ${signed(v)}`).join(", ") : "";
