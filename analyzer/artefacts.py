@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -202,6 +202,14 @@ class TableSink:
         self._writer.write_table(head.combine_chunks(), row_group_size=rows)
         self._part_rows += rows
         self.written += rows
+
+
+def sample_rows(n: int, k: int, seed: int) -> np.ndarray:
+    """The sorted rows of a seeded sample of ``k`` of ``n`` (all ``n`` when ``n <= k``):
+    the figures' sample (``figure_sample`` in :mod:`analyzer.pipeline.shap_sink`)."""
+    if n <= k:
+        return np.arange(n)
+    return np.sort(np.random.default_rng([seed, 23]).choice(n, k, replace=False))
 
 
 def write_parquet(table: Any, path: Path) -> None:
@@ -486,6 +494,36 @@ class AnalysisFolder:
 
     def read_fidelity(self) -> dict[str, Any]:
         return json.loads(self.require(FIDELITY).read_text())
+
+    def read_importance(self) -> Any:
+        """``importance.parquet``: mean |SHAP| by (action, feature), over every step."""
+        import pyarrow.parquet as pq
+
+        return pq.read_table(self.require(IMPORTANCE))
+
+    def read_faithfulness(self) -> dict[str, Any] | None:
+        """``faithfulness.json`` (the curves and the means), or None if there is none."""
+        return (
+            json.loads(self.path(FAITHFULNESS_SUMMARY).read_text())
+            if self.has(FAITHFULNESS_SUMMARY)
+            else None
+        )
+
+    def figure_rows(self) -> np.ndarray:
+        """The steps-table rows the figures drew (Fig. 4, 5), as the manifest's
+        ``figure_sample`` says: all of them, or a seeded sample of them."""
+        raw = self.manifest.raw
+        drawn = raw.get("figure_sample", {"steps": raw["steps"], "of": raw["steps"]})
+        return sample_rows(int(drawn["of"]), int(drawn["steps"]), int(raw["seed"]))
+
+    def iter_table(self, name: str, columns: Sequence[str]) -> Iterator[Any]:
+        """Table ``name``'s record batches in row order (a file or a folder of parts):
+        a large table read a row group at a time."""
+        import pyarrow.parquet as pq
+
+        path = self.require(name)
+        for file in sorted(path.glob("part-*.parquet")) if path.is_dir() else [path]:
+            yield from pq.ParquetFile(file).iter_batches(ROW_GROUP_ROWS, columns=list(columns))
 
     def read_forest(self) -> Any:
         from analyzer.forest import FlatForest

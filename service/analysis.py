@@ -26,6 +26,7 @@ from analyzer.forest import rule_text, warm_up
 from analyzer.forest.counterfactuals import counterfactuals
 from infra.ids import validate_id
 from recorder.qnet import load_qnet
+from service import summary as overview
 from service.outcomes import Outcomes
 
 log = logging.getLogger(__name__)
@@ -109,6 +110,7 @@ class Analysis:
         self.ranges = m.ranges
         self._bounds = {f: _finite(self.ranges[f]) for f in self.selected}
         self._class_pos = {int(c): k for k, c in enumerate(self.forest_classes)}
+        self.overview = overview.load(self)  # GET /summary, /dependence, /drives
 
     # -- loading -----------------------------------------------------------------------
 
@@ -377,24 +379,18 @@ class Analysis:
 
     # -- listing -----------------------------------------------------------------------
 
-    def drives(self) -> list[dict[str, Any]]:
-        col = self.steps.column
-        reward = col("reward").to_numpy()
-        collision = col("collision").to_numpy(zero_copy_only=False)
-        out = []
-        for d, rows in sorted(self.drive_rows.items()):
-            out.append(
-                {
-                    "id": d,
-                    "steps": len(rows),
-                    "collision": bool(collision[rows[-1]]),
-                    "return": float(reward[rows].sum()),
-                    "surrogate_agreement": float(
-                        np.mean(col("surrogate_agrees").to_numpy(zero_copy_only=False)[rows])
-                    ),
-                }
-            )
-        return out
+    def drives(
+        self, offset: int = 0, limit: int | None = None, collision: bool | None = None
+    ) -> tuple[int, list[dict[str, Any]]]:
+        """The drives sorted by id (those with or without a collision, if asked): how many
+        there are, and ``limit`` of them from ``offset`` (all, without a limit)."""
+        rows = self.overview.drives
+        if collision is not None:
+            keep = np.flatnonzero(self.overview.collision == collision)
+            end = len(keep) if limit is None else offset + limit
+            return len(keep), [rows[i] for i in keep[offset:end]]
+        end = len(rows) if limit is None else offset + limit
+        return len(rows), rows[offset:end]
 
     def drive(self, drive: str) -> dict[str, Any]:
         validate_id(drive, "drive")

@@ -17,7 +17,7 @@ from prometheus_client import CollectorRegistry
 from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
 from service.middleware import ApiKey, BodyLimit, ComputeCollector, Metrics
-from service.routes import docs, drives, explain, meta, outcomes, page
+from service.routes import docs, drives, explain, meta, outcomes, page, summary
 from service.schemas import build_models
 from service.settings import Settings, get_settings
 
@@ -93,6 +93,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     app.include_router(drives.router)
     app.include_router(outcomes.router)
     app.include_router(meta.router)
+    app.include_router(summary.router)
     app.include_router(page.router)
     app.include_router(docs.router)
     if settings.cors_origins:

@@ -27,10 +27,7 @@ million points says no more than one of 20,000, and takes minutes to draw."""
 
 def figure_sample(n: int, seed: int) -> np.ndarray:
     """The sorted step indexes the figures draw: all of them up to :data:`FIGURE_STEPS`."""
-    if n <= FIGURE_STEPS:
-        return np.arange(n)
-    rng = np.random.default_rng([seed, 23])
-    return np.sort(rng.choice(n, FIGURE_STEPS, replace=False))
+    return art.sample_rows(n, FIGURE_STEPS, seed)
 
 
 @dataclass(frozen=True)

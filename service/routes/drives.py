@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import re
+from typing import Annotated
 
-from fastapi import APIRouter, HTTPException, Path, Request
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
@@ -20,8 +21,22 @@ DriveId = Path(pattern=_ID.pattern, max_length=128, description="a drive id from
 
 
 @router.get("/drives", response_model=list[DriveSummary])
-async def drives(analysis: AnalysisDep) -> list[DriveSummary]:
-    return analysis.drives()  # type: ignore[return-value]
+async def drives(
+    analysis: AnalysisDep,
+    response: Response,
+    offset: Annotated[int, Query(ge=0, description="skip this many drives")] = 0,
+    limit: Annotated[
+        int | None, Query(ge=1, le=10_000, description="at most this many (default: all)")
+    ] = None,
+    collision: Annotated[
+        bool | None, Query(description="only the drives that ended in a collision, or not")
+    ] = None,
+) -> list[DriveSummary]:
+    """The drives sorted by id, with their outcome (collision, return); ``offset`` and
+    ``limit`` page them, and the ``X-Total-Count`` header says how many there are."""
+    total, rows = analysis.drives(offset, limit, collision)
+    response.headers["X-Total-Count"] = str(total)
+    return rows  # type: ignore[return-value]
 
 
 @router.get("/drives/{drive_id}", response_model=Drive)

@@ -1,0 +1,287 @@
+"""The whole analysis at a glance, as ``GET /summary``, ``GET /dependence/{feature}`` and
+``GET /drives`` serve it: made once when the analysis loads, so that every answer is a
+lookup whose size does not grow with the steps.
+
+- **importance**: ``importance.parquet`` as it is (mean |SHAP| over every step);
+- **interactions**: mean |interaction(i, j)| per action over the figure sample (the rows
+  Fig. 5 draws, :meth:`analyzer.artefacts.AnalysisFolder.figure_rows`: every step up to
+  20,000, a seeded sample beyond), read from ``interactions.parquet`` a row group at a
+  time; the strongest partner of each feature (Fig. 5's colour, as
+  :func:`analyzer.figures.strongest_interaction` picks it) comes from these means;
+- **dependence**: the figure sample's values and SHAP values, at most
+  :data:`MAX_POINTS` of them a request (a seeded order, so that fewer points are the first
+  of more);
+- **fidelity** (``fidelity.json``) and **faithfulness** (``faithfulness.json``): their
+  figures as the files hold them;
+- **drives**: one row per drive (steps, collision, return, agreement), sorted by id.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from analyzer import artefacts as art
+from analyzer.columns import interaction_column
+
+DEFAULT_POINTS = 2000
+"""Points a dependence answer holds unless asked for fewer or more."""
+MAX_POINTS = 5000
+"""The most points one dependence answer holds (the figure sample may hold 20,000)."""
+CLOSED_LOOP_FIELDS = ("agreement", "collision_rate", "collisions", "mean_return", "mean_speed")
+
+
+class Analysis(Protocol):
+    """What this module reads of a :class:`service.analysis.Analysis` (which builds the
+    overview as it loads, so this module cannot import it)."""
+
+    store: art.AnalysisFolder
+    analysis_id: str
+    features: tuple[str, ...]
+    actions: tuple[str, ...]
+    selected: tuple[str, ...]
+    groups: dict[str, list[str]]
+    steps: Any  # the steps table (pyarrow)
+    x: np.ndarray  # (n, M)
+    phi: np.ndarray  # (n, A, M)
+    drive_rows: dict[str, list[int]]
+
+
+def finite(v: Any) -> Any:
+    """``v`` made JSON-safe: a float that is not a number or infinite becomes None."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if isinstance(v, dict):
+        return {k: finite(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [finite(x) for x in v]
+    return v
+
+
+@dataclass(frozen=True)
+class Overview:
+    summary: dict[str, Any]
+    """``GET /summary``'s answer."""
+    rows: np.ndarray
+    """The figure sample's rows of the steps table, in the seeded order points are served."""
+    strongest: dict[tuple[int, int], int | None]
+    """(action, feature) -> the feature that interacts with it most, None if none does."""
+    drives: list[dict[str, Any]]
+    """``GET /drives``' rows, sorted by id."""
+    collision: np.ndarray
+    """Each drive's collision (bool), in the order of :attr:`drives`."""
+
+
+def load(a: Analysis) -> Overview:
+    store, features, actions = a.store, a.features, a.actions
+    n = len(a.x)
+    rows = store.figure_rows()
+    inter = _interactions(a, rows)
+    strongest: dict[tuple[int, int], int | None] = {}
+    for k in range(len(actions)):
+        for i in range(len(features)):
+            strongest[(k, i)] = None
+            if inter is not None and inter["players"] == "features":
+                s = np.asarray(inter["means"][k][i], dtype=np.float64).copy()
+                s[i] = -np.inf
+                j = int(np.argmax(s))  # ties: the lowest index, as Fig. 5
+                strongest[(k, i)] = j if s[j] > 0 else None
+    order = rows[
+        np.random.default_rng([int(store.manifest.raw["seed"]), 31]).permutation(len(rows))
+    ]
+    drives, collision = _drives(a)
+    summary = {
+        "analysis_id": a.analysis_id,
+        "policy": store.manifest.policy_label,
+        "score_label": store.manifest.score_label,
+        "features": list(features),
+        "actions": list(actions),
+        "units": store.manifest.units,
+        "selected": list(a.selected),
+        "steps": n,
+        "importance": _importance(store, features, actions),
+        "interactions": None
+        if inter is None
+        else {
+            "players": inter["players"],
+            "names": inter["names"],
+            "mean_abs": {act: inter["means"][k] for k, act in enumerate(actions)},
+            "steps": len(rows),
+            "of": n,
+        },
+        "dependence": {
+            "steps": len(rows),
+            "of": n,
+            "default_points": min(DEFAULT_POINTS, len(rows)),
+            "max_points": MAX_POINTS,
+            "default_action": _explained_action(a),
+            "strongest": {
+                act: {
+                    f: None if (j := strongest[(k, i)]) is None else features[j]
+                    for i, f in enumerate(features)
+                }
+                for k, act in enumerate(actions)
+            },
+        },
+        "fidelity": _fidelity(store.read_fidelity(), a.store.manifest.policy_label),
+        "faithfulness": _faithfulness(store.read_faithfulness()),
+        "outcomes": {
+            "drives": len(drives),
+            "collisions": int(collision.sum()),
+            "collision_rate": float(collision.mean()) if len(drives) else None,
+            "mean_return": float(np.mean([d["return"] for d in drives])) if drives else None,
+        },
+    }
+    return Overview(finite(summary), order, strongest, drives, collision)
+
+
+def _explained_action(a: Analysis) -> str:
+    """The action Fig. 5 explains: ``Faster`` where there is one (any case), else the one
+    the policy chose most often (:func:`analyzer.pipeline.figures.explained_action`)."""
+    for act in a.actions:
+        if act.lower() == "faster":
+            return act
+    chosen = a.steps.column("action").to_pylist()
+    return max(a.actions, key=lambda act: (chosen.count(act), -a.actions.index(act)))
+
+
+def _importance(store: art.AnalysisFolder, features: Any, actions: Any) -> dict[str, Any]:
+    t = store.read_importance().to_pydict()
+    out: dict[str, Any] = {"mean_abs_shap": {a: {} for a in actions}, "share_of_action": {}}
+    out["share_of_action"] = {a: {} for a in actions}
+    for a, f, v, s in zip(
+        t["action"], t["feature"], t["mean_abs_shap"], t["share_of_action"], strict=True
+    ):
+        out["mean_abs_shap"][a][f] = v
+        out["share_of_action"][a][f] = s
+    return out
+
+
+def _interactions(a: Analysis, rows: np.ndarray) -> dict[str, Any] | None:
+    """Mean |interaction| per action over ``rows``, from ``interactions.parquet`` read a
+    row group at a time (one row per step and action, in the steps' order); None where
+    the analysis has no interactions (sampled values without groups)."""
+    shap = a.store.manifest.raw.get("shap", {})
+    kind = shap.get("interaction_players")
+    if kind is None or not a.store.has(art.INTERACTIONS) or not len(rows):
+        return None
+    names = list(a.features) if kind == "features" else list(a.groups)
+    cols = [interaction_column(i, j) for i in names for j in names]
+    n_act = len(a.actions)
+    want = (rows[:, None] * n_act + np.arange(n_act)).ravel()  # sorted: rows are
+    sums = np.zeros((n_act, len(cols)))
+    start = 0
+    steps = a.steps.column("step").to_numpy()
+    for batch in a.store.iter_table(art.INTERACTIONS, ["step", art.EXPLAINED_ACTION, *cols]):
+        end = start + batch.num_rows
+        lo, hi = np.searchsorted(want, [start, end])
+        take = want[lo:hi]
+        if len(take):
+            sub = batch.take(take - start)
+            acts = np.asarray(a.actions)[take % n_act]
+            if not (
+                (sub.column("step").to_numpy() == steps[take // n_act]).all()
+                and (np.asarray(sub.column(art.EXPLAINED_ACTION).to_pylist()) == acts).all()
+            ):
+                raise ValueError(f"{art.INTERACTIONS} is not in the steps' order")
+            vals = np.abs(np.column_stack([sub.column(c).to_numpy() for c in cols]))
+            for k in range(n_act):
+                sums[k] += vals[take % n_act == k].sum(axis=0)
+        start = end
+    m = len(names)
+    means = (sums / len(rows)).reshape(n_act, m, m)
+    return {"players": kind, "names": names, "means": means.tolist()}
+
+
+def _policy_row(name: str, open_loop: float | None, closed: dict | None) -> dict[str, Any]:
+    return {
+        "policy": name,
+        "open_loop_accuracy": open_loop,
+        "closed_loop": None
+        if not closed
+        else {k: closed.get(k) for k in (*CLOSED_LOOP_FIELDS, "episodes")},
+    }
+
+
+def _fidelity(f: dict[str, Any], policy: str) -> dict[str, Any]:
+    """The surrogates' fidelity: open loop (held-out accuracy against the policy's
+    actions) and closed loop (driving, the surrogate in the policy's place), a row each."""
+    ol, cl = f.get("open_loop") or {}, f.get("closed_loop") or {}
+    viper = f.get("viper") or {}
+    vcl = viper.get("closed_loop") or {}
+    rows = [
+        _policy_row(policy, None, cl.get("dqn")),
+        _policy_row("forest", ol.get("accuracy"), cl.get("surrogate")),
+        _policy_row("forest, all features", ol.get("accuracy_all_features"), None),
+    ]
+    if viper:
+        rows.append(
+            _policy_row(
+                "VIPER tree", (viper.get("open_loop") or {}).get("accuracy"), vcl.get("viper")
+            )
+        )
+        plain = viper.get("plain_tree") or {}
+        rows.append(
+            _policy_row(
+                "plain tree", (plain.get("open_loop") or {}).get("accuracy"), vcl.get("plain_tree")
+            )
+        )
+    return {
+        "rows": rows,
+        "test_drives": ol.get("test_drives"),
+        "train_drives": ol.get("train_drives"),
+        "closed_loop_episodes": cl.get("episodes"),
+    }
+
+
+def _faithfulness(f: dict[str, Any] | None) -> dict[str, Any] | None:
+    if f is None:
+        return None
+    keys = ("steps_evaluated", "steps_total", "curves", "means", "how_to_read")
+    return {k: f.get(k) for k in keys}
+
+
+def _drives(a: Analysis) -> tuple[list[dict[str, Any]], np.ndarray]:
+    """One row per drive, sorted by id, computed once (the steps' columns read once)."""
+    col = a.steps.column
+    reward = col("reward").to_numpy()
+    collision = col("collision").to_numpy(zero_copy_only=False)
+    agrees = col("surrogate_agrees").to_numpy(zero_copy_only=False)
+    out = []
+    for d, rows in sorted(a.drive_rows.items()):
+        out.append(
+            {
+                "id": d,
+                "steps": len(rows),
+                "collision": bool(collision[rows[-1]]),
+                "return": float(reward[rows].sum()),
+                "surrogate_agreement": float(np.mean(agrees[rows])),
+            }
+        )
+    return out, np.asarray([d["collision"] for d in out], dtype=bool)
+
+
+def dependence(a: Analysis, o: Overview, feature: str, action: str, points: int) -> dict[str, Any]:
+    """The first ``points`` of the figure sample (at most :data:`MAX_POINTS`): feature
+    ``feature``'s value and its SHAP value for ``action``'s score, coloured by the value of
+    the feature that interacts with it most; rows in the steps table's order."""
+    i, k = a.features.index(feature), a.actions.index(action)
+    rows = np.sort(o.rows[: max(0, min(points, MAX_POINTS))])
+    j = o.strongest[(k, i)]
+    col = a.steps.column
+    return {
+        "feature": feature,
+        "action": action,
+        "unit": a.store.manifest.units.get(feature, ""),
+        "colour_feature": None if j is None else a.features[j],
+        "points": len(rows),
+        "of": len(o.rows),
+        "drive": col("drive").take(rows).to_pylist(),
+        "step": col("step").take(rows).to_pylist(),
+        "value": a.x[rows, i].tolist(),
+        "shap": a.phi[rows, k, i].tolist(),
+        "colour_value": None if j is None else a.x[rows, j].tolist(),
+    }
