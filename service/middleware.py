@@ -10,11 +10,15 @@ from typing import Any
 from prometheus_client import CollectorRegistry, Counter, Histogram
 
 from service.routes.docs import ASSET_PATHS
+from service.routes.page import FILES
 
 Scope = dict[str, Any]
 ASGIApp = Callable[[Scope, Callable, Callable], Awaitable[None]]
 
-OPEN_PATHS = frozenset({"/healthz", "/", "/static/app.js", "/static/app.css"}) | ASSET_PATHS
+OPEN_PATHS = (
+    frozenset({"/healthz", "/", "/favicon.ico", *(f"/static/{name}" for name in FILES)})
+    | ASSET_PATHS
+)
 """Paths served without the API key: the health check, and the static files of the page
 and of the docs pages, which hold no data (every call the page makes sends the key; the
 docs pages and their schema need it, as before)."""

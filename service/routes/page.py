@@ -23,7 +23,12 @@ HEADERS = {
     "Cache-Control": "no-cache",
 }
 
-FILES = {"app.js": "text/javascript", "app.css": "text/css"}
+FILES = {
+    "app.js": "text/javascript",
+    "summary.js": "text/javascript",
+    "app.css": "text/css",
+    "favicon.svg": "image/svg+xml",
+}
 
 router = APIRouter(tags=["page"])
 
@@ -32,6 +37,12 @@ router = APIRouter(tags=["page"])
 async def index() -> FileResponse:
     """Scrub a recorded drive, or move the features and see why: built from ``/model``."""
     return FileResponse(STATIC / "index.html", media_type="text/html", headers=HEADERS)
+
+
+@router.get("/favicon.ico", include_in_schema=False)
+async def favicon() -> FileResponse:
+    """The icon, for clients that ask for it without reading the page's ``<link>``."""
+    return await static("favicon.svg")
 
 
 @router.get("/static/{name}", include_in_schema=False)

@@ -510,3 +510,260 @@ def test_redoc_renders_offline(server: str, browser) -> None:
     page.wait_for_selector("img[alt='redocly logo']", state="detached", timeout=15_000)
     assert outside == [] and not errors, (outside, errors)
     page.close()
+
+
+# -- the Analysis view (#summary) -----------------------------------------------------------
+
+
+def _watch(page) -> list[str]:
+    """Everything that would show in Chromium's console as an error: console errors and
+    warnings, uncaught exceptions, failed requests and answers of 400 or more."""
+    found: list[str] = []
+    page.on(
+        "console",
+        lambda m: found.append(f"{m.type}: {m.text}") if m.type in ("error", "warning") else None,
+    )
+    page.on("pageerror", lambda e: found.append(f"pageerror: {e}"))
+    page.on("requestfailed", lambda r: found.append(f"failed: {r.url}"))
+    page.on("response", lambda r: found.append(f"{r.status}: {r.url}") if r.status >= 400 else None)
+    return found
+
+
+def _tables(folder: Path) -> dict:
+    import json
+
+    import pyarrow.parquet as pq
+
+    read = lambda name: pq.read_table(folder / name).to_pandas()  # noqa: E731
+    return {
+        "steps": read("steps.parquet"),
+        "importance": read("importance.parquet"),
+        "interactions": read("interactions.parquet"),
+        "fidelity": json.loads((folder / "fidelity.json").read_text()),
+        "faithfulness": json.loads((folder / "faithfulness.json").read_text()),
+    }
+
+
+def _mean_abs_interactions(t: dict, action: str, features: list[str]) -> list[list[float]]:
+    """Mean |interaction| over every step (the figure sample of this analysis)."""
+    inter = t["interactions"][t["interactions"].explained_action == action]
+    assert len(inter) == len(t["steps"])
+    return [[float(inter[f"{i}__{j}"].abs().mean()) for j in features] for i in features]
+
+
+def _open_summary(browser, server: str):
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    found = _watch(page)
+    page.goto(f"{server}/#summary")
+    page.wait_for_selector("body[data-summary-ready='1']", timeout=30_000)
+    page.wait_for_selector("#dependence[data-ready='1']", timeout=15_000)
+    return page, found
+
+
+def _shown_numbers(page) -> list[list]:
+    return page.eval_on_selector_all(
+        "#summary-view [data-digits]",
+        "xs => xs.map(x => [x.dataset.value, Number(x.dataset.digits), x.textContent])",
+    )
+
+
+def test_every_number_on_the_summary_view_is_the_tables(
+    server: str, browser, analysis_dir: Path
+) -> None:
+    """Each number of the Analysis view, read from the DOM, against the Parquet and JSON
+    files read here; and each is shown as its value rounded to the digits shown."""
+    t = _tables(analysis_dir)
+    page, found = _open_summary(browser, server)
+    assert page.is_visible("#summary-view") and not page.is_visible("#drive-view")
+    numbers = _shown_numbers(page)
+    assert len(numbers) > 80
+    for value, digits, text in numbers:
+        assert text == ("–" if value == "" else f"{float(value):.{digits}f}"), (value, text)
+    # importance: every (action, feature) of importance.parquet, exactly
+    shown = page.eval_on_selector_all(
+        "#importance g.imp",
+        "gs => gs.map(g => [g.dataset.action, g.dataset.feature, "
+        "Number(g.querySelector('.v').dataset.value)])",
+    )
+    want = [[r.action, r.feature, r.mean_abs_shap] for r in t["importance"].itertuples()]
+    assert sorted(shown) == sorted(want)
+    # the interaction matrix of the chosen action, then of another
+    features = list(dict.fromkeys(t["importance"].feature))
+
+    def matrix() -> list[list[float]]:
+        cells = page.eval_on_selector_all(
+            "#interactions g.cell",
+            "gs => gs.map(g => [g.dataset.row, g.dataset.col, "
+            "Number(g.querySelector('text').dataset.value)])",
+        )
+        got = {(r, c): v for r, c, v in cells}
+        return [[got[(i, j)] for j in features] for i in features]
+
+    assert page.eval_on_selector("#sum-action", "s => s.value") == "Faster"  # Fig. 5's
+    for action in ("Faster", "Slower"):
+        page.select_option("#sum-action", action)
+        page.wait_for_function(
+            "a => document.querySelector('#int-title').textContent === `Q(${a})`", arg=action
+        )
+        want_m = _mean_abs_interactions(t, action, features)
+        flat = [v for row in want_m for v in row]
+        assert [v for row in matrix() for v in row] == pytest.approx(flat, rel=1e-12, abs=0)
+    # fidelity, open and closed loop, as fidelity.json
+    f = t["fidelity"]
+    rows = page.eval_on_selector_all(
+        "#fidelity tbody tr",
+        "rs => Object.fromEntries(rs.map(r => [r.dataset.policy, Object.fromEntries("
+        "[...r.querySelectorAll('td[data-field]')].map(td => [td.dataset.field, "
+        "td.dataset.value === '' ? null : Number(td.dataset.value)]))]))",
+    )
+    assert rows["forest"]["open_loop_accuracy"] == f["open_loop"]["accuracy"]
+    assert rows["VIPER tree"]["open_loop_accuracy"] == f["viper"]["open_loop"]["accuracy"]
+    assert rows["DQN"]["open_loop_accuracy"] is None
+    for name, closed in (
+        ("DQN", f["closed_loop"]["dqn"]),
+        ("forest", f["closed_loop"]["surrogate"]),
+        ("VIPER tree", f["viper"]["closed_loop"]["viper"]),
+    ):
+        for k in ("agreement", "collision_rate", "mean_return", "mean_speed"):
+            assert rows[name][k] == closed[k], (name, k)
+    # the faithfulness curves and means, as faithfulness.json
+    dots = page.eval_on_selector_all(
+        "#faith-curves circle.faith",
+        "cs => cs.map(c => [c.dataset.order, c.dataset.kind, Number(c.dataset.k), "
+        "Number(c.dataset.value)])",
+    )
+    curves = t["faithfulness"]["curves"]
+    assert sorted(dots) == sorted(
+        [o, kind, k, v]
+        for o, c in curves.items()
+        for kind, ys in c.items()
+        for k, v in enumerate(ys)
+    )
+    means = page.eval_on_selector_all(
+        "#faith-means tr",
+        "rs => Object.fromEntries(rs.map(r => [r.dataset.metric, "
+        "Number(r.querySelector('td[data-field=mean]').dataset.value)]))",
+    )
+    assert means == {k: v["mean"] for k, v in t["faithfulness"]["means"].items()}
+    # the drives and their outcomes, as steps.parquet
+    per = t["steps"].groupby("drive")
+    counts = {
+        i: page.eval_on_selector(f"#{i}", "e => e.dataset.value")
+        for i in ("count-drives", "count-collisions")
+    }
+    assert counts == {
+        "count-drives": str(per.ngroups),
+        "count-collisions": str(int(per.collision.last().sum())),
+    }
+    listed = page.eval_on_selector_all(
+        "#drive-list tbody tr",
+        "rs => rs.map(r => [r.dataset.id, r.dataset.collision === 'true', "
+        "Number(r.querySelector('[data-field=steps]').dataset.value), "
+        "Number(r.querySelector('[data-field=return]').dataset.value)])",
+    )
+    ids = sorted(per.groups)[:20]
+    assert [d[0] for d in listed] == ids
+    for d, collision, steps, ret in listed:
+        assert collision == bool(per.collision.last()[d]) and steps == per.size()[d]
+        assert ret == pytest.approx(per.reward.sum()[d], rel=1e-12)
+    page.check("#drives-crashed")
+    page.wait_for_function(
+        "() => document.querySelector('#drive-list tbody tr[data-collision=true]')"
+    )
+    crashed = page.eval_on_selector_all("#drive-list tbody tr", "rs => rs.map(r => r.dataset.id)")
+    assert crashed == sorted(per.collision.last()[lambda c: c].index)
+    # a drive of the list opens in the drive view
+    page.click(f"#drive-list tbody tr[data-id='{crashed[0]}']")
+    page.wait_for_function("() => location.hash === '#drive'")
+    assert page.is_visible("#drive-view") and not page.is_visible("#summary-view")
+    page.wait_for_function(
+        "n => document.querySelector('#step-label').textContent === `0 / ${n - 1}`",
+        arg=int(per.size()[crashed[0]]),
+        timeout=15_000,
+    )
+    assert page.eval_on_selector("#drive", "s => s.value") == crashed[0]
+    assert found == [], found
+    page.close()
+
+
+def test_the_dependence_view_switches_feature_and_action(
+    server: str, browser, analysis_dir: Path
+) -> None:
+    """Choosing a feature and an action redraws the dependence plot with those steps'
+    values and SHAP values (steps.parquet), coloured by the feature's strongest
+    interaction (interactions.parquet, as Fig. 5 picks it); hovering names the values."""
+    import numpy as np
+
+    from analyzer.figures import strongest_interaction
+
+    t = _tables(analysis_dir)
+    steps = t["steps"].set_index(["drive", "step"])
+    features = list(dict.fromkeys(t["importance"].feature))
+    page, found = _open_summary(browser, server)
+    for feature, action in (("d", "Idle"), ("ego_vx", "Idle"), ("ego_vx", "Slower")):
+        page.select_option("#dep-feature", feature)
+        page.select_option("#sum-action", action)
+        page.wait_for_selector(
+            f"#dependence[data-feature='{feature}'][data-action='{action}'][data-ready='1']",
+            timeout=15_000,
+        )
+        points = page.eval_on_selector_all(
+            "#dependence circle.point",
+            "cs => cs.map(c => [c.dataset.drive, Number(c.dataset.step), "
+            "Number(c.dataset.value), Number(c.dataset.shap), Number(c.dataset.colour)])",
+        )
+        assert len(points) == min(2000, len(steps))
+        inter = t["interactions"][t["interactions"].explained_action == action]
+        arr = np.stack(
+            [inter[[f"{i}__{j}" for j in features]].to_numpy() for i in features], axis=1
+        )
+        j = strongest_interaction(arr, features.index(feature))
+        colour = features[j]
+        assert page.eval_on_selector("#dependence", "s => s.dataset.colour") == colour
+        at = steps.loc[[(d, s) for d, s, *_ in points]]
+        assert [p[2] for p in points] == at[feature].tolist()
+        assert [p[3] for p in points] == at[f"shap_{action}_{feature}"].tolist()
+        assert [p[4] for p in points] == at[colour].tolist()
+        title = page.text_content("#dependence circle.point title")
+        d, s, v, phi, c = points[0]
+        assert f"{feature} = {v:.3f}" in title and f"SHAP {phi:.4f}" in title
+        assert f"{colour} = {c:.3f}" in title and f"drive {d}, step {s}" in title
+        assert page.text_content("#dep-title") == f"{feature} for Q({action})"
+    # a point opens its drive at its step
+    d, s = points[5][0], points[5][1]
+    page.dispatch_event(f"#dependence circle.point[data-drive='{d}'][data-step='{s}']", "click")
+    page.wait_for_function(
+        "s => document.querySelector('#step-label').textContent.startsWith(`${s} /`)",
+        arg=s,
+        timeout=15_000,
+    )
+    assert page.eval_on_selector("#drive", "e => e.value") == d
+    assert found == [], found
+    page.close()
+
+
+def test_no_view_logs_a_console_error(server: str, browser) -> None:
+    """The drive view, the Analysis view and back: nothing in the console, no failed
+    request (the icon included: /favicon.ico used to answer 404)."""
+    page = browser.new_page()
+    found = _watch(page)
+    icons: list[tuple[str, int]] = []
+    page.on("response", lambda r: icons.append((r.url, r.status)) if "favicon" in r.url else None)
+    page.goto(f"{server}/")
+    page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+    page.click("#tab-summary")
+    page.wait_for_selector("body[data-summary-ready='1']", timeout=30_000)
+    page.select_option("#dep-feature", "front_vx")
+    page.wait_for_selector("#dependence[data-feature='front_vx'][data-ready='1']", timeout=15_000)
+    page.click("#tab-drive")
+    page.wait_for_selector("#drive-view:not([hidden])")
+    page.eval_on_selector("#step", "e => { e.value = 3; e.dispatchEvent(new Event('input')); }")
+    page.wait_for_function(
+        "() => document.querySelector('#step-label').textContent.startsWith('3 /')"
+    )
+    page.wait_for_timeout(500)  # late requests (the icon) would land here
+    assert found == [], found
+    assert icons and all(status == 200 for _, status in icons), icons
+    r = httpx.get(f"{server}/favicon.ico")
+    assert r.status_code == 200 and r.headers["content-type"].startswith("image/svg+xml")
+    page.close()
