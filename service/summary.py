@@ -18,6 +18,7 @@ lookup whose size does not grow with the steps.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -73,6 +74,9 @@ class Overview:
     """``GET /drives``' rows, sorted by id."""
     collision: np.ndarray
     """Each drive's collision (bool), in the order of :attr:`drives`."""
+    drives_json: bytes
+    """All of :attr:`drives` as ``GET /drives`` sends them, serialised once: the whole
+    list of a million-step analysis is megabytes, and made per request it took 260 ms."""
 
 
 def load(a: Analysis) -> Overview:
@@ -135,7 +139,9 @@ def load(a: Analysis) -> Overview:
             "mean_return": float(np.mean([d["return"] for d in drives])) if drives else None,
         },
     }
-    return Overview(finite(summary), order, strongest, drives, collision)
+    # as FastAPI's JSONResponse writes it
+    whole = json.dumps(drives, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+    return Overview(finite(summary), order, strongest, drives, collision, whole.encode())
 
 
 def _explained_action(a: Analysis) -> str:

@@ -35,6 +35,12 @@ async def drives(
     """The drives sorted by id, with their outcome (collision, return); ``offset`` and
     ``limit`` page them, and the ``X-Total-Count`` header says how many there are."""
     total, rows = analysis.drives(offset, limit, collision)
+    if offset == 0 and limit is None and collision is None:  # all: serialised at load
+        return Response(  # type: ignore[return-value]
+            analysis.overview.drives_json,
+            media_type="application/json",
+            headers={"X-Total-Count": str(total)},
+        )
     response.headers["X-Total-Count"] = str(total)
     return rows  # type: ignore[return-value]
 

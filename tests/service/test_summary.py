@@ -163,6 +163,9 @@ def test_drives_are_paged(client: TestClient, tables: dict) -> None:
         assert r.headers["x-total-count"] == str(len(listed))
         pages += r.json()
     assert pages == listed and [d["id"] for d in listed] == sorted(d["id"] for d in listed)
+    # the whole list, serialised once at load, is the bytes the validated route sends
+    assert full.headers["content-type"] == "application/json"
+    assert full.content == client.get("/drives", params={"limit": 10_000}).content
     per_drive = tables["steps"].groupby("drive")
     for d in listed:
         assert d["collision"] == bool(per_drive.collision.last()[d["id"]])
