@@ -10,6 +10,13 @@ what-if states one after another (each a recorded state with one feature moved w
 range), so no answer comes from a cache and the latency is the service's own.
 
 Goal (issue 12): p99 <= 25 ms a state for the quickstart network.
+
+Then (issue 25, ``common/summary_bench.py``, under ``summary_endpoints``): the Analysis
+view's ``GET /summary``, ``GET /dependence/{feature}`` and ``GET /drives`` at one
+connection on a replicated analysis of ``--summary-steps`` (1M) steps, each against
+``GET /healthz`` in the same run; ``--summary-only`` times only those. No goal is set for
+them here (the issue's: under 100 ms at a million steps); they are not rows of
+BENCHMARKS.md's table until a full ``make bench`` publishes their JSON.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import summary_bench
 from common.figures import Figures, Row, div
 from common.procs import shapdrive_exe
 from common.servers import HOST, free_port, wait_ready
@@ -137,39 +145,69 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--requests", type=int, default=300)
     ap.add_argument("--drives", type=int, default=10)
+    ap.add_argument(
+        "--summary-steps",
+        type=int,
+        default=1_000_000,
+        help="steps of the replicated analysis on which GET /summary, /dependence and "
+        "/drives are timed (common/summary_bench.py); 0 skips them",
+    )
+    ap.add_argument("--summary-only", action="store_true", help="time only those, not /explain")
     args = ap.parse_args()
     quickstart = MODELS / "dqn_highway_fast.zip"
-    if not quickstart.is_file():
+    if not args.summary_only and not quickstart.is_file():
         raise SystemExit(f"{quickstart} is missing: make it with `make quickstart`")
+    figures: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        qs = make_analysis(quickstart, "highway-fast-v0", Path(tmp) / "qs", args.drives)
-        paper = make_analysis(MODELS / "dqn_paper.zip", None, Path(tmp) / "paper", args.drives)
-        from analyzer.artefacts import AnalysisFolder
-
-        method = AnalysisFolder(qs).manifest.raw["shap"]["method"]
-        a = latency(qs, args.requests)
-        b = latency(paper, args.requests)
-    print(
-        f"quickstart network (25 features, SHAP {method}): p50 {a['p50_ms']:.2f} ms, "
-        f"p99 {a['p99_ms']:.2f} ms at 1 connection\n"
-        f"paper network (5 features, exact): p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms"
-    )
+        if not args.summary_only:
+            figures = explain_figures(quickstart, Path(tmp), args)
+        if args.summary_steps:
+            figures["summary_endpoints"] = summary = summary_bench.run(
+                Path(tmp) / "summary",
+                ROOT / "data" / "drives" / "sample.mcap",
+                args.summary_steps,
+                args.requests,
+            )
+            for k, v in summary["endpoints"].items():
+                print(
+                    f"GET {k} at {summary['steps']} steps: p50 {v['p50_ms']:.2f} ms, "
+                    f"p99 {v['p99_ms']:.2f} ms, {v['bytes']} bytes, "
+                    f"{v['p50_vs_healthz']}x /healthz"
+                )
     print(
         json.dumps(
             {
                 "bench": "explain_latency",
                 "cpus": os.cpu_count(),
                 "requests": args.requests,
-                "quickstart_shap_method": method,
-                "quickstart_p50_ms": round(a["p50_ms"], 2),
-                "quickstart_p99_ms": round(a["p99_ms"], 2),
-                "paper_p50_ms": round(b["p50_ms"], 2),
-                "paper_p99_ms": round(b["p99_ms"], 2),
-                "quickstart_vs_paper_p99": round(a["p99_ms"] / b["p99_ms"], 2),
+                **figures,
                 "goals": GOALS,
             }
         )
     )
+
+
+def explain_figures(quickstart: Path, tmp: Path, args: argparse.Namespace) -> dict:
+    qs = make_analysis(quickstart, "highway-fast-v0", tmp / "qs", args.drives)
+    paper = make_analysis(MODELS / "dqn_paper.zip", None, tmp / "paper", args.drives)
+    from analyzer.artefacts import AnalysisFolder
+
+    method = AnalysisFolder(qs).manifest.raw["shap"]["method"]
+    a = latency(qs, args.requests)
+    b = latency(paper, args.requests)
+    print(
+        f"quickstart network (25 features, SHAP {method}): p50 {a['p50_ms']:.2f} ms, "
+        f"p99 {a['p99_ms']:.2f} ms at 1 connection\n"
+        f"paper network (5 features, exact): p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms"
+    )
+    return {
+        "quickstart_shap_method": method,
+        "quickstart_p50_ms": round(a["p50_ms"], 2),
+        "quickstart_p99_ms": round(a["p99_ms"], 2),
+        "paper_p50_ms": round(b["p50_ms"], 2),
+        "paper_p99_ms": round(b["p99_ms"], 2),
+        "quickstart_vs_paper_p99": round(a["p99_ms"] / b["p99_ms"], 2),
+    }
 
 
 if __name__ == "__main__":
