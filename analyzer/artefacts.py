@@ -21,6 +21,7 @@ import numpy as np
 
 from analyzer.columns import shap_column
 from infra.ids import validate_id
+from infra.seeding import sample_rows
 from recorder.scenario import FeatureSpec
 from recorder.schema import policy_outputs, score_label
 
@@ -84,6 +85,8 @@ CRASH_FIELDS = (
 """``crashes.parquet``'s columns, with their Arrow types."""
 TIMELINES = "timelines"
 FIGURES = "figures"
+FIGURE_STREAM = 23
+"""The seed stream of the figures' sample of steps (``[seed, 23]``; :meth:`figure_rows`)."""
 
 REQUIRED = (MANIFEST, MODEL, STEPS, BACKGROUND, SURROGATE_TREES, SURROGATE, FIDELITY)
 """What every complete analysis holds (the scene, timelines and figures are optional)."""
@@ -202,14 +205,6 @@ class TableSink:
         self._writer.write_table(head.combine_chunks(), row_group_size=rows)
         self._part_rows += rows
         self.written += rows
-
-
-def sample_rows(n: int, k: int, seed: int) -> np.ndarray:
-    """The sorted rows of a seeded sample of ``k`` of ``n`` (all ``n`` when ``n <= k``):
-    the figures' sample (``figure_sample`` in :mod:`analyzer.pipeline.shap_sink`)."""
-    if n <= k:
-        return np.arange(n)
-    return np.sort(np.random.default_rng([seed, 23]).choice(n, k, replace=False))
 
 
 def write_parquet(table: Any, path: Path) -> None:
@@ -495,26 +490,17 @@ class AnalysisFolder:
     def read_fidelity(self) -> dict[str, Any]:
         return json.loads(self.require(FIDELITY).read_text())
 
-    def read_importance(self) -> Any:
-        """``importance.parquet``: mean |SHAP| by (action, feature), over every step."""
-        import pyarrow.parquet as pq
-
-        return pq.read_table(self.require(IMPORTANCE))
-
     def read_faithfulness(self) -> dict[str, Any] | None:
         """``faithfulness.json`` (the curves and the means), or None if there is none."""
-        return (
-            json.loads(self.path(FAITHFULNESS_SUMMARY).read_text())
-            if self.has(FAITHFULNESS_SUMMARY)
-            else None
-        )
+        path = self.path(FAITHFULNESS_SUMMARY)
+        return json.loads(path.read_text()) if path.is_file() else None
 
     def figure_rows(self) -> np.ndarray:
         """The steps-table rows the figures drew (Fig. 4, 5), as the manifest's
         ``figure_sample`` says: all of them, or a seeded sample of them."""
         raw = self.manifest.raw
         drawn = raw.get("figure_sample", {"steps": raw["steps"], "of": raw["steps"]})
-        return sample_rows(int(drawn["of"]), int(drawn["steps"]), int(raw["seed"]))
+        return sample_rows(int(drawn["of"]), int(drawn["steps"]), int(raw["seed"]), FIGURE_STREAM)
 
     def iter_table(self, name: str, columns: Sequence[str]) -> Iterator[Any]:
         """Table ``name``'s record batches in row order (a file or a folder of parts):

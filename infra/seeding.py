@@ -20,3 +20,11 @@ def episode_seeds(seed: int, n: int, stream: int = 0) -> list[int]:
     root = np.random.SeedSequence(seed if stream == 0 else [seed, stream])
     children = root.spawn(n)
     return [int(c.generate_state(1, dtype=np.uint32)[0]) for c in children]
+
+
+def sample_rows(n: int, k: int, seed: int, stream: int) -> np.ndarray:
+    """The sorted indexes of a seeded sample of ``k`` of ``range(n)`` (all of them when
+    ``n <= k``), from ``default_rng([seed, stream])``."""
+    if n <= k:
+        return np.arange(n)
+    return np.sort(np.random.default_rng([seed, stream]).choice(n, k, replace=False))

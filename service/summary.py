@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
+import pyarrow as pa
 
 from analyzer import artefacts as art
 from analyzer.columns import interaction_column
@@ -155,7 +156,8 @@ def _explained_action(a: Analysis) -> str:
 
 
 def _importance(store: art.AnalysisFolder, features: Any, actions: Any) -> dict[str, Any]:
-    t = store.read_importance().to_pydict()
+    cols = ["action", "feature", "mean_abs_shap", "share_of_action"]
+    t = pa.Table.from_batches(list(store.iter_table(art.IMPORTANCE, cols))).to_pydict()
     out: dict[str, Any] = {"mean_abs_shap": {a: {} for a in actions}, "share_of_action": {}}
     out["share_of_action"] = {a: {} for a in actions}
     for a, f, v, s in zip(

@@ -13,9 +13,10 @@ import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
-from analyzer.artefacts import sample_rows
+from analyzer.artefacts import FIGURE_STREAM
 from analyzer.columns import interaction_column, shap_column
 from analyzer.figures import strongest_interaction
+from infra.seeding import sample_rows
 from service import summary
 from service.analysis import Analysis
 from service.main import create_app
@@ -191,7 +192,7 @@ def test_a_sampled_figure_set_is_served_from_its_sample(
     manifest["figure_sample"] = {**manifest["figure_sample"], "steps": 100}
     (folder / "manifest.json").write_text(json.dumps(manifest))
     served = Analysis(folder)
-    rows = sample_rows(n, 100, manifest["seed"])
+    rows = sample_rows(n, 100, manifest["seed"], FIGURE_STREAM)
     assert len(rows) == 100 and not (rows == np.arange(100)).all()
     with TestClient(create_app(Settings(analysis=folder, compute="inline"), served)) as c:
         s = c.get("/summary").json()
@@ -219,3 +220,23 @@ def test_the_endpoints_are_documented(client: TestClient) -> None:
     assert {"offset", "limit", "collision"} <= drives
     for name in ("AnalysisSummary", "Dependence", "Interactions", "FidelityRow"):
         assert spec["components"]["schemas"][name]["properties"], name
+
+
+def test_without_interactions_nothing_is_coloured(
+    analysis_dir: Path, tables: dict, tmp_path: Path
+) -> None:
+    """Sampled values without groups have no interactions table: the summary says so with
+    null, and the dependence points are not coloured (as Fig. 5's panels)."""
+    folder = tmp_path / "sampled"
+    shutil.copytree(analysis_dir, folder, ignore=shutil.ignore_patterns("timelines"))
+    manifest = json.loads(json.dumps(tables["manifest"]))
+    manifest["shap"]["interaction_players"] = None
+    manifest["shap"]["interactions_table"] = None
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with TestClient(create_app(Settings(analysis=folder, compute="inline"), Analysis(folder))) as c:
+        s = c.get("/summary").json()
+        assert s["interactions"] is None
+        assert {v for by in s["dependence"]["strongest"].values() for v in by.values()} == {None}
+        d = c.get("/dependence/d", params={"points": 10}).json()
+        assert d["colour_feature"] is None and d["colour_value"] is None
+        assert len(d["value"]) == len(d["shap"]) == 10
