@@ -21,7 +21,6 @@ import numpy as np
 
 from analyzer.columns import shap_column
 from infra.ids import validate_id
-from infra.seeding import sample_rows
 from recorder.scenario import FeatureSpec
 from recorder.schema import policy_outputs, score_label
 
@@ -85,8 +84,6 @@ CRASH_FIELDS = (
 """``crashes.parquet``'s columns, with their Arrow types."""
 TIMELINES = "timelines"
 FIGURES = "figures"
-FIGURE_STREAM = 23
-"""The seed stream of the figures' sample of steps (``[seed, 23]``; :meth:`figure_rows`)."""
 
 REQUIRED = (MANIFEST, MODEL, STEPS, BACKGROUND, SURROGATE_TREES, SURROGATE, FIDELITY)
 """What every complete analysis holds (the scene, timelines and figures are optional)."""
@@ -490,21 +487,8 @@ class AnalysisFolder:
     def read_fidelity(self) -> dict[str, Any]:
         return json.loads(self.require(FIDELITY).read_text())
 
-    def read_faithfulness(self) -> dict[str, Any] | None:
-        """``faithfulness.json`` (the curves and the means), or None if there is none."""
-        path = self.path(FAITHFULNESS_SUMMARY)
-        return json.loads(path.read_text()) if path.is_file() else None
-
-    def figure_rows(self) -> np.ndarray:
-        """The steps-table rows the figures drew (Fig. 4, 5), as the manifest's
-        ``figure_sample`` says: all of them, or a seeded sample of them."""
-        raw = self.manifest.raw
-        drawn = raw.get("figure_sample", {"steps": raw["steps"], "of": raw["steps"]})
-        return sample_rows(int(drawn["of"]), int(drawn["steps"]), int(raw["seed"]), FIGURE_STREAM)
-
     def iter_table(self, name: str, columns: Sequence[str]) -> Iterator[Any]:
-        """Table ``name``'s record batches in row order (a file or a folder of parts):
-        a large table read a row group at a time."""
+        """Table ``name``'s record batches in row order (a file or a folder of parts)."""
         import pyarrow.parquet as pq
 
         path = self.require(name)

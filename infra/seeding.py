@@ -22,6 +22,11 @@ def episode_seeds(seed: int, n: int, stream: int = 0) -> list[int]:
     return [int(c.generate_state(1, dtype=np.uint32)[0]) for c in children]
 
 
+FIGURE_STREAM = 23
+"""The stream of the analysis' figure sample of steps (``analyzer.pipeline.shap_sink``),
+which the service reads back (``service.summary``)."""
+
+
 def sample_rows(n: int, k: int, seed: int, stream: int) -> np.ndarray:
     """The sorted indexes of a seeded sample of ``k`` of ``range(n)`` (all of them when
     ``n <= k``), from ``default_rng([seed, stream])``."""

@@ -28,6 +28,7 @@ import pyarrow as pa
 
 from analyzer import artefacts as art
 from analyzer.columns import interaction_column
+from infra.seeding import FIGURE_STREAM, sample_rows
 
 DEFAULT_POINTS = 2000
 """Points a dependence answer holds unless asked for fewer or more."""
@@ -83,7 +84,7 @@ class Overview:
 def load(a: Analysis) -> Overview:
     store, features, actions = a.store, a.features, a.actions
     n = len(a.x)
-    rows = store.figure_rows()
+    rows = figure_rows(store.manifest.raw)
     inter = _interactions(a, rows)
     strongest: dict[tuple[int, int], int | None] = {}
     for k in range(len(actions)):
@@ -132,7 +133,7 @@ def load(a: Analysis) -> Overview:
             },
         },
         "fidelity": _fidelity(store.read_fidelity(), a.store.manifest.policy_label),
-        "faithfulness": _faithfulness(store.read_faithfulness()),
+        "faithfulness": _faithfulness(store),
         "outcomes": {
             "drives": len(drives),
             "collisions": int(collision.sum()),
@@ -245,11 +246,20 @@ def _fidelity(f: dict[str, Any], policy: str) -> dict[str, Any]:
     }
 
 
-def _faithfulness(f: dict[str, Any] | None) -> dict[str, Any] | None:
-    if f is None:
+def _faithfulness(store: art.AnalysisFolder) -> dict[str, Any] | None:
+    """``faithfulness.json``'s curves and means; None where the analysis has none."""
+    if not store.has(art.FAITHFULNESS_SUMMARY):
         return None
+    f = json.loads(store.path(art.FAITHFULNESS_SUMMARY).read_text())
     keys = ("steps_evaluated", "steps_total", "curves", "means", "how_to_read")
     return {k: f.get(k) for k in keys}
+
+
+def figure_rows(manifest: dict[str, Any]) -> np.ndarray:
+    """The steps-table rows the analysis' figures drew (Fig. 4, 5), as its manifest's
+    ``figure_sample`` says: every step, or the SHAP stage's seeded sample of them."""
+    drawn = manifest.get("figure_sample", {"steps": manifest["steps"], "of": manifest["steps"]})
+    return sample_rows(int(drawn["of"]), int(drawn["steps"]), int(manifest["seed"]), FIGURE_STREAM)
 
 
 def _drives(a: Analysis) -> tuple[list[dict[str, Any]], np.ndarray]:

@@ -16,7 +16,7 @@ import pyarrow.parquet as pq
 from analyzer import artefacts as art
 from analyzer import columns
 from analyzer.explainer import Explained, Explainer
-from infra.seeding import sample_rows
+from infra.seeding import FIGURE_STREAM, sample_rows
 
 if TYPE_CHECKING:
     from analyzer.pipeline.ingest import Ingested
@@ -28,7 +28,7 @@ million points says no more than one of 20,000, and takes minutes to draw."""
 
 def figure_sample(n: int, seed: int) -> np.ndarray:
     """The sorted step indexes the figures draw: all of them up to :data:`FIGURE_STEPS`."""
-    return sample_rows(n, FIGURE_STEPS, seed, art.FIGURE_STREAM)
+    return sample_rows(n, FIGURE_STEPS, seed, FIGURE_STREAM)
 
 
 @dataclass(frozen=True)

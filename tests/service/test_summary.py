@@ -13,10 +13,9 @@ import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
-from analyzer.artefacts import FIGURE_STREAM
 from analyzer.columns import interaction_column, shap_column
 from analyzer.figures import strongest_interaction
-from infra.seeding import sample_rows
+from infra.seeding import FIGURE_STREAM, sample_rows
 from service import summary
 from service.analysis import Analysis
 from service.main import create_app
