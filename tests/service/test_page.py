@@ -767,3 +767,31 @@ def test_no_view_logs_a_console_error(server: str, browser) -> None:
     r = httpx.get(f"{server}/favicon.ico")
     assert r.status_code == 200 and r.headers["content-type"].startswith("image/svg+xml")
     page.close()
+
+
+def test_the_summary_view_of_an_analysis_without_interactions(
+    analysis_dir: Path, tmp_path: Path, browser
+) -> None:
+    """Sampled values without groups have no interactions: the view says so, draws the
+    dependence points uncoloured, and logs nothing."""
+    import json
+
+    folder = tmp_path / "sampled"
+    shutil.copytree(analysis_dir, folder, ignore=shutil.ignore_patterns("timelines"))
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["shap"]["interaction_players"] = manifest["shap"]["interactions_table"] = None
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    url, srv, t = _serve(folder)
+    try:
+        page, found = _open_summary(browser, url)
+        assert "none: sampled values without groups" in page.text_content("#int-note")
+        assert page.locator("#interactions g.cell").count() == 0
+        assert page.eval_on_selector("#dependence", "s => s.dataset.colour") == ""
+        assert "no interaction to colour by" in page.text_content("#dep-note")
+        assert page.locator("#dependence circle.point[data-colour]").count() == 0
+        assert page.locator("#dependence circle.point").count() == manifest["steps"]
+        assert found == [], found
+        page.close()
+    finally:
+        srv.should_exit = True
+        t.join(10)
