@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -523,6 +523,14 @@ class AnalysisFolder:
 
     def read_fidelity(self) -> dict[str, Any]:
         return json.loads(self.require(FIDELITY).read_text())
+
+    def iter_table(self, name: str, columns: Sequence[str]) -> Iterator[Any]:
+        """Table ``name``'s record batches in row order (a file or a folder of parts)."""
+        import pyarrow.parquet as pq
+
+        path = self.require(name)
+        for file in sorted(path.glob("part-*.parquet")) if path.is_dir() else [path]:
+            yield from pq.ParquetFile(file).iter_batches(ROW_GROUP_ROWS, columns=list(columns))
 
     def read_forest(self) -> Any:
         from analyzer.forest import FlatForest

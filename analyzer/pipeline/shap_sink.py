@@ -16,6 +16,7 @@ import pyarrow.parquet as pq
 from analyzer import artefacts as art
 from analyzer import columns
 from analyzer.explainer import Explained, Explainer
+from infra.seeding import FIGURE_STREAM, sample_rows
 
 if TYPE_CHECKING:
     from analyzer.pipeline.ingest import Ingested
@@ -27,10 +28,7 @@ million points says no more than one of 20,000, and takes minutes to draw."""
 
 def figure_sample(n: int, seed: int) -> np.ndarray:
     """The sorted step indexes the figures draw: all of them up to :data:`FIGURE_STEPS`."""
-    if n <= FIGURE_STEPS:
-        return np.arange(n)
-    rng = np.random.default_rng([seed, 23])
-    return np.sort(rng.choice(n, FIGURE_STEPS, replace=False))
+    return sample_rows(n, FIGURE_STEPS, seed, FIGURE_STREAM)
 
 
 @dataclass(frozen=True)
