@@ -470,6 +470,22 @@ class OutcomeCounts(BaseModel):
     mean_return: float | None = Field(description="mean undiscounted return of a drive")
 
 
+class Influence(BaseModel):
+    steps: int = Field(description="steps with another car in some observation row")
+    counts: dict[str, int] = Field(description="steps whose most influential car is of a class")
+    shares: dict[str, float] = Field(description="counts / steps")
+
+
+class VehicleInfluence(BaseModel):
+    """Which car mattered most: per action, the class of the other car with the largest
+    |value| at each step (``vehicles.parquet``; the manifest's ``vehicles``)."""
+
+    rows: list[str] = Field(description="the observation rows whose cars carry values")
+    classes: list[str] = Field(description="leader, adjacent, behind, ahead")
+    description: str
+    most_influential: dict[str, Influence] = Field(description="by action")
+
+
 class AnalysisSummary(BaseModel):
     """The whole analysis in one answer, of a size that does not grow with the steps."""
 
@@ -488,6 +504,9 @@ class AnalysisSummary(BaseModel):
     dependence: DependenceInfo
     fidelity: FidelitySummary
     faithfulness: FaithfulnessSummary | None
+    vehicles: VehicleInfluence | None = Field(
+        default=None, description="null for recordings without vehicle ids (schema < 4)"
+    )
     outcomes: OutcomeCounts
 
 

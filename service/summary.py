@@ -134,6 +134,7 @@ def load(a: Analysis) -> Overview:
         },
         "fidelity": _fidelity(store.read_fidelity(), a.store.manifest.policy_label),
         "faithfulness": _faithfulness(store),
+        "vehicles": _vehicles(store.manifest.raw),
         "outcomes": {
             "drives": len(drives),
             "collisions": int(collision.sum()),
@@ -144,6 +145,25 @@ def load(a: Analysis) -> Overview:
     # as FastAPI's JSONResponse writes it
     whole = json.dumps(drives, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
     return Overview(finite(summary), order, strongest, drives, collision, whole.encode())
+
+
+def _vehicles(manifest: dict[str, Any]) -> dict[str, Any] | None:
+    """Which car mattered most, per action, as the vehicles stage counted it; None where the
+    recording names no vehicle per observation row (before schema version 4)."""
+    v = manifest.get("vehicles") or {}
+    top = v.get("most_influential")
+    if not v.get("table") or not top:
+        return None
+    classes = list(next(iter(top.values()))["counts"])
+    return {
+        "rows": list(v.get("rows") or []),
+        "classes": classes,
+        "description": v.get("most_influential_description", ""),
+        "most_influential": {
+            a: {"steps": t["steps"], "counts": t["counts"], "shares": {c: t[c] for c in classes}}
+            for a, t in top.items()
+        },
+    }
 
 
 def _explained_action(a: Analysis) -> str:

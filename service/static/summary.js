@@ -99,6 +99,7 @@ function buildSummary() {
   drawImportance();
   drawInteractions();
   drawFidelity();
+  drawInfluence();
   drawFaithfulness();
   $("drives-crashed").onchange = () => { SUM.drivesOffset = 0; drawDrives().catch(showError); };
   $("drives-prev").onclick = () => { SUM.drivesOffset = Math.max(0, SUM.drivesOffset - DRIVES_PAGE); drawDrives().catch(showError); };
@@ -179,6 +180,25 @@ function drawInteractions() {
     });
   });
   svg.setAttribute("viewBox", `0 0 ${left + names.length * size + 70} ${top + names.length * size + 4}`);
+}
+
+function drawInfluence() {
+  const v = SUM.summary.vehicles;
+  $("sum-vehicles").hidden = !v;
+  if (!v) return;
+  const head = document.createElement("tr");
+  for (const name of ["action", "steps", ...v.classes]) head.append(Object.assign(document.createElement("th"), { textContent: name }));
+  $("influence").tHead.replaceChildren(head);
+  $("influence").title = v.description;
+  const rows = SUM.summary.actions.filter((a) => v.most_influential[a]).map((a) => {
+    const t = v.most_influential[a];
+    const tr = document.createElement("tr");
+    tr.dataset.action = a;
+    tr.append(Object.assign(document.createElement("td"), { textContent: a }), cell(t.steps, 0, "steps"));
+    for (const c of v.classes) tr.append(cell(t.shares[c], 3, c));
+    return tr;
+  });
+  $("influence").tBodies[0].replaceChildren(...rows);
 }
 
 function drawFidelity() {

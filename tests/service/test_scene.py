@@ -123,3 +123,42 @@ def test_page_colours_cars_by_their_values(vehicles_analysis_dir: Path, browser)
     finally:
         srv.should_exit = True
         t.join(10)
+
+
+def test_summary_says_which_car_mattered(
+    client: TestClient,
+    vehicles_analysis_dir: Path,
+    analysis_dir: Path,
+    browser,  # noqa: F811
+) -> None:
+    """``GET /summary``'s ``vehicles`` and the Analysis view's table, against a recount
+    from vehicles.parquet (car-following: the leader is the only other car observed)."""
+    veh = pq.read_table(vehicles_analysis_dir / "vehicles.parquet").to_pandas()
+    seen = veh[(veh.row == "leader") & veh.vehicle.notna()]
+    body = client.get("/summary").json()["vehicles"]
+    assert body["rows"] == ["leader", "ego"] and body["classes"][0] == "leader"
+    for action, g in seen.groupby("action"):
+        top = body["most_influential"][action]
+        assert top["steps"] == top["counts"]["leader"] == g.step.size
+        assert top["shares"]["leader"] == 1.0
+    with TestClient(create_app(Settings(analysis=analysis_dir, compute="inline"))) as c:
+        assert c.get("/summary").json()["vehicles"] is None  # an older recording
+    url, srv, thread = _serve(vehicles_analysis_dir)
+    try:
+        page = browser.new_page()
+        page.goto(f"{url}/#summary")
+        page.wait_for_selector("body[data-summary-ready='1']", timeout=30_000)
+        assert page.is_visible("#sum-vehicles")
+        rows = page.eval_on_selector_all(
+            "#influence tbody tr",
+            "rs => Object.fromEntries(rs.map(r => [r.dataset.action, Object.fromEntries("
+            "[...r.querySelectorAll('td[data-field]')].map(td => [td.dataset.field, "
+            "Number(td.dataset.value)]))]))",
+        )
+        assert set(rows) == set(body["most_influential"])
+        for action, shown in rows.items():
+            top = body["most_influential"][action]
+            assert shown == {"steps": top["steps"], **top["shares"]}
+    finally:
+        srv.should_exit = True
+        thread.join(10)
