@@ -55,10 +55,11 @@ def summary(folder: Path | str, m: Mapping[str, Any]) -> list[str]:
         lines.append(f"  groups: {', '.join(shap['groups'])}")
     top = (m.get("vehicles") or {}).get("most_influential")
     if top:
+        classes = m["vehicles"].get("classes") or list(next(iter(top.values()))["counts"])
         lines.append(
             "  most influential other car: "
             + "; ".join(
-                f"{a}: " + ", ".join(f"{k} {top[a][k]:.0%}" for k in top[a]["counts"] if top[a][k])
+                f"{a}: " + ", ".join(f"{k} {top[a][k]:.0%}" for k in classes if top[a][k])
                 for a in m["actions"]
                 if a in top and top[a]["steps"]
             )

@@ -154,7 +154,7 @@ def _vehicles(manifest: dict[str, Any]) -> dict[str, Any] | None:
     top = v.get("most_influential")
     if not v.get("table") or not top:
         return None
-    classes = list(next(iter(top.values()))["counts"])
+    classes = list(v.get("classes") or next(iter(top.values()))["counts"])
     return {
         "rows": list(v.get("rows") or []),
         "classes": classes,

@@ -100,5 +100,6 @@ def run(run: Run, data: Ingested, values: Shap, tables: Tables) -> Vehicles:
     }
     if scene is not None:
         section["most_influential"] = veh.summary(counts)
+        section["classes"] = list(veh.CLASSES)
         section["most_influential_description"] = veh.CLASS_TEXT
     return Vehicles({"vehicles": section})
