@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
@@ -86,8 +87,12 @@ def run(run: Run, data: Ingested, values: Shap, tables: Tables) -> Vehicles:
             continue
         drive = np.asarray(batch.column("drive").to_pylist(), dtype=object)
         step = batch.column("step").to_numpy()
+        # the batch's drives' rows only: one join per action stays the batch's size
+        here = scene.filter(
+            pc.is_in(scene.column("drive"), value_set=pc.unique(batch.column("drive")))
+        )
         for act, (idx, vid) in veh.most_influential(batch, actions, rows, ego_row).items():
-            cls = veh.classify(drive[idx], step[idx], vid, scene)
+            cls = veh.classify(drive[idx], step[idx], vid, here)
             counts[act].update(c for c in cls.tolist() if c)
     sink.close()
     section: dict[str, Any] = {
