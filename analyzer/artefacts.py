@@ -91,9 +91,9 @@ FIGURES = "figures"
 REQUIRED = (MANIFEST, MODEL, STEPS, BACKGROUND, SURROGATE_TREES, SURROGATE, FIDELITY)
 """What every complete analysis holds (the scene, timelines and figures are optional)."""
 
-UNHASHED = (f"{TIMELINES}/",)
-"""Prefixes of derived caches outside the manifest's ``artefacts`` hashes: timelines are
-made from the Parquet on demand and are not byte-reproducible, so they may be added or
+UNHASHED = (f"{TIMELINES}/", "cache/")
+"""Prefixes of derived caches outside the manifest's hashes: timelines and the step store
+(:mod:`analyzer.step_store`) are made from the Parquet on demand, so they may be added or
 rewritten without altering the analysis."""
 
 EXPLAINED_ACTION = "explained_action"

@@ -543,11 +543,12 @@ def make_timeline(folder: AnalysisFolder, drive: str, path: Path) -> Path:
     )
 
 
-def cache_dir(analysis_id: str) -> Path:
-    """Where timelines go when the analysis folder is not writable:
-    ``$XDG_CACHE_HOME/shapdrive/timelines/<analysis_id>`` (default ``~/.cache``)."""
+def cache_dir(analysis_id: str, kind: str = "timelines") -> Path:
+    """Where timelines (or another ``kind`` of cache, such as the step store) go when the
+    analysis folder is not writable: ``$XDG_CACHE_HOME/shapdrive/<kind>/<analysis_id>``
+    (default ``~/.cache``)."""
     root = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(root) / "shapdrive" / "timelines" / validate_id(analysis_id, "analysis id")
+    return Path(root) / "shapdrive" / kind / validate_id(analysis_id, "analysis id")
 
 
 def writable(directory: Path) -> bool:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +27,6 @@ from analyzer.artefacts import (
     recorded_ranges,
     remake_command,
 )
-from analyzer.columns import group_shap_column, shap_se_column
 from analyzer.explainer import Explainer
 from analyzer.forest import RuleStep, rule_text, warm_up
 from analyzer.forest.counterfactuals import counterfactuals
@@ -38,6 +37,7 @@ from analyzer.rules import (
     merge_path,
     threshold_units,
 )
+from analyzer.step_store import arrays, open_store
 from infra.ids import validate_id
 from recorder.qnet import load_qnet
 from service import summary as overview
@@ -73,7 +73,16 @@ class Computed:
 class Analysis:
     """Everything one analysis folder serves."""
 
-    def __init__(self, folder: str | Path, *, verify: bool = True, sample_threads: int = 1) -> None:
+    def __init__(
+        self,
+        folder: str | Path,
+        *,
+        verify: bool = True,
+        sample_threads: int = 1,
+        step_store: bool = True,
+    ) -> None:
+        """``step_store=False`` reads the steps from the Parquet into memory, as before the
+        step store (:mod:`analyzer.step_store`): the reference its answers are tested against."""
         self.sample_threads = sample_threads
         try:
             self.store = AnalysisFolder(folder, require=REQUIRED)
@@ -116,7 +125,12 @@ class Analysis:
         self.forest_classes = np.asarray(self.forest.classes)
         self.fidelity = self.store.read_fidelity()
         self._load_background()
-        self._load_steps()
+        self.source = {i["path"] for i in self.manifest["inputs"]}
+        self.base = self.store.base_values()
+        if step_store:
+            self._map_steps()
+        else:
+            self._load_steps()
         self.recorded_ranges = m.recorded_ranges or recorded_ranges(self.features, self.x)
         self.constant = {f: lo for f, (lo, hi) in self.recorded_ranges.items() if lo == hi}
         """Features that never vary in the recording, and their one value."""
@@ -146,31 +160,34 @@ class Analysis:
                 f"{self.folder}: {e}; remake it with `{remake_command(self.folder)}`"
             ) from None
 
+    def _map_steps(self) -> None:
+        """The steps from the memory-mapped store (built or rebuilt first if need be): the
+        arrays are read-only views of the mapping, shared by every process through the page
+        cache, and a recorded step is found by binary search in its drive's rows."""
+        try:
+            s = open_store(self.store)
+        except ValueError as e:
+            raise AnalysisError(str(e)) from None
+        self.steps = s.table
+        self.x, self.q, self.phi, self.se, self.group_phi = s.x, s.q, s.phi, s.se, s.group_phi
+        self.drive_rows: Mapping[str, Sequence[int]] = s.drive_rows
+        self._find = s.find
+
     def _load_steps(self) -> None:
+        """The whole steps table in memory, with one dict entry per step (the reference)."""
         t = self.store.read_steps()
         self.steps = t
         drives = t.column("drive").to_pylist()
         steps = t.column("step").to_numpy()
-        self._row = {(d, int(s)): i for i, (d, s) in enumerate(zip(drives, steps, strict=True))}
-        self.x = self.store.states(t)
-        self.q = self.store.scores(t)
-        self.phi = self.store.shap_values(t)
-        self.se = self._stack(t, shap_se_column, self.features)
-        self.group_phi = self._stack(t, group_shap_column, list(self.groups))
-        self.base = self.store.base_values()
-        self.source = {i["path"] for i in self.manifest["inputs"]}
-        self.drive_rows: dict[str, list[int]] = {}
+        row = {(d, int(s)): i for i, (d, s) in enumerate(zip(drives, steps, strict=True))}
+        made = arrays(self.store, t)
+        self.x, self.q, self.phi = made["x"], made["q"], made["phi"]
+        self.se, self.group_phi = made["se"], made["group_phi"]
+        drive_rows: dict[str, list[int]] = {}
         for i, d in enumerate(drives):
-            self.drive_rows.setdefault(d, []).append(i)
-
-    def _stack(self, t: Any, column: Any, names: Sequence[str]) -> np.ndarray | None:
-        """``(n, A, len(names))`` from ``column(action, name)`` columns, if the steps hold them."""
-        cols = [[column(a, f) for f in names] for a in self.actions]
-        if not names or any(c not in t.column_names for row in cols for c in row):
-            return None
-        return np.stack(
-            [np.column_stack([t.column(c).to_numpy() for c in row]) for row in cols], axis=1
-        )
+            drive_rows.setdefault(d, []).append(i)
+        self.drive_rows = drive_rows
+        self._find = lambda drive, step: row.get((drive, int(step)))
 
     # -- explaining --------------------------------------------------------------------
 
@@ -213,7 +230,7 @@ class Analysis:
         validate_id(drive, "drive")
         if drive not in self.drive_rows:
             raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
-        row = self._row.get((drive, int(step)))
+        row = self._find(drive, int(step))
         if row is None:
             raise NotFound(
                 f"drive {drive!r} has no step {step} (it has "

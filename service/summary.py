@@ -20,11 +20,13 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from analyzer import artefacts as art
 from analyzer.columns import interaction_column
@@ -50,7 +52,7 @@ class Analysis(Protocol):
     steps: Any  # the steps table (pyarrow)
     x: np.ndarray  # (n, M)
     phi: np.ndarray  # (n, A, M)
-    drive_rows: dict[str, list[int]]
+    drive_rows: Mapping[str, Sequence[int]]  # each drive's rows (a range, from the store)
 
 
 def finite(v: Any) -> Any:
@@ -172,8 +174,9 @@ def _explained_action(a: Analysis) -> str:
     for act in a.actions:
         if act.lower() == "faster":
             return act
-    chosen = a.steps.column("action").to_pylist()
-    return max(a.actions, key=lambda act: (chosen.count(act), -a.actions.index(act)))
+    counts = pc.value_counts(a.steps.column("action")).to_pylist()  # no object per step
+    chosen = {c["values"]: c["counts"] for c in counts}
+    return max(a.actions, key=lambda act: (chosen.get(act, 0), -a.actions.index(act)))
 
 
 def _importance(store: art.AnalysisFolder, features: Any, actions: Any) -> dict[str, Any]:

@@ -1,0 +1,288 @@
+"""The steps as the service reads them: one uncompressed Arrow IPC file, memory-mapped, so
+that every compute process shares its pages through the page cache and a lookup is index
+arithmetic, not a per-step Python object.
+
+The file is a cache of ``steps.parquet`` (which stays the interchange format), outside
+the manifest's hashes like the timelines: ``cache/steps.arrow`` in the analysis, or, where
+the folder is not writable, under ``$XDG_CACHE_HOME`` (:func:`analyzer.timeline.cache_dir`).
+It holds one record batch in the steps table's order (sorted by drive, then step):
+
+- the scalar columns the service answers with (:data:`SCALARS`), strings dictionary-encoded;
+  ``drive``'s dictionary is the sorted drive ids, so its indices are the drive index (a
+  drive's rows are ``[searchsorted(k), searchsorted(k + 1))``);
+- the arrays of :class:`~analyzer.artefacts.AnalysisFolder` (``states``, ``scores``,
+  ``shap_values``, and the standard errors and group values where the steps hold them),
+  computed by the same code as from the Parquet and stored row-major as fixed-size lists,
+  so each is a read-only numpy view of the mapping.
+
+Its schema metadata names the store's format version, the analysis id and the row count.
+A file that does not open, or names another version, analysis or count, is logged and
+rebuilt (written to a temporary name, then renamed), never served.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+
+from analyzer.artefacts import STEPS, AnalysisFolder
+from analyzer.columns import group_shap_column, shap_se_column
+from analyzer.timeline import cache_dir, writable
+from infra.files import atomic_path
+
+log = logging.getLogger(__name__)
+
+CACHE = "cache"
+"""The analysis' folder of derived caches (outside the manifest's hashes)."""
+STORE = "steps.arrow"
+FORMAT_VERSION = "1"
+"""Version 1 (2026-12-17): one record batch; :data:`SCALARS` and :data:`MATRICES`."""
+
+SCALARS = (
+    "drive",
+    "step",
+    "t",
+    "action",
+    "greedy",
+    "reward",
+    "collision",
+    "split",
+    "surrogate_action",
+    "surrogate_agrees",
+)
+"""The steps' own columns the service reads, where the table has them."""
+MATRICES = ("x", "q", "phi", "se", "group_phi")
+"""States ``(n, M)``, scores ``(n, A)``, SHAP ``(n, A, M)``, their standard errors
+``(n, A, M)`` and the groups' values ``(n, A, G)``; the last two only where sampled or grouped."""
+_META = {"version": b"shapdrive.step_store", "id": b"analysis_id", "rows": b"rows"}
+
+
+class StaleStore(ValueError):
+    """A store file that must not be served; the message says why."""
+
+
+def stack(t: Any, column: Callable[[str, str], str], actions: Sequence[str], names: Sequence[str]):
+    """``(n, A, len(names))`` from ``column(action, name)`` columns, if ``t`` holds them."""
+    cols = [[column(a, f) for f in names] for a in actions]
+    if not names or any(c not in t.column_names for row in cols for c in row):
+        return None
+    return np.stack(
+        [np.column_stack([t.column(c).to_numpy() for c in row]) for row in cols], axis=1
+    )
+
+
+def arrays(folder: AnalysisFolder, t: Any) -> dict[str, np.ndarray | None]:
+    """The :data:`MATRICES` of steps table ``t``, exactly as the service has always made them."""
+    m = folder.manifest
+    groups = list((m.raw.get("shap") or {}).get("groups") or {})
+    return {
+        "x": folder.states(t),
+        "q": folder.scores(t),
+        "phi": folder.shap_values(t),
+        "se": stack(t, shap_se_column, m.actions, m.features),
+        "group_phi": stack(t, group_shap_column, m.actions, groups),
+    }
+
+
+@dataclass(frozen=True)
+class StepStore:
+    """The mapped steps: the scalar columns as an Arrow table, the matrices as numpy views."""
+
+    path: Path
+    table: Any  # pyarrow.Table of :data:`SCALARS`, one chunk each
+    x: np.ndarray
+    q: np.ndarray
+    phi: np.ndarray
+    se: np.ndarray | None
+    group_phi: np.ndarray | None
+    drive_rows: Mapping[str, range]
+    """Each drive's rows, ``range(start, end)``, sorted by id."""
+    steps: np.ndarray  # (n,) the step column, a view
+
+    def find(self, drive: str, step: int) -> int | None:
+        """The row of ``(drive, step)``, by binary search in the drive's rows; None if none."""
+        rows = self.drive_rows.get(drive)
+        if rows is None or not rows or int(step) < 0:
+            return None
+        lo, hi = rows.start, rows.stop
+        k = lo + int(np.searchsorted(self.steps[lo:hi], int(step)))
+        return k if k < hi and int(self.steps[k]) == int(step) else None
+
+
+def locations(folder: AnalysisFolder) -> tuple[Path, Path]:
+    """Where the store may be: inside the analysis, and the user's cache beside the
+    timelines' (``$XDG_CACHE_HOME/shapdrive/steps/<analysis_id>``)."""
+    return folder.path(CACHE) / STORE, cache_dir(folder.manifest.analysis_id, "steps") / STORE
+
+
+def open_store(folder: AnalysisFolder) -> StepStore:
+    """The analysis' step store, built first if it is missing, and rebuilt (logged) if the
+    file found is truncated, of another analysis or of another format version."""
+    inside, outside = locations(folder)
+    for path in (inside, outside):
+        if path.is_file():
+            try:
+                return read(folder, path)
+            except StaleStore as e:
+                log.warning("the step store %s cannot be served (%s); rebuilding it", path, e)
+    path = inside
+    if not writable(inside.parent):
+        path = outside
+        log.info("%s is not writable; writing the step store to the cache %s", inside, path)
+    build(folder, path)
+    return read(folder, path)
+
+
+def build(folder: AnalysisFolder, path: Path) -> Path:
+    """Write the store of ``folder``'s steps to ``path`` (atomically), reading the Parquet a
+    row group at a time."""
+    import pyarrow.parquet as pq
+
+    src = folder.require(STEPS)
+    files = sorted(src.glob("part-*.parquet")) if src.is_dir() else [src]
+    n = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
+    schema = pq.ParquetFile(files[0]).schema_arrow
+    scalars = [c for c in SCALARS if c in schema.names]
+    m = folder.manifest
+    wanted = list(dict.fromkeys([*scalars, *m.features, *m.score_columns]))
+    wanted += [c for c in schema.names if c not in wanted]  # shap, se, group columns
+    codes: dict[str, dict[str, int]] = {
+        c: {} for c in scalars if pa.types.is_string(schema.field(c).type)
+    }
+    parts: dict[str, list[Any]] = {c: [] for c in scalars}
+    mats: dict[str, np.ndarray | None] = {}
+    start = 0
+    for batch in folder.iter_table(STEPS, wanted):
+        t = pa.Table.from_batches([batch])
+        end = start + t.num_rows
+        for name, a in arrays(folder, t).items():
+            if name not in mats:
+                mats[name] = None if a is None else np.empty((n, *a.shape[1:]), a.dtype)
+            if a is not None:
+                mats[name][start:end] = a  # type: ignore[index]
+        for c in scalars:
+            col = t.column(c).combine_chunks()
+            if c in codes:
+                enc = col.dictionary_encode()
+                known = codes[c]
+                local = [known.setdefault(v, len(known)) for v in enc.dictionary.to_pylist()]
+                parts[c].append(np.asarray(local, np.int32)[enc.indices.to_numpy()])
+            else:
+                parts[c].append(col)
+        start = end
+    if start != n:
+        raise RuntimeError(f"{src}: read {start} rows, its metadata says {n}")
+    if start == 0:
+        empty = pa.Table.from_batches([], schema=schema.select(wanted))
+        mats = arrays(folder, empty)
+    columns: dict[str, Any] = {}
+    for c in scalars:
+        if c in codes:
+            idx = np.concatenate(parts[c]) if parts[c] else np.zeros(0, np.int32)
+            columns[c] = pa.DictionaryArray.from_arrays(idx, pa.array(list(codes[c]), pa.string()))
+        else:
+            columns[c] = (
+                pa.concat_arrays(parts[c]) if parts[c] else pa.array([], schema.field(c).type)
+            )
+    _check_sorted(src, columns)
+    for name, a in mats.items():
+        if a is not None:
+            width = int(np.prod(a.shape[1:]))
+            columns[name] = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), width)
+    meta = {
+        _META["version"]: FORMAT_VERSION.encode(),
+        _META["id"]: m.analysis_id.encode(),
+        _META["rows"]: str(n).encode(),
+    }
+    batch = pa.RecordBatch.from_pydict(columns).replace_schema_metadata(meta)
+    with (
+        atomic_path(path) as tmp,
+        pa.OSFile(str(tmp), "wb") as sink,
+        pa.ipc.new_file(sink, batch.schema) as w,
+    ):
+        w.write_batch(batch)
+    log.info("wrote the step store %s (%d steps)", path, n)
+    return path
+
+
+def _check_sorted(src: Path, columns: Mapping[str, Any]) -> None:
+    """The rows are sorted by drive, then step, as ingest writes them: the drive index relies
+    on it."""
+    drive = columns["drive"]
+    ids = drive.dictionary.to_pylist()
+    idx = drive.indices.to_numpy()
+    step = columns["step"].to_numpy().astype(np.int64)
+    same = idx[1:] == idx[:-1]
+    if (
+        any(a >= b for a, b in itertools.pairwise(ids))
+        or (np.diff(idx) < 0).any()
+        or (np.diff(step)[same] <= 0).any()
+    ):
+        raise ValueError(f"{src} is not sorted by (drive, step); remake the analysis")
+
+
+def read(folder: AnalysisFolder, path: Path) -> StepStore:
+    """Map the store at ``path``; :class:`StaleStore` if it does not open or names another
+    format version, analysis or row count than it has."""
+    m = folder.manifest
+    try:
+        reader = pa.ipc.open_file(pa.memory_map(str(path), "r"))
+        meta = reader.schema.metadata or {}
+        version = meta.get(_META["version"], b"").decode()
+        if version != FORMAT_VERSION:
+            raise StaleStore(
+                f"format version {version or 'none'}, this shapdrive writes {FORMAT_VERSION}"
+            )
+        got = meta.get(_META["id"], b"").decode()
+        if got != m.analysis_id:
+            raise StaleStore(f"made for analysis {got or 'none'}, not {m.analysis_id}")
+        if reader.num_record_batches != 1:
+            raise StaleStore(f"{reader.num_record_batches} record batches, not 1")
+        batch = reader.get_batch(0)
+        batch.validate()
+        rows = int(meta.get(_META["rows"], b"-1"))
+    except (pa.ArrowException, OSError, ValueError, KeyError) as e:
+        if isinstance(e, StaleStore):
+            raise
+        raise StaleStore(f"unreadable: {e}") from None
+    if rows != batch.num_rows:
+        raise StaleStore(f"{batch.num_rows} rows, its metadata says {rows}")
+    names = batch.schema.names
+    a, f = len(m.actions), len(m.features)
+    g = len((m.raw.get("shap") or {}).get("groups") or {})
+    shapes = {"x": (f,), "q": (a,), "phi": (a, f), "se": (a, f), "group_phi": (a, g)}
+    views: dict[str, np.ndarray | None] = {}
+    for name, shape in shapes.items():
+        views[name] = None
+        if name in names:
+            col = batch.column(name)
+            if col.type.list_size != int(np.prod(shape)):
+                raise StaleStore(
+                    f"{name} has {col.type.list_size} values a row, not {np.prod(shape)}"
+                )
+            views[name] = col.flatten().to_numpy().reshape(len(col), *shape)
+    if views["x"] is None or views["q"] is None or views["phi"] is None:
+        raise StaleStore("it lacks the states, scores or SHAP values")
+    drive = batch.column("drive")
+    ids = drive.dictionary.to_pylist()
+    bounds = np.searchsorted(drive.indices.to_numpy(), np.arange(len(ids) + 1))
+    drive_rows = {d: range(int(bounds[k]), int(bounds[k + 1])) for k, d in enumerate(ids)}
+    table = pa.Table.from_batches([batch.select([c for c in SCALARS if c in names])])
+    return StepStore(
+        path,
+        table,
+        views["x"],  # type: ignore[arg-type]
+        views["q"],  # type: ignore[arg-type]
+        views["phi"],  # type: ignore[arg-type]
+        views["se"],
+        views["group_phi"],
+        drive_rows,
+        batch.column("step").to_numpy(),
+    )
