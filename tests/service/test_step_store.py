@@ -169,3 +169,76 @@ def test_a_read_only_analysis_keeps_its_store_in_the_user_cache(
         assert ss.open_store(folder).path == want  # found in the cache, not rebuilt
     assert not caplog.records
     folder.verify()  # the analysis itself is untouched
+
+
+CHILD = """
+import json, sys
+from pathlib import Path
+from service.analysis import Analysis
+from service.jobs import explain_recorded
+a = Analysis(sys.argv[1], verify=False)  # as a compute process loads it
+drive = max(a.drive_rows)
+explain_recorded(a, a.recorded(drive, 0), None, None, True)
+status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines())
+kb = lambda k: int(status[k].split()[0])
+print(json.dumps({"steps": len(a.x), "peak_kb": kb("VmHWM"), "rss_kb": kb("VmRSS"),
+                  "anon_kb": kb("RssAnon")}))
+"""
+# VmHWM, not getrusage's ru_maxrss: Linux keeps ru_maxrss across exec, so a child would
+# report the test process' own peak.
+
+
+def synthetic(analysis_dir: Path, out: Path, steps: int) -> Path:
+    """The sample analysis with its drives re-written under new ids until it has ``steps``
+    steps (as ``bench/scale.py`` makes its large analyses): the sample's own rows first, in
+    their order, so the figure sample, the interactions and the outcomes still line up."""
+    import pyarrow.parquet as pq
+
+    from analyzer.artefacts import STEPS, TableSink
+
+    shutil.copytree(analysis_dir, out, ignore=shutil.ignore_patterns(ss.CACHE, "timelines"))
+    base = pq.read_table(out / STEPS)
+    (out / STEPS).unlink()
+    copies, k = [base], 0
+    while sum(t.num_rows for t in copies) < steps:
+        k += 1
+        ids = pa.array([f"z{k:05d}-{d}" for d in base.column("drive").to_pylist()])
+        copies.append(base.set_column(base.schema.get_field_index("drive"), "drive", ids))
+    table = pa.concat_tables(copies).slice(0, steps)  # the last drive may be cut short
+    sink = TableSink(out, STEPS, table.num_rows)
+    sink.write(table)
+    sink.close()
+    ss.open_store(AnalysisFolder(out))  # built once, as the service's parent process does
+    return out
+
+
+def test_rss_does_not_grow_with_the_steps(analysis_dir: Path, tmp_path: Path) -> None:
+    """A fresh process loading a 300k-step analysis against one loading a 30k-step one:
+    the steps stay in the file's pages (shared, reclaimable), not in the process' heap."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    got = {}
+    for n in (30_000, 300_000):
+        folder = synthetic(analysis_dir, tmp_path / f"a{n}", n)
+        run = subprocess.run(
+            [sys.executable, "-c", CHILD, str(folder)],
+            capture_output=True,
+            text=True,
+            check=True,
+            env={**os.environ, "OMP_NUM_THREADS": "1"},
+        )
+        got[n] = json.loads(run.stdout.strip().splitlines()[-1])
+        assert got[n]["steps"] == n
+    small, large = got[30_000], got[300_000]
+    growth = {k: (large[k] - small[k]) / 1024 for k in ("peak_kb", "rss_kb", "anon_kb")}
+    print(f"30k: {small}\n300k: {large}\ngrowth MB: {growth}")
+    # The bounds: a few % of a process (about 460 MB peak, 250 MB of it anonymous, mostly
+    # torch) plus a few MB for what still grows per drive (the /drives rows: about 7,000
+    # more drives here) and the pages of the columns the summary sums. Measured on
+    # 2026-12-17: the store grows 10 MB peak, 6 MB anonymous; the Parquet read into
+    # memory (Analysis(step_store=False)) grows 240 MB and 212 MB, ten times the bounds.
+    assert growth["anon_kb"] < 0.02 * small["anon_kb"] / 1024 + 16, growth
+    assert growth["peak_kb"] < 0.02 * small["peak_kb"] / 1024 + 24, growth
