@@ -272,8 +272,9 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
         raise StaleStore("it lacks the states, scores or SHAP values")
     drive = batch.column("drive")
     ids = drive.dictionary.to_pylist()
-    bounds = np.searchsorted(drive.indices.to_numpy(), np.arange(len(ids) + 1))
-    drive_rows = {d: range(int(bounds[k]), int(bounds[k + 1])) for k, d in enumerate(ids)}
+    codes = drive.indices.to_numpy()  # of the same type, so that nothing is copied
+    b = np.searchsorted(codes, np.arange(len(ids) + 1, dtype=codes.dtype)).tolist()
+    drive_rows = {d: range(b[k], b[k + 1]) for k, d in enumerate(ids)}
     table = pa.Table.from_batches([batch.select([c for c in SCALARS if c in names])])
     return StepStore(
         path,

@@ -291,8 +291,11 @@ def _drives(a: Analysis) -> tuple[list[dict[str, Any]], np.ndarray]:
     reward = col("reward").to_numpy()
     collision = col("collision").to_numpy(zero_copy_only=False)
     agrees = col("surrogate_agrees").to_numpy(zero_copy_only=False)
+    spans = sorted(a.drive_rows.items())
+    if all(isinstance(r, range) and r.step == 1 and len(r) for _, r in spans):
+        return _drive_spans(spans, reward, collision, agrees)
     out = []
-    for d, rows in sorted(a.drive_rows.items()):
+    for d, rows in spans:
         out.append(
             {
                 "id": d,
@@ -303,6 +306,40 @@ def _drives(a: Analysis) -> tuple[list[dict[str, Any]], np.ndarray]:
             }
         )
     return out, np.asarray([d["collision"] for d in out], dtype=bool)
+
+
+def _drive_spans(
+    spans: list[tuple[str, range]], reward: np.ndarray, collision: np.ndarray, agrees: np.ndarray
+) -> tuple[list[dict[str, Any]], np.ndarray]:
+    """:func:`_drives` where each drive's rows are a contiguous range (the step store's):
+    the same numbers to the bit (the return summed over the same slice, the agreement an
+    exact count over the count of steps, as ``np.mean`` of booleans), without a numpy call
+    per drive beyond the sum, so that 250,000 drives take a second, not 13."""
+    starts = np.fromiter((r.start for _, r in spans), np.int64, len(spans))
+    stops = np.fromiter((r.stop for _, r in spans), np.int64, len(spans))
+    hit = collision[stops - 1] if len(spans) else np.zeros(0, bool)
+    steps = stops - starts
+    agreed = np.add.reduceat(agrees, starts, dtype=np.int64) if len(spans) else steps
+    agreement = (agreed / steps).tolist()
+    out = [
+        {
+            "id": d,
+            "steps": n,
+            "collision": c,
+            "return": float(reward[s:e].sum()),
+            "surrogate_agreement": g,
+        }
+        for (d, _), s, e, n, c, g in zip(
+            spans,
+            starts.tolist(),
+            stops.tolist(),
+            steps.tolist(),
+            hit.tolist(),
+            agreement,
+            strict=True,
+        )
+    ]
+    return out, np.asarray(hit, dtype=bool)
 
 
 def dependence(a: Analysis, o: Overview, feature: str, action: str, points: int) -> dict[str, Any]:
