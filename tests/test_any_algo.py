@@ -10,6 +10,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import pytest
 
@@ -168,7 +169,12 @@ def test_served_by_output_kind(algo: str, analysis: Path) -> None:
         assert e["score_kind"] == score and set(e["scores"]) == set(ACTIONS)
         assert (e["q_values"] is None) == (score == "logit")
         assert (e["logits"] is None) == (score == "q")
-        row = served.steps.slice(served.drive_rows[drive][1], 1).to_pylist()[0]
+        recorded = served.store.read_steps(filters=[("drive", "=", drive)])  # the Parquet
+        row = recorded.filter(pc.equal(recorded.column("step"), 1)).to_pylist()[0]
+        extra = {o["name"] for o in served.store.manifest.outputs} - {
+            f"{score}_{a}" for a in ACTIONS
+        }
+        assert set(e["outputs"]) == extra and (extra or algo == "dqn")
         for name, value in e["outputs"].items():  # recomputed: the recorded bits
             assert value == row[name], name
         for a in ACTIONS:
