@@ -15,16 +15,24 @@ It holds one record batch in the steps table's order (sorted by drive, then step
   computed by the same code as from the Parquet and stored row-major as fixed-size lists,
   so each is a read-only numpy view of the mapping.
 
-Its schema metadata names the store's format version, the analysis id and the row count.
-A file that does not open, or names another version, analysis or count, is logged and
-rebuilt (written to a temporary name, then renamed), never served.
+Beside it, ``drives.arrow`` holds one row per drive (:data:`DRIVE_COLUMNS`: its id, first
+row, steps, collision, return and the surrogate's agreement), in the same order, so that a
+drive is found by bisection in a mapped column and ``GET /drives`` pages a mapped table:
+nothing the service holds grows with the drives either. Its metadata also counts each
+action's steps (:attr:`StepStore.action_counts`), which the summary reads.
+
+Each file's schema metadata names the store's format version, the analysis id and the row
+count. A file that does not open, or names another version, analysis or count, is logged
+and the store rebuilt (each file written to a temporary name, then renamed), never served.
 """
 
 from __future__ import annotations
 
+import bisect
 import itertools
+import json
 import logging
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,8 +50,10 @@ log = logging.getLogger(__name__)
 CACHE = "cache"
 """The analysis' folder of derived caches (outside the manifest's hashes)."""
 STORE = "steps.arrow"
-FORMAT_VERSION = "1"
-"""Version 1 (2026-12-17): one record batch; :data:`SCALARS` and :data:`MATRICES`."""
+DRIVES = "drives.arrow"
+FORMAT_VERSION = "2"
+"""Version 1 (2026-12-17): one record batch; :data:`SCALARS` and :data:`MATRICES`.
+Version 2 (2026-12-17): and ``drives.arrow`` (:data:`DRIVE_COLUMNS`), the action counts."""
 
 SCALARS = (
     "drive",
@@ -61,7 +71,15 @@ SCALARS = (
 MATRICES = ("x", "q", "phi", "se", "group_phi")
 """States ``(n, M)``, scores ``(n, A)``, SHAP ``(n, A, M)``, their standard errors
 ``(n, A, M)`` and the groups' values ``(n, A, G)``; the last two only where sampled or grouped."""
-_META = {"version": b"shapdrive.step_store", "id": b"analysis_id", "rows": b"rows"}
+DRIVE_COLUMNS = ("id", "start", "steps", "collision", "return", "surrogate_agreement")
+"""``drives.arrow``: each drive's id, first row and steps, whether its last step collided,
+the sum of its rewards and the share of its steps where the surrogate agrees."""
+_META = {
+    "version": b"shapdrive.step_store",
+    "id": b"analysis_id",
+    "rows": b"rows",
+    "actions": b"action_counts",
+}
 
 
 class StaleStore(ValueError):
@@ -91,9 +109,47 @@ def arrays(folder: AnalysisFolder, t: Any) -> dict[str, np.ndarray | None]:
     }
 
 
+class DriveIndex(Mapping[str, range]):
+    """Each drive's rows, ``range(start, end)``, by id: a bisection in the mapped, sorted
+    id column, so that no Python object is held per drive (at 10M steps there are about
+    250,000 drives). Iterating yields the ids in order."""
+
+    def __init__(self, ids: Any, start: np.ndarray, steps: np.ndarray) -> None:
+        self.ids, self.start, self.steps = ids, start, steps
+
+    def position(self, drive: str) -> int | None:
+        """The drive's position in the sorted ids, None if there is no such drive."""
+        k = bisect.bisect_left(self.ids, drive, key=lambda v: v.as_py())
+        return k if k < len(self.ids) and self.ids[k].as_py() == drive else None
+
+    def at(self, k: int) -> range:
+        s = int(self.start[k])
+        return range(s, s + int(self.steps[k]))
+
+    def __getitem__(self, drive: str) -> range:
+        k = self.position(drive) if isinstance(drive, str) else None
+        if k is None:
+            raise KeyError(drive)
+        return self.at(k)
+
+    def __contains__(self, drive: object) -> bool:
+        return isinstance(drive, str) and self.position(drive) is not None
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.ids.to_pylist())
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def first(self) -> str | None:
+        """The smallest id, None without drives (``min(self)`` without reading them all)."""
+        return self.ids[0].as_py() if len(self.ids) else None
+
+
 @dataclass(frozen=True)
 class StepStore:
-    """The mapped steps: the scalar columns as an Arrow table, the matrices as numpy views."""
+    """The mapped steps: the scalar columns as an Arrow table, the matrices as numpy views,
+    and the drives (:data:`DRIVE_COLUMNS`) as a mapped Arrow table."""
 
     path: Path
     table: Any  # pyarrow.Table of :data:`SCALARS`, one chunk each
@@ -102,23 +158,27 @@ class StepStore:
     phi: np.ndarray
     se: np.ndarray | None
     group_phi: np.ndarray | None
-    drive_rows: Mapping[str, range]
-    """Each drive's rows, ``range(start, end)``, sorted by id."""
+    drives: Any  # pyarrow.Table of :data:`DRIVE_COLUMNS`, sorted by id
+    drive_rows: DriveIndex
     steps: np.ndarray  # (n,) the step column, a view
+    action_counts: dict[str, int]
+    """Steps a chosen action, by action (those chosen at least once)."""
 
     def find(self, drive: str, step: int) -> int | None:
         """The row of ``(drive, step)``, by binary search in the drive's rows; None if none."""
-        rows = self.drive_rows.get(drive)
-        if rows is None or not rows or int(step) < 0:
+        k = self.drive_rows.position(drive)
+        if k is None or int(step) < 0:
             return None
+        rows = self.drive_rows.at(k)
         lo, hi = rows.start, rows.stop
-        k = lo + int(np.searchsorted(self.steps[lo:hi], int(step)))
-        return k if k < hi and int(self.steps[k]) == int(step) else None
+        j = lo + int(np.searchsorted(self.steps[lo:hi], int(step)))
+        return j if j < hi and int(self.steps[j]) == int(step) else None
 
 
 def locations(folder: AnalysisFolder) -> tuple[Path, Path]:
-    """Where the store may be: inside the analysis, and the user's cache beside the
-    timelines' (``$XDG_CACHE_HOME/shapdrive/steps/<analysis_id>``)."""
+    """Where the store (its steps file; the drives file lies beside it) may be: inside the
+    analysis, and the user's cache beside the timelines'
+    (``$XDG_CACHE_HOME/shapdrive/steps/<analysis_id>``)."""
     return folder.path(CACHE) / STORE, cache_dir(folder.manifest.analysis_id, "steps") / STORE
 
 
@@ -196,20 +256,67 @@ def build(folder: AnalysisFolder, path: Path) -> Path:
         if a is not None:
             width = int(np.prod(a.shape[1:]))
             columns[name] = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), width)
+    drives = drive_table(columns)
+    _write(path.with_name(DRIVES), drives, m.analysis_id, drives.num_rows, _counts(columns))
+    _write(path, pa.RecordBatch.from_pydict(columns), m.analysis_id, n)
+    log.info("wrote the step store %s (%d steps, %d drives)", path, n, drives.num_rows)
+    return path
+
+
+def _write(path: Path, batch: Any, analysis_id: str, rows: int, counts: Any = None) -> None:
     meta = {
         _META["version"]: FORMAT_VERSION.encode(),
-        _META["id"]: m.analysis_id.encode(),
-        _META["rows"]: str(n).encode(),
+        _META["id"]: analysis_id.encode(),
+        _META["rows"]: str(rows).encode(),
     }
-    batch = pa.RecordBatch.from_pydict(columns).replace_schema_metadata(meta)
+    if counts is not None:
+        meta[_META["actions"]] = json.dumps(counts, sort_keys=True).encode()
+    batch = batch.replace_schema_metadata(meta)
     with (
         atomic_path(path) as tmp,
         pa.OSFile(str(tmp), "wb") as sink,
         pa.ipc.new_file(sink, batch.schema) as w,
     ):
         w.write_batch(batch)
-    log.info("wrote the step store %s (%d steps)", path, n)
-    return path
+
+
+def _counts(columns: Mapping[str, Any]) -> dict[str, int]:
+    """Steps a chosen action, by action, from the dictionary-encoded action column."""
+    a = columns["action"]
+    counts = np.bincount(a.indices.to_numpy(), minlength=len(a.dictionary))
+    return {v: int(c) for v, c in zip(a.dictionary.to_pylist(), counts.tolist()) if c}
+
+
+def drive_table(columns: Mapping[str, Any]) -> Any:
+    """One row per drive (:data:`DRIVE_COLUMNS`) from the store's sorted columns: the
+    return summed over the drive's own slice (numpy's pairwise sum, as
+    ``reward[rows].sum()``: the same bits), the agreement an exact count over the steps."""
+    drive = columns["drive"]
+    ids = drive.dictionary
+    idx = drive.indices.to_numpy()
+    bounds = np.searchsorted(idx, np.arange(len(ids) + 1, dtype=idx.dtype)).astype(np.int64)
+    start, stop = bounds[:-1], bounds[1:]
+    steps = stop - start
+    reward = columns["reward"].to_numpy()
+    hit = columns["collision"].to_numpy(zero_copy_only=False)
+    agrees = columns["surrogate_agrees"].to_numpy(zero_copy_only=False)
+    ret = np.fromiter(
+        (reward[a:b].sum() for a, b in zip(start.tolist(), stop.tolist(), strict=True)),
+        np.float64,
+        len(start),
+    )
+    agreed = np.add.reduceat(agrees, start, dtype=np.int64) if len(start) else steps
+    return pa.RecordBatch.from_arrays(
+        [
+            ids,
+            pa.array(start),
+            pa.array(steps),
+            pa.array(hit[stop - 1] if len(start) else np.zeros(0, bool)),
+            pa.array(ret),
+            pa.array(agreed / np.maximum(steps, 1)),
+        ],
+        names=list(DRIVE_COLUMNS),
+    )
 
 
 def _check_sorted(src: Path, columns: Mapping[str, Any]) -> None:
@@ -228,10 +335,9 @@ def _check_sorted(src: Path, columns: Mapping[str, Any]) -> None:
         raise ValueError(f"{src} is not sorted by (drive, step); remake the analysis")
 
 
-def read(folder: AnalysisFolder, path: Path) -> StepStore:
-    """Map the store at ``path``; :class:`StaleStore` if it does not open or names another
-    format version, analysis or row count than it has."""
-    m = folder.manifest
+def _open(path: Path, analysis_id: str) -> tuple[Any, dict[bytes, bytes]]:
+    """The one record batch of store file ``path``, validated; :class:`StaleStore` if it
+    does not open, or names another format version, analysis or row count than it has."""
     try:
         reader = pa.ipc.open_file(pa.memory_map(str(path), "r"))
         meta = reader.schema.metadata or {}
@@ -241,8 +347,8 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
                 f"format version {version or 'none'}, this shapdrive writes {FORMAT_VERSION}"
             )
         got = meta.get(_META["id"], b"").decode()
-        if got != m.analysis_id:
-            raise StaleStore(f"made for analysis {got or 'none'}, not {m.analysis_id}")
+        if got != analysis_id:
+            raise StaleStore(f"made for analysis {got or 'none'}, not {analysis_id}")
         if reader.num_record_batches != 1:
             raise StaleStore(f"{reader.num_record_batches} record batches, not 1")
         batch = reader.get_batch(0)
@@ -251,9 +357,29 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
     except (pa.ArrowException, OSError, ValueError, KeyError) as e:
         if isinstance(e, StaleStore):
             raise
-        raise StaleStore(f"unreadable: {e}") from None
+        raise StaleStore(f"{path.name} unreadable: {e}") from None
     if rows != batch.num_rows:
-        raise StaleStore(f"{batch.num_rows} rows, its metadata says {rows}")
+        raise StaleStore(f"{path.name} has {batch.num_rows} rows, its metadata says {rows}")
+    return batch, meta
+
+
+def read(folder: AnalysisFolder, path: Path) -> StepStore:
+    """Map the store at ``path`` (and the drives file beside it); :class:`StaleStore` if
+    either does not open, names another format version, analysis or row count than it
+    has, or the two do not describe the same rows."""
+    m = folder.manifest
+    batch, _ = _open(path, m.analysis_id)
+    drives, dmeta = _open(path.with_name(DRIVES), m.analysis_id)
+    if tuple(drives.schema.names) != DRIVE_COLUMNS:
+        raise StaleStore(f"{DRIVES} has the columns {drives.schema.names}")
+    try:
+        counts = json.loads(dmeta.get(_META["actions"], b"").decode())
+    except ValueError:
+        raise StaleStore(f"{DRIVES} does not count the actions") from None
+    start = drives.column("start").to_numpy()
+    steps = drives.column("steps").to_numpy()
+    if int(steps.sum()) != batch.num_rows or (len(start) and int(start[0]) != 0):
+        raise StaleStore(f"{DRIVES} does not describe the {batch.num_rows} steps")
     names = batch.schema.names
     a, f = len(m.actions), len(m.features)
     g = len((m.raw.get("shap") or {}).get("groups") or {})
@@ -270,11 +396,6 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
             views[name] = col.flatten().to_numpy().reshape(len(col), *shape)
     if views["x"] is None or views["q"] is None or views["phi"] is None:
         raise StaleStore("it lacks the states, scores or SHAP values")
-    drive = batch.column("drive")
-    ids = drive.dictionary.to_pylist()
-    codes = drive.indices.to_numpy()  # of the same type, so that nothing is copied
-    b = np.searchsorted(codes, np.arange(len(ids) + 1, dtype=codes.dtype)).tolist()
-    drive_rows = {d: range(b[k], b[k + 1]) for k, d in enumerate(ids)}
     table = pa.Table.from_batches([batch.select([c for c in SCALARS if c in names])])
     return StepStore(
         path,
@@ -284,6 +405,8 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
         views["phi"],  # type: ignore[arg-type]
         views["se"],
         views["group_phi"],
-        drive_rows,
+        pa.Table.from_batches([drives]),
+        DriveIndex(drives.column("id"), start, steps),
         batch.column("step").to_numpy(),
+        {str(k): int(v) for k, v in counts.items()},
     )

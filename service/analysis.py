@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pyarrow as pa
 
 from analyzer.artefacts import (
     MODEL,
@@ -171,6 +172,9 @@ class Analysis:
         self.steps = s.table
         self.x, self.q, self.phi, self.se, self.group_phi = s.x, s.q, s.phi, s.se, s.group_phi
         self.drive_rows: Mapping[str, Sequence[int]] = s.drive_rows
+        self.drive_table: Any | None = s.drives
+        self.action_counts: dict[str, int] | None = s.action_counts
+        self.first_drive = s.drive_rows.first()
         self._find = s.find
 
     def _load_steps(self) -> None:
@@ -187,6 +191,8 @@ class Analysis:
         for i, d in enumerate(drives):
             drive_rows.setdefault(d, []).append(i)
         self.drive_rows = drive_rows
+        self.drive_table, self.action_counts = None, None
+        self.first_drive = min(drive_rows, default=None)
         self._find = lambda drive, step: row.get((drive, int(step)))
 
     # -- explaining --------------------------------------------------------------------
@@ -425,23 +431,61 @@ class Analysis:
     # -- listing -----------------------------------------------------------------------
 
     def drives(
-        self, offset: int = 0, limit: int | None = None, collision: bool | None = None
-    ) -> tuple[int, list[dict[str, Any]]]:
-        """The drives sorted by id (those with or without a collision, if asked): how many
-        there are, and ``limit`` of them from ``offset`` (all, without a limit)."""
-        rows = self.overview.drives
-        if collision is not None:
-            keep = np.flatnonzero(self.overview.collision == collision)
-            end = len(keep) if limit is None else offset + limit
-            return len(keep), [rows[i] for i in keep[offset:end]]
-        end = len(rows) if limit is None else offset + limit
-        return len(rows), rows[offset:end]
+        self,
+        offset: int = 0,
+        limit: int = overview.DRIVES_PAGE,
+        collision: bool | None = None,
+        cursor: str | None = None,
+    ) -> tuple[int, list[dict[str, Any]], str | None]:
+        """A page of the drives sorted by id (those with or without a collision, if asked):
+        how many there are, ``limit`` of them from the first whose id is ``cursor`` or
+        after it (the start without one), skipping ``offset`` first, and the id the next
+        page starts at (None on the last). Reads ``limit`` rows of the drives table, not it
+        all."""
+        if cursor is not None:
+            validate_id(cursor, "cursor")
+        o = self.overview
+        n = o.drives.num_rows
+        start = 0 if cursor is None else int(o.position(cursor))
+        if collision is None:
+            total, first = n, start + offset
+            picked = np.arange(first, min(n, first + limit))
+            after = first + limit if first + limit < n else None
+        else:
+            keep = np.flatnonzero(o.collision == collision)
+            total = len(keep)
+            first = int(np.searchsorted(keep, start)) + offset
+            picked = keep[first : first + limit]
+            after = int(keep[first + limit]) if first + limit < len(keep) else None
+        rows = o.drives.take(pa.array(picked, pa.int64())).to_pylist()
+        nxt = None if after is None else o.drives.column("id")[after].as_py()
+        return total, rows, nxt
 
-    def drive(self, drive: str) -> dict[str, Any]:
+    def drive_page(
+        self, drive: str, cursor: int | None, limit: int
+    ) -> tuple[Sequence[int], int | None]:
+        """The rows of a page of drive ``drive``'s steps: ``limit`` of them from the first
+        whose step is ``cursor`` or after it, and the step the next page starts at (None
+        on the last)."""
         validate_id(drive, "drive")
         rows = self.drive_rows.get(drive)
         if rows is None:
             raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
+        first = 0
+        if cursor is not None:
+            steps = self.steps.column("step")
+            lo, hi = rows[0], rows[-1] + 1  # the rows of a drive are contiguous
+            first = int(np.searchsorted(steps.slice(lo, hi - lo).to_numpy(), cursor))
+        page = rows[first : first + limit]
+        more = first + limit < len(rows)
+        nxt = int(self.steps.column("step")[rows[first + limit]].as_py()) if more else None
+        return page, nxt
+
+    def drive(
+        self, drive: str, cursor: int | None = None, limit: int = overview.STEPS_PAGE
+    ) -> dict[str, Any]:
+        """A page of the drive's steps (:meth:`drive_page`), with ``next_cursor``."""
+        rows, nxt = self.drive_page(drive, cursor, limit)
         col = self.steps.column
         steps = []
         for r in rows:
@@ -465,14 +509,19 @@ class Analysis:
         return {
             "id": drive,
             "base_values": dict(zip(self.actions, self.base.tolist(), strict=True)),
+            "total_steps": len(self.drive_rows[drive]),
             "steps": steps,
+            "next_cursor": nxt,
         }
 
-    def scene(self, drive: str) -> dict[str, Any]:
+    def scene(
+        self, drive: str, cursor: int | None = None, limit: int = overview.STEPS_PAGE
+    ) -> dict[str, Any]:
         """The drive's vehicles at every step (``scene.parquet``), for the page's top-down
         view: ``steps[k]`` lists step k's boxes [m, rad], with each car's values where the
         recording names the vehicle in each row (:mod:`service.scene`). Empty where the env
-        had no road."""
+        had no road. A page of ``limit`` steps from step ``cursor``; ``next_cursor`` starts
+        the next."""
         from service.scene import drive_scene
 
         validate_id(drive, "drive")
@@ -480,7 +529,8 @@ class Analysis:
             raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
         made = (self.manifest.get("vehicles") or {}).get("table") is not None
         rows = self.store.manifest.vehicle_rows if made else ()
-        return drive_scene(self.store, drive, len(self.drive_rows[drive]), self.actions, rows)
+        n = len(self.drive_rows[drive])
+        return drive_scene(self.store, drive, n, self.actions, rows, cursor or 0, limit)
 
     def drive_outcomes(self, drive: str) -> dict[str, Any]:
         """``GET /drives/{id}/outcomes``: the drive's crash (if it crashed), and at each

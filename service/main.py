@@ -133,7 +133,7 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
 def _manifest(settings: Settings, analysis: Analysis | None) -> tuple[Any, str | None]:
     """The manifest (and a drive id for the examples) of the analysis to serve."""
     if analysis is not None:
-        return analysis.store.manifest, min(analysis.drive_rows, default=None)
+        return analysis.store.manifest, analysis.first_drive
     from analyzer.artefacts import AnalysisFileError, AnalysisFolder
 
     try:

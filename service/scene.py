@@ -26,17 +26,36 @@ NO_IDS = (
 
 
 def drive_scene(
-    store: AnalysisFolder, drive: str, steps: int, actions: Sequence[str], rows: Sequence[str]
+    store: AnalysisFolder,
+    drive: str,
+    steps: int,
+    actions: Sequence[str],
+    rows: Sequence[str],
+    first: int = 0,
+    limit: int | None = None,
 ) -> dict[str, Any]:
-    """The scene of ``drive`` (``steps`` steps), its cars' values where it has them."""
-    table = store.read_scene(filters=[("drive", "=", drive)])
-    by_step: list[list[dict[str, Any]]] = [[] for _ in range(steps)]
+    """The scene of ``drive`` (``steps`` steps, numbered from 0) from step ``first``, at
+    most ``limit`` steps of it (``steps[k]`` is step ``first + k``), its cars' values where
+    it has them; ``scale`` is the whole drive's, so that pages share one colour scale."""
+    first = max(0, min(int(first), steps))
+    end = steps if limit is None else min(steps, first + int(limit))
+    page = [("drive", "=", drive), ("step", ">=", first), ("step", "<", end)]
+    table = store.read_scene(filters=page)
+    by_step: list[list[dict[str, Any]]] = [[] for _ in range(end - first)]
     if table is not None:
         cols = {c: table.column(c).to_pylist() for c in SCENE_FIELDS}
         for i, step in enumerate(table.column("step").to_pylist()):
-            if 0 <= int(step) < steps:
-                by_step[int(step)].append({k: cols[k][i] for k in SCENE_FIELDS})
-    out: dict[str, Any] = {"id": drive, "steps": by_step, "values": False, "scale": None}
+            if first <= int(step) < end:
+                by_step[int(step) - first].append({k: cols[k][i] for k in SCENE_FIELDS})
+    out: dict[str, Any] = {
+        "id": drive,
+        "first_step": first,
+        "total_steps": steps,
+        "next_cursor": end if end < steps else None,
+        "steps": by_step,
+        "values": False,
+        "scale": None,
+    }
     if not rows:
         out["note"] = NO_IDS
         return out
@@ -50,6 +69,11 @@ def drive_scene(
         if not 0 <= int(step) < steps:
             continue
         chosen = c["action"][i]
+        if not first <= int(step) < end:  # another page's: only its scale
+            for r in rows:
+                if c[vehicle_column(r)][i] is not None:
+                    scale = max(scale, abs(c[group_shap_column(chosen, r)][i]))
+            continue
         filled = {}
         for r in rows:
             vid = c[vehicle_column(r)][i]

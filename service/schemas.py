@@ -323,7 +323,11 @@ class DriveStep(BaseModel):
 class Drive(BaseModel):
     id: str
     base_values: dict[str, float]
-    steps: list[DriveStep]
+    total_steps: int = Field(description="the drive's steps, in every page")
+    steps: list[DriveStep] = Field(description="this page's steps, in order")
+    next_cursor: int | None = Field(
+        description="the step the next page starts at (pass it as cursor); null: the last page"
+    )
 
 
 class SceneVehicle(BaseModel):
@@ -352,7 +356,14 @@ class SceneVehicle(BaseModel):
 
 class DriveScene(BaseModel):
     id: str
-    steps: list[list[SceneVehicle]] = Field(description="steps[k]: the vehicles at step k")
+    first_step: int = Field(description="the page's first step")
+    total_steps: int = Field(description="the drive's steps, in every page")
+    next_cursor: int | None = Field(
+        description="the step the next page starts at (pass it as cursor); null: the last page"
+    )
+    steps: list[list[SceneVehicle]] = Field(
+        description="steps[k]: the vehicles at step first_step + k"
+    )
     values: bool = Field(description="whether the vehicles carry values")
     scale: float | None = Field(
         description="the largest |value| of the drive's cars: the colour scale's end"

@@ -13,11 +13,14 @@ lookup whose size does not grow with the steps.
   of more);
 - **fidelity** (``fidelity.json``) and **faithfulness** (``faithfulness.json``): their
   figures as the files hold them;
-- **drives**: one row per drive (steps, collision, return, agreement), sorted by id.
+- **drives**: one row per drive (steps, collision, return, agreement), sorted by id: the
+  step store's mapped drives table (:mod:`analyzer.step_store`), which ``GET /drives``
+  pages, or made here from the steps in memory (the Parquet path, its reference).
 """
 
 from __future__ import annotations
 
+import bisect
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -36,6 +39,14 @@ DEFAULT_POINTS = 2000
 """Points a dependence answer holds unless asked for fewer or more."""
 MAX_POINTS = 5000
 """The most points one dependence answer holds (the figure sample may hold 20,000)."""
+DRIVES_PAGE = 1000
+"""Drives a ``GET /drives`` page holds unless asked for fewer or more."""
+MAX_DRIVES_PAGE = 10_000
+"""The most drives one ``GET /drives`` page holds."""
+STEPS_PAGE = 1000
+"""Steps a ``GET /drives/{id}`` (or ``/scene``) page holds unless asked for fewer or more."""
+MAX_STEPS_PAGE = 10_000
+"""The most steps one ``GET /drives/{id}`` (or ``/scene``) page holds."""
 CLOSED_LOOP_FIELDS = ("agreement", "collision_rate", "collisions", "mean_return", "mean_speed")
 
 
@@ -53,6 +64,8 @@ class Analysis(Protocol):
     x: np.ndarray  # (n, M)
     phi: np.ndarray  # (n, A, M)
     drive_rows: Mapping[str, Sequence[int]]  # each drive's rows (a range, from the store)
+    drive_table: Any | None  # the store's drives (pyarrow), None on the Parquet path
+    action_counts: dict[str, int] | None  # the store's steps per chosen action
 
 
 def finite(v: Any) -> Any:
@@ -74,13 +87,28 @@ class Overview:
     """The figure sample's rows of the steps table, in the seeded order points are served."""
     strongest: dict[tuple[int, int], int | None]
     """(action, feature) -> the feature that interacts with it most, None if none does."""
-    drives: list[dict[str, Any]]
-    """``GET /drives``' rows, sorted by id."""
+    drives: Any
+    """``GET /drives``' rows, sorted by id: a pyarrow table of :data:`DRIVE_FIELDS`."""
     collision: np.ndarray
     """Each drive's collision (bool), in the order of :attr:`drives`."""
-    drives_json: bytes
-    """All of :attr:`drives` as ``GET /drives`` sends them, serialised once: the whole
-    list of a million-step analysis is megabytes, and made per request it took 260 ms."""
+
+    def position(self, drive: str) -> int:
+        """Where ``drive`` is or would be among the sorted ids (a bisection)."""
+        ids = self.drives.column("id").chunk(0) if self.drives.num_rows else []
+        return bisect.bisect_left(ids, drive, key=lambda v: v.as_py())
+
+
+DRIVE_FIELDS = ("id", "steps", "collision", "return", "surrogate_agreement")
+"""A ``GET /drives`` row (:class:`service.schemas.DriveSummary`)."""
+_DRIVE_SCHEMA = pa.schema(
+    [
+        ("id", pa.string()),
+        ("steps", pa.int64()),
+        ("collision", pa.bool_()),
+        ("return", pa.float64()),
+        ("surrogate_agreement", pa.float64()),
+    ]
+)
 
 
 def load(a: Analysis) -> Overview:
@@ -100,7 +128,14 @@ def load(a: Analysis) -> Overview:
     order = rows[
         np.random.default_rng([int(store.manifest.raw["seed"]), 31]).permutation(len(rows))
     ]
-    drives, collision = _drives(a)
+    if a.drive_table is not None:
+        drives = a.drive_table.select(list(DRIVE_FIELDS))
+        collision = drives.column("collision").to_numpy()
+    else:
+        listed, collision = _drives(a)
+        drives = pa.Table.from_pylist(listed, schema=_DRIVE_SCHEMA)
+    drives = drives.combine_chunks()  # one chunk (free for the store's)
+    returns = drives.column("return").to_numpy()
     summary = {
         "analysis_id": a.analysis_id,
         "policy": store.manifest.policy_label,
@@ -138,15 +173,13 @@ def load(a: Analysis) -> Overview:
         "faithfulness": _faithfulness(store),
         "vehicles": _vehicles(store.manifest.raw),
         "outcomes": {
-            "drives": len(drives),
+            "drives": drives.num_rows,
             "collisions": int(collision.sum()),
-            "collision_rate": float(collision.mean()) if len(drives) else None,
-            "mean_return": float(np.mean([d["return"] for d in drives])) if drives else None,
+            "collision_rate": float(collision.mean()) if drives.num_rows else None,
+            "mean_return": float(np.mean(returns)) if drives.num_rows else None,
         },
     }
-    # as FastAPI's JSONResponse writes it
-    whole = json.dumps(drives, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
-    return Overview(finite(summary), order, strongest, drives, collision, whole.encode())
+    return Overview(finite(summary), order, strongest, drives, collision)
 
 
 def _vehicles(manifest: dict[str, Any]) -> dict[str, Any] | None:
@@ -174,8 +207,10 @@ def _explained_action(a: Analysis) -> str:
     for act in a.actions:
         if act.lower() == "faster":
             return act
-    counts = pc.value_counts(a.steps.column("action")).to_pylist()  # no object per step
-    chosen = {c["values"]: c["counts"] for c in counts}
+    chosen = a.action_counts
+    if chosen is None:
+        counts = pc.value_counts(a.steps.column("action")).to_pylist()  # no object per step
+        chosen = {c["values"]: c["counts"] for c in counts}
     return max(a.actions, key=lambda act: (chosen.get(act, 0), -a.actions.index(act)))
 
 
@@ -292,8 +327,6 @@ def _drives(a: Analysis) -> tuple[list[dict[str, Any]], np.ndarray]:
     collision = col("collision").to_numpy(zero_copy_only=False)
     agrees = col("surrogate_agrees").to_numpy(zero_copy_only=False)
     spans = sorted(a.drive_rows.items())
-    if all(isinstance(r, range) and r.step == 1 and len(r) for _, r in spans):
-        return _drive_spans(spans, reward, collision, agrees)
     out = []
     for d, rows in spans:
         out.append(
@@ -306,40 +339,6 @@ def _drives(a: Analysis) -> tuple[list[dict[str, Any]], np.ndarray]:
             }
         )
     return out, np.asarray([d["collision"] for d in out], dtype=bool)
-
-
-def _drive_spans(
-    spans: list[tuple[str, range]], reward: np.ndarray, collision: np.ndarray, agrees: np.ndarray
-) -> tuple[list[dict[str, Any]], np.ndarray]:
-    """:func:`_drives` where each drive's rows are a contiguous range (the step store's):
-    the same numbers to the bit (the return summed over the same slice, the agreement an
-    exact count over the count of steps, as ``np.mean`` of booleans), without a numpy call
-    per drive beyond the sum, so that 250,000 drives take a second, not 13."""
-    starts = np.fromiter((r.start for _, r in spans), np.int64, len(spans))
-    stops = np.fromiter((r.stop for _, r in spans), np.int64, len(spans))
-    hit = collision[stops - 1] if len(spans) else np.zeros(0, bool)
-    steps = stops - starts
-    agreed = np.add.reduceat(agrees, starts, dtype=np.int64) if len(spans) else steps
-    agreement = (agreed / steps).tolist()
-    out = [
-        {
-            "id": d,
-            "steps": n,
-            "collision": c,
-            "return": float(reward[s:e].sum()),
-            "surrogate_agreement": g,
-        }
-        for (d, _), s, e, n, c, g in zip(
-            spans,
-            starts.tolist(),
-            stops.tolist(),
-            steps.tolist(),
-            hit.tolist(),
-            agreement,
-            strict=True,
-        )
-    ]
-    return out, np.asarray(hit, dtype=bool)
 
 
 def dependence(a: Analysis, o: Overview, feature: str, action: str, points: int) -> dict[str, Any]:

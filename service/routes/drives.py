@@ -10,6 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from infra.ids import _ID
+from service import summary
 from service.analysis import NotFound
 from service.deps import AnalysisDep
 from service.schemas import Drive, DriveScene, DriveSummary
@@ -20,48 +21,76 @@ LOOPBACK = re.compile(r"^http://(127\.0\.0\.1|localhost):\d{1,5}$")
 DriveId = Path(pattern=_ID.pattern, max_length=128, description="a drive id from GET /drives")
 
 
+Limit = Annotated[
+    int,
+    Query(ge=1, le=summary.MAX_STEPS_PAGE, description="at most this many steps a page"),
+]
+StepCursor = Annotated[
+    int | None,
+    Query(ge=0, description="start at this step (a page's next_cursor); default: the first"),
+]
+
+
 @router.get("/drives", response_model=list[DriveSummary])
 async def drives(
     analysis: AnalysisDep,
     response: Response,
     offset: Annotated[int, Query(ge=0, description="skip this many drives")] = 0,
     limit: Annotated[
-        int | None, Query(ge=1, le=10_000, description="at most this many (default: all)")
-    ] = None,
+        int,
+        Query(ge=1, le=summary.MAX_DRIVES_PAGE, description="at most this many drives"),
+    ] = summary.DRIVES_PAGE,
     collision: Annotated[
         bool | None, Query(description="only the drives that ended in a collision, or not")
     ] = None,
+    cursor: Annotated[
+        str | None,
+        Query(
+            max_length=128,
+            pattern=_ID.pattern,
+            description="start at this drive id or the first after it (X-Next-Cursor)",
+        ),
+    ] = None,
 ) -> list[DriveSummary]:
-    """The drives sorted by id, with their outcome (collision, return); ``offset`` and
-    ``limit`` page them, and the ``X-Total-Count`` header says how many there are."""
-    total, rows = analysis.drives(offset, limit, collision)
-    if offset == 0 and limit is None and collision is None:  # all: serialised at load
-        return Response(  # type: ignore[return-value]
-            analysis.overview.drives_json,
-            media_type="application/json",
-            headers={"X-Total-Count": str(total)},
-        )
+    """A page of the drives sorted by id, with their outcome (collision, return):
+    ``limit`` of them (1000 unless asked, at most 10,000) from ``cursor``, skipping
+    ``offset``. The ``X-Total-Count`` header says how many there are, and
+    ``X-Next-Cursor`` (absent on the last page) where the next page starts."""
+    total, rows, nxt = analysis.drives(offset, limit, collision, cursor)
     response.headers["X-Total-Count"] = str(total)
+    if nxt is not None:
+        response.headers["X-Next-Cursor"] = nxt
     return rows  # type: ignore[return-value]
 
 
 @router.get("/drives/{drive_id}", response_model=Drive)
-async def drive(analysis: AnalysisDep, drive_id: str = DriveId) -> Drive:
-    """Every step of a drive, with its actions, Q-values and SHAP values."""
+async def drive(
+    analysis: AnalysisDep,
+    drive_id: str = DriveId,
+    cursor: StepCursor = None,
+    limit: Limit = summary.STEPS_PAGE,
+) -> Drive:
+    """A page of a drive's steps (1000 unless asked, at most 10,000), with their actions,
+    scores and SHAP values; ``next_cursor`` starts the next page."""
     try:
-        return analysis.drive(drive_id)  # type: ignore[return-value]
+        return analysis.drive(drive_id, cursor, limit)  # type: ignore[return-value]
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
 
 
 @router.get("/drives/{drive_id}/scene", response_model=DriveScene)
-async def scene(analysis: AnalysisDep, drive_id: str = DriveId) -> dict:
-    """The vehicles of every step of a drive (the page's top-down view): each one's id for
-    the whole drive and, where the recording names the vehicle in each observation row,
-    its SHAP value for every action and for the chosen one (``value``), which the page
-    colours it by."""
+async def scene(
+    analysis: AnalysisDep,
+    drive_id: str = DriveId,
+    cursor: StepCursor = None,
+    limit: Limit = summary.STEPS_PAGE,
+) -> dict:
+    """The vehicles of a page of a drive's steps (the page's top-down view): each one's id
+    for the whole drive and, where the recording names the vehicle in each observation
+    row, its SHAP value for every action and for the chosen one (``value``), which the
+    page colours it by. ``next_cursor`` starts the next page."""
     try:
-        return await run_in_threadpool(analysis.scene, drive_id)
+        return await run_in_threadpool(analysis.scene, drive_id, cursor, limit)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
 

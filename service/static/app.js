@@ -4,6 +4,7 @@
 "use strict";
 
 const KEY = "shapdrive-api-key";
+const STEPS_PAGE = 5000; // steps a page of /drives/{id} and its scene (the API allows 10,000)
 const $ = (id) => document.getElementById(id);
 const state = { model: null, drive: null, scene: null, outcomes: null, step: 0, timer: null, values: null, pending: 0 };
 
@@ -22,6 +23,17 @@ async function api(path, body) {
   }
   if (!r.ok) throw new Error(`${path}: ${r.status} ${await r.text()}`);
   return r.json();
+}
+
+// A drive (or its scene) is served a page of steps at a time: fetch them all, in order.
+async function allPages(path) {
+  const first = await api(`${path}?limit=${STEPS_PAGE}`);
+  while (first.next_cursor !== null && first.next_cursor !== undefined) {
+    const more = await api(`${path}?limit=${STEPS_PAGE}&cursor=${first.next_cursor}`);
+    first.steps.push(...more.steps);
+    first.next_cursor = more.next_cursor;
+  }
+  return first;
 }
 
 function showError(e) {
@@ -370,8 +382,8 @@ function drawScene(k) {
 
 async function loadDrive(id) {
   stop();
-  state.drive = await api(`/drives/${encodeURIComponent(id)}`);
-  state.scene = await api(`/drives/${encodeURIComponent(id)}/scene`);
+  state.drive = await allPages(`/drives/${encodeURIComponent(id)}`);
+  state.scene = await allPages(`/drives/${encodeURIComponent(id)}/scene`);
   state.outcomes = await api(`/drives/${encodeURIComponent(id)}/outcomes`);
   $("step").max = state.drive.steps.length - 1;
   drawMarks();
