@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
-from analyzer import columns
+from analyzer import columns, table_io
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
@@ -54,16 +54,16 @@ def run(run: Run, data: Ingested, shap: Shap, sel: Selected, forest: Distilled) 
     scene_table = None
     if scene is not None and scene.num_rows:
         scene_sink = art.TableSink(tmp, art.SCENE, scene.num_rows)
-        for start in range(0, scene.num_rows, art.ROW_GROUP_ROWS):
-            scene_sink.write(scene.slice(start, art.ROW_GROUP_ROWS).drop_columns(["log_time"]))
+        for start in range(0, scene.num_rows, table_io.ROW_GROUP_ROWS):
+            scene_sink.write(scene.slice(start, table_io.ROW_GROUP_ROWS).drop_columns(["log_time"]))
         scene_sink.close()
         scene_table = scene_sink.relative
     written = {
         "steps": sink.relative,
         "interactions": shap.interactions_table,
         "scene": scene_table,
-        "row_group_rows": art.ROW_GROUP_ROWS,
-        "part_rows": art.PART_ROWS,
+        "row_group_rows": table_io.ROW_GROUP_ROWS,
+        "part_rows": table_io.PART_ROWS,
     }
     return Tables(written, {"tables": written})
 

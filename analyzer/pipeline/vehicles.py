@@ -23,6 +23,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
+from analyzer import table_io
 from analyzer import vehicles as veh
 from analyzer.columns import group_shap_column, shap_column, vehicle_column
 from analyzer.pipeline.ingest import Ingested
@@ -39,7 +40,9 @@ class Vehicles:
 def _batches(path: Path, columns: list[str]) -> Iterator[pa.Table]:
     files = sorted(path.glob("part-*.parquet")) if path.is_dir() else [path]
     for f in files:
-        for b in pq.ParquetFile(f).iter_batches(batch_size=art.ROW_GROUP_ROWS, columns=columns):
+        for b in pq.ParquetFile(f).iter_batches(
+            batch_size=table_io.ROW_GROUP_ROWS, columns=columns
+        ):
             yield pa.Table.from_batches([b])
 
 

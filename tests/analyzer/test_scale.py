@@ -14,6 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from analyzer import artefacts as art
+from analyzer import table_io
 from analyzer.pipeline import AnalyzeConfig, analyze, ingest, shap_sink
 from analyzer.pipeline import shap as shap_stage
 from analyzer.pipeline.stage import Run
@@ -42,8 +43,8 @@ def whole(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def split(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The same analysis with small row groups and parts, and small SHAP batches."""
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(art, "ROW_GROUP_ROWS", 128)
-        mp.setattr(art, "PART_ROWS", 512)
+        mp.setattr(table_io, "ROW_GROUP_ROWS", 128)
+        mp.setattr(table_io, "PART_ROWS", 512)
         mp.setattr(shap_stage, "BATCH_STEPS", 100)
         return analyze(config(tmp_path_factory.mktemp("split") / "a"))
 
@@ -55,6 +56,9 @@ def test_many_steps_are_a_dataset_folder(whole: Path, split: Path) -> None:
     parts = sorted(p.name for p in (split / "steps").iterdir())
     assert parts == [art.part_name(i) for i in range(len(parts))] and len(parts) == 4  # 1564 rows
     assert all(pq.ParquetFile(split / "steps" / p).metadata.num_rows <= 512 for p in parts)
+    assert pq.ParquetFile(split / "steps" / parts[0]).metadata.row_group(0).num_rows == 128
+    # the manifest tells the sizes the tables were written with
+    assert (m["tables"]["row_group_rows"], m["tables"]["part_rows"]) == (128, 512)
     assert json.loads((whole / "manifest.json").read_text())["tables"]["steps"] == "steps.parquet"
     # the split analysis holds the same values as the whole one
     a = pq.read_table(whole / "steps.parquet")
