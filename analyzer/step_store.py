@@ -19,11 +19,14 @@ Beside it, ``drives.arrow`` holds one row per drive (:data:`DRIVE_COLUMNS`: its 
 row, steps, collision, return and the surrogate's agreement), in the same order, so that a
 drive is found by bisection in a mapped column and ``GET /drives`` pages a mapped table:
 nothing the service holds grows with the drives either. Its metadata also counts each
-action's steps (:attr:`StepStore.action_counts`), which the summary reads.
+action's steps (:attr:`StepStore.action_counts`) and holds the interaction means over the
+figure sample (:attr:`StepStore.interactions`), which the summary reads: at 10M steps,
+reading ``interactions.parquet`` for them took 2.7 s of a 4.4 s load.
 
 Each file's schema metadata names the store's format version, the analysis id and the row
-count. A file that does not open, or names another version, analysis or count, is logged
-and the store rebuilt (each file written to a temporary name, then renamed), never served.
+count, and the drives file's the SHA-256 of the manifest it was made from. A file that does
+not open, or names another version, analysis, count or manifest, is logged and the store
+rebuilt (each file written to a temporary name, then renamed), never served.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ import bisect
 import itertools
 import json
 import logging
+import mmap
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,6 +46,7 @@ import pyarrow as pa
 
 from analyzer.artefacts import STEPS, AnalysisFolder
 from analyzer.columns import group_shap_column, shap_se_column
+from analyzer.interaction_means import figure_rows, interaction_means
 from analyzer.timeline import cache_dir, writable
 from infra.files import atomic_path
 
@@ -53,7 +58,8 @@ STORE = "steps.arrow"
 DRIVES = "drives.arrow"
 FORMAT_VERSION = "2"
 """Version 1 (2026-12-17): one record batch; :data:`SCALARS` and :data:`MATRICES`.
-Version 2 (2026-12-17): and ``drives.arrow`` (:data:`DRIVE_COLUMNS`), the action counts."""
+Version 2 (2026-12-17): and ``drives.arrow`` (:data:`DRIVE_COLUMNS`), the action counts, the
+interaction means."""
 
 SCALARS = (
     "drive",
@@ -79,6 +85,8 @@ _META = {
     "id": b"analysis_id",
     "rows": b"rows",
     "actions": b"action_counts",
+    "interactions": b"interaction_means",
+    "manifest": b"manifest_sha256",
 }
 
 
@@ -163,6 +171,23 @@ class StepStore:
     steps: np.ndarray  # (n,) the step column, a view
     action_counts: dict[str, int]
     """Steps a chosen action, by action (those chosen at least once)."""
+    mapping: mmap.mmap
+    """The steps file's mapping, which every array above views."""
+    interactions: dict[str, Any] | None
+    """:func:`analyzer.interaction_means.interaction_means` over the figure sample, made
+    when the store was built (None: the analysis has none)."""
+
+    def release(self) -> None:
+        """Unmap this process' pages of the steps file; they stay in the page cache, and
+        the next access maps them again (a minor fault, no read).
+
+        The kernel maps a file's cached pages a large folio at a time (measured here:
+        about 1.4 MB a random row touched, whatever ``madvise(MADV_RANDOM)`` or
+        ``MADV_NOHUGEPAGE`` say), so a long-running service that answers random rows
+        would count most of the file in each process' resident set. Dropping the page
+        table entries (``MADV_DONTNEED``, 0.2 to 0.5 ms on a 10M-step file) keeps it at
+        what the process itself holds; see :meth:`service.analysis.Analysis.trim`."""
+        self.mapping.madvise(mmap.MADV_DONTNEED)
 
     def find(self, drive: str, step: int) -> int | None:
         """The row of ``(drive, step)``, by binary search in the drive's rows; None if none."""
@@ -257,20 +282,36 @@ def build(folder: AnalysisFolder, path: Path) -> Path:
             width = int(np.prod(a.shape[1:]))
             columns[name] = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(-1)), width)
     drives = drive_table(columns)
-    _write(path.with_name(DRIVES), drives, m.analysis_id, drives.num_rows, _counts(columns))
+    inter = interaction_means(folder, figure_rows(m.raw), columns["step"].to_numpy())
+    extra = {
+        _META["actions"]: json.dumps(_counts(columns), sort_keys=True),
+        _META["interactions"]: json.dumps(inter),
+        _META["manifest"]: manifest_digest(m.raw),
+    }
+    _write(path.with_name(DRIVES), drives, m.analysis_id, drives.num_rows, extra)
     _write(path, pa.RecordBatch.from_pydict(columns), m.analysis_id, n)
     log.info("wrote the step store %s (%d steps, %d drives)", path, n, drives.num_rows)
     return path
 
 
-def _write(path: Path, batch: Any, analysis_id: str, rows: int, counts: Any = None) -> None:
+def manifest_digest(manifest: Mapping[str, Any]) -> str:
+    """SHA-256 of the manifest as canonical JSON: the store's summaries (the interaction
+    means over the figure sample) follow from it, so an edited manifest remakes them."""
+    import hashlib
+
+    text = json.dumps(manifest, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _write(
+    path: Path, batch: Any, analysis_id: str, rows: int, extra: Mapping[bytes, str] = {}
+) -> None:
     meta = {
         _META["version"]: FORMAT_VERSION.encode(),
         _META["id"]: analysis_id.encode(),
         _META["rows"]: str(rows).encode(),
+        **{k: v.encode() for k, v in extra.items()},
     }
-    if counts is not None:
-        meta[_META["actions"]] = json.dumps(counts, sort_keys=True).encode()
     batch = batch.replace_schema_metadata(meta)
     with (
         atomic_path(path) as tmp,
@@ -284,7 +325,7 @@ def _counts(columns: Mapping[str, Any]) -> dict[str, int]:
     """Steps a chosen action, by action, from the dictionary-encoded action column."""
     a = columns["action"]
     counts = np.bincount(a.indices.to_numpy(), minlength=len(a.dictionary))
-    return {v: int(c) for v, c in zip(a.dictionary.to_pylist(), counts.tolist()) if c}
+    return {v: int(c) for v, c in zip(a.dictionary.to_pylist(), counts.tolist(), strict=True) if c}
 
 
 def drive_table(columns: Mapping[str, Any]) -> Any:
@@ -335,11 +376,20 @@ def _check_sorted(src: Path, columns: Mapping[str, Any]) -> None:
         raise ValueError(f"{src} is not sorted by (drive, step); remake the analysis")
 
 
-def _open(path: Path, analysis_id: str) -> tuple[Any, dict[bytes, bytes]]:
-    """The one record batch of store file ``path``, validated; :class:`StaleStore` if it
-    does not open, or names another format version, analysis or row count than it has."""
+def _map(path: Path) -> mmap.mmap:
+    """``path`` mapped read-only with Python's mmap, whose ``madvise`` pyarrow's own
+    memory map does not offer (:meth:`StepStore.release`)."""
+    with open(path, "rb") as f:
+        return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+
+
+def _open(path: Path, analysis_id: str) -> tuple[Any, dict[bytes, bytes], mmap.mmap]:
+    """The one record batch of store file ``path`` (and its mapping), validated;
+    :class:`StaleStore` if it does not open, or names another format version, analysis or
+    row count than it has."""
     try:
-        reader = pa.ipc.open_file(pa.memory_map(str(path), "r"))
+        mapped = _map(path)
+        reader = pa.ipc.open_file(pa.BufferReader(pa.py_buffer(mapped)))
         meta = reader.schema.metadata or {}
         version = meta.get(_META["version"], b"").decode()
         if version != FORMAT_VERSION:
@@ -360,7 +410,7 @@ def _open(path: Path, analysis_id: str) -> tuple[Any, dict[bytes, bytes]]:
         raise StaleStore(f"{path.name} unreadable: {e}") from None
     if rows != batch.num_rows:
         raise StaleStore(f"{path.name} has {batch.num_rows} rows, its metadata says {rows}")
-    return batch, meta
+    return batch, meta, mapped
 
 
 def read(folder: AnalysisFolder, path: Path) -> StepStore:
@@ -368,14 +418,17 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
     either does not open, names another format version, analysis or row count than it
     has, or the two do not describe the same rows."""
     m = folder.manifest
-    batch, _ = _open(path, m.analysis_id)
-    drives, dmeta = _open(path.with_name(DRIVES), m.analysis_id)
+    batch, _, mapped = _open(path, m.analysis_id)
+    drives, dmeta, _ = _open(path.with_name(DRIVES), m.analysis_id)
     if tuple(drives.schema.names) != DRIVE_COLUMNS:
         raise StaleStore(f"{DRIVES} has the columns {drives.schema.names}")
     try:
         counts = json.loads(dmeta.get(_META["actions"], b"").decode())
+        inter = json.loads(dmeta.get(_META["interactions"], b"").decode())
     except ValueError:
-        raise StaleStore(f"{DRIVES} does not count the actions") from None
+        raise StaleStore(f"{DRIVES} lacks the action counts or the interaction means") from None
+    if dmeta.get(_META["manifest"], b"").decode() != manifest_digest(m.raw):
+        raise StaleStore(f"{DRIVES} was made from another manifest.json")
     start = drives.column("start").to_numpy()
     steps = drives.column("steps").to_numpy()
     if int(steps.sum()) != batch.num_rows or (len(start) and int(start[0]) != 0):
@@ -409,4 +462,6 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
         DriveIndex(drives.column("id"), start, steps),
         batch.column("step").to_numpy(),
         {str(k): int(v) for k, v in counts.items()},
+        mapped,
+        inter,
     )

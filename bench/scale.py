@@ -1,5 +1,12 @@
-"""``shapdrive analyze`` at 10k, 100k and 1M recorded steps, on this machine's 2 cores.
+"""``shapdrive analyze`` at 10k, 100k and 1M recorded steps, on this machine's 2 cores,
+and the service on analyses of 100k, 1M and 10M steps (:mod:`common.service_scale`).
 Ends with one JSON line.
+
+Goals (issue 26): a compute process' resident memory at 10M steps <= 400 MB and <= 1.2x
+that at 100k; its load <= 2 s with the step store built and <= 60 s the first time;
+``POST /explain`` p99 at 16 connections at 10M within 1.2x of 100k, for a recorded step
+and for a posted state. The service's analyses are replicated at the analysis' level (the
+sample's small analysis written again under new drive ids), not analysed: see there.
 
 Goals (issue 13): ``analyze_1m_s`` <= 300 s; ``peak_rss_gb`` <= 4 (the analyze process
 and its children, sampled every 0.2 s); ``per_step_1m_vs_10k`` <= 1.3 (seconds a step at
@@ -72,6 +79,42 @@ GOALS: dict[str, dict[str, str | float]] = {
         "what": "the Ray executor's throughput on this one node against the local "
         "executor's, at the Ray run's size (issue 13)",
     },
+    "service_rss_mb": {
+        "op": "<=",
+        "value": 400,
+        "on": "measured",
+        "what": "resident MB of the service's compute process at 10M steps (issue 26)",
+    },
+    "service_rss_vs_small": {
+        "op": "<=",
+        "value": 1.2,
+        "on": "ratio",
+        "what": "the compute process' resident memory at 10M steps against 100k (issue 26)",
+    },
+    "service_load_s": {
+        "op": "<=",
+        "value": 2,
+        "on": "measured",
+        "what": "seconds a compute process takes to load 10M steps, step store built (issue 26)",
+    },
+    "service_first_load_s": {
+        "op": "<=",
+        "value": 60,
+        "on": "measured",
+        "what": "seconds of the first load of 10M steps, the step store built in it (issue 26)",
+    },
+    "explain_recorded_p99_vs_small": {
+        "op": "<=",
+        "value": 1.2,
+        "on": "ratio",
+        "what": "POST /explain p99 of a recorded step at 16 connections, 10M vs 100k (issue 26)",
+    },
+    "explain_posted_p99_vs_small": {
+        "op": "<=",
+        "value": 1.2,
+        "on": "ratio",
+        "what": "POST /explain p99 of a posted state at 16 connections, 10M vs 100k (issue 26)",
+    },
 }
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
@@ -111,7 +154,58 @@ def rows(f: Figures) -> list[Row]:
             f.goal("ray_vs_local"),
             unit="s",
         ),
+        *service_rows(f),
     ]
+
+
+def service_rows(f: Figures) -> list[Row]:
+    """The service's rows (issue 26): the largest size against the smallest."""
+    sizes = f.get("service", "sizes") or [100_000, 10_000_000]
+    lo, hi = (f.get("service", "runs", str(n)) or {} for n in (sizes[0], sizes[-1]))
+    big, small = num(sizes[-1]), num(sizes[0])
+    out = [
+        Row(
+            f"service: compute process resident MB at {big} steps; baseline: {small} steps",
+            hi.get("compute_rss_mb"),
+            lo.get("compute_rss_mb"),
+            f.get("service", "service_rss_vs_small"),
+            f.goal("service_rss_vs_small"),
+            unit="MB",
+        ),
+        Row(
+            f"service: compute process resident MB at {big} steps",
+            f.get("service", "service_rss_mb"),
+            goal=f.goal("service_rss_mb"),
+            unit="MB",
+        ),
+        Row(
+            f"service: load of {big} steps, step store built; baseline: {small} steps",
+            f.get("service", "service_load_s"),
+            lo.get("load_s"),
+            goal=f.goal("service_load_s"),
+            unit="s",
+        ),
+        Row(
+            f"service: first load of {big} steps (builds the step store); baseline: {small}",
+            f.get("service", "service_first_load_s"),
+            lo.get("first_load_s"),
+            goal=f.goal("service_first_load_s"),
+            unit="s",
+        ),
+    ]
+    for kind in ("recorded", "posted"):
+        out.append(
+            Row(
+                f"service: POST /explain p99 at 16 connections, {kind}, {big} steps; "
+                f"baseline: {small} steps",
+                (hi.get(kind) or {}).get("latency_p99_ms"),
+                (lo.get(kind) or {}).get("latency_p99_ms"),
+                f.get("service", f"explain_{kind}_p99_vs_small"),
+                f.goal(f"explain_{kind}_p99_vs_small"),
+                unit="ms",
+            )
+        )
+    return out
 
 
 def notes(d: dict[str, Any]) -> list[str]:
@@ -301,9 +395,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", default="10000,100000,1000000", help="steps to analyze")
     ap.add_argument("--ray-size", type=int, default=100_000, help="steps of the Ray run")
+    ap.add_argument(
+        "--service-sizes",
+        default="100000,1000000,10000000",
+        help="steps of the served analyses ('none': skip the service)",
+    )
     ap.add_argument("--keep", help="keep inputs and analyses in this folder")
     args = ap.parse_args()
-    sizes = [int(s) for s in args.sizes.split(",")]
+    sizes = [int(s) for s in args.sizes.split(",")] if args.sizes != "none" else []
+    service_sizes = (
+        [int(s) for s in args.service_sizes.split(",")] if args.service_sizes != "none" else []
+    )
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="shapdrive-scale-"))
     work.mkdir(parents=True, exist_ok=True)
     result: dict[str, Any] = {
@@ -315,7 +417,14 @@ def main() -> None:
         "runs": {},
     }
     try:
-        for n in sorted(set(sizes) | {args.ray_size}):
+        if service_sizes:
+            from common.service_scale import measure
+
+            result["service"] = measure(work, SAMPLE, service_sizes)
+            for key in GOALS:
+                if key in result["service"]:
+                    result[key] = result["service"][key]
+        for n in sorted(set(sizes) | ({args.ray_size} if sizes else set())):
             inputs = work / f"drives_{n}"
             if not inputs.exists():
                 t0 = time.perf_counter()
@@ -334,6 +443,9 @@ def main() -> None:
             if not args.keep:
                 shutil.rmtree(work / f"analysis_{n}", ignore_errors=True)
         runs = result["runs"]
+        if not sizes:
+            print(json.dumps(result))
+            return
         small, big = min(sizes), max(sizes)
         s, b = runs[f"local_{small}"], runs[f"local_{big}"]
         result[f"analyze_{_label(big)}_s"] = b["seconds"]

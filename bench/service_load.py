@@ -36,7 +36,8 @@ For each app:
 - service only: the wall time of one `POST /explain/batch` of 1000 states, best of 3.
 
 Goals: throughput at 16 connections >= 8x naive and >= 0.4x echo; latency at 1
-connection p50 <= 1.5 ms and p99 <= 5 ms; a batch of 1000 in <= 0.5 s.
+connection p50 <= 1.5 ms and p99 <= 5 ms; a batch of 1000 in <= 0.5 s; and (issue 26)
+the service's p99 at 16 connections <= 25 ms in each of three wrk runs.
 
 Prints a short table, then one JSON line (`ratio_vs_naive`, `ratio_vs_echo`, every raw
 figure, the goals, whether each is met, and the error counts). The parts live in
@@ -81,6 +82,8 @@ RANGES: dict[str, tuple[float, float]] = {
     "front_vy": (-1.0, 1.0),
 }
 CONNECTIONS = 16
+SERVICE_RUNS = 3
+"""wrk runs of the service at 16 connections: its p99 must hold in each (issue 26)."""
 BATCH_STATES = 1000
 BATCH_REPEAT = 3
 GOALS: dict[str, dict[str, str | float]] = {
@@ -107,6 +110,12 @@ GOALS: dict[str, dict[str, str | float]] = {
         "value": 5.0,
         "on": "measured",
         "what": "the service's p99 latency at 1 connection",
+    },
+    "p99_16_ms": {
+        "op": "<=",
+        "value": 25.0,
+        "on": "measured",
+        "what": "the service's p99 latency at 16 connections (wrk), largest of 3 runs (issue 26)",
     },
     "batch_1000_s": {
         "op": "<=",
@@ -158,6 +167,16 @@ def rows(f: Figures) -> list[Row]:
             e99,
             div(p99, e99),
             f.goal("p99_ms"),
+            unit="ms",
+        ),
+        Row(
+            f"p99 latency at {num(conns)} connections (wrk), largest of "
+            f"{num(len(f.get('service_p99_16_runs_ms') or []))} runs "
+            "(baseline: echo's, one run)",
+            f.get("service_p99_16_ms"),
+            f.get("apps", "echo", "throughput", "latency_p99_ms"),
+            div(f.get("service_p99_16_ms"), f.get("apps", "echo", "throughput", "latency_p99_ms")),
+            f.goal("p99_16_ms"),
             unit="ms",
         ),
         Row(
@@ -348,9 +367,15 @@ def measure_app(children: Children, name: str, plan: Plan, result: dict[str, Any
         )
         print(f"  {name}: throughput at {CONNECTIONS} connections, {plan.seconds} s ...")
         if plan.wrk is not None:
-            result["throughput"] = throughput_wrk(
-                children, plan.wrk, port, plan.bodies_file, plan.lua, plan.seconds, CONNECTIONS
-            )
+            runs = [
+                throughput_wrk(
+                    children, plan.wrk, port, plan.bodies_file, plan.lua, plan.seconds, CONNECTIONS
+                )
+                for _ in range(SERVICE_RUNS if name == "service" else 1)
+            ]
+            # the run of median throughput stands for the app; every run's p99 is kept
+            result["throughput"] = sorted(runs, key=lambda r: r["req_per_s"])[len(runs) // 2]
+            result["throughput_runs"] = runs
         else:
             result["throughput"] = throughput_python(port, plan.bodies, plan.seconds, CONNECTIONS)
         if name == "service":
@@ -387,6 +412,9 @@ def summarise(apps: dict[str, dict[str, Any]], plan: Plan, seed: int) -> dict[st
             "latency_errors": dig(r, "latency", "errors"),
         }
     fig["service_batch_1000_s"] = dig(apps.get("service"), "batch", "best_s")
+    p99s = [r.get("latency_p99_ms") for r in dig(apps.get("service"), "throughput_runs") or []]
+    fig["service_p99_16_runs_ms"] = p99s
+    fig["service_p99_16_ms"] = max(p99s) if p99s and None not in p99s else None
     ratio_naive = _ratio(fig["service_req_per_s"], fig["naive_req_per_s"])
     ratio_echo = _ratio(fig["service_req_per_s"], fig["echo_req_per_s"])
     values = {
@@ -394,6 +422,7 @@ def summarise(apps: dict[str, dict[str, Any]], plan: Plan, seed: int) -> dict[st
         "ratio_vs_echo": ratio_echo,
         "p50_ms": fig["service_p50_ms"],
         "p99_ms": fig["service_p99_ms"],
+        "p99_16_ms": fig["service_p99_16_ms"],
         "batch_1000_s": fig["service_batch_1000_s"],
     }
     met = {k: Goal.of(GOALS[k]).met(v) for k, v in values.items()}

@@ -16,7 +16,7 @@ from prometheus_client import CollectorRegistry
 
 from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
-from service.middleware import ApiKey, BodyLimit, ComputeCollector, Metrics
+from service.middleware import ApiKey, BodyLimit, ComputeCollector, Metrics, TrimPages
 from service.routes import docs, drives, explain, meta, outcomes, page, summary
 from service.schemas import build_models
 from service.settings import Settings, get_settings
@@ -107,6 +107,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
         )
     # innermost: every check below applies to it
     app.add_middleware(explain.FastExplain, options=explain.plain_options(models))
+    app.add_middleware(TrimPages)
     if settings.api_key is not None:
         app.add_middleware(ApiKey, key=settings.api_key.get_secret_value())
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)

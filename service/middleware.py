@@ -104,6 +104,24 @@ class ApiKey:
         return await self.app(scope, receive, send)
 
 
+class TrimPages:
+    """After each HTTP request, :meth:`service.analysis.Analysis.trim`: the pages of the
+    step store that a listing, a dependence answer or an explanation computed on the
+    event loop mapped in this process, given back past a budget."""
+
+    def __init__(self, app: Callable) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            analysis = getattr(scope.get("app"), "state", None)
+            analysis = getattr(analysis, "analysis", None)
+            if scope["type"] == "http" and analysis is not None:
+                analysis.trim()
+
+
 class Metrics:
     """Request counts and latencies by route template and status."""
 

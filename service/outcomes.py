@@ -11,6 +11,7 @@ lists and nulls. Values are the Parquet's floats, unrounded.
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -111,6 +112,18 @@ class Outcomes:
     def crashes(self) -> list[dict[str, Any]]:
         """Every crashed drive (``crashes.parquet``), by drive id."""
         return list(self._crashes)
+
+    def crashes_page(
+        self, cursor: str | None, limit: int
+    ) -> tuple[int, list[dict[str, Any]], str | None]:
+        """How many crashed drives there are, ``limit`` of them from the first whose id is
+        ``cursor`` or after it, and the id the next page starts at (None on the last)."""
+        start = 0
+        if cursor is not None:
+            start = bisect.bisect_left(self._crashes, cursor, key=lambda c: c["drive"])
+        page = self._crashes[start : start + limit]
+        more = start + limit < len(self._crashes)
+        return len(self._crashes), page, self._crashes[start + limit]["drive"] if more else None
 
     def crash(self, drive: str) -> dict[str, Any] | None:
         return self._crash_of.get(drive)

@@ -32,8 +32,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 
 from analyzer import artefacts as art
-from analyzer.columns import interaction_column
-from infra.seeding import FIGURE_STREAM, sample_rows
+from analyzer.interaction_means import figure_rows, interaction_means
 
 DEFAULT_POINTS = 2000
 """Points a dependence answer holds unless asked for fewer or more."""
@@ -47,6 +46,9 @@ STEPS_PAGE = 1000
 """Steps a ``GET /drives/{id}`` (or ``/scene``) page holds unless asked for fewer or more."""
 MAX_STEPS_PAGE = 10_000
 """The most steps one ``GET /drives/{id}`` (or ``/scene``) page holds."""
+GATHER_ROWS = 500
+"""Rows a dependence answer reads between two :meth:`Analysis.trim` calls: at 10M steps
+each random row maps about 1.4 MB of the store, so 5,000 at once would map 1.4 GB."""
 CLOSED_LOOP_FIELDS = ("agreement", "collision_rate", "collisions", "mean_return", "mean_speed")
 
 
@@ -65,6 +67,12 @@ class Analysis(Protocol):
     phi: np.ndarray  # (n, A, M)
     drive_rows: Mapping[str, Sequence[int]]  # each drive's rows (a range, from the store)
     drive_table: Any | None  # the store's drives (pyarrow), None on the Parquet path
+
+    interactions: dict[str, Any] | bool | None
+    """The store's interaction means (None: none), or False without a store."""
+
+    def trim(self) -> bool: ...
+
     action_counts: dict[str, int] | None  # the store's steps per chosen action
 
 
@@ -115,7 +123,9 @@ def load(a: Analysis) -> Overview:
     store, features, actions = a.store, a.features, a.actions
     n = len(a.x)
     rows = figure_rows(store.manifest.raw)
-    inter = _interactions(a, rows)
+    inter = a.interactions if a.interactions is not False else None
+    if a.interactions is False:  # no store: read them here
+        inter = interaction_means(store, rows, a.steps.column("step").to_numpy())
     strongest: dict[tuple[int, int], int | None] = {}
     for k in range(len(actions)):
         for i in range(len(features)):
@@ -227,42 +237,6 @@ def _importance(store: art.AnalysisFolder, features: Any, actions: Any) -> dict[
     return out
 
 
-def _interactions(a: Analysis, rows: np.ndarray) -> dict[str, Any] | None:
-    """Mean |interaction| per action over ``rows``, from ``interactions.parquet`` read a
-    row group at a time (one row per step and action, in the steps' order); None where
-    the analysis has no interactions (sampled values without groups)."""
-    shap = a.store.manifest.raw.get("shap", {})
-    kind = shap.get("interaction_players")
-    if kind is None or not a.store.has(art.INTERACTIONS) or not len(rows):
-        return None
-    names = list(a.features) if kind == "features" else list(a.groups)
-    cols = [interaction_column(i, j) for i in names for j in names]
-    n_act = len(a.actions)
-    want = (rows[:, None] * n_act + np.arange(n_act)).ravel()  # sorted: rows are
-    sums = np.zeros((n_act, len(cols)))
-    start = 0
-    steps = a.steps.column("step").to_numpy()
-    for batch in a.store.iter_table(art.INTERACTIONS, ["step", art.EXPLAINED_ACTION, *cols]):
-        end = start + batch.num_rows
-        lo, hi = np.searchsorted(want, [start, end])
-        take = want[lo:hi]
-        if len(take):
-            sub = batch.take(take - start)
-            acts = np.asarray(a.actions)[take % n_act]
-            if not (
-                (sub.column("step").to_numpy() == steps[take // n_act]).all()
-                and (np.asarray(sub.column(art.EXPLAINED_ACTION).to_pylist()) == acts).all()
-            ):
-                raise ValueError(f"{art.INTERACTIONS} is not in the steps' order")
-            vals = np.abs(np.column_stack([sub.column(c).to_numpy() for c in cols]))
-            for k in range(n_act):
-                sums[k] += vals[take % n_act == k].sum(axis=0)
-        start = end
-    m = len(names)
-    means = (sums / len(rows)).reshape(n_act, m, m)
-    return {"players": kind, "names": names, "means": means.tolist()}
-
-
 def _policy_row(name: str, open_loop: float | None, closed: dict | None) -> dict[str, Any]:
     return {
         "policy": name,
@@ -313,13 +287,6 @@ def _faithfulness(store: art.AnalysisFolder) -> dict[str, Any] | None:
     return {k: f.get(k) for k in keys}
 
 
-def figure_rows(manifest: dict[str, Any]) -> np.ndarray:
-    """The steps-table rows the analysis' figures drew (Fig. 4, 5), as its manifest's
-    ``figure_sample`` says: every step, or the SHAP stage's seeded sample of them."""
-    drawn = manifest.get("figure_sample", {"steps": manifest["steps"], "of": manifest["steps"]})
-    return sample_rows(int(drawn["of"]), int(drawn["steps"]), int(manifest["seed"]), FIGURE_STREAM)
-
-
 def _drives(a: Analysis) -> tuple[list[dict[str, Any]], np.ndarray]:
     """One row per drive, sorted by id, computed once (the steps' columns read once)."""
     col = a.steps.column
@@ -349,6 +316,13 @@ def dependence(a: Analysis, o: Overview, feature: str, action: str, points: int)
     rows = np.sort(o.rows[: max(0, min(points, MAX_POINTS))])
     j = o.strongest[(k, i)]
     col = a.steps.column
+    value, shap, colour = [], [], []
+    for c in range(0, len(rows), GATHER_ROWS):  # the store's pages given back as it goes
+        part = rows[c : c + GATHER_ROWS]
+        value += a.x[part, i].tolist()
+        shap += a.phi[part, k, i].tolist()
+        colour += [] if j is None else a.x[part, j].tolist()
+        a.trim()
     return {
         "feature": feature,
         "action": action,
@@ -358,7 +332,7 @@ def dependence(a: Analysis, o: Overview, feature: str, action: str, points: int)
         "of": len(o.rows),
         "drive": col("drive").take(rows).to_pylist(),
         "step": col("step").take(rows).to_pylist(),
-        "value": a.x[rows, i].tolist(),
-        "shap": a.phi[rows, k, i].tolist(),
-        "colour_value": None if j is None else a.x[rows, j].tolist(),
+        "value": value,
+        "shap": shap,
+        "colour_value": None if j is None else colour,
     }

@@ -69,9 +69,9 @@ def replicate(src: Path, out: Path, steps: int) -> Path:
     sink = art.TableSink(out, art.STEPS, n)
     inter_sink = art.TableSink(out, art.INTERACTIONS, copies * inter.num_rows)
     for c in range(copies):
-        ids = pa.array([f"{d}-r{c:05d}" for d in drives])
+        ids = pa.array([f"r{c:05d}-{d}" for d in drives])  # sorted by id, as ingest writes
         sink.write(table.set_column(table.schema.get_field_index("drive"), "drive", ids))
-        ids = pa.array([f"{d}-r{c:05d}" for d in inter_drives])
+        ids = pa.array([f"r{c:05d}-{d}" for d in inter_drives])
         inter_sink.write(inter.set_column(inter.schema.get_field_index("drive"), "drive", ids))
     sink.close()
     inter_sink.close()
@@ -142,7 +142,8 @@ def endpoints(drives: int) -> dict[str, str]:
         "drives_page": "/drives?offset=0&limit=100",
         "drives_last_page": f"/drives?offset={max(0, drives - 100)}&limit=100",
         "drives_collisions_page": "/drives?collision=true&limit=100",
-        "drives_all": "/drives",
+        "drives_cursor_page": f"/drives?cursor=r{max(0, drives // 40 - 3):05d}&limit=100",
+        "drives_most": "/drives?limit=10000",
     }
 
 
@@ -162,7 +163,7 @@ def measure(folder: Path, requests: int) -> dict[str, Any]:
         ready_s = wait_ready(proc, port, STARTUP_TIMEOUT, log)
         conn = http.client.HTTPConnection(HOST, port, timeout=120)
         got = {
-            k: _times(conn, path, requests if k != "drives_all" else max(10, requests // 10))
+            k: _times(conn, path, requests if k != "drives_most" else max(10, requests // 10))
             for k, path in endpoints(drives).items()
         }
     finally:

@@ -60,6 +60,7 @@ def _child(conn: Any, folder: str, threads: int) -> None:
             conn.send((seq, "ok", JOBS[kind](analysis, *args)))
         except Exception as e:
             conn.send((seq, "error", f"{type(e).__name__}: {e}"))
+        analysis.trim()  # the store's pages beyond a budget, given back
 
 
 class _Worker:

@@ -78,3 +78,5 @@ def run_here(analysis: Analysis, job: Job) -> Any:
         return JOBS[job.kind](analysis, *job.args)
     except Exception as e:
         return e
+    finally:
+        analysis.trim()

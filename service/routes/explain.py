@@ -13,6 +13,7 @@ import orjson
 from fastapi import APIRouter, HTTPException, Response
 from fastapi.exceptions import RequestValidationError
 
+from infra.ids import _ID
 from service.analysis import Analysis, NotFound
 from service.compute import Compute, ComputeError, JobKind
 from service.deps import AnalysisDep, ComputeDep, SettingsDep
@@ -164,8 +165,28 @@ def plain_state(body: bytes, analysis: Analysis) -> list[float] | None:
     return x
 
 
+def plain_recorded(body: bytes, analysis: Analysis) -> int | None:
+    """The row of a body that is exactly ``{"drive": <id>, "step": <int >= 0>}`` naming a
+    recorded step; None for anything else (an unknown step too: the route answers it with
+    its 404). As :func:`plain_state`, it accepts only what the route accepts."""
+    try:
+        doc = orjson.loads(body)
+    except orjson.JSONDecodeError:
+        return None
+    if type(doc) is not dict or doc.keys() != {"drive", "step"}:
+        return None
+    drive, step = doc["drive"], doc["step"]
+    if type(drive) is not str or type(step) is not int or step < 0 or not _ID.fullmatch(drive):
+        return None
+    try:
+        return analysis.recorded(drive, step)
+    except (NotFound, ValueError, OverflowError):
+        return None
+
+
 class FastExplain:
-    """``POST /explain`` of a plain what-if state without FastAPI's per-request machinery
+    """``POST /explain`` of a plain what-if state, or a plain recorded step, without
+    FastAPI's per-request machinery
     (routing, dependency injection, pydantic, the response class), which measured on the
     ASGI app alone is most of the event loop's time a request. It sits inside the
     metrics, size-limit and API-key middleware, so those apply as to every request, and it
@@ -192,8 +213,10 @@ class FastExplain:
             if not msg.get("more_body", False):
                 break
         state = scope["app"].state
-        x = plain_state(body, state.analysis) if messages[-1]["type"] == "http.request" else None
-        if x is None:
+        whole = messages[-1]["type"] == "http.request"
+        x = plain_state(body, state.analysis) if whole else None
+        row = plain_recorded(body, state.analysis) if whole and x is None else None
+        if x is None and row is None:
 
             async def replay() -> dict:
                 return messages.pop(0) if messages else await receive()
@@ -202,7 +225,10 @@ class FastExplain:
         scope["route"] = _EXPLAIN_ROUTE  # the metrics label it as the route would be
         status, extra = 200, []
         try:
-            out = await state.compute.submit("states", (x, *self.options))
+            if x is not None:
+                out = await state.compute.submit("states", (x, *self.options))
+            else:
+                out = await state.compute.submit("recorded", row, *self.options)
         except ComputeError as e:
             status, out = 503, orjson.dumps({"detail": str(e)})
             extra = [(k.lower().encode(), v.encode()) for k, v in (_retry_after(e) or {}).items()]

@@ -4,8 +4,12 @@ outcomes answers with an empty list and empty drives, not an error."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException
+from typing import Annotated
 
+from fastapi import APIRouter, HTTPException, Query, Response
+
+from infra.ids import _ID
+from service import summary
 from service.analysis import NotFound
 from service.deps import AnalysisDep
 from service.routes.drives import DriveId
@@ -15,11 +19,31 @@ router = APIRouter(tags=["outcomes"])
 
 
 @router.get("/crashes", response_model=list[Crash])
-async def crashes(analysis: AnalysisDep) -> list[Crash]:
-    """Every crashed drive: its crash step, its critical step (the last at which another
-    action avoids the crash), the action chosen there, the avoiding actions and whether
-    the drive replayed exactly."""
-    return analysis.outcomes.crashes()  # type: ignore[return-value]
+async def crashes(
+    analysis: AnalysisDep,
+    response: Response,
+    limit: Annotated[
+        int,
+        Query(ge=1, le=summary.MAX_DRIVES_PAGE, description="at most this many crashes"),
+    ] = summary.DRIVES_PAGE,
+    cursor: Annotated[
+        str | None,
+        Query(
+            max_length=128,
+            pattern=_ID.pattern,
+            description="start at this drive id or the first after it (X-Next-Cursor)",
+        ),
+    ] = None,
+) -> list[Crash]:
+    """A page of the crashed drives, by id (1000 unless asked, at most 10,000): each one's
+    crash step, its critical step (the last at which another action avoids the crash), the
+    action chosen there, the avoiding actions and whether the drive replayed exactly.
+    ``X-Total-Count`` says how many there are, ``X-Next-Cursor`` where the next page starts."""
+    total, rows, nxt = analysis.outcomes.crashes_page(cursor, limit)
+    response.headers["X-Total-Count"] = str(total)
+    if nxt is not None:
+        response.headers["X-Next-Cursor"] = nxt
+    return rows  # type: ignore[return-value]
 
 
 @router.get("/drives/{drive_id}/outcomes", response_model=DriveOutcomes)

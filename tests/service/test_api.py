@@ -258,6 +258,34 @@ def test_fast_path_answers_exactly_as_the_route(client: TestClient) -> None:
     assert 'route="/explain",status="200"' in text
 
 
+def test_fast_path_answers_a_recorded_step_exactly_as_the_route(
+    client: TestClient, analysis: Analysis
+) -> None:
+    """A plain recorded-step body takes the fast path (FastExplain), the same with an
+    explicit default goes through the route: the same bytes, and what the route refuses
+    (an unknown step, a float step, an id with a path in it) is refused the same way."""
+    drive = analysis.first_drive
+    for step in (0, 1, len(analysis.drive_rows[drive]) - 1):
+        fast = client.post("/explain", json={"drive": drive, "step": step})
+        routed = client.post("/explain", json={"drive": drive, "step": step, "contrast": None})
+        assert fast.status_code == routed.status_code == 200
+        assert fast.content == routed.content
+        assert fast.json()["provenance"]["drive"] == drive
+        assert fast.json()["provenance"]["step"] == step
+    for body, status in (
+        ({"drive": drive, "step": len(analysis.drive_rows[drive])}, 404),
+        ({"drive": "no-such-drive", "step": 0}, 404),
+        ({"drive": drive, "step": 1.0}, 422),
+        ({"drive": drive, "step": True}, 422),
+        ({"drive": "../x", "step": 0}, 422),
+        ({"drive": drive, "step": 2**63}, 404),
+    ):
+        r = client.post("/explain", json=body)
+        assert r.status_code == status, (body, r.text)
+    text = client.get("/metrics").text
+    assert 'route="/explain",status="200"' in text
+
+
 def test_fast_path_reads_a_body_in_pieces(analysis: Analysis, analysis_dir: Path) -> None:
     app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
     body = json.dumps({"state": PAPER_STATE}).encode()

@@ -175,3 +175,41 @@ def test_an_analysis_without_outcomes_still_serves(
         e = c.post("/explain", json={"drive": crashed, "step": 0})
         assert e.status_code == 200 and e.json()["outcomes"] is None
         assert c.get(f"/drives/{crashed}").status_code == 200
+
+
+def test_crashes_are_paged_by_cursor(analysis_dir: Path) -> None:
+    """``/crashes`` pages as ``/drives`` does: the sample's crash written again under 23
+    drive ids (in shuffled order), walked 5 at a time by cursor, is every one by id."""
+    import random
+
+    import pyarrow as pa
+
+    from analyzer.artefacts import AnalysisFolder
+    from service.outcomes import Outcomes
+
+    (crash,) = rows(analysis_dir / "crashes.parquet")
+    ids = [f"d{k:03d}" for k in range(23)]
+    random.Random(0).shuffle(ids)
+    table = pa.Table.from_pylist([{**crash, "drive": d} for d in ids])
+    m = AnalysisFolder(analysis_dir).manifest
+    o = Outcomes(m.actions, m.outcome_players, None, None, table)
+    got, cursor, pages = [], None, 0
+    while True:
+        total, page, cursor = o.crashes_page(cursor, 5)
+        assert total == 23 and len(page) == (5 if cursor else 23 - 5 * pages)
+        got += page
+        pages += 1
+        if cursor is None:
+            break
+        assert cursor == f"d{5 * pages:03d}"
+    assert [c["drive"] for c in got] == sorted(ids) and pages == 5
+    assert o.crashes_page("d0105", 5)[1][0]["drive"] == "d011"  # between ids: the next
+
+
+def test_the_crashes_endpoint_pages(client: TestClient) -> None:
+    r = client.get("/crashes", params={"limit": 1})
+    assert r.status_code == 200 and r.headers["X-Total-Count"] == "1"
+    assert "X-Next-Cursor" not in r.headers and len(r.json()) == 1
+    assert client.get("/crashes", params={"cursor": "zzz"}).json() == []
+    for bad in ({"limit": 0}, {"limit": 10_001}, {"cursor": "../x"}):
+        assert client.get("/crashes", params=bad).status_code == 422, bad

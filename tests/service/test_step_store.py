@@ -77,6 +77,96 @@ def test_every_recorded_step_answers_the_same_bytes(both) -> None:
         assert a.status_code == 404 and a.content == b.content
 
 
+def reference_drives(folder: Path) -> list[dict]:
+    """``GET /drives``' rows worked out from the Parquet with plain Python, drive by drive."""
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(folder / "steps.parquet").to_pydict()
+    out: dict[str, dict] = {}
+    for i, d in enumerate(t["drive"]):
+        row = out.setdefault(d, {"id": d, "steps": 0, "return": 0.0, "agreed": 0})
+        row["steps"] += 1
+        row["collision"] = t["collision"][i]  # the last step's
+        row["return"] += t["reward"][i]
+        row["agreed"] += int(t["surrogate_agrees"][i])
+    for row in out.values():
+        row["surrogate_agreement"] = row.pop("agreed") / row["steps"]
+    return [out[d] for d in sorted(out)]
+
+
+def walk(client: TestClient, url: str) -> tuple[list[dict], list[bytes]]:
+    """Every row of a paged ``/drives`` url, following X-Next-Cursor; and each page's body."""
+    rows, bodies, cursor = [], [], None
+    while True:
+        r = client.get(url + ("" if cursor is None else f"&cursor={cursor}"))
+        assert r.status_code == 200, r.text
+        rows += r.json()
+        bodies.append(r.content)
+        cursor = r.headers.get("X-Next-Cursor")
+        if cursor is None:
+            return rows, bodies
+        assert r.json(), "a page with a next cursor is not empty"
+
+
+def test_drives_are_paged_by_cursor(both, analysis_dir: Path) -> None:
+    """``/drives`` pages (by ``limit`` and ``cursor``) add up to every drive, as worked out
+    from the Parquet by hand; the filter by collision too; both paths give the same bytes."""
+    _, _, c1, c2 = both
+    want = reference_drives(analysis_dir)
+    crashed = [d for d in want if d["collision"]]
+    assert 0 < len(crashed) < len(want)
+    for url, rows in (("/drives?limit=7", want), ("/drives?limit=3&collision=true", crashed)):
+        got, pages = walk(c1, url)
+        again, pages2 = walk(c2, url)
+        assert pages == pages2 and got == again
+        assert len(pages) == -(-len(rows) // int(url.split("limit=")[1][0]))
+        assert [d["id"] for d in got] == [d["id"] for d in rows]
+        for g, w in zip(got, rows, strict=True):
+            assert {k: g[k] for k in ("steps", "collision")} == {
+                k: w[k] for k in ("steps", "collision")
+            }
+            assert g["return"] == pytest.approx(w["return"], rel=1e-12)
+            assert g["surrogate_agreement"] == w["surrogate_agreement"]
+        r = c1.get(url)
+        assert r.headers["X-Total-Count"] == str(len(rows))
+    # a cursor between ids starts at the next one; offset skips from there
+    second = want[1]["id"]
+    between = second + "0"  # after the second id, before the third
+    r = c1.get(f"/drives?cursor={between}&offset=1&limit=2")
+    assert r.status_code == 200, r.text
+    after = [d["id"] for d in want if d["id"] > between]
+    assert after[0] == want[2]["id"]
+    assert [d["id"] for d in r.json()] == after[1:3]
+    assert c1.get("/drives").json() == c2.get("/drives").json()
+    assert len(c1.get("/drives").json()) == min(len(want), 1000)
+    for bad in ("limit=10001", "limit=0", "cursor=../x"):
+        assert c1.get(f"/drives?{bad}").status_code == 422, bad
+
+
+@pytest.mark.parametrize("kind", ["", "/scene"])
+def test_a_drive_is_paged_by_step(both, kind: str) -> None:
+    """A drive's (and its scene's) pages of 7 steps, followed by ``next_cursor``, are the
+    whole drive in one page, on both paths."""
+    mapped, _, c1, c2 = both
+    drive = max(mapped.drive_rows, key=lambda d: len(mapped.drive_rows[d]))
+    n = len(mapped.drive_rows[drive])
+    whole = c1.get(f"/drives/{drive}{kind}?limit=10000").json()
+    assert whole["total_steps"] == n and whole["next_cursor"] is None and len(whole["steps"]) == n
+    steps, cursor, pages, scales = [], 0, 0, set()
+    while cursor is not None:
+        a = c1.get(f"/drives/{drive}{kind}?limit=7&cursor={cursor}")
+        b = c2.get(f"/drives/{drive}{kind}?limit=7&cursor={cursor}")
+        assert a.status_code == 200 and a.content == b.content
+        page = a.json()
+        assert page["total_steps"] == n and len(page["steps"]) == min(7, n - cursor)
+        steps += page["steps"]
+        scales.add(page.get("scale"))
+        cursor, pages = page["next_cursor"], pages + 1
+    assert pages == -(-n // 7) and steps == whole["steps"]
+    assert scales == {whole.get("scale")}  # one colour scale for every page of a scene
+    assert c1.get(f"/drives/{drive}{kind}?limit=10001").status_code == 422
+
+
 def rewrite(path: Path, **meta: str) -> None:
     """The store at ``path`` with its metadata changed."""
     with pa.memory_map(str(path)) as src:
@@ -104,8 +194,19 @@ def truncate(path: Path) -> None:
         (lambda p: rewrite(p, id="0123456789abcdef"), "made for analysis 0123456789abcdef"),
         (lambda p: rewrite(p, version="0"), "format version 0"),
         (lambda p: rewrite(p, rows="7"), "its metadata says 7"),
+        (lambda p: truncate(p.with_name(ss.DRIVES)), f"{ss.DRIVES} unreadable"),
+        (lambda p: rewrite(p.with_name(ss.DRIVES), rows="3"), "its metadata says 3"),
+        (lambda p: rewrite(p.with_name(ss.DRIVES), version="1"), "format version 1"),
     ],
-    ids=["truncated", "another-analysis", "another-version", "wrong-rows"],
+    ids=[
+        "truncated",
+        "another-analysis",
+        "another-version",
+        "wrong-rows",
+        "drives-truncated",
+        "drives-wrong-rows",
+        "drives-version-1",
+    ],
 )
 def test_a_spoilt_store_is_rebuilt_and_logged(
     analysis_dir: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture, spoil, reason: str
@@ -133,6 +234,24 @@ def test_a_spoilt_store_is_rebuilt_and_logged(
     with caplog.at_level("INFO", logger="analyzer.step_store"):
         ss.open_store(folder)
     assert not caplog.records  # found, not rebuilt again
+
+
+def test_an_edited_manifest_remakes_the_store(analysis_dir: Path, tmp_path: Path) -> None:
+    """The drives file holds summaries that follow from the manifest (the interaction means
+    over its figure sample): a store made from another manifest is rebuilt."""
+    import json
+
+    root = copy(analysis_dir, tmp_path)
+    path = ss.open_store(AnalysisFolder(root)).path
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["figure_sample"] = {**manifest["figure_sample"], "steps": 100}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    folder = AnalysisFolder(root)
+    with pytest.raises(ss.StaleStore, match=r"another manifest\.json"):
+        ss.read(folder, path)
+    store = ss.open_store(folder)
+    assert store.interactions is not None
+    assert store.interactions == ss.interaction_means(folder, ss.figure_rows(manifest), store.steps)
 
 
 def test_a_spoilt_store_is_never_served(analysis_dir: Path, tmp_path: Path) -> None:
@@ -177,12 +296,25 @@ from pathlib import Path
 from service.analysis import Analysis
 from service.jobs import explain_recorded
 a = Analysis(sys.argv[1], verify=False)  # as a compute process loads it
+def kb(k):
+    text = Path("/proc/self/status").read_text().splitlines()
+    return int(dict(line.split(":", 1) for line in text)[k].split()[0])
 drive = max(a.drive_rows)
 explain_recorded(a, a.recorded(drive, 0), None, None, True)
-status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines())
-kb = lambda k: int(status[k].split()[0])
+loaded = kb("VmRSS")
+a.trim_bytes = 4 << 20  # smaller than these stores, so that trimming is exercised
+import service.analysis as served
+served.TRIM_EVERY = 1  # look after every request, so that the bound below is exact
+import random
+from service import summary
+rng = random.Random(0)
+for row in rng.sample(range(len(a.x)), 400):  # as a compute process answers: trim after each
+    explain_recorded(a, row, None, None, True)
+    a.trim()
+summary.dependence(a, a.overview, a.features[0], a.actions[0], summary.MAX_POINTS)
+a.trim()
 print(json.dumps({"steps": len(a.x), "peak_kb": kb("VmHWM"), "rss_kb": kb("VmRSS"),
-                  "anon_kb": kb("RssAnon")}))
+                  "anon_kb": kb("RssAnon"), "loaded_kb": loaded, "trimmed": a.trimmed}))
 """
 # VmHWM, not getrusage's ru_maxrss: Linux keeps ru_maxrss across exec, so a child would
 # report the test process' own peak.
@@ -242,3 +374,10 @@ def test_rss_does_not_grow_with_the_steps(analysis_dir: Path, tmp_path: Path) ->
     # memory (Analysis(step_store=False)) grows 240 MB and 212 MB, ten times the bounds.
     assert growth["anon_kb"] < 0.02 * small["anon_kb"] / 1024 + 16, growth
     assert growth["peak_kb"] < 0.02 * small["peak_kb"] / 1024 + 24, growth
+    # 400 random recorded steps and a 5,000-point dependence answer later, the process
+    # holds at most the trim budget (4 MB here) of the store's pages more than after
+    # loading; the 300k store (66 MB) was given back, and more often than the 30k one
+    for n, got_n in got.items():
+        served = (got_n["rss_kb"] - got_n["loaded_kb"]) / 1024
+        assert served < 4 + 8, (n, served)
+    assert large["trimmed"] > small["trimmed"] >= 0 and large["trimmed"] >= 5
