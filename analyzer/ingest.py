@@ -179,6 +179,13 @@ def _read_rerun(
     schema = arrow_schema(topic, spec, outputs)
     if table.num_columns == 0:
         return schema.empty_table()
+    missing = [n for n in schema.names if n not in table.column_names]
+    if missing:
+        raise DriveFileError(
+            f"{path}: its {topic} messages lack {', '.join(missing)}, which its metadata "
+            "names (the messages were written with another schema than the header's); "
+            "record the file again with `shapdrive record`"
+        )
     return table.select(schema.names).cast(schema)
 
 

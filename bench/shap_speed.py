@@ -346,11 +346,13 @@ def ingest_figures(steps: int, workers: int) -> dict:
     from recorder.reward import REWARD_TERMS
     from recorder.scene import VehicleState, scene_update
     from recorder.schema import message_classes, q_field
+    from recorder.vehicle_rows import row_field
     from recorder.writer import DriveFileWriter
 
-    step_cls, _event_cls = message_classes(FEATURES, ACTIONS, REWARD_TERMS)
     model = load_qnet(MODEL)
     spec = describe_env(model.meta["env_id"], model.meta["env_config"])
+    rows = tuple(spec.vehicle_rows)  # each step names the vehicle of each row, as recorded
+    step_cls, _event_cls = message_classes(FEATURES, ACTIONS, REWARD_TERMS, None, rows)
     cfg = RecordConfig(model=MODEL, out=Path("."))
     meta = session_metadata(cfg, spec, model.sha256, "bench", policy_record(model))
     rng = np.random.default_rng(1)
@@ -371,6 +373,8 @@ def ingest_figures(steps: int, workers: int) -> dict:
                     setattr(msg, name, float(v))
                 for a in ACTIONS:
                     setattr(msg, q_field(a), float(rng.normal()))
+                for k, row in enumerate(rows):
+                    setattr(msg, row_field(row), f"car_{k}")
                 cars = tuple(
                     VehicleState(n, r, 10.0 * k, 0.0, 0.0, 20.0, 5.0, 2.0)
                     for k, (n, r) in enumerate(

@@ -105,20 +105,23 @@ class ApiKey:
 
 
 class TrimPages:
-    """After each HTTP request, :meth:`service.analysis.Analysis.trim`: the pages of the
-    step store that a listing, a dependence answer or an explanation computed on the
-    event loop mapped in this process, given back past a budget."""
+    """After each GET, :meth:`service.analysis.Analysis.trim`: the pages of the step store
+    that a listing, a drive's page or a dependence answer mapped in this process, given
+    back past a budget. Explanations trim where they are computed
+    (:func:`service.compute.queue.run_here`, the compute process' loop), so a POST passes
+    straight through."""
 
     def __init__(self, app: Callable) -> None:
         self.app = app
 
     async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http" or scope["method"] != "GET":
+            return await self.app(scope, receive, send)
         try:
             await self.app(scope, receive, send)
         finally:
-            analysis = getattr(scope.get("app"), "state", None)
-            analysis = getattr(analysis, "analysis", None)
-            if scope["type"] == "http" and analysis is not None:
+            analysis = getattr(getattr(scope.get("app"), "state", None), "analysis", None)
+            if analysis is not None:
                 analysis.trim()
 
 

@@ -145,6 +145,21 @@ def test_tampered_model_attachment(tmp_path: Path, paper_model: Path, safe_gap_m
         load([p])
 
 
+def test_messages_without_the_fields_the_header_names(tmp_path: Path, paper_model: Path) -> None:
+    """A file whose header (schema version 4) names the rows' vehicles but whose messages
+    were made without those fields: a clear error naming them, not a KeyError."""
+    from recorder.schema import message_classes
+    from recorder.writer import DriveFileWriter
+
+    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS)  # no rows
+    p = tmp_path / "mixed.mcap"
+    with DriveFileWriter(p, _meta_of(paper_model), paper_model.read_bytes()) as w:
+        w.step(step_cls(drive="x-0", step=0, d=10.0, ego_vx=20.0), None, 0)
+        w.finish({"status": "complete"})
+    with pytest.raises(DriveFileError, match="lack vehicle_leader, vehicle_ego, which its"):
+        load([p])
+
+
 ROWS = ("leader", "ego")
 """car-following's observation rows, whose vehicle each step names (schema version 4)."""
 
