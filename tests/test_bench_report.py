@@ -205,10 +205,10 @@ def test_one_missing_goal_is_shown_and_listed() -> None:
     section = report.section(res)
     rows = {r[0]: r for r in table_rows(section)}
     assert rows["max abs error, ours"][4:] == [NONE, NONE]
-    assert rows["ours vs shap.explainers.Exact (ratio = their time / ours)"][4:] == [
-        ">= 5x",
-        "yes",
-    ]
+    exact = "ours vs shap.explainers.Exact (ratio = their time / ours)"
+    as_published = {r[0]: r for r in published()["shap_speed"][1]}[exact]
+    assert rows[exact][4:] == as_published[4:]  # the other goals as published, met or not
+    assert rows[exact][4] == ">= 5x"
     assert "Keys missing from its JSON: `goals.max_err`." in section.lines
     assert section.missing_goals == ["`shap_speed` `max_err`"]
     others = [result(n, with_goals(n, goals_of(n))) for n in SCRIPTS if n != "shap_speed"]
