@@ -21,6 +21,28 @@ LOOPBACK = re.compile(r"^http://(127\.0\.0\.1|localhost):\d{1,5}$")
 DriveId = Path(pattern=_ID.pattern, max_length=128, description="a drive id from GET /drives")
 
 
+DriveCursor = Annotated[
+    str | None,
+    Query(
+        max_length=128,
+        pattern=_ID.pattern,
+        description="start at this drive id or the first after it (X-Next-Cursor)",
+    ),
+]
+DriveLimit = Annotated[
+    int,
+    Query(ge=1, le=summary.MAX_DRIVES_PAGE, description="at most this many drives a page"),
+]
+
+
+def page_headers(response: Response, total: int, nxt: str | None) -> None:
+    """How many there are (``X-Total-Count``) and where the next page starts
+    (``X-Next-Cursor``, absent on the last page)."""
+    response.headers["X-Total-Count"] = str(total)
+    if nxt is not None:
+        response.headers["X-Next-Cursor"] = nxt
+
+
 Limit = Annotated[
     int,
     Query(ge=1, le=summary.MAX_STEPS_PAGE, description="at most this many steps a page"),
@@ -36,30 +58,18 @@ async def drives(
     analysis: AnalysisDep,
     response: Response,
     offset: Annotated[int, Query(ge=0, description="skip this many drives")] = 0,
-    limit: Annotated[
-        int,
-        Query(ge=1, le=summary.MAX_DRIVES_PAGE, description="at most this many drives"),
-    ] = summary.DRIVES_PAGE,
+    limit: DriveLimit = summary.DRIVES_PAGE,
     collision: Annotated[
         bool | None, Query(description="only the drives that ended in a collision, or not")
     ] = None,
-    cursor: Annotated[
-        str | None,
-        Query(
-            max_length=128,
-            pattern=_ID.pattern,
-            description="start at this drive id or the first after it (X-Next-Cursor)",
-        ),
-    ] = None,
+    cursor: DriveCursor = None,
 ) -> list[DriveSummary]:
     """A page of the drives sorted by id, with their outcome (collision, return):
     ``limit`` of them (1000 unless asked, at most 10,000) from ``cursor``, skipping
     ``offset``. The ``X-Total-Count`` header says how many there are, and
     ``X-Next-Cursor`` (absent on the last page) where the next page starts."""
     total, rows, nxt = analysis.drives(offset, limit, collision, cursor)
-    response.headers["X-Total-Count"] = str(total)
-    if nxt is not None:
-        response.headers["X-Next-Cursor"] = nxt
+    page_headers(response, total, nxt)
     return rows  # type: ignore[return-value]
 
 

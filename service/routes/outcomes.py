@@ -4,15 +4,12 @@ outcomes answers with an empty list and empty drives, not an error."""
 
 from __future__ import annotations
 
-from typing import Annotated
+from fastapi import APIRouter, HTTPException, Response
 
-from fastapi import APIRouter, HTTPException, Query, Response
-
-from infra.ids import _ID
 from service import summary
 from service.analysis import NotFound
 from service.deps import AnalysisDep
-from service.routes.drives import DriveId
+from service.routes.drives import DriveCursor, DriveId, DriveLimit, page_headers
 from service.schemas import Crash, DriveOutcomes
 
 router = APIRouter(tags=["outcomes"])
@@ -22,27 +19,15 @@ router = APIRouter(tags=["outcomes"])
 async def crashes(
     analysis: AnalysisDep,
     response: Response,
-    limit: Annotated[
-        int,
-        Query(ge=1, le=summary.MAX_DRIVES_PAGE, description="at most this many crashes"),
-    ] = summary.DRIVES_PAGE,
-    cursor: Annotated[
-        str | None,
-        Query(
-            max_length=128,
-            pattern=_ID.pattern,
-            description="start at this drive id or the first after it (X-Next-Cursor)",
-        ),
-    ] = None,
+    limit: DriveLimit = summary.DRIVES_PAGE,
+    cursor: DriveCursor = None,
 ) -> list[Crash]:
     """A page of the crashed drives, by id (1000 unless asked, at most 10,000): each one's
     crash step, its critical step (the last at which another action avoids the crash), the
     action chosen there, the avoiding actions and whether the drive replayed exactly.
     ``X-Total-Count`` says how many there are, ``X-Next-Cursor`` where the next page starts."""
     total, rows, nxt = analysis.outcomes.crashes_page(cursor, limit)
-    response.headers["X-Total-Count"] = str(total)
-    if nxt is not None:
-        response.headers["X-Next-Cursor"] = nxt
+    page_headers(response, total, nxt)
     return rows  # type: ignore[return-value]
 
 
