@@ -11,7 +11,6 @@ batch-invariant, so a state's values are the same bits alone, in a batch, or in
 from __future__ import annotations
 
 import logging
-import os
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -44,6 +43,7 @@ from infra.ids import validate_id
 from recorder.qnet import load_qnet
 from service import summary as overview
 from service.outcomes import Outcomes
+from service.page_budget import PageBudget
 
 log = logging.getLogger(__name__)
 
@@ -141,14 +141,8 @@ class Analysis:
         self._bounds = {f: _finite(self.ranges[f]) for f in self.selected}
         self._class_pos = {int(c): k for k, c in enumerate(self.forest_classes)}
         self.overview = overview.load(self)  # GET /summary, /dependence, /drives
-        if self._mapped is not None:
-            self._mapped.release()  # what loading read of the store (the summary's rows)
-        self._mapped_at_load = _shared_bytes()
-        self.trimmed = 0
-        """Times :meth:`trim` gave the store's pages back."""
-        self.trim_bytes = TRIM_BYTES
-        """The budget of :meth:`trim` [bytes]."""
-        self._trim_calls = 0
+        self.pages = PageBudget(self._mapped)
+        """The store's mapped pages of this process (:meth:`trim`)."""
 
     # -- loading -----------------------------------------------------------------------
 
@@ -209,23 +203,10 @@ class Analysis:
         self._find = lambda drive, step: row.get((drive, int(step)))
 
     def trim(self) -> bool:
-        """Give back this process' mapped pages of the step store once they are more than
-        :attr:`trim_bytes` above what the process held after loading: called after each
-        request and job, it bounds the resident set at any number of steps (the pages stay
-        in the page cache, shared). Every :data:`TRIM_EVERY` th call it reads
-        ``/proc/self/statm`` (about 20 µs); whether it gave them back."""
-        if self._mapped is None:
-            return False
-        self._trim_calls += 1
-        if self._trim_calls % TRIM_EVERY:
-            return False
-        if _shared_bytes() - self._mapped_at_load < self.trim_bytes:
-            return False
-        self._mapped.release()
-        # what stays is the process' own (libraries' pages mapped since): the next level
-        self._mapped_at_load = _shared_bytes()
-        self.trimmed += 1
-        return True
+        """Give back this process' mapped pages of the step store past the budget
+        (:class:`service.page_budget.PageBudget`): called after each request and job, it
+        bounds the resident set at any number of steps; whether it gave them back."""
+        return self.pages.trim()
 
     # -- explaining --------------------------------------------------------------------
 
@@ -478,6 +459,7 @@ class Analysis:
             validate_id(cursor, "cursor")
         o = self.overview
         n = o.drives.num_rows
+        offset = min(int(offset), n)  # past the end: an empty page, whatever the number
         start = 0 if cursor is None else int(o.position(cursor))
         if collision is None:
             total, first = n, start + offset
@@ -623,23 +605,6 @@ class Analysis:
             "score_label": self.store.manifest.score_label,
             "outputs": self.store.manifest.outputs,
         }
-
-
-TRIM_BYTES = 64 << 20
-"""Mapped pages of the step store a process keeps before :meth:`Analysis.trim` gives them
-back (a /dependence answer of 5,000 points at 10M steps maps about 200 MB)."""
-TRIM_EVERY = 4
-"""Calls of :meth:`Analysis.trim` per look at the process' resident pages."""
-_PAGE = os.sysconf("SC_PAGE_SIZE")
-
-
-def _shared_bytes() -> int:
-    """This process' resident file-backed (and shared) pages [bytes], from statm."""
-    try:
-        with open("/proc/self/statm", "rb") as f:
-            return int(f.read().split()[2]) * _PAGE
-    except (OSError, IndexError, ValueError):  # not Linux: nothing to measure
-        return 0
 
 
 def _finite(bound: tuple[float | None, float | None]) -> tuple[float, float]:

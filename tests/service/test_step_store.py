@@ -141,6 +141,9 @@ def test_drives_are_paged_by_cursor(both, analysis_dir: Path) -> None:
     assert len(c1.get("/drives").json()) == min(len(want), 1000)
     for bad in ("limit=10001", "limit=0", "cursor=../x"):
         assert c1.get(f"/drives?{bad}").status_code == 422, bad
+    for past in ("offset=113364010478548811776", "offset=99999&collision=true"):  # schemathesis'
+        r = c1.get(f"/drives?{past}")
+        assert r.status_code == 200 and r.json() == [] and "X-Next-Cursor" not in r.headers
 
 
 @pytest.mark.parametrize("kind", ["", "/scene"])
@@ -302,9 +305,9 @@ def kb(k):
 drive = max(a.drive_rows)
 explain_recorded(a, a.recorded(drive, 0), None, None, True)
 loaded = kb("VmRSS")
-a.trim_bytes = 4 << 20  # smaller than these stores, so that trimming is exercised
-import service.analysis as served
-served.TRIM_EVERY = 1  # look after every request, so that the bound below is exact
+a.pages.budget = 4 << 20  # smaller than these stores, so that trimming is exercised
+import service.page_budget as pb
+pb.TRIM_EVERY = 1  # look after every request, so that the bound below is exact
 import random
 from service import summary
 rng = random.Random(0)
@@ -314,7 +317,7 @@ for row in rng.sample(range(len(a.x)), 400):  # as a compute process answers: tr
 summary.dependence(a, a.overview, a.features[0], a.actions[0], summary.MAX_POINTS)
 a.trim()
 print(json.dumps({"steps": len(a.x), "peak_kb": kb("VmHWM"), "rss_kb": kb("VmRSS"),
-                  "anon_kb": kb("RssAnon"), "loaded_kb": loaded, "trimmed": a.trimmed}))
+                  "anon_kb": kb("RssAnon"), "loaded_kb": loaded, "trimmed": a.pages.trimmed}))
 """
 # VmHWM, not getrusage's ru_maxrss: Linux keeps ru_maxrss across exec, so a child would
 # report the test process' own peak.
