@@ -117,6 +117,12 @@ def arrays(folder: AnalysisFolder, t: Any) -> dict[str, np.ndarray | None]:
     }
 
 
+def bisect_ids(ids: Any, drive: str) -> int:
+    """Where ``drive`` is or would be in ``ids``, a sorted Arrow string array (a bisection
+    that reads log2(n) of its values, not all of them)."""
+    return bisect.bisect_left(ids, drive, key=lambda v: v.as_py())
+
+
 class DriveIndex(Mapping[str, range]):
     """Each drive's rows, ``range(start, end)``, by id: a bisection in the mapped, sorted
     id column, so that no Python object is held per drive (at 10M steps there are about
@@ -127,7 +133,7 @@ class DriveIndex(Mapping[str, range]):
 
     def position(self, drive: str) -> int | None:
         """The drive's position in the sorted ids, None if there is no such drive."""
-        k = bisect.bisect_left(self.ids, drive, key=lambda v: v.as_py())
+        k = bisect_ids(self.ids, drive)
         return k if k < len(self.ids) and self.ids[k].as_py() == drive else None
 
     def at(self, k: int) -> range:

@@ -18,7 +18,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pyarrow as pa
 
 from analyzer.artefacts import (
     MODEL,
@@ -450,30 +449,10 @@ class Analysis:
         collision: bool | None = None,
         cursor: str | None = None,
     ) -> tuple[int, list[dict[str, Any]], str | None]:
-        """A page of the drives sorted by id (those with or without a collision, if asked):
-        how many there are, ``limit`` of them from the first whose id is ``cursor`` or
-        after it (the start without one), skipping ``offset`` first, and the id the next
-        page starts at (None on the last). Reads ``limit`` rows of the drives table, not it
-        all."""
+        """A page of the drives (:meth:`service.summary.Overview.page`)."""
         if cursor is not None:
             validate_id(cursor, "cursor")
-        o = self.overview
-        n = o.drives.num_rows
-        offset = min(int(offset), n)  # past the end: an empty page, whatever the number
-        start = 0 if cursor is None else int(o.position(cursor))
-        if collision is None:
-            total, first = n, start + offset
-            picked = np.arange(first, min(n, first + limit))
-            after = first + limit if first + limit < n else None
-        else:
-            keep = np.flatnonzero(o.collision == collision)
-            total = len(keep)
-            first = int(np.searchsorted(keep, start)) + offset
-            picked = keep[first : first + limit]
-            after = int(keep[first + limit]) if first + limit < len(keep) else None
-        rows = o.drives.take(pa.array(picked, pa.int64())).to_pylist()
-        nxt = None if after is None else o.drives.column("id")[after].as_py()
-        return total, rows, nxt
+        return self.overview.page(offset, limit, collision, cursor)
 
     def drive_page(
         self, drive: str, cursor: int | None, limit: int

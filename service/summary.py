@@ -20,7 +20,6 @@ lookup whose size does not grow with the steps.
 
 from __future__ import annotations
 
-import bisect
 import json
 import math
 from collections.abc import Mapping, Sequence
@@ -33,6 +32,7 @@ import pyarrow.compute as pc
 
 from analyzer import artefacts as art
 from analyzer.interaction_means import figure_rows, interaction_means
+from analyzer.step_store import bisect_ids
 
 DEFAULT_POINTS = 2000
 """Points a dependence answer holds unless asked for fewer or more."""
@@ -102,8 +102,31 @@ class Overview:
 
     def position(self, drive: str) -> int:
         """Where ``drive`` is or would be among the sorted ids (a bisection)."""
-        ids = self.drives.column("id").chunk(0) if self.drives.num_rows else []
-        return bisect.bisect_left(ids, drive, key=lambda v: v.as_py())
+        return bisect_ids(self.drives.column("id").chunk(0), drive) if self.drives.num_rows else 0
+
+    def page(
+        self, offset: int, limit: int, collision: bool | None, cursor: str | None
+    ) -> tuple[int, list[dict[str, Any]], str | None]:
+        """A page of the drives sorted by id (those with or without a collision, if asked):
+        how many there are, ``limit`` of them from the first whose id is ``cursor`` or
+        after it (the start without one), skipping ``offset`` first, and the id the next
+        page starts at (None on the last). Reads ``limit`` rows of the table, not it all."""
+        n = self.drives.num_rows
+        offset = min(int(offset), n)  # past the end: an empty page, whatever the number
+        start = 0 if cursor is None else int(self.position(cursor))
+        if collision is None:
+            total, first = n, start + offset
+            picked = np.arange(first, min(n, first + limit))
+            after = first + limit if first + limit < n else None
+        else:
+            keep = np.flatnonzero(self.collision == collision)
+            total = len(keep)
+            first = int(np.searchsorted(keep, start)) + offset
+            picked = keep[first : first + limit]
+            after = int(keep[first + limit]) if first + limit < len(keep) else None
+        rows = self.drives.take(pa.array(picked, pa.int64())).to_pylist()
+        nxt = None if after is None else self.drives.column("id")[after].as_py()
+        return total, rows, nxt
 
 
 DRIVE_FIELDS = ("id", "steps", "collision", "return", "surrogate_agreement")
