@@ -72,6 +72,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
     b2,
     extra_wt,
     extra_b,
+    extra_dims,
     weights,
     w_last,
     b_last,
@@ -171,14 +172,18 @@ def kernel_py(  # type: ignore[no-untyped-def]
                 else:
                     h[:] = 0
             bias = b2s if folded else b2
-            for e in range(len(extra_wt)):
-                wt = extra_wt[e]
+            w_at = b_at = 0
+            for e in range(extra_dims.shape[0]):
+                d_in, d_out = extra_dims[e, 0], extra_dims[e, 1]
+                wt = extra_wt[w_at : w_at + d_in * d_out].reshape(d_in, d_out)
                 _activate(h, bias, act)
-                g = g_buf[: n * wt.shape[1]].reshape(n, wt.shape[1])
+                g = g_buf[: n * d_out].reshape(n, d_out)
                 np.dot(h, wt, g)
                 h_buf, g_buf = g_buf, h_buf
                 h = g
-                bias = extra_b[e]
+                bias = extra_b[b_at : b_at + d_out]
+                w_at += d_in * d_out
+                b_at += d_out
             acc[:] = 0.0
             if act == RELU:
                 for r in range(n):
@@ -207,16 +212,19 @@ kernel = numba.njit(nogil=True, cache=True, error_model="numpy")(kernel_py)
 def hidden_layers(
     ws: list[torch.Tensor], bs: list[torch.Tensor], dtype: np.dtype, first: int
 ) -> tuple:
-    """``(W2^T, b2, [W^T...], [b...])`` of the hidden layers after the first, as the kernel
-    takes them: the second layer apart (its inputs are compacted), the rest as typed lists."""
-    from numba import typed, types
+    """``(W2^T, b2, W^T..., b..., dims)`` of the hidden layers after the first, as the kernel
+    takes them: the second layer apart (its inputs are compacted), the rest packed flat,
+    each ``W^T`` row-major and ``dims (E, 2)`` its (inputs, outputs).
 
-    elem = types.float32 if dtype == np.float32 else types.float64
-    extra_w = typed.List.empty_list(elem[:, ::1])
-    extra_b = typed.List.empty_list(elem[::1])
-    for w, b in zip(ws[1:], bs[1:], strict=True):
-        extra_w.append(np.ascontiguousarray(w.numpy().T))
-        extra_b.append(b.numpy().copy())
+    Flat arrays, not numba typed lists: a typed list compiles its methods in every new
+    process (measured: 0.69 s of a compute process' 2.2 s load), and the kernel's cache
+    on disk does not cover them."""
+    rest = list(zip(ws[1:], bs[1:], strict=True))
+    none = [np.zeros(0, dtype)]
+    extra_wt = np.concatenate([w.numpy().T.ravel() for w, _ in rest] or none)
+    extra_b = np.concatenate([b.numpy().ravel() for _, b in rest] or none)
+    dims = np.array([w.shape[::-1] for w, _ in rest], dtype=np.int64).reshape(len(rest), 2)
     if not ws:  # one hidden layer: its pre-activations get a zero bias, then the activation
-        return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_w, extra_b)
-    return (np.ascontiguousarray(ws[0].numpy().T), bs[0].numpy().copy(), extra_w, extra_b)
+        return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_wt, extra_b, dims)
+    w2t = np.ascontiguousarray(ws[0].numpy().T)
+    return (w2t, bs[0].numpy().copy(), extra_wt, extra_b, dims)

@@ -14,6 +14,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry
 
+from infra.heap import freeze_loaded
 from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
 from service.middleware import ApiKey, BodyLimit, ComputeCollector, Metrics, TrimPages
@@ -60,6 +61,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
 
             state.comparison = compare(state.analysis.folder, settings.compare_with)
         await state.compute.start()
+        freeze_loaded()  # no full collection walks the loaded analysis again
         log.info(
             "serving analysis %s from %s (compute: %s)",
             state.analysis.analysis_id,

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from infra.heap import freeze_loaded
 from service.compute.protocol import BackendHealth, ComputeError, ComputeUnavailable
 from service.compute.queue import Job, Queue, settle
 from service.jobs import JOBS
@@ -47,6 +48,7 @@ def _child(conn: Any, folder: str, threads: int) -> None:
     except Exception as e:
         conn.send(("failed", f"{type(e).__name__}: {e}"))
         return
+    freeze_loaded()  # no full collection walks the loaded analysis again
     conn.send(("ready", analysis.analysis_id))
     while True:
         try:

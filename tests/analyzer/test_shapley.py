@@ -235,10 +235,10 @@ def test_workers_do_not_change_a_bit(qnet, general) -> None:
     assert np.array_equal(one.output, two.output)
 
 
-@pytest.mark.parametrize("hidden", [(), (16,), (32, 16, 8)])
+@pytest.mark.parametrize("hidden", [(), (16,), (32, 16, 8), (16, 12, 8, 6)])
 def test_other_depths_match_brute_force(hidden) -> None:
-    """A linear net, one hidden layer (no second GEMM) and three (further full GEMMs) are
-    exact too."""
+    """A linear net, one hidden layer (no second GEMM), three and four (further full GEMMs,
+    packed flat one after another for the kernel) are exact too."""
     torch.manual_seed(0)
     sizes = (5, *hidden, 3)
     layers = [torch.nn.Linear(a, b) for a, b in itertools.pairwise(sizes)]

@@ -41,6 +41,24 @@ def steps(analysis_dir: Path):
     return pq.read_table(analysis_dir / "steps.parquet").to_pandas()
 
 
+def test_the_lifespan_freezes_the_loaded_heap(analysis: Analysis, analysis_dir: Path) -> None:
+    """Once serving, the analysis' objects are out of the collector's generations, so a
+    full collection (157 ms over torch's objects, the p99 of /explain under load) no
+    longer walks them (infra.heap)."""
+    import gc
+
+    gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+    app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+    try:
+        with TestClient(app) as c:
+            assert c.get("/healthz").status_code == 200
+            assert gc.get_freeze_count() > 0
+            assert id(analysis.forest) not in {id(o) for o in gc.get_objects()}
+    finally:
+        gc.unfreeze()
+
+
 def random_states(n: int, seed: int = 0) -> list[dict[str, float]]:
     rng = np.random.default_rng(seed)
     cols = [
