@@ -36,6 +36,7 @@ import itertools
 import json
 import logging
 import mmap
+import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -187,10 +188,11 @@ class StepStore:
         """Unmap this process' pages of the steps file; they stay in the page cache, and
         the next access maps them again (a minor fault, no read).
 
-        The kernel maps a file's cached pages a large folio at a time (measured here:
-        about 1.4 MB a random row touched, whatever ``madvise(MADV_RANDOM)`` or
-        ``MADV_NOHUGEPAGE`` say), so a long-running service that answers random rows
-        would count most of the file in each process' resident set. Dropping the page
+        A fault maps the page's whole folio, and the file's cached pages may be large
+        folios (as written: about 1.4 MB a random row touched, whatever
+        ``madvise(MADV_RANDOM)`` says; :func:`build` drops them for that reason), so a
+        long-running service that answers random rows would in time count much of the
+        file in each process' resident set. Dropping the page
         table entries (``MADV_DONTNEED``, 0.2 to 0.5 ms on a 10M-step file) keeps it at
         what the process itself holds; see :meth:`service.analysis.Analysis.trim`."""
         self.mapping.madvise(mmap.MADV_DONTNEED)
@@ -296,6 +298,7 @@ def build(folder: AnalysisFolder, path: Path) -> Path:
     }
     _write(path.with_name(DRIVES), drives, m.analysis_id, drives.num_rows, extra)
     _write(path, pa.RecordBatch.from_pydict(columns), m.analysis_id, n)
+    _uncache(path)
     log.info("wrote the step store %s (%d steps, %d drives)", path, n, drives.num_rows)
     return path
 
@@ -325,6 +328,17 @@ def _write(
         pa.ipc.new_file(sink, batch.schema) as w,
     ):
         w.write_batch(batch)
+
+
+def _uncache(path: Path) -> None:
+    """Drop the written (and synced) file's pages from the page cache. Written, they are
+    cached in large folios, and a fault maps a whole folio (1.4 MB a row on 10M steps);
+    read back under ``MADV_RANDOM`` (:func:`read`) they come a page at a time."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
+    finally:
+        os.close(fd)
 
 
 def _counts(columns: Mapping[str, Any]) -> dict[str, int]:
@@ -425,6 +439,10 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
     has, or the two do not describe the same rows."""
     m = folder.manifest
     batch, _, mapped = _open(path, m.analysis_id)
+    # no readahead: the service reads scattered rows. Measured on 10M steps, 2,000 random
+    # recorded steps with the page cache dropped: 85 MB read from disk instead of 2,176 MB,
+    # p99 2.3 ms instead of 17.5, and with the pages cached p99 0.81 ms instead of 1.74
+    mapped.madvise(mmap.MADV_RANDOM)
     drives, dmeta, _ = _open(path.with_name(DRIVES), m.analysis_id)
     if tuple(drives.schema.names) != DRIVE_COLUMNS:
         raise StaleStore(f"{DRIVES} has the columns {drives.schema.names}")

@@ -48,6 +48,7 @@ from typing import Any
 
 from common.figures import Figures, Row, num
 from common.procs import shapdrive_exe
+from common.service_scale import RUNS
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
@@ -179,6 +180,12 @@ def service_rows(f: Figures) -> list[Row]:
             unit="MB",
         ),
         Row(
+            "service: resident MB of a process with only the compute process' libraries "
+            "loaded (numpy, pyarrow, torch, numba), the floor under any analysis",
+            f.get("service", "library_floor", "rss_mb"),
+            unit="MB",
+        ),
+        Row(
             f"service: load of {big} steps, step store built; baseline: {small} steps",
             f.get("service", "service_load_s"),
             lo.get("load_s"),
@@ -196,8 +203,8 @@ def service_rows(f: Figures) -> list[Row]:
     for kind in ("recorded", "posted"):
         out.append(
             Row(
-                f"service: POST /explain p99 at 16 connections, {kind}, {big} steps; "
-                f"baseline: {small} steps",
+                f"service: POST /explain p99 at 16 connections, {kind}, {big} steps "
+                f"(median of {RUNS} runs); baseline: {small} steps",
                 (hi.get(kind) or {}).get("latency_p99_ms"),
                 (lo.get(kind) or {}).get("latency_p99_ms"),
                 f.get("service", f"explain_{kind}_p99_vs_small"),

@@ -1,8 +1,9 @@
 """How much of the step store a process keeps mapped (:class:`PageBudget`).
 
-The kernel maps a file's cached pages a large folio at a time (measured: about 1.4 MB a
-random row touched, whatever ``madvise(MADV_RANDOM)`` or ``MADV_NOHUGEPAGE`` say), so a
-long-running service that answers random rows would come to count most of the store in
+A fault maps a page's whole folio. The store is read a page at a time (``MADV_RANDOM``,
+its written pages dropped from the cache: :mod:`analyzer.step_store`), but pages that
+another reader cached in large folios map about 1.4 MB a random row touched, so a
+long-running service that answers random rows would come to count much of the store in
 each process' resident set. After each request and job the process looks at its resident
 file-backed pages and, past a budget, gives the store's back to the page cache
 (:meth:`analyzer.step_store.StepStore.release`).

@@ -17,6 +17,7 @@ import json
 import os
 import random
 import shutil
+import statistics
 import subprocess
 import sys
 import time
@@ -29,7 +30,11 @@ from common.servers import free_port, service_cmd, wait_ready
 from common.summary_bench import replicate, small_analysis
 
 SECONDS = 10
-"""wrk's seconds a kind of request, at each size."""
+"""wrk's seconds a run, for each kind of request at each size."""
+RUNS = 3
+"""wrk runs a kind and size: the p99 compared is their median. One run's p99 swings
+between runs of the same service (24 to 54 ms measured here at 10M steps, 24 to 27 at
+100k), more than the 1.2x the goal allows."""
 CONNECTIONS = 16
 BODIES = 2000
 """Distinct request bodies a kind: recorded steps drawn over every drive, or their states."""
@@ -49,6 +54,32 @@ print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "steps": len(a.x),
                   "drives": len(a.drive_rows), "first": a.first_drive,
                   "hwm_kb": kb("VmHWM"), "rss_kb": kb("VmRSS"), "anon_kb": kb("RssAnon")}))
 """
+
+
+FLOOR = r"""
+import json
+import numpy, pyarrow, pyarrow.parquet, torch, numba
+@numba.njit(cache=False)
+def one(x):
+    return x.sum()
+one(numpy.zeros(3))  # numba's CPU target and LLVM, as the kernels' first call loads them
+def kb(key):
+    for line in open("/proc/self/status"):
+        if line.startswith(key + ":"):
+            return int(line.split()[1])
+print(json.dumps({"rss_kb": kb("VmRSS"), "anon_kb": kb("RssAnon")}))
+"""
+
+
+def library_floor() -> dict[str, float]:
+    """Resident MB of a fresh process that has only loaded the libraries every compute
+    process needs (numpy, pyarrow, torch; numba with one function compiled): the part of
+    its memory that no analysis, of any size, adds to."""
+    run = subprocess.run([sys.executable, "-c", FLOOR], capture_output=True, text=True, check=False)
+    if run.returncode != 0:
+        raise RuntimeError(f"the library floor's process failed:\n{run.stderr[-3000:]}")
+    got = json.loads(run.stdout.strip().splitlines()[-1])
+    return {"rss_mb": round(got["rss_kb"] / 1024, 1), "anon_mb": round(got["anon_kb"] / 1024, 1)}
 
 
 def load_once(folder: Path) -> dict[str, Any]:
@@ -143,8 +174,9 @@ def bodies(folder: Path, seed: int = 0) -> dict[str, list[bytes]]:
 
 
 def serve_and_load(folder: Path, work: Path, children: Children) -> dict[str, Any]:
-    """``shapdrive serve`` on ``folder``: seconds to ready, wrk at 16 connections for each
-    kind of body, and every process' memory after."""
+    """``shapdrive serve`` on ``folder``: seconds to ready, :data:`RUNS` wrk runs at 16
+    connections for each kind of body (their medians, and each run), and every process'
+    memory after."""
     wrk = find_wrk("auto")
     if wrk is None:
         raise RuntimeError("bench/scale.py's service section needs wrk (apt-get install wrk)")
@@ -162,11 +194,18 @@ def serve_and_load(folder: Path, work: Path, children: Children) -> dict[str, An
             path = work / f"{kind}.bodies"
             path.write_bytes(b"\n".join(made) + b"\n")
             throughput_wrk(children, wrk, port, path, lua, 2, CONNECTIONS)  # warm-up
-            r = throughput_wrk(children, wrk, port, path, lua, SECONDS, CONNECTIONS)
-            if r["errors"]:
-                raise RuntimeError(f"{kind}: {r['errors']} errors under load; see {log}")
-            out[kind] = {k: r[k] for k in ("requests", "req_per_s", "latency_p50_ms")} | {
-                "latency_p99_ms": r["latency_p99_ms"]
+            runs = []
+            for _ in range(RUNS):
+                r = throughput_wrk(children, wrk, port, path, lua, SECONDS, CONNECTIONS)
+                if r["errors"]:
+                    raise RuntimeError(f"{kind}: {r['errors']} errors under load; see {log}")
+                runs.append({k: r[k] for k in ("requests", "req_per_s", "latency_p50_ms")})
+                runs[-1]["latency_p99_ms"] = r["latency_p99_ms"]
+            out[kind] = {
+                "latency_p99_ms": statistics.median(r["latency_p99_ms"] for r in runs),
+                "latency_p50_ms": statistics.median(r["latency_p50_ms"] for r in runs),
+                "req_per_s": statistics.median(r["req_per_s"] for r in runs),
+                "runs": runs,
             }
         out["processes"] = processes(proc.pid)
     finally:
@@ -214,6 +253,7 @@ def measure(work: Path, sample: Path, sizes: list[int]) -> dict[str, Any]:
     return {
         "runs": runs,
         "sizes": sorted(sizes),
+        "library_floor": library_floor(),
         "service_rss_mb": hi["compute_rss_mb"],
         "service_rss_vs_small": round(hi["compute_rss_mb"] / lo["compute_rss_mb"], 3),
         "service_load_s": hi["load_s"],
