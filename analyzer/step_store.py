@@ -333,7 +333,9 @@ def _write(
 def _uncache(path: Path) -> None:
     """Drop the written (and synced) file's pages from the page cache. Written, they are
     cached in large folios, and a fault maps a whole folio (1.4 MB a row on 10M steps);
-    read back under ``MADV_RANDOM`` (:func:`read`) they come a page at a time."""
+    read back under ``MADV_RANDOM`` (:func:`_map`) they come a page at a time."""
+    if not hasattr(os, "posix_fadvise"):  # macOS: no such call, nothing dropped
+        return
     fd = os.open(path, os.O_RDONLY)
     try:
         os.posix_fadvise(fd, 0, 0, os.POSIX_FADV_DONTNEED)
@@ -398,9 +400,14 @@ def _check_sorted(src: Path, columns: Mapping[str, Any]) -> None:
 
 def _map(path: Path) -> mmap.mmap:
     """``path`` mapped read-only with Python's mmap, whose ``madvise`` pyarrow's own
-    memory map does not offer (:meth:`StepStore.release`)."""
+    memory map does not offer (:meth:`StepStore.release`), for reading a page at a time."""
     with open(path, "rb") as f:
-        return mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+    # no readahead: the service reads scattered rows. Measured on 10M steps, 2,000 random
+    # recorded steps with the page cache dropped: 85 MB read from disk instead of 2,176 MB,
+    # p99 2.3 ms instead of 17.5, and with the pages cached p99 0.81 ms instead of 1.74
+    mapped.madvise(mmap.MADV_RANDOM)
+    return mapped
 
 
 def _open(path: Path, analysis_id: str) -> tuple[Any, dict[bytes, bytes], mmap.mmap]:
@@ -439,10 +446,6 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
     has, or the two do not describe the same rows."""
     m = folder.manifest
     batch, _, mapped = _open(path, m.analysis_id)
-    # no readahead: the service reads scattered rows. Measured on 10M steps, 2,000 random
-    # recorded steps with the page cache dropped: 85 MB read from disk instead of 2,176 MB,
-    # p99 2.3 ms instead of 17.5, and with the pages cached p99 0.81 ms instead of 1.74
-    mapped.madvise(mmap.MADV_RANDOM)
     drives, dmeta, _ = _open(path.with_name(DRIVES), m.analysis_id)
     if tuple(drives.schema.names) != DRIVE_COLUMNS:
         raise StaleStore(f"{DRIVES} has the columns {drives.schema.names}")

@@ -227,6 +227,16 @@ def test_split_batch_and_concurrency_give_the_inline_answers(server, analysis_di
             pool.map(lambda s: client.post(f"{url}/explain", json={"state": s}).json(), states[:40])
         )
     assert concurrent == singles
+    # recorded steps, shared between the loop and the process under load: the same bytes
+    drive = app.state.analysis.first_drive
+    steps = len(app.state.analysis.drive_rows[drive])
+    bodies = [{"drive": drive, "step": k} for k in range(min(30, steps))]
+    assert len(bodies) >= 5
+    with TestClient(app) as c:
+        alone = [c.post("/explain", json=b).content for b in bodies]
+    with httpx.Client(timeout=60) as client, ThreadPoolExecutor(16) as pool:
+        together = list(pool.map(lambda b: client.post(f"{url}/explain", json=b).content, bodies))
+    assert together == alone
 
 
 def _compute_children(pid: int) -> list[int]:

@@ -170,6 +170,35 @@ def test_a_drive_is_paged_by_step(both, kind: str) -> None:
     assert c1.get(f"/drives/{drive}{kind}?limit=10001").status_code == 422
 
 
+def cached_bytes(path: Path) -> int:
+    """Bytes of ``path`` in the page cache, as util-linux's ``fincore`` counts them."""
+    import subprocess
+
+    out = subprocess.run(
+        ["fincore", "--bytes", "--noheadings", "--output", "RES", str(path)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return int(out.stdout.split()[0])
+
+
+def test_the_built_store_leaves_the_page_cache(analysis_dir: Path, tmp_path: Path) -> None:
+    """As written, the store's pages sit in the cache in large folios, each mapped whole by
+    a fault; the build drops them, and the mapping reads a page at a time (MADV_RANDOM),
+    so a few rows read back cache a few pages, not the file."""
+    folder = synthetic(analysis_dir, tmp_path / "a", 60_000)  # built by open_store
+    path = folder / ss.CACHE / ss.STORE
+    size = path.stat().st_size
+    assert size > 8 << 20
+    assert cached_bytes(path) < 1 << 20  # what opening it read: the footer, the schema
+    store = ss.read(AnalysisFolder(folder), path)
+    rows = np.random.default_rng(0).choice(len(store.x), 50, replace=False)
+    assert np.isfinite(store.phi[rows]).all()
+    # 50 rows of 5 matrices, a page or two each, and the footer and schema
+    assert 0 < cached_bytes(path) < 1 << 20, (cached_bytes(path), size)
+
+
 def rewrite(path: Path, **meta: str) -> None:
     """The store at ``path`` with its metadata changed."""
     with pa.memory_map(str(path)) as src:
