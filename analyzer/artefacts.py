@@ -428,8 +428,7 @@ class AnalysisFolder:
         """The SHAP baseline ``(states (B, M), weights (B,))`` in feature order."""
         import pyarrow.parquet as pq
 
-        # ParquetFile, not read_table: that imports pyarrow.dataset and pandas (0.5 s and
-        # 30 MB of a compute process' load)
+        # ParquetFile, not read_table: one small file needs no pyarrow.dataset to import
         bg = pq.ParquetFile(self.require(BACKGROUND)).read()
         states = np.column_stack(
             [bg.column(f).to_numpy().astype(np.float64) for f in self.manifest.features]

@@ -195,7 +195,7 @@ def test_the_built_store_leaves_the_page_cache(analysis_dir: Path, tmp_path: Pat
     store = ss.read(AnalysisFolder(folder), path)
     rows = np.random.default_rng(0).choice(len(store.x), 50, replace=False)
     assert np.isfinite(store.phi[rows]).all()
-    # 50 rows of 5 matrices, a page or two each, and the footer and schema
+    # 50 rows of the SHAP values, a page each at most, and the footer and schema
     assert 0 < cached_bytes(path) < 1 << 20, (cached_bytes(path), size)
 
 
