@@ -246,15 +246,15 @@ class Analysis:
     def recorded(self, drive: str, step: int) -> int:
         """The row of a recorded step; :class:`NotFound` if there is none."""
         validate_id(drive, "drive")
+        row = self._find(drive, step)  # one search; which one missed is asked only on a miss
+        if row is not None:
+            return row
         if drive not in self.drive_rows:
             raise NotFound(f"unknown drive {drive!r}; GET /drives lists them")
-        row = self._find(drive, int(step))
-        if row is None:
-            raise NotFound(
-                f"drive {drive!r} has no step {step} (it has "
-                f"{len(self.drive_rows[drive])} steps, from 0)"
-            )
-        return row
+        raise NotFound(
+            f"drive {drive!r} has no step {step} (it has "
+            f"{len(self.drive_rows[drive])} steps, from 0)"
+        )
 
     def _viper_rule(self, xs: np.ndarray, dqn_action: int) -> dict[str, Any] | None:
         """The VIPER tree's path for the selected features ``xs``: its decision."""

@@ -36,6 +36,8 @@ RUNS = 3
 between runs of the same service (24 to 54 ms measured here at 10M steps, 24 to 27 at
 100k), more than the 1.2x the goal allows."""
 CONNECTIONS = 16
+MEDIANS = ("latency_p99_ms", "latency_p50_ms", "req_per_s")
+"""What a kind and size reports over its runs: the median."""
 BODIES = 2000
 """Distinct request bodies a kind: recorded steps drawn over every drive, or their states."""
 
@@ -199,14 +201,8 @@ def serve_and_load(folder: Path, work: Path, children: Children) -> dict[str, An
                 r = throughput_wrk(children, wrk, port, path, lua, SECONDS, CONNECTIONS)
                 if r["errors"]:
                     raise RuntimeError(f"{kind}: {r['errors']} errors under load; see {log}")
-                runs.append({k: r[k] for k in ("requests", "req_per_s", "latency_p50_ms")})
-                runs[-1]["latency_p99_ms"] = r["latency_p99_ms"]
-            out[kind] = {
-                "latency_p99_ms": statistics.median(r["latency_p99_ms"] for r in runs),
-                "latency_p50_ms": statistics.median(r["latency_p50_ms"] for r in runs),
-                "req_per_s": statistics.median(r["req_per_s"] for r in runs),
-                "runs": runs,
-            }
+                runs.append({k: r[k] for k in ("requests", *MEDIANS)})
+            out[kind] = {k: statistics.median(r[k] for r in runs) for k in MEDIANS} | {"runs": runs}
         out["processes"] = processes(proc.pid)
     finally:
         children.stop(proc)

@@ -133,14 +133,7 @@ def test_non_finite_state_names_drive_and_step(tmp_path: Path, paper_model: Path
 
 
 def test_tampered_model_attachment(tmp_path: Path, paper_model: Path, safe_gap_model: Path) -> None:
-    from recorder.schema import message_classes
-    from recorder.writer import DriveFileWriter
-
-    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS, None, ROWS)
-    p = tmp_path / "swap.mcap"
-    with DriveFileWriter(p, _meta_of(paper_model), safe_gap_model.read_bytes()) as w:
-        w.step(step_cls(drive="x-0", step=0, d=10.0, ego_vx=20.0), None, 0)
-        w.finish({"status": "complete"})
+    p = _one_step_file(tmp_path / "swap.mcap", paper_model, safe_gap_model.read_bytes(), ROWS)
     with pytest.raises(DriveFileError, match="does not match the recorded sha256"):
         load([p])
 
@@ -148,20 +141,26 @@ def test_tampered_model_attachment(tmp_path: Path, paper_model: Path, safe_gap_m
 def test_messages_without_the_fields_the_header_names(tmp_path: Path, paper_model: Path) -> None:
     """A file whose header (schema version 4) names the rows' vehicles but whose messages
     were made without those fields: a clear error naming them, not a KeyError."""
-    from recorder.schema import message_classes
-    from recorder.writer import DriveFileWriter
-
-    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS)  # no rows
-    p = tmp_path / "mixed.mcap"
-    with DriveFileWriter(p, _meta_of(paper_model), paper_model.read_bytes()) as w:
-        w.step(step_cls(drive="x-0", step=0, d=10.0, ego_vx=20.0), None, 0)
-        w.finish({"status": "complete"})
+    p = _one_step_file(tmp_path / "mixed.mcap", paper_model, paper_model.read_bytes(), ())
     with pytest.raises(DriveFileError, match="lack vehicle_leader, vehicle_ego, which its"):
         load([p])
 
 
 ROWS = ("leader", "ego")
 """car-following's observation rows, whose vehicle each step names (schema version 4)."""
+
+
+def _one_step_file(p: Path, model: Path, attached: bytes, rows: tuple[str, ...]) -> Path:
+    """A complete file of one step, with ``model``'s header, ``attached`` as its model and
+    steps that name the vehicles of ``rows`` (none: messages without those fields)."""
+    from recorder.schema import message_classes
+    from recorder.writer import DriveFileWriter
+
+    step_cls, _ = message_classes(FEATURES, ACTIONS, REWARD_TERMS, None, rows)
+    with DriveFileWriter(p, _meta_of(model), attached) as w:
+        w.step(step_cls(drive="x-0", step=0, d=10.0, ego_vx=20.0), None, 0)
+        w.finish({"status": "complete"})
+    return p
 
 
 def _meta_of(model: Path) -> dict[str, str]:
