@@ -17,18 +17,27 @@ from service.jobs import JOBS, join_batch
 SPLIT_BATCH = 64
 """Batch requests at least this large are shared between the two cores."""
 
+PROCESS_SHARE = 0.7
+"""The share of the waiting states that a free compute process takes; the event loop
+computes the rest meanwhile. Taking them all left the loop idle while the process worked,
+then the process idle while the loop answered: measured with wrk at 16 connections on the
+quickstart model, 0.8 to 1.1k req/s with 45% of the 2 cores idle, against 1.4 to 1.8k
+req/s and 20% idle at 0.67 and 0.75 (0.5 and 0.85 were no better)."""
+
 
 class HybridCompute(ProcessCompute):
     """Both cores, without giving up the event loop's low latency.
 
-    A lone job is computed on the event loop at once, with no process hop. Under load,
-    queued jobs go to the compute process when it is free, and the event loop computes
-    the next batch itself while the process works, so neither core waits for the other.
+    A lone job is computed on the event loop at once, with no process hop. Under load, a
+    free compute process takes :data:`PROCESS_SHARE` of the queued states, and the event
+    loop computes the rest and the next batch while the process works, so neither core
+    waits for the other.
     While the process is being replaced, the event loop computes everything.
     """
 
     needs_process = False
     mode = "hybrid"
+    process_share = PROCESS_SHARE
 
     def __init__(
         self, analysis: Analysis, folder: Path, threads: int = 1, job_timeout: float = 300.0
@@ -52,6 +61,11 @@ class HybridCompute(ProcessCompute):
         if not self._draining:
             self._draining = True
             asyncio.get_running_loop().call_soon(self._drain)  # after queued requests
+
+    def _on_reply(self, w: Any) -> None:
+        super()._on_reply(w)  # the process takes its share of what waits
+        if self._q.pending():
+            self._kick()  # and the loop the rest
 
     def _drain(self) -> None:
         self._draining = False

@@ -20,6 +20,7 @@ import itertools
 import logging
 import math
 import multiprocessing as mp
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -83,6 +84,18 @@ class _Worker:
         return job
 
 
+def _watch(loop: asyncio.AbstractEventLoop, conn: Any, callback: Any, *args: Any) -> None:
+    """Call ``callback(*args)`` when ``conn`` has a message, and keep ``conn`` blocking.
+
+    uvloop's ``add_reader`` makes the socket non-blocking, and a ``Connection`` cannot
+    read a message in parts: a reply larger than the socket's buffer then fails halfway
+    with ``BlockingIOError`` (measured under load: a healthy process taken for dead).
+    Once the first bytes are there, the rest follows at once, so a blocking read is brief.
+    """
+    loop.add_reader(conn.fileno(), callback, *args)
+    os.set_blocking(conn.fileno(), True)
+
+
 def _stop(proc: Any, conn: Any) -> None:
     if proc.is_alive():
         proc.kill()
@@ -99,6 +112,8 @@ class ProcessCompute:
 
     needs_process = True
     """Jobs cannot run without a compute process (the hybrid backend's loop can)."""
+    process_share = 1.0
+    """The share of the waiting single-state jobs that a free process takes in one batch."""
 
     def __init__(
         self,
@@ -150,7 +165,7 @@ class ProcessCompute:
             except Exception as e:
                 fut.set_exception(e)
 
-        loop.add_reader(conn.fileno(), readable)
+        _watch(loop, conn, readable)
         try:
             status, detail = await asyncio.wait_for(fut, self.start_timeout)
             if status != "ready":
@@ -173,7 +188,7 @@ class ProcessCompute:
 
     def _add(self, w: _Worker) -> None:
         self._workers.append(w)
-        asyncio.get_running_loop().add_reader(w.conn.fileno(), self._on_reply, w)
+        _watch(asyncio.get_running_loop(), w.conn, self._on_reply, w)
 
     async def start(self) -> None:
         self._running = True
@@ -262,7 +277,7 @@ class ProcessCompute:
         for w in list(self._workers):
             if w.inflight is not None:
                 continue
-            job = self._q.next()
+            job = self._q.next(self.process_share)
             if job is None:
                 return
             seq = next(self._seq)

@@ -7,6 +7,7 @@ Batching cannot change an answer: the explainer is batch-invariant (tested).
 from __future__ import annotations
 
 import asyncio
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -48,11 +49,14 @@ class Queue:
     def pending(self) -> int:
         return len(self.states) + len(self.others)
 
-    def next(self) -> Job | None:
+    def next(self, share: float = 1.0) -> Job | None:
+        """The next job: the oldest other job, else the oldest ``share`` of the waiting
+        single-state jobs (at least one, at most :data:`MAX_STATES`) as one batch."""
         if self.others:
             return self.others.pop(0)
         if self.states:
-            take, self.states = self.states[:MAX_STATES], self.states[MAX_STATES:]
+            n = min(MAX_STATES, max(1, math.ceil(share * len(self.states))))
+            take, self.states = self.states[:n], self.states[n:]
             return Job("states", ([job for job, _ in take],), [f for _, f in take])
         return None
 
