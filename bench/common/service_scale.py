@@ -31,10 +31,11 @@ from common.summary_bench import replicate, small_analysis
 
 SECONDS = 10
 """wrk's seconds a run, for each kind of request at each size."""
-RUNS = 3
+RUNS = 5
 """wrk runs a kind and size: the p99 compared is their median. One run's p99 swings
 between runs of the same service (24 to 54 ms measured here at 10M steps, 24 to 27 at
-100k), more than the 1.2x the goal allows."""
+100k; on uvloop 7.5 to 11.0 ms at 100k), more than the 1.2x the goal allows, and the
+median of 3 still moved the recorded ratio from 0.74x to 1.28x between two runs."""
 CONNECTIONS = 16
 MEDIANS = ("latency_p99_ms", "latency_p50_ms", "req_per_s")
 """What a kind and size reports over its runs: the median."""
