@@ -25,6 +25,21 @@ def _blas_controller() -> Any:
 _blas_lock = threading.Lock()
 _blas_users = 0
 _blas_limiter: Any = None
+_blas_held = False
+"""Set by :func:`hold_one_blas_thread`: every BLAS is on one thread for good."""
+
+
+def hold_one_blas_thread() -> None:
+    """Every BLAS library on one thread for the rest of the process, for a process that
+    only explains (the service's event loop and compute processes). :func:`one_blas_thread`
+    then has nothing to set or restore: threadpoolctl's limit and restore cost 50 to 90 µs
+    a call, 7 to 14% of one state's 0.63 ms explanation (measured on the sample's
+    analysis)."""
+    global _blas_held
+    with _blas_lock:
+        if not _blas_held:
+            _blas_controller().limit(limits=1, user_api="blas")  # never restored
+            _blas_held = True
 
 
 @contextlib.contextmanager
@@ -34,8 +49,12 @@ def one_blas_thread() -> Iterator[None]:
     the same bits as its 1-thread one on every CPU (AMD EPYC, measured), so the kernels'
     GEMMs always run on one, and parallelism comes from our own threads over states,
     rounds and coalitions. Counted: concurrent explainers share one limit, and the
-    process' own settings come back when the last one leaves."""
+    process' own settings come back when the last one leaves (unless the process holds
+    one thread for good: :func:`hold_one_blas_thread`)."""
     global _blas_users, _blas_limiter
+    if _blas_held:
+        yield
+        return
     with _blas_lock:
         if _blas_users == 0:
             _blas_limiter = _blas_controller().limit(limits=1, user_api="blas")

@@ -6,15 +6,17 @@ Its job is computed once more, by another process or, in ``hybrid``, by the even
 a job is a pure function of the analysis and its arguments, so the second attempt gives
 the answer the first would have. A job lost twice, or one waiting when no process can be
 started, fails with :class:`ComputeUnavailable`, which the routes answer with 503 and
-``Retry-After``. Every process has its own pipe and one job in flight, and echoes the
-job's sequence number, so a reply can only settle the job it answers. A process that
-holds one job longer than ``job_timeout`` is taken for hung (a deadlock, a stopped
-process) and handled as one that died.
+``Retry-After``. Every process has its own pipe and at most ``depth`` jobs in flight,
+which it answers in order, echoing each job's sequence number, so a reply can only
+settle the job it answers. A process that computes one job longer than ``job_timeout``
+is taken for hung (a deadlock, a stopped process) and handled as one that died; every
+job it held is computed again.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import itertools
 import logging
@@ -26,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from infra.heap import freeze_loaded
+from infra.threads import hold_one_blas_thread
 from service.compute.protocol import BackendHealth, ComputeError, ComputeUnavailable
 from service.compute.queue import Job, Queue, settle
 from service.jobs import JOBS
@@ -67,21 +70,30 @@ def _child(conn: Any, folder: str, threads: int) -> None:
 
 
 class _Worker:
-    """One compute process, its slot, and the job it is working on."""
+    """One compute process, its slot, and the jobs sent to it, oldest first (the one it
+    is computing, then those waiting in its pipe)."""
 
     def __init__(self, slot: int, proc: Any, conn: Any) -> None:
         self.slot, self.proc, self.conn = slot, proc, conn
-        self.inflight: tuple[int, Job] | None = None
+        self.inflight: collections.deque[tuple[int, Job]] = collections.deque()
         self.watchdog: asyncio.TimerHandle | None = None
-        """Fires if the job in flight takes longer than the backend's ``job_timeout``."""
+        """Fires if the oldest job takes longer than the backend's ``job_timeout``."""
 
-    def done(self) -> tuple[int, Job] | None:
-        """The job in flight, now finished or lost; the watchdog is called off."""
+    def stop_watch(self) -> None:
         if self.watchdog is not None:
             self.watchdog.cancel()
             self.watchdog = None
-        job, self.inflight = self.inflight, None
-        return job
+
+    def done(self) -> tuple[int, Job]:
+        """The oldest job, now answered."""
+        self.stop_watch()
+        return self.inflight.popleft()
+
+    def lost(self) -> list[tuple[int, Job]]:
+        """Every job sent, now lost with the process."""
+        self.stop_watch()
+        held, self.inflight = list(self.inflight), collections.deque()
+        return held
 
 
 def _watch(loop: asyncio.AbstractEventLoop, conn: Any, callback: Any, *args: Any) -> None:
@@ -114,6 +126,10 @@ class ProcessCompute:
     """Jobs cannot run without a compute process (the hybrid backend's loop can)."""
     process_share = 1.0
     """The share of the waiting single-state jobs that a free process takes in one batch."""
+    depth = 1
+    """Jobs a process may hold at once: the one it computes, and the rest waiting in its
+    pipe (only :data:`~service.compute.queue.LIGHT` ones). With two, it starts the next
+    the moment it has answered, without waiting for the event loop to read the answer."""
 
     def __init__(
         self,
@@ -227,8 +243,8 @@ class ProcessCompute:
             if w.proc.is_alive():
                 w.proc.kill()
             w.conn.close()
-            if (held := w.done()) is not None:
-                settle(held[1], error)
+            for _, held in w.lost():
+                settle(held, error)
         self._workers = []
         self._fail_queue(error)
 
@@ -275,25 +291,30 @@ class ProcessCompute:
 
     def _dispatch(self) -> None:
         for w in list(self._workers):
-            if w.inflight is not None:
-                continue
-            job = self._q.next(self.process_share)
-            if job is None:
-                return
-            seq = next(self._seq)
-            try:
-                w.conn.send((seq, job.kind, job.args))
-            except (OSError, ValueError):
-                self._q.others.insert(0, job)  # never computed: the next process takes it
-                self._lost(w, "its pipe is closed")
-                continue
-            w.inflight = (seq, job)
-            w.watchdog = asyncio.get_running_loop().call_later(
-                self.job_timeout, self._overdue, w, seq
-            )
+            while w in self._workers and len(w.inflight) < self.depth:
+                # behind a job, only one that cannot fill the pipe
+                job = self._q.next(self.process_share, light=bool(w.inflight))
+                if job is None:
+                    break
+                seq = next(self._seq)
+                try:
+                    w.conn.send((seq, job.kind, job.args))
+                except (OSError, ValueError):
+                    self._q.others.insert(0, job)  # never computed: the next process takes it
+                    self._lost(w, "its pipe is closed")
+                    break
+                w.inflight.append((seq, job))
+                if len(w.inflight) == 1:
+                    self._watch_oldest(w)
+
+    def _watch_oldest(self, w: _Worker) -> None:
+        """The watchdog on the oldest job, from now: the process starts it once it has
+        answered the one before."""
+        seq = w.inflight[0][0]
+        w.watchdog = asyncio.get_running_loop().call_later(self.job_timeout, self._overdue, w, seq)
 
     def _overdue(self, w: _Worker, seq: int) -> None:
-        if w in self._workers and w.inflight is not None and w.inflight[0] == seq:
+        if w in self._workers and w.inflight and w.inflight[0][0] == seq:
             self._lost(w, f"it held one job for over {self.job_timeout:g} s (hung)")
 
     def _on_reply(self, w: _Worker) -> None:
@@ -305,10 +326,12 @@ class ProcessCompute:
         except Exception as e:  # a reply that cannot be read cannot be trusted either
             self._lost(w, f"its reply could not be read ({type(e).__name__}: {e})")
             return
-        if w.inflight is None or w.inflight[0] != seq:
+        if not w.inflight or w.inflight[0][0] != seq:
             self._lost(w, f"it answered job {seq}, which it was not computing")
             return
-        job = w.done()[1]  # type: ignore[index]
+        job = w.done()[1]
+        if w.inflight:
+            self._watch_oldest(w)
         settle(job, payload if status == "ok" else ComputeError(payload))
         self._dispatch()
 
@@ -323,21 +346,24 @@ class ProcessCompute:
         if w.proc.is_alive():
             w.proc.kill()
         w.conn.close()
-        held = w.done()
-        job = held[1] if held is not None else None
-        if job is not None and job.waited_for():
+        held = [job for _, job in w.lost() if job.waited_for()]
+        again = []
+        for job in held:
             job.lost += 1
             if job.lost > 1:
-                what = "failing its job, lost twice"
                 settle(
                     job,
                     self._unavailable("two compute processes were lost computing this request"),
                 )
             else:
-                what = "recomputing its job"
-                self._q.others.insert(0, job)
-        else:
+                again.append(job)
+        self._q.others[:0] = again  # first, in the order they were sent
+        if not held:
             what = "it held no job"
+        elif again:
+            what = "recomputing its job" if len(held) == 1 else f"recomputing {len(again)} jobs"
+        else:
+            what = "failing its job, lost twice"
         log.warning(
             "compute process %s (pid %s) lost: %s; %s, starting a replacement",
             w.proc.name,
@@ -391,9 +417,6 @@ class ProcessCompute:
 def single_threaded_blas() -> None:
     """One BLAS thread in a compute process: the exact SHAP kernel calls BLAS on one
     coalition at a time, too little work to share, and a second thread per process would
-    only take the other core from the event loop. (The BLAS must be loaded for the limit
-    to reach it, hence the import.)"""
-    import scipy.linalg  # noqa: F401
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(1, user_api="blas")
+    only take the other core from the event loop. Held for good, so that no explanation
+    sets and restores the limit again (:func:`infra.threads.hold_one_blas_thread`)."""
+    hold_one_blas_thread()

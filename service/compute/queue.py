@@ -17,6 +17,11 @@ from service.jobs import JOBS
 MAX_STATES = 64
 """Most single-state jobs in one computation."""
 
+LIGHT = frozenset({"states", "recorded"})
+"""Kinds whose arguments are a few states at most, small enough to wait in a busy
+process' pipe: a send that fills the pipe would block the event loop until the process
+reads (a batch of 1,000 states is more than the pipe holds)."""
+
 
 @dataclass(eq=False)
 class Job:
@@ -49,10 +54,13 @@ class Queue:
     def pending(self) -> int:
         return len(self.states) + len(self.others)
 
-    def next(self, share: float = 1.0) -> Job | None:
+    def next(self, share: float = 1.0, light: bool = False) -> Job | None:
         """The next job: the oldest other job, else the oldest ``share`` of the waiting
-        single-state jobs (at least one, at most :data:`MAX_STATES`) as one batch."""
+        single-state jobs (at least one, at most :data:`MAX_STATES`) as one batch. With
+        ``light``, None rather than a job whose arguments are not :data:`LIGHT`."""
         if self.others:
+            if light and self.others[0].kind not in LIGHT:
+                return None
             return self.others.pop(0)
         if self.states:
             n = min(MAX_STATES, max(1, math.ceil(share * len(self.states))))

@@ -126,6 +126,11 @@ def test_a_share_of_the_waiting_states_in_order(share: float) -> None:
             assert len(job.futures) == len(batch)
             taken += batch
         assert taken == list(range(100))  # oldest first, each once
+        q.add("batch", ([[0.0]], None, None, False), loop.create_future())
+        q.add("recorded", (0, None, None, False), loop.create_future())
+        assert q.next(share, light=True) is None  # a batch does not go behind a job
+        assert q.next(share).kind == "batch"
+        assert q.next(share, light=True).kind == "recorded"
 
     asyncio.run(run())
 
@@ -133,8 +138,9 @@ def test_a_share_of_the_waiting_states_in_order(share: float) -> None:
 def test_the_hybrid_process_takes_its_share_and_the_loop_the_rest(
     analysis: Analysis, analysis_dir: Path
 ) -> None:
-    """Twenty queued states: the free process takes ``PROCESS_SHARE`` of them as one batch,
-    the loop computes the rest meanwhile, and every answer is the inline one."""
+    """Twenty queued states: the free process takes ``PROCESS_SHARE`` of them as one batch
+    and the same share of the rest as its second job, the loop computes what is left
+    meanwhile, and every answer is the inline one."""
     jobs = [(s, None, None, True) for s in _states(analysis, 20)]
     want = explain_states(analysis, jobs)
     sent: list[int] = []
@@ -158,5 +164,7 @@ def test_the_hybrid_process_takes_its_share_and_the_loop_the_rest(
 
     got = uvloop.run(run())
     assert got == want
-    assert sent[0] == int(np.ceil(PROCESS_SHARE * 20))
-    assert sum(sent) < 20  # the loop computed some of them
+    first = int(np.ceil(PROCESS_SHARE * 20))
+    second = int(np.ceil(PROCESS_SHARE * (20 - first)))  # its second job, in its pipe
+    assert sent == [first, second]  # HybridCompute.depth jobs, no more
+    assert sum(sent) < 20  # the loop computed the rest
