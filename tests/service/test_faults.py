@@ -160,19 +160,23 @@ def test_a_hung_process_is_replaced_and_its_request_recomputed(
     assert "lost: it held one job for over 5 s (hung); recomputing its job" in caplog.text
 
 
-@pytest.mark.parametrize("how", ["killed", "hung"])
-def test_two_jobs_in_flight_are_both_recomputed_in_order(
-    analysis: Analysis, analysis_dir: Path, caplog: pytest.LogCaptureFixture, how: str
+@pytest.mark.parametrize(("rows", "how"), [((0, 1), "killed"), ((0, 1), "hung"), ((0,), "resumed")])
+def test_jobs_in_flight_are_recomputed_in_order_and_a_batch_waits_in_the_queue(
+    analysis: Analysis,
+    analysis_dir: Path,
+    caplog: pytest.LogCaptureFixture,
+    rows: tuple[int, ...],
+    how: str,
 ) -> None:
     """A process holding two jobs (``depth`` 2: one computing, one in its pipe) that dies
     or hangs: both are computed again by the replacement, each the inline answer. A batch
-    does not wait in a busy process' pipe (it could fill it): it waits in the queue."""
-    rows = (0, 1)
+    is never sent to a busy process (it could fill the pipe and block the event loop),
+    even with room for it: it waits in the queue until the process has answered."""
     states = [analysis.x[2].tolist()]
     want = [explain_recorded(analysis, r, None, None, False) for r in rows]
     want.append(explain_batch(analysis, states, None, None, False))
 
-    async def run() -> tuple[list[bytes], int, int]:
+    async def run() -> tuple[list[bytes], list[str]]:
         compute = ProcessCompute(analysis_dir, workers=1, job_timeout=5.0)
         compute.depth = 2
         await compute.start()
@@ -185,52 +189,17 @@ def test_two_jobs_in_flight_are_both_recomputed_in_order(
             )
             await _until(lambda: len(compute._q.others) == 1, "the batch queued")
             held = [job.kind for _, job in compute._workers[0].inflight]
-            if how == "killed":
-                os.kill(pid, signal.SIGKILL)
+            os.kill(pid, {"killed": signal.SIGKILL, "resumed": signal.SIGCONT}.get(how, 0))
             return await asyncio.wait_for(answers, 120), held  # hung: the watchdog's 5 s
         finally:
             await compute.close()
 
     with caplog.at_level(logging.WARNING, logger="service.compute"):
         answers, held = asyncio.run(run())
-    assert held == ["recorded", "recorded"]  # the batch waited in the queue
+    assert held == ["recorded"] * len(rows)  # the batch waited in the queue
     assert answers == want
-    assert "; recomputing 2 jobs, starting a replacement" in caplog.text
-
-
-def test_a_batch_waits_in_the_queue_not_behind_a_job(
-    analysis: Analysis, analysis_dir: Path
-) -> None:
-    """With room for a second job, a batch still is not sent to a busy process (it could
-    fill the pipe and block the event loop); it goes once the process has answered."""
-    states = [analysis.x[2].tolist()]
-    want = [
-        explain_recorded(analysis, 0, None, None, False),
-        explain_batch(analysis, states, None, None, False),
-    ]
-
-    async def run() -> tuple[list[bytes], list[str]]:
-        compute = ProcessCompute(analysis_dir, workers=1)
-        compute.depth = 2
-        await compute.start()
-        try:
-            pid = _pids(compute)[0]
-            _stop_all(compute)
-            answers = asyncio.gather(
-                compute.submit("recorded", 0, None, None, False),
-                compute.submit("batch", states, None, None, False),
-            )
-            await _until(lambda: len(compute._q.others) == 1, "the batch queued")
-            await asyncio.sleep(0.2)
-            held = [job.kind for _, job in compute._workers[0].inflight]
-            os.kill(pid, signal.SIGCONT)
-            return await asyncio.wait_for(answers, 120), held
-        finally:
-            await compute.close()
-
-    answers, held = asyncio.run(run())
-    assert held == ["recorded"]
-    assert answers == want
+    lost = "; recomputing 2 jobs, starting a replacement" in caplog.text
+    assert lost == (how != "resumed")
 
 
 def test_compute_timeout_reaches_the_backend(analysis: Analysis, analysis_dir: Path) -> None:
