@@ -21,8 +21,8 @@ PROCESS_SHARE = 0.7
 """The share of the waiting states that a free compute process takes; the event loop
 computes the rest meanwhile. Taking them all left the loop idle while the process worked,
 then the process idle while the loop answered: measured with wrk at 16 connections on the
-quickstart model, 0.8 to 1.1k req/s with 45% of the 2 cores idle, against 1.4 to 1.8k
-req/s and 20% idle at 0.67 and 0.75 (0.5 and 0.85 were no better)."""
+shipped sample's analysis, 0.8 to 1.1k req/s with 45% of the 2 cores idle, against 1.4
+to 1.8k req/s and 20% idle at 0.67 and 0.75 (0.5 and 0.85 were no better)."""
 
 
 class HybridCompute(ProcessCompute):

@@ -125,7 +125,7 @@ class ProcessCompute:
     needs_process = True
     """Jobs cannot run without a compute process (the hybrid backend's loop can)."""
     process_share = 1.0
-    """The share of the waiting single-state jobs that a free process takes in one batch."""
+    """The share of the waiting single-state jobs that a process takes as one job."""
     depth = 1
     """Jobs a process may hold at once: the one it computes, and the rest waiting in its
     pipe (only :data:`~service.compute.queue.LIGHT` ones). With two, it starts the next
@@ -360,8 +360,10 @@ class ProcessCompute:
         self._q.others[:0] = again  # first, in the order they were sent
         if not held:
             what = "it held no job"
+        elif len(again) == len(held):
+            what = "recomputing its job" if len(held) == 1 else f"recomputing {len(held)} jobs"
         elif again:
-            what = "recomputing its job" if len(held) == 1 else f"recomputing {len(again)} jobs"
+            what = f"recomputing {len(again)} of its {len(held)} jobs, failing those lost twice"
         else:
             what = "failing its job, lost twice"
         log.warning(
