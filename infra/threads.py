@@ -25,21 +25,12 @@ def _blas_controller() -> Any:
 _blas_lock = threading.Lock()
 _blas_users = 0
 _blas_limiter: Any = None
-_blas_held = False
-"""Set by :func:`hold_one_blas_thread`: every BLAS is on one thread for good."""
 
 
-def hold_one_blas_thread() -> None:
-    """Every BLAS library on one thread for the rest of the process, for a process that
-    only explains (the service's event loop and compute processes). :func:`one_blas_thread`
-    then has nothing to set or restore: threadpoolctl's limit and restore cost 50 to 90 µs
-    a call, 7 to 14% of one state's 0.63 ms explanation (measured on the sample's
-    analysis)."""
-    global _blas_held
-    with _blas_lock:
-        if not _blas_held:
-            _blas_controller().limit(limits=1, user_api="blas")  # never restored
-            _blas_held = True
+@lru_cache(maxsize=1)
+def _blas_libs() -> tuple[Any, ...]:
+    """The BLAS libraries the controller found, whose thread counts a ctypes call reads."""
+    return tuple(c for c in _blas_controller().lib_controllers if c.user_api == "blas")
 
 
 @contextlib.contextmanager
@@ -49,14 +40,13 @@ def one_blas_thread() -> Iterator[None]:
     the same bits as its 1-thread one on every CPU (AMD EPYC, measured), so the kernels'
     GEMMs always run on one, and parallelism comes from our own threads over states,
     rounds and coalitions. Counted: concurrent explainers share one limit, and the
-    process' own settings come back when the last one leaves (unless the process holds
-    one thread for good: :func:`hold_one_blas_thread`)."""
+    process' own settings come back when the last one leaves. Where every BLAS already
+    runs on one thread (the service's processes), nothing is set or restored: reading the
+    counts costs about 1 µs, threadpoolctl's limit and restore 50 to 90 µs, 9% of one
+    state's 0.65 ms explanation (measured on the sample's analysis)."""
     global _blas_users, _blas_limiter
-    if _blas_held:
-        yield
-        return
     with _blas_lock:
-        if _blas_users == 0:
+        if _blas_users == 0 and any(lib.get_num_threads() != 1 for lib in _blas_libs()):
             _blas_limiter = _blas_controller().limit(limits=1, user_api="blas")
         _blas_users += 1
     try:
@@ -64,7 +54,7 @@ def one_blas_thread() -> Iterator[None]:
     finally:
         with _blas_lock:
             _blas_users -= 1
-            if _blas_users == 0:
+            if _blas_users == 0 and _blas_limiter is not None:
                 _blas_limiter.restore_original_limits()
                 _blas_limiter = None
 

@@ -28,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 from infra.heap import freeze_loaded
-from infra.threads import hold_one_blas_thread
 from service.compute.protocol import BackendHealth, ComputeError, ComputeUnavailable
 from service.compute.queue import Job, Queue, settle
 from service.jobs import JOBS
@@ -419,6 +418,9 @@ class ProcessCompute:
 def single_threaded_blas() -> None:
     """One BLAS thread in a compute process: the exact SHAP kernel calls BLAS on one
     coalition at a time, too little work to share, and a second thread per process would
-    only take the other core from the event loop. Held for good, so that no explanation
-    sets and restores the limit again (:func:`infra.threads.hold_one_blas_thread`)."""
-    hold_one_blas_thread()
+    only take the other core from the event loop. (The BLAS must be loaded for the limit
+    to reach it, hence the import.)"""
+    import scipy.linalg  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1, user_api="blas")

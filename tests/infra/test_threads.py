@@ -1,6 +1,6 @@
-"""One BLAS thread while the explainers compute: set and restored per call, or held for
-good by a process that only explains (each in a fresh interpreter, since a hold cannot
-be undone and the BLAS libraries are process-wide)."""
+"""One BLAS thread while the explainers compute, set and restored around them, and
+nothing set where every BLAS already runs on one thread (in a fresh interpreter: the
+BLAS libraries' thread counts are process-wide)."""
 
 from __future__ import annotations
 
@@ -18,38 +18,29 @@ import numpy as np
 from threadpoolctl import threadpool_info, threadpool_limits
 import infra.threads as t
 
-threadpool_limits(2, user_api="blas")  # the process' own setting
 def blas():
     return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
 calls = []
 real = t._blas_controller().limit
 t._blas_controller().limit = lambda **kw: calls.append(kw) or real(**kw)
 seen = {}
-with t.one_blas_thread():
-    seen["inside"] = blas()
-seen["after"] = blas()
-seen["limits_per_call"] = len(calls)
-t.hold_one_blas_thread()
-t.hold_one_blas_thread()  # twice: one limit
-held = len(calls)
-with t.one_blas_thread():
+for setting in (2, 1, 2):  # the caller's; the last as after a service set 1 for good
+    threadpool_limits(setting, user_api="blas")
+    before = len(calls)
     with t.one_blas_thread():
-        seen["inside_held"] = blas()
-seen["after_held"] = blas()
-seen["limits_to_hold"] = held - seen["limits_per_call"]
-seen["limits_after_hold"] = len(calls) - held
+        with t.one_blas_thread():
+            inside = blas()
+    seen[len(seen)] = {"inside": inside, "after": blas(), "limits": len(calls) - before}
 print(json.dumps(seen))
 """
 
 
-def test_held_blas_stays_on_one_thread_and_is_not_set_again() -> None:
+def test_one_blas_thread_inside_the_callers_setting_after_and_no_limit_when_already_one() -> None:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = subprocess.run(
         [sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, check=True
     ).stdout
     seen = json.loads(out.strip().splitlines()[-1])
-    assert seen["inside"] == [1] and seen["after"] == [2]  # set, then restored
-    assert seen["limits_per_call"] == 1
-    assert seen["limits_to_hold"] == 1
-    assert seen["inside_held"] == [1] and seen["after_held"] == [1]  # held for good
-    assert seen["limits_after_hold"] == 0  # nothing set per call any more
+    assert seen["0"] == {"inside": [1], "after": [2], "limits": 1}  # nested: one limit
+    assert seen["1"] == {"inside": [1], "after": [1], "limits": 0}  # nothing to set
+    assert seen["2"] == {"inside": [1], "after": [2], "limits": 1}  # set again when needed
