@@ -23,7 +23,6 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
-import torch
 
 from analyzer.sampling import PermutationSampler
 from analyzer.shapley import MAX_FEATURES, MLPShapley
@@ -46,7 +45,7 @@ EXPECTED = {"1": 0.6827, "2": 0.9545, "3": 0.9973}
 
 def calibrate(
     sampler: PermutationSampler,
-    layers: Sequence[torch.nn.Linear],
+    layers: Sequence[Any],
     x: np.ndarray,
     groups: Sequence[Sequence[int]],
     seed: int,
@@ -73,7 +72,7 @@ def calibrate(
     # the network sees float32 inputs: the exact side enumerates at the same points
     bg32 = sampler.background.astype(np.float32).astype(np.float64)
     exact = MLPShapley(
-        list(layers), bg32, sampler.weights, dtype=torch.float64, activation=sampler.activation
+        list(layers), bg32, sampler.weights, dtype=np.float64, activation=sampler.activation
     )
     sub32 = sub.astype(np.float32).astype(np.float64)
     if kind == "features":

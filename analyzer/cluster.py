@@ -32,12 +32,10 @@ class _ShapWorker:
         self, layers: Any, background: np.ndarray, weights: Any, settings: dict[str, Any]
     ) -> None:
         import scipy.linalg  # noqa: F401  (loads the BLAS, so that the limit reaches it)
-        import torch
         from threadpoolctl import threadpool_limits
 
         from analyzer.explainer import Explainer
 
-        torch.set_num_threads(1)
         threadpool_limits(1, user_api="blas")  # one CPU an actor
         self.explainer = Explainer(layers, background, weights, **settings)
 
@@ -102,7 +100,7 @@ class RayRunner:
         Worker = ray.remote(num_cpus=1, max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES)(
             _ShapWorker
         )
-        layers_ref = ray.put(list(layers))  # torch Linear modules pickle with their weights
+        layers_ref = ray.put(list(layers))  # numpy layers (recorder.qnet.Linear)
         bg_ref = ray.put(background)
         actors = [
             Worker.remote(layers_ref, bg_ref, weights, settings)

@@ -9,7 +9,6 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-import torch
 
 from recorder.activations import TANH_SATURATES, scalar, tanh32
 
@@ -209,9 +208,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
 kernel = numba.njit(nogil=True, cache=True, error_model="numpy")(kernel_py)
 
 
-def hidden_layers(
-    ws: list[torch.Tensor], bs: list[torch.Tensor], dtype: np.dtype, first: int
-) -> tuple:
+def hidden_layers(ws: list[np.ndarray], bs: list[np.ndarray], dtype: np.dtype, first: int) -> tuple:
     """``(W2^T, b2, W^T..., b..., dims)`` of the hidden layers after the first, as the kernel
     takes them: the second layer apart (its inputs are compacted), the rest packed flat,
     each ``W^T`` row-major and ``dims (E, 2)`` its (inputs, outputs).
@@ -221,10 +218,10 @@ def hidden_layers(
     on disk does not cover them."""
     rest = list(zip(ws[1:], bs[1:], strict=True))
     none = [np.zeros(0, dtype)]
-    extra_wt = np.concatenate([w.numpy().T.ravel() for w, _ in rest] or none)
-    extra_b = np.concatenate([b.numpy().ravel() for _, b in rest] or none)
+    extra_wt = np.concatenate([w.T.ravel() for w, _ in rest] or none)
+    extra_b = np.concatenate([b.ravel() for _, b in rest] or none)
     dims = np.array([w.shape[::-1] for w, _ in rest], dtype=np.int64).reshape(len(rest), 2)
     if not ws:  # one hidden layer: its pre-activations get a zero bias, then the activation
         return (np.zeros((0, 0), dtype), np.zeros(first, dtype), extra_wt, extra_b, dims)
-    w2t = np.ascontiguousarray(ws[0].numpy().T)
-    return (w2t, bs[0].numpy().copy(), extra_wt, extra_b, dims)
+    w2t = np.ascontiguousarray(ws[0].T)
+    return (w2t, bs[0].copy(), extra_wt, extra_b, dims)

@@ -72,11 +72,8 @@ def mlp(layers: list, activation: str = "relu") -> QFn:
     """The Q-network's forward pass in float64 GEMMs (``activation`` between its affine
     layers, :data:`recorder.activations.NUMPY`),
     for the many coalition rows a step needs; no batch-invariance is needed here, and
-    the recorder's batch-invariant product would hold a (rows, out, in) tensor."""
-    ws = [
-        (m.weight.detach().double().numpy().T.copy(), m.bias.detach().double().numpy())
-        for m in layers
-    ]
+    GEMMs are faster on so many rows than the recorder's fixed-order product."""
+    ws = [(m.weight.astype(np.float64).T.copy(), m.bias.astype(np.float64)) for m in layers]
 
     act = NUMPY[activation]
 

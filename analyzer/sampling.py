@@ -66,9 +66,9 @@ EPYC, measured) its 2-thread GEMM differs from its 1-thread one in the last bits
 shapes. A GEMM of our own with a fixed reduction order would make these GEMMs portable,
 but it measured 2.1-2.9x slower than OpenBLAS's on one thread, 1.5-1.6x on the whole
 sampled row (``bench/shap_speed.py``: ``fixed_order_gemm_ratio``,
-``fixed_order_sampled_ratio``), and the bits would still not be portable: torch's
-reductions in ``f(x)`` and the exact kernel's BLAS are vectorised by CPU too. So the
-promise is per machine.
+``fixed_order_sampled_ratio``), and the bits would still not be portable: the exact
+kernel's BLAS GEMMs are chosen by CPU too (``f(x)`` is not: :mod:`recorder.affine`). So
+the promise is per machine.
 """
 
 from __future__ import annotations
@@ -82,13 +82,12 @@ from typing import Any
 
 import numba
 import numpy as np
-import torch
-from torch import nn
 
 from analyzer.shapley import coalitions, interaction_matrix, shapley_matrix
 from infra.threads import on_one_blas_thread, run_tasks
-from recorder.activations import NUMPY, TORCH, batch_invariant
-from recorder.qnet import affine
+from recorder.activations import CODES, NUMPY, batch_invariant
+from recorder.affine import affine
+from recorder.qnet import as_linear
 
 MIN_ROUNDS = 16
 """The fewest rounds before the stopping rule trusts a standard error: 15 degrees of
@@ -105,10 +104,10 @@ ESTIMATOR = "rounds-t/1"
 with the Student-t correction. An analysis made by another estimator is not served (its
 recorded steps and its what-ifs would disagree)."""
 
-ACTIVATIONS: dict[str, tuple[Callable[[torch.Tensor], torch.Tensor], Callable[[np.ndarray], Any]]]
-ACTIVATIONS = {k: (batch_invariant(k), NUMPY[k]) for k in TORCH}
-"""The activations between layers the sampler computes, in torch (``f(x)``, batch-invariant)
-and in place in numpy (the rounds): every one of :mod:`recorder.activations`."""
+ACTIVATIONS: dict[str, tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], Any]]]
+ACTIVATIONS = {k: (batch_invariant(k), NUMPY[k]) for k in CODES}
+"""The activations between layers the sampler computes, batch-invariant (``f(x)``) and in
+place in numpy (the rounds): every one of :mod:`recorder.activations`."""
 
 
 @lru_cache(maxsize=256)
@@ -191,16 +190,17 @@ def permutations(seed: int, key: int, round_: int, rows: int, m: int) -> np.ndar
 class PermutationSampler:
     """Sampled interventional Shapley values of every output of an MLP.
 
-    ``layers`` are the ``nn.Linear`` layers in order with ``activation`` (a key of
-    :data:`ACTIVATIONS`) between them; the background ``(B, M)`` and its weights as in
-    :class:`analyzer.shapley.MLPShapley`. ``tolerance`` is absolute here (the caller
-    scales it by the range of Q); ``min_rounds`` is at most ``max_rounds``.
+    ``layers`` are the linear layers in order (:class:`recorder.qnet.Linear`, or torch's)
+    with ``activation`` (a key of :data:`ACTIVATIONS`) between them; the background
+    ``(B, M)`` and its weights as in :class:`analyzer.shapley.MLPShapley`. ``tolerance``
+    is absolute here (the caller scales it by the range of Q); ``min_rounds`` is at most
+    ``max_rounds``.
     """
 
     @on_one_blas_thread
     def __init__(
         self,
-        layers: Sequence[nn.Linear],
+        layers: Sequence[Any],
         background: np.ndarray,
         weights: np.ndarray | None = None,
         *,
@@ -210,6 +210,7 @@ class PermutationSampler:
         seed: int = 0,
         activation: str = "relu",
     ) -> None:
+        layers = [as_linear(layer) for layer in layers]
         bg = np.array(background, dtype=np.float64)
         if bg.ndim != 2 or bg.shape[1] != layers[0].in_features or len(bg) == 0:
             raise ValueError(f"background must be (B, {layers[0].in_features}), got {bg.shape}")
@@ -232,22 +233,19 @@ class PermutationSampler:
                 f"({self.min_rounds}) must be even and at least 2"
             )
         self.activation = activation
-        self._act_torch, self._act_np = ACTIVATIONS[activation]
+        self._act_f32, self._act_np = ACTIVATIONS[activation]
         self._local = threading.local()
-        with torch.inference_mode():
-            ws = [layer.weight.detach().float().clone() for layer in layers]
-            bs = [layer.bias.detach().float().clone() for layer in layers]
-            self._ws, self._bs = ws, bs
-            f_bg = self._forward(torch.as_tensor(bg, dtype=torch.float32)).double().numpy()
+        ws = [layer.weight for layer in layers]
+        bs = [layer.bias for layer in layers]
+        self._ws, self._bs = ws, bs
+        f_bg = self._forward(bg.astype(np.float32)).astype(np.float64)
         self.f_bg = f_bg  # (B, A)
         self._constant = bg.min(axis=0) == bg.max(axis=0)
         self._base = (f_bg * self.weights[:, None]).sum(0)
-        w1 = ws[0].numpy().T.astype(np.float64)  # (M, H1)
+        w1 = ws[0].T.astype(np.float64)  # (M, H1)
         self._w1 = w1.astype(np.float32)
-        self._y0 = (bg @ w1 + bs[0].numpy().astype(np.float64)).astype(np.float32)
-        self._mid = [
-            (w.numpy().T.copy(), b.numpy().copy()) for w, b in zip(ws[1:], bs[1:], strict=True)
-        ]
+        self._y0 = (bg @ w1 + bs[0].astype(np.float64)).astype(np.float32)
+        self._mid = [(w.T.copy(), b.copy()) for w, b in zip(ws[1:], bs[1:], strict=True)]
 
     @property
     def base(self) -> np.ndarray:
@@ -258,11 +256,11 @@ class PermutationSampler:
         """At most (dummy features take no part): ``2 B (M - 1)``."""
         return 2 * len(self.background) * max(self.m - 1, 0)
 
-    def _forward(self, x: torch.Tensor) -> torch.Tensor:
-        """f(x), batch-invariant: the same bits as :meth:`MLP.outputs` (ReLU)."""
+    def _forward(self, x: np.ndarray) -> np.ndarray:
+        """f(x), batch-invariant: the same bits as :meth:`MLP.outputs`."""
         h = affine(x, self._ws[0], self._bs[0])
         for w, b in zip(self._ws[1:], self._bs[1:], strict=True):
-            h = affine(self._act_torch(h), w, b)
+            h = affine(self._act_f32(h), w, b)
         return h
 
     def _outputs(self, x: np.ndarray) -> np.ndarray:
@@ -271,8 +269,7 @@ class PermutationSampler:
             raise ValueError(f"states must be (n, {self.m}), got {x.shape}")
         if not np.isfinite(x).all():
             raise ValueError("states must be finite")
-        with torch.inference_mode():
-            return self._forward(torch.as_tensor(x, dtype=torch.float32)).double().numpy()
+        return self._forward(x.astype(np.float32)).astype(np.float64)
 
     @on_one_blas_thread
     def explain(

@@ -35,7 +35,7 @@ of :mod:`recorder.activations`; ReLU gains the dead-unit skip below):
   service's event loop runs beside it, and ``workers`` threads share an analysis' chunks.
 - **Batch-invariant**: every sum runs in a fixed order over one coalition's rows, whose
   number does not depend on the chunk, and ``f(x)`` goes through
-  :func:`recorder.qnet.affine`, and every GEMM runs on one BLAS thread
+  :func:`recorder.affine.affine`, and every GEMM runs on one BLAS thread
   (:func:`one_blas_thread`), so a state's values are the same bits alone, in any batch,
   with any number of threads, whatever ``OMP_NUM_THREADS`` says: in the analyzer and the
   service, on one machine (tested). Across CPUs they agree to float32 rounding: OpenBLAS
@@ -66,13 +66,12 @@ from math import factorial
 from typing import Any
 
 import numpy as np
-import torch
-from torch import nn
 
 from analyzer.coalitions import Plan, hidden_layers, kernel
 from infra.threads import on_one_blas_thread, run_tasks
 from recorder.activations import CODES, ZERO_BELOW, batch_invariant
-from recorder.qnet import affine
+from recorder.affine import affine
+from recorder.qnet import as_linear
 
 MAX_FEATURES = 14
 """2^14 coalitions per state is the practical limit of exact enumeration."""
@@ -150,24 +149,27 @@ class Explanation:
 class MLPShapley:
     """Exact interventional Shapley values of every output of an MLP.
 
-    ``layers`` are the ``nn.Linear`` layers of ``f`` in order, with ``activation`` (a key
-    of :data:`recorder.activations.CODES`) between them. ``background`` is ``(B, M)``,
-    ``weights`` ``(B,)`` (normalised to sum to 1).
+    ``layers`` are the linear layers of ``f`` in order (:class:`recorder.qnet.Linear`, or
+    torch's: anything with ``weight (out, in)`` and ``bias (out,)``), with
+    ``activation`` (a key of :data:`recorder.activations.CODES`) between them. ``dtype``
+    is the network's arithmetic: float32 as the policy computes, float64 for a reference.
+    ``background`` is ``(B, M)``, ``weights`` ``(B,)`` (normalised to sum to 1).
     """
 
     @on_one_blas_thread
     def __init__(
         self,
-        layers: list[nn.Linear],
+        layers: Sequence[Any],
         background: np.ndarray,
         weights: np.ndarray | None = None,
         *,
-        dtype: torch.dtype = torch.float32,
+        dtype: Any = np.float32,
         chunk: int = 8,
         activation: str = "relu",
     ) -> None:
         if not layers:
             raise ValueError("the network needs at least one linear layer")
+        layers = [as_linear(layer) for layer in layers]
         if activation not in CODES:
             raise ValueError(f"activation {activation!r} is not one of {list(CODES)}")
         self.activation = activation
@@ -187,16 +189,14 @@ class MLPShapley:
         self.background = bg
         self.weights = w / w.sum()
         self.m = bg.shape[1]
-        with torch.inference_mode():
-            self._w = [layer.weight.detach().to(dtype).clone() for layer in layers]
-            self._b = [layer.bias.detach().to(dtype).clone() for layer in layers]
-            bgt = torch.as_tensor(bg, dtype=dtype)
-            # v(empty) = sum_b w_b f(b), with the same batch-invariant forward as f(x)
-            f_bg = self._forward(bgt).double().numpy()
+        self._np_dtype = np.dtype(dtype)
+        self._w = [layer.weight.astype(self._np_dtype) for layer in layers]
+        self._b = [layer.bias.astype(self._np_dtype) for layer in layers]
+        # v(empty) = sum_b w_b f(b), with the same batch-invariant forward as f(x)
+        f_bg = self._forward(bg.astype(self._np_dtype)).astype(np.float64)
         self._base = (f_bg * self.weights[:, None]).sum(0)
-        self._np_dtype = np.dtype(str(dtype).removeprefix("torch."))
-        self._w1t = np.ascontiguousarray(self._w[0].numpy().T)  # (M, H1)
-        self._last = (self._w[-1].double().numpy(), self._b[-1].double().numpy())
+        self._w1t = np.ascontiguousarray(self._w[0].T)  # (M, H1)
+        self._last = (self._w[-1].astype(np.float64), self._b[-1].astype(np.float64))
         self._lo, hi = bg.min(axis=0), bg.max(axis=0)
         self._constant = self._lo == hi
         self._mean_bg = self.weights @ bg
@@ -210,7 +210,7 @@ class MLPShapley:
         """v(empty) for every output: the background's weighted mean output."""
         return self._base
 
-    def _forward(self, x: torch.Tensor) -> torch.Tensor:
+    def _forward(self, x: np.ndarray) -> np.ndarray:
         """f(x), batch-invariant: the same bits as :meth:`MLP.outputs`."""
         h = affine(x, self._w[0], self._b[0])
         for w, b in zip(self._w[1:], self._b[1:], strict=True):
@@ -251,8 +251,8 @@ class MLPShapley:
         return plan
 
     def _make_plan(self, active: tuple[int, ...], masks: np.ndarray) -> Plan:
-        w1 = self._w[0].double().numpy()  # (H1, M)
-        b1 = self._b[0].double().numpy()
+        w1 = self._w[0].astype(np.float64)  # (H1, M)
+        b1 = self._b[0].astype(np.float64)
         ys, ws, offsets = [], [], [0]
         for mask in masks:
             rest = np.ones(self.m, dtype=bool)
@@ -331,8 +331,7 @@ class MLPShapley:
                 self._plan(act)  # built once, before any thread needs it
 
         def run(task: tuple[tuple[int, ...], np.ndarray]) -> tuple[np.ndarray, int]:
-            with torch.inference_mode():
-                return self._coalition_values(x[task[1]], task[0])
+            return self._coalition_values(x[task[1]], task[0])
 
         with run_tasks(run, tasks, workers) as results:
             for (active, idx), (v, evals) in zip(tasks, results, strict=True):
@@ -394,8 +393,7 @@ class MLPShapley:
         tasks = list(_chunks(np.arange(n), self.chunk))
 
         def run(idx: np.ndarray) -> tuple[np.ndarray, int]:
-            with torch.inference_mode():
-                return self._values_of(x[idx], plan, 2**g)
+            return self._values_of(x[idx], plan, 2**g)
 
         with run_tasks(run, tasks, workers) as results:
             for idx, (v, evals) in zip(tasks, results, strict=True):
@@ -430,11 +428,9 @@ class MLPShapley:
             plan = self._group_plan(key) if p >= 2 else None
         if p > MAX_FEATURES:
             raise ValueError(f"{p} players: 2^{p} coalitions a state is past exact enumeration")
-        with torch.inference_mode():
-            parts = [
-                self._values_of(x[idx], plan, 2**p)[0]
-                for idx in _chunks(np.arange(len(x)), self.chunk)
-            ]
+        parts = [
+            self._values_of(x[idx], plan, 2**p)[0] for idx in _chunks(np.arange(len(x)), self.chunk)
+        ]
         return np.concatenate(parts) if parts else np.zeros((0, 2**p, self._w[-1].shape[0]))
 
     def _coalition_values(self, x: np.ndarray, active: tuple[int, ...]) -> tuple[np.ndarray, int]:
@@ -447,12 +443,12 @@ class MLPShapley:
         self, x: np.ndarray, plan: Plan | None, n_coalitions: int
     ) -> tuple[np.ndarray, int]:
         """``v (c, K, A)``: v(empty), the plan's middle coalitions, then f(x)."""
-        xt = torch.as_tensor(x, dtype=self.dtype)
+        xt = np.ascontiguousarray(x, dtype=self._np_dtype)
         c = len(x)
         full = self._forward(xt)  # f(x): no background
         v = np.empty((c, n_coalitions, full.shape[1]))
         v[:, 0] = self.base
-        v[:, -1] = full.numpy()
+        v[:, -1] = full
         evals = c
         if plan is not None and len(self._w) == 1:  # f is linear: f(E[z]) = E[f(z)]
             masks = plan.masks
@@ -466,7 +462,7 @@ class MLPShapley:
         elif plan is not None:
             widest, first, width = plan.widest, self._w[0].shape[0], self._widest_layer
             kernel(
-                xt.numpy(),
+                xt,
                 plan.cols,
                 plan.masks,
                 plan.offsets,

@@ -188,11 +188,8 @@ def _qnet(model: str) -> Any:
 def run_job(job: CoalitionJob) -> CoalitionEpisodes:
     """:func:`coalition_episodes` in whatever process runs it; its result depends only on
     the job, so the split of the jobs over processes does not change a bit."""
-    import torch
-
     from recorder.scenario import make_env
 
-    torch.set_num_threads(1)
     env = make_env(job.env_id, dict(job.env_config))
     try:
         c = job.coalition

@@ -211,12 +211,9 @@ def extract(
 
     Rollout seeds are drawn from the root seed's stream at offsets that the analysis'
     closed-loop episodes (offset 0) never use."""
-    import torch
-
     from infra.seeding import episode_seeds
     from recorder.scenario import make_env
 
-    torch.set_num_threads(1)
     env = make_env(env_id, dict(env_config))
     dqn = _QPolicy(qnet)
     train_seeds = episode_seeds(seed + 7_919, cfg.iterations * cfg.rollouts)

@@ -43,8 +43,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 from common.figures import Figures, Row, div, num
+from common.torch_net import torch_forward
 
 ROOT = Path(__file__).resolve().parents[1]
 MODEL = ROOT / "data" / "models" / "dqn_paper.zip"
@@ -269,12 +269,9 @@ def shap_figures(n_states: int, n_bg: int, threads: int) -> dict:
     general[:, [2, 4]] = rng.normal(0.0, 0.3, (len(general), 2))
     x, bg = general[:n_states], general[n_states:]
 
-    def f(z: np.ndarray) -> np.ndarray:
-        # shap's explainers get the plain GEMM forward, their fastest way to call the net
-        with torch.inference_mode():
-            return qnet.q_net(torch.as_tensor(np.asarray(z, dtype=np.float32))).double().numpy()
+    f = torch_forward(qnet)  # shap's explainers get the plain GEMM forward
 
-    truth = MLPShapley(qnet.linears(), bg, dtype=torch.float64).explain(x).values
+    truth = MLPShapley(qnet.linears(), bg, dtype=np.float64).explain(x).values
     multi_t, ours = timed(
         lambda: MLPShapley(qnet.linears(), bg).explain(x, workers=threads).values, repeat=3
     )
@@ -323,8 +320,7 @@ def activation_figures(n_states: int, n_bg: int) -> dict:
     from recorder.qnet import MLP, load_qnet
 
     relu = load_qnet(MODEL).qnet
-    tanh = MLP(relu.sizes, "tanh")
-    tanh.load_state_dict(relu.state_dict())
+    tanh = MLP(relu.sizes, "tanh", relu.linears())
     rng = np.random.default_rng(7)
     lo, hi = np.array([0.0, 15, -1, 15, -1]), np.array([60.0, 30, 1, 30, 1])
     x, bg = rng.uniform(lo, hi, (n_states, 5)), rng.uniform(lo, hi, (n_bg, 5))
@@ -418,9 +414,7 @@ def beyond_figures(n_states: int, n_bg: int, target: float) -> dict:
     # seeds 0-2 below, 99 here: the reference shares no permutations with what it judges
     truth = reference.explain(x, workers=2).values
 
-    def f(z: np.ndarray) -> np.ndarray:
-        with torch.inference_mode():
-            return qnet.q_net(torch.as_tensor(np.asarray(z, dtype=np.float32))).double().numpy()
+    f = torch_forward(qnet)
 
     seeds = (0, 1, 2)  # a budget "reaches" the error when the median over 3 seeds does
 

@@ -1,7 +1,8 @@
 """The elementwise activations an SB3 ``MlpPolicy`` may put between its layers, each
-defined once for the three places that compute a network: torch (``f(x)`` in the
-recorder, the analyzer and the service), numpy in place (the sampler's rounds) and a
-numba scalar (the exact kernel's coalitions).
+defined once for the places that compute a network: :func:`batch_invariant` (``f(x)`` in
+the recorder, the analyzer and the service), numpy in place (the sampler's rounds) and a
+numba scalar (the exact kernel's coalitions). torch's own (:data:`TORCH`, imported on
+first use) are the reference they are tested against.
 
 SB3 takes ``activation_fn`` as a class and builds it without arguments, so every one has
 torch's defaults: ELU and CELU alpha 1, LeakyReLU slope 0.01, Softplus beta 1 (threshold
@@ -16,8 +17,6 @@ from typing import Any
 
 import numba
 import numpy as np
-import torch
-from torch.nn import functional
 
 SELU_ALPHA = 1.6732632423543772848170429916717
 SELU_SCALE = 1.0507009873554804934193349852946
@@ -51,18 +50,31 @@ TORCH_CLASSES: dict[str, str] = {
 }
 """``torch.nn`` class names, as SB3's ``data`` JSON records ``activation_fn``, to our keys."""
 
-TORCH: dict[str, Callable[[torch.Tensor], torch.Tensor]] = {
-    "relu": torch.relu,
-    "tanh": torch.tanh,
-    "elu": functional.elu,
-    "leaky_relu": functional.leaky_relu,
-    "sigmoid": torch.sigmoid,
-    "silu": functional.silu,
-    "softplus": functional.softplus,
-    "gelu": functional.gelu,
-    "selu": functional.selu,
-    "relu6": functional.relu6,
-}
+
+def _torch() -> dict[str, Callable[[Any], Any]]:
+    import torch
+    from torch.nn import functional
+
+    return {
+        "relu": torch.relu,
+        "tanh": torch.tanh,
+        "elu": functional.elu,
+        "leaky_relu": functional.leaky_relu,
+        "sigmoid": torch.sigmoid,
+        "silu": functional.silu,
+        "softplus": functional.softplus,
+        "gelu": functional.gelu,
+        "selu": functional.selu,
+        "relu6": functional.relu6,
+    }
+
+
+def __getattr__(name: str) -> Any:
+    """``TORCH``: torch's own activations by our key, built on first use, so that a process
+    that only computes networks never imports torch."""
+    if name == "TORCH":
+        return _torch()
+    raise AttributeError(name)
 
 
 def _erf_inplace(h: np.ndarray) -> None:
@@ -121,7 +133,7 @@ NUMPY: dict[str, Callable[[np.ndarray], Any]] = {
     "selu": _selu,
     "relu6": lambda h: np.clip(h, 0.0, 6.0, out=h),
 }
-"""In place on a float array ``h``; equal to :data:`TORCH` to float rounding (tested)."""
+"""In place on a float array ``h``; equal to ``TORCH`` to float rounding (tested)."""
 
 
 @numba.njit(inline="always", cache=True)
@@ -188,9 +200,9 @@ def tanh32(t: float) -> float:
     return x * (p / q)
 
 
-EXACT_IN_TORCH = frozenset({"relu", "leaky_relu", "relu6"})
-"""Activations torch computes exactly (a max, one multiply, a clamp): the same bits in a
-vector lane or in the scalar tail of its loops."""
+EXACT = frozenset({"relu", "leaky_relu", "relu6"})
+"""Activations computed exactly (a max, one multiply, a clamp): numpy's vector loops give
+torch's bits (tested)."""
 
 
 @numba.njit(cache=True, nogil=True)
@@ -199,20 +211,25 @@ def _apply(flat, code):  # type: ignore[no-untyped-def]
         flat[i] = scalar(flat[i], code)
 
 
-def batch_invariant(key: str) -> Callable[[torch.Tensor], torch.Tensor]:
-    """The activation ``key`` on a contiguous CPU tensor, every element the same bits
-    whatever the batch around it. torch computes a tensor's elements in SIMD lanes and its
-    last few in a scalar loop, with different approximations of exp and tanh, so one
-    state's ELU differed by 7e-9 between a batch of 6 and a batch of 1 (measured). Here
-    each element is one libm call (:func:`scalar`, in place, rounded once to the tensor's
-    dtype); the exact ones keep torch's kernels."""
-    if key in EXACT_IN_TORCH:
-        return TORCH[key]
+def batch_invariant(key: str) -> Callable[[np.ndarray], np.ndarray]:
+    """The activation ``key`` in place on a C-contiguous float array, every element the
+    same bits whatever the batch around it. torch (and numpy) compute an array's elements
+    in SIMD lanes and its last few in a scalar loop, with different approximations of exp
+    and tanh, so one state's ELU differed by 7e-9 between a batch of 6 and a batch of 1
+    (measured). Here each element is one libm call (:func:`scalar`, rounded once to the
+    array's dtype); the exact ones are numpy's."""
+    if key in EXACT:
+        inplace = NUMPY[key]
+
+        def exact(h: np.ndarray) -> np.ndarray:
+            inplace(h)
+            return h
+
+        return exact
     code = CODES[key]
 
-    def act(h: torch.Tensor) -> torch.Tensor:
-        h = h.contiguous()
-        _apply(h.numpy().reshape(-1), code)
+    def act(h: np.ndarray) -> np.ndarray:
+        _apply(h.reshape(-1), code)
         return h
 
     return act

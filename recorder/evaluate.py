@@ -126,13 +126,10 @@ def run_episodes(
     env_id: str = DEFAULT_ENV,
 ) -> list[EpisodeStats]:
     """Run ``policy_spec`` on each seed in this process."""
-    import torch
-
     from recorder.policies import env_action_names, make_policy
     from recorder.rollout import rollout
     from recorder.scenario import make_env
 
-    torch.set_num_threads(1)
     env = make_env(env_id, env_config)
     policy = make_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec()
     base = env.unwrapped

@@ -1,5 +1,6 @@
-"""A policy's networks as plain torch, loaded from an SB3 zip without unpickling
-(:mod:`recorder.sb3_zip` reads the file).
+"""A policy's networks as plain numpy arrays, loaded from an SB3 zip without unpickling
+(:mod:`recorder.sb3_zip` reads the file) and evaluated without torch
+(:mod:`recorder.affine`): what the recorder, the analyzer and the service compute.
 
 Every supported policy is one or two MLPs over the flattened observation:
 
@@ -18,75 +19,97 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-import torch
-from torch import nn
 
-from recorder.activations import TORCH, TORCH_CLASSES, batch_invariant
+from recorder.activations import CODES, batch_invariant
+from recorder.affine import affine
 from recorder.sb3_zip import ModelFileError, Sb3Zip, read_zip, sha256_file
 
-__all__ = ["MLP", "LoadedModel", "ModelFileError", "PolicyNet", "load_policy", "load_qnet"]
-__all__ += ["affine", "check_sizes", "sha256_file"]
-
-CLASS_OF = {key: cls for cls, key in TORCH_CLASSES.items()}
+__all__ = ["MLP", "Linear", "LoadedModel", "ModelFileError", "PolicyNet", "load_policy"]
+__all__ += ["affine", "as_linear", "check_sizes", "load_qnet", "sha256_file"]
 
 
-def affine(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``h @ w.T + b`` whose every row is the same bits whatever the batch around it.
+@dataclass
+class Linear:
+    """One layer ``h @ weight.T + bias``: ``weight (out, in)``, ``bias (out,)``, float32
+    (the names and shapes of ``torch.nn.Linear``)."""
 
-    A GEMM picks its kernel by matrix shape, so one state's Q-values differ in the last
-    bit between a batch of 1 and a batch of 1000 (measured: up to 7e-7 here). A multiply
-    and a sum over the contiguous last axis reduce every row in the same order, so a
-    state's Q and SHAP values do not depend on what else is computed with it.
-    """
-    return (h.unsqueeze(-2) * w).sum(-1) + b
+    weight: np.ndarray
+    bias: np.ndarray
+
+    @property
+    def in_features(self) -> int:
+        return int(self.weight.shape[1])
+
+    @property
+    def out_features(self) -> int:
+        return int(self.weight.shape[0])
 
 
-class MLP(nn.Module):
+def as_linear(layer: Any) -> Linear:
+    """A float32 :class:`Linear` copy of any layer with ``weight (out, in)`` and
+    ``bias (out,)``: ours, or a ``torch.nn.Linear`` (read through ``detach``, so that
+    callers may hand torch layers without this module importing torch)."""
+
+    def array(t: Any) -> np.ndarray:
+        t = t.detach().cpu().numpy() if hasattr(t, "detach") else t
+        return np.array(t, dtype=np.float32)
+
+    return Linear(array(layer.weight), array(layer.bias))
+
+
+class MLP:
     """Linear layers from M features to K outputs with ``activation`` (a key of
     :data:`recorder.activations.CODES`) between them; the paper's Q-network is 5x64x64x3
-    with ReLU (Table I)."""
+    with ReLU (Table I).
 
-    def __init__(self, sizes: tuple[int, ...], activation: str = "relu") -> None:
-        super().__init__()
-        if activation not in TORCH:
-            raise ValueError(f"activation {activation!r} is not one of {list(TORCH)}")
-        layers: list[nn.Module] = []
-        for i, (a, b) in enumerate(itertools.pairwise(sizes)):
-            layers.append(nn.Linear(a, b))
-            if i < len(sizes) - 2:
-                layers.append(getattr(nn, CLASS_OF[activation])())
-        self.q_net = nn.Sequential(*layers)
-        self.sizes = tuple(sizes)
+    Without ``layers``, the weights and biases are drawn as ``torch.nn.Linear`` draws them,
+    uniform on ``+-1/sqrt(in)``, from ``seed`` (for tests and benches)."""
+
+    def __init__(
+        self,
+        sizes: tuple[int, ...],
+        activation: str = "relu",
+        layers: list[Linear] | None = None,
+        *,
+        seed: int = 0,
+    ) -> None:
+        if activation not in CODES:
+            raise ValueError(f"activation {activation!r} is not one of {list(CODES)}")
+        if layers is None:
+            rng = np.random.default_rng(seed)
+            layers = []
+            for a, b in itertools.pairwise(sizes):
+                bound = 1.0 / np.sqrt(a)
+                w = rng.uniform(-bound, bound, (b, a)).astype(np.float32)
+                layers.append(Linear(w, rng.uniform(-bound, bound, b).astype(np.float32)))
+        self._layers = [
+            Linear(np.ascontiguousarray(lin.weight, np.float32), np.asarray(lin.bias, np.float32))
+            for lin in layers
+        ]
+        self.sizes = tuple(int(s) for s in sizes)
         self.activation = activation
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.q_net(obs)
+    def linears(self) -> list[Linear]:
+        return self._layers
 
-    def linears(self) -> list[nn.Linear]:
-        return [m for m in self.q_net if isinstance(m, nn.Linear)]
-
-    @torch.inference_mode()
     def outputs(self, obs: np.ndarray) -> np.ndarray:
         """The outputs, float32, shape ``(..., K)``, for float32 states ``(..., M)``.
 
-        Batch-invariant (see :func:`affine`): a state gets the same bits alone or in a
-        batch, in the recorder, the analyzer and the service. Equal to SB3's network
+        Batch-invariant (see :mod:`recorder.affine`): a state gets the same bits alone or
+        in a batch, in the recorder, the analyzer and the service. Equal to SB3's network
         within float32 rounding (1e-6).
         """
-        x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
-        flat = x.reshape(-1, x.shape[-1])
-        layers, act = self.linears(), batch_invariant(self.activation)
-        out = []
-        for start in range(0, max(len(flat), 1), 4096):  # bounds the (n, out, in) temporary
-            h = flat[start : start + 4096]
-            for i, layer in enumerate(layers):
-                h = affine(h, layer.weight, layer.bias)
-                if i < len(layers) - 1:
-                    h = act(h)
-            out.append(h)
-        return torch.cat(out).reshape(*x.shape[:-1], -1).numpy()
+        x = np.asarray(obs, dtype=np.float32)
+        h = x.reshape(-1, x.shape[-1])
+        act = batch_invariant(self.activation)
+        for i, layer in enumerate(self._layers):
+            h = affine(h, layer.weight, layer.bias)
+            if i < len(self._layers) - 1:
+                h = act(h)
+        return h.reshape(*x.shape[:-1], -1)
 
 
 @dataclass(frozen=True)
@@ -180,7 +203,7 @@ def check_sizes(
         )
 
 
-def _layers(state: dict[str, torch.Tensor], prefix: str) -> list[tuple[torch.Tensor, torch.Tensor]]:
+def _layers(state: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """The ``(weight, bias)`` of each ``prefix<i>.weight`` in index order."""
     idx = sorted(
         int(k[len(prefix) :].split(".")[0])
@@ -193,7 +216,7 @@ def _layers(state: dict[str, torch.Tensor], prefix: str) -> list[tuple[torch.Ten
 
 
 def _mlp(
-    layers: list[tuple[torch.Tensor, torch.Tensor | None]], activation: str, z: Sb3Zip, what: str
+    layers: list[tuple[np.ndarray, np.ndarray | None]], activation: str, z: Sb3Zip, what: str
 ) -> MLP:
     """An :class:`MLP` holding these layers, or a :class:`ModelFileError` if they do not
     chain (a zip whose weights do not match its architecture)."""
@@ -212,13 +235,7 @@ def _mlp(
                 "weights do not match an MLP"
             )
     sizes = (layers[0][0].shape[1], *(w.shape[0] for w, _ in layers))
-    net = MLP(sizes, activation)
-    with torch.no_grad():
-        for lin, (w, b) in zip(net.linears(), layers, strict=True):
-            lin.weight.copy_(w.float())
-            lin.bias.copy_(b.float())
-    net.eval()
-    return net
+    return MLP(sizes, activation, [Linear(w, b) for w, b in layers])  # type: ignore[arg-type]
 
 
 def _check_arch(z: Sb3Zip, what: str, hidden: list[int]) -> None:
@@ -261,7 +278,9 @@ def policy_from_zip(z: Sb3Zip) -> PolicyNet:
                 f"({n}) x actions ({a}); the zip's weights do not match its architecture"
             )
         w, b = layers[-1]
-        mean = [*layers[:-1], (w.reshape(n, a, -1).mean(0), b.reshape(n, a).mean(0))]
+        # the quantiles' mean, in float64 then rounded once
+        wm = w.reshape(n, a, -1).astype(np.float64).mean(0).astype(np.float32)
+        mean = [*layers[:-1], (wm, b.reshape(n, a).astype(np.float64).mean(0).astype(np.float32))]
         return PolicyNet(
             "qrdqn", _mlp(mean, z.activation, z, "quantile_net"), quantiles=full, n_quantiles=n
         )

@@ -301,7 +301,6 @@ def record_session(task: SessionTask, channel: Channel | None = None) -> Session
 
 def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     import numpy as np
-    import torch
 
     from recorder.policies import ModelPolicy
     from recorder.reader import outputs_of
@@ -312,7 +311,6 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     from recorder.vehicle_rows import row_field, row_mapper
     from recorder.writer import DriveFileWriter
 
-    torch.set_num_threads(1)
     stopping = {"flag": False}
 
     def _stop(signum: int, frame: Any) -> None:

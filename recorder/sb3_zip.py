@@ -3,25 +3,26 @@
 ``DQN.load``, ``PPO.load`` and the like unpickle the zip's ``data`` entry (cloudpickle),
 so loading a file a user hands us that way would run arbitrary code. SB3 writes every
 value of ``data`` as JSON beside its pickle, so we read the JSON part for the algorithm,
-the spaces and the architecture, and ``policy.pth`` with ``torch.load(weights_only=True)``,
-which only rebuilds tensors. Which algorithm wrote the zip is read from the policy class
-SB3 records (its module and the class of its ``__init__``) and, for actor-critic policies,
-from the hyper-parameters only PPO has.
+the spaces and the architecture, and ``policy.pth`` with :mod:`recorder.pth`, which only
+rebuilds tensors (as ``torch.load(weights_only=True)`` does, without importing torch).
+Which algorithm wrote the zip is read from the policy class SB3 records (its module and
+the class of its ``__init__``) and, for actor-critic policies, from the hyper-parameters
+only PPO has.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import pickle
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import torch
+import numpy as np
 
 from recorder.activations import key_of, supported
+from recorder.pth import WeightsError, read_state_dict
 
 ALGOS = ("dqn", "qrdqn", "ppo", "a2c")
 """The algorithms whose discrete-action ``MlpPolicy`` shapdrive loads."""
@@ -49,7 +50,7 @@ class Sb3Zip:
     algo: str  # one of ALGOS
     activation: str  # a key of recorder.activations.CODES
     data: dict[str, Any]  # the JSON of SB3's ``data`` entry
-    state: dict[str, torch.Tensor]  # policy.pth's tensors
+    state: dict[str, np.ndarray]  # policy.pth's tensors
     meta: dict[str, Any]  # shapdrive.json, written by ``shapdrive train`` (else empty)
     sha256: str
 
@@ -150,14 +151,13 @@ def read_zip(path: str | Path) -> Sb3Zip:
                     f"{path} is a zip but not a stable-baselines3 model: it lacks {sorted(missing)}"
                 )
             data = json.loads(z.read("data"))
-            with z.open("policy.pth") as f:
-                try:
-                    state = torch.load(f, map_location="cpu", weights_only=True)
-                except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError) as e:
-                    raise ModelFileError(
-                        f"{path}: policy.pth holds something other than plain tensors, so it "
-                        f"was not loaded ({str(e).splitlines()[0]})"
-                    ) from None
+            try:
+                state = read_state_dict(z.read("policy.pth"))
+            except WeightsError as e:
+                raise ModelFileError(
+                    f"{path}: policy.pth holds something other than plain tensors, so it "
+                    f"was not loaded ({e})"
+                ) from None
             meta = json.loads(z.read("shapdrive.json")) if "shapdrive.json" in names else {}
     except zipfile.BadZipFile as e:
         raise ModelFileError(f"{path} is not a zip file ({e}); pass an SB3 model .zip") from None

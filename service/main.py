@@ -40,9 +40,6 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         # the app built below, not the argument: FastAPI may hand its lifespan a wrapper
-        import torch
-
-        torch.set_num_threads(settings.shap_threads)
         single_threaded_blas()  # the event loop computes too (hybrid, inline)
         state = app.state
         if state.analysis is None:
@@ -52,7 +49,6 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
                 settings.compute,
                 state.analysis,
                 state.analysis.folder,
-                settings.shap_threads,
                 settings.compute_workers,
                 settings.compute_timeout,
             )

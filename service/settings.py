@@ -45,11 +45,6 @@ class Settings(BaseSettings):
     hung, killed and replaced, and its job computed once more; a job that times out twice
     is answered 503. The default is far above the largest batch's time (BENCHMARKS.md).
     Env: ``SHAPDRIVE_COMPUTE_TIMEOUT``."""
-    shap_threads: int = Field(1, ge=1, le=64)
-    """torch threads for the Q-network's forward pass in the compute process (the exact
-    SHAP kernel itself runs on one thread, with one BLAS thread). One: the event loop has
-    the other core, and an OpenMP region whose second thread is descheduled waits a whole
-    time slice at its barrier, which makes a state many times slower than on one thread."""
 
     def require_key_off_loopback(self) -> None:
         if self.host not in LOOPBACK and self.api_key is None:

@@ -68,11 +68,8 @@ def _greedy(model: str) -> Any:
 
 def replay_job(job: ReplayJob) -> Replayed:
     """One drive's replay and branches, in whatever process runs it."""
-    import torch
-
     from recorder.scenario import make_env
 
-    torch.set_num_threads(1)
     env = make_env(job.env_id, job.env_config)
     try:
         return replay(env, job.record, _greedy(job.model), job.gamma, job.steps)

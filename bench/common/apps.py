@@ -67,12 +67,13 @@ def make_naive_app() -> FastAPI:
     """
     import pandas as pd
     import shap
-    import torch
     from fastapi import FastAPI
     from shap.utils._legacy import DenseData
 
     from analyzer.forest import load_skops
     from recorder.qnet import load_qnet
+
+    from .torch_net import torch_forward
 
     folder = _analysis_dir()
     manifest = json.loads((folder / "manifest.json").read_text())
@@ -84,12 +85,10 @@ def make_naive_app() -> FastAPI:
     forest = load_skops(folder / "surrogate.skops")
     classes = [ACTIONS[int(c)] for c in forest.classes_]
 
-    @torch.inference_mode()
-    def f(z: np.ndarray) -> np.ndarray:
-        # The Q-network's own forward pass (nn.Linear, one GEMM a layer), as one would
-        # first write it: not ``MLP.q_values``, whose batch-invariant kernel is far
-        # slower on shap's batches of 3000 rows and would make this baseline a straw man.
-        return qnet(torch.as_tensor(np.asarray(z, dtype=np.float32))).numpy().astype(np.float64)
+    # The Q-network as torch's nn.Linear (one GEMM a layer), as one would first write it:
+    # not ``MLP.outputs``, whose fixed-order kernel is slower on shap's batches of 3000
+    # rows and would make this baseline a straw man.
+    f = torch_forward(qnet)
 
     explainer = shap.KernelExplainer(f, DenseData(background, list(FEATURES), None, weights))
     app = FastAPI()

@@ -2,7 +2,7 @@
 (``process``), or both (``hybrid``, the default for ``shapdrive serve``).
 
 Processes, not threads: a compute thread beside the event loop was measured to run far
-below its standalone speed, because the Q-network's torch calls, the forest and the JSON
+below its standalone speed, because the Q-network's forward pass, the forest and the JSON
 around the kernel take the GIL that the event loop holds while it parses HTTP. A process
 has its own interpreter, so HTTP work and numerical work use the two cores without
 waiting for each other (the service's figures are in BENCHMARKS.md).
@@ -51,7 +51,6 @@ def make_compute(
     mode: str,
     analysis: Analysis,
     folder: Path,
-    threads: int,
     workers: int = 2,
     job_timeout: float = 300.0,
 ) -> Compute:
@@ -61,7 +60,7 @@ def make_compute(
     if mode == "inline":
         return InlineCompute(analysis)
     if mode == "hybrid":
-        return HybridCompute(analysis, folder, threads, job_timeout)
+        return HybridCompute(analysis, folder, job_timeout)
     if mode == "process":
-        return ProcessCompute(folder, threads, workers, job_timeout=job_timeout)
+        return ProcessCompute(folder, workers, job_timeout=job_timeout)
     raise ValueError(f"unknown compute mode {mode!r}; use 'hybrid', 'process' or 'inline'")

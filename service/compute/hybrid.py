@@ -44,10 +44,8 @@ class HybridCompute(ProcessCompute):
     depth = 2
     """Jobs in the compute process at once: the one it computes and the next."""
 
-    def __init__(
-        self, analysis: Analysis, folder: Path, threads: int = 1, job_timeout: float = 300.0
-    ) -> None:
-        super().__init__(folder, threads, workers=1, job_timeout=job_timeout)
+    def __init__(self, analysis: Analysis, folder: Path, job_timeout: float = 300.0) -> None:
+        super().__init__(folder, workers=1, job_timeout=job_timeout)
         self.analysis = analysis
         self._draining = False
 

@@ -35,16 +35,15 @@ from service.jobs import JOBS
 log = logging.getLogger(__name__)
 
 
-def _child(conn: Any, folder: str, threads: int) -> None:
-    """The compute process: load the analysis, then answer jobs until told to stop."""
+def _child(conn: Any, folder: str) -> None:
+    """The compute process: load the analysis, then answer jobs until told to stop. It
+    never imports torch (about 195 MB resident): the networks are numpy
+    (:mod:`recorder.qnet`), and ``tests/service/test_backends.py`` checks it."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us on Ctrl-C
-    import torch
-
     from service.analysis import Analysis
 
-    torch.set_num_threads(threads)
     try:
         analysis = Analysis(folder, verify=False)  # the parent verified the files
         single_threaded_blas()
@@ -133,13 +132,11 @@ class ProcessCompute:
     def __init__(
         self,
         folder: Path,
-        threads: int = 1,
         workers: int = 2,
         start_timeout: float = 300.0,
         job_timeout: float = 300.0,
     ) -> None:
         self.folder = Path(folder)
-        self.threads = threads
         self.n_workers = max(1, workers)
         self.start_timeout = start_timeout
         self.job_timeout = job_timeout
@@ -154,13 +151,13 @@ class ProcessCompute:
         self._retry_at = 0.0
         self.restarts = 0
         """Compute processes lost (died or hung) since the service started."""
-        self._ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited torch or locks
+        self._ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited locks
 
     def _launch(self, slot: int) -> tuple[Any, Any]:
         conn, child = self._ctx.Pipe()
         proc = self._ctx.Process(
             target=_child,
-            args=(child, str(self.folder), self.threads),
+            args=(child, str(self.folder)),
             name=f"shapdrive-compute-{slot}",
             daemon=True,
         )

@@ -3,6 +3,7 @@ check the fast kernels (the exact SHAP kernel, the forest's counterfactual sweep
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 from math import factorial
@@ -14,6 +15,7 @@ from analyzer.forest import Counterfactual, FlatForest
 from analyzer.forest.counterfactuals import _candidates, _with_column
 from analyzer.forest.kernels import _reachable_splits
 from analyzer.shapley import coalitions
+from recorder.qnet import as_linear
 
 
 def brute_force(
@@ -134,11 +136,32 @@ ACTIVATIONS64: dict[str, Callable[[np.ndarray], np.ndarray]] = {
 }
 
 
+def torch_relu_net(qnet: Any, dtype: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """A ReLU network's weights in torch's ``nn.Linear`` (its GEMMs), in ``dtype``
+    (``torch.float32`` or ``float64``): an oracle outside our arithmetic, outputs in
+    float64."""
+    import torch
+
+    layers = [torch.nn.Linear(a, b).to(dtype) for a, b in itertools.pairwise(qnet.sizes)]
+    with torch.no_grad():
+        for lin, ours in zip(layers, qnet.linears(), strict=True):
+            lin.weight.copy_(torch.from_numpy(ours.weight))
+            lin.bias.copy_(torch.from_numpy(ours.bias))
+    net = torch.nn.Sequential(*[m for lin in layers for m in (lin, torch.nn.ReLU())][:-1])
+
+    def f(z: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return net(torch.as_tensor(z, dtype=dtype)).numpy().astype(np.float64)
+
+    return f
+
+
 def mlp64(layers: Sequence[Any], activation: str) -> Callable[[np.ndarray], np.ndarray]:
     """The MLP in float64 numpy, with ``activation`` between its layers: an oracle
-    independent of the kernels (and of torch's arithmetic)."""
+    independent of the kernels (and of torch's arithmetic). ``layers`` are ours or torch's."""
     ws = [
-        (lay.weight.detach().double().numpy(), lay.bias.detach().double().numpy()) for lay in layers
+        (lay.weight.astype(np.float64), lay.bias.astype(np.float64))
+        for lay in map(as_linear, layers)
     ]
     act = ACTIVATIONS64[activation]
 

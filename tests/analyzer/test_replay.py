@@ -10,7 +10,6 @@ from math import factorial
 import gymnasium as gym
 import numpy as np
 import pytest
-import torch
 
 from analyzer.outcome_shapley import exact_values, local_values, sampled_values
 from analyzer.replay import DriveRecord, critical_decision, replay
@@ -188,7 +187,7 @@ def brute_force_outcome(net: MLP, x: np.ndarray, bg: np.ndarray, outcome: np.nda
     def q(z: np.ndarray) -> np.ndarray:
         h = z
         for i, lay in enumerate(layers):
-            h = h @ lay.weight.detach().double().numpy().T + lay.bias.detach().double().numpy()
+            h = h @ lay.weight.astype(np.float64).T + lay.bias.astype(np.float64)
             if i < len(layers) - 1:
                 h = np.maximum(h, 0.0)
         return h
@@ -209,13 +208,12 @@ def brute_force_outcome(net: MLP, x: np.ndarray, bg: np.ndarray, outcome: np.nda
 
 
 def test_local_outcome_values_against_a_brute_force() -> None:
-    torch.manual_seed(4)
-    net = MLP((4, 16, 16, 3))
+    net = MLP((4, 16, 16, 3), seed=4)
     rng = np.random.default_rng(5)
     bg = rng.normal(size=(12, 4)).astype(np.float32).astype(np.float64)
     x = rng.normal(size=(6, 4)).astype(np.float32).astype(np.float64)
     outcome = rng.normal(size=(6, 3))
-    v = MLPShapley(net.linears(), bg, dtype=torch.float64).coalition_values(x)
+    v = MLPShapley(net.linears(), bg, dtype=np.float64).coalition_values(x)
     ours = local_values(v, outcome)
     changed = 0
     for i in range(len(x)):
@@ -227,11 +225,10 @@ def test_local_outcome_values_against_a_brute_force() -> None:
 
 
 def test_coalition_values_of_groups_are_the_groups_game() -> None:
-    torch.manual_seed(6)
-    net = MLP((4, 8, 2))
+    net = MLP((4, 8, 2), seed=6)
     rng = np.random.default_rng(7)
     bg, x = rng.normal(size=(5, 4)), rng.normal(size=(3, 4))
-    ex = MLPShapley(net.linears(), bg, dtype=torch.float64)
+    ex = MLPShapley(net.linears(), bg, dtype=np.float64)
     groups = [[0, 2], [1], [3]]
     v = ex.coalition_values(x, groups)
     from analyzer.shapley import shapley_matrix

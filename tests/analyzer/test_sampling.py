@@ -18,11 +18,9 @@ from tests.analyzer.oracles import exact_values, mlp64
 
 
 def network(sizes: tuple[int, ...], seed: int = 0) -> MLP:
-    torch.manual_seed(seed)
-    net = MLP(sizes)
-    with torch.no_grad():
-        for layer in net.linears():  # wider weights: a clearly non-linear function
-            layer.weight.mul_(2.0)
+    net = MLP(sizes, seed=seed)
+    for layer in net.linears():  # wider weights: a clearly non-linear function
+        layer.weight *= 2.0
     return net
 
 
@@ -31,7 +29,7 @@ def forward64(net: MLP, x: np.ndarray) -> np.ndarray:
     h = np.asarray(x, dtype=np.float64)
     layers = net.linears()
     for i, layer in enumerate(layers):
-        h = h @ layer.weight.detach().double().numpy().T + layer.bias.detach().double().numpy()
+        h = h @ layer.weight.astype(np.float64).T + layer.bias.astype(np.float64)
         if i < len(layers) - 1:
             h = np.maximum(h, 0.0)
     return h
@@ -209,12 +207,11 @@ def test_same_bits_whatever_blas_threads_the_caller_set(case: tuple) -> None:
 
 BITS_SCRIPT = """
 import hashlib, sys
-import numpy as np, torch
+import numpy as np
 from analyzer.sampling import PermutationSampler
 from analyzer.shapley import MLPShapley
 from recorder.qnet import MLP
-torch.manual_seed(0)
-net = MLP((8, 96, 96, 3))
+net = MLP((8, 96, 96, 3), seed=0)
 rng = np.random.default_rng(0)
 bg, x = rng.normal(size=(40, 8)), rng.normal(size=(12, 8))
 h = hashlib.sha256()

@@ -15,7 +15,7 @@ from analyzer.shapley import (
     shapley_matrix,
 )
 from recorder.qnet import load_qnet
-from tests.analyzer.oracles import brute_force
+from tests.analyzer.oracles import brute_force, torch_relu_net
 
 LO = np.array([0.0, 0.0, -1.0, 0.0, -1.0])
 HI = np.array([60.0, 30.0, 1.0, 30.0, 1.0])
@@ -34,14 +34,8 @@ def general():
 
 
 def f64(qnet):
-    net = type(qnet)(qnet.sizes).double()
-    net.load_state_dict({k: v.double() for k, v in qnet.state_dict().items()})
-
-    def f(z: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return net(torch.as_tensor(z, dtype=torch.float64)).numpy()
-
-    return f
+    """The Q-network in float64 torch: an oracle outside our arithmetic."""
+    return torch_relu_net(qnet, torch.float64)
 
 
 def f32(qnet):
@@ -102,7 +96,7 @@ def test_matches_float64_brute_force_with_interactions(qnet, general) -> None:
 
 def test_float64_mode_is_exact_to_1e_10(qnet, general) -> None:
     x, bg = general
-    ours = MLPShapley(qnet.linears(), bg, dtype=torch.float64).explain(x[:4], interactions=True)
+    ours = MLPShapley(qnet.linears(), bg, dtype=np.float64).explain(x[:4], interactions=True)
     phi, inter, _ = brute_force(f64(qnet), x[:4], bg)
     np.testing.assert_allclose(ours.values, phi, atol=1e-10, rtol=0)
     np.testing.assert_allclose(ours.interactions, inter, atol=1e-10, rtol=0)
@@ -154,15 +148,13 @@ def test_per_state_dummies(qnet) -> None:
 
 
 def test_thread_count_does_not_change_a_bit(qnet, general) -> None:
+    from threadpoolctl import threadpool_limits
+
     x, bg = general
-    old = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
+    with threadpool_limits(1, user_api="blas"):
         a = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
-        torch.set_num_threads(2)
+    with threadpool_limits(2, user_api="blas"):
         b = MLPShapley(qnet.linears(), bg).explain(x, interactions=True)
-    finally:
-        torch.set_num_threads(old)
     assert np.array_equal(a.values, b.values) and np.array_equal(a.interactions, b.interactions)
 
 
@@ -291,8 +283,7 @@ def test_every_activation_matches_brute_force(activation: str, hidden: tuple[int
     from recorder.qnet import MLP
     from tests.analyzer.oracles import exact_values, mlp64
 
-    torch.manual_seed(1)
-    net = MLP((5, *hidden, 4), activation)
+    net = MLP((5, *hidden, 4), activation, seed=1)
     rng = np.random.default_rng(4)
     scale = np.array([3.0, 1.0, 0.5, 2.0, 1.0])
     x, bg = rng.normal(0, scale, (6, 5)), rng.normal(0, scale, (25, 5))
@@ -311,10 +302,8 @@ def test_relu_and_tanh_of_one_shape_are_both_exact() -> None:
     from recorder.qnet import MLP
     from tests.analyzer.oracles import exact_values, mlp64
 
-    torch.manual_seed(2)
-    relu = MLP((5, 64, 64, 3), "relu")
-    tanh = MLP((5, 64, 64, 3), "tanh")
-    tanh.load_state_dict(relu.state_dict())
+    relu = MLP((5, 64, 64, 3), "relu", seed=2)
+    tanh = MLP(relu.sizes, "tanh", relu.linears())
     rng = np.random.default_rng(5)
     x, bg = rng.uniform(LO, HI, (4, 5)) / 10, rng.uniform(LO, HI, (30, 5)) / 10
     bg32 = bg.astype(np.float32).astype(np.float64)
@@ -334,17 +323,15 @@ def test_saturated_tanh_units_fold_into_the_bias_exactly() -> None:
     from recorder.qnet import MLP
     from tests.analyzer.oracles import exact_values, mlp64
 
-    torch.manual_seed(3)
-    net = MLP((5, 64, 64, 3), "tanh")
-    with torch.no_grad():
-        net.linears()[0].weight.mul_(3.0)
+    net = MLP((5, 64, 64, 3), "tanh", seed=3)
+    net.linears()[0].weight *= 3.0
     rng = np.random.default_rng(6)
     x, bg = rng.uniform(LO, HI, (5, 5)), rng.uniform(LO, HI, (30, 5))
-    w1, b1 = (t.detach().double().numpy() for t in (net.linears()[0].weight, net.linears()[0].bias))
+    w1, b1 = (t.astype(np.float64) for t in (net.linears()[0].weight, net.linears()[0].bias))
     pre = x @ w1.T + b1
     assert (np.abs(pre) >= 9).mean() > 0.3  # the case under test: many saturated units
     want = exact_values(mlp64(net.linears(), "tanh"), x, bg.astype(np.float32).astype(np.float64))
-    for dtype, atol in ((torch.float32, 5e-5), (torch.float64, 1e-6)):
+    for dtype, atol in ((np.float32, 5e-5), (np.float64, 1e-6)):
         ex = MLPShapley(net.linears(), bg, activation="tanh", dtype=dtype)
         got = ex.explain(x)
         np.testing.assert_allclose(got.values, want, atol=atol, rtol=1e-4)

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from analyzer import sverl
 from analyzer.outcome_shapley import exact_values
@@ -42,11 +41,10 @@ def hand_net() -> MLP:
     identity there), so v_a(C; s) = Q_a(s_C, mean background)."""
     net = MLP((3, 3, 2))
     first, last = net.linears()
-    with torch.no_grad():
-        first.weight.copy_(torch.eye(3))
-        first.bias.zero_()
-        last.weight.copy_(torch.tensor([[-0.5, 1.0, 5.0], [0.0, 0.0, 0.0]]))
-        last.bias.copy_(torch.tensor([0.25, 0.0]))
+    first.weight[:] = np.eye(3)
+    first.bias[:] = 0.0
+    last.weight[:] = [[-0.5, 1.0, 5.0], [0.0, 0.0, 0.0]]
+    last.bias[:] = [0.25, 0.0]
     return net
 
 

@@ -4,7 +4,6 @@ colours on the timeline, and older recordings without ids."""
 
 from __future__ import annotations
 
-import copy
 import json
 from pathlib import Path
 from typing import Any
@@ -21,7 +20,7 @@ from analyzer.pipeline.runner import analyze
 from analyzer.vehicles import CLASSES
 from recorder.qnet import load_qnet
 from recorder.record import RecordConfig, record
-from tests.analyzer.oracles import group_brute_force
+from tests.analyzer.oracles import group_brute_force, torch_relu_net
 from tests.analyzer.test_timeline import columns
 
 DATA = Path(__file__).resolve().parents[2] / "data"
@@ -53,13 +52,7 @@ def kinematics(tmp_path_factory: pytest.TempPathFactory) -> AnalysisFolder:
 
 def _f32(folder: AnalysisFolder) -> Any:
     """The network as the policy runs it (float32, torch), its outputs as float64."""
-    net = copy.deepcopy(load_qnet(folder.path("model.zip")).qnet).float()
-
-    def f(z: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return net(torch.as_tensor(z, dtype=torch.float32)).numpy().astype(np.float64)
-
-    return f
+    return torch_relu_net(load_qnet(folder.path("model.zip")).qnet, torch.float32)
 
 
 def check_against_brute_force(folder: AnalysisFolder) -> None:

@@ -77,6 +77,8 @@ def test_q_values_are_batch_invariant(paper_model: Path) -> None:
     alone = np.stack([qnet.outputs(row) for row in x[:50]])
     assert np.array_equal(batch[:50], alone)
     assert np.array_equal(qnet.outputs(x[:4097])[4000:], batch[4000:4097])  # across chunks
-    with torch.no_grad():
-        gemm = qnet.q_net(torch.as_tensor(x)).numpy()
-    np.testing.assert_allclose(batch, gemm, atol=1e-6, rtol=0)
+    h = torch.as_tensor(x)
+    for i, lin in enumerate(qnet.linears()):  # torch's GEMMs: another summation order
+        h = h @ torch.from_numpy(lin.weight).T + torch.from_numpy(lin.bias)
+        h = torch.relu(h) if i < 2 else h
+    np.testing.assert_allclose(batch, h.numpy(), atol=1e-6, rtol=0)

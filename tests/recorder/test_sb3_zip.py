@@ -157,7 +157,7 @@ def _rewrite(src: Path, dst: Path, *, data: dict | None = None, state: dict | No
                 blob = json.dumps(data).encode()
             if name == "policy.pth" and state is not None:
                 buf = io.BytesIO()
-                torch.save(state, buf)
+                torch.save({k: torch.as_tensor(v) for k, v in state.items()}, buf)
                 blob = buf.getvalue()
             b.writestr(name, blob)
     return dst

@@ -68,8 +68,8 @@ def test_safe_loader_matches_sb3(two_runs: tuple[Path, Path]) -> None:
 
 def test_same_seed_same_weights_and_actions(two_runs: tuple[Path, Path]) -> None:
     a, b = (load_qnet(p).qnet for p in two_runs)
-    for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items(), strict=True):
-        assert ka == kb and torch.equal(va, vb)
+    for la, lb in zip(a.linears(), b.linears(), strict=True):
+        assert np.array_equal(la.weight, lb.weight) and np.array_equal(la.bias, lb.bias)
     env = gym.make(ENV_ID)
     for model in (a, b):
         obs, _ = env.reset(seed=3)
@@ -86,9 +86,9 @@ def test_same_seed_same_weights_and_actions(two_runs: tuple[Path, Path]) -> None
 
 def test_different_seed_different_weights(tmp_path: Path, two_runs: tuple[Path, Path]) -> None:
     c = train(TrainConfig(total_timesteps=100, seed=8, n_envs=1), tmp_path / "c.zip").model
-    w_a = load_qnet(two_runs[0]).qnet.state_dict()
-    w_c = load_qnet(c).qnet.state_dict()
-    assert not torch.equal(w_a["q_net.0.weight"], w_c["q_net.0.weight"])
+    w_a = load_qnet(two_runs[0]).qnet.linears()[0].weight
+    w_c = load_qnet(c).qnet.linears()[0].weight
+    assert not np.array_equal(w_a, w_c)
 
 
 def test_bad_train_config() -> None:

@@ -110,6 +110,29 @@ def test_a_reply_larger_than_the_socket_buffer_under_uvloop(
     assert got == [want] * 3
 
 
+def test_a_compute_process_never_loads_torch(analysis: Analysis, analysis_dir: Path) -> None:
+    """torch costs a process about 195 MB resident: a compute process that has loaded the
+    analysis and answered states, a recorded step and a batch has not mapped libtorch
+    (its mappings read from /proc), while answering what the event loop answers."""
+    states = _states(analysis, 5)
+    want = explain_batch(analysis, states, None, None, False)
+
+    async def run() -> tuple[bytes, str]:
+        compute = ProcessCompute(analysis_dir, workers=1)
+        await compute.start()
+        try:
+            got = await compute.submit("batch", states, None, None, False)
+            maps = Path(f"/proc/{compute._workers[0].proc.pid}/maps").read_text()
+            return got, maps
+        finally:
+            await compute.close()
+
+    got, maps = uvloop.run(run())
+    assert got == want
+    assert "libc" in maps  # the mappings were read
+    assert "libtorch" not in maps and "/torch/" not in maps
+
+
 @pytest.mark.parametrize("share", [0.1, 0.7, 1.0])
 def test_a_share_of_the_waiting_states_in_order(share: float) -> None:
     async def run() -> None:

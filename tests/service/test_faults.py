@@ -208,7 +208,7 @@ def test_compute_timeout_reaches_the_backend(analysis: Analysis, analysis_dir: P
     settings = Settings(analysis=analysis_dir, compute="process", compute_timeout=12.5)
     assert settings.compute_timeout == 12.5
     for mode in ("process", "hybrid"):
-        backend = make_compute(mode, analysis, analysis_dir, 1, 2, settings.compute_timeout)
+        backend = make_compute(mode, analysis, analysis_dir, 2, settings.compute_timeout)
         assert backend.job_timeout == 12.5, mode
 
 

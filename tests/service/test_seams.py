@@ -51,7 +51,7 @@ class FakeCompute:
 
 def test_every_backend_is_a_compute(analysis: Analysis, analysis_dir: Path) -> None:
     for mode in ("inline", "process", "hybrid"):
-        backend = make_compute(mode, analysis, analysis_dir, 1)
+        backend = make_compute(mode, analysis, analysis_dir)
         assert isinstance(backend, Compute), mode
         health = backend.health()  # before start: no process yet
         assert set(health) == BackendHealth.__required_keys__, mode
