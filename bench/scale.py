@@ -181,8 +181,10 @@ def service_rows(f: Figures) -> list[Row]:
         ),
         Row(
             "service: resident MB of a process with only the compute process' libraries "
-            "loaded (numpy, pyarrow, torch, numba), the floor under any analysis",
+            "loaded (numpy, pyarrow, scipy, numba), the floor under any analysis; baseline: "
+            "the same with torch, which the compute process no longer imports",
             f.get("service", "library_floor", "rss_mb"),
+            f.get("service", "library_floor_with_torch", "rss_mb"),
             unit="MB",
         ),
         Row(

@@ -14,9 +14,11 @@ from __future__ import annotations
 import os
 from typing import Any
 
-TRIM_BYTES = 64 << 20
+TRIM_BYTES = 32 << 20
 """Mapped pages of the step store a process keeps before they are given back (a
-/dependence answer of 5,000 points at 10M steps mapped about 1.4 GB in one go)."""
+/dependence answer of 5,000 points at 10M steps mapped about 1.4 GB in one go). The
+budget is what a process at 10M steps holds beyond one at 100k: at 64 MB it was 48 of a
+10M compute process' 316 MB (1.19x the 100k one's), once torch no longer filled it."""
 TRIM_EVERY = 4
 """Calls of :meth:`PageBudget.trim` per look at the process' resident pages."""
 _PAGE = os.sysconf("SC_PAGE_SIZE")

@@ -60,8 +60,10 @@ print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "steps": len(a.x),
 
 
 FLOOR = r"""
-import json
-import numpy, pyarrow, pyarrow.parquet, torch, numba
+import json, sys
+import numpy, pyarrow, pyarrow.parquet, scipy.special, numba
+if sys.argv[1:] == ["torch"]:
+    import torch
 @numba.njit(cache=False)
 def one(x):
     return x.sum()
@@ -74,11 +76,13 @@ print(json.dumps({"rss_kb": kb("VmRSS"), "anon_kb": kb("RssAnon")}))
 """
 
 
-def library_floor() -> dict[str, float]:
+def library_floor(*extra: str) -> dict[str, float]:
     """Resident MB of a fresh process that has only loaded the libraries every compute
-    process needs (numpy, pyarrow, torch; numba with one function compiled): the part of
-    its memory that no analysis, of any size, adds to."""
-    run = subprocess.run([sys.executable, "-c", FLOOR], capture_output=True, text=True, check=False)
+    process needs (numpy, pyarrow, scipy; numba with one function compiled): the part of
+    its memory that no analysis, of any size, adds to. ``"torch"`` adds torch, which the
+    compute processes no longer import: what it would cost them."""
+    cmd = [sys.executable, "-c", FLOOR, *extra]
+    run = subprocess.run(cmd, capture_output=True, text=True, check=False)
     if run.returncode != 0:
         raise RuntimeError(f"the library floor's process failed:\n{run.stderr[-3000:]}")
     got = json.loads(run.stdout.strip().splitlines()[-1])
@@ -176,37 +180,48 @@ def bodies(folder: Path, seed: int = 0) -> dict[str, list[bytes]]:
     }
 
 
-def serve_and_load(folder: Path, work: Path, children: Children) -> dict[str, Any]:
-    """``shapdrive serve`` on ``folder``: seconds to ready, :data:`RUNS` wrk runs at 16
-    connections for each kind of body (their medians, and each run), and every process'
-    memory after."""
+def serve_all(folders: dict[int, Path], work: Path, children: Children) -> dict[int, Any]:
+    """``shapdrive serve`` on every folder at once: seconds to ready, :data:`RUNS` wrk runs
+    at 16 connections for each kind of body (their medians, and each run), and every
+    process' memory after. The sizes take turns, run by run, forward then backward, so
+    that the machine's drift over the minutes of a run (measured: one size's five runs
+    falling from 2,949 to 2,304 req/s one after another) falls on every size alike."""
     wrk = find_wrk("auto")
     if wrk is None:
         raise RuntimeError("bench/scale.py's service section needs wrk (apt-get install wrk)")
-    port = free_port()
-    log = work / "serve.log"
-    t0 = time.perf_counter()
-    proc = children.start(service_cmd(folder, port), log)
-    out: dict[str, Any] = {}
+    lua = work / "wrk.lua"
+    lua.write_text(WRK_LUA)
+    procs, ports, logs = {}, {}, {}
+    out: dict[int, dict[str, Any]] = {n: {} for n in folders}
     try:
-        wait_ready(proc, port, 600, log)
-        out["ready_s"] = round(time.perf_counter() - t0, 2)
-        lua = work / "wrk.lua"
-        lua.write_text(WRK_LUA)
-        for kind, made in bodies(folder).items():
-            path = work / f"{kind}.bodies"
-            path.write_bytes(b"\n".join(made) + b"\n")
-            throughput_wrk(children, wrk, port, path, lua, 2, CONNECTIONS)  # warm-up
-            runs = []
-            for _ in range(RUNS):
-                r = throughput_wrk(children, wrk, port, path, lua, SECONDS, CONNECTIONS)
-                if r["errors"]:
-                    raise RuntimeError(f"{kind}: {r['errors']} errors under load; see {log}")
-                runs.append({k: r[k] for k in ("requests", *MEDIANS)})
-            out[kind] = {k: statistics.median(r[k] for r in runs) for k in MEDIANS} | {"runs": runs}
-        out["processes"] = processes(proc.pid)
+        for n, folder in folders.items():
+            ports[n], logs[n] = free_port(), work / f"serve_{n}.log"
+            t0 = time.perf_counter()
+            procs[n] = children.start(service_cmd(folder, ports[n]), logs[n])
+            wait_ready(procs[n], ports[n], 600, logs[n])
+            out[n]["ready_s"] = round(time.perf_counter() - t0, 2)
+        made = {n: bodies(folder) for n, folder in folders.items()}
+        for kind in ("recorded", "posted"):
+            paths = {}
+            for n in folders:
+                paths[n] = work / f"{kind}_{n}.bodies"
+                paths[n].write_bytes(b"\n".join(made[n][kind]) + b"\n")
+                throughput_wrk(children, wrk, ports[n], paths[n], lua, 2, CONNECTIONS)  # warm-up
+            runs: dict[int, list[dict[str, Any]]] = {n: [] for n in folders}
+            for k in range(RUNS):
+                for n in sorted(folders, reverse=bool(k % 2)):
+                    r = throughput_wrk(children, wrk, ports[n], paths[n], lua, SECONDS, CONNECTIONS)
+                    if r["errors"]:
+                        raise RuntimeError(f"{kind}: {r['errors']} errors; see {logs[n]}")
+                    runs[n].append({key: r[key] for key in ("requests", *MEDIANS)})
+            for n, got in runs.items():
+                medians = {key: statistics.median(r[key] for r in got) for key in MEDIANS}
+                out[n][kind] = medians | {"runs": got}
+        for n, proc in procs.items():
+            out[n]["processes"] = processes(proc.pid)
     finally:
-        children.stop(proc)
+        for proc in procs.values():
+            children.stop(proc)
     return out
 
 
@@ -217,6 +232,7 @@ def measure(work: Path, sample: Path, sizes: list[int]) -> dict[str, Any]:
     if not (small / "manifest.json").is_file():
         small_analysis(small, sample)
     runs: dict[str, Any] = {}
+    folders: dict[int, Path] = {}
     children = Children(Path.cwd())
     try:
         for n in sorted(sizes):
@@ -237,8 +253,10 @@ def measure(work: Path, sample: Path, sizes: list[int]) -> dict[str, Any]:
                 "load_s": round(again["load_s"], 2),
                 "load_hwm_mb": round(again["hwm_kb"] / 1024, 1),
                 "load_anon_mb": round(again["anon_kb"] / 1024, 1),
-                **serve_and_load(folder, work, children),
             }
+            runs[str(n)], folders[n] = run, folder
+        for n, served in serve_all(folders, work, children).items():
+            run = runs[str(n)] | served
             compute = [p for p in run["processes"] if p["role"] == "compute"] or run["processes"]
             run["compute_rss_mb"] = max(p["vmrss_mb"] for p in compute)
             print(f"service {n}: {run}", file=sys.stderr, flush=True)
@@ -251,6 +269,7 @@ def measure(work: Path, sample: Path, sizes: list[int]) -> dict[str, Any]:
         "runs": runs,
         "sizes": sorted(sizes),
         "library_floor": library_floor(),
+        "library_floor_with_torch": library_floor("torch"),
         "service_rss_mb": hi["compute_rss_mb"],
         "service_rss_vs_small": round(hi["compute_rss_mb"] / lo["compute_rss_mb"], 3),
         "service_load_s": hi["load_s"],
