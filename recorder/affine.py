@@ -10,14 +10,16 @@ Written by hand, not with torch or a GEMM, because both are measurably worse her
   between a batch of 1 and one of 1000 (up to 7e-7, measured);
 - torch's batch-invariant form, ``(h.unsqueeze(-2) * w).sum(-1) + b``, sums in an order
   that depends on the SIMD set torch dispatches to (8 float32 lanes on AVX2, 16 on
-  AVX-512), and importing torch costs a process about 195 MB resident (measured: the
-  service's compute process at 500 MB with torch, 305 MB without).
+  AVX-512), and importing torch costs a process about 180 MB resident (measured: the
+  service's compute process at 10M steps held 500 MB with torch, 316 MB without).
 
 The order reproduces ATen's float32 and float64 ``sum`` on AVX2 (its ``cascade_sum``) bit
 for bit, so outputs recorded with torch's form on AVX2 are the outputs computed here
-(tested against torch on every inner size from 1 to 300 and on the shipped models), and
-it is the same on every x86-64 CPU: it is scalar code in a fixed order, which LLVM may
-vectorise across the lanes (independent sums) but may not reassociate (no fast-math).
+(tested against torch on every inner size from 1 to 79, on rows of up to 5,000 and on
+the shipped models), and it is the same on every CPU: it is scalar IEEE arithmetic in a
+fixed order, which LLVM may vectorise across the lanes (independent sums) but neither
+reassociates nor fuses into FMAs (no fast-math; this CPU has FMA, and the bits still
+equal torch's unfused ones).
 
 The order, for a row of ``n`` products ``p_t = h_t w_t`` (each rounded once):
 
