@@ -254,7 +254,8 @@ def render(
         lines += s.lines
         summary += s.summary
         missing_goals += s.missing_goals
-    lines += ["## Summary", ""]
+    # the markers let docs/benchmarks.md include this table (pymdownx.snippets' sections)
+    lines += ["## Summary", "", "<!-- --8<-- [start:summary] -->"]
     lines += table(["script", "figure", "measured", "goal", "met"], summary)
     failed = [r.name for r in results if r.failure]
     met = [row[4] for row in summary if row[3] != NONE]  # the rows with a goal
@@ -264,6 +265,7 @@ def render(
         + (f"; missing from the scripts' JSON: {', '.join(missing_goals)}" if missing_goals else "")
         + (f"; failed scripts: {', '.join(failed)}" if failed else "; every script ran")
         + ".",
+        "<!-- --8<-- [end:summary] -->",
         "",
     ]
     contended = [r.name for r in results if r.contended()]

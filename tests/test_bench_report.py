@@ -261,3 +261,48 @@ def test_a_goal_without_a_row_is_named() -> None:
     assert "Goals in its JSON that no row of this table shows: `goals.ratio_3_vs_1`." in (
         section.lines
     )
+
+
+FRONT_PAGE = {
+    "exact SHAP vs `shap.KernelExplainer` / `shap.explainers.Exact`": [
+        ("shap_speed", "ours vs shap.KernelExplainer"),
+        ("shap_speed", "ours vs shap.explainers.Exact"),
+    ],
+    "`/explain` at 16 connections; p50 / p99 at 1": [
+        ("service_load", "POST /explain throughput at 16 connections vs echo"),
+        ("service_load", "p50 latency at 1 connection"),
+        ("service_load", "p99 latency at 1 connection"),
+    ],
+    "`analyze` of 1M recorded steps, 2 cores": [
+        ("scale", "analyze 1M recorded steps"),
+        ("scale", "peak RSS of analyze"),
+    ],
+    "the service on 10M recorded steps: a compute process' memory, its load": [
+        ("scale", "service: compute process resident MB at 10,000,000 steps; baseline"),
+        ("scale", "service: load of 10,000,000 steps"),
+    ],
+}
+"""The README's headline rows that quote BENCHMARKS.md, and the summary rows they quote."""
+
+
+def _numbers(text: str) -> set[str]:
+    return set(re.findall(r"\d[\d,]*(?:\.\d+)?", text))
+
+
+def test_the_front_page_quotes_the_published_benchmarks() -> None:
+    """Each of the README's benchmark figures is a figure of BENCHMARKS.md's summary, and
+    its count of goals met is the summary's: the front page cannot go stale unnoticed."""
+    readme = (ROOT / "README.md").read_text()
+    rows = {cells(x)[0]: cells(x)[1] for x in readme.splitlines() if x.startswith("| ")}
+    summary = [cells(x) for x in PUBLISHED.read_text().split("## Summary")[1].splitlines()]
+    summary = [c for c in summary if len(c) == 5 and c[0].startswith("`")]
+    for label, sources in FRONT_PAGE.items():
+        quoted = set()
+        for script, prefix in sources:
+            found = [c[2] for c in summary if c[0] == f"`{script}`" and c[1].startswith(prefix)]
+            assert len(found) == 1, f"{script}: no single summary row starting {prefix!r}"
+            quoted |= _numbers(found[0])
+        got = _numbers(rows[label]) - {"1", "10", "16", "100"}  # the row's own sizes
+        assert got and got <= quoted, f"README's {label!r}: {got - quoted} not in BENCHMARKS.md"
+    met, missed = map(int, re.findall(r"\d+", published_goals_line())[:2])
+    assert rows["benchmark goals met"] == f"{met} of {met + missed}"
