@@ -1,7 +1,7 @@
 """The elementwise activations an SB3 ``MlpPolicy`` may put between its layers, each
 defined once for the places that compute a network: :func:`batch_invariant` (``f(x)`` in
 the recorder, the analyzer and the service), numpy in place (the sampler's rounds) and a
-numba scalar (the exact kernel's coalitions). torch's own (:data:`TORCH`, imported on
+numba scalar (the exact kernel's coalitions). torch's own (``TORCH``, imported on
 first use) are the reference they are tested against.
 
 SB3 takes ``activation_fn`` as a class and builds it without arguments, so every one has

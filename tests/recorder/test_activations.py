@@ -50,3 +50,16 @@ def test_the_kernels_float32_tanh_is_within_a_few_ulps() -> None:
     ulp = np.spacing(np.abs(want).astype(np.float32)).astype(np.float64)
     assert np.max(np.abs(got - want) / ulp) <= 8
     assert abs(tanh32(np.float32(50.0)) - 1) < 2.5e-7 and tanh32(np.float32(-50.0)) < -0.9999997
+
+
+@pytest.mark.parametrize("key", ["relu", "leaky_relu", "relu6"])
+def test_the_exact_activations_are_torchs_bits(key: str) -> None:
+    """A max, one multiply, a clamp: numpy's loops give torch's float32 bits, element for
+    element, so networks computed without torch keep what torch computed."""
+    from recorder.activations import EXACT, batch_invariant
+
+    assert key in EXACT
+    x = np.random.default_rng(0).normal(0, 8, 5003).astype(np.float32)
+    x[:4] = [0.0, 6.0, -6.0, 1e-30]
+    want = TORCH[key](torch.from_numpy(x.copy())).numpy()
+    assert np.array_equal(batch_invariant(key)(x.copy()), want)
