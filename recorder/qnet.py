@@ -55,7 +55,7 @@ def as_linear(layer: Any) -> Linear:
 
     def array(t: Any) -> np.ndarray:
         t = t.detach().cpu().numpy() if hasattr(t, "detach") else t
-        return np.array(t, dtype=np.float32)
+        return np.array(t, dtype=np.float32, order="C")
 
     return Linear(array(layer.weight), array(layer.bias))
 
@@ -85,12 +85,10 @@ class MLP:
                 bound = 1.0 / np.sqrt(a)
                 w = rng.uniform(-bound, bound, (b, a)).astype(np.float32)
                 layers.append(Linear(w, rng.uniform(-bound, bound, b).astype(np.float32)))
-        self._layers = [
-            Linear(np.ascontiguousarray(lin.weight, np.float32), np.asarray(lin.bias, np.float32))
-            for lin in layers
-        ]
+        self._layers = [as_linear(lin) for lin in layers]
         self.sizes = tuple(int(s) for s in sizes)
         self.activation = activation
+        self._act = batch_invariant(activation)
 
     def linears(self) -> list[Linear]:
         return self._layers
@@ -104,11 +102,10 @@ class MLP:
         """
         x = np.asarray(obs, dtype=np.float32)
         h = x.reshape(-1, x.shape[-1])
-        act = batch_invariant(self.activation)
         for i, layer in enumerate(self._layers):
             h = affine(h, layer.weight, layer.bias)
             if i < len(self._layers) - 1:
-                h = act(h)
+                h = self._act(h)
         return h.reshape(*x.shape[:-1], -1)
 
 
