@@ -17,6 +17,7 @@ Every supported policy is one or two MLPs over the flattened observation:
 from __future__ import annotations
 
 import itertools
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,7 +26,7 @@ import numpy as np
 
 from recorder.activations import CODES, batch_invariant
 from recorder.affine import affine
-from recorder.sb3_zip import ModelFileError, Sb3Zip, read_zip, sha256_file
+from recorder.sb3_zip import ModelFileError, Sb3Zip, count, read_zip, sha256_file
 
 __all__ = ["MLP", "Linear", "LoadedModel", "ModelFileError", "PolicyNet", "load_policy"]
 __all__ += ["affine", "as_linear", "check_sizes", "load_qnet", "sha256_file"]
@@ -200,14 +201,17 @@ def check_sizes(
         )
 
 
+_INDEX = re.compile(r"[0-9]{1,6}")
+
+
 def _layers(state: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
     """The ``(weight, bias)`` of each ``prefix<i>.weight`` in index order."""
     idx = sorted(
-        int(k[len(prefix) :].split(".")[0])
+        int(i)
         for k in state
         if k.startswith(prefix)
         and k.endswith(".weight")
-        and k[len(prefix) :].split(".")[0].isdigit()
+        and _INDEX.fullmatch(i := k[len(prefix) :].split(".")[0])
     )
     return [(state[f"{prefix}{i}.weight"], state.get(f"{prefix}{i}.bias")) for i in idx]
 
@@ -225,6 +229,10 @@ def _mlp(
                 f"{z.path}: {what} layer {i} is not a linear layer with a bias "
                 f"(weight {tuple(w.shape)}, bias {None if b is None else tuple(b.shape)})"
             )
+        if 0 in w.shape:
+            raise ModelFileError(f"{z.path}: {what} layer {i} has no units ({tuple(w.shape)})")
+        if not (np.isfinite(w).all() and np.isfinite(b).all()):
+            raise ModelFileError(f"{z.path}: {what} layer {i} holds NaN or infinite weights")
         if i and w.shape[1] != layers[i - 1][0].shape[0]:
             raise ModelFileError(
                 f"{z.path}: the {what} weights do not chain: layer {i} takes {w.shape[1]} "
@@ -237,13 +245,19 @@ def _mlp(
 
 def _check_arch(z: Sb3Zip, what: str, hidden: list[int]) -> None:
     """The zip's stated ``net_arch`` (where it states one) against the weights' widths."""
-    kwargs = z.data.get("policy_kwargs", {})
-    arch = kwargs.get("net_arch") if isinstance(kwargs, dict) else None
+    arch = z.policy_kwargs.get("net_arch")
     if arch is None:
         return
     key = {"actor": "pi", "critic": "vf"}.get(what)
     stated = (arch.get(key) if key else None) if isinstance(arch, dict) else arch
-    if isinstance(stated, list) and [int(s) for s in stated] != hidden:
+    if stated is None and isinstance(arch, dict):
+        return
+    if not (isinstance(stated, list) and all(type(s) is int and s > 0 for s in stated)):
+        raise ModelFileError(
+            f"{z.path}: its policy_kwargs' net_arch is not a list of layer widths (SB3 writes "
+            'e.g. [64, 64] or {"pi": [64, 64], "vf": [64, 64]}); the zip is damaged'
+        )
+    if stated != hidden:
         raise ModelFileError(
             f"{z.path}: its policy_kwargs state net_arch {arch} but the {what} weights have "
             f"hidden layers {hidden}; the zip's weights do not match its architecture"
@@ -267,7 +281,7 @@ def policy_from_zip(z: Sb3Zip) -> PolicyNet:
         layers = _layers(z.state, "quantile_net.quantile_net.")
         full = _mlp(layers, z.activation, z, "quantile_net")
         _check_arch(z, "quantile_net", list(full.sizes[1:-1]))
-        n = int(z.data.get("n_quantiles") or z.data.get("policy_kwargs", {}).get("n_quantiles", 0))
+        n = count(z.data.get("n_quantiles") or z.policy_kwargs.get("n_quantiles")) or 0
         a = n_actions or 0
         if n <= 0 or a <= 0 or full.sizes[-1] != n * a:
             raise ModelFileError(

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import re
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from infra.limits import Limits, limits, over
 from recorder.activations import key_of, supported
 from recorder.pth import WeightsError, read_state_dict
 
@@ -62,11 +65,15 @@ class Sb3Zip:
 
     @property
     def n_actions(self) -> int | None:
-        n = self.data.get("action_space", {}).get("n")
-        try:
-            return int(n)
-        except (TypeError, ValueError):
-            return None
+        """The action space's ``n``, checked by :func:`read_zip` (None if not recorded)."""
+        space = self.data.get("action_space")
+        return count(space.get("n")) if isinstance(space, dict) else None
+
+    @property
+    def policy_kwargs(self) -> dict[str, Any]:
+        """SB3's ``policy_kwargs`` (a dict, checked by :func:`read_zip`; {} if absent)."""
+        kwargs = self.data.get("policy_kwargs")
+        return kwargs if isinstance(kwargs, dict) else {}
 
 
 def sha256_file(path: str | Path) -> str:
@@ -133,6 +140,77 @@ def identify(data: dict[str, Any], path: str | Path) -> str:
     return algo
 
 
+def _member(z: zipfile.ZipFile, name: str, path: Path, cap: Limits) -> bytes:
+    """A member's bytes, once its declared size passes the cap (zipfile never returns
+    more than the size declared, so the cap holds for what is read as well)."""
+    info = z.getinfo(name)
+    field = "weights_bytes" if name == "policy.pth" else "metadata_bytes"
+    most = getattr(cap, field)
+    if info.file_size > most:
+        raise ModelFileError(f"{path}: {over(f'its {name}', info.file_size, most, field)}")
+    return z.read(info)
+
+
+def _json(z: zipfile.ZipFile, name: str, path: Path, cap: Limits) -> Any:
+    try:
+        return json.loads(_member(z, name, path, cap))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
+        raise ModelFileError(f"{path}: its {name} is not JSON; the zip is damaged") from None
+
+
+MAX_ACTIONS = 4096
+"""Discrete actions at most: highway-env has 3 to 5; a larger ``n`` is a damaged file."""
+
+
+def count(value: Any) -> int | None:
+    """A whole number as SB3's JSON writes one (``3``, or ``"3"`` for a numpy int), else
+    None; at most 9 digits, so that no string of a hostile file becomes a huge int."""
+    if type(value) is int:
+        return value
+    if isinstance(value, str) and re.fullmatch(r"[0-9]{1,9}", value):
+        return int(value)
+    return None
+
+
+def check_data(data: dict[str, Any], path: str | Path) -> None:
+    """The JSON values shapdrive reads from ``data`` have the types SB3 writes; raises
+    :class:`ModelFileError` naming the first that does not (a hostile file's
+    ``"n": Infinity`` or a list of ``policy_kwargs`` must not surface as a traceback)."""
+
+    def bad(what: str, value: Any) -> ModelFileError:
+        shown = type(value).__name__ if isinstance(value, dict | list) else repr(value)[:40]
+        return ModelFileError(f"{path}: its {what} is {shown}, not {_EXPECTED[what]}")
+
+    kwargs = data.get("policy_kwargs", {})
+    if not isinstance(kwargs, dict):
+        raise bad("policy_kwargs", kwargs)
+    space = data.get("action_space")
+    n = space.get("n") if isinstance(space, dict) else None
+    if n is not None and not 1 <= (count(n) or 0) <= MAX_ACTIONS:
+        raise bad("action_space.n", n)
+    g = data.get("gamma")
+    if g is not None and not (isinstance(g, int | float) and math.isfinite(g)):
+        raise bad("gamma", g)
+
+
+def check_meta(meta: Any, path: str | Path) -> None:
+    """``shapdrive.json`` (what ``shapdrive train`` wrote) is an object whose ``env_id``
+    is a string and ``env_config`` an object, where given; raises :class:`ModelFileError`."""
+    if not isinstance(meta, dict):
+        raise ModelFileError(f"{path}: its shapdrive.json is not a JSON object")
+    if "env_id" in meta and not isinstance(meta["env_id"], str):
+        raise ModelFileError(f"{path}: its shapdrive.json's env_id is not a string")
+    if "env_config" in meta and not isinstance(meta["env_config"], dict):
+        raise ModelFileError(f"{path}: its shapdrive.json's env_config is not a JSON object")
+
+
+_EXPECTED = {
+    "policy_kwargs": "a JSON object",
+    "action_space.n": f"a number of actions from 1 to {MAX_ACTIONS}",
+    "gamma": "a finite number",
+}
+
+
 def read_zip(path: str | Path) -> Sb3Zip:
     """Read and identify a model zip. Raises :class:`ModelFileError` with what is wrong and
     what to do."""
@@ -142,6 +220,7 @@ def read_zip(path: str | Path) -> Sb3Zip:
             f"model file {path} does not exist; pass the .zip written by "
             "`shapdrive train` or by SB3's model.save (shipped: data/models/dqn_paper.zip)"
         )
+    cap = limits()
     try:
         with zipfile.ZipFile(path) as z:
             names = set(z.namelist())
@@ -150,31 +229,33 @@ def read_zip(path: str | Path) -> Sb3Zip:
                 raise ModelFileError(
                     f"{path} is a zip but not a stable-baselines3 model: it lacks {sorted(missing)}"
                 )
-            data = json.loads(z.read("data"))
+            data = _json(z, "data", path, cap)
             try:
-                state = read_state_dict(z.read("policy.pth"))
+                state = read_state_dict(_member(z, "policy.pth", path, cap), cap)
             except WeightsError as e:
-                raise ModelFileError(
-                    f"{path}: policy.pth holds something other than plain tensors, so it "
-                    f"was not loaded ({e})"
-                ) from None
-            meta = json.loads(z.read("shapdrive.json")) if "shapdrive.json" in names else {}
-    except zipfile.BadZipFile as e:
-        raise ModelFileError(f"{path} is not a zip file ({e}); pass an SB3 model .zip") from None
-    except (json.JSONDecodeError, RuntimeError, KeyError) as e:
-        raise ModelFileError(f"{path} is a damaged SB3 model zip: {e}") from None
-    if not isinstance(data, dict) or not isinstance(state, dict):
-        raise ModelFileError(f"{path} is a damaged SB3 model zip: unexpected data or policy.pth")
+                raise ModelFileError(f"{path}: its policy.pth was not loaded: {e}") from None
+            meta = _json(z, "shapdrive.json", path, cap) if "shapdrive.json" in names else {}
+            check_meta(meta, path)
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError) as e:
+        raise ModelFileError(
+            f"{path} is not a zip file we can read ({e}); pass an SB3 model .zip"
+        ) from None
+    except (RuntimeError, KeyError, OSError, EOFError, ValueError) as e:
+        if isinstance(e, ModelFileError):
+            raise
+        raise ModelFileError(f"{path} is a damaged SB3 model zip ({type(e).__name__})") from None
+    if not isinstance(data, dict):
+        raise ModelFileError(f"{path} is a damaged SB3 model zip: its data is not a JSON object")
+    check_data(data, path)
     algo = identify(data, path)
-    kwargs = data.get("policy_kwargs", {})
-    named = kwargs.get("activation_fn") if isinstance(kwargs, dict) else None
+    named = data.get("policy_kwargs", {}).get("activation_fn")
     if named is None:
         activation = DEFAULT_ACTIVATION[algo]
     else:
         found = key_of(str(named))
         if found is None:
             raise ModelFileError(
-                f"{path} uses activation {named}, which shapdrive does not compute; "
+                f"{path} uses activation {str(named)[:80]}, which shapdrive does not compute; "
                 f"supported: {supported()}"
             )
         activation = found
@@ -191,6 +272,6 @@ def read_zip(path: str | Path) -> Sb3Zip:
         activation=activation,
         data=data,
         state=state,
-        meta=meta if isinstance(meta, dict) else {},
+        meta=meta,
         sha256=sha256_file(path),
     )

@@ -64,7 +64,9 @@ class _Boom:
 
 def test_a_file_naming_anything_else_is_refused_before_it_runs() -> None:
     raw = _pth({"w": torch.zeros(2), "x": _Boom()})
-    with pytest.raises(WeightsError, match=r"names tests\.recorder\.test_pth\.mark.*not loaded"):
+    with pytest.raises(
+        WeightsError, match=r"names tests\.recorder\.test_pth\.mark.*imports nothing"
+    ):
         read_state_dict(raw)
     assert RAN == []
 

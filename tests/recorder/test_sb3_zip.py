@@ -183,6 +183,18 @@ def test_weights_that_do_not_match_the_architecture(models, tmp_path: Path) -> N
         load_policy(_rewrite(q, tmp_path / "quant.zip", state=state))
 
 
+@pytest.mark.parametrize("bad", ["x", {}, [9], float("inf"), -3, "99999999999", None])
+def test_a_bad_n_quantiles_is_refused(models, tmp_path: Path, bad: object) -> None:
+    """Issue 35: n_quantiles of the wrong type or value is the loader's error, not a
+    TypeError or OverflowError traceback."""
+    q = models[("qrdqn", "ReLU")]
+    data = dict(read_zip(q).data)
+    data["n_quantiles"] = bad
+    data["policy_kwargs"] = {**data["policy_kwargs"], "n_quantiles": bad}
+    with pytest.raises(ModelFileError, match="not n_quantiles"):
+        load_policy(_rewrite(q, tmp_path / "quantiles.zip", data=data))
+
+
 def test_unknown_activation_names_the_supported_ones(models, tmp_path: Path) -> None:
     p = models[("dqn", "ReLU")]
     data = dict(read_zip(p).data)
