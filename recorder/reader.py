@@ -1,11 +1,9 @@
 """Read drive files back: metadata, the model, and decoded messages, from ``.mcap`` or a
 ``.part`` left by a killed recorder.
 
-Every reader here walks a file with :func:`walk`, the one tolerant pass over the data
-section: each chunk is decompressed and its CRC checked, a damaged chunk is skipped and
-counted, and the walk stops at the first record cut off. ``shapdrive drives``,
-``shapdrive analyze`` (``.part`` files) and ``shapdrive recover`` thus agree on what a
-damaged file holds. :func:`read_header` is the one check of what a file is, shared by
+Every reader here walks a file with :func:`recorder.walk.walk`, the one tolerant pass
+over the data section, so that ``shapdrive drives``, ``analyze`` and ``recover`` agree on
+what a damaged file holds. :func:`read_header` is the one check of what a file is, shared by
 ``drives`` and ``analyze``: a ``.mcap`` must have its summary, a ``.part`` need not, and
 a ``.mcap`` without one is refused with the way out (rename, ``shapdrive recover``).
 """
@@ -14,24 +12,21 @@ from __future__ import annotations
 
 import json
 import logging
-import zlib
+import re
 from collections.abc import Iterator, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from mcap.records import (
     Attachment,
     Channel,
     Chunk,
-    DataEnd,
-    Header,
-    McapRecord,
     Message,
     Metadata,
     Schema,
 )
-from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
+from mcap.stream_reader import StreamReader
 
 from infra.files import PART_SUFFIX
 from recorder.scenario import ScenarioSpec
@@ -46,6 +41,7 @@ from recorder.schema import (
     policy_outputs,
     version1_feature_specs,
 )
+from recorder.walk import Bounded, DriveFileError, Walk, chunk_data, record_cap, records, walk
 
 log = logging.getLogger(__name__)
 
@@ -57,10 +53,6 @@ DAMAGED = "damaged"
 """A drive's outcome when a damaged chunk took its start event or some of its steps."""
 
 
-class DriveFileError(ValueError):
-    """Not a shapdrive drive file, or one this version cannot read; says what to do."""
-
-
 def damaged_mcap(path: Path, why: str) -> DriveFileError:
     """The refusal of a ``.mcap`` that is not whole, with the way to keep what it holds;
     ``drives``, ``analyze`` and ``recover`` all say this."""
@@ -69,121 +61,6 @@ def damaged_mcap(path: Path, why: str) -> DriveFileError:
         f"{path} is named .mcap but is damaged ({why}); rename it to {part.name} and run "
         f"`shapdrive recover {part}` to keep every complete chunk"
     )
-
-
-@dataclass
-class Walk:
-    """What :func:`walk` met: how many chunks were whole, how many damaged, where and
-    why it stopped. A sound file is walked to its ``DataEnd`` with nothing damaged."""
-
-    size: int
-    """Bytes in the file."""
-    chunks: int = 0
-    """Chunks whose data decompressed and matched its CRC."""
-    damaged_chunks: int = 0
-    damaged_bytes: int = 0
-    """Bytes of the damaged chunk records, skipped."""
-    end: int = 0
-    """Offset just past the last whole record."""
-    data_end: bool = False
-    """The walk reached the ``DataEnd`` record: the data section is all there."""
-    error: Exception | None = None
-    """What stopped the walk before ``DataEnd`` (at the end of a ``.part``, usually the
-    end of the file)."""
-    header: Header | None = None
-
-    @property
-    def tail_bytes(self) -> int:
-        """Bytes after the last whole record when the walk stopped early: a record cut off."""
-        return 0 if self.data_end else self.size - self.end
-
-    @property
-    def damage(self) -> str | None:
-        """What is wrong, for a message; None when the data section is whole."""
-        problems = []
-        if self.damaged_chunks:
-            problems.append(f"damaged data in {self.damaged_chunks} of its chunks")
-        if not self.data_end:
-            problems.append(f"it ends at byte {self.end} of {self.size} ({self.error!r})")
-        return "; ".join(problems) or None
-
-
-def _chunk_data(chunk: Chunk) -> bytes | None:
-    """A chunk's records, uncompressed; None when its data does not decompress, has
-    another size than its record says, or fails its CRC."""
-    import zstandard
-
-    try:
-        if chunk.compression == "zstd":
-            data = zstandard.ZstdDecompressor().decompress(
-                chunk.data, max_output_size=chunk.uncompressed_size
-            )
-        elif chunk.compression == "":
-            data = bytes(chunk.data)
-        else:  # not written by shapdrive (lz4): the library decompresses and checks it
-            return get_chunk_data_stream(chunk, validate_crc=True)[0].read(chunk.uncompressed_size)
-    except Exception:  # a zstd error: damaged data
-        return None
-    if len(data) != chunk.uncompressed_size:
-        return None
-    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
-        return None
-    return data
-
-
-def _open_chunk(chunk: Chunk) -> list[McapRecord] | None:
-    """The records of a chunk, or None when it is damaged (:func:`_chunk_data`): damage
-    a stream reader would pass on, or choke on."""
-    data = _chunk_data(chunk)
-    if data is None:
-        return None
-    try:
-        return breakup_chunk(replace(chunk, compression="", data=data))
-    except Exception:  # a record cut off inside the chunk
-        return None
-
-
-def walk(f: IO[bytes], tally: Walk) -> Iterator[McapRecord | list[McapRecord]]:
-    """The data-section records of an open file, in order, a whole chunk as the list of
-    its records. Damaged chunks are skipped and counted in ``tally``; the walk ends at
-    ``DataEnd`` (the summary after it only repeats what came before) or at the first
-    record that cannot be read, which is where a killed recorder's file ends."""
-    # a corrupt length larger than the file is damage, not a reason to allocate it
-    records = StreamReader(f, emit_chunks=True, record_size_limit=max(tally.size, 1)).records
-    while True:
-        try:
-            rec = next(records)
-        except StopIteration:
-            return
-        except Exception as e:  # EndOfFile, a cut-off struct, a bad magic: stop here
-            tally.error = e
-            return
-        end = f.tell()
-        if isinstance(rec, Chunk):
-            inner = _open_chunk(rec)
-            start, tally.end = tally.end, end
-            if inner is None:
-                tally.damaged_chunks += 1
-                tally.damaged_bytes += end - start
-            else:
-                tally.chunks += 1
-                yield inner
-            continue
-        tally.end = end
-        if isinstance(rec, DataEnd):
-            tally.data_end = True
-            return
-        if isinstance(rec, Header):
-            tally.header = rec
-        yield rec
-
-
-def _records(items: Iterator[McapRecord | list[McapRecord]]) -> Iterator[McapRecord]:
-    for item in items:
-        if isinstance(item, list):
-            yield from item
-        else:
-            yield item
 
 
 def _file_size(path: Path) -> int:
@@ -244,7 +121,7 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
     messages: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
     tally = Walk(_file_size(path))
     with open(path, "rb") as f:
-        for rec in _records(walk(f, tally)):
+        for rec in records(walk(f, tally)):
             if isinstance(rec, Message):
                 topic = channels.get(rec.channel_id, ("", 0))[0]
                 if topic in messages:
@@ -257,12 +134,12 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
                 if rec.name == METADATA_NAME:
                     meta = dict(rec.metadata)
                 elif rec.name == END_METADATA_NAME:
-                    end = {k: json.loads(v) for k, v in rec.metadata.items()}
+                    end = end_record(path, rec.metadata)
             elif isinstance(rec, Attachment) and rec.name == MODEL_ATTACHMENT:
                 model = bytes(rec.data)
     if meta is None:
         raise _no_metadata(path, tally)
-    check_version(path, meta)
+    check_metadata(path, meta)
     damage = tally.damage
     if damage and not is_part(path):
         raise damaged_mcap(path, damage)
@@ -304,7 +181,7 @@ def read_header(path: str | Path) -> tuple[dict[str, str], bytes | None, dict[st
                 model = bytes(rec.data)
     if meta is None:
         raise _no_metadata(path, tally)
-    check_version(path, meta)
+    check_metadata(path, meta)
     end = None if is_part(path) else _summary_end(path)
     return meta, model, end
 
@@ -313,7 +190,7 @@ def _summary_end(path: Path) -> dict[str, Any] | None:
     """The session-end record, found through the summary, after checking that the summary
     and chunk index are whole and that every chunk they point at passes its CRC (a few
     ms per MB: rerun's reader hangs on a damaged chunk). Raises :func:`damaged_mcap`."""
-    from mcap.reader import make_reader
+    from mcap.reader import SeekingReader
     from mcap.writer import MCAP0_MAGIC
 
     size = _file_size(path)
@@ -323,7 +200,9 @@ def _summary_end(path: Path) -> dict[str, Any] | None:
             if f.read() != MCAP0_MAGIC:
                 raise _Damaged("it does not end with the MCAP magic: cut off, or never finished")
             f.seek(0)
-            reader = make_reader(f)
+            cap = record_cap(size)
+            bounded = Bounded(f, size, cap)
+            reader = SeekingReader(bounded, record_size_limit=cap)  # type: ignore[arg-type]
             summary = reader.get_summary()
             if summary is None:
                 raise _Damaged("it has no summary section")
@@ -335,8 +214,14 @@ def _summary_end(path: Path) -> dict[str, Any] | None:
                 if ci.chunk_start_offset + ci.chunk_length > size:
                     raise _Damaged(f"its chunk index points past its end, at byte {size}")
                 f.seek(ci.chunk_start_offset)
-                chunk = next(StreamReader(f, skip_magic=True, emit_chunks=True).records)
-                if not isinstance(chunk, Chunk) or _chunk_data(chunk) is None:
+                records = StreamReader(
+                    bounded,  # type: ignore[arg-type]
+                    skip_magic=True,
+                    emit_chunks=True,
+                    record_size_limit=cap,
+                )
+                chunk = next(records.records)
+                if not isinstance(chunk, Chunk) or chunk_data(chunk, path) is None:
                     damaged.append(ci.chunk_start_offset)
             if damaged:
                 raise _Damaged(
@@ -346,11 +231,13 @@ def _summary_end(path: Path) -> dict[str, Any] | None:
             end = None
             for m in reader.iter_metadata():
                 if m.name == END_METADATA_NAME:
-                    end = {k: json.loads(v) for k, v in m.metadata.items()}
+                    end = end_record(path, m.metadata)
     except _Damaged as e:
         raise damaged_mcap(path, str(e)) from None
+    except DriveFileError:
+        raise
     except Exception as e:
-        raise damaged_mcap(path, f"its summary is unreadable: {e!r}") from None
+        raise damaged_mcap(path, f"its summary is unreadable: {e!r:.200}") from None
     return end
 
 
@@ -366,6 +253,45 @@ def check_version(path: Path, meta: dict[str, str]) -> None:
             f"{path} has drive schema version {version!r}; this shapdrive reads versions "
             f"{list(READABLE_VERSIONS)}. Re-record it, or use the shapdrive release that wrote it"
         )
+
+
+REQUIRED_KEYS = ("schema_version", "env_id", "env_config", "features", "actions", "seed")
+"""The metadata keys every version writes."""
+_SEED = re.compile(r"[0-9]{1,20}")
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+
+
+def check_metadata(path: Path, meta: dict[str, str]) -> None:
+    """Raise :class:`DriveFileError` unless the metadata record is one this release reads
+    and every value the readers parse from it parses (a damaged or crafted record must be
+    refused here, not surface later as a KeyError or a TypeError)."""
+    check_version(path, meta)
+    missing = [k for k in REQUIRED_KEYS if k not in meta]
+    if missing:
+        raise DriveFileError(
+            f"{path}: its metadata record lacks {missing}; the file is damaged, or not a "
+            "shapdrive drive file"
+        )
+    if not _SEED.fullmatch(meta["seed"]) or not _SHA256.fullmatch(meta.get("model_sha256", "")):
+        raise DriveFileError(f"{path}: its metadata record's seed or model_sha256 is damaged")
+    try:
+        scenario_of(meta)
+        outputs_of(meta)
+        policy_of(meta)
+    except DriveFileError as e:
+        raise DriveFileError(f"{path}: {e}") from None
+    except Exception as e:  # any parse of a damaged record: JSON, types, missing keys
+        raise DriveFileError(
+            f"{path}: its metadata record is damaged ({type(e).__name__}: {str(e)[:160]})"
+        ) from None
+
+
+def end_record(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
+    """The session-end record's values (each JSON), or :class:`DriveFileError`."""
+    try:
+        return {k: json.loads(v) for k, v in metadata.items()}
+    except (ValueError, RecursionError):
+        raise DriveFileError(f"{path}: its session-end record is damaged") from None
 
 
 def scenario_of(meta: dict[str, str]) -> ScenarioSpec:
@@ -445,15 +371,25 @@ def message_class(raw: RawSession, topic: str) -> type:
     """The topic's message class, from the schema the file embeds."""
     if topic not in raw.schemas:
         raise DriveFileError(f"{raw.path} has no schema for {topic}")
-    return classes_from_schema(*raw.schemas[topic])
+    try:
+        return classes_from_schema(*raw.schemas[topic])
+    except Exception as e:  # a damaged descriptor: protobuf raises TypeError, DecodeError...
+        raise DriveFileError(
+            f"{raw.path}: its schema for {topic} is damaged ({e!s:.120})"
+        ) from None
 
 
 def decode(raw: RawSession, topic: str) -> Iterator[Any]:
+    from google.protobuf.message import DecodeError
+
     if not raw.messages.get(topic):
         return
     cls = message_class(raw, topic)
     for _, data in raw.messages[topic]:
-        yield cls.FromString(data)
+        try:
+            yield cls.FromString(data)
+        except DecodeError:
+            raise DriveFileError(f"{raw.path}: a {topic} message is damaged") from None
 
 
 def summarise_drives(

@@ -5,7 +5,7 @@ A ``.part`` holds the chunks flushed before the kill but no summary, so indexed 
 (rerun's, the mcap library's seeking reader) refuse it, and stream readers differ on
 what they keep. Recovery copies every complete chunk whose CRC checks, one output chunk
 for each, with the metadata and attachments between them; skips and counts damaged
-chunks; stops at the first record cut off (:func:`recorder.reader.walk`, the same walk
+chunks; stops at the first record cut off (:func:`recorder.walk.walk`, the same walk
 ``drives`` and ``analyze`` make); and writes a fresh summary with a chunk index. Its
 ``shapdrive.session_end`` record has the recorder's fields (``status``, ``drives``,
 ``steps``) with status ``recovered``, and the counts of what was kept and lost, so
@@ -35,14 +35,14 @@ from recorder.reader import (
     DAMAGED,
     RECOVERED,
     DriveFileError,
-    Walk,
+    end_record,
     is_part,
     read_header,
     read_raw,
     summarise_drives,
-    walk,
 )
 from recorder.schema import END_METADATA_NAME, EVENT_TOPIC, STEP_TOPIC, classes_from_schema
+from recorder.walk import Walk, walk
 from recorder.writer import DriveFileWriter
 
 CHUNK_SIZE: int = inspect.signature(DriveFileWriter).parameters["chunk_size"].default
@@ -191,7 +191,10 @@ class _Copy:
             new_schema, schema = self.schemas.get(rec.schema_id, (0, None))
             cls = None
             if schema is not None and rec.topic in (STEP_TOPIC, EVENT_TOPIC):
-                cls = classes_from_schema(schema.name, bytes(schema.data))
+                try:
+                    cls = classes_from_schema(schema.name, bytes(schema.data))
+                except Exception:  # a damaged descriptor: its messages kept, counted in no drive
+                    cls = None
             new = self.writer.register_channel(
                 rec.topic, rec.message_encoding, new_schema, dict(rec.metadata)
             )
@@ -240,7 +243,7 @@ def _copy(src: IO[bytes], out: IO[bytes], part: Path, target: Path) -> RecoverRe
             writer.flush()
         elif isinstance(item, Metadata):
             if item.name == END_METADATA_NAME:
-                recorded_end = {k: json.loads(v) for k, v in item.metadata.items()}
+                recorded_end = end_record(part, item.metadata)
             else:
                 writer.add_metadata(item.name, dict(item.metadata))
         elif isinstance(item, Attachment):
