@@ -6,6 +6,7 @@ an allow-list of types.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import zipfile
 from collections.abc import Callable
@@ -46,6 +47,32 @@ def save_npz(ff: Any, path: str | os.PathLike[str]) -> Path:
     return out
 
 
+def check_npz_sizes(path: Path) -> None:
+    """Raise ValueError unless each array of the ``.npz`` at ``path`` holds the bytes its
+    header declares. numpy allocates an array from its header's shape before reading it,
+    so a member of a few bytes declaring a huge shape would allocate that much."""
+    with zipfile.ZipFile(path) as z:
+        for info in z.infolist():
+            with z.open(info) as f:
+                version = np.lib.format.read_magic(f)
+                read = {
+                    (1, 0): np.lib.format.read_array_header_1_0,
+                    (2, 0): np.lib.format.read_array_header_2_0,
+                }.get(version)
+                if read is None:
+                    raise ValueError(f"{info.filename} is in .npy format {version}")
+                shape, _, dtype = read(f)
+                header = f.tell()
+            if dtype.hasobject:
+                raise ValueError(f"{info.filename} holds Python objects")
+            need = math.prod(shape) * dtype.itemsize
+            if header + need > info.file_size:
+                raise ValueError(
+                    f"{info.filename} declares {need:,} bytes of data but holds "
+                    f"{info.file_size - header:,}"
+                )
+
+
 def load_npz(path: str | os.PathLike[str], cls: Callable[..., T]) -> T:
     """Read what ``save_npz`` wrote and build ``cls`` (``FlatForest``) from it.
 
@@ -54,6 +81,7 @@ def load_npz(path: str | os.PathLike[str], cls: Callable[..., T]) -> T:
     """
     path = Path(path)
     try:
+        check_npz_sizes(path)
         with np.load(path, allow_pickle=False) as z:
             missing = {"format", *INDEX_KEYS, *FLOAT_KEYS, *NAME_KEYS, "classes"} - set(z.files)
             if missing:
@@ -116,14 +144,44 @@ def load_tree_skops(path: str | os.PathLike[str]) -> Any:
     from sklearn.tree import DecisionTreeClassifier
 
     path = Path(path)
-    untrusted = sio.get_untrusted_types(file=path)
+    try:
+        untrusted = sio.get_untrusted_types(file=path)
+    except (zipfile.BadZipFile, KeyError, ValueError) as e:
+        raise ValueError(f"{path} is not a readable skops file: {e}") from e
     unexpected = sorted(set(untrusted) - SKOPS_ALLOWED_TYPES)
     if unexpected:
         raise ValueError(f"{path} contains types outside the allow-list: {unexpected}")
     obj = sio.load(path, trusted=list(untrusted))
     if not isinstance(obj, DecisionTreeClassifier):
         raise ValueError(f"{path} holds a {type(obj).__name__}, not a DecisionTreeClassifier")
+    check_tree(obj, path)
     return obj
+
+
+def check_tree(tree: Any, path: str | os.PathLike[str]) -> None:
+    """Raise ValueError unless a loaded tree's arrays describe a tree that ``predict`` can
+    walk: a node is a leaf (both children -1) or splits on a feature the estimator has,
+    into children numbered after it (as scikit-learn numbers them, so no walk can loop)
+    and inside the tree, with a value row for each node. scikit-learn trusts these arrays
+    and reads out of bounds (or crashes) on a file whose children point elsewhere."""
+    t = getattr(tree, "tree_", None)
+    n_features = getattr(tree, "n_features_in_", None)
+    if t is None or type(n_features) is not int:
+        raise ValueError(f"{path} holds a tree that was never fitted")
+    n = int(t.node_count)
+    left, right, feature = (np.asarray(a) for a in (t.children_left, t.children_right, t.feature))
+    if not (left.shape == right.shape == feature.shape == (n,)) or n < 1:
+        raise ValueError(f"{path} holds a tree whose node arrays do not match its {n} nodes")
+    if t.value.shape[0] != n or t.n_features != n_features:
+        raise ValueError(f"{path} holds a tree whose values or features do not match its nodes")
+    leaf = (left == -1) & (right == -1)
+    index = np.arange(n)
+    inside = (left > index) & (left < n) & (right > index) & (right < n)
+    if not np.all(leaf | inside):
+        bad = int(np.flatnonzero(~(leaf | inside))[0])
+        raise ValueError(f"{path} holds a tree whose node {bad} points outside the tree")
+    if not np.all(leaf | ((feature >= 0) & (feature < n_features))):
+        raise ValueError(f"{path} holds a tree that splits on a feature it does not have")
 
 
 def load_skops(path: str | os.PathLike[str]) -> Any:
@@ -157,5 +215,7 @@ def load_skops(path: str | os.PathLike[str]) -> Any:
         raise ValueError(
             f"{path} holds a {type(obj).__name__}, not a fitted RandomForestClassifier"
         )
+    for tree in obj.estimators_:
+        check_tree(tree, path)
     log.info("loaded %s with %d trees from %s", type(obj).__name__, len(obj.estimators_), path)
     return obj
