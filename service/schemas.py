@@ -15,7 +15,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
-from infra.ids import _ID
+from infra.ids import ID_PATTERN
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
@@ -71,7 +71,7 @@ def build_models(manifest: Any, example_drive: str | None = None) -> ApiModels:
 
         model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": examples})
         state: state_model | None = None  # type: ignore[valid-type]
-        drive: Annotated[str, Field(pattern=_ID.pattern, max_length=128)] | None = None
+        drive: Annotated[str, Field(pattern=ID_PATTERN, max_length=128)] | None = None
         step: Annotated[int, Field(ge=0, strict=True)] | None = None
         baseline: Literal["analysis"] | Reference | None = None
         contrast: action_name | None = None  # type: ignore[valid-type]

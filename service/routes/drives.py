@@ -9,23 +9,23 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from infra.ids import _ID
+from infra.ids import ID_PATTERN
 from service import summary
 from service.analysis import NotFound
 from service.deps import AnalysisDep
 from service.schemas import Drive, DriveScene, DriveSummary
 
 router = APIRouter(tags=["drives"])
-LOOPBACK = re.compile(r"^http://(127\.0\.0\.1|localhost):\d{1,5}$")
+LOOPBACK = re.compile(r"http://(127\.0\.0\.1|localhost):\d{1,5}")
 """Origins of a web viewer on this machine: the only ones a timeline is shared with."""
-DriveId = Path(pattern=_ID.pattern, max_length=128, description="a drive id from GET /drives")
+DriveId = Path(pattern=ID_PATTERN, max_length=128, description="a drive id from GET /drives")
 
 
 DriveCursor = Annotated[
     str | None,
     Query(
         max_length=128,
-        pattern=_ID.pattern,
+        pattern=ID_PATTERN,
         description="start at this drive id or the first after it (X-Next-Cursor)",
     ),
 ]
@@ -125,7 +125,7 @@ async def timeline(
     origin = request.headers.get("origin", "")
     headers = (
         {"Access-Control-Allow-Origin": origin, "Vary": "Origin"}
-        if LOOPBACK.match(origin)
+        if LOOPBACK.fullmatch(origin)
         else {"Vary": "Origin"}
     )
     return FileResponse(
