@@ -34,6 +34,11 @@ class ServiceOptions:
         default=None, metadata=flag(repeat=True, metavar="ORIGIN")
     )
     """Allow this origin by CORS (repeatable); default: CORS off."""
+    trusted_host: tuple[str, ...] | None = field(
+        default=None, metadata=flag(repeat=True, metavar="NAME")
+    )
+    """Answer requests whose Host header is NAME (repeatable), besides 127.0.0.1,
+    localhost, [::1] and the --host address; or set SHAPDRIVE_TRUSTED_HOSTS."""
     log_level: str = "warning"
     """uvicorn's log level (critical, error, warning, info, debug, trace)."""
 
@@ -105,6 +110,7 @@ def _settings(args: argparse.Namespace) -> Settings:
         "port": args.port,
         "api_key": args.api_key or None,
         "cors_origins": args.cors_origin or None,
+        "trusted_hosts": args.trusted_host or None,
         "compare_with": getattr(args, "compare_with", None),  # serve has it, demo not
     }
     settings = Settings(**{k: v for k, v in flags.items() if v is not None})

@@ -17,7 +17,14 @@ from prometheus_client import CollectorRegistry
 from infra.heap import freeze_loaded
 from service.analysis import Analysis, AnalysisError
 from service.compute import InlineCompute, make_compute, single_threaded_blas
-from service.middleware import ApiKey, BodyLimit, ComputeCollector, Metrics, TrimPages
+from service.middleware import (
+    ApiKey,
+    BodyLimit,
+    ComputeCollector,
+    Metrics,
+    TrimPages,
+    TrustedHost,
+)
 from service.routes import docs, drives, explain, meta, outcomes, page, summary
 from service.schemas import build_models
 from service.settings import Settings, get_settings
@@ -94,7 +101,15 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     app.include_router(summary.router)
     app.include_router(page.router)
     app.include_router(docs.router)
+    # each added is outside the ones before it; innermost: every check below applies to it
+    app.add_middleware(explain.FastExplain, options=explain.plain_options(models))
+    app.add_middleware(TrimPages)
+    if settings.api_key is not None:
+        app.add_middleware(ApiKey, key=settings.api_key.get_secret_value())
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     if settings.cors_origins:
+        # outside the key: it answers a preflight, which browsers send without the key, and
+        # its headers reach every answer (a 401, a 413, the fast /explain)
         from fastapi.middleware.cors import CORSMiddleware
 
         app.add_middleware(
@@ -103,12 +118,7 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
             allow_methods=["GET", "POST"],
             allow_headers=["*"],
         )
-    # innermost: every check below applies to it
-    app.add_middleware(explain.FastExplain, options=explain.plain_options(models))
-    app.add_middleware(TrimPages)
-    if settings.api_key is not None:
-        app.add_middleware(ApiKey, key=settings.api_key.get_secret_value())
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(TrustedHost, names=settings.trusted_names())
     app.add_middleware(Metrics, registry=app.state.registry)
     return app
 

@@ -1,10 +1,12 @@
-"""ASGI middleware: request-size limit, API key, Prometheus metrics."""
+"""ASGI middleware: trusted hosts, request-size limit, API key, Prometheus metrics."""
 
 from __future__ import annotations
 
 import hmac
+import json
+import re
 import time
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Awaitable, Callable, Iterable, Iterator
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
@@ -38,8 +40,67 @@ async def _send_json(send: Callable, status: int, body: bytes) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
+_HOST = re.compile(rb"(?:\[(?P<ip6>[0-9A-Fa-f:.]+)\]|(?P<name>[A-Za-z0-9._-]+))(?::[0-9]{1,5})?")
+"""A ``Host`` header: a name or an IPv4 address, or an IPv6 one in brackets; then a port."""
+
+
+def _bare(name: str) -> str:
+    """A host name as compared: lower case, an IPv6 address without its brackets."""
+    return name.lower().removeprefix("[").removesuffix("]")
+
+
+class TrustedHost:
+    """400 for a request whose ``Host`` is none of ``names`` (or that has none), so that a
+    web page cannot reach the service by rebinding its own name to this machine's address
+    (DNS rebinding): the browser then still sends the page's name as ``Host``."""
+
+    # not starlette's TrustedHostMiddleware: its 400 is plain text naming neither host nor fix
+
+    def __init__(self, app: ASGIApp, names: Iterable[str]) -> None:
+        self.app = app
+        self.names = frozenset(_bare(n) for n in names)
+        self.passed: set[bytes] = set()  # Host values trusted already: skips the parse
+
+    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            return await self.app(scope, receive, send)
+        host = None
+        for name, value in scope.get("headers", []):
+            if name == b"host":
+                host = value
+                break
+        if host in self.passed:
+            return await self.app(scope, receive, send)
+        m = _HOST.fullmatch(host) if host is not None else None
+        if m is not None and _bare((m["ip6"] or m["name"]).decode()) in self.names:
+            if len(self.passed) < 64:
+                self.passed.add(host)
+            return await self.app(scope, receive, send)
+        if scope["type"] == "websocket":  # refused before the handshake: a 403 to the client
+            return await send({"type": "websocket.close", "code": 1008})
+        await _send_json(send, 400, _refusal(host, m))
+
+
+def _refusal(host: bytes | None, m: re.Match[bytes] | None) -> bytes:
+    """The 400's body: the Host refused, and how to trust a name."""
+    name = (m["ip6"] or m["name"]).decode() if m is not None else "NAME"
+    given = "no Host header" if host is None else f"Host {host[:200].decode('latin-1')!r}"
+    return json.dumps(
+        {
+            "detail": f"{given} is not a name this service answers to (a guard against DNS "
+            f"rebinding); to trust it, serve with --trusted-host {name} or set "
+            f"SHAPDRIVE_TRUSTED_HOSTS='[\"{name}\"]'"
+        }
+    ).encode()
+
+
 class BodyLimit:
-    """413 for a body over ``limit`` bytes, by its Content-Length or as it streams in."""
+    """413 for a body over ``limit`` bytes, by its Content-Length or, when it has none or is
+    chunked, as it streams in.
+
+    Such a body is read whole here, then replayed to the app: FastAPI answers any error
+    raised while it reads a body with 400, so the limit cannot be enforced from inside its
+    reads. It is at most ``limit`` bytes; a body with a Content-Length passes untouched."""
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
@@ -47,24 +108,33 @@ class BodyLimit:
     async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        length, chunked = b"", False
         for name, value in scope.get("headers", []):
-            if name == b"content-length" and value.isdigit() and int(value) > self.limit:
-                return await _send_json(send, 413, self._message())
-        seen = 0
-
-        async def limited() -> dict:
-            nonlocal seen
+            if name == b"content-length":
+                length = value
+            elif name == b"transfer-encoding":
+                chunked = True
+        if length.isdigit() and int(length) > self.limit:
+            return await _send_json(send, 413, self._message())
+        if length.isdigit() and not chunked:  # the server reads no more than it says
+            return await self.app(scope, receive, send)
+        chunks, seen = [], 0
+        while True:
             msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge
-            return msg
+            if msg["type"] != "http.request":
+                return  # the client has gone
+            chunks.append(msg.get("body", b""))
+            seen += len(chunks[-1])
+            if seen > self.limit:
+                return await _send_json(send, 413, self._message())
+            if not msg.get("more_body", False):
+                break
+        whole = [{"type": "http.request", "body": b"".join(chunks), "more_body": False}]
 
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
-            await _send_json(send, 413, self._message())
+        async def replay() -> dict:
+            return whole.pop() if whole else await receive()
+
+        await self.app(scope, replay, send)
 
     def _message(self) -> bytes:
         return (
@@ -72,10 +142,6 @@ class BodyLimit:
             + str(self.limit).encode()
             + b' bytes; send fewer states per call"}'
         )
-
-
-class _TooLarge(Exception):
-    pass
 
 
 class ApiKey:

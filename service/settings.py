@@ -2,14 +2,19 @@
 
 from __future__ import annotations
 
+import ipaddress
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 LOOPBACK = frozenset({"127.0.0.1", "::1", "localhost"})
+WILDCARDS = frozenset({"0.0.0.0", "::", ""})
+"""Bind addresses that mean every interface: no one name a request would give."""
+_NAME = re.compile(r"[A-Za-z0-9._-]+")
 
 
 class Settings(BaseSettings):
@@ -33,6 +38,11 @@ class Settings(BaseSettings):
     """Largest request body [bytes]; larger gets 413."""
     cors_origins: list[str] = Field(default_factory=list)
     """Origins allowed by CORS; empty (the default) turns CORS off."""
+    trusted_hosts: list[str] = Field(default_factory=list)
+    """Host names a request may give in its ``Host`` header besides the loopback names and
+    the bound address (:meth:`trusted_names`); any other gets 400, so that a web page
+    cannot reach the service by rebinding its own name to this machine (DNS rebinding).
+    Env: ``SHAPDRIVE_TRUSTED_HOSTS``, a JSON list."""
     compute: Literal["hybrid", "process", "inline"] = "hybrid"
     """Where explanations are computed (see :mod:`service.compute`): ``hybrid`` (the event
     loop and one compute process share the work), ``process`` (compute processes only) or
@@ -46,12 +56,38 @@ class Settings(BaseSettings):
     is answered 503. The default is far above the largest batch's time (BENCHMARKS.md).
     Env: ``SHAPDRIVE_COMPUTE_TIMEOUT``."""
 
+    @field_validator("trusted_hosts")
+    @classmethod
+    def _bare_names(cls, names: list[str]) -> list[str]:
+        """A name alone: a port, a scheme or a path would never match a ``Host``."""
+        for name in names:
+            if not (_NAME.fullmatch(name) or _ipv6(name.removeprefix("[").removesuffix("]"))):
+                raise ValueError(
+                    f"trusted host {name!r} is not a host name: give the name alone "
+                    "(no scheme, port or path), e.g. --trusted-host my.box"
+                )
+        return names
+
+    def trusted_names(self) -> frozenset[str]:
+        """The names the service answers to: loopback's, the bound address unless it is a
+        wildcard, and :attr:`trusted_hosts`."""
+        bound = frozenset() if self.host in WILDCARDS else frozenset({self.host})
+        return LOOPBACK | bound | frozenset(self.trusted_hosts)
+
     def require_key_off_loopback(self) -> None:
         if self.host not in LOOPBACK and self.api_key is None:
             raise ValueError(
                 f"binding {self.host} exposes the service beyond this machine: give an API key "
                 "with --api-key or SHAPDRIVE_API_KEY, or bind 127.0.0.1"
             )
+
+
+def _ipv6(text: str) -> bool:
+    try:
+        ipaddress.IPv6Address(text)
+    except ValueError:
+        return False
+    return True
 
 
 @lru_cache

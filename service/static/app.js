@@ -387,10 +387,17 @@ async function loadDrive(id) {
   state.outcomes = await api(`/drives/${encodeURIComponent(id)}/outcomes`);
   $("step").max = state.drive.steps.length - 1;
   drawMarks();
-  const viewer = new URLSearchParams(location.search).get("viewer") || "9090";
+  const viewer = viewerPort(new URLSearchParams(location.search).get("viewer"));
   const rrd = `${location.origin}/drives/${encodeURIComponent(id)}/timeline.rrd`;
   $("rerun-link").href = `http://127.0.0.1:${viewer}/?url=${encodeURIComponent(rrd)}`;
   await showStep(0);
+}
+
+// The web viewer's port from ?viewer=: a port number only, so the link stays on 127.0.0.1
+// (`?viewer=@evil.example` would make it another host's); else Rerun's default, 9090.
+function viewerPort(asked) {
+  const port = /^[0-9]{1,5}$/.test(asked || "") ? Number(asked) : 0;
+  return port >= 1 && port <= 65535 ? String(port) : "9090";
 }
 
 async function showStep(k) {

@@ -32,7 +32,10 @@ def analysis(analysis_dir: Path) -> Analysis:
 
 @pytest.fixture(scope="module")
 def client(analysis: Analysis, analysis_dir: Path):
-    with TestClient(create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)) as c:
+    with TestClient(
+        create_app(Settings(analysis=analysis_dir, compute="inline"), analysis),
+        base_url="http://127.0.0.1",
+    ) as c:
         yield c
 
 
@@ -51,7 +54,7 @@ def test_the_lifespan_freezes_the_loaded_heap(analysis: Analysis, analysis_dir: 
     assert gc.get_freeze_count() == 0
     app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
     try:
-        with TestClient(app) as c:
+        with TestClient(app, base_url="http://127.0.0.1") as c:
             assert c.get("/healthz").status_code == 200
             assert gc.get_freeze_count() > 0
             assert id(analysis.forest) not in {id(o) for o in gc.get_objects()}
@@ -225,7 +228,7 @@ def test_batch_equals_single_calls(client: TestClient) -> None:
 
 def test_batch_cap(analysis: Analysis, analysis_dir: Path) -> None:
     app = create_app(Settings(analysis=analysis_dir, batch_cap=3, compute="inline"), analysis)
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         r = c.post("/explain/batch", json={"states": random_states(4)})
     assert r.status_code == 413 and "cap of 3" in r.json()["detail"]
 
@@ -321,7 +324,10 @@ def test_fast_path_reads_a_body_in_pieces(analysis: Analysis, analysis_dir: Path
             "raw_path": b"/explain",
             "query_string": b"",
             "root_path": "",
-            "headers": [(b"host", b"t"), (b"content-type", b"application/json; charset=utf-8")],
+            "headers": [
+                (b"host", b"127.0.0.1"),
+                (b"content-type", b"application/json; charset=utf-8"),
+            ],
             "client": ("127.0.0.1", 1),
             "server": ("127.0.0.1", 2),
         }
@@ -344,7 +350,7 @@ def test_fast_path_reads_a_body_in_pieces(analysis: Analysis, analysis_dir: Path
         return out["status"], out["body"]
 
     status, got = asyncio.run(run())
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         want = c.post("/explain", json={"state": PAPER_STATE, "counterfactual": True}).content
     assert status == 200 and got == want
 
@@ -374,7 +380,7 @@ def test_body_limit_is_413(analysis: Analysis, analysis_dir: Path) -> None:
     app = create_app(
         Settings(analysis=analysis_dir, max_body_bytes=2048, compute="inline"), analysis
     )
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         r = c.post("/explain/batch", json={"states": random_states(40)})
         assert r.status_code == 413 and "limit of 2048 bytes" in r.text
         assert c.post("/explain", json={"state": PAPER_STATE}).status_code == 200
@@ -408,7 +414,7 @@ def test_api_key(analysis: Analysis, analysis_dir: Path) -> None:
         Settings(analysis=analysis_dir, host="0.0.0.0", api_key="s3cret", compute="inline"),
         analysis,
     )
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         assert c.get("/healthz").status_code == 200
         assert c.get("/model").status_code == 401
         assert c.post("/explain", json={"state": PAPER_STATE}).status_code == 401
@@ -424,7 +430,7 @@ def test_cors_off_by_default(client: TestClient, analysis: Analysis, analysis_di
         Settings(analysis=analysis_dir, cors_origins=["http://ok.example"], compute="inline"),
         analysis,
     )
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         r = c.get("/healthz", headers={"Origin": "http://ok.example"})
         assert r.headers["access-control-allow-origin"] == "http://ok.example"
 
@@ -435,7 +441,7 @@ def test_concurrent_answers_equal_sequential(analysis: Analysis, analysis_dir: P
 
     async def run() -> tuple[list, list]:
         transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
+        async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as c:
             seq = [(await c.post("/explain", json={"state": s})).json() for s in states]
             conc = await asyncio.gather(*(c.post("/explain", json={"state": s}) for s in states))
             return seq, [r.json() for r in conc]
@@ -484,7 +490,9 @@ def test_missing_timeline_is_made_on_demand(tmp_path: Path, analysis_dir: Path, 
     drive = steps.drive.iloc[-1]  # beyond the first 10, which analyze wrote
     path = folder / "timelines" / f"{drive}.rrd"
     assert not path.exists()
-    with TestClient(create_app(Settings(analysis=folder, compute="inline"))) as c:
+    with TestClient(
+        create_app(Settings(analysis=folder, compute="inline")), base_url="http://127.0.0.1"
+    ) as c:
         r = c.get(f"/drives/{drive}/timeline.rrd")
         assert r.status_code == 200
         assert r.content == path.read_bytes()  # made, cached, and served from the cache
@@ -506,7 +514,9 @@ def test_documented_timeline_commands_keep_the_analysis_servable(
     assert main(["timeline", str(folder)]) == 0
     assert main(["timeline", str(folder), "--overwrite"]) == 0
     assert len(list((folder / "timelines").glob("*.rrd"))) == steps.drive.nunique()
-    with TestClient(create_app(Settings(analysis=folder, compute="inline"))) as c:
+    with TestClient(
+        create_app(Settings(analysis=folder, compute="inline")), base_url="http://127.0.0.1"
+    ) as c:
         assert c.get("/healthz").status_code == 200
         assert c.get(f"/drives/{steps.drive.iloc[-1]}/timeline.rrd").status_code == 200
 
@@ -559,7 +569,7 @@ def test_docs_behind_the_api_key_as_before(analysis: Analysis, analysis_dir: Pat
     """With a key, the docs pages and the schema need it; their static files, which hold
     no data, do not (a browser cannot send the key for a script tag)."""
     app = create_app(Settings(analysis=analysis_dir, api_key="s3cret", compute="inline"), analysis)
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         for path in ("/docs", "/redoc", "/openapi.json"):
             assert c.get(path).status_code == 401, path
             assert c.get(path, headers={"X-API-Key": "s3cret"}).status_code == 200, path
@@ -578,7 +588,9 @@ def test_a_dqn_analysis_from_before_outputs_were_named_still_serves(
     assert manifest.pop("outputs")[0]["name"] == "q_Slower" and manifest.pop("network")
     (old / "manifest.json").write_text(json.dumps(manifest))
     served = Analysis(old)
-    with TestClient(create_app(Settings(analysis=old, compute="inline"), served)) as c:
+    with TestClient(
+        create_app(Settings(analysis=old, compute="inline"), served), base_url="http://127.0.0.1"
+    ) as c:
         e = c.post("/explain", json={"drive": served.steps.column("drive")[0].as_py(), "step": 0})
         assert e.status_code == 200, e.text
         body = e.json()

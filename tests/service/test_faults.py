@@ -217,7 +217,7 @@ async def _client(app: Any) -> AsyncIterator[httpx.AsyncClient]:
     """The app with its lifespan run (its compute processes started), over ASGI."""
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
+        async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as c:
             yield c
 
 
@@ -249,7 +249,7 @@ def test_a_request_lost_twice_is_503_with_retry_after(
             health = (await c.get("/healthz")).json()
             metrics = (await c.get("/metrics")).text
         transport = httpx.ASGITransport(app=inline)
-        async with httpx.AsyncClient(transport=transport, base_url="http://t") as c:
+        async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1") as c:
             want = (await c.post("/explain", json={"state": STATE})).content
         return lost, again, want, workers, health, metrics
 
@@ -327,6 +327,6 @@ def test_health_is_degraded_while_the_hybrid_has_no_process(
 
     app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
     app.state.compute = HybridCompute(analysis, analysis_dir)  # never started: no process
-    r = TestClient(app).get("/healthz")
+    r = TestClient(app, base_url="http://127.0.0.1").get("/healthz")
     assert r.status_code == 200 and r.json()["status"] == "degraded"
     assert r.json()["compute"] == {"mode": "hybrid", "processes": 0, "expected": 1, "restarts": 0}

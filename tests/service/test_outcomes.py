@@ -33,7 +33,10 @@ BRANCH = (
 @pytest.fixture(scope="module")
 def client(analysis_dir: Path):
     analysis = Analysis(analysis_dir)
-    with TestClient(create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)) as c:
+    with TestClient(
+        create_app(Settings(analysis=analysis_dir, compute="inline"), analysis),
+        base_url="http://127.0.0.1",
+    ) as c:
         yield c
 
 
@@ -163,7 +166,9 @@ def test_an_analysis_without_outcomes_still_serves(
     tmp_path: Path, analysis_dir: Path, crashed: str
 ) -> None:
     folder = without_outcomes(analysis_dir, tmp_path)
-    with TestClient(create_app(Settings(analysis=folder, compute="inline"))) as c:
+    with TestClient(
+        create_app(Settings(analysis=folder, compute="inline")), base_url="http://127.0.0.1"
+    ) as c:
         assert c.get("/crashes").json() == []
         assert c.get(f"/drives/{crashed}/outcomes").json() == {
             "id": crashed,

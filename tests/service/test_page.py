@@ -325,6 +325,21 @@ def _recording_on_screen(page, path: Path, timeout: float = 150.0) -> int:
         page.wait_for_timeout(3_000)
 
 
+def test_the_viewer_link_stays_on_loopback(server: str, browser) -> None:
+    """``?viewer=`` takes a port number only; anything else falls back to 9090, so that
+    ``?viewer=@evil.example`` cannot make the link another host's."""
+    from urllib.parse import urlsplit
+
+    page = browser.new_page()
+    asked = {"@evil.example": 9090, "9091": 9091, "65536": 9090, "0": 9090, "1@evil.example": 9090}
+    for viewer, port in asked.items():
+        page.goto(f"{server}/?viewer={viewer}")
+        page.wait_for_selector("body[data-ready='1']", timeout=30_000)
+        link = urlsplit(page.get_attribute("#rerun-link", "href"))
+        assert (link.scheme, link.hostname, link.port) == ("http", "127.0.0.1", port), viewer
+    page.close()
+
+
 def test_the_pages_link_opens_the_drive_in_the_web_viewer(
     server: str, browser, tmp_path: Path
 ) -> None:

@@ -22,7 +22,7 @@ pytestmark = pytest.mark.xdist_group("browser")
 @pytest.fixture(scope="module")
 def client(vehicles_analysis_dir: Path) -> Iterator[TestClient]:
     settings = Settings(analysis=vehicles_analysis_dir, compute="inline")
-    with TestClient(create_app(settings)) as c:
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as c:
         yield c
 
 
@@ -63,7 +63,9 @@ def test_scene_names_each_vehicle_and_its_values(
 
 
 def test_old_recording_scene_has_no_values(analysis_dir: Path) -> None:
-    with TestClient(create_app(Settings(analysis=analysis_dir, compute="inline"))) as c:
+    with TestClient(
+        create_app(Settings(analysis=analysis_dir, compute="inline")), base_url="http://127.0.0.1"
+    ) as c:
         drive = c.get("/drives").json()[0]["id"]
         body = c.get(f"/drives/{drive}/scene").json()
     assert body["values"] is False and "schema version 4" in body["note"]
@@ -141,7 +143,9 @@ def test_summary_says_which_car_mattered(
         top = body["most_influential"][action]
         assert top["steps"] == top["counts"]["leader"] == g.step.size
         assert top["shares"]["leader"] == 1.0
-    with TestClient(create_app(Settings(analysis=analysis_dir, compute="inline"))) as c:
+    with TestClient(
+        create_app(Settings(analysis=analysis_dir, compute="inline")), base_url="http://127.0.0.1"
+    ) as c:
         assert c.get("/summary").json()["vehicles"] is None  # an older recording
     url, srv, thread = _serve(vehicles_analysis_dir)
     try:

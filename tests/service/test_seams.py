@@ -106,7 +106,7 @@ def test_overridden_dependencies_reach_the_routes(analysis: Analysis, analysis_d
     app.dependency_overrides[deps.get_app_settings] = lambda: Settings(
         analysis=analysis_dir, batch_cap=1
     )
-    c = TestClient(app)
+    c = TestClient(app, base_url="http://127.0.0.1")
     r = c.post("/explain", json={"state": STATE, "counterfactual": True})
     assert r.status_code == 200 and r.json() == {"fake": True}
     job = ([STATE[f] for f in analysis.features], None, None, True)
@@ -123,7 +123,7 @@ def test_overridden_dependencies_reach_the_routes(analysis: Analysis, analysis_d
 def test_an_app_without_a_backend_answers_503(analysis: Analysis, analysis_dir: Path) -> None:
     """Process mode before its lifespan has run: no backend yet, 503 and no crash."""
     app = create_app(Settings(analysis=analysis_dir, compute="process"), analysis)
-    c = TestClient(app)  # not entered: no lifespan
+    c = TestClient(app, base_url="http://127.0.0.1")  # not entered: no lifespan
     r = c.post("/explain", json={"state": STATE, "counterfactual": True})
     assert r.status_code == 503 and "not running" in r.json()["detail"]
     assert c.get("/healthz").json()["compute"] is None

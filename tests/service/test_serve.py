@@ -218,7 +218,7 @@ def test_split_batch_and_concurrency_give_the_inline_answers(server, analysis_di
     states = _states(100, seed=11)
     live = httpx.post(f"{url}/explain/batch", json={"states": states}, timeout=60).json()
     app = create_app(Settings(analysis=analysis_dir, compute="inline"), Analysis(analysis_dir))
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         inline = c.post("/explain/batch", json={"states": states}).json()
         singles = [c.post("/explain", json={"state": s}).json() for s in states[:40]]
     assert live == inline
@@ -232,7 +232,7 @@ def test_split_batch_and_concurrency_give_the_inline_answers(server, analysis_di
     steps = len(app.state.analysis.drive_rows[drive])
     bodies = [{"drive": drive, "step": k} for k in range(min(30, steps))]
     assert len(bodies) >= 5
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         alone = [c.post("/explain", json=b).content for b in bodies]
     with httpx.Client(timeout=60) as client, ThreadPoolExecutor(16) as pool:
         together = list(pool.map(lambda b: client.post(f"{url}/explain", json=b).content, bodies))
@@ -270,7 +270,7 @@ def test_the_live_service_replaces_a_killed_compute_process(server, analysis_dir
     os.kill(child, signal.SIGKILL)
     states = _states(100, seed=5)
     app = create_app(Settings(analysis=analysis_dir, compute="inline"), Analysis(analysis_dir))
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         want = c.post("/explain/batch", json={"states": states}).json()
     for _ in range(3):  # before, while and after the replacement starts
         r = httpx.post(f"{url}/explain/batch", json={"states": states}, timeout=60)

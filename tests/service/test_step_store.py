@@ -33,7 +33,12 @@ def both(analysis_dir: Path):
     parquet = Analysis(analysis_dir, verify=False, step_store=False)
     clients = []
     for a in (mapped, parquet):
-        clients.append(TestClient(create_app(Settings(analysis=analysis_dir, compute="inline"), a)))
+        clients.append(
+            TestClient(
+                create_app(Settings(analysis=analysis_dir, compute="inline"), a),
+                base_url="http://127.0.0.1",
+            )
+        )
     with clients[0] as c1, clients[1] as c2:
         yield mapped, parquet, c1, c2
 

@@ -29,7 +29,10 @@ def analysis(analysis_dir: Path) -> Analysis:
 
 @pytest.fixture(scope="module")
 def client(analysis: Analysis, analysis_dir: Path):
-    with TestClient(create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)) as c:
+    with TestClient(
+        create_app(Settings(analysis=analysis_dir, compute="inline"), analysis),
+        base_url="http://127.0.0.1",
+    ) as c:
         yield c
 
 
@@ -193,7 +196,9 @@ def test_a_sampled_figure_set_is_served_from_its_sample(
     served = Analysis(folder)
     rows = sample_rows(n, 100, manifest["seed"], FIGURE_STREAM)
     assert len(rows) == 100 and not (rows == np.arange(100)).all()
-    with TestClient(create_app(Settings(analysis=folder, compute="inline"), served)) as c:
+    with TestClient(
+        create_app(Settings(analysis=folder, compute="inline"), served), base_url="http://127.0.0.1"
+    ) as c:
         s = c.get("/summary").json()
         assert s["interactions"]["steps"] == s["dependence"]["steps"] == 100
         want = interaction_means(tables, rows)
@@ -232,7 +237,10 @@ def test_without_interactions_nothing_is_coloured(
     manifest["shap"]["interaction_players"] = None
     manifest["shap"]["interactions_table"] = None
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    with TestClient(create_app(Settings(analysis=folder, compute="inline"), Analysis(folder))) as c:
+    with TestClient(
+        create_app(Settings(analysis=folder, compute="inline"), Analysis(folder)),
+        base_url="http://127.0.0.1",
+    ) as c:
         s = c.get("/summary").json()
         assert s["interactions"] is None
         assert {v for by in s["dependence"]["strongest"].values() for v in by.values()} == {None}
