@@ -13,7 +13,7 @@ how faithful the forest is.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -152,15 +152,22 @@ def closed_loop(
     workers: int,
     progress: Any = None,
     chunk_map: Any = None,
+    allow_classes: tuple[str, ...] = (),
 ) -> dict[str, Any]:
     """The forest and the DQN on the same seeded episodes (:func:`recorder.evaluate`);
-    ``chunk_map`` runs the episode chunks elsewhere (Ray tasks)."""
+    ``chunk_map`` runs the episode chunks elsewhere (Ray tasks); ``allow_classes``: see
+    :func:`recorder.scenario.make_env`."""
     from functools import partial
 
-    from recorder.evaluate import EvalConfig, evaluate_policy, summarise
+    from recorder.evaluate import EvalConfig, config_record, evaluate_policy, summarise
 
     cfg = EvalConfig(
-        episodes=episodes, seed=seed, workers=workers, env_config=dict(env_config), env_id=env_id
+        episodes=episodes,
+        seed=seed,
+        workers=workers,
+        env_config=dict(env_config),
+        env_id=env_id,
+        allow_class=tuple(allow_classes),
     )
     factory = partial(ForestPolicy, str(forest_npz), str(model_zip), tuple(columns))
     forest = summarise(evaluate_policy(factory, cfg, progress=progress, chunk_map=chunk_map))
@@ -172,5 +179,5 @@ def closed_loop(
         "surrogate": {k: forest[k] for k in keys},
         "dqn": {k: dqn[k] for k in keys},
         "agreement": forest["agreement"],
-        "config": asdict(cfg) | {"env_config": dict(env_config)},
+        "config": config_record(cfg) | {"env_config": dict(env_config)},
     }

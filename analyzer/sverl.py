@@ -176,6 +176,8 @@ class CoalitionJob:
     model: str
     background: np.ndarray
     weights: np.ndarray
+    allow_classes: tuple[str, ...] = ()
+    """``--allow-class``: see :func:`recorder.scenario.make_env`."""
 
 
 @lru_cache(maxsize=4)
@@ -190,7 +192,7 @@ def run_job(job: CoalitionJob) -> CoalitionEpisodes:
     the job, so the split of the jobs over processes does not change a bit."""
     from recorder.scenario import make_env
 
-    env = make_env(job.env_id, dict(job.env_config))
+    env = make_env(job.env_id, dict(job.env_config), allow_classes=job.allow_classes)
     try:
         c = job.coalition
         return coalition_episodes(

@@ -204,17 +204,18 @@ def extract(
     seed: int,
     progress: Any = None,
     recorded: np.ndarray | None = None,
+    allow_classes: tuple[str, ...] = (),
 ) -> tuple[Any, dict[str, Any], Aggregated]:
     """Q-DAgger; returns the chosen tree, a JSON-ready account of the iterations, and the
     final aggregated dataset D (for the depth sweep). ``recorded`` states, if given, start
-    the dataset.
+    the dataset; ``allow_classes``: see :func:`recorder.scenario.make_env`.
 
     Rollout seeds are drawn from the root seed's stream at offsets that the analysis'
     closed-loop episodes (offset 0) never use."""
     from infra.seeding import episode_seeds
     from recorder.scenario import make_env
 
-    env = make_env(env_id, dict(env_config))
+    env = make_env(env_id, dict(env_config), allow_classes=allow_classes)
     dqn = _QPolicy(qnet)
     train_seeds = episode_seeds(seed + 7_919, cfg.iterations * cfg.rollouts)
     eval_seeds = episode_seeds(seed + 104_729, cfg.eval_episodes)

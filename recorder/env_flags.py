@@ -1,7 +1,7 @@
 """The env flags of ``train``, ``evaluate`` and ``record``, each defined once: ``--env`` and
-``--env-config`` for their configs' ``env_id`` and ``env_config``, and the parser of
-``--set KEY=JSON``. The parsers raise ValueError, which :mod:`infra.flags` turns into a
-usage error."""
+``--env-config`` for their configs' ``env_id`` and ``env_config``, ``--allow-class`` (also
+``analyze``'s) for their ``allow_class``, and the parser of ``--set KEY=JSON``. The
+parsers raise ValueError, which :mod:`infra.flags` turns into a usage error."""
 
 from __future__ import annotations
 
@@ -54,8 +54,31 @@ def env_override(text: str) -> tuple[str, Any]:
         raise ValueError(f"the value of {key} is not JSON: {value!r}") from None
 
 
+def class_path(text: str) -> str:
+    """``--allow-class``: a class path ``module.Class`` (``mypkg.vehicles.MyVehicle``)."""
+    from recorder.class_paths import is_class_path
+
+    if not is_class_path(text):
+        raise ValueError(
+            f"--allow-class takes a class path module.Class (e.g. mypkg.MyVehicle), got {text!r}"
+        )
+    return text.strip()
+
+
 ENV_ID_FLAG = flag("--env", parse=env_id, metavar="ENV_ID")
 """``--env``, the flag of each config's ``env_id``."""
 
 ENV_CONFIG_FLAG = flag(parse=env_config, metavar="JSON|@FILE")
 """``--env-config``, the flag of each config's ``env_config``."""
+
+ALLOW_CLASS_FLAG = flag(
+    parse=class_path,
+    repeat=True,
+    metavar="CLASS_PATH",
+    result=False,
+    help="let the env config name this class (module.Class, repeatable): highway-env imports "
+    "the class paths of a config, so shapdrive allows only its own and highway-env's vehicle "
+    "and lane classes unless named here, on every command that makes the env",
+)
+"""``--allow-class``, the flag of each config's ``allow_class``: it changes what may run,
+not what is computed, so no manifest or file records it (``result=False``)."""

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from infra.seeding import episode_seeds
-from recorder.env_flags import ENV_CONFIG_FLAG, ENV_ID_FLAG
+from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
 
 DEFAULT_ENV = "car-following-v0"
 
@@ -44,6 +44,10 @@ class EvalConfig:
     ``{"action": {...}}``) or ``@file.json``."""
     env_id: str = field(default=DEFAULT_ENV, metadata=ENV_ID_FLAG)
     """The gymnasium env id (any registered highway-env env, or shapdrive's own)."""
+    allow_class: tuple[str, ...] = field(default_factory=tuple, metadata=ALLOW_CLASS_FLAG)
+    """Class paths the env config may name beyond highway-env's and shapdrive's vehicles
+    and lanes (``--allow-class mypkg.MyVehicle``, repeatable); given here only, never read
+    from a file."""
 
 
 @dataclass
@@ -124,13 +128,15 @@ def run_episodes(
     env_config: Mapping[str, Any],
     progress: Callable[[int], None] | None = None,
     env_id: str = DEFAULT_ENV,
+    allow_classes: Sequence[str] = (),
 ) -> list[EpisodeStats]:
-    """Run ``policy_spec`` on each seed in this process."""
+    """Run ``policy_spec`` on each seed in this process; ``allow_classes``: see
+    :func:`recorder.scenario.make_env`."""
     from recorder.policies import env_action_names, make_policy
     from recorder.rollout import rollout
     from recorder.scenario import make_env
 
-    env = make_env(env_id, env_config)
+    env = make_env(env_id, env_config, allow_classes=allow_classes)
     policy = make_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec()
     base = env.unwrapped
     names = env_action_names(env)
@@ -157,9 +163,11 @@ def run_episodes(
     return out
 
 
-def _chunk_worker(args: tuple[PolicySpec, list[int], dict, str]) -> list[EpisodeStats]:
-    spec, seeds, config, env_id = args
-    return run_episodes(spec, seeds, config, env_id=env_id)
+def _chunk_worker(
+    args: tuple[PolicySpec, list[int], dict, str, tuple[str, ...]],
+) -> list[EpisodeStats]:
+    spec, seeds, config, env_id, allow = args
+    return run_episodes(spec, seeds, config, env_id=env_id, allow_classes=allow)
 
 
 ChunkMap = Callable[[Callable[[Any], Any], Sequence[Any], Callable[[Any], None]], Any]
@@ -178,13 +186,19 @@ def evaluate_policy(
     change the results."""
     seeds = episode_seeds(cfg.seed, cfg.episodes)
     if chunk_map is None and (cfg.workers <= 1 or cfg.episodes < 4):
-        return run_episodes(policy_spec, seeds, cfg.env_config, progress, cfg.env_id)
+        return run_episodes(
+            policy_spec, seeds, cfg.env_config, progress, cfg.env_id, cfg.allow_class
+        )
+    from recorder.scenario import make_env
+
+    # refuse a bad id or config here, not in every worker
+    make_env(cfg.env_id, cfg.env_config, allow_classes=cfg.allow_class).close()
     n = max(1, cfg.workers)
     chunks = [seeds[i::n] for i in range(n)]
     # Small chunks keep the bar moving; results are re-ordered by seed below.
     small = [c[j : j + 5] for c in chunks for j in range(0, len(c), 5)]
     results: dict[int, EpisodeStats] = {}
-    jobs = [(policy_spec, c, dict(cfg.env_config), cfg.env_id) for c in small]
+    jobs = [(policy_spec, c, dict(cfg.env_config), cfg.env_id, cfg.allow_class) for c in small]
 
     def take(stats: list[EpisodeStats]) -> None:
         for s in stats:
@@ -279,5 +293,11 @@ def markdown_table(results: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(rows)
 
 
+def config_record(cfg: EvalConfig) -> dict[str, Any]:
+    """``cfg`` as the files record it: without ``allow_class``, which computes nothing and
+    is never read back from a file."""
+    return {k: v for k, v in asdict(cfg).items() if k != "allow_class"}
+
+
 def to_json(cfg: EvalConfig, results: Mapping[str, Mapping[str, Any]]) -> str:
-    return json.dumps({"config": asdict(cfg), "policies": results}, indent=2, sort_keys=True)
+    return json.dumps({"config": config_record(cfg), "policies": results}, indent=2, sort_keys=True)

@@ -33,7 +33,7 @@ from infra.flags import NO_FLAG, flag
 from infra.seeding import episode_seeds
 from infra.storage import path_or_uri
 from infra.versions import package_versions
-from recorder.env_flags import ENV_CONFIG_FLAG, ENV_ID_FLAG
+from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
 from recorder.scenario import ScenarioError, ScenarioSpec
 from recorder.schema import SCHEMA_VERSION, output_fields, policy_outputs
 
@@ -70,6 +70,10 @@ class RecordConfig:
     env_id: str | None = field(default=None, metadata=ENV_ID_FLAG)
     """The gymnasium env to drive; None: the one the model's zip names (shapdrive's own
     models carry it in ``shapdrive.json``), so any other model needs it."""
+    allow_class: tuple[str, ...] = field(default_factory=tuple, metadata=ALLOW_CLASS_FLAG)
+    """Class paths the env config may name beyond highway-env's and shapdrive's vehicles
+    and lanes (``--allow-class mypkg.MyVehicle``, repeatable); given here only, never read
+    from a file nor written to the recording, so analyzing it needs them again."""
     flush_steps: int = field(default=200, metadata=NO_FLAG)
     """Steps per chunk at most; bounds what a SIGKILL can lose (about 0.7 s of recording)."""
     overwrite: bool = field(default=False, metadata=flag(result=False))
@@ -108,6 +112,8 @@ class SessionTask:
     epsilon: float
     flush_steps: int
     env_id: str = "car-following-v0"
+    allow_classes: tuple[str, ...] = ()
+    """:attr:`RecordConfig.allow_class`, handed to the worker (not in ``metadata``)."""
     upload: str | None = None
     """Where the finished file goes (a URI); ``path`` is then only its name, written in a
     temporary folder of whichever machine runs the session."""
@@ -184,15 +190,17 @@ def resolve_env(
     return env_id, {**base, **dict(overrides)}
 
 
-def describe_env(env_id: str, config: Mapping[str, Any]) -> ScenarioSpec:
-    """Build the env once (validating id, config and spaces) and name its data. The
-    config recorded is the env's full resolved config (highway-env), or the keyword
-    arguments given (other envs)."""
+def describe_env(
+    env_id: str, config: Mapping[str, Any], allow_classes: tuple[str, ...] = ()
+) -> ScenarioSpec:
+    """Build the env once (validating id, config, its class paths and spaces) and name its
+    data. The config recorded is the env's full resolved config (highway-env), or the
+    keyword arguments given (other envs)."""
     from dataclasses import replace
 
     from recorder.scenario import describe, make_env, takes_config
 
-    env = make_env(env_id, config)
+    env = make_env(env_id, config, allow_classes=allow_classes)
     try:
         env.reset(seed=0)
         spec = describe(env, env_id)
@@ -209,7 +217,7 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
 
     model = load_qnet(cfg.model)
     env_id, config = resolve_env(model.meta, cfg.env_id, cfg.env_config)
-    spec = describe_env(env_id, config)  # validate here, not in a worker
+    spec = describe_env(env_id, config, cfg.allow_class)  # validate here, not in a worker
     inputs, outputs = math.prod(spec.observation["shape"]), len(spec.actions)
     check_sizes(model.qnet.sizes, inputs, outputs, f"env {env_id}", cfg.model)
     notice = ids_notice(spec)
@@ -249,6 +257,7 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
                 epsilon=cfg.epsilon,
                 flush_steps=cfg.flush_steps,
                 env_id=env_id,
+                allow_classes=cfg.allow_class,
                 upload=upload,
             )
         )
@@ -323,7 +332,7 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     rows = spec.vehicle_rows
     Step, Event = message_classes(features, actions, terms, fields, rows)
     policy = ModelPolicy(task.model)
-    env = make_env(task.env_id, task.env_config)
+    env = make_env(task.env_id, task.env_config, allow_classes=task.allow_classes)
     dt_ns = round(1e9 * spec.dt)
     mapper = row_mapper(env.unwrapped, rows)
     clock = 0

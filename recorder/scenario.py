@@ -21,7 +21,8 @@ fields, Parquet and SQL columns, Python keyword names and Rerun entity paths, an
 identifier needs no quoting in any of them.
 
 :func:`make_env` builds an env from an id and a config, and refuses, with the reason, an
-id that is not registered, a config key the env does not know, and spaces shapdrive
+id that is not registered, a config that names a class shapdrive does not import
+(:mod:`recorder.class_paths`), a config key the env does not know, and spaces shapdrive
 cannot explain (an observation that is not a flat ``Box``, actions that are not
 ``Discrete``).
 """
@@ -33,7 +34,7 @@ import inspect
 import json
 import math
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -41,7 +42,7 @@ import numpy as np
 
 from recorder.vehicle_rows import row_mapper
 
-NAME = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,63}$")
+NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
 """A feature, action or reward-term name."""
 
 RESERVED = frozenset(
@@ -216,7 +217,7 @@ def check_names(names: Sequence[str], what: str) -> None:
     """Raise :class:`ScenarioError` for a name that is not an identifier, reserved or twice."""
     seen = set()
     for n in names:
-        if not isinstance(n, str) or not NAME.match(n):
+        if not isinstance(n, str) or not NAME.fullmatch(n):
             raise ScenarioError(
                 f"{what} name {n!r} is not an identifier: use letters, digits and '_', "
                 "starting with a letter, at most 64 characters"
@@ -238,7 +239,17 @@ def identifier(text: str, prefix: str) -> str:
 
 
 def registered(env_id: str) -> None:
-    """Raise :class:`ScenarioError` naming the closest ids if ``env_id`` is not registered."""
+    """Raise :class:`ScenarioError` naming the closest ids if ``env_id`` is not registered.
+
+    An id from a file is never handed to gymnasium unchecked: ``gym.make("pkg.mod:id")``
+    imports ``pkg.mod``, so an id with a module part is refused before anything else."""
+    if ":" in env_id:
+        module = env_id.partition(":")[0]
+        raise ScenarioError(
+            f"env id {env_id!r} names a module to import ({module!r}): shapdrive makes only "
+            "registered envs and imports no module an env id names; pass the registered id "
+            "(e.g. highway-fast-v0, car-following-v0)"
+        )
     import gymnasium as gym
     import highway_env  # noqa: F401  (registers highway-env's envs)
 
@@ -356,16 +367,26 @@ def _highway_type(key: str, factory: str, config: Mapping[str, Any]) -> type | N
     return getattr(mod, cls_name, None)
 
 
-def make_env(env_id: str, config: Mapping[str, Any] | None = None, **kwargs: Any) -> Any:
+def make_env(
+    env_id: str,
+    config: Mapping[str, Any] | None = None,
+    *,
+    allow_classes: Iterable[str] = (),
+    **kwargs: Any,
+) -> Any:
     """``gym.make`` with the checks :func:`describe` relies on; raises :class:`ScenarioError`.
 
     ``config`` is the env's config dict for highway-env-style envs, else the keyword
-    arguments of ``gym.make``.
+    arguments of ``gym.make``. Every env shapdrive makes comes through here, so this is
+    where a config from a file is kept from importing code: ``allow_classes`` are the
+    class paths, beyond highway-env's and shapdrive's, that the user named itself
+    (``--allow-class``; never read from a file).
     """
     import gymnasium as gym
 
-    registered(env_id)
     config = dict(config or {})
+    check_classes(config, allow_classes)
+    registered(env_id)
     validate_config(env_id, config)
     try:
         if takes_config(env_id):
@@ -376,6 +397,16 @@ def make_env(env_id: str, config: Mapping[str, Any] | None = None, **kwargs: Any
         raise ScenarioError(f"{env_id} does not take this config: {e}") from None
     check_spaces(env, env_id)
     return env
+
+
+def check_classes(config: Mapping[str, Any], allow_classes: Iterable[str] = ()) -> None:
+    """Raise :class:`ScenarioError` if ``config`` names a class outside highway-env's and
+    shapdrive's vehicles and lanes and ``allow_classes`` (:mod:`recorder.class_paths`)."""
+    from recorder.class_paths import refusal
+
+    reason = refusal(config, allow_classes)
+    if reason is not None:
+        raise ScenarioError(reason)
 
 
 def check_spaces(env: Any, env_id: str) -> None:

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from infra.flags import NO_FLAG, flag
-from recorder.env_flags import ENV_CONFIG_FLAG, ENV_ID_FLAG
+from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
 from recorder.reward import REWARD_VARIANTS
 
 log = logging.getLogger(__name__)
@@ -107,6 +107,10 @@ class TrainConfig:
     env_id: str = field(default="car-following-v0", metadata=ENV_ID_FLAG)
     """The gymnasium env to train on: shapdrive's car-following-v0 or cut-in-v0, or any
     highway-env env (e.g. highway-fast-v0)."""
+    allow_class: tuple[str, ...] = field(default_factory=tuple, metadata=ALLOW_CLASS_FLAG)
+    """Class paths the env config may name beyond highway-env's and shapdrive's vehicles
+    and lanes (``--allow-class mypkg.MyVehicle``, repeatable); given here only, never
+    written to the model's zip, so recording it needs them again."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -139,10 +143,10 @@ class TrainResult:
     episodes: int
 
 
-def _make_env(env_id: str, config: dict[str, Any]) -> Any:
+def _make_env(env_id: str, config: dict[str, Any], allow_classes: tuple[str, ...] = ()) -> Any:
     from recorder.scenario import make_env
 
-    return make_env(env_id, config)
+    return make_env(env_id, config, allow_classes=allow_classes)
 
 
 def train(
@@ -162,13 +166,14 @@ def train(
         raise ValueError(f"--out must end in .zip, got {out}")
     out.parent.mkdir(parents=True, exist_ok=True)
     env_config = cfg.full_env_config()
-    _make_env(cfg.env_id, env_config).close()  # validate here, not in a subprocess
+    allow = cfg.allow_class
+    _make_env(cfg.env_id, env_config, allow).close()  # validate here, not in a subprocess
 
     torch.set_num_threads(1)  # a 64-unit MLP gains nothing from threads; workers need the cores
     vec_cls = SubprocVecEnv if cfg.n_envs > 1 else DummyVecEnv
     vec_kwargs = {"start_method": "forkserver"} if cfg.n_envs > 1 else {}
     venv = make_vec_env(
-        partial(_make_env, cfg.env_id, env_config),
+        partial(_make_env, cfg.env_id, env_config, allow),
         n_envs=cfg.n_envs,
         seed=cfg.seed,
         vec_env_cls=vec_cls,
@@ -203,7 +208,10 @@ def train(
     seconds = time.perf_counter() - t0
 
     meta = {
-        "shapdrive_train_config": {**asdict(cfg), "env_config": dict(cfg.env_config)},
+        "shapdrive_train_config": {
+            **{k: v for k, v in asdict(cfg).items() if k != "allow_class"},  # not a file's
+            "env_config": dict(cfg.env_config),
+        },
         "env_id": cfg.env_id,
         "env_config": env_config,
         "train_seconds": round(seconds, 1),

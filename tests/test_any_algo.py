@@ -158,7 +158,7 @@ def test_served_by_output_kind(algo: str, analysis: Path) -> None:
     served = Analysis(analysis)
     app = create_app(Settings(analysis=analysis, compute="inline"), served)
     score = SCORE[algo]
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         model = c.get("/model").json()
         assert model["score_kind"] == score
         assert model["policy"] == {"qrdqn": "QR-DQN"}.get(algo, algo.upper())

@@ -161,7 +161,7 @@ def test_served_under_its_own_names(analysis: Path) -> None:
     app = create_app(Settings(analysis=analysis, compute="inline"), served)
     state = dict(served.store.manifest.example)
     assert list(state) == NAMES  # in feature order, as the examples print it
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         spec = c.get("/openapi.json").json()["components"]["schemas"]["State"]
         assert list(spec["properties"]) == NAMES
         assert "normalised: -1..1 = -200..200 m" in spec["properties"]["v1_x"]["description"]
@@ -247,7 +247,10 @@ def test_sampled_and_group_values_served(sampled: Path) -> None:
     assert (sampled / "figures" / "fig4_groups.png").is_file()
 
     served = Analysis(sampled)
-    with TestClient(create_app(Settings(analysis=sampled, compute="inline"), served)) as c:
+    with TestClient(
+        create_app(Settings(analysis=sampled, compute="inline"), served),
+        base_url="http://127.0.0.1",
+    ) as c:
         drive = served.steps.column("drive")[0].as_py()
         rec = c.post("/explain", json={"drive": drive, "step": 1}).json()
         assert set(rec["group_shap"]["IDLE"]) == {"ego", "v1", "v2"}

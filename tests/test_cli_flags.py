@@ -48,6 +48,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--executor": ("local", ("local", "ray"), None, False, None, "store"),
         "--ray-address": (None, None, None, False, "ADDR", "store"),
         "--timelines": (10, None, None, False, "all|none|N", "store"),
+        "--allow-class": (None, None, None, False, "CLASS_PATH", "append"),
         "--overwrite": (False, None, 0, False, None, "switch"),
     },
     "compare": {
@@ -64,6 +65,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--port": (8000, None, None, False, None, "store"),
         "--api-key": (None, None, None, False, None, "store"),
         "--cors-origin": (None, None, None, False, "ORIGIN", "append"),
+        "--trusted-host": (None, None, None, False, "NAME", "append"),
         "--log-level": ("warning", None, None, False, None, "store"),
     },
     "drives": {
@@ -80,6 +82,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--set": (None, None, None, False, "KEY=JSON", "append"),
         "--json": (None, None, None, False, None, "store"),
         "--markdown": (None, None, None, False, None, "store"),
+        "--allow-class": (None, None, None, False, "CLASS_PATH", "append"),
     },
     "record": {
         "--model": (None, None, None, True, None, "store"),
@@ -95,6 +98,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--epsilon": (0.0, None, None, False, None, "store"),
         "--name": (None, None, None, False, None, "store"),
         "--overwrite": (False, None, 0, False, None, "switch"),
+        "--allow-class": (None, None, None, False, "CLASS_PATH", "append"),
     },
     "recover": {
         "files": (None, None, "+", True, "FILE.mcap.part", "store"),
@@ -106,6 +110,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--port": (8000, None, None, False, None, "store"),
         "--api-key": (None, None, None, False, None, "store"),
         "--cors-origin": (None, None, None, False, "ORIGIN", "append"),
+        "--trusted-host": (None, None, None, False, "NAME", "append"),
         "--compare-with": (None, None, None, False, "DIR", "store"),
         "--log-level": ("warning", None, None, False, None, "store"),
     },
@@ -124,6 +129,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--seed": (0, None, None, False, None, "store"),
         "--algo": ("dqn", ("dqn", "qrdqn", "ppo", "a2c"), None, False, None, "store"),
         "--envs": (2, None, None, False, None, "store"),
+        "--allow-class": (None, None, None, False, "CLASS_PATH", "append"),
         "--out": (None, None, None, True, None, "store"),
     },
     "why": {
@@ -305,6 +311,30 @@ def test_outcome_importance_and_why_from_flags() -> None:
 
 
 @pytest.mark.parametrize(
+    ("argv", "config"),
+    [
+        ("train --out m.zip", "recorder.train.TrainConfig"),
+        ("evaluate --policy idm", "recorder.evaluate.EvalConfig"),
+        ("record --model m.zip --out o", "recorder.record.RecordConfig"),
+        ("analyze a.mcap --out o", "analyzer.pipeline.config.AnalyzeConfig"),
+    ],
+)
+def test_allow_class_from_flags(argv: str, config: str) -> None:
+    """``--allow-class`` on every command that makes envs: repeatable, in order, () if
+    absent; it computes nothing, so it is no manifest flag."""
+    import importlib
+
+    module, _, name = config.rpartition(".")
+    cls = getattr(importlib.import_module(module), name)
+    extra = {"workers": 1} if name == "RecordConfig" else {}
+    cfg = from_args(cls, parse(f"{argv} --allow-class a.B --allow-class c.d.E"), **extra)
+    assert cfg.allow_class == ("a.B", "c.d.E")
+    assert from_args(cls, parse(argv), **extra).allow_class == ()
+    if name == "AnalyzeConfig":
+        assert cfg.flags() == []
+
+
+@pytest.mark.parametrize(
     ("argv", "message"),
     [
         (["analyze", "a", "--out", "o", "--timelines", "some"], "argument --timelines: timelines"),
@@ -314,6 +344,7 @@ def test_outcome_importance_and_why_from_flags() -> None:
         (["evaluate", "--policy", "idm", "--target-speeds", "a,b"], "comma-separated speeds"),
         (["record", "--model", "m", "--out", "o", "--seed", "x"], "invalid int value: 'x'"),
         (["analyze", "a", "--out", "o", "--shap", "fast"], "invalid choice: 'fast'"),
+        (["record", "--model", "m", "--out", "o", "--allow-class", "os"], "takes a class path"),
     ],
 )
 def test_bad_values_are_usage_errors(
@@ -448,6 +479,8 @@ def test_the_service_flags_default_to_the_settings() -> None:
     opts, fields = ServiceOptions(), Settings.model_fields
     assert opts.host == fields["host"].default and opts.port == fields["port"].default
     assert opts.api_key is None and fields["api_key"].default is None
+    assert opts.cors_origin is None and fields["cors_origins"].default_factory() == []
+    assert opts.trusted_host is None and fields["trusted_hosts"].default_factory() == []
 
 
 def test_help_imports_no_stage() -> None:

@@ -47,5 +47,6 @@ def run(run: Run, data: Ingested, sel: Selected, forest: Distilled) -> ClosedLoo
         cfg.workers,
         progress=on_episode,
         chunk_map=run.ray.chunk_map if run.ray else None,
+        allow_classes=cfg.allow_class,
     )
     return ClosedLoop(summary)

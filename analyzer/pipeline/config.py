@@ -15,6 +15,7 @@ from analyzer.viper import ViperConfig
 from infra.executors import EXECUTOR_FLAG, RAY_ADDRESS_FLAG, check_executor
 from infra.flags import NO_FLAG, changed_flags, flag
 from infra.storage import path_or_uri
+from recorder.env_flags import ALLOW_CLASS_FLAG
 
 PAPER_INSTANCE = {"d": 11.56, "ego_vx": 20.00, "front_vx": 21.17}
 """The instance whose path the paper's Fig. 6 follows (used where the features exist)."""
@@ -119,6 +120,11 @@ class AnalyzeConfig:
     same bytes either way."""
     ray_address: str | None = field(default=None, metadata=RAY_ADDRESS_FLAG)
     """The Ray cluster to join; None starts a local Ray (with ``executor="ray"``)."""
+    allow_class: tuple[str, ...] = field(default_factory=tuple, metadata=ALLOW_CLASS_FLAG)
+    """Class paths the recording's env config may name beyond highway-env's and
+    shapdrive's vehicles and lanes, for the envs the analysis makes (replay, closed loop,
+    VIPER, outcome importance): ``--allow-class mypkg.MyVehicle``, repeatable. A recording
+    never allows one itself, so one made with ``--allow-class`` needs it again here."""
     timelines: str | int = field(
         default=10, metadata=flag(parse=timelines_policy, metavar="all|none|N", result=False)
     )

@@ -14,6 +14,7 @@ from analyzer import artefacts as art
 from analyzer.ingest import Dataset, load
 from analyzer.pipeline.stage import Run, stage
 from recorder.qnet import MLP, load_qnet
+from recorder.scenario import check_classes
 
 MAX_Q_DRIFT = 1e-4
 """The attached model must reproduce every recorded Q-value to this (float32 rounding)."""
@@ -55,6 +56,7 @@ def run(run: Run) -> Ingested:
     loaded with the recording's sizes, reproduces the recorded Q-values."""
     cfg = run.cfg
     ds = load(cfg.inputs, workers=cfg.workers, file_map=run.ray.file_map if run.ray else None)
+    check_classes(ds.env_config, cfg.allow_class)  # now, not after SHAP: later stages make envs
     run.warnings.extend(ds.warnings)
     model_path = run.folder / art.MODEL
     model_path.write_bytes(ds.model)

@@ -93,6 +93,7 @@ def run(run: Run, data: Ingested, values: Shap) -> OutcomeImportance | None:
                 str(data.model_path),
                 np.asarray(bg.states, dtype=np.float64),
                 np.asarray(bg.weights, dtype=np.float64),
+                cfg.allow_class,
             )
             for c in coalitions
         ]

@@ -51,6 +51,8 @@ class ReplayJob:
     gamma: float
     record: DriveRecord
     steps: tuple[int, ...]
+    allow_classes: tuple[str, ...] = ()
+    """``--allow-class``: see :func:`recorder.scenario.make_env`."""
 
 
 @lru_cache(maxsize=4)
@@ -70,7 +72,7 @@ def replay_job(job: ReplayJob) -> Replayed:
     """One drive's replay and branches, in whatever process runs it."""
     from recorder.scenario import make_env
 
-    env = make_env(job.env_id, job.env_config)
+    env = make_env(job.env_id, job.env_config, allow_classes=job.allow_classes)
     try:
         return replay(env, job.record, _greedy(job.model), job.gamma, job.steps)
     finally:
@@ -93,8 +95,9 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
     records = drive_records(data.ds, data.x)
     plan = branch_plan(records, cfg.outcomes, cfg.seed)
     gamma = _gamma(data)
+    env_id, config, model = data.ds.spec.env_id, dict(data.ds.env_config), str(data.model_path)
     jobs = [
-        ReplayJob(data.ds.spec.env_id, dict(data.ds.env_config), str(data.model_path), gamma, r, s)
+        ReplayJob(env_id, config, model, gamma, r, s, cfg.allow_class)
         for d, r in records.items()
         if (s := plan.get(d))
     ]

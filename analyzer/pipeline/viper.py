@@ -80,6 +80,7 @@ def run(
         cfg.seed,
         on_iteration,
         recorded=data.x[~test] if vc.start_from_recorded else None,
+        allow_classes=cfg.allow_class,
     )
     dqn, rf = closed.summary["dqn"], closed.summary["surrogate"]
     drive = partial(_drive, run, data, sel)
@@ -252,7 +253,7 @@ def _drive(
         for j in range(0, len(seeds), CHUNK)
     ]
     config, env_id = dict(data.ds.env_config), data.ds.spec.env_id
-    work = [(*job, config, env_id) for job in jobs]
+    work = [(*job, config, env_id, cfg.allow_class) for job in jobs]
     results: dict[tuple[int, int], EpisodeStats] = {}
     total = len(trees) * len(seeds)
 
@@ -281,6 +282,6 @@ def _drive(
 
 def _episodes(job: tuple[Any, ...]) -> tuple[int, list[EpisodeStats]]:
     """One chunk of one tree's episodes, in whatever process runs it."""
-    i, npz, model, cols, seeds, config, env_id = job
+    i, npz, model, cols, seeds, config, env_id, allow = job
     factory = partial(ForestPolicy, npz, model, cols)
-    return i, run_episodes(factory, list(seeds), config, env_id=env_id)
+    return i, run_episodes(factory, list(seeds), config, env_id=env_id, allow_classes=allow)

@@ -84,11 +84,11 @@ def test_service_compare(analysis_dir: Path, safe_gap_analysis: Path) -> None:
         Settings(analysis=analysis_dir, compute="inline", compare_with=safe_gap_analysis),
         Served(analysis_dir),
     )
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         r = c.get("/compare")
         assert r.status_code == 200 and r.json()["b"]["folder"] == str(safe_gap_analysis)
     app = create_app(Settings(analysis=analysis_dir, compute="inline"), Served(analysis_dir))
-    with TestClient(app) as c:
+    with TestClient(app, base_url="http://127.0.0.1") as c:
         assert c.get("/compare").status_code == 404
 
 

@@ -107,7 +107,7 @@ def test_explain_gives_the_viper_rule_that_decides(analysis_dir: Path) -> None:
 
     app = create_app(Settings(analysis=analysis_dir, compute="inline"))
     folder = AnalysisFolder(analysis_dir)
-    with TestClient(app) as client:
+    with TestClient(app, base_url="http://127.0.0.1") as client:
         r = client.post("/explain", json={"state": folder.manifest.example})
         assert r.status_code == 200, r.text
         viper = r.json()["surrogate"]["viper"]
