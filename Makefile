@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 MODELS := data/models
 
-.PHONY: install test lint docs-site demo bench models evaluation quickstart quickstart-ppo sample docs clean
+.PHONY: install test lint docs-site demo bench fuzz models evaluation quickstart quickstart-ppo sample docs clean
 
 # cut-in-v0's training settings beyond Table I (see docs/scenarios.md, "cut-in-v0")
 CUT_IN_TRAIN := --gamma 0.8
@@ -34,6 +34,13 @@ docs-site: install
 
 test: lint docs-site
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
+
+# The hostile-file fuzz tests (tests/security/test_fuzz.py) with fresh randomness and 25x
+# the examples `make test` runs: about 20 min on 2 cores. FUZZ_EXAMPLES=N for more.
+FUZZ_EXAMPLES ?= 50000
+fuzz: install
+	SHAPDRIVE_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) SHAPDRIVE_FUZZ_RANDOM=1 \
+		$(BIN)/python -m pytest -q -n 2 tests/security/test_fuzz.py
 
 DEMO := out/demo
 PORT ?= 8000

@@ -42,6 +42,7 @@ nav:
       - own-model.md
       - "The DQN against the PPO": compare_ppo/compare.md
   - At scale: scale.md
+  - Security: security.md
   - Known limits: limits.md
   - Benchmarks:
       - benchmarks.md
