@@ -1,11 +1,12 @@
-# shapdrive: `make demo` and `make test` do all set-up on a fresh machine.
+# shapdrive: `make demo` and `make test` do all set-up on a fresh machine; `make test-fast`
+# runs the fast tier of the tests (not marked slow) in a few minutes.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 MODELS := data/models
 
-.PHONY: install test lint docs-site demo bench fuzz models evaluation quickstart quickstart-ppo sample docs clean
+.PHONY: install test test-fast lint typecheck docs-site demo bench fuzz models evaluation quickstart quickstart-ppo sample docs clean
 
 # cut-in-v0's training settings beyond Table I (see docs/scenarios.md, "cut-in-v0")
 CUT_IN_TRAIN := --gamma 0.8
@@ -26,14 +27,25 @@ lint: install
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 
+# mypy with [tool.mypy] in pyproject.toml: strict on infra/, analyzer/pipeline/, the
+# manifest's models and service/; the rest of the library checked as well.
+typecheck: install
+	$(BIN)/mypy
+
 # The manual (mkdocs.yml, docs/) into site/: --strict fails on a broken link, a missing
 # page or a docstring it cannot render (not with --quiet: that hides the warnings from
 # --strict too). Its commands are run by tests/test_docs.py.
 docs-site: install
 	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
 
-test: lint docs-site
+# Every test (CI, and before a stop): about 20 min on 2 cores.
+test: lint typecheck docs-site
 	$(BIN)/python -m pytest -q -n 2 --dist loadgroup
+
+# The fast tier, after every change: the tests not marked slow, on tiny recordings and
+# analyses made in the run (tests/synthetic.py); `make test` runs the slow ones too.
+test-fast: install
+	$(BIN)/python -m pytest -q -n 2 --dist loadgroup -m "not slow"
 
 # The hostile-file fuzz tests (tests/security/test_fuzz.py) with fresh randomness and 25x
 # the examples `make test` runs: about 20 min on 2 cores. FUZZ_EXAMPLES=N for more.

@@ -49,6 +49,7 @@ nav:
       - The full report: benchmarks-report.md
   - API reference:
       - reference/index.md
+      - "The manifest: manifest.json": reference/manifest.md
       - infra: reference/infra.md
       - recorder: reference/recorder.md
       - analyzer: reference/analyzer.md

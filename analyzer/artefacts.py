@@ -13,13 +13,15 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
+from analyzer import manifest_schema as ms
 from analyzer import table_io
 from analyzer.columns import shap_column
 
@@ -27,25 +29,22 @@ from analyzer.columns import shap_column
 # and the rest. ROW_GROUP_ROWS and PART_ROWS here are only copies of table_io's, which
 # owns them and reads its own when a table is written: setting them here changes nothing,
 # so a test that makes them small sets table_io's.
-from analyzer.table_io import (  # noqa: F401 (re-exported: how the tables are written)
-    PART_ROWS,
-    ROW_GROUP_ROWS,
-    TableSink,
-    dataset_dir,
-    part_name,
-    write_json,
-    write_parquet,
-)
+from analyzer.table_io import PART_ROWS as PART_ROWS
+from analyzer.table_io import ROW_GROUP_ROWS as ROW_GROUP_ROWS
+from analyzer.table_io import TableSink as TableSink
+from analyzer.table_io import dataset_dir as dataset_dir
+from analyzer.table_io import part_name as part_name
+from analyzer.table_io import write_json as write_json
+from analyzer.table_io import write_parquet as write_parquet
 from infra.ids import validate_id
 from recorder.scenario import FeatureSpec
 from recorder.schema import policy_outputs, score_label
 
-ANALYSIS_VERSION = "2"
-"""Version 2 (2026-12-15): names, units and ranges in the manifest (``feature_specs``,
-``env_id``), for any scenario. Version-1 folders are refused; re-run ``analyze``. Since
-2026-12-17 a version-2 manifest may also name the policy (``network``) and its outputs
-(``outputs``: ``q_*``, ``logit_*``, ``value``, ...), and a PPO's or A2C's folder holds
-``value_shap.parquet``; a folder without them is a DQN's, read and served as before."""
+ANALYSIS_VERSION = ms.SCHEMA_VERSION
+"""The manifest's version, which enters the analysis id. Version 2 names the scenario
+(``env_id``, ``feature_specs``: names, units, ranges) for any env; a folder of version 1
+(car-following only) opens migrated (:func:`analyzer.manifest_schema.migrate`). A version-2
+manifest without ``network`` and ``outputs`` is a DQN's, read and served as one."""
 
 MANIFEST = "manifest.json"
 STEPS = "steps.parquet"
@@ -116,6 +115,9 @@ EXPLAINED_ACTION = "explained_action"
 """The action whose Q-value a row of ``interactions.parquet`` explains; ``steps.parquet``'s
 ``action`` is the one the DQN chose. Distinct names let the two join on (drive, step)."""
 
+POLICY_LABELS = {"qrdqn": "QR-DQN"}
+"""How texts name an algorithm whose name is not its upper case (``dqn``: ``DQN``)."""
+
 REMAKE = "shapdrive analyze {inputs} --out {folder}{flags} --overwrite"
 
 
@@ -150,7 +152,9 @@ def timeline_name(drive: str) -> str:
     return f"{TIMELINES}/{validate_id(drive, 'drive')}.rrd"
 
 
-def analysis_id(model_sha256: str, input_sha256s: Sequence[str], settings: Mapping) -> str:
+def analysis_id(
+    model_sha256: str, input_sha256s: Sequence[str], settings: Mapping[str, Any]
+) -> str:
     """A content id: the same model, inputs and settings give the same id."""
     key = json.dumps(
         {
@@ -180,40 +184,65 @@ class UnknownDrive(LookupError, ValueError):
 
 @dataclass(frozen=True)
 class Manifest:
-    """A typed view of ``manifest.json``; :attr:`raw` holds all of it."""
+    """``manifest.json`` read through its typed model: :attr:`model` is the
+    :class:`analyzer.manifest_schema.Manifest` (validated when this is made, so a key that
+    is missing or of the wrong type raises ``pydantic.ValidationError`` here, not in a
+    reader), :attr:`raw` the same data as JSON. The properties are what the readers share
+    (names, units, ranges, the policy's outputs), with the defaults of older analyses."""
 
     raw: dict[str, Any]
+    model: ms.Manifest = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "model", ms.load_manifest(self.raw))
 
     @property
     def analysis_id(self) -> str:
-        return str(self.raw["analysis_id"])
+        return self.model.analysis_id
 
     @property
     def model_sha256(self) -> str:
-        return str(self.raw["model_sha256"])
+        return self.model.model_sha256
 
     @property
     def env_id(self) -> str:
-        return str(self.raw["env_id"])
+        return self.model.env_id
 
     @property
     def env_config(self) -> dict[str, Any]:
-        return dict(self.raw["env_config"])
+        return dict(self.model.env_config)
 
     @property
     def features(self) -> tuple[str, ...]:
-        return tuple(self.raw["features"])
+        return tuple(self.model.features)
 
     @property
     def actions(self) -> tuple[str, ...]:
-        return tuple(self.raw["actions"])
+        return tuple(self.model.actions)
+
+    @property
+    def seed(self) -> int:
+        return self.model.seed
+
+    @property
+    def steps(self) -> int:
+        return self.model.steps
+
+    @property
+    def shap(self) -> ms.Shap:
+        """The SHAP stage's record: its method, groups, residuals, sampling."""
+        return self.model.shap
+
+    @property
+    def baseline(self) -> ms.Baseline:
+        return self.model.baseline
 
     @property
     def outputs(self) -> list[dict[str, Any]]:
         """The policy's recorded outputs as the recording named them; an analysis made
         before they were named is a DQN's ``q_<Action>``."""
-        if "outputs" in self.raw:
-            return list(self.raw["outputs"])
+        if self.model.outputs is not None:
+            return [o.dump() for o in self.model.outputs]
         return policy_outputs("dqn", self.actions)
 
     @property
@@ -229,30 +258,30 @@ class Manifest:
     @property
     def algo(self) -> str:
         """The policy's algorithm (``dqn``, ``qrdqn``, ``ppo``, ``a2c``)."""
-        return str(self.raw.get("network", {}).get("algo", "dqn"))
+        return self.model.network.algo if self.model.network is not None else "dqn"
 
     @property
     def policy_label(self) -> str:
         """The algorithm as texts name it: ``DQN``, ``QR-DQN``, ``PPO``, ``A2C``."""
-        return {"qrdqn": "QR-DQN"}.get(self.algo, self.algo.upper())
+        return POLICY_LABELS.get(self.algo, self.algo.upper())
 
     @property
     def vehicle_rows(self) -> tuple[str, ...]:
         """The observation rows whose vehicle each step names (``vehicle_<row>`` columns of
         ``steps.parquet``); empty for recordings before schema version 4."""
-        return tuple(self.raw.get("vehicle_rows") or ())
+        return tuple(self.model.vehicle_rows or ())
 
     @cached_property
     def feature_specs(self) -> tuple[FeatureSpec, ...]:
-        return tuple(FeatureSpec.from_dict(d) for d in self.raw["feature_specs"])
+        return tuple(FeatureSpec.from_dict(f.dump()) for f in self.model.feature_specs)
 
     @property
     def selected(self) -> tuple[str, ...]:
-        return tuple(self.raw["selection"]["selected"])
+        return tuple(self.model.selection.selected)
 
     @property
     def groups(self) -> dict[str, list[str]]:
-        return dict(self.raw.get("groups") or {})
+        return dict(self.model.groups or {})
 
     @property
     def ranges(self) -> dict[str, tuple[float | None, float | None]]:
@@ -263,8 +292,8 @@ class Manifest:
     def recorded_ranges(self) -> dict[str, tuple[float, float]] | None:
         """Each feature's ``(min, max)`` over the recorded steps, as ingest measured them;
         None for an analysis made before ingest did (compute them from the steps)."""
-        section = self.raw.get("recorded_ranges")
-        if not isinstance(section, dict):
+        section = self.model.recorded_ranges
+        if section is None:
             return None
         return {f: (float(lo), float(hi)) for f, (lo, hi) in section.items()}
 
@@ -277,7 +306,7 @@ class Manifest:
         """A state to show in examples: the paper's instance where the features are
         car-following's, else the median recorded state; in feature order (the manifest's
         keys are sorted)."""
-        state = self.raw["example_state"]
+        state = self.model.example_state
         return {f: float(state[f]) for f in self.features}
 
     @property
@@ -286,25 +315,44 @@ class Manifest:
         reward = self.env_config.get("reward")
         return self.env_id + (f", {reward} reward" if reward else "")
 
-    # -- outcomes (issue 23) -------------------------------------------------------------
+    # -- outcomes ------------------------------------------------------------------------
 
     @property
     def outcomes(self) -> dict[str, Any] | None:
         """The outcomes stage's section; None where the analysis has none (made before
         the stage, or with ``--outcomes none``)."""
-        section = self.raw.get("outcomes")
-        return dict(section) if isinstance(section, dict) else None
+        section = self.model.outcomes
+        return section.dump() if section is not None else None
 
     @property
     def outcome_players(self) -> tuple[str, ...]:
         """The players of the outcome game, in the order of its columns: the groups where
         the stage used groups, else the features; none without outcomes."""
-        section = self.outcomes
+        section = self.model.outcomes
         if section is None:
             return ()
-        if section.get("players") == "groups":
-            return tuple((self.raw.get("shap") or {}).get("groups") or self.groups)
+        if section.players == "groups":
+            return tuple(self.model.shap.groups or self.groups)
         return self.features
+
+
+def read_manifest(folder: Path) -> Manifest:
+    """``folder``'s manifest, migrated from the version it was written in
+    (:func:`analyzer.manifest_schema.migrate`) and validated; an unknown version or a key
+    that does not validate is an :class:`AnalysisFileError` naming the key and the
+    command that remakes the folder."""
+    raw = json.loads((folder / MANIFEST).read_text())
+    try:
+        return Manifest(ms.migrate(raw))
+    except ms.UnknownVersion as e:
+        raise AnalysisFileError(f"{folder}: {e}. Re-run `{remake_command(folder)}`") from e
+    except ValidationError as e:
+        where = ".".join(str(p) for p in e.errors()[0]["loc"])
+        raise AnalysisFileError(
+            f"{folder}/{MANIFEST} does not read as a version-{ANALYSIS_VERSION} manifest "
+            f"({e.error_count()} errors, the first at {where}: {e.errors()[0]['msg']}); "
+            f"remake it with `{remake_command(folder)}`"
+        ) from e
 
 
 class AnalysisFolder:
@@ -320,15 +368,7 @@ class AnalysisFolder:
             )
         for name in require:
             self.require(name)
-        raw = json.loads((self.folder / MANIFEST).read_text())
-        version = str(raw.get("analysis_version"))
-        if version != ANALYSIS_VERSION:
-            raise AnalysisFileError(
-                f"{self.folder} was written by analysis version {version}; this shapdrive "
-                f"reads version {ANALYSIS_VERSION}. Re-run "
-                f"`{remake_command(self.folder)}`"
-            )
-        self.manifest = Manifest(raw)
+        self.manifest = read_manifest(self.folder)
 
     def path(self, name: str) -> Path:
         return self.folder / name
@@ -357,8 +397,8 @@ class AnalysisFolder:
         so are extra or rewritten ``.rrd`` files."""
         from recorder.qnet import sha256_file
 
-        expected = self.manifest.raw.get("artefacts")
-        if not isinstance(expected, dict) or not expected:
+        expected = self.manifest.model.artefacts
+        if not expected:
             raise AnalysisFileError(
                 f"{self.folder}/{MANIFEST} lists no artefact hashes; re-run "
                 f"`{remake_command(self.folder)}`"
@@ -377,7 +417,7 @@ class AnalysisFolder:
     # -- tables --------------------------------------------------------------------------
 
     def read_steps(
-        self, columns: Sequence[str] | None = None, filters: Sequence[tuple] | None = None
+        self, columns: Sequence[str] | None = None, filters: Sequence[tuple[Any, ...]] | None = None
     ) -> Any:
         """The steps table, or the rows that pass ``filters`` (pyarrow's DNF, e.g.
         ``[("drive", "=", ID)]``, applied while reading)."""
@@ -389,14 +429,14 @@ class AnalysisFolder:
             filters=list(filters) if filters else None,
         )
 
-    def read_scene(self, filters: Sequence[tuple] | None = None) -> Any | None:
+    def read_scene(self, filters: Sequence[tuple[Any, ...]] | None = None) -> Any | None:
         import pyarrow.parquet as pq
 
         if not self.has(SCENE):
             return None
         return pq.read_table(self.require(SCENE), filters=list(filters) if filters else None)
 
-    def read_vehicles(self, filters: Sequence[tuple] | None = None) -> Any | None:
+    def read_vehicles(self, filters: Sequence[tuple[Any, ...]] | None = None) -> Any | None:
         """``vehicles.parquet`` (or the rows that pass ``filters``), or None where the
         recording named no vehicle per observation row."""
         import pyarrow.parquet as pq
@@ -409,7 +449,8 @@ class AnalysisFolder:
         """The drive ids, in the steps table's order."""
         import pyarrow.compute as pc
 
-        return pc.unique(self.read_steps(columns=["drive"]).column("drive")).to_pylist()
+        ids = pc.unique(self.read_steps(columns=["drive"]).column("drive")).to_pylist()
+        return [str(d) for d in ids]
 
     def read_drive(self, drive: str) -> tuple[Any, Any | None]:
         """One drive's ``(steps, scene or None)``, read with a filter so that the rest of
@@ -436,7 +477,8 @@ class AnalysisFolder:
         return states, bg.column("weight").to_numpy().astype(np.float64)
 
     def read_fidelity(self) -> dict[str, Any]:
-        return json.loads(self.require(FIDELITY).read_text())
+        fidelity: dict[str, Any] = json.loads(self.require(FIDELITY).read_text())
+        return fidelity
 
     def iter_table(self, name: str, columns: Sequence[str]) -> Iterator[Any]:
         """Table ``name``'s record batches in row order (a file or a folder of parts)."""
@@ -461,7 +503,7 @@ class AnalysisFolder:
             return None
         return FlatForest.load_npz(self.path(SURROGATE_VIPER_TREE))
 
-    # -- outcomes (issue 23): absent from older analyses, so None, not an error --------
+    # -- outcomes: absent from older analyses, so None, not an error -------------------
 
     def read_outcomes(self, drive: str | None = None) -> Any | None:
         """``outcomes.parquet`` (one row per branched drive, step and action), or one
@@ -489,7 +531,7 @@ class AnalysisFolder:
     def has_outcomes(self) -> bool:
         """Whether the analysis branched its crashes (``--outcomes`` other than ``none``,
         in an analysis made since the outcomes stage)."""
-        return "outcomes" in self.manifest.raw and self.has(CRASHES)
+        return self.manifest.model.outcomes is not None and self.has(CRASHES)
 
     def read_outcome_importance(self) -> Any | None:
         """``outcome_importance.parquet`` (global outcome Shapley values), or None where the
@@ -523,7 +565,7 @@ class AnalysisFolder:
 
     def base_values(self) -> np.ndarray:
         """``(A,)``: v(empty) of each action, from the manifest."""
-        base = self.manifest.raw["baseline"]["base_values"]
+        base = self.manifest.model.baseline.base_values
         return np.array([float(base[a]) for a in self.manifest.actions])
 
     def timeline(self, drive: str) -> Path:

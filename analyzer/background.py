@@ -68,7 +68,7 @@ def choose(
         return Background(
             kind, f"sample:{take}", states[idx].copy(), np.full(take, 1.0 / take), asked
         )
-    from sklearn.cluster import KMeans
+    from sklearn.cluster import KMeans  # slow to import: only for a k-means background
 
     k = min(n, len(np.unique(states, axis=0)))
     km = KMeans(n_clusters=k, n_init=10, random_state=int(rng.integers(2**31))).fit(states)

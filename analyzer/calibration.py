@@ -101,7 +101,7 @@ def calibrate(
     }
 
 
-def coverage(values: np.ndarray, se: np.ndarray, truth: np.ndarray) -> tuple[dict, int]:
+def coverage(values: np.ndarray, se: np.ndarray, truth: np.ndarray) -> tuple[dict[str, float], int]:
     """The shares of ``|values - truth| <= k se`` for k = 1, 2, 3 over the cells with
     ``se > 0``, and their count."""
     ok = se > 0

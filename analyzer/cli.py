@@ -5,18 +5,27 @@
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
+import signal
+import socket
+import subprocess
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
+from urllib.parse import quote
 
-from infra.flags import flag, from_args
+from infra.flags import CommandParser, flag, from_args
+from infra.ids import validate_id
+from infra.progress import bar
 
 if TYPE_CHECKING:
     from analyzer.artefacts import AnalysisFolder
 
 
 def cmd_analyze(args: argparse.Namespace) -> int:
+    # imported when the command runs, so that the CLI starts fast
     from analyzer.pipeline import AnalyzeConfig, analyze
     from analyzer.report import print_summary, stage_bars
 
@@ -28,12 +37,12 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def _analyze_flags() -> tuple[type, ...]:
-    from analyzer.pipeline.config import AnalyzeConfig
+    from analyzer.pipeline.config import AnalyzeConfig  # imported when flags are made
 
     return (AnalyzeConfig,)
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "analyze",
         help="exact SHAP, feature selection and a distilled random forest",
@@ -61,6 +70,7 @@ class WhyOptions:
 
 
 def cmd_why(args: argparse.Namespace) -> int:
+    # imported when the command runs, so that the CLI starts fast
     from analyzer.artefacts import AnalysisFolder
     from analyzer.why import crash_story
 
@@ -70,7 +80,7 @@ def cmd_why(args: argparse.Namespace) -> int:
     return story.status
 
 
-def register_why(sub: argparse._SubParsersAction) -> None:
+def register_why(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "why",
         help="tell a crashed drive's story: the decision that caused it, and why",
@@ -87,8 +97,8 @@ def register_why(sub: argparse._SubParsersAction) -> None:
 
 def _drives(a: AnalysisFolder, wanted: list[str] | None) -> list[str]:
     """The drives named (each checked), or all of them, in the steps table's order."""
+    # imported when the command runs, so that the CLI starts fast
     from analyzer.artefacts import UnknownDrive
-    from infra.ids import validate_id
 
     known = a.drives()
     for d in wanted or []:
@@ -101,9 +111,9 @@ def _drives(a: AnalysisFolder, wanted: list[str] | None) -> list[str]:
 
 
 def cmd_timeline(args: argparse.Namespace) -> int:
+    # imported when the command runs, so that the CLI starts fast
     from analyzer.artefacts import AnalysisFolder
     from analyzer.timeline import ensure_timeline, find_timeline, make_timeline
-    from infra.progress import bar
 
     a = AnalysisFolder(Path(args.analysis))
     drives = _drives(a, args.drive)
@@ -130,6 +140,7 @@ def cmd_timeline(args: argparse.Namespace) -> int:
 
 def timeline_path(folder: Path, drive: str | None) -> Path:
     """The drive's ``.rrd``, made on first use; the first drive if none is named."""
+    # imported when the command runs, so that the CLI starts fast
     from analyzer.artefacts import AnalysisFolder
     from analyzer.timeline import ensure_timeline
 
@@ -141,10 +152,6 @@ def timeline_path(folder: Path, drive: str | None) -> Path:
 def _run_viewer(cmd: list[str]) -> int:
     """Run the viewer in its own process group, and stop the whole group (the ``rerun``
     script and the binary it starts) when this process is interrupted or terminated."""
-    import os
-    import signal
-    import subprocess
-
     proc = subprocess.Popen(cmd, start_new_session=True)
     old = signal.signal(signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     try:
@@ -163,8 +170,6 @@ def _run_viewer(cmd: list[str]) -> int:
 
 def free_port() -> int:
     """A TCP port nothing listens on now, on loopback."""
-    import socket
-
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
         return int(sock.getsockname()[1])
@@ -173,8 +178,6 @@ def free_port() -> int:
 def web_viewer_url(web_port: int, grpc_port: int) -> str:
     """The web viewer's address with the recording preselected (its ``?url=`` form, which
     loads the data on open instead of showing the welcome page)."""
-    from urllib.parse import quote
-
     return f"http://127.0.0.1:{web_port}/?url=" + quote(
         f"rerun+http://127.0.0.1:{grpc_port}/proxy", safe=""
     )
@@ -198,10 +201,6 @@ def serve_web_command(web_port: int, grpc_port: int, *files: Path) -> list[str]:
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    import os
-    import shutil
-    import subprocess
-
     path = timeline_path(Path(args.analysis), args.drive)
     rerun = Path(sys.executable).with_name("rerun")
     if args.save:
@@ -259,7 +258,7 @@ class ViewOptions:
     """Write the .rrd to PATH instead of viewing."""
 
 
-def register_timelines(sub: argparse._SubParsersAction) -> None:
+def register_timelines(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "timeline",
         help="write the missing Rerun timelines (.rrd) of an analysis' drives",
@@ -282,6 +281,7 @@ def register_timelines(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
+    # imported when the command runs, so that the CLI starts fast
     from analyzer.compare import write_report
 
     report = write_report(args.a, args.b, args.out)
@@ -301,7 +301,7 @@ class CompareOptions:
     """Report folder."""
 
 
-def register_compare(sub: argparse._SubParsersAction) -> None:
+def register_compare(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "compare",
         help="compare two analyses (e.g. two rewards' DQNs)",

@@ -14,8 +14,8 @@ from recorder.activations import TANH_SATURATES, scalar, tanh32
 
 RELU, TANH = 0, 1
 """The codes of ReLU and tanh (:data:`recorder.activations.CODES`): their loops are written
-out apart (ReLU's as before activations were general; tanh's with :func:`tanh32`), since a
-loop that switches on the code does not vectorise (measured: ReLU 1.8x slower)."""
+out apart (ReLU's plain, tanh's with :func:`tanh32`), since a loop that switches on the
+code does not vectorise (docs/scale.md, "Measured behind the code")."""
 
 
 @dataclass(frozen=True)
@@ -27,7 +27,7 @@ class Plan:
     ``weights`` and ``y = b1 + sum_{j not in S} W1_j u_j``, so that the first layer of
     ``f(x_S, u)`` is ``relu(y + sum_{j in S} W1_j x_j)``. On recorded drives ``ego_vy`` and
     ``front_vy`` are constant, so coalitions holding the other three features need one row
-    instead of B (15% fewer rows on the demo's background).
+    instead of B.
     """
 
     cols: np.ndarray  # (k,) the active features
@@ -42,7 +42,7 @@ class Plan:
 
 
 @numba.njit(inline="always", cache=True, error_model="numpy")
-def _activate(h, bias, act):  # type: ignore[no-untyped-def]
+def _activate(h: np.ndarray, bias: np.ndarray, act: int) -> None:
     """``h = act(h + bias)`` in place, row by row: each activation a loop of its own, so
     that it vectorises."""
     for r in range(h.shape[0]):
@@ -58,30 +58,30 @@ def _activate(h, bias, act):  # type: ignore[no-untyped-def]
                 h[r, q] = scalar(h[r, q] + bias[q], act)
 
 
-def kernel_py(  # type: ignore[no-untyped-def]
-    x,
-    cols,
-    masks,
-    offsets,
-    yt,
-    ymax,
-    ymin,
-    w1t,
-    w2t,
-    b2,
-    extra_wt,
-    extra_b,
-    extra_dims,
-    weights,
-    w_last,
-    b_last,
-    at_buf,
-    bm_buf,
-    h_buf,
-    g_buf,
-    v,
-    act,
-    skip_dead,
+def kernel_py(
+    x: np.ndarray,
+    cols: np.ndarray,
+    masks: np.ndarray,
+    offsets: np.ndarray,
+    yt: np.ndarray,
+    ymax: np.ndarray,
+    ymin: np.ndarray,
+    w1t: np.ndarray,
+    w2t: np.ndarray,
+    b2: np.ndarray,
+    extra_wt: np.ndarray,
+    extra_b: np.ndarray,
+    extra_dims: np.ndarray,
+    weights: np.ndarray,
+    w_last: np.ndarray,
+    b_last: np.ndarray,
+    at_buf: np.ndarray,
+    bm_buf: np.ndarray,
+    h_buf: np.ndarray,
+    g_buf: np.ndarray,
+    v: np.ndarray,
+    act: int,
+    skip_dead: bool,
 ) -> None:
     """``v[i, 1 + s]`` for every state ``i`` and middle coalition ``s``, in one call
     without the GIL.
@@ -89,13 +89,11 @@ def kernel_py(  # type: ignore[no-untyped-def]
     Per coalition: ``z = sum_{j in S} x_j W1_j`` (in feature order); a first-layer unit is
     *live* if ``z + y > 0`` for some row, i.e. if ``z + ymax > 0``; only live units enter
     the second layer's GEMM (BLAS), since a dead unit's ReLU is exactly 0 on every row
-    (measured on the demo: 27% of the units are dead on all coalitions of a state, 43% on
-    a given one). Under tanh a unit with ``z + ymin >= 9`` (or ``z + ymax <= -9``) on every
-    row is saturated: :func:`tanh32` is exactly ``tanh32(+-9)`` there, so its constant
-    output times its ``W2`` row joins the second layer's bias (in unit order) instead of
-    the GEMM (measured: 22% of the units of a coalition in bench/shap_speed.py's Tanh row, the
-    paper's weights on raw metres and m/s). When every unit is live, the GEMM reads ``W2``
-    in place. Further hidden layers are full GEMMs. The last hidden layer's bias and
+    (how many: docs/scale.md, "Measured behind the code"). Under tanh a unit with ``z + ymin >=
+    9`` (or ``z + ymax <= -9``) on every row is saturated: :func:`tanh32` is exactly
+    ``tanh32(+-9)`` there, so its constant output times its ``W2`` row joins the second
+    layer's bias (in unit order) instead of the GEMM. When every unit is live, the GEMM
+    reads ``W2`` in place. Further hidden layers are full GEMMs. The last hidden layer's bias and
     ReLU are applied as its rows are averaged, in float64, and the output layer (linear)
     once on the average. ``act`` is the activation's code
     (:data:`recorder.activations.CODES`); dead units are skipped only if ``skip_dead``
@@ -119,8 +117,8 @@ def kernel_py(  # type: ignore[no-untyped-def]
                 if masks[s, t]:
                     j = cols[t]
                     xv = x[i, j]
-                    for h in range(n_h1):
-                        z[h] += xv * w1t[j, h]
+                    for q in range(n_h1):
+                        z[q] += xv * w1t[j, q]
             r0 = offsets[s]
             n = offsets[s + 1] - r0
             yts = yt[n_h1 * r0 : n_h1 * (r0 + n)].reshape(n_h1, n)
@@ -150,7 +148,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
                 for k in range(n_live):
                     u = live[k]
                     zu = z[u]
-                    # flat indices: 2-d ones measured 1.6x slower in tanh's loop
+                    # flat indices: 2-d ones are slower in tanh's loop
                     src, dst = n_h1 * r0 + u * n, k * n
                     if act == RELU:  # each activation a loop of its own, so that it vectorises
                         for r in range(n):
@@ -190,7 +188,7 @@ def kernel_py(  # type: ignore[no-untyped-def]
                     for q in range(width_last):
                         t = h[r, q] + bias[q]
                         acc[q] += wr * max(t, 0)
-            else:  # activated in place first: fused with the float64 sum, tanh ran 1.6x slower
+            else:  # activated in place first: fused with the float64 sum, tanh runs slower
                 _activate(h, bias, act)
                 for r in range(n):
                     wr = weights[r0 + r]
@@ -204,17 +202,19 @@ def kernel_py(  # type: ignore[no-untyped-def]
 
 
 # error_model="numpy": no zero-divisor check in tanh32's division, so its loops vectorise
-# (measured: 6.3 ns an element with the check, a branch in every iteration)
+# (the check is a branch in every iteration)
 kernel = numba.njit(nogil=True, cache=True, error_model="numpy")(kernel_py)
 
 
-def hidden_layers(ws: list[np.ndarray], bs: list[np.ndarray], dtype: np.dtype, first: int) -> tuple:
+def hidden_layers(
+    ws: list[np.ndarray], bs: list[np.ndarray], dtype: np.dtype, first: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``(W2^T, b2, W^T..., b..., dims)`` of the hidden layers after the first, as the kernel
     takes them: the second layer apart (its inputs are compacted), the rest packed flat,
     each ``W^T`` row-major and ``dims (E, 2)`` its (inputs, outputs).
 
     Flat arrays, not numba typed lists: a typed list compiles its methods in every new
-    process (measured: 0.69 s of a compute process' 2.2 s load), and the kernel's cache
+    process (docs/scale.md, "Measured behind the code"), and the kernel's cache
     on disk does not cover them."""
     rest = list(zip(ws[1:], bs[1:], strict=True))
     none = [np.zeros(0, dtype)]

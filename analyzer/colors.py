@@ -26,7 +26,7 @@ KNOWN_ACTION_COLORS: dict[str, RGB] = {
 def palette(n: int, offset: float = 0.0) -> list[RGB]:
     """``n`` distinct colours for any ``n``: hues a golden angle apart, so that
     neighbours differ most."""
-    out = []
+    out: list[RGB] = []
     for i in range(n):
         h = (offset + i * 0.618033988749895) % 1.0
         r, g, b = colorsys.hsv_to_rgb(h, 0.65, 0.85)
@@ -57,11 +57,11 @@ def diverging(values: Sequence[float], scale: float) -> list[RGB]:
     :data:`NEGATIVE`, 0 :data:`ZERO`, ``+scale`` :data:`POSITIVE`, linear in RGB between
     (the page's ``divergingColor`` computes the same, rounding halves up as here);
     beyond ``scale``, clipped."""
-    out = []
+    out: list[RGB] = []
     for v in values:
         u = 0.0 if scale <= 0 else max(-1.0, min(1.0, float(v) / scale))
         end = POSITIVE if u > 0 else NEGATIVE
         w = abs(u)
-        rgb = (math.floor(z + (e - z) * w + 0.5) for z, e in zip(ZERO, end, strict=True))
-        out.append(tuple(rgb))  # type: ignore[arg-type]
+        r, g, b = (math.floor(z + (e - z) * w + 0.5) for z, e in zip(ZERO, end, strict=True))
+        out.append((r, g, b))
     return out

@@ -25,6 +25,9 @@ import numpy as np
 from analyzer.artefacts import BACKGROUND, MANIFEST, SURROGATE_TREES, AnalysisFolder
 from analyzer.colors import action_colors, hex_color
 from analyzer.distill import DRIVING_KEYS
+from analyzer.manifest_schema import Fidelity
+from analyzer.rules import unit_suffix
+from analyzer.why import surrogate_rules
 from infra.files import atomic_dir, atomic_path
 
 log = logging.getLogger(__name__)
@@ -40,7 +43,7 @@ class ComparedAnalysis:
         self.store = AnalysisFolder(folder, require=(MANIFEST, SURROGATE_TREES))
         self.folder = self.store.folder
         m = self.store.manifest
-        self.manifest = m.raw
+        self.manifest = m.model
         self.forest = self.store.read_forest()
         self.features = list(m.features)
         self.actions = list(m.actions)
@@ -49,13 +52,13 @@ class ComparedAnalysis:
 
     def label(self) -> str:
         policy = self.store.manifest.policy_label
-        return f"{self._label}, {policy} ({self.manifest['model_sha256'][:8]})"
+        return f"{self._label}, {policy} ({self.manifest.model_sha256[:8]})"
 
     def predict(self, states: np.ndarray) -> np.ndarray:
         """Action indexes the forest chooses for full states ``(n, M)``."""
         cols = [self.features.index(f) for f in self.forest.feature_names]
         classes = np.asarray(self.forest.classes)
-        return classes[self.forest.predict(states[:, cols])]
+        return np.asarray(classes[self.forest.predict(states[:, cols])])
 
     def thresholds(self) -> dict[str, np.ndarray]:
         """Every split threshold of the forest, by feature."""
@@ -93,40 +96,28 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
             f"the two analyses explain different features or actions: {a.features} "
             f"{a.actions} vs {b.features} {b.actions}; compare two policies of one scenario"
         )
-    imp = {}
-    for act in a.actions:
-        imp[act] = {
-            f: {
-                "a": a.manifest["importance"][act][f],
-                "b": b.manifest["importance"][act][f],
-                "change": b.manifest["importance"][act][f] - a.manifest["importance"][act][f],
-            }
+    ia, ib = a.manifest.importance, b.manifest.importance
+    imp = {
+        act: {
+            f: {"a": ia[act][f], "b": ib[act][f], "change": ib[act][f] - ia[act][f]}
             for f in a.features
         }
+        for act in a.actions
+    }
     sel = {
         "a": a.selected,
         "b": b.selected,
         "added": [f for f in b.selected if f not in a.selected],
         "removed": [f for f in a.selected if f not in b.selected],
         "share": {
-            f: {"a": a.manifest["selection"]["share"][f], "b": b.manifest["selection"]["share"][f]}
+            f: {"a": a.manifest.selection.share[f], "b": b.manifest.selection.share[f]}
             for f in a.features
         },
     }
-    fidelity = {}
-    for key, x in (("a", a), ("b", b)):
-        fid = x.manifest["fidelity"]
-        cl = fid.get("closed_loop", {})
-        fidelity[key] = {
-            "open_loop_accuracy": fid["open_loop"]["accuracy"],
-            "open_loop_accuracy_all_features": fid["open_loop"]["accuracy_all_features"],
-            "closed_loop_agreement": cl.get("agreement"),
-            "closed_loop_surrogate_collision_rate": cl.get("surrogate", {}).get("collision_rate"),
-            "viper": _viper_summary(fid.get("viper")),
-        }
+    fidelity = {key: _fidelity(x.manifest.fidelity) for key, x in (("a", a), ("b", b))}
     driving = {}
     for key, x in (("a", a), ("b", b)):
-        dqn = x.manifest["fidelity"].get("closed_loop", {}).get("dqn", {})
+        dqn = (x.manifest.fidelity.closed_loop or {}).get("dqn", {})
         driving[key] = {k: dqn.get(k) for k in (*DRIVING_KEYS, "mean_return_by_reward")}
     thr = {}
     ta, tb = a.thresholds(), b.thresholds()
@@ -145,16 +136,16 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
         "a": {
             "label": a.label(),
             "folder": str(a.folder),
-            "analysis_id": a.manifest["analysis_id"],
-            "model_sha256": a.manifest["model_sha256"],
+            "analysis_id": a.manifest.analysis_id,
+            "model_sha256": a.manifest.model_sha256,
             "policy": a.store.manifest.policy_label,
             "score_label": a.store.manifest.score_label,
         },
         "b": {
             "label": b.label(),
             "folder": str(b.folder),
-            "analysis_id": b.manifest["analysis_id"],
-            "model_sha256": b.manifest["model_sha256"],
+            "analysis_id": b.manifest.analysis_id,
+            "model_sha256": b.manifest.model_sha256,
             "policy": b.store.manifest.policy_label,
             "score_label": b.store.manifest.score_label,
         },
@@ -163,6 +154,7 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
         "fidelity": fidelity,
         "driving": driving,
         "thresholds": thr,
+        "rules": rules_at(a, b),
         "decision_regions": regions,
     }
 
@@ -170,14 +162,26 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
 def _baseline(x: ComparedAnalysis) -> dict[str, Any]:
     """What one side's SHAP values are relative to: the baseline's kind, what it holds,
     what was asked for, and the hash of its states."""
-    b = x.manifest["baseline"]
+    b = x.manifest.baseline
     return {
-        "kind": b["kind"],
-        "spec": b["spec"],
-        "requested": b.get("requested", b["spec"]),
-        "rows": b["rows"],
-        "sha256": x.manifest.get("artefacts", {}).get(b.get("file", BACKGROUND)),
-        "base_values": b["base_values"],
+        "kind": b.kind,
+        "spec": b.spec,
+        "requested": b.spec if b.requested is None else b.requested,
+        "rows": b.rows,
+        "sha256": x.manifest.artefacts.get(b.file or BACKGROUND),
+        "base_values": b.base_values,
+    }
+
+
+def _fidelity(fid: Fidelity) -> dict[str, Any]:
+    """One side's fidelity figures: open loop, closed loop and the VIPER tree's."""
+    cl = fid.closed_loop or {}
+    return {
+        "open_loop_accuracy": fid.open_loop["accuracy"],
+        "open_loop_accuracy_all_features": fid.open_loop["accuracy_all_features"],
+        "closed_loop_agreement": cl.get("agreement"),
+        "closed_loop_surrogate_collision_rate": cl.get("surrogate", {}).get("collision_rate"),
+        "viper": _viper_summary(fid.viper),
     }
 
 
@@ -237,9 +241,7 @@ def region_features(a: ComparedAnalysis, b: ComparedAnalysis) -> list[str]:
     """The features selected by either analysis, the most important first (by their summed
     share of mean |SHAP|), at most :data:`REGION_FEATURES`, in feature order."""
     union = [f for f in a.features if f in set(a.selected) | set(b.selected)]
-    share = {
-        f: a.manifest["selection"]["share"][f] + b.manifest["selection"]["share"][f] for f in union
-    }
+    share = {f: a.manifest.selection.share[f] + b.manifest.selection.share[f] for f in union}
     keep = set(sorted(union, key=lambda f: -share[f])[:REGION_FEATURES])
     return [f for f in union if f in keep]
 
@@ -266,7 +268,7 @@ def _grid(
     fy: str,
     ranges: dict[str, tuple[float, float]],
     base: np.ndarray,
-) -> tuple:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     gx = np.linspace(*ranges[fx], GRID)
     gy = np.linspace(*ranges[fy], GRID)
     xx, yy = np.meshgrid(gx, gy)
@@ -307,6 +309,7 @@ def figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import ListedColormap
+    from matplotlib.patches import Rectangle
 
     a, b = ComparedAnalysis(a_dir), ComparedAnalysis(b_dir)
     features = region_features(a, b)
@@ -336,7 +339,7 @@ def figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
             ax.set_xlabel(fx)
             ax.set_ylabel(fy)
         axes[r, 0].annotate(fixed, (0.01, 0.01), xycoords="axes fraction", fontsize=7)
-    handles = [plt.Rectangle((0, 0), 1, 1, color=colors[x]) for x in a.actions]
+    handles = [Rectangle((0, 0), 1, 1, color=colors[x]) for x in a.actions]
     fig.legend(handles, a.actions, loc="upper center", ncol=len(a.actions), frameon=False)
     fig.tight_layout(rect=(0, 0, 1, 0.97))
     return _save(fig, path)
@@ -420,15 +423,14 @@ def _baseline_line(r: dict[str, Any]) -> str:
     )
 
 
+def _f(x: Any, nd: int = 3) -> str:
+    return "n/a" if x is None else f"{x:.{nd}f}"
+
+
 def markdown(r: dict[str, Any]) -> str:
     """The report, with the figures written beside it."""
-    a, b = r["a"]["label"], r["b"]["label"]
-
-    def f(x: Any, nd: int = 3) -> str:
-        return "n/a" if x is None else f"{x:.{nd}f}"
-
     lines = [
-        f"# {a} vs {b}",
+        f"# {r['a']['label']} vs {r['b']['label']}",
         "",
         f"A: `{r['a']['folder']}` (analysis {r['a']['analysis_id']}); "
         f"B: `{r['b']['folder']}` (analysis {r['b']['analysis_id']}).",
@@ -436,20 +438,39 @@ def markdown(r: dict[str, Any]) -> str:
         *[f"> **Warning**: {w}.\n" for w in r["warnings"]],
         _baseline_line(r),
         "",
+        *_driving_lines(r),
+        *_importance_lines(r),
+        *_fidelity_lines(r),
+        *_rule_lines(r),
+        *_region_lines(r),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def _sides(r: dict[str, Any]) -> tuple[tuple[str, str], tuple[str, str]]:
+    return ("a", r["a"]["label"]), ("b", r["b"]["label"])
+
+
+def _driving_lines(r: dict[str, Any]) -> list[str]:
+    lines = [
         f"## Driving (the {_policies(r)}, closed loop, same seeds)",
         "",
         "| | collision rate | mean return (own reward) | mean speed m/s | gap p5 / median m "
         "| THW p5 / median s |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
-    for key, lab in (("a", a), ("b", b)):
+    for key, lab in _sides(r):
         d = r["driving"][key]
         lines.append(
-            f"| {lab} | {f(d['collision_rate'], 2)} | {f(d['mean_return'], 2)} "
-            f"| {f(d['mean_speed'], 2)} | {f(d['gap_p5'], 1)} / "
-            f"{f(d['gap_median'], 1)} | {f(d['thw_p5'], 2)} / {f(d['thw_median'], 2)} |"
+            f"| {lab} | {_f(d['collision_rate'], 2)} | {_f(d['mean_return'], 2)} "
+            f"| {_f(d['mean_speed'], 2)} | {_f(d['gap_p5'], 1)} / "
+            f"{_f(d['gap_median'], 1)} | {_f(d['thw_p5'], 2)} / {_f(d['thw_median'], 2)} |"
         )
-    lines += [
+    return lines
+
+
+def _importance_lines(r: dict[str, Any]) -> list[str]:
+    lines = [
         "",
         f"## Feature importance (mean |SHAP| of each action's {_score(r)})",
         "",
@@ -462,7 +483,8 @@ def markdown(r: dict[str, Any]) -> str:
         for feat, v in feats.items():
             lines.append(f"| {act} | {feat} | {v['a']:.4f} | {v['b']:.4f} | {v['change']:+.4f} |")
     s = r["selection"]
-    lines += [
+    return [
+        *lines,
         "",
         "## Selected features",
         "",
@@ -470,57 +492,65 @@ def markdown(r: dict[str, Any]) -> str:
         + (f" Added in B: {s['added']}." if s["added"] else "")
         + (f" Dropped in B: {s['removed']}." if s["removed"] else "")
         + (" The same features." if s["a"] == s["b"] else ""),
+    ]
+
+
+def _fidelity_lines(r: dict[str, Any]) -> list[str]:
+    lines = [
         "",
         "## Surrogate fidelity",
         "",
         "| | held-out accuracy (D*) | (all features) | closed-loop agreement |",
         "| --- | --- | --- | --- |",
     ]
-    for key, lab in (("a", a), ("b", b)):
+    for key, lab in _sides(r):
         fd = r["fidelity"][key]
         lines.append(
-            f"| {lab} | {f(fd['open_loop_accuracy'])} | "
-            f"{f(fd['open_loop_accuracy_all_features'])} | "
-            f"{f(fd['closed_loop_agreement'])} |"
+            f"| {lab} | {_f(fd['open_loop_accuracy'])} | "
+            f"{_f(fd['open_loop_accuracy_all_features'])} | "
+            f"{_f(fd['closed_loop_agreement'])} |"
         )
-    if any(r["fidelity"][k].get("viper") for k in ("a", "b")):
-        lines += [
-            "",
-            "The VIPER tree (one tree, by Q-DAgger; its rule is its decision):",
-            "",
-            "| | depth | leaves | held-out accuracy | collision rate | mean return | agreement |",
-            "| --- | --- | --- | --- | --- | --- | --- |",
-        ]
-        for key, lab in (("a", a), ("b", b)):
-            v = r["fidelity"][key].get("viper")
-            if v is None:
-                lines.append(f"| {lab} | (none: no closed loop) | | | | | |")
-                continue
-            lines.append(
-                f"| {lab} | {v['depth']} | {v['leaves']} | {f(v['open_loop_accuracy'])} | "
-                f"{f(v['closed_loop_collision_rate'], 2)} | "
-                f"{f(v['closed_loop_mean_return'])} | {f(v['closed_loop_agreement'])} |"
-            )
+    if not any(r["fidelity"][k].get("viper") for k in ("a", "b")):
+        return lines
     lines += [
         "",
-        "## Rules: where the forests cut",
+        "The VIPER tree (one tree, by Q-DAgger; its rule is its decision):",
         "",
-        "![thresholds](thresholds.png)",
-        "",
-        "| feature | A splits | A p10 / median / p90 | B splits | B p10 / median / p90 |",
-        "| --- | --- | --- | --- | --- |",
+        "| | depth | leaves | held-out accuracy | collision rate | mean return | agreement |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
     ]
-    for feat, t in r["thresholds"].items():
-        cells = []
-        for key in ("a", "b"):
-            x = t[key]
-            cells.append(
-                "0 | -"
-                if x is None
-                else f"{x['splits']} | {x['p10']:.2f} / {x['median']:.2f} / {x['p90']:.2f}"
-            )
-        lines.append(f"| {feat} | {cells[0]} | {cells[1]} |")
-    lines += [
+    for key, lab in _sides(r):
+        v = r["fidelity"][key].get("viper")
+        if v is None:
+            lines.append(f"| {lab} | (none: no closed loop) | | | | | |")
+            continue
+        lines.append(
+            f"| {lab} | {v['depth']} | {v['leaves']} | {_f(v['open_loop_accuracy'])} | "
+            f"{_f(v['closed_loop_collision_rate'], 2)} | "
+            f"{_f(v['closed_loop_mean_return'])} | {_f(v['closed_loop_agreement'])} |"
+        )
+    return lines
+
+
+def _rule_lines(r: dict[str, Any]) -> list[str]:
+    """Each side's surrogates' rules at one state, each feature's tests merged into one
+    interval, as ``why`` and the page print them."""
+    rules = r["rules"]
+    lines = [
+        "",
+        "## Rules at the example state",
+        "",
+        f"At {rules['state_text']} (A's example state), each surrogate's path with each "
+        "feature's tests merged into one interval:",
+        "",
+    ]
+    for key in ("a", "b"):
+        lines += [f"- {key.upper()}, {x['tree']}: {x['rule']}" for x in rules[key]]
+    return [*lines, "", "Where the forests cut each feature:", "", "![thresholds](thresholds.png)"]
+
+
+def _region_lines(r: dict[str, Any]) -> list[str]:
+    lines = [
         "",
         "## Where the forests choose differently",
         "",
@@ -535,7 +565,27 @@ def markdown(r: dict[str, Any]) -> str:
     for g in r["decision_regions"]:
         fixed = ", ".join(f"{k} = {v:.1f}" for k, v in g["fixed"].items())
         lines.append(f"| {g['x']} | {g['y']} | {fixed} | {g['disagreement']:.0%} |")
-    return "\n".join(lines) + "\n"
+    return lines
+
+
+def rules_at(a: ComparedAnalysis, b: ComparedAnalysis) -> dict[str, Any]:
+    """Both sides' surrogates' rules at A's example state (:func:`analyzer.why.surrogate_rules`:
+    the VIPER tree's, then the forest's tree 0), merged into one interval a feature."""
+    m = a.store.manifest
+    state = m.example
+    units = m.units
+    shown = ", ".join(f"{f} = {v:.2f}{unit_suffix(units.get(f, ''))}" for f, v in state.items())
+    return {
+        "state": state,
+        "state_text": shown,
+        **{
+            key: [
+                {"tree": x.tree, "action": x.action, "rule": x.text()}
+                for x in surrogate_rules(side.store, state)
+            ]
+            for key, side in (("a", a), ("b", b))
+        },
+    }
 
 
 def write_report(a_dir: str | Path, b_dir: str | Path, out: str | Path) -> Path:

@@ -12,13 +12,15 @@ how faithful the forest is.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from infra.executors import Executor
 from infra.flags import NO_FLAG, flag
 
 
@@ -74,7 +76,7 @@ def split_by_drive(drives: np.ndarray, test_size: float, seed: int) -> np.ndarra
 def fit_forest(x: np.ndarray, y: np.ndarray, cfg: ForestConfig, seed: int, threads: int = 1) -> Any:
     """Fit on ``threads`` threads: each tree draws its own seed first, so the trees are
     the same whatever the threads; the saved forest says ``n_jobs=1``."""
-    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.ensemble import RandomForestClassifier  # slow to import: only to fit
 
     params = cfg.sklearn_params(seed, len(x)) | {"n_jobs": max(1, threads)}
     return RandomForestClassifier(**params).fit(x, y).set_params(n_jobs=1)
@@ -82,7 +84,10 @@ def fit_forest(x: np.ndarray, y: np.ndarray, cfg: ForestConfig, seed: int, threa
 
 def open_loop(y_true: np.ndarray, y_pred: np.ndarray, actions: Sequence[str]) -> dict[str, Any]:
     """Accuracy, per-class precision and recall, confusion matrix (rows: the DQN)."""
-    from sklearn.metrics import confusion_matrix, precision_recall_fscore_support
+    from sklearn.metrics import (  # slow to import: only where the forest is scored
+        confusion_matrix,
+        precision_recall_fscore_support,
+    )
 
     labels = list(range(len(actions)))
     p, r, _, support = precision_recall_fscore_support(
@@ -106,8 +111,8 @@ class ForestPolicy:
     name = "surrogate"
 
     def __init__(self, forest_npz: str, model_zip: str, columns: Sequence[int]) -> None:
-        from analyzer.forest import FlatForest
-        from recorder.qnet import load_qnet
+        from analyzer.forest import FlatForest  # its numba kernels are slow to import
+        from recorder.qnet import load_qnet  # slow to import, likewise
 
         self.forest = FlatForest.load_npz(forest_npz)
         self.qnet = load_qnet(model_zip).qnet
@@ -150,15 +155,14 @@ def closed_loop(
     episodes: int,
     seed: int,
     workers: int,
-    progress: Any = None,
-    chunk_map: Any = None,
+    progress: Callable[[int], None] | None = None,
+    executor: Executor | None = None,
     allow_classes: tuple[str, ...] = (),
 ) -> dict[str, Any]:
-    """The forest and the DQN on the same seeded episodes (:func:`recorder.evaluate`);
-    ``chunk_map`` runs the episode chunks elsewhere (Ray tasks); ``allow_classes``: see
-    :func:`recorder.scenario.make_env`."""
-    from functools import partial
-
+    """The forest and the DQN on the same seeded episodes (:func:`recorder.evaluate`), on
+    ``executor`` (default: ``workers`` local processes); ``progress(1)`` each episode;
+    ``allow_classes``: see :func:`recorder.scenario.make_env`."""
+    # the env stack is slow to import: only where the forest drives
     from recorder.evaluate import EvalConfig, config_record, evaluate_policy, summarise
 
     cfg = EvalConfig(
@@ -170,8 +174,8 @@ def closed_loop(
         allow_class=tuple(allow_classes),
     )
     factory = partial(ForestPolicy, str(forest_npz), str(model_zip), tuple(columns))
-    forest = summarise(evaluate_policy(factory, cfg, progress=progress, chunk_map=chunk_map))
-    dqn = summarise(evaluate_policy(str(model_zip), cfg, progress=progress, chunk_map=chunk_map))
+    forest = summarise(evaluate_policy(factory, cfg, progress=progress, executor=executor))
+    dqn = summarise(evaluate_policy(str(model_zip), cfg, progress=progress, executor=executor))
     keys = DRIVING_KEYS
     return {
         "episodes": episodes,

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from analyzer import manifest_schema as ms
 from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, PermutationSampler
 from analyzer.shapley import MLPShapley
 from infra.threads import one_blas_thread
@@ -86,32 +87,33 @@ class Explainer:
         layers: Sequence[Any],
         background: np.ndarray,
         weights: np.ndarray | None,
-        manifest: Mapping[str, Any],
+        manifest: ms.Manifest | Mapping[str, Any],
         activation: str = "relu",
     ) -> Explainer:
-        """The analysis' own explainer, from its ``manifest.json`` (a dict). A sampled
-        analysis made by another standard-error estimator is refused: its recorded steps
-        and the what-ifs computed now would disagree."""
-        shap = manifest["shap"]
-        features = list(manifest["features"])
-        groups = [[features.index(f) for f in fs] for fs in (shap.get("groups") or {}).values()]
-        sampling = shap.get("sampling") or {}
-        if shap["method"] != "exact" and sampling.get("estimator") != ESTIMATOR:
+        """The analysis' own explainer, from its manifest (the typed model, or its JSON,
+        validated here). A sampled analysis made by another standard-error estimator is
+        refused: its recorded steps and the what-ifs computed now would disagree."""
+        m = manifest if isinstance(manifest, ms.Manifest) else ms.load_manifest(manifest)
+        shap, features = m.shap, list(m.features)
+        groups = [[features.index(f) for f in fs] for fs in shap.groups.values()]
+        sampling = shap.sampling
+        if shap.method != "exact" and (sampling is None or sampling.estimator != ESTIMATOR):
+            found = sampling.estimator if sampling is not None else None
             raise ValueError(
                 "this sampled analysis was made by an earlier shapdrive, whose standard "
-                f"errors were too small (estimator {sampling.get('estimator', 'pooled rows')!r}, "
+                f"errors were too small (estimator {found or 'pooled rows'!r}, "
                 f"now {ESTIMATOR!r})"
             )
         return cls(
             layers,
             background,
             weights,
-            method=shap["method"],
+            method=shap.method,
             groups=groups,
-            tolerance=float(sampling.get("tolerance_abs", 0.0)),
-            max_rounds=int(sampling.get("max_rounds", 64)),
-            min_rounds=int(sampling.get("min_rounds", MIN_ROUNDS)),
-            seed=int(sampling.get("seed", manifest.get("seed", 0))),
+            tolerance=float(sampling.tolerance_abs) if sampling else 0.0,
+            max_rounds=sampling.max_rounds if sampling else 64,
+            min_rounds=sampling.min_rounds if sampling else MIN_ROUNDS,
+            seed=sampling.seed if sampling else m.seed,
             activation=activation,
         )
 
@@ -127,7 +129,10 @@ class Explainer:
 
     @property
     def base(self) -> np.ndarray:
-        return self.sampler.base if self.sampler is not None else self.exact.base  # type: ignore[union-attr]
+        if self.sampler is not None:
+            return np.asarray(self.sampler.base)
+        assert self.exact is not None
+        return np.asarray(self.exact.base)
 
     def warm_up(self) -> None:
         """Compile the kernels and plan the coalitions before a first request needs them."""

@@ -23,12 +23,13 @@ PGU).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from recorder.activations import NUMPY
+from recorder.qnet import Linear
 
 ORDERS = ("shap", "random", "forest")
 """The orders whose curves are measured: SHAP's, seeded random ones, the forest's."""
@@ -57,7 +58,7 @@ class FaithfulnessConfig:
     """Steps evaluated at most; beyond, a seeded sample of this many."""
     max_rows: int = 5_000_000
     """Network rows (coalitions x background rows, over all steps) at most: a wide network
-    gets fewer steps (25 features: about 140 steps, 15 s here; car-following: all 500)."""
+    gets fewer steps (car-following's gets all 500)."""
     random_orders: int = 5
     """Seeded random orders a step, averaged into the ``*_random`` curves."""
     noise: float = 0.1
@@ -68,7 +69,7 @@ class FaithfulnessConfig:
     """k of AIM, AUM, PGI and PGU (at most M // 2)."""
 
 
-def mlp(layers: list, activation: str = "relu") -> QFn:
+def mlp(layers: Sequence[Linear], activation: str = "relu") -> QFn:
     """The Q-network's forward pass in float64 GEMMs (``activation`` between its affine
     layers, :data:`recorder.activations.NUMPY`),
     for the many coalition rows a step needs; no batch-invariance is needed here, and
@@ -102,7 +103,8 @@ def coalition_values(
     b = len(background)
     rows = np.where(masks[:, None, :], x[None, None, :], background[None, :, :])
     out = q(rows.reshape(k * b, m)).reshape(k, b, -1)
-    return np.einsum("kba,b->ka", out, weights / weights.sum())
+    mean: np.ndarray = np.einsum("kba,b->ka", out, weights / weights.sum())
+    return mean
 
 
 def curve_masks(order: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:

@@ -1,15 +1,15 @@
-"""The paper's figures (Cui et al.): Fig. 3 copied, Fig. 4-6 drawn from SHAP values and the forest.
+"""The paper's figures (Cui et al.): Fig. 3 copied, Fig. 4-5 drawn from SHAP values.
 
 Fig. 4 a-f: per action, the importance bars (mean |SHAP|) over the beeswarm of every
 state's SHAP values, and beside it the groups' importance (which vehicle mattered); Fig. 5:
 SHAP dependence plots for Q(Faster) (or the action an analysis explains), each coloured by
-the feature it interacts with most; Fig. 6: one tree of the distilled forest with an
-instance's decision path highlighted; Fig. 7 (faithfulness curves) and Fig. 8 (global
-outcome Shapley values) are this project's.
+the feature it interacts with most; Fig. 7 (faithfulness curves) and Fig. 8 (global
+outcome Shapley values) are this project's. Fig. 6, a tree of the distilled forest with an
+instance's decision path, is drawn by :mod:`analyzer.tree_figure`.
 
-The drawing is shap's (``shap.plots.bar``, ``beeswarm``, ``scatter``) and scikit-learn's
-(``sklearn.tree.plot_tree``); this module only lays the panels out, picks what to show and
-writes the files through :mod:`analyzer.plotting`. Every figure is a PNG at :data:`DPI`,
+The drawing is shap's (``shap.plots.bar``, ``beeswarm``, ``scatter``); this module only
+lays the panels out, picks what to show and writes the files through
+:mod:`analyzer.plotting`. Every figure is a PNG at :data:`DPI`,
 written to a temporary name in the target folder and renamed into place, so a reader never
 sees half a file and a crash leaves no file under the final name. matplotlib's headless Agg
 backend is selected inside each function, never at import time, so importing this module
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import shutil
 import string
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Final
 
@@ -36,16 +36,10 @@ from analyzer.plotting import (
     save_atomic,
     seeded_global_rng,
 )
-from analyzer.rules import intervals_text, merge_path, tree_path
 from infra.files import atomic_path
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
-    from matplotlib.text import Annotation
-    from sklearn.tree import DecisionTreeClassifier
-
-PATH_COLOR: Final[str] = "#d62728"
-"""Edge colour of the nodes and arrows on the highlighted decision path (Fig. 6)."""
 
 _LETTERS: Final[str] = string.ascii_lowercase
 
@@ -107,7 +101,7 @@ def fig4_importance(
     :data:`TOP_K` are shown and the rest summed into one bar. Panels are lettered row by
     row: a-c are the bars, d-f the beeswarms (for three actions).
     """
-    import shap
+    import shap  # slow to import: only where a figure is drawn
 
     path = check_png(path)
     actions = list(phi)
@@ -238,6 +232,74 @@ def _colorbar_of(ax: Axes) -> Any | None:
     return None
 
 
+def _checked_interactions(interactions: np.ndarray | None, p: np.ndarray) -> np.ndarray | None:
+    """``interactions`` as float64 ``(n, M, M)``, refused unless its rows sum to ``p``
+    (to 1e-3 of the largest |phi|, at least 1e-3): the same action and states."""
+    if interactions is None:
+        return None
+    n, m = p.shape
+    inter = np.asarray(interactions, dtype=np.float64)
+    if inter.shape != (n, m, m):
+        raise ValueError(f"interactions has shape {inter.shape}, expected {(n, m, m)}")
+    scale = max(1.0, float(np.abs(p).max(initial=0.0)))
+    if not np.allclose(inter.sum(axis=2), p, rtol=0.0, atol=1e-3 * scale):
+        raise ValueError(
+            "interaction rows do not sum to phi: are they for the same action and states?"
+        )
+    return inter
+
+
+def _fig5_features(
+    p: np.ndarray, names: list[str], features: Sequence[str] | None, action: str
+) -> list[str]:
+    """Fig. 5's panels: ``features``, else those with mean |SHAP| > 0."""
+    if features is None:
+        importance = np.abs(p).mean(axis=0)
+        chosen = [f for f, v in zip(names, importance, strict=True) if v > 0]
+    else:
+        unknown = [f for f in features if f not in names]
+        if unknown:
+            raise ValueError(f"unknown features {unknown}; the features are {names}")
+        chosen = list(features)
+    if not chosen:
+        raise ValueError(f"no feature of Q({action}) has a non-zero SHAP value to plot")
+    if len(chosen) > len(_LETTERS):
+        raise ValueError(f"too many panels: {len(chosen)}")
+    return chosen
+
+
+def _fig5_panel(
+    ax: Axes,
+    letter: str,
+    p: np.ndarray,
+    x: np.ndarray,
+    inter: np.ndarray | None,
+    names: list[str],
+    name: str,
+    action: str,
+) -> None:
+    """One dependence panel: ``name``'s SHAP value against its value, coloured by the
+    feature it interacts with most (named on the colour bar)."""
+    import shap  # slow to import: only where a figure is drawn
+
+    i = names.index(name)
+    j = strongest_interaction(inter, i) if inter is not None else None
+    exp_i = shap.Explanation(values=p[:, i], data=x[:, i], feature_names=name)
+    color: Any = "#1E88E5"
+    if j is not None:
+        color = shap.Explanation(values=p[:, j], data=x[:, j], feature_names=names[j])
+    shap.plots.scatter(exp_i, color=color, ax=ax, show=False)
+    ax.set_ylabel(f"SHAP value of {name}\nfor Q({action})", fontsize=12)
+    if j is None:
+        why = "no interaction" if inter is not None else "sampled, no interactions"
+        panel_title(ax, letter, f"{name} ({why})")
+    else:
+        panel_title(ax, letter, f"{name}, coloured by {names[j]}")
+        cb = _colorbar_of(ax)
+        if cb is not None:
+            cb.set_label(f"{names[j]} (strongest interaction)", size=12)
+
+
 def fig5_dependence(
     phi: np.ndarray,
     X: np.ndarray,
@@ -257,37 +319,13 @@ def fig5_dependence(
     to ``phi``); a mismatch is refused. Sampled values come without interactions (None):
     the panels are then not coloured.
     """
-    import shap
-
     path = check_png(path)
     p = as_matrix(phi, "phi")
     n, m = p.shape
     x = as_matrix(X, "X", (n, m))
     names = check_names(feature_names, m)
-    inter = None
-    if interactions is not None:
-        inter = np.asarray(interactions, dtype=np.float64)
-        if inter.shape != (n, m, m):
-            raise ValueError(f"interactions has shape {inter.shape}, expected {(n, m, m)}")
-        scale = max(1.0, float(np.abs(p).max(initial=0.0)))
-        if not np.allclose(inter.sum(axis=2), p, rtol=0.0, atol=1e-3 * scale):
-            raise ValueError(
-                "interaction rows do not sum to phi: are they for the same action and states?"
-            )
-
-    importance = np.abs(p).mean(axis=0)
-    if features is None:
-        chosen = [f for f, v in zip(names, importance, strict=True) if v > 0]
-    else:
-        unknown = [f for f in features if f not in names]
-        if unknown:
-            raise ValueError(f"unknown features {unknown}; the features are {names}")
-        chosen = list(features)
-    if not chosen:
-        raise ValueError(f"no feature of Q({action}) has a non-zero SHAP value to plot")
-    if len(chosen) > len(_LETTERS):
-        raise ValueError(f"too many panels: {len(chosen)}")
-
+    inter = _checked_interactions(interactions, p)
+    chosen = _fig5_features(p, names, features, action)
     plt = pyplot()
     ncols = min(3, len(chosen))
     nrows = -(-len(chosen) // ncols)
@@ -302,204 +340,10 @@ def fig5_dependence(
     try:
         with seeded_global_rng():
             for k, name in enumerate(chosen):
-                ax = axes.flat[k]
-                i = names.index(name)
-                j = strongest_interaction(inter, i) if inter is not None else None
-                exp_i = shap.Explanation(values=p[:, i], data=x[:, i], feature_names=name)
-                color: Any = "#1E88E5"
-                if j is not None:
-                    color = shap.Explanation(values=p[:, j], data=x[:, j], feature_names=names[j])
-                shap.plots.scatter(exp_i, color=color, ax=ax, show=False)
-                ax.set_ylabel(f"SHAP value of {name}\nfor Q({action})", fontsize=12)
-                if j is None:
-                    why = "no interaction" if inter is not None else "sampled, no interactions"
-                    panel_title(ax, _LETTERS[k], f"{name} ({why})")
-                else:
-                    panel_title(ax, _LETTERS[k], f"{name}, coloured by {names[j]}")
-                    cb = _colorbar_of(ax)
-                    if cb is not None:
-                        cb.set_label(f"{names[j]} (strongest interaction)", size=12)
+                _fig5_panel(axes.flat[k], _LETTERS[k], p, x, inter, names, name, action)
             for ax in axes.flat[len(chosen) :]:
                 ax.set_axis_off()
         fig.suptitle(f"Fig. 5: SHAP dependence for Q({action})", fontsize=15)
-    except BaseException:
-        plt.close(fig)
-        raise
-    return save_atomic(fig, path)
-
-
-# ----------------------------------------------------------------------------------------
-# Fig. 6
-
-
-def _decision_path(tree: DecisionTreeClassifier, x: np.ndarray) -> list[int]:
-    """Root-to-leaf node ids for one sample, walked on the fitted arrays the way sklearn's
-    ``apply`` does: the sample is compared as float32 (sklearn's input dtype) against the
-    float64 threshold, and a NaN goes where the split sends missing values."""
-    t = tree.tree_
-    xs = np.asarray(x, dtype=np.float32).reshape(-1)
-    if xs.shape[0] != t.n_features:
-        raise ValueError(f"the tree has {t.n_features} features, got a sample of {xs.shape[0]}")
-    missing_left = getattr(t, "missing_go_to_left", None)
-    node = 0
-    path = [0]
-    while t.children_left[node] != -1:
-        value = xs[t.feature[node]]
-        if np.isnan(value):
-            go_left = bool(missing_left[node]) if missing_left is not None else True
-        else:
-            go_left = bool(value <= t.threshold[node])
-        node = int(t.children_left[node] if go_left else t.children_right[node])
-        path.append(node)
-    return path
-
-
-def highlighted_nodes(
-    tree: DecisionTreeClassifier, x: np.ndarray, max_depth: int | None
-) -> list[int]:
-    """The node ids of ``x``'s decision path that ``plot_tree(max_depth=max_depth)`` draws
-    with their own box: root (depth 0) to depth ``max_depth`` (the whole path if None).
-    Deeper path nodes are hidden behind a grey "(...)" box in the figure."""
-    if max_depth is not None and max_depth < 0:
-        raise ValueError(f"max_depth must be >= 0 or None, got {max_depth}")
-    path = _decision_path(tree, x)
-    return path if max_depth is None else path[: max_depth + 1]
-
-
-def _preorder_boxes(tree: DecisionTreeClassifier, max_depth: int | None) -> list[int]:
-    """Node ids in the order ``plot_tree`` creates their boxes.
-
-    sklearn builds its layout tree recursively (left child, then right) and annotates it
-    in pre-order; a node's children are included when it is a split and its depth is
-    ``<= max_depth``. So nodes down to depth ``max_depth + 1`` get a box: those at depth
-    ``<= max_depth`` a labelled one, those at ``max_depth + 1`` the grey "(...)" stand-in for
-    the hidden subtree. Nothing deeper is drawn.
-    """
-    t = tree.tree_
-    order: list[int] = []
-    stack = [(0, 0)]
-    while stack:
-        node, depth = stack.pop()
-        order.append(node)
-        if t.children_left[node] != -1 and (max_depth is None or depth <= max_depth):
-            stack.append((int(t.children_right[node]), depth + 1))
-            stack.append((int(t.children_left[node]), depth + 1))
-    return order
-
-
-def _node_boxes(
-    anns: Sequence[Annotation], tree: DecisionTreeClassifier, max_depth: int | None
-) -> dict[int, Annotation]:
-    """Map node ids to plot_tree's annotations. Its list also holds the "True"/"False"
-    labels on the root's two arrows, which have no box; dropping those leaves one boxed
-    annotation per node in pre-order. A count mismatch means sklearn changed how it draws,
-    and is an error rather than a silently wrong highlight."""
-    boxes = [a for a in anns if a.get_bbox_patch() is not None]
-    order = _preorder_boxes(tree, max_depth)
-    if len(boxes) != len(order):
-        raise RuntimeError(
-            f"plot_tree drew {len(boxes)} node boxes, expected {len(order)}: "
-            "its drawing order changed, cannot map nodes to boxes"
-        )
-    return dict(zip(order, boxes, strict=True))
-
-
-def _format_instance(names: Sequence[str], x: np.ndarray) -> str:
-    """``d = 11.56, ego_vx = 20.00, ...`` for the title."""
-    return ", ".join(f"{n} = {v:.2f}" for n, v in zip(names, x, strict=True))
-
-
-def fig6_tree(
-    tree: DecisionTreeClassifier,
-    feature_names: Sequence[str],
-    class_names: Sequence[str],
-    instance: Mapping[str, float],
-    path: Path,
-    max_depth: int | None = 4,
-    tree_index: int = 0,
-    title: str | None = None,
-    units: Mapping[str, str] | None = None,
-    normalised: Collection[str] = (),
-) -> Path:
-    """Fig. 6: one tree of the distilled forest (e.g. ``rf.estimators_[0]``) as readable
-    rules, with ``instance``'s decision path outlined in :data:`PATH_COLOR` (thick box edges
-    and arrows), the way the paper follows the example state d = 11.56, ego_vx = 20.00,
-    front_vx = 21.17 to its action.
-
-    ``feature_names`` are the tree's features in training order (the forest uses a subset
-    of the state); ``instance`` gives a value for each of them by name (other keys are
-    ignored). Trees are drawn down to ``max_depth``; when the path goes deeper, the grey
-    "(...)" box it passes through is outlined dashed, and the title still names the action
-    of the leaf the full path reaches. ``class_names`` follow the tree's class order (for a
-    forest's tree, ``rf.classes_``), as in ``plot_tree``. ``tree_index`` only labels the
-    title, which ``title`` replaces (the VIPER tree: "Fig. 6b: the VIPER tree, which
-    decides alone"). Under it, the path reads as its merged rule, in ``units`` (the
-    features' own; ``normalised`` names those in a normalised scale).
-    """
-    from sklearn.tree import plot_tree
-
-    path = check_png(path)
-    names = [str(f) for f in feature_names]
-    n_features = int(tree.tree_.n_features)
-    if len(names) != n_features:
-        raise ValueError(f"{len(names)} feature names for a tree of {n_features} features")
-    missing = [f for f in names if f not in instance]
-    if missing:
-        raise ValueError(f"instance lacks {missing}; the tree's features are {names}")
-    x = np.array([float(instance[f]) for f in names], dtype=np.float64)
-    full_path = _decision_path(tree, x)
-    on_path = set(full_path)
-    shown = set(highlighted_nodes(tree, x, max_depth))
-    leaf = full_path[-1]
-    classes = list(class_names)
-    label = int(np.argmax(tree.tree_.value[leaf][0]))
-    if label >= len(classes):
-        raise ValueError(f"{len(classes)} class names for a tree of {tree.tree_.n_classes[0]}")
-    verdict = classes[label]
-
-    plt = pyplot()
-    drawn_depth = tree.get_depth() if max_depth is None else min(max_depth + 1, tree.get_depth())
-    width = float(np.clip(2.2 * 2 ** min(drawn_depth, 5), 12.0, 24.0))
-    height = float(np.clip(1.6 * (drawn_depth + 1), 6.0, 12.0))
-    fig, ax = plt.subplots(figsize=(width, height), dpi=DPI)
-    fig.subplots_adjust(left=0.01, right=0.99, bottom=0.08, top=0.92)  # the notes below
-    try:
-        anns = plot_tree(
-            tree,
-            max_depth=max_depth,
-            feature_names=names,
-            class_names=classes,
-            filled=True,
-            rounded=True,
-            impurity=False,
-            proportion=True,
-            precision=2,
-            ax=ax,
-        )
-        for node, ann in _node_boxes(anns, tree, max_depth).items():
-            if node not in on_path:
-                continue
-            dashed = node not in shown
-            box = ann.get_bbox_patch()
-            box.set_edgecolor(PATH_COLOR)
-            box.set_linewidth(3.0)
-            if dashed:
-                box.set_linestyle("--")
-            if ann.arrow_patch is not None:
-                ann.arrow_patch.set_color(PATH_COLOR)
-                ann.arrow_patch.set_linewidth(2.5)
-        note = "red outline: the instance's decision path"
-        if len(shown) < len(full_path):
-            note += f"; dashed: it continues below the drawn depth to a {verdict} leaf"
-        fig.text(0.01, 0.01, note, color=PATH_COLOR, fontsize=12, ha="left", va="bottom")
-        rule = intervals_text(verdict, merge_path(tree_path(tree, names, x), units, normalised))
-        fig.text(0.01, 0.04, f"rule: {rule}", fontsize=12, ha="left", va="bottom")
-        depth_note = "" if max_depth is None else f" (drawn to depth {max_depth})"
-        head = title if title is not None else f"Fig. 6: tree {tree_index}"
-        ax.set_title(
-            f"{head}, path of {_format_instance(names, x)} -> {verdict}{depth_note}",
-            fontsize=15,
-        )
     except BaseException:
         plt.close(fig)
         raise

@@ -21,16 +21,19 @@ import itertools
 import logging
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.descriptor import FieldDescriptor
 
+from infra.storage import is_uri, local_copy
 from recorder.reader import (
-    DriveFileError,
     find_drive_files,
     is_part,
     is_recovered,
@@ -51,6 +54,7 @@ from recorder.schema import (
     output_fields,
     score_fields,
 )
+from recorder.walk import DriveFileError
 
 log = logging.getLogger(__name__)
 
@@ -129,7 +133,7 @@ def _struct_table(batches: list[pa.RecordBatch], column: str) -> pa.Table:
 
 def _batches(path: Path, topic: str, slices: int) -> list[pa.RecordBatch]:
     """The topic's record batches from rerun's reader, ``slices`` time ranges in parallel."""
-    import rerun.chunk as rc
+    import rerun.chunk as rc  # slow to import: only where an .mcap is decoded
 
     def read(bounds: tuple[int, int] | None) -> list[pa.RecordBatch]:
         kw: dict[str, Any] = {}
@@ -280,8 +284,6 @@ def _scene_rerun(path: Path, slices: int = 1) -> pa.Table:
 
 
 def _scene_python(path: Path, raw: Any = None) -> pa.Table:
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-
     raw = raw if raw is not None else read_raw(path, topics=(SCENE_TOPIC,))
     rows: dict[str, list[Any]] = {f: [] for f in SCENE_SCHEMA.names}
     for log_time, data in raw.messages[SCENE_TOPIC]:
@@ -316,8 +318,7 @@ def _attach_steps(scene: pa.Table, steps: pa.Table) -> pa.Table:
 
 
 def _arrow_type(field_desc: Any) -> pa.DataType:
-    from google.protobuf.descriptor import FieldDescriptor as F
-
+    F = FieldDescriptor
     return {
         F.TYPE_STRING: pa.string(),
         F.TYPE_UINT32: pa.uint32(),
@@ -345,11 +346,7 @@ def read_file(path: Path | str, slices: int = 1, with_scene: bool = True) -> Fil
     ranges on threads when it is large), a ``.part`` with :mod:`recorder.reader`. Runs
     anywhere the file is visible: in this process, or as a Ray task. A URI is copied to
     a local temporary file first, by whoever reads it."""
-    from infra.storage import is_uri, local_copy
-
     if is_uri(path):
-        from dataclasses import replace
-
         with local_copy(str(path)) as local:
             part = read_file(local, slices, with_scene)
         return replace(part, source=replace(part.source, path=str(path)))  # type: ignore[arg-type]
@@ -392,8 +389,6 @@ def load(
 
     Files are read one at a time (``file_map`` None) or by ``file_map``, and checked
     against the first as each arrives, so a mixed input fails before the rest is read."""
-    from functools import partial
-
     paths = find_drive_files(list(inputs))
     if not paths:
         raise FileNotFoundError("no drive files given")
@@ -402,30 +397,10 @@ def load(
     step_tables, event_tables, scene_tables, sources, warnings = [], [], [], [], []
     first: FilePart | None = None
     for path, part in zip(paths, parts, strict=True):
-        meta, spec = part.source.metadata, part.spec
         if first is None:
             first = part
-        elif meta["model_sha256"] != first.source.metadata["model_sha256"]:
-            raise DriveFileError(
-                f"{path} was recorded by model {meta['model_sha256'][:12]}, but "
-                f"{paths[0]} by {first.source.metadata['model_sha256'][:12]}: analyze one "
-                "model at a time"
-            )
-        for key, a, b in (
-            ("env id", spec.env_id, first.spec.env_id),
-            ("features", spec.feature_names, first.spec.feature_names),
-            ("actions", spec.actions, first.spec.actions),
-            ("env config", spec.env_config, first.spec.env_config),
-            (
-                "vehicle rows (schema 4 records vehicle ids)",
-                spec.vehicle_rows,
-                first.spec.vehicle_rows,
-            ),
-        ):
-            if a != b:
-                raise DriveFileError(
-                    f"{path} differs from {paths[0]} in its {key}: analyze them separately"
-                )
+        else:
+            _check_alike(path, part, paths[0], first)
         if part.source.recovered:
             msg = f"{path}: recovered {part.steps.num_rows} steps from an unfinished recording"
             log.warning(msg)
@@ -437,33 +412,11 @@ def load(
         if progress:
             progress(part.steps.num_rows)
     assert first is not None
-    meta, model, first_spec = first.source.metadata, first.model, first.spec
-    features, actions = first_spec.feature_names, first_spec.actions
+    meta, first_spec = first.source.metadata, first.spec
     outputs = outputs_of(meta)
-    fields = output_fields(outputs)
-    if model is None:
-        raise DriveFileError(f"{paths[0]} carries no model attachment ({MODEL_ATTACHMENT})")
-    if hashlib.sha256(model).hexdigest() != meta["model_sha256"]:
-        raise DriveFileError(
-            f"{paths[0]}: the attached model does not match the recorded "
-            f"sha256 {meta['model_sha256'][:12]}; the file was altered"
-        )
-    steps = (
-        pa.concat_tables([t for t in step_tables if t.num_rows], promote_options="none")
-        if any(t.num_rows for t in step_tables)
-        else None
-    )
+    model = _checked_model(first, paths[0])
+    steps = _checked_steps(step_tables, first_spec, output_fields(outputs))
     del step_tables
-    if steps is None:
-        raise DriveFileError("the inputs hold no recorded steps")
-    missing = [c for c in (*features, *fields) if c not in steps.column_names]
-    if missing:
-        raise DriveFileError(f"the step messages lack the fields {missing} that the metadata names")
-    steps = _rows_as_null(
-        steps.sort_by([("drive", "ascending"), ("step", "ascending")]), first_spec
-    )
-    _check_unique(steps)
-    _check_finite(steps, (*features, *fields))
     events = (
         pa.concat_tables([t for t in event_tables if t.num_rows])
         if any(t.num_rows for t in event_tables)
@@ -475,8 +428,8 @@ def load(
     del scene_tables
     return Dataset(
         steps,
-        features,
-        actions,
+        first_spec.feature_names,
+        first_spec.actions,
         model,
         meta["model_sha256"],
         first_spec.env_config,
@@ -488,6 +441,65 @@ def load(
         outputs,
         policy_of(meta),
     )
+
+
+def _check_alike(path: Path, part: FilePart, first_path: Path, first: FilePart) -> None:
+    """Refuse a file of another model, env, names, env config or vehicle rows than the
+    first's: one analysis explains one model on one scenario."""
+    meta, spec = part.source.metadata, part.spec
+    if meta["model_sha256"] != first.source.metadata["model_sha256"]:
+        raise DriveFileError(
+            f"{path} was recorded by model {meta['model_sha256'][:12]}, but "
+            f"{first_path} by {first.source.metadata['model_sha256'][:12]}: analyze one "
+            "model at a time"
+        )
+    for key, a, b in (
+        ("env id", spec.env_id, first.spec.env_id),
+        ("features", spec.feature_names, first.spec.feature_names),
+        ("actions", spec.actions, first.spec.actions),
+        ("env config", spec.env_config, first.spec.env_config),
+        (
+            "vehicle rows (schema 4 records vehicle ids)",
+            spec.vehicle_rows,
+            first.spec.vehicle_rows,
+        ),
+    ):
+        if a != b:
+            raise DriveFileError(
+                f"{path} differs from {first_path} in its {key}: analyze them separately"
+            )
+
+
+def _checked_model(first: FilePart, path: Path) -> bytes:
+    """The first file's attached model, refused where it is missing or its sha256 is not
+    the one the metadata records."""
+    meta, model = first.source.metadata, first.model
+    if model is None:
+        raise DriveFileError(f"{path} carries no model attachment ({MODEL_ATTACHMENT})")
+    if hashlib.sha256(model).hexdigest() != meta["model_sha256"]:
+        raise DriveFileError(
+            f"{path}: the attached model does not match the recorded "
+            f"sha256 {meta['model_sha256'][:12]}; the file was altered"
+        )
+    return model
+
+
+def _checked_steps(
+    step_tables: list[pa.Table], spec: ScenarioSpec, fields: Sequence[str]
+) -> pa.Table:
+    """The files' steps as one table sorted by ``(drive, step)``, refused where it is
+    empty, lacks a named field, repeats a step or holds a non-finite number."""
+    if not any(t.num_rows for t in step_tables):
+        raise DriveFileError("the inputs hold no recorded steps")
+    steps = pa.concat_tables([t for t in step_tables if t.num_rows], promote_options="none")
+    features = spec.feature_names
+    missing = [c for c in (*features, *fields) if c not in steps.column_names]
+    if missing:
+        raise DriveFileError(f"the step messages lack the fields {missing} that the metadata names")
+    steps = _rows_as_null(steps.sort_by([("drive", "ascending"), ("step", "ascending")]), spec)
+    _check_unique(steps)
+    _check_finite(steps, (*features, *fields))
+    return steps
 
 
 def _rows_as_null(steps: pa.Table, spec: ScenarioSpec) -> pa.Table:

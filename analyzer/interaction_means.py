@@ -1,26 +1,31 @@
 """Mean |interaction index| per action over the figure sample (the rows Fig. 5 draws):
 what ``GET /summary`` shows of ``interactions.parquet``. Reading that table takes seconds
 at millions of steps (one row per step and action), so the step store computes these
-means once when it is built (:mod:`analyzer.step_store`) and the service reads them from
-it; without a store, :mod:`service.summary` computes them here the same way.
+means once when it is built (:mod:`analyzer.step_store`), and the service reads them from
+there.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
 from analyzer import artefacts as art
+from analyzer import manifest_schema as ms
 from analyzer.columns import interaction_column
 from infra.seeding import FIGURE_STREAM, sample_rows
 
 
-def figure_rows(manifest: dict[str, Any]) -> np.ndarray:
+def figure_rows(manifest: ms.Manifest | Mapping[str, Any]) -> np.ndarray:
     """The steps-table rows the analysis' figures drew (Fig. 4, 5), as its manifest's
-    ``figure_sample`` says: every step, or the SHAP stage's seeded sample of them."""
-    drawn = manifest.get("figure_sample", {"steps": manifest["steps"], "of": manifest["steps"]})
-    return sample_rows(int(drawn["of"]), int(drawn["steps"]), int(manifest["seed"]), FIGURE_STREAM)
+    ``figure_sample`` says: every step, or the SHAP stage's seeded sample of them (the
+    typed manifest, or its JSON)."""
+    m = manifest if isinstance(manifest, ms.Manifest) else ms.load_manifest(manifest)
+    drawn = m.figure_sample
+    of, steps = (m.steps, m.steps) if drawn is None else (drawn.of, drawn.steps)
+    return sample_rows(of, steps, m.seed, FIGURE_STREAM)
 
 
 def interaction_means(
@@ -31,12 +36,11 @@ def interaction_means(
     (one row per step and action, in the steps' order); None where the analysis has no
     interactions (sampled values without groups)."""
     m = folder.manifest
-    shap = m.raw.get("shap", {})
-    kind = shap.get("interaction_players")
+    kind = m.shap.interaction_players
     if kind is None or not folder.has(art.INTERACTIONS) or not len(rows):
         return None
     actions = list(m.actions)
-    names = list(m.features) if kind == "features" else list(shap.get("groups") or {})
+    names = list(m.features) if kind == "features" else list(m.shap.groups)
     cols = [interaction_column(i, j) for i in names for j in names]
     n_act = len(actions)
     want = (rows[:, None] * n_act + np.arange(n_act)).ravel()  # sorted: rows are

@@ -33,7 +33,8 @@ from analyzer.shapley import coalitions
 def coalition_actions(v: np.ndarray) -> np.ndarray:
     """``(..., K)``: ``pi_C`` for coalition values ``v (..., K, A)``; ties to the lowest
     action index (``argmax``)."""
-    return np.argmax(v, axis=-1)
+    actions: np.ndarray = np.argmax(v, axis=-1)
+    return actions
 
 
 def local_values(v: np.ndarray, outcome: np.ndarray) -> np.ndarray:
@@ -110,11 +111,12 @@ def mask_index(masks: np.ndarray) -> np.ndarray:
     """The bitmask index of each coalition mask ``(k, P)``: row ``k`` of
     :func:`analyzer.shapley.coalitions`."""
     masks = np.asarray(masks, dtype=bool)
-    return (masks * (1 << np.arange(masks.shape[1]))).sum(axis=1)
+    index: np.ndarray = (masks * (1 << np.arange(masks.shape[1]))).sum(axis=1)
+    return index
 
 
 def global_game(
-    episode_outcomes: Callable[[Sequence[int]], np.ndarray], players: int
+    episode_outcomes: Callable[[Sequence[int]], Sequence[float] | np.ndarray], players: int
 ) -> Callable[[np.ndarray], np.ndarray]:
     """The SVERL performance game: ``episode_outcomes(coalition indexes)`` returns, for each
     coalition, the mean outcome of the seeded episodes driven by its policy ``pi_C``; this

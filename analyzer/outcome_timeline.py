@@ -11,25 +11,30 @@ return-to-go at the critical step and the crash; ``outcomes/critical``, their te
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, Literal, TypeAlias
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from analyzer.colors import action_colors
+
+if TYPE_CHECKING:
+    import rerun as rr  # slow to import: at run time only where a timeline is drawn
 
 SERIES = ("return_to_go", "crashed", "min_gap")
 """The columns of ``outcomes.parquet`` logged per action."""
 
-MARKS = {"critical": ((20, 20, 20), "diamond"), "crash": ((220, 0, 0), "cross")}
+MARKS: dict[str, tuple[tuple[int, int, int], Literal["diamond", "cross"]]] = {
+    "critical": ((20, 20, 20), "diamond"),
+    "crash": ((220, 0, 0), "cross"),
+}
 """The markers' colour and shape on the return-to-go plot."""
 
 
 def of_drive(table: pa.Table | None, drive: str) -> pa.Table | None:
     """``table``'s rows of ``drive``, by step where it has steps; None if it has none."""
-    import pyarrow.compute as pc
-
     if table is None or table.num_rows == 0:
         return None
     rows = table.filter(pc.equal(table.column("drive"), drive))
@@ -38,31 +43,34 @@ def of_drive(table: pa.Table | None, drive: str) -> pa.Table | None:
     return rows.sort_by("step") if "step" in rows.column_names else rows
 
 
-def send_outcomes(
-    rec: Any,
-    branched: pa.Table | None,
-    crash: pa.Table | None,
-    actions: Sequence[str],
-    step: np.ndarray,
-    t: np.ndarray,
-) -> None:
-    """Log a drive's branches (``outcomes.parquet`` rows, or None where it has none) and
-    its crash (its ``crashes.parquet`` row, or None) into ``rec``; ``step`` and ``t`` are
-    the drive's recorded steps and times, to place the branched steps in sim time."""
-    import rerun as rr
+Index: TypeAlias = "Callable[[Sequence[int]], list[rr.TimeColumn]]"
+"""The ``step`` and ``sim_time`` index columns of some recorded steps."""
+
+
+def _indexer(step: np.ndarray, t: np.ndarray) -> Index:
+    """An :data:`Index` over the drive's recorded ``step`` and ``t`` [s] (0 s for a step
+    the drive did not record)."""
+    import rerun as rr  # slow to import: only where a timeline is drawn
 
     t_of = dict(zip(step.tolist(), t.tolist(), strict=True))
 
-    def index(at: Sequence[int]) -> list[Any]:
+    def index(at: Sequence[int]) -> list[rr.TimeColumn]:
         return [
             rr.TimeColumn("step", sequence=at),
             rr.TimeColumn("sim_time", duration=[t_of.get(s, 0.0) for s in at]),
         ]
 
+    return index
+
+
+def _send_branches(
+    rec: rr.RecordingStream, cols: dict[str, list[Any]], actions: Sequence[str], index: Index
+) -> dict[tuple[int, str], float]:
+    """Each action's :data:`SERIES` over its branched steps; returns the return-to-go by
+    (step, action), where the crash's markers sit."""
+    import rerun as rr  # slow to import: only where a timeline is drawn
+
     colors = action_colors(actions)
-    cols = {}
-    if branched is not None:
-        cols = {c: branched.column(c).to_pylist() for c in branched.column_names}
     rtg: dict[tuple[int, str], float] = {}
     for a in actions:
         rows = [i for i, x in enumerate(cols.get("action", [])) if x == a]
@@ -82,9 +90,20 @@ def send_outcomes(
             )
             rec.log(entity, style, static=True)
             rec.send_columns(entity, indexes=index(at), columns=rr.Scalars.columns(scalars=values))
-    if crash is None:
-        return
-    c = {k: crash.column(k)[0].as_py() for k in crash.column_names}
+    return rtg
+
+
+def _send_marks(
+    rec: rr.RecordingStream,
+    c: dict[str, Any],
+    cols: dict[str, list[Any]],
+    rtg: dict[tuple[int, str], float],
+    index: Index,
+) -> None:
+    """The critical step's and the crash's markers on the recorded action's return-to-go,
+    where that step was branched."""
+    import rerun as rr  # slow to import: only where a timeline is drawn
+
     recorded = {
         int(s): a
         for s, a, r in zip(
@@ -92,8 +111,7 @@ def send_outcomes(
         )
         if r
     }
-    critical, crashed = c["critical_step"], int(c["crash_step"])
-    for name, at in (("critical", critical), ("crash", crashed)):
+    for name, at in (("critical", c["critical_step"]), ("crash", int(c["crash_step"]))):
         value = None if at is None else rtg.get((int(at), recorded.get(int(at), "")))
         if value is None:  # not branched there (the drive did not replay)
             continue
@@ -107,6 +125,13 @@ def send_outcomes(
         rec.send_columns(
             entity, indexes=index([int(at)]), columns=rr.Scalars.columns(scalars=[value])
         )
+
+
+def _send_crash_text(rec: rr.RecordingStream, c: dict[str, Any], index: Index) -> None:
+    """``outcomes/critical``: the critical decision (a warning) and the crash (an error)."""
+    import rerun as rr  # slow to import: only where a timeline is drawn
+
+    critical, crashed = c["critical_step"], int(c["crash_step"])
     text, levels, at = [], [], []
     if critical is not None:
         at.append(int(critical))
@@ -127,3 +152,26 @@ def send_outcomes(
     rec.send_columns(
         "outcomes/critical", indexes=index(at), columns=rr.TextLog.columns(text=text, level=levels)
     )
+
+
+def send_outcomes(
+    rec: rr.RecordingStream,
+    branched: pa.Table | None,
+    crash: pa.Table | None,
+    actions: Sequence[str],
+    step: np.ndarray,
+    t: np.ndarray,
+) -> None:
+    """Log a drive's branches (``outcomes.parquet`` rows, or None where it has none) and
+    its crash (its ``crashes.parquet`` row, or None) into ``rec``; ``step`` and ``t`` are
+    the drive's recorded steps and times, to place the branched steps in sim time."""
+    index = _indexer(step, t)
+    cols: dict[str, list[Any]] = {}
+    if branched is not None:
+        cols = {c: branched.column(c).to_pylist() for c in branched.column_names}
+    rtg = _send_branches(rec, cols, actions, index)
+    if crash is None:
+        return
+    c = {k: crash.column(k)[0].as_py() for k in crash.column_names}
+    _send_marks(rec, c, cols, rtg, index)
+    _send_crash_text(rec, c, index)

@@ -30,7 +30,7 @@ def pyplot() -> Any:
     """pyplot on the Agg backend: the machine is headless, and selecting the backend here
     rather than at import keeps other modules' (and the user's) choice untouched until a
     figure is actually drawn."""
-    import matplotlib
+    import matplotlib  # slow to import, and its backend is chosen here
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

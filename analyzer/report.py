@@ -7,7 +7,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from analyzer.artefacts import POLICY_LABELS, AnalysisFolder
 from infra.progress import StageBars
+from recorder.schema import policy_outputs, score_label
 
 STAGE_UNITS = {"shap": "state", "faithfulness": "step", "viper": "iteration"}
 """What each stage counts in its ``progress(stage, done, total)`` reports; the others
@@ -25,10 +27,7 @@ def summary(folder: Path | str, m: Mapping[str, Any]) -> list[str]:
     calibration, if sampled), the features selected, and the forest's fidelity. The
     scores and the policy are named as the manifest names them (``Q`` of a DQN, the
     logits of a PPO)."""
-    from analyzer.artefacts import Manifest
-
-    names = Manifest(dict(m))
-    score, policy = names.score_label, names.policy_label
+    score, policy = _score_and_policy(m)
     shap = m["shap"]
     lines = [
         f"analysis {m['analysis_id']} -> {folder}",
@@ -98,8 +97,16 @@ def summary(folder: Path | str, m: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def print_summary(folder: Path | str) -> None:
-    """Print :func:`summary` of the analysis in ``folder``."""
-    from analyzer.artefacts import AnalysisFolder
+def _score_and_policy(m: Mapping[str, Any]) -> tuple[str, str]:
+    """How texts name the explained score and the policy (``Q`` and ``DQN``, ``logit`` and
+    ``PPO``), as :class:`analyzer.artefacts.Manifest` does; from the keys alone, so that a
+    partial manifest reads (a DQN's where ``outputs`` or ``network`` is absent)."""
+    outputs = m.get("outputs") or policy_outputs("dqn", m["actions"])
+    algo = str((m.get("network") or {}).get("algo", "dqn"))
+    return score_label(outputs), POLICY_LABELS.get(algo, algo.upper())
 
-    print("\n".join(summary(folder, AnalysisFolder(folder).manifest.raw)))
+
+def print_summary(folder: Path | str) -> None:
+    """Print :func:`summary` of the analysis in ``folder`` (its manifest validated and
+    migrated by :class:`analyzer.artefacts.AnalysisFolder`)."""
+    print("\n".join(summary(folder, AnalysisFolder(folder).manifest.model.dump())))

@@ -1,74 +1,27 @@
 """Sampled interventional Shapley values with honest standard errors, for any number of
-features.
+features, where exact enumeration's 2^M coalitions a state (:mod:`analyzer.shapley`) cost
+too much: antithetic permutation sampling with the background stratified.
 
-Exact enumeration costs 2^M coalitions a state (:mod:`analyzer.shapley`); beyond about
-14 features the values are estimated instead, by **antithetic permutation sampling with
-the background stratified**. The players are the features, or groups of them.
-
-**The estimator.** A *round* ``k`` draws, for every background row ``z_b`` (weight
-``w_b``), one random permutation ``pi_kb`` of the players. Walking ``pi_kb`` from ``z_b``
-to ``x``, one player at a time, gives each player's marginal contribution
-``Delta_i(pi, z_b) = f(x_{S+i}, z_rest) - f(x_S, z_rest)``; the reversed permutation gives
-a second, negatively correlated one (antithetic). With ``m_kbi`` their mean, the round's
-estimate is
-
-    phi_i^(k) = sum_b w_b m_kbi,
-
-an unbiased estimate of the interventional value (Eq. 9-11) by itself: each ``m_kbi`` is
-unbiased for row b's Shapley value with ``z_b`` as the baseline. After R rounds
-
-    phi_i = (1/R) sum_k phi_i^(k).
-
-- **Efficiency is exact**: along a permutation the contributions telescope to ``f(x) -
-  f(z_b)``, so every round's values sum to ``f(x) - base`` (to float64 rounding, 1e-16).
-- **Dummy players** (equal in the state and in every background row, like a presence
-  flag that is always 1) take no part: they get exactly 0 with a standard error of 0.
-
-**The standard error** comes from the rounds themselves, which are independent,
-identically distributed replicates of the whole estimator (an antithetic pair counts
-once, inside its round; the B rows of a round are one replicate, so nothing is assumed
-about how the rows' errors combine):
+A round ``k`` draws one permutation ``pi_kb`` of the players (features or groups) for each
+background row ``z_b`` (weight ``w_b``); walking it from ``z_b`` to ``x`` and back
+(antithetic) gives each player's mean marginal contribution ``m_kbi``. The round's estimate
+``phi_i^(k) = sum_b w_b m_kbi`` is unbiased for the interventional value (Eq. 9-11), and
+``phi_i`` is its mean over R rounds. Efficiency is exact (the contributions telescope to
+``f(x) - f(z_b)``); a dummy player gets exactly 0 with a standard error of 0. The rounds
+are independent replicates of the whole estimator, so
 
     s_i^2 = sum_k (phi_i^(k) - phi_i)^2 / (R - 1),
     SE_i  = sqrt( (c(R - 1) s_i / sqrt(R))^2 + (eps F)^2 ),   c(nu) = t_{nu,0.975} / z_{0.975},
 
-where ``c`` is the small-sample correction: with few rounds ``s_i`` is itself noisy, and
-``phi_i +- 1.96 SE_i`` is then the Student-t 95% interval (``c`` = 1.21 at R = 8, 1.09 at
-16, 1.02 at 64); and ``eps F`` is float32's resolution (:data:`RESOLUTION`) times the
-state's largest |f(x)| or |base|, the arithmetic's own error, which no spread between
-rounds shows. An earlier version pooled each background row's variance over R = 2
-rounds; its error bars were 1.8-4.5 times too short (issue 21).
-
-**The stopping rule**: rounds come in pairs; once ``R >= min_rounds``
-(:data:`MIN_ROUNDS`, the fewest whose SE the tests found trustworthy), after each pair a
-state stops when ``max_{i,a} SE_ia <= tolerance``, at the latest at ``max_rounds``. The two
-rounds of a pair are independent, so the service computes them at once on two cores.
-
-One background row per permutation (Strumbelj and Kononenko's sampling, stratified so
-that efficiency holds) spends the network evaluations of one full-background permutation
-on B different permutations; measured against shap's PermutationExplainer in
-``bench/shap_speed.py``.
-
-**Vectorised**: a round of one state is one batch of ``2 B (P - 1)`` coalitions. The first
-layer is linear, so the chain of pre-activations is a cumulative sum of each player's
-``sum_{j in player} W1[:, j] (x_j - z_bj)`` along each permutation (and its reverse); the
-rest of the network is one GEMM per layer. Any elementwise activation between the layers
-(ReLU, Tanh, ELU, LeakyReLU, ...).
-
-**Seeded and batch-invariant**: the permutations depend only on the seed, the round and
-the state's own bits (:func:`state_key`: different states' errors are independent), and a
-state is computed alone at fixed shapes on exactly one BLAS thread, whatever the
-process' thread settings (``OMP_NUM_THREADS``, threadpoolctl, ``workers``): its values
-are the same bits alone, in any batch, in the analyzer and in the service, on one
-machine (tested under ``OMP_NUM_THREADS=1`` and ``2``). Across CPUs they agree to float32
-rounding, not to the bit: OpenBLAS picks its GEMM kernel by CPU, and on some CPUs (AMD
-EPYC, measured) its 2-thread GEMM differs from its 1-thread one in the last bits on some
-shapes. A GEMM of our own with a fixed reduction order would make these GEMMs portable,
-but it measured 2.1-2.9x slower than OpenBLAS's on one thread, 1.5-1.6x on the whole
-sampled row (``bench/shap_speed.py``: ``fixed_order_gemm_ratio``,
-``fixed_order_sampled_ratio``), and the bits would still not be portable: the exact
-kernel's BLAS GEMMs are chosen by CPU too (``f(x)`` is not: :mod:`recorder.affine`). So
-the promise is per machine.
+``c`` the Student-t correction for few rounds, ``eps F`` float32's resolution
+(:data:`RESOLUTION`) times the state's largest |f(x)| or |base|. Rounds come in pairs; from
+:data:`MIN_ROUNDS` on, a state stops once ``max_{i,a} SE_ia <= tolerance``, at the latest
+at ``max_rounds``. A round of a state is one batch of ``2 B (P - 1)`` coalitions: the first
+layer is a cumulative sum along each permutation, the rest one GEMM per layer (any
+elementwise activation). The permutations depend only on the seed, the round and the
+state's bits (:func:`state_key`), and a state runs alone on one BLAS thread, so its values
+are the same bits in any batch on one machine, and agree to float32 rounding across CPUs
+(OpenBLAS picks its kernel by CPU). Measured figures: docs/scale.md, "Measured behind the code".
 """
 
 from __future__ import annotations
@@ -91,13 +44,12 @@ from recorder.qnet import as_linear
 
 MIN_ROUNDS = 16
 """The fewest rounds before the stopping rule trusts a standard error: 15 degrees of
-freedom. Measured in ``tests/analyzer/test_sampling.py`` (the calibration tests) on four
-networks: with 8, at least one of them put fewer than 99% of values within 3 SE."""
+freedom: with fewer, the calibration tests (``tests/analyzer/test_sampling.py``) find a
+network whose values fall outside 3 SE more often than 1% of the time."""
 
 RESOLUTION = 2.0**-23
 """float32's resolution, relative to a state's largest |f(x)| or |base|: the network runs in
-float32, so no value is known better than this (measured: the errors of a nearly additive
-ELU network's values after 64 rounds were 0.4-13 of these, their sampling SE 0.1)."""
+float32, so no value is known better than this."""
 
 ESTIMATOR = "rounds-t/1"
 """The standard error's estimator, as the manifest names it: replicates are whole rounds,
@@ -114,7 +66,7 @@ place in numpy (the rounds): every one of :mod:`recorder.activations`."""
 def t_correction(dof: int) -> float:
     """``c(nu) = t_{nu, 0.975} / z_{0.975}``: the factor that makes ``phi +- 1.96 SE`` the
     Student-t 95% interval when the SE has ``nu`` degrees of freedom."""
-    from scipy.stats import norm, t
+    from scipy.stats import norm, t  # slow to import: once per number of rounds
 
     return float(t.ppf(0.975, dof) / norm.ppf(0.975))
 
@@ -141,15 +93,15 @@ class Sampled:
 
 
 @numba.njit(nogil=True, cache=True)
-def _chains(  # type: ignore[no-untyped-def]
-    contrib, perm, y0, relu, out
+def _chains(
+    contrib: np.ndarray, perm: np.ndarray, y0: np.ndarray, relu: bool, out: np.ndarray
 ) -> None:
     """``out[0, k, b] = act(y0_b + sum of the first k+1 contributions)`` and ``out[1, k,
     b]`` the same over the last k+1, of row b's permutation of the players, where player p
     contributes ``contrib[b, p] = sum_{j in p} W1[:, j] (x_j - z_bj)``: running sums in
     float32, in the permutation's order (``act`` is ReLU if ``relu``, else the identity
-    and the caller applies its activation). One pass, without the GIL (the numpy version
-    of gathers and adds took a third of a round)."""
+    and the caller applies its activation). One pass, without the GIL, instead of numpy's
+    gathers and adds."""
     b_rows, m = perm.shape
     h1 = contrib.shape[2]
     acc_f = np.empty(h1, dtype=np.float32)
@@ -223,7 +175,7 @@ class PermutationSampler:
             )
         self.background = bg
         self.weights = w / w.sum()
-        self.m = bg.shape[1]
+        self.m: int = bg.shape[1]
         self.tolerance = float(tolerance)
         self.max_rounds, self.seed = int(max_rounds), int(seed)
         self.min_rounds = min(int(min_rounds), self.max_rounds)
@@ -241,7 +193,7 @@ class PermutationSampler:
         f_bg = self._forward(bg.astype(np.float32)).astype(np.float64)
         self.f_bg = f_bg  # (B, A)
         self._constant = bg.min(axis=0) == bg.max(axis=0)
-        self._base = (f_bg * self.weights[:, None]).sum(0)
+        self._base: np.ndarray = (f_bg * self.weights[:, None]).sum(0)
         w1 = ws[0].T.astype(np.float64)  # (M, H1)
         self._w1 = w1.astype(np.float32)
         self._y0 = (bg @ w1 + bs[0].astype(np.float64)).astype(np.float32)
@@ -308,8 +260,8 @@ class PermutationSampler:
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A float32 scratch array reused by this thread: a fresh multi-MB array costs a
-        page fault a page on first touch, measured here at a third of a round."""
-        buffers = self._local.__dict__.setdefault("buffers", {})
+        page fault a page on first touch."""
+        buffers: dict[str, np.ndarray] = self._local.__dict__.setdefault("buffers", {})
         buf = buffers.get(name)
         if buf is None or buf.shape != shape:
             buf = buffers[name] = np.empty(shape, dtype=np.float32)
@@ -351,7 +303,7 @@ class PermutationSampler:
         phi_m, inter_m = shapley_matrix(g), interaction_matrix(g) if interactions else None
 
         # always two halves, one GEMM each, with or without the pool: a GEMM's rows are
-        # not the same bits when computed among other rows (OpenBLAS, measured)
+        # not the same bits when computed among other rows (OpenBLAS)
         halves = np.array_split(np.arange(len(masks)), 2)
 
         def middle(delta: np.ndarray, part: np.ndarray) -> np.ndarray:
@@ -366,7 +318,8 @@ class PermutationSampler:
             self._act_np(h)
             h = self._hidden(h, "g")
             rows = h.astype(np.float64).reshape(len(part), rows_b, -1)
-            return np.einsum("b,kba->ka", self.weights, rows)
+            mean: np.ndarray = np.einsum("b,kba->ka", self.weights, rows)
+            return mean
 
         def run(i: int) -> tuple[np.ndarray, np.ndarray | None]:
             v = np.empty((2**g, out.shape[1]))
@@ -421,7 +374,8 @@ class PermutationSampler:
 
         def one_round(k: int) -> np.ndarray:
             perm = active[permutations(self.seed, key, k, b_rows, m)]
-            return self._round(contrib, fx, perm, p)[active]
+            estimate: np.ndarray = self._round(contrib, fx, perm, p)[active]
+            return estimate
 
         r = 0
         while True:
@@ -445,7 +399,8 @@ class PermutationSampler:
         row, ``sum_{j in player} W1[:, j] (x_j - z_bj)``, summed in feature order."""
         prod = delta[:, :, None] * self._w1[None]  # (B, M, H1), float32 products
         if all(len(cols) == 1 for cols in players) and len(players) == self.m:
-            return prod[:, np.concatenate(players)]
+            each: np.ndarray = prod[:, np.concatenate(players)]
+            return each
         out = np.empty((len(delta), len(players), prod.shape[2]), dtype=np.float32)
         for k, cols in enumerate(players):
             out[:, k] = prod[:, cols[0]]
@@ -478,7 +433,8 @@ class PermutationSampler:
         out = np.zeros((b_rows, p, a))
         out[rows, perm] = step[0].transpose(1, 0, 2)  # perm[b, k] entered k-th forward
         out[rows, perm[:, ::-1]] += step[1].transpose(1, 0, 2)  # and k-th backward
-        return np.einsum("b,bpa->pa", self.weights, out) / 2.0
+        values: np.ndarray = np.einsum("b,bpa->pa", self.weights, out) / 2.0
+        return values
 
 
 def _players(players: Sequence[Sequence[int]] | None, m: int) -> list[np.ndarray]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -39,7 +40,7 @@ def importance(phi: np.ndarray) -> np.ndarray:
     return np.abs(phi).mean(axis=0) if len(phi) else np.zeros(phi.shape[1:])
 
 
-def select(imp: np.ndarray, features: Sequence[str], rule: SelectionRule) -> dict:
+def select(imp: np.ndarray, features: Sequence[str], rule: SelectionRule) -> dict[str, Any]:
     """Apply ``rule`` to the importance table ``(A, M)``; JSON-ready result."""
     total = imp.sum(axis=0)
     share = total / total.sum() if total.sum() > 0 else np.zeros_like(total)

@@ -1,65 +1,35 @@
 """Exact interventional Shapley values of an MLP's outputs, by enumerating coalitions.
 
-For a state ``x``, a background ``B`` with weights ``w`` and a coalition ``S`` of features,
-the value is (Eq. 8-9) ``v(S) = sum_b w_b f(x_S, b_rest)``: the features in ``S`` come from
-``x``, the others from background row ``b``. The Shapley value of feature ``i`` is
-(Eq. 10-11)
+For a state ``x``, a background ``B`` with weights ``w`` and a coalition ``S``, the value is
+(Eq. 8-9) ``v(S) = sum_b w_b f(x_S, b_rest)``, and feature ``i``'s Shapley value (Eq. 10-11)
 
     phi_i = sum_{S not containing i} |S|! (M - |S| - 1)! / M! [v(S + i) - v(S)],
 
-so that ``v(empty) + sum_i phi_i = v(all) = f(x)`` (efficiency). With M features there are
-2^M coalitions; this module evaluates all of them for every state, so the values are
-exact (to float32 rounding of the network's own arithmetic), not sampled.
-
-Why it is fast, for the MLP ``f = L_n o act o ... o act o L_1`` (any elementwise ``act``
-of :mod:`recorder.activations`; ReLU gains the dead-unit skip below):
-
-- **First layer is linear**: ``W1 (x_S, b_rest) = sum_{j in S} W1_j x_j + sum_{j not in S}
-  W1_j b_j``. The first sum depends only on the state, the second only on the background
-  row, so both are precomputed once per coalition and the first layer costs one add.
-- **Last layer is linear**: the background average is taken on the last hidden layer,
-  and the output layer is applied once per coalition instead of once per background row.
-- **Shared coalitions**: ``v(empty)`` is the same for every state and ``v(all) = f(x)``
-  needs no background.
-- **Dummy features**: a feature equal in the state and in every background row (``ego_vy``
-  on one lane) changes no coalition's value; it gets exactly 0 and is left out of the
-  enumeration, halving the work for each such feature.
-- **Merged background rows**: coalition ``S`` only sees the background's features outside
-  ``S``; rows equal there are one evaluation with their weights summed (on recorded
-  drives ``ego_vy`` and ``front_vy`` are constant: 15% fewer rows on the demo).
-- **Dead units skipped**: a first-layer unit whose pre-activation is <= 0 on every row of a
-  coalition contributes exactly 0; only the live ones enter the second layer's GEMM
-  (43% of the units are dead on a given coalition of the demo, 27% on all of a state's).
-- **One call without the GIL** per chunk of states (:func:`analyzer.coalitions.kernel`,
-  numba, with BLAS for the GEMMs): blocks of one coalition's rows stay in cache, the
-  service's event loop runs beside it, and ``workers`` threads share an analysis' chunks.
-- **Batch-invariant**: every sum runs in a fixed order over one coalition's rows, whose
-  number does not depend on the chunk, and ``f(x)`` goes through
-  :func:`recorder.affine.affine`, and every GEMM runs on one BLAS thread
-  (:func:`one_blas_thread`), so a state's values are the same bits alone, in any batch,
-  with any number of threads, whatever ``OMP_NUM_THREADS`` says: in the analyzer and the
-  service, on one machine (tested). Across CPUs they agree to float32 rounding: OpenBLAS
-  picks its GEMM kernel by CPU.
-- The averages over background rows and the output layer are in float64.
-
-This was measured against shap's own explainers (``bench/shap_speed.py``); a loop over
-shap calls is 6-30x slower at the same exactness.
-
-Interaction values are the Shapley interaction index in the convention of shap's
-``TreeExplainer.shap_interaction_values``: for ``i != j``
+so ``v(empty) + sum_i phi_i = f(x)`` (efficiency). All 2^M coalitions are evaluated: the
+values are exact to float32 rounding of the network's own arithmetic. Interaction values
+are the Shapley interaction index of shap's ``TreeExplainer`` (not ``Exact``'s
+Shapley-Taylor values): for ``i != j``
 
     Phi_ij = sum_{S without i, j} |S|! (M - |S| - 2)! / (2 (M - 1)!) *
              [v(S + i + j) - v(S + i) - v(S + j) + v(S)],
 
-and ``Phi_ii = phi_i - sum_{j != i} Phi_ij``, so each row sums to ``phi_i``. (shap's
-``Exact(interactions=2)`` computes Shapley-Taylor values, a different quantity.)
+and ``Phi_ii = phi_i - sum_{j != i} Phi_ij``, so each row sums to ``phi_i``.
+
+The first and last layers are linear: the state's and the background's first-layer sums
+are precomputed per coalition, and the background average is taken on the last hidden
+layer. Dummy features (equal in the state and every background row) get exactly 0 and
+leave the enumeration; background rows equal outside ``S`` are merged; ReLU units dead on
+every row of a coalition are skipped; chunks of states run in one numba call without the
+GIL (:func:`analyzer.coalitions.kernel`). Sums run in a fixed order, on one BLAS thread
+(:func:`one_blas_thread`), averages in float64: a state's values are the same bits in any
+batch on one machine. Measured figures: docs/scale.md, "Measured behind the code".
 """
 
 from __future__ import annotations
 
 import itertools
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cache
 from math import factorial
@@ -188,13 +158,13 @@ class MLPShapley:
         self.chunk = int(chunk)
         self.background = bg
         self.weights = w / w.sum()
-        self.m = bg.shape[1]
+        self.m: int = bg.shape[1]
         self._np_dtype = np.dtype(dtype)
         self._w = [layer.weight.astype(self._np_dtype) for layer in layers]
         self._b = [layer.bias.astype(self._np_dtype) for layer in layers]
         # v(empty) = sum_b w_b f(b), with the same batch-invariant forward as f(x)
         f_bg = self._forward(bg.astype(self._np_dtype)).astype(np.float64)
-        self._base = (f_bg * self.weights[:, None]).sum(0)
+        self._base: np.ndarray = (f_bg * self.weights[:, None]).sum(0)
         self._w1t = np.ascontiguousarray(self._w[0].T)  # (M, H1)
         self._last = (self._w[-1].astype(np.float64), self._b[-1].astype(np.float64))
         self._lo, hi = bg.min(axis=0), bg.max(axis=0)
@@ -219,7 +189,7 @@ class MLPShapley:
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A reused scratch array: fresh multi-MB allocations cost a page fault per page,
-        which measured here as much as the GEMM itself."""
+        which can cost as much as the GEMM itself."""
         buffers = getattr(self._local, "buffers", None)
         if buffers is None:
             buffers = self._local.buffers = {}  # one set per thread
@@ -284,7 +254,8 @@ class MLPShapley:
     def dummies(self, x: np.ndarray) -> np.ndarray:
         """``(n, M)``: feature j is a dummy for state i if every background row equals x_j."""
         x = np.asarray(x, dtype=np.float64)
-        return self._constant[None, :] & (x == self._lo[None, :])
+        dummy: np.ndarray = self._constant[None, :] & (x == self._lo[None, :])
+        return dummy
 
     @on_one_blas_thread
     def explain(
@@ -292,7 +263,7 @@ class MLPShapley:
         x: np.ndarray,
         *,
         interactions: bool = False,
-        progress: callable | None = None,  # type: ignore[valid-type]
+        progress: Callable[[int], object] | None = None,
         workers: int = 1,
     ) -> Explanation:
         """Exact Shapley values (and optionally interactions) for states ``x (n, M)``.
@@ -344,13 +315,14 @@ class MLPShapley:
                     if whole:
                         values[idx] = phi
                     else:
-                        values[np.ix_(idx, range(a), active)] = phi
+                        values[np.ix_(idx, np.arange(a), np.asarray(active))] = phi
                     if inter is not None:
                         ph = np.einsum("ijk,cka->caij", interaction_matrix(k), v)
                         if whole:
                             inter[idx] = ph
                         else:
-                            inter[np.ix_(idx, range(a), active, active)] = ph
+                            at = np.asarray(active)
+                            inter[np.ix_(idx, np.arange(a), at, at)] = ph
                 if progress:
                     progress(len(idx))
         return Explanation(values, self.base, output, inter, evaluations)
@@ -362,7 +334,7 @@ class MLPShapley:
         groups: Sequence[Sequence[int]],
         *,
         interactions: bool = False,
-        progress: callable | None = None,  # type: ignore[valid-type]
+        progress: Callable[[int], object] | None = None,
         workers: int = 1,
     ) -> Explanation:
         """Exact Shapley values with groups of features as the players (Owen's

@@ -8,20 +8,16 @@ the folder is not writable, under ``$XDG_CACHE_HOME`` (:func:`analyzer.timeline.
 It holds one record batch in the steps table's order (sorted by drive, then step):
 
 - the scalar columns the service answers with (:data:`SCALARS`), strings dictionary-encoded;
-  ``drive``'s dictionary is the sorted drive ids, so its indices are the drive index (a
-  drive's rows are ``[searchsorted(k), searchsorted(k + 1))``);
+  ``drive``'s dictionary is the sorted drive ids, so its indices are the drive index;
 - the arrays of :class:`~analyzer.artefacts.AnalysisFolder` (``states``, ``scores``,
   ``shap_values``, and the standard errors and group values where the steps hold them),
   computed by the same code as from the Parquet and stored row-major as fixed-size lists,
   so each is a read-only numpy view of the mapping.
 
-Beside it, ``drives.arrow`` holds one row per drive (:data:`DRIVE_COLUMNS`: its id, first
-row, steps, collision, return and the surrogate's agreement), in the same order, so that a
-drive is found by bisection in a mapped column and ``GET /drives`` pages a mapped table:
-nothing the service holds grows with the drives either. Its metadata also counts each
-action's steps (:attr:`StepStore.action_counts`) and holds the interaction means over the
-figure sample (:attr:`StepStore.interactions`), which the summary reads: at 10M steps,
-reading ``interactions.parquet`` for them took 2.7 s of a 4.4 s load.
+Beside it, ``drives.arrow`` holds one row per drive (:data:`DRIVE_COLUMNS`), in the same
+order, so a drive is found by bisection and ``GET /drives`` pages a mapped table: nothing
+the service holds grows with the drives. Its metadata counts each action's steps and holds
+the interaction means over the figure sample, which the summary reads.
 
 Each file's schema metadata names the store's format version, the analysis id and the row
 count, and the drives file's the SHA-256 of the manifest it was made from. A file that does
@@ -32,6 +28,7 @@ rebuilt (each file written to a temporary name, then renamed), never served.
 from __future__ import annotations
 
 import bisect
+import hashlib
 import itertools
 import json
 import logging
@@ -44,6 +41,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 from analyzer.artefacts import STEPS, AnalysisFolder
 from analyzer.columns import group_shap_column, shap_se_column
@@ -95,7 +93,9 @@ class StaleStore(ValueError):
     """A store file that must not be served; the message says why."""
 
 
-def stack(t: Any, column: Callable[[str, str], str], actions: Sequence[str], names: Sequence[str]):
+def stack(
+    t: pa.Table, column: Callable[[str, str], str], actions: Sequence[str], names: Sequence[str]
+) -> np.ndarray | None:
     """``(n, A, len(names))`` from ``column(action, name)`` columns, if ``t`` holds them."""
     cols = [[column(a, f) for f in names] for a in actions]
     if not names or any(c not in t.column_names for row in cols for c in row):
@@ -105,8 +105,8 @@ def stack(t: Any, column: Callable[[str, str], str], actions: Sequence[str], nam
     )
 
 
-def arrays(folder: AnalysisFolder, t: Any) -> dict[str, np.ndarray | None]:
-    """The :data:`MATRICES` of steps table ``t``, exactly as the service has always made them."""
+def arrays(folder: AnalysisFolder, t: pa.Table) -> dict[str, np.ndarray | None]:
+    """The :data:`MATRICES` of steps table ``t``, exactly as the service makes them from it."""
     m = folder.manifest
     groups = list((m.raw.get("shap") or {}).get("groups") or {})
     return {
@@ -167,13 +167,13 @@ class StepStore:
     and the drives (:data:`DRIVE_COLUMNS`) as a mapped Arrow table."""
 
     path: Path
-    table: Any  # pyarrow.Table of :data:`SCALARS`, one chunk each
+    table: pa.Table  # of :data:`SCALARS`, one chunk each
     x: np.ndarray
     q: np.ndarray
     phi: np.ndarray
     se: np.ndarray | None
     group_phi: np.ndarray | None
-    drives: Any  # pyarrow.Table of :data:`DRIVE_COLUMNS`, sorted by id
+    drives: pa.Table  # of :data:`DRIVE_COLUMNS`, sorted by id
     drive_rows: DriveIndex
     steps: np.ndarray  # (n,) the step column, a view
     action_counts: dict[str, int]
@@ -236,8 +236,6 @@ def open_store(folder: AnalysisFolder) -> StepStore:
 def build(folder: AnalysisFolder, path: Path) -> Path:
     """Write the store of ``folder``'s steps to ``path`` (atomically), reading the Parquet a
     row group at a time."""
-    import pyarrow.parquet as pq
-
     src = folder.require(STEPS)
     files = sorted(src.glob("part-*.parquet")) if src.is_dir() else [src]
     n = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
@@ -259,7 +257,9 @@ def build(folder: AnalysisFolder, path: Path) -> Path:
             if name not in mats:
                 mats[name] = None if a is None else np.empty((n, *a.shape[1:]), a.dtype)
             if a is not None:
-                mats[name][start:end] = a  # type: ignore[index]
+                target = mats[name]
+                assert target is not None  # a column is in every batch or in none
+                target[start:end] = a
         for c in scalars:
             col = t.column(c).combine_chunks()
             if c in codes:
@@ -306,14 +306,12 @@ def build(folder: AnalysisFolder, path: Path) -> Path:
 def manifest_digest(manifest: Mapping[str, Any]) -> str:
     """SHA-256 of the manifest as canonical JSON: the store's summaries (the interaction
     means over the figure sample) follow from it, so an edited manifest remakes them."""
-    import hashlib
-
     text = json.dumps(manifest, sort_keys=True, separators=(",", ":"), allow_nan=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _write(
-    path: Path, batch: Any, analysis_id: str, rows: int, extra: Mapping[bytes, str] = {}
+    path: Path, batch: pa.RecordBatch, analysis_id: str, rows: int, extra: Mapping[bytes, str] = {}
 ) -> None:
     meta = {
         _META["version"]: FORMAT_VERSION.encode(),
@@ -350,7 +348,7 @@ def _counts(columns: Mapping[str, Any]) -> dict[str, int]:
     return {v: int(c) for v, c in zip(a.dictionary.to_pylist(), counts.tolist(), strict=True) if c}
 
 
-def drive_table(columns: Mapping[str, Any]) -> Any:
+def drive_table(columns: Mapping[str, Any]) -> pa.Table:
     """One row per drive (:data:`DRIVE_COLUMNS`) from the store's sorted columns: the
     return summed over the drive's own slice (numpy's pairwise sum, as
     ``reward[rows].sum()``: the same bits), the agreement an exact count over the steps."""
@@ -403,9 +401,7 @@ def _map(path: Path) -> mmap.mmap:
     memory map does not offer (:meth:`StepStore.release`), for reading a page at a time."""
     with open(path, "rb") as f:
         mapped = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
-    # no readahead: the service reads scattered rows. Measured on 10M steps, 2,000 random
-    # recorded steps with the page cache dropped: 85 MB read from disk instead of 2,176 MB,
-    # p99 2.3 ms instead of 17.5, and with the pages cached p99 0.81 ms instead of 1.74
+    # no readahead: the service reads scattered rows (docs/scale.md, "Measured behind the code")
     mapped.madvise(mmap.MADV_RANDOM)
     return mapped
 
@@ -480,9 +476,9 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
     return StepStore(
         path,
         table,
-        views["x"],  # type: ignore[arg-type]
-        views["q"],  # type: ignore[arg-type]
-        views["phi"],  # type: ignore[arg-type]
+        views["x"],
+        views["q"],
+        views["phi"],
         views["se"],
         views["group_phi"],
         pa.Table.from_batches([drives]),

@@ -18,13 +18,10 @@ visit, each driven once). Either way they sum to ``v(all) - v(empty)``.
 
 Two errors are told apart: ``se``, the sampling error of the values given the K episodes
 (0 when exact), and ``episode_se``, how much they would move with other seeds: the
-values are linear in ``v``, and ``v`` is a mean over episodes, so the mean of the
-per-episode values is the value, and their spread gives its standard error.
-
-:func:`coalition_episodes` drives one coalition's episodes in this process;
-:func:`run_job` is the same in a worker process, from a picklable :class:`CoalitionJob`;
-:func:`drive_game` drives the coalitions a game needs, each player constant on the
-background only where it matters; :func:`performance_values` are the game's values.
+values are linear in ``v``, a mean over episodes, so the per-episode values' spread gives
+its standard error. :func:`drive_game` drives the coalitions a game needs (in this
+process, :func:`coalition_episodes`, or a worker's, :func:`run_job`), and
+:func:`performance_values` are the game's values.
 """
 
 from __future__ import annotations
@@ -38,6 +35,9 @@ import numpy as np
 
 from analyzer.outcome_shapley import exact_values, global_game, mask_index, sampled_values
 from analyzer.sampling import t_correction
+from recorder.qnet import MLP, load_qnet
+from recorder.rollout import rollout
+from recorder.scenario import make_env
 
 EXACT_PLAYERS = 6
 """Exact enumeration up to this many players (2^6 = 64 coalitions); sampled beyond."""
@@ -60,7 +60,7 @@ class CoalitionPolicy:
     name = "coalition"
 
     def __init__(
-        self, qnet: Any, background: np.ndarray, weights: np.ndarray, mask: Sequence[bool]
+        self, qnet: MLP, background: np.ndarray, weights: np.ndarray, mask: Sequence[bool]
     ) -> None:
         self.qnet = qnet
         self.bg = np.asarray(background, dtype=np.float32)
@@ -73,7 +73,9 @@ class CoalitionPolicy:
         self._empty = int(np.argmax(self._value(self.bg)))
 
     def _value(self, rows: np.ndarray) -> np.ndarray:
-        return self.w @ self.qnet.outputs(rows).astype(np.float64)
+        """``(A,)``: the coalition's value of each action over the weighted background."""
+        value: np.ndarray = self.w @ self.qnet.outputs(rows).astype(np.float64)
+        return value
 
     def reset(self, env: object, seed: int) -> None:
         pass
@@ -113,7 +115,7 @@ class CoalitionEpisodes:
 
 def coalition_episodes(
     env: Any,
-    qnet: Any,
+    qnet: MLP,
     background: np.ndarray,
     weights: np.ndarray,
     mask: Sequence[bool],
@@ -124,11 +126,10 @@ def coalition_episodes(
     """Drive ``pi_C`` (:class:`CoalitionPolicy` of ``mask``) in ``env`` from each seed;
     ``watch`` maps players whose features are constant on the background to those
     features, to tell which of them kept that constant throughout."""
-    from recorder.rollout import rollout
-
     policy = CoalitionPolicy(qnet, background, weights, mask)
     const = np.asarray(background, dtype=np.float32)[0]
-    kept = {i: True for i in watch or {}}
+    watched = watch or {}
+    kept = {i: True for i in watched}
     returns, crashed, lengths = [], [], []
     agree = steps = 0
     for seed in seeds:
@@ -137,9 +138,10 @@ def coalition_episodes(
             total += s.reward
             n += 1
             crash = s.crashed
+            assert s.q is not None  # a CoalitionPolicy reports the DQN's Q
             agree += int(s.action == int(np.argmax(s.q)))
             for i in kept:
-                cols = list(watch[i])  # type: ignore[index]
+                cols = list(watched[i])
                 kept[i] = kept[i] and bool(np.array_equal(s.state[cols], const[cols]))
         returns.append(total)
         crashed.append(bool(crash))
@@ -181,17 +183,13 @@ class CoalitionJob:
 
 
 @lru_cache(maxsize=4)
-def _qnet(model: str) -> Any:
-    from recorder.qnet import load_qnet
-
+def _qnet(model: str) -> MLP:
     return load_qnet(model).qnet
 
 
 def run_job(job: CoalitionJob) -> CoalitionEpisodes:
     """:func:`coalition_episodes` in whatever process runs it; its result depends only on
     the job, so the split of the jobs over processes does not change a bit."""
-    from recorder.scenario import make_env
-
     env = make_env(job.env_id, dict(job.env_config), allow_classes=job.allow_classes)
     try:
         c = job.coalition

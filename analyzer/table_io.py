@@ -11,6 +11,7 @@ test that makes them small, to split a small analysis into parts, sets them here
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -76,7 +77,7 @@ class TableSink:
             raise RuntimeError(f"{self.name}: wrote {self.written} rows, expected {self.total}")
 
     def _flush(self, rows: int) -> None:
-        import pyarrow as pa
+        import pyarrow as pa  # slow to import: analyzer.artefacts re-exports this module
         import pyarrow.parquet as pq
 
         whole = pa.concat_tables(self._buffer)
@@ -104,7 +105,7 @@ class TableSink:
 def write_parquet(table: Any, path: Path) -> None:
     """A small table in one file (background, importance, faithfulness): zstd, with
     statistics, as the large ones."""
-    import pyarrow.parquet as pq
+    import pyarrow.parquet as pq  # slow to import, as in _flush
 
     pq.write_table(table, path, compression="zstd", write_statistics=True)
 
@@ -112,6 +113,4 @@ def write_parquet(table: Any, path: Path) -> None:
 def write_json(data: Any, path: Path) -> None:
     """A JSON artefact as every one is written: sorted keys, indented, one final newline,
     so that the same data gives the same bytes."""
-    import json
-
     Path(path).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")

@@ -2,7 +2,7 @@
 Q-values, the action and its SHAP explanation on one time axis.
 
 Everything is sent column-wise with ``send_columns``, a call per entity rather than per
-step (``bench/timeline_speed.py`` holds it to a 10k-step drive in a second), on two
+step (``bench/timeline_speed.py`` times it: BENCHMARKS.md), on two
 timelines: ``step`` (policy steps) and ``sim_time`` (simulated seconds). The blueprint
 is saved with the data.
 
@@ -31,11 +31,13 @@ import os
 import tempfile
 import threading
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from analyzer.artefacts import AnalysisFolder
 from analyzer.colors import action_colors, palette
@@ -46,9 +48,15 @@ from analyzer.vehicles import car_values, has_vehicle_values
 from infra.files import atomic_path
 from infra.ids import validate_id
 
+if TYPE_CHECKING:
+    import rerun as rr  # slow to import: at run time only where a timeline is drawn
+
 log = logging.getLogger(__name__)
 
 APP_ID = "shapdrive"
+
+Marker = Literal["circle", "cross", "diamond"]
+"""The point series' marker shapes (rerun's names)."""
 
 
 class _ArrowBatch:
@@ -68,11 +76,11 @@ def _tensor_column(descriptor: Any, rows: np.ndarray) -> Any:
     """One float64 tensor per row, as a column.
 
     ``BarChart.columns(values=2-D)`` drops the data in rerun 0.41, and building one
-    ``TensorData`` per row took 10 s for 40k rows here; the Arrow array is assembled
+    ``TensorData`` per row is slow; the Arrow array is assembled
     directly instead, in the exact layout rerun's own encoder produces (tested by reading
     it back).
     """
-    import rerun as rr
+    import rerun as rr  # slow to import: only where a timeline is drawn
 
     rows = np.ascontiguousarray(rows, dtype=np.float64)
     n, m = rows.shape
@@ -106,7 +114,7 @@ def _tensor_column(descriptor: Any, rows: np.ndarray) -> Any:
 
 def _color_column(colors: Sequence[tuple[int, int, int]]) -> Any:
     """The bar colour per row (``BarChart.columns`` cannot be called without values)."""
-    import rerun as rr
+    import rerun as rr  # slow to import: only where a timeline is drawn
 
     return rr.ComponentColumn(rr.BarChart.descriptor_color(), rr.components.ColorBatch(colors))
 
@@ -117,11 +125,11 @@ def blueprint(
     """The layout; with ``outcomes``, a plot of what each action would have led to under
     the policy, and the critical decision among the decisions' text. ``label`` names the
     action scores (``Q`` or ``logit``)."""
-    import rerun.blueprint as rrb
+    import rerun.blueprint as rrb  # slow to import: only where a timeline is drawn
 
     bars = ", ".join(features) if len(features) <= 8 else f"{len(features)} features"
     codes = ", ".join(f"{i} {a}" for i, a in enumerate(actions))
-    left = [
+    left: list[rrb.View | rrb.Container] = [
         rrb.Spatial2DView(
             name="scene (top-down, m, following the ego)",
             origin="scene",
@@ -182,6 +190,198 @@ def blueprint(
     )
 
 
+@dataclass(frozen=True)
+class _Drive:
+    """One drive's columns, in step order: ``x`` the features ``(n, M)``, ``q`` the action
+    scores ``(n, A)``, ``phi`` the SHAP values ``(n, A, M)``, ``act_idx`` the chosen
+    action's index, ``surrogate`` the forest's action by name."""
+
+    table: pa.Table
+    step: np.ndarray
+    t: np.ndarray
+    x: np.ndarray
+    q: np.ndarray
+    action: np.ndarray
+    act_idx: np.ndarray
+    phi: np.ndarray
+    surrogate: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.table.num_rows)
+
+    @property
+    def disagree(self) -> np.ndarray:
+        """Where the forest takes another action than the policy."""
+        return np.asarray(self.surrogate != self.action)
+
+
+def _drive(
+    steps: pa.Table,
+    drive: str,
+    features: Sequence[str],
+    actions: Sequence[str],
+    score_columns: Sequence[str],
+) -> _Drive:
+    """``drive``'s rows of ``steps``; ValueError if it has none."""
+    validate_id(drive, "drive")
+    d = steps.filter(pc.equal(steps.column("drive"), drive))
+    if d.num_rows == 0:
+        raise ValueError(f"drive {drive!r} has no steps in this analysis")
+    d = d.sort_by("step")
+    action = np.asarray(d.column("action").to_pylist())
+    return _Drive(
+        table=d,
+        step=d.column("step").to_numpy().astype(np.int64),
+        t=d.column("t").to_numpy().astype(np.float64),
+        x=np.column_stack([d.column(f).to_numpy().astype(np.float64) for f in features]),
+        q=np.column_stack([d.column(c).to_numpy().astype(np.float64) for c in score_columns]),
+        action=action,
+        act_idx=np.array([list(actions).index(a) for a in action]),
+        phi=np.stack(
+            [
+                np.column_stack([d.column(shap_column(a, f)).to_numpy() for f in features])
+                for a in actions
+            ],
+            axis=1,
+        ),
+        surrogate=np.asarray(d.column("surrogate_action").to_pylist()),
+    )
+
+
+def _send_features(
+    rec: rr.RecordingStream,
+    idx: list[rr.TimeColumn],
+    d: _Drive,
+    features: Sequence[str],
+    units: Sequence[str],
+) -> None:
+    """``features/<feature>``: one series each, named with its unit."""
+    import rerun as rr  # slow to import: only where a timeline is drawn
+
+    feature_colors = palette(len(features))
+    for j, f in enumerate(features):
+        series = f"{f} [{units[j]}]" if units[j] else f
+        rec.log(
+            f"features/{f}",
+            rr.SeriesLines(colors=[feature_colors[j]], names=[series]),
+            static=True,
+        )
+        rec.send_columns(
+            f"features/{f}", indexes=idx, columns=rr.Scalars.columns(scalars=d.x[:, j])
+        )
+
+
+def _send_scores(
+    rec: rr.RecordingStream,
+    idx: list[rr.TimeColumn],
+    d: _Drive,
+    features: Sequence[str],
+    actions: Sequence[str],
+    label: str,
+) -> None:
+    """``q/<Action>``, ``phi/<Action>/<feature>`` (series) and ``shap/<Action>`` (bars)."""
+    import rerun as rr  # slow to import: only where a timeline is drawn
+
+    colors = action_colors(actions)
+    feature_colors = palette(len(features))
+    for k, a in enumerate(actions):
+        rec.log(
+            f"q/{a}",
+            rr.SeriesLines(colors=[colors[a]], names=[f"{label}({a})"]),
+            static=True,
+        )
+        rec.send_columns(f"q/{a}", indexes=idx, columns=rr.Scalars.columns(scalars=d.q[:, k]))
+        for j, f in enumerate(features):  # named series: the bars' x axis has no names
+            rec.log(
+                f"phi/{a}/{f}",
+                rr.SeriesLines(colors=[feature_colors[j]], names=[f]),
+                static=True,
+            )
+            rec.send_columns(
+                f"phi/{a}/{f}", indexes=idx, columns=rr.Scalars.columns(scalars=d.phi[:, k, j])
+            )
+        rec.send_columns(
+            f"shap/{a}",
+            indexes=idx,
+            columns=[
+                _tensor_column(rr.BarChart.descriptor_values(), d.phi[:, k]),
+                _color_column([colors[a]] * d.n),
+            ],
+        )
+
+
+def _point_series(
+    rec: rr.RecordingStream,
+    entity: str,
+    name: str,
+    color: tuple[int, int, int],
+    marker: Marker,
+    size: float,
+) -> None:
+    """The static style of one of ``action/``'s point series."""
+    import rerun as rr  # slow to import: only where a timeline is drawn
+
+    rec.log(
+        entity,
+        rr.SeriesPoints(names=[name], colors=[color], markers=[marker], marker_sizes=[size]),
+        static=True,
+    )
+
+
+def _send_actions(
+    rec: rr.RecordingStream,
+    idx: list[rr.TimeColumn],
+    d: _Drive,
+    features: Sequence[str],
+    actions: Sequence[str],
+) -> None:
+    """``shap/chosen`` (the chosen action's bars), ``action/dqn`` and ``action/forest``
+    (the actions' indices), ``log`` (the decisions as text, the forest's disagreements as
+    warnings) and ``action/disagree`` (markers where it disagrees)."""
+    import rerun as rr  # slow to import: only where a timeline is drawn
+
+    colors = action_colors(actions)
+    chosen = d.phi[np.arange(d.n), d.act_idx]
+    rec.send_columns(
+        "shap/chosen",
+        indexes=idx,
+        columns=[
+            _tensor_column(rr.BarChart.descriptor_values(), chosen),
+            _color_column([colors[a] for a in d.action]),
+        ],
+    )
+    _point_series(rec, "action/dqn", "policy", (20, 20, 20), "circle", 4.0)
+    rec.send_columns(
+        "action/dqn",
+        indexes=idx,
+        columns=rr.Scalars.columns(scalars=d.act_idx.astype(np.float64)),
+    )
+    sur_idx = np.array([list(actions).index(a) for a in d.surrogate], dtype=np.float64)
+    _point_series(rec, "action/forest", "forest", (230, 159, 0), "cross", 3.0)
+    rec.send_columns("action/forest", indexes=idx, columns=rr.Scalars.columns(scalars=sur_idx))
+    disagree = d.disagree
+    text = [
+        f"{a}: "
+        + ", ".join(f"{f} {v:+.3f}" for f, v in zip(features, c, strict=True))
+        + (f"  | forest: {s}" if bad else "")
+        for a, c, s, bad in zip(d.action, chosen, d.surrogate, disagree, strict=True)
+    ]
+    levels = ["WARN" if bad else "INFO" for bad in disagree]
+    rec.send_columns("log", indexes=idx, columns=rr.TextLog.columns(text=text, level=levels))
+    if disagree.any():
+        rows = np.flatnonzero(disagree)
+        _point_series(rec, "action/disagree", "forest disagrees", (220, 0, 0), "diamond", 7.0)
+        rec.send_columns(
+            "action/disagree",
+            indexes=[
+                rr.TimeColumn("step", sequence=d.step[rows]),
+                rr.TimeColumn("sim_time", duration=d.t[rows]),
+            ],
+            columns=rr.Scalars.columns(scalars=d.act_idx[rows].astype(float)),
+        )
+
+
 def write_timeline(
     steps: pa.Table,
     scene: pa.Table | None,
@@ -209,36 +409,11 @@ def write_timeline(
     ``outcomes`` and ``crashes`` are ``outcomes.parquet``'s and ``crashes.parquet``'s rows
     (any drives'), or None where the analysis has no outcomes.
     """
-    import pyarrow.compute as pc
-    import rerun as rr
+    import rerun as rr  # slow to import: only where a timeline is drawn
 
     score_columns = list(scores) if scores is not None else [q_column(a) for a in actions]
-
-    validate_id(drive, "drive")
-    d = steps.filter(pc.equal(steps.column("drive"), drive))
-    if d.num_rows == 0:
-        raise ValueError(f"drive {drive!r} has no steps in this analysis")
-    d = d.sort_by("step")
-    n = d.num_rows
-    step = d.column("step").to_numpy().astype(np.int64)
-    t = d.column("t").to_numpy().astype(np.float64)
-    idx = [rr.TimeColumn("step", sequence=step), rr.TimeColumn("sim_time", duration=t)]
-    x = np.column_stack([d.column(f).to_numpy().astype(np.float64) for f in features])
-    q = np.column_stack([d.column(c).to_numpy().astype(np.float64) for c in score_columns])
-    action = np.asarray(d.column("action").to_pylist())
-    act_idx = np.array([list(actions).index(a) for a in action])
-    phi = np.stack(
-        [
-            np.column_stack([d.column(shap_column(a, f)).to_numpy() for f in features])
-            for a in actions
-        ],
-        axis=1,
-    )  # (n, A, M)
-    surrogate = np.asarray(d.column("surrogate_action").to_pylist())
-    disagree = surrogate != action
-
-    colors = action_colors(actions)
-    feature_colors = palette(len(features))
+    d = _drive(steps, drive, features, actions, score_columns)
+    idx = [rr.TimeColumn("step", sequence=d.step), rr.TimeColumn("sim_time", duration=d.t)]
     units = list(units) if units is not None else [""] * len(features)
     branched, crash = of_drive(outcomes, drive), of_drive(crashes, drive)
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
@@ -248,110 +423,25 @@ def write_timeline(
         rec.save(
             str(tmp), default_blueprint=blueprint(features, actions, outcomes=shown, label=label)
         )
-        for j, f in enumerate(features):
-            series = f"{f} [{units[j]}]" if units[j] else f
-            rec.log(
-                f"features/{f}",
-                rr.SeriesLines(colors=[feature_colors[j]], names=[series]),
-                static=True,
-            )
-            rec.send_columns(
-                f"features/{f}", indexes=idx, columns=rr.Scalars.columns(scalars=x[:, j])
-            )
-        for k, a in enumerate(actions):
-            rec.log(
-                f"q/{a}",
-                rr.SeriesLines(colors=[colors[a]], names=[f"{label}({a})"]),
-                static=True,
-            )
-            rec.send_columns(f"q/{a}", indexes=idx, columns=rr.Scalars.columns(scalars=q[:, k]))
-            for j, f in enumerate(features):  # named series: the bars' x axis has no names
-                rec.log(
-                    f"phi/{a}/{f}",
-                    rr.SeriesLines(colors=[feature_colors[j]], names=[f]),
-                    static=True,
-                )
-                rec.send_columns(
-                    f"phi/{a}/{f}", indexes=idx, columns=rr.Scalars.columns(scalars=phi[:, k, j])
-                )
-            rec.send_columns(
-                f"shap/{a}",
-                indexes=idx,
-                columns=[
-                    _tensor_column(rr.BarChart.descriptor_values(), phi[:, k]),
-                    _color_column([colors[a]] * n),
-                ],
-            )
-        chosen = phi[np.arange(n), act_idx]
-        rec.send_columns(
-            "shap/chosen",
-            indexes=idx,
-            columns=[
-                _tensor_column(rr.BarChart.descriptor_values(), chosen),
-                _color_column([colors[a] for a in action]),
-            ],
-        )
-        rec.log(
-            "action/dqn",
-            rr.SeriesPoints(
-                names=["policy"], colors=[(20, 20, 20)], markers=["circle"], marker_sizes=[4.0]
-            ),
-            static=True,
-        )
-        rec.send_columns(
-            "action/dqn",
-            indexes=idx,
-            columns=rr.Scalars.columns(scalars=act_idx.astype(np.float64)),
-        )
-        sur_idx = np.array([list(actions).index(a) for a in surrogate], dtype=np.float64)
-        rec.log(
-            "action/forest",
-            rr.SeriesPoints(
-                names=["forest"], colors=[(230, 159, 0)], markers=["cross"], marker_sizes=[3.0]
-            ),
-            static=True,
-        )
-        rec.send_columns("action/forest", indexes=idx, columns=rr.Scalars.columns(scalars=sur_idx))
-        # the decisions as text, with the forest's disagreements as warnings
-        text = [
-            f"{a}: "
-            + ", ".join(f"{f} {v:+.3f}" for f, v in zip(features, c, strict=True))
-            + (f"  | forest: {s}" if bad else "")
-            for a, c, s, bad in zip(action, chosen, surrogate, disagree, strict=True)
-        ]
-        levels = ["WARN" if bad else "INFO" for bad in disagree]
-        rec.send_columns("log", indexes=idx, columns=rr.TextLog.columns(text=text, level=levels))
-        if disagree.any():
-            rows = np.flatnonzero(disagree)
-            rec.log(
-                "action/disagree",
-                rr.SeriesPoints(
-                    names=["forest disagrees"],
-                    colors=[(220, 0, 0)],
-                    markers=["diamond"],
-                    marker_sizes=[7.0],
-                ),
-                static=True,
-            )
-            rec.send_columns(
-                "action/disagree",
-                indexes=[
-                    rr.TimeColumn("step", sequence=step[rows]),
-                    rr.TimeColumn("sim_time", duration=t[rows]),
-                ],
-                columns=rr.Scalars.columns(scalars=act_idx[rows].astype(float)),
-            )
+        _send_features(rec, idx, d, features, units)
+        _send_scores(rec, idx, d, features, actions, label)
+        _send_actions(rec, idx, d, features, actions)
         if scene is not None and scene.num_rows:
             values = (
-                car_values(d, vehicle_rows)
-                if has_vehicle_values(d.column_names, actions, vehicle_rows)
+                car_values(d.table, vehicle_rows)
+                if has_vehicle_values(d.table.column_names, actions, vehicle_rows)
                 else None
             )
             send_scene(
-                rec, scene.filter(pc.equal(scene.column("drive"), drive)), step, t, values, label
+                rec,
+                scene.filter(pc.equal(scene.column("drive"), drive)),
+                d.step,
+                d.t,
+                values,
+                label,
             )
         if shown:
-            send_outcomes(rec, branched, crash, actions, step, t)
+            send_outcomes(rec, branched, crash, actions, d.step, d.t)
         rec.flush()
         rec.disconnect()
     return path

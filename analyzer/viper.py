@@ -22,20 +22,27 @@ and return are within the goal's margins of the DQN's (:func:`within_goal`).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from analyzer.distill import ForestPolicy
 from infra.flags import NO_FLAG, flag
+from infra.seeding import episode_seeds
+from recorder.rollout import rollout
+from recorder.scenario import make_env
+
+if TYPE_CHECKING:
+    from analyzer.forest import FlatForest
+    from recorder.qnet import MLP
 
 
 @dataclass(frozen=True)
 class ViperConfig:
     """Q-DAgger's settings. The VIPER paper gives no fixed values for these; these keep
-    the extraction to about 10 s on car-following (40-step episodes, 2 cores)."""
+    the extraction short on car-following (docs/scale.md, "Measured behind the code")."""
 
     enabled: bool = field(default=True, metadata=flag("--viper"))
     """Extract one decision tree by Q-DAgger (VIPER), wherever the closed loop runs."""
@@ -47,13 +54,13 @@ class ViperConfig:
     """The tree's depth at most: a rule of at most 6 tests."""
     depth_sweep: bool = field(default=True, metadata=flag("--viper-depth-sweep"))
     """Also fit one tree per depth 2 to 12 on Q-DAgger's final dataset, drive each, and keep
-    the smallest within the closed-loop goal (about 2 min on the sample's 100 episodes)."""
+    the smallest within the closed-loop goal."""
     eval_episodes: int = field(default=10, metadata=NO_FLAG)
     """Held-out seeds on which each iteration's tree is driven, to choose the best."""
     start_from_recorded: bool = field(default=True, metadata=NO_FLAG)
     """Start D with the recorded training drives: they are the DQN's own rollouts (with
-    ``--epsilon 0``), labelled and weighted like the rest. Measured on car-following's
-    paper model: 31% collisions in 100 episodes with them, 46% without."""
+    ``--epsilon 0``), labelled and weighted like the rest; they lower the tree's
+    collisions (docs/scale.md, "Measured behind the code")."""
 
     def __post_init__(self) -> None:
         for name in ("iterations", "rollouts", "max_depth", "eval_episodes"):
@@ -128,7 +135,8 @@ def same_tree(a: Any, b: Any) -> bool:
 
 def q_weight(q: np.ndarray) -> np.ndarray:
     """l(s) = max_a Q(s, a) - min_a Q(s, a), for ``q`` ``(n, A)``."""
-    return q.max(axis=1) - q.min(axis=1)
+    weight: np.ndarray = q.max(axis=1) - q.min(axis=1)
+    return weight
 
 
 class OneTree:
@@ -142,8 +150,9 @@ class OneTree:
         self.feature_names_in_ = getattr(tree, "feature_names_in_", None)
 
 
-def flatten(tree: Any, features: Sequence[str], actions: Sequence[str]) -> Any:
-    from analyzer.forest import FlatForest
+def flatten(tree: Any, features: Sequence[str], actions: Sequence[str]) -> FlatForest:
+    """``tree`` as a one-tree :class:`~analyzer.forest.FlatForest` over ``features``."""
+    from analyzer.forest import FlatForest  # its numba kernels are slow to import
 
     return FlatForest.from_sklearn(
         OneTree(tree), list(features), [actions[c] for c in tree.classes_]
@@ -155,7 +164,7 @@ class TreePolicy(ForestPolicy):
 
     name = "viper"
 
-    def __init__(self, flat: Any, qnet: Any, columns: Sequence[int]) -> None:
+    def __init__(self, flat: FlatForest, qnet: MLP, columns: Sequence[int]) -> None:
         self.forest, self.qnet, self.columns = flat, qnet, list(columns)
         self.classes = np.asarray(flat.classes)
 
@@ -169,16 +178,18 @@ def fit_tree(
     seed: int,
 ) -> Any:
     """A ``DecisionTreeClassifier`` with ``feature_names_in_`` (fitted on a DataFrame)."""
-    import pandas as pd
-    from sklearn.tree import DecisionTreeClassifier
+    import pandas as pd  # slow to import: only where a tree is fitted
+    from sklearn.tree import DecisionTreeClassifier  # slow to import, likewise
 
     frame = pd.DataFrame(np.asarray(x, dtype=np.float32), columns=list(features))
     return DecisionTreeClassifier(max_depth=depth, random_state=seed).fit(frame, y, sample_weight=w)
 
 
-def _visit(env: Any, policy: Any, seeds: Sequence[int], qnet: Any) -> tuple[np.ndarray, ...]:
-    from recorder.rollout import rollout
-
+def _visit(
+    env: Any, policy: _QPolicy | TreePolicy, seeds: Sequence[int], qnet: MLP
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``policy``'s episodes on ``seeds``: the visited states (float32), the DQN's Q-values
+    at them, each episode's return and the number of crashes (as a 1-array)."""
     states: list[np.ndarray] = []
     returns, crashes = [], 0
     for seed in seeds:
@@ -193,8 +204,46 @@ def _visit(env: Any, policy: Any, seeds: Sequence[int], qnet: Any) -> tuple[np.n
     return x, q, np.asarray(returns), np.asarray([crashes])
 
 
+@dataclass
+class _Dataset:
+    """D: every state gathered so far (float32, all features), the DQN's action at it and
+    its weight l(s)."""
+
+    xs: list[np.ndarray] = field(default_factory=list)
+    ys: list[np.ndarray] = field(default_factory=list)
+    ws: list[np.ndarray] = field(default_factory=list)
+
+    def add(self, x: np.ndarray, q: np.ndarray) -> None:
+        """Label the states ``x`` with argmax_a Q and weight them by :func:`q_weight`."""
+        self.xs.append(x)
+        self.ys.append(np.argmax(q, axis=1))
+        self.ws.append(q_weight(q))
+
+    def aggregated(self, cols: Sequence[int]) -> Aggregated:
+        """D on the selected feature columns ``cols``."""
+        X, Y, W = np.concatenate(self.xs), np.concatenate(self.ys), np.concatenate(self.ws)
+        return Aggregated(X[:, list(cols)], Y, W)
+
+
+def _account(
+    history: list[dict[str, Any]], best: int, cfg: ViperConfig, held_out: int, recorded: int
+) -> dict[str, Any]:
+    """The JSON-ready account of the iterations and the choice among them."""
+    return {
+        "iterations": history,
+        "chosen_iteration": best + 1,
+        "held_out_seeds": held_out,
+        "rollouts_per_iteration": cfg.rollouts,
+        "max_depth": cfg.max_depth,
+        "weighting": "l(s) = max_a Q(s, a) - min_a Q(s, a)",
+        "labels": "the DQN's argmax action at every visited state",
+        "chosen_by": "mean closed-loop return on the held-out seeds",
+        "started_from_recorded_states": recorded,
+    }
+
+
 def extract(
-    qnet: Any,
+    qnet: MLP,
     env_id: str,
     env_config: Mapping[str, Any],
     columns: Sequence[int],
@@ -202,7 +251,7 @@ def extract(
     actions: Sequence[str],
     cfg: ViperConfig,
     seed: int,
-    progress: Any = None,
+    progress: Callable[[int, int], None] | None = None,
     recorded: np.ndarray | None = None,
     allow_classes: tuple[str, ...] = (),
 ) -> tuple[Any, dict[str, Any], Aggregated]:
@@ -212,39 +261,27 @@ def extract(
 
     Rollout seeds are drawn from the root seed's stream at offsets that the analysis'
     closed-loop episodes (offset 0) never use."""
-    from infra.seeding import episode_seeds
-    from recorder.scenario import make_env
-
     env = make_env(env_id, dict(env_config), allow_classes=allow_classes)
-    dqn = _QPolicy(qnet)
     train_seeds = episode_seeds(seed + 7_919, cfg.iterations * cfg.rollouts)
     eval_seeds = episode_seeds(seed + 104_729, cfg.eval_episodes)
     cols = list(columns)
-    xs: list[np.ndarray] = []
-    ys: list[np.ndarray] = []
-    ws: list[np.ndarray] = []
+    data = _Dataset()
     history: list[dict[str, Any]] = []
     trees: list[Any] = []
     final = Aggregated(np.zeros((0, len(cols)), np.float32), np.zeros(0, np.int64), np.zeros(0))
-    policy: Any = dqn
+    policy: _QPolicy | TreePolicy = _QPolicy(qnet)
     if recorded is not None and len(recorded):
         # the recorded drives are the DQN's own rollouts: D starts with them
-        q0 = qnet.outputs(np.asarray(recorded, dtype=np.float32)).astype(np.float64)
-        xs.append(np.asarray(recorded, dtype=np.float32))
-        ys.append(np.argmax(q0, axis=1))
-        ws.append(q_weight(q0))
+        x0 = np.asarray(recorded, dtype=np.float32)
+        data.add(x0, qnet.outputs(x0).astype(np.float64))
     try:
         for it in range(cfg.iterations):
             seeds = train_seeds[it * cfg.rollouts : (it + 1) * cfg.rollouts]
             x, q, _, _ = _visit(env, policy, seeds, qnet)
-            xs.append(x)
-            ys.append(np.argmax(q, axis=1))
-            ws.append(q_weight(q))
-            X, Y, W = np.concatenate(xs), np.concatenate(ys), np.concatenate(ws)
-            final = Aggregated(X[:, cols], Y, W)
-            tree = fit_tree(final.x, Y, W, features, cfg.max_depth, seed)
-            flat = flatten(tree, features, actions)
-            policy = TreePolicy(flat, qnet, cols)
+            data.add(x, q)
+            final = data.aggregated(cols)
+            tree = fit_tree(final.x, final.y, final.w, features, cfg.max_depth, seed)
+            policy = TreePolicy(flatten(tree, features, actions), qnet, cols)
             _, _, returns, crashes = _visit(env, policy, eval_seeds, qnet)
             trees.append(tree)
             history.append(
@@ -252,7 +289,7 @@ def extract(
                     "iteration": it + 1,
                     "rolled_out": "DQN" if it == 0 else f"tree {it}",
                     "states_added": len(x),
-                    "dataset": len(X),
+                    "dataset": len(final.y),
                     "depth": int(tree.get_depth()),
                     "leaves": int(tree.get_n_leaves()),
                     "held_out_mean_return": float(returns.mean()) if len(returns) else None,
@@ -265,21 +302,8 @@ def extract(
         env.close()
     scores = [h["held_out_mean_return"] or -np.inf for h in history]
     best = int(np.argmax(scores))  # the first of equal returns
-    return (
-        trees[best],
-        {
-            "iterations": history,
-            "chosen_iteration": best + 1,
-            "held_out_seeds": len(eval_seeds),
-            "rollouts_per_iteration": cfg.rollouts,
-            "max_depth": cfg.max_depth,
-            "weighting": "l(s) = max_a Q(s, a) - min_a Q(s, a)",
-            "labels": "the DQN's argmax action at every visited state",
-            "chosen_by": "mean closed-loop return on the held-out seeds",
-            "started_from_recorded_states": 0 if recorded is None else len(recorded),
-        },
-        final,
-    )
+    n_recorded = 0 if recorded is None else len(recorded)
+    return trees[best], _account(history, best, cfg, len(eval_seeds), n_recorded), final
 
 
 class _QPolicy:
@@ -287,7 +311,7 @@ class _QPolicy:
 
     name = "dqn"
 
-    def __init__(self, qnet: Any) -> None:
+    def __init__(self, qnet: MLP) -> None:
         self.qnet = qnet
 
     def reset(self, env: object, seed: int) -> None:

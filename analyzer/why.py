@@ -19,6 +19,7 @@ is said so with the reason (status 2). An unknown drive raises
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,7 +28,8 @@ import numpy as np
 from analyzer import artefacts as art
 from analyzer import columns
 from analyzer.forest import rule_text
-from analyzer.rules import intervals_text, merge_path, threshold_units
+from analyzer.forest.flat import RuleStep
+from analyzer.rules import Interval, intervals_text, merge_path, threshold_units
 
 
 @dataclass(frozen=True)
@@ -62,7 +64,7 @@ def crash_story(
             "crash. Run `shapdrive analyze` again with --outcomes crashes (the default).",
             2,
         )
-    rows = folder.read_crashes(drive).to_pylist()
+    rows = _rows(folder.read_crashes(drive))
     if not rows:
         return Story(f"{head}\nThe analysis' crashes.parquet does not list it.", 2)
     crash = rows[0]
@@ -87,6 +89,11 @@ def crash_story(
     return Story("\n".join(lines), 0)
 
 
+def _rows(table: Any | None) -> list[dict[str, Any]]:
+    """An outcome table's rows (pyarrow's ``to_pylist``); none where the table is absent."""
+    return [] if table is None else list(table.to_pylist())
+
+
 def _branch(b: dict[str, Any]) -> str:
     """What one branch led to, in words."""
     if b["crashed"]:
@@ -100,7 +107,7 @@ def _decision(
     folder: art.AnalysisFolder, drive: str, crash: dict[str, Any], crash_step: int
 ) -> list[str]:
     t_star, chosen = crash["critical_step"], crash["chosen_action"]
-    out = folder.read_outcomes(drive).to_pylist()
+    out = _rows(folder.read_outcomes(drive))
     branches = {b["action"]: b for b in out if b["step"] == t_star}
     before = crash_step - t_star
     lines = [
@@ -146,7 +153,7 @@ def _reasons(folder: art.AnalysisFolder, state: dict[str, Any], action: str, top
 
 def _outcome_reasons(folder: art.AnalysisFolder, drive: str, step: int, top: int) -> list[str]:
     """The largest local outcome Shapley values of ``step`` (crash first, then return)."""
-    rows = [r for r in folder.read_outcome_shap(drive).to_pylist() if r["step"] == step]
+    rows = [r for r in _rows(folder.read_outcome_shap(drive)) if r["step"] == step]
     if not rows:
         return []
     r = rows[0]
@@ -161,7 +168,8 @@ def _outcome_reasons(folder: art.AnalysisFolder, drive: str, step: int, top: int
     against = (
         f": seeing nothing it would have chosen {none}, seeing everything {seen}" if none else ""
     )
-    kind = str(folder.manifest.raw["outcomes"].get("players", "features")).removesuffix("s")
+    outcomes = folder.manifest.model.outcomes
+    kind = (outcomes.players if outcomes is not None else "features").removesuffix("s")
     lines = [
         f"What seeing each {kind} did to what followed (outcome Shapley values at step "
         f"{step}{against}):"
@@ -176,9 +184,26 @@ def _outcome_reasons(folder: art.AnalysisFolder, drive: str, step: int, top: int
     return lines
 
 
-def _rules(folder: art.AnalysisFolder, state: dict[str, Any], raw: bool) -> list[str]:
-    """The surrogates' rules at the state, merged into intervals (:mod:`analyzer.rules`):
-    the VIPER tree's, which decides alone, and the forest's tree 0, one vote of many."""
+@dataclass(frozen=True)
+class SurrogateRule:
+    """One surrogate's rule at a state: which tree, the action it takes, its path test by
+    test, and the path's tests merged into one interval a feature (:mod:`analyzer.rules`)."""
+
+    tree: str
+    action: str
+    path: list[RuleStep]
+    intervals: list[Interval]
+
+    def text(self) -> str:
+        """``Faster because 19.93 < ego_vx <= 22.50 m/s and d <= 2.03 m``."""
+        return intervals_text(self.action, self.intervals)
+
+
+def surrogate_rules(folder: art.AnalysisFolder, state: Mapping[str, float]) -> list[SurrogateRule]:
+    """The surrogates' rules at ``state`` (a value per selected feature at least): the
+    VIPER tree's, which decides alone, where the analysis has one, then the forest's tree
+    0, one vote of many. Thresholds are in the features' units, a normalised feature's in
+    physical units where its spec gives the range (:func:`analyzer.rules.threshold_units`)."""
     m = folder.manifest
     xs = np.array([float(state[f]) for f in m.selected])
     units, normalised = threshold_units(m.feature_specs)
@@ -187,13 +212,21 @@ def _rules(folder: art.AnalysisFolder, state: dict[str, Any], raw: bool) -> list
     viper = folder.read_viper()
     if viper is not None:
         trees.insert(0, ("the VIPER tree (it decides alone)", viper))
-    lines = [f"As rules, on the selected features at step {state['step']}:"]
+    out = []
     for name, flat in trees:
         action = m.actions[int(np.asarray(flat.classes)[flat.leaf_class(xs, tree=0)])]
         steps = flat.path(xs, tree=0)
-        lines.append(f"  {name}: {intervals_text(action, merge_path(steps, units, normalised))}")
+        out.append(SurrogateRule(name, action, steps, merge_path(steps, units, normalised)))
+    return out
+
+
+def _rules(folder: art.AnalysisFolder, state: dict[str, Any], raw: bool) -> list[str]:
+    """The surrogates' rules at the state, merged into intervals (:func:`surrogate_rules`)."""
+    lines = [f"As rules, on the selected features at step {state['step']}:"]
+    for rule in surrogate_rules(folder, state):
+        lines.append(f"  {rule.tree}: {rule.text()}")
         if raw:
-            lines.append(f"    its path, test by test: {rule_text(action, steps)}")
+            lines.append(f"    its path, test by test: {rule_text(rule.action, rule.path)}")
     return lines
 
 

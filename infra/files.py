@@ -77,7 +77,7 @@ def atomic_path(path: str | Path, *, suffix: str = ".part") -> Iterator[Path]:
         raise
 
 
-def atomic_write(path: str | Path, write: Callable[[BinaryIO], None]) -> Path:
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], object]) -> Path:
     """Call ``write`` with a binary file open on a temporary path, then rename it over
     ``path`` (:func:`atomic_path`)."""
     path = Path(path)
@@ -117,7 +117,7 @@ def sweep_leftovers(path: str | Path, *, suffix: str = ".tmp") -> list[Path]:
     """Remove the temporary folders that killed writers of ``path`` left beside it (a
     SIGKILL runs no clean-up); a live writer's are kept. Returns what was removed."""
     path = Path(path)
-    removed = []
+    removed: list[Path] = []
     if not path.parent.is_dir():
         return removed
     for entry in path.parent.glob(f".{path.name}.*{suffix}"):

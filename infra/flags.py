@@ -232,13 +232,13 @@ def help_text(doc: str) -> str:
 def _leaves(cls: type, defaults: Any, path: tuple[str, ...]) -> Iterator[Leaf]:
     hints = get_type_hints(cls)
     docs = attribute_docs(cls)
-    for f in fields(cls):  # type: ignore[arg-type]
+    for f in fields(cls):
         spec = _spec(f)
         if spec is None:
             continue
         kind = _without_none(hints[f.name])
         default = _default(f) if defaults is None else getattr(defaults, f.name)
-        if is_dataclass(kind):
+        if isinstance(kind, type) and is_dataclass(kind):
             yield from _leaves(kind, None if default is MISSING else default, (*path, f.name))
             continue
         factory = defaults is None and f.default_factory is not MISSING
@@ -250,11 +250,12 @@ def _leaves(cls: type, defaults: Any, path: tuple[str, ...]) -> Iterator[Leaf]:
         yield Leaf((*path, f.name), spec, kind, default, factory, doc)
 
 
-def _spec(f: Field) -> Flag | None:
-    return f.metadata.get(KEY, Flag())
+def _spec(f: Field[Any]) -> Flag | None:
+    spec: Flag | None = f.metadata.get(KEY, Flag())
+    return spec
 
 
-def _default(f: Field) -> Any:
+def _default(f: Field[Any]) -> Any:
     if f.default is not MISSING:
         return f.default
     if f.default_factory is not MISSING:
@@ -337,7 +338,7 @@ def _add(parser: argparse.ArgumentParser, leaf: Leaf) -> None:
     parser.add_argument(leaf.option, help=help_, **kw)
 
 
-def _build(cls: type[T], ns: argparse.Namespace, defaults: Any, overrides: Mapping) -> T:
+def _build(cls: type[T], ns: argparse.Namespace, defaults: Any, overrides: Mapping[str, Any]) -> T:
     hints = get_type_hints(cls)
     kwargs: dict[str, Any] = {}
     for f in fields(cls):  # type: ignore[arg-type]
@@ -348,7 +349,7 @@ def _build(cls: type[T], ns: argparse.Namespace, defaults: Any, overrides: Mappi
         if spec is None:
             continue
         kind = _without_none(hints[f.name])
-        if is_dataclass(kind):
+        if isinstance(kind, type) and is_dataclass(kind):
             base = _default(f) if defaults is None else getattr(defaults, f.name)
             kwargs[f.name] = _build(kind, ns, None if base is MISSING else base, {})
             continue
@@ -360,5 +361,6 @@ def _build(cls: type[T], ns: argparse.Namespace, defaults: Any, overrides: Mappi
             value = tuple(value)
         kwargs[f.name] = value
     if defaults is not None:
-        return replace(defaults, **kwargs)
+        built: T = replace(defaults, **kwargs)
+        return built
     return cls(**kwargs)

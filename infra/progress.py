@@ -13,7 +13,7 @@ from typing import Any
 
 def bar(total: int, desc: str, unit: str) -> Any:
     """One bar of ``total`` ``unit``; a context manager that closes it."""
-    from tqdm import tqdm
+    from tqdm import tqdm  # lazy: start-up time (--help)
 
     return tqdm(total=total, desc=desc, unit=unit, dynamic_ncols=True, file=sys.stderr)
 

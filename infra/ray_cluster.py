@@ -1,5 +1,7 @@
-"""Ray as the executor: one place that starts or joins Ray, tasks with a channel back
-(:class:`RayExecutor`), and a plain ordered task map.
+"""Ray, the one wrapper: start or join Ray once (:func:`connect`), run jobs as Ray tasks
+with a channel back (:meth:`RayCluster.map`, the Ray branch of
+:meth:`infra.executors.Executor.map`), and stream items through a pool of actors
+(:meth:`RayCluster.actor_map`).
 
 ``connect(None)`` starts a local Ray on this machine's cores; ``connect("HOST:PORT")``
 (or ``"auto"``) joins a cluster made with ``ray start --head`` / ``ray start --address``.
@@ -7,24 +9,31 @@ Every node needs shapdrive installed in the same Python, and the input and outpu
 must be ones every node sees (a shared filesystem): a session task writes its MCAP file
 where the driver asked, on whatever node it runs.
 
-A task on Ray is the same task as a local one: it gets its :class:`infra.executors.Channel`
+A job on Ray is the same job as a local one: it gets its :class:`infra.executors.Channel`
 as an argument (the recorder's sessions run unchanged inside the task: the same drives, ids
 and bytes). A task whose worker dies is retried by Ray from its start (a recording session
-rewrites its ``.part``).
+rewrites its ``.part``), and an actor is restarted, so a retried item gives the same bits.
+
+Ray is imported inside the functions that use it: it takes seconds to import, and only
+``--executor ray`` needs it.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import threading
+import socket
 import time
-from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from collections.abc import Callable, Generator, Sequence
+from functools import partial
+from typing import Any, TypeVar
 
-from infra.executors import Channel
+from infra.executors import Channel, Executor, JobFn, ProgressFn, ProgressPump, name_job
 
 log = logging.getLogger(__name__)
+
+J = TypeVar("J")
+R = TypeVar("R")
 
 TASK_RETRIES = 3
 """Ray re-runs a task (or a call on an actor) whose worker process died this many times."""
@@ -33,7 +42,7 @@ TASK_RETRIES = 3
 def connect(address: str | None = None) -> dict[str, float]:
     """Start (``address`` None) or join a Ray cluster once per process; returns the
     cluster's resources. Raises a clear error if the address does not answer."""
-    import ray
+    import ray  # lazy: heavy, and only --executor ray needs it
 
     if not ray.is_initialized():
         kw: dict[str, Any] = {
@@ -55,15 +64,20 @@ def connect(address: str | None = None) -> dict[str, float]:
                 "`ray start --head` (and `ray start --address HEAD:6379` on the other nodes), "
                 "or leave --ray-address out for a local Ray"
             ) from None
-    return dict(ray.cluster_resources())
+    return _resources()
+
+
+def _resources() -> dict[str, float]:
+    import ray  # lazy: heavy, and only --executor ray needs it
+
+    resources: dict[str, float] = ray.cluster_resources()  # type: ignore[no-untyped-call]
+    return dict(resources)
 
 
 def _probe(address: str, timeout: float = 3.0) -> None:
     """Fail in seconds, not minutes, when nothing listens at ``HOST:PORT`` (Ray itself
     retries its connection for about two minutes). ``auto`` and ``ray://`` are left to
     Ray."""
-    import socket
-
     host, sep, port = address.rpartition(":")
     if address == "auto" or "://" in address or not sep or not port.isdigit():
         return
@@ -78,9 +92,16 @@ def _probe(address: str, timeout: float = 3.0) -> None:
 
 
 def cluster_cpus() -> int:
-    import ray
+    """The CPUs of the cluster Ray is connected to (at least 1)."""
+    return max(1, int(_resources().get("CPU", 1)))
 
-    return max(1, int(ray.cluster_resources().get("CPU", 1)))
+
+def alive_nodes() -> int:
+    """The nodes of the cluster Ray is connected to that are alive."""
+    import ray  # lazy: heavy, and only --executor ray needs it
+
+    nodes: list[dict[str, Any]] = ray.nodes()  # type: ignore[no-untyped-call]
+    return sum(1 for n in nodes if n.get("Alive"))
 
 
 class _PolledFlag:
@@ -92,7 +113,7 @@ class _PolledFlag:
         self._last, self._value = 0.0, False
 
     def is_set(self) -> bool:
-        import ray
+        import ray  # lazy: heavy, and only --executor ray needs it
 
         now = time.monotonic()
         if not self._value and now - self._last > self.period:
@@ -101,113 +122,143 @@ class _PolledFlag:
         return self._value
 
 
-def _flag_actor() -> Any:
-    import ray
+class _Flag:
+    """A Ray actor holding one boolean: the stop every task of a ``map`` polls."""
 
-    @ray.remote(num_cpus=0)
-    class Flag:
-        def __init__(self) -> None:
-            self.value = False
+    def __init__(self) -> None:
+        self.value = False
 
-        def set(self) -> None:
-            self.value = True
+    def set(self) -> None:
+        self.value = True
 
-        def is_set(self) -> bool:
-            return self.value
-
-    return Flag.remote()
+    def is_set(self) -> bool:
+        return self.value
 
 
-def _run_session(fn: Callable[[Any, Channel], Any], task: Any, queue: Any, flag: Any) -> Any:
-    """Inside a Ray worker: the task's channel (reports through the queue actor, stops on
-    the flag actor), then the task itself."""
-    report = (lambda done, amount: queue.put((done, amount))) if queue is not None else None
-    return fn(task, Channel(report, _PolledFlag(flag)))
+def _run_job(fn: JobFn[J, R], job: J, queue: Any, flag: Any) -> R:
+    """Inside a Ray worker: the job's channel (reports through the queue actor, stops on
+    the flag actor), then the job itself."""
+    report = partial(_put, queue) if queue is not None else None
+    return fn(job, Channel(report, _PolledFlag(flag)))
 
 
-class RayExecutor:
-    """Tasks on Ray, one Ray task each (an :class:`infra.executors.Executor`).
+def _put(queue: Any, done: int, amount: int) -> None:
+    queue.put((done, amount))
 
-    Each task takes one CPU; results are yielded in the order the tasks were given, so a
-    Ray recording lists its files like a local one.
-    """
+
+def _get(queue: Any, empty: type[Exception], timeout: float) -> tuple[int, int] | None:
+    try:
+        item: tuple[int, int] = queue.get(timeout=timeout)
+    except empty:
+        return None
+    return item
+
+
+class RayCluster:
+    """Ray at ``address`` (None: a local Ray), joined on first use; the Ray branch of
+    :class:`infra.executors.Executor`."""
 
     def __init__(self, address: str | None = None) -> None:
         self.address = address
         self._flag: Any = None
 
     def request_stop(self) -> None:
+        """Set the stop flag of the running ``map``'s tasks."""
         if self._flag is not None:
             self._flag.set.remote()
 
     def map(
         self,
-        fn: Callable[[Any, Channel], Any],
-        tasks: Sequence[Any],
-        on_progress: Callable[[int, int], None] | None = None,
-    ) -> Iterator[Any]:
-        import ray
+        fn: JobFn[J, R],
+        jobs: Sequence[J],
+        on_result: Callable[[R], None] | None = None,
+        *,
+        on_progress: ProgressFn | None = None,
+    ) -> list[R]:
+        """One Ray task (one CPU) a job, results in job order; ``on_result`` once a job,
+        in job order, as the results arrive; reports reach ``on_progress``."""
+        import ray  # lazy: heavy, and only --executor ray needs it
         from ray.util.queue import Empty, Queue
 
         connect(self.address)
-        queue = Queue(actor_options={"num_cpus": 0})
-        self._flag = _flag_actor()
-        remote = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(_run_session)
-        refs = [remote.remote(fn, t, queue, self._flag) for t in tasks]
-        done = threading.Event()
-
-        def pump() -> None:
-            while True:
-                try:
-                    item = queue.get(timeout=0.1)
-                except Empty:
-                    if done.is_set():
-                        return
-                    continue
-                if on_progress:
-                    on_progress(*item)
-
-        pumper = threading.Thread(target=pump, daemon=True)
-        pumper.start()
+        queue: Any = Queue(actor_options={"num_cpus": 0}) if on_progress is not None else None
+        self._flag = ray.remote(num_cpus=0)(_Flag).remote()
+        remote: Any = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(_run_job)
+        fn_ref = ray.put(fn)
+        refs = [remote.remote(fn_ref, job, queue, self._flag) for job in jobs]
+        get = partial(_get, queue, Empty) if queue is not None else _no_reports
         try:
-            results = ray.get(refs)
+            with ProgressPump(get, on_progress):
+                return _gather(refs, jobs, on_result)
         finally:
-            done.set()
-            pumper.join()
-            ray.kill(queue.actor)
+            if queue is not None:
+                ray.kill(queue.actor)
             ray.kill(self._flag)
             self._flag = None
-        return iter(results)
+
+    def actor_map(
+        self, actor: type, args: Sequence[Any], items: Sequence[Any], method: str, actors: int
+    ) -> Generator[Any, None, None]:
+        """``actor(*args).method(item)`` for every item, in item order, on a pool of
+        ``actors`` Ray actors (one CPU each, restarted if their process dies; the ``args``
+        are shipped once); at most one item per actor is in flight, so results do not pile
+        up."""
+        import ray  # lazy: heavy, and only --executor ray needs it
+        from ray.util import ActorPool
+
+        connect(self.address)
+        cls: Any = ray.remote(num_cpus=1, max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES)(
+            actor
+        )
+        refs = [ray.put(a) for a in args]
+        handles: list[Any] = [cls.remote(*refs) for _ in range(actors)]
+        try:
+            pool = ActorPool(handles)
+            yield from pool.map(lambda a, v: getattr(a, method).remote(v), list(items))
+        finally:
+            for h in handles:
+                ray.kill(h)
 
 
-def _call(fn: Callable[[Any], Any], item: Any) -> Any:
-    return fn(item)
+def _no_reports(timeout: float) -> None:
+    time.sleep(timeout)
 
 
-def task_map(
-    fn: Callable[..., Any],
-    items: Sequence[Any],
-    *,
-    num_cpus: float = 1,
-    on_result: Callable[[Any], None] | None = None,
-) -> list[Any]:
-    """``[fn(item) for item in items]`` as Ray tasks, in order, retried on a worker's death;
-    ``on_result`` is called as each finishes (in any order)."""
-    import ray
+def _gather(refs: list[Any], jobs: Sequence[Any], on_result: Callable[[R], None] | None) -> list[R]:
+    """The tasks' results in job order, handing each to ``on_result`` once every earlier
+    one has been handed on."""
+    import ray  # lazy: heavy, and only --executor ray needs it
 
-    remote = ray.remote(num_cpus=num_cpus, max_retries=TASK_RETRIES)(_call)
-    fn_ref = ray.put(fn)
-    refs = [remote.remote(fn_ref, item) for item in items]
     index = {r: i for i, r in enumerate(refs)}
-    out: list[Any] = [None] * len(refs)
-    pending = list(refs)
+    done: dict[int, R] = {}
+    given, pending = 0, list(refs)
     while pending:
         ready, pending = ray.wait(pending, num_returns=1)
         for r in ready:
-            out[index[r]] = ray.get(r)
-            if on_result:
-                on_result(out[index[r]])
-    return out
+            try:
+                done[index[r]] = ray.get(r)
+            except Exception as e:
+                name_job(e, index[r], jobs)
+                raise
+        while given in done:
+            if on_result is not None:
+                on_result(done[given])
+            given += 1
+    return [done[i] for i in range(len(refs))]
 
 
-__all__ = ["RayExecutor", "cluster_cpus", "connect", "task_map"]
+class RayExecutor(Executor):
+    """An :class:`infra.executors.Executor` whose jobs all go to Ray at ``address``."""
+
+    def __init__(self, address: str | None = None) -> None:
+        super().__init__(1, RayCluster(address))
+
+
+__all__ = [
+    "TASK_RETRIES",
+    "RayCluster",
+    "RayExecutor",
+    "alive_nodes",
+    "cluster_cpus",
+    "connect",
+]

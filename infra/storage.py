@@ -41,10 +41,11 @@ def path_or_uri(text: str) -> Path | str:
 
 def filesystem(uri: str) -> tuple[Any, str]:
     """``(pyarrow FileSystem, path inside it)``; a clear error for a scheme pyarrow lacks."""
-    from pyarrow import fs
+    from pyarrow import fs  # lazy: pyarrow takes half a second, and only URIs need it
 
     try:
-        return fs.FileSystem.from_uri(uri)
+        found: tuple[Any, str] = fs.FileSystem.from_uri(uri)
+        return found
     except (ValueError, OSError) as e:
         raise ValueError(
             f"cannot open {uri}: {e}. Give a local path, or a URI pyarrow's filesystems "
@@ -59,7 +60,7 @@ def _is_drive_file(name: str) -> bool:
 def list_drive_files(uri: str) -> list[str]:
     """The ``.mcap`` (and ``.mcap.part``) files a URI names: itself, or those directly
     inside it, sorted; as URIs."""
-    from pyarrow import fs as pafs
+    from pyarrow import fs as pafs  # lazy: pyarrow takes half a second, and only URIs need it
 
     fs, path = filesystem(uri)
     info = fs.get_file_info(path)
@@ -93,10 +94,11 @@ def local_copy(uri: str) -> Iterator[Path]:
 
 
 def exists(uri: str) -> bool:
-    from pyarrow import fs as pafs
+    """Whether anything is at ``uri``."""
+    from pyarrow import fs as pafs  # lazy: pyarrow takes half a second, and only URIs need it
 
     fs, path = filesystem(uri)
-    return fs.get_file_info(path).type != pafs.FileType.NotFound
+    return bool(fs.get_file_info(path).type != pafs.FileType.NotFound)
 
 
 def upload_folder(local: Path, uri: str, *, last: str | None = None, replace: bool = False) -> None:
@@ -104,7 +106,7 @@ def upload_folder(local: Path, uri: str, *, last: str | None = None, replace: bo
     ``replace``, what was at ``uri`` is deleted first."""
     fs, root = filesystem(uri)
     if replace:
-        from pyarrow import fs as pafs
+        from pyarrow import fs as pafs  # lazy: pyarrow takes half a second; URIs only
 
         if fs.get_file_info(root).type != pafs.FileType.NotFound:
             fs.delete_dir(root)

@@ -7,6 +7,7 @@ import contextlib
 import functools
 import threading
 from collections.abc import Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
 from typing import Any
 
@@ -16,6 +17,7 @@ def _blas_controller() -> Any:
     """threadpoolctl's controller, made once (finding the libraries costs about 2 ms), after
     scipy's BLAS is loaded: numba's ``np.dot`` in the exact kernel calls scipy's OpenBLAS,
     numpy's GEMMs numpy's own, and the controller only sees libraries loaded before it."""
+    # lazy: scipy takes a second to import, and only the explainers need the controller
     import scipy.linalg  # noqa: F401
     from threadpoolctl import ThreadpoolController
 
@@ -78,8 +80,6 @@ def run_tasks(fn: Any, tasks: Sequence[Any], workers: int) -> Iterator[Iterator[
     with contextlib.ExitStack() as stack:
         stack.enter_context(one_blas_thread())
         if workers > 1 and len(tasks) > 1:
-            from concurrent.futures import ThreadPoolExecutor
-
             pool = stack.enter_context(ThreadPoolExecutor(workers))
             yield pool.map(fn, tasks)
         else:

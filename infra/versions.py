@@ -4,6 +4,7 @@ MCAP metadata and in the analysis manifest."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from importlib.metadata import PackageNotFoundError, version
 
 RECORDING = (
     "shapdrive",
@@ -23,8 +24,6 @@ ANALYSIS = (*RECORDING, "shap", "scikit-learn", "pyarrow", "rerun-sdk", "skops")
 
 def package_versions(packages: Sequence[str] = RECORDING) -> dict[str, str]:
     """``{package: version}``, ``"not installed"`` for a missing one."""
-    from importlib.metadata import PackageNotFoundError, version
-
     out = {}
     for pkg in packages:
         try:

@@ -52,7 +52,7 @@ TORCH_CLASSES: dict[str, str] = {
 
 
 def _torch() -> dict[str, Callable[[Any], Any]]:
-    import torch
+    import torch  # lazy: a process that only computes networks never imports torch
     from torch.nn import functional
 
     return {
@@ -78,7 +78,7 @@ def __getattr__(name: str) -> Any:
 
 
 def _erf_inplace(h: np.ndarray) -> None:
-    from scipy.special import erf  # scipy comes with scikit-learn
+    from scipy.special import erf  # lazy (start-up time); scipy comes with scikit-learn
 
     erf(h, out=h)
 
@@ -193,11 +193,12 @@ def tanh32(t: float) -> float:
     """tanh of a float32, branch-free and in float32, so that a loop of it vectorises (in
     a function compiled with ``error_model="numpy"``: Python's, numba's default, checks each
     division for a zero divisor, a branch that stops the vectorisation)."""
+    # numpy's stubs type min/max of a float and a float32 as a union without arithmetic
     x = min(max(t, -_NINE), _NINE)
-    u = x * x * _NINTH2
+    u = x * x * _NINTH2  # type: ignore[operator]
     p = ((((_P5 * u + _P4) * u + _P3) * u + _P2) * u + _P1) * u + _P0
     q = (((_Q4 * u + _Q3) * u + _Q2) * u + _Q1) * u + _Q0
-    return x * (p / q)
+    return x * (p / q)  # type: ignore[operator, return-value]
 
 
 EXACT = frozenset({"relu", "leaky_relu", "relu6"})
@@ -206,7 +207,7 @@ torch's bits (tested)."""
 
 
 @numba.njit(cache=True, nogil=True)
-def _apply(flat, code):  # type: ignore[no-untyped-def]
+def _apply(flat, code):  # type: ignore[no-untyped-def, unused-ignore]
     for i in range(flat.size):
         flat[i] = scalar(flat[i], code)
 
@@ -215,8 +216,8 @@ def batch_invariant(key: str) -> Callable[[np.ndarray], np.ndarray]:
     """The activation ``key`` in place on a C-contiguous float array, every element the
     same bits whatever the batch around it. torch (and numpy) compute an array's elements
     in SIMD lanes and its last few in a scalar loop, with different approximations of exp
-    and tanh, so one state's ELU differed by 7e-9 between a batch of 6 and a batch of 1
-    (measured). Here each element is one libm call (:func:`scalar`, rounded once to the
+    and tanh, so one state's ELU can differ in its last bits between a batch of 6 and a
+    batch of 1. Here each element is one libm call (:func:`scalar`, rounded once to the
     array's dtype); the exact ones are numpy's."""
     if key in EXACT:
         inplace = NUMPY[key]

@@ -4,24 +4,15 @@ Every network shapdrive evaluates (the recorder's rollouts, the analyzer's ``f(x
 ``v(empty)``, the service's what-ifs) goes through :func:`affine`, so a state's outputs are
 the same bits alone or in a batch, in every process, whatever the thread settings.
 
-Written by hand, not with torch or a GEMM, because both are measurably worse here:
+Written by hand: a GEMM picks its kernel by matrix shape, so a state's last bits depend on
+the batch around it; torch's batch-invariant ``(h.unsqueeze(-2) * w).sum(-1) + b`` sums in
+an order set by the SIMD width it dispatches to; and importing torch costs every process
+hundreds of MB resident (the figures: docs/scenarios.md, "Networks without torch").
 
-- a GEMM picks its kernel by matrix shape, so a state's outputs differed in the last bit
-  between a batch of 1 and one of 1000 (up to 7e-7, measured);
-- torch's batch-invariant form, ``(h.unsqueeze(-2) * w).sum(-1) + b``, sums in an order
-  that depends on the SIMD set torch dispatches to (8 float32 lanes on AVX2, 16 on
-  AVX-512), and importing torch costs a process about 180 MB resident (measured: the
-  service's compute process at 10M steps held 500 MB with torch, 316 MB without).
-
-The order reproduces ATen's float32 and float64 ``sum`` on AVX2 (its ``cascade_sum``) bit
-for bit, so outputs recorded with torch's form on AVX2 are the outputs computed here
-(tested against torch on every inner size from 1 to 79, on rows of up to 5,000 and on
-the shipped models), and it is the same on every CPU: it is scalar IEEE arithmetic in a
-fixed order, which LLVM may vectorise across the lanes (independent sums) but neither
-reassociates nor fuses into FMAs (no fast-math; this CPU has FMA, and the bits still
-equal torch's unfused ones).
-
-The order, for a row of ``n`` products ``p_t = h_t w_t`` (each rounded once):
+The order is ATen's float32 and float64 ``sum`` on AVX2 (its ``cascade_sum``), bit for
+bit, on every CPU: scalar IEEE arithmetic in a fixed order, which LLVM may vectorise across
+lanes (independent sums) but neither reassociates nor fuses into FMAs (no fast-math). For
+a row of ``n`` products ``p_t = h_t w_t`` (each rounded once):
 
 - ``n >= L`` (``L`` lanes: 8 float32, 4 float64): the first ``L * (n // L)`` products are
   ``n // L`` vectors, summed lane-wise in 4 interleaved accumulators by
@@ -29,9 +20,7 @@ The order, for a row of ``n`` products ``p_t = h_t w_t`` (each rounded once):
   then the other three to it; the row's sum starts at 0, adds the last ``n % L`` products
   one by one, then the ``L`` lanes in order.
 - ``n < L``: the products in 4 interleaved scalar accumulators, the same way, and the sum
-  is ``0 + acc_0``.
-
-The bias is added last, rounded once.
+  is ``0 + acc_0``. The bias is added last, rounded once.
 """
 
 from __future__ import annotations
@@ -61,13 +50,13 @@ def _ceil_log2(x: int) -> int:
 
 
 @numba.njit(inline="always")
-def _add_vector(acc, level, k, h, w, start, lanes):  # type: ignore[no-untyped-def]
+def _add_vector(acc, level, k, h, w, start, lanes):  # type: ignore[no-untyped-def, unused-ignore]
     for j in range(lanes):
         acc[level, k, j] += h[start + j] * w[start + j]
 
 
 @numba.njit(inline="always")
-def _multi_row_sum(acc, h, w, size, lanes):  # type: ignore[no-untyped-def]
+def _multi_row_sum(acc, h, w, size, lanes):  # type: ignore[no-untyped-def, unused-ignore]
     """``acc[0, k]`` = the cascade sum of vectors ``i * ILP + k`` for ``i < size`` (each
     vector ``lanes`` wide; a lane is one scalar when ``lanes`` is 1). ``acc[0]`` is zero.
     The upper levels are only used from ``16 * ILP`` vectors on; below, adding their zeros
@@ -103,7 +92,7 @@ def _multi_row_sum(acc, h, w, size, lanes):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(inline="always")
-def _dot(acc, h, w, lanes):  # type: ignore[no-untyped-def]
+def _dot(acc, h, w, lanes):  # type: ignore[no-untyped-def, unused-ignore]
     """``sum_t h_t w_t`` in ATen's AVX2 order (see the module docstring)."""
     n = h.shape[0]
     acc[0] = 0
@@ -131,7 +120,7 @@ def _dot(acc, h, w, lanes):  # type: ignore[no-untyped-def]
 
 
 @numba.njit(cache=True, nogil=True)
-def _affine(h, w, b, out, lanes):  # type: ignore[no-untyped-def]
+def _affine(h, w, b, out, lanes):  # type: ignore[no-untyped-def, unused-ignore]
     acc = np.zeros((LEVELS, ILP, lanes), dtype=out.dtype)
     for i in range(h.shape[0]):
         for o in range(w.shape[0]):

@@ -14,6 +14,9 @@ string at a key highway-env resolves (:data:`CLASS_KEYS`), whatever its shape.
 
 from __future__ import annotations
 
+import importlib
+import inspect
+import pkgutil
 from collections.abc import Iterable, Iterator, Mapping
 from functools import cache
 from typing import Any
@@ -53,10 +56,7 @@ def class_paths(config: Any, where: str = "env_config") -> Iterator[tuple[str, s
 def known_classes() -> frozenset[str]:
     """``module.qualname`` of every RoadObject and AbstractLane subclass defined in
     highway-env's ``vehicle`` package, its ``road.lane`` module, and shapdrive's envs."""
-    import importlib
-    import inspect
-    import pkgutil
-
+    # lazy: importing highway-env registers its envs; the service checks configs without it
     from highway_env.road.lane import AbstractLane
     from highway_env.utils import get_class_path
     from highway_env.vehicle.objects import RoadObject

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from infra.files import write_text
-from infra.flags import flag, from_args
+from infra.flags import CommandParser, flag, from_args
 from infra.progress import bar
 from recorder.env_flags import env_override
 
@@ -66,7 +66,7 @@ class EnvOverrides:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from recorder.train import TrainConfig, train
+    from recorder.train import TrainConfig, train  # lazy: start-up time
 
     cfg = from_args(TrainConfig, args)
     out = from_args(TrainOptions, args).out
@@ -81,14 +81,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    # lazy: start-up time
     from recorder.evaluate import EvalConfig, evaluate_policy, markdown_table, summarise, to_json
     from recorder.policies import make_policy
+    from recorder.scenario import default_config
 
     opts = from_args(EvaluateOptions, args)
     env_config = from_args(EnvOverrides, args).merged(args.env_config)
     if opts.target_speeds:
-        from recorder.scenario import default_config
-
         action = dict(default_config(args.env).get("action") or {})
         env_config["action"] = {**action, **env_config.get("action", {})}
         env_config["action"]["target_speeds"] = list(opts.target_speeds)
@@ -110,13 +110,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from recorder.record import RecordConfig, record
+    from recorder.record import RecordConfig, record  # lazy: start-up time
 
     workers = args.workers
     if workers is None:
         workers = 1
         if args.executor == "ray":
-            from infra.ray_cluster import cluster_cpus, connect
+            from infra.ray_cluster import cluster_cpus, connect  # lazy: start-up time
 
             connect(args.ray_address)
             workers = cluster_cpus()
@@ -145,7 +145,7 @@ class DrivesOptions:
 
 
 def cmd_drives(args: argparse.Namespace) -> int:
-    from recorder.reader import find_drive_files, is_part, read_session
+    from recorder.reader import find_drive_files, is_part, read_session  # lazy: start-up time
     from recorder.recover import plural
 
     for path in find_drive_files(args.inputs):
@@ -175,7 +175,7 @@ def cmd_drives(args: argparse.Namespace) -> int:
 
 
 def cmd_recover(args: argparse.Namespace) -> int:
-    from recorder.recover import recover
+    from recorder.recover import recover  # lazy: start-up time
 
     failed = False
     for part in args.files:
@@ -198,24 +198,24 @@ class RecoverOptions:
 
 
 def _train_flags() -> tuple[type, ...]:
-    from recorder.train import TrainConfig
+    from recorder.train import TrainConfig  # lazy: start-up time
 
     return TrainConfig, TrainOptions
 
 
 def _evaluate_flags() -> tuple[type, ...]:
-    from recorder.evaluate import EvalConfig
+    from recorder.evaluate import EvalConfig  # lazy: start-up time
 
     return EvaluateOptions, EvalConfig, EnvOverrides
 
 
 def _record_flags() -> tuple[type, ...]:
-    from recorder.record import RecordConfig
+    from recorder.record import RecordConfig  # lazy: start-up time
 
     return RecordConfig, EnvOverrides
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "train",
         help="train the DQN (Table I), or a QR-DQN, PPO or A2C, on car-following-v0 or another env",

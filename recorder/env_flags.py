@@ -56,7 +56,7 @@ def env_override(text: str) -> tuple[str, Any]:
 
 def class_path(text: str) -> str:
     """``--allow-class``: a class path ``module.Class`` (``mypkg.vehicles.MyVehicle``)."""
-    from recorder.class_paths import is_class_path
+    from recorder.class_paths import is_class_path  # lazy: `shapdrive --help` loads this alone
 
     if not is_class_path(text):
         raise ValueError(

@@ -16,15 +16,16 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
 
+from infra.executors import Channel, Executor
 from infra.seeding import episode_seeds
 from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
+from recorder.rollout import Step, rollout
+from recorder.scenario import make_env
 
 DEFAULT_ENV = "car-following-v0"
 
@@ -75,7 +76,7 @@ def _percentile(values: Sequence[float], q: float) -> float | None:
 
 
 def episode_stats(
-    steps: list[Any],
+    steps: list[Step],
     seed: int,
     floor: bool,
     min_target: float | None,
@@ -97,8 +98,12 @@ def episode_stats(
                 headways.append(s.gap / s.speed)
         if s.action is not None:
             actions.append(int(s.action))
-    judged = [s for s in steps if s.action is not None and s.q is not None]
-    agree = sum(int(s.action) == int(np.argmax(s.q)) for s in judged)
+    judged = [
+        (int(s.action), int(np.argmax(s.q)))
+        for s in steps
+        if s.action is not None and s.q is not None
+    ]
+    agree = sum(action == greedy for action, greedy in judged)
     crashed = bool(steps[-1].crashed)
     return EpisodeStats(
         seed,
@@ -132,9 +137,8 @@ def run_episodes(
 ) -> list[EpisodeStats]:
     """Run ``policy_spec`` on each seed in this process; ``allow_classes``: see
     :func:`recorder.scenario.make_env`."""
+    # lazy: recorder.qnet compiles with numba, seconds the CLI's start-up would pay
     from recorder.policies import env_action_names, make_policy
-    from recorder.rollout import rollout
-    from recorder.scenario import make_env
 
     env = make_env(env_id, env_config, allow_classes=allow_classes)
     policy = make_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec()
@@ -146,7 +150,11 @@ def run_episodes(
         steps = list(rollout(env, policy, seed))
         ego = base.vehicle if hasattr(base, "vehicle") else None
         speeds = getattr(ego, "target_speeds", None)
-        floor = speeds is not None and float(ego.target_speed) <= float(speeds[0]) + 1e-9
+        floor = (
+            ego is not None
+            and speeds is not None
+            and float(ego.target_speed) <= float(speeds[0]) + 1e-9
+        )
         out.append(
             episode_stats(
                 steps,
@@ -163,56 +171,57 @@ def run_episodes(
     return out
 
 
-def _chunk_worker(
-    args: tuple[PolicySpec, list[int], dict, str, tuple[str, ...]],
-) -> list[EpisodeStats]:
-    spec, seeds, config, env_id, allow = args
-    return run_episodes(spec, seeds, config, env_id=env_id, allow_classes=allow)
+ChunkJob = tuple[PolicySpec, list[int], dict[str, Any], str, tuple[str, ...]]
+"""One job of an evaluation: the policy, its seeds, the env config, env id and allowed
+classes."""
+
+CHUNK = 5
+"""Episodes a job when the episodes are spread: small jobs balance the workers."""
 
 
-ChunkMap = Callable[[Callable[[Any], Any], Sequence[Any], Callable[[Any], None]], Any]
-"""``chunk_map(fn, jobs, on_result)``: runs ``fn`` on every job elsewhere (Ray tasks),
-calling ``on_result`` as each finishes."""
+def _chunk_worker(job: ChunkJob, channel: Channel) -> list[EpisodeStats]:
+    """One job's episodes, in whatever process runs it; a report each episode."""
+    spec, seeds, config, env_id, allow = job
+    return run_episodes(
+        spec,
+        seeds,
+        config,
+        progress=lambda k: channel.progress(k, k),
+        env_id=env_id,
+        allow_classes=allow,
+    )
+
+
+def _chunks(seeds: Sequence[int], ways: int) -> list[list[int]]:
+    """``seeds`` dealt over ``ways`` workers and cut into jobs of :data:`CHUNK` episodes,
+    so that no worker waits on another's long share."""
+    dealt = [list(seeds[i::ways]) for i in range(ways)]
+    return [c[j : j + CHUNK] for c in dealt for j in range(0, len(c), CHUNK)]
 
 
 def evaluate_policy(
     policy_spec: PolicySpec,
     cfg: EvalConfig,
     progress: Callable[[int], None] | None = None,
-    chunk_map: ChunkMap | None = None,
+    executor: Executor | None = None,
 ) -> list[EpisodeStats]:
-    """All episodes of one policy, in seed order, on ``cfg.workers`` processes, or as
-    ``chunk_map``'s tasks. An episode depends only on its seed, so the split does not
-    change the results."""
+    """All episodes of one policy, in seed order, on ``executor`` (default: ``cfg.workers``
+    local processes; :meth:`infra.executors.Executor.map` picks Ray, a pool or this
+    process). ``progress(1)`` each episode. An episode depends only on its seed, so the
+    split does not change the results."""
     seeds = episode_seeds(cfg.seed, cfg.episodes)
-    if chunk_map is None and (cfg.workers <= 1 or cfg.episodes < 4):
-        return run_episodes(
-            policy_spec, seeds, cfg.env_config, progress, cfg.env_id, cfg.allow_class
-        )
-    from recorder.scenario import make_env
-
-    # refuse a bad id or config here, not in every worker
-    make_env(cfg.env_id, cfg.env_config, allow_classes=cfg.allow_class).close()
-    n = max(1, cfg.workers)
-    chunks = [seeds[i::n] for i in range(n)]
-    # Small chunks keep the bar moving; results are re-ordered by seed below.
-    small = [c[j : j + 5] for c in chunks for j in range(0, len(c), 5)]
-    results: dict[int, EpisodeStats] = {}
-    jobs = [(policy_spec, c, dict(cfg.env_config), cfg.env_id, cfg.allow_class) for c in small]
-
-    def take(stats: list[EpisodeStats]) -> None:
-        for s in stats:
-            results[s.seed] = s
-        if progress:
-            progress(len(stats))
-
-    if chunk_map is not None:
-        chunk_map(_chunk_worker, jobs, take)
-    else:
-        with ProcessPoolExecutor(n, mp_context=get_context("forkserver")) as pool:
-            for stats in pool.map(_chunk_worker, jobs):
-                take(stats)
-    return [results[s] for s in seeds]
+    remote = executor is not None and executor.ray is not None
+    spread = remote or (cfg.workers > 1 and cfg.episodes >= 4)
+    jobs: list[ChunkJob] = [
+        (policy_spec, c, dict(cfg.env_config), cfg.env_id, cfg.allow_class)
+        for c in (_chunks(seeds, max(1, cfg.workers)) if spread else [list(seeds)])
+    ]
+    if len(jobs) > 1:  # refuse a bad id or config here, not in every job
+        make_env(cfg.env_id, cfg.env_config, allow_classes=cfg.allow_class).close()
+    report = (lambda done, amount: progress(done)) if progress else None
+    chunks = (executor or Executor(cfg.workers)).map(_chunk_worker, jobs, on_progress=report)
+    by_seed = {s.seed: s for stats in chunks for s in stats}
+    return [by_seed[s] for s in seeds]
 
 
 def summarise(episodes: Sequence[EpisodeStats]) -> dict[str, Any]:

@@ -12,24 +12,22 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from recorder.qnet import check_sizes, load_qnet
+from recorder.rollout import Driver
+from recorder.scenario import action_names
+
 CONSTANT_POLICIES = ("idle", "slower", "faster")
 BUILTIN_POLICIES = ("idm", "random", *CONSTANT_POLICIES)
 
 
-class Policy(Protocol):
+class Policy(Driver, Protocol):
+    """A :class:`recorder.rollout.Driver` with a name, for tables and file names."""
+
     name: str
-
-    def reset(self, env: Any, seed: int) -> None:
-        """Called after each ``env.reset``, with the episode's seed."""
-
-    def act(self, obs: np.ndarray) -> tuple[int | None, np.ndarray | None]:
-        """The action index (None if the policy ignores actions) and its Q-values, if any."""
 
 
 def env_action_names(env: Any) -> tuple[str, ...]:
     """The env's action names, as the recorder names them (:mod:`recorder.scenario`)."""
-    from recorder.scenario import action_names
-
     base = env.unwrapped
     hook = getattr(base, "scenario_actions", None)
     return tuple(hook()) if hook else action_names(base, int(env.action_space.n))
@@ -41,8 +39,6 @@ class ModelPolicy:
     one forward pass on the flattened observation (SB3 flattens row-major, as here)."""
 
     def __init__(self, path: str | Path, inputs: int | None = None, outputs: int | None = None):
-        from recorder.qnet import load_qnet
-
         self.model = load_qnet(path, inputs=inputs, outputs=outputs, against="the env")
         self.name = Path(path).stem
 
@@ -53,8 +49,6 @@ class ModelPolicy:
         return self.model.policy.recorded(np.asarray(obs, dtype=np.float32).reshape(-1))
 
     def reset(self, env: Any, seed: int) -> None:
-        from recorder.qnet import check_sizes
-
         inputs, outputs = int(np.prod(env.observation_space.shape)), int(env.action_space.n)
         env_id = env.spec.id if env.spec is not None else "the env"
         check_sizes(self.model.qnet.sizes, inputs, outputs, env_id, self.model.path)
@@ -110,7 +104,7 @@ class IDMPolicy:
     name = "idm"
 
     def reset(self, env: Any, seed: int) -> None:
-        from highway_env.vehicle.behavior import IDMVehicle
+        from highway_env.vehicle.behavior import IDMVehicle  # lazy: seconds of start-up
 
         base = env.unwrapped
         old = base.vehicle

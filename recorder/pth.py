@@ -6,7 +6,7 @@ point at raw storages ``<name>/data/<key>``. ``torch.load(weights_only=True)`` r
 with an unpickler that only rebuilds tensors; this module does the same with a stricter
 list, three callables, and ours stand in for each (no ``torch`` is imported, no object of
 the file's choosing is built). Written by hand rather than with ``torch.load`` because
-importing torch costs a process about 195 MB resident, which the service's compute
+importing torch costs a process hundreds of MB resident, which the service's compute
 processes must not pay (see :mod:`recorder.affine`).
 
 The file is hostile until checked. Before the pickle runs, every opcode is read with
@@ -283,20 +283,21 @@ def prescan(data: bytes) -> None:
     for op, _arg, _pos in ops:
         memo_ops += op.name in _PUT
     for op, arg, pos in ops:
+        n = arg if isinstance(arg, int) else -1  # FRAME's and the memo opcodes' argument
         if op.name not in OPCODES:
             raise WeightsError(
                 f"its data.pkl uses the pickle opcode {op.name} (at byte {pos}), which a "
                 "file of plain tensors does not"
             )
-        if op.name == "FRAME" and not 0 <= arg <= len(data) - (pos or 0):
+        if op.name == "FRAME" and not 0 <= n <= len(data) - (pos or 0):
             raise WeightsError(f"its data.pkl declares a frame of {arg} bytes past its end")
         if op.name in ("BINPUT", "LONG_BINPUT"):
-            if not 0 <= arg < memo_ops:
+            if not 0 <= n < memo_ops:
                 raise WeightsError(f"its data.pkl stores memo entry {arg} of {memo_ops}")
-            puts.add(arg)
+            puts.add(n)
         elif op.name == "MEMOIZE":
             puts.add(len(puts))
-        elif op.name in _GET and arg not in puts:
+        elif op.name in _GET and n not in puts:
             raise WeightsError(f"its data.pkl reads memo entry {arg}, never stored")
 
 

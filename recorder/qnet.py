@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -136,7 +137,8 @@ class PolicyNet:
 
     def greedy(self, obs: np.ndarray) -> np.ndarray:
         """The action SB3's ``predict(deterministic=True)`` takes (first on ties)."""
-        return np.argmax(self.scores.outputs(obs), axis=-1)
+        action: np.ndarray = np.argmax(self.scores.outputs(obs), axis=-1)
+        return action
 
     def probabilities(self, obs: np.ndarray) -> np.ndarray:
         """The actor's action probabilities, softmax of the logits (PPO, A2C only)."""
@@ -145,7 +147,8 @@ class PolicyNet:
         z = self.scores.outputs(obs).astype(np.float64)
         z -= z.max(axis=-1, keepdims=True)
         e = np.exp(z)
-        return e / e.sum(axis=-1, keepdims=True)
+        p: np.ndarray = e / e.sum(axis=-1, keepdims=True)
+        return p
 
     def recorded(self, obs: np.ndarray) -> np.ndarray:
         """Every recorded output of states ``(..., M)``, float32 ``(..., K)``, in the order of
@@ -164,7 +167,8 @@ class PolicyNet:
             raise ValueError(f"a {self.algo} policy has no quantiles")
         q = self.quantiles.outputs(obs).astype(np.float64)
         q = q.reshape(*q.shape[:-1], self.n_quantiles, -1)
-        return q.std(axis=-2)
+        spread: np.ndarray = q.std(axis=-2)
+        return spread
 
 
 @dataclass(frozen=True)
@@ -175,7 +179,8 @@ class LoadedModel:
     qnet: MLP
     sha256: str
     path: Path
-    meta: dict
+    meta: dict[str, Any]
+    """The zip's ``shapdrive.json`` (:func:`recorder.train.train` writes it), or {}."""
     policy: PolicyNet
     gamma: float | None = None
     """The discount factor it was trained with (SB3's ``data`` JSON), if recorded."""
@@ -203,9 +208,14 @@ def check_sizes(
 
 _INDEX = re.compile(r"[0-9]{1,6}")
 
+Layer = tuple[np.ndarray, np.ndarray | None]
+"""A layer's ``(weight (out, in), bias (out,))`` as a state dict holds them; bias None if
+the file has none."""
 
-def _layers(state: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The ``(weight, bias)`` of each ``prefix<i>.weight`` in index order."""
+
+def _layers(state: dict[str, np.ndarray], prefix: str) -> list[Layer]:
+    """The ``(weight, bias)`` of each ``prefix<i>.weight`` in index order (bias None if
+    missing: :func:`_mlp` refuses it)."""
     idx = sorted(
         int(i)
         for k in state
@@ -216,13 +226,12 @@ def _layers(state: dict[str, np.ndarray], prefix: str) -> list[tuple[np.ndarray,
     return [(state[f"{prefix}{i}.weight"], state.get(f"{prefix}{i}.bias")) for i in idx]
 
 
-def _mlp(
-    layers: list[tuple[np.ndarray, np.ndarray | None]], activation: str, z: Sb3Zip, what: str
-) -> MLP:
+def _mlp(layers: Sequence[Layer], activation: str, z: Sb3Zip, what: str) -> MLP:
     """An :class:`MLP` holding these layers, or a :class:`ModelFileError` if they do not
     chain (a zip whose weights do not match its architecture)."""
     if not layers:
         raise ModelFileError(f"{z.path} has no {what} weights; is it an MlpPolicy?")
+    linear = []
     for i, (w, b) in enumerate(layers):
         if w.ndim != 2 or b is None or b.shape != (w.shape[0],):
             raise ModelFileError(
@@ -239,8 +248,9 @@ def _mlp(
                 f"inputs but layer {i - 1} gives {layers[i - 1][0].shape[0]}; the zip's "
                 "weights do not match an MLP"
             )
+        linear.append(Linear(w, b))
     sizes = (layers[0][0].shape[1], *(w.shape[0] for w, _ in layers))
-    return MLP(sizes, activation, [Linear(w, b) for w, b in layers])  # type: ignore[arg-type]
+    return MLP(sizes, activation, linear)
 
 
 def _check_arch(z: Sb3Zip, what: str, hidden: list[int]) -> None:
@@ -289,6 +299,7 @@ def policy_from_zip(z: Sb3Zip) -> PolicyNet:
                 f"({n}) x actions ({a}); the zip's weights do not match its architecture"
             )
         w, b = layers[-1]
+        assert b is not None  # _mlp checked every layer's bias
         # the quantiles' mean, in float64 then rounded once
         wm = w.reshape(n, a, -1).astype(np.float64).mean(0).astype(np.float32)
         mean = [*layers[:-1], (wm, b.reshape(n, a).astype(np.float64).mean(0).astype(np.float32))]
@@ -302,10 +313,11 @@ def policy_from_zip(z: Sb3Zip) -> PolicyNet:
             f"{z.path} has shared actor-critic layers (mlp_extractor.shared_net, SB3 before "
             "1.8); re-save it with stable-baselines3 2.x, which keeps them separate"
         )
-    head = [(z.state.get("action_net.weight"), z.state.get("action_net.bias"))]
-    vhead = [(z.state.get("value_net.weight"), z.state.get("value_net.bias"))]
-    if head[0][0] is None or vhead[0][0] is None:
+    action_w, value_w = z.state.get("action_net.weight"), z.state.get("value_net.weight")
+    if action_w is None or value_w is None:
         raise ModelFileError(f"{z.path} lacks action_net or value_net weights")
+    head = [(action_w, z.state.get("action_net.bias"))]
+    vhead = [(value_w, z.state.get("value_net.bias"))]
     scores = _mlp([*actor, *head], z.activation, z, "actor")
     value = _mlp([*critic, *vhead], z.activation, z, "critic")
     _check_arch(z, "actor", list(scores.sizes[1:-1]))

@@ -16,8 +16,11 @@ import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
+from google.protobuf.message import DecodeError
+from google.protobuf.message import Message as ProtoMessage
+from mcap.reader import SeekingReader
 from mcap.records import (
     Attachment,
     Channel,
@@ -27,8 +30,10 @@ from mcap.records import (
     Schema,
 )
 from mcap.stream_reader import StreamReader
+from mcap.writer import MCAP0_MAGIC
 
 from infra.files import PART_SUFFIX
+from infra.storage import is_uri, list_drive_files
 from recorder.scenario import ScenarioSpec
 from recorder.schema import (
     END_METADATA_NAME,
@@ -37,6 +42,7 @@ from recorder.schema import (
     MODEL_ATTACHMENT,
     READABLE_VERSIONS,
     STEP_TOPIC,
+    MessageClass,
     classes_from_schema,
     policy_outputs,
     version1_feature_specs,
@@ -104,7 +110,7 @@ def is_part(path: Path) -> bool:
 
 def is_recovered(end: dict[str, Any] | None) -> bool:
     """Whether a session-end record is the one ``shapdrive recover`` wrote."""
-    return bool(end) and end.get("status") == RECOVERED  # type: ignore[union-attr]
+    return end is not None and end.get("status") == RECOVERED
 
 
 def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPIC)) -> RawSession:
@@ -188,11 +194,8 @@ def read_header(path: str | Path) -> tuple[dict[str, str], bytes | None, dict[st
 
 def _summary_end(path: Path) -> dict[str, Any] | None:
     """The session-end record, found through the summary, after checking that the summary
-    and chunk index are whole and that every chunk they point at passes its CRC (a few
-    ms per MB: rerun's reader hangs on a damaged chunk). Raises :func:`damaged_mcap`."""
-    from mcap.reader import SeekingReader
-    from mcap.writer import MCAP0_MAGIC
-
+    and chunk index are whole and that every chunk they point at passes its CRC (rerun's
+    reader hangs on a damaged chunk). Raises :func:`damaged_mcap`."""
     size = _file_size(path)
     try:
         with open(path, "rb") as f:
@@ -201,8 +204,8 @@ def _summary_end(path: Path) -> dict[str, Any] | None:
                 raise _Damaged("it does not end with the MCAP magic: cut off, or never finished")
             f.seek(0)
             cap = record_cap(size)
-            bounded = Bounded(f, size, cap)
-            reader = SeekingReader(bounded, record_size_limit=cap)  # type: ignore[arg-type]
+            bounded = cast(IO[bytes], Bounded(f, size, cap))  # mcap calls read, seek, tell
+            reader = SeekingReader(bounded, record_size_limit=cap)
             summary = reader.get_summary()
             if summary is None:
                 raise _Damaged("it has no summary section")
@@ -215,10 +218,7 @@ def _summary_end(path: Path) -> dict[str, Any] | None:
                     raise _Damaged(f"its chunk index points past its end, at byte {size}")
                 f.seek(ci.chunk_start_offset)
                 records = StreamReader(
-                    bounded,  # type: ignore[arg-type]
-                    skip_magic=True,
-                    emit_chunks=True,
-                    record_size_limit=cap,
+                    bounded, skip_magic=True, emit_chunks=True, record_size_limit=cap
                 )
                 chunk = next(records.records)
                 if not isinstance(chunk, Chunk) or chunk_data(chunk, path) is None:
@@ -367,7 +367,7 @@ class SessionSummary:
         return sum(d.steps for d in self.drives)
 
 
-def message_class(raw: RawSession, topic: str) -> type:
+def message_class(raw: RawSession, topic: str) -> MessageClass:
     """The topic's message class, from the schema the file embeds."""
     if topic not in raw.schemas:
         raise DriveFileError(f"{raw.path} has no schema for {topic}")
@@ -379,9 +379,7 @@ def message_class(raw: RawSession, topic: str) -> type:
         ) from None
 
 
-def decode(raw: RawSession, topic: str) -> Iterator[Any]:
-    from google.protobuf.message import DecodeError
-
+def decode(raw: RawSession, topic: str) -> Iterator[ProtoMessage]:
     if not raw.messages.get(topic):
         return
     cls = message_class(raw, topic)
@@ -393,7 +391,7 @@ def decode(raw: RawSession, topic: str) -> Iterator[Any]:
 
 
 def summarise_drives(
-    starts: dict[str, Any], ends: dict[str, Any], steps: dict[str, int]
+    starts: dict[str, ProtoMessage], ends: dict[str, ProtoMessage], steps: dict[str, int]
 ) -> tuple[DriveSummary, ...]:
     """One summary a drive seen in the start events, end events or steps, in that order:
     complete (both events, and as many steps as the end event counts), :data:`CUT_SHORT`
@@ -429,8 +427,8 @@ def read_session(path: str | Path) -> SessionSummary:
     steps: dict[str, int] = {}
     for msg in decode(raw, STEP_TOPIC):
         steps[msg.drive] = steps.get(msg.drive, 0) + 1
-    starts: dict[str, Any] = {}
-    ends: dict[str, Any] = {}
+    starts: dict[str, ProtoMessage] = {}
+    ends: dict[str, ProtoMessage] = {}
     for ev in decode(raw, EVENT_TOPIC):
         (starts if ev.kind == 0 else ends)[ev.drive] = ev
     if raw.end is not None:
@@ -456,8 +454,6 @@ def find_drive_files(inputs: list[str | Path]) -> list[Path]:
 
     In a folder, a ``.part`` beside its ``.mcap`` (kept after ``shapdrive recover``) is
     left out: both hold the same drives."""
-    from infra.storage import is_uri, list_drive_files
-
     out: list[Path] = []
     for item in inputs:
         if is_uri(item):

@@ -13,13 +13,22 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+import shutil
 import signal
 import sys
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+import tempfile
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from types import FrameType
+from typing import Any, TypedDict
 
+import numpy as np
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.message import Message
+
+from infra import storage
 from infra.executors import (
     EXECUTOR_FLAG,
     RAY_ADDRESS_FLAG,
@@ -30,12 +39,35 @@ from infra.executors import (
     check_executor,
 )
 from infra.flags import NO_FLAG, flag
+from infra.ids import validate_id
+from infra.ray_cluster import RayExecutor
 from infra.seeding import episode_seeds
-from infra.storage import path_or_uri
+from infra.storage import path_or_uri, upload_file
 from infra.versions import package_versions
 from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
-from recorder.scenario import ScenarioError, ScenarioSpec
-from recorder.schema import SCHEMA_VERSION, output_fields, policy_outputs
+from recorder.policies import ModelPolicy
+from recorder.qnet import LoadedModel, check_sizes, load_qnet
+from recorder.reader import outputs_of
+from recorder.rollout import Capture, rollout
+from recorder.rollout import Step as RolloutStep
+from recorder.scenario import (
+    ScenarioError,
+    ScenarioSpec,
+    describe,
+    identifier,
+    make_env,
+    takes_config,
+)
+from recorder.scene import Scene, VehicleIds, scene_update, snapshot
+from recorder.schema import (
+    SCHEMA_VERSION,
+    MessageClass,
+    message_classes,
+    output_fields,
+    policy_outputs,
+)
+from recorder.vehicle_rows import RowMap, row_field, row_mapper
+from recorder.writer import DriveFileWriter
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +107,7 @@ class RecordConfig:
     and lanes (``--allow-class mypkg.MyVehicle``, repeatable); given here only, never read
     from a file nor written to the recording, so analyzing it needs them again."""
     flush_steps: int = field(default=200, metadata=NO_FLAG)
-    """Steps per chunk at most; bounds what a SIGKILL can lose (about 0.7 s of recording)."""
+    """Steps per chunk at most; bounds what a SIGKILL can lose (the unflushed chunk)."""
     overwrite: bool = field(default=False, metadata=flag(result=False))
     """Replace existing session files."""
     executor: str = field(default="local", metadata=EXECUTOR_FLAG)
@@ -95,8 +127,6 @@ class RecordConfig:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
         check_executor(self.executor, self.ray_address)
         if self.name is not None:
-            from infra.ids import validate_id
-
             validate_id(self.name, "--name")
 
 
@@ -132,7 +162,7 @@ class RecordError(OSError):
 
 
 def session_metadata(
-    cfg: RecordConfig, spec: ScenarioSpec, sha256: str, session: str, policy: dict[str, Any]
+    cfg: RecordConfig, spec: ScenarioSpec, sha256: str, session: str, policy: PolicyRecord
 ) -> dict[str, str]:
     """The ``shapdrive`` MCAP metadata record: what was driven, by which model, how, and
     what every field of the step messages means (names, units, ranges). ``policy`` is
@@ -158,7 +188,18 @@ def session_metadata(
     }
 
 
-def policy_record(model: Any) -> dict[str, Any]:
+class PolicyRecord(TypedDict):
+    """What the metadata's ``policy`` entry says of the model (:func:`policy_record`)."""
+
+    algo: str
+    """``dqn``, ``qrdqn``, ``ppo`` or ``a2c``."""
+    sizes: list[list[int]]
+    """Each network's layer sizes, inputs first (the scores', then ``V(s)``'s if any)."""
+    activation: str
+    """A key of :data:`recorder.activations.CODES`."""
+
+
+def policy_record(model: LoadedModel) -> PolicyRecord:
     """What the metadata says of a loaded model (:class:`recorder.qnet.LoadedModel`): its
     ``algo``, each network's layer ``sizes`` and the ``activation``."""
     net = model.policy
@@ -196,10 +237,6 @@ def describe_env(
     """Build the env once (validating id, config, its class paths and spaces) and name its
     data. The config recorded is the env's full resolved config (highway-env), or the
     keyword arguments given (other envs)."""
-    from dataclasses import replace
-
-    from recorder.scenario import describe, make_env, takes_config
-
     env = make_env(env_id, config, allow_classes=allow_classes)
     try:
         env.reset(seed=0)
@@ -211,10 +248,6 @@ def describe_env(
 
 def plan(cfg: RecordConfig) -> list[SessionTask]:
     """Check the inputs and the output folder, and split the drives into sessions."""
-    import math
-
-    from recorder.qnet import check_sizes, load_qnet
-
     model = load_qnet(cfg.model)
     env_id, config = resolve_env(model.meta, cfg.env_id, cfg.env_config)
     spec = describe_env(env_id, config, cfg.allow_class)  # validate here, not in a worker
@@ -224,8 +257,6 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     if notice:
         print(notice, file=sys.stderr)
     env_config = {k: spec.env_config[k] for k in sorted(spec.env_config)}
-    from infra import storage
-
     uri = str(cfg.out).rstrip("/") if storage.is_uri(cfg.out) else None
     out = Path("." if uri else cfg.out)
     if uri is None:
@@ -240,11 +271,11 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
         session = stem if cfg.workers == 1 else f"{stem}-w{k}"
         path = out / f"{session}.mcap"
         upload = f"{uri}/{path.name}" if uri else None
-        for p in (upload,) if upload else (path, path.with_name(path.name + ".part")):
-            if (storage.exists(p) if upload else p.exists()) and not cfg.overwrite:  # type: ignore[union-attr]
-                raise FileExistsError(
-                    f"{p} exists; choose another --out or --name, or pass --overwrite"
-                )
+        taken = _existing(path, upload)
+        if taken is not None and not cfg.overwrite:
+            raise FileExistsError(
+                f"{taken} exists; choose another --out or --name, or pass --overwrite"
+            )
         tasks.append(
             SessionTask(
                 path=path,
@@ -264,6 +295,13 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     return tasks
 
 
+def _existing(path: Path, upload: str | None) -> str | Path | None:
+    """The session's file that exists already: the upload target, else the file or its .part."""
+    if upload is not None:
+        return upload if storage.exists(upload) else None
+    return next((p for p in (path, path.with_name(path.name + ".part")) if p.exists()), None)
+
+
 def ids_notice(spec: ScenarioSpec) -> str | None:
     """The one line said when a road's observation rows cannot be mapped to vehicles."""
     if not spec.scene or spec.vehicle_rows:
@@ -276,8 +314,6 @@ def ids_notice(spec: ScenarioSpec) -> str | None:
 
 
 def _check_writable(out: Path) -> None:
-    import tempfile
-
     try:
         out.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=out, prefix=".probe-"):
@@ -295,12 +331,6 @@ def record_session(task: SessionTask, channel: Channel | None = None) -> Session
     channel = channel or Channel()
     if task.upload is None:
         return _record_session(task, channel)
-    import shutil
-    import tempfile
-    from dataclasses import replace
-
-    from infra.storage import upload_file
-
     local = Path(tempfile.mkdtemp(prefix="shapdrive-rec-")) / Path(task.path).name
     result = _record_session(replace(task, path=local), channel)
     upload_file(local, task.upload)
@@ -308,40 +338,53 @@ def record_session(task: SessionTask, channel: Channel | None = None) -> Session
     return replace(result, path=task.upload)
 
 
+@dataclass(frozen=True)
+class _Session:
+    """What every drive of one session shares: its names, message classes, policy and env."""
+
+    task: SessionTask
+    spec: ScenarioSpec
+    fields: tuple[str, ...]
+    """The policy's recorded outputs' field names (:func:`recorder.schema.output_fields`)."""
+    step_cls: MessageClass
+    event_cls: MessageClass
+    policy: ModelPolicy
+    env: Any  # a gymnasium env; highway-env's are untyped
+    mapper: RowMap | None
+    stop_requested: Callable[[], bool]
+
+    @property
+    def dt_ns(self) -> int:
+        return round(1e9 * self.spec.dt)
+
+
 def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
-    import numpy as np
-
-    from recorder.policies import ModelPolicy
-    from recorder.reader import outputs_of
-    from recorder.rollout import rollout
-    from recorder.scenario import identifier, make_env
-    from recorder.scene import VehicleIds, scene_update, snapshot
-    from recorder.schema import message_classes
-    from recorder.vehicle_rows import row_field, row_mapper
-    from recorder.writer import DriveFileWriter
-
     stopping = {"flag": False}
 
-    def _stop(signum: int, frame: Any) -> None:
+    def _stop(signum: int, frame: FrameType | None) -> None:
         stopping["flag"] = True
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     spec = ScenarioSpec.from_metadata(task.metadata)
-    features, actions, terms = spec.feature_names, spec.actions, spec.reward_terms
     fields = tuple(output_fields(outputs_of(task.metadata)))
     rows = spec.vehicle_rows
-    Step, Event = message_classes(features, actions, terms, fields, rows)
+    Step, Event = message_classes(spec.feature_names, spec.actions, spec.reward_terms, fields, rows)
     policy = ModelPolicy(task.model)
     env = make_env(task.env_id, task.env_config, allow_classes=task.allow_classes)
-    dt_ns = round(1e9 * spec.dt)
-    mapper = row_mapper(env.unwrapped, rows)
+    session = _Session(
+        task,
+        spec,
+        fields,
+        Step,
+        Event,
+        policy,
+        env,
+        row_mapper(env.unwrapped, rows),
+        lambda: stopping["flag"] or channel.stopping(),
+    )
     clock = 0
     steps_total = drives_done = 0
     status = "complete"
-
-    def stop_requested() -> bool:
-        return stopping["flag"] or channel.stopping()
-
     try:
         with DriveFileWriter(
             task.path, task.metadata, task.model.read_bytes(), flush_steps=task.flush_steps
@@ -349,68 +392,11 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
             for index, seed, drive in zip(
                 task.drive_indices, task.drive_seeds, task.drive_ids, strict=True
             ):
-                if stop_requested():
+                if session.stop_requested():
                     status = "interrupted"
                     break
-                w.event(Event(drive=drive, kind=0, index=index, seed=seed, t=0.0), clock)
-                ret, last, n = 0.0, None, 0
-                capture = _capture(VehicleIds(), mapper, snapshot) if spec.scene else None
-                for s in rollout(
-                    env, policy, seed, epsilon=task.epsilon, capture=capture, dt=spec.dt
-                ):
-                    t_ns = clock + round(s.t * 1e9)
-                    msg = Step(
-                        drive=drive,
-                        step=s.index,
-                        t=s.t,
-                        action=s.action,
-                        greedy=s.greedy,
-                        reward=s.reward,
-                        collision=s.crashed,
-                        terminated=s.terminated,
-                        truncated=s.truncated,
-                    )
-                    for name, value in zip(features, s.state.tolist(), strict=True):
-                        setattr(msg, name, value)
-                    recorded = policy.recorded(s.state)
-                    for name, value in zip(fields, recorded.tolist(), strict=True):
-                        setattr(msg, name, value)
-                    named = {identifier(k, "r"): v for k, v in s.terms.items()}
-                    for term in terms:
-                        setattr(msg, term, named.get(term, 0.0))
-                    scene = None
-                    if s.scene is not None:
-                        vehicles, in_rows = s.scene
-                        scene = scene_update(vehicles, t_ns)
-                        for row, vid in zip(rows, in_rows, strict=True):
-                            setattr(msg, row_field(row), vid or "")
-                    w.step(msg, scene, t_ns)
-                    ret += s.reward
-                    last, n = s, n + 1
-                    if stop_requested():
-                        break
-                assert last is not None
-                end_t = last.t + dt_ns / 1e9
-                finished = last.terminated or last.truncated
-                outcome = (
-                    ("collision" if last.crashed else "truncated") if finished else "interrupted"
-                )
-                end = Event(
-                    drive=drive,
-                    kind=1,
-                    index=index,
-                    seed=seed,
-                    t=end_t,
-                    outcome=outcome,
-                    collision=last.crashed,
-                    truncated=last.truncated,
-                    length=n,
-                    episode_return=ret,
-                )
-                for name, value in zip(features, np.asarray(last.next_state).tolist(), strict=True):
-                    setattr(end, f"final_{name}", value)
-                w.event(end, clock + round(end_t * 1e9))
-                clock += round(end_t * 1e9) + DRIVE_GAP_NS
+                n, end_ns, finished = _record_drive(w, session, index, seed, drive, clock)
+                clock += end_ns + DRIVE_GAP_NS
                 steps_total += n
                 drives_done += 1
                 channel.progress(1, n)
@@ -431,11 +417,87 @@ def _record_session(task: SessionTask, channel: Channel) -> SessionResult:
     return SessionResult(task.path, drives_done, steps_total, status)
 
 
-def _capture(ids: Any, mapper: Any, snapshot: Any) -> Any:
+def _record_drive(
+    w: DriveFileWriter, session: _Session, index: int, seed: int, drive: str, clock: int
+) -> tuple[int, int, bool]:
+    """Write one drive's start event, its steps and its end event, from ``clock`` [ns].
+
+    Returns the steps written, the drive's end time since ``clock`` [ns], and whether the
+    drive ended in the env (terminated or truncated) rather than by a stop request."""
+    spec = session.spec
+    w.event(session.event_cls(drive=drive, kind=0, index=index, seed=seed, t=0.0), clock)
+    ret, last, n = 0.0, None, 0
+    capture = _capture(VehicleIds(), session.mapper) if spec.scene else None
+    for s in rollout(
+        session.env, session.policy, seed, epsilon=session.task.epsilon, capture=capture, dt=spec.dt
+    ):
+        t_ns = clock + round(s.t * 1e9)
+        msg, scene = _step_message(session, drive, s, t_ns)
+        w.step(msg, scene, t_ns)
+        ret += s.reward
+        last, n = s, n + 1
+        if session.stop_requested():
+            break
+    assert last is not None
+    end_t = last.t + session.dt_ns / 1e9
+    finished = last.terminated or last.truncated
+    outcome = ("collision" if last.crashed else "truncated") if finished else "interrupted"
+    end = session.event_cls(
+        drive=drive,
+        kind=1,
+        index=index,
+        seed=seed,
+        t=end_t,
+        outcome=outcome,
+        collision=last.crashed,
+        truncated=last.truncated,
+        length=n,
+        episode_return=ret,
+    )
+    for name, value in zip(spec.feature_names, np.asarray(last.next_state).tolist(), strict=True):
+        setattr(end, f"final_{name}", value)
+    w.event(end, clock + round(end_t * 1e9))
+    return n, round(end_t * 1e9), finished
+
+
+def _step_message(
+    session: _Session, drive: str, s: RolloutStep, t_ns: int
+) -> tuple[Message, SceneUpdate | None]:
+    """One step's ``DriveStep`` message, and its scene (None if the env has none)."""
+    spec = session.spec
+    msg = session.step_cls(
+        drive=drive,
+        step=s.index,
+        t=s.t,
+        action=s.action,
+        greedy=s.greedy,
+        reward=s.reward,
+        collision=s.crashed,
+        terminated=s.terminated,
+        truncated=s.truncated,
+    )
+    for name, value in zip(spec.feature_names, s.state.tolist(), strict=True):
+        setattr(msg, name, value)
+    recorded = session.policy.recorded(s.state)
+    for name, value in zip(session.fields, recorded.tolist(), strict=True):
+        setattr(msg, name, value)
+    named = {identifier(k, "r"): v for k, v in s.terms.items()}
+    for term in spec.reward_terms:
+        setattr(msg, term, named.get(term, 0.0))
+    scene = None
+    if s.scene is not None:
+        vehicles, in_rows = s.scene
+        scene = scene_update(vehicles, t_ns)
+        for row, vid in zip(spec.vehicle_rows, in_rows, strict=True):
+            setattr(msg, row_field(row), vid or "")
+    return msg, scene
+
+
+def _capture(ids: VehicleIds, mapper: RowMap | None) -> Capture:
     """One drive's capture: ``(env, observation) -> (vehicles, id in each row)``, naming
     vehicles with ``ids`` (one :class:`recorder.scene.VehicleIds` a drive)."""
 
-    def capture(base: Any, obs: Any) -> tuple[Any, list[str | None]]:
+    def capture(base: Any, obs: np.ndarray) -> Scene:
         vehicles = snapshot(base, ids)
         if mapper is None:
             return vehicles, []
@@ -455,12 +517,10 @@ def record(
     """
     tasks = plan(cfg)
     if executor is None and cfg.executor == "ray":
-        from infra.ray_cluster import RayExecutor
-
         executor = RayExecutor(cfg.ray_address)
     executor = executor or LocalExecutor(cfg.workers)
 
-    def _stop(signum: int, frame: Any) -> None:
+    def _stop(signum: int, frame: FrameType | None) -> None:
         executor.request_stop()
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}

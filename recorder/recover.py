@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from google.protobuf.message import DecodeError
+from google.protobuf.message import Message as ProtoMessage
 from mcap.records import Attachment, Channel, Header, McapRecord, Message, Metadata, Schema
 from mcap.writer import CompressionType, Writer
 
@@ -34,16 +35,21 @@ from recorder.reader import (
     CUT_SHORT,
     DAMAGED,
     RECOVERED,
-    DriveFileError,
     end_record,
     is_part,
     read_header,
     read_raw,
     summarise_drives,
 )
-from recorder.schema import END_METADATA_NAME, EVENT_TOPIC, STEP_TOPIC, classes_from_schema
-from recorder.walk import Walk, walk
-from recorder.writer import DriveFileWriter
+from recorder.schema import (
+    END_METADATA_NAME,
+    EVENT_TOPIC,
+    STEP_TOPIC,
+    MessageClass,
+    classes_from_schema,
+)
+from recorder.walk import DriveFileError, Walk, walk
+from recorder.writer import DriveFileWriter, close_chunk, finish_file
 
 CHUNK_SIZE: int = inspect.signature(DriveFileWriter).parameters["chunk_size"].default
 """The recorder's chunk size, so a chunk too big for it is split where it would have been."""
@@ -171,12 +177,13 @@ class _Copy:
     def __init__(self, writer: Writer) -> None:
         self.writer = writer
         self.schemas: dict[int, tuple[int, Schema]] = {}  # old id -> (new id, record)
-        self.channels: dict[int, tuple[int, str, type | None]] = {}  # old -> (new, topic, class)
+        # old id -> (new id, topic, message class)
+        self.channels: dict[int, tuple[int, str, MessageClass | None]] = {}
         self.messages: dict[str, int] = {}
         self.orphaned = 0
         self.steps: dict[str, int] = {}
-        self.starts: dict[str, Any] = {}
-        self.ends: dict[str, Any] = {}
+        self.starts: dict[str, ProtoMessage] = {}
+        self.ends: dict[str, ProtoMessage] = {}
 
     def record(self, rec: McapRecord) -> None:
         if isinstance(rec, Schema):
@@ -217,7 +224,7 @@ class _Copy:
                 with contextlib.suppress(DecodeError):  # kept, but counted in no drive
                     self._count(topic, cls.FromString(rec.data))
 
-    def _count(self, topic: str, msg: Any) -> None:
+    def _count(self, topic: str, msg: ProtoMessage) -> None:
         if topic == STEP_TOPIC:
             self.steps[msg.drive] = self.steps.get(msg.drive, 0) + 1
         else:
@@ -240,7 +247,7 @@ def _copy(src: IO[bytes], out: IO[bytes], part: Path, target: Path) -> RecoverRe
         if isinstance(item, list):  # one whole chunk: one chunk out
             for rec in item:
                 copy.record(rec)
-            writer.flush()
+            close_chunk(writer)
         elif isinstance(item, Metadata):
             if item.name == END_METADATA_NAME:
                 recorded_end = end_record(part, item.metadata)
@@ -276,7 +283,7 @@ def _copy(src: IO[bytes], out: IO[bytes], part: Path, target: Path) -> RecoverRe
     writer.add_metadata(
         END_METADATA_NAME, {k: json.dumps(v) for k, v in report.session_end().items()}
     )
-    writer.finish()
+    finish_file(writer)
     return report
 
 

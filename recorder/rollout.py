@@ -4,11 +4,27 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 from recorder.road import ego_metrics
+from recorder.scene import Scene
+
+
+class Driver(Protocol):
+    """What :func:`rollout` puts in the ego's seat (:mod:`recorder.policies`, or the
+    analyzer's surrogate policies)."""
+
+    def reset(self, env: Any, seed: int) -> None:
+        """Called after each ``env.reset``, with the episode's seed."""
+
+    def act(self, obs: np.ndarray) -> tuple[int | None, np.ndarray | None]:
+        """The action index (None if the policy ignores actions) and its Q-values, if any."""
+
+
+Capture = Callable[[Any, np.ndarray], Scene]
+"""``(env unwrapped, flat state) -> scene``, called at each decision state."""
 
 
 @dataclass(frozen=True)
@@ -34,7 +50,7 @@ class Step:
     terminated: bool
     truncated: bool
     next_state: np.ndarray
-    scene: Any = None
+    scene: Scene | None = None
     speed: float | None = None
     gap: float | None = None
 
@@ -51,11 +67,11 @@ def _flat(obs: Any) -> np.ndarray:
 
 def rollout(
     env: Any,
-    policy: Any,
+    policy: Driver,
     seed: int,
     *,
     epsilon: float = 0.0,
-    capture: Callable[[Any, np.ndarray], Any] | None = None,
+    capture: Capture | None = None,
     dt: float = 1.0,
 ) -> Iterator[Step]:
     """Run one episode from ``env.reset(seed=seed)`` and yield each step.

@@ -1,8 +1,8 @@
 """What a scenario's data means: feature and action names, units and ranges, made here.
 
 This is where names are made. A recording carries them in its metadata
-(:func:`ScenarioSpec.to_metadata`), and every later stage reads them from there, then
-from the analysis manifest; nothing past the recorder imports a scenario.
+(:func:`ScenarioSpec.to_metadata`), every later stage reads them from there, then from the
+analysis manifest; nothing past the recorder imports a scenario.
 
 :func:`describe` names the data of any env that shapdrive can explain:
 
@@ -14,32 +14,32 @@ from the analysis manifest; nothing past the recorder imports a scenario.
 3. any other flat ``Box``: ``obs_0, obs_1, ...``, with the Box bounds where finite.
 
 Actions are the action type's own names (highway-env's DiscreteMetaAction:
-``LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER``), else ``action_0, ...``.
-
-Names are identifiers (``[A-Za-z][A-Za-z0-9_]*``), not ``ego.x``: they become protobuf
-fields, Parquet and SQL columns, Python keyword names and Rerun entity paths, and an
-identifier needs no quoting in any of them.
+``LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER``), else ``action_0, ...``. Names are
+identifiers (``[A-Za-z][A-Za-z0-9_]*``), not ``ego.x``: they become protobuf fields,
+Parquet and SQL columns, Python keyword names and Rerun entity paths, unquoted.
 
 :func:`make_env` builds an env from an id and a config, and refuses, with the reason, an
 id that is not registered, a config that names a class shapdrive does not import
 (:mod:`recorder.class_paths`), a config key the env does not know, and spaces shapdrive
-cannot explain (an observation that is not a flat ``Box``, actions that are not
-``Discrete``).
+cannot explain (not a flat ``Box`` observation, not ``Discrete`` actions). The simulator
+is imported where it is used: the service reads a :class:`ScenarioSpec` without it.
 """
 
 from __future__ import annotations
 
 import difflib
+import importlib
 import inspect
 import json
 import math
 import re
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
 
+from recorder.class_paths import refusal
 from recorder.vehicle_rows import row_mapper
 
 NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
@@ -84,6 +84,15 @@ KINEMATICS_UNITS: dict[str, tuple[str, str]] = {
 
 class ScenarioError(ValueError):
     """The env cannot be built or explained as asked; the message says what to do."""
+
+
+class Bounds(TypedDict):
+    """A feature's ``unit`` and the range ``[low, high]`` its values take, in that unit
+    (None: unbounded): the keyword arguments several :class:`FeatureSpec` share."""
+
+    unit: str
+    low: float | None
+    high: float | None
 
 
 @dataclass(frozen=True)
@@ -250,8 +259,9 @@ def registered(env_id: str) -> None:
             "registered envs and imports no module an env id names; pass the registered id "
             "(e.g. highway-fast-v0, car-following-v0)"
         )
+    # lazy, as every simulator import here (module docstring); each registers its envs
     import gymnasium as gym
-    import highway_env  # noqa: F401  (registers highway-env's envs)
+    import highway_env  # noqa: F401
 
     from recorder.envs import register_envs
 
@@ -269,30 +279,27 @@ def registered(env_id: str) -> None:
 
 def takes_config(env_id: str) -> bool:
     """Whether the env takes one ``config`` dict (highway-env's style)."""
-    import gymnasium as gym
-
     registered(env_id)  # shapdrive's and highway-env's envs, or a clear error
+    return hasattr(_env_class(env_id), "default_config")
+
+
+def _env_class(env_id: str) -> Any:
+    """The class (or creator function) a registered id's entry point names: any env's."""
+    import gymnasium as gym  # lazy: the simulator
+
     entry = gym.spec(env_id).entry_point
-    cls = _load_entry(entry) if isinstance(entry, str) else entry
-    return hasattr(cls, "default_config")
-
-
-def _load_entry(entry: str) -> Any:
-    import importlib
-
+    if not isinstance(entry, str):
+        return entry
     module, _, attr = entry.partition(":")
     return getattr(importlib.import_module(module), attr)
 
 
 def default_config(env_id: str) -> dict[str, Any]:
     """The env's default config (highway-env style), or {} for other envs."""
-    import gymnasium as gym
-
     if not takes_config(env_id):
         return {}
-    entry = gym.spec(env_id).entry_point
-    cls = _load_entry(entry) if isinstance(entry, str) else entry
-    return cls.default_config()
+    config: dict[str, Any] = _env_class(env_id).default_config()
+    return config
 
 
 def validate_config(env_id: str, config: Mapping[str, Any]) -> None:
@@ -312,7 +319,7 @@ def validate_config(env_id: str, config: Mapping[str, Any]) -> None:
         sub = config.get(key)
         if not isinstance(sub, Mapping):
             continue
-        cls = _highway_type(key, factory, {**(defaults.get(key) or {}), **sub})
+        cls: Any = _highway_type(key, factory, {**(defaults.get(key) or {}), **sub})
         if cls is None:
             continue
         params = inspect.signature(cls.__init__).parameters
@@ -336,7 +343,7 @@ def check_keys(what: str, config: Mapping[str, Any], known: Any) -> None:
 
 def _highway_type(key: str, factory: str, config: Mapping[str, Any]) -> type | None:
     """The highway-env observation or action class a config names, if it is one."""
-    try:
+    try:  # lazy: the simulator
         if key == "observation":
             from highway_env.envs.common import observation as mod
         else:
@@ -382,7 +389,7 @@ def make_env(
     class paths, beyond highway-env's and shapdrive's, that the user named itself
     (``--allow-class``; never read from a file).
     """
-    import gymnasium as gym
+    import gymnasium as gym  # lazy: the simulator
 
     config = dict(config or {})
     check_classes(config, allow_classes)
@@ -402,8 +409,6 @@ def make_env(
 def check_classes(config: Mapping[str, Any], allow_classes: Iterable[str] = ()) -> None:
     """Raise :class:`ScenarioError` if ``config`` names a class outside highway-env's and
     shapdrive's vehicles and lanes and ``allow_classes`` (:mod:`recorder.class_paths`)."""
-    from recorder.class_paths import refusal
-
     reason = refusal(config, allow_classes)
     if reason is not None:
         raise ScenarioError(reason)
@@ -411,7 +416,7 @@ def check_classes(config: Mapping[str, Any], allow_classes: Iterable[str] = ()) 
 
 def check_spaces(env: Any, env_id: str) -> None:
     """A flat (1-D or 2-D, flattened row-major) ``Box`` observation and ``Discrete`` actions."""
-    from gymnasium import spaces
+    from gymnasium import spaces  # lazy: the simulator
 
     obs, act = env.observation_space, env.action_space
     if not isinstance(obs, spaces.Box):
@@ -477,7 +482,7 @@ def describe(env: Any, env_id: str) -> ScenarioSpec:
 
 
 def _is_kinematics(base: Any) -> bool:
-    try:
+    try:  # lazy: the simulator
         from highway_env.envs.common.observation import KinematicObservation
     except ImportError:  # pragma: no cover
         return False
@@ -532,7 +537,7 @@ def _kinematics_ranges(obs_type: Any) -> dict[str, list[float]]:
     if obs_type.features_range:
         return {k: list(v) for k, v in obs_type.features_range.items()}
     if obs_type.normalize and getattr(obs_type.env, "road", None) is not None:
-        import pandas as pd
+        import pandas as pd  # lazy: loaded with highway-env by now, a second otherwise
 
         obs_type.normalize_obs(pd.DataFrame({c: [0.0] for c in obs_type.features}))
         return {k: list(v) for k, v in obs_type.features_range.items()}

@@ -11,6 +11,10 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+from recorder.road import leader_state, sensor_range
+
 ROLES = ("ego", "leader", "other")
 COLORS = {
     "ego": (0.16, 0.47, 0.95, 1.0),
@@ -38,6 +42,11 @@ class VehicleState:
     width: float
 
 
+Scene = tuple[tuple[VehicleState, ...], list[str | None]]
+"""One step's vehicles (:func:`snapshot`), and the id of the vehicle in each observation
+row (None: no vehicle there)."""
+
+
 class VehicleIds:
     """Names every object on one drive's road, once: ``car_0`` is the ego, then ``car_1``,
     ``car_2``, ... in the order they are first seen (the road's list at reset, then each
@@ -47,9 +56,9 @@ class VehicleIds:
     address cannot be reused for a newcomer while the drive lasts."""
 
     def __init__(self) -> None:
-        self._names: dict[int, tuple[Any, str]] = {}
+        self._names: dict[int, tuple[object, str]] = {}
 
-    def __call__(self, obj: Any) -> str:
+    def __call__(self, obj: object) -> str:
         got = self._names.get(id(obj))
         if got is None:
             got = (obj, f"car_{len(self._names)}")
@@ -67,8 +76,6 @@ def snapshot(env: Any, ids: VehicleIds | None = None) -> tuple[VehicleState, ...
     """All vehicles on the road, named by ``ids`` (a fresh :class:`VehicleIds` if none);
     the ego first, then its leader (the nearest vehicle ahead in its lane, within the
     sensor range), if any, then the others in road order."""
-    from recorder.road import leader_state, sensor_range
-
     base = getattr(env, "unwrapped", env)
     ids = ids if ids is not None else VehicleIds()
     ids.name_all(base)
@@ -93,11 +100,9 @@ def snapshot(env: Any, ids: VehicleIds | None = None) -> tuple[VehicleState, ...
     return tuple(out)
 
 
-def scene_update(vehicles: tuple[VehicleState, ...], log_time_ns: int) -> Any:
+def scene_update(vehicles: tuple[VehicleState, ...], log_time_ns: int) -> SceneUpdate:
     """A ``foxglove.SceneUpdate`` with one cube entity per vehicle: the entity id is the
     vehicle's id, its first metadata entry the role (in every schema version)."""
-    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-
     update = SceneUpdate()
     sec, nsec = divmod(log_time_ns, 1_000_000_000)
     for v in vehicles:

@@ -7,19 +7,18 @@ compiled descriptors are embedded in each MCAP file as its schema (``FileDescrip
 so any MCAP reader decodes the file without this package, and :func:`classes_from_schema`
 decodes it from that embedded schema alone, without knowing the names in advance.
 
-Version 1 (before 2026-12-15) held only car-following's names; version 2 adds the
-scenario's units, ranges, groups, observation and step time to the metadata record;
-version 3 (2026-12-17) names the policy (``policy``: algorithm, layer sizes, activation)
-and each of its recorded outputs (``outputs``, see :func:`policy_outputs`): a DQN's
-``q_<Action>`` as before, a QR-DQN's ``q_<Action>`` (the mean of its quantiles) and
-``quantile_std_<Action>``, a PPO's or A2C's ``logit_<Action>``, ``value`` and
-``p_<Action>``. Files of versions 1 and 2 are DQN recordings and read as such. Version 4
-(2026-12-17) gives every vehicle an id for the whole drive (the scene's entity id, with
-its role in the entity's first metadata entry, ``role``, as before), names in
-``vehicle_rows`` the observation rows (feature groups) it maps to vehicles, and records in
-each step's ``vehicle_<row>`` field the id of the vehicle filling that row (empty: none);
-files of versions 1-3 read without ids.
-Bump :data:`SCHEMA_VERSION` whenever a field or metadata key changes meaning.
+The versions this release reads: 1 holds only car-following's names; 2 adds the
+scenario's units, ranges, groups, observation and step time to the metadata record; 3
+names the policy (``policy``: algorithm, layer sizes, activation) and each of its recorded
+outputs (``outputs``, see :func:`policy_outputs`): a DQN's ``q_<Action>``, a QR-DQN's
+``q_<Action>`` (the mean of its quantiles) and ``quantile_std_<Action>``, a PPO's or
+A2C's ``logit_<Action>``, ``value`` and ``p_<Action>``; files of versions 1 and 2 are DQN
+recordings and read as such. 4 gives every vehicle an id for the whole drive (the scene's
+entity id; its role is the entity's first metadata entry, ``role``, in every version),
+names in ``vehicle_rows`` the observation rows (feature groups) it maps to vehicles, and
+records in each step's ``vehicle_<row>`` field the id of the vehicle filling that row
+(empty: none); files of versions 1-3 read without ids. Bump :data:`SCHEMA_VERSION`
+whenever a field or metadata key changes meaning.
 """
 
 from __future__ import annotations
@@ -30,6 +29,7 @@ from functools import cache
 from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf.message import Message
 
 SCHEMA_VERSION = "4"
 READABLE_VERSIONS = ("1", "2", "3", "4")
@@ -44,6 +44,9 @@ END_METADATA_NAME = "shapdrive.session_end"
 MODEL_ATTACHMENT = "model.zip"
 
 _F = descriptor_pb2.FieldDescriptorProto
+
+MessageClass = type[Message]
+"""A generated protobuf message class (``DriveStep``, ``DriveEvent``); protobuf is untyped."""
 
 
 def q_field(action: str) -> str:
@@ -186,7 +189,7 @@ def message_classes(
     reward_terms: tuple[str, ...] = (),
     outputs: tuple[str, ...] | None = None,
     rows: tuple[str, ...] = (),
-) -> tuple[type, type]:
+) -> tuple[MessageClass, MessageClass]:
     """``(DriveStep, DriveEvent)`` message classes for these names, from a private
     descriptor pool (one per set of names). ``outputs`` are the policy's recorded
     outputs' names (default: a DQN's ``q_<Action>``); ``rows`` the observation rows whose
@@ -198,10 +201,10 @@ def message_classes(
     return step, event
 
 
-_FROM_SCHEMA: dict[tuple[str, str], type] = {}
+_FROM_SCHEMA: dict[tuple[str, str], MessageClass] = {}
 
 
-def classes_from_schema(name: str, data: bytes) -> type:
+def classes_from_schema(name: str, data: bytes) -> MessageClass:
     """The message class of an MCAP schema record (a ``FileDescriptorSet``), so that a
     file decodes from what it embeds, whatever names it was recorded with."""
     key = (name, hashlib.sha256(data).hexdigest())

@@ -30,26 +30,48 @@ from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
 
 from infra.flags import NO_FLAG, flag
 from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
 from recorder.reward import REWARD_VARIANTS
+from recorder.scenario import make_env
+
+if TYPE_CHECKING:  # torch and SB3 are imported where used: they cost seconds of start-up
+    from stable_baselines3.common.base_class import BaseAlgorithm
+    from stable_baselines3.common.vec_env import VecEnv
 
 log = logging.getLogger(__name__)
 
 TRAINING_LOG_COLUMNS = ("episode", "timesteps", "return", "length", "collision")
 
+LogRow = tuple[int, int, float, int, int]
+"""One finished episode of the training log, as :data:`TRAINING_LOG_COLUMNS`."""
+
 
 ALGOS = ("dqn", "qrdqn", "ppo", "a2c")
 
-ALGO_SETTINGS: dict[str, dict[str, Any]] = {
-    "dqn": {"gamma": 0.5, "net_arch": (64, 64), "learning_rate": 2e-4},
-    "qrdqn": {"gamma": 0.5, "net_arch": (64, 64), "learning_rate": 2e-4},
-    "ppo": {"gamma": 0.8, "net_arch": (256, 256), "learning_rate": 5e-4},
-    "a2c": {"gamma": 0.8, "net_arch": (256, 256), "learning_rate": 7e-4},
+
+@dataclass(frozen=True)
+class AlgoSettings:
+    """The settings that differ between the algorithms (see the module docstring)."""
+
+    gamma: float
+    """Discount factor."""
+    net_arch: tuple[int, ...]
+    """Hidden layer widths (of the Q-network, or of the actor and the critic apiece)."""
+    learning_rate: float
+
+
+ALGO_SETTINGS: dict[str, AlgoSettings] = {
+    "dqn": AlgoSettings(gamma=0.5, net_arch=(64, 64), learning_rate=2e-4),
+    "qrdqn": AlgoSettings(gamma=0.5, net_arch=(64, 64), learning_rate=2e-4),
+    "ppo": AlgoSettings(gamma=0.8, net_arch=(256, 256), learning_rate=5e-4),
+    "a2c": AlgoSettings(gamma=0.8, net_arch=(256, 256), learning_rate=7e-4),
 }
-"""Each algorithm's defaults for the fields left None (see the module docstring)."""
+"""Each algorithm's defaults for the fields left None."""
 
 
 @dataclass(frozen=True)
@@ -89,8 +111,8 @@ class TrainConfig:
     gradient_steps: int = field(default=-1, metadata=NO_FLAG)
     """Not in the paper: -1 = as many gradient steps as transitions collected (n_envs)."""
     exploration_fraction: float = field(default=0.3, metadata=NO_FLAG)
-    """Not in the paper (SB3's default is 0.1): measured here, 0.3 removed the early
-    crashes that initial spacing causes."""
+    """Not in the paper (SB3's default is 0.1): 0.3, against the early crashes that the
+    initial spacing causes."""
     exploration_initial_eps: float = field(default=1.0, metadata=NO_FLAG)
     """Not in the paper."""
     exploration_final_eps: float = field(default=0.05, metadata=NO_FLAG)
@@ -124,10 +146,14 @@ class TrainConfig:
         if self.n_envs < 1:
             raise ValueError(f"n_envs must be >= 1, got {self.n_envs}")
 
-    def setting(self, name: str) -> Any:
-        """``gamma``, ``learning_rate`` or ``net_arch``: the field, or the algorithm's."""
-        value = getattr(self, name)
-        return ALGO_SETTINGS[self.algo][name] if value is None else value
+    def settings(self) -> AlgoSettings:
+        """``gamma``, ``net_arch`` and ``learning_rate``: each field, or the algorithm's."""
+        own = ALGO_SETTINGS[self.algo]
+        return AlgoSettings(
+            gamma=own.gamma if self.gamma is None else self.gamma,
+            net_arch=own.net_arch if self.net_arch is None else self.net_arch,
+            learning_rate=own.learning_rate if self.learning_rate is None else self.learning_rate,
+        )
 
     def full_env_config(self) -> dict[str, Any]:
         extra = {} if self.reward is None else {"reward": self.reward}
@@ -144,8 +170,7 @@ class TrainResult:
 
 
 def _make_env(env_id: str, config: dict[str, Any], allow_classes: tuple[str, ...] = ()) -> Any:
-    from recorder.scenario import make_env
-
+    """One env (a gymnasium env: untyped), picklable for SB3's subprocess envs."""
     return make_env(env_id, config, allow_classes=allow_classes)
 
 
@@ -156,7 +181,7 @@ def train(
 
     Files appear complete or not at all: each is written beside its target and renamed.
     """
-    import torch
+    import torch  # lazy, as every torch and SB3 import here (start-up time)
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -179,7 +204,7 @@ def train(
         vec_env_cls=vec_cls,
         vec_env_kwargs=vec_kwargs,
     )
-    rows: list[tuple[int, int, float, int, int]] = []
+    rows: list[LogRow] = []
 
     class _Log(BaseCallback):
         def _on_step(self) -> bool:
@@ -206,14 +231,23 @@ def train(
     finally:
         venv.close()
     seconds = time.perf_counter() - t0
+    _write_outputs(cfg, out, model, rows, seconds)
+    log.info("trained %d steps in %.0f s: %s", cfg.total_timesteps, seconds, out)
+    return TrainResult(out, out.with_suffix(".csv"), out.with_suffix(".png"), seconds, len(rows))
 
+
+def _write_outputs(
+    cfg: TrainConfig, out: Path, model: BaseAlgorithm, rows: list[LogRow], seconds: float
+) -> None:
+    """Write the model zip (with its ``shapdrive.json``), ``<out>.csv`` and ``<out>.png``,
+    each beside its target first and then renamed; ``seconds`` is the training time [s]."""
     meta = {
         "shapdrive_train_config": {
             **{k: v for k, v in asdict(cfg).items() if k != "allow_class"},  # not a file's
             "env_config": dict(cfg.env_config),
         },
         "env_id": cfg.env_id,
-        "env_config": env_config,
+        "env_config": cfg.full_env_config(),
         "train_seconds": round(seconds, 1),
         "episodes": len(rows),
     }
@@ -232,27 +266,26 @@ def train(
         tmp_zip.replace(out)
         tmp_csv.replace(out.with_suffix(".csv"))
         tmp_png.replace(out.with_suffix(".png"))
-    log.info("trained %d steps in %.0f s: %s", cfg.total_timesteps, seconds, out)
-    return TrainResult(out, out.with_suffix(".csv"), out.with_suffix(".png"), seconds, len(rows))
 
 
-def build_model(cfg: TrainConfig, venv: Any) -> Any:
+def build_model(cfg: TrainConfig, venv: VecEnv) -> BaseAlgorithm:
     """The SB3 (or sb3-contrib) model of ``cfg.algo`` on ``venv``, every setting explicit."""
-    import torch
+    import torch  # lazy, as SB3 below (start-up time)
 
-    common = {
-        "learning_rate": cfg.setting("learning_rate"),
-        "gamma": cfg.setting("gamma"),
+    settings = cfg.settings()
+    common: dict[str, Any] = {
+        "learning_rate": settings.learning_rate,
+        "gamma": settings.gamma,
         "seed": cfg.seed,
         "device": "cpu",
         "verbose": 0,
     }
-    arch = list(cfg.setting("net_arch"))
+    arch = list(settings.net_arch)
     if cfg.algo in ("dqn", "qrdqn"):
         from sb3_contrib import QRDQN
         from stable_baselines3 import DQN
 
-        q = {
+        q: dict[str, Any] = {
             "buffer_size": cfg.buffer_size,
             "learning_starts": cfg.learning_starts,
             "batch_size": cfg.batch_size,
@@ -287,23 +320,20 @@ def build_model(cfg: TrainConfig, venv: Any) -> Any:
     return A2C("MlpPolicy", venv, n_steps=5, policy_kwargs=policy_kwargs, **common)
 
 
-def write_training_log(rows: list[tuple[int, int, float, int, int]], path: Path) -> None:
+def write_training_log(rows: list[LogRow], path: Path) -> None:
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(TRAINING_LOG_COLUMNS)
         w.writerows(rows)
 
 
-def plot_training_curve(
-    rows: list[tuple[int, int, float, int, int]], path: Path, title: str, window: int = 100
-) -> None:
+def plot_training_curve(rows: list[LogRow], path: Path, title: str, window: int = 100) -> None:
     """Fig. 3: the reward per episode against timesteps, with its running mean over the
     last ``window`` episodes (SB3's ``ep_rew_mean``, the curve the paper plots)."""
-    import matplotlib
+    import matplotlib  # lazy: a second of start-up, for the one figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
 
     fig, ax = plt.subplots(figsize=(7, 4.4), dpi=100)
     if rows:

@@ -36,7 +36,7 @@ def row_field(row: str) -> str:
 
 
 def _is_kinematics(obs_type: Any) -> bool:
-    try:
+    try:  # lazy: the service imports this module without the simulator
         from highway_env.envs.common.observation import KinematicObservation
     except ImportError:  # pragma: no cover
         return False
@@ -54,7 +54,7 @@ def row_mapper(base: Any, rows: Sequence[str]) -> RowMap | None:
             return [named.get(r) for r in rows]
 
         return own
-    obs_type = getattr(base, "observation_type", None)
+    obs_type: Any = getattr(base, "observation_type", None)  # highway-env's, untyped
     if _is_kinematics(obs_type) and len(rows) == int(obs_type.vehicles_count):
         return lambda env, obs: kinematics_rows(env.observation_type, obs)
     return None
@@ -97,7 +97,7 @@ def kinematics_rows(obs_type: Any, obs: np.ndarray) -> list[Any]:
 
 def _kinematics_values(obs_type: Any, vehicles: Sequence[Any]) -> np.ndarray:
     """The rows ``obs_type`` writes for ``vehicles``, through its own code (float32)."""
-    import pandas as pd
+    import pandas as pd  # lazy: loaded with highway-env by now, a second otherwise
 
     origin = obs_type.observer_vehicle if not obs_type.absolute else None
     df = pd.DataFrame.from_records(
@@ -105,4 +105,5 @@ def _kinematics_values(obs_type: Any, vehicles: Sequence[Any]) -> np.ndarray:
     )[obs_type.features]
     if obs_type.normalize:
         df = obs_type.normalize_obs(df)
-    return df.to_numpy(dtype=np.float64).astype(np.float32)
+    values: np.ndarray = df.to_numpy(dtype=np.float64).astype(np.float32)
+    return values

@@ -12,8 +12,9 @@ from __future__ import annotations
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
-from typing import IO
+from typing import IO, cast
 
+import zstandard
 from mcap.records import Chunk, DataEnd, Header, McapRecord
 from mcap.stream_reader import StreamReader, breakup_chunk
 
@@ -96,8 +97,6 @@ def chunk_data(chunk: Chunk, where: object) -> bytes | None:
     another size than its record says, fails its CRC, or is compressed other than as
     shapdrive writes (zstd, or none). A chunk declaring more than the cap is refused:
     zstd allocates what the chunk declares."""
-    import zstandard
-
     cap = limits().chunk_bytes
     if chunk.uncompressed_size > cap:
         size = chunk.uncompressed_size
@@ -139,11 +138,11 @@ def walk(f: IO[bytes], tally: Walk) -> Iterator[McapRecord | list[McapRecord]]:
     record that cannot be read, which is where a killed recorder's file ends."""
     # a corrupt length larger than the file (or the cap) is damage, not a reason to allocate it
     cap = record_cap(tally.size)
-    records = StreamReader(Bounded(f, tally.size, cap), emit_chunks=True, record_size_limit=cap)
-    records = records.records
+    bounded = cast(IO[bytes], Bounded(f, tally.size, cap))  # mcap calls read, seek, tell
+    stream = StreamReader(bounded, emit_chunks=True, record_size_limit=cap).records
     while True:
         try:
-            rec = next(records)
+            rec = next(stream)
         except StopIteration:
             return
         except DriveFileError:

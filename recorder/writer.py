@@ -2,8 +2,8 @@
 
 The file is written as ``<name>.mcap.part`` and renamed to ``<name>.mcap`` only after a
 clean ``finish``: a file named ``.mcap`` is always complete. A chunk is closed and
-handed to the OS every ``flush_steps`` steps (default 200, under a second of recording;
-``bench/record_speed.py`` measures the rate), so a SIGKILL loses at most that open chunk,
+handed to the OS every ``flush_steps`` steps (default 200; ``bench/record_speed.py``
+measures the rate, docs/recording.md the time), so a SIGKILL loses at most that open chunk,
 and what was flushed reads back (see :mod:`recorder.reader`). Chunks of a few hundred
 steps keep readers fast: rerun's MCAP reader pays a fixed cost per chunk, so tiny chunks
 slow ingest many times over.
@@ -17,10 +17,13 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable, Mapping
+from importlib.metadata import version
 from pathlib import Path
 from types import TracebackType
-from typing import Any
 
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from google.protobuf.message import Message
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
@@ -37,9 +40,19 @@ from recorder.schema import (
 
 
 def _version() -> str:
-    from importlib.metadata import version
-
     return version("shapdrive")
+
+
+def close_chunk(writer: Writer) -> None:
+    """``writer.flush()``: close the open chunk and write it out (untyped in mcap)."""
+    flush: Callable[[], None] = writer.flush
+    flush()
+
+
+def finish_file(writer: Writer) -> None:
+    """``writer.finish()``: the summary, the chunk index and the footer (untyped in mcap)."""
+    finish: Callable[[], None] = writer.finish
+    finish()
 
 
 class DriveFileWriter:
@@ -79,7 +92,7 @@ class DriveFileWriter:
             data=model_bytes,
         )
 
-    def _write(self, topic: str, message: Any, log_time: int) -> None:
+    def _write(self, topic: str, message: Message, log_time: int) -> None:
         channel = self._channels.get(topic)
         if channel is None:
             schema = register_schema(self._writer, type(message))
@@ -89,7 +102,7 @@ class DriveFileWriter:
             channel, log_time=log_time, data=message.SerializeToString(), publish_time=log_time
         )
 
-    def step(self, message: Any, scene: Any, log_time: int) -> None:
+    def step(self, message: Message, scene: SceneUpdate | None, log_time: int) -> None:
         self._write(STEP_TOPIC, message, log_time)
         if scene is not None:
             self._write(SCENE_TOPIC, scene, log_time)
@@ -97,18 +110,18 @@ class DriveFileWriter:
         if self._since_flush >= self.flush_steps:
             self.flush()
 
-    def event(self, message: Any, log_time: int) -> None:
+    def event(self, message: Message, log_time: int) -> None:
         self._write(EVENT_TOPIC, message, log_time)
 
     def flush(self) -> None:
         """Close the open chunk and hand it to the OS."""
-        self._writer.flush()
+        close_chunk(self._writer)
         self._since_flush = 0
 
-    def finish(self, summary: dict[str, Any]) -> Path:
+    def finish(self, summary: Mapping[str, object]) -> Path:
         """Write the end record, the index and the footer, then rename to ``.mcap``."""
         self._writer.add_metadata(END_METADATA_NAME, {k: json.dumps(v) for k, v in summary.items()})
-        self._writer.finish()
+        finish_file(self._writer)
         self._file.close()
         self._closed = True
         os.replace(self.part, self.path)
@@ -120,7 +133,7 @@ class DriveFileWriter:
             return
         self._closed = True
         try:
-            self._writer.flush()
+            close_chunk(self._writer)
         except Exception:  # the disk may be full: keep what is there
             pass
         finally:

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from infra.flags import flag
+from infra.flags import CommandParser, flag
 
 if TYPE_CHECKING:
     from service.settings import Settings
@@ -102,7 +102,7 @@ def _settings(args: argparse.Namespace) -> Settings:
     """The service's settings: the flags given, and ``SHAPDRIVE_*`` variables (read by
     :class:`service.settings.Settings`, nowhere else) for the rest. A flag wins over its
     variable; an empty ``--api-key`` counts as not given."""
-    from service.settings import Settings
+    from service.settings import Settings  # lazy: pydantic-settings, not for --help
 
     flags = {
         "analysis": args.analysis,
@@ -121,7 +121,7 @@ def _settings(args: argparse.Namespace) -> Settings:
 def _run(app: Any, sock: socket.socket, log_level: str, started: Callable[[], None]) -> None:
     """uvicorn on ``sock``; ``started`` runs once the lifespan is up and the socket
     listens, so whatever it prints is true when it is read."""
-    import uvicorn
+    import uvicorn  # lazy: the CLI starts without the server
 
     class Server(uvicorn.Server):
         async def startup(self, sockets: list[socket.socket] | None = None) -> None:
@@ -135,6 +135,7 @@ def _run(app: Any, sock: socket.socket, log_level: str, started: Callable[[], No
 
 
 def cmd_serve(args: argparse.Namespace, sock: socket.socket | None = None) -> int:
+    # lazy: FastAPI and the analyzer load only for the command that serves
     from service.analysis import Analysis
     from service.main import create_app
 
@@ -148,7 +149,7 @@ def cmd_serve(args: argparse.Namespace, sock: socket.socket | None = None) -> in
         raise
     host = f"[{args.host}]" if ":" in args.host else args.host
     url = f"http://{host}:{args.port}"
-    example = {f: round(v, 4) for f, v in analysis.store.manifest.example.items()}
+    example = {f: round(v, 4) for f, v in analysis.artefacts.manifest.example.items()}
     hint = curl_hint(url, json.dumps({"state": example}), settings.api_key is not None)
 
     def started() -> None:
@@ -162,7 +163,7 @@ def cmd_serve(args: argparse.Namespace, sock: socket.socket | None = None) -> in
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
+def register(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "serve",
         help="serve /explain for an analysis (FastAPI)",
@@ -197,6 +198,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def _demo(args: argparse.Namespace, paper: Path, safe: Path, sock: socket.socket | None) -> int:
     """The pipeline, then the service on ``sock`` (None: ``--no-serve``)."""
+    # lazy: the pipeline and the recorder load only for the command that runs them
     from analyzer.pipeline import AnalyzeConfig, analyze
     from analyzer.report import print_summary, stage_bars
     from infra.progress import bar
@@ -247,7 +249,7 @@ def _demo(args: argparse.Namespace, paper: Path, safe: Path, sock: socket.socket
     return cmd_serve(args, sock)
 
 
-def register_demo(sub: argparse._SubParsersAction) -> None:
+def register_demo(sub: argparse._SubParsersAction[CommandParser]) -> None:
     p = sub.add_parser(
         "demo",
         help="evaluate, record, analyze and serve, on the shipped models",

@@ -3,9 +3,10 @@
 :func:`service.main.create_app` and its lifespan keep them in ``app.state``; a route
 declares ``analysis: AnalysisDep``, ``compute: ComputeDep``, ... and never reads
 ``app.state`` itself, so a test can swap any of them with
-``app.dependency_overrides[get_...]``. (The fast path of ``POST /explain``,
-:class:`service.routes.explain.FastExplain`, is middleware and has no dependencies: it
-reads the same two, the analysis and the backend, from the app.)
+``app.dependency_overrides[get_...]``. A route takes the part of the analysis it reads:
+its artefacts, its drive catalogue, its explanations or its overview. (The fast path of
+``POST /explain``, :class:`service.routes.explain.FastExplain`, is middleware and has no
+dependencies: it reads the same, the analysis and the backend, from the app.)
 """
 
 from __future__ import annotations
@@ -16,21 +17,38 @@ from fastapi import Depends, HTTPException, Request
 from prometheus_client import CollectorRegistry
 
 from service.analysis import Analysis
+from service.artefacts import Artefacts
+from service.catalogue import DriveCatalogue
 from service.compute import BackendHealth, Compute
 from service.settings import Settings
+from service.summary import Overview
 
 
-async def get_analysis(request: Request) -> Analysis:
-    return request.app.state.analysis
+def _analysis(request: Request) -> Analysis:
+    analysis: Analysis = request.app.state.analysis
+    return analysis
+
+
+async def get_artefacts(request: Request) -> Artefacts:
+    return _analysis(request).artefacts
+
+
+async def get_catalogue(request: Request) -> DriveCatalogue:
+    return _analysis(request).catalogue
+
+
+async def get_overview(request: Request) -> Overview:
+    return _analysis(request).overview
 
 
 async def get_app_settings(request: Request) -> Settings:
-    return request.app.state.settings
+    settings: Settings = request.app.state.settings
+    return settings
 
 
 async def get_compute(request: Request) -> Compute:
     """The backend; 503 before the lifespan has made one (an app used without it)."""
-    compute = request.app.state.compute
+    compute: Compute | None = request.app.state.compute
     if compute is None:
         raise HTTPException(503, "the compute backend is not running")
     return compute
@@ -38,21 +56,25 @@ async def get_compute(request: Request) -> Compute:
 
 async def get_backend_health(request: Request) -> BackendHealth | None:
     """The backend's health; None when there is no backend yet."""
-    compute = request.app.state.compute
+    compute: Compute | None = request.app.state.compute
     return None if compute is None else compute.health()
 
 
 async def get_comparison(request: Request) -> dict[str, Any] | None:
     """``GET /compare``'s answer, made at start-up from ``--compare-with``; else None."""
-    return request.app.state.comparison
+    comparison: dict[str, Any] | None = request.app.state.comparison
+    return comparison
 
 
 async def get_registry(request: Request) -> CollectorRegistry:
     """The app's own Prometheus registry (one per app, so tests' apps do not mix)."""
-    return request.app.state.registry
+    registry: CollectorRegistry = request.app.state.registry
+    return registry
 
 
-AnalysisDep = Annotated[Analysis, Depends(get_analysis)]
+ArtefactsDep = Annotated[Artefacts, Depends(get_artefacts)]
+CatalogueDep = Annotated[DriveCatalogue, Depends(get_catalogue)]
+OverviewDep = Annotated[Overview, Depends(get_overview)]
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 ComputeDep = Annotated[Compute, Depends(get_compute)]
 BackendHealthDep = Annotated[BackendHealth | None, Depends(get_backend_health)]

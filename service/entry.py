@@ -10,21 +10,24 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import traceback
 from collections.abc import Sequence
+
+from analyzer import cli as analyzer_cli
+from infra.flags import CommandParser
+from recorder import cli as recorder_cli
+from service import cli as service_cli
+
+VERBOSE_HELP = "debug logging, and a failed command's traceback after its one-line error"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from analyzer import cli as analyzer_cli
-    from infra.flags import CommandParser
-    from recorder import cli as recorder_cli
-    from service import cli as service_cli
-
     parser = argparse.ArgumentParser(
         prog="shapdrive",
         description="Make a DQN driving policy explain itself: train, record, "
         "analyze (SHAP + random-forest rules), serve and view, for any highway-env DQN.",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    parser.add_argument("-v", "--verbose", action="store_true", help=VERBOSE_HELP)
     sub = parser.add_subparsers(
         dest="command", metavar="COMMAND", required=True, parser_class=CommandParser
     )
@@ -49,6 +52,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # output piped into `head`
         return 0
     except (ValueError, OSError) as e:
+        if args.verbose:  # the way in: where it was raised, then the usual line
+            traceback.print_exc(file=sys.stderr)
         print(f"shapdrive {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

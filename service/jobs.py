@@ -4,7 +4,7 @@ answer does not depend on where it was computed."""
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -26,18 +26,19 @@ def explain_states(analysis: Analysis, jobs: Sequence[StateJob]) -> list[bytes]:
     groups: dict[Any, list[int]] = {}
     for i, (_, baseline, _, _) in enumerate(jobs):
         groups.setdefault(baseline, []).append(i)
-    prov = analysis.provenance(None)
+    e = analysis.explanations
+    prov = e.provenance(None)
     for baseline, idx in groups.items():
-        name, explainer = analysis.explainer(baseline)
+        name, explainer = e.explainer(baseline)
         x = np.asarray([jobs[i][0] for i in idx], dtype=np.float64)
-        c = analysis.compute(x, explainer)
+        c = e.compute(x, explainer)
         for k, i in enumerate(idx):
             _, _, contrast, cf = jobs[i]
-            d = analysis.describe(c, k, contrast=contrast, counterfactual=cf)
+            d = e.describe(c, k, contrast=contrast, counterfactual=cf)
             d["baseline"] = name
             d["provenance"] = prov
             out[i] = _dumps(d)
-    return out  # type: ignore[return-value]
+    return [b for b in out if b is not None]  # every job's, in order
 
 
 def explain_recorded(
@@ -50,17 +51,14 @@ def explain_recorded(
     """A recorded step: with the default baseline, the analyzer's own stored values; with
     the step's branch outcomes where the analysis has them (they do not depend on the
     baseline)."""
-    name, explainer = analysis.explainer(baseline)
-    c = (
-        analysis.recorded_computed([row])
-        if baseline is None
-        else analysis.compute(analysis.x[[row]], explainer)
-    )
-    d = analysis.describe(c, 0, contrast=contrast, counterfactual=counterfactual)
+    e, steps = analysis.explanations, analysis.catalogue
+    name, explainer = e.explainer(baseline)
+    c = e.recorded_computed([row]) if baseline is None else e.compute(steps.x[[row]], explainer)
+    d = e.describe(c, 0, contrast=contrast, counterfactual=counterfactual)
     d["baseline"] = name
-    d["provenance"] = analysis.provenance(row)
-    d["recorded"] = analysis.recorded_context(row)
-    d["outcomes"] = analysis.step_outcomes(row)
+    d["provenance"] = e.provenance(row)
+    d["recorded"] = steps.recorded_context(row)
+    d["outcomes"] = steps.step_outcomes(row)
     return _dumps(d)
 
 
@@ -91,7 +89,12 @@ def explain_batch(
     return join_batch(explain_items(analysis, states, baseline, contrast, counterfactual))
 
 
-JOBS = {
+Answer = bytes | list[bytes]
+"""A job's result: JSON bytes, or one per state for ``items`` (half a split batch)."""
+JobFn = Callable[..., Answer]
+"""A job: a function of the analysis and the job's arguments (their types by kind)."""
+
+JOBS: dict[str, JobFn] = {
     "states": explain_states,
     "recorded": explain_recorded,
     "batch": explain_batch,

@@ -6,17 +6,20 @@ import logging
 import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from typing import Any
+from importlib.metadata import version
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from prometheus_client import CollectorRegistry
 
+from analyzer.artefacts import AnalysisFileError, AnalysisFolder, Manifest
+from analyzer.compare import compare
 from infra.heap import freeze_loaded
 from service.analysis import Analysis, AnalysisError
-from service.compute import InlineCompute, make_compute, single_threaded_blas
+from service.compute import Compute, InlineCompute, make_compute, single_threaded_blas
 from service.middleware import (
     ApiKey,
     BodyLimit,
@@ -26,7 +29,7 @@ from service.middleware import (
     TrustedHost,
 )
 from service.routes import docs, drives, explain, meta, outcomes, page, summary
-from service.schemas import build_models
+from service.schemas import ApiModels, build_models
 from service.settings import Settings, get_settings
 
 log = logging.getLogger(__name__)
@@ -47,44 +50,62 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         # the app built below, not the argument: FastAPI may hand its lifespan a wrapper
-        single_threaded_blas()  # the event loop computes too (hybrid, inline)
-        state = app.state
-        if state.analysis is None:
-            state.analysis = Analysis(settings.analysis)
-        if state.compute is None:
-            state.compute = make_compute(
-                settings.compute,
-                state.analysis,
-                state.analysis.folder,
-                settings.compute_workers,
-                settings.compute_timeout,
-            )
-        if settings.compare_with is not None and state.comparison is None:
-            from analyzer.compare import compare
-
-            state.comparison = compare(state.analysis.folder, settings.compare_with)
-        await state.compute.start()
-        freeze_loaded()  # no full collection walks the loaded analysis again
-        log.info(
-            "serving analysis %s from %s (compute: %s)",
-            state.analysis.analysis_id,
-            state.analysis.folder,
-            settings.compute,
-        )
-        try:
+        async with _serving(app, settings):
             yield
-        finally:
-            await state.compute.close()
 
     app = FastAPI(
         title="shapdrive",
         summary=f"Why did the DQN on {manifest.env_id} do this? Exact SHAP, a "
         "surrogate forest's rules and counterfactuals, for any state or recorded step.",
-        version=_version(),
+        version=version("shapdrive"),
         lifespan=lifespan,
         docs_url=None,  # served by routes.docs, without a CDN
         redoc_url=None,
     )
+    _init_state(app, settings, analysis)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    _add_routes(app, models)
+    _add_middleware(app, settings, models)
+    return app
+
+
+@asynccontextmanager
+async def _serving(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
+    """The app's lifetime: the analysis loaded (unless given), the backend made and
+    started, the comparison made; the backend closed at the end."""
+    single_threaded_blas()  # the event loop computes too (hybrid, inline)
+    state = app.state
+    if state.analysis is None:
+        state.analysis = Analysis(settings.analysis)
+    analysis: Analysis = state.analysis
+    if state.compute is None:
+        state.compute = make_compute(
+            settings.compute,
+            analysis,
+            analysis.folder,
+            settings.compute_workers,
+            settings.compute_timeout,
+        )
+    if settings.compare_with is not None and state.comparison is None:
+        state.comparison = compare(analysis.folder, settings.compare_with)
+    compute: Compute = state.compute
+    await compute.start()
+    freeze_loaded()  # no full collection walks the loaded analysis again
+    log.info(
+        "serving analysis %s from %s (compute: %s)",
+        analysis.analysis_id,
+        analysis.folder,
+        settings.compute,
+    )
+    try:
+        yield
+    finally:
+        await compute.close()
+
+
+def _init_state(app: FastAPI, settings: Settings, analysis: Analysis | None) -> None:
+    """What :mod:`service.deps` hands the routes: the settings, the analysis (None until
+    the lifespan loads it), the backend, the comparison and the metrics registry."""
     app.state.settings = settings
     app.state.analysis = analysis
     app.state.compute = None
@@ -93,15 +114,17 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
         app.state.compute = InlineCompute(analysis)  # usable without the lifespan (tests)
     app.state.registry = CollectorRegistry()
     app.state.registry.register(ComputeCollector(app))
-    app.add_exception_handler(RequestValidationError, _validation_error)
+
+
+def _add_routes(app: FastAPI, models: ApiModels) -> None:
     app.include_router(explain.make_router(models))
-    app.include_router(drives.router)
-    app.include_router(outcomes.router)
-    app.include_router(meta.router)
-    app.include_router(summary.router)
-    app.include_router(page.router)
-    app.include_router(docs.router)
-    # each added is outside the ones before it; innermost: every check below applies to it
+    for module in (drives, outcomes, meta, summary, page, docs):
+        app.include_router(module.router)
+
+
+def _add_middleware(app: FastAPI, settings: Settings, models: ApiModels) -> None:
+    """Each added is outside the ones before it; innermost: every check below applies to
+    the fast ``POST /explain``."""
     app.add_middleware(explain.FastExplain, options=explain.plain_options(models))
     app.add_middleware(TrimPages)
     if settings.api_key is not None:
@@ -110,8 +133,6 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
     if settings.cors_origins:
         # outside the key: it answers a preflight, which browsers send without the key, and
         # its headers reach every answer (a 401, a 413, the fast /explain)
-        from fastapi.middleware.cors import CORSMiddleware
-
         app.add_middleware(
             CORSMiddleware,
             allow_origins=settings.cors_origins,
@@ -120,13 +141,14 @@ def create_app(settings: Settings | None = None, analysis: Analysis | None = Non
         )
     app.add_middleware(TrustedHost, names=settings.trusted_names())
     app.add_middleware(Metrics, registry=app.state.registry)
-    return app
 
 
-async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
-    """422 with FastAPI's usual body, made JSON-safe: a NaN or inf input is echoed as text."""
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    """422 with FastAPI's usual body, made JSON-safe: a NaN or inf input is echoed as text.
+    Registered for :class:`RequestValidationError` alone."""
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else []
 
-    def safe(v: Any) -> Any:
+    def safe(v: object) -> object:
         if isinstance(v, float) and not math.isfinite(v):
             return repr(v)
         if isinstance(v, dict):
@@ -135,23 +157,15 @@ async def _validation_error(request: Request, exc: RequestValidationError) -> JS
             return [safe(x) for x in v]
         return v
 
-    detail = [safe(jsonable_encoder(e, custom_encoder={float: lambda f: f})) for e in exc.errors()]
+    detail = [safe(jsonable_encoder(e, custom_encoder={float: lambda f: f})) for e in errors]
     return JSONResponse(status_code=422, content={"detail": detail})
 
 
-def _manifest(settings: Settings, analysis: Analysis | None) -> tuple[Any, str | None]:
+def _manifest(settings: Settings, analysis: Analysis | None) -> tuple[Manifest, str | None]:
     """The manifest (and a drive id for the examples) of the analysis to serve."""
     if analysis is not None:
-        return analysis.store.manifest, analysis.first_drive
-    from analyzer.artefacts import AnalysisFileError, AnalysisFolder
-
+        return analysis.artefacts.manifest, analysis.catalogue.first_drive
     try:
         return AnalysisFolder(settings.analysis).manifest, None
     except AnalysisFileError as e:
         raise AnalysisError(str(e)) from None
-
-
-def _version() -> str:
-    from importlib.metadata import version
-
-    return version("shapdrive")

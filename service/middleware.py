@@ -6,16 +6,16 @@ import hmac
 import json
 import re
 import time
-from collections.abc import Awaitable, Callable, Iterable, Iterator
-from typing import Any
+from collections.abc import Iterable, Iterator
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+from prometheus_client.metrics_core import Metric
+from starlette.applications import Starlette
 
+from service.asgi import ASGIApp, Message, Receive, Scope, Send
 from service.routes.docs import ASSET_PATHS
 from service.routes.page import FILES
-
-Scope = dict[str, Any]
-ASGIApp = Callable[[Scope, Callable, Callable], Awaitable[None]]
 
 OPEN_PATHS = (
     frozenset({"/healthz", "/", "/favicon.ico", *(f"/static/{name}" for name in FILES)})
@@ -26,7 +26,7 @@ and of the docs pages, which hold no data (every call the page makes sends the k
 docs pages and their schema need it, as before)."""
 
 
-async def _send_json(send: Callable, status: int, body: bytes) -> None:
+async def _send_json(send: Send, status: int, body: bytes) -> None:
     await send(
         {
             "type": "http.response.start",
@@ -61,10 +61,10 @@ class TrustedHost:
         self.names = frozenset(_bare(n) for n in names)
         self.passed: set[bytes] = set()  # Host values trusted already: skips the parse
 
-    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] not in ("http", "websocket"):
             return await self.app(scope, receive, send)
-        host = None
+        host: bytes | None = None
         for name, value in scope.get("headers", []):
             if name == b"host":
                 host = value
@@ -72,7 +72,11 @@ class TrustedHost:
         if host in self.passed:
             return await self.app(scope, receive, send)
         m = _HOST.fullmatch(host) if host is not None else None
-        if m is not None and _bare((m["ip6"] or m["name"]).decode()) in self.names:
+        if (
+            host is not None
+            and m is not None
+            and _bare((m["ip6"] or m["name"]).decode()) in self.names
+        ):
             if len(self.passed) < 64:
                 self.passed.add(host)
             return await self.app(scope, receive, send)
@@ -105,7 +109,7 @@ class BodyLimit:
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
 
-    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         length, chunked = b"", False
@@ -131,7 +135,7 @@ class BodyLimit:
                 break
         whole = [{"type": "http.request", "body": b"".join(chunks), "more_body": False}]
 
-        async def replay() -> dict:
+        async def replay() -> Message:
             return whole.pop() if whole else await receive()
 
         await self.app(scope, replay, send)
@@ -151,7 +155,7 @@ class ApiKey:
     def __init__(self, app: ASGIApp, key: str) -> None:
         self.app, self.key = app, key.encode()
 
-    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"] in OPEN_PATHS:
             return await self.app(scope, receive, send)
         given = b""
@@ -177,10 +181,10 @@ class TrimPages:
     (:func:`service.compute.queue.run_here`, the compute process' loop), so a POST passes
     straight through."""
 
-    def __init__(self, app: Callable) -> None:
+    def __init__(self, app: ASGIApp) -> None:
         self.app = app
 
-    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["method"] != "GET":
             return await self.app(scope, receive, send)
         try:
@@ -207,13 +211,13 @@ class Metrics:
             buckets=(0.0005, 0.001, 0.002, 0.005, 0.01, 0.05, 0.25, 1, 5),
         )
 
-    async def __call__(self, scope: Scope, receive: Callable, send: Callable) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         start = time.perf_counter()
         status = [500]
 
-        async def capture(msg: dict) -> None:
+        async def capture(msg: Message) -> None:
             if msg["type"] == "http.response.start":
                 status[0] = msg["status"]
             await send(msg)
@@ -231,12 +235,10 @@ class ComputeCollector:
     """The compute processes up and replaced, read from the app's backend at each scrape
     (``shapdrive_compute_processes``, ``shapdrive_compute_restarts_total``)."""
 
-    def __init__(self, app: Any) -> None:
+    def __init__(self, app: Starlette) -> None:
         self.app = app
 
-    def collect(self) -> Iterator[Any]:
-        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
-
+    def collect(self) -> Iterator[Metric]:
         compute = getattr(self.app.state, "compute", None)
         if compute is None:
             return

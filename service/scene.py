@@ -79,7 +79,7 @@ def drive_scene(
             vid = c[vehicle_column(r)][i]
             if vid is not None:
                 filled[vid] = (r, {a: c[group_shap_column(a, r)][i] for a in actions})
-        for box in by_step[int(step)]:
+        for box in by_step[int(step) - first]:
             row, values = filled.get(box["vehicle"], (None, None))
             box["row"] = row
             box["values"] = values

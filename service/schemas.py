@@ -11,13 +11,42 @@ No ``from __future__ import annotations`` here: the models built inside
 """
 
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Protocol, cast
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
+from analyzer.artefacts import Manifest
 from infra.ids import ID_PATTERN
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+
+
+class ExplainBody(Protocol):
+    """What the routes read of a ``POST /explain`` body (an analysis' ``ExplainRequest``,
+    which :func:`build_models` makes and FastAPI validates)."""
+
+    state: BaseModel | None
+    drive: str | None
+    step: int | None
+    baseline: object
+    """``"analysis"``, a ``Reference`` or None."""
+    contrast: str | None
+    counterfactual: bool
+
+
+class ReferenceBody(Protocol):
+    """A ``Reference`` baseline: the reference state."""
+
+    reference: BaseModel
+
+
+class BatchBody(Protocol):
+    """What the routes read of a ``POST /explain/batch`` body (a ``BatchRequest``)."""
+
+    states: list[BaseModel]
+    baseline: object
+    contrast: str | None
+    counterfactual: bool
 
 
 @dataclass(frozen=True)
@@ -33,10 +62,17 @@ class ApiModels:
 
     def values(self, state: BaseModel) -> list[float]:
         """A state's values in feature order."""
-        return [getattr(state, f"f{i}") for i in range(len(self.features))]
+        values: list[float] = [getattr(state, f"f{i}") for i in range(len(self.features))]
+        return values
+
+    def reference(self, baseline: object) -> BaseModel | None:
+        """The state of a ``{"reference": state}`` baseline; None for any other."""
+        if not isinstance(baseline, self.Reference):
+            return None
+        return cast(ReferenceBody, baseline).reference
 
 
-def build_models(manifest: Any, example_drive: str | None = None) -> ApiModels:
+def build_models(manifest: Manifest, example_drive: str | None = None) -> ApiModels:
     """The request models for an analysis' :class:`analyzer.artefacts.Manifest`."""
     features, actions = manifest.features, manifest.actions
     fields: dict[str, Any] = {}
@@ -62,7 +98,7 @@ def build_models(manifest: Any, example_drive: str | None = None) -> ApiModels:
         model_config = ConfigDict(extra="forbid")
         reference: state_model  # type: ignore[valid-type]
 
-    examples: list[dict[str, Any]] = [{"state": manifest.example}]
+    examples: list[Any] = [{"state": manifest.example}]
     if example_drive is not None:
         examples.append({"drive": example_drive, "step": 0, "contrast": actions[0]})
 
@@ -74,7 +110,7 @@ def build_models(manifest: Any, example_drive: str | None = None) -> ApiModels:
         drive: Annotated[str, Field(pattern=ID_PATTERN, max_length=128)] | None = None
         step: Annotated[int, Field(ge=0, strict=True)] | None = None
         baseline: Literal["analysis"] | Reference | None = None
-        contrast: action_name | None = None  # type: ignore[valid-type]
+        contrast: action_name | None = None
         counterfactual: bool = True
 
         @model_validator(mode="after")
@@ -92,7 +128,7 @@ def build_models(manifest: Any, example_drive: str | None = None) -> ApiModels:
         model_config = ConfigDict(extra="forbid")
         states: list[state_model]  # type: ignore[valid-type]
         baseline: Literal["analysis"] | Reference | None = None
-        contrast: action_name | None = None  # type: ignore[valid-type]
+        contrast: action_name | None = None
         counterfactual: bool = False
 
     return ApiModels(

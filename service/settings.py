@@ -28,13 +28,13 @@ class Settings(BaseSettings):
     """A second analysis; ``GET /compare`` then answers how the two differ."""
     host: str = "127.0.0.1"
     """Bind address. Anything but loopback requires :attr:`api_key`."""
-    port: int = Field(8000, ge=1, le=65535)
+    port: int = Field(default=8000, ge=1, le=65535)
     api_key: SecretStr | None = None
     """Checked on every request but ``/healthz`` (header ``X-API-Key`` or ``Authorization:
     Bearer``). Env: ``SHAPDRIVE_API_KEY``."""
-    batch_cap: int = Field(1024, ge=1, le=100_000)
+    batch_cap: int = Field(default=1024, ge=1, le=100_000)
     """Most states in one ``/explain/batch`` call."""
-    max_body_bytes: int = Field(1 << 20, ge=1024)
+    max_body_bytes: int = Field(default=1 << 20, ge=1024)
     """Largest request body [bytes]; larger gets 413."""
     cors_origins: list[str] = Field(default_factory=list)
     """Origins allowed by CORS; empty (the default) turns CORS off."""
@@ -47,10 +47,10 @@ class Settings(BaseSettings):
     """Where explanations are computed (see :mod:`service.compute`): ``hybrid`` (the event
     loop and one compute process share the work), ``process`` (compute processes only) or
     ``inline`` (the event loop only)."""
-    compute_workers: int = Field(2, ge=1, le=64)
+    compute_workers: int = Field(default=2, ge=1, le=64)
     """Compute processes with ``compute = "process"`` (hybrid uses one beside the loop).
     Env: ``SHAPDRIVE_COMPUTE_WORKERS``."""
-    compute_timeout: float = Field(300.0, gt=0)
+    compute_timeout: float = Field(default=300.0, gt=0)
     """Seconds a compute process may hold one job [s]. Past it the process is taken for
     hung, killed and replaced, and its job computed once more; a job that times out twice
     is answered 503. The default is far above the largest batch's time (BENCHMARKS.md).

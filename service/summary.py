@@ -15,24 +15,28 @@ lookup whose size does not grow with the steps.
   figures as the files hold them;
 - **drives**: one row per drive (steps, collision, return, agreement), sorted by id: the
   step store's mapped drives table (:mod:`analyzer.step_store`), which ``GET /drives``
-  pages, or made here from the steps in memory (the Parquet path, its reference).
+  pages;
+- **model**: ``GET /model``, the manifest's sections as the analyzer wrote them.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
-import pyarrow.compute as pc
 
 from analyzer import artefacts as art
-from analyzer.interaction_means import figure_rows, interaction_means
+from analyzer import manifest_schema as ms
+from analyzer.interaction_means import figure_rows
 from analyzer.step_store import bisect_ids
+from infra.ids import validate_id
+from service.artefacts import Artefacts, raw
+from service.catalogue import DriveCatalogue
 
 DEFAULT_POINTS = 2000
 """Points a dependence answer holds unless asked for fewer or more."""
@@ -42,38 +46,10 @@ DRIVES_PAGE = 1000
 """Drives a ``GET /drives`` page holds unless asked for fewer or more."""
 MAX_DRIVES_PAGE = 10_000
 """The most drives one ``GET /drives`` page holds."""
-STEPS_PAGE = 1000
-"""Steps a ``GET /drives/{id}`` (or ``/scene``) page holds unless asked for fewer or more."""
-MAX_STEPS_PAGE = 10_000
-"""The most steps one ``GET /drives/{id}`` (or ``/scene``) page holds."""
 GATHER_ROWS = 500
-"""Rows a dependence answer reads between two :meth:`Analysis.trim` calls: at 10M steps
+"""Rows a dependence answer reads between two :meth:`DriveCatalogue.trim` calls: at 10M steps
 each random row maps about 1.4 MB of the store, so 5,000 at once would map 1.4 GB."""
 CLOSED_LOOP_FIELDS = ("agreement", "collision_rate", "collisions", "mean_return", "mean_speed")
-
-
-class Analysis(Protocol):
-    """What this module reads of a :class:`service.analysis.Analysis` (which builds the
-    overview as it loads, so this module cannot import it)."""
-
-    store: art.AnalysisFolder
-    analysis_id: str
-    features: tuple[str, ...]
-    actions: tuple[str, ...]
-    selected: tuple[str, ...]
-    groups: dict[str, list[str]]
-    steps: Any  # the steps table (pyarrow)
-    x: np.ndarray  # (n, M)
-    phi: np.ndarray  # (n, A, M)
-    drive_rows: Mapping[str, Sequence[int]]  # each drive's rows (a range, from the store)
-    drive_table: Any | None  # the store's drives (pyarrow), None on the Parquet path
-
-    interactions: dict[str, Any] | bool | None
-    """The store's interaction means (None: none), or False without a store."""
-
-    def trim(self) -> bool: ...
-
-    action_counts: dict[str, int] | None  # the store's steps per chosen action
 
 
 def finite(v: Any) -> Any:
@@ -89,6 +65,8 @@ def finite(v: Any) -> Any:
 
 @dataclass(frozen=True)
 class Overview:
+    """The whole analysis at a glance, made once as it loads (:func:`load`)."""
+
     summary: dict[str, Any]
     """``GET /summary``'s answer."""
     rows: np.ndarray
@@ -99,6 +77,8 @@ class Overview:
     """``GET /drives``' rows, sorted by id: a pyarrow table of :data:`DRIVE_FIELDS`."""
     collision: np.ndarray
     """Each drive's collision (bool), in the order of :attr:`drives`."""
+    model: dict[str, Any]
+    """``GET /model``'s answer (:func:`model_summary`)."""
 
     def position(self, drive: str) -> int:
         """Where ``drive`` is or would be among the sorted ids (a bisection)."""
@@ -111,6 +91,8 @@ class Overview:
         how many there are, ``limit`` of them from the first whose id is ``cursor`` or
         after it (the start without one), skipping ``offset`` first, and the id the next
         page starts at (None on the last). Reads ``limit`` rows of the table, not it all."""
+        if cursor is not None:
+            validate_id(cursor, "cursor")
         n = self.drives.num_rows
         offset = min(int(offset), n)  # past the end: an empty page, whatever the number
         start = 0 if cursor is None else int(self.position(cursor))
@@ -131,51 +113,57 @@ class Overview:
 
 DRIVE_FIELDS = ("id", "steps", "collision", "return", "surrogate_agreement")
 """A ``GET /drives`` row (:class:`service.schemas.DriveSummary`)."""
-_DRIVE_SCHEMA = pa.schema(
-    [
-        ("id", pa.string()),
-        ("steps", pa.int64()),
-        ("collision", pa.bool_()),
-        ("return", pa.float64()),
-        ("surrogate_agreement", pa.float64()),
-    ]
-)
 
 
-def load(a: Analysis) -> Overview:
-    store, features, actions = a.store, a.features, a.actions
-    n = len(a.x)
-    rows = figure_rows(store.manifest.raw)
-    inter = a.interactions if a.interactions is not False else None
-    if a.interactions is False:  # no store: read them here
-        inter = interaction_means(store, rows, a.steps.column("step").to_numpy())
+def _strongest(
+    inter: dict[str, Any] | None, actions: int, features: int
+) -> dict[tuple[int, int], int | None]:
+    """(action, feature) -> the feature whose mean |interaction| with it is largest (ties:
+    the lowest index, as Fig. 5), None where none is above 0 or there are no feature
+    interactions."""
     strongest: dict[tuple[int, int], int | None] = {}
-    for k in range(len(actions)):
-        for i in range(len(features)):
+    for k in range(actions):
+        for i in range(features):
             strongest[(k, i)] = None
             if inter is not None and inter["players"] == "features":
                 s = np.asarray(inter["means"][k][i], dtype=np.float64).copy()
                 s[i] = -np.inf
-                j = int(np.argmax(s))  # ties: the lowest index, as Fig. 5
+                j = int(np.argmax(s))
                 strongest[(k, i)] = j if s[j] > 0 else None
-    order = rows[
-        np.random.default_rng([int(store.manifest.raw["seed"]), 31]).permutation(len(rows))
-    ]
-    if a.drive_table is not None:
-        drives = a.drive_table.select(list(DRIVE_FIELDS))
-        collision = drives.column("collision").to_numpy()
-    else:
-        listed, collision = _drives(a)
-        drives = pa.Table.from_pylist(listed, schema=_DRIVE_SCHEMA)
-    drives = drives.combine_chunks()  # one chunk (free for the store's)
+    return strongest
+
+
+def load(a: Artefacts, c: DriveCatalogue) -> Overview:
+    """The overview of an analysis, made once as it loads."""
+    rows = figure_rows(a.manifest.model)
+    seed = a.manifest.seed
+    order = rows[np.random.default_rng([seed, 31]).permutation(len(rows))]
+    strongest = _strongest(c.mapped.interactions, len(a.actions), len(a.features))
+    drives = c.mapped.drives.select(list(DRIVE_FIELDS)).combine_chunks()  # one chunk
+    collision = drives.column("collision").to_numpy()
+    summary = _summary(a, c, rows, strongest, drives, collision)
+    return Overview(finite(summary), order, strongest, drives, collision, model_summary(a, c))
+
+
+def _summary(
+    a: Artefacts,
+    c: DriveCatalogue,
+    rows: np.ndarray,
+    strongest: dict[tuple[int, int], int | None],
+    drives: Any,
+    collision: np.ndarray,
+) -> dict[str, Any]:
+    """``GET /summary``'s answer, before :func:`finite`."""
+    store, features, actions, m = a.store, a.features, a.actions, a.manifest
+    n, inter = len(c.x), c.mapped.interactions
     returns = drives.column("return").to_numpy()
-    summary = {
+    return {
         "analysis_id": a.analysis_id,
-        "policy": store.manifest.policy_label,
-        "score_label": store.manifest.score_label,
+        "policy": m.policy_label,
+        "score_label": m.score_label,
         "features": list(features),
         "actions": list(actions),
-        "units": store.manifest.units,
+        "units": m.units,
         "selected": list(a.selected),
         "steps": n,
         "importance": _importance(store, features, actions),
@@ -193,7 +181,7 @@ def load(a: Analysis) -> Overview:
             "of": n,
             "default_points": min(DEFAULT_POINTS, len(rows)),
             "max_points": MAX_POINTS,
-            "default_action": _explained_action(a),
+            "default_action": _explained_action(actions, c.mapped.action_counts),
             "strongest": {
                 act: {
                     f: None if (j := strongest[(k, i)]) is None else features[j]
@@ -202,9 +190,9 @@ def load(a: Analysis) -> Overview:
                 for k, act in enumerate(actions)
             },
         },
-        "fidelity": _fidelity(store.read_fidelity(), a.store.manifest.policy_label),
+        "fidelity": _fidelity(store.read_fidelity(), m.policy_label),
         "faithfulness": _faithfulness(store),
-        "vehicles": _vehicles(store.manifest.raw),
+        "vehicles": _vehicles(m.model.vehicles),
         "outcomes": {
             "drives": drives.num_rows,
             "collisions": int(collision.sum()),
@@ -212,21 +200,52 @@ def load(a: Analysis) -> Overview:
             "mean_return": float(np.mean(returns)) if drives.num_rows else None,
         },
     }
-    return Overview(finite(summary), order, strongest, drives, collision)
 
 
-def _vehicles(manifest: dict[str, Any]) -> dict[str, Any] | None:
+def model_summary(a: Artefacts, c: DriveCatalogue) -> dict[str, Any]:
+    """``GET /model``: the manifest's sections as the analyzer wrote them, the ranges and
+    what the policy's scores are."""
+    m, typed = a.manifest, a.manifest.model
+    # raw: the nested sections' dumps would order keys by field, not as the file has them
+    return {
+        "analysis_id": a.analysis_id,
+        "model_sha256": a.model_sha256,
+        "features": typed.features,
+        "actions": typed.actions,
+        "selection": raw(m, "selection"),
+        "importance": typed.importance,
+        "fidelity": raw(m, "fidelity"),
+        "baseline": raw(m, "baseline"),
+        "forest": raw(m, "forest"),
+        "steps": typed.steps,
+        "drives": typed.drives,
+        "env_id": typed.env_id,
+        "env_config": typed.env_config,
+        "feature_specs": raw(m, "feature_specs"),
+        "groups": raw(m, "groups", {}),
+        "shap": raw(m, "shap"),
+        "ranges": {f: list(r) for f, r in a.ranges.items()},
+        "recorded_ranges": {f: list(r) for f, r in c.recorded_ranges.items()},
+        "constant_features": c.constant,
+        "example_state": typed.example_state,
+        "policy": m.policy_label,
+        "score_kind": a.score_kind,
+        "score_label": m.score_label,
+        "outputs": m.outputs,
+    }
+
+
+def _vehicles(v: ms.Vehicles | None) -> dict[str, Any] | None:
     """Which car mattered most, per action, as the vehicles stage counted it; None where the
     recording names no vehicle per observation row (before schema version 4)."""
-    v = manifest.get("vehicles") or {}
-    top = v.get("most_influential")
-    if not v.get("table") or not top:
+    top = None if v is None else v.most_influential
+    if v is None or not v.table or not top:
         return None
-    classes = list(v.get("classes") or next(iter(top.values()))["counts"])
+    classes = list(v.classes or next(iter(top.values()))["counts"])
     return {
-        "rows": list(v.get("rows") or []),
+        "rows": list(v.rows or []),
         "classes": classes,
-        "description": v.get("most_influential_description", ""),
+        "description": v.most_influential_description or "",
         "most_influential": {
             a: {"steps": t["steps"], "counts": t["counts"], "shares": {c: t[c] for c in classes}}
             for a, t in top.items()
@@ -234,17 +253,13 @@ def _vehicles(manifest: dict[str, Any]) -> dict[str, Any] | None:
     }
 
 
-def _explained_action(a: Analysis) -> str:
+def _explained_action(actions: tuple[str, ...], chosen: Mapping[str, int]) -> str:
     """The action Fig. 5 explains: ``Faster`` where there is one (any case), else the one
     the policy chose most often (:func:`analyzer.pipeline.figures.explained_action`)."""
-    for act in a.actions:
+    for act in actions:
         if act.lower() == "faster":
             return act
-    chosen = a.action_counts
-    if chosen is None:
-        counts = pc.value_counts(a.steps.column("action")).to_pylist()  # no object per step
-        chosen = {c["values"]: c["counts"] for c in counts}
-    return max(a.actions, key=lambda act: (chosen.get(act, 0), -a.actions.index(act)))
+    return max(actions, key=lambda act: (chosen.get(act, 0), -actions.index(act)))
 
 
 def _importance(store: art.AnalysisFolder, features: Any, actions: Any) -> dict[str, Any]:
@@ -260,7 +275,9 @@ def _importance(store: art.AnalysisFolder, features: Any, actions: Any) -> dict[
     return out
 
 
-def _policy_row(name: str, open_loop: float | None, closed: dict | None) -> dict[str, Any]:
+def _policy_row(
+    name: str, open_loop: float | None, closed: dict[str, Any] | None
+) -> dict[str, Any]:
     return {
         "policy": name,
         "open_loop_accuracy": open_loop,
@@ -310,46 +327,29 @@ def _faithfulness(store: art.AnalysisFolder) -> dict[str, Any] | None:
     return {k: f.get(k) for k in keys}
 
 
-def _drives(a: Analysis) -> tuple[list[dict[str, Any]], np.ndarray]:
-    """One row per drive, sorted by id, computed once (the steps' columns read once)."""
-    col = a.steps.column
-    reward = col("reward").to_numpy()
-    collision = col("collision").to_numpy(zero_copy_only=False)
-    agrees = col("surrogate_agrees").to_numpy(zero_copy_only=False)
-    spans = sorted(a.drive_rows.items())
-    out = []
-    for d, rows in spans:
-        out.append(
-            {
-                "id": d,
-                "steps": len(rows),
-                "collision": bool(collision[rows[-1]]),
-                "return": float(reward[rows].sum()),
-                "surrogate_agreement": float(np.mean(agrees[rows])),
-            }
-        )
-    return out, np.asarray([d["collision"] for d in out], dtype=bool)
-
-
-def dependence(a: Analysis, o: Overview, feature: str, action: str, points: int) -> dict[str, Any]:
+def dependence(
+    a: Artefacts, c: DriveCatalogue, o: Overview, feature: str, action: str, points: int
+) -> dict[str, Any]:
     """The first ``points`` of the figure sample (at most :data:`MAX_POINTS`): feature
     ``feature``'s value and its SHAP value for ``action``'s score, coloured by the value of
     the feature that interacts with it most; rows in the steps table's order."""
     i, k = a.features.index(feature), a.actions.index(action)
     rows = np.sort(o.rows[: max(0, min(points, MAX_POINTS))])
     j = o.strongest[(k, i)]
-    col = a.steps.column
-    value, shap, colour = [], [], []
-    for c in range(0, len(rows), GATHER_ROWS):  # the store's pages given back as it goes
-        part = rows[c : c + GATHER_ROWS]
-        value += a.x[part, i].tolist()
-        shap += a.phi[part, k, i].tolist()
-        colour += [] if j is None else a.x[part, j].tolist()
-        a.trim()
+    col = c.steps.column
+    value: list[float] = []
+    shap: list[float] = []
+    colour: list[float] = []
+    for start in range(0, len(rows), GATHER_ROWS):  # the store's pages given back as it goes
+        part = rows[start : start + GATHER_ROWS]
+        value += c.x[part, i].tolist()
+        shap += c.phi[part, k, i].tolist()
+        colour += [] if j is None else c.x[part, j].tolist()
+        c.trim()
     return {
         "feature": feature,
         "action": action,
-        "unit": a.store.manifest.units.get(feature, ""),
+        "unit": a.manifest.units.get(feature, ""),
         "colour_feature": None if j is None else a.features[j],
         "points": len(rows),
         "of": len(o.rows),

@@ -17,7 +17,7 @@ import pytest
 from service.entry import main
 from tests.analyzer.oracles import exact_values, mlp64
 
-pytestmark = pytest.mark.xdist_group("any_algo")
+pytestmark = [pytest.mark.xdist_group("any_algo"), pytest.mark.slow]  # trains 3 models
 
 ENV = "highway-fast-v0"
 CONFIG = {
@@ -162,16 +162,16 @@ def test_served_by_output_kind(algo: str, analysis: Path) -> None:
         model = c.get("/model").json()
         assert model["score_kind"] == score
         assert model["policy"] == {"qrdqn": "QR-DQN"}.get(algo, algo.upper())
-        drive = served.steps.column("drive")[0].as_py()
+        drive = served.catalogue.steps.column("drive")[0].as_py()
         rec = c.post("/explain", json={"drive": drive, "step": 1})
         assert rec.status_code == 200, rec.text
         e = rec.json()
         assert e["score_kind"] == score and set(e["scores"]) == set(ACTIONS)
         assert (e["q_values"] is None) == (score == "logit")
         assert (e["logits"] is None) == (score == "q")
-        recorded = served.store.read_steps(filters=[("drive", "=", drive)])  # the Parquet
+        recorded = served.artefacts.store.read_steps(filters=[("drive", "=", drive)])  # the Parquet
         row = recorded.filter(pc.equal(recorded.column("step"), 1)).to_pylist()[0]
-        extra = {o["name"] for o in served.store.manifest.outputs} - {
+        extra = {o["name"] for o in served.artefacts.manifest.outputs} - {
             f"{score}_{a}" for a in ACTIONS
         }
         assert set(e["outputs"]) == extra and (extra or algo == "dqn")

@@ -17,7 +17,7 @@ import pytest
 from service.entry import main
 from tests.conftest import SMALL_VIPER
 
-pytestmark = pytest.mark.xdist_group("any_model")
+pytestmark = [pytest.mark.xdist_group("any_model"), pytest.mark.slow]  # trains a DQN
 
 ENV = "highway-fast-v0"
 CONFIG = {
@@ -159,7 +159,7 @@ def test_served_under_its_own_names(analysis: Path) -> None:
 
     served = Analysis(analysis)
     app = create_app(Settings(analysis=analysis, compute="inline"), served)
-    state = dict(served.store.manifest.example)
+    state = dict(served.artefacts.manifest.example)
     assert list(state) == NAMES  # in feature order, as the examples print it
     with TestClient(app, base_url="http://127.0.0.1") as c:
         spec = c.get("/openapi.json").json()["components"]["schemas"]["State"]
@@ -176,7 +176,8 @@ def test_served_under_its_own_names(analysis: Path) -> None:
         bad = c.post("/explain", json={"state": {**state, "v1_x": 2.0}})
         assert bad.status_code == 422 and "v1_x" in bad.text
         assert c.post("/explain", json={"state": {**state, "d": 1.0}}).status_code == 422
-        row = c.post("/explain", json={"drive": served.steps.column("drive")[0].as_py(), "step": 0})
+        drive = served.catalogue.steps.column("drive")[0].as_py()
+        row = c.post("/explain", json={"drive": drive, "step": 0})
         assert row.status_code == 200 and set(row.json()["state"]) == set(NAMES)
         assert c.get("/model").json()["env_id"] == ENV
 
@@ -251,7 +252,7 @@ def test_sampled_and_group_values_served(sampled: Path) -> None:
         create_app(Settings(analysis=sampled, compute="inline"), served),
         base_url="http://127.0.0.1",
     ) as c:
-        drive = served.steps.column("drive")[0].as_py()
+        drive = served.catalogue.steps.column("drive")[0].as_py()
         rec = c.post("/explain", json={"drive": drive, "step": 1}).json()
         assert set(rec["group_shap"]["IDLE"]) == {"ego", "v1", "v2"}
         assert set(rec["shap_se"]["IDLE"]) == set(NAMES)

@@ -43,6 +43,20 @@ def test_bad_policy_is_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None
     assert "unknown policy 'nonsense'" in capsys.readouterr().err
 
 
+def test_verbose_shows_the_traceback(capsys: pytest.CaptureFixture[str]) -> None:
+    """With ``-v`` an error prints where it was raised, then the same one-line message;
+    without it, the line alone."""
+    argv = ["-v", "evaluate", "--policy", "nonsense", "--episodes", "1"]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    line = "shapdrive evaluate: error: unknown policy 'nonsense'"
+    assert "Traceback (most recent call last):" in err
+    assert err.rstrip().splitlines()[-1].startswith(line)
+    assert main([a for a in argv if a != "-v"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.startswith(line)
+
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

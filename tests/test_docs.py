@@ -253,6 +253,7 @@ def test_commands_not_run_still_parse() -> None:
     assert not problems, "\n".join(problems)
 
 
+@pytest.mark.slow  # builds the manual (mkdocs)
 def test_the_site_build_fails_on_a_broken_link(tmp_path: Path) -> None:
     """``make docs-site``'s own command, on a copy of the manual with a broken link and a
     page left out of the nav, fails (``make test`` runs it before the tests)."""
@@ -388,6 +389,7 @@ def uses_ray(doc: Path) -> bool:
     return any("--executor ray" in c.text for b in runnable(doc) for c in b.commands)
 
 
+@pytest.mark.slow  # every command of the manual: training, analyses, Ray
 @pytest.mark.parametrize(
     "doc",
     [

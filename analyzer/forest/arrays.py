@@ -25,7 +25,7 @@ NAME_KEYS = ("feature_names", "class_names")
 
 def frozen(a: Any, dtype: type) -> np.ndarray:
     """A C-contiguous read-only copy: the forest cannot change under a running kernel."""
-    out = np.array(a, dtype=dtype, order="C", copy=True)
+    out: np.ndarray = np.array(a, dtype=dtype, order="C", copy=True)
     out.flags.writeable = False
     return out
 

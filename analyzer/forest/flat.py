@@ -169,7 +169,7 @@ class FlatForest:
 
     # -- inference -------------------------------------------------------------------------
 
-    def tree_arrays(self) -> tuple[np.ndarray, ...]:
+    def tree_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The arrays a walk needs, in the kernels' argument order (left, right, feature,
         threshold, missing_go_to_left)."""
         return (
@@ -180,7 +180,9 @@ class FlatForest:
             self.missing_go_to_left,
         )
 
-    def proba_arrays(self) -> tuple[np.ndarray, ...]:
+    def proba_arrays(
+        self,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The kernels' arguments for probabilities: the tree arrays, value and roots."""
         return (*self.tree_arrays(), self.value, self.roots)
 
@@ -213,7 +215,8 @@ class FlatForest:
 
         ``np.asarray(self.classes)[predict(X)]`` equals ``rf.predict(X)``.
         """
-        return np.argmax(self.proba(X), axis=1)
+        classes: np.ndarray = np.argmax(self.proba(X), axis=1)
+        return classes
 
     # -- rules -----------------------------------------------------------------------------
 

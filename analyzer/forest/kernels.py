@@ -271,7 +271,7 @@ def _may_win(total: np.ndarray, run: int, target: int, tol: float) -> bool:
     for c in range(total.shape[1]):
         if c != target and total[run, c] > best_other:
             best_other = total[run, c]
-    return total[run, target] >= best_other - tol
+    return bool(total[run, target] >= best_other - tol)
 
 
 @numba.njit(cache=True)

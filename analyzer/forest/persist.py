@@ -117,7 +117,7 @@ def load_npz(path: str | os.PathLike[str], cls: Callable[..., T]) -> T:
 
 def save_skops(rf: Any, path: str | os.PathLike[str]) -> Path:
     """Write a fitted RandomForestClassifier with ``skops.io`` (no pickle), atomically."""
-    import skops.io as sio
+    import skops.io as sio  # skops and sklearn are slow to import: only to save or load
     from sklearn.ensemble import RandomForestClassifier
 
     if not isinstance(rf, RandomForestClassifier):
@@ -129,7 +129,7 @@ def save_skops(rf: Any, path: str | os.PathLike[str]) -> Path:
 
 def save_tree_skops(tree: Any, path: str | os.PathLike[str]) -> Path:
     """Write one fitted DecisionTreeClassifier (the VIPER tree) with ``skops.io``."""
-    import skops.io as sio
+    import skops.io as sio  # skops and sklearn are slow to import: only to save or load
     from sklearn.tree import DecisionTreeClassifier
 
     if not isinstance(tree, DecisionTreeClassifier):
@@ -140,7 +140,7 @@ def save_tree_skops(tree: Any, path: str | os.PathLike[str]) -> Path:
 def load_tree_skops(path: str | os.PathLike[str]) -> Any:
     """Load a DecisionTreeClassifier saved by :func:`save_tree_skops`, trusting only the
     allow-list (as :func:`load_skops`)."""
-    import skops.io as sio
+    import skops.io as sio  # skops and sklearn are slow to import: only to save or load
     from sklearn.tree import DecisionTreeClassifier
 
     path = Path(path)
@@ -191,7 +191,7 @@ def load_skops(path: str | os.PathLike[str]) -> Any:
     single object is built; so is a file that turns out not to hold a forest of
     DecisionTreeClassifiers.
     """
-    import skops.io as sio
+    import skops.io as sio  # skops and sklearn are slow to import: only to save or load
     from sklearn.ensemble import RandomForestClassifier
     from sklearn.tree import DecisionTreeClassifier
 

@@ -40,13 +40,13 @@ def run(run: Run, data: Ingested, sel: Selected, forest: Distilled) -> ClosedLoo
         run.folder / art.SURROGATE_TREES,
         data.model_path,
         sel.idx,
-        data.ds.spec.env_id,
+        data.spec.env_id,
         data.ds.env_config,
         cfg.closed_loop_episodes,
         cfg.seed,
         cfg.workers,
         progress=on_episode,
-        chunk_map=run.ray.chunk_map if run.ray else None,
+        executor=run.executor,
         allow_classes=cfg.allow_class,
     )
     return ClosedLoop(summary)

@@ -13,6 +13,7 @@ import numpy as np
 from analyzer import artefacts as art
 from analyzer.distill import fit_forest, open_loop, split_by_drive
 from analyzer.forest import FlatForest, save_skops
+from analyzer.manifest_schema import DistillSection, Forest
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.stage import Run, stage
@@ -71,14 +72,14 @@ def run(run: Run, data: Ingested, sel: Selected) -> Distilled:
     }
     save_skops(rf, run.folder / art.SURROGATE)
     flat.save_npz(run.folder / art.SURROGATE_TREES)
-    section = {
-        "forest": {
-            "type": "sklearn.ensemble.RandomForestClassifier",
-            "params": cfg.forest.sklearn_params(cfg.seed, int(np.sum(~test))),
-            "config": asdict(cfg.forest),
-            "features": sel.features,
-            "classes": [data.actions[c] for c in rf.classes_],
-        }
-    }
+    section = DistillSection(
+        forest=Forest(
+            type="sklearn.ensemble.RandomForestClassifier",
+            params=cfg.forest.sklearn_params(cfg.seed, int(np.sum(~test))),
+            config=asdict(cfg.forest),
+            features=sel.features,
+            classes=[data.actions[c] for c in rf.classes_],
+        )
+    ).dump()
     importance_all = np.asarray(rf_all.feature_importances_)
     return Distilled(rf, flat, pred, test, fidelity, importance_all, section)

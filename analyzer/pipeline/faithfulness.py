@@ -13,6 +13,8 @@ import pyarrow as pa
 
 from analyzer import artefacts as art
 from analyzer import faithfulness as fm
+from analyzer.manifest_schema import Faithfulness as FaithfulnessModel
+from analyzer.manifest_schema import FaithfulnessSection
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import Shap
@@ -34,6 +36,15 @@ FAITH_BLOCK = 32
 """Steps whose coalitions go through the network in one call (about 275k rows for the
 paper's network)."""
 
+METRICS = (
+    *(f"{kind}_aopc_{o}" for kind in ("deletion", "insertion") for o in fm.ORDERS),
+    "aim",
+    "aum",
+    "pgi",
+    "pgu",
+)
+"""The columns of ``faithfulness.parquet`` after drive, step and action."""
+
 
 @stage("faithfulness")
 def run(run: Run, data: Ingested, shap: Shap, forest: Distilled) -> Faithfulness:
@@ -43,67 +54,16 @@ def run(run: Run, data: Ingested, shap: Shap, forest: Distilled) -> Faithfulness
     ``.json`` (Fig. 7 is drawn by the figures stage from the curves)."""
     cfg = run.cfg
     fc = cfg.faithfulness
-    n_all = len(data.x)
-    pool = shap.sample  # the steps whose phi the SHAP stage kept (all, up to FIGURE_STEPS)
-    rng = np.random.default_rng([cfg.seed, 29])
     m = len(data.features)
     bg = shap.background
-    # coalitions a step at most: 2 (M + 1) per order, all distinct for a wide network
-    per_step = min(2**m, 2 * (m + 1) * (2 + fc.random_orders) + 2) * len(bg.states)
-    cap = max(1, min(fc.max_steps, fc.max_rows // per_step))
-    pick = np.arange(len(pool))
-    if len(pool) > cap:
-        pick = np.sort(rng.choice(len(pool), cap, replace=False))
-    steps = pool[pick]
-    weights = np.asarray(bg.weights if bg.weights is not None else np.ones(len(bg.states)))
-    std = data.x.std(axis=0)
-
-    q = fm.mlp(data.qnet.linears(), data.qnet.activation)
+    rng = np.random.default_rng([cfg.seed, 29])
+    cap = _step_cap(fc, m, len(bg.states))
+    pick = np.arange(len(shap.sample))  # the steps whose phi the SHAP stage kept
+    if len(shap.sample) > cap:
+        pick = np.sort(rng.choice(len(shap.sample), cap, replace=False))
     forest_order = fm.order_by(forest.importance_all)
-    table = data.ds.steps
-    rows: dict[str, list[Any]] = {
-        k: []
-        for k in (
-            "drive",
-            "step",
-            "action",
-            *(f"{kind}_aopc_{o}" for kind in ("deletion", "insertion") for o in fm.ORDERS),
-            "aim",
-            "aum",
-            "pgi",
-            "pgu",
-        )
-    }
-    sums = {o: {"deletion": np.zeros(m + 1), "insertion": np.zeros(m + 1)} for o in fm.ORDERS}
-    drives, step_ids = table.column("drive"), table.column("step")
-    for start in range(0, len(steps), FAITH_BLOCK):
-        idx = steps[start : start + FAITH_BLOCK]
-        acts = [int(np.argmax(data.q[s])) for s in idx]
-        phis = np.stack([shap.values[r, a] for r, a in zip(pick[start:], acts, strict=False)])
-        orders = [
-            {
-                "shap": fm.order_by(np.abs(phi)),
-                "random": [rng.permutation(m) for _ in range(fc.random_orders)],
-                "forest": forest_order,
-            }
-            for phi in phis
-        ]
-        results = fm.block_faithfulness(
-            q, data.x[idx], phis, acts, orders, bg.states, weights, std, fc, rng
-        )
-        for step, a, r in zip(idx, acts, results, strict=True):
-            rows["drive"].append(drives[int(step)].as_py())
-            rows["step"].append(int(step_ids[int(step)].as_py()))
-            rows["action"].append(data.actions[a])
-            for o in fm.ORDERS:
-                for kind in ("deletion", "insertion"):
-                    rows[f"{kind}_aopc_{o}"].append(r.aopc(kind, o))
-                sums[o]["deletion"] += r.deletion[o][0] - r.deletion[o]
-                sums[o]["insertion"] += r.insertion[o] - r.insertion[o][0]
-            for k, v in (("aim", r.aim), ("aum", r.aum), ("pgi", r.pgi), ("pgu", r.pgu)):
-                rows[k].append(v)
-        run.report("faithfulness", min(start + FAITH_BLOCK, len(steps)), len(steps))
-    n = len(steps)
+    rows, sums = _evaluate(run, data, shap, pick, forest_order, rng)
+    n, n_all = len(pick), len(data.x)
     art.write_parquet(pa.table(rows), run.folder / art.FAITHFULNESS)
     curves = {
         o: {kind: (sums[o][kind] / max(n, 1)).tolist() for kind in ("deletion", "insertion")}
@@ -130,5 +90,66 @@ def run(run: Run, data: Ingested, shap: Shap, forest: Distilled) -> Faithfulness
         "how_to_read": fm.HOW_TO_READ,
     }
     art.write_json(summary, run.folder / art.FAITHFULNESS_SUMMARY)
-    section = {"faithfulness": {k: v for k, v in summary.items() if k != "curves"}}
-    return Faithfulness(curves, n, n_all, section)
+    record = FaithfulnessModel.model_validate({k: v for k, v in summary.items() if k != "curves"})
+    return Faithfulness(curves, n, n_all, FaithfulnessSection(faithfulness=record).dump())
+
+
+def _step_cap(fc: fm.FaithfulnessConfig, m: int, rows: int) -> int:
+    """Steps evaluated at most: ``max_steps``, and fewer where a step's coalitions (2 (M + 1)
+    per order, all distinct for a wide network) times the background rows would pass
+    ``max_rows``."""
+    per_step = int(min(2**m, 2 * (m + 1) * (2 + int(fc.random_orders)) + 2)) * rows
+    return max(1, min(int(fc.max_steps), int(fc.max_rows) // per_step))
+
+
+Sums = dict[str, dict[str, np.ndarray]]
+"""Per order and kind (deletion, insertion): the summed ``(M + 1,)`` curve over the steps."""
+
+
+def _evaluate(
+    run: Run,
+    data: Ingested,
+    shap: Shap,
+    pick: np.ndarray,
+    forest_order: np.ndarray,
+    rng: np.random.Generator,
+) -> tuple[dict[str, list[Any]], Sums]:
+    """Every metric of the steps ``shap.sample[pick]``, in blocks of :data:`FAITH_BLOCK`:
+    the table's columns, and the summed curves of each order."""
+    fc, m = run.cfg.faithfulness, len(data.features)
+    steps = shap.sample[pick]
+    bg = shap.background
+    weights = np.asarray(bg.weights if bg.weights is not None else np.ones(len(bg.states)))
+    std = data.x.std(axis=0)
+    q = fm.mlp(data.qnet.linears(), data.qnet.activation)
+    rows: dict[str, list[Any]] = {k: [] for k in ("drive", "step", "action", *METRICS)}
+    sums: Sums = {o: {"deletion": np.zeros(m + 1), "insertion": np.zeros(m + 1)} for o in fm.ORDERS}
+    drives, step_ids = data.ds.steps.column("drive"), data.ds.steps.column("step")
+    for start in range(0, len(steps), FAITH_BLOCK):
+        idx = steps[start : start + FAITH_BLOCK]
+        acts = [int(np.argmax(data.q[s])) for s in idx]
+        phis = np.stack([shap.values[r, a] for r, a in zip(pick[start:], acts, strict=False)])
+        orders: list[dict[str, np.ndarray | list[np.ndarray]]] = [
+            {
+                "shap": fm.order_by(np.abs(phi)),
+                "random": [rng.permutation(m) for _ in range(fc.random_orders)],
+                "forest": forest_order,
+            }
+            for phi in phis
+        ]
+        results = fm.block_faithfulness(
+            q, data.x[idx], phis, acts, orders, bg.states, weights, std, fc, rng
+        )
+        for step, a, r in zip(idx, acts, results, strict=True):
+            rows["drive"].append(drives[int(step)].as_py())
+            rows["step"].append(int(step_ids[int(step)].as_py()))
+            rows["action"].append(data.actions[a])
+            for o in fm.ORDERS:
+                for kind in ("deletion", "insertion"):
+                    rows[f"{kind}_aopc_{o}"].append(r.aopc(kind, o))
+                sums[o]["deletion"] += r.deletion[o][0] - r.deletion[o]
+                sums[o]["insertion"] += r.insertion[o] - r.insertion[o][0]
+            for k, v in (("aim", r.aim), ("aum", r.aum), ("pgi", r.pgi), ("pgu", r.pgu)):
+                rows[k].append(v)
+        run.report("faithfulness", min(start + FAITH_BLOCK, len(steps)), len(steps))
+    return rows, sums

@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from analyzer import artefacts as art
+from analyzer.manifest_schema import Fidelity as FidelityModel
+from analyzer.manifest_schema import FidelitySection
 from analyzer.pipeline.closed_loop import ClosedLoop
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.stage import Run, stage
@@ -27,4 +29,4 @@ def run(run: Run, forest: Distilled, closed: ClosedLoop | None, viper: Viper | N
     if viper is not None:
         fidelity["viper"] = viper.summary
     art.write_json(fidelity, run.folder / art.FIDELITY)
-    return Fidelity({"fidelity": fidelity})
+    return Fidelity(FidelitySection(fidelity=FidelityModel.model_validate(fidelity)).dump())

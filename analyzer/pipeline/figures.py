@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from analyzer import artefacts as art
-from analyzer import figures
+from analyzer import figures, tree_figure
 from analyzer.forest import load_tree_skops
 from analyzer.ingest import Dataset
 from analyzer.pipeline.distill import Distilled
@@ -81,8 +81,8 @@ def run(
         features=[f for f in sel.features if f in set(ranked[: figures.FIG5_PANELS])],
     )
     example = data.example_state
-    units, normalised = threshold_units(data.ds.spec.features)
-    figures.fig6_tree(
+    units, normalised = threshold_units(data.spec.features)
+    tree_figure.fig6_tree(
         forest.rf.estimators_[0],
         sel.features,
         [actions[c] for c in forest.rf.classes_],
@@ -93,7 +93,7 @@ def run(
     )
     if tmp.joinpath(art.SURROGATE_VIPER).is_file():
         vtree = load_tree_skops(tmp / art.SURROGATE_VIPER)
-        figures.fig6_tree(
+        tree_figure.fig6_tree(
             vtree,
             sel.features,
             [actions[c] for c in vtree.classes_],
@@ -118,7 +118,7 @@ def run(
 def total_se(se: np.ndarray, episode_se: np.ndarray) -> np.ndarray:
     """Fig. 8's error bars: the sampling and the episodes' standard errors in quadrature
     (an episode SE that is not a number, with one episode, counts as 0)."""
-    return np.hypot(se, np.nan_to_num(episode_se, nan=0.0))
+    return np.asarray(np.hypot(se, np.nan_to_num(episode_se, nan=0.0)), dtype=np.float64)
 
 
 def _training_figure(ds: Dataset) -> Path | None:

@@ -12,9 +12,10 @@ import numpy as np
 
 from analyzer import artefacts as art
 from analyzer.ingest import Dataset, load
+from analyzer.manifest_schema import FeatureSpecModel, IngestSection, InputFile, Network, Output
 from analyzer.pipeline.stage import Run, stage
 from recorder.qnet import MLP, load_qnet
-from recorder.scenario import check_classes
+from recorder.scenario import ScenarioSpec, check_classes
 
 MAX_Q_DRIFT = 1e-4
 """The attached model must reproduce every recorded Q-value to this (float32 rounding)."""
@@ -42,6 +43,11 @@ class Ingested:
     section: dict[str, Any]
 
     @property
+    def spec(self) -> ScenarioSpec:
+        """The recording's scenario: names, units, ranges, groups, env id and config."""
+        return scenario_of(self.ds)
+
+    @property
     def features(self) -> tuple[str, ...]:
         return self.ds.features
 
@@ -64,7 +70,7 @@ def run(run: Run) -> Ingested:
         model_path,
         inputs=len(ds.features),
         outputs=len(ds.actions),
-        against=f"the recording ({ds.spec.env_id})",
+        against=f"the recording ({scenario_of(ds).env_id})",
     )
     if model.sha256 != ds.model_sha256:
         raise ValueError("the attached model's sha256 does not match the recording")
@@ -82,50 +88,55 @@ def run(run: Run) -> Ingested:
             f"difference {drift:.2e}); the recording or the model is damaged"
         )
     example = example_state(ds, x, cfg.instance)
-    network = {
-        "algo": model.policy.algo,
-        "sizes": list(model.qnet.sizes),
-        "activation": model.qnet.activation,
-    }
+    network = Network(
+        algo=model.policy.algo, sizes=list(model.qnet.sizes), activation=model.qnet.activation
+    )
     section = _section(ds, x, example, network)
     return Ingested(ds, model_path, model.qnet, model.policy.value, x, q, drift, example, section)
 
 
 def _section(
-    ds: Dataset, x: np.ndarray, example: dict[str, float], network: dict[str, Any]
+    ds: Dataset, x: np.ndarray, example: dict[str, float], network: Network
 ) -> dict[str, Any]:
-    spec = ds.spec
-    return {
-        "inputs": [
-            {
-                "path": str(s.path),
-                "sha256": s.sha256,
-                "steps": s.steps,
-                "drives": s.drives,
-                "status": s.status,
-                "recovered": s.recovered,
-            }
+    spec = scenario_of(ds)
+    return IngestSection(
+        inputs=[
+            InputFile(
+                path=str(s.path),
+                sha256=s.sha256,
+                steps=s.steps,
+                drives=s.drives,
+                status=s.status,
+                recovered=s.recovered,
+            )
             for s in ds.sources
         ],
-        "model_sha256": ds.model_sha256,
-        "network": network,
-        "outputs": ds.outputs,
-        "env_id": spec.env_id,
-        "env_config": ds.env_config,
-        "observation": spec.observation,
-        "step_seconds": spec.dt,
-        "features": list(ds.features),
-        "feature_specs": [f.to_dict() for f in spec.features],
-        "groups": spec.groups,
-        "vehicle_rows": list(spec.vehicle_rows),
-        "actions": list(ds.actions),
-        "reward_terms": list(spec.reward_terms),
-        "steps": len(x),
-        "drives": len(np.unique(ds.steps.column("drive").to_numpy(zero_copy_only=False))),
-        "example_drive": str(ds.steps.column("drive")[0].as_py()) if len(x) else None,
-        "example_state": example,
-        "recorded_ranges": art.recorded_ranges(ds.features, x),
-    }
+        model_sha256=ds.model_sha256,
+        network=network,
+        outputs=[Output.model_validate(o) for o in ds.outputs],
+        env_id=spec.env_id,
+        env_config=ds.env_config,
+        observation=spec.observation,
+        step_seconds=spec.dt,
+        features=list(ds.features),
+        feature_specs=[FeatureSpecModel.model_validate(f.to_dict()) for f in spec.features],
+        groups=spec.groups,
+        vehicle_rows=list(spec.vehicle_rows),
+        actions=list(ds.actions),
+        reward_terms=list(spec.reward_terms),
+        steps=len(x),
+        drives=len(np.unique(ds.steps.column("drive").to_numpy(zero_copy_only=False))),
+        example_drive=str(ds.steps.column("drive")[0].as_py()) if len(x) else None,
+        example_state=example,
+        recorded_ranges=art.recorded_ranges(ds.features, x),
+    ).dump()
+
+
+def scenario_of(ds: Dataset) -> ScenarioSpec:
+    """The dataset's scenario; every recording :func:`analyzer.ingest.load` reads names one."""
+    if ds.spec is None:
+        raise ValueError("the recording names no scenario (its metadata has no spec)")
+    return ds.spec
 
 
 def example_state(ds: Dataset, x: np.ndarray, instance: Any) -> dict[str, float]:
@@ -134,7 +145,7 @@ def example_state(ds: Dataset, x: np.ndarray, instance: Any) -> dict[str, float]
     feature it names, each within its range, with the other features at their median
     recorded value; else the median recorded state."""
     median = {f: float(v) for f, v in zip(ds.features, np.median(x, axis=0), strict=True)}
-    ranges = {f.name: (f.low, f.high) for f in ds.spec.features}
+    ranges = {f.name: (f.low, f.high) for f in scenario_of(ds).features}
 
     def fits(f: str, v: float) -> bool:
         lo, hi = ranges.get(f, (None, None))

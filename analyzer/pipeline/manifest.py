@@ -7,6 +7,7 @@ from __future__ import annotations
 from typing import Any
 
 from analyzer import artefacts as art
+from analyzer.manifest_schema import Manifest
 from analyzer.pipeline.config import AnalyzeConfig
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.stage import Run
@@ -24,14 +25,16 @@ def analysis_id(cfg: AnalyzeConfig, data: Ingested) -> str:
 
 def build(run: Run, aid: str) -> dict[str, Any]:
     """Merge the stages' sections (a key owned by two stages is a bug, and raises) and add
-    the analysis' own keys; the artefacts' hashes come last, over every file written."""
+    the analysis' own keys; the artefacts' hashes come last, over every file written. The
+    whole is validated by :class:`~analyzer.manifest_schema.Manifest` (a key outside it,
+    or of the wrong type, raises ``pydantic.ValidationError``) and written as it dumps."""
     merged: dict[str, Any] = {}
     for section in run.sections:
         clash = merged.keys() & section.keys()
         if clash:
             raise RuntimeError(f"two stages wrote the manifest keys {sorted(clash)}")
         merged.update(section)
-    return {
+    whole = {
         "analysis_version": art.ANALYSIS_VERSION,
         "analysis_id": aid,
         "seed": run.cfg.seed,
@@ -42,6 +45,7 @@ def build(run: Run, aid: str) -> dict[str, Any]:
         "package_versions": package_versions(ANALYSIS),
         "artefacts": artefact_hashes(run),
     }
+    return Manifest.model_validate(whole).dump()
 
 
 def write(run: Run, aid: str) -> None:

@@ -23,10 +23,8 @@ per-episode returns and collisions, and whose episodes it shares), and the manif
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Sequence
 from dataclasses import dataclass
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -34,6 +32,8 @@ import pyarrow as pa
 
 from analyzer import artefacts as art
 from analyzer import sverl
+from analyzer.manifest_schema import OutcomeImportance as OutcomeImportanceModel
+from analyzer.manifest_schema import OutcomeImportanceSection
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.outcomes import outcome_players
 from analyzer.pipeline.shap import Shap
@@ -88,7 +88,7 @@ def run(run: Run, data: Ingested, values: Shap) -> OutcomeImportance | None:
             sverl.CoalitionJob(
                 c,
                 seeds,
-                data.ds.spec.env_id,
+                data.spec.env_id,
                 dict(data.ds.env_config),
                 str(data.model_path),
                 np.asarray(bg.states, dtype=np.float64),
@@ -97,7 +97,7 @@ def run(run: Run, data: Ingested, values: Shap) -> OutcomeImportance | None:
             )
             for c in coalitions
         ]
-        return _map(run, jobs, on_job)
+        return run.map(sverl.run_job, jobs, on_job)
 
     def on_job(_: Any) -> None:
         done[0] += k
@@ -116,34 +116,34 @@ def run(run: Run, data: Ingested, values: Shap) -> OutcomeImportance | None:
     }
     _write_values(run, players, games)
     _write_coalitions(run, players, sorted(results), results, shared)
-    section = {
-        "outcome_importance": {
-            "episodes": k,
-            "seeds": list(seeds),
-            "seed_stream": STREAM,
-            "players": players,
-            "kind": kind,
-            "method": games["return"].method,
-            "coalitions": len(needed),
-            "coalitions_driven": driven,
-            "episodes_driven": driven * k,
-            "steps_driven": int(sum(results[c].lengths.sum() for c in results if c not in shared)),
-            "constant_players": [players[i] for i in const],
-            "coalitions_sharing_episodes": len(shared),
-            "values": {
+    section = OutcomeImportanceSection(
+        outcome_importance=OutcomeImportanceModel(
+            episodes=k,
+            seeds=list(seeds),
+            seed_stream=STREAM,
+            players=players,
+            kind=kind,
+            method=games["return"].method,
+            coalitions=len(needed),
+            coalitions_driven=driven,
+            episodes_driven=driven * k,
+            steps_driven=int(sum(results[c].lengths.sum() for c in results if c not in shared)),
+            constant_players=[players[i] for i in const],
+            coalitions_sharing_episodes=len(shared),
+            values={
                 g: {pl: float(v) for pl, v in zip(players, pv.values, strict=True)}
                 for g, pv in games.items()
             },
-            "v_all": {g: pv.v_all for g, pv in games.items()},
-            "v_empty": {g: pv.v_empty for g, pv in games.items()},
-            "max_efficiency_residual": max(
+            v_all={g: pv.v_all for g, pv in games.items()},
+            v_empty={g: pv.v_empty for g, pv in games.items()},
+            max_efficiency_residual=max(
                 abs(float(pv.values.sum()) - (pv.v_all - pv.v_empty)) for pv in games.values()
             ),
-            "tables": [art.OUTCOME_IMPORTANCE, art.OUTCOME_COALITIONS],
-            "definitions": DEFINITIONS,
-        }
-    }
-    return OutcomeImportance(players, kind, games, k, section)
+            tables=[art.OUTCOME_IMPORTANCE, art.OUTCOME_COALITIONS],
+            definitions=DEFINITIONS,
+        )
+    )
+    return OutcomeImportance(players, kind, games, k, section.dump())
 
 
 DEFINITIONS = {
@@ -159,25 +159,6 @@ DEFINITIONS = {
     "episode_se": "the standard error over the K episodes (the values are a mean of "
     "per-episode values); NaN for K = 1",
 }
-
-
-def _map(
-    run: Run, jobs: Sequence[sverl.CoalitionJob], on_result: Callable[[Any], None]
-) -> list[sverl.CoalitionEpisodes]:
-    if run.ray is not None:
-        return run.ray.chunk_map(sverl.run_job, jobs, on_result)
-    workers = min(run.cfg.workers, len(jobs))
-    out: list[sverl.CoalitionEpisodes] = []
-    if workers <= 1:
-        for j in jobs:
-            out.append(sverl.run_job(j))
-            on_result(out[-1])
-        return out
-    with ProcessPoolExecutor(workers, mp_context=get_context("forkserver")) as pool:
-        for r in pool.map(sverl.run_job, jobs):
-            out.append(r)
-            on_result(r)
-    return out
 
 
 def _write_values(run: Run, players: list[str], games: dict[str, sverl.PerformanceValues]) -> None:

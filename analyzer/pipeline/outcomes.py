@@ -13,11 +13,8 @@ outcomes depend only on its recording, so the split does not change a byte.
 from __future__ import annotations
 
 from collections import Counter
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -26,6 +23,8 @@ import pyarrow as pa
 from analyzer import artefacts as art
 from analyzer import columns
 from analyzer.ingest import Dataset
+from analyzer.manifest_schema import Outcomes as OutcomesModel
+from analyzer.manifest_schema import OutcomesSection
 from analyzer.outcome_shapley import local_values, sampled_values
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import Shap
@@ -95,7 +94,7 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
     records = drive_records(data.ds, data.x)
     plan = branch_plan(records, cfg.outcomes, cfg.seed)
     gamma = _gamma(data)
-    env_id, config, model = data.ds.spec.env_id, dict(data.ds.env_config), str(data.model_path)
+    env_id, config, model = data.spec.env_id, dict(data.ds.env_config), str(data.model_path)
     jobs = [
         ReplayJob(env_id, config, model, gamma, r, s, cfg.allow_class)
         for d, r in records.items()
@@ -107,7 +106,7 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
         done[0] += 1
         run.report("outcomes", done[0], len(jobs))
 
-    results = _map(run, jobs, on_drive)
+    results = run.map(replay_job, jobs, on_drive)
     status = {d: NOT_REPLAYED for d in records}
     status.update({r.drive: r.status for r in results})
     for r in results:
@@ -119,29 +118,27 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
     _write_crashes(run, data, crashes, status, records)
     players, kind = outcome_players(data, values)
     shap_info = _write_outcome_shap(run, data, values, exact, players, kind)
-    section = {
-        "outcomes": {
-            "policy": str(cfg.outcomes),
-            "gamma": gamma,
-            "drives": len(records),
-            "replayed": len(results),
-            "exact": len(exact),
-            "statuses": dict(sorted(Counter(status.values()).items())),
-            "not_exact": {r.drive: r.status for r in results if not r.exact},
-            "crashed_drives": sum(r.crashed for r in records.values()),
-            "crashes_explained": len(crashes),
-            "crashes_avoidable": sum(c.critical_step is not None for c in crashes),
-            "branched_steps": sum(len(r.branches) for r in exact),
-            "branch_env_steps": sum(
-                b.length for r in exact for bs in r.branches.values() for b in bs
-            ),
-            "tables": [art.OUTCOMES, art.OUTCOME_SHAP, art.CRASHES],
-            "players": kind,
+    section = OutcomesSection(
+        outcomes=OutcomesModel(
+            policy=str(cfg.outcomes),
+            gamma=gamma,
+            drives=len(records),
+            replayed=len(results),
+            exact=len(exact),
+            statuses=dict(sorted(Counter(status.values()).items())),
+            not_exact={r.drive: r.status for r in results if not r.exact},
+            crashed_drives=sum(r.crashed for r in records.values()),
+            crashes_explained=len(crashes),
+            crashes_avoidable=sum(c.critical_step is not None for c in crashes),
+            branched_steps=sum(len(r.branches) for r in exact),
+            branch_env_steps=sum(b.length for r in exact for bs in r.branches.values() for b in bs),
+            tables=[art.OUTCOMES, art.OUTCOME_SHAP, art.CRASHES],
+            players=kind,
+            definitions=DEFINITIONS,
             **shap_info,
-            "definitions": DEFINITIONS,
-        }
-    }
-    return Outcomes(status, crashes, section)
+        )
+    )
+    return Outcomes(status, crashes, section.dump())
 
 
 DEFINITIONS = {
@@ -228,24 +225,6 @@ def _gamma(data: Ingested) -> float:
 
     gamma = load_qnet(data.model_path).gamma
     return DEFAULT_GAMMA if gamma is None else gamma
-
-
-def _map(run: Run, jobs: Sequence[ReplayJob], on_result: Any) -> list[Replayed]:
-    if run.ray is not None:
-        return run.ray.chunk_map(replay_job, jobs, on_result)
-    workers = min(run.cfg.workers, len(jobs))
-    if workers <= 1:
-        out = []
-        for j in jobs:
-            out.append(replay_job(j))
-            on_result(out[-1])
-        return out
-    with ProcessPoolExecutor(workers, mp_context=get_context("forkserver")) as pool:
-        out = []
-        for r in pool.map(replay_job, jobs):
-            out.append(r)
-            on_result(r)
-        return out
 
 
 def _write_outcomes(

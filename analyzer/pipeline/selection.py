@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from analyzer.manifest_schema import Selection, SelectionSection
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
@@ -32,13 +33,13 @@ class Selected:
 def run(run: Run, data: Ingested, shap: Shap) -> Selected:
     imp = shap.importance
     selection = select(imp, data.features, run.cfg.selection)
-    section = {
-        "importance": {
+    section = SelectionSection(
+        importance={
             a: dict(zip(data.features, imp[k].tolist(), strict=True))
             for k, a in enumerate(data.actions)
         },
-        "selection": selection,
-    }
+        selection=Selection.model_validate(selection),
+    )
     return Selected(
-        imp, selection, [data.features.index(f) for f in selection["selected"]], section
+        imp, selection, [data.features.index(f) for f in selection["selected"]], section.dump()
     )

@@ -20,6 +20,16 @@ from analyzer import artefacts as art
 from analyzer import background as bgmod
 from analyzer.calibration import calibrate, warning
 from analyzer.explainer import Explained, Explainer
+from analyzer.manifest_schema import (
+    Baseline,
+    Calibration,
+    Executor,
+    FigureSample,
+    Sampling,
+    ShapMethod,
+    ShapSection,
+)
+from analyzer.manifest_schema import Shap as ShapModel
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap_sink import FIGURE_STEPS, ShapSink, SinkTotals
 from analyzer.pipeline.stage import Run, stage
@@ -97,7 +107,7 @@ def parse_groups(text: str, features: tuple[str, ...]) -> dict[str, list[str]]:
     return {g: [f for f in features if f in set(fs)] for g, fs in groups.items()}
 
 
-def choose_method(requested: str, m: int, rows: int, has_groups: bool) -> str:
+def choose_method(requested: str, m: int, rows: int, has_groups: bool) -> ShapMethod:
     """The method ``--shap`` resolves to (see :data:`EXACT_BUDGET`)."""
     if requested not in SHAP_METHODS:
         raise ValueError(f"--shap must be one of {list(SHAP_METHODS)}, got {requested!r}")
@@ -115,7 +125,7 @@ def choose_method(requested: str, m: int, rows: int, has_groups: bool) -> str:
             f"exact SHAP over {m} features and {rows} background rows takes 2^{m} x {rows} "
             "network evaluations a state; use --shap sampled or --shap groups"
         )
-    return requested
+    return "groups" if requested == "groups" else "exact" if requested == "exact" else "sampled"
 
 
 @stage("shap")
@@ -124,18 +134,12 @@ def run(run: Run, data: Ingested) -> Shap:
     on a pool of Ray actors (:class:`analyzer.cluster.RayRunner`), writing each batch's
     values as it arrives."""
     cfg = run.cfg
-    bg = bgmod.choose(cfg.background, data.x, data.features, cfg.seed)
-    if bg.requested:
-        run.warn(
-            f"the baseline holds {len(bg.states)} states, not the {bg.requested} asked for: "
-            f"the drives hold {len(data.x)} steps ({len(np.unique(data.x, axis=0))} distinct); "
-            "record more drives for a baseline of that size"
-        )
+    bg = _background(run, data)
     features = data.features
-    groups = parse_groups(cfg.groups, features) if cfg.groups else dict(data.ds.spec.groups)
+    groups = parse_groups(cfg.groups, features) if cfg.groups else dict(data.spec.groups)
     method = choose_method(cfg.shap, len(features), len(bg.states), bool(groups))
     q_range = float(data.q.max() - data.q.min()) if len(data.x) else 0.0
-    settings = {
+    settings: dict[str, Any] = {
         "method": method,
         "groups": [[features.index(f) for f in fs] for fs in groups.values()],
         "tolerance": cfg.shap_tolerance * q_range,
@@ -143,38 +147,12 @@ def run(run: Run, data: Ingested) -> Shap:
         "seed": cfg.seed,
         "activation": data.qnet.activation,
     }
-    layers = data.qnet.linears()
-    explainer = Explainer(layers, bg.states, bg.weights, **settings)
+    explainer = Explainer(data.qnet.linears(), bg.states, bg.weights, **settings)
     if not explainer.groups:
         groups = {}
     n = len(data.x)
     batches = [(i, min(i + BATCH_STEPS, n)) for i in range(0, n, BATCH_STEPS)]
-    passes = 1 + bool(explainer.groups)
-    done = [0]
-
-    def on_states(k: int) -> None:
-        done[0] += k
-        run.report("shap", done[0], passes * n)
-
-    if run.ray is None:
-
-        def local() -> Iterator[Explained]:
-            for a, b in batches:
-                yield explainer.explain(
-                    data.x[a:b], interactions=True, progress=on_states, workers=cfg.workers
-                )
-
-        stream, executor = local(), {"kind": "local", "threads": cfg.workers}
-    else:
-        stream = run.ray.explain(
-            layers,
-            bg.states,
-            bg.weights,
-            settings,
-            [data.x[a:b] for a, b in batches],
-            on_batch=lambda k: on_states(passes * k),
-        )
-        executor = run.ray.describe()
+    stream, executor = _stream(run, data, explainer, bg, settings, batches)
     sink = ShapSink(run.folder, data, explainer, batches, groups, cfg.seed)
     for (a, b), e in zip(batches, stream, strict=True):
         sink.add(a, b, e)
@@ -202,6 +180,57 @@ def run(run: Run, data: Ingested) -> Shap:
     )
 
 
+def _background(run: Run, data: Ingested) -> bgmod.Background:
+    """The SHAP background ``--background`` names, with a warning where the drives hold
+    fewer distinct states than it asks for."""
+    bg = bgmod.choose(run.cfg.background, data.x, data.features, run.cfg.seed)
+    if bg.requested:
+        run.warn(
+            f"the baseline holds {len(bg.states)} states, not the {bg.requested} asked for: "
+            f"the drives hold {len(data.x)} steps ({len(np.unique(data.x, axis=0))} distinct); "
+            "record more drives for a baseline of that size"
+        )
+    return bg
+
+
+def _stream(
+    run: Run,
+    data: Ingested,
+    explainer: Explainer,
+    bg: bgmod.Background,
+    settings: dict[str, Any],
+    batches: list[tuple[int, int]],
+) -> tuple[Iterator[Explained], dict[str, Any]]:
+    """The batches' values in batch order, computed on this machine's threads or on Ray
+    actors, and the manifest's record of where (``executor``, without its batch count)."""
+    cfg, n = run.cfg, len(data.x)
+    passes = 1 + bool(explainer.groups)
+    done = [0]
+
+    def on_states(k: int) -> None:
+        done[0] += k
+        run.report("shap", done[0], passes * n)
+
+    if run.ray is None:
+
+        def local() -> Iterator[Explained]:
+            for a, b in batches:
+                yield explainer.explain(
+                    data.x[a:b], interactions=True, progress=on_states, workers=cfg.workers
+                )
+
+        return local(), {"kind": "local", "threads": cfg.workers}
+    stream = run.ray.explain(
+        data.qnet.linears(),
+        bg.states,
+        bg.weights,
+        settings,
+        [data.x[a:b] for a, b in batches],
+        on_batch=lambda k: on_states(passes * k),
+    )
+    return stream, run.ray.describe()
+
+
 def _sampling(
     run: Run,
     data: Ingested,
@@ -209,7 +238,7 @@ def _sampling(
     totals: SinkTotals,
     q_range: float,
     groups: list[list[int]],
-) -> dict[str, Any]:
+) -> Sampling:
     """The manifest's ``shap.sampling``: the estimator, the stopping rule, what it reached,
     and the calibration the analysis measured itself."""
     cfg, sampler = run.cfg, explainer.sampler
@@ -225,99 +254,111 @@ def _sampling(
     message = warning(calibration)
     if message:
         run.warn(message)
-    return {
-        "tolerance": cfg.shap_tolerance,
-        "tolerance_of": "the range of the recorded Q-values (max - min over steps and actions)",
-        "q_range": q_range,
-        "tolerance_abs": cfg.shap_tolerance * q_range,
-        "estimator": ESTIMATOR,
-        "standard_error": "SE = sqrt((c(R-1) s / sqrt(R))^2 + (eps F)^2): s the "
+    return Sampling(
+        tolerance=cfg.shap_tolerance,
+        tolerance_of="the range of the recorded Q-values (max - min over steps and actions)",
+        q_range=q_range,
+        tolerance_abs=cfg.shap_tolerance * q_range,
+        estimator=ESTIMATOR,
+        standard_error="SE = sqrt((c(R-1) s / sqrt(R))^2 + (eps F)^2): s the "
         "standard deviation of the R rounds' estimates (independent replicates), "
         "c(nu) = t_{nu,0.975} / z_{0.975} the small-sample correction, eps F "
         "float32's resolution times the state's largest |Q| or |base|",
-        "stopping_rule": "rounds in pairs; from min_rounds on, a state stops once "
+        stopping_rule="rounds in pairs; from min_rounds on, a state stops once "
         "its largest SE is at most tolerance_abs, at the latest at max_rounds",
-        "resolution": RESOLUTION,
-        "min_rounds": sampler.min_rounds,
-        "max_rounds": sampler.max_rounds,
-        "evaluations_per_round": sampler.evaluations_per_round,
-        "cap_evaluations_per_state": sampler.max_rounds * sampler.evaluations_per_round,
-        "largest_se": totals.largest_se,
-        "mean_se": totals.mean_se,
-        "rounds_mean": totals.rounds_mean,
-        "rounds_max": totals.rounds_max,
-        "share_at_cap": totals.share_at_cap,
-        "seed": cfg.seed,
-        "calibration": calibration,
-    }
+        resolution=RESOLUTION,
+        min_rounds=sampler.min_rounds,
+        max_rounds=sampler.max_rounds,
+        evaluations_per_round=sampler.evaluations_per_round,
+        cap_evaluations_per_state=sampler.max_rounds * sampler.evaluations_per_round,
+        largest_se=totals.largest_se,
+        mean_se=totals.mean_se,
+        rounds_mean=totals.rounds_mean,
+        rounds_max=totals.rounds_max,
+        share_at_cap=totals.share_at_cap,
+        seed=cfg.seed,
+        calibration=Calibration.model_validate(calibration),
+    )
 
 
 def _section(
     run: Run,
     data: Ingested,
     bg: bgmod.Background,
-    method: str,
+    method: ShapMethod,
     groups: dict[str, list[str]],
     totals: SinkTotals,
-    sampling: dict[str, Any] | None,
+    sampling: Sampling | None,
     executor: dict[str, Any],
     batches: list[tuple[int, int]],
     drawn: int,
 ) -> dict[str, Any]:
     n, m = data.x.shape
-    shap: dict[str, Any] = {
-        "method": method,
-        "requested": run.cfg.shap,
-        "exact_budget": EXACT_BUDGET,
-        "max_efficiency_residual": totals.residual,
-        "recorded_q_max_abs_diff": data.q_drift,
-        "network_evaluations": int(totals.evaluations),
-        "groups": groups,
-    }
-    if method == "exact":
-        shap["description"] = "exact interventional Shapley values by coalition enumeration"
-        shap["evaluations_without_dummies"] = int(n * (2**m - 1) * len(bg.states))
-        assert totals.dummy_share is not None
-        shap["dummy_share"] = dict(zip(data.features, totals.dummy_share.tolist(), strict=True))
-    else:
-        shap["description"] = (
-            "sampled interventional Shapley values: antithetic permutations, one per "
-            "background row a round, efficiency exact; standard errors in shap_se_*"
-        )
-        shap["sampling"] = sampling
-    if totals.group_residual is not None:
-        shap["group_description"] = (
-            "exact Shapley values with the groups as players, by enumerating the "
-            "2^G coalitions of groups; in group_shap_*"
-        )
-        shap["max_group_efficiency_residual"] = totals.group_residual
+    exact = method == "exact"
     players = totals.players
-    shap["interactions"] = (
-        "none (sampled values without groups)"
-        if players is None
-        else "Shapley interaction index between features, TreeExplainer convention"
-        if players[0] == "features"
-        else f"Shapley interaction index between the {len(groups)} groups (with "
+    shap = ShapModel(
+        method=method,
+        requested=run.cfg.shap,
+        exact_budget=EXACT_BUDGET,
+        max_efficiency_residual=totals.residual,
+        recorded_q_max_abs_diff=data.q_drift,
+        network_evaluations=int(totals.evaluations),
+        groups=groups,
+        description=EXACT_TEXT if exact else SAMPLED_TEXT,
+        interactions=_interactions_text(players, len(groups), m),
+        interaction_players=None if players is None else players[0],
+        interactions_table=totals.interactions_table,
+    )
+    if exact:
+        assert totals.dummy_share is not None
+        shap.evaluations_without_dummies = int(n * (2**m - 1) * len(bg.states))
+        shap.dummy_share = dict(zip(data.features, totals.dummy_share.tolist(), strict=True))
+    else:
+        shap.sampling = sampling
+    if totals.group_residual is not None:
+        shap.group_description = GROUPS_TEXT
+        shap.max_group_efficiency_residual = totals.group_residual
+    baseline = Baseline(
+        kind=bg.kind,
+        spec=bg.spec,
+        rows=len(bg.states),
+        file=art.BACKGROUND,
+        base_values=dict(zip(data.actions, np.asarray(totals.base).tolist(), strict=True)),
+    )
+    if bg.requested:
+        baseline.requested = bg.requested
+    return ShapSection(
+        baseline=baseline,
+        shap=shap,
+        figure_sample=FigureSample(
+            steps=drawn,
+            of=n,
+            seed="the analysis seed",
+            description="the figures draw every step up to "
+            f"{FIGURE_STEPS}, beyond that a seeded sample of {FIGURE_STEPS}",
+        ),
+        executor=Executor.model_validate({**executor, "shap_batches": len(batches)}),
+    ).dump()
+
+
+EXACT_TEXT = "exact interventional Shapley values by coalition enumeration"
+SAMPLED_TEXT = (
+    "sampled interventional Shapley values: antithetic permutations, one per "
+    "background row a round, efficiency exact; standard errors in shap_se_*"
+)
+GROUPS_TEXT = (
+    "exact Shapley values with the groups as players, by enumerating the "
+    "2^G coalitions of groups; in group_shap_*"
+)
+
+
+def _interactions_text(players: tuple[str, list[str]] | None, groups: int, m: int) -> str:
+    """What the interactions table holds, in words."""
+    if players is None:
+        return "none (sampled values without groups)"
+    if players[0] == "features":
+        return "Shapley interaction index between features, TreeExplainer convention"
+    return (
+        f"Shapley interaction index between the {groups} groups (with "
         f"{m} features a pairwise table would be {m}^2 values a step)"
     )
-    shap["interaction_players"] = None if players is None else players[0]
-    shap["interactions_table"] = totals.interactions_table
-    return {
-        "baseline": {
-            "kind": bg.kind,
-            "spec": bg.spec,
-            "rows": len(bg.states),
-            "file": art.BACKGROUND,
-            "base_values": dict(zip(data.actions, np.asarray(totals.base).tolist(), strict=True)),
-            **({"requested": bg.requested} if bg.requested else {}),
-        },
-        "shap": shap,
-        "figure_sample": {
-            "steps": drawn,
-            "of": n,
-            "seed": "the analysis seed",
-            "description": "the figures draw every step up to "
-            f"{FIGURE_STEPS}, beyond that a seeded sample of {FIGURE_STEPS}",
-        },
-        "executor": {**executor, "shap_batches": len(batches)},
-    }

@@ -13,17 +13,21 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 from analyzer.pipeline.config import AnalyzeConfig
+from infra.executors import Executor, plain
 
 if TYPE_CHECKING:
     from analyzer.cluster import RayRunner
 
 log = logging.getLogger(__name__)
+
+J = TypeVar("J")
+R = TypeVar("R")
 
 Progress = Callable[[str, int, int], None]
 """``progress(stage, done, total)``: long stages report as they go (the CLI draws bars)."""
@@ -61,8 +65,20 @@ class Run:
         if self.progress is not None:
             self.progress(stage, done, total)
 
+    @property
+    def executor(self) -> Executor:
+        """Where this run's jobs go: Ray (``--executor ray``), else ``cfg.workers`` local
+        processes."""
+        return Executor(self.cfg.workers, self.ray)
 
-R = TypeVar("R")
+    def map(
+        self, fn: Callable[[J], R], jobs: Sequence[J], on_result: Callable[[R], None] | None = None
+    ) -> list[R]:
+        """``[fn(job) for job in jobs]`` on this run's executor, which picks Ray, a process
+        pool or this process (:meth:`infra.executors.Executor.map`): results in job order,
+        and ``on_result`` once a job, in job order, whatever the executor, so the same seed
+        gives the same bytes. ``fn`` is a module-level function, so that it pickles."""
+        return self.executor.map(plain(fn), jobs, on_result)
 
 
 def stage(name: str) -> Callable[[Callable[..., R]], Callable[..., R]]:

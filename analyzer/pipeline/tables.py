@@ -13,6 +13,8 @@ import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
 from analyzer import columns, table_io
+from analyzer.manifest_schema import Tables as TablesModel
+from analyzer.manifest_schema import TablesSection
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
@@ -58,14 +60,14 @@ def run(run: Run, data: Ingested, shap: Shap, sel: Selected, forest: Distilled) 
             scene_sink.write(scene.slice(start, table_io.ROW_GROUP_ROWS).drop_columns(["log_time"]))
         scene_sink.close()
         scene_table = scene_sink.relative
-    written = {
-        "steps": sink.relative,
-        "interactions": shap.interactions_table,
-        "scene": scene_table,
-        "row_group_rows": table_io.ROW_GROUP_ROWS,
-        "part_rows": table_io.PART_ROWS,
-    }
-    return Tables(written, {"tables": written})
+    written = TablesModel(
+        steps=sink.relative,
+        interactions=shap.interactions_table,
+        scene=scene_table,
+        row_group_rows=table_io.ROW_GROUP_ROWS,
+        part_rows=table_io.PART_ROWS,
+    )
+    return Tables(written.dump(), TablesSection(tables=written).dump())
 
 
 def _steps_table(
@@ -90,7 +92,7 @@ def _steps_table(
     cols["greedy"] = s.column("greedy")
     cols["reward"] = s.column("reward")
     cols["collision"] = s.column("collision")
-    for row in data.ds.spec.vehicle_rows:  # which car fills each row (null: none)
+    for row in data.spec.vehicle_rows:  # which car fills each row (null: none)
         cols[columns.vehicle_column(row)] = s.column(columns.vehicle_column(row))
     for name in shap_part.column_names:
         cols[name] = shap_part.column(name)
@@ -104,9 +106,12 @@ def _steps_table(
 
 
 def _importance_table(
-    imp: np.ndarray, features: tuple[str, ...], actions: tuple[str, ...], selection: dict
+    imp: np.ndarray,
+    features: tuple[str, ...],
+    actions: tuple[str, ...],
+    selection: dict[str, Any],
 ) -> pa.Table:
-    rows: dict[str, list] = {
+    rows: dict[str, list[Any]] = {
         "action": [],
         "feature": [],
         "mean_abs_shap": [],

@@ -13,6 +13,8 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
+from analyzer.manifest_schema import Timelines as TimelinesModel
+from analyzer.manifest_schema import TimelinesSection
 from analyzer.pipeline.config import AnalyzeConfig
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.stage import Run, stage
@@ -32,16 +34,14 @@ def run(run: Run, data: Ingested, tables: Tables, analysis_id: str) -> Timelines
     cfg, tmp = run.cfg, run.folder
     if cfg.timelines != "none":
         _write(cfg, tmp, data, tables.written, analysis_id)
-    section = {
-        "timelines": {
-            "written": len(list((tmp / art.TIMELINES).glob("*.rrd"))),
-            "policy": str(cfg.timelines),
-            "on_demand": True,
-            "description": f"{art.TIMELINES}/<drive>.rrd, made from {art.STEPS} and "
-            f"{art.SCENE} when asked; not in artefacts (not byte-reproducible)",
-        }
-    }
-    return Timelines(section)
+    record = TimelinesModel(
+        written=len(list((tmp / art.TIMELINES).glob("*.rrd"))),
+        policy=str(cfg.timelines),
+        on_demand=True,
+        description=f"{art.TIMELINES}/<drive>.rrd, made from {art.STEPS} and "
+        f"{art.SCENE} when asked; not in artefacts (not byte-reproducible)",
+    )
+    return Timelines(TimelinesSection(timelines=record).dump())
 
 
 def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any], aid: str) -> None:
@@ -65,11 +65,11 @@ def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any]
         data.actions,
         tmp / art.TIMELINES,
         aid,
-        specs=data.ds.spec.features,
+        specs=data.spec.features,
         drives=drives,
         outcomes=branched[art.OUTCOMES],
         crashes=branched[art.CRASHES],
         scores=data.ds.score_fields,
         label=score_label(data.ds.outputs),
-        vehicle_rows=data.ds.spec.vehicle_rows,
+        vehicle_rows=data.spec.vehicle_rows,
     )

@@ -24,6 +24,8 @@ import pyarrow as pa
 from analyzer import artefacts as art
 from analyzer import columns
 from analyzer.explainer import Explainer
+from analyzer.manifest_schema import ValueShap as ValueShapModel
+from analyzer.manifest_schema import ValueShapSection
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import BATCH_STEPS, Shap
 from analyzer.pipeline.stage import Run, stage
@@ -82,16 +84,16 @@ def run(run: Run, data: Ingested, values: Shap) -> ValueShap | None:
     importance = dict(zip(features, (total / max(n, 1)).tolist(), strict=True))
     return ValueShap(
         importance,
-        {
-            "value_shap": {
-                "description": "Shapley values of the critic's V(s) at every step, with the "
+        ValueShapSection(
+            value_shap=ValueShapModel(
+                description="Shapley values of the critic's V(s) at every step, with the "
                 "SHAP stage's method, background, groups and seed",
-                "table": sink.relative,
-                "method": values.method,
-                "tolerance_abs": settings["tolerance"],
-                "value_range": v_range,
-                "max_efficiency_residual": residual,
-                "mean_abs_shap": importance,
-            }
-        },
+                table=sink.relative,
+                method=values.method,
+                tolerance_abs=settings["tolerance"],
+                value_range=v_range,
+                max_efficiency_residual=residual,
+                mean_abs_shap=importance,
+            )
+        ).dump(),
     )

@@ -26,6 +26,8 @@ from analyzer import artefacts as art
 from analyzer import table_io
 from analyzer import vehicles as veh
 from analyzer.columns import group_shap_column, shap_column, vehicle_column
+from analyzer.manifest_schema import Vehicles as VehiclesModel
+from analyzer.manifest_schema import VehiclesSection
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
@@ -48,7 +50,7 @@ def _batches(path: Path, columns: list[str]) -> Iterator[pa.Table]:
 
 def skip_reason(data: Ingested, values: Shap) -> str | None:
     """Why the analysis has no per-vehicle values, or None."""
-    rows = data.ds.spec.vehicle_rows
+    rows = data.spec.vehicle_rows
     if not rows:
         return (
             "vehicles: the recording names no vehicle per observation row (recorded before "
@@ -68,8 +70,8 @@ def run(run: Run, data: Ingested, values: Shap, tables: Tables) -> Vehicles:
     reason = skip_reason(data, values)
     if reason is not None:
         run.warn(reason)
-        return Vehicles({"vehicles": {"table": None, "skipped": reason}})
-    rows, actions, features = data.ds.spec.vehicle_rows, data.actions, data.features
+        return Vehicles(VehiclesSection(vehicles=VehiclesModel(table=None, skipped=reason)).dump())
+    rows, actions, features = data.spec.vehicle_rows, data.actions, data.features
     ego_row = "ego" if "ego" in rows else None
     cols = [
         "drive",
@@ -81,7 +83,7 @@ def run(run: Run, data: Ingested, values: Shap, tables: Tables) -> Vehicles:
     n = len(data.x)
     sink = art.TableSink(run.folder, art.VEHICLES, n * len(actions) * len(rows))
     residual = 0.0
-    counts: dict[str, Counter] = {a: Counter() for a in actions}
+    counts: dict[str, Counter[str]] = {a: Counter() for a in actions}
     scene = data.ds.scene if data.ds.scene is not None and data.ds.scene.num_rows else None
     for batch in _batches(run.folder / tables.written["steps"], cols):
         sink.write(veh.long_table(batch, actions, rows))
@@ -98,16 +100,16 @@ def run(run: Run, data: Ingested, values: Shap, tables: Tables) -> Vehicles:
             cls = veh.classify(drive[idx], step[idx], vid, here)
             counts[act].update(c for c in cls.tolist() if c)
     sink.close()
-    section: dict[str, Any] = {
-        "table": sink.relative,
-        "rows": list(rows),
-        "description": "the exact Shapley value of each observation row (the groups as "
+    record = VehiclesModel(
+        table=sink.relative,
+        rows=list(rows),
+        description="the exact Shapley value of each observation row (the groups as "
         "players), put on the vehicle that filled it (null: none); the rows' values add "
         "up to the explained output minus the base",
-        "max_efficiency_residual": residual,
-    }
+        max_efficiency_residual=residual,
+    )
     if scene is not None:
-        section["most_influential"] = veh.summary(counts)
-        section["classes"] = list(veh.CLASSES)
-        section["most_influential_description"] = veh.CLASS_TEXT
-    return Vehicles({"vehicles": section})
+        record.most_influential = veh.summary(counts)
+        record.classes = list(veh.CLASSES)
+        record.most_influential_description = veh.CLASS_TEXT
+    return Vehicles(VehiclesSection(vehicles=record).dump())

@@ -15,11 +15,9 @@ depth a tree grows to) is driven once. The sweep's time is ``timings.viper_depth
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
-from multiprocessing import get_context
 from typing import Any
 
 import numpy as np
@@ -38,6 +36,13 @@ from recorder.evaluate import EpisodeStats, run_episodes, summarise
 
 CHUNK = 5
 """Episodes a job: small enough to keep the bar moving and the workers even."""
+
+
+Tree = Any
+"""A fitted ``sklearn.tree.DecisionTreeClassifier`` (scikit-learn ships no types)."""
+Driving = dict[str, Any]
+"""One policy's driving figures on the seeded episodes (:data:`analyzer.distill.DRIVING_KEYS`:
+collision rate, mean return, agreement, gaps, ...)."""
 
 
 @dataclass(frozen=True)
@@ -71,7 +76,7 @@ def run(
 
     dagger, info, final = vp.extract(
         data.qnet,
-        data.ds.spec.env_id,
+        data.spec.env_id,
         data.ds.env_config,
         sel.idx,
         features,
@@ -82,52 +87,16 @@ def run(
         recorded=data.x[~test] if vc.start_from_recorded else None,
         allow_classes=cfg.allow_class,
     )
-    dqn, rf = closed.summary["dqn"], closed.summary["surrogate"]
+    dqn = closed.summary["dqn"]
     drive = partial(_drive, run, data, sel)
 
-    t0 = time.perf_counter()
-    depths = vp.SWEEP_DEPTHS if vc.depth_sweep else ()
-    swept = [(d, vp.fit_tree(final.x, final.y, final.w, features, d, cfg.seed)) for d in depths]
-    distinct = _distinct([t for _, t in swept])
-    driven = drive(distinct, "viper depths")
-    table = _sweep_table(swept, distinct, driven, dqn)
-    chosen = vp.choose_depth(table)
-    run.timings["viper_depth_sweep_s"] = time.perf_counter() - t0
-
-    if chosen is not None:
-        tree = dict(swept)[chosen]
-        viper_drive = driven[_index(distinct, tree)]
-        saved = {
-            "tree": "depth_sweep",
-            "depth": chosen,
-            "text": f"the depth sweep's tree of depth cap {chosen}, fitted on Q-DAgger's final "
-            "dataset: the smallest depth within the goal's closed-loop margins (Q-DAgger's "
-            f"own tree of depth {vc.max_depth} was not saved)",
-        }
-    else:
-        tree = dagger
-        saved = {
-            "tree": "q_dagger",
-            "depth": vc.max_depth,
-            "text": f"Q-DAgger's tree of iteration {info['chosen_iteration']} (--viper-depth "
-            f"{vc.max_depth}): "
-            + (
-                "no depth of the sweep is within the goal's margins"
-                if vc.depth_sweep
-                else "the depths were not swept"
-            ),
-        }
+    swept, distinct, driven, table, chosen = _sweep(run, final, features, drive, dqn)
+    saved = _saved(vc, chosen, info)
+    tree = dict(swept)[chosen] if chosen is not None else dagger
     cap = saved["depth"]
     xs = data.x[:, sel.idx]
     plain = vp.fit_tree(xs[~test], y[~test], None, features, cap, cfg.seed)
-    if chosen is None:
-        known = [i for i, t in enumerate(distinct) if vp.same_tree(t, tree)]
-        todo = [plain] if known else [tree, plain]
-        got = drive(todo, "viper closed loop")
-        viper_drive = driven[known[0]] if known else got[0]
-        plain_drive = got[-1]
-    else:
-        (plain_drive,) = drive([plain], "viper closed loop")
+    viper_drive, plain_drive = _drive_both(drive, distinct, driven, tree, plain)
 
     flat = vp.flatten(tree, features, actions)
     save_tree_skops(tree, tmp / art.SURROGATE_VIPER)
@@ -135,18 +104,6 @@ def run(
     pred = np.asarray(flat.classes)[flat.predict(xs)]
     plain_flat = vp.flatten(plain, features, actions)
     plain_pred = np.asarray(plain_flat.classes)[plain_flat.predict(xs)]
-
-    goal = {
-        "depth_at_most_6": int(tree.get_depth()) <= 6,
-        "collision_rate_within_1_point": vp.collisions_within(
-            viper_drive["collision_rate"], dqn["collision_rate"]
-        ),
-        "mean_return_within_2_percent": vp.return_within(
-            viper_drive["mean_return"], dqn["mean_return"]
-        ),
-        "agreement_at_least_95_percent": (viper_drive["agreement"] or 0.0) >= 0.95,
-    }
-    goal["met"] = all(goal.values())
     summary = {
         "depth": int(tree.get_depth()),
         "leaves": int(tree.get_n_leaves()),
@@ -161,7 +118,7 @@ def run(
             "viper": viper_drive,
             "plain_tree": plain_drive,
             "dqn": dqn,
-            "forest": rf,
+            "forest": closed.summary["surrogate"],
         },
         "plain_tree": {
             "description": f"a DecisionTreeClassifier of depth {cap} fitted on the "
@@ -171,48 +128,137 @@ def run(
             "open_loop": open_loop(y[test], plain_pred[test], actions),
         },
         "forest_open_loop_accuracy": forest.open_loop["accuracy"],
-        "goal": goal,
-        "depth_sweep": {
-            "table": table,
-            "chosen_depth": chosen,
-            "choice": (
-                f"depth {chosen}: the smallest within the goal"
-                if chosen is not None
-                else f"none: no depth from {vp.SWEEP_DEPTHS[0]} to {vp.SWEEP_DEPTHS[-1]} is "
-                "within the goal"
-                if vc.depth_sweep
-                else "not swept (--no-viper-depth-sweep)"
-            ),
-            "rule": f"the smallest depth whose collision rate is within "
-            f"{vp.COLLISION_POINTS * 100:g} point of the DQN's and whose mean return is within "
-            f"{vp.RETURN_SHARE:.0%} of the DQN's, on the analysis' {cfg.closed_loop_episodes} "
-            "seeded episodes (the episodes the table reports: a sweep, not a held-out test)",
-            "fitted_on": f"Q-DAgger's final aggregated dataset: {len(final.y)} states, labelled "
-            "with the DQN's action, weighted by l(s); one tree a depth, no DAgger rerun",
-            "trees_driven": len(distinct),
-            "dqn": {k: dqn[k] for k in ("collision_rate", "mean_return")},
-        },
+        "goal": _goal(int(tree.get_depth()), viper_drive, dqn),
+        "depth_sweep": _sweep_record(run, table, chosen, len(final.y), len(distinct), dqn),
     }
     return Viper(summary)
 
 
-def _distinct(trees: Sequence[Any]) -> list[Any]:
-    out: list[Any] = []
+Drive = Callable[[Sequence[Tree], str], list[Driving]]
+""":func:`_drive` with its run, data and selection bound: trees and a bar's label."""
+
+
+def _sweep(
+    run: Run, final: vp.Aggregated, features: Sequence[str], drive: Drive, dqn: Driving
+) -> tuple[list[tuple[int, Tree]], list[Tree], list[Driving], list[dict[str, Any]], int | None]:
+    """The depth sweep: one tree a depth of :data:`analyzer.viper.SWEEP_DEPTHS` fitted on
+    Q-DAgger's ``final`` dataset, each distinct tree driven once; ``(swept, distinct,
+    driven, table, chosen depth or None)``. Its time is ``timings.viper_depth_sweep_s``."""
+    t0 = time.perf_counter()
+    cfg = run.cfg
+    depths = vp.SWEEP_DEPTHS if cfg.viper.depth_sweep else ()
+    swept = [(d, vp.fit_tree(final.x, final.y, final.w, features, d, cfg.seed)) for d in depths]
+    distinct = _distinct([t for _, t in swept])
+    driven = drive(distinct, "viper depths")
+    table = _sweep_table(swept, distinct, driven, dqn)
+    chosen = vp.choose_depth(table)
+    run.timings["viper_depth_sweep_s"] = time.perf_counter() - t0
+    return swept, distinct, driven, table, chosen
+
+
+def _drive_both(
+    drive: Drive,
+    distinct: Sequence[Tree],
+    driven: Sequence[Driving],
+    tree: Tree,
+    plain: Tree,
+) -> tuple[Driving, Driving]:
+    """The saved tree's and the plain tree's driving figures; a tree the sweep drove
+    already is not driven again."""
+    known = [i for i, t in enumerate(distinct) if vp.same_tree(t, tree)]
+    todo = [plain] if known else [tree, plain]
+    got = drive(todo, "viper closed loop")
+    return (driven[known[0]] if known else got[0]), got[-1]
+
+
+def _saved(vc: vp.ViperConfig, chosen: int | None, info: dict[str, Any]) -> dict[str, Any]:
+    """``viper.saved``: which tree is saved (the sweep's, where a depth is within the goal,
+    else Q-DAgger's) and why, in words."""
+    if chosen is not None:
+        return {
+            "tree": "depth_sweep",
+            "depth": chosen,
+            "text": f"the depth sweep's tree of depth cap {chosen}, fitted on Q-DAgger's final "
+            "dataset: the smallest depth within the goal's closed-loop margins (Q-DAgger's "
+            f"own tree of depth {vc.max_depth} was not saved)",
+        }
+    return {
+        "tree": "q_dagger",
+        "depth": vc.max_depth,
+        "text": f"Q-DAgger's tree of iteration {info['chosen_iteration']} (--viper-depth "
+        f"{vc.max_depth}): "
+        + (
+            "no depth of the sweep is within the goal's margins"
+            if vc.depth_sweep
+            else "the depths were not swept"
+        ),
+    }
+
+
+def _goal(depth: int, viper: Driving, dqn: Driving) -> dict[str, bool]:
+    """The paper's goal for the tree: depth at most 6, the DQN's collision rate within one
+    point, its mean return within 2 %, and 95 % agreement; ``met`` if all four hold."""
+    goal = {
+        "depth_at_most_6": depth <= 6,
+        "collision_rate_within_1_point": vp.collisions_within(
+            viper["collision_rate"], dqn["collision_rate"]
+        ),
+        "mean_return_within_2_percent": vp.return_within(viper["mean_return"], dqn["mean_return"]),
+        "agreement_at_least_95_percent": (viper["agreement"] or 0.0) >= 0.95,
+    }
+    goal["met"] = all(goal.values())
+    return goal
+
+
+def _sweep_record(
+    run: Run,
+    table: list[dict[str, Any]],
+    chosen: int | None,
+    states: int,
+    trees: int,
+    dqn: Driving,
+) -> dict[str, Any]:
+    """``viper.depth_sweep``: the table, the depth chosen, and the rule, in words."""
+    cfg = run.cfg
+    return {
+        "table": table,
+        "chosen_depth": chosen,
+        "choice": (
+            f"depth {chosen}: the smallest within the goal"
+            if chosen is not None
+            else f"none: no depth from {vp.SWEEP_DEPTHS[0]} to {vp.SWEEP_DEPTHS[-1]} is "
+            "within the goal"
+            if cfg.viper.depth_sweep
+            else "not swept (--no-viper-depth-sweep)"
+        ),
+        "rule": f"the smallest depth whose collision rate is within "
+        f"{vp.COLLISION_POINTS * 100:g} point of the DQN's and whose mean return is within "
+        f"{vp.RETURN_SHARE:.0%} of the DQN's, on the analysis' {cfg.closed_loop_episodes} "
+        "seeded episodes (the episodes the table reports: a sweep, not a held-out test)",
+        "fitted_on": f"Q-DAgger's final aggregated dataset: {states} states, labelled "
+        "with the DQN's action, weighted by l(s); one tree a depth, no DAgger rerun",
+        "trees_driven": trees,
+        "dqn": {k: dqn[k] for k in ("collision_rate", "mean_return")},
+    }
+
+
+def _distinct(trees: Sequence[Tree]) -> list[Tree]:
+    out: list[Tree] = []
     for t in trees:
         if not any(vp.same_tree(t, u) for u in out):
             out.append(t)
     return out
 
 
-def _index(distinct: Sequence[Any], tree: Any) -> int:
+def _index(distinct: Sequence[Tree], tree: Tree) -> int:
     return next(i for i, t in enumerate(distinct) if vp.same_tree(t, tree))
 
 
 def _sweep_table(
-    swept: Sequence[tuple[int, Any]],
-    distinct: Sequence[Any],
-    driven: Sequence[dict[str, Any]],
-    dqn: dict[str, Any],
+    swept: Sequence[tuple[int, Tree]],
+    distinct: Sequence[Tree],
+    driven: Sequence[Driving],
+    dqn: Driving,
 ) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     for d, t in swept:
@@ -252,7 +298,7 @@ def _drive(
         for i, npz in enumerate(npzs)
         for j in range(0, len(seeds), CHUNK)
     ]
-    config, env_id = dict(data.ds.env_config), data.ds.spec.env_id
+    config, env_id = dict(data.ds.env_config), data.spec.env_id
     work = [(*job, config, env_id, cfg.allow_class) for job in jobs]
     results: dict[tuple[int, int], EpisodeStats] = {}
     total = len(trees) * len(seeds)
@@ -263,16 +309,7 @@ def _drive(
         run.report(label, len(results), total)
 
     try:
-        if run.ray is not None:
-            run.ray.chunk_map(_episodes, work, take)
-        elif cfg.workers <= 1 or len(work) == 1:
-            for w in work:
-                take(_episodes(w))
-        else:
-            ctx = get_context("forkserver")
-            with ProcessPoolExecutor(min(cfg.workers, len(work)), mp_context=ctx) as pool:
-                for r in pool.map(_episodes, work):
-                    take(r)
+        run.map(_episodes, work, take)
     finally:
         for npz in npzs:
             npz.unlink(missing_ok=True)

@@ -53,8 +53,9 @@ def kb(key):
     for line in open("/proc/self/status"):
         if line.startswith(key + ":"):
             return int(line.split()[1])
-print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "steps": len(a.x),
-                  "drives": len(a.drive_rows), "first": a.first_drive,
+c = a.catalogue
+print(json.dumps({"import_s": t1 - t0, "load_s": t2 - t1, "steps": len(c.x),
+                  "drives": len(c.drive_rows), "first": c.first_drive,
                   "hwm_kb": kb("VmHWM"), "rss_kb": kb("VmRSS"), "anon_kb": kb("RssAnon")}))
 """
 

@@ -108,7 +108,7 @@ def load_seconds(folder: Path) -> dict[str, float]:
     t0 = time.perf_counter()
     a = Analysis(folder)
     t1 = time.perf_counter()
-    summary.load(a)
+    summary.load(a.artefacts, a.catalogue)
     t2 = time.perf_counter()
     return {"analysis_load_s": round(t1 - t0, 2), "overview_load_s": round(t2 - t1, 2)}
 

@@ -18,10 +18,8 @@ Conventions:
   [20, 25, 30] m/s cannot go below 20 m/s, so an ego behind a slower leader rams it
   however often it brakes; from 0 m/s the ego can match any leader. The step sets the
   braking authority: at a 1 Hz policy, each Slower lowers the set-point one step, so
-  2.5 m/s steps shed only about 2.5 m/s per second. Measured here, all 5 crashes in
-  100 episodes of a safe-gap DQN with 2.5 m/s steps came in the first 5 s, braking all
-  the way behind a leader that slowed from 22.5 to 18 m/s; 5 m/s steps double the
-  authority.
+  2.5 m/s steps shed only about 2.5 m/s per second, too little behind a braking leader
+  (docs/scenarios.md); 5 m/s steps double the authority.
 """
 
 from __future__ import annotations
@@ -37,7 +35,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from recorder.envs.common import ShapdriveEnv, check_action, check_positive, check_reward_weights
 from recorder.reward import REWARD_VARIANTS, RewardConfig, reward_terms, total_reward
 from recorder.road import SENSOR_RANGE, leader_state, road_velocity
-from recorder.scenario import FeatureSpec
+from recorder.scenario import Bounds, FeatureSpec
 
 ENV_ID: Final[str] = "car-following-v0"
 
@@ -63,7 +61,7 @@ def feature_specs(sensor_range: float = SENSOR_RANGE) -> tuple[FeatureSpec, ...]
     extrapolates). Their groups name the vehicle each describes: the gap and the leader's
     velocity its ``leader`` row, the ego's velocity its ``ego`` row."""
     vmax = float(Vehicle.MAX_SPEED)
-    speed = {"unit": "m/s", "low": -vmax, "high": vmax}
+    speed: Bounds = {"unit": "m/s", "low": -vmax, "high": vmax}
     return (
         FeatureSpec(
             "d",
@@ -89,7 +87,7 @@ def feature_specs(sensor_range: float = SENSOR_RANGE) -> tuple[FeatureSpec, ...]
     )
 
 
-class CarFollowingObservation(ObservationType):
+class CarFollowingObservation(ObservationType):  # type: ignore[misc, unused-ignore]  # untyped
     """The 5-feature state of the paper, in :data:`FEATURES` order, float32."""
 
     def __init__(self, env: CarFollowingEnv, sensor_range: float) -> None:
@@ -133,7 +131,7 @@ class CarFollowingEnv(ShapdriveEnv):
     OBSERVATION_KIND: ClassVar[str] = "car-following"
 
     @classmethod
-    def own_config(cls) -> dict:
+    def own_config(cls) -> dict[str, Any]:
         return {
             "action": {
                 "type": "DiscreteMetaAction",

@@ -13,6 +13,7 @@ from highway_env.envs.common.observation import ObservationType
 from highway_env.envs.highway_env import HighwayEnv
 
 from recorder.reward import RewardConfig, total_reward
+from recorder.scenario import check_keys
 
 REMOVED_KEYS = (
     "observation",
@@ -69,7 +70,7 @@ def check_positive(config: Mapping[str, Any], *keys: str) -> None:
             raise ValueError(f"{key} must be > 0, got {config[key]}")
 
 
-class ShapdriveEnv(HighwayEnv):
+class ShapdriveEnv(HighwayEnv):  # type: ignore[misc, unused-ignore]  # highway-env: untyped
     """What shapdrive's envs share: a validated config (unknown keys raise, a partial
     ``action`` dict refines the current one), their own observation type, and the reward
     as named terms (Eq. 4-5) computed once on the state after the action.
@@ -84,20 +85,18 @@ class ShapdriveEnv(HighwayEnv):
     reward_config: RewardConfig
 
     @classmethod
-    def own_config(cls) -> dict:
+    def own_config(cls) -> dict[str, Any]:
         raise NotImplementedError
 
     @classmethod
-    def default_config(cls) -> dict:
-        config = super().default_config()
+    def default_config(cls) -> dict[str, Any]:
+        config: dict[str, Any] = super().default_config()
         for key in REMOVED_KEYS:
             config.pop(key, None)
         utils.update_config(config, cls.own_config())
         return config
 
-    def configure(self, config: dict | None) -> None:
-        from recorder.scenario import check_keys
-
+    def configure(self, config: dict[str, Any] | None) -> None:
         if config:
             check_keys(self.ENV_ID, config, self.default_config())
             if "action" in config:  # a partial action dict refines the current one
@@ -119,7 +118,8 @@ class ShapdriveEnv(HighwayEnv):
 
     def features(self) -> np.ndarray:
         """The current state, float32, in the env's feature order."""
-        return self.observation_type.observe()
+        state: np.ndarray = self.observation_type.observe()
+        return state
 
     def _terms(self, obs: np.ndarray, action: Any) -> dict[str, float]:
         raise NotImplementedError
@@ -132,7 +132,7 @@ class ShapdriveEnv(HighwayEnv):
     def _reward(self, action: Any) -> float:
         return total_reward(self._rewards(action), self.reward_config)
 
-    def _info(self, obs: np.ndarray, action: Any = None) -> dict:
+    def _info(self, obs: np.ndarray, action: Any = None) -> dict[str, Any]:
         terms = self._terms(obs, action)
         return {
             "speed": float(self.vehicle.speed),

@@ -1,38 +1,28 @@
 """``cut-in-v0``: vehicles in the adjacent lanes cut in close in front of the ego.
 
-Three lanes; the ego starts in the middle one at 25 m/s and drives with highway-env's
-full DiscreteMetaAction (``LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER``). In each
-adjacent lane, with probability ``cut_in_probability``, a *cutter* starts 3-20 m ahead of
-the ego, behind a slow blocker in its own lane, while the ego's lane ahead is clearer: its
-MOBIL lane-change model, made aggressive (politeness 0, any gain, any braking it imposes
-on the ego as long as the gap behind it is at least ``cutter_min_gap``), cuts into the
-ego's lane in the first seconds. Background traffic (IDM with MOBIL) fills the rest.
+Three lanes; the ego starts in the middle one at 25 m/s with highway-env's full
+DiscreteMetaAction (``LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER``). In each adjacent
+lane, with probability ``cut_in_probability``, a *cutter* starts 3-20 m ahead of the ego
+behind a slow blocker; its MOBIL, made aggressive (politeness 0, any gain, any braking it
+imposes on the ego while the gap behind it stays at least ``cutter_min_gap``), cuts into
+the ego's lane in the first seconds. Background traffic (IDM with MOBIL) fills the rest.
 
 The state is designed like the paper's: 12 named features in physical units, few enough
-for exact SHAP (2^12 coalitions):
+for exact SHAP (2^12 coalitions). ``ego_vx`` [m/s] is the ego's speed along its lane,
+``lane`` its lane index (0 is the leftmost); ``front_d`` [m] and ``front_dv`` [m/s] are the
+gap to the nearest vehicle ahead in the ego's lane (highway-env counts a vehicle within 1 m
+of the lane's edge as in it) and its speed relative to the ego (positive: pulling away);
+``left_d``, ``left_dv`` and ``left_vy`` the same in the left lane, with the lateral speed
+towards the ego's lane [m/s] (positive: cutting in), and ``right_*`` likewise;
+``left_rear_d``, ``right_rear_d`` [m] the gaps from the nearest vehicle behind, what a lane
+change has to respect. With no vehicle within ``sensor_range`` (100 m) a gap reads
+``sensor_range`` and the relative speeds 0; where there is no lane, gaps read 0 (blocked).
 
-- ``ego_vx`` [m/s], the ego's speed along its lane; ``lane``, its lane index (0 is the
-  leftmost);
-- ``front_d`` [m] and ``front_dv`` [m/s]: the gap to the nearest vehicle ahead in the
-  ego's lane (highway-env counts a vehicle within 1 m of the lane's edge as in it, so a
-  cutter enters it halfway through its manoeuvre) and its speed relative to the ego
-  (positive: pulling away);
-- ``left_d``, ``left_dv``, ``left_vy``: the same for the nearest vehicle ahead in the left
-  lane, and its lateral speed towards the ego's lane [m/s] (positive: cutting in); the
-  ``right_*`` features likewise;
-- ``left_rear_d``, ``right_rear_d`` [m]: the gap from the nearest vehicle behind in that
-  lane to the ego, what a lane change has to respect.
-
-With no vehicle within ``sensor_range`` (100 m) a gap reads ``sensor_range`` and the
-relative speeds 0, as in car-following; where there is no lane (the ego in the leftmost
-lane has no left lane) gaps read 0, a lane that is blocked.
-
-The reward is Eq. 4-5 with the safe-gap distance term by default (``reward`` "paper"
-gives Eq. 5b as published), plus ``r_l = -1`` for a lane-change action:
-``r = 1.0 r_c + 0.42 r_d + 0.16 r_v + 0.2 r_l``, on the state after the action. Eq. 4's
-distance and speed weights are kept; the collision weight is 1.0 instead of 0.42 and the
-lane-change weight 0.2 (with 0.42 and 0.05, DQNs weaved and crashed in 21-29% of
-episodes; see the README for every variant tried).
+The reward is Eq. 4-5 with the safe-gap distance term by default (``reward`` "paper" gives
+Eq. 5b as published), plus ``r_l = -1`` for a lane-change action, on the state after the
+action: ``r = 1.0 r_c + 0.42 r_d + 0.16 r_v + 0.2 r_l``. Eq. 4's distance and speed weights
+are kept; the collision and lane-change weights were chosen on the variants that
+docs/scenarios.md lists.
 """
 
 from __future__ import annotations
@@ -49,7 +39,7 @@ from highway_env.vehicle.kinematics import Vehicle
 from recorder.envs.common import ShapdriveEnv, check_action, check_positive, check_reward_weights
 from recorder.reward import RewardConfig, lane_term, reward_terms
 from recorder.road import SENSOR_RANGE, gap_between, road_velocity
-from recorder.scenario import FeatureSpec
+from recorder.scenario import Bounds, FeatureSpec
 
 ENV_ID: Final[str] = "cut-in-v0"
 
@@ -70,17 +60,17 @@ FEATURES: Final[tuple[str, ...]] = (
 
 TARGET_SPEEDS: tuple[float, ...] = (0.0, 5.0, 10.0, 15.0, 20.0, 25.0)
 """The ego's set-points [m/s]: from 0, as car-following's, it can match any leader; up to
-25 m/s, the speed IDM/MOBIL aims at here (a speed limit). Measured: with 30 m/s allowed,
-the DQN drove at 26-28 m/s and crashed in 10-29% of episodes (README, cut-in-v0)."""
+25 m/s, the speed IDM/MOBIL aims at here (a speed limit): with 30 m/s allowed, the DQN
+drove faster and crashed more often (docs/scenarios.md, cut-in-v0)."""
 
 LANE_ACTIONS = ("LANE_LEFT", "LANE_RIGHT")
 
 
 def feature_specs(sensor_range: float = SENSOR_RANGE, lanes: int = 3) -> tuple[FeatureSpec, ...]:
     vmax = float(Vehicle.MAX_SPEED)
-    gap = {"unit": "m", "low": 0.0, "high": float(sensor_range)}
-    rel = {"unit": "m/s", "low": -2 * vmax, "high": 2 * vmax}
-    lat = {"unit": "m/s", "low": -vmax, "high": vmax}
+    gap: Bounds = {"unit": "m", "low": 0.0, "high": float(sensor_range)}
+    rel: Bounds = {"unit": "m/s", "low": -2 * vmax, "high": 2 * vmax}
+    lat: Bounds = {"unit": "m/s", "low": -vmax, "high": vmax}
     out = [
         FeatureSpec(
             "ego_vx",
@@ -142,7 +132,7 @@ def feature_specs(sensor_range: float = SENSOR_RANGE, lanes: int = 3) -> tuple[F
     return tuple(out)
 
 
-class CutterVehicle(IDMVehicle):
+class CutterVehicle(IDMVehicle):  # type: ignore[misc, unused-ignore]  # highway-env: untyped
     """An IDM driver whose MOBIL is made aggressive: it changes lanes whenever it gains
     (politeness 0, any gain) and the gap behind it in the target lane is at least
     ``min_gap`` [m], however hard its new follower must then brake (MOBIL's own safety
@@ -168,7 +158,7 @@ class CutterVehicle(IDMVehicle):
         return bool(gain >= self.LANE_CHANGE_MIN_ACC_GAIN)
 
 
-class CutInObservation(ObservationType):
+class CutInObservation(ObservationType):  # type: ignore[misc, unused-ignore]  # untyped
     """The 12 features of :data:`FEATURES`, float32, clipped to their ranges."""
 
     def __init__(self, env: CutInEnv, sensor_range: float) -> None:
@@ -278,7 +268,7 @@ class CutInEnv(ShapdriveEnv):
     OBSERVATION_KIND: ClassVar[str] = "cut-in"
 
     @classmethod
-    def own_config(cls) -> dict:
+    def own_config(cls) -> dict[str, Any]:
         return {
             "action": {
                 "type": "DiscreteMetaAction",
@@ -390,7 +380,8 @@ class CutInEnv(ShapdriveEnv):
 
     def scenario_rows(self) -> dict[str, Any]:
         """The vehicle each group of features describes now (see ``CutInObservation.rows``)."""
-        return self.observation_type.rows()
+        rows: dict[str, Any] = self.observation_type.rows()
+        return rows
 
     def _lane_change(self, action: Any) -> bool:
         if action is None:
@@ -407,4 +398,4 @@ class CutInEnv(ShapdriveEnv):
         return terms
 
     def _is_truncated(self) -> bool:
-        return self.time >= self.config["duration"]
+        return bool(self.time >= self.config["duration"])

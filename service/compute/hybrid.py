@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import asyncio
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from service.analysis import Analysis
 from service.compute.process import ProcessCompute
-from service.compute.protocol import ComputeError
+from service.compute.protocol import ComputeError, Mode
 from service.compute.queue import run_here, settle
-from service.jobs import JOBS, join_batch
+from service.jobs import explain_items, join_batch
 
 SPLIT_BATCH = 64
 """Batch requests at least this large are shared between the two cores."""
@@ -39,7 +39,7 @@ class HybridCompute(ProcessCompute):
     """
 
     needs_process = False
-    mode = "hybrid"
+    mode: Mode = "hybrid"
     process_share = PROCESS_SHARE
     depth = 2
     """Jobs in the compute process at once: the one it computes and the next."""
@@ -58,7 +58,7 @@ class HybridCompute(ProcessCompute):
         fut = asyncio.get_running_loop().create_future()
         self._q.add(kind, args, fut)
         self._kick()
-        return await fut
+        return cast(bytes, await fut)
 
     def _kick(self) -> None:
         if not self._draining:
@@ -84,7 +84,7 @@ class HybridCompute(ProcessCompute):
         if self._q.pending():
             self._kick()
 
-    async def _split_batch(self, states: list, *options: Any) -> bytes:
+    async def _split_batch(self, states: list[list[float]], *options: Any) -> bytes:
         """Half to the compute process, half on the event loop; the same items either way
         (the explainer is batch-invariant)."""
         half = len(states) // 2
@@ -93,5 +93,5 @@ class HybridCompute(ProcessCompute):
         self._dispatch()
         if not self._workers:
             self._kick()  # no process now: the loop computes that half too
-        mine = JOBS["items"](self.analysis, states[half:], *options)
-        return join_batch([*(await fut), *mine])
+        mine = explain_items(self.analysis, states[half:], *options)
+        return join_batch([*cast(list[bytes], await fut), *mine])

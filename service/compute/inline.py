@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Any
+from typing import Any, cast
 
 from service.analysis import Analysis
 from service.compute.protocol import BackendHealth
@@ -34,7 +34,7 @@ class InlineCompute:
         if not self._q.busy:
             self._q.busy = True
             loop.call_soon(self._drain)  # after the requests already read have queued
-        return await fut
+        return cast(bytes, await fut)
 
     def _drain(self) -> None:
         try:

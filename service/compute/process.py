@@ -23,27 +23,31 @@ import logging
 import math
 import multiprocessing as mp
 import os
+import signal
 import time
+from collections.abc import Callable
+from multiprocessing.connection import Connection
+from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
+
+import scipy.linalg  # noqa: F401  (loads the BLAS that single_threaded_blas limits)
+from threadpoolctl import threadpool_limits
 
 from infra.heap import freeze_loaded
-from service.compute.protocol import BackendHealth, ComputeError, ComputeUnavailable
+from service.analysis import Analysis
+from service.compute.protocol import BackendHealth, ComputeError, ComputeUnavailable, Mode
 from service.compute.queue import Job, Queue, settle
 from service.jobs import JOBS
 
 log = logging.getLogger(__name__)
 
 
-def _child(conn: Any, folder: str) -> None:
+def _child(conn: Connection, folder: str) -> None:
     """The compute process: load the analysis, then answer jobs until told to stop. It
     never imports torch (about 195 MB resident): the networks are numpy
     (:mod:`recorder.qnet`), and ``tests/service/test_backends.py`` checks it."""
-    import signal
-
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent stops us on Ctrl-C
-    from service.analysis import Analysis
-
     try:
         analysis = Analysis(folder, verify=False)  # the parent verified the files
         single_threaded_blas()
@@ -71,7 +75,7 @@ class _Worker:
     """One compute process, its slot, and the jobs sent to it, oldest first (the one it
     is computing, then those waiting in its pipe)."""
 
-    def __init__(self, slot: int, proc: Any, conn: Any) -> None:
+    def __init__(self, slot: int, proc: BaseProcess, conn: Connection) -> None:
         self.slot, self.proc, self.conn = slot, proc, conn
         self.inflight: collections.deque[tuple[int, Job]] = collections.deque()
         self.watchdog: asyncio.TimerHandle | None = None
@@ -94,7 +98,9 @@ class _Worker:
         return held
 
 
-def _watch(loop: asyncio.AbstractEventLoop, conn: Any, callback: Any, *args: Any) -> None:
+def _watch(
+    loop: asyncio.AbstractEventLoop, conn: Connection, callback: Callable[..., None], *args: object
+) -> None:
     """Call ``callback(*args)`` when ``conn`` has a message, and keep ``conn`` blocking.
 
     uvloop's ``add_reader`` makes the socket non-blocking, and a ``Connection`` cannot
@@ -106,7 +112,7 @@ def _watch(loop: asyncio.AbstractEventLoop, conn: Any, callback: Any, *args: Any
     os.set_blocking(conn.fileno(), True)
 
 
-def _stop(proc: Any, conn: Any) -> None:
+def _stop(proc: BaseProcess, conn: Connection) -> None:
     if proc.is_alive():
         proc.kill()
     proc.join(timeout=5)
@@ -145,7 +151,7 @@ class ProcessCompute:
         """Seconds the processes took to start, rounded up: the ``Retry-After`` of a 503."""
         self._q = Queue()
         self._workers: list[_Worker] = []
-        self._respawns: dict[int, asyncio.Task] = {}
+        self._respawns: dict[int, asyncio.Task[None]] = {}
         self._seq = itertools.count()
         self._running = False
         self._retry_at = 0.0
@@ -153,7 +159,7 @@ class ProcessCompute:
         """Compute processes lost (died or hung) since the service started."""
         self._ctx = mp.get_context("spawn")  # a fresh interpreter: no inherited locks
 
-    def _launch(self, slot: int) -> tuple[Any, Any]:
+    def _launch(self, slot: int) -> tuple[BaseProcess, Connection]:
         conn, child = self._ctx.Pipe()
         proc = self._ctx.Process(
             target=_child,
@@ -165,7 +171,7 @@ class ProcessCompute:
         child.close()
         return proc, conn
 
-    async def _ready(self, slot: int, proc: Any, conn: Any) -> _Worker:
+    async def _ready(self, slot: int, proc: BaseProcess, conn: Connection) -> _Worker:
         """The launched process once it has loaded the analysis; killed if it does not."""
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
@@ -217,7 +223,8 @@ class ProcessCompute:
                     _stop(w.proc, w.conn)
             raise failed[0]
         for w in ready:
-            self._add(w)  # type: ignore[arg-type]
+            if isinstance(w, _Worker):  # every one, past the check above
+                self._add(w)
         self.retry_after = max(1, math.ceil(time.monotonic() - t0))
         log.info("%d compute processes ready", len(self._workers))
 
@@ -244,7 +251,7 @@ class ProcessCompute:
         self._workers = []
         self._fail_queue(error)
 
-    mode = "process"
+    mode: Mode = "process"
 
     def health(self) -> BackendHealth:
         """The compute processes up, of those expected, and the losses so far."""
@@ -279,7 +286,7 @@ class ProcessCompute:
         fut = asyncio.get_running_loop().create_future()
         self._q.add(kind, args, fut)
         self._dispatch()
-        return await fut
+        return cast(bytes, await fut)
 
     def _kick(self) -> None:
         """Give queued jobs to whatever can compute them now."""
@@ -373,12 +380,12 @@ class ProcessCompute:
             self._respawn(w.slot, w.proc)
         loop.call_soon(self._kick)
 
-    def _respawn(self, slot: int, old: Any) -> None:
+    def _respawn(self, slot: int, old: BaseProcess | None) -> None:
         if slot not in self._respawns:
             task = asyncio.get_running_loop().create_task(self._replace(slot, old))
             self._respawns[slot] = task
 
-    async def _replace(self, slot: int, old: Any) -> None:
+    async def _replace(self, slot: int, old: BaseProcess | None) -> None:
         loop = asyncio.get_running_loop()
         try:
             if old is not None:  # reap it, for its exit code
@@ -416,8 +423,5 @@ def single_threaded_blas() -> None:
     """One BLAS thread in a compute process: the exact SHAP kernel calls BLAS on one
     coalition at a time, too little work to share, and a second thread per process would
     only take the other core from the event loop. (The BLAS must be loaded for the limit
-    to reach it, hence the import.)"""
-    import scipy.linalg  # noqa: F401
-    from threadpoolctl import threadpool_limits
-
+    to reach it, hence the import of :mod:`scipy.linalg` above.)"""
     threadpool_limits(1, user_api="blas")

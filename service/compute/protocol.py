@@ -14,11 +14,15 @@ JobKind = Literal["states", "recorded", "batch"]
 ``StateJob``), a recorded step, or a whole batch."""
 
 
+Mode = Literal["hybrid", "process", "inline"]
+"""Where explanations are computed (:mod:`service.compute`)."""
+
+
 class BackendHealth(TypedDict):
     """A backend's state, as ``GET /healthz`` (its ``compute``, the API's
     :class:`service.schemas.ComputeHealth`) and the metrics report it."""
 
-    mode: Literal["hybrid", "process", "inline"]
+    mode: Mode
     processes: int
     """Compute processes up now."""
     expected: int

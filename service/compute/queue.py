@@ -12,7 +12,10 @@ from dataclasses import dataclass
 from typing import Any
 
 from service.analysis import Analysis
-from service.jobs import JOBS
+from service.jobs import JOBS, Answer, StateJob
+
+Waiter = asyncio.Future[Answer]
+"""A request waiting for its answer: bytes, or a list of them for an ``items`` job."""
 
 MAX_STATES = 64
 """Most single-state jobs in one computation."""
@@ -28,8 +31,9 @@ class Job:
     """One computation and the requests waiting for it."""
 
     kind: str
-    args: tuple
-    futures: list[asyncio.Future]
+    args: tuple[Any, ...]
+    """The job function's arguments after the analysis (:data:`service.jobs.JOBS`)."""
+    futures: list[Waiter]
     lost: int = 0
     """Times a compute process died holding it."""
 
@@ -41,11 +45,11 @@ class Queue:
     """Single-state jobs wait here; everything else runs in turn, one at a time."""
 
     def __init__(self) -> None:
-        self.states: list[tuple[Any, asyncio.Future]] = []
+        self.states: list[tuple[StateJob, Waiter]] = []
         self.others: list[Job] = []
         self.busy = False
 
-    def add(self, kind: str, args: tuple, fut: asyncio.Future) -> None:
+    def add(self, kind: str, args: tuple[Any, ...], fut: Waiter) -> None:
         if kind == "states":
             self.states.append((args[0], fut))
         else:
@@ -69,7 +73,7 @@ class Queue:
         return None
 
 
-def settle(job: Job, result: Any) -> None:
+def settle(job: Job, result: Answer | BaseException) -> None:
     """Give each waiter its answer (a batched ``states`` job has one per waiter), or the
     exception to all of them."""
     if isinstance(result, BaseException):
@@ -77,13 +81,15 @@ def settle(job: Job, result: Any) -> None:
             if not f.done():
                 f.set_exception(result)
         return
-    values = result if job.kind == "states" else [result]
+    values: list[Answer] = [result]
+    if job.kind == "states" and isinstance(result, list):
+        values = list(result)
     for f, v in zip(job.futures, values, strict=True):
         if not f.done():
             f.set_result(v)
 
 
-def run_here(analysis: Analysis, job: Job) -> Any:
+def run_here(analysis: Analysis, job: Job) -> Answer | Exception:
     """The job computed in this process: its result, or the exception every waiter
     learns of."""
     try:

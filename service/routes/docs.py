@@ -71,7 +71,7 @@ async def swagger(request: Request) -> HTMLResponse:
         # the default would send the whole schema to swagger.io's validator
         swagger_ui_parameters={"validatorUrl": None},
     )
-    text = html.body.decode()
+    text = bytes(html.body).decode()
     return _page(
         html,
         f"script-src 'self' {_hashes(text, 'script')}; style-src 'self'; {_COMMON}",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import re
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -11,8 +11,8 @@ from fastapi.responses import FileResponse
 
 from infra.ids import ID_PATTERN
 from service import summary
-from service.analysis import NotFound
-from service.deps import AnalysisDep
+from service.catalogue import MAX_STEPS_PAGE, STEPS_PAGE, NotFound
+from service.deps import CatalogueDep, OverviewDep
 from service.schemas import Drive, DriveScene, DriveSummary
 
 router = APIRouter(tags=["drives"])
@@ -45,7 +45,7 @@ def page_headers(response: Response, total: int, nxt: str | None) -> None:
 
 Limit = Annotated[
     int,
-    Query(ge=1, le=summary.MAX_STEPS_PAGE, description="at most this many steps a page"),
+    Query(ge=1, le=MAX_STEPS_PAGE, description="at most this many steps a page"),
 ]
 StepCursor = Annotated[
     int | None,
@@ -55,7 +55,7 @@ StepCursor = Annotated[
 
 @router.get("/drives", response_model=list[DriveSummary])
 async def drives(
-    analysis: AnalysisDep,
+    overview: OverviewDep,
     response: Response,
     offset: Annotated[int, Query(ge=0, description="skip this many drives")] = 0,
     limit: DriveLimit = summary.DRIVES_PAGE,
@@ -63,44 +63,44 @@ async def drives(
         bool | None, Query(description="only the drives that ended in a collision, or not")
     ] = None,
     cursor: DriveCursor = None,
-) -> list[DriveSummary]:
+) -> list[dict[str, Any]]:
     """A page of the drives sorted by id, with their outcome (collision, return):
     ``limit`` of them (1000 unless asked, at most 10,000) from ``cursor``, skipping
     ``offset``. The ``X-Total-Count`` header says how many there are, and
     ``X-Next-Cursor`` (absent on the last page) where the next page starts."""
-    total, rows, nxt = analysis.drives(offset, limit, collision, cursor)
+    total, rows, nxt = overview.page(offset, limit, collision, cursor)
     page_headers(response, total, nxt)
-    return rows  # type: ignore[return-value]
+    return rows
 
 
 @router.get("/drives/{drive_id}", response_model=Drive)
 async def drive(
-    analysis: AnalysisDep,
+    catalogue: CatalogueDep,
     drive_id: str = DriveId,
     cursor: StepCursor = None,
-    limit: Limit = summary.STEPS_PAGE,
-) -> Drive:
+    limit: Limit = STEPS_PAGE,
+) -> dict[str, Any]:
     """A page of a drive's steps (1000 unless asked, at most 10,000), with their actions,
     scores and SHAP values; ``next_cursor`` starts the next page."""
     try:
-        return analysis.drive(drive_id, cursor, limit)  # type: ignore[return-value]
+        return catalogue.drive(drive_id, cursor, limit)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
 
 
 @router.get("/drives/{drive_id}/scene", response_model=DriveScene)
 async def scene(
-    analysis: AnalysisDep,
+    catalogue: CatalogueDep,
     drive_id: str = DriveId,
     cursor: StepCursor = None,
-    limit: Limit = summary.STEPS_PAGE,
-) -> dict:
+    limit: Limit = STEPS_PAGE,
+) -> dict[str, Any]:
     """The vehicles of a page of a drive's steps (the page's top-down view): each one's id
     for the whole drive and, where the recording names the vehicle in each observation
     row, its SHAP value for every action and for the chosen one (``value``), which the
     page colours it by. ``next_cursor`` starts the next page."""
     try:
-        return await run_in_threadpool(analysis.scene, drive_id, cursor, limit)
+        return await run_in_threadpool(catalogue.scene, drive_id, cursor, limit)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
 
@@ -111,7 +111,7 @@ async def scene(
     responses={200: {"content": {"application/octet-stream": {}}}},
 )
 async def timeline(
-    analysis: AnalysisDep, request: Request, drive_id: str = DriveId
+    catalogue: CatalogueDep, request: Request, drive_id: str = DriveId
 ) -> FileResponse:
     """The drive's Rerun timeline: ``rerun http://127.0.0.1:8000/drives/<id>/timeline.rrd``.
     A drive without one gets it made from the analysis' Parquet first, and cached.
@@ -119,7 +119,7 @@ async def timeline(
     A Rerun web viewer served from loopback (``rerun --serve-web``, the page's link) may
     fetch it across origins; no other origin may."""
     try:
-        path = await run_in_threadpool(analysis.timeline, drive_id)
+        path = await run_in_threadpool(catalogue.timeline, drive_id)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
     origin = request.headers.get("origin", "")

@@ -5,19 +5,21 @@ on the compute backend (see :mod:`service.compute`). The routes are made per app
 (:func:`make_router`) from the analysis' request models; no ``from __future__ import
 annotations`` here, since FastAPI reads the endpoints' annotations as objects."""
 
-from collections.abc import Callable
 from types import SimpleNamespace
 from typing import Any
 
 import orjson
 from fastapi import APIRouter, HTTPException, Response
 from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel
 
 from infra.ids import _ID
-from service.analysis import Analysis, NotFound
+from service.artefacts import Artefacts
+from service.asgi import ASGIApp, Message, Receive, Scope, Send
+from service.catalogue import DriveCatalogue, NotFound
 from service.compute import Compute, ComputeError, JobKind
-from service.deps import AnalysisDep, ComputeDep, SettingsDep
-from service.schemas import ApiModels, BatchResponse, Explanation
+from service.deps import ArtefactsDep, CatalogueDep, ComputeDep, SettingsDep
+from service.schemas import ApiModels, BatchBody, BatchResponse, ExplainBody, Explanation
 
 JSON = "application/json"
 _EXPLAIN_ROUTE = SimpleNamespace(path="/explain")
@@ -32,14 +34,14 @@ def _inside(v: float, lo: float | None, hi: float | None) -> bool:
 
 
 def _values(
-    states: list[Any], models: ApiModels, analysis: Analysis, loc: tuple
+    states: list[BaseModel], models: ApiModels, artefacts: Artefacts, loc: tuple[str, ...]
 ) -> list[list[float]]:
     """States in feature order; 422 naming the field for a value outside its range."""
     rows = [models.values(s) for s in states]
-    errors = []
+    errors: list[dict[str, Any]] = []
     for i, row in enumerate(rows):
         for f, v in zip(models.features, row, strict=True):
-            lo, hi = analysis.ranges[f]
+            lo, hi = artefacts.ranges[f]
             if not _inside(v, lo, hi):
                 where = (*loc, i, f) if loc[-1] == "states" else (*loc, f)
                 errors.append(
@@ -58,11 +60,14 @@ def _values(
     return rows
 
 
-def _baseline(req: Any, models: ApiModels, analysis: Analysis) -> tuple | None:
-    if isinstance(req.baseline, models.Reference):
-        where = ("body", "baseline", "reference")
-        return tuple(_values([req.baseline.reference], models, analysis, where)[0])
-    return None
+def _baseline(
+    req: ExplainBody | BatchBody, models: ApiModels, artefacts: Artefacts
+) -> tuple[float, ...] | None:
+    """A reference baseline's state in feature order; None for the analysis' own."""
+    state = models.reference(req.baseline)
+    if state is None:
+        return None
+    return tuple(_values([state], models, artefacts, ("body", "baseline", "reference"))[0])
 
 
 async def _submit(compute: Compute, kind: JobKind, *args: Any) -> bytes:
@@ -78,22 +83,29 @@ def _retry_after(e: ComputeError) -> dict[str, str] | None:
 
 
 def make_router(models: ApiModels) -> APIRouter:
-    """The explain routes, typed with one analysis' request models."""
+    """The explain routes, typed with one analysis' request models: the endpoints are
+    written against :class:`service.schemas.ExplainBody` and ``BatchBody``, and their
+    ``req`` annotation is then set to the analysis' own model, which FastAPI validates
+    the body with and names in the OpenAPI schema."""
     router = APIRouter(tags=["explain"])
-    ExplainRequest, BatchRequest = models.ExplainRequest, models.BatchRequest
 
-    @router.post("/explain", response_model=Explanation)
-    async def explain(req: ExplainRequest, analysis: AnalysisDep, compute: ComputeDep) -> Response:
+    async def explain(
+        req: ExplainBody,
+        artefacts: ArtefactsDep,
+        catalogue: CatalogueDep,
+        compute: ComputeDep,
+    ) -> Response:
         """Why the DQN chose its action here: Q-values, exact SHAP of every action's Q, the
         surrogate forest's vote and rule, a contrast and counterfactuals, with provenance."""
-        baseline = _baseline(req, models, analysis)
+        baseline = _baseline(req, models, artefacts)
         if req.state is not None:
-            x = _values([req.state], models, analysis, ("body", "state"))[0]
+            x = _values([req.state], models, artefacts, ("body", "state"))[0]
             job = (x, baseline, req.contrast, req.counterfactual)
             body = await _submit(compute, "states", job)
         else:
+            assert req.drive is not None and req.step is not None  # the model's validator
             try:
-                row = analysis.recorded(req.drive, req.step)
+                row = catalogue.recorded(req.drive, req.step)
             except NotFound as e:
                 raise HTTPException(404, str(e)) from None
             body = await _submit(
@@ -101,9 +113,8 @@ def make_router(models: ApiModels) -> APIRouter:
             )
         return Response(body, media_type=JSON)
 
-    @router.post("/explain/batch", response_model=BatchResponse)
     async def explain_batch(
-        req: BatchRequest, analysis: AnalysisDep, settings: SettingsDep, compute: ComputeDep
+        req: BatchBody, artefacts: ArtefactsDep, settings: SettingsDep, compute: ComputeDep
     ) -> Response:
         """Many what-if states in one call (counterfactuals off unless asked for)."""
         if len(req.states) > settings.batch_cap:
@@ -114,28 +125,40 @@ def make_router(models: ApiModels) -> APIRouter:
             )
         if not req.states:
             return Response(b'{"explanations":[]}', media_type=JSON)
-        x = _values(req.states, models, analysis, ("body", "states"))
+        x = _values(req.states, models, artefacts, ("body", "states"))
         body = await _submit(
             compute,
             "batch",
             x,
-            _baseline(req, models, analysis),
+            _baseline(req, models, artefacts),
             req.contrast,
             req.counterfactual,
         )
         return Response(body, media_type=JSON)
 
+    explain.__annotations__["req"] = models.ExplainRequest
+    explain_batch.__annotations__["req"] = models.BatchRequest
+    router.post("/explain", response_model=Explanation)(explain)
+    router.post("/explain/batch", response_model=BatchResponse)(explain_batch)
     return router
 
 
-def plain_options(models: ApiModels) -> tuple:
+Options = tuple[object, str | None, bool]
+"""(baseline, contrast, counterfactual) of an explain job."""
+
+
+def plain_options(models: ApiModels) -> Options:
     """(baseline, contrast, counterfactual) of a body that gives only ``state``: the
     route's defaults, taken from its model."""
     fields = models.ExplainRequest.model_fields
-    return tuple(fields[k].default for k in ("baseline", "contrast", "counterfactual"))
+    return (
+        fields["baseline"].default,
+        fields["contrast"].default,
+        bool(fields["counterfactual"].default),
+    )
 
 
-def plain_state(body: bytes, analysis: Analysis) -> list[float] | None:
+def plain_state(body: bytes, artefacts: Artefacts) -> list[float] | None:
     """The state of a body that is exactly ``{"state": {<every feature>: number}}`` with
     every value finite and in range, in feature order; None for anything else.
 
@@ -150,22 +173,22 @@ def plain_state(body: bytes, analysis: Analysis) -> list[float] | None:
     if type(doc) is not dict or len(doc) != 1:
         return None
     state = doc.get("state")
-    if type(state) is not dict or state.keys() != analysis.feature_set:
+    if type(state) is not dict or state.keys() != artefacts.feature_set:
         return None
     x = []
-    for f in analysis.features:
+    for f in artefacts.features:
         v = state[f]
         if type(v) is not float and type(v) is not int:  # bool is neither
             return None
         v = float(v)
-        lo, hi = analysis.ranges[f]
+        lo, hi = artefacts.ranges[f]
         if not (v == v and _inside(v, lo, hi)):  # NaN fails too
             return None
         x.append(v)
     return x
 
 
-def plain_recorded(body: bytes, analysis: Analysis) -> int | None:
+def plain_recorded(body: bytes, catalogue: DriveCatalogue) -> int | None:
     """The row of a body that is exactly ``{"drive": <id>, "step": <int >= 0>}`` naming a
     recorded step; None for anything else (an unknown step too: the route answers it with
     its 404). As :func:`plain_state`, it accepts only what the route accepts."""
@@ -179,7 +202,7 @@ def plain_recorded(body: bytes, analysis: Analysis) -> int | None:
     if type(drive) is not str or type(step) is not int or step < 0 or not _ID.fullmatch(drive):
         return None
     try:
-        return analysis.recorded(drive, step)
+        return catalogue.recorded(drive, step)
     except (NotFound, ValueError, OverflowError):
         return None
 
@@ -193,11 +216,11 @@ class FastExplain:
     computes the same job as :func:`explain`; any other body is replayed to the route.
     """
 
-    def __init__(self, app: Callable, options: tuple) -> None:
+    def __init__(self, app: ASGIApp, options: Options) -> None:
         self.app = app
         self.options = options
 
-    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"] != "/explain" or scope["method"] != "POST":
             return await self.app(scope, receive, send)
         if not _json_content(scope):
@@ -214,11 +237,11 @@ class FastExplain:
                 break
         state = scope["app"].state
         whole = messages[-1]["type"] == "http.request"
-        x = plain_state(body, state.analysis) if whole else None
-        row = plain_recorded(body, state.analysis) if whole and x is None else None
+        x = plain_state(body, state.analysis.artefacts) if whole else None
+        row = plain_recorded(body, state.analysis.catalogue) if whole and x is None else None
         if x is None and row is None:
 
-            async def replay() -> dict:
+            async def replay() -> Message:
                 return messages.pop(0) if messages else await receive()
 
             return await self.app(scope, replay, send)
@@ -246,8 +269,8 @@ class FastExplain:
         await send({"type": "http.response.body", "body": out})
 
 
-def _json_content(scope: dict) -> bool:
+def _json_content(scope: Scope) -> bool:
     for name, value in scope["headers"]:
         if name == b"content-type":
-            return value.split(b";", 1)[0].strip().lower() == b"application/json"
+            return bool(value.split(b";", 1)[0].strip().lower() == b"application/json")
     return False

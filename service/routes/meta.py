@@ -2,22 +2,22 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from fastapi import APIRouter, HTTPException, Response
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from service.deps import AnalysisDep, BackendHealthDep, ComparisonDep, RegistryDep
-from service.schemas import Health
+from service.deps import ArtefactsDep, BackendHealthDep, ComparisonDep, OverviewDep, RegistryDep
+from service.schemas import ComputeHealth, Health
 
 router = APIRouter(tags=["meta"])
 
 
 @router.get("/model")
-async def model(analysis: AnalysisDep) -> dict[str, Any]:
+async def model(overview: OverviewDep) -> dict[str, Any]:
     """The manifest's summary: features, selection, importance, fidelity."""
-    return analysis.summary()
+    return overview.model
 
 
 @router.get("/compare")
@@ -32,14 +32,15 @@ async def compare(result: ComparisonDep) -> dict[str, Any]:
 
 
 @router.get("/healthz", response_model=Health, responses={503: {"model": Health}})
-async def healthz(analysis: AnalysisDep, compute: BackendHealthDep) -> Any:
+async def healthz(artefacts: ArtefactsDep, compute: BackendHealthDep) -> Any:
     """Alive, with the compute processes' state: 503 when no request could be computed
     (process mode with every process down), so a load balancer sends traffic elsewhere."""
-    status = "ok"
+    status: Literal["ok", "degraded", "unavailable"] = "ok"
     if compute is not None and compute["processes"] < compute["expected"]:
         down = compute["processes"] == 0 and compute["mode"] == "process"
         status = "unavailable" if down else "degraded"
-    body = Health(status=status, analysis_id=analysis.analysis_id, compute=compute)  # type: ignore[arg-type]
+    health = None if compute is None else ComputeHealth(**compute)
+    body = Health(status=status, analysis_id=artefacts.analysis_id, compute=health)
     if status == "unavailable":
         return JSONResponse(body.model_dump(), status_code=503)
     return body

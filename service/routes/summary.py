@@ -9,17 +9,17 @@ from typing import Annotated, Any
 from fastapi import APIRouter, HTTPException, Path, Query
 
 from service import summary
-from service.deps import AnalysisDep
+from service.deps import ArtefactsDep, CatalogueDep, OverviewDep
 from service.schemas import AnalysisSummary, Dependence
 
 router = APIRouter(tags=["summary"])
 
 
 @router.get("/summary", response_model=AnalysisSummary)
-async def analysis_summary(analysis: AnalysisDep) -> Any:
+async def analysis_summary(overview: OverviewDep) -> Any:
     """Mean |SHAP| per feature and action, the interaction matrices, the surrogates'
     fidelity (open and closed loop), the faithfulness curves and the drives' outcomes."""
-    return analysis.overview.summary
+    return overview.summary
 
 
 @router.get(
@@ -28,7 +28,9 @@ async def analysis_summary(analysis: AnalysisDep) -> Any:
     responses={404: {"description": "unknown feature"}, 422: {"description": "unknown action"}},
 )
 async def dependence(
-    analysis: AnalysisDep,
+    artefacts: ArtefactsDep,
+    catalogue: CatalogueDep,
+    overview: OverviewDep,
     feature: Annotated[str, Path(max_length=200, description="a feature of GET /summary")],
     action: Annotated[
         str | None,
@@ -41,13 +43,13 @@ async def dependence(
     """Feature ``feature``'s SHAP value for ``action``'s score against its value at the
     steps the analysis' dependence figure draws, with the value of the feature it
     interacts with most (the colour)."""
-    if feature not in analysis.feature_set:
+    if feature not in artefacts.feature_set:
         raise HTTPException(
-            404, f"unknown feature {feature!r}; the features are {list(analysis.features)}"
+            404, f"unknown feature {feature!r}; the features are {list(artefacts.features)}"
         )
-    action = action or analysis.overview.summary["dependence"]["default_action"]
-    if action not in analysis.actions:
+    action = action or overview.summary["dependence"]["default_action"]
+    if action not in artefacts.actions:
         raise HTTPException(
-            422, f"unknown action {action!r}; the actions are {list(analysis.actions)}"
+            422, f"unknown action {action!r}; the actions are {list(artefacts.actions)}"
         )
-    return summary.dependence(analysis, analysis.overview, feature, action, points)
+    return summary.dependence(artefacts, catalogue, overview, feature, action, points)

@@ -8,6 +8,26 @@ const SUM = { summary: null, loading: null, drivesOffset: 0, depTicket: 0 };
 const DRIVES_PAGE = 20;
 const ACTION_COLORS = ["#1971c2", "#2f9e44", "#d9480f", "#7048e8", "#e8590c", "#0c8599", "#c2255c"];
 const ORDER_COLORS = { shap: "#d9480f", random: "#98a2b3", forest: "#1971c2" };
+// The faithfulness metrics (analyzer/faithfulness.py) in words, with a one-line meaning; a
+// deletion or insertion metric's key ends in the order it ranks the features by.
+const METRICS = {
+  deletion_aopc: ["Deletion AOPC", "mean drop of Q(a) as the top-k features are removed; higher: more faithful"],
+  insertion_aopc: ["Insertion AOPC", "mean gain of Q(a) from the base value as the top-k features are put back; higher: more faithful"],
+  aim: ["AIM, accuracy with the important features removed", "share of steps whose action is unchanged with the top k removed; lower: more faithful"],
+  aum: ["AUM, accuracy with the unimportant features removed", "share of steps whose action is unchanged with the bottom k removed; higher: more faithful"],
+  pgi: ["PGI, prediction gap on the important features", "mean |change of Q(a)| with noise on the top k; higher: more faithful"],
+  pgu: ["PGU, prediction gap on the unimportant features", "mean |change of Q(a)| with noise on the rest; lower: more faithful"],
+};
+const ORDERS = { shap: "SHAP order", random: "random orders", forest: "forest's order" };
+
+// [name, meaning] of a faithfulness metric's key; an unknown key is shown as it is.
+function metricWords(key) {
+  const m = key.match(/^(.*)_(shap|random|forest)$/);
+  const [base, order] = m && METRICS[m[1]] ? [m[1], m[2]] : [key, null];
+  const known = METRICS[base];
+  if (!known) return [key, ""];
+  return [order ? `${known[0]} (${ORDERS[order]})` : known[0], known[1]];
+}
 
 function svgNode(tag, attrs = {}, text) {
   const node = document.createElementNS("http://www.w3.org/2000/svg", tag);
@@ -264,10 +284,15 @@ function drawFaithfulness() {
   for (const [metric, m] of Object.entries(faith.means)) {
     const tr = document.createElement("tr");
     tr.dataset.metric = metric;
+    const [words, meaning] = metricWords(metric);
     const name = document.createElement("th");
-    name.textContent = metric;
-    name.title = faith.how_to_read[metric.replace(/_(shap|random|forest)$/, "")] || faith.how_to_read[metric] || "";
-    tr.append(name, cell(m.mean, 4, "mean"), cell(m.se, 4, "se"));
+    name.textContent = words;
+    const read = faith.how_to_read || {};
+    name.title = read[metric.replace(/_(shap|random|forest)$/, "")] || read[metric] || "";
+    const what = document.createElement("td");
+    what.className = "meaning";
+    what.textContent = meaning;
+    tr.append(name, cell(m.mean, 4, "mean"), cell(m.se, 4, "se"), what);
     means.append(tr);
   }
 }

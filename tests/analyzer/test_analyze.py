@@ -30,6 +30,7 @@ def analysis(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return analyze(config(tmp_path_factory.mktemp("an") / "analysis"))
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_files(analysis: Path) -> None:
     names = {p.name for p in analysis.iterdir()}
     assert {
@@ -54,6 +55,7 @@ def test_files(analysis: Path) -> None:
     assert not list(analysis.parent.glob(".*tmp")), "the temporary folder must be gone"
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_manifest(analysis: Path) -> None:
     m = json.loads((analysis / "manifest.json").read_text())
     assert m["features"] == list(FEATURES) and m["actions"] == list(ACTIONS)
@@ -67,6 +69,7 @@ def test_manifest(analysis: Path) -> None:
     assert m["forest"]["params"]["n_estimators"] == 100
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_selection_drops_the_lateral_velocities(analysis: Path) -> None:
     m = json.loads((analysis / "manifest.json").read_text())
     assert m["selection"]["selected"] == ["d", "ego_vx", "front_vx"]
@@ -76,6 +79,7 @@ def test_selection_drops_the_lateral_velocities(analysis: Path) -> None:
     assert (dropped.mean_abs_shap == 0).all() and not dropped.selected.any()
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_steps_parquet_columns_and_efficiency(analysis: Path) -> None:
     df = pq.read_table(analysis / "steps.parquet").to_pandas()
     for col in (
@@ -102,6 +106,7 @@ def test_steps_parquet_columns_and_efficiency(analysis: Path) -> None:
     assert (np.asarray(ACTIONS)[q.argmax(1)] == df.action.to_numpy()).all()
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_interactions_rows_sum_to_phi(analysis: Path) -> None:
     steps = pq.read_table(analysis / "steps.parquet").to_pandas()
     inter = pq.read_table(analysis / "interactions.parquet").to_pandas()
@@ -113,6 +118,7 @@ def test_interactions_rows_sum_to_phi(analysis: Path) -> None:
             np.testing.assert_allclose(row, steps[shap_column(a, fi)], atol=1e-9)
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_parquet_reads_in_duckdb(analysis: Path) -> None:
     import duckdb
 
@@ -126,6 +132,7 @@ def test_parquet_reads_in_duckdb(analysis: Path) -> None:
     assert rows[0] == pytest.approx(1.0)
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_fidelity(analysis: Path) -> None:
     fid = json.loads((analysis / "fidelity.json").read_text())
     ol, cl = fid["open_loop"], fid["closed_loop"]
@@ -138,12 +145,14 @@ def test_fidelity(analysis: Path) -> None:
     assert 0.0 < cl["agreement"] <= 1.0 and cl["dqn"]["agreement"] == 1.0
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_split_is_by_drive(analysis: Path) -> None:
     df = pq.read_table(analysis / "steps.parquet").to_pandas()
     per_drive = df.groupby("drive").split.nunique()
     assert (per_drive == 1).all() and set(df.split) == {"train", "test"}
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_surrogate_files_agree(analysis: Path) -> None:
     from analyzer.forest import FlatForest, load_skops
 
@@ -156,6 +165,7 @@ def test_surrogate_files_agree(analysis: Path) -> None:
     assert (pred == df.surrogate_action.to_numpy()).all()
 
 
+@pytest.mark.slow  # analyses the 40-drive sample
 def test_same_seed_same_steps_parquet(analysis: Path, tmp_path: Path) -> None:
     again = analyze(config(tmp_path / "again", closed_loop_episodes=0))
     assert (again / "steps.parquet").read_bytes() == (analysis / "steps.parquet").read_bytes()
@@ -164,6 +174,7 @@ def test_same_seed_same_steps_parquet(analysis: Path, tmp_path: Path) -> None:
     ).read_bytes()
 
 
+@pytest.mark.slow  # analyses the 40-drive sample
 def test_other_baselines(tmp_path: Path) -> None:
     km = analyze(config(tmp_path / "km", background="kmeans:8", closed_loop_episodes=0))
     bg = pq.read_table(km / "background.parquet").to_pandas()
@@ -180,6 +191,7 @@ def test_other_baselines(tmp_path: Path) -> None:
         assert df[base_column(a)].iloc[0] == pytest.approx(float(q_ref[k]), abs=1e-6)
 
 
+@pytest.mark.slow  # analyses the 40-drive sample
 def test_analysis_of_a_recovered_part(tmp_path: Path) -> None:
     part = tmp_path / "cut.mcap.part"
     data = SAMPLE.read_bytes()
@@ -209,6 +221,7 @@ def test_bad_input_leaves_no_output(tmp_path: Path, bad: str) -> None:
     assert not any((tmp_path / "out").iterdir())  # no temporary folder left either
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_existing_output_needs_overwrite(analysis: Path) -> None:
     with pytest.raises(FileExistsError, match="--overwrite"):
         analyze(config(analysis))

@@ -143,3 +143,32 @@ def test_a_q_against_logits_is_warned(analysis_dir: Path, tmp_path: Path) -> Non
     assert r["a"]["label"].endswith(f", DQN ({m['model_sha256'][:8]})")
     assert ", PPO (" in r["b"]["label"]
     assert compare(other, other)["warnings"] == []
+
+
+def test_the_report_prints_merged_rules_as_why_does(
+    tiny_analysis_dir: Path, tmp_path: Path
+) -> None:
+    """The rules section: each side's surrogates (the VIPER tree, then the forest's tree 0)
+    at A's example state, each feature's tests merged into one interval with its unit,
+    the same text ``why`` prints (:func:`analyzer.why.surrogate_rules`)."""
+    from analyzer.artefacts import AnalysisFolder
+    from analyzer.why import surrogate_rules
+
+    report = write_report(tiny_analysis_dir, tiny_analysis_dir, tmp_path / "cmp")
+    r = json.loads((report.parent / "compare.json").read_text())
+    folder = AnalysisFolder(tiny_analysis_dir)
+    state = folder.manifest.example
+    want = [x.text() for x in surrogate_rules(folder, state)]
+    assert [x["rule"] for x in r["rules"]["a"]] == want == [x["rule"] for x in r["rules"]["b"]]
+    assert r["rules"]["a"][0]["tree"].startswith("the VIPER tree")
+    md = report.read_text()
+    section = md.split("## Rules at the example state")[1].split("## ")[0]
+    assert "d = 11.56 m" in section
+    for text in want:
+        assert "- A, " in section and text in section
+        # merged: a feature appears once a rule, with its unit
+        tests = text.split(" because ")[1].replace(" and ", ", ").split(", ")
+        names = [w for t in tests for w in t.split() if w in folder.manifest.features]
+        assert len(names) == len(set(names))
+        assert all(t.endswith(("m", "m/s")) for t in tests)
+    assert "p10 / median / p90" not in md

@@ -38,6 +38,7 @@ def _leftovers(folder: Path) -> list[str]:
     return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
 
 
+@pytest.mark.slow  # analyses the 40-drive sample twice, in a subprocess
 def test_sigkill_leaves_nothing_complete_and_the_rerun_works(tmp_path: Path) -> None:
     out = tmp_path / "analysis"
     proc = subprocess.Popen(
@@ -73,6 +74,7 @@ def _limit_file_size(limit: int):
     return pre
 
 
+@pytest.mark.slow  # analyses the 40-drive sample, in a subprocess
 def test_full_disk_gives_a_clear_error_and_leaves_nothing(tmp_path: Path) -> None:
     out = tmp_path / "analysis"
     r = _analyze(out, preexec_fn=_limit_file_size(100_000))
@@ -119,6 +121,7 @@ def test_incomplete_folder_names_the_file_and_the_remake_command(
     assert not (tmp_path / "cmp").exists()
 
 
+@pytest.mark.slow  # analyses the 40-drive sample twice, in a subprocess
 def test_the_remake_command_remakes_the_same_analysis(tmp_path: Path) -> None:
     """The command an incomplete folder's message gives, run as printed, makes the folder
     again with the same id and the same steps table."""

@@ -16,17 +16,15 @@ import pytest
 from matplotlib.colors import to_rgba
 from sklearn.ensemble import RandomForestClassifier
 
-from analyzer import figures
+from analyzer import figures, tree_figure
 from analyzer.figures import (
     DPI,
-    PATH_COLOR,
     fig3_training,
     fig4_importance,
     fig5_dependence,
-    fig6_tree,
-    highlighted_nodes,
     strongest_interaction,
 )
+from analyzer.tree_figure import PATH_COLOR, fig6_tree, highlighted_nodes
 
 NAMES = ["d", "ego_vx", "ego_vy", "front_vx", "front_vy"]
 ACTIONS = ["Slower", "Idle", "Faster"]
@@ -100,7 +98,8 @@ def spy(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
         )
         return real(fig, path)
 
-    monkeypatch.setattr(figures, "save_atomic", record)
+    for module in (figures, tree_figure):
+        monkeypatch.setattr(module, "save_atomic", record)
     return seen
 
 
@@ -331,6 +330,34 @@ def test_fig6_prints_the_merged_rule_with_units(
     assert tree_path(tree, TREE_FEATURES, x) == steps  # sklearn's walk is the flat one
     assert f"rule: {intervals_text(verdict, merged)}" in spy[0]["fig_texts"]
     assert len(merged) == len({s.feature for s in steps}) and " m" in intervals_text("", merged)
+
+
+def test_fig6_prints_a_normalised_features_rule_in_physical_units(
+    tmp_path: Path, forest: RandomForestClassifier, spy: list[Any]
+) -> None:
+    """With the map of ``d`` back to metres (as :func:`analyzer.rules.threshold_units`
+    gives it for a normalised feature), the rule under Fig. 6 prints d's bounds in m."""
+    from analyzer.rules import PhysicalScale, intervals_text, merge_path, tree_path
+
+    tree = forest.estimators_[0]
+    scale = PhysicalScale("m", 0.0, 50.0, 0.0, 100.0)  # the tree's d of 11.56 is 23.12 m
+    units = {"d": "1", "ego_vx": "m/s", "front_vx": "m/s"}
+    fig6_tree(
+        tree,
+        TREE_FEATURES,
+        ACTIONS,
+        PAPER_INSTANCE,
+        tmp_path / "f.png",
+        units=units,
+        normalised={"d": scale},
+    )
+    x = np.array([PAPER_INSTANCE[f] for f in TREE_FEATURES])
+    merged = merge_path(tree_path(tree, TREE_FEATURES, x), units, {"d": scale})
+    (rule,) = [t for t in spy[0]["fig_texts"] if t.startswith("rule: ")]
+    assert rule.endswith(intervals_text(rule.split(" because ")[0][6:], merged))
+    d = next(i for i in merged if i.feature == "d")
+    bound = d.high if d.high is not None else d.low
+    assert bound is not None and f"{2 * bound:.2f}" in d.text() and d.text().endswith(" m")
 
 
 def test_fig6_needs_every_tree_feature(tmp_path: Path, forest: RandomForestClassifier) -> None:

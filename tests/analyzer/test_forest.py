@@ -483,6 +483,7 @@ def test_counterfactuals_with_features_equal_the_reference(case: Case) -> None:
     assert found >= 60  # of at most 120 (two other targets a row), fewer features moving
 
 
+@pytest.mark.slow  # far-out rows against the reference search
 def test_counterfactuals_far_out_rows_equal_the_reference(case: Case) -> None:
     """Rows far outside the data, where ``|delta|`` rounds to one float64 for many values
     (the lowest value wins, as in the reference), and at float32's ends."""
@@ -555,6 +556,7 @@ def _tie_forest(seed: int, n_trees: int) -> FlatForest:
     )
 
 
+@pytest.mark.slow  # 24 forests, each grid row against the reference search
 def test_counterfactuals_are_exact_where_sums_tie() -> None:
     """The sweep sums in another order than the exact kernel: where that flips a tie, the
     exact check decides, and the answer still equals the reference's."""

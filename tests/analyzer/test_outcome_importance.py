@@ -36,6 +36,7 @@ def folder(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return Path(analyze(cfg))
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_the_analysis_has_the_values_their_coalitions_and_fig8(folder: Path) -> None:
     m = json.loads((folder / art.MANIFEST).read_text())
     o = m["outcome_importance"]
@@ -69,6 +70,7 @@ def test_the_analysis_has_the_values_their_coalitions_and_fig8(folder: Path) -> 
     assert "outcome_importance_s" in m["timings"]
 
 
+@pytest.mark.slow  # reads an analysis of the 40-drive sample
 def test_the_episodes_are_held_out_and_v_all_is_the_dqns_closed_loop(folder: Path) -> None:
     from recorder.evaluate import run_episodes
 
@@ -82,6 +84,7 @@ def test_the_episodes_are_held_out_and_v_all_is_the_dqns_closed_loop(folder: Pat
     assert coal.loc[31].crashed.tolist() == [e.crashed for e in dqn]
 
 
+@pytest.mark.slow  # analyses the 40-drive sample again
 def test_the_split_over_workers_changes_no_byte(folder: Path, tmp_path: Path) -> None:
     """The analysis ran on 2 worker processes; the stage again on 1 writes the same
     bytes."""

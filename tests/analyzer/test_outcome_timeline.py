@@ -123,6 +123,7 @@ def test_an_analysis_without_outcomes_still_makes_timelines(
     assert "/q/Faster" in got and not [e for e in got if e.startswith("/outcomes")]
 
 
+@pytest.mark.slow  # analyses the 40-drive sample
 def test_the_analysis_own_timelines_have_the_outcomes(tmp_path: Path) -> None:
     """The timelines ``analyze`` writes itself (``--timelines``) carry the outcomes too."""
     from analyzer.pipeline import AnalyzeConfig, analyze

@@ -87,6 +87,7 @@ def stage(explained, tmp_path: Path, **settings) -> tuple[Run, outcomes.Outcomes
     return run, outcomes.run(run, data, values)
 
 
+@pytest.mark.slow  # the outcome stage over the 40-drive sample, twice
 def test_none_writes_nothing_and_n_adds_seeded_steps(explained, tmp_path: Path) -> None:
     run, result = stage(explained, tmp_path, outcomes="none")
     assert result is None and not list(tmp_path.iterdir()) and "outcomes_s" in run.timings

@@ -14,7 +14,17 @@ import numpy as np
 import pytest
 
 from analyzer import artefacts as art
-from analyzer.pipeline import AnalyzeConfig, distill, ingest, manifest, runner, selection, shap
+from analyzer import manifest_schema as ms
+from analyzer.pipeline import (
+    AnalyzeConfig,
+    distill,
+    fidelity,
+    ingest,
+    manifest,
+    runner,
+    selection,
+    shap,
+)
 from analyzer.pipeline.stage import Run
 from recorder.qnet import sha256_file
 from tests.conftest import DATA
@@ -93,10 +103,19 @@ def test_a_stage_as_the_docs_write_it(tmp_path: Path, monkeypatch: pytest.Monkey
     is written and hashed, its section and its time are in the manifest."""
     blocks = doc_blocks()
     name = next(b for b in blocks if b.startswith("ACTION_SHARES"))
+    model = next(b for b in blocks if "class ActionSharesSection" in b)
     code = next(b for b in blocks if '@stage("action_shares")' in b)
     line = next(b for b in blocks if "action_shares.run(" in b)
     assert "action_shares.run(run, data, forest)" in line
     monkeypatch.setattr(art, "ACTION_SHARES", name.split('"')[1], raising=False)
+    models: dict[str, object] = dict(vars(ms))
+    exec(compile(model, "docs/pipeline.md", "exec"), models)
+    section = models["ActionSharesSection"]
+    section.model_rebuild(_types_namespace=models)  # type: ignore[attr-defined]
+    monkeypatch.setattr(ms, "ActionSharesSection", section, raising=False)
+    extended = type("Manifest", (section, ms.Manifest), {"__module__": ms.__name__})
+    extended.model_rebuild(_types_namespace=models)
+    monkeypatch.setattr(manifest, "Manifest", extended)
     module = types.ModuleType("analyzer.pipeline.action_shares")
     monkeypatch.setitem(sys.modules, module.__name__, module)
     exec(compile(code, "docs/pipeline.md", "exec"), module.__dict__)
@@ -109,6 +128,7 @@ def test_a_stage_as_the_docs_write_it(tmp_path: Path, monkeypatch: pytest.Monkey
     values = shap.run(run, data)
     forest = distill.run(run, data, selection.run(run, data, values))
     result = module.run(run, data, forest)
+    fidelity.run(run, forest, None, None)  # the last key a manifest needs
     manifest.write(run, manifest.analysis_id(cfg, data))
 
     m = json.loads((tmp_path / art.MANIFEST).read_text())

@@ -207,6 +207,7 @@ def brute_force_outcome(net: MLP, x: np.ndarray, bg: np.ndarray, outcome: np.nda
     return phi, u(tuple(range(m))) - u(())
 
 
+@pytest.mark.slow  # a brute force over every coalition
 def test_local_outcome_values_against_a_brute_force() -> None:
     net = MLP((4, 16, 16, 3), seed=4)
     rng = np.random.default_rng(5)

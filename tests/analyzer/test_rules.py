@@ -8,7 +8,14 @@ import pytest
 from sklearn.tree import DecisionTreeClassifier
 
 from analyzer.forest import RuleStep
-from analyzer.rules import Interval, intervals_text, merge_path, threshold_units, tree_path
+from analyzer.rules import (
+    Interval,
+    PhysicalScale,
+    intervals_text,
+    merge_path,
+    threshold_units,
+    tree_path,
+)
 from recorder.scenario import FeatureSpec
 
 UNITS = {"d": "m", "ego_vx": "m/s", "front_vx": "m/s"}
@@ -63,7 +70,42 @@ def test_threshold_units_come_from_the_specs() -> None:
         FeatureSpec("v1_x", unit="1", physical={"unit": "m", "low": -100, "high": 100}),
     ]
     units, normalised = threshold_units(specs)
-    assert units == {"d": "m", "v1_x": "1"} and normalised == {"v1_x"}
+    assert units == {"d": "m", "v1_x": "1"} and set(normalised) == {"v1_x"}
+    assert normalised["v1_x"] == PhysicalScale("m", -1.0, 1.0, -100.0, 100.0)
+
+
+def test_normalised_thresholds_print_in_physical_units() -> None:
+    """By hand: highway-env maps vx in [-40, 40] m/s onto [-1, 1], so the normalised
+    threshold 0.5625 is -40 + (0.5625 + 1) / 2 * 80 = 22.5 m/s, and x in [-100, 100] m
+    (clipped: the spec bounds it at -1..1) puts -0.2 at -20 m and 0.1 at 10 m."""
+    specs = [
+        FeatureSpec("ego_vx", unit="1", physical={"unit": "m/s", "low": -40, "high": 40}),
+        FeatureSpec(
+            "v1_x", unit="1", low=-1.0, high=1.0, physical={"unit": "m", "low": -100, "high": 100}
+        ),
+        FeatureSpec("v1_y", unit="1", physical={"unit": "m", "low": 5, "high": 5}),
+        FeatureSpec("d", unit="m"),
+    ]
+    units, normalised = threshold_units(specs)
+    steps = [
+        RuleStep("ego_vx", "<=", 0.5625, 0.5),
+        RuleStep("v1_x", ">", -0.2, 0.0),
+        RuleStep("v1_x", "<=", 0.1, 0.0),
+        RuleStep("v1_y", "<=", 0.25, 0.0),
+        RuleStep("d", ">", 2.5, 3.0),
+    ]
+    merged = merge_path(steps, units, normalised)
+    assert [i.text() for i in merged] == [
+        "ego_vx <= 22.50 m/s",
+        "-20.00 < v1_x <= 10.00 m",
+        "v1_y <= 0.25 (normalised)",  # an empty physical range: no map back
+        "d > 2.50 m",
+    ]
+    # the bounds stay the tree's (normalised), so a row's value is still tested by them
+    assert merged[1].low == -0.2 and merged[1].normalised and merged[1].contains(0.0)
+    assert merged[0].shown() == (None, 22.5, " m/s")
+    # a bare collection of names knows no ranges: the texts say "normalised"
+    assert merge_path(steps[:1], units, {"ego_vx"})[0].text() == "ego_vx <= 0.56 (normalised)"
 
 
 def _leaf_paths(tree: DecisionTreeClassifier, names: list[str]) -> dict[int, list[RuleStep]]:

@@ -104,6 +104,7 @@ def test_dummy_features_get_exactly_zero() -> None:
     assert s.residual() < 1e-9
 
 
+@pytest.mark.slow  # shap's permutation explainer
 def test_agrees_with_shap_permutation_explainer() -> None:
     import shap
 
@@ -225,6 +226,7 @@ print(h.hexdigest())
 """
 
 
+@pytest.mark.slow  # two subprocesses, each sampling SHAP values
 def test_same_bits_under_omp_num_threads_1_and_2() -> None:
     """The promise as stated: the same bits on one machine, whatever ``OMP_NUM_THREADS``
     (which sets every BLAS library's and torch's threads at start) and ``workers``."""
@@ -357,6 +359,7 @@ def shares(values: np.ndarray, se: np.ndarray, truth: np.ndarray) -> tuple[float
     return float(np.mean(z <= 2)), float(np.mean(z <= 3))
 
 
+@pytest.mark.slow  # trains the calibration nets and enumerates their exact values
 def test_standard_errors_cover_the_exact_values(calibration_cases: list[tuple]) -> None:
     """Issue 21's goal on four trained networks of different widths and activations: at
     least 93% of the values within 2 SE of the exact ones and 99% within 3 (95.4% and
@@ -368,6 +371,7 @@ def test_standard_errors_cover_the_exact_values(calibration_cases: list[tuple]) 
         assert s.residual() < 1e-9 and (s.rounds >= MIN_ROUNDS).all()
 
 
+@pytest.mark.slow  # trains the calibration nets and enumerates their exact values
 def test_fewer_rounds_than_the_minimum_are_not_trusted(calibration_cases: list[tuple]) -> None:
     """Why MIN_ROUNDS is 16: with 8 rounds, most of the four networks put fewer than 99% of
     their values within 3 SE (the SE, from few replicates, is too often too small)."""
@@ -381,6 +385,7 @@ def test_fewer_rounds_than_the_minimum_are_not_trusted(calibration_cases: list[t
     assert short >= 2
 
 
+@pytest.mark.slow  # trains the calibration nets and enumerates their exact values
 def test_the_groups_game_is_sampled_and_calibrated(calibration_cases: list[tuple]) -> None:
     """With groups as the players, the sampler estimates the groups' game (against its
     own brute force) with the same guarantees."""
@@ -396,6 +401,7 @@ def test_the_groups_game_is_sampled_and_calibrated(calibration_cases: list[tuple
         sampler.explain(x, players=[[0, 1], [1, 2, 3, 4, 5, 6, 7]])
 
 
+@pytest.mark.slow  # trains a net, then calibrates on 200 steps
 def test_the_analysis_reports_its_own_calibration() -> None:
     """analyzer.calibration measures the coverage on a seeded subset: of the features
     (M <= 14), of the groups' game beyond, or says it could not."""

@@ -49,6 +49,7 @@ def split(tmp_path_factory: pytest.TempPathFactory) -> Path:
         return analyze(config(tmp_path_factory.mktemp("split") / "a"))
 
 
+@pytest.mark.slow  # analyses the 40-drive sample, whole and split
 def test_many_steps_are_a_dataset_folder(whole: Path, split: Path) -> None:
     m = json.loads((split / "manifest.json").read_text())
     assert m["tables"]["steps"] == "steps/" and m["tables"]["interactions"] == "interactions/"
@@ -66,6 +67,7 @@ def test_many_steps_are_a_dataset_folder(whole: Path, split: Path) -> None:
     assert a.equals(b)
 
 
+@pytest.mark.slow  # analyses the 40-drive sample, whole and split
 def test_pandas_polars_duckdb_read_the_folder_as_one_table(whole: Path, split: Path) -> None:
     import duckdb
     import pandas as pd
@@ -84,6 +86,7 @@ def test_pandas_polars_duckdb_read_the_folder_as_one_table(whole: Path, split: P
         assert (got["drive"].to_numpy() == expected["drive"].to_numpy()).all()
 
 
+@pytest.mark.slow  # analyses the 40-drive sample, split
 def test_the_service_reads_a_split_analysis(split: Path) -> None:
     from service.analysis import Analysis
 
@@ -95,7 +98,7 @@ def test_the_service_reads_a_split_analysis(split: Path) -> None:
     steps, _ = folder.read_drive(drive)
     assert steps.num_rows > 0 and set(steps.column("drive").to_pylist()) == {drive}
     served = Analysis(split)  # verifies the hashes, loads the steps through the folder
-    assert served.features == folder.manifest.features
+    assert served.artefacts.features == folder.manifest.features
 
 
 def test_shap_memory_does_not_grow_with_the_steps(monkeypatch: pytest.MonkeyPatch) -> None:

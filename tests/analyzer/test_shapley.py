@@ -71,6 +71,7 @@ def test_matches_kernel_explainer(qnet, general) -> None:
     np.testing.assert_allclose(ours.base, np.asarray(kernel.expected_value), atol=1e-5)
 
 
+@pytest.mark.slow  # shap's exact explainer
 def test_matches_exact_explainer(qnet, general) -> None:
     import shap
 

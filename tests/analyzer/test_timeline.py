@@ -83,6 +83,7 @@ def test_analyze_writes_the_first_ten_outside_the_hashes(analysis_dir: Path) -> 
     assert not [name for name in m["artefacts"] if name.startswith("timelines/")]
 
 
+@pytest.mark.slow  # analyses the 40-drive sample, once a policy
 @pytest.mark.parametrize(("policy", "count"), [("2", 2), ("none", 0), ("all", None)])
 def test_timelines_option(policy: str, count: int | None, tmp_path: Path) -> None:
     from service.entry import main
@@ -147,11 +148,11 @@ def test_read_back_equals_steps_parquet(which: str, made: AnalysisFolder) -> Non
     assert dqn == [float(ACTIONS.index(a)) for a in d.action]
 
 
-def test_scene_boxes_and_gap(analysis_dir: Path) -> None:
-    steps = pq.read_table(analysis_dir / "steps.parquet").to_pandas()
-    scene = pq.read_table(analysis_dir / "scene.parquet").to_pandas()
+def test_scene_boxes_and_gap(tiny_analysis_dir: Path) -> None:
+    steps = pq.read_table(tiny_analysis_dir / "steps.parquet").to_pandas()
+    scene = pq.read_table(tiny_analysis_dir / "scene.parquet").to_pandas()
     drive = steps.drive.iloc[0]
-    cols = columns(analysis_dir / "timelines" / f"{drive}.rrd")
+    cols = columns(tiny_analysis_dir / "timelines" / f"{drive}.rrd")
     boxes = cols["/scene/vehicles"]
     first = scene[(scene.drive == drive) & (scene.step == 0)].sort_values("vehicle")
     centers = np.array(boxes["Boxes2D:centers"][0])
@@ -175,14 +176,18 @@ def test_disagreements_are_marked(made: AnalysisFolder) -> None:
     assert sum(lv == ["WARN"] for lv in levels) == int((~d.surrogate_agrees).sum())
 
 
-def test_timeline_command_and_unknown_drive(analysis_dir: Path, tmp_path: Path) -> None:
+def test_timeline_command_and_unknown_drive(tiny_analysis_dir: Path, tmp_path: Path) -> None:
     from service.entry import main
 
-    drive = pq.read_table(analysis_dir / "steps.parquet").column("drive")[0].as_py()
-    assert main(["timeline", str(analysis_dir), "--drive", drive, "--out", str(tmp_path)]) == 0
+    drive = pq.read_table(tiny_analysis_dir / "steps.parquet").column("drive")[0].as_py()
+    assert main(["timeline", str(tiny_analysis_dir), "--drive", drive, "--out", str(tmp_path)]) == 0
     assert (tmp_path / f"{drive}.rrd").stat().st_size > 1000
-    assert main(["timeline", str(analysis_dir), "--drive", "nope", "--out", str(tmp_path)]) == 2
-    assert main(["timeline", str(analysis_dir), "--drive", "../x", "--out", str(tmp_path)]) == 2
+    assert (
+        main(["timeline", str(tiny_analysis_dir), "--drive", "nope", "--out", str(tmp_path)]) == 2
+    )
+    assert (
+        main(["timeline", str(tiny_analysis_dir), "--drive", "../x", "--out", str(tmp_path)]) == 2
+    )
 
 
 def test_timeline_command_writes_only_the_missing(
@@ -214,9 +219,9 @@ def test_ensure_timeline_errors(made: AnalysisFolder) -> None:
 
 
 def test_one_computation_for_concurrent_requests(
-    analysis_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tiny_analysis_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    folder = AnalysisFolder(copy(analysis_dir, tmp_path))
+    folder = AnalysisFolder(copy(tiny_analysis_dir, tmp_path))
     drive = drive_order(folder.folder)[-1]
     calls: list[str] = []
     real = tl.make_timeline
@@ -239,11 +244,11 @@ def test_one_computation_for_concurrent_requests(
 
 
 def test_unwritable_analysis_caches_elsewhere(
-    analysis_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog
+    tiny_analysis_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog
 ) -> None:
     """A file where ``timelines/`` should be stands for a read-only folder (chmod does not
     stop root); the timeline goes to ``$XDG_CACHE_HOME/shapdrive/timelines/<id>/``."""
-    folder = copy(analysis_dir, tmp_path)
+    folder = copy(tiny_analysis_dir, tmp_path)
     shutil.rmtree(folder / "timelines")
     (folder / "timelines").write_text("not a folder")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
@@ -267,7 +272,7 @@ def test_unwritable_analysis_caches_elsewhere(
 
 
 def test_view_without_a_display_says_so(
-    analysis_dir: Path,
+    tiny_analysis_dir: Path,
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
@@ -276,8 +281,8 @@ def test_view_without_a_display_says_so(
 
     monkeypatch.delenv("DISPLAY", raising=False)
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
-    assert main(["view", str(analysis_dir)]) == 2
+    assert main(["view", str(tiny_analysis_dir)]) == 2
     assert "no display" in capsys.readouterr().err
     out = tmp_path / "copy.rrd"
-    assert main(["view", str(analysis_dir), "--save", str(out)]) == 0
+    assert main(["view", str(tiny_analysis_dir), "--save", str(out)]) == 0
     assert out.stat().st_size > 1000

@@ -82,15 +82,18 @@ def check_against_brute_force(folder: AnalysisFolder) -> None:
     assert m.raw["vehicles"]["max_efficiency_residual"] < 1e-9
 
 
+@pytest.mark.slow  # records and analyses cut-in-v0 drives, checked by brute force
 def test_cut_in_vehicle_values_are_exact(cut_in: AnalysisFolder) -> None:
     check_against_brute_force(cut_in)
 
 
+@pytest.mark.slow  # records and analyses highway-fast-v0 drives
 def test_kinematics_vehicle_values_are_exact(kinematics: AnalysisFolder) -> None:
     assert kinematics.manifest.raw["shap"]["method"] == "groups"
     check_against_brute_force(kinematics)
 
 
+@pytest.mark.slow  # records and analyses cut-in-v0 drives
 def test_most_influential_summary(cut_in: AnalysisFolder) -> None:
     """Recounted from the tables: the largest |value| among the other cars' rows, its
     class from the scene's geometry."""
@@ -120,6 +123,7 @@ def test_most_influential_summary(cut_in: AnalysisFolder) -> None:
         assert sum(summary[a][c] for c in CLASSES) == pytest.approx(1.0)
 
 
+@pytest.mark.slow  # records and analyses cut-in-v0 drives
 def test_timeline_colours_cars_by_value(cut_in: AnalysisFolder) -> None:
     """The first drive's timeline: each car's box colour is the diverging colour of its
     value for the chosen action, on one scale for the drive, and its label the value."""

@@ -214,16 +214,17 @@ def test_the_depth_sweep_of_an_analysis(analysis_dir: Path) -> None:
     assert m["timings"]["viper_depth_sweep_s"] > 0
 
 
-def test_the_depth_sweep_can_be_skipped(tmp_path: Path) -> None:
+@pytest.mark.slow  # an analysis with closed-loop episodes and a VIPER
+def test_the_depth_sweep_can_be_skipped(tmp_path: Path, tiny_recording: Path) -> None:
     """``--no-viper-depth-sweep``: Q-DAgger's tree is kept, no sweep tree is driven, and
     the setting is in the analysis id (the sweep can change the saved tree)."""
     import dataclasses
 
     from analyzer.pipeline import AnalyzeConfig, analyze
-    from tests.conftest import DATA, SMALL_VIPER
+    from tests.conftest import SMALL_VIPER
 
     cfg = AnalyzeConfig(
-        inputs=(DATA / "drives" / "sample.mcap",),
+        inputs=(tiny_recording,),
         out=tmp_path / "a",
         background="20",
         closed_loop_episodes=2,

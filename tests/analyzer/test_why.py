@@ -84,13 +84,14 @@ def test_the_story_ends_with_the_merged_rules(
     from service.analysis import Analysis
 
     a = Analysis(analysis_dir)
-    e = a.describe(a.recorded_computed([a.recorded(CRASHED, 0)]), 0, counterfactual=False)
+    rows = [a.catalogue.recorded(CRASHED, 0)]
+    e = a.explanations.describe(a.explanations.recorded_computed(rows), 0, counterfactual=False)
     forest, viper = e["surrogate"], e["surrogate"]["viper"]
     assert main(["why", str(analysis_dir), "--drive", CRASHED]) == 0
     rules = capsys.readouterr().out.split("\nAs rules, on the selected features at step 0:\n")[1]
     assert rules.splitlines() == [
         f"  the VIPER tree (it decides alone): {viper['text']}",
-        f"  the forest's tree 0 (one vote of {a.forest.n_trees}): {forest['text']}",
+        f"  the forest's tree 0 (one vote of {a.artefacts.forest.n_trees}): {forest['text']}",
     ]
     assert " m/s" in rules and " = " not in rules
     assert main(["why", str(analysis_dir), "--drive", CRASHED, "--raw-rule"]) == 0

@@ -18,7 +18,7 @@ from tests.cluster.common import (
     reference,
 )
 
-pytestmark = pytest.mark.xdist_group("ray")
+pytestmark = [pytest.mark.xdist_group("ray"), pytest.mark.slow]  # Ray and sample analyses
 
 
 @pytest.fixture(scope="module")

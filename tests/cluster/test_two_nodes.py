@@ -18,7 +18,7 @@ from tests.cluster.common import (
     reference,
 )
 
-pytestmark = pytest.mark.xdist_group("ray")
+pytestmark = [pytest.mark.xdist_group("ray"), pytest.mark.slow]  # a 2-node Ray cluster
 
 
 @pytest.fixture(scope="module")

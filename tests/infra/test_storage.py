@@ -12,7 +12,6 @@ import pytest
 from infra import storage
 
 ROOT = Path(__file__).resolve().parents[2]
-SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
 MODEL = ROOT / "data" / "models" / "dqn_paper.zip"
 
 
@@ -55,14 +54,15 @@ def test_record_to_a_uri_writes_the_local_bytes(tmp_path: Path) -> None:
         record(RecordConfig(model=MODEL, out=uri(tmp_path / "remote"), drives=2, seed=4))
 
 
-def test_analyze_from_and_to_uris(tmp_path: Path) -> None:
+@pytest.mark.slow  # two analyses, one through URIs
+def test_analyze_from_and_to_uris(tmp_path: Path, tiny_recording: Path) -> None:
     import shutil
 
     from analyzer.artefacts import AnalysisFolder
     from analyzer.pipeline import AnalyzeConfig, analyze
 
     (tmp_path / "in").mkdir()
-    shutil.copy(SAMPLE, tmp_path / "in" / SAMPLE.name)
+    shutil.copy(tiny_recording, tmp_path / "in" / tiny_recording.name)
     kw = {"background": "20", "closed_loop_episodes": 0, "timelines": 1}
     local = analyze(AnalyzeConfig(inputs=(tmp_path / "in",), out=tmp_path / "local", **kw))
     out = uri(tmp_path / "remote")
@@ -71,7 +71,7 @@ def test_analyze_from_and_to_uris(tmp_path: Path) -> None:
     folder = AnalysisFolder(tmp_path / "remote")
     folder.verify()
     m = json.loads((tmp_path / "remote" / "manifest.json").read_text())
-    assert m["inputs"][0]["path"] == uri(tmp_path / "in" / SAMPLE.name)
+    assert m["inputs"][0]["path"] == uri(tmp_path / "in" / tiny_recording.name)
     assert pq.read_table(tmp_path / "remote" / "steps.parquet").equals(
         pq.read_table(local / "steps.parquet")
     )

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -53,20 +56,54 @@ def test_registration_is_idempotent() -> None:
     assert ENV_ID in gym.registry and "cut-in-v0" in gym.registry
 
 
+def _fresh(code: str) -> None:
+    """Run ``code`` in a fresh interpreter that turns every warning into an error."""
+    r = subprocess.run(
+        [sys.executable, "-W", "error", "-c", code], capture_output=True, text=True, timeout=120
+    )
+    assert r.returncode == 0, r.stderr
+
+
 def test_importing_recorder_registers_nothing() -> None:
     """``import recorder`` has no side effects: a fresh interpreter sees no shapdrive env
-    until :func:`register_envs` (which every env the package builds calls)."""
-    import subprocess
-    import sys
-
-    code = (
-        "import gymnasium as gym, recorder, recorder.qnet; "
-        "assert 'car-following-v0' not in gym.registry; "
+    until :mod:`recorder.envs` is imported (which every env the package builds does)."""
+    _fresh(
+        "import gymnasium as gym, recorder, recorder.qnet, recorder.scenario; "
+        "assert not {'car-following-v0', 'cut-in-v0'} & set(gym.registry), 'registered'; "
         "from recorder.scenario import make_env; make_env('car-following-v0', {}); "
         "assert 'car-following-v0' in gym.registry"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
+
+
+def test_importing_recorder_envs_registers_both() -> None:
+    """As highway-env does: importing the envs package registers its ids, twice is once."""
+    _fresh(
+        "import gymnasium as gym, importlib, recorder.envs; "
+        "assert {'car-following-v0', 'cut-in-v0'} <= set(gym.registry); "
+        "importlib.reload(recorder.envs); recorder.envs.register_envs()"
+    )
+
+
+def test_gymnasium_module_id_form_makes_both() -> None:
+    """``gym.make("recorder.envs:<id>")`` imports the module, then makes the id."""
+    _fresh(
+        "import gymnasium as gym; "
+        "a = gym.make('recorder.envs:car-following-v0'); b = gym.make('recorder.envs:cut-in-v0'); "
+        "assert type(a.unwrapped).__name__ == 'CarFollowingEnv', a.unwrapped; "
+        "assert type(b.unwrapped).__name__ == 'CutInEnv', b.unwrapped"
+    )
+
+
+def test_an_id_registered_first_elsewhere_is_kept() -> None:
+    """Another path registered the id first: importing the package neither warns nor
+    replaces it."""
+    _fresh(
+        "import gymnasium as gym; "
+        "gym.register(id='car-following-v0', entry_point='recorder.envs.cut_in:CutInEnv'); "
+        "import recorder.envs; "
+        "assert gym.spec('car-following-v0').entry_point == 'recorder.envs.cut_in:CutInEnv'; "
+        "assert gym.spec('cut-in-v0').entry_point == 'recorder.envs.cut_in:CutInEnv'"
+    )
 
 
 def test_spaces_and_defaults() -> None:

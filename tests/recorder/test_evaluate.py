@@ -19,6 +19,7 @@ def test_episode_seeds_are_stable() -> None:
         episode_seeds(-1, 2)
 
 
+@pytest.mark.slow  # evaluates twice, once with a process pool
 def test_workers_do_not_change_results(paper_model: Path) -> None:
     one = evaluate_policy(str(paper_model), EvalConfig(episodes=4, workers=1))
     two = evaluate_policy(str(paper_model), EvalConfig(episodes=4, workers=2))

@@ -133,6 +133,7 @@ def test_q_values_are_the_q_network_output(recorded: list[Path], paper_model: Pa
     np.testing.assert_array_equal([m.action for m in msgs], np.argmax(want, axis=1))
 
 
+@pytest.mark.slow  # records twice, then with two worker processes
 def test_same_seed_same_messages_whatever_the_workers(
     tmp_path: Path, recorded: list[Path], paper_model: Path
 ) -> None:
@@ -193,6 +194,7 @@ def _wait_for_flushed_part(part: Path, proc: subprocess.Popen, min_bytes: int) -
     raise AssertionError("the recorder never flushed a chunk")
 
 
+@pytest.mark.slow  # a recording subprocess of 500 drives, killed once it flushed
 def test_sigkill_leaves_only_a_recoverable_part(tmp_path: Path, paper_model: Path) -> None:
     proc = subprocess.Popen(
         _record_cmd(paper_model, tmp_path, 500), stdout=subprocess.PIPE, stderr=subprocess.PIPE

@@ -170,6 +170,7 @@ def test_session_end_says_recovered_with_the_counts(damaged: Damaged) -> None:
     assert end["messages_orphaned"] == 0
 
 
+@pytest.mark.slow  # recovers a 1000-step part, then analyses it
 def test_drives_and_analyze_report_the_same_steps(
     damaged: Damaged, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

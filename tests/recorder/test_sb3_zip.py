@@ -99,6 +99,7 @@ def states() -> np.ndarray:
     return np.concatenate([real, noise.astype(np.float32)])
 
 
+@pytest.mark.slow  # trains a model of each case (the models fixture)
 @pytest.mark.parametrize(("algo", "activation"), CASES)
 def test_greedy_action_and_outputs_equal_sb3(models, states, algo: str, activation: str) -> None:
     path = models[(algo, activation)]
@@ -129,6 +130,7 @@ def test_greedy_action_and_outputs_equal_sb3(models, states, algo: str, activati
     np.testing.assert_allclose(net.explained(states), ref, atol=2e-5, rtol=1e-5)
 
 
+@pytest.mark.slow  # trains a model of each case (the models fixture)
 def test_defaults_follow_sb3(models) -> None:
     """A PPO or A2C zip that names no activation is Tanh (SB3's ActorCriticPolicy default),
     and LeakyReLU is not read as ReLU."""
@@ -142,6 +144,7 @@ def test_defaults_follow_sb3(models) -> None:
     assert read_zip(bare).activation == "tanh"
 
 
+@pytest.mark.slow  # trains a model of each case (the models fixture)
 def test_load_qnet_gives_the_action_scores(models) -> None:
     m = load_qnet(models[("qrdqn", "ELU")])
     assert m.qnet.activation == "elu" and m.qnet.sizes[-1] == 5 and m.gamma == 0.99
@@ -163,6 +166,7 @@ def _rewrite(src: Path, dst: Path, *, data: dict | None = None, state: dict | No
     return dst
 
 
+@pytest.mark.slow  # trains a model of each case (the models fixture)
 def test_weights_that_do_not_match_the_architecture(models, tmp_path: Path) -> None:
     p = models[("ppo", "ReLU")]
     z = read_zip(p)
@@ -183,6 +187,7 @@ def test_weights_that_do_not_match_the_architecture(models, tmp_path: Path) -> N
         load_policy(_rewrite(q, tmp_path / "quant.zip", state=state))
 
 
+@pytest.mark.slow  # trains a model of each case (the models fixture)
 @pytest.mark.parametrize("bad", ["x", {}, [9], float("inf"), -3, "99999999999", None])
 def test_a_bad_n_quantiles_is_refused(models, tmp_path: Path, bad: object) -> None:
     """Issue 35: n_quantiles of the wrong type or value is the loader's error, not a
@@ -195,6 +200,7 @@ def test_a_bad_n_quantiles_is_refused(models, tmp_path: Path, bad: object) -> No
         load_policy(_rewrite(q, tmp_path / "quantiles.zip", data=data))
 
 
+@pytest.mark.slow  # trains a model of each case (the models fixture)
 def test_unknown_activation_names_the_supported_ones(models, tmp_path: Path) -> None:
     p = models[("dqn", "ReLU")]
     data = dict(read_zip(p).data)

@@ -24,6 +24,7 @@ def two_runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     return a, b
 
 
+@pytest.mark.slow  # trains DQNs
 def test_writes_model_log_and_figure(two_runs: tuple[Path, Path]) -> None:
     a, _ = two_runs
     assert a.is_file() and a.with_suffix(".png").stat().st_size > 1000
@@ -37,6 +38,7 @@ def test_writes_model_log_and_figure(two_runs: tuple[Path, Path]) -> None:
     assert not list(a.parent.glob("tmp*")), "no temporary files may remain"
 
 
+@pytest.mark.slow  # trains DQNs
 def test_table_one_hyperparameters(two_runs: tuple[Path, Path]) -> None:
     from stable_baselines3 import DQN
 
@@ -50,6 +52,7 @@ def test_table_one_hyperparameters(two_runs: tuple[Path, Path]) -> None:
     assert sum(isinstance(m, torch.nn.ReLU) for m in model.q_net.q_net) == 2
 
 
+@pytest.mark.slow  # trains DQNs
 def test_safe_loader_matches_sb3(two_runs: tuple[Path, Path]) -> None:
     from stable_baselines3 import DQN
 
@@ -66,6 +69,7 @@ def test_safe_loader_matches_sb3(two_runs: tuple[Path, Path]) -> None:
     np.testing.assert_array_equal(np.argmax(want, axis=1), actions)
 
 
+@pytest.mark.slow  # trains DQNs
 def test_same_seed_same_weights_and_actions(two_runs: tuple[Path, Path]) -> None:
     a, b = (load_qnet(p).qnet for p in two_runs)
     for la, lb in zip(a.linears(), b.linears(), strict=True):
@@ -84,6 +88,7 @@ def test_same_seed_same_weights_and_actions(two_runs: tuple[Path, Path]) -> None
     assert a.actions == b.actions  # type: ignore[attr-defined]
 
 
+@pytest.mark.slow  # trains DQNs
 def test_different_seed_different_weights(tmp_path: Path, two_runs: tuple[Path, Path]) -> None:
     c = train(TrainConfig(total_timesteps=100, seed=8, n_envs=1), tmp_path / "c.zip").model
     w_a = load_qnet(two_runs[0]).qnet.linears()[0].weight
@@ -103,6 +108,7 @@ def test_out_must_be_zip(tmp_path: Path) -> None:
         train(TrainConfig(total_timesteps=10), tmp_path / "model.pt")
 
 
+@pytest.mark.slow  # trains QR-DQN, PPO and A2C models
 @pytest.mark.parametrize("algo", ["qrdqn", "ppo", "a2c"])
 def test_other_algorithms_train_with_their_documented_settings(tmp_path: Path, algo: str) -> None:
     """``--algo``: the settings recorder/train.py documents, in a zip shapdrive loads and

@@ -51,13 +51,13 @@ def test_an_npz_header_declaring_more_than_it_holds_is_refused(tmp_path: Path) -
 
 
 def test_serve_refuses_a_forest_file_that_would_allocate_its_header(
-    tmp_path: Path, analysis_dir: Path
+    tmp_path: Path, tiny_analysis_dir: Path
 ) -> None:
     from analyzer.artefacts import MANIFEST, SURROGATE_TREES
     from recorder.sb3_zip import sha256_file
 
     folder = tmp_path / "analysis"
-    shutil.copytree(analysis_dir, folder)
+    shutil.copytree(tiny_analysis_dir, folder)
     forest = folder / SURROGATE_TREES
     _npz_with_a_lying_header(forest, tmp_path / "forest.npz", "threshold.npy", (1 << 40,))
     shutil.move(tmp_path / "forest.npz", forest)

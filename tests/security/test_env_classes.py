@@ -253,6 +253,7 @@ def test_a_recording_naming_a_module_by_its_env_id_is_refused(
     refused_unimported(r, marker, out, *REFUSED_ID)
 
 
+@pytest.mark.slow  # analyses a recording, in a subprocess
 def test_the_crafting_keeps_a_readable_recording(tmp_path: Path, recording: Path) -> None:
     """The check of the checks: a rewrite that changes nothing analyzes like the original."""
     rec = crafted_mcap(recording, tmp_path / "same.mcap")
@@ -270,6 +271,7 @@ TRUSTED = "shapdrive_trusted_vehicles"
 """A module the user trusts, with a real vehicle class: ``Calm``, an IDMVehicle."""
 
 
+@pytest.mark.slow  # records, then analyses with every env-making stage, in subprocesses
 def test_a_trusted_class_is_allowed_again_on_every_command(tmp_path: Path) -> None:
     """A recording made with ``--allow-class`` does not allow its class itself: analyzing it
     needs the flag again, and with it every stage that makes an env (replay, closed loop,

@@ -17,6 +17,7 @@ from pathlib import Path
 from unittest import mock
 
 import numpy as np
+import pytest
 import zstandard
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -26,6 +27,8 @@ from recorder.pth import OPCODES, STORAGES, WeightsError, read_state_dict
 from recorder.reader import DriveFileError, read_header, read_session
 from recorder.walk import chunk_data
 from tests.security.craft import ROOT, Pickle, pth
+
+pytestmark = pytest.mark.slow  # EXAMPLES hostile inputs (2000 by default) for each reader
 
 EXAMPLES = int(os.environ.get("SHAPDRIVE_FUZZ_EXAMPLES", "2000"))
 FUZZ = settings(

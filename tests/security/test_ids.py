@@ -32,13 +32,13 @@ def test_record_refuses_a_name_ending_in_a_newline(tmp_path: Path) -> None:
     harness.assert_nothing_written(out)
 
 
-def test_the_service_refuses_a_drive_id_ending_in_a_newline(analysis_dir: Path) -> None:
+def test_the_service_refuses_a_drive_id_ending_in_a_newline(tiny_analysis_dir: Path) -> None:
     from fastapi.testclient import TestClient
 
     from service.main import create_app
     from service.settings import Settings
 
-    app = create_app(Settings(analysis=analysis_dir, compute="inline"))
+    app = create_app(Settings(analysis=tiny_analysis_dir, compute="inline"))
     with TestClient(app, base_url="http://127.0.0.1") as c:
         drive = c.get("/drives").json()[0]["id"]
         assert c.get(f"/drives/{drive}").status_code == 200

@@ -259,14 +259,14 @@ def test_analyze_refuses_a_hostile_model_in_a_recording(case: str, tmp_path: Pat
 
 @pytest.mark.parametrize("case", ["overread-memo-tensor-as-storage", "stride-0"])
 def test_serve_refuses_a_hostile_model_in_an_analysis(
-    case: str, tmp_path: Path, analysis_dir: Path
+    case: str, tmp_path: Path, tiny_analysis_dir: Path
 ) -> None:
     """An analysis folder whose model.zip (and the manifest's hashes of it) an attacker
     replaced is refused by ``shapdrive serve`` before it serves."""
     from analyzer.artefacts import MANIFEST, MODEL
 
     folder = tmp_path / "analysis"
-    shutil.copytree(analysis_dir, folder)
+    shutil.copytree(tiny_analysis_dir, folder)
     build, message = ZIP_CASES[case]
     build(folder / MODEL)
     from recorder.sb3_zip import sha256_file

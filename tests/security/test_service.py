@@ -40,13 +40,13 @@ STATIC = Path(__file__).resolve().parents[2] / "service" / "static"
 
 
 @pytest.fixture(scope="module")
-def served(analysis_dir: Path) -> Analysis:
-    return Analysis(analysis_dir)
+def served(tiny_analysis_dir: Path) -> Analysis:
+    return Analysis(tiny_analysis_dir)
 
 
 @pytest.fixture(scope="module")
-def client(served: Analysis, analysis_dir: Path) -> Iterator[TestClient]:
-    app = create_app(Settings(analysis=analysis_dir, compute="inline"), served)
+def client(served: Analysis, tiny_analysis_dir: Path) -> Iterator[TestClient]:
+    app = create_app(Settings(analysis=tiny_analysis_dir, compute="inline"), served)
     with TestClient(app, base_url=LOCAL) as c:
         yield c
 
@@ -83,9 +83,11 @@ def test_the_loopback_names_pass(client: TestClient, host: str) -> None:
     assert client.get("/model", headers={"Host": host}).status_code == 200
 
 
-def test_the_bound_address_and_trusted_names_pass(served: Analysis, analysis_dir: Path) -> None:
+def test_the_bound_address_and_trusted_names_pass(
+    served: Analysis, tiny_analysis_dir: Path
+) -> None:
     settings = Settings(
-        analysis=analysis_dir,
+        analysis=tiny_analysis_dir,
         host="192.0.2.7",
         api_key="k",
         trusted_hosts=["my.box", "[fe80::1]"],
@@ -96,7 +98,7 @@ def test_the_bound_address_and_trusted_names_pass(served: Analysis, analysis_dir
         for host in ("192.0.2.7:8000", "my.box", "MY.BOX:80", "[fe80::1]:8000", "localhost"):
             assert c.get("/model", headers={**key, "Host": host}).status_code == 200, host
         _refused(c.get("/model", headers={**key, "Host": "other.box"}), "other.box")
-    wildcard = Settings(analysis=analysis_dir, host="0.0.0.0", api_key="k", compute="inline")
+    wildcard = Settings(analysis=tiny_analysis_dir, host="0.0.0.0", api_key="k", compute="inline")
     with TestClient(create_app(wildcard, served), base_url=LOCAL) as c:
         _refused(c.get("/model", headers={**key, "Host": "0.0.0.0:8000"}), "0.0.0.0:8000")
         assert c.get("/model", headers=key).status_code == 200
@@ -191,8 +193,8 @@ def test_trusted_hosts_from_the_environment_and_the_flag(monkeypatch: pytest.Mon
             Settings(trusted_hosts=[bad])
 
 
-def test_a_trusted_host_with_a_port_exits_2(analysis_dir: Path) -> None:
-    r = run("serve", "--analysis", analysis_dir, "--trusted-host", "my.box:8000")
+def test_a_trusted_host_with_a_port_exits_2(tiny_analysis_dir: Path) -> None:
+    r = run("serve", "--analysis", tiny_analysis_dir, "--trusted-host", "my.box:8000")
     assert_refused(r, r"trusted host 'my\.box:8000' is not a host name")
 
 
@@ -352,13 +354,13 @@ def test_the_batch_is_capped_at_1024_states(client: TestClient) -> None:
 # -- CORS with an API key -------------------------------------------------------------------
 
 
-def test_a_cors_preflight_passes_without_the_key(served: Analysis, analysis_dir: Path) -> None:
+def test_a_cors_preflight_passes_without_the_key(served: Analysis, tiny_analysis_dir: Path) -> None:
     """Browsers send a preflight without credentials: CORS answers it; the request itself
     still needs the key, and every answer to the origin carries CORS' headers (the 401 and
     the fast /explain too)."""
     origin = "https://ok.example"
     settings = Settings(
-        analysis=analysis_dir,
+        analysis=tiny_analysis_dir,
         host="0.0.0.0",
         api_key="s3cret",
         cors_origins=[origin],
@@ -389,7 +391,9 @@ def test_a_cors_preflight_passes_without_the_key(served: Analysis, analysis_dir:
             c.post("/explain", json={"state": STATE, "counterfactual": True}, headers=key),
         ):
             assert r.status_code == 200 and r.headers["access-control-allow-origin"] == origin
-    no_cors = Settings(analysis=analysis_dir, host="0.0.0.0", api_key="s3cret", compute="inline")
+    no_cors = Settings(
+        analysis=tiny_analysis_dir, host="0.0.0.0", api_key="s3cret", compute="inline"
+    )
     with TestClient(create_app(no_cors, served), base_url=LOCAL) as c:
         assert c.options("/explain", headers=preflight).status_code == 401
 
@@ -398,30 +402,30 @@ def test_a_cors_preflight_passes_without_the_key(served: Analysis, analysis_dir:
 
 
 def test_loopback_by_default_and_a_key_required_off_it(
-    analysis_dir: Path, monkeypatch: pytest.MonkeyPatch
+    tiny_analysis_dir: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from service.cli import ServiceOptions
 
     assert Settings().host == ServiceOptions().host == "127.0.0.1"
     monkeypatch.delenv("SHAPDRIVE_API_KEY", raising=False)
-    r = run("serve", "--analysis", analysis_dir, "--host", "0.0.0.0")
+    r = run("serve", "--analysis", tiny_analysis_dir, "--host", "0.0.0.0")
     assert_refused(r, "exposes the service beyond this machine", "API key")
     assert "serving" not in r.stdout
 
 
-def test_a_500_carries_no_traceback(served: Analysis, analysis_dir: Path) -> None:
+def test_a_500_carries_no_traceback(served: Analysis, tiny_analysis_dir: Path) -> None:
     class Broken:
         async def submit(self, *_: object) -> bytes:
-            raise RuntimeError(f"secret detail in {analysis_dir}")
+            raise RuntimeError(f"secret detail in {tiny_analysis_dir}")
 
-    app = create_app(Settings(analysis=analysis_dir, compute="inline"), served)
+    app = create_app(Settings(analysis=tiny_analysis_dir, compute="inline"), served)
     app.state.compute = Broken()
     c = TestClient(app, base_url=LOCAL, raise_server_exceptions=False)  # no lifespan
     for body in ({"state": STATE}, {"state": STATE, "counterfactual": True}):  # fast, route
         r = c.post("/explain", json=body)
         assert r.status_code == 500, r.text
         assert "Traceback" not in r.text and "secret" not in r.text and "File " not in r.text
-        assert str(analysis_dir) not in r.text and "RuntimeError" not in r.text
+        assert str(tiny_analysis_dir) not in r.text and "RuntimeError" not in r.text
 
 
 def test_the_page_writes_text_with_textcontent_only() -> None:

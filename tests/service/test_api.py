@@ -26,25 +26,40 @@ PAPER_STATE = {"d": 11.56, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 21.17, "fr
 
 
 @pytest.fixture(scope="module")
-def analysis(analysis_dir: Path) -> Analysis:
-    return Analysis(analysis_dir)
+def analysis(tiny_analysis_dir: Path) -> Analysis:
+    return Analysis(tiny_analysis_dir)
 
 
 @pytest.fixture(scope="module")
-def client(analysis: Analysis, analysis_dir: Path):
+def client(analysis: Analysis, tiny_analysis_dir: Path):
     with TestClient(
-        create_app(Settings(analysis=analysis_dir, compute="inline"), analysis),
+        create_app(Settings(analysis=tiny_analysis_dir, compute="inline"), analysis),
         base_url="http://127.0.0.1",
     ) as c:
         yield c
 
 
 @pytest.fixture(scope="module")
-def steps(analysis_dir: Path):
+def steps(tiny_analysis_dir: Path):
+    return pq.read_table(tiny_analysis_dir / "steps.parquet").to_pandas()
+
+
+@pytest.fixture(scope="module")
+def sample_client(analysis_dir: Path):
+    """A client of the 40-drive sample's analysis, for the tests that pick its rows."""
+    with TestClient(
+        create_app(Settings(analysis=analysis_dir, compute="inline"), Analysis(analysis_dir)),
+        base_url="http://127.0.0.1",
+    ) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def sample_steps(analysis_dir: Path):
     return pq.read_table(analysis_dir / "steps.parquet").to_pandas()
 
 
-def test_the_lifespan_freezes_the_loaded_heap(analysis: Analysis, analysis_dir: Path) -> None:
+def test_the_lifespan_freezes_the_loaded_heap(analysis: Analysis, tiny_analysis_dir: Path) -> None:
     """Once serving, the analysis' objects are out of the collector's generations, so a
     full collection (157 ms over torch's objects, the p99 of /explain under load) no
     longer walks them (infra.heap)."""
@@ -52,12 +67,12 @@ def test_the_lifespan_freezes_the_loaded_heap(analysis: Analysis, analysis_dir: 
 
     gc.unfreeze()
     assert gc.get_freeze_count() == 0
-    app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+    app = create_app(Settings(analysis=tiny_analysis_dir, compute="inline"), analysis)
     try:
         with TestClient(app, base_url="http://127.0.0.1") as c:
             assert c.get("/healthz").status_code == 200
             assert gc.get_freeze_count() > 0
-            assert id(analysis.forest) not in {id(o) for o in gc.get_objects()}
+            assert id(analysis.artefacts.forest) not in {id(o) for o in gc.get_objects()}
     finally:
         gc.unfreeze()
 
@@ -92,17 +107,17 @@ def test_health_model_docs(client: TestClient, analysis: Analysis) -> None:
     assert set(spec["components"]["schemas"]["State"]["properties"]) == set(FEATURES)
 
 
-def test_what_if_against_the_analyzer_code(client: TestClient, analysis_dir: Path) -> None:
+def test_what_if_against_the_analyzer_code(client: TestClient, tiny_analysis_dir: Path) -> None:
     r = client.post("/explain", json={"state": PAPER_STATE, "contrast": "Slower"})
     assert r.status_code == 200
     e = r.json()
     x = np.array([[PAPER_STATE[f] for f in FEATURES]])
-    q = load_qnet(analysis_dir / "model.zip").qnet.outputs(x.astype(np.float32))[0]
+    q = load_qnet(tiny_analysis_dir / "model.zip").qnet.outputs(x.astype(np.float32))[0]
     assert [e["q_values"][a] for a in ACTIONS] == q.astype(np.float64).tolist()
     assert e["action"] == ACTIONS[int(np.argmax(q))]
-    bg = pq.read_table(analysis_dir / "background.parquet").to_pandas()
+    bg = pq.read_table(tiny_analysis_dir / "background.parquet").to_pandas()
     ref = MLPShapley(
-        load_qnet(analysis_dir / "model.zip").qnet.linears(),
+        load_qnet(tiny_analysis_dir / "model.zip").qnet.linears(),
         bg[list(FEATURES)].to_numpy(),
         bg.weight.to_numpy(),
     ).explain(x)
@@ -117,8 +132,8 @@ def test_what_if_against_the_analyzer_code(client: TestClient, analysis_dir: Pat
     assert e["provenance"]["source"] is None and len(e["provenance"]["model_sha256"]) == 64
 
 
-def test_surrogate_against_sklearn(client: TestClient, analysis_dir: Path) -> None:
-    e = client.post("/explain", json={"state": PAPER_STATE}).json()
+def test_surrogate_against_sklearn(sample_client: TestClient, analysis_dir: Path) -> None:
+    e = sample_client.post("/explain", json={"state": PAPER_STATE}).json()
     rf = load_skops(analysis_dir / "surrogate.skops")
     xs = np.array([[PAPER_STATE[f] for f in ("d", "ego_vx", "front_vx")]])
     proba = rf.predict_proba(xs)[0]
@@ -149,14 +164,15 @@ def _raw_box(rule: list[dict]) -> dict[str, tuple[float | None, float | None]]:
     return box
 
 
-def test_rules_come_merged_beside_the_raw_path(client: TestClient, steps) -> None:
+def test_rules_come_merged_beside_the_raw_path(sample_client: TestClient, sample_steps) -> None:
     """Forest and VIPER rules: one interval per feature, in first-test order, the raw
     path's box, holding the row's value, with the manifest's unit; ``text`` reads the
     intervals, ``raw_text`` the tests; both are in the OpenAPI schema."""
-    units = {s["name"]: s["unit"] for s in client.get("/model").json()["feature_specs"]}
-    rows = [steps.iloc[k] for k in (0, 57, 123, 300)]
-    answers = [client.post("/explain", json={"state": PAPER_STATE}).json()] + [
-        client.post("/explain", json={"drive": r.drive, "step": int(r.step)}).json() for r in rows
+    units = {s["name"]: s["unit"] for s in sample_client.get("/model").json()["feature_specs"]}
+    rows = [sample_steps.iloc[k] for k in (0, 57, 123, 300)]
+    answers = [sample_client.post("/explain", json={"state": PAPER_STATE}).json()] + [
+        sample_client.post("/explain", json={"drive": r.drive, "step": int(r.step)}).json()
+        for r in rows
     ]
     merged_some = False
     for e in answers:
@@ -180,14 +196,14 @@ def test_rules_come_merged_beside_the_raw_path(client: TestClient, steps) -> Non
             assert rule["text"] == f"{action} because {joined}"
             assert rule["raw_text"].count(" = ") == len(rule["rule"])
     assert merged_some  # some path tests a feature twice
-    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    schemas = sample_client.get("/openapi.json").json()["components"]["schemas"]
     assert {"low", "high", "unit", "text"} <= set(schemas["RuleInterval"]["properties"])
     for model in ("Surrogate", "ViperRule"):
         assert {"rule", "rule_intervals", "raw_text"} <= set(schemas[model]["properties"])
 
 
-def test_counterfactuals_flip_the_forest(client: TestClient, analysis_dir: Path) -> None:
-    rf = load_skops(analysis_dir / "surrogate.skops")
+def test_counterfactuals_flip_the_forest(client: TestClient, tiny_analysis_dir: Path) -> None:
+    rf = load_skops(tiny_analysis_dir / "surrogate.skops")
     e = client.post("/explain", json={"state": PAPER_STATE}).json()
     assert set(e["counterfactual"]) == set(ACTIONS) - {e["surrogate"]["action"]}
     for action, cf in e["counterfactual"].items():
@@ -199,9 +215,11 @@ def test_counterfactuals_flip_the_forest(client: TestClient, analysis_dir: Path)
         assert cf["delta"] == pytest.approx(cf["to_value"] - cf["from_value"])
 
 
-def test_recorded_step_equals_steps_parquet(client: TestClient, steps, analysis_dir) -> None:
-    row = steps.iloc[123]
-    e = client.post("/explain", json={"drive": row.drive, "step": int(row.step)}).json()
+def test_recorded_step_equals_steps_parquet(
+    sample_client: TestClient, sample_steps, analysis_dir
+) -> None:
+    row = sample_steps.iloc[123]
+    e = sample_client.post("/explain", json={"drive": row.drive, "step": int(row.step)}).json()
     for a in ACTIONS:
         assert e["q_values"][a] == pytest.approx(float(row[f"q_{a}"]), abs=0)
         assert e["base_values"][a] == float(row[base_column(a)])
@@ -212,7 +230,7 @@ def test_recorded_step_equals_steps_parquet(client: TestClient, steps, analysis_
     p = e["provenance"]
     assert (p["drive"], p["step"]) == (row.drive, int(row.step)) and "sample.mcap" in p["source"]
     # the same state as a what-if gets the same bits: one implementation, batch-invariant
-    what_if = client.post("/explain", json={"state": e["state"]}).json()
+    what_if = sample_client.post("/explain", json={"state": e["state"]}).json()
     assert what_if["shap"] == e["shap"] and what_if["base_values"] == e["base_values"]
 
 
@@ -226,18 +244,18 @@ def test_batch_equals_single_calls(client: TestClient) -> None:
     assert client.post("/explain/batch", json={"states": []}).json() == {"explanations": []}
 
 
-def test_batch_cap(analysis: Analysis, analysis_dir: Path) -> None:
-    app = create_app(Settings(analysis=analysis_dir, batch_cap=3, compute="inline"), analysis)
+def test_batch_cap(analysis: Analysis, tiny_analysis_dir: Path) -> None:
+    app = create_app(Settings(analysis=tiny_analysis_dir, batch_cap=3, compute="inline"), analysis)
     with TestClient(app, base_url="http://127.0.0.1") as c:
         r = c.post("/explain/batch", json={"states": random_states(4)})
     assert r.status_code == 413 and "cap of 3" in r.json()["detail"]
 
 
-def test_reference_baseline(client: TestClient, analysis_dir: Path) -> None:
+def test_reference_baseline(client: TestClient, tiny_analysis_dir: Path) -> None:
     ref = {"d": 20.0, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 20.0, "front_vy": 0.0}
     e = client.post("/explain", json={"state": PAPER_STATE, "baseline": {"reference": ref}})
     e = e.json()
-    q_ref = load_qnet(analysis_dir / "model.zip").qnet.outputs(
+    q_ref = load_qnet(tiny_analysis_dir / "model.zip").qnet.outputs(
         np.array([[ref[f] for f in FEATURES]], dtype=np.float32)
     )[0]
     assert [e["base_values"][a] for a in ACTIONS] == q_ref.astype(np.float64).tolist()
@@ -285,8 +303,8 @@ def test_fast_path_answers_a_recorded_step_exactly_as_the_route(
     """A plain recorded-step body takes the fast path (FastExplain), the same with an
     explicit default goes through the route: the same bytes, and what the route refuses
     (an unknown step, a float step, an id with a path in it) is refused the same way."""
-    drive = analysis.first_drive
-    for step in (0, 1, len(analysis.drive_rows[drive]) - 1):
+    drive = analysis.catalogue.first_drive
+    for step in (0, 1, len(analysis.catalogue.drive_rows[drive]) - 1):
         fast = client.post("/explain", json={"drive": drive, "step": step})
         routed = client.post("/explain", json={"drive": drive, "step": step, "contrast": None})
         assert fast.status_code == routed.status_code == 200
@@ -294,7 +312,7 @@ def test_fast_path_answers_a_recorded_step_exactly_as_the_route(
         assert fast.json()["provenance"]["drive"] == drive
         assert fast.json()["provenance"]["step"] == step
     for body, status in (
-        ({"drive": drive, "step": len(analysis.drive_rows[drive])}, 404),
+        ({"drive": drive, "step": len(analysis.catalogue.drive_rows[drive])}, 404),
         ({"drive": "no-such-drive", "step": 0}, 404),
         ({"drive": drive, "step": 1.0}, 422),
         ({"drive": drive, "step": True}, 422),
@@ -307,8 +325,8 @@ def test_fast_path_answers_a_recorded_step_exactly_as_the_route(
     assert 'route="/explain",status="200"' in text
 
 
-def test_fast_path_reads_a_body_in_pieces(analysis: Analysis, analysis_dir: Path) -> None:
-    app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+def test_fast_path_reads_a_body_in_pieces(analysis: Analysis, tiny_analysis_dir: Path) -> None:
+    app = create_app(Settings(analysis=tiny_analysis_dir, compute="inline"), analysis)
     body = json.dumps({"state": PAPER_STATE}).encode()
     pieces = [body[:10], body[10:30], body[30:]]
 
@@ -376,9 +394,9 @@ def test_unknown_drive_or_step_is_404(client: TestClient, steps) -> None:
     assert client.get("/drives/..%2F..%2Fetc").status_code in (404, 422)
 
 
-def test_body_limit_is_413(analysis: Analysis, analysis_dir: Path) -> None:
+def test_body_limit_is_413(analysis: Analysis, tiny_analysis_dir: Path) -> None:
     app = create_app(
-        Settings(analysis=analysis_dir, max_body_bytes=2048, compute="inline"), analysis
+        Settings(analysis=tiny_analysis_dir, max_body_bytes=2048, compute="inline"), analysis
     )
     with TestClient(app, base_url="http://127.0.0.1") as c:
         r = c.post("/explain/batch", json={"states": random_states(40)})
@@ -403,15 +421,15 @@ def test_metrics(client: TestClient) -> None:
     assert "shapdrive_requests_total" in text and 'route="/healthz"' in text
 
 
-def test_loopback_by_default_and_key_required_elsewhere(analysis_dir: Path) -> None:
+def test_loopback_by_default_and_key_required_elsewhere(tiny_analysis_dir: Path) -> None:
     assert Settings().host == "127.0.0.1"
     with pytest.raises(ValueError, match="API key"):
-        create_app(Settings(analysis=analysis_dir, host="0.0.0.0"))
+        create_app(Settings(analysis=tiny_analysis_dir, host="0.0.0.0"))
 
 
-def test_api_key(analysis: Analysis, analysis_dir: Path) -> None:
+def test_api_key(analysis: Analysis, tiny_analysis_dir: Path) -> None:
     app = create_app(
-        Settings(analysis=analysis_dir, host="0.0.0.0", api_key="s3cret", compute="inline"),
+        Settings(analysis=tiny_analysis_dir, host="0.0.0.0", api_key="s3cret", compute="inline"),
         analysis,
     )
     with TestClient(app, base_url="http://127.0.0.1") as c:
@@ -423,11 +441,11 @@ def test_api_key(analysis: Analysis, analysis_dir: Path) -> None:
         assert c.get("/model", headers={"Authorization": "Bearer s3cret"}).status_code == 200
 
 
-def test_cors_off_by_default(client: TestClient, analysis: Analysis, analysis_dir) -> None:
+def test_cors_off_by_default(client: TestClient, analysis: Analysis, tiny_analysis_dir) -> None:
     h = {"Origin": "http://evil.example"}
     assert "access-control-allow-origin" not in client.get("/healthz", headers=h).headers
     app = create_app(
-        Settings(analysis=analysis_dir, cors_origins=["http://ok.example"], compute="inline"),
+        Settings(analysis=tiny_analysis_dir, cors_origins=["http://ok.example"], compute="inline"),
         analysis,
     )
     with TestClient(app, base_url="http://127.0.0.1") as c:
@@ -435,8 +453,8 @@ def test_cors_off_by_default(client: TestClient, analysis: Analysis, analysis_di
         assert r.headers["access-control-allow-origin"] == "http://ok.example"
 
 
-def test_concurrent_answers_equal_sequential(analysis: Analysis, analysis_dir: Path) -> None:
-    app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+def test_concurrent_answers_equal_sequential(analysis: Analysis, tiny_analysis_dir: Path) -> None:
+    app = create_app(Settings(analysis=tiny_analysis_dir, compute="inline"), analysis)
     states = random_states(60, seed=3)
 
     async def run() -> tuple[list, list]:
@@ -451,16 +469,18 @@ def test_concurrent_answers_equal_sequential(analysis: Analysis, analysis_dir: P
     assert seq == conc
 
 
-def test_fails_fast_on_a_missing_or_altered_analysis(tmp_path: Path, analysis_dir: Path) -> None:
+def test_fails_fast_on_a_missing_or_altered_analysis(
+    tmp_path: Path, tiny_analysis_dir: Path
+) -> None:
     with pytest.raises(AnalysisError, match="does not exist"):
         Analysis(tmp_path / "nothing")
     bad = tmp_path / "bad"
-    shutil.copytree(analysis_dir, bad)
+    shutil.copytree(tiny_analysis_dir, bad)
     (bad / "surrogate_trees.npz").unlink()
     with pytest.raises(AnalysisError, match="lacks"):
         Analysis(bad)
     shutil.rmtree(bad)
-    shutil.copytree(analysis_dir, bad)
+    shutil.copytree(tiny_analysis_dir, bad)
     with open(bad / "steps.parquet", "r+b") as f:
         f.seek(100)
         f.write(b"\x00\x01\x02")
@@ -468,25 +488,25 @@ def test_fails_fast_on_a_missing_or_altered_analysis(tmp_path: Path, analysis_di
         Analysis(bad)
 
 
-def test_flat_forest_is_what_the_service_uses(analysis: Analysis, analysis_dir: Path) -> None:
-    ff = FlatForest.load_npz(analysis_dir / "surrogate_trees.npz")
-    assert ff.feature_names == analysis.forest.feature_names
+def test_flat_forest_is_what_the_service_uses(analysis: Analysis, tiny_analysis_dir: Path) -> None:
+    ff = FlatForest.load_npz(tiny_analysis_dir / "surrogate_trees.npz")
+    assert ff.feature_names == analysis.artefacts.forest.feature_names
 
 
-def test_timeline_rrd(client: TestClient, analysis_dir: Path, steps) -> None:
+def test_timeline_rrd(client: TestClient, tiny_analysis_dir: Path, steps) -> None:
     drive = steps.drive.iloc[0]
     r = client.get(f"/drives/{drive}/timeline.rrd")
     assert r.status_code == 200
-    assert r.content == (analysis_dir / "timelines" / f"{drive}.rrd").read_bytes()
+    assert r.content == (tiny_analysis_dir / "timelines" / f"{drive}.rrd").read_bytes()
     assert client.get("/drives/nope/timeline.rrd").status_code == 404
     assert client.get("/drives/..%2Fmanifest/timeline.rrd").status_code in (404, 422)
 
 
-def test_missing_timeline_is_made_on_demand(tmp_path: Path, analysis_dir: Path, steps) -> None:
+def test_missing_timeline_is_made_on_demand(tmp_path: Path, tiny_analysis_dir: Path, steps) -> None:
     import subprocess
     import sys
 
-    folder = Path(shutil.copytree(analysis_dir, tmp_path / "analysis"))
+    folder = Path(shutil.copytree(tiny_analysis_dir, tmp_path / "analysis"))
     drive = steps.drive.iloc[-1]  # beyond the first 10, which analyze wrote
     path = folder / "timelines" / f"{drive}.rrd"
     assert not path.exists()
@@ -505,12 +525,12 @@ def test_missing_timeline_is_made_on_demand(tmp_path: Path, analysis_dir: Path, 
 
 
 def test_documented_timeline_commands_keep_the_analysis_servable(
-    tmp_path: Path, analysis_dir: Path, steps
+    tmp_path: Path, tiny_analysis_dir: Path, steps
 ) -> None:
     """#16.2: analyze, then `shapdrive timeline DIR` (and with --overwrite), then serve."""
     from service.entry import main
 
-    folder = Path(shutil.copytree(analysis_dir, tmp_path / "analysis"))
+    folder = Path(shutil.copytree(tiny_analysis_dir, tmp_path / "analysis"))
     assert main(["timeline", str(folder)]) == 0
     assert main(["timeline", str(folder), "--overwrite"]) == 0
     assert len(list((folder / "timelines").glob("*.rrd"))) == steps.drive.nunique()
@@ -521,10 +541,12 @@ def test_documented_timeline_commands_keep_the_analysis_servable(
         assert c.get(f"/drives/{steps.drive.iloc[-1]}/timeline.rrd").status_code == 200
 
 
-def test_timeline_hashes_of_older_manifests_are_ignored(tmp_path: Path, analysis_dir: Path) -> None:
+def test_timeline_hashes_of_older_manifests_are_ignored(
+    tmp_path: Path, tiny_analysis_dir: Path
+) -> None:
     """Older manifests hashed timelines/*.rrd; they are a cache now, so a rewritten or
     missing one does not make the analysis 'altered'."""
-    folder = Path(shutil.copytree(analysis_dir, tmp_path / "analysis"))
+    folder = Path(shutil.copytree(tiny_analysis_dir, tmp_path / "analysis"))
     manifest = json.loads((folder / "manifest.json").read_text())
     manifest["artefacts"]["timelines/rewritten.rrd"] = "0" * 64
     manifest["artefacts"]["timelines/gone.rrd"] = "1" * 64
@@ -565,10 +587,12 @@ def test_docs_pages_need_nothing_from_elsewhere(client: TestClient, path: str) -
     assert client.get("/static/docs/swagger-initializer.js").status_code == 404
 
 
-def test_docs_behind_the_api_key_as_before(analysis: Analysis, analysis_dir: Path) -> None:
+def test_docs_behind_the_api_key_as_before(analysis: Analysis, tiny_analysis_dir: Path) -> None:
     """With a key, the docs pages and the schema need it; their static files, which hold
     no data, do not (a browser cannot send the key for a script tag)."""
-    app = create_app(Settings(analysis=analysis_dir, api_key="s3cret", compute="inline"), analysis)
+    app = create_app(
+        Settings(analysis=tiny_analysis_dir, api_key="s3cret", compute="inline"), analysis
+    )
     with TestClient(app, base_url="http://127.0.0.1") as c:
         for path in ("/docs", "/redoc", "/openapi.json"):
             assert c.get(path).status_code == 401, path
@@ -578,12 +602,12 @@ def test_docs_behind_the_api_key_as_before(analysis: Analysis, analysis_dir: Pat
 
 
 def test_a_dqn_analysis_from_before_outputs_were_named_still_serves(
-    analysis_dir: Path, tmp_path: Path
+    tiny_analysis_dir: Path, tmp_path: Path
 ) -> None:
     """A manifest without ``network`` and ``outputs`` (written before issue 24) is a
     DQN's: it loads, and /explain answers with its Q-values as before."""
     old = tmp_path / "old"
-    shutil.copytree(analysis_dir, old)
+    shutil.copytree(tiny_analysis_dir, old)
     manifest = json.loads((old / "manifest.json").read_text())
     assert manifest.pop("outputs")[0]["name"] == "q_Slower" and manifest.pop("network")
     (old / "manifest.json").write_text(json.dumps(manifest))
@@ -591,7 +615,8 @@ def test_a_dqn_analysis_from_before_outputs_were_named_still_serves(
     with TestClient(
         create_app(Settings(analysis=old, compute="inline"), served), base_url="http://127.0.0.1"
     ) as c:
-        e = c.post("/explain", json={"drive": served.steps.column("drive")[0].as_py(), "step": 0})
+        drive = served.catalogue.steps.column("drive")[0].as_py()
+        e = c.post("/explain", json={"drive": drive, "step": 0})
         assert e.status_code == 200, e.text
         body = e.json()
         assert body["score_kind"] == "q" and body["q_values"] == body["scores"]
@@ -600,21 +625,21 @@ def test_a_dqn_analysis_from_before_outputs_were_named_still_serves(
 
 
 def test_model_marks_the_features_that_never_vary(
-    client: TestClient, analysis_dir: Path, steps, tmp_path: Path
+    client: TestClient, tiny_analysis_dir: Path, steps, tmp_path: Path
 ) -> None:
     """Ingest stores each feature's recorded [min, max] in the manifest; ``/model`` gives
     them and the constant features (car-following's lateral speeds) with their value; an
     analysis made before ingest stored them gets the same from its steps at load."""
     want = {f: [float(steps[f].min()), float(steps[f].max())] for f in FEATURES}
-    manifest = json.loads((analysis_dir / "manifest.json").read_text())
+    manifest = json.loads((tiny_analysis_dir / "manifest.json").read_text())
     assert manifest["recorded_ranges"] == want
     m = client.get("/model").json()
     assert m["recorded_ranges"] == want
     assert m["constant_features"] == {"ego_vy": 0.0, "front_vy": 0.0}
     old = tmp_path / "old"
-    shutil.copytree(analysis_dir, old, ignore=shutil.ignore_patterns("timelines"))
+    shutil.copytree(tiny_analysis_dir, old, ignore=shutil.ignore_patterns("timelines"))
     del manifest["recorded_ranges"]
     (old / "manifest.json").write_text(json.dumps(manifest))
     a = Analysis(old)
-    assert a.recorded_ranges == {f: tuple(r) for f, r in want.items()}
-    assert a.constant == {"ego_vy": 0.0, "front_vy": 0.0}
+    assert a.catalogue.recorded_ranges == {f: tuple(r) for f, r in want.items()}
+    assert a.catalogue.constant == {"ego_vy": 0.0, "front_vy": 0.0}

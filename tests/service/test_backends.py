@@ -27,13 +27,13 @@ from service.jobs import explain_batch, explain_states
 
 
 @pytest.fixture(scope="module")
-def analysis(analysis_dir: Path) -> Analysis:
-    return Analysis(analysis_dir)
+def analysis(tiny_analysis_dir: Path) -> Analysis:
+    return Analysis(tiny_analysis_dir)
 
 
 def _states(analysis: Analysis, n: int) -> list[list[float]]:
     """``n`` distinct what-if states: recorded ones, shifted."""
-    x = analysis.x[np.arange(n) % len(analysis.x)].astype(np.float64)
+    x = analysis.catalogue.x[np.arange(n) % len(analysis.catalogue.x)].astype(np.float64)
     x[:, 0] += np.arange(n) * 1e-3
     return x.tolist()
 
@@ -86,7 +86,7 @@ def test_a_watched_pipe_reads_a_message_that_arrives_in_parts() -> None:
 
 
 def test_a_reply_larger_than_the_socket_buffer_under_uvloop(
-    analysis: Analysis, analysis_dir: Path
+    analysis: Analysis, tiny_analysis_dir: Path
 ) -> None:
     """A reply of several socket buffers, from a real compute process, read whole."""
     states = _states(analysis, 600)
@@ -97,7 +97,7 @@ def test_a_reply_larger_than_the_socket_buffer_under_uvloop(
     assert len(want) > 4 * buffer  # several buffers: the read must wait for the rest
 
     async def run() -> tuple[list[bytes], int]:
-        compute = ProcessCompute(analysis_dir, workers=1)
+        compute = ProcessCompute(tiny_analysis_dir, workers=1)
         await compute.start()
         try:
             got = [await compute.submit("batch", states, None, None, False) for _ in range(3)]
@@ -110,7 +110,7 @@ def test_a_reply_larger_than_the_socket_buffer_under_uvloop(
     assert got == [want] * 3
 
 
-def test_a_compute_process_never_loads_torch(analysis: Analysis, analysis_dir: Path) -> None:
+def test_a_compute_process_never_loads_torch(analysis: Analysis, tiny_analysis_dir: Path) -> None:
     """torch costs a process about 195 MB resident: a compute process that has loaded the
     analysis and answered states, a recorded step and a batch has not mapped libtorch
     (its mappings read from /proc), while answering what the event loop answers."""
@@ -118,7 +118,7 @@ def test_a_compute_process_never_loads_torch(analysis: Analysis, analysis_dir: P
     want = explain_batch(analysis, states, None, None, False)
 
     async def run() -> tuple[bytes, str]:
-        compute = ProcessCompute(analysis_dir, workers=1)
+        compute = ProcessCompute(tiny_analysis_dir, workers=1)
         await compute.start()
         try:
             got = await compute.submit("batch", states, None, None, False)
@@ -159,7 +159,7 @@ def test_a_share_of_the_waiting_states_in_order(share: float) -> None:
 
 
 def test_the_hybrid_process_takes_its_share_and_the_loop_the_rest(
-    analysis: Analysis, analysis_dir: Path
+    analysis: Analysis, tiny_analysis_dir: Path
 ) -> None:
     """Twenty queued states: the free process takes ``PROCESS_SHARE`` of them as one batch
     and the same share of the rest as its second job, the loop computes what is left
@@ -169,7 +169,7 @@ def test_the_hybrid_process_takes_its_share_and_the_loop_the_rest(
     sent: list[int] = []
 
     async def run() -> list[bytes]:
-        compute = HybridCompute(analysis, analysis_dir)
+        compute = HybridCompute(analysis, tiny_analysis_dir)
         await compute.start()
         try:
             conn = compute._workers[0].conn

@@ -7,6 +7,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # the whole demo pipeline, in a subprocess
+
 
 def test_demo_no_serve(tmp_path: Path) -> None:
     exe = Path(sys.executable).with_name("shapdrive")

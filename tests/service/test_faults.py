@@ -35,7 +35,7 @@ def analysis(analysis_dir: Path) -> Analysis:
 
 
 def _job(analysis: Analysis, state: dict[str, float]) -> tuple:
-    return ([state[f] for f in analysis.features], None, None, True)
+    return ([state[f] for f in analysis.artefacts.features], None, None, True)
 
 
 async def _until(cond: Callable[[], Any], what: str, timeout: float = 300.0) -> Any:
@@ -87,7 +87,8 @@ def test_a_killed_process_is_replaced_and_its_request_recomputed(
             os.kill(before[0], signal.SIGKILL)
             answers = await got
             after = _pids(compute)
-            again = await compute.submit("batch", [analysis.x[0].tolist()], None, None, False)
+            first = [analysis.catalogue.x[0].tolist()]
+            again = await compute.submit("batch", first, None, None, False)
             return answers, before, after, again
         finally:
             await compute.close()
@@ -96,7 +97,7 @@ def test_a_killed_process_is_replaced_and_its_request_recomputed(
         answers, before, after, again = asyncio.run(run())
     assert answers == want  # recomputed by the replacement, byte for byte
     assert len(after) == 1 and after != before
-    assert again == explain_batch(analysis, [analysis.x[0].tolist()], None, None, False)
+    assert again == explain_batch(analysis, [analysis.catalogue.x[0].tolist()], None, None, False)
     text = caplog.text
     assert "lost: it exited; recomputing its job" in text
     assert f"restarted as pid {after[0]}" in text and "exited with code -9" in text
@@ -107,7 +108,7 @@ def test_hybrid_recomputes_on_the_event_loop_while_the_process_restarts(
 ) -> None:
     states = [_job(analysis, s) for s in (STATE, OTHER)]
     want = explain_states(analysis, states)
-    big = analysis.x[:80].tolist()  # a split batch: half to the process, half on the loop
+    big = analysis.catalogue.x[:80].tolist()  # a split batch: half to the process, half on the loop
 
     async def run() -> tuple[list, list[int], list[int], bytes]:
         compute = HybridCompute(analysis, analysis_dir)
@@ -172,7 +173,7 @@ def test_jobs_in_flight_are_recomputed_in_order_and_a_batch_waits_in_the_queue(
     or hangs: both are computed again by the replacement, each the inline answer. A batch
     is never sent to a busy process (it could fill the pipe and block the event loop),
     even with room for it: it waits in the queue until the process has answered."""
-    states = [analysis.x[2].tolist()]
+    states = [analysis.catalogue.x[2].tolist()]
     want = [explain_recorded(analysis, r, None, None, False) for r in rows]
     want.append(explain_batch(analysis, states, None, None, False))
 
@@ -310,7 +311,11 @@ def test_no_process_can_start_503_with_retry_after_then_it_recovers(
     later = out["later"]
     assert later.status_code == 200
     assert later.content == explain_batch(
-        served, [[s[f] for f in served.features] for s in batch["states"]], None, None, False
+        served,
+        [[s[f] for f in served.artefacts.features] for s in batch["states"]],
+        None,
+        None,
+        False,
     )
 
 

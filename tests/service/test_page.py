@@ -15,7 +15,7 @@ import pytest
 
 from analyzer.cli import free_port
 
-pytestmark = pytest.mark.xdist_group("browser")
+pytestmark = [pytest.mark.xdist_group("browser"), pytest.mark.slow]  # chromium
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 BROWSER_ARGS = [
@@ -682,11 +682,22 @@ def test_every_number_on_the_summary_view_is_the_tables(
         for k, v in enumerate(ys)
     )
     means = page.eval_on_selector_all(
-        "#faith-means tr",
+        "#faith-means tbody tr",
         "rs => Object.fromEntries(rs.map(r => [r.dataset.metric, "
         "Number(r.querySelector('td[data-field=mean]').dataset.value)]))",
     )
     assert means == {k: v["mean"] for k, v in t["faithfulness"]["means"].items()}
+    named = page.eval_on_selector_all(
+        "#faith-means tbody tr",
+        "rs => Object.fromEntries(rs.map(r => [r.dataset.metric, "
+        "[r.querySelector('th').textContent, r.querySelector('td.meaning').textContent]]))",
+    )
+    assert named["aim"][0] == "AIM, accuracy with the important features removed"
+    assert named["deletion_aopc_forest"][0] == "Deletion AOPC (forest's order)"
+    assert named["pgi"][1].startswith("mean |change of Q(a)| with noise on the top k")
+    assert all(words != key and meaning for key, (words, meaning) in named.items())
+    for key in ("new_metric", "new_metric_shap"):  # a key the page does not know: as it is
+        assert page.evaluate("k => metricWords(k)", key) == [key, ""]
     # the drives and their outcomes, as steps.parquet
     per = t["steps"].groupby("drive")
     counts = {

@@ -26,6 +26,13 @@ def client(vehicles_analysis_dir: Path) -> Iterator[TestClient]:
         yield c
 
 
+@pytest.fixture(scope="module")
+def tiny_client(tiny_analysis_dir: Path) -> Iterator[TestClient]:
+    settings = Settings(analysis=tiny_analysis_dir, compute="inline")
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as c:
+        yield c
+
+
 def _chosen_values(folder: Path, drive: str) -> dict[tuple[int, str], dict[str, float]]:
     veh = pq.read_table(folder / "vehicles.parquet").to_pandas()
     veh = veh[(veh.drive == drive) & veh.vehicle.notna()]
@@ -36,13 +43,13 @@ def _chosen_values(folder: Path, drive: str) -> dict[tuple[int, str], dict[str, 
 
 
 def test_scene_names_each_vehicle_and_its_values(
-    client: TestClient, vehicles_analysis_dir: Path
+    tiny_client: TestClient, tiny_analysis_dir: Path
 ) -> None:
-    steps = pq.read_table(vehicles_analysis_dir / "steps.parquet").to_pandas()
+    steps = pq.read_table(tiny_analysis_dir / "steps.parquet").to_pandas()
     drive = steps.drive.iloc[0]
-    body = client.get(f"/drives/{drive}/scene").json()
+    body = tiny_client.get(f"/drives/{drive}/scene").json()
     assert body["values"] is True and body["note"] is None
-    want = _chosen_values(vehicles_analysis_dir, drive)
+    want = _chosen_values(tiny_analysis_dir, drive)
     d = steps[steps.drive == drive]
     chosen = dict(zip(d.step, d.action, strict=True))
     scale = 0.0
@@ -58,8 +65,22 @@ def test_scene_names_each_vehicle_and_its_values(
                 assert b["value"] == values[chosen[k]] and b["row"] in ("ego", "leader")
                 scale = max(scale, abs(b["value"]))
     assert body["scale"] == scale > 0
-    schema = client.get("/openapi.json").json()["components"]["schemas"]
+    schema = tiny_client.get("/openapi.json").json()["components"]["schemas"]
     assert {"vehicle", "row", "values", "value"} <= set(schema["SceneVehicle"]["properties"])
+
+
+def test_a_scene_page_carries_its_own_steps_values(tiny_client: TestClient) -> None:
+    """A page from ``cursor`` k holds step k's boxes with step k's values (not step 0's, nor
+    an index past the page), the whole drive's scale, and the next cursor."""
+    drive = max(tiny_client.get("/drives?limit=50").json(), key=lambda d: d["steps"])
+    whole = tiny_client.get(f"/drives/{drive['id']}/scene").json()
+    n = len(whole["steps"])
+    assert n >= 3
+    for k in range(1, n):
+        page = tiny_client.get(f"/drives/{drive['id']}/scene?cursor={k}&limit=1").json()
+        assert page["first_step"] == k and page["steps"] == [whole["steps"][k]]
+        assert page["scale"] == whole["scale"]
+        assert page["next_cursor"] == (k + 1 if k + 1 < n else None)
 
 
 def test_old_recording_scene_has_no_values(analysis_dir: Path) -> None:

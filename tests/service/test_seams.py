@@ -25,8 +25,8 @@ STATE = {"d": 11.56, "ego_vx": 20.0, "ego_vy": 0.0, "front_vx": 21.17, "front_vy
 
 
 @pytest.fixture(scope="module")
-def analysis(analysis_dir: Path) -> Analysis:
-    return Analysis(analysis_dir)
+def analysis(tiny_analysis_dir: Path) -> Analysis:
+    return Analysis(tiny_analysis_dir)
 
 
 class FakeCompute:
@@ -49,9 +49,9 @@ class FakeCompute:
         return b'{"fake": true}'
 
 
-def test_every_backend_is_a_compute(analysis: Analysis, analysis_dir: Path) -> None:
+def test_every_backend_is_a_compute(analysis: Analysis, tiny_analysis_dir: Path) -> None:
     for mode in ("inline", "process", "hybrid"):
-        backend = make_compute(mode, analysis, analysis_dir)
+        backend = make_compute(mode, analysis, tiny_analysis_dir)
         assert isinstance(backend, Compute), mode
         health = backend.health()  # before start: no process yet
         assert set(health) == BackendHealth.__required_keys__, mode
@@ -95,21 +95,23 @@ def test_no_route_reads_the_app_state() -> None:
     assert not app_state_readers()
 
 
-def test_overridden_dependencies_reach_the_routes(analysis: Analysis, analysis_dir: Path) -> None:
+def test_overridden_dependencies_reach_the_routes(
+    analysis: Analysis, tiny_analysis_dir: Path
+) -> None:
     """The backend, its health, the comparison and the settings come from the overrides.
     (A body with more than ``state`` goes to the route, not to the fast path.)"""
-    app = create_app(Settings(analysis=analysis_dir, compute="inline"), analysis)
+    app = create_app(Settings(analysis=tiny_analysis_dir, compute="inline"), analysis)
     fake = FakeCompute()
     app.dependency_overrides[deps.get_compute] = lambda: fake
     app.dependency_overrides[deps.get_backend_health] = fake.health
     app.dependency_overrides[deps.get_comparison] = lambda: {"compared": True}
     app.dependency_overrides[deps.get_app_settings] = lambda: Settings(
-        analysis=analysis_dir, batch_cap=1
+        analysis=tiny_analysis_dir, batch_cap=1
     )
     c = TestClient(app, base_url="http://127.0.0.1")
     r = c.post("/explain", json={"state": STATE, "counterfactual": True})
     assert r.status_code == 200 and r.json() == {"fake": True}
-    job = ([STATE[f] for f in analysis.features], None, None, True)
+    job = ([STATE[f] for f in analysis.artefacts.features], None, None, True)
     assert fake.jobs == [("states", (job,))]
     assert c.post("/explain/batch", json={"states": [STATE]}).json() == {"fake": True}
     assert fake.jobs[-1][0] == "batch"
@@ -120,9 +122,9 @@ def test_overridden_dependencies_reach_the_routes(analysis: Analysis, analysis_d
     assert c.get("/compare").json() == {"compared": True}
 
 
-def test_an_app_without_a_backend_answers_503(analysis: Analysis, analysis_dir: Path) -> None:
+def test_an_app_without_a_backend_answers_503(analysis: Analysis, tiny_analysis_dir: Path) -> None:
     """Process mode before its lifespan has run: no backend yet, 503 and no crash."""
-    app = create_app(Settings(analysis=analysis_dir, compute="process"), analysis)
+    app = create_app(Settings(analysis=tiny_analysis_dir, compute="process"), analysis)
     c = TestClient(app, base_url="http://127.0.0.1")  # not entered: no lifespan
     r = c.post("/explain", json={"state": STATE, "counterfactual": True})
     assert r.status_code == 503 and "not running" in r.json()["detail"]

@@ -228,8 +228,8 @@ def test_split_batch_and_concurrency_give_the_inline_answers(server, analysis_di
         )
     assert concurrent == singles
     # recorded steps, shared between the loop and the process under load: the same bytes
-    drive = app.state.analysis.first_drive
-    steps = len(app.state.analysis.drive_rows[drive])
+    drive = app.state.analysis.catalogue.first_drive
+    steps = len(app.state.analysis.catalogue.drive_rows[drive])
     bodies = [{"drive": drive, "step": k} for k in range(min(30, steps))]
     assert len(bodies) >= 5
     with TestClient(app, base_url="http://127.0.0.1") as c:

@@ -5,6 +5,7 @@ read-only analysis keeps its store in the user's cache."""
 from __future__ import annotations
 
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,60 +27,107 @@ def copy(analysis_dir: Path, tmp_path: Path) -> Path:
     return out
 
 
+@dataclass(frozen=True)
+class Parquet:
+    """The steps as ``steps.parquet`` holds them, read into memory here: what the mapped
+    store must serve, row for row."""
+
+    table: pa.Table
+    x: np.ndarray
+    q: np.ndarray
+    phi: np.ndarray
+    se: np.ndarray | None
+    group_phi: np.ndarray | None
+    drive_rows: dict[str, list[int]]
+
+
+def read_parquet(folder: Path) -> Parquet:
+    store = AnalysisFolder(folder)
+    t = store.read_steps()
+    made = ss.arrays(store, t)
+    rows: dict[str, list[int]] = {}
+    for i, d in enumerate(t.column("drive").to_pylist()):
+        rows.setdefault(d, []).append(i)
+    return Parquet(t, made["x"], made["q"], made["phi"], made["se"], made["group_phi"], rows)
+
+
 @pytest.fixture(scope="module")
 def both(analysis_dir: Path):
-    """A client of the store's analysis and one of the Parquet-read analysis."""
+    """The store's analysis, the Parquet's steps and a client of the analysis."""
     mapped = Analysis(analysis_dir)
-    parquet = Analysis(analysis_dir, verify=False, step_store=False)
-    clients = []
-    for a in (mapped, parquet):
-        clients.append(
-            TestClient(
-                create_app(Settings(analysis=analysis_dir, compute="inline"), a),
-                base_url="http://127.0.0.1",
-            )
-        )
-    with clients[0] as c1, clients[1] as c2:
-        yield mapped, parquet, c1, c2
+    client = TestClient(
+        create_app(Settings(analysis=analysis_dir, compute="inline"), mapped),
+        base_url="http://127.0.0.1",
+    )
+    with client as c:
+        yield mapped, read_parquet(analysis_dir), c
 
 
 def test_the_store_is_a_mapping_not_a_copy(both, analysis_dir: Path) -> None:
-    mapped, parquet, _, _ = both
+    mapped, parquet, _ = both
+    steps = mapped.catalogue
     assert (analysis_dir / ss.CACHE / ss.STORE).is_file()
     for name in ss.MATRICES:
-        got, want = getattr(mapped, name), getattr(parquet, name)
+        got, want = getattr(steps, name), getattr(parquet, name)
         if want is None:
             assert got is None
             continue
         assert got.dtype == want.dtype and np.array_equal(got, want), name
         assert not got.flags.writeable and not got.flags.owndata, name  # a view of the file
-    assert {d: list(r) for d, r in mapped.drive_rows.items()} == parquet.drive_rows
-    assert not hasattr(mapped, "_row")
+    assert {d: list(r) for d, r in steps.drive_rows.items()} == parquet.drive_rows
+    for name in steps.steps.column_names:  # the store's strings are dictionary-encoded
+        got = steps.steps.column(name).to_pylist()
+        assert got == parquet.table.column(name).to_pylist(), name
 
 
-def test_every_recorded_step_answers_the_same_bytes(both) -> None:
+def assert_drive_is_parquets(page: dict, parquet: Parquet, features, actions) -> None:
+    """A ``/drives/{id}`` page holds the Parquet's values of its rows, to the bit."""
+    rows = parquet.drive_rows[page["id"]]
+    col = parquet.table.column
+    assert page["total_steps"] == len(rows)
+    for got in page["steps"]:
+        r = rows[got["step"]]
+        assert got["state"] == dict(zip(features, parquet.x[r].tolist(), strict=True))
+        assert got["scores"] == dict(zip(actions, parquet.q[r].tolist(), strict=True))
+        for k, a in enumerate(actions):
+            assert got["shap"][a] == dict(zip(features, parquet.phi[r, k].tolist(), strict=True))
+        for name in ("t", "action", "surrogate_action", "reward", "collision"):
+            assert got[name] == col(name)[r].as_py(), name
+
+
+def test_every_recorded_step_answers_the_parquets_values(both) -> None:
     """``/explain {drive, step}`` (with a contrast, so that the stored SHAP values are
-    subtracted too) for every step of the sample, and ``/drives/{id}`` for every drive."""
-    mapped, parquet, c1, c2 = both
-    other = mapped.actions[0]
+    subtracted too) for every step of the sample, and ``/drives/{id}`` for every drive: the
+    Parquet's values of that row."""
+    mapped, parquet, c = both
+    features, actions = mapped.artefacts.features, mapped.artefacts.actions
+    other = actions[0]
     steps = 0
+    col = parquet.table.column
     for drive, rows in parquet.drive_rows.items():
-        a, b = c1.get(f"/drives/{drive}"), c2.get(f"/drives/{drive}")
-        assert a.status_code == 200 and a.content == b.content, drive
-        for step in range(len(rows)):
-            body = {"drive": drive, "step": step, "contrast": other}
-            a, b = c1.post("/explain", json=body), c2.post("/explain", json=body)
-            assert a.status_code == 200 and a.content == b.content, (drive, step)
+        r = c.get(f"/drives/{drive}?limit=10000")
+        assert r.status_code == 200, drive
+        assert_drive_is_parquets(r.json(), parquet, features, actions)
+        for step, row in enumerate(rows):
+            e = c.post("/explain", json={"drive": drive, "step": step, "contrast": other})
+            assert e.status_code == 200, (drive, step)
+            e = e.json()
+            assert e["state"] == dict(zip(features, parquet.x[row].tolist(), strict=True))
+            act = actions.index(e["action"])
+            diff = parquet.phi[row, act] - parquet.phi[row, 0]
+            assert e["contrast"]["shap"] == dict(zip(features, diff.tolist(), strict=True))
+            assert e["provenance"]["drive"] == drive and e["provenance"]["step"] == step
+            assert e["recorded"]["reward"] == col("reward")[row].as_py()
             steps += 1
-    assert steps == len(parquet.x) == len(mapped.x)
-    for url in ("/drives", "/summary", f"/dependence/{mapped.features[0]}?points=5000"):
-        a, b = c1.get(url), c2.get(url)
-        assert a.status_code == 200 and a.content == b.content, url
+    assert steps == len(parquet.x) == len(mapped.catalogue.x)
+    dep = c.get(f"/dependence/{features[0]}?points=5000").json()
+    at = {(d, s): rows[s] for d, rows in parquet.drive_rows.items() for s in range(len(rows))}
+    picked = [at[(d, s)] for d, s in zip(dep["drive"], dep["step"], strict=True)]
+    assert dep["value"] == parquet.x[picked, 0].tolist()
     drive = next(iter(parquet.drive_rows))
     for body in ({"drive": drive, "step": len(parquet.drive_rows[drive])}, {"drive": "no-such"}):
         body.setdefault("step", 0)
-        a, b = c1.post("/explain", json=body), c2.post("/explain", json=body)
-        assert a.status_code == 404 and a.content == b.content
+        assert c.post("/explain", json=body).status_code == 404
 
 
 def reference_drives(folder: Path) -> list[dict]:
@@ -115,15 +163,13 @@ def walk(client: TestClient, url: str) -> tuple[list[dict], list[bytes]]:
 
 def test_drives_are_paged_by_cursor(both, analysis_dir: Path) -> None:
     """``/drives`` pages (by ``limit`` and ``cursor``) add up to every drive, as worked out
-    from the Parquet by hand; the filter by collision too; both paths give the same bytes."""
-    _, _, c1, c2 = both
+    from the Parquet by hand; the filter by collision too."""
+    _, _, c1 = both
     want = reference_drives(analysis_dir)
     crashed = [d for d in want if d["collision"]]
     assert 0 < len(crashed) < len(want)
     for url, rows in (("/drives?limit=7", want), ("/drives?limit=3&collision=true", crashed)):
         got, pages = walk(c1, url)
-        again, pages2 = walk(c2, url)
-        assert pages == pages2 and got == again
         assert len(pages) == -(-len(rows) // int(url.split("limit=")[1][0]))
         assert [d["id"] for d in got] == [d["id"] for d in rows]
         for g, w in zip(got, rows, strict=True):
@@ -142,7 +188,6 @@ def test_drives_are_paged_by_cursor(both, analysis_dir: Path) -> None:
     after = [d["id"] for d in want if d["id"] > between]
     assert after[0] == want[2]["id"]
     assert [d["id"] for d in r.json()] == after[1:3]
-    assert c1.get("/drives").json() == c2.get("/drives").json()
     assert len(c1.get("/drives").json()) == min(len(want), 1000)
     for bad in ("limit=10001", "limit=0", "cursor=../x"):
         assert c1.get(f"/drives?{bad}").status_code == 422, bad
@@ -154,17 +199,17 @@ def test_drives_are_paged_by_cursor(both, analysis_dir: Path) -> None:
 @pytest.mark.parametrize("kind", ["", "/scene"])
 def test_a_drive_is_paged_by_step(both, kind: str) -> None:
     """A drive's (and its scene's) pages of 7 steps, followed by ``next_cursor``, are the
-    whole drive in one page, on both paths."""
-    mapped, _, c1, c2 = both
-    drive = max(mapped.drive_rows, key=lambda d: len(mapped.drive_rows[d]))
-    n = len(mapped.drive_rows[drive])
+    whole drive in one page."""
+    mapped, _, c1 = both
+    rows = mapped.catalogue.drive_rows
+    drive = max(rows, key=lambda d: len(rows[d]))
+    n = len(rows[drive])
     whole = c1.get(f"/drives/{drive}{kind}?limit=10000").json()
     assert whole["total_steps"] == n and whole["next_cursor"] is None and len(whole["steps"]) == n
     steps, cursor, pages, scales = [], 0, 0, set()
     while cursor is not None:
         a = c1.get(f"/drives/{drive}{kind}?limit=7&cursor={cursor}")
-        b = c2.get(f"/drives/{drive}{kind}?limit=7&cursor={cursor}")
-        assert a.status_code == 200 and a.content == b.content
+        assert a.status_code == 200
         page = a.json()
         assert page["total_steps"] == n and len(page["steps"]) == min(7, n - cursor)
         steps += page["steps"]
@@ -299,9 +344,11 @@ def test_a_spoilt_store_is_never_served(analysis_dir: Path, tmp_path: Path) -> N
     path = folder / ss.CACHE / ss.STORE
     rewrite(path, id="0123456789abcdef")
     mapped = Analysis(folder, verify=False)
-    parquet = Analysis(folder, verify=False, step_store=False)
+    parquet = read_parquet(folder)
     drive = next(iter(parquet.drive_rows))
-    assert mapped.drive(drive) == parquet.drive(drive)
+    a = mapped.artefacts
+    page = mapped.catalogue.drive(drive, limit=10_000)
+    assert_drive_is_parquets(page, parquet, a.features, a.actions)
     assert ss.read(AnalysisFolder(folder), path).path == path
 
 
@@ -336,22 +383,25 @@ a = Analysis(sys.argv[1], verify=False)  # as a compute process loads it
 def kb(k):
     text = Path("/proc/self/status").read_text().splitlines()
     return int(dict(line.split(":", 1) for line in text)[k].split()[0])
-drive = max(a.drive_rows)
-explain_recorded(a, a.recorded(drive, 0), None, None, True)
+drive = max(a.catalogue.drive_rows)
+explain_recorded(a, a.catalogue.recorded(drive, 0), None, None, True)
 loaded = kb("VmRSS")
-a.pages.budget = 4 << 20  # smaller than these stores, so that trimming is exercised
+a.catalogue.pages.budget = 4 << 20  # smaller than these stores, so that trimming is exercised
 import service.page_budget as pb
 pb.TRIM_EVERY = 1  # look after every request, so that the bound below is exact
 import random
 from service import summary
 rng = random.Random(0)
-for row in rng.sample(range(len(a.x)), 400):  # as a compute process answers: trim after each
+# as a compute process answers: trim after each
+for row in rng.sample(range(len(a.catalogue.x)), 400):
     explain_recorded(a, row, None, None, True)
     a.trim()
-summary.dependence(a, a.overview, a.features[0], a.actions[0], summary.MAX_POINTS)
+f, act = a.artefacts.features[0], a.artefacts.actions[0]
+summary.dependence(a.artefacts, a.catalogue, a.overview, f, act, summary.MAX_POINTS)
 a.trim()
-print(json.dumps({"steps": len(a.x), "peak_kb": kb("VmHWM"), "rss_kb": kb("VmRSS"),
-                  "anon_kb": kb("RssAnon"), "loaded_kb": loaded, "trimmed": a.pages.trimmed}))
+print(json.dumps({"steps": len(a.catalogue.x), "peak_kb": kb("VmHWM"), "rss_kb": kb("VmRSS"),
+                  "anon_kb": kb("RssAnon"), "loaded_kb": loaded,
+                  "trimmed": a.catalogue.pages.trimmed}))
 """
 # VmHWM, not getrusage's ru_maxrss: Linux keeps ru_maxrss across exec, so a child would
 # report the test process' own peak.
@@ -406,9 +456,8 @@ def test_rss_does_not_grow_with_the_steps(analysis_dir: Path, tmp_path: Path) ->
     print(f"30k: {small}\n300k: {large}\ngrowth MB: {growth}")
     # The bounds: a few % of a process (about 460 MB peak, 250 MB of it anonymous, mostly
     # torch) plus a few MB for what still grows per drive (the /drives rows: about 7,000
-    # more drives here) and the pages of the columns the summary sums. Measured on
-    # 2026-12-17: the store grows 10 MB peak, 6 MB anonymous; the Parquet read into
-    # memory (Analysis(step_store=False)) grows 240 MB and 212 MB, ten times the bounds.
+    # more drives here) and the pages of the columns the summary sums (BENCHMARKS.md has
+    # the figures, and those of the Parquet read into memory).
     assert growth["anon_kb"] < 0.02 * small["anon_kb"] / 1024 + 16, growth
     assert growth["peak_kb"] < 0.02 * small["peak_kb"] / 1024 + 24, growth
     # 400 random recorded steps and a 5,000-point dependence answer later, the process

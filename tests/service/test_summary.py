@@ -5,6 +5,7 @@ service), and every answer bounded whatever the steps."""
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import pyarrow.parquet as pq
 import pytest
 from fastapi.testclient import TestClient
 
+from analyzer import faithfulness as fm
 from analyzer.columns import interaction_column, shap_column
 from analyzer.figures import strongest_interaction
 from infra.seeding import FIGURE_STREAM, sample_rows
@@ -247,3 +249,15 @@ def test_without_interactions_nothing_is_coloured(
         d = c.get("/dependence/d", params={"points": 10}).json()
         assert d["colour_feature"] is None and d["colour_value"] is None
         assert len(d["value"]) == len(d["shap"]) == 10
+
+
+def test_the_page_names_every_faithfulness_metric() -> None:
+    """The Analysis view names in words each metric the analyzer measures
+    (``analyzer.faithfulness.HOW_TO_READ``'s keys; a deletion or insertion one for each
+    order), so no mean is listed by its raw key unless the page has not learnt it yet."""
+    js = (Path(__file__).resolve().parents[2] / "service" / "static" / "summary.js").read_text()
+    table = js.split("const METRICS = {", 1)[1].split("\n};", 1)[0]
+    named = set(re.findall(r"^\s+(\w+): \[", table, flags=re.M))
+    assert named == set(fm.HOW_TO_READ)
+    orders = js.split("const ORDERS = {", 1)[1].split("};", 1)[0]
+    assert set(re.findall(r"(\w+): ", orders)) == set(fm.ORDERS)
