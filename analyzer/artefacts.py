@@ -12,11 +12,11 @@ from __future__ import annotations
 
 import hashlib
 import json
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pydantic import ValidationError
@@ -37,8 +37,14 @@ from analyzer.table_io import part_name as part_name
 from analyzer.table_io import write_json as write_json
 from analyzer.table_io import write_parquet as write_parquet
 from infra.ids import validate_id
+from infra.jsontypes import JsonMapping, JsonObject, as_object, as_str
 from recorder.scenario import FeatureSpec
 from recorder.schema import policy_outputs, score_label
+
+if TYPE_CHECKING:
+    import pyarrow as pa  # slow to import; untyped (no py.typed)
+
+    from analyzer.forest import FlatForest
 
 ANALYSIS_VERSION = ms.SCHEMA_VERSION
 """The manifest's version, which enters the analysis id. Version 2 names the scenario
@@ -152,9 +158,7 @@ def timeline_name(drive: str) -> str:
     return f"{TIMELINES}/{validate_id(drive, 'drive')}.rrd"
 
 
-def analysis_id(
-    model_sha256: str, input_sha256s: Sequence[str], settings: Mapping[str, Any]
-) -> str:
+def analysis_id(model_sha256: str, input_sha256s: Sequence[str], settings: JsonMapping) -> str:
     """A content id: the same model, inputs and settings give the same id."""
     key = json.dumps(
         {
@@ -190,7 +194,7 @@ class Manifest:
     reader), :attr:`raw` the same data as JSON. The properties are what the readers share
     (names, units, ranges, the policy's outputs), with the defaults of older analyses."""
 
-    raw: dict[str, Any]
+    raw: JsonObject
     model: ms.Manifest = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -209,7 +213,7 @@ class Manifest:
         return self.model.env_id
 
     @property
-    def env_config(self) -> dict[str, Any]:
+    def env_config(self) -> JsonObject:
         return dict(self.model.env_config)
 
     @property
@@ -238,7 +242,7 @@ class Manifest:
         return self.model.baseline
 
     @property
-    def outputs(self) -> list[dict[str, Any]]:
+    def outputs(self) -> list[JsonObject]:
         """The policy's recorded outputs as the recording named them; an analysis made
         before they were named is a DQN's ``q_<Action>``."""
         if self.model.outputs is not None:
@@ -248,7 +252,9 @@ class Manifest:
     @property
     def score_columns(self) -> list[str]:
         """The action scores' columns (``q_*`` or ``logit_*``), in action order."""
-        return [o["name"] for o in self.outputs if o["kind"] in ("q", "logit")]
+        return [
+            as_str(o["name"], "outputs.name") for o in self.outputs if o["kind"] in ("q", "logit")
+        ]
 
     @property
     def score_label(self) -> str:
@@ -318,7 +324,7 @@ class Manifest:
     # -- outcomes ------------------------------------------------------------------------
 
     @property
-    def outcomes(self) -> dict[str, Any] | None:
+    def outcomes(self) -> JsonObject | None:
         """The outcomes stage's section; None where the analysis has none (made before
         the stage, or with ``--outcomes none``)."""
         section = self.model.outcomes
@@ -417,8 +423,10 @@ class AnalysisFolder:
     # -- tables --------------------------------------------------------------------------
 
     def read_steps(
-        self, columns: Sequence[str] | None = None, filters: Sequence[tuple[Any, ...]] | None = None
-    ) -> Any:
+        self,
+        columns: Sequence[str] | None = None,
+        filters: Sequence[tuple[object, ...]] | None = None,
+    ) -> pa.Table:
         """The steps table, or the rows that pass ``filters`` (pyarrow's DNF, e.g.
         ``[("drive", "=", ID)]``, applied while reading)."""
         import pyarrow.parquet as pq
@@ -429,14 +437,14 @@ class AnalysisFolder:
             filters=list(filters) if filters else None,
         )
 
-    def read_scene(self, filters: Sequence[tuple[Any, ...]] | None = None) -> Any | None:
+    def read_scene(self, filters: Sequence[tuple[object, ...]] | None = None) -> pa.Table | None:
         import pyarrow.parquet as pq
 
         if not self.has(SCENE):
             return None
         return pq.read_table(self.require(SCENE), filters=list(filters) if filters else None)
 
-    def read_vehicles(self, filters: Sequence[tuple[Any, ...]] | None = None) -> Any | None:
+    def read_vehicles(self, filters: Sequence[tuple[object, ...]] | None = None) -> pa.Table | None:
         """``vehicles.parquet`` (or the rows that pass ``filters``), or None where the
         recording named no vehicle per observation row."""
         import pyarrow.parquet as pq
@@ -452,7 +460,7 @@ class AnalysisFolder:
         ids = pc.unique(self.read_steps(columns=["drive"]).column("drive")).to_pylist()
         return [str(d) for d in ids]
 
-    def read_drive(self, drive: str) -> tuple[Any, Any | None]:
+    def read_drive(self, drive: str) -> tuple[pa.Table, pa.Table | None]:
         """One drive's ``(steps, scene or None)``, read with a filter so that the rest of
         a large analysis stays on disk; :class:`UnknownDrive` if it has no steps."""
         validate_id(drive, "drive")
@@ -476,11 +484,10 @@ class AnalysisFolder:
         )
         return states, bg.column("weight").to_numpy().astype(np.float64)
 
-    def read_fidelity(self) -> dict[str, Any]:
-        fidelity: dict[str, Any] = json.loads(self.require(FIDELITY).read_text())
-        return fidelity
+    def read_fidelity(self) -> JsonObject:
+        return as_object(json.loads(self.require(FIDELITY).read_text()), FIDELITY)
 
-    def iter_table(self, name: str, columns: Sequence[str]) -> Iterator[Any]:
+    def iter_table(self, name: str, columns: Sequence[str]) -> Iterator[pa.RecordBatch]:
         """Table ``name``'s record batches in row order (a file or a folder of parts)."""
         import pyarrow.parquet as pq
 
@@ -490,12 +497,12 @@ class AnalysisFolder:
                 table_io.ROW_GROUP_ROWS, columns=list(columns)
             )
 
-    def read_forest(self) -> Any:
+    def read_forest(self) -> FlatForest:
         from analyzer.forest import FlatForest
 
         return FlatForest.load_npz(self.require(SURROGATE_TREES))
 
-    def read_viper(self) -> Any | None:
+    def read_viper(self) -> FlatForest | None:
         """The VIPER tree, flattened (a one-tree :class:`FlatForest`), or None."""
         from analyzer.forest import FlatForest
 
@@ -505,22 +512,22 @@ class AnalysisFolder:
 
     # -- outcomes: absent from older analyses, so None, not an error -------------------
 
-    def read_outcomes(self, drive: str | None = None) -> Any | None:
+    def read_outcomes(self, drive: str | None = None) -> pa.Table | None:
         """``outcomes.parquet`` (one row per branched drive, step and action), or one
         drive's rows; None if the analysis has no outcomes."""
         return self._read_outcome_table(OUTCOMES, drive)
 
-    def read_outcome_shap(self, drive: str | None = None) -> Any | None:
+    def read_outcome_shap(self, drive: str | None = None) -> pa.Table | None:
         """``outcome_shap.parquet`` (one row per branched drive and step), or one drive's
         rows; None if the analysis has no outcomes."""
         return self._read_outcome_table(OUTCOME_SHAP, drive)
 
-    def read_crashes(self, drive: str | None = None) -> Any | None:
+    def read_crashes(self, drive: str | None = None) -> pa.Table | None:
         """``crashes.parquet`` (one row per crashed drive), or that drive's row (none if it
         did not crash); None if the analysis has no outcomes."""
         return self._read_outcome_table(CRASHES, drive)
 
-    def _read_outcome_table(self, name: str, drive: str | None) -> Any | None:
+    def _read_outcome_table(self, name: str, drive: str | None) -> pa.Table | None:
         import pyarrow.parquet as pq
 
         if not self.has(name):
@@ -533,26 +540,26 @@ class AnalysisFolder:
         in an analysis made since the outcomes stage)."""
         return self.manifest.model.outcomes is not None and self.has(CRASHES)
 
-    def read_outcome_importance(self) -> Any | None:
+    def read_outcome_importance(self) -> pa.Table | None:
         """``outcome_importance.parquet`` (global outcome Shapley values), or None where the
         analysis was made without ``--outcome-importance``."""
         return self._read_outcome_table(OUTCOME_IMPORTANCE, None)
 
     # -- arrays of a steps table ---------------------------------------------------------
 
-    def states(self, steps: Any) -> np.ndarray:
+    def states(self, steps: pa.Table) -> np.ndarray:
         """``(n, M)`` float64, in feature order."""
         return np.column_stack(
             [steps.column(f).to_numpy().astype(np.float64) for f in self.manifest.features]
         )
 
-    def scores(self, steps: Any) -> np.ndarray:
+    def scores(self, steps: pa.Table) -> np.ndarray:
         """``(n, A)`` float64 action scores (Q-values or logits), in action order."""
         return np.column_stack(
             [steps.column(c).to_numpy().astype(np.float64) for c in self.manifest.score_columns]
         )
 
-    def shap_values(self, steps: Any) -> np.ndarray:
+    def shap_values(self, steps: pa.Table) -> np.ndarray:
         """``(n, A, M)`` float64."""
         m = self.manifest
         return np.stack(

@@ -20,12 +20,18 @@ float32 inputs the network sees, so its own rounding (1e-16) is far below any SE
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from analyzer.sampling import PermutationSampler
 from analyzer.shapley import MAX_FEATURES, MLPShapley
+from infra.jsontypes import JsonMapping, JsonObject, as_float, as_object
+
+if TYPE_CHECKING:
+    import torch
+
+    from recorder.qnet import Linear
 
 STEPS = 200
 """At most this many steps are checked (a seeded subset beyond)."""
@@ -45,13 +51,13 @@ EXPECTED = {"1": 0.6827, "2": 0.9545, "3": 0.9973}
 
 def calibrate(
     sampler: PermutationSampler,
-    layers: Sequence[Any],
+    layers: Sequence[Linear | torch.nn.Linear],
     x: np.ndarray,
     groups: Sequence[Sequence[int]],
     seed: int,
     *,
     workers: int = 1,
-) -> dict[str, Any]:
+) -> JsonObject:
     """The ``calibration`` part of the manifest's ``shap.sampling`` section, for the
     analysis' states ``x (n, M)`` and its groups (feature indexes; may be empty)."""
     n, m = x.shape
@@ -88,8 +94,8 @@ def calibrate(
         "steps": int(k),
         "seed": "the analysis seed",
         "cells": cells,
-        "within_se": shares,
-        "expected_if_calibrated": EXPECTED,
+        "within_se": {**shares},
+        "expected_if_calibrated": {**EXPECTED},
         "max_abs_error": float(np.max(np.abs(sampled.values - truth))) if cells else 0.0,
         "reference": "exact enumeration in float64",
         "description": (
@@ -111,11 +117,11 @@ def coverage(values: np.ndarray, se: np.ndarray, truth: np.ndarray) -> tuple[dic
     return {k: float(np.mean(z <= int(k))) for k in EXPECTED}, int(z.size)
 
 
-def warning(calibration: dict[str, Any]) -> str | None:
+def warning(calibration: JsonMapping) -> str | None:
     """The warning the analysis gives when the check found the errors too short."""
     if not calibration.get("checked") or not calibration.get("cells"):
         return None
-    within = calibration["within_se"]["2"]
+    within = as_float(as_object(calibration["within_se"], "within_se")["2"], "within_se.2")
     if within >= WARN_BELOW:
         return None
     return (

@@ -21,22 +21,33 @@ import os
 from collections.abc import Callable, Iterator, Sequence
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.linalg  # noqa: F401  (loads the BLAS in an actor, so that the limit reaches it)
 from threadpoolctl import threadpool_limits
 
-from analyzer.explainer import Explained, Explainer
+from analyzer.explainer import Explained, Explainer, ExplainerSettings
 from infra.executors import plain
+from infra.jsontypes import JsonObject
 from infra.ray_cluster import RayCluster, alive_nodes, cluster_cpus, connect
+
+if TYPE_CHECKING:
+    import torch
+
+    from analyzer.ingest import FilePart
+    from recorder.qnet import Linear
 
 
 class _ShapWorker:
     """A Ray actor: one :class:`analyzer.explainer.Explainer` on one CPU."""
 
     def __init__(
-        self, layers: Any, background: np.ndarray, weights: Any, settings: dict[str, Any]
+        self,
+        layers: Sequence[Linear | torch.nn.Linear],
+        background: np.ndarray,
+        weights: np.ndarray | None,
+        settings: ExplainerSettings,
     ) -> None:
         threadpool_limits(1, user_api="blas")  # one CPU an actor
         self.explainer = Explainer(layers, background, weights, **settings)
@@ -58,7 +69,7 @@ class RayRunner(RayCluster):
         self.actors = actors or self.cpus
         self.nodes = alive_nodes()
 
-    def describe(self) -> dict[str, Any]:
+    def describe(self) -> JsonObject:
         """The manifest's ``executor``."""
         return {
             "kind": "ray",
@@ -68,7 +79,9 @@ class RayRunner(RayCluster):
             "shap_actors": self.actors,
         }
 
-    def file_map(self, read: Callable[[Path], Any], paths: Sequence[Path]) -> Iterator[Any]:
+    def file_map(
+        self, read: Callable[[Path], FilePart], paths: Sequence[Path]
+    ) -> Iterator[FilePart]:
         """One task a file, results in path order (each task reads on one thread)."""
         base = read.func if isinstance(read, partial) else read
         kw = dict(read.keywords) if isinstance(read, partial) else {}
@@ -77,10 +90,10 @@ class RayRunner(RayCluster):
 
     def explain(
         self,
-        layers: Sequence[Any],
+        layers: Sequence[Linear | torch.nn.Linear],
         background: np.ndarray,
         weights: np.ndarray | None,
-        settings: dict[str, Any],
+        settings: ExplainerSettings,
         batches: Sequence[np.ndarray],
         on_batch: Callable[[int], None] | None = None,
     ) -> Iterator[Explained]:

@@ -18,18 +18,22 @@ import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from analyzer.artefacts import BACKGROUND, MANIFEST, SURROGATE_TREES, AnalysisFolder
 from analyzer.colors import action_colors, hex_color
-from analyzer.compare_markdown import markdown, score_label
+from analyzer.compare_markdown import at, markdown, score_label
 from analyzer.distill import DRIVING_KEYS
 from analyzer.manifest_schema import Fidelity
 from analyzer.rules import unit_suffix
 from analyzer.why import surrogate_rules
 from infra.files import atomic_dir, atomic_path
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_float, as_object
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +93,7 @@ def _ranges(
     return out
 
 
-def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
+def compare(a_dir: str | Path, b_dir: str | Path) -> JsonObject:
     """The comparison as a JSON-ready dict (no figures)."""
     a, b = ComparedAnalysis(a_dir), ComparedAnalysis(b_dir)
     if a.features != b.features or a.actions != b.actions:
@@ -98,16 +102,16 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
             f"{a.actions} vs {b.features} {b.actions}; compare two policies of one scenario"
         )
     ia, ib = a.manifest.importance, b.manifest.importance
-    imp = {
+    imp: JsonObject = {
         act: {
             f: {"a": ia[act][f], "b": ib[act][f], "change": ib[act][f] - ia[act][f]}
             for f in a.features
         }
         for act in a.actions
     }
-    sel = {
-        "a": a.selected,
-        "b": b.selected,
+    sel: JsonObject = {
+        "a": [*a.selected],
+        "b": [*b.selected],
         "added": [f for f in b.selected if f not in a.selected],
         "removed": [f for f in a.selected if f not in b.selected],
         "share": {
@@ -115,24 +119,25 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
             for f in a.features
         },
     }
-    fidelity = {key: _fidelity(x.manifest.fidelity) for key, x in (("a", a), ("b", b))}
-    driving = {}
+    fidelity: JsonObject = {key: _fidelity(x.manifest.fidelity) for key, x in (("a", a), ("b", b))}
+    driving: JsonObject = {}
     for key, x in (("a", a), ("b", b)):
-        dqn = (x.manifest.fidelity.closed_loop or {}).get("dqn", {})
+        dqn = as_object((x.manifest.fidelity.closed_loop or {}).get("dqn", {}), "closed_loop.dqn")
         driving[key] = {k: dqn.get(k) for k in (*DRIVING_KEYS, "mean_return_by_reward")}
-    thr = {}
+    thr: JsonObject = {}
     ta, tb = a.thresholds(), b.thresholds()
     for f in sorted(set(ta) | set(tb)):
         thr[f] = {k: _summary(t.get(f)) for k, t in (("a", ta), ("b", tb))}
     regions = _disagreement(a, b, region_features(a, b))
-    baseline = {"a": _baseline(a), "b": _baseline(b)}
-    warnings = baseline_warnings(baseline["a"], baseline["b"]) + score_warnings(
+    base_a, base_b = _baseline(a), _baseline(b)
+    baseline: JsonObject = {"a": base_a, "b": base_b}
+    warnings = baseline_warnings(base_a, base_b) + score_warnings(
         a.store.manifest.score_label, b.store.manifest.score_label
     )
     for w in warnings:
         log.warning(w)
     return {
-        "warnings": warnings,
+        "warnings": [*warnings],
         "baseline": baseline,
         "a": {
             "label": a.label(),
@@ -160,7 +165,7 @@ def compare(a_dir: str | Path, b_dir: str | Path) -> dict[str, Any]:
     }
 
 
-def _baseline(x: ComparedAnalysis) -> dict[str, Any]:
+def _baseline(x: ComparedAnalysis) -> JsonObject:
     """What one side's SHAP values are relative to: the baseline's kind, what it holds,
     what was asked for, and the hash of its states."""
     b = x.manifest.baseline
@@ -170,23 +175,25 @@ def _baseline(x: ComparedAnalysis) -> dict[str, Any]:
         "requested": b.spec if b.requested is None else b.requested,
         "rows": b.rows,
         "sha256": x.manifest.artefacts.get(b.file or BACKGROUND),
-        "base_values": b.base_values,
+        "base_values": {**b.base_values},
     }
 
 
-def _fidelity(fid: Fidelity) -> dict[str, Any]:
+def _fidelity(fid: Fidelity) -> JsonObject:
     """One side's fidelity figures: open loop, closed loop and the VIPER tree's."""
     cl = fid.closed_loop or {}
     return {
         "open_loop_accuracy": fid.open_loop["accuracy"],
         "open_loop_accuracy_all_features": fid.open_loop["accuracy_all_features"],
         "closed_loop_agreement": cl.get("agreement"),
-        "closed_loop_surrogate_collision_rate": cl.get("surrogate", {}).get("collision_rate"),
+        "closed_loop_surrogate_collision_rate": as_object(
+            cl.get("surrogate", {}), "closed_loop.surrogate"
+        ).get("collision_rate"),
         "viper": _viper_summary(fid.viper),
     }
 
 
-def baseline_warnings(a: dict[str, Any], b: dict[str, Any]) -> list[str]:
+def baseline_warnings(a: JsonMapping, b: JsonMapping) -> list[str]:
     """Why the two sides' SHAP values may not be comparable, if they may not: a Shapley
     value measures a feature against the baseline, so a different baseline moves every
     value (and the importance) even for one and the same policy."""
@@ -222,19 +229,19 @@ REGION_FEATURES = 4
 """Decision regions are drawn for pairs of at most this many features (6 pairs)."""
 
 
-def _viper_summary(v: dict[str, Any] | None) -> dict[str, Any] | None:
+def _viper_summary(v: JsonMapping | None) -> JsonObject | None:
     """The VIPER tree's figures, for compare: None where the analysis has no tree."""
     if not v:
         return None
-    own = v["closed_loop"]["viper"]
+    own = as_object(at(v, "closed_loop", "viper"), "closed_loop.viper")
     return {
         "depth": v["depth"],
         "leaves": v["leaves"],
-        "open_loop_accuracy": v["open_loop"]["accuracy"],
+        "open_loop_accuracy": at(v, "open_loop", "accuracy"),
         "closed_loop_collision_rate": own["collision_rate"],
         "closed_loop_mean_return": own["mean_return"],
         "closed_loop_agreement": own["agreement"],
-        "goal_met": v["goal"]["met"],
+        "goal_met": at(v, "goal", "met"),
     }
 
 
@@ -247,7 +254,7 @@ def region_features(a: ComparedAnalysis, b: ComparedAnalysis) -> list[str]:
     return [f for f in union if f in keep]
 
 
-def _summary(t: np.ndarray | None) -> dict[str, Any] | None:
+def _summary(t: np.ndarray | None) -> JsonObject | None:
     if t is None or len(t) == 0:
         return None
     q = np.percentile(t, [10, 50, 90])
@@ -281,12 +288,12 @@ def _grid(
 
 def _disagreement(
     a: ComparedAnalysis, b: ComparedAnalysis, features: Sequence[str]
-) -> list[dict[str, Any]]:
+) -> list[JsonValue]:
     """Per pair of features (others at the median recorded state): the share of the grid
     where the two forests choose differently."""
     ranges = _ranges(a, b, features)
     base = (_median_state(a) + _median_state(b)) / 2
-    out = []
+    out: list[JsonValue] = []
     for fx, fy in _pairs(features):
         _, _, pa_, pb = _grid(a, b, fx, fy, ranges, base)
         fixed = {f: float(base[a.features.index(f)]) for f in features if f not in (fx, fy)}
@@ -294,9 +301,9 @@ def _disagreement(
             {
                 "x": fx,
                 "y": fy,
-                "fixed": fixed,
-                "range_x": ranges[fx],
-                "range_y": ranges[fy],
+                "fixed": {**fixed},
+                "range_x": [*ranges[fx]],
+                "range_y": [*ranges[fy]],
                 "disagreement": float(np.mean(pa_ != pb)),
             }
         )
@@ -373,24 +380,25 @@ def thresholds_figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
     return _save(fig, path)
 
 
-def importance_figure(result: dict[str, Any], path: Path) -> Path:
+def importance_figure(result: JsonMapping, path: Path) -> Path:
     """Mean |SHAP| per feature and action, side by side for the two analyses."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    actions = list(result["importance"])
-    feats = list(next(iter(result["importance"].values())))
+    importance = as_object(result["importance"], "importance")
+    actions = list(importance)
+    feats = list(as_object(next(iter(importance.values())), "importance"))
     fig, axes = plt.subplots(
         1, len(actions), figsize=(4.2 * len(actions), 3.4), dpi=110, squeeze=False
     )
     y = np.arange(len(feats))
     for ax, act in zip(axes[0], actions, strict=True):
-        va = [result["importance"][act][f]["a"] for f in feats]
-        vb = [result["importance"][act][f]["b"] for f in feats]
-        ax.barh(y + 0.2, va, 0.4, label=result["a"]["label"], color="C0")
-        ax.barh(y - 0.2, vb, 0.4, label=result["b"]["label"], color="C1")
+        va = [as_float(at(importance, act, f, "a"), "importance") for f in feats]
+        vb = [as_float(at(importance, act, f, "b"), "importance") for f in feats]
+        ax.barh(y + 0.2, va, 0.4, label=str(at(result, "a", "label")), color="C0")
+        ax.barh(y - 0.2, vb, 0.4, label=str(at(result, "b", "label")), color="C1")
         ax.set_yticks(y, feats)
         ax.invert_yaxis()
         ax.set_title(f"{score_label(result)}({act}): mean |SHAP|", fontsize=10)
@@ -399,7 +407,7 @@ def importance_figure(result: dict[str, Any], path: Path) -> Path:
     return _save(fig, path)
 
 
-def _save(fig: Any, path: Path) -> Path:
+def _save(fig: Figure, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     try:
@@ -410,7 +418,7 @@ def _save(fig: Any, path: Path) -> Path:
     return path
 
 
-def rules_at(a: ComparedAnalysis, b: ComparedAnalysis) -> dict[str, Any]:
+def rules_at(a: ComparedAnalysis, b: ComparedAnalysis) -> JsonObject:
     """Both sides' surrogates' rules at A's example state (:func:`analyzer.why.surrogate_rules`:
     the VIPER tree's, then the forest's tree 0), merged into one interval a feature."""
     m = a.store.manifest
@@ -418,7 +426,7 @@ def rules_at(a: ComparedAnalysis, b: ComparedAnalysis) -> dict[str, Any]:
     units = m.units
     shown = ", ".join(f"{f} = {v:.2f}{unit_suffix(units.get(f, ''))}" for f, v in state.items())
     return {
-        "state": state,
+        "state": {**state},
         "state_text": shown,
         **{
             key: [

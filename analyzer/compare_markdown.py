@@ -6,36 +6,45 @@ different things."""
 
 from __future__ import annotations
 
-from typing import Any
+from infra.jsontypes import JsonMapping, JsonValue, as_list, as_object
 
 
-def _baseline_line(r: dict[str, Any]) -> str:
-    a, b = r["baseline"]["a"], r["baseline"]["b"]
+def at(value: object, key: str, *more: str) -> JsonValue:
+    """``value[key][more[0]]...`` of the comparison's JSON, each step through an object
+    (a :class:`ValueError` naming the path where one is not)."""
+    out = as_object(value, "the comparison")[key]
+    for i, k in enumerate(more):
+        out = as_object(out, ".".join((key, *more[:i])))[k]
+    return out
+
+
+def _baseline_line(r: JsonMapping) -> str:
+    a, b = at(r, "baseline", "a"), at(r, "baseline", "b")
     if r["warnings"]:
         how = ""
-    elif a["sha256"] == b["sha256"]:
+    elif at(a, "sha256") == at(b, "sha256"):
         how = ", the same states"
     else:
         how = ", each sampled from its own analysis's drives"
     return (
-        f"SHAP baselines: A `{a['spec']}` ({a['rows']} rows), "
-        f"B `{b['spec']}` ({b['rows']} rows){how}."
+        f"SHAP baselines: A `{at(a, 'spec')}` ({at(a, 'rows')} rows), "
+        f"B `{at(b, 'spec')}` ({at(b, 'rows')} rows){how}."
     )
 
 
-def _f(x: Any, nd: int = 3) -> str:
+def _f(x: JsonValue, nd: int = 3) -> str:
     return "n/a" if x is None else f"{x:.{nd}f}"
 
 
-def markdown(r: dict[str, Any]) -> str:
+def markdown(r: JsonMapping) -> str:
     """The report, with the figures written beside it."""
     lines = [
-        f"# {r['a']['label']} vs {r['b']['label']}",
+        f"# {at(r, 'a', 'label')} vs {at(r, 'b', 'label')}",
         "",
-        f"A: `{r['a']['folder']}` (analysis {r['a']['analysis_id']}); "
-        f"B: `{r['b']['folder']}` (analysis {r['b']['analysis_id']}).",
+        f"A: `{at(r, 'a', 'folder')}` (analysis {at(r, 'a', 'analysis_id')}); "
+        f"B: `{at(r, 'b', 'folder')}` (analysis {at(r, 'b', 'analysis_id')}).",
         "",
-        *[f"> **Warning**: {w}.\n" for w in r["warnings"]],
+        *[f"> **Warning**: {w}.\n" for w in as_list(r["warnings"], "warnings")],
         _baseline_line(r),
         "",
         *_driving_lines(r),
@@ -47,11 +56,11 @@ def markdown(r: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _sides(r: dict[str, Any]) -> tuple[tuple[str, str], tuple[str, str]]:
-    return ("a", r["a"]["label"]), ("b", r["b"]["label"])
+def _sides(r: JsonMapping) -> tuple[tuple[str, str], tuple[str, str]]:
+    return ("a", str(at(r, "a", "label"))), ("b", str(at(r, "b", "label")))
 
 
-def _driving_lines(r: dict[str, Any]) -> list[str]:
+def _driving_lines(r: JsonMapping) -> list[str]:
     lines = [
         f"## Driving (the {_policies(r)}, closed loop, same seeds)",
         "",
@@ -60,7 +69,7 @@ def _driving_lines(r: dict[str, Any]) -> list[str]:
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for key, lab in _sides(r):
-        d = r["driving"][key]
+        d = as_object(at(r, "driving", key), f"driving.{key}")
         lines.append(
             f"| {lab} | {_f(d['collision_rate'], 2)} | {_f(d['mean_return'], 2)} "
             f"| {_f(d['mean_speed'], 2)} | {_f(d['gap_p5'], 1)} / "
@@ -69,7 +78,7 @@ def _driving_lines(r: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _importance_lines(r: dict[str, Any]) -> list[str]:
+def _importance_lines(r: JsonMapping) -> list[str]:
     lines = [
         "",
         f"## Feature importance (mean |SHAP| of each action's {score_label(r)})",
@@ -79,10 +88,11 @@ def _importance_lines(r: dict[str, Any]) -> list[str]:
         "| action | feature | A | B | change |",
         "| --- | --- | --- | --- | --- |",
     ]
-    for act, feats in r["importance"].items():
-        for feat, v in feats.items():
-            lines.append(f"| {act} | {feat} | {v['a']:.4f} | {v['b']:.4f} | {v['change']:+.4f} |")
-    s = r["selection"]
+    for act, feats in as_object(r["importance"], "importance").items():
+        for feat, v in as_object(feats, f"importance.{act}").items():
+            a, b, change = (at(v, k) for k in ("a", "b", "change"))
+            lines.append(f"| {act} | {feat} | {a:.4f} | {b:.4f} | {change:+.4f} |")
+    s = as_object(r["selection"], "selection")
     return [
         *lines,
         "",
@@ -95,7 +105,7 @@ def _importance_lines(r: dict[str, Any]) -> list[str]:
     ]
 
 
-def _fidelity_lines(r: dict[str, Any]) -> list[str]:
+def _fidelity_lines(r: JsonMapping) -> list[str]:
     lines = [
         "",
         "## Surrogate fidelity",
@@ -104,13 +114,13 @@ def _fidelity_lines(r: dict[str, Any]) -> list[str]:
         "| --- | --- | --- | --- |",
     ]
     for key, lab in _sides(r):
-        fd = r["fidelity"][key]
+        fd = as_object(at(r, "fidelity", key), f"fidelity.{key}")
         lines.append(
             f"| {lab} | {_f(fd['open_loop_accuracy'])} | "
             f"{_f(fd['open_loop_accuracy_all_features'])} | "
             f"{_f(fd['closed_loop_agreement'])} |"
         )
-    if not any(r["fidelity"][k].get("viper") for k in ("a", "b")):
+    if not any(as_object(at(r, "fidelity", k), k).get("viper") for k in ("a", "b")):
         return lines
     lines += [
         "",
@@ -120,10 +130,11 @@ def _fidelity_lines(r: dict[str, Any]) -> list[str]:
         "| --- | --- | --- | --- | --- | --- | --- |",
     ]
     for key, lab in _sides(r):
-        v = r["fidelity"][key].get("viper")
-        if v is None:
+        found = as_object(at(r, "fidelity", key), f"fidelity.{key}").get("viper")
+        if found is None:
             lines.append(f"| {lab} | (none: no closed loop) | | | | | |")
             continue
+        v = as_object(found, f"fidelity.{key}.viper")
         lines.append(
             f"| {lab} | {v['depth']} | {v['leaves']} | {_f(v['open_loop_accuracy'])} | "
             f"{_f(v['closed_loop_collision_rate'], 2)} | "
@@ -132,10 +143,10 @@ def _fidelity_lines(r: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _rule_lines(r: dict[str, Any]) -> list[str]:
+def _rule_lines(r: JsonMapping) -> list[str]:
     """Each side's surrogates' rules at one state, each feature's tests merged into one
     interval, as ``why`` and the page print them."""
-    rules = r["rules"]
+    rules = as_object(r["rules"], "rules")
     lines = [
         "",
         "## Rules at the example state",
@@ -145,11 +156,12 @@ def _rule_lines(r: dict[str, Any]) -> list[str]:
         "",
     ]
     for key in ("a", "b"):
-        lines += [f"- {key.upper()}, {x['tree']}: {x['rule']}" for x in rules[key]]
+        sides = as_list(rules[key], f"rules.{key}")
+        lines += [f"- {key.upper()}, {at(x, 'tree')}: {at(x, 'rule')}" for x in sides]
     return [*lines, "", "Where the forests cut each feature:", "", "![thresholds](thresholds.png)"]
 
 
-def _region_lines(r: dict[str, Any]) -> list[str]:
+def _region_lines(r: JsonMapping) -> list[str]:
     lines = [
         "",
         "## Where the forests choose differently",
@@ -162,19 +174,20 @@ def _region_lines(r: dict[str, Any]) -> list[str]:
         "| x | y | others fixed at | grid where A and B differ |",
         "| --- | --- | --- | --- |",
     ]
-    for g in r["decision_regions"]:
-        fixed = ", ".join(f"{k} = {v:.1f}" for k, v in g["fixed"].items())
-        lines.append(f"| {g['x']} | {g['y']} | {fixed} | {g['disagreement']:.0%} |")
+    for g in as_list(r["decision_regions"], "decision_regions"):
+        held = as_object(at(g, "fixed"), "decision_regions.fixed")
+        fixed = ", ".join(f"{k} = {v:.1f}" for k, v in held.items())
+        lines.append(f"| {at(g, 'x')} | {at(g, 'y')} | {fixed} | {at(g, 'disagreement'):.0%} |")
     return lines
 
 
-def score_label(r: dict[str, Any]) -> str:
+def score_label(r: JsonMapping) -> str:
     """How the report names the explained scores: ``Q`` or ``logit`` when both analyses
     explain the same kind, ``score`` when they differ (a DQN against a PPO)."""
-    a, b = (r[k].get("score_label", "Q") for k in ("a", "b"))
+    a, b = (str(as_object(r[k], k).get("score_label", "Q")) for k in ("a", "b"))
     return a if a == b else "score"
 
 
-def _policies(r: dict[str, Any]) -> str:
-    a, b = (r[k].get("policy", "DQN") for k in ("a", "b"))
+def _policies(r: JsonMapping) -> str:
+    a, b = (str(as_object(r[k], k).get("policy", "DQN")) for k in ("a", "b"))
     return f"{a}s" if a == b else f"{a} and the {b}"

@@ -16,12 +16,16 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from infra.executors import Executor
 from infra.flags import NO_FLAG, flag
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue
+
+if TYPE_CHECKING:
+    from sklearn.ensemble import RandomForestClassifier
 
 
 @dataclass(frozen=True)
@@ -44,7 +48,7 @@ class ForestConfig:
     as there are training rows): below it nothing changes, above it the fit stops growing
     with the steps (a million steps would take minutes, for no measurable accuracy)."""
 
-    def sklearn_params(self, seed: int, rows: int | None = None) -> dict[str, Any]:
+    def sklearn_params(self, seed: int, rows: int | None = None) -> JsonObject:
         """The forest's parameters for ``rows`` training rows."""
         cap = self.max_samples
         return {
@@ -73,7 +77,9 @@ def split_by_drive(drives: np.ndarray, test_size: float, seed: int) -> np.ndarra
     return np.array([d in test for d in drives])
 
 
-def fit_forest(x: np.ndarray, y: np.ndarray, cfg: ForestConfig, seed: int, threads: int = 1) -> Any:
+def fit_forest(
+    x: np.ndarray, y: np.ndarray, cfg: ForestConfig, seed: int, threads: int = 1
+) -> RandomForestClassifier:
     """Fit on ``threads`` threads: each tree draws its own seed first, so the trees are
     the same whatever the threads; the saved forest says ``n_jobs=1``."""
     from sklearn.ensemble import RandomForestClassifier  # slow to import: only to fit
@@ -82,7 +88,7 @@ def fit_forest(x: np.ndarray, y: np.ndarray, cfg: ForestConfig, seed: int, threa
     return RandomForestClassifier(**params).fit(x, y).set_params(n_jobs=1)
 
 
-def open_loop(y_true: np.ndarray, y_pred: np.ndarray, actions: Sequence[str]) -> dict[str, Any]:
+def open_loop(y_true: np.ndarray, y_pred: np.ndarray, actions: Sequence[str]) -> JsonObject:
     """Accuracy, per-class precision and recall, confusion matrix (rows: the DQN)."""
     from sklearn.metrics import (  # slow to import: only where the forest is scored
         confusion_matrix,
@@ -146,19 +152,36 @@ DRIVING_KEYS = (
 """The evaluation figures kept for each closed-loop driver (see :mod:`recorder.evaluate`)."""
 
 
+def driving_figures(summary: Mapping[str, object]) -> JsonObject:
+    """The :data:`DRIVING_KEYS` of one driver's evaluation summary
+    (:func:`recorder.evaluate.summarise`), as JSON."""
+    return {k: _figure(summary[k], k) for k in DRIVING_KEYS}
+
+
+def _figure(value: object, key: str) -> JsonValue:
+    """One figure of a summary: a number, null, or numbers by name (``action_share``)."""
+    if isinstance(value, dict):
+        return {**value}
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    if isinstance(value, np.generic):  # a numpy scalar, as JSON writes it
+        return value.item()
+    raise TypeError(f"{key}: a {type(value).__name__} is not a driving figure")
+
+
 def closed_loop(
     forest_npz: Path,
     model_zip: Path,
     columns: Sequence[int],
     env_id: str,
-    env_config: Mapping[str, Any],
+    env_config: JsonMapping,
     episodes: int,
     seed: int,
     workers: int,
     progress: Callable[[int], None] | None = None,
     executor: Executor | None = None,
     allow_classes: tuple[str, ...] = (),
-) -> dict[str, Any]:
+) -> JsonObject:
     """The forest and the DQN on the same seeded episodes (:func:`recorder.evaluate`), on
     ``executor`` (default: ``workers`` local processes); ``progress(1)`` each episode;
     ``allow_classes``: see :func:`recorder.scenario.make_env`."""
@@ -176,12 +199,11 @@ def closed_loop(
     factory = partial(ForestPolicy, str(forest_npz), str(model_zip), tuple(columns))
     forest = summarise(evaluate_policy(factory, cfg, progress=progress, executor=executor))
     dqn = summarise(evaluate_policy(str(model_zip), cfg, progress=progress, executor=executor))
-    keys = DRIVING_KEYS
     return {
         "episodes": episodes,
         "seed": seed,
-        "surrogate": {k: forest[k] for k in keys},
-        "dqn": {k: dqn[k] for k in keys},
+        "surrogate": driving_figures(forest),
+        "dqn": driving_figures(dqn),
         "agreement": forest["agreement"],
         "config": config_record(cfg) | {"env_config": dict(env_config)},
     }

@@ -6,16 +6,23 @@ same numbers as a recorded step of the same state.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 
 from analyzer import manifest_schema as ms
 from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, PermutationSampler
 from analyzer.shapley import MLPShapley
+from infra.jsontypes import JsonMapping
 from infra.threads import one_blas_thread
+
+if TYPE_CHECKING:
+    import torch
+
+    from recorder.qnet import Linear
 
 
 @dataclass(frozen=True)
@@ -36,6 +43,18 @@ class Explained:
     dummies: np.ndarray | None
 
 
+class ExplainerSettings(TypedDict):
+    """:class:`Explainer`'s keywords as the SHAP stage sets them."""
+
+    method: str
+    groups: list[list[int]]
+    """Each group's feature indexes."""
+    tolerance: float
+    max_rounds: int
+    seed: int
+    activation: str
+
+
 class Explainer:
     """``method`` is ``exact`` (enumeration), ``sampled`` or ``groups`` (sampled values
     plus the groups' exact values; the groups are explained in every method that has
@@ -43,7 +62,7 @@ class Explainer:
 
     def __init__(
         self,
-        layers: Sequence[Any],
+        layers: Sequence[Linear | torch.nn.Linear],
         background: np.ndarray,
         weights: np.ndarray | None,
         *,
@@ -84,10 +103,10 @@ class Explainer:
     @classmethod
     def from_manifest(
         cls,
-        layers: Sequence[Any],
+        layers: Sequence[Linear | torch.nn.Linear],
         background: np.ndarray,
         weights: np.ndarray | None,
-        manifest: ms.Manifest | Mapping[str, Any],
+        manifest: ms.Manifest | JsonMapping,
         activation: str = "relu",
     ) -> Explainer:
         """The analysis' own explainer, from its manifest (the typed model, or its JSON,
@@ -117,13 +136,11 @@ class Explainer:
             activation=activation,
         )
 
-    def _pool(self) -> Any:
+    def _pool(self) -> Executor:
         """Two threads for one state's answer: the sampler's pairs of rounds, then the
         groups' coalitions in two halves (all of it in BLAS, without the GIL), so that a
         lone request takes both cores."""
         if getattr(self, "_executor", None) is None:
-            from concurrent.futures import ThreadPoolExecutor
-
             self._executor = ThreadPoolExecutor(2, thread_name_prefix="shapdrive-explain")
         return self._executor
 
@@ -146,7 +163,7 @@ class Explainer:
         x: np.ndarray,
         *,
         interactions: bool = False,
-        progress: Any = None,
+        progress: Callable[[int], object] | None = None,
         workers: int = 1,
     ) -> Explained:
         se = rounds = inter = dummies = None
@@ -200,9 +217,9 @@ class Explainer:
         self,
         x: np.ndarray,
         interactions: bool,
-        progress: Any = None,
+        progress: Callable[[int], object] | None = None,
         workers: int = 1,
-        pool: Any = None,
+        pool: Executor | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None, int]:
         assert self.sampler is not None
         values, inter = self.sampler.explain_groups(

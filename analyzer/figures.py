@@ -22,7 +22,7 @@ import shutil
 import string
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Final
+from typing import TYPE_CHECKING, Final
 
 import numpy as np
 
@@ -40,6 +40,8 @@ from infra.files import atomic_path
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
+    from matplotlib.colorbar import Colorbar
+    from shap import Explanation
 
 _LETTERS: Final[str] = string.ascii_lowercase
 
@@ -222,7 +224,7 @@ def strongest_interaction(interactions: np.ndarray, i: int) -> int | None:
     return j
 
 
-def _colorbar_of(ax: Axes) -> Any | None:
+def _colorbar_of(ax: Axes) -> Colorbar | None:
     """The colour bar shap attached to a scatter panel, found through its mappable (shap
     does not return it)."""
     for coll in ax.collections:
@@ -285,7 +287,7 @@ def _fig5_panel(
     i = names.index(name)
     j = strongest_interaction(inter, i) if inter is not None else None
     exp_i = shap.Explanation(values=p[:, i], data=x[:, i], feature_names=name)
-    color: Any = "#1E88E5"
+    color: str | Explanation = "#1E88E5"
     if j is not None:
         color = shap.Explanation(values=p[:, j], data=x[:, j], feature_names=names[j])
     shap.plots.scatter(exp_i, color=color, ax=ax, show=False)

@@ -24,7 +24,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -32,8 +31,10 @@ import pyarrow.compute as pc
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from google.protobuf.descriptor import FieldDescriptor
 
+from infra.jsontypes import JsonMapping, JsonObject, as_int
 from infra.storage import is_uri, local_copy
 from recorder.reader import (
+    RawSession,
     find_drive_files,
     is_part,
     is_recovered,
@@ -84,7 +85,7 @@ class Dataset:
     actions: tuple[str, ...]
     model: bytes
     model_sha256: str
-    env_config: dict[str, Any]
+    env_config: JsonObject
     sources: list[Source]
     events: pa.Table
     warnings: list[str] = field(default_factory=list)
@@ -92,9 +93,9 @@ class Dataset:
     """Vehicle boxes per step (:data:`SCENE_SCHEMA` plus ``drive``, ``step``)."""
     spec: ScenarioSpec | None = None
     """The recording's scenario: names, units, ranges, groups, env id and config."""
-    outputs: list[dict[str, Any]] = field(default_factory=list)
+    outputs: list[JsonObject] = field(default_factory=list)
     """The policy's recorded outputs (:func:`recorder.schema.policy_outputs`)."""
-    policy: dict[str, Any] = field(default_factory=dict)
+    policy: JsonObject = field(default_factory=dict)
     """The recorded policy's ``algo``, ``sizes`` and ``activation``."""
 
     @property
@@ -136,15 +137,14 @@ def _batches(path: Path, topic: str, slices: int) -> list[pa.RecordBatch]:
     import rerun.chunk as rc  # slow to import: only where an .mcap is decoded
 
     def read(bounds: tuple[int, int] | None) -> list[pa.RecordBatch]:
-        kw: dict[str, Any] = {}
-        if bounds is not None:
-            kw = {"start_time_ns": bounds[0], "end_time_ns": bounds[1]}
+        start, end = bounds if bounds is not None else (None, None)
         reader = rc.McapReader(
             str(path),
             include_topic_regex=[f"^{topic}$"],
             decoders=["protobuf"],
             timeline_type="duration_ns",
-            **kw,
+            start_time_ns=start,
+            end_time_ns=end,
         )
         return [chunk.to_record_batch() for chunk in reader.stream()]
 
@@ -210,13 +210,17 @@ def arrow_schema(
 
 
 def _read_python(
-    path: Path, topic: str, raw: Any, spec: ScenarioSpec, outputs: tuple[str, ...] | None = None
+    path: Path,
+    topic: str,
+    raw: RawSession,
+    spec: ScenarioSpec,
+    outputs: tuple[str, ...] | None = None,
 ) -> pa.Table:
     """Decode with the file's embedded schema; keeps every complete chunk of a truncated
     file."""
     schema = arrow_schema(topic, spec, outputs)
     fields = [n for n in schema.names if n != "log_time"]
-    cols: dict[str, list[Any]] = {f: [] for f in ("log_time", *fields)}
+    cols: dict[str, list[object]] = {f: [] for f in ("log_time", *fields)}
     if raw.messages.get(topic):
         cls = message_class(raw, topic)
         for log_time, data in raw.messages[topic]:
@@ -283,9 +287,9 @@ def _scene_rerun(path: Path, slices: int = 1) -> pa.Table:
     )
 
 
-def _scene_python(path: Path, raw: Any = None) -> pa.Table:
+def _scene_python(path: Path, raw: RawSession | None = None) -> pa.Table:
     raw = raw if raw is not None else read_raw(path, topics=(SCENE_TOPIC,))
-    rows: dict[str, list[Any]] = {f: [] for f in SCENE_SCHEMA.names}
+    rows: dict[str, list[str | int | float]] = {f: [] for f in SCENE_SCHEMA.names}
     for log_time, data in raw.messages[SCENE_TOPIC]:
         for e in SceneUpdate.FromString(data).entities:
             c = e.cubes[0]
@@ -317,7 +321,7 @@ def _attach_steps(scene: pa.Table, steps: pa.Table) -> pa.Table:
     )
 
 
-def _arrow_type(field_desc: Any) -> pa.DataType:
+def _arrow_type(field_desc: FieldDescriptor) -> pa.DataType:
     F = FieldDescriptor
     return {
         F.TYPE_STRING: pa.string(),
@@ -513,8 +517,8 @@ def _rows_as_null(steps: pa.Table, spec: ScenarioSpec) -> pa.Table:
     return steps
 
 
-def _step_count(end: dict[str, Any] | None) -> int:
-    return int(end.get("steps", 0)) if end else 0
+def _step_count(end: JsonMapping | None) -> int:
+    return as_int(end.get("steps", 0), "the session end's steps") if end else 0
 
 
 def _check_unique(steps: pa.Table) -> None:

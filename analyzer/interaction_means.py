@@ -7,18 +7,16 @@ there.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Any
-
 import numpy as np
 
 from analyzer import artefacts as art
 from analyzer import manifest_schema as ms
 from analyzer.columns import interaction_column
+from infra.jsontypes import JsonMapping, JsonObject
 from infra.seeding import FIGURE_STREAM, sample_rows
 
 
-def figure_rows(manifest: ms.Manifest | Mapping[str, Any]) -> np.ndarray:
+def figure_rows(manifest: ms.Manifest | JsonMapping) -> np.ndarray:
     """The steps-table rows the analysis' figures drew (Fig. 4, 5), as its manifest's
     ``figure_sample`` says: every step, or the SHAP stage's seeded sample of them (the
     typed manifest, or its JSON)."""
@@ -30,7 +28,7 @@ def figure_rows(manifest: ms.Manifest | Mapping[str, Any]) -> np.ndarray:
 
 def interaction_means(
     folder: art.AnalysisFolder, rows: np.ndarray, steps: np.ndarray
-) -> dict[str, Any] | None:
+) -> JsonObject | None:
     """Mean |interaction| per action over ``rows`` (``steps``: the steps table's step
     column, to check the order), from ``interactions.parquet`` read a row group at a time
     (one row per step and action, in the steps' order); None where the analysis has no
@@ -64,4 +62,8 @@ def interaction_means(
         start = end
     k = len(names)
     means = (sums / len(rows)).reshape(n_act, k, k)
-    return {"players": kind, "names": names, "means": means.tolist()}
+    return {
+        "players": kind,
+        "names": [*names],
+        "means": [[list(row) for row in a] for a in means.tolist()],
+    }

@@ -10,10 +10,11 @@ description in ``shap.method``.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from typing import Any
+from collections.abc import Callable
 
-JsonDict = dict[str, Any]
+from infra.jsontypes import JsonMapping, JsonObject, as_object, as_str, as_str_list
+
+JsonDict = JsonObject
 
 SCHEMA_VERSION = "2"
 """The version the migrations lead to (:data:`analyzer.manifest_schema.SCHEMA_VERSION`)."""
@@ -70,7 +71,7 @@ V1_EXAMPLE: dict[str, float] = {
 lateral speeds car-following keeps at 0 m/s."""
 
 
-def migrate_v1(raw: Mapping[str, Any]) -> JsonDict:
+def migrate_v1(raw: JsonMapping) -> JsonDict:
     """Version 1 (2026-12-13): car-following only, so no ``env_id``, ``feature_specs`` or
     ``example_state``; ``shap.method`` held the method's description. Version 2 names the
     scenario and its features' units and ranges (:data:`V1_FEATURE_SPECS`). The day's first
@@ -81,22 +82,23 @@ def migrate_v1(raw: Mapping[str, Any]) -> JsonDict:
         out.pop("files")
         out.setdefault("artefacts", {})
         out.setdefault("model_sha256", "")
-    known = {str(f["name"]): dict(f) for f in V1_FEATURE_SPECS}
+    known = {as_str(f["name"], "feature spec"): dict(f) for f in V1_FEATURE_SPECS}
+    features = as_str_list(out["features"], "features")
     out["env_id"] = "car-following-v0"
-    out["feature_specs"] = [known.get(f, {"name": f}) for f in out["features"]]
-    out.setdefault("example_state", {f: V1_EXAMPLE[f] for f in out["features"] if f in V1_EXAMPLE})
+    out["feature_specs"] = [known.get(f, {"name": f}) for f in features]
+    out.setdefault("example_state", {f: V1_EXAMPLE[f] for f in features if f in V1_EXAMPLE})
     out["analysis_version"] = "2"
     return upgrade_v2(out)
 
 
-def upgrade_v2(raw: Mapping[str, Any]) -> JsonDict:
+def upgrade_v2(raw: JsonMapping) -> JsonDict:
     """A version-2 manifest of 2026-12-15, before ``--shap`` chose a method: its
     ``shap.method`` is the exact method's description, and the keys added since
     (``requested``, ``groups``, ``exact_budget``, ``interaction_players``,
     ``interactions_table``) take the values that method had. A later one is returned as
     it is."""
     out = dict(raw)
-    shap = dict(out["shap"])
+    shap = dict(as_object(out["shap"], "shap"))
     if shap.get("method") in _METHODS:
         return out
     shap["description"] = shap.pop("method")
@@ -109,7 +111,7 @@ def upgrade_v2(raw: Mapping[str, Any]) -> JsonDict:
     return out
 
 
-MIGRATIONS: dict[str, Callable[[Mapping[str, Any]], JsonDict]] = {"1": migrate_v1}
+MIGRATIONS: dict[str, Callable[[JsonMapping], JsonDict]] = {"1": migrate_v1}
 """One migration a version shipped before :data:`SCHEMA_VERSION`: to the next version."""
 
 
@@ -117,7 +119,7 @@ class UnknownVersion(ValueError):
     """A manifest of a version this shapdrive neither reads nor migrates."""
 
 
-def migrate(raw: Mapping[str, Any]) -> JsonDict:
+def migrate(raw: JsonMapping) -> JsonDict:
     """A manifest of any version shipped, migrated to :data:`SCHEMA_VERSION` (one
     migration a version, then the keys added within version 2), not yet validated."""
     version = str(raw.get("analysis_version"))

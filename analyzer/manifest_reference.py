@@ -8,14 +8,13 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 from pydantic import BaseModel
 
 from analyzer import manifest_schema as ms
 from analyzer.manifest_schema import SECTIONS, Section
+from infra.jsontypes import JsonValue, as_list, as_object
 
 SCHEMA_FILE = "reference/manifest.schema.json"
 REFERENCE_FILE = "reference/manifest.md"
@@ -28,19 +27,21 @@ def schema_text() -> str:
     return json.dumps(ms.json_schema(), indent=2, sort_keys=True) + "\n"
 
 
-def _schema_type(prop: Mapping[str, Any]) -> str:
+def _schema_type(prop: JsonValue) -> str:
     """A JSON Schema property's type in words: ``list of InputFile``, ``number or null``."""
+    prop = as_object(prop, "schema property")
     if "$ref" in prop:
         return str(prop["$ref"]).rsplit("/", 1)[-1]
     if "anyOf" in prop:
-        return " or ".join(_schema_type(p) for p in prop["anyOf"])
+        return " or ".join(_schema_type(p) for p in as_list(prop["anyOf"], "anyOf"))
     if "const" in prop:
         return json.dumps(prop["const"])
     if "enum" in prop:
-        return " or ".join(json.dumps(v) for v in prop["enum"])
+        return " or ".join(json.dumps(v) for v in as_list(prop["enum"], "enum"))
     kind = prop.get("type", "any")
     if kind == "array" and "prefixItems" in prop:
-        return "(" + ", ".join(_schema_type(p) for p in prop["prefixItems"]) + ")"
+        items = as_list(prop["prefixItems"], "prefixItems")
+        return "(" + ", ".join(_schema_type(p) for p in items) + ")"
     if kind == "array":
         return f"list of {_schema_type(prop.get('items', {}))}"
     if kind == "object" and isinstance(prop.get("additionalProperties"), dict):
@@ -68,7 +69,7 @@ def _nested(model: type[BaseModel]) -> list[type[Section]]:
     return out
 
 
-def _walk(annotation: Any) -> list[Any]:
+def _walk(annotation: object) -> list[object]:
     args = getattr(annotation, "__args__", ())
     return [annotation, *(a for arg in args for a in _walk(arg))]
 

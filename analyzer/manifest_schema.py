@@ -35,6 +35,7 @@ from analyzer.manifest_migrations import (
 from analyzer.manifest_migrations import (
     migrate_v1 as migrate_v1,
 )
+from infra.jsontypes import JsonMapping, JsonObject
 
 SCHEMA_VERSION = CURRENT
 """The manifest version these models describe: ``analysis_version`` of a current analysis
@@ -48,7 +49,7 @@ ShapMethod = Literal["exact", "sampled", "groups"]
 """What ``--shap`` resolves to (:func:`analyzer.pipeline.shap.choose_method`)."""
 SHAP_METHODS: tuple[ShapMethod, ...] = ("exact", "sampled", "groups")
 
-JsonDict = dict[str, Any]
+JsonDict = dict[str, Any]  # Any: the published schema's free-form object (pydantic)
 """A JSON object whose keys are data (feature, action or package names) or whose layout
 belongs to another module (named in the field's description)."""
 
@@ -80,7 +81,7 @@ class OpenSection(Section):
     )
 
 
-def _f(description: str, **kw: Any) -> Any:
+def _f(description: str, **kw: Any) -> Any:  # Any: as pydantic's Field, for any field
     return Field(description=description, **kw)
 
 
@@ -558,7 +559,7 @@ SECTIONS: tuple[type[Section], ...] = (
 """The manifest's sections in the order the stages write them (:class:`Manifest`'s bases)."""
 
 
-def load_manifest(source: Path | str | Mapping[str, Any]) -> Manifest:
+def load_manifest(source: Path | str | JsonMapping) -> Manifest:
     """A manifest (its file, or its parsed JSON) as a :class:`Manifest`, migrated from the
     version it was written in; ``pydantic.ValidationError`` names a key that is wrong,
     :class:`UnknownVersion` a version that is. An analysis folder's is read through
@@ -567,7 +568,7 @@ def load_manifest(source: Path | str | Mapping[str, Any]) -> Manifest:
     return Manifest.model_validate(migrate(raw))
 
 
-def json_schema() -> JsonDict:
+def json_schema() -> JsonObject:
     """The published JSON Schema of ``manifest.json`` (docs/reference/manifest.schema.json)."""
     schema = Manifest.model_json_schema()
     schema["$id"] = "https://shapdrive.example/reference/manifest.schema.json"

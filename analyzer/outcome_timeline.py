@@ -63,8 +63,15 @@ def _indexer(step: np.ndarray, t: np.ndarray) -> Index:
     return index
 
 
+# Any: pyarrow's to_pylist and as_py, untyped (pyarrow has no py.typed)
+Columns: TypeAlias = dict[str, list[Any]]
+"""An outcomes table's columns as Python lists (its values typed by the table's schema)."""
+Row: TypeAlias = dict[str, Any]
+"""A crashes table's row as Python values, by column."""
+
+
 def _send_branches(
-    rec: rr.RecordingStream, cols: dict[str, list[Any]], actions: Sequence[str], index: Index
+    rec: rr.RecordingStream, cols: Columns, actions: Sequence[str], index: Index
 ) -> dict[tuple[int, str], float]:
     """Each action's :data:`SERIES` over its branched steps; returns the return-to-go by
     (step, action), where the crash's markers sit."""
@@ -95,8 +102,8 @@ def _send_branches(
 
 def _send_marks(
     rec: rr.RecordingStream,
-    c: dict[str, Any],
-    cols: dict[str, list[Any]],
+    c: Row,
+    cols: Columns,
     rtg: dict[tuple[int, str], float],
     index: Index,
 ) -> None:
@@ -127,7 +134,7 @@ def _send_marks(
         )
 
 
-def _send_crash_text(rec: rr.RecordingStream, c: dict[str, Any], index: Index) -> None:
+def _send_crash_text(rec: rr.RecordingStream, c: Row, index: Index) -> None:
     """``outcomes/critical``: the critical decision (a warning) and the crash (an error)."""
     import rerun as rr  # slow to import: only where a timeline is drawn
 
@@ -166,7 +173,7 @@ def send_outcomes(
     its crash (its ``crashes.parquet`` row, or None) into ``rec``; ``step`` and ``t`` are
     the drive's recorded steps and times, to place the branched steps in sim time."""
     index = _indexer(step, t)
-    cols: dict[str, list[Any]] = {}
+    cols: Columns = {}
     if branched is not None:
         cols = {c: branched.column(c).to_pylist() for c in branched.column_names}
     rtg = _send_branches(rec, cols, actions, index)

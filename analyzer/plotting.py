@@ -26,7 +26,7 @@ PLOT_SEED: Final[int] = 0
 it afterwards) makes the same data give the same picture."""
 
 
-def pyplot() -> Any:
+def pyplot() -> Any:  # Any: a module (matplotlib.pyplot), which no annotation can name
     """pyplot on the Agg backend: the machine is headless, and selecting the backend here
     rather than at import keeps other modules' (and the user's) choice untouched until a
     figure is actually drawn."""

@@ -27,11 +27,15 @@ from __future__ import annotations
 import copy
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from recorder.road import ego_metrics
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 TOLERANCE = 1e-6
 """A replayed state must equal the recorded one to this (float32 observations)."""
@@ -98,11 +102,13 @@ Greedy = Callable[[np.ndarray], int]
 """The policy followed after the branching action: flattened observation -> action."""
 
 
-def _flat(obs: Any) -> np.ndarray:
+def _flat(obs: npt.ArrayLike) -> np.ndarray:
     return np.asarray(obs, dtype=np.float32).reshape(-1)
 
 
-def branch(env: Any, step: int, action: int, greedy: Greedy, gamma: float) -> Branch:
+def branch(
+    env: gym.Env[np.ndarray, int], step: int, action: int, greedy: Greedy, gamma: float
+) -> Branch:
     """``B(step, action)`` from ``env`` (left untouched: the branch runs on a deep copy)."""
     env = copy.deepcopy(env)
     total = discounted = 0.0
@@ -138,7 +144,7 @@ def branch(env: Any, step: int, action: int, greedy: Greedy, gamma: float) -> Br
 
 
 def replay(
-    env: Any,
+    env: gym.Env[np.ndarray, int],
     record: DriveRecord,
     greedy: Greedy,
     gamma: float,
@@ -151,7 +157,11 @@ def replay(
     if record.seed is None:
         return Replayed(record.drive, "not replayable: the recording has no seed", None, {})
     obs, _ = env.reset(seed=int(record.seed))
-    n_actions = int(env.action_space.n)
+    from gymnasium import spaces  # lazy: the simulator, loaded with the env by now
+
+    space = env.action_space
+    assert isinstance(space, spaces.Discrete)  # make_env checks it
+    n_actions = int(space.n)
     wanted = set(int(t) for t in steps)
     branches: dict[int, tuple[Branch, ...]] = {}
     worst = 0.0

@@ -23,13 +23,16 @@ from __future__ import annotations
 import itertools
 from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from analyzer.forest.flat import RuleStep
 
 if TYPE_CHECKING:
+    from sklearn.tree import DecisionTreeClassifier
+
     from recorder.scenario import FeatureSpec
 
 LOW_INCLUSIVE = False
@@ -181,7 +184,9 @@ def merge_path(
     ]
 
 
-def tree_path(tree: Any, feature_names: Sequence[str], x: Any) -> list[RuleStep]:
+def tree_path(
+    tree: DecisionTreeClassifier, feature_names: Sequence[str], x: npt.ArrayLike
+) -> list[RuleStep]:
     """A fitted scikit-learn tree's path for one row ``x``, root first, as scikit-learn's
     own ``decision_path`` walks it (the row as float32), in the shape of
     :meth:`analyzer.forest.FlatForest.path`; for a tree that is not flattened (Fig. 6)."""

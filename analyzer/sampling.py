@@ -29,9 +29,10 @@ from __future__ import annotations
 import hashlib
 import threading
 from collections.abc import Callable, Sequence
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
@@ -41,6 +42,11 @@ from infra.threads import on_one_blas_thread, run_tasks
 from recorder.activations import CODES, NUMPY, batch_invariant
 from recorder.affine import affine
 from recorder.qnet import as_linear
+
+if TYPE_CHECKING:
+    import torch
+
+    from recorder.qnet import Linear
 
 MIN_ROUNDS = 16
 """The fewest rounds before the stopping rule trusts a standard error: 15 degrees of
@@ -56,7 +62,7 @@ ESTIMATOR = "rounds-t/1"
 with the Student-t correction. An analysis made by another estimator is not served (its
 recorded steps and its what-ifs would disagree)."""
 
-ACTIVATIONS: dict[str, tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], Any]]]
+ACTIVATIONS: dict[str, tuple[Callable[[np.ndarray], np.ndarray], Callable[[np.ndarray], object]]]
 ACTIVATIONS = {k: (batch_invariant(k), NUMPY[k]) for k in CODES}
 """The activations between layers the sampler computes, batch-invariant (``f(x)``) and in
 place in numpy (the rounds): every one of :mod:`recorder.activations`."""
@@ -152,7 +158,7 @@ class PermutationSampler:
     @on_one_blas_thread
     def __init__(
         self,
-        layers: Sequence[Any],
+        layers: Sequence[Linear | torch.nn.Linear],
         background: np.ndarray,
         weights: np.ndarray | None = None,
         *,
@@ -162,10 +168,10 @@ class PermutationSampler:
         seed: int = 0,
         activation: str = "relu",
     ) -> None:
-        layers = [as_linear(layer) for layer in layers]
+        linears = [as_linear(layer) for layer in layers]
         bg = np.array(background, dtype=np.float64)
-        if bg.ndim != 2 or bg.shape[1] != layers[0].in_features or len(bg) == 0:
-            raise ValueError(f"background must be (B, {layers[0].in_features}), got {bg.shape}")
+        if bg.ndim != 2 or bg.shape[1] != linears[0].in_features or len(bg) == 0:
+            raise ValueError(f"background must be (B, {linears[0].in_features}), got {bg.shape}")
         w = np.full(len(bg), 1.0 / len(bg)) if weights is None else np.asarray(weights, float)
         if w.shape != (len(bg),) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
             raise ValueError("background weights must be finite, >= 0, one per row, not all 0")
@@ -187,8 +193,8 @@ class PermutationSampler:
         self.activation = activation
         self._act_f32, self._act_np = ACTIVATIONS[activation]
         self._local = threading.local()
-        ws = [layer.weight for layer in layers]
-        bs = [layer.bias for layer in layers]
+        ws = [layer.weight for layer in linears]
+        bs = [layer.bias for layer in linears]
         self._ws, self._bs = ws, bs
         f_bg = self._forward(bg.astype(np.float32)).astype(np.float64)
         self.f_bg = f_bg  # (B, A)
@@ -229,9 +235,9 @@ class PermutationSampler:
         x: np.ndarray,
         *,
         players: Sequence[Sequence[int]] | None = None,
-        progress: Any = None,
+        progress: Callable[[int], object] | None = None,
         workers: int = 1,
-        round_pool: Any = None,
+        round_pool: Executor | None = None,
     ) -> Sampled:
         """Sampled values and standard errors for states ``x (n, M)``, of the features, or
         of ``players`` (lists of feature indexes partitioning them: the groups' game).
@@ -284,9 +290,9 @@ class PermutationSampler:
         groups: Sequence[Sequence[int]],
         *,
         interactions: bool = False,
-        progress: Any = None,
+        progress: Callable[[int], object] | None = None,
         workers: int = 1,
-        pool: Any = None,
+        pool: Executor | None = None,
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """Exact Shapley values with groups of features as players, ``(n, A, G)``, and
         their interactions ``(n, A, G, G)`` if asked: the 2^G coalitions of groups over
@@ -349,7 +355,7 @@ class PermutationSampler:
         return values, inter
 
     def _one(
-        self, x: np.ndarray, fx: np.ndarray, players: list[np.ndarray], pool: Any = None
+        self, x: np.ndarray, fx: np.ndarray, players: list[np.ndarray], pool: Executor | None = None
     ) -> tuple[np.ndarray, np.ndarray, int, int]:
         """One state: pairs of rounds until the stopping rule holds; returns the values,
         their standard errors, the rounds and the network evaluations. Each round's

@@ -5,7 +5,7 @@ names the car in each observation row (else by role), a legend, and the gap to t
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -21,7 +21,7 @@ SCENE_Y = (-10.0, 10.0)
 side. The boxes are logged relative to the ego, so the view follows it."""
 
 
-def _relative_rows(scene: pa.Table, step: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+def _relative_rows(scene: pa.Table, step: np.ndarray) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """The scene's rows at the drive's recorded steps (``step``), by step then vehicle: their
     steps and columns, ``x`` and ``y`` relative to the ego at each step [m]."""
     scene = scene.sort_by([("step", "ascending"), ("vehicle", "ascending")])
@@ -43,7 +43,7 @@ def _relative_rows(scene: pa.Table, step: np.ndarray) -> tuple[np.ndarray, dict[
 def _car_styles(
     rec: rr.RecordingStream,
     s_step: np.ndarray,
-    cols: dict[str, Any],
+    cols: dict[str, np.ndarray],
     values: dict[tuple[int, str], float] | None,
     label: str,
 ) -> tuple[np.ndarray, list[str]]:
@@ -69,7 +69,7 @@ def _car_styles(
 def _send_gap(
     rec: rr.RecordingStream,
     s_step: np.ndarray,
-    cols: dict[str, Any],
+    cols: dict[str, np.ndarray],
     steps_with: np.ndarray,
     t_of: dict[int, float],
 ) -> None:

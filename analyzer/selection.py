@@ -9,11 +9,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
 
 import numpy as np
 
 from infra.flags import flag
+from infra.jsontypes import JsonObject
 
 
 @dataclass(frozen=True)
@@ -40,7 +40,7 @@ def importance(phi: np.ndarray) -> np.ndarray:
     return np.abs(phi).mean(axis=0) if len(phi) else np.zeros(phi.shape[1:])
 
 
-def select(imp: np.ndarray, features: Sequence[str], rule: SelectionRule) -> dict[str, Any]:
+def select(imp: np.ndarray, features: Sequence[str], rule: SelectionRule) -> JsonObject:
     """Apply ``rule`` to the importance table ``(A, M)``; JSON-ready result."""
     total = imp.sum(axis=0)
     share = total / total.sum() if total.sum() > 0 else np.zeros_like(total)
@@ -50,6 +50,6 @@ def select(imp: np.ndarray, features: Sequence[str], rule: SelectionRule) -> dic
     return {
         "rule": {**asdict(rule), "text": rule.describe()},
         "share": {f: float(s) for f, s in zip(features, share, strict=True)},
-        "selected": keep,
+        "selected": [*keep],
         "dropped": [f for f in features if f not in keep],
     }

@@ -33,15 +33,21 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from functools import cache
 from math import factorial
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from analyzer.coalitions import Plan, hidden_layers, kernel
 from infra.threads import on_one_blas_thread, run_tasks
 from recorder.activations import CODES, ZERO_BELOW, batch_invariant
 from recorder.affine import affine
 from recorder.qnet import as_linear
+
+if TYPE_CHECKING:
+    import torch
+
+    from recorder.qnet import Linear
 
 MAX_FEATURES = 14
 """2^14 coalitions per state is the practical limit of exact enumeration."""
@@ -129,17 +135,17 @@ class MLPShapley:
     @on_one_blas_thread
     def __init__(
         self,
-        layers: Sequence[Any],
+        layers: Sequence[Linear | torch.nn.Linear],
         background: np.ndarray,
         weights: np.ndarray | None = None,
         *,
-        dtype: Any = np.float32,
+        dtype: npt.DTypeLike = np.float32,
         chunk: int = 8,
         activation: str = "relu",
     ) -> None:
         if not layers:
             raise ValueError("the network needs at least one linear layer")
-        layers = [as_linear(layer) for layer in layers]
+        linears = [as_linear(layer) for layer in layers]
         if activation not in CODES:
             raise ValueError(f"activation {activation!r} is not one of {list(CODES)}")
         self.activation = activation
@@ -147,8 +153,8 @@ class MLPShapley:
         self._act_code = CODES[activation]
         self._skip_dead = activation in ZERO_BELOW
         bg = np.array(background, dtype=np.float64)  # a private, writable copy
-        if bg.ndim != 2 or bg.shape[1] != layers[0].in_features:
-            raise ValueError(f"background must be (B, {layers[0].in_features}), got {bg.shape}")
+        if bg.ndim != 2 or bg.shape[1] != linears[0].in_features:
+            raise ValueError(f"background must be (B, {linears[0].in_features}), got {bg.shape}")
         if len(bg) == 0:
             raise ValueError("the background needs at least one row")
         w = np.full(len(bg), 1.0 / len(bg)) if weights is None else np.asarray(weights, float)
@@ -160,8 +166,8 @@ class MLPShapley:
         self.weights = w / w.sum()
         self.m: int = bg.shape[1]
         self._np_dtype = np.dtype(dtype)
-        self._w = [layer.weight.astype(self._np_dtype) for layer in layers]
-        self._b = [layer.bias.astype(self._np_dtype) for layer in layers]
+        self._w = [layer.weight.astype(self._np_dtype) for layer in linears]
+        self._b = [layer.bias.astype(self._np_dtype) for layer in linears]
         # v(empty) = sum_b w_b f(b), with the same batch-invariant forward as f(x)
         f_bg = self._forward(bg.astype(self._np_dtype)).astype(np.float64)
         self._base: np.ndarray = (f_bg * self.weights[:, None]).sum(0)
@@ -173,7 +179,7 @@ class MLPShapley:
         self._mid = hidden_layers(self._w[1:-1], self._b[1:-1], self._np_dtype, self._w[0].shape[0])
         self._widest_layer = max((w.shape[0] for w in self._w[:-1]), default=0)  # hidden
         self._local = threading.local()
-        self._plans: dict[Any, Plan] = {}
+        self._plans: dict[tuple[int, ...] | tuple[str, tuple[tuple[int, ...], ...]], Plan] = {}
 
     @property
     def base(self) -> np.ndarray:

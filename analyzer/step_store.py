@@ -37,7 +37,6 @@ import os
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -48,6 +47,7 @@ from analyzer.columns import group_shap_column, shap_se_column
 from analyzer.interaction_means import figure_rows, interaction_means
 from analyzer.timeline import cache_dir, writable
 from infra.files import atomic_path
+from infra.jsontypes import JsonMapping, JsonObject, as_object
 
 log = logging.getLogger(__name__)
 
@@ -108,7 +108,7 @@ def stack(
 def arrays(folder: AnalysisFolder, t: pa.Table) -> dict[str, np.ndarray | None]:
     """The :data:`MATRICES` of steps table ``t``, exactly as the service makes them from it."""
     m = folder.manifest
-    groups = list((m.raw.get("shap") or {}).get("groups") or {})
+    groups = list(m.shap.groups)
     return {
         "x": folder.states(t),
         "q": folder.scores(t),
@@ -118,7 +118,7 @@ def arrays(folder: AnalysisFolder, t: pa.Table) -> dict[str, np.ndarray | None]:
     }
 
 
-def bisect_ids(ids: Any, drive: str) -> int:
+def bisect_ids(ids: pa.Array, drive: str) -> int:
     """Where ``drive`` is or would be in ``ids``, a sorted Arrow string array (a bisection
     that reads log2(n) of its values, not all of them)."""
     return bisect.bisect_left(ids, drive, key=lambda v: v.as_py())
@@ -129,7 +129,7 @@ class DriveIndex(Mapping[str, range]):
     id column, so that no Python object is held per drive (at 10M steps there are about
     250,000 drives). Iterating yields the ids in order."""
 
-    def __init__(self, ids: Any, start: np.ndarray, steps: np.ndarray) -> None:
+    def __init__(self, ids: pa.Array, start: np.ndarray, steps: np.ndarray) -> None:
         self.ids, self.start, self.steps = ids, start, steps
 
     def position(self, drive: str) -> int | None:
@@ -180,7 +180,7 @@ class StepStore:
     """Steps a chosen action, by action (those chosen at least once)."""
     mapping: mmap.mmap
     """The steps file's mapping, which every array above views."""
-    interactions: dict[str, Any] | None
+    interactions: JsonObject | None
     """:func:`analyzer.interaction_means.interaction_means` over the figure sample, made
     when the store was built (None: the analysis has none)."""
 
@@ -247,7 +247,7 @@ def build(folder: AnalysisFolder, path: Path) -> Path:
     codes: dict[str, dict[str, int]] = {
         c: {} for c in scalars if pa.types.is_string(schema.field(c).type)
     }
-    parts: dict[str, list[Any]] = {c: [] for c in scalars}
+    parts: dict[str, list[np.ndarray | pa.Array]] = {c: [] for c in scalars}
     mats: dict[str, np.ndarray | None] = {}
     start = 0
     for batch in folder.iter_table(STEPS, wanted):
@@ -275,7 +275,7 @@ def build(folder: AnalysisFolder, path: Path) -> Path:
     if start == 0:
         empty = pa.Table.from_batches([], schema=schema.select(wanted))
         mats = arrays(folder, empty)
-    columns: dict[str, Any] = {}
+    columns: dict[str, pa.Array] = {}
     for c in scalars:
         if c in codes:
             idx = np.concatenate(parts[c]) if parts[c] else np.zeros(0, np.int32)
@@ -303,7 +303,7 @@ def build(folder: AnalysisFolder, path: Path) -> Path:
     return path
 
 
-def manifest_digest(manifest: Mapping[str, Any]) -> str:
+def manifest_digest(manifest: JsonMapping) -> str:
     """SHA-256 of the manifest as canonical JSON: the store's summaries (the interaction
     means over the figure sample) follow from it, so an edited manifest remakes them."""
     text = json.dumps(manifest, sort_keys=True, separators=(",", ":"), allow_nan=True)
@@ -341,14 +341,14 @@ def _uncache(path: Path) -> None:
         os.close(fd)
 
 
-def _counts(columns: Mapping[str, Any]) -> dict[str, int]:
+def _counts(columns: Mapping[str, pa.Array]) -> dict[str, int]:
     """Steps a chosen action, by action, from the dictionary-encoded action column."""
     a = columns["action"]
     counts = np.bincount(a.indices.to_numpy(), minlength=len(a.dictionary))
     return {v: int(c) for v, c in zip(a.dictionary.to_pylist(), counts.tolist(), strict=True) if c}
 
 
-def drive_table(columns: Mapping[str, Any]) -> pa.Table:
+def drive_table(columns: Mapping[str, pa.Array]) -> pa.Table:
     """One row per drive (:data:`DRIVE_COLUMNS`) from the store's sorted columns: the
     return summed over the drive's own slice (numpy's pairwise sum, as
     ``reward[rows].sum()``: the same bits), the agreement an exact count over the steps."""
@@ -380,7 +380,7 @@ def drive_table(columns: Mapping[str, Any]) -> pa.Table:
     )
 
 
-def _check_sorted(src: Path, columns: Mapping[str, Any]) -> None:
+def _check_sorted(src: Path, columns: Mapping[str, pa.Array]) -> None:
     """The rows are sorted by drive, then step, as ingest writes them: the drive index relies
     on it."""
     drive = columns["drive"]
@@ -406,7 +406,7 @@ def _map(path: Path) -> mmap.mmap:
     return mapped
 
 
-def _open(path: Path, analysis_id: str) -> tuple[Any, dict[bytes, bytes], mmap.mmap]:
+def _open(path: Path, analysis_id: str) -> tuple[pa.RecordBatch, dict[bytes, bytes], mmap.mmap]:
     """The one record batch of store file ``path`` (and its mapping), validated;
     :class:`StaleStore` if it does not open, or names another format version, analysis or
     row count than it has."""
@@ -447,7 +447,8 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
         raise StaleStore(f"{DRIVES} has the columns {drives.schema.names}")
     try:
         counts = json.loads(dmeta.get(_META["actions"], b"").decode())
-        inter = json.loads(dmeta.get(_META["interactions"], b"").decode())
+        found = json.loads(dmeta.get(_META["interactions"], b"").decode())
+        inter = None if found is None else as_object(found, "the interaction means")
     except ValueError:
         raise StaleStore(f"{DRIVES} lacks the action counts or the interaction means") from None
     if dmeta.get(_META["manifest"], b"").decode() != manifest_digest(m.raw):
@@ -458,7 +459,7 @@ def read(folder: AnalysisFolder, path: Path) -> StepStore:
         raise StaleStore(f"{DRIVES} does not describe the {batch.num_rows} steps")
     names = batch.schema.names
     a, f = len(m.actions), len(m.features)
-    g = len((m.raw.get("shap") or {}).get("groups") or {})
+    g = len(m.shap.groups)
     shapes = {"x": (f,), "q": (a,), "phi": (a, f), "se": (a, f), "group_phi": (a, g)}
     views: dict[str, np.ndarray | None] = {}
     for name, shape in shapes.items():

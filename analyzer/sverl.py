@@ -29,15 +29,19 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import lru_cache
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from analyzer.outcome_shapley import exact_values, global_game, mask_index, sampled_values
 from analyzer.sampling import t_correction
+from infra.jsontypes import JsonObject
 from recorder.qnet import MLP, load_qnet
 from recorder.rollout import rollout
 from recorder.scenario import make_env
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 EXACT_PLAYERS = 6
 """Exact enumeration up to this many players (2^6 = 64 coalitions); sampled beyond."""
@@ -114,7 +118,7 @@ class CoalitionEpisodes:
 
 
 def coalition_episodes(
-    env: Any,
+    env: gym.Env[np.ndarray, int],
     qnet: MLP,
     background: np.ndarray,
     weights: np.ndarray,
@@ -174,7 +178,7 @@ class CoalitionJob:
     coalition: Coalition
     seeds: tuple[int, ...]
     env_id: str
-    env_config: dict[str, Any]
+    env_config: JsonObject
     model: str
     background: np.ndarray
     weights: np.ndarray
@@ -309,7 +313,7 @@ def performance_values(
     :func:`coalitions_needed` lists)."""
     k = len(next(iter(outcome.values())))
 
-    def game_of(value: Mapping[int, float]) -> Any:
+    def game_of(value: Mapping[int, float]) -> Callable[[np.ndarray], np.ndarray]:
         return global_game(lambda todo: [value[c] for c in todo], players)
 
     mean = {c: float(np.mean(o)) for c, o in outcome.items()}

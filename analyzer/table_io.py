@@ -13,7 +13,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import pyarrow as pa  # untyped (no py.typed); slow to import, as in _flush
+    import pyarrow.parquet as pq
 
 ROW_GROUP_ROWS = 65_536
 """Rows per Parquet row group of the large tables, whatever the batches they were computed
@@ -47,9 +51,9 @@ class TableSink:
         self.split = self.total > PART_ROWS
         if self.split:
             (self.folder / dataset_dir(name)).mkdir()
-        self._buffer: list[Any] = []
+        self._buffer: list[pa.Table] = []
         self._buffered = 0
-        self._writer: Any = None
+        self._writer: pq.ParquetWriter | None = None
         self._part_rows = 0
         self._parts = 0
         self.written = 0
@@ -59,7 +63,7 @@ class TableSink:
         """What the manifest calls this table: the file, or the folder with a slash."""
         return f"{dataset_dir(self.name)}/" if self.split else self.name
 
-    def write(self, table: Any) -> None:
+    def write(self, table: pa.Table) -> None:
         if table.num_rows == 0:
             return
         self._buffer.append(table)
@@ -102,7 +106,7 @@ class TableSink:
         self.written += rows
 
 
-def write_parquet(table: Any, path: Path) -> None:
+def write_parquet(table: pa.Table, path: Path) -> None:
     """A small table in one file (background, importance, faithfulness): zstd, with
     statistics, as the large ones."""
     import pyarrow.parquet as pq  # slow to import, as in _flush
@@ -110,7 +114,7 @@ def write_parquet(table: Any, path: Path) -> None:
     pq.write_table(table, path, compression="zstd", write_statistics=True)
 
 
-def write_json(data: Any, path: Path) -> None:
+def write_json(data: object, path: Path) -> None:
     """A JSON artefact as every one is written: sorted keys, indented, one final newline,
     so that the same data gives the same bytes."""
     Path(path).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")

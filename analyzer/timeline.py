@@ -33,7 +33,7 @@ import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import pyarrow as pa
@@ -50,6 +50,9 @@ from infra.ids import validate_id
 
 if TYPE_CHECKING:
     import rerun as rr  # slow to import: at run time only where a timeline is drawn
+    import rerun.blueprint as rrb
+
+    from recorder.scenario import FeatureSpec
 
 log = logging.getLogger(__name__)
 
@@ -62,17 +65,17 @@ Marker = Literal["circle", "cross", "diamond"]
 class _ArrowBatch:
     """A prebuilt Arrow array as a component batch (``ComponentBatchLike``)."""
 
-    def __init__(self, array: pa.Array, descriptor: Any) -> None:
+    def __init__(self, array: pa.Array, descriptor: rr.ComponentDescriptor) -> None:
         self.array, self.descriptor = array, descriptor
 
     def as_arrow_array(self) -> pa.Array:
         return self.array
 
-    def component_descriptor(self) -> Any:
+    def component_descriptor(self) -> rr.ComponentDescriptor:
         return self.descriptor
 
 
-def _tensor_column(descriptor: Any, rows: np.ndarray) -> Any:
+def _tensor_column(descriptor: rr.ComponentDescriptor, rows: np.ndarray) -> rr.ComponentColumn:
     """One float64 tensor per row, as a column.
 
     ``BarChart.columns(values=2-D)`` drops the data in rerun 0.41, and building one
@@ -112,7 +115,7 @@ def _tensor_column(descriptor: Any, rows: np.ndarray) -> Any:
     return rr.ComponentColumn(descriptor, _ArrowBatch(array, descriptor))
 
 
-def _color_column(colors: Sequence[tuple[int, int, int]]) -> Any:
+def _color_column(colors: Sequence[tuple[int, int, int]]) -> rr.ComponentColumn:
     """The bar colour per row (``BarChart.columns`` cannot be called without values)."""
     import rerun as rr  # slow to import: only where a timeline is drawn
 
@@ -121,7 +124,7 @@ def _color_column(colors: Sequence[tuple[int, int, int]]) -> Any:
 
 def blueprint(
     features: Sequence[str], actions: Sequence[str], outcomes: bool = False, label: str = "Q"
-) -> Any:
+) -> rrb.Blueprint:
     """The layout; with ``outcomes``, a plot of what each action would have led to under
     the policy, and the critical decision among the decisions' text. ``label`` names the
     action scores (``Q`` or ``logit``)."""
@@ -454,7 +457,7 @@ def write_all(
     actions: Sequence[str],
     folder: Path,
     analysis_id: str,
-    specs: Sequence[Any] | None = None,
+    specs: Sequence[FeatureSpec] | None = None,
     drives: Sequence[str] | None = None,
     outcomes: pa.Table | None = None,
     crashes: pa.Table | None = None,

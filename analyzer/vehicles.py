@@ -17,13 +17,13 @@ cars with :func:`car_values`.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
 from analyzer.columns import group_shap_column, shap_column, vehicle_column
+from infra.jsontypes import JsonObject
 
 SCHEMA = pa.schema(
     [
@@ -194,10 +194,10 @@ def has_vehicle_values(columns: Sequence[str], actions: Sequence[str], rows: Seq
     )
 
 
-def summary(counts: Mapping[str, Mapping[str, int]]) -> dict[str, Any]:
+def summary(counts: Mapping[str, Mapping[str, int]]) -> dict[str, JsonObject]:
     """The manifest's ``most_influential``: per action, the steps with another car and the
     share of each class."""
-    out: dict[str, Any] = {}
+    out: dict[str, JsonObject] = {}
     for act, c in counts.items():
         total = sum(c.get(k, 0) for k in CLASSES)
         out[act] = {

@@ -24,17 +24,21 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
 from analyzer.distill import ForestPolicy
 from infra.flags import NO_FLAG, flag
+from infra.jsontypes import JsonMapping, JsonObject, as_float, as_int
 from infra.seeding import episode_seeds
 from recorder.rollout import rollout
 from recorder.scenario import make_env
 
 if TYPE_CHECKING:
+    import gymnasium as gym
+    from sklearn.tree import DecisionTreeClassifier
+
     from analyzer.forest import FlatForest
     from recorder.qnet import MLP
 
@@ -108,22 +112,28 @@ def return_within(mean: float | None, dqn_mean: float | None) -> bool:
     )
 
 
-def within_goal(drive: Mapping[str, Any], dqn: Mapping[str, Any]) -> bool:
+def within_goal(drive: JsonMapping, dqn: JsonMapping) -> bool:
     """Both of the goal's closed-loop margins, for one driver's summary against the
     DQN's on the same episodes."""
-    return collisions_within(drive["collision_rate"], dqn["collision_rate"]) and return_within(
-        drive["mean_return"], dqn["mean_return"]
-    )
+    return collisions_within(
+        _number(drive, "collision_rate"), _number(dqn, "collision_rate")
+    ) and return_within(_number(drive, "mean_return"), _number(dqn, "mean_return"))
 
 
-def choose_depth(table: Sequence[Mapping[str, Any]]) -> int | None:
+def _number(summary: JsonMapping, key: str) -> float | None:
+    """``summary[key]``, a number or null (a driver with no episodes)."""
+    value = summary[key]
+    return None if value is None else as_float(value, key)
+
+
+def choose_depth(table: Sequence[Mapping[str, object]]) -> int | None:
     """The smallest ``depth`` of the sweep's rows whose ``within_goal`` is true; None when
     no depth is: then no tree of these depths drives like the DQN on these episodes."""
-    ok = [int(r["depth"]) for r in table if r["within_goal"]]
+    ok = [as_int(r["depth"], "depth") for r in table if r["within_goal"]]
     return min(ok) if ok else None
 
 
-def same_tree(a: Any, b: Any) -> bool:
+def same_tree(a: DecisionTreeClassifier, b: DecisionTreeClassifier) -> bool:
     """Whether two fitted trees are the same tree: same splits, same leaves' values. A
     tree whose depth cap is past the depth it grows to is the tree of any larger cap."""
     ta, tb = a.tree_, b.tree_
@@ -142,7 +152,7 @@ def q_weight(q: np.ndarray) -> np.ndarray:
 class OneTree:
     """A fitted ``DecisionTreeClassifier`` in the shape :class:`FlatForest` flattens."""
 
-    def __init__(self, tree: Any) -> None:
+    def __init__(self, tree: DecisionTreeClassifier) -> None:
         self.estimators_ = [tree]
         self.classes_ = tree.classes_
         self.n_features_in_ = tree.n_features_in_
@@ -150,7 +160,9 @@ class OneTree:
         self.feature_names_in_ = getattr(tree, "feature_names_in_", None)
 
 
-def flatten(tree: Any, features: Sequence[str], actions: Sequence[str]) -> FlatForest:
+def flatten(
+    tree: DecisionTreeClassifier, features: Sequence[str], actions: Sequence[str]
+) -> FlatForest:
     """``tree`` as a one-tree :class:`~analyzer.forest.FlatForest` over ``features``."""
     from analyzer.forest import FlatForest  # its numba kernels are slow to import
 
@@ -176,7 +188,7 @@ def fit_tree(
     features: Sequence[str],
     depth: int,
     seed: int,
-) -> Any:
+) -> DecisionTreeClassifier:
     """A ``DecisionTreeClassifier`` with ``feature_names_in_`` (fitted on a DataFrame)."""
     import pandas as pd  # slow to import: only where a tree is fitted
     from sklearn.tree import DecisionTreeClassifier  # slow to import, likewise
@@ -186,7 +198,7 @@ def fit_tree(
 
 
 def _visit(
-    env: Any, policy: _QPolicy | TreePolicy, seeds: Sequence[int], qnet: MLP
+    env: gym.Env[np.ndarray, int], policy: _QPolicy | TreePolicy, seeds: Sequence[int], qnet: MLP
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``policy``'s episodes on ``seeds``: the visited states (float32), the DQN's Q-values
     at them, each episode's return and the number of crashes (as a 1-array)."""
@@ -226,11 +238,11 @@ class _Dataset:
 
 
 def _account(
-    history: list[dict[str, Any]], best: int, cfg: ViperConfig, held_out: int, recorded: int
-) -> dict[str, Any]:
+    history: list[JsonObject], best: int, cfg: ViperConfig, held_out: int, recorded: int
+) -> JsonObject:
     """The JSON-ready account of the iterations and the choice among them."""
     return {
-        "iterations": history,
+        "iterations": [*history],
         "chosen_iteration": best + 1,
         "held_out_seeds": held_out,
         "rollouts_per_iteration": cfg.rollouts,
@@ -245,7 +257,7 @@ def _account(
 def extract(
     qnet: MLP,
     env_id: str,
-    env_config: Mapping[str, Any],
+    env_config: JsonMapping,
     columns: Sequence[int],
     features: Sequence[str],
     actions: Sequence[str],
@@ -254,7 +266,7 @@ def extract(
     progress: Callable[[int, int], None] | None = None,
     recorded: np.ndarray | None = None,
     allow_classes: tuple[str, ...] = (),
-) -> tuple[Any, dict[str, Any], Aggregated]:
+) -> tuple[DecisionTreeClassifier, JsonObject, Aggregated]:
     """Q-DAgger; returns the chosen tree, a JSON-ready account of the iterations, and the
     final aggregated dataset D (for the depth sweep). ``recorded`` states, if given, start
     the dataset; ``allow_classes``: see :func:`recorder.scenario.make_env`.
@@ -266,8 +278,9 @@ def extract(
     eval_seeds = episode_seeds(seed + 104_729, cfg.eval_episodes)
     cols = list(columns)
     data = _Dataset()
-    history: list[dict[str, Any]] = []
-    trees: list[Any] = []
+    history: list[JsonObject] = []
+    trees: list[DecisionTreeClassifier] = []
+    mean_returns: list[float | None] = []  # each iteration's held_out_mean_return
     final = Aggregated(np.zeros((0, len(cols)), np.float32), np.zeros(0, np.int64), np.zeros(0))
     policy: _QPolicy | TreePolicy = _QPolicy(qnet)
     if recorded is not None and len(recorded):
@@ -284,6 +297,7 @@ def extract(
             policy = TreePolicy(flatten(tree, features, actions), qnet, cols)
             _, _, returns, crashes = _visit(env, policy, eval_seeds, qnet)
             trees.append(tree)
+            mean_returns.append(float(returns.mean()) if len(returns) else None)
             history.append(
                 {
                     "iteration": it + 1,
@@ -292,7 +306,7 @@ def extract(
                     "dataset": len(final.y),
                     "depth": int(tree.get_depth()),
                     "leaves": int(tree.get_n_leaves()),
-                    "held_out_mean_return": float(returns.mean()) if len(returns) else None,
+                    "held_out_mean_return": mean_returns[-1],
                     "held_out_collisions": int(crashes[0]),
                 }
             )
@@ -300,7 +314,7 @@ def extract(
                 progress(it + 1, cfg.iterations)
     finally:
         env.close()
-    scores = [h["held_out_mean_return"] or -np.inf for h in history]
+    scores = [r or -np.inf for r in mean_returns]
     best = int(np.argmax(scores))  # the first of equal returns
     n_recorded = 0 if recorded is None else len(recorded)
     return trees[best], _account(history, best, cfg, len(eval_seeds), n_recorded), final

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeAlias
 
 import numpy as np
 
@@ -30,6 +30,9 @@ from analyzer import columns
 from analyzer.forest import rule_text
 from analyzer.forest.flat import RuleStep
 from analyzer.rules import Interval, intervals_text, merge_path, threshold_units
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 
 @dataclass(frozen=True)
@@ -89,12 +92,16 @@ def crash_story(
     return Story("\n".join(lines), 0)
 
 
-def _rows(table: Any | None) -> list[dict[str, Any]]:
+Row: TypeAlias = dict[str, Any]  # Any: a pyarrow to_pylist row; pyarrow has no types
+"""One row of an outcome or steps table, its values typed only by the table's schema."""
+
+
+def _rows(table: pa.Table | None) -> list[Row]:
     """An outcome table's rows (pyarrow's ``to_pylist``); none where the table is absent."""
     return [] if table is None else list(table.to_pylist())
 
 
-def _branch(b: dict[str, Any]) -> str:
+def _branch(b: Row) -> str:
     """What one branch led to, in words."""
     if b["crashed"]:
         end = f"then a crash at step {b['crash_step']}"
@@ -103,9 +110,7 @@ def _branch(b: dict[str, Any]) -> str:
     return f"return-to-go {b['return_to_go']:.2f}, {end}"
 
 
-def _decision(
-    folder: art.AnalysisFolder, drive: str, crash: dict[str, Any], crash_step: int
-) -> list[str]:
+def _decision(folder: art.AnalysisFolder, drive: str, crash: Row, crash_step: int) -> list[str]:
     t_star, chosen = crash["critical_step"], crash["chosen_action"]
     out = _rows(folder.read_outcomes(drive))
     branches = {b["action"]: b for b in out if b["step"] == t_star}
@@ -129,7 +134,7 @@ def _value(value: float, unit: str) -> str:
     return f"{value:.2f} {unit}".strip() if unit not in ("", "1") else f"{value:.2f}"
 
 
-def _reasons(folder: art.AnalysisFolder, state: dict[str, Any], action: str, top: int) -> list[str]:
+def _reasons(folder: art.AnalysisFolder, state: Row, action: str, top: int) -> list[str]:
     """The largest |SHAP| of Q(action) at the state, with the features' values and units."""
     m = folder.manifest
     phi = {f: float(state[columns.shap_column(action, f)]) for f in m.features}
@@ -220,7 +225,7 @@ def surrogate_rules(folder: art.AnalysisFolder, state: Mapping[str, float]) -> l
     return out
 
 
-def _rules(folder: art.AnalysisFolder, state: dict[str, Any], raw: bool) -> list[str]:
+def _rules(folder: art.AnalysisFolder, state: Row, raw: bool) -> list[str]:
     """The surrogates' rules at the state, merged into intervals (:func:`surrogate_rules`)."""
     lines = [f"As rules, on the selected features at step {state['step']}:"]
     for rule in surrogate_rules(folder, state):

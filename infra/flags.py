@@ -25,14 +25,31 @@ import inspect
 import re
 import textwrap
 import types
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import MISSING, Field, dataclass, fields, is_dataclass, replace
 from functools import cache
 from itertools import pairwise
 from pathlib import Path
-from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
+from typing import (
+    TYPE_CHECKING,
+    Any,
+    Literal,
+    TypedDict,
+    TypeVar,
+    Union,
+    Unpack,
+    cast,
+    get_args,
+    get_origin,
+    get_type_hints,
+    overload,
+)
 
-T = TypeVar("T")
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
+
+D = TypeVar("D", bound="DataclassInstance")
+N = TypeVar("N")
 
 
 class _FieldDefault:
@@ -40,7 +57,7 @@ class _FieldDefault:
         return "FIELD_DEFAULT"
 
 
-FIELD_DEFAULT: Any = _FieldDefault()
+FIELD_DEFAULT: object = _FieldDefault()
 """A flag's default when it is its field's (MISSING would read as "no default")."""
 
 KEY = "infra.flags"
@@ -58,10 +75,10 @@ class Flag:
     """The help of a flag that several configs share, written once with its definition;
     None: the docstring under the field."""
     metavar: str | None = None
-    choices: tuple[Any, ...] | None = None
+    choices: tuple[object, ...] | None = None
     """The allowed values, where they are kept beside the type rather than in a
     ``Literal``."""
-    parse: Callable[[str], Any] | None = None
+    parse: Callable[[str], object] | None = None
     """Turns one word of the command line into the value; its ValueError becomes the usage
     error ``argument --x: <message>``."""
     nargs: str | None = None
@@ -70,7 +87,7 @@ class Flag:
     positional: bool = False
     repeat: bool = False
     """``--x A --x B``: the values in the order given; None when absent."""
-    default: Any = FIELD_DEFAULT
+    default: object = FIELD_DEFAULT
     """The flag's default where the command's differs from the library's (e.g. None: the
     command decides at run time, and says so in the docstring)."""
     result: bool = True
@@ -78,7 +95,21 @@ class Flag:
     what it computes: :func:`changed_flags` leaves it out."""
 
 
-def flag(name: str | None = None, **kwargs: Any) -> dict[str, Flag]:
+class _FlagOptions(TypedDict, total=False):
+    """The fields of :class:`Flag` but its name, as :func:`flag`'s keywords."""
+
+    help: str | None
+    metavar: str | None
+    choices: tuple[object, ...] | None
+    parse: Callable[[str], object] | None
+    nargs: str | None
+    positional: bool
+    repeat: bool
+    default: object
+    result: bool
+
+
+def flag(name: str | None = None, **kwargs: Unpack[_FlagOptions]) -> dict[str, Flag]:
     """A field's ``metadata``: ``field(default=64, metadata=flag("--shap-rounds"))``."""
     return {KEY: Flag(name, **kwargs)}
 
@@ -93,9 +124,9 @@ class Leaf:
 
     path: tuple[str, ...]
     spec: Flag
-    kind: Any
+    kind: object
     """The field's type without ``None``."""
-    default: Any
+    default: object
     """The flag's default; MISSING for a required one."""
     factory: bool
     """The default is made by a factory (a fresh ``{}``): the parser's default is None."""
@@ -129,16 +160,16 @@ def add_flags(parser: argparse.ArgumentParser, *classes: type) -> None:
             _add(parser, leaf)
 
 
-def from_args(cls: type[T], namespace: argparse.Namespace, **overrides: Any) -> T:
+def from_args(cls: type[D], namespace: argparse.Namespace, **overrides: object) -> D:
     """``cls`` from the parsed flags; ``overrides`` set top-level fields (any, flag or
     not) to values the command computed."""
-    unknown = set(overrides) - {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    unknown = set(overrides) - {f.name for f in fields(cls)}
     if unknown:
         raise TypeError(f"{cls.__name__} has no field {sorted(unknown)}")
     return _build(cls, namespace, None, overrides)
 
 
-def changed_flags(config: Any) -> list[str]:
+def changed_flags(config: object) -> list[str]:
     """The flags, with their values, of the settings of ``config`` that differ from the
     flags' defaults: the command line that makes the same config from the same inputs.
     Required and positional arguments (the inputs), flags marked ``result=False`` and
@@ -148,7 +179,7 @@ def changed_flags(config: Any) -> list[str]:
     for leaf in leaves(type(config)):
         if not leaf.spec.result or leaf.spec.positional or leaf.default is MISSING:
             continue
-        value: Any = config
+        value: object = config
         for name in leaf.path:
             value = getattr(value, name)
         if value == leaf.default:
@@ -156,7 +187,7 @@ def changed_flags(config: Any) -> list[str]:
         if leaf.switch:
             switches.append(leaf.option if value else "--no-" + leaf.option[2:])
         elif leaf.spec.repeat:
-            valued += [w for v in value for w in (leaf.option, str(v))]
+            valued += [w for v in cast(Iterable[object], value) for w in (leaf.option, str(v))]
         else:
             valued += [leaf.option, str(value)]
     return valued + switches
@@ -167,7 +198,10 @@ class CommandParser(argparse.ArgumentParser):
     ``flags`` returns the config classes, importing them only then."""
 
     def __init__(
-        self, *args: Any, flags: Callable[[], Sequence[type]] | None = None, **kwargs: Any
+        self,
+        *args: Any,  # Any: argparse.ArgumentParser's parameters, passed on
+        flags: Callable[[], Sequence[type]] | None = None,
+        **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
         self._flags = flags
@@ -178,7 +212,17 @@ class CommandParser(argparse.ArgumentParser):
         if make is not None:
             add_flags(self, *make())
 
-    def parse_known_args(self, args: Any = None, namespace: Any = None) -> Any:
+    @overload
+    def parse_known_args(
+        self, args: Sequence[str] | None = None, namespace: None = None
+    ) -> tuple[argparse.Namespace, list[str]]: ...
+    @overload
+    def parse_known_args(self, args: Sequence[str] | None, namespace: N) -> tuple[N, list[str]]: ...
+    @overload
+    def parse_known_args(self, *, namespace: N) -> tuple[N, list[str]]: ...
+    def parse_known_args(
+        self, args: Sequence[str] | None = None, namespace: object = None
+    ) -> tuple[object, list[str]]:
         self.populate()
         return super().parse_known_args(args, namespace)
 
@@ -229,7 +273,7 @@ def help_text(doc: str) -> str:
     return " ".join(text.split())
 
 
-def _leaves(cls: type, defaults: Any, path: tuple[str, ...]) -> Iterator[Leaf]:
+def _leaves(cls: type, defaults: object, path: tuple[str, ...]) -> Iterator[Leaf]:
     hints = get_type_hints(cls)
     docs = attribute_docs(cls)
     for f in fields(cls):
@@ -250,12 +294,12 @@ def _leaves(cls: type, defaults: Any, path: tuple[str, ...]) -> Iterator[Leaf]:
         yield Leaf((*path, f.name), spec, kind, default, factory, doc)
 
 
-def _spec(f: Field[Any]) -> Flag | None:
+def _spec(f: Field[object]) -> Flag | None:
     spec: Flag | None = f.metadata.get(KEY, Flag())
     return spec
 
 
-def _default(f: Field[Any]) -> Any:
+def _default(f: Field[object]) -> object:
     if f.default is not MISSING:
         return f.default
     if f.default_factory is not MISSING:
@@ -263,7 +307,7 @@ def _default(f: Field[Any]) -> Any:
     return MISSING
 
 
-def _without_none(hint: Any) -> Any:
+def _without_none(hint: object) -> object:
     if get_origin(hint) in (Union, types.UnionType):
         rest = [a for a in get_args(hint) if a is not type(None)]
         if len(rest) == 1:
@@ -271,7 +315,7 @@ def _without_none(hint: Any) -> Any:
     return hint
 
 
-def _sequence(kind: Any) -> Any:
+def _sequence(kind: object) -> object:
     """The element type of ``tuple[X, ...]`` or ``list[X]``, else None."""
     args = get_args(kind)
     if get_origin(kind) is tuple and len(args) == 2 and args[1] is Ellipsis:
@@ -281,8 +325,8 @@ def _sequence(kind: Any) -> Any:
     return None
 
 
-def _parser(parse: Callable[[str], Any]) -> Callable[[str], Any]:
-    def convert(text: str) -> Any:
+def _parser(parse: Callable[[str], object]) -> Callable[[str], object]:
+    def convert(text: str) -> object:
         try:
             return parse(text)
         except ValueError as e:
@@ -295,7 +339,7 @@ def _parser(parse: Callable[[str], Any]) -> Callable[[str], Any]:
 def _add(parser: argparse.ArgumentParser, leaf: Leaf) -> None:
     spec, kind, default = leaf.spec, leaf.kind, leaf.default
     help_ = help_text(leaf.doc).replace("%", "%%")
-    kw: dict[str, Any] = {}
+    kw: dict[str, Any] = {}  # Any: add_argument's keywords each have their own type
     if leaf.switch:
         negatable = default is True
         kw["action"] = argparse.BooleanOptionalAction if negatable else "store_true"
@@ -338,10 +382,12 @@ def _add(parser: argparse.ArgumentParser, leaf: Leaf) -> None:
     parser.add_argument(leaf.option, help=help_, **kw)
 
 
-def _build(cls: type[T], ns: argparse.Namespace, defaults: Any, overrides: Mapping[str, Any]) -> T:
+def _build(
+    cls: type[D], ns: argparse.Namespace, defaults: D | None, overrides: Mapping[str, object]
+) -> D:
     hints = get_type_hints(cls)
-    kwargs: dict[str, Any] = {}
-    for f in fields(cls):  # type: ignore[arg-type]
+    kwargs: dict[str, object] = {}
+    for f in fields(cls):
         if f.name in overrides:
             kwargs[f.name] = overrides[f.name]
             continue
@@ -361,6 +407,6 @@ def _build(cls: type[T], ns: argparse.Namespace, defaults: Any, overrides: Mappi
             value = tuple(value)
         kwargs[f.name] = value
     if defaults is not None:
-        built: T = replace(defaults, **kwargs)
+        built: D = replace(defaults, **kwargs)
         return built
     return cls(**kwargs)

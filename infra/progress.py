@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from tqdm import tqdm
 
 
-def bar(total: int, desc: str, unit: str) -> Any:
+def bar(total: int, desc: str, unit: str) -> tqdm:
     """One bar of ``total`` ``unit``; a context manager that closes it."""
     from tqdm import tqdm  # lazy: start-up time (--help)
 
@@ -27,7 +30,7 @@ class StageBars:
         self.units = dict(units)
         """The unit of each stage's count, e.g. ``{"shap": "state"}``."""
         self.default_unit = default_unit
-        self.bars: dict[str, Any] = {}
+        self.bars: dict[str, tqdm] = {}
 
     def __call__(self, stage: str, done: int, total: int) -> None:
         b = self.bars.get(stage)

@@ -26,14 +26,21 @@ import socket
 import time
 from collections.abc import Callable, Generator, Sequence
 from functools import partial
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar, cast
 
 from infra.executors import Channel, Executor, JobFn, ProgressFn, ProgressPump, name_job
+
+if TYPE_CHECKING:
+    from ray import ObjectRef
+    from ray._private.worker import RemoteFunction3
+    from ray.actor import ActorClass, ActorHandle
+    from ray.util.queue import Queue
 
 log = logging.getLogger(__name__)
 
 J = TypeVar("J")
 R = TypeVar("R")
+T = TypeVar("T")
 
 TASK_RETRIES = 3
 """Ray re-runs a task (or a call on an actor) whose worker process died this many times."""
@@ -45,19 +52,17 @@ def connect(address: str | None = None) -> dict[str, float]:
     import ray  # lazy: heavy, and only --executor ray needs it
 
     if not ray.is_initialized():
-        kw: dict[str, Any] = {
-            "include_dashboard": False,
-            "logging_level": logging.WARNING,
-            "log_to_driver": False,
-            "configure_logging": False,
-        }
-        if address is None:
-            kw["num_cpus"] = os.cpu_count() or 1
-        else:
+        if address is not None:
             _probe(address)
-            kw["address"] = address
         try:
-            ray.init(**kw)
+            ray.init(
+                address=address,
+                num_cpus=(os.cpu_count() or 1) if address is None else None,
+                include_dashboard=False,
+                logging_level=logging.WARNING,
+                log_to_driver=False,
+                configure_logging=False,
+            )
         except ConnectionError as e:
             raise ConnectionError(
                 f"no Ray cluster answers at --ray-address {address}: {e}. Start one with "
@@ -100,7 +105,7 @@ def alive_nodes() -> int:
     """The nodes of the cluster Ray is connected to that are alive."""
     import ray  # lazy: heavy, and only --executor ray needs it
 
-    nodes: list[dict[str, Any]] = ray.nodes()  # type: ignore[no-untyped-call]
+    nodes: list[dict[str, object]] = ray.nodes()  # type: ignore[no-untyped-call]
     return sum(1 for n in nodes if n.get("Alive"))
 
 
@@ -108,7 +113,7 @@ class _PolledFlag:
     """A stop flag held by a Ray actor, read at most every ``period`` seconds: the session
     loop asks once a step, and an actor call costs about a millisecond."""
 
-    def __init__(self, actor: Any, period: float = 0.5) -> None:
+    def __init__(self, actor: ActorHandle[_Flag], period: float = 0.5) -> None:
         self.actor, self.period = actor, period
         self._last, self._value = 0.0, False
 
@@ -135,18 +140,18 @@ class _Flag:
         return self.value
 
 
-def _run_job(fn: JobFn[J, R], job: J, queue: Any, flag: Any) -> R:
+def _run_job(fn: JobFn[J, R], job: J, queue: Queue | None, flag: ActorHandle[_Flag]) -> R:
     """Inside a Ray worker: the job's channel (reports through the queue actor, stops on
     the flag actor), then the job itself."""
     report = partial(_put, queue) if queue is not None else None
     return fn(job, Channel(report, _PolledFlag(flag)))
 
 
-def _put(queue: Any, done: int, amount: int) -> None:
+def _put(queue: Queue, done: int, amount: int) -> None:
     queue.put((done, amount))
 
 
-def _get(queue: Any, empty: type[Exception], timeout: float) -> tuple[int, int] | None:
+def _get(queue: Queue, empty: type[Exception], timeout: float) -> tuple[int, int] | None:
     try:
         item: tuple[int, int] = queue.get(timeout=timeout)
     except empty:
@@ -160,7 +165,7 @@ class RayCluster:
 
     def __init__(self, address: str | None = None) -> None:
         self.address = address
-        self._flag: Any = None
+        self._flag: ActorHandle[_Flag] | None = None
 
     def request_stop(self) -> None:
         """Set the stop flag of the running ``map``'s tasks."""
@@ -181,24 +186,28 @@ class RayCluster:
         from ray.util.queue import Empty, Queue
 
         connect(self.address)
-        queue: Any = Queue(actor_options={"num_cpus": 0}) if on_progress is not None else None
-        self._flag = ray.remote(num_cpus=0)(_Flag).remote()
-        remote: Any = ray.remote(num_cpus=1, max_retries=TASK_RETRIES)(_run_job)
+        queue: Queue | None = (
+            Queue(actor_options={"num_cpus": 0}) if on_progress is not None else None
+        )
+        flag = self._flag = _handle(ray.remote(num_cpus=0)(_Flag).remote())
+        remote: RemoteFunction3[R, JobFn[J, R], J, Queue | None, ActorHandle[_Flag]] = ray.remote(
+            num_cpus=1, max_retries=TASK_RETRIES
+        )(_run_job)
         fn_ref = ray.put(fn)
-        refs = [remote.remote(fn_ref, job, queue, self._flag) for job in jobs]
+        refs = [remote.remote(fn_ref, job, queue, flag) for job in jobs]
         get = partial(_get, queue, Empty) if queue is not None else _no_reports
         try:
             with ProgressPump(get, on_progress):
                 return _gather(refs, jobs, on_result)
         finally:
             if queue is not None:
-                ray.kill(queue.actor)
-            ray.kill(self._flag)
+                ray.kill(_handle(queue.actor))
+            ray.kill(flag)
             self._flag = None
 
     def actor_map(
-        self, actor: type, args: Sequence[Any], items: Sequence[Any], method: str, actors: int
-    ) -> Generator[Any, None, None]:
+        self, actor: type, args: Sequence[object], items: Sequence[object], method: str, actors: int
+    ) -> Generator[Any, None, None]:  # Any: ray's ActorPool.map is untyped
         """``actor(*args).method(item)`` for every item, in item order, on a pool of
         ``actors`` Ray actors (one CPU each, restarted if their process dies; the ``args``
         are shipped once); at most one item per actor is in flight, so results do not pile
@@ -207,11 +216,11 @@ class RayCluster:
         from ray.util import ActorPool
 
         connect(self.address)
-        cls: Any = ray.remote(num_cpus=1, max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES)(
-            actor
-        )
+        cls: ActorClass[object] = ray.remote(
+            num_cpus=1, max_restarts=TASK_RETRIES, max_task_retries=TASK_RETRIES
+        )(actor)
         refs = [ray.put(a) for a in args]
-        handles: list[Any] = [cls.remote(*refs) for _ in range(actors)]
+        handles = [_handle(cls.remote(*refs)) for _ in range(actors)]
         try:
             pool = ActorPool(handles)
             yield from pool.map(lambda a, v: getattr(a, method).remote(v), list(items))
@@ -220,11 +229,19 @@ class RayCluster:
                 ray.kill(h)
 
 
+def _handle(actor: ActorHandle[T] | type[T]) -> ActorHandle[T]:
+    """A new actor's handle: ray types it as ``ActorHandle[T] | type[T]``, so that its
+    methods type-check as ``T``'s."""
+    return cast("ActorHandle[T]", actor)
+
+
 def _no_reports(timeout: float) -> None:
     time.sleep(timeout)
 
 
-def _gather(refs: list[Any], jobs: Sequence[Any], on_result: Callable[[R], None] | None) -> list[R]:
+def _gather(
+    refs: list[ObjectRef[R]], jobs: Sequence[object], on_result: Callable[[R], None] | None
+) -> list[R]:
     """The tasks' results in job order, handing each to ``on_result`` once every earlier
     one has been handed on."""
     import ray  # lazy: heavy, and only --executor ray needs it

@@ -19,9 +19,12 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from infra.files import PART_SUFFIX
+
+if TYPE_CHECKING:
+    from pyarrow.fs import FileSystem
 
 COPY_BLOCK = 1 << 22
 
@@ -39,12 +42,12 @@ def path_or_uri(text: str) -> Path | str:
     return text if is_uri(text) else Path(text)
 
 
-def filesystem(uri: str) -> tuple[Any, str]:
+def filesystem(uri: str) -> tuple[FileSystem, str]:
     """``(pyarrow FileSystem, path inside it)``; a clear error for a scheme pyarrow lacks."""
     from pyarrow import fs  # lazy: pyarrow takes half a second, and only URIs need it
 
     try:
-        found: tuple[Any, str] = fs.FileSystem.from_uri(uri)
+        found: tuple[FileSystem, str] = fs.FileSystem.from_uri(uri)
         return found
     except (ValueError, OSError) as e:
         raise ValueError(

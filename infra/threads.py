@@ -6,14 +6,21 @@ from __future__ import annotations
 import contextlib
 import functools
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from functools import lru_cache
-from typing import Any
+from typing import TYPE_CHECKING, ParamSpec, TypeVar
+
+if TYPE_CHECKING:
+    from threadpoolctl import LibController, ThreadpoolController, _ThreadpoolLimiter
+
+P = ParamSpec("P")
+R = TypeVar("R")
+T = TypeVar("T")
 
 
 @lru_cache(maxsize=1)
-def _blas_controller() -> Any:
+def _blas_controller() -> ThreadpoolController:
     """threadpoolctl's controller, made once (finding the libraries costs about 2 ms), after
     scipy's BLAS is loaded: numba's ``np.dot`` in the exact kernel calls scipy's OpenBLAS,
     numpy's GEMMs numpy's own, and the controller only sees libraries loaded before it."""
@@ -26,11 +33,11 @@ def _blas_controller() -> Any:
 
 _blas_lock = threading.Lock()
 _blas_users = 0
-_blas_limiter: Any = None
+_blas_limiter: _ThreadpoolLimiter | None = None
 
 
 @lru_cache(maxsize=1)
-def _blas_libs() -> tuple[Any, ...]:
+def _blas_libs() -> tuple[LibController, ...]:
     """The BLAS libraries the controller found, whose thread counts a ctypes call reads."""
     return tuple(c for c in _blas_controller().lib_controllers if c.user_api == "blas")
 
@@ -61,11 +68,11 @@ def one_blas_thread() -> Iterator[None]:
                 _blas_limiter = None
 
 
-def on_one_blas_thread(method: Any) -> Any:
+def on_one_blas_thread(method: Callable[P, R]) -> Callable[P, R]:
     """A method whose whole body runs under :func:`one_blas_thread`."""
 
     @functools.wraps(method)
-    def wrapped(*args: Any, **kwargs: Any) -> Any:
+    def wrapped(*args: P.args, **kwargs: P.kwargs) -> R:
         with one_blas_thread():
             return method(*args, **kwargs)
 
@@ -73,7 +80,7 @@ def on_one_blas_thread(method: Any) -> Any:
 
 
 @contextlib.contextmanager
-def run_tasks(fn: Any, tasks: Sequence[Any], workers: int) -> Iterator[Iterator[Any]]:
+def run_tasks(fn: Callable[[T], R], tasks: Sequence[T], workers: int) -> Iterator[Iterator[R]]:
     """``map(fn, tasks)`` on one BLAS thread (:func:`one_blas_thread`), on ``workers``
     threads (the kernels release the GIL) when there is more than one task; results in
     task order."""

@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numba
 import numpy as np
+
+if TYPE_CHECKING:  # lazy: a process that only computes networks never imports torch
+    import torch
 
 SELU_ALPHA = 1.6732632423543772848170429916717
 SELU_SCALE = 1.0507009873554804934193349852946
@@ -51,7 +54,7 @@ TORCH_CLASSES: dict[str, str] = {
 """``torch.nn`` class names, as SB3's ``data`` JSON records ``activation_fn``, to our keys."""
 
 
-def _torch() -> dict[str, Callable[[Any], Any]]:
+def _torch() -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
     import torch  # lazy: a process that only computes networks never imports torch
     from torch.nn import functional
 
@@ -69,7 +72,7 @@ def _torch() -> dict[str, Callable[[Any], Any]]:
     }
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> dict[str, Callable[[torch.Tensor], torch.Tensor]]:
     """``TORCH``: torch's own activations by our key, built on first use, so that a process
     that only computes networks never imports torch."""
     if name == "TORCH":
@@ -121,7 +124,7 @@ def _selu(h: np.ndarray) -> None:
     h *= SELU_SCALE
 
 
-NUMPY: dict[str, Callable[[np.ndarray], Any]] = {
+NUMPY: dict[str, Callable[[np.ndarray], object]] = {
     "relu": lambda h: np.maximum(h, 0.0, out=h),
     "tanh": lambda h: np.tanh(h, out=h),
     "elu": lambda h: np.expm1(h, out=h, where=h < 0),

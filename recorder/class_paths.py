@@ -19,7 +19,6 @@ import inspect
 import pkgutil
 from collections.abc import Iterable, Iterator, Mapping
 from functools import cache
-from typing import Any
 
 CLASS_KEYS = frozenset({"other_vehicles_type", "class_path"})
 """Keys whose value highway-env 1.12 imports (``envs/*``, ``road/lane.py``)."""
@@ -35,7 +34,7 @@ def is_class_path(text: str) -> bool:
     return len(parts) >= 2 and all(p.isidentifier() for p in parts)
 
 
-def class_paths(config: Any, where: str = "env_config") -> Iterator[tuple[str, str]]:
+def class_paths(config: object, where: str = "env_config") -> Iterator[tuple[str, str]]:
     """``(key path, string)`` for every string of ``config`` that names a class, at any
     depth of dicts and lists: ``("env_config.other_vehicles_type", "a.B")``."""
     if isinstance(config, Mapping):
@@ -73,7 +72,7 @@ def known_classes() -> frozenset[str]:
     return frozenset(out)
 
 
-def refusal(config: Mapping[str, Any], allow: Iterable[str] = ()) -> str | None:
+def refusal(config: Mapping[str, object], allow: Iterable[str] = ()) -> str | None:
     """Why ``config`` may not make an env (each class path it names that is neither known
     nor in ``allow``, by key, and how to allow it), or None."""
     allowed = known_classes() | {a.strip() for a in allow}

@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from infra.files import write_text
 from infra.flags import CommandParser, flag, from_args
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_object
 from infra.progress import bar
 from recorder.env_flags import env_override
 
@@ -56,12 +55,12 @@ class EvaluateOptions:
 class EnvOverrides:
     """``--set``, of ``evaluate`` and ``record``: env config keys over ``--env-config``."""
 
-    set: tuple[tuple[str, Any], ...] | None = field(
+    set: tuple[tuple[str, JsonValue], ...] | None = field(
         default=None, metadata=flag(parse=env_override, repeat=True, metavar="KEY=JSON")
     )
     """Set one env config key, e.g. other_speed_range=[12,18] (repeatable)."""
 
-    def merged(self, env_config: Mapping[str, Any] | None) -> dict[str, Any]:
+    def merged(self, env_config: JsonMapping | None) -> JsonObject:
         return {**(env_config or {}), **dict(self.set or ())}
 
 
@@ -89,9 +88,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     opts = from_args(EvaluateOptions, args)
     env_config = from_args(EnvOverrides, args).merged(args.env_config)
     if opts.target_speeds:
-        action = dict(default_config(args.env).get("action") or {})
-        env_config["action"] = {**action, **env_config.get("action", {})}
-        env_config["action"]["target_speeds"] = list(opts.target_speeds)
+        action = as_object(default_config(args.env).get("action") or {}, "the env's action")
+        given = as_object(env_config.get("action", {}), "the env config's action")
+        env_config["action"] = {**action, **given, "target_speeds": list(opts.target_speeds)}
     cfg = from_args(EvalConfig, args, env_config=env_config)
     for spec in opts.policy:  # fail before any work on a bad name or file
         make_policy(spec)

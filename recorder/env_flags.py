@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from infra.flags import flag
+
+if TYPE_CHECKING:
+    from infra.jsontypes import JsonObject, JsonValue
 
 
 def env_id(text: str) -> str:
@@ -22,7 +25,7 @@ def env_id(text: str) -> str:
     return text
 
 
-def env_config(text: str) -> dict[str, Any]:
+def env_config(text: str) -> JsonObject:
     """``--env-config``: a JSON object, or ``@file.json``."""
     source = text
     if text.startswith("@"):
@@ -33,7 +36,7 @@ def env_config(text: str) -> dict[str, Any]:
             raise ValueError(f"cannot read {path}: {e.strerror or e}") from None
         source = str(path)
     try:
-        value = json.loads(text)
+        value: JsonValue = json.loads(text)
     except json.JSONDecodeError as e:
         raise ValueError(f"--env-config {source!r} is not JSON: {e}") from None
     if not isinstance(value, dict):
@@ -43,7 +46,7 @@ def env_config(text: str) -> dict[str, Any]:
     return value
 
 
-def env_override(text: str) -> tuple[str, Any]:
+def env_override(text: str) -> tuple[str, JsonValue]:
     """``--set KEY=JSON``: one env config key and its value."""
     key, sep, value = text.partition("=")
     if not sep or not key:

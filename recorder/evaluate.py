@@ -17,15 +17,19 @@ import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 
 from infra.executors import Channel, Executor
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue
 from infra.seeding import episode_seeds
 from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
-from recorder.rollout import Step, rollout
+from recorder.rollout import Driver, Step, rollout
 from recorder.scenario import make_env
+
+if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
+    from highway_env.envs.common.abstract import AbstractEnv
 
 DEFAULT_ENV = "car-following-v0"
 
@@ -40,7 +44,8 @@ class EvalConfig:
     """Root seed; episode i gets ``episode_seeds(seed, episodes)[i]``."""
     workers: int = 2
     """Worker processes (this machine has 2 cores)."""
-    env_config: Mapping[str, Any] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
+    # not JsonMapping: infra.flags evaluates this hint, whose JsonValue must be named here
+    env_config: Mapping[str, JsonValue] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
     """Overrides of the env's config: a JSON object (e.g. ``{"lanes_count": 2}``, or
     ``{"action": {...}}``) or ``@file.json``."""
     env_id: str = field(default=DEFAULT_ENV, metadata=ENV_ID_FLAG)
@@ -122,7 +127,7 @@ def episode_stats(
     )
 
 
-PolicySpec = str | Callable[[], Any]
+PolicySpec = str | Callable[[], Driver]
 """A policy name or DQN path (see :func:`recorder.policies.make_policy`), or a picklable
 factory returning a policy (e.g. ``functools.partial`` of a module-level class)."""
 
@@ -130,7 +135,7 @@ factory returning a policy (e.g. ``functools.partial`` of a module-level class).
 def run_episodes(
     policy_spec: PolicySpec,
     seeds: Sequence[int],
-    env_config: Mapping[str, Any],
+    env_config: JsonMapping,
     progress: Callable[[int], None] | None = None,
     env_id: str = DEFAULT_ENV,
     allow_classes: Sequence[str] = (),
@@ -142,7 +147,7 @@ def run_episodes(
 
     env = make_env(env_id, env_config, allow_classes=allow_classes)
     policy = make_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec()
-    base = env.unwrapped
+    base: AbstractEnv = env.unwrapped
     names = env_action_names(env)
     rescore = getattr(base, "rescore", None)
     out = []
@@ -171,7 +176,7 @@ def run_episodes(
     return out
 
 
-ChunkJob = tuple[PolicySpec, list[int], dict[str, Any], str, tuple[str, ...]]
+ChunkJob = tuple[PolicySpec, list[int], JsonObject, str, tuple[str, ...]]
 """One job of an evaluation: the policy, its seeds, the env config, env id and allowed
 classes."""
 
@@ -224,7 +229,28 @@ def evaluate_policy(
     return [by_seed[s] for s in seeds]
 
 
-def summarise(episodes: Sequence[EpisodeStats]) -> dict[str, Any]:
+class Summary(TypedDict):
+    """One policy's evaluation figures (:func:`summarise`): lengths in steps, speeds [m/s],
+    gaps [m], time headways (THW) [s]; None where no episode measured it."""
+
+    episodes: int
+    mean_return: float
+    mean_return_by_reward: dict[str, float] | None
+    collisions: int
+    collision_rate: float
+    crashes_at_speed_floor: int
+    mean_length: float
+    mean_speed: float | None
+    gap_p5: float | None
+    gap_median: float | None
+    thw_p5: float | None
+    thw_median: float | None
+    action_share: dict[str, float] | None
+    crash_seeds: list[int]
+    agreement: float | None
+
+
+def summarise(episodes: Sequence[EpisodeStats]) -> Summary:
     """The evaluation figures of one policy (JSON-ready).
 
     ``mean_return`` is under the env's own reward; ``mean_return_by_reward`` under each
@@ -264,10 +290,10 @@ def summarise(episodes: Sequence[EpisodeStats]) -> dict[str, Any]:
     }
 
 
-def markdown_table(results: Mapping[str, Mapping[str, Any]]) -> str:
+def markdown_table(results: Mapping[str, Summary]) -> str:
     """One row per policy: the env's return, then one column per rescored variant."""
 
-    def f(x: Any, nd: int = 2) -> str:
+    def f(x: float | None, nd: int = 2) -> str:
         return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{x:.{nd}f}"
 
     variants: list[str] = []
@@ -302,11 +328,11 @@ def markdown_table(results: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(rows)
 
 
-def config_record(cfg: EvalConfig) -> dict[str, Any]:
+def config_record(cfg: EvalConfig) -> JsonObject:
     """``cfg`` as the files record it: without ``allow_class``, which computes nothing and
     is never read back from a file."""
     return {k: v for k, v in asdict(cfg).items() if k != "allow_class"}
 
 
-def to_json(cfg: EvalConfig, results: Mapping[str, Mapping[str, Any]]) -> str:
+def to_json(cfg: EvalConfig, results: Mapping[str, Summary]) -> str:
     return json.dumps({"config": config_record(cfg), "policies": results}, indent=2, sort_keys=True)

@@ -8,13 +8,17 @@ changes where the env's actions include lane changes), the rule-based anchor.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from recorder.qnet import check_sizes, load_qnet
-from recorder.rollout import Driver
+from recorder.rollout import Driver, action_count
 from recorder.scenario import action_names
+
+if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
+    import gymnasium as gym
+    from highway_env.envs.common.abstract import AbstractEnv
 
 CONSTANT_POLICIES = ("idle", "slower", "faster")
 BUILTIN_POLICIES = ("idm", "random", *CONSTANT_POLICIES)
@@ -26,11 +30,11 @@ class Policy(Driver, Protocol):
     name: str
 
 
-def env_action_names(env: Any) -> tuple[str, ...]:
+def env_action_names(env: gym.Env[np.ndarray, int]) -> tuple[str, ...]:
     """The env's action names, as the recorder names them (:mod:`recorder.scenario`)."""
-    base = env.unwrapped
+    base: AbstractEnv = env.unwrapped
     hook = getattr(base, "scenario_actions", None)
-    return tuple(hook()) if hook else action_names(base, int(env.action_space.n))
+    return tuple(hook()) if hook else action_names(base, action_count(env))
 
 
 class ModelPolicy:
@@ -48,8 +52,8 @@ class ModelPolicy:
         probabilities (PPO, A2C) or the quantiles' spread (QR-DQN)."""
         return self.model.policy.recorded(np.asarray(obs, dtype=np.float32).reshape(-1))
 
-    def reset(self, env: Any, seed: int) -> None:
-        inputs, outputs = int(np.prod(env.observation_space.shape)), int(env.action_space.n)
+    def reset(self, env: gym.Env[np.ndarray, int], seed: int) -> None:
+        inputs, outputs = int(np.prod(env.observation_space.shape or ())), action_count(env)
         env_id = env.spec.id if env.spec is not None else "the env"
         check_sizes(self.model.qnet.sizes, inputs, outputs, env_id, self.model.path)
 
@@ -66,7 +70,7 @@ class ConstantPolicy:
         self.name = action.lower()
         self.action: int | None = None
 
-    def reset(self, env: Any, seed: int) -> None:
+    def reset(self, env: gym.Env[np.ndarray, int], seed: int) -> None:
         names = [a.lower() for a in env_action_names(env)]
         if self.action_name.lower() not in names:
             raise ValueError(
@@ -89,9 +93,9 @@ class RandomPolicy:
         self.rng = np.random.default_rng(0)
         self.n = 1
 
-    def reset(self, env: Any, seed: int) -> None:
+    def reset(self, env: gym.Env[np.ndarray, int], seed: int) -> None:
         self.rng = np.random.default_rng([seed, 1])
-        self.n = int(env.action_space.n)
+        self.n = action_count(env)
 
     def act(self, obs: np.ndarray) -> tuple[int, None]:
         return int(self.rng.integers(self.n)), None
@@ -103,10 +107,10 @@ class IDMPolicy:
 
     name = "idm"
 
-    def reset(self, env: Any, seed: int) -> None:
+    def reset(self, env: gym.Env[np.ndarray, int], seed: int) -> None:
         from highway_env.vehicle.behavior import IDMVehicle  # lazy: seconds of start-up
 
-        base = env.unwrapped
+        base: AbstractEnv = env.unwrapped
         old = base.vehicle
         idm = IDMVehicle.create_from(old)
         idm.enable_lane_change = bool(getattr(base.action_type, "lateral", False))

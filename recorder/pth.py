@@ -27,7 +27,7 @@ import pickle
 import pickletools
 import re
 import zipfile
-from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 
@@ -125,14 +125,14 @@ class _Callable(_Frozen):
 
     __slots__ = ("fn",)
 
-    def __init__(self, fn: Any) -> None:
+    def __init__(self, fn: Callable[..., object]) -> None:
         self.fn = fn
 
-    def __call__(self, *args: Any) -> Any:
+    def __call__(self, *args: object) -> object:
         return self.fn(*args)
 
 
-def _ints(value: Any, what: str) -> tuple[int, ...]:
+def _ints(value: object, what: str) -> tuple[int, ...]:
     if not isinstance(value, tuple) or len(value) > MAX_DIMS:
         raise WeightsError(f"a tensor's {what} is not a tuple of at most {MAX_DIMS} integers")
     if not all(type(v) is int for v in value):
@@ -181,7 +181,7 @@ class _Unpickler(pickle.Unpickler):
         self._stored = 0  # bytes read from storages
         self._built = 0  # bytes of the tensors built
 
-    def find_class(self, module: str, name: str) -> Any:
+    def find_class(self, module: str, name: str) -> _Callable | _StorageType:
         if (module, name) == ("collections", "OrderedDict"):
             return _Callable(collections.OrderedDict)
         if (module, name) == ("torch._utils", "_rebuild_tensor_v2"):
@@ -193,7 +193,7 @@ class _Unpickler(pickle.Unpickler):
             "reads tensors only, and imports nothing a file names)"
         )
 
-    def persistent_load(self, pid: Any) -> _Storage:
+    def persistent_load(self, pid: object) -> _Storage:
         if not (isinstance(pid, tuple) and len(pid) == 5 and pid[0] == "storage"):
             raise WeightsError("it holds a storage reference of an unknown form")
         _, kind, key, location, numel = pid
@@ -236,13 +236,13 @@ class _Unpickler(pickle.Unpickler):
 
     def _rebuild_tensor(
         self,
-        storage: Any,
-        offset: Any,
-        size: Any,
-        stride: Any,
-        requires_grad: Any = False,
-        hooks: Any = None,
-        metadata: Any = None,
+        storage: object,
+        offset: object,
+        size: object,
+        stride: object,
+        requires_grad: object = False,
+        hooks: object = None,
+        metadata: object = None,
     ) -> _Tensor:
         """``torch._utils._rebuild_tensor_v2``: a strided view of a storage, copied."""
         if not isinstance(storage, _Storage):

@@ -21,13 +21,17 @@ import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from infra.jsontypes import JsonObject
 from recorder.activations import CODES, batch_invariant
 from recorder.affine import affine
 from recorder.sb3_zip import ModelFileError, Sb3Zip, count, read_zip, sha256_file
+
+if TYPE_CHECKING:  # torch is never imported here: its layers are read through ``detach``
+    import torch
 
 __all__ = ["MLP", "Linear", "LoadedModel", "ModelFileError", "PolicyNet", "load_policy"]
 __all__ += ["affine", "as_linear", "check_sizes", "load_qnet", "sha256_file"]
@@ -50,12 +54,12 @@ class Linear:
         return int(self.weight.shape[0])
 
 
-def as_linear(layer: Any) -> Linear:
+def as_linear(layer: Linear | torch.nn.Linear) -> Linear:
     """A float32 :class:`Linear` copy of any layer with ``weight (out, in)`` and
     ``bias (out,)``: ours, or a ``torch.nn.Linear`` (read through ``detach``, so that
     callers may hand torch layers without this module importing torch)."""
 
-    def array(t: Any) -> np.ndarray:
+    def array(t: np.ndarray | torch.Tensor) -> np.ndarray:
         t = t.detach().cpu().numpy() if hasattr(t, "detach") else t
         return np.array(t, dtype=np.float32, order="C")
 
@@ -179,7 +183,7 @@ class LoadedModel:
     qnet: MLP
     sha256: str
     path: Path
-    meta: dict[str, Any]
+    meta: JsonObject
     """The zip's ``shapdrive.json`` (:func:`recorder.train.train` writes it), or {}."""
     policy: PolicyNet
     gamma: float | None = None

@@ -16,7 +16,7 @@ import re
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, cast
+from typing import IO, cast
 
 from google.protobuf.message import DecodeError
 from google.protobuf.message import Message as ProtoMessage
@@ -33,6 +33,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import MCAP0_MAGIC
 
 from infra.files import PART_SUFFIX
+from infra.jsontypes import JsonMapping, JsonObject, as_list, as_object
 from infra.storage import is_uri, list_drive_files
 from recorder.scenario import ScenarioSpec
 from recorder.schema import (
@@ -92,12 +93,12 @@ class RawSession:
 
     path: Path
     metadata: dict[str, str]
-    end: dict[str, Any] | None
+    end: JsonObject | None
     model: bytes | None
     messages: dict[str, list[tuple[int, bytes]]]
     truncated: bool
     recovered: bool
-    extra: dict[str, Any] = field(default_factory=dict)
+    extra: dict[str, object] = field(default_factory=dict)
     schemas: dict[str, tuple[str, bytes]] = field(default_factory=dict)
     """``{topic: (schema name, FileDescriptorSet bytes)}``, as embedded in the file."""
     walk: Walk | None = None
@@ -108,7 +109,7 @@ def is_part(path: Path) -> bool:
     return path.name.endswith(".mcap" + PART_SUFFIX)
 
 
-def is_recovered(end: dict[str, Any] | None) -> bool:
+def is_recovered(end: JsonMapping | None) -> bool:
     """Whether a session-end record is the one ``shapdrive recover`` wrote."""
     return end is not None and end.get("status") == RECOVERED
 
@@ -122,7 +123,7 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
     channels: dict[int, tuple[str, int]] = {}
     schemas: dict[int, tuple[str, bytes]] = {}
     meta: dict[str, str] | None = None
-    end: dict[str, Any] | None = None
+    end: JsonObject | None = None
     model: bytes | None = None
     messages: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
     tally = Walk(_file_size(path))
@@ -162,7 +163,7 @@ def read_raw(path: str | Path, topics: tuple[str, ...] = (STEP_TOPIC, EVENT_TOPI
     )
 
 
-def read_header(path: str | Path) -> tuple[dict[str, str], bytes | None, dict[str, Any] | None]:
+def read_header(path: str | Path) -> tuple[dict[str, str], bytes | None, JsonObject | None]:
     """The ``shapdrive`` metadata, the attached model and, for a ``.mcap``, the session-end
     record: what a drive file is, checked the same way for ``drives`` and ``analyze``.
 
@@ -192,7 +193,7 @@ def read_header(path: str | Path) -> tuple[dict[str, str], bytes | None, dict[st
     return meta, model, end
 
 
-def _summary_end(path: Path) -> dict[str, Any] | None:
+def _summary_end(path: Path) -> JsonObject | None:
     """The session-end record, found through the summary, after checking that the summary
     and chunk index are whole and that every chunk they point at passes its CRC (rerun's
     reader hangs on a damaged chunk). Raises :func:`damaged_mcap`."""
@@ -286,7 +287,7 @@ def check_metadata(path: Path, meta: dict[str, str]) -> None:
         ) from None
 
 
-def end_record(path: Path, metadata: Mapping[str, str]) -> dict[str, Any]:
+def end_record(path: Path, metadata: Mapping[str, str]) -> JsonObject:
     """The session-end record's values (each JSON), or :class:`DriveFileError`."""
     try:
         return {k: json.loads(v) for k, v in metadata.items()}
@@ -316,19 +317,20 @@ def scenario_of(meta: dict[str, str]) -> ScenarioSpec:
     return ScenarioSpec.from_metadata(meta)
 
 
-def outputs_of(meta: Mapping[str, str]) -> list[dict[str, Any]]:
+def outputs_of(meta: Mapping[str, str]) -> list[JsonObject]:
     """The policy's recorded outputs (:func:`recorder.schema.policy_outputs`), from the
     metadata record; files before version 3 are DQN recordings of ``q_<Action>``."""
     if "outputs" in meta:
-        return list(json.loads(meta["outputs"]))
+        found = as_list(json.loads(meta["outputs"]), "outputs")
+        return [as_object(o, f"outputs[{i}]") for i, o in enumerate(found)]
     return policy_outputs("dqn", json.loads(meta["actions"]))
 
 
-def policy_of(meta: Mapping[str, str]) -> dict[str, Any]:
+def policy_of(meta: Mapping[str, str]) -> JsonObject:
     """The recorded policy's ``algo``, ``sizes`` and ``activation`` (files before version 3:
     a ReLU DQN, sizes not recorded)."""
     if "policy" in meta:
-        return dict(json.loads(meta["policy"]))
+        return dict(as_object(json.loads(meta["policy"]), "policy"))
     return {"algo": "dqn", "sizes": [], "activation": "relu"}
 
 
@@ -357,7 +359,7 @@ class SessionSummary:
     seed: int
     drives: tuple[DriveSummary, ...]
     env_id: str = ""
-    end: dict[str, Any] | None = None
+    end: JsonObject | None = None
     """The session-end record (a recovered file's says what recovery kept and lost)."""
     damaged_chunks: int = 0
     """Chunks skipped as damaged while reading a ``.part``."""

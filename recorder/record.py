@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import shutil
 import signal
 import sys
@@ -22,7 +21,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import FrameType
-from typing import Any, TypedDict
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
@@ -40,6 +39,7 @@ from infra.executors import (
 )
 from infra.flags import NO_FLAG, flag
 from infra.ids import validate_id
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_object
 from infra.ray_cluster import RayExecutor
 from infra.seeding import episode_seeds
 from infra.storage import path_or_uri, upload_file
@@ -69,6 +69,10 @@ from recorder.schema import (
 from recorder.vehicle_rows import RowMap, row_field, row_mapper
 from recorder.writer import DriveFileWriter
 
+if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
+    import gymnasium as gym
+    from highway_env.envs.common.abstract import AbstractEnv
+
 log = logging.getLogger(__name__)
 
 DRIVE_GAP_NS = 1_000_000_000
@@ -96,7 +100,8 @@ class RecordConfig:
     """Rate of uniformly random actions, for wider coverage of the state space."""
     name: str | None = None
     """Session file stem; default ``<sha8>-s<seed>``, with ``-w<k>`` per worker if K > 1."""
-    env_config: Mapping[str, Any] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
+    # not JsonMapping: infra.flags evaluates this hint, whose JsonValue must be named here
+    env_config: Mapping[str, JsonValue] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
     """Overrides of the env config the model was trained in (shapdrive's models), or the
     config of ``env_id`` (any other model): a JSON object or ``@file.json``."""
     env_id: str | None = field(default=None, metadata=ENV_ID_FLAG)
@@ -137,7 +142,7 @@ class SessionTask:
     drive_indices: tuple[int, ...]
     drive_seeds: tuple[int, ...]
     drive_ids: tuple[str, ...]
-    env_config: dict[str, Any]
+    env_config: JsonObject
     metadata: dict[str, str]
     epsilon: float
     flush_steps: int
@@ -211,8 +216,8 @@ def policy_record(model: LoadedModel) -> PolicyRecord:
 
 
 def resolve_env(
-    model_meta: Mapping[str, Any], env_id: str | None, overrides: Mapping[str, Any]
-) -> tuple[str, dict[str, Any]]:
+    model_meta: JsonMapping, env_id: str | None, overrides: JsonMapping
+) -> tuple[str, JsonObject]:
     """The env id and config to drive a model in.
 
     A model that ``shapdrive train`` wrote names its env and config; ``overrides`` refine
@@ -227,12 +232,13 @@ def resolve_env(
                 "e.g. --env highway-fast-v0)"
             )
         env_id = str(own)
-    base = dict(model_meta.get("env_config", {})) if env_id == own else {}
+    given = model_meta.get("env_config", {})
+    base = dict(as_object(given, "the model's env_config")) if env_id == own else {}
     return env_id, {**base, **dict(overrides)}
 
 
 def describe_env(
-    env_id: str, config: Mapping[str, Any], allow_classes: tuple[str, ...] = ()
+    env_id: str, config: JsonMapping, allow_classes: tuple[str, ...] = ()
 ) -> ScenarioSpec:
     """Build the env once (validating id, config, its class paths and spaces) and name its
     data. The config recorded is the env's full resolved config (highway-env), or the
@@ -251,7 +257,7 @@ def plan(cfg: RecordConfig) -> list[SessionTask]:
     model = load_qnet(cfg.model)
     env_id, config = resolve_env(model.meta, cfg.env_id, cfg.env_config)
     spec = describe_env(env_id, config, cfg.allow_class)  # validate here, not in a worker
-    inputs, outputs = math.prod(spec.observation["shape"]), len(spec.actions)
+    inputs, outputs = len(spec.features), len(spec.actions)  # describe: one per value
     check_sizes(model.qnet.sizes, inputs, outputs, f"env {env_id}", cfg.model)
     notice = ids_notice(spec)
     if notice:
@@ -349,7 +355,7 @@ class _Session:
     step_cls: MessageClass
     event_cls: MessageClass
     policy: ModelPolicy
-    env: Any  # a gymnasium env; highway-env's are untyped
+    env: gym.Env[np.ndarray, int]
     mapper: RowMap | None
     stop_requested: Callable[[], bool]
 
@@ -497,7 +503,7 @@ def _capture(ids: VehicleIds, mapper: RowMap | None) -> Capture:
     """One drive's capture: ``(env, observation) -> (vehicles, id in each row)``, naming
     vehicles with ``ids`` (one :class:`recorder.scene.VehicleIds` a drive)."""
 
-    def capture(base: Any, obs: np.ndarray) -> Scene:
+    def capture(base: AbstractEnv, obs: np.ndarray) -> Scene:
         vehicles = snapshot(base, ids)
         if mapper is None:
             return vehicles, []

@@ -23,7 +23,7 @@ import inspect
 import json
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import IO, Any
+from typing import IO
 
 from google.protobuf.message import DecodeError
 from google.protobuf.message import Message as ProtoMessage
@@ -31,6 +31,7 @@ from mcap.records import Attachment, Channel, Header, McapRecord, Message, Metad
 from mcap.writer import CompressionType, Writer
 
 from infra.files import PART_SUFFIX, atomic_path
+from infra.jsontypes import JsonObject
 from recorder.reader import (
     CUT_SHORT,
     DAMAGED,
@@ -84,9 +85,9 @@ class RecoverReport:
     """The status of a session-end record in the ``.part``, if the recorder wrote one
     before it was killed (between finishing and renaming)."""
 
-    def session_end(self) -> dict[str, Any]:
+    def session_end(self) -> JsonObject:
         """The ``shapdrive.session_end`` fields: the recorder's, then the counts."""
-        out: dict[str, Any] = {
+        out: JsonObject = {
             "status": RECOVERED,
             "drives": self.drives,
             "steps": self.steps,
@@ -94,7 +95,7 @@ class RecoverReport:
             "drives_damaged": self.drives_damaged,
             "chunks_kept": self.chunks_kept,
             "chunks_damaged": self.chunks_damaged,
-            "messages": self.messages,
+            "messages": dict(self.messages),
             "messages_orphaned": self.messages_orphaned,
             "bytes_discarded": self.bytes_discarded,
             "recovered_from": self.part.name,
@@ -121,7 +122,8 @@ class RecoverReport:
         )
 
 
-def plural(n: int, noun: str) -> str:
+def plural(n: object, noun: str) -> str:
+    """``3 chunks``, ``1 chunk``; ``n`` may be any value a session-end record holds."""
     return f"{n} {noun}" + ("" if n == 1 else "s")
 
 
@@ -236,7 +238,7 @@ def _copy(src: IO[bytes], out: IO[bytes], part: Path, target: Path) -> RecoverRe
     writer = Writer(out, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
     copy = _Copy(writer)
     started = False
-    recorded_end: dict[str, Any] | None = None
+    recorded_end: JsonObject | None = None
     for item in walk(src, tally):
         if not started:  # the header comes first in any file that got this far
             header = item if isinstance(item, Header) else Header("", "")

@@ -16,9 +16,10 @@ policy changes lanes only when the other terms gain from it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+
+import numpy as np
 
 REWARD_TERMS: tuple[str, ...] = ("r_c", "r_d", "r_v")
 """The terms of Eq. 5: collision, distance and speed."""
@@ -60,16 +61,20 @@ class RewardConfig:
             raise ValueError(f"speed_range must satisfy low < high, got {self.speed_range}")
 
     @classmethod
-    def from_env_config(cls, config: Mapping[str, Any]) -> RewardConfig:
-        w = config["reward_weights"]
+    def from_env_config(cls, config: Mapping[str, object]) -> RewardConfig:
+        """From an env's config (highway-env's dict, its weights checked by the env)."""
+        w, gap, speed = config["reward_weights"], config["gap_range"], config["speed_range"]
+        pair = Sequence | np.ndarray
+        if not (isinstance(w, Mapping) and isinstance(gap, pair) and isinstance(speed, pair)):
+            raise TypeError("reward_weights must be a mapping, gap_range and speed_range pairs")
         return cls(
-            variant=config["reward"],
+            variant=str(config["reward"]),
             w_collision=float(w["collision"]),
             w_distance=float(w["distance"]),
             w_speed=float(w["speed"]),
             w_lane=float(w.get("lane_change", 0.0)),
-            gap_range=(float(config["gap_range"][0]), float(config["gap_range"][1])),
-            speed_range=(float(config["speed_range"][0]), float(config["speed_range"][1])),
+            gap_range=(float(gap[0]), float(gap[1])),
+            speed_range=(float(speed[0]), float(speed[1])),
         )
 
 

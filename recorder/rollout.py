@@ -4,26 +4,31 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+import numpy.typing as npt
 
 from recorder.road import ego_metrics
 from recorder.scene import Scene
+
+if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
+    import gymnasium as gym
+    from highway_env.envs.common.abstract import AbstractEnv
 
 
 class Driver(Protocol):
     """What :func:`rollout` puts in the ego's seat (:mod:`recorder.policies`, or the
     analyzer's surrogate policies)."""
 
-    def reset(self, env: Any, seed: int) -> None:
+    def reset(self, env: gym.Env[np.ndarray, int], seed: int) -> None:
         """Called after each ``env.reset``, with the episode's seed."""
 
     def act(self, obs: np.ndarray) -> tuple[int | None, np.ndarray | None]:
         """The action index (None if the policy ignores actions) and its Q-values, if any."""
 
 
-Capture = Callable[[Any, np.ndarray], Scene]
+Capture = Callable[["AbstractEnv", np.ndarray], Scene]
 """``(env unwrapped, flat state) -> scene``, called at each decision state."""
 
 
@@ -55,18 +60,28 @@ class Step:
     gap: float | None = None
 
 
-def _idle(base: Any) -> int:
+def _idle(base: AbstractEnv) -> int:
     """The action sent for a policy that ignores actions (IDM): IDLE where it exists."""
     indexes = getattr(getattr(base, "action_type", None), "actions_indexes", None) or {}
     return int(indexes.get("IDLE", 0))
 
 
-def _flat(obs: Any) -> np.ndarray:
+def action_count(env: gym.Env[np.ndarray, int]) -> int:
+    """The number of actions of an env with ``Discrete`` actions (as ``make_env`` checks)."""
+    from gymnasium import spaces  # lazy: the simulator, loaded with the env by now
+
+    space = env.action_space
+    if not isinstance(space, spaces.Discrete):
+        raise TypeError(f"expected Discrete actions, got {type(space).__name__}")
+    return int(space.n)
+
+
+def _flat(obs: npt.ArrayLike) -> np.ndarray:
     return np.asarray(obs, dtype=np.float32).reshape(-1)
 
 
 def rollout(
-    env: Any,
+    env: gym.Env[np.ndarray, int],
     policy: Driver,
     seed: int,
     *,
@@ -87,11 +102,11 @@ def rollout(
     rng = np.random.default_rng([seed, 2])
     obs, _ = env.reset(seed=seed)
     policy.reset(env, seed)
-    base = env.unwrapped
+    base: AbstractEnv = env.unwrapped
     clock = hasattr(base, "time") and isinstance(getattr(base, "config", None), dict)
     if clock:
         dt = 1.0 / base.config["policy_frequency"]
-    n_actions = int(env.action_space.n)
+    n_actions = action_count(env)
     idle = _idle(base)
     index = 0
     while True:

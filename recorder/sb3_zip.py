@@ -19,10 +19,10 @@ import re
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
+from infra.jsontypes import JsonObject, JsonValue
 from infra.limits import Limits, limits, over
 from recorder.activations import key_of, supported
 from recorder.pth import WeightsError, read_state_dict
@@ -52,9 +52,9 @@ class Sb3Zip:
     path: Path
     algo: str  # one of ALGOS
     activation: str  # a key of recorder.activations.CODES
-    data: dict[str, Any]  # the JSON of SB3's ``data`` entry
+    data: JsonObject  # the JSON of SB3's ``data`` entry
     state: dict[str, np.ndarray]  # policy.pth's tensors
-    meta: dict[str, Any]  # shapdrive.json, written by ``shapdrive train`` (else empty)
+    meta: JsonObject  # shapdrive.json, written by ``shapdrive train`` (else empty)
     sha256: str
 
     @property
@@ -70,7 +70,7 @@ class Sb3Zip:
         return count(space.get("n")) if isinstance(space, dict) else None
 
     @property
-    def policy_kwargs(self) -> dict[str, Any]:
+    def policy_kwargs(self) -> JsonObject:
         """SB3's ``policy_kwargs`` (a dict, checked by :func:`read_zip`; {} if absent)."""
         kwargs = self.data.get("policy_kwargs")
         return kwargs if isinstance(kwargs, dict) else {}
@@ -84,18 +84,18 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
-def _class_name(policy_class: dict[str, Any]) -> str:
+def _class_name(policy_class: JsonObject) -> str:
     """The policy's class name, from the ``<function Cls.__init__ at ...>`` SB3 records."""
     init = str(policy_class.get("__init__", ""))
     return init.removeprefix("<function ").split(".", 1)[0] if "." in init else ""
 
 
-def _space_type(space: Any) -> str:
+def _space_type(space: JsonValue) -> str:
     t = str(space.get(":type:", "")) if isinstance(space, dict) else ""
     return t.removeprefix("<class '").removesuffix("'>").rsplit(".", 1)[-1]
 
 
-def identify(data: dict[str, Any], path: str | Path) -> str:
+def identify(data: JsonObject, path: str | Path) -> str:
     """The algorithm (a member of :data:`ALGOS`) whose policy wrote ``data``; raises
     :class:`ModelFileError` for any other, naming what it is and what is supported."""
     policy = data.get("policy_class", {})
@@ -151,7 +151,7 @@ def _member(z: zipfile.ZipFile, name: str, path: Path, cap: Limits) -> bytes:
     return z.read(info)
 
 
-def _json(z: zipfile.ZipFile, name: str, path: Path, cap: Limits) -> Any:
+def _json(z: zipfile.ZipFile, name: str, path: Path, cap: Limits) -> JsonValue:
     try:
         return json.loads(_member(z, name, path, cap))
     except (json.JSONDecodeError, UnicodeDecodeError, RecursionError):
@@ -162,7 +162,7 @@ MAX_ACTIONS = 4096
 """Discrete actions at most: highway-env has 3 to 5; a larger ``n`` is a damaged file."""
 
 
-def count(value: Any) -> int | None:
+def count(value: object) -> int | None:
     """A whole number as SB3's JSON writes one (``3``, or ``"3"`` for a numpy int), else
     None; at most 9 digits, so that no string of a hostile file becomes a huge int."""
     if type(value) is int:
@@ -172,12 +172,12 @@ def count(value: Any) -> int | None:
     return None
 
 
-def check_data(data: dict[str, Any], path: str | Path) -> None:
+def check_data(data: JsonObject, path: str | Path) -> None:
     """The JSON values shapdrive reads from ``data`` have the types SB3 writes; raises
     :class:`ModelFileError` naming the first that does not (a hostile file's
     ``"n": Infinity`` or a list of ``policy_kwargs`` must not surface as a traceback)."""
 
-    def bad(what: str, value: Any) -> ModelFileError:
+    def bad(what: str, value: JsonValue) -> ModelFileError:
         shown = type(value).__name__ if isinstance(value, dict | list) else repr(value)[:40]
         return ModelFileError(f"{path}: its {what} is {shown}, not {_EXPECTED[what]}")
 
@@ -193,7 +193,7 @@ def check_data(data: dict[str, Any], path: str | Path) -> None:
         raise bad("gamma", g)
 
 
-def check_meta(meta: Any, path: str | Path) -> None:
+def check_meta(meta: JsonValue, path: str | Path) -> JsonObject:
     """``shapdrive.json`` (what ``shapdrive train`` wrote) is an object whose ``env_id``
     is a string and ``env_config`` an object, where given; raises :class:`ModelFileError`."""
     if not isinstance(meta, dict):
@@ -202,6 +202,7 @@ def check_meta(meta: Any, path: str | Path) -> None:
         raise ModelFileError(f"{path}: its shapdrive.json's env_id is not a string")
     if "env_config" in meta and not isinstance(meta["env_config"], dict):
         raise ModelFileError(f"{path}: its shapdrive.json's env_config is not a JSON object")
+    return meta
 
 
 _EXPECTED = {
@@ -235,7 +236,7 @@ def read_zip(path: str | Path) -> Sb3Zip:
             except WeightsError as e:
                 raise ModelFileError(f"{path}: its policy.pth was not loaded: {e}") from None
             meta = _json(z, "shapdrive.json", path, cap) if "shapdrive.json" in names else {}
-            check_meta(meta, path)
+            meta = check_meta(meta, path)
     except (zipfile.BadZipFile, zipfile.LargeZipFile, NotImplementedError) as e:
         raise ModelFileError(
             f"{path} is not a zip file we can read ({e}); pass an SB3 model .zip"
@@ -248,7 +249,8 @@ def read_zip(path: str | Path) -> Sb3Zip:
         raise ModelFileError(f"{path} is a damaged SB3 model zip: its data is not a JSON object")
     check_data(data, path)
     algo = identify(data, path)
-    named = data.get("policy_kwargs", {}).get("activation_fn")
+    kwargs = data.get("policy_kwargs", {})  # a dict: check_data
+    named = kwargs.get("activation_fn") if isinstance(kwargs, dict) else None
     if named is None:
         activation = DEFAULT_ACTIVATION[algo]
     else:

@@ -33,14 +33,24 @@ import inspect
 import json
 import math
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Collection, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any, TypedDict
+from typing import TYPE_CHECKING, Any, TypedDict
 
 import numpy as np
 
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_object
 from recorder.class_paths import refusal
-from recorder.vehicle_rows import row_mapper
+from recorder.vehicle_rows import is_kinematics, row_mapper
+
+if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
+    import gymnasium as gym
+    from highway_env.envs.common.abstract import AbstractEnv
+    from highway_env.envs.common.action import ActionType
+    from highway_env.envs.common.observation import KinematicObservation, ObservationType
+
+    Env = gym.Env[np.ndarray, int]  # what make_env makes: a flat Box, Discrete actions
+    HighwayType = type[ObservationType | ActionType]  # what an observation/action config names
 
 NAME = re.compile(r"[A-Za-z][A-Za-z0-9_]{0,63}")
 """A feature, action or reward-term name."""
@@ -111,7 +121,7 @@ class FeatureSpec:
     high: float | None = None
     description: str = ""
     group: str | None = None
-    physical: dict[str, Any] | None = None
+    physical: dict[str, str | float] | None = None
 
     def label(self) -> str:
         """``name [unit]``, or ``name [normalised: -1..1 = -200..200 m]``."""
@@ -123,16 +133,16 @@ class FeatureSpec:
             )
         return f"{self.name} [{self.unit}]"
 
-    def to_dict(self) -> dict[str, Any]:
+    def to_dict(self) -> JsonObject:
         return {k: v for k, v in asdict(self).items() if v is not None}
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> FeatureSpec:
+    def from_dict(cls, d: JsonMapping) -> FeatureSpec:
         known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: v for k, v in d.items() if k in known})
+        return cls(**{k: v for k, v in d.items() if k in known})  # type: ignore[arg-type]
 
 
-def _g(v: float | None) -> str:
+def _g(v: str | float | None) -> str:
     return "-inf" if v is None else f"{v:g}"
 
 
@@ -141,13 +151,13 @@ class ScenarioSpec:
     """Everything a recording says about its scenario (see :meth:`to_metadata`)."""
 
     env_id: str
-    env_config: dict[str, Any]
+    env_config: JsonObject
     features: tuple[FeatureSpec, ...]
     actions: tuple[str, ...]
     reward_terms: tuple[str, ...] = ()
     dt: float = 1.0
     """Seconds per policy step."""
-    observation: dict[str, Any] = field(default_factory=dict)
+    observation: JsonObject = field(default_factory=dict)
     """``type`` (``car-following``, ``cut-in``, ``Kinematics``, ``Box``) and ``shape``."""
     scene: bool = False
     """Whether the env has a highway-env road whose vehicles are recorded on ``/scene``."""
@@ -283,7 +293,7 @@ def takes_config(env_id: str) -> bool:
     return hasattr(_env_class(env_id), "default_config")
 
 
-def _env_class(env_id: str) -> Any:
+def _env_class(env_id: str) -> Callable[..., Env] | None:
     """The class (or creator function) a registered id's entry point names: any env's."""
     import gymnasium as gym  # lazy: the simulator
 
@@ -294,15 +304,16 @@ def _env_class(env_id: str) -> Any:
     return getattr(importlib.import_module(module), attr)
 
 
-def default_config(env_id: str) -> dict[str, Any]:
+def default_config(env_id: str) -> dict[str, object]:
     """The env's default config (highway-env style), or {} for other envs."""
-    if not takes_config(env_id):
+    env_class = _env_class(env_id) if takes_config(env_id) else None
+    if env_class is None or not hasattr(env_class, "default_config"):
         return {}
-    config: dict[str, Any] = _env_class(env_id).default_config()
+    config: dict[str, object] = env_class.default_config()
     return config
 
 
-def validate_config(env_id: str, config: Mapping[str, Any]) -> None:
+def validate_config(env_id: str, config: JsonMapping) -> None:
     """Raise :class:`ScenarioError` for a key the env does not know.
 
     highway-env's ``configure`` accepts any key silently (a misspelled weight would be 0):
@@ -319,7 +330,8 @@ def validate_config(env_id: str, config: Mapping[str, Any]) -> None:
         sub = config.get(key)
         if not isinstance(sub, Mapping):
             continue
-        cls: Any = _highway_type(key, factory, {**(defaults.get(key) or {}), **sub})
+        given = defaults.get(key)
+        cls = _highway_type(key, factory, {**(given if isinstance(given, Mapping) else {}), **sub})
         if cls is None:
             continue
         params = inspect.signature(cls.__init__).parameters
@@ -327,7 +339,7 @@ def validate_config(env_id: str, config: Mapping[str, Any]) -> None:
         check_keys(f"{key} ({cls.__name__})", sub, known)
 
 
-def check_keys(what: str, config: Mapping[str, Any], known: Any) -> None:
+def check_keys(what: str, config: Mapping[str, object], known: Collection[str]) -> None:
     """Raise :class:`ScenarioError` naming each unknown key and its closest known key."""
     unknown = [k for k in config if k not in known]
     if not unknown:
@@ -341,7 +353,7 @@ def check_keys(what: str, config: Mapping[str, Any], known: Any) -> None:
     )
 
 
-def _highway_type(key: str, factory: str, config: Mapping[str, Any]) -> type | None:
+def _highway_type(key: str, factory: str, config: JsonMapping) -> HighwayType | None:
     """The highway-env observation or action class a config names, if it is one."""
     try:  # lazy: the simulator
         if key == "observation":
@@ -376,11 +388,11 @@ def _highway_type(key: str, factory: str, config: Mapping[str, Any]) -> type | N
 
 def make_env(
     env_id: str,
-    config: Mapping[str, Any] | None = None,
+    config: JsonMapping | None = None,
     *,
     allow_classes: Iterable[str] = (),
-    **kwargs: Any,
-) -> Any:
+    **kwargs: Any,  # gym.make's keyword arguments: gymnasium types them Any
+) -> Env:
     """``gym.make`` with the checks :func:`describe` relies on; raises :class:`ScenarioError`.
 
     ``config`` is the env's config dict for highway-env-style envs, else the keyword
@@ -399,14 +411,14 @@ def make_env(
         if takes_config(env_id):
             env = gym.make(env_id, config=config, **kwargs)
         else:
-            env = gym.make(env_id, **config, **kwargs)
+            env = gym.make(env_id, **{**config, **kwargs})
     except TypeError as e:
         raise ScenarioError(f"{env_id} does not take this config: {e}") from None
     check_spaces(env, env_id)
     return env
 
 
-def check_classes(config: Mapping[str, Any], allow_classes: Iterable[str] = ()) -> None:
+def check_classes(config: JsonMapping, allow_classes: Iterable[str] = ()) -> None:
     """Raise :class:`ScenarioError` if ``config`` names a class outside highway-env's and
     shapdrive's vehicles and lanes and ``allow_classes`` (:mod:`recorder.class_paths`)."""
     reason = refusal(config, allow_classes)
@@ -414,7 +426,7 @@ def check_classes(config: Mapping[str, Any], allow_classes: Iterable[str] = ()) 
         raise ScenarioError(reason)
 
 
-def check_spaces(env: Any, env_id: str) -> None:
+def check_spaces(env: Env, env_id: str) -> tuple[gym.spaces.Box, gym.spaces.Discrete]:
     """A flat (1-D or 2-D, flattened row-major) ``Box`` observation and ``Discrete`` actions."""
     from gymnasium import spaces  # lazy: the simulator
 
@@ -435,28 +447,28 @@ def check_spaces(env: Any, env_id: str) -> None:
             f"{env_id}'s action space is {type(act).__name__}, not Discrete: a DQN needs "
             "discrete actions (highway-env: DiscreteMetaAction)"
         )
+    return obs, act
 
 
 # -- naming ------------------------------------------------------------------------------
 
 
-def describe(env: Any, env_id: str) -> ScenarioSpec:
+def describe(env: Env, env_id: str) -> ScenarioSpec:
     """Name the data of a built (and reset) env; see the module docstring."""
-    base = env.unwrapped
-    check_spaces(env, env_id)
-    shape = tuple(int(s) for s in env.observation_space.shape)
-    n_actions = int(env.action_space.n)
-    config = json_safe(getattr(base, "config", {}) or {})
+    base: AbstractEnv = env.unwrapped
+    obs_space, act_space = check_spaces(env, env_id)
+    shape, n_actions = tuple(int(s) for s in obs_space.shape), int(act_space.n)
+    config = as_object(json_safe(getattr(base, "config", {}) or {}), "the env's config")
     if hasattr(base, "scenario_features"):
         features = tuple(base.scenario_features())
         actions = tuple(base.scenario_actions())
         kind = str(getattr(base, "OBSERVATION_KIND", env_id))
-    elif _is_kinematics(base):
+    elif is_kinematics(getattr(base, "observation_type", None)):
         features = kinematics_features(base.observation_type)
         actions = action_names(base, n_actions)
         kind = "Kinematics"
     else:
-        features = box_features(env.observation_space)
+        features = box_features(obs_space)
         actions = action_names(base, n_actions)
         kind = "Box"
     if len(features) != math.prod(shape):
@@ -481,15 +493,7 @@ def describe(env: Any, env_id: str) -> ScenarioSpec:
     )
 
 
-def _is_kinematics(base: Any) -> bool:
-    try:  # lazy: the simulator
-        from highway_env.envs.common.observation import KinematicObservation
-    except ImportError:  # pragma: no cover
-        return False
-    return isinstance(getattr(base, "observation_type", None), KinematicObservation)
-
-
-def kinematics_features(obs_type: Any) -> tuple[FeatureSpec, ...]:
+def kinematics_features(obs_type: KinematicObservation) -> tuple[FeatureSpec, ...]:
     """One feature per (row, column) of a Kinematics observation, row-major.
 
     Row 0 is the ego (absolute coordinates); rows ``v1..`` are the nearest vehicles,
@@ -531,7 +535,7 @@ def kinematics_features(obs_type: Any) -> tuple[FeatureSpec, ...]:
     return tuple(out)
 
 
-def _kinematics_ranges(obs_type: Any) -> dict[str, list[float]]:
+def _kinematics_ranges(obs_type: KinematicObservation) -> dict[str, list[float]]:
     """The ranges its normalisation uses: ``features_range``, or highway-env's defaults,
     which it computes from the road on the first observation."""
     if obs_type.features_range:
@@ -548,7 +552,7 @@ def _ordinal(n: int) -> str:
     return {1: "1st", 2: "2nd", 3: "3rd"}.get(n, f"{n}th")
 
 
-def box_features(space: Any) -> tuple[FeatureSpec, ...]:
+def box_features(space: gym.spaces.Box) -> tuple[FeatureSpec, ...]:
     """``obs_0, obs_1, ...`` over the flattened Box, with its bounds where finite."""
     low = np.asarray(space.low, dtype=np.float64).reshape(-1)
     high = np.asarray(space.high, dtype=np.float64).reshape(-1)
@@ -563,7 +567,7 @@ def box_features(space: Any) -> tuple[FeatureSpec, ...]:
     )
 
 
-def action_names(base: Any, n: int) -> tuple[str, ...]:
+def action_names(base: AbstractEnv, n: int) -> tuple[str, ...]:
     """The action type's own names where it has them (DiscreteMetaAction), else action_i."""
     actions = getattr(getattr(base, "action_type", None), "actions", None)
     if isinstance(actions, Mapping) and sorted(actions) == list(range(n)):
@@ -571,7 +575,7 @@ def action_names(base: Any, n: int) -> tuple[str, ...]:
     return tuple(f"action_{i}" for i in range(n))
 
 
-def reward_terms(base: Any) -> tuple[str, ...]:
+def reward_terms(base: AbstractEnv) -> tuple[str, ...]:
     """The names of the env's reward terms (highway-env's ``_rewards`` dict), if any."""
     fn = getattr(base, "_rewards", None)
     if fn is None or getattr(base, "road", None) is None:
@@ -583,7 +587,7 @@ def reward_terms(base: Any) -> tuple[str, ...]:
     return tuple(identifier(k, "r") for k in terms)
 
 
-def step_seconds(env: Any) -> float:
+def step_seconds(env: Env) -> float:
     """Seconds per policy step: highway-env's ``1 / policy_frequency``; else the render
     frame time if the env states one; else 1."""
     config = getattr(env.unwrapped, "config", None)
@@ -593,7 +597,7 @@ def step_seconds(env: Any) -> float:
     return 1.0 / float(fps) if fps else 1.0
 
 
-def json_safe(value: Any) -> Any:
+def json_safe(value: object) -> JsonValue:
     """Config values as plain JSON (numpy arrays and scalars, tuples, classes as paths)."""
     if isinstance(value, Mapping):
         return {str(k): json_safe(v) for k, v in value.items()}

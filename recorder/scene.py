@@ -9,11 +9,16 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 
 from recorder.road import leader_state, sensor_range
+
+if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
+    import gymnasium as gym
+    import numpy as np
+    from highway_env.envs.common.abstract import AbstractEnv
 
 ROLES = ("ego", "leader", "other")
 COLORS = {
@@ -65,18 +70,20 @@ class VehicleIds:
             self._names[id(obj)] = got
         return got[1]
 
-    def name_all(self, base: Any) -> None:
+    def name_all(self, base: AbstractEnv) -> None:
         """Name the ego first, then every object on the road not yet named, in road order."""
         self(base.vehicle)
         for v in (*base.road.vehicles, *getattr(base.road, "objects", ())):
             self(v)
 
 
-def snapshot(env: Any, ids: VehicleIds | None = None) -> tuple[VehicleState, ...]:
+def snapshot(
+    env: gym.Env[np.ndarray, int], ids: VehicleIds | None = None
+) -> tuple[VehicleState, ...]:
     """All vehicles on the road, named by ``ids`` (a fresh :class:`VehicleIds` if none);
     the ego first, then its leader (the nearest vehicle ahead in its lane, within the
     sensor range), if any, then the others in road order."""
-    base = getattr(env, "unwrapped", env)
+    base: AbstractEnv = getattr(env, "unwrapped", env)
     ids = ids if ids is not None else VehicleIds()
     ids.name_all(base)
     ego = base.vehicle

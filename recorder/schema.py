@@ -24,12 +24,13 @@ whenever a field or metadata key changes meaning.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from functools import cache
-from typing import Any
 
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import Message
+
+from infra.jsontypes import JsonMapping, JsonObject, as_str
 
 SCHEMA_VERSION = "4"
 READABLE_VERSIONS = ("1", "2", "3", "4")
@@ -85,14 +86,14 @@ _ALGO_OUTPUTS = {
 _PREFIX = {"q": "q", "logit": "logit", "probability": "p", "quantile_std": "quantile_std"}
 
 
-def policy_outputs(algo: str, actions: Sequence[str]) -> list[dict[str, Any]]:
+def policy_outputs(algo: str, actions: Sequence[str]) -> list[JsonObject]:
     """The outputs a policy of ``algo`` records, named here where they are made: one dict
     each with ``name`` (the step field and Parquet column), ``kind``, ``action`` (None for
     ``value``), ``explained`` and ``description``. The action scores (``q`` or ``logit``)
     come first, in action order; their argmax is the policy's deterministic action."""
     if algo not in _ALGO_OUTPUTS:
         raise ValueError(f"unknown algorithm {algo!r}; known: {list(_ALGO_OUTPUTS)}")
-    out = []
+    out: list[JsonObject] = []
     for kind, per_action in _ALGO_OUTPUTS[algo]:
         text, explained = OUTPUT_KINDS[kind]
         for a in actions if per_action else (None,):
@@ -108,22 +109,24 @@ def policy_outputs(algo: str, actions: Sequence[str]) -> list[dict[str, Any]]:
     return out
 
 
-def score_fields(outputs: Sequence[Mapping[str, Any]]) -> list[str]:
+def score_fields(outputs: Sequence[JsonMapping]) -> list[str]:
     """The action scores' names (``q_*`` or ``logit_*``), in action order."""
-    return [o["name"] for o in outputs if o["kind"] in ("q", "logit")]
+    return [as_str(o["name"], "an output's name") for o in outputs if o["kind"] in ("q", "logit")]
 
 
-def score_label(outputs: Sequence[Mapping[str, Any]]) -> str:
+def score_label(outputs: Sequence[JsonMapping]) -> str:
     """How texts name an action's score: ``Q`` (Q-values) or ``logit``, as in ``Q(IDLE)``."""
     return "logit" if any(o["kind"] == "logit" for o in outputs) else "Q"
 
 
-def output_fields(outputs: Sequence[Mapping[str, Any]]) -> list[str]:
+def output_fields(outputs: Sequence[JsonMapping]) -> list[str]:
     """Every recorded output's name, in recorded order."""
-    return [o["name"] for o in outputs]
+    return [as_str(o["name"], "an output's name") for o in outputs]
 
 
-def _field(msg: Any, name: str, number: int, ftype: int, type_name: str = "") -> None:
+def _field(
+    msg: descriptor_pb2.DescriptorProto, name: str, number: int, ftype: int, type_name: str = ""
+) -> None:
     f = msg.field.add(name=name, number=number, type=ftype, label=_F.LABEL_OPTIONAL)
     if type_name:
         f.type_name = type_name
@@ -223,11 +226,11 @@ V1_MAX_SPEED = 40.0
 """highway-env's ``Vehicle.MAX_SPEED`` [m/s] when version-1 files were written."""
 
 
-def version1_feature_specs(sensor_range: float) -> list[dict[str, Any]]:
+def version1_feature_specs(sensor_range: float) -> list[JsonObject]:
     """The feature specs of a version-1 file (car-following only), which names its features
     but carries no units or ranges: car-following-v0's as they were then, frozen here with
     the schema that needs them (``tests/recorder/test_env.py`` checks they still match)."""
-    speed = {"unit": "m/s", "low": -V1_MAX_SPEED, "high": V1_MAX_SPEED}
+    speed: JsonObject = {"unit": "m/s", "low": -V1_MAX_SPEED, "high": V1_MAX_SPEED}
     along, across = "velocity along the lane", "velocity across the lane"
     return [
         {

@@ -35,11 +35,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from infra.flags import NO_FLAG, flag
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue
 from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
 from recorder.reward import REWARD_VARIANTS
 from recorder.scenario import make_env
 
 if TYPE_CHECKING:  # torch and SB3 are imported where used: they cost seconds of start-up
+    import gymnasium as gym
     from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.vec_env import VecEnv
 
@@ -123,7 +125,8 @@ class TrainConfig:
     """Not in the paper."""
     n_envs: int = field(default=2, metadata=flag("--envs"))
     """Not in the paper: vectorised env processes, one per core."""
-    env_config: Mapping[str, Any] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
+    # not JsonMapping: infra.flags evaluates this hint, whose JsonValue must be named here
+    env_config: Mapping[str, JsonValue] = field(default_factory=dict, metadata=ENV_CONFIG_FLAG)
     """Extra env config: a JSON object (e.g. ``{"lanes_count": 2}``) or ``@file.json``; its
     ``reward`` key comes from the reward field (``--reward``)."""
     env_id: str = field(default="car-following-v0", metadata=ENV_ID_FLAG)
@@ -155,8 +158,8 @@ class TrainConfig:
             learning_rate=own.learning_rate if self.learning_rate is None else self.learning_rate,
         )
 
-    def full_env_config(self) -> dict[str, Any]:
-        extra = {} if self.reward is None else {"reward": self.reward}
+    def full_env_config(self) -> JsonObject:
+        extra: JsonObject = {} if self.reward is None else {"reward": self.reward}
         return {**dict(self.env_config), **extra}
 
 
@@ -169,8 +172,10 @@ class TrainResult:
     episodes: int
 
 
-def _make_env(env_id: str, config: dict[str, Any], allow_classes: tuple[str, ...] = ()) -> Any:
-    """One env (a gymnasium env: untyped), picklable for SB3's subprocess envs."""
+def _make_env(
+    env_id: str, config: JsonMapping, allow_classes: tuple[str, ...] = ()
+) -> gym.Env[np.ndarray, int]:
+    """One env, picklable for SB3's subprocess envs."""
     return make_env(env_id, config, allow_classes=allow_classes)
 
 
@@ -273,7 +278,7 @@ def build_model(cfg: TrainConfig, venv: VecEnv) -> BaseAlgorithm:
     import torch  # lazy, as SB3 below (start-up time)
 
     settings = cfg.settings()
-    common: dict[str, Any] = {
+    common: dict[str, Any] = {  # Any: splatted into SB3's constructors, typed per keyword
         "learning_rate": settings.learning_rate,
         "gamma": settings.gamma,
         "seed": cfg.seed,
@@ -285,7 +290,7 @@ def build_model(cfg: TrainConfig, venv: VecEnv) -> BaseAlgorithm:
         from sb3_contrib import QRDQN
         from stable_baselines3 import DQN
 
-        q: dict[str, Any] = {
+        q: dict[str, Any] = {  # Any: as ``common``
             "buffer_size": cfg.buffer_size,
             "learning_starts": cfg.learning_starts,
             "batch_size": cfg.batch_size,

@@ -20,11 +20,16 @@ the step message's ``vehicle_<row>`` fields (empty: no vehicle in that row).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, TypeGuard
 
 import numpy as np
 
-RowMap = Callable[[Any, np.ndarray], list[Any]]
+if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
+    from highway_env.envs.common.abstract import AbstractEnv
+    from highway_env.envs.common.observation import KinematicObservation, ObservationType
+    from highway_env.vehicle.objects import RoadObject
+
+RowMap = Callable[["AbstractEnv", np.ndarray], list["RoadObject | None"]]
 """``(env.unwrapped, flat observation) -> [the object filling each row, or None]``."""
 
 FIELD_PREFIX = "vehicle_"
@@ -35,7 +40,7 @@ def row_field(row: str) -> str:
     return f"{FIELD_PREFIX}{row}"
 
 
-def _is_kinematics(obs_type: Any) -> bool:
+def is_kinematics(obs_type: ObservationType | None) -> TypeGuard[KinematicObservation]:
     try:  # lazy: the service imports this module without the simulator
         from highway_env.envs.common.observation import KinematicObservation
     except ImportError:  # pragma: no cover
@@ -43,29 +48,29 @@ def _is_kinematics(obs_type: Any) -> bool:
     return isinstance(obs_type, KinematicObservation)
 
 
-def row_mapper(base: Any, rows: Sequence[str]) -> RowMap | None:
+def row_mapper(base: AbstractEnv, rows: Sequence[str]) -> RowMap | None:
     """How to map ``rows`` (the scenario's groups) to vehicles in this env, or None."""
     if not rows:
         return None
     if hasattr(base, "scenario_rows"):
 
-        def own(env: Any, obs: np.ndarray) -> list[Any]:
+        def own(env: AbstractEnv, obs: np.ndarray) -> list[RoadObject | None]:
             named = env.scenario_rows()
             return [named.get(r) for r in rows]
 
         return own
-    obs_type: Any = getattr(base, "observation_type", None)  # highway-env's, untyped
-    if _is_kinematics(obs_type) and len(rows) == int(obs_type.vehicles_count):
+    obs_type: ObservationType | None = getattr(base, "observation_type", None)
+    if is_kinematics(obs_type) and len(rows) == int(obs_type.vehicles_count):
         return lambda env, obs: kinematics_rows(env.observation_type, obs)
     return None
 
 
-def kinematics_rows(obs_type: Any, obs: np.ndarray) -> list[Any]:
+def kinematics_rows(obs_type: KinematicObservation, obs: np.ndarray) -> list[RoadObject | None]:
     """The objects in each row of a Kinematics observation ``obs`` (flat or 2-D) that
     ``obs_type`` just made: row 0 the observer, then what ``close_objects_to`` returned."""
     env = obs_type.env
     count = int(obs_type.vehicles_count)
-    rows: list[Any] = [obs_type.observer_vehicle] + [None] * (count - 1)
+    rows: list[RoadObject | None] = [obs_type.observer_vehicle] + [None] * (count - 1)
     if not env.road:
         return [None] * count
     close = env.road.close_objects_to(
@@ -95,7 +100,9 @@ def kinematics_rows(obs_type: Any, obs: np.ndarray) -> list[Any]:
     return rows
 
 
-def _kinematics_values(obs_type: Any, vehicles: Sequence[Any]) -> np.ndarray:
+def _kinematics_values(
+    obs_type: KinematicObservation, vehicles: Sequence[RoadObject]
+) -> np.ndarray:
     """The rows ``obs_type`` writes for ``vehicles``, through its own code (float32)."""
     import pandas as pd  # lazy: loaded with highway-env by now, a second otherwise
 

@@ -10,13 +10,13 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from analyzer.artefacts import MODEL, REQUIRED, AnalysisFileError, AnalysisFolder, Manifest
 from analyzer.forest import FlatForest, warm_up
 from analyzer.rules import PhysicalScale, threshold_units
+from infra.jsontypes import JsonValue, as_str
 from recorder.qnet import MLP, PolicyNet, load_qnet
 
 
@@ -24,7 +24,7 @@ class AnalysisError(ValueError):
     """The analysis folder cannot be served; the message says what is wrong."""
 
 
-def raw(manifest: Manifest, key: str, default: Any = None) -> Any:
+def raw(manifest: Manifest, key: str, default: JsonValue = None) -> JsonValue:
     """A manifest section as ``manifest.json`` holds it (``default`` where it is absent),
     for ``GET /model``, which gives the nested sections with their keys in the file's
     order: the one place the service reads the manifest by string."""
@@ -140,7 +140,11 @@ def load_artefacts(folder: str | Path, *, verify: bool = True) -> Artefacts:
         ranges=m.ranges,
         score_kind="logit" if m.score_label == "logit" else "q",
         groups=dict(m.shap.groups or {}),
-        extra_outputs=[o["name"] for o in m.outputs if o["kind"] not in ("q", "logit")],
+        extra_outputs=[
+            as_str(o["name"], "an output's name")
+            for o in m.outputs
+            if o["kind"] not in ("q", "logit")
+        ],
     )
 
 

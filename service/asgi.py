@@ -6,9 +6,9 @@ from __future__ import annotations
 from collections.abc import Awaitable, Callable
 from typing import Any
 
-Scope = dict[str, Any]
+Scope = dict[str, Any]  # Any: the ASGI spec (and starlette) leave the values untyped
 """A connection's scope: ``type``, ``path``, ``method``, ``headers``, ``app``, ..."""
-Message = dict[str, Any]
+Message = dict[str, Any]  # Any: as Scope
 """An event sent or received: ``{"type": "http.request", "body": b"..."}`` and the like."""
 Receive = Callable[[], Awaitable[Message]]
 Send = Callable[[Message], Awaitable[None]]

@@ -12,7 +12,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -20,10 +20,14 @@ from analyzer.artefacts import recorded_ranges
 from analyzer.step_store import DriveIndex, StepStore, open_store
 from analyzer.timeline import ensure_timeline
 from infra.ids import validate_id
+from infra.jsontypes import JsonObject
 from service.artefacts import AnalysisError, Artefacts
 from service.outcomes import Outcomes
 from service.page_budget import PageBudget
 from service.scene import drive_scene
+
+if TYPE_CHECKING:
+    import pyarrow as pa
 
 STEPS_PAGE = 1000
 """Steps a ``GET /drives/{id}`` (or ``/scene``) page holds unless asked for fewer or more."""
@@ -48,7 +52,7 @@ class DriveCatalogue:
     """The store's mapped pages of this process (:meth:`trim`)."""
 
     @property
-    def steps(self) -> Any:
+    def steps(self) -> pa.Table:
         """The steps table (pyarrow, one chunk a column), row-aligned with the arrays."""
         return self.mapped.table
 
@@ -119,7 +123,7 @@ class DriveCatalogue:
         col = self.steps.column
         return col("drive")[row].as_py(), int(col("step")[row].as_py())
 
-    def recorded_context(self, row: int) -> dict[str, Any]:
+    def recorded_context(self, row: int) -> JsonObject:
         """What the recording says of row ``row``: time [s], action, reward, split."""
         col = self.steps.column
         return {
@@ -149,9 +153,7 @@ class DriveCatalogue:
         nxt = int(self.steps.column("step")[rows[first + limit]].as_py()) if more else None
         return page, nxt
 
-    def drive(
-        self, drive: str, cursor: int | None = None, limit: int = STEPS_PAGE
-    ) -> dict[str, Any]:
+    def drive(self, drive: str, cursor: int | None = None, limit: int = STEPS_PAGE) -> JsonObject:
         """A page of the drive's steps (:meth:`drive_page`), with ``next_cursor``."""
         rows, nxt = self.drive_page(drive, cursor, limit)
         return {
@@ -164,7 +166,7 @@ class DriveCatalogue:
             "next_cursor": nxt,
         }
 
-    def _step(self, r: int) -> dict[str, Any]:
+    def _step(self, r: int) -> JsonObject:
         """One step of a ``GET /drives/{id}`` page."""
         col = self.steps.column
         features, actions = self.artefacts.features, self.artefacts.actions
@@ -185,9 +187,7 @@ class DriveCatalogue:
             "collision": bool(col("collision")[r].as_py()),
         }
 
-    def scene(
-        self, drive: str, cursor: int | None = None, limit: int = STEPS_PAGE
-    ) -> dict[str, Any]:
+    def scene(self, drive: str, cursor: int | None = None, limit: int = STEPS_PAGE) -> JsonObject:
         """The drive's vehicles at every step (``scene.parquet``), for the page's top-down
         view: ``steps[k]`` lists step k's boxes [m, rad], with each car's values where the
         recording names the vehicle in each row (:mod:`service.scene`). Empty where the env
@@ -199,7 +199,7 @@ class DriveCatalogue:
         n = len(self.drive_rows[drive])
         return drive_scene(a.store, drive, n, a.actions, rows, cursor or 0, limit)
 
-    def drive_outcomes(self, drive: str) -> dict[str, Any]:
+    def drive_outcomes(self, drive: str) -> JsonObject:
         """``GET /drives/{id}/outcomes``: the drive's crash (if it crashed), and at each
         branched step what every action would have led to and the outcome Shapley values;
         empty for a drive that was not branched."""
@@ -208,10 +208,10 @@ class DriveCatalogue:
             "id": drive,
             "players": list(self.outcomes.players),
             "crash": self.outcomes.crash(drive),
-            "steps": self.outcomes.drive(drive),
+            "steps": list(self.outcomes.drive(drive)),
         }
 
-    def step_outcomes(self, row: int) -> dict[str, Any] | None:
+    def step_outcomes(self, row: int) -> JsonObject | None:
         """The branch outcomes of a recorded row, or None if its step was not branched."""
         return self.outcomes.step(*self.drive_and_step(row))
 

@@ -10,11 +10,13 @@ import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from infra.flags import CommandParser, flag
 
 if TYPE_CHECKING:
+    from fastapi import FastAPI
+
     from service.settings import Settings
 
 
@@ -118,7 +120,7 @@ def _settings(args: argparse.Namespace) -> Settings:
     return settings
 
 
-def _run(app: Any, sock: socket.socket, log_level: str, started: Callable[[], None]) -> None:
+def _run(app: FastAPI, sock: socket.socket, log_level: str, started: Callable[[], None]) -> None:
     """uvicorn on ``sock``; ``started`` runs once the lifespan is up and the socket
     listens, so whatever it prints is true when it is read."""
     import uvicorn  # lazy: the CLI starts without the server

@@ -11,11 +11,12 @@ dependencies: it reads the same, the analysis and the backend, from the app.)
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 from prometheus_client import CollectorRegistry
 
+from infra.jsontypes import JsonObject
 from service.analysis import Analysis
 from service.artefacts import Artefacts
 from service.catalogue import DriveCatalogue
@@ -60,9 +61,9 @@ async def get_backend_health(request: Request) -> BackendHealth | None:
     return None if compute is None else compute.health()
 
 
-async def get_comparison(request: Request) -> dict[str, Any] | None:
+async def get_comparison(request: Request) -> JsonObject | None:
     """``GET /compare``'s answer, made at start-up from ``--compare-with``; else None."""
-    comparison: dict[str, Any] | None = request.app.state.comparison
+    comparison: JsonObject | None = request.app.state.comparison
     return comparison
 
 
@@ -78,5 +79,5 @@ OverviewDep = Annotated[Overview, Depends(get_overview)]
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 ComputeDep = Annotated[Compute, Depends(get_compute)]
 BackendHealthDep = Annotated[BackendHealth | None, Depends(get_backend_health)]
-ComparisonDep = Annotated[dict[str, Any] | None, Depends(get_comparison)]
+ComparisonDep = Annotated[JsonObject | None, Depends(get_comparison)]
 RegistryDep = Annotated[CollectorRegistry, Depends(get_registry)]

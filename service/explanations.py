@@ -13,7 +13,6 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 
@@ -22,6 +21,7 @@ from analyzer.explainer import Explainer
 from analyzer.forest import RuleStep, rule_text
 from analyzer.forest.counterfactuals import counterfactuals
 from analyzer.rules import HIGH_INCLUSIVE, LOW_INCLUSIVE, intervals_text, merge_path
+from infra.jsontypes import JsonObject
 from service.artefacts import AnalysisError, Artefacts, class_positions
 from service.catalogue import DriveCatalogue
 
@@ -123,7 +123,7 @@ class Explanations:
             None if c.group_phi is None else c.group_phi[idx],
         )
 
-    def rule(self, action: str, steps: Sequence[RuleStep]) -> dict[str, Any]:
+    def rule(self, action: str, steps: Sequence[RuleStep]) -> JsonObject:
         """A path's fields in an answer: the raw tests, their intervals and both texts."""
         intervals = merge_path(steps, self._units, self._normalised)
         return {
@@ -149,7 +149,7 @@ class Explanations:
             "raw_text": rule_text(action, steps),
         }
 
-    def _viper_rule(self, xs: np.ndarray, dqn_action: int) -> dict[str, Any] | None:
+    def _viper_rule(self, xs: np.ndarray, dqn_action: int) -> JsonObject | None:
         """The VIPER tree's path for the selected features ``xs``: its decision."""
         viper = self.artefacts.viper
         if viper is None:
@@ -159,7 +159,7 @@ class Explanations:
         name = self.artefacts.actions[action]
         return {"action": name, "agrees": action == dqn_action, **self.rule(name, steps)}
 
-    def _surrogate(self, c: Computed, i: int, xs: np.ndarray, act: int) -> dict[str, Any]:
+    def _surrogate(self, c: Computed, i: int, xs: np.ndarray, act: int) -> JsonObject:
         """The forest's vote at row ``i``, tree 0's rule and the VIPER tree's."""
         forest, actions = self.artefacts.forest, self.artefacts.actions
         sur = int(c.surrogate[i])
@@ -177,14 +177,14 @@ class Explanations:
             "viper": self._viper_rule(xs, act),
         }
 
-    def _per_action(self, values: np.ndarray, names: Sequence[str]) -> dict[str, Any]:
+    def _per_action(self, values: np.ndarray, names: Sequence[str]) -> JsonObject:
         """``values (A, K)`` as {action: {name: value}}."""
         return {
             a: dict(zip(names, values[k].tolist(), strict=True))
             for k, a in enumerate(self.artefacts.actions)
         }
 
-    def _contrast(self, c: Computed, i: int, act: int, contrast: str) -> dict[str, Any]:
+    def _contrast(self, c: Computed, i: int, act: int, contrast: str) -> JsonObject:
         """phi(act) - phi(other) at row ``i``: why ``act`` and not ``contrast`` [score]."""
         features, actions = self.artefacts.features, self.artefacts.actions
         other = actions.index(contrast)
@@ -199,21 +199,21 @@ class Explanations:
 
     def describe(
         self, c: Computed, i: int, *, contrast: str | None = None, counterfactual: bool = True
-    ) -> dict[str, Any]:
+    ) -> JsonObject:
         """The JSON-ready explanation of row ``i`` of a computation."""
         a = self.artefacts
         x, q = c.states[i], c.q[i]
         act = int(np.argmax(q))
         xs = x[a.sel_idx]
         scores = dict(zip(a.actions, q.tolist(), strict=True))
-        out: dict[str, Any] = {
+        out: JsonObject = {
             "state": dict(zip(a.features, x.tolist(), strict=True)),
             "action": a.actions[act],
             "score_kind": a.score_kind,
             "scores": scores,
             "q_values": scores if a.score_kind == "q" else None,
             "logits": scores if a.score_kind == "logit" else None,
-            "outputs": self.other_outputs(x),
+            "outputs": dict(self.other_outputs(x)),
             "shap": self._per_action(c.phi[i], a.features),
             "shap_se": None if c.se is None else self._per_action(c.se[i], a.features),
             "group_shap": None
@@ -237,7 +237,7 @@ class Explanations:
         rest = a.policy.recorded(np.asarray(x, dtype=np.float32))[len(a.actions) :]
         return dict(zip(a.extra_outputs, rest.tolist(), strict=True))
 
-    def counterfactuals(self, xs: np.ndarray, current: int) -> dict[str, Any]:
+    def counterfactuals(self, xs: np.ndarray, current: int) -> JsonObject:
         """For each other action: the smallest change of one selected feature after which
         the forest chooses it, within the physical ranges; None where no single change does."""
         pos: Mapping[int, int] = self._class_pos
@@ -245,7 +245,7 @@ class Explanations:
         n = len(a.actions)
         targets = [pos[k] for k in range(n) if k != current and k in pos]
         found = counterfactuals(a.forest, xs, targets, features=a.selected, bounds=self._bounds)
-        out: dict[str, Any] = {}
+        out: JsonObject = {}
         for k in range(n):
             if k == current:
                 continue
@@ -262,11 +262,11 @@ class Explanations:
             )
         return out
 
-    def provenance(self, row: int | None = None) -> dict[str, Any]:
+    def provenance(self, row: int | None = None) -> JsonObject:
         """Which analysis (and model) an answer comes from; for a recorded row, which file,
         drive and step."""
         a = self.artefacts
-        out: dict[str, Any] = {
+        out: JsonObject = {
             "analysis_id": a.analysis_id,
             "model_sha256": a.model_sha256,
             "source": None,
@@ -277,6 +277,10 @@ class Explanations:
             paths = a.input_paths
             drive, step = self.catalogue.drive_and_step(row)
             out.update(
-                {"source": paths[0] if len(paths) == 1 else paths, "drive": drive, "step": step}
+                {
+                    "source": paths[0] if len(paths) == 1 else list(paths),
+                    "drive": drive,
+                    "step": step,
+                }
             )
         return out

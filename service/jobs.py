@@ -5,7 +5,6 @@ answer does not depend on where it was computed."""
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
 
 import numpy as np
 import orjson
@@ -15,15 +14,19 @@ from service.analysis import Analysis
 StateJob = tuple[Sequence[float], tuple[float, ...] | None, str | None, bool]
 """(state in feature order, reference baseline or None, contrast action, counterfactual?)"""
 
+BatchArgs = tuple[Sequence[Sequence[float]], tuple[float, ...] | None, str | None, bool]
+"""The arguments of a ``batch`` (and an ``items``) job after the analysis: (states in
+feature order, reference baseline or None, contrast action, counterfactual?)"""
 
-def _dumps(obj: Any) -> bytes:
+
+def _dumps(obj: object) -> bytes:
     return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 def explain_states(analysis: Analysis, jobs: Sequence[StateJob]) -> list[bytes]:
     """One JSON explanation per job; states that share a baseline are computed together."""
     out: list[bytes | None] = [None] * len(jobs)
-    groups: dict[Any, list[int]] = {}
+    groups: dict[tuple[float, ...] | None, list[int]] = {}
     for i, (_, baseline, _, _) in enumerate(jobs):
         groups.setdefault(baseline, []).append(i)
     e = analysis.explanations

@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,17 +26,21 @@ from analyzer.columns import (
     outcome_shap_column,
     outcome_shap_se_column,
 )
+from infra.jsontypes import JsonObject, JsonValue, as_int, as_str
 
 BRANCH_FIELDS = tuple(name for name, _ in art.BRANCH_FIELDS)
 """What ``B(t, a)`` led to, per action, as ``outcomes.parquet`` holds it."""
 
 CRASH_FIELDS = tuple(name for name, _ in art.CRASH_FIELDS)
 
+if TYPE_CHECKING:
+    import pyarrow as pa
+
 
 class _ByDrive:
     """A table sorted (stably) by drive then step, with each drive's row range."""
 
-    def __init__(self, table: Any | None) -> None:
+    def __init__(self, table: pa.Table | None) -> None:
         if table is None or table.num_rows == 0:
             self.table, self.steps, self.ranges = None, np.zeros(0, np.int64), {}
             return
@@ -56,16 +60,20 @@ class _ByDrive:
         hi = a + int(np.searchsorted(self.steps[a:b], step, side="right"))
         return lo, hi
 
-    def columns(self, a: int, b: int, names: Sequence[str]) -> dict[str, list[Any]]:
+    def columns(self, a: int, b: int, names: Sequence[str]) -> dict[str, list[JsonValue]]:
         if self.table is None or a == b:
             return {n: [] for n in names}
         part = self.table.slice(a, b - a)
         return {n: part.column(n).to_pylist() for n in names}
 
 
-def _number(v: Any) -> Any:
+def _number(v: JsonValue) -> JsonValue:
     """A JSON-safe number: a non-finite float (never written, but possible) is null."""
     return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def _drive(crash: JsonObject) -> str:
+    return as_str(crash["drive"], "crash drive")
 
 
 class Outcomes:
@@ -75,9 +83,9 @@ class Outcomes:
         self,
         actions: Sequence[str],
         players: Sequence[str],
-        outcomes: Any | None,
-        shapley: Any | None,
-        crashes: Any | None,
+        outcomes: pa.Table | None,
+        shapley: pa.Table | None,
+        crashes: pa.Table | None,
     ) -> None:
         self.actions = tuple(actions)
         self.branches = _ByDrive(outcomes)
@@ -86,12 +94,12 @@ class Outcomes:
         self.players = tuple(p for p in players if outcome_shap_column(p) in names)
         self.sampled = bool(self.players) and outcome_shap_se_column(self.players[0]) in names
         self.seen = {"action_seeing_none", "action_seeing_all"} <= names
-        self._crashes: list[dict[str, Any]] = []
+        self._crashes: list[JsonObject] = []
         if crashes is not None:
             cols = {c: crashes.column(c).to_pylist() for c in CRASH_FIELDS}
             self._crashes = [{c: cols[c][i] for c in CRASH_FIELDS} for i in range(crashes.num_rows)]
-            self._crashes.sort(key=lambda c: c["drive"])
-        self._crash_of = {c["drive"]: c for c in self._crashes}
+            self._crashes.sort(key=_drive)
+        self._crash_of = {_drive(c): c for c in self._crashes}
 
     @classmethod
     def load(cls, store: AnalysisFolder) -> Outcomes:
@@ -109,26 +117,26 @@ class Outcomes:
         """Whether the analysis branched any step."""
         return bool(self.branches.ranges)
 
-    def crashes(self) -> list[dict[str, Any]]:
+    def crashes(self) -> list[JsonObject]:
         """Every crashed drive (``crashes.parquet``), by drive id."""
         return list(self._crashes)
 
     def crashes_page(
         self, cursor: str | None, limit: int
-    ) -> tuple[int, list[dict[str, Any]], str | None]:
+    ) -> tuple[int, list[JsonObject], str | None]:
         """How many crashed drives there are, ``limit`` of them from the first whose id is
         ``cursor`` or after it, and the id the next page starts at (None on the last)."""
         start = 0
         if cursor is not None:
-            start = bisect.bisect_left(self._crashes, cursor, key=lambda c: c["drive"])
+            start = bisect.bisect_left(self._crashes, cursor, key=_drive)
         page = self._crashes[start : start + limit]
         more = start + limit < len(self._crashes)
-        return len(self._crashes), page, self._crashes[start + limit]["drive"] if more else None
+        return len(self._crashes), page, _drive(self._crashes[start + limit]) if more else None
 
-    def crash(self, drive: str) -> dict[str, Any] | None:
+    def crash(self, drive: str) -> JsonObject | None:
         return self._crash_of.get(drive)
 
-    def step(self, drive: str, step: int) -> dict[str, Any] | None:
+    def step(self, drive: str, step: int) -> JsonObject | None:
         """One branched step: ``{step, branches: {action: {...}}, shapley}``; None if the
         step was not branched."""
         a, b = self.branches.rows(drive, step)
@@ -136,16 +144,19 @@ class Outcomes:
             return None
         return self._steps(drive, a, b)[0]
 
-    def drive(self, drive: str) -> list[dict[str, Any]]:
+    def drive(self, drive: str) -> list[JsonObject]:
         """Every branched step of a drive, in step order (empty if none was)."""
         a, b = self.branches.rows(drive)
         return self._steps(drive, a, b) if a < b else []
 
-    def _steps(self, drive: str, a: int, b: int) -> list[dict[str, Any]]:
+    def _steps(self, drive: str, a: int, b: int) -> list[JsonObject]:
         cols = self.branches.columns(a, b, ("step", "action", *BRANCH_FIELDS))
-        by_step: dict[int, dict[str, dict[str, Any]]] = {}
+        by_step: dict[int, JsonObject] = {}
         for i, (t, action) in enumerate(zip(cols["step"], cols["action"], strict=True)):
-            by_step.setdefault(int(t), {})[action] = {f: _number(cols[f][i]) for f in BRANCH_FIELDS}
+            row: JsonObject = {f: _number(cols[f][i]) for f in BRANCH_FIELDS}
+            by_step.setdefault(as_int(t, "outcomes step"), {})[
+                as_str(action, "outcomes action")
+            ] = row
         first, last = min(by_step), max(by_step)
         sa, sb = self.shapley.rows(drive)
         lo = sa + int(np.searchsorted(self.shapley.steps[sa:sb], first, side="left"))
@@ -161,7 +172,7 @@ class Outcomes:
             for t, branches in sorted(by_step.items())
         ]
 
-    def _shapley(self, a: int, b: int) -> dict[int, dict[str, Any]]:
+    def _shapley(self, a: int, b: int) -> dict[int, JsonObject]:
         """The outcome Shapley rows ``[a, b)`` of the shapley table, by step."""
         if a == b or not self.players:
             return {}
@@ -173,12 +184,12 @@ class Outcomes:
             names += ["action_seeing_none", "action_seeing_all"]
         cols = self.shapley.columns(a, b, names)
 
-        def by_player(column: Any, i: int) -> dict[str, float]:
+        def by_player(column: Callable[[str], str], i: int) -> JsonObject:
             return {p: _number(cols[column(p)][i]) for p in ps}
 
         out = {}
         for i, t in enumerate(cols["step"]):
-            out[int(t)] = {
+            out[as_int(t, "outcome_shap step")] = {
                 "outcome_shap": by_player(outcome_shap_column, i),
                 "crash_shap": by_player(crash_shap_column, i),
                 "outcome_shap_se": by_player(outcome_shap_se_column, i) if self.sampled else None,

@@ -12,7 +12,10 @@ file-backed pages and, past a budget, gives the store's back to the page cache
 from __future__ import annotations
 
 import os
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from analyzer.step_store import StepStore
 
 TRIM_BYTES = 32 << 20
 """Mapped pages of the step store a process keeps before they are given back (a
@@ -37,7 +40,7 @@ class PageBudget:
     """The store's mapped pages of this process, held to :attr:`budget` above the level
     after loading; ``store`` None (the Parquet path) keeps nothing to give back."""
 
-    def __init__(self, store: Any | None) -> None:
+    def __init__(self, store: StepStore | None) -> None:
         self.store = store
         if store is not None:
             store.release()  # what loading read of the store (the summary's rows)

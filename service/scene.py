@@ -10,10 +10,10 @@ diverging scale of ``[-scale, +scale]`` for the whole drive (``scale`` the large
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any
 
 from analyzer.artefacts import AnalysisFolder
 from analyzer.columns import group_shap_column, vehicle_column
+from infra.jsontypes import JsonObject, JsonValue, as_list, as_object
 
 SCENE_FIELDS = ("vehicle", "role", "x", "y", "heading", "length", "width", "speed")
 """A vehicle box of ``scene.parquet`` [m, rad, m/s], as ``GET /drives/{id}/scene`` gives it."""
@@ -33,7 +33,7 @@ def drive_scene(
     rows: Sequence[str],
     first: int = 0,
     limit: int | None = None,
-) -> dict[str, Any]:
+) -> JsonObject:
     """The scene of ``drive`` (``steps`` steps, numbered from 0) from step ``first``, at
     most ``limit`` steps of it (``steps[k]`` is step ``first + k``), its cars' values where
     it has them; ``scale`` is the whole drive's, so that pages share one colour scale."""
@@ -41,13 +41,15 @@ def drive_scene(
     end = steps if limit is None else min(steps, first + int(limit))
     page = [("drive", "=", drive), ("step", ">=", first), ("step", "<", end)]
     table = store.read_scene(filters=page)
-    by_step: list[list[dict[str, Any]]] = [[] for _ in range(end - first)]
+    by_step: list[JsonValue] = [[] for _ in range(end - first)]
     if table is not None:
         cols = {c: table.column(c).to_pylist() for c in SCENE_FIELDS}
         for i, step in enumerate(table.column("step").to_pylist()):
             if first <= int(step) < end:
-                by_step[int(step) - first].append({k: cols[k][i] for k in SCENE_FIELDS})
-    out: dict[str, Any] = {
+                as_list(by_step[int(step) - first], "scene").append(
+                    {k: cols[k][i] for k in SCENE_FIELDS}
+                )
+    out: JsonObject = {
         "id": drive,
         "first_step": first,
         "total_steps": steps,
@@ -79,7 +81,8 @@ def drive_scene(
             vid = c[vehicle_column(r)][i]
             if vid is not None:
                 filled[vid] = (r, {a: c[group_shap_column(a, r)][i] for a in actions})
-        for box in by_step[int(step) - first]:
+        for b in as_list(by_step[int(step) - first], "scene"):
+            box = as_object(b, "scene box")
             row, values = filled.get(box["vehicle"], (None, None))
             box["row"] = row
             box["values"] = values

@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, model_validator
 
 from analyzer.artefacts import Manifest
 from infra.ids import ID_PATTERN
+from infra.jsontypes import JsonObject, JsonValue
 
 Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 
@@ -75,7 +76,7 @@ class ApiModels:
 def build_models(manifest: Manifest, example_drive: str | None = None) -> ApiModels:
     """The request models for an analysis' :class:`analyzer.artefacts.Manifest`."""
     features, actions = manifest.features, manifest.actions
-    fields: dict[str, Any] = {}
+    fields: dict[str, Any] = {}  # Any: pydantic's create_model(**field_definitions)
     for i, spec in enumerate(manifest.feature_specs):
         bounds = ""
         if spec.low is not None or spec.high is not None:
@@ -98,7 +99,7 @@ def build_models(manifest: Manifest, example_drive: str | None = None) -> ApiMod
         model_config = ConfigDict(extra="forbid")
         reference: state_model  # type: ignore[valid-type]
 
-    examples: list[Any] = [{"state": manifest.example}]
+    examples: list[JsonValue] = [{"state": {**manifest.example}}]
     if example_drive is not None:
         examples.append({"drive": example_drive, "step": 0, "contrast": actions[0]})
 
@@ -424,7 +425,7 @@ class Health(BaseModel):
     compute: ComputeHealth | None = None
 
 
-ModelSummary = dict[str, Any]
+ModelSummary = JsonObject
 
 
 # -- the analysis at a glance (GET /summary, GET /dependence/{feature}) -----------------

@@ -25,7 +25,7 @@ import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -35,8 +35,12 @@ from analyzer import manifest_schema as ms
 from analyzer.interaction_means import figure_rows
 from analyzer.step_store import bisect_ids
 from infra.ids import validate_id
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_list, as_object
 from service.artefacts import Artefacts, raw
 from service.catalogue import DriveCatalogue
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
 
 DEFAULT_POINTS = 2000
 """Points a dependence answer holds unless asked for fewer or more."""
@@ -52,7 +56,7 @@ each random row maps about 1.4 MB of the store, so 5,000 at once would map 1.4 G
 CLOSED_LOOP_FIELDS = ("agreement", "collision_rate", "collisions", "mean_return", "mean_speed")
 
 
-def finite(v: Any) -> Any:
+def finite(v: object) -> object:
     """``v`` made JSON-safe: a float that is not a number or infinite becomes None."""
     if isinstance(v, float) and not math.isfinite(v):
         return None
@@ -67,17 +71,17 @@ def finite(v: Any) -> Any:
 class Overview:
     """The whole analysis at a glance, made once as it loads (:func:`load`)."""
 
-    summary: dict[str, Any]
+    summary: JsonObject
     """``GET /summary``'s answer."""
     rows: np.ndarray
     """The figure sample's rows of the steps table, in the seeded order points are served."""
     strongest: dict[tuple[int, int], int | None]
     """(action, feature) -> the feature that interacts with it most, None if none does."""
-    drives: Any
+    drives: pa.Table
     """``GET /drives``' rows, sorted by id: a pyarrow table of :data:`DRIVE_FIELDS`."""
     collision: np.ndarray
     """Each drive's collision (bool), in the order of :attr:`drives`."""
-    model: dict[str, Any]
+    model: JsonObject
     """``GET /model``'s answer (:func:`model_summary`)."""
 
     def position(self, drive: str) -> int:
@@ -86,7 +90,7 @@ class Overview:
 
     def page(
         self, offset: int, limit: int, collision: bool | None, cursor: str | None
-    ) -> tuple[int, list[dict[str, Any]], str | None]:
+    ) -> tuple[int, list[JsonObject], str | None]:
         """A page of the drives sorted by id (those with or without a collision, if asked):
         how many there are, ``limit`` of them from the first whose id is ``cursor`` or
         after it (the start without one), skipping ``offset`` first, and the id the next
@@ -116,21 +120,28 @@ DRIVE_FIELDS = ("id", "steps", "collision", "return", "surrogate_agreement")
 
 
 def _strongest(
-    inter: dict[str, Any] | None, actions: int, features: int
+    inter: JsonMapping | None, actions: int, features: int
 ) -> dict[tuple[int, int], int | None]:
     """(action, feature) -> the feature whose mean |interaction| with it is largest (ties:
     the lowest index, as Fig. 5), None where none is above 0 or there are no feature
     interactions."""
     strongest: dict[tuple[int, int], int | None] = {}
+    means = _means(inter) if inter is not None and inter["players"] == "features" else None
     for k in range(actions):
         for i in range(features):
             strongest[(k, i)] = None
-            if inter is not None and inter["players"] == "features":
-                s = np.asarray(inter["means"][k][i], dtype=np.float64).copy()
+            if means is not None:
+                s = np.asarray(means[k][i], dtype=np.float64).copy()
                 s[i] = -np.inf
                 j = int(np.argmax(s))
                 strongest[(k, i)] = j if s[j] > 0 else None
     return strongest
+
+
+def _means(inter: JsonMapping) -> list[list[JsonValue]]:
+    """The interaction means, per action (then feature, feature)."""
+    means = as_list(inter["means"], "interaction means")
+    return [as_list(m, f"interaction means[{k}]") for k, m in enumerate(means)]
 
 
 def load(a: Artefacts, c: DriveCatalogue) -> Overview:
@@ -141,8 +152,8 @@ def load(a: Artefacts, c: DriveCatalogue) -> Overview:
     strongest = _strongest(c.mapped.interactions, len(a.actions), len(a.features))
     drives = c.mapped.drives.select(list(DRIVE_FIELDS)).combine_chunks()  # one chunk
     collision = drives.column("collision").to_numpy()
-    summary = _summary(a, c, rows, strongest, drives, collision)
-    return Overview(finite(summary), order, strongest, drives, collision, model_summary(a, c))
+    summary = as_object(finite(_summary(a, c, rows, strongest, drives, collision)), "summary")
+    return Overview(summary, order, strongest, drives, collision, model_summary(a, c))
 
 
 def _summary(
@@ -150,9 +161,9 @@ def _summary(
     c: DriveCatalogue,
     rows: np.ndarray,
     strongest: dict[tuple[int, int], int | None],
-    drives: Any,
+    drives: pa.Table,
     collision: np.ndarray,
-) -> dict[str, Any]:
+) -> JsonObject:
     """``GET /summary``'s answer, before :func:`finite`."""
     store, features, actions, m = a.store, a.features, a.actions, a.manifest
     n, inter = len(c.x), c.mapped.interactions
@@ -163,7 +174,7 @@ def _summary(
         "score_label": m.score_label,
         "features": list(features),
         "actions": list(actions),
-        "units": m.units,
+        "units": dict(m.units),
         "selected": list(a.selected),
         "steps": n,
         "importance": _importance(store, features, actions),
@@ -172,7 +183,7 @@ def _summary(
         else {
             "players": inter["players"],
             "names": inter["names"],
-            "mean_abs": {act: inter["means"][k] for k, act in enumerate(actions)},
+            "mean_abs": {act: _means(inter)[k] for k, act in enumerate(actions)},
             "steps": len(rows),
             "of": n,
         },
@@ -202,7 +213,7 @@ def _summary(
     }
 
 
-def model_summary(a: Artefacts, c: DriveCatalogue) -> dict[str, Any]:
+def model_summary(a: Artefacts, c: DriveCatalogue) -> JsonObject:
     """``GET /model``: the manifest's sections as the analyzer wrote them, the ranges and
     what the policy's scores are."""
     m, typed = a.manifest, a.manifest.model
@@ -210,10 +221,10 @@ def model_summary(a: Artefacts, c: DriveCatalogue) -> dict[str, Any]:
     return {
         "analysis_id": a.analysis_id,
         "model_sha256": a.model_sha256,
-        "features": typed.features,
-        "actions": typed.actions,
+        "features": list(typed.features),
+        "actions": list(typed.actions),
         "selection": raw(m, "selection"),
-        "importance": typed.importance,
+        "importance": {a: dict(v) for a, v in typed.importance.items()},
         "fidelity": raw(m, "fidelity"),
         "baseline": raw(m, "baseline"),
         "forest": raw(m, "forest"),
@@ -226,16 +237,16 @@ def model_summary(a: Artefacts, c: DriveCatalogue) -> dict[str, Any]:
         "shap": raw(m, "shap"),
         "ranges": {f: list(r) for f, r in a.ranges.items()},
         "recorded_ranges": {f: list(r) for f, r in c.recorded_ranges.items()},
-        "constant_features": c.constant,
-        "example_state": typed.example_state,
+        "constant_features": dict(c.constant),
+        "example_state": dict(typed.example_state),
         "policy": m.policy_label,
         "score_kind": a.score_kind,
         "score_label": m.score_label,
-        "outputs": m.outputs,
+        "outputs": list(m.outputs),
     }
 
 
-def _vehicles(v: ms.Vehicles | None) -> dict[str, Any] | None:
+def _vehicles(v: ms.Vehicles | None) -> JsonObject | None:
     """Which car mattered most, per action, as the vehicles stage counted it; None where the
     recording names no vehicle per observation row (before schema version 4)."""
     top = None if v is None else v.most_influential
@@ -262,38 +273,43 @@ def _explained_action(actions: tuple[str, ...], chosen: Mapping[str, int]) -> st
     return max(actions, key=lambda act: (chosen.get(act, 0), -actions.index(act)))
 
 
-def _importance(store: art.AnalysisFolder, features: Any, actions: Any) -> dict[str, Any]:
+def _importance(
+    store: art.AnalysisFolder, features: Sequence[str], actions: Sequence[str]
+) -> JsonObject:
     cols = ["action", "feature", "mean_abs_shap", "share_of_action"]
     t = pa.Table.from_batches(list(store.iter_table(art.IMPORTANCE, cols))).to_pydict()
-    out: dict[str, Any] = {"mean_abs_shap": {a: {} for a in actions}, "share_of_action": {}}
-    out["share_of_action"] = {a: {} for a in actions}
+    mean_abs: dict[str, JsonObject] = {a: {} for a in actions}
+    share: dict[str, JsonObject] = {a: {} for a in actions}
     for a, f, v, s in zip(
         t["action"], t["feature"], t["mean_abs_shap"], t["share_of_action"], strict=True
     ):
-        out["mean_abs_shap"][a][f] = v
-        out["share_of_action"][a][f] = s
-    return out
+        mean_abs[a][f] = v
+        share[a][f] = s
+    return {"mean_abs_shap": {**mean_abs}, "share_of_action": {**share}}
 
 
-def _policy_row(
-    name: str, open_loop: float | None, closed: dict[str, Any] | None
-) -> dict[str, Any]:
+def _policy_row(name: str, open_loop: JsonValue, closed: JsonValue) -> JsonObject:
     return {
         "policy": name,
         "open_loop_accuracy": open_loop,
         "closed_loop": None
         if not closed
-        else {k: closed.get(k) for k in (*CLOSED_LOOP_FIELDS, "episodes")},
+        else {k: as_object(closed, name).get(k) for k in (*CLOSED_LOOP_FIELDS, "episodes")},
     }
 
 
-def _fidelity(f: dict[str, Any], policy: str) -> dict[str, Any]:
+def _section(f: JsonMapping, key: str) -> JsonMapping:
+    """``f[key]``, a JSON object; an empty one where it is absent or null."""
+    return as_object(f.get(key) or {}, f"fidelity {key}")
+
+
+def _fidelity(f: JsonMapping, policy: str) -> JsonObject:
     """The surrogates' fidelity: open loop (held-out accuracy against the policy's
     actions) and closed loop (driving, the surrogate in the policy's place), a row each."""
-    ol, cl = f.get("open_loop") or {}, f.get("closed_loop") or {}
-    viper = f.get("viper") or {}
-    vcl = viper.get("closed_loop") or {}
-    rows = [
+    ol, cl = _section(f, "open_loop"), _section(f, "closed_loop")
+    viper = _section(f, "viper")
+    vcl = _section(viper, "closed_loop")
+    rows: list[JsonValue] = [
         _policy_row(policy, None, cl.get("dqn")),
         _policy_row("forest", ol.get("accuracy"), cl.get("surrogate")),
         _policy_row("forest, all features", ol.get("accuracy_all_features"), None),
@@ -301,13 +317,13 @@ def _fidelity(f: dict[str, Any], policy: str) -> dict[str, Any]:
     if viper:
         rows.append(
             _policy_row(
-                "VIPER tree", (viper.get("open_loop") or {}).get("accuracy"), vcl.get("viper")
+                "VIPER tree", _section(viper, "open_loop").get("accuracy"), vcl.get("viper")
             )
         )
-        plain = viper.get("plain_tree") or {}
+        plain = _section(viper, "plain_tree")
         rows.append(
             _policy_row(
-                "plain tree", (plain.get("open_loop") or {}).get("accuracy"), vcl.get("plain_tree")
+                "plain tree", _section(plain, "open_loop").get("accuracy"), vcl.get("plain_tree")
             )
         )
     return {
@@ -318,18 +334,18 @@ def _fidelity(f: dict[str, Any], policy: str) -> dict[str, Any]:
     }
 
 
-def _faithfulness(store: art.AnalysisFolder) -> dict[str, Any] | None:
+def _faithfulness(store: art.AnalysisFolder) -> JsonObject | None:
     """``faithfulness.json``'s curves and means; None where the analysis has none."""
     if not store.has(art.FAITHFULNESS_SUMMARY):
         return None
-    f = json.loads(store.path(art.FAITHFULNESS_SUMMARY).read_text())
+    f = as_object(json.loads(store.path(art.FAITHFULNESS_SUMMARY).read_text()), "faithfulness.json")
     keys = ("steps_evaluated", "steps_total", "curves", "means", "how_to_read")
     return {k: f.get(k) for k in keys}
 
 
 def dependence(
     a: Artefacts, c: DriveCatalogue, o: Overview, feature: str, action: str, points: int
-) -> dict[str, Any]:
+) -> JsonObject:
     """The first ``points`` of the figure sample (at most :data:`MAX_POINTS`): feature
     ``feature``'s value and its SHAP value for ``action``'s score, coloured by the value of
     the feature that interacts with it most; rows in the steps table's order."""

@@ -8,9 +8,8 @@ needs another's privates.
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
+import numpy.typing as npt
 
 LEAF = -1
 """Child index of a leaf (scikit-learn's ``TREE_LEAF``)."""
@@ -23,14 +22,14 @@ NAME_KEYS = ("feature_names", "class_names")
 """Tuples of names of a ``FlatForest`` (unicode arrays in its ``.npz``)."""
 
 
-def frozen(a: Any, dtype: type) -> np.ndarray:
+def frozen(a: npt.ArrayLike, dtype: type) -> np.ndarray:
     """A C-contiguous read-only copy: the forest cannot change under a running kernel."""
     out: np.ndarray = np.array(a, dtype=dtype, order="C", copy=True)
     out.flags.writeable = False
     return out
 
 
-def check_kind(name: str, a: Any, kinds: str) -> None:
+def check_kind(name: str, a: object, kinds: str) -> None:
     """Refuse arrays of the wrong kind before a cast hides it (floats as indices, ...)."""
     if not isinstance(a, np.ndarray) or a.dtype.kind not in kinds:
         got = a.dtype if isinstance(a, np.ndarray) else type(a).__name__

@@ -16,9 +16,10 @@ import math
 import weakref
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, NamedTuple
+from typing import NamedTuple, TypeAlias
 
 import numpy as np
+import numpy.typing as npt
 
 from analyzer.forest.arrays import LEAF, frozen
 from analyzer.forest.flat import FlatForest
@@ -32,6 +33,9 @@ Bounds = Mapping[str, tuple[float, float]]
 Features = tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]
 """The features to move (names, each once), their columns, and their float32 bounds'
 lower and upper ends (infinite where unbounded)."""
+
+_AskedKey: TypeAlias = tuple[tuple[str, ...], tuple[tuple[str, float, float], ...]]
+"""A feature list asked for: its names and its bounds ``(name, lo, hi)``."""
 
 _ASKED_CAP = 256
 """Most feature lists remembered per forest (a service asks with the same one always)."""
@@ -49,7 +53,7 @@ class Counterfactual:
 
 def counterfactual(
     ff: FlatForest,
-    x: Any,
+    x: npt.ArrayLike,
     target: int,
     features: Sequence[str] | None = None,
     bounds: Bounds | None = None,
@@ -68,7 +72,7 @@ def counterfactual(
 
 def counterfactuals(
     ff: FlatForest,
-    x: Any,
+    x: npt.ArrayLike,
     targets: Sequence[int] | None = None,
     features: Sequence[str] | None = None,
     bounds: Bounds | None = None,
@@ -94,7 +98,7 @@ def counterfactuals(
     row = _row(ff, x)
     prep = _prepared(ff)
     if targets is None:
-        keys: list[Any] = list(range(ff.n_classes))
+        keys: list[int] = list(range(ff.n_classes))
         asked = prep.every_target
     else:
         keys = list(dict.fromkeys(targets))
@@ -210,7 +214,7 @@ class _Prepared:
     per call, so the kernel sees one signature (never written)."""
     every_feature: Features
     """Every feature, unbounded: the features when none are given (never written)."""
-    asked: dict[Any, Features] = field(default_factory=dict)
+    asked: dict[_AskedKey, Features] = field(default_factory=dict)
     """By ``(names, bounds)``; only lists that passed the checks are remembered."""
 
 
@@ -237,8 +241,9 @@ def _features(
     the same ones every time); only arguments that passed the checks are."""
     names = tuple(ff.feature_names if features is None else features)
     bounds = dict(bounds or {})
+    key: _AskedKey | None
     try:
-        key: Any = (names, tuple((k, float(b[0]), float(b[1])) for k, b in bounds.items()))
+        key = (names, tuple((k, float(b[0]), float(b[1])) for k, b in bounds.items()))
         hit = prep.asked.get(key)
     except (TypeError, ValueError, IndexError):  # the checks below say what is wrong
         key = hit = None
@@ -274,12 +279,12 @@ def _checked_features(
 # -- arguments ------------------------------------------------------------------------------
 
 
-def _check_target(ff: FlatForest, target: Any) -> None:
+def _check_target(ff: FlatForest, target: float) -> None:
     if not 0 <= target < ff.n_classes or target != int(target):
         raise ValueError(f"target must be a class index in [0, {ff.n_classes}), got {target}")
 
 
-def _row(ff: FlatForest, x: Any) -> np.ndarray:
+def _row(ff: FlatForest, x: npt.ArrayLike) -> np.ndarray:
     # A fresh writable C-ordered copy: the one array layout the kernel is compiled for.
     row = np.array(x, dtype=np.float64).reshape(-1)
     if row.shape != (ff.n_features,):

@@ -14,13 +14,17 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
+import numpy.typing as npt
 
 from analyzer.forest import persist
 from analyzer.forest.arrays import FLOAT_KEYS, INDEX_KEYS, LEAF, check_kind, frozen
 from analyzer.forest.kernels import _proba_many, _proba_one, goes_left
+
+if TYPE_CHECKING:
+    from sklearn.ensemble import RandomForestClassifier
 
 _ROW_SUM_TOL = 1e-9
 """Rows of ``tree_.value`` whose sum is within this of 1 are taken as they are."""
@@ -105,9 +109,13 @@ class FlatForest:
 
     @classmethod
     def from_sklearn(
-        cls, rf: Any, feature_names: Sequence[str], class_names: Sequence[str]
+        cls,
+        rf: RandomForestClassifier,
+        feature_names: Sequence[str],
+        class_names: Sequence[str],
     ) -> FlatForest:
-        """Flatten a fitted single-output forest classifier (RandomForestClassifier)."""
+        """Flatten a fitted single-output forest classifier (RandomForestClassifier, or
+        one shaped like it: :class:`analyzer.viper.OneTree`)."""
         if not hasattr(rf, "estimators_"):
             raise ValueError(f"{type(rf).__name__} is not a fitted forest (no estimators_)")
         if getattr(rf, "n_outputs_", 1) != 1:
@@ -186,7 +194,7 @@ class FlatForest:
         """The kernels' arguments for probabilities: the tree arrays, value and roots."""
         return (*self.tree_arrays(), self.value, self.roots)
 
-    def _as_float32(self, X: Any) -> np.ndarray:
+    def _as_float32(self, X: npt.ArrayLike) -> np.ndarray:
         """X as scikit-learn sees it: float32, 2-D, C order, no infinities."""
         x = np.asarray(X, dtype=np.float32)
         if x.ndim == 1:
@@ -200,7 +208,7 @@ class FlatForest:
             raise ValueError("X holds infinite values (or values beyond float32's range)")
         return np.ascontiguousarray(x)
 
-    def proba(self, X: Any) -> np.ndarray:
+    def proba(self, X: npt.ArrayLike) -> np.ndarray:
         """Class probabilities ``(n, n_classes)``, equal to ``rf.predict_proba(X)``.
 
         A single row ``(n_features,)`` gives one row ``(1, n_classes)``.
@@ -210,7 +218,7 @@ class FlatForest:
             return _proba_one(*self.proba_arrays(), x[0])[None, :]
         return _proba_many(*self.proba_arrays(), x)
 
-    def predict(self, X: Any) -> np.ndarray:
+    def predict(self, X: npt.ArrayLike) -> np.ndarray:
         """Class indices ``(n,)``: the first maximum of ``proba``, as scikit-learn's argmax.
 
         ``np.asarray(self.classes)[predict(X)]`` equals ``rf.predict(X)``.
@@ -224,7 +232,7 @@ class FlatForest:
         if not 0 <= tree < self.n_trees:
             raise ValueError(f"tree must be in [0, {self.n_trees}), got {tree}")
 
-    def _walk(self, x: Any, tree: int) -> tuple[np.ndarray, list[int]]:
+    def _walk(self, x: npt.ArrayLike, tree: int) -> tuple[np.ndarray, list[int]]:
         """The float32 row and the global node ids from the tree's root to its leaf."""
         self._check_tree(tree)
         x32 = self._as_float32(x)
@@ -240,18 +248,18 @@ class FlatForest:
             nodes.append(node)
         return row, nodes
 
-    def node_path(self, x: Any, tree: int = 0) -> list[int]:
+    def node_path(self, x: npt.ArrayLike, tree: int = 0) -> list[int]:
         """Node ids within ``tree``, root to leaf, as ``decision_path(x).indices`` gives them."""
         _, nodes = self._walk(x, tree)
         root = int(self.roots[tree])
         return [n - root for n in nodes]
 
-    def leaf_class(self, x: Any, tree: int = 0) -> int:
+    def leaf_class(self, x: npt.ArrayLike, tree: int = 0) -> int:
         """The class index that ``tree`` alone votes for (its leaf's first maximum)."""
         _, nodes = self._walk(x, tree)
         return int(np.argmax(self.value[nodes[-1]]))
 
-    def path(self, x: Any, tree: int = 0) -> list[RuleStep]:
+    def path(self, x: npt.ArrayLike, tree: int = 0) -> list[RuleStep]:
         """The tests on ``x``'s way through ``tree``, root first (Fig. 6's rule).
 
         Repeated tests of one feature are kept: they are what the tree does.

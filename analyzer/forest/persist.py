@@ -11,12 +11,16 @@ import os
 import zipfile
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Protocol, TypeVar
 
 import numpy as np
 
 from analyzer.forest.arrays import FLOAT_KEYS, INDEX_KEYS, NAME_KEYS, check_kind
 from infra.files import atomic_write
+
+if TYPE_CHECKING:
+    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.tree import DecisionTreeClassifier
 
 log = logging.getLogger(__name__)
 
@@ -33,7 +37,19 @@ oob scores): ``skops.io.get_untrusted_types`` lists just the Cython ``Tree``.
 """
 
 
-def save_npz(ff: Any, path: str | os.PathLike[str]) -> Path:
+class Flattened(Protocol):
+    """What :func:`save_npz` reads of a ``FlatForest`` (which imports this module), besides
+    its arrays and names (read by key)."""
+
+    @property
+    def classes(self) -> tuple[int, ...]: ...
+    @property
+    def n_trees(self) -> int: ...
+    @property
+    def n_nodes(self) -> int: ...
+
+
+def save_npz(ff: Flattened, path: str | os.PathLike[str]) -> Path:
     """Write a ``FlatForest``'s arrays and names to ``path`` (no pickles: names are
     unicode arrays)."""
     arrays = {
@@ -115,7 +131,7 @@ def load_npz(path: str | os.PathLike[str], cls: Callable[..., T]) -> T:
 # -- the estimator itself, through skops --------------------------------------------------
 
 
-def save_skops(rf: Any, path: str | os.PathLike[str]) -> Path:
+def save_skops(rf: object, path: str | os.PathLike[str]) -> Path:
     """Write a fitted RandomForestClassifier with ``skops.io`` (no pickle), atomically."""
     import skops.io as sio  # skops and sklearn are slow to import: only to save or load
     from sklearn.ensemble import RandomForestClassifier
@@ -127,7 +143,7 @@ def save_skops(rf: Any, path: str | os.PathLike[str]) -> Path:
     return out
 
 
-def save_tree_skops(tree: Any, path: str | os.PathLike[str]) -> Path:
+def save_tree_skops(tree: object, path: str | os.PathLike[str]) -> Path:
     """Write one fitted DecisionTreeClassifier (the VIPER tree) with ``skops.io``."""
     import skops.io as sio  # skops and sklearn are slow to import: only to save or load
     from sklearn.tree import DecisionTreeClassifier
@@ -137,7 +153,7 @@ def save_tree_skops(tree: Any, path: str | os.PathLike[str]) -> Path:
     return atomic_write(Path(path), lambda fh: sio.dump(tree, fh))
 
 
-def load_tree_skops(path: str | os.PathLike[str]) -> Any:
+def load_tree_skops(path: str | os.PathLike[str]) -> DecisionTreeClassifier:
     """Load a DecisionTreeClassifier saved by :func:`save_tree_skops`, trusting only the
     allow-list (as :func:`load_skops`)."""
     import skops.io as sio  # skops and sklearn are slow to import: only to save or load
@@ -158,7 +174,7 @@ def load_tree_skops(path: str | os.PathLike[str]) -> Any:
     return obj
 
 
-def check_tree(tree: Any, path: str | os.PathLike[str]) -> None:
+def check_tree(tree: object, path: str | os.PathLike[str]) -> None:
     """Raise ValueError unless a loaded tree's arrays describe a tree that ``predict`` can
     walk: a node is a leaf (both children -1) or splits on a feature the estimator has,
     into children numbered after it (as scikit-learn numbers them, so no walk can loop)
@@ -184,7 +200,7 @@ def check_tree(tree: Any, path: str | os.PathLike[str]) -> None:
         raise ValueError(f"{path} holds a tree that splits on a feature it does not have")
 
 
-def load_skops(path: str | os.PathLike[str]) -> Any:
+def load_skops(path: str | os.PathLike[str]) -> RandomForestClassifier:
     """Load a RandomForestClassifier saved by ``save_skops``, trusting only what it needs.
 
     Any type outside skops' defaults and ``SKOPS_ALLOWED_TYPES`` is refused before a

@@ -5,7 +5,6 @@ measured where it matters, on the road."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
 
 from analyzer import artefacts as art
 from analyzer.distill import closed_loop
@@ -13,14 +12,15 @@ from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.stage import Run, stage
+from infra.jsontypes import JsonObject
 
 
 @dataclass(frozen=True)
 class ClosedLoop:
-    summary: dict[str, Any]
+    summary: JsonObject
     """The DQN's and the forest's driving figures and their agreement (``fidelity.json``'s
     ``closed_loop``, written by the fidelity stage)."""
-    section: dict[str, Any] = field(default_factory=dict)
+    section: JsonObject = field(default_factory=dict)
 
 
 @stage("closed_loop")

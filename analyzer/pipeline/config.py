@@ -6,7 +6,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Literal
 
 from analyzer.distill import ForestConfig
 from analyzer.faithfulness import FaithfulnessConfig
@@ -14,6 +14,7 @@ from analyzer.selection import SelectionRule
 from analyzer.viper import ViperConfig
 from infra.executors import EXECUTOR_FLAG, RAY_ADDRESS_FLAG, check_executor
 from infra.flags import NO_FLAG, changed_flags, flag
+from infra.jsontypes import JsonObject
 from infra.storage import path_or_uri
 from recorder.env_flags import ALLOW_CLASS_FLAG
 
@@ -157,7 +158,7 @@ class AnalyzeConfig:
         parameters) are not listed."""
         return changed_flags(self)
 
-    def id_settings(self) -> dict[str, Any]:
+    def id_settings(self) -> JsonObject:
         """The settings the analysis id depends on."""
         return {
             "shap": [self.shap, self.groups, self.shap_tolerance, self.shap_max_rounds],

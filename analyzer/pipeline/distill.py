@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +17,10 @@ from analyzer.manifest_schema import DistillSection, Forest
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.stage import Run, stage
+from infra.jsontypes import JsonObject
+
+if TYPE_CHECKING:
+    from sklearn.ensemble import RandomForestClassifier
 
 MIN_TEST_DRIVES = 5
 """Fewer held-out drives than this and the open-loop accuracy gets a warning: one drive's
@@ -27,17 +31,17 @@ accuracy says little about the policy."""
 class Distilled:
     """The forest on D*, its flattened trees, and its open-loop fidelity."""
 
-    rf: Any
+    rf: RandomForestClassifier
     """The fitted ``sklearn.ensemble.RandomForestClassifier``."""
     flat: FlatForest
     pred: np.ndarray
     """``(n,)``: the forest's action index for every step."""
     test: np.ndarray
     """``(n,)`` bool: the held-out drives' steps."""
-    open_loop: dict[str, Any]
+    open_loop: JsonObject
     importance_all: np.ndarray
     """``(M,)``: the all-feature forest's impurity importance (a faithfulness order)."""
-    section: dict[str, Any]
+    section: JsonObject
 
 
 @stage("distill")

@@ -6,7 +6,6 @@ AUM, PGI, PGU (:mod:`analyzer.faithfulness`), per step, into ``faithfulness.parq
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -19,6 +18,7 @@ from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
+from infra.jsontypes import JsonObject
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,7 @@ class Faithfulness:
     """Steps evaluated."""
     of: int
     """Steps in the analysis."""
-    section: dict[str, Any]
+    section: JsonObject
 
 
 FAITH_BLOCK = 32
@@ -113,7 +113,7 @@ def _evaluate(
     pick: np.ndarray,
     forest_order: np.ndarray,
     rng: np.random.Generator,
-) -> tuple[dict[str, list[Any]], Sums]:
+) -> tuple[dict[str, list[object]], Sums]:
     """Every metric of the steps ``shap.sample[pick]``, in blocks of :data:`FAITH_BLOCK`:
     the table's columns, and the summed curves of each order."""
     fc, m = run.cfg.faithfulness, len(data.features)
@@ -122,7 +122,7 @@ def _evaluate(
     weights = np.asarray(bg.weights if bg.weights is not None else np.ones(len(bg.states)))
     std = data.x.std(axis=0)
     q = fm.mlp(data.qnet.linears(), data.qnet.activation)
-    rows: dict[str, list[Any]] = {k: [] for k in ("drive", "step", "action", *METRICS)}
+    rows: dict[str, list[object]] = {k: [] for k in ("drive", "step", "action", *METRICS)}
     sums: Sums = {o: {"deletion": np.zeros(m + 1), "insertion": np.zeros(m + 1)} for o in fm.ORDERS}
     drives, step_ids = data.ds.steps.column("drive"), data.ds.steps.column("step")
     for start in range(0, len(steps), FAITH_BLOCK):

@@ -5,7 +5,6 @@ and the manifest's ``fidelity``."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 from analyzer import artefacts as art
 from analyzer.manifest_schema import Fidelity as FidelityModel
@@ -14,16 +13,17 @@ from analyzer.pipeline.closed_loop import ClosedLoop
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.stage import Run, stage
 from analyzer.pipeline.viper import Viper
+from infra.jsontypes import JsonObject
 
 
 @dataclass(frozen=True)
 class Fidelity:
-    section: dict[str, Any]
+    section: JsonObject
 
 
 @stage("fidelity")
 def run(run: Run, forest: Distilled, closed: ClosedLoop | None, viper: Viper | None) -> Fidelity:
-    fidelity: dict[str, Any] = {"open_loop": forest.open_loop}
+    fidelity: JsonObject = {"open_loop": forest.open_loop}
     if closed is not None:
         fidelity["closed_loop"] = closed.summary
     if viper is not None:

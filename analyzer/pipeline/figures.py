@@ -6,7 +6,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -22,12 +21,13 @@ from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
 from analyzer.rules import threshold_units
+from infra.jsontypes import JsonObject
 from recorder.qnet import sha256_file
 
 
 @dataclass(frozen=True)
 class Figures:
-    section: dict[str, Any] = field(default_factory=dict)
+    section: JsonObject = field(default_factory=dict)
 
 
 def explained_action(actions: tuple[str, ...], chosen: np.ndarray) -> str:

@@ -4,9 +4,9 @@ units, ranges, groups, actions) that every later stage and the service read as d
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -14,8 +14,10 @@ from analyzer import artefacts as art
 from analyzer.ingest import Dataset, load
 from analyzer.manifest_schema import FeatureSpecModel, IngestSection, InputFile, Network, Output
 from analyzer.pipeline.stage import Run, stage
+from infra.jsontypes import JsonObject
 from recorder.qnet import MLP, load_qnet
 from recorder.scenario import ScenarioSpec, check_classes
+from recorder.schema import output_fields
 
 MAX_Q_DRIFT = 1e-4
 """The attached model must reproduce every recorded Q-value to this (float32 rounding)."""
@@ -40,7 +42,7 @@ class Ingested:
     """The largest ``|Q - recorded Q|``."""
     example_state: dict[str, float]
     """The state Fig. 6 follows and the service's examples show (:func:`example_state`)."""
-    section: dict[str, Any]
+    section: JsonObject
 
     @property
     def spec(self) -> ScenarioSpec:
@@ -78,7 +80,7 @@ def run(run: Run) -> Ingested:
     # every recorded output (the scores first, then V(s), probabilities, quantile spreads)
     ours = model.policy.recorded(x.astype(np.float32)).astype(np.float64)
     recorded = np.column_stack(
-        [ds.steps.column(o["name"]).to_numpy().astype(np.float64) for o in ds.outputs]
+        [ds.steps.column(name).to_numpy().astype(np.float64) for name in output_fields(ds.outputs)]
     )
     q = ours[:, : len(ds.actions)]
     drift = float(np.max(np.abs(ours - recorded), initial=0.0))
@@ -95,9 +97,7 @@ def run(run: Run) -> Ingested:
     return Ingested(ds, model_path, model.qnet, model.policy.value, x, q, drift, example, section)
 
 
-def _section(
-    ds: Dataset, x: np.ndarray, example: dict[str, float], network: Network
-) -> dict[str, Any]:
+def _section(ds: Dataset, x: np.ndarray, example: dict[str, float], network: Network) -> JsonObject:
     spec = scenario_of(ds)
     return IngestSection(
         inputs=[
@@ -139,7 +139,7 @@ def scenario_of(ds: Dataset) -> ScenarioSpec:
     return ds.spec
 
 
-def example_state(ds: Dataset, x: np.ndarray, instance: Any) -> dict[str, float]:
+def example_state(ds: Dataset, x: np.ndarray, instance: Mapping[str, float]) -> dict[str, float]:
     """The state Fig. 6 follows and the service's examples show: ``instance`` (the
     paper's, :data:`analyzer.pipeline.config.PAPER_INSTANCE`) if the analysis has every
     feature it names, each within its range, with the other features at their median

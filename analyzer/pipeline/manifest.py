@@ -4,13 +4,12 @@ the sha256 of every file written, which the service checks before it serves a by
 
 from __future__ import annotations
 
-from typing import Any
-
 from analyzer import artefacts as art
 from analyzer.manifest_schema import Manifest
 from analyzer.pipeline.config import AnalyzeConfig
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.stage import Run
+from infra.jsontypes import JsonObject
 from infra.versions import ANALYSIS, package_versions
 from recorder.qnet import sha256_file
 
@@ -23,12 +22,12 @@ def analysis_id(cfg: AnalyzeConfig, data: Ingested) -> str:
     )
 
 
-def build(run: Run, aid: str) -> dict[str, Any]:
+def build(run: Run, aid: str) -> JsonObject:
     """Merge the stages' sections (a key owned by two stages is a bug, and raises) and add
     the analysis' own keys; the artefacts' hashes come last, over every file written. The
     whole is validated by :class:`~analyzer.manifest_schema.Manifest` (a key outside it,
     or of the wrong type, raises ``pydantic.ValidationError``) and written as it dumps."""
-    merged: dict[str, Any] = {}
+    merged: JsonObject = {}
     for section in run.sections:
         clash = merged.keys() & section.keys()
         if clash:

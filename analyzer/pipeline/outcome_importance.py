@@ -25,7 +25,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -38,6 +37,7 @@ from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.outcomes import outcome_players
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
+from infra.jsontypes import JsonObject
 from infra.seeding import episode_seeds
 
 STREAM = 23
@@ -60,7 +60,7 @@ class OutcomeImportance:
     games: dict[str, sverl.PerformanceValues]
     """By :data:`KINDS`."""
     episodes: int
-    section: dict[str, Any]
+    section: JsonObject
 
 
 @stage("outcome_importance")
@@ -99,7 +99,7 @@ def run(run: Run, data: Ingested, values: Shap) -> OutcomeImportance | None:
         ]
         return run.map(sverl.run_job, jobs, on_job)
 
-    def on_job(_: Any) -> None:
+    def on_job(_: object) -> None:
         done[0] += k
         run.report("outcome importance", done[0], planned[0])
 
@@ -162,7 +162,7 @@ DEFINITIONS = {
 
 
 def _write_values(run: Run, players: list[str], games: dict[str, sverl.PerformanceValues]) -> None:
-    rows: dict[str, list[Any]] = {k: [] for k in ("player", "kind", "value", "se", "episode_se")}
+    rows: dict[str, list[object]] = {k: [] for k in ("player", "kind", "value", "se", "episode_se")}
     for g in KINDS:
         pv = games[g]
         for j, pl in enumerate(players):

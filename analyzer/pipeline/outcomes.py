@@ -13,15 +13,16 @@ outcomes depend only on its recording, so the split does not change a byte.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from analyzer import artefacts as art
 from analyzer import columns
+from analyzer.background import Background
 from analyzer.ingest import Dataset
 from analyzer.manifest_schema import Outcomes as OutcomesModel
 from analyzer.manifest_schema import OutcomesSection
@@ -31,6 +32,8 @@ from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
 from analyzer.replay import Crash, DriveRecord, Replayed, critical_decision, replay
 from analyzer.shapley import MLPShapley
+from infra.jsontypes import JsonObject
+from recorder.qnet import MLP
 
 OUTCOME_ROUNDS = 32
 """Antithetic permutations a step when the outcome game is sampled (more than 14 players
@@ -45,7 +48,7 @@ NOT_REPLAYED = "not replayed: no branched steps"
 @dataclass(frozen=True)
 class ReplayJob:
     env_id: str
-    env_config: dict[str, Any]
+    env_config: JsonObject
     model: str
     gamma: float
     record: DriveRecord
@@ -55,7 +58,7 @@ class ReplayJob:
 
 
 @lru_cache(maxsize=4)
-def _greedy(model: str) -> Any:
+def _greedy(model: str) -> Callable[[np.ndarray], int]:
     """The DQN's greedy action, as the recorder took it (one per worker process)."""
     from recorder.qnet import load_qnet
 
@@ -83,7 +86,7 @@ class Outcomes:
     replayed: dict[str, str]
     """Each drive's replay status."""
     crashes: list[Crash]
-    section: dict[str, Any]
+    section: JsonObject
 
 
 @stage("outcomes")
@@ -102,7 +105,7 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
     ]
     done = [0]
 
-    def on_drive(_: Any) -> None:
+    def on_drive(_: object) -> None:
         done[0] += 1
         run.report("outcomes", done[0], len(jobs))
 
@@ -135,7 +138,7 @@ def run(run: Run, data: Ingested, values: Shap) -> Outcomes | None:
             tables=[art.OUTCOMES, art.OUTCOME_SHAP, art.CRASHES],
             players=kind,
             definitions=DEFINITIONS,
-            **shap_info,
+            outcome_shap=shap_info,
         )
     )
     return Outcomes(status, crashes, section.dump())
@@ -231,7 +234,7 @@ def _write_outcomes(
     run: Run, data: Ingested, records: dict[str, DriveRecord], exact: list[Replayed]
 ) -> None:
     fields = [name for name, _ in art.BRANCH_FIELDS]
-    rows: dict[str, list[Any]] = {k: [] for k in ("drive", "step", "action", *fields)}
+    rows: dict[str, list[object]] = {k: [] for k in ("drive", "step", "action", *fields)}
     for r in exact:
         rec = records[r.drive]
         for t in sorted(r.branches):
@@ -258,7 +261,7 @@ def _write_crashes(
 ) -> None:
     """Every crashed drive, explained or not (then with its replay status)."""
     told = {c.drive: c for c in crashes}
-    rows: dict[str, list[Any]] = {name: [] for name, _ in art.CRASH_FIELDS}
+    rows: dict[str, list[object]] = {name: [] for name, _ in art.CRASH_FIELDS}
     for d, rec in records.items():
         if not rec.crashed:
             continue
@@ -294,7 +297,7 @@ def _write_outcome_shap(
     exact: list[Replayed],
     players: list[str],
     kind: str,
-) -> dict[str, Any]:
+) -> JsonObject:
     starts = {d: a for d, (a, _) in drive_rows(data.ds).items()}
     keys = [(r.drive, t) for r in exact for t in sorted(r.branches)]
     branches = {(r.drive, t): r.branches[t] for r in exact for t in r.branches}
@@ -305,8 +308,11 @@ def _write_outcome_shap(
         len(keys), a
     )
     bg = values.background
-    cols: dict[str, Any] = {"drive": [k[0] for k in keys], "step": [k[1] for k in keys]}
-    info: dict[str, Any] = {}
+    cols: dict[str, list[str] | list[int] | np.ndarray] = {
+        "drive": [k[0] for k in keys],
+        "step": [k[1] for k in keys],
+    }
+    info: JsonObject = {}
     sampled = kind == "features" and values.method != "exact"
     if not sampled:
         ex = MLPShapley(data.qnet.linears(), bg.states, bg.weights, activation=data.qnet.activation)
@@ -333,11 +339,11 @@ def _write_outcome_shap(
     if len(x) and not sampled:
         total = np.take_along_axis(rtg, seen[:, -1:], 1) - np.take_along_axis(rtg, seen[:, :1], 1)
         info["max_efficiency_residual"] = float(np.max(np.abs(phi_r.sum(1) - total[:, 0])))
-    return {"outcome_shap": info}
+    return info
 
 
 def _sampled(
-    data: Ingested, bg: Any, x: np.ndarray, rtg: np.ndarray, crash: np.ndarray, seed: int
+    data: Ingested, bg: Background, x: np.ndarray, rtg: np.ndarray, crash: np.ndarray, seed: int
 ) -> tuple[np.ndarray, ...]:
     """The outcome games sampled, step by step (see :class:`_CoalitionPolicy`)."""
     m = len(data.features)
@@ -354,7 +360,9 @@ class _CoalitionPolicy:
     """``pi_C(x)`` for any coalition mask, from its values over the whole background;
     remembered, since both games walk the same permutations (same seed)."""
 
-    def __init__(self, qnet: Any, background: np.ndarray, weights: Any, x: np.ndarray) -> None:
+    def __init__(
+        self, qnet: MLP, background: np.ndarray, weights: np.ndarray, x: np.ndarray
+    ) -> None:
         self.qnet, self.bg, self.x = qnet, background, x
         self.w = np.asarray(weights, float) / np.sum(weights)
         self.seen: dict[bytes, int] = {}
@@ -370,5 +378,5 @@ class _CoalitionPolicy:
                 self.seen[mk.tobytes()] = a
         return np.asarray([self.seen[mk.tobytes()] for mk in masks])
 
-    def game(self, outcome: np.ndarray) -> Any:
+    def game(self, outcome: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
         return lambda masks: outcome[self.actions(masks)]

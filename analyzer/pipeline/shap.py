@@ -12,14 +12,13 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from analyzer import artefacts as art
 from analyzer import background as bgmod
 from analyzer.calibration import calibrate, warning
-from analyzer.explainer import Explained, Explainer
+from analyzer.explainer import Explained, Explainer, ExplainerSettings
 from analyzer.manifest_schema import (
     Baseline,
     Calibration,
@@ -34,6 +33,7 @@ from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap_sink import FIGURE_STEPS, ShapSink, SinkTotals
 from analyzer.pipeline.stage import Run, stage
 from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, RESOLUTION
+from infra.jsontypes import JsonObject
 from recorder.scenario import check_names
 
 EXACT_BUDGET = 2**14 * 100
@@ -73,10 +73,10 @@ class Shap:
     """``[start, end)`` of each batch."""
     interactions_table: str | None
     """What the interactions table is called in the folder (None: there is none)."""
-    settings: dict[str, Any]
+    settings: ExplainerSettings
     """The explainer's settings (method, groups as indexes, tolerance, rounds, seed,
     activation), for explaining another output the same way."""
-    section: dict[str, Any]
+    section: JsonObject
 
 
 def parse_groups(text: str, features: tuple[str, ...]) -> dict[str, list[str]]:
@@ -139,7 +139,7 @@ def run(run: Run, data: Ingested) -> Shap:
     groups = parse_groups(cfg.groups, features) if cfg.groups else dict(data.spec.groups)
     method = choose_method(cfg.shap, len(features), len(bg.states), bool(groups))
     q_range = float(data.q.max() - data.q.min()) if len(data.x) else 0.0
-    settings: dict[str, Any] = {
+    settings: ExplainerSettings = {
         "method": method,
         "groups": [[features.index(f) for f in fs] for fs in groups.values()],
         "tolerance": cfg.shap_tolerance * q_range,
@@ -198,9 +198,9 @@ def _stream(
     data: Ingested,
     explainer: Explainer,
     bg: bgmod.Background,
-    settings: dict[str, Any],
+    settings: ExplainerSettings,
     batches: list[tuple[int, int]],
-) -> tuple[Iterator[Explained], dict[str, Any]]:
+) -> tuple[Iterator[Explained], JsonObject]:
     """The batches' values in batch order, computed on this machine's threads or on Ray
     actors, and the manifest's record of where (``executor``, without its batch count)."""
     cfg, n = run.cfg, len(data.x)
@@ -289,10 +289,10 @@ def _section(
     groups: dict[str, list[str]],
     totals: SinkTotals,
     sampling: Sampling | None,
-    executor: dict[str, Any],
+    executor: JsonObject,
     batches: list[tuple[int, int]],
     drawn: int,
-) -> dict[str, Any]:
+) -> JsonObject:
     n, m = data.x.shape
     exact = method == "exact"
     players = totals.players

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pyarrow as pa
@@ -125,7 +125,7 @@ class ShapSink:
 
     def _write_columns(self, e: Explained) -> None:
         features, actions = self.data.features, self.data.actions
-        cols: dict[str, Any] = {}
+        cols: dict[str, np.ndarray] = {}
         for k, a in enumerate(actions):
             for j, f in enumerate(features):
                 cols[columns.shap_column(a, f)] = e.values[:, k, j]
@@ -149,7 +149,7 @@ class ShapSink:
         assert inter is not None
         n, a = inter.shape[:2]
         steps = self.data.ds.steps.slice(start, end - start)
-        cols: dict[str, Any] = {
+        cols: dict[str, pa.Array] = {
             "drive": pa.array(np.repeat(np.asarray(steps.column("drive").to_pylist()), a)),
             "step": pa.array(np.repeat(steps.column("step").to_numpy(), a)),
             art.EXPLAINED_ACTION: pa.array(np.tile(np.asarray(self.data.actions), n)),

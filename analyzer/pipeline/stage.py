@@ -16,10 +16,11 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+from typing import TYPE_CHECKING, Concatenate, ParamSpec, Protocol, TypeVar
 
 from analyzer.pipeline.config import AnalyzeConfig
 from infra.executors import Executor, plain
+from infra.jsontypes import JsonObject
 
 if TYPE_CHECKING:
     from analyzer.cluster import RayRunner
@@ -28,6 +29,7 @@ log = logging.getLogger(__name__)
 
 J = TypeVar("J")
 R = TypeVar("R")
+P = ParamSpec("P")
 
 Progress = Callable[[str, int, int], None]
 """``progress(stage, done, total)``: long stages report as they go (the CLI draws bars)."""
@@ -36,7 +38,7 @@ Progress = Callable[[str, int, int], None]
 class Result(Protocol):
     """What a stage returns: at least its manifest section (possibly empty)."""
 
-    section: dict[str, Any]
+    section: JsonObject
 
 
 @dataclass
@@ -53,7 +55,7 @@ class Run:
     warnings: list[str] = field(default_factory=list)
     timings: dict[str, float] = field(default_factory=dict)
     """Seconds each stage took, by ``<stage>_s``."""
-    sections: list[dict[str, Any]] = field(default_factory=list)
+    sections: list[JsonObject] = field(default_factory=list)
     """The sections of the stages that ran, in order."""
 
     def warn(self, message: str) -> None:
@@ -81,14 +83,16 @@ class Run:
         return self.executor.map(plain(fn), jobs, on_result)
 
 
-def stage(name: str) -> Callable[[Callable[..., R]], Callable[..., R]]:
+def stage(
+    name: str,
+) -> Callable[[Callable[Concatenate[Run, P], R]], Callable[Concatenate[Run, P], R]]:
     """Make a stage function: its time goes to ``run.timings[name + "_s"]`` and its result's
     section (if it returns one) to ``run.sections``. The function's first argument is the
     :class:`Run`."""
 
-    def wrap(fn: Callable[..., R]) -> Callable[..., R]:
+    def wrap(fn: Callable[Concatenate[Run, P], R]) -> Callable[Concatenate[Run, P], R]:
         @functools.wraps(fn)
-        def timed(run: Run, *args: Any, **kwargs: Any) -> R:
+        def timed(run: Run, /, *args: P.args, **kwargs: P.kwargs) -> R:
             t0 = time.perf_counter()
             result = fn(run, *args, **kwargs)
             run.timings[f"{name}_s"] = time.perf_counter() - t0

@@ -5,7 +5,6 @@ base values and the forest's action, joined batch by batch), ``background.parque
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -13,20 +12,22 @@ import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
 from analyzer import columns, table_io
+from analyzer.manifest_schema import Selection, TablesSection
 from analyzer.manifest_schema import Tables as TablesModel
-from analyzer.manifest_schema import TablesSection
 from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
+from infra.jsontypes import JsonObject
+from recorder.schema import output_fields
 
 
 @dataclass(frozen=True)
 class Tables:
-    written: dict[str, Any]
+    written: TablesModel
     """What each table is called in the folder (a file, or a folder of parts)."""
-    section: dict[str, Any]
+    section: JsonObject
 
 
 @stage("write")
@@ -67,7 +68,7 @@ def run(run: Run, data: Ingested, shap: Shap, sel: Selected, forest: Distilled) 
         row_group_rows=table_io.ROW_GROUP_ROWS,
         part_rows=table_io.PART_ROWS,
     )
-    return Tables(written.dump(), TablesSection(tables=written).dump())
+    return Tables(written, TablesSection(tables=written).dump())
 
 
 def _steps_table(
@@ -77,15 +78,15 @@ def _steps_table(
     base values and the forest's action."""
     s = data.ds.steps.slice(a, b - a)
     features, actions = data.features, data.actions
-    cols: dict[str, Any] = {
+    cols: dict[str, object] = {
         "drive": s.column("drive"),
         "step": s.column("step"),
         "t": s.column("t"),
     }
     for f in features:
         cols[f] = s.column(f)
-    for o in data.ds.outputs:
-        cols[o["name"]] = s.column(o["name"])
+    for name in output_fields(data.ds.outputs):
+        cols[name] = s.column(name)
     chosen = s.column("action").to_numpy()
     names = np.asarray(actions)
     cols["action"] = pa.array(names[chosen])
@@ -109,9 +110,9 @@ def _importance_table(
     imp: np.ndarray,
     features: tuple[str, ...],
     actions: tuple[str, ...],
-    selection: dict[str, Any],
+    selection: Selection,
 ) -> pa.Table:
-    rows: dict[str, list[Any]] = {
+    rows: dict[str, list[str | float | bool]] = {
         "action": [],
         "feature": [],
         "mean_abs_shap": [],
@@ -126,6 +127,6 @@ def _importance_table(
             rows["feature"].append(f)
             rows["mean_abs_shap"].append(float(imp[k, j]))
             rows["share_of_action"].append(float(imp[k, j] / total) if total > 0 else 0.0)
-            rows["share_total"].append(selection["share"][f])
-            rows["selected"].append(f in selection["selected"])
+            rows["share_total"].append(selection.share[f])
+            rows["selected"].append(f in selection.selected)
     return pa.table(rows)

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from analyzer import artefacts as art
+from analyzer.manifest_schema import Tables as TablesModel
 from analyzer.manifest_schema import Timelines as TimelinesModel
 from analyzer.manifest_schema import TimelinesSection
 from analyzer.pipeline.config import AnalyzeConfig
@@ -20,12 +20,13 @@ from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.stage import Run, stage
 from analyzer.pipeline.tables import Tables
 from analyzer.timeline import write_all
+from infra.jsontypes import JsonObject
 from recorder.schema import score_label
 
 
 @dataclass(frozen=True)
 class Timelines:
-    section: dict[str, Any]
+    section: JsonObject
 
 
 @stage("timelines")
@@ -44,7 +45,7 @@ def run(run: Run, data: Ingested, tables: Tables, analysis_id: str) -> Timelines
     return Timelines(TimelinesSection(timelines=record).dump())
 
 
-def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any], aid: str) -> None:
+def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: TablesModel, aid: str) -> None:
     drives = pc.unique(data.ds.steps.column("drive")).to_pylist()
     if cfg.timelines != "all":
         drives = drives[: int(cfg.timelines)]
@@ -52,8 +53,8 @@ def _write(cfg: AnalyzeConfig, tmp: Path, data: Ingested, tables: dict[str, Any]
         return
     # only these drives' rows, read back from what the tables stage wrote
     where = [("drive", "in", drives)] if cfg.timelines != "all" else None
-    steps = pq.read_table(tmp / tables["steps"], filters=where)
-    scene = pq.read_table(tmp / tables["scene"], filters=where) if tables["scene"] else None
+    steps = pq.read_table(tmp / tables.steps, filters=where)
+    scene = pq.read_table(tmp / tables.scene, filters=where) if tables.scene else None
     branched = {  # the outcomes stage's tables, where it ran
         name: pq.read_table(tmp / name) if (tmp / name).is_file() else None
         for name in (art.OUTCOMES, art.CRASHES)

@@ -16,26 +16,26 @@ form groups) and the manifest's ``value_shap``. Runs on this machine's threads, 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from analyzer import artefacts as art
 from analyzer import columns
-from analyzer.explainer import Explainer
+from analyzer.explainer import Explainer, ExplainerSettings
 from analyzer.manifest_schema import ValueShap as ValueShapModel
 from analyzer.manifest_schema import ValueShapSection
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import BATCH_STEPS, Shap
 from analyzer.pipeline.stage import Run, stage
+from infra.jsontypes import JsonObject
 
 
 @dataclass(frozen=True)
 class ValueShap:
     importance: dict[str, float]
     """Mean |phi| of V(s) per feature, over every step."""
-    section: dict[str, Any]
+    section: JsonObject
 
 
 @stage("value_shap")
@@ -46,7 +46,7 @@ def run(run: Run, data: Ingested, values: Shap) -> ValueShap | None:
     n, features = len(data.x), list(data.features)
     value = net.outputs(data.x.astype(np.float32)).astype(np.float64)[:, 0]
     v_range = float(value.max() - value.min()) if n else 0.0
-    settings = {
+    settings: ExplainerSettings = {
         **values.settings,
         "tolerance": cfg.shap_tolerance * v_range,
         "activation": net.activation,
@@ -64,7 +64,7 @@ def run(run: Run, data: Ingested, values: Shap) -> ValueShap | None:
         phi = e.values[:, 0, :]
         residual = max(residual, float(np.max(np.abs(e.base[0] + phi.sum(1) - e.output[:, 0]))))
         total += np.abs(phi).sum(0)
-        cols: dict[str, Any] = {
+        cols: JsonObject = {
             "drive": steps.column("drive").slice(a, b - a),
             "step": steps.column("step").slice(a, b - a),
             "value": pa.array(e.output[:, 0].astype(np.float64)),

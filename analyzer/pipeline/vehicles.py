@@ -15,7 +15,6 @@ from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -32,11 +31,12 @@ from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap import Shap
 from analyzer.pipeline.stage import Run, stage
 from analyzer.pipeline.tables import Tables
+from infra.jsontypes import JsonObject
 
 
 @dataclass(frozen=True)
 class Vehicles:
-    section: dict[str, Any]
+    section: JsonObject
 
 
 def _batches(path: Path, columns: list[str]) -> Iterator[pa.Table]:
@@ -85,7 +85,7 @@ def run(run: Run, data: Ingested, values: Shap, tables: Tables) -> Vehicles:
     residual = 0.0
     counts: dict[str, Counter[str]] = {a: Counter() for a in actions}
     scene = data.ds.scene if data.ds.scene is not None and data.ds.scene.num_rows else None
-    for batch in _batches(run.folder / tables.written["steps"], cols):
+    for batch in _batches(run.folder / tables.written.steps, cols):
         sink.write(veh.long_table(batch, actions, rows))
         residual = max(residual, veh.efficiency_residual(batch, actions, rows, features))
         if scene is None:

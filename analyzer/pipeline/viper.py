@@ -18,7 +18,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import partial
-from typing import Any
+from typing import TYPE_CHECKING, TypeAlias
 
 import numpy as np
 
@@ -31,25 +31,28 @@ from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.stage import Run, stage
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_float, as_int, as_object
 from infra.seeding import episode_seeds
 from recorder.evaluate import EpisodeStats, run_episodes, summarise
+
+if TYPE_CHECKING:
+    # a fitted tree; sklearn is slow to import (and ships no types)
+    from sklearn.tree import DecisionTreeClassifier as Tree
 
 CHUNK = 5
 """Episodes a job: small enough to keep the bar moving and the workers even."""
 
 
-Tree = Any
-"""A fitted ``sklearn.tree.DecisionTreeClassifier`` (scikit-learn ships no types)."""
-Driving = dict[str, Any]
+Driving = JsonObject
 """One policy's driving figures on the seeded episodes (:data:`analyzer.distill.DRIVING_KEYS`:
 collision rate, mean return, agreement, gaps, ...)."""
 
 
 @dataclass(frozen=True)
 class Viper:
-    summary: dict[str, Any]
+    summary: JsonObject
     """``fidelity.json``'s ``viper`` (written by the fidelity stage)."""
-    section: dict[str, Any] = field(default_factory=dict)
+    section: JsonObject = field(default_factory=dict)
 
 
 @stage("viper")
@@ -87,13 +90,13 @@ def run(
         recorded=data.x[~test] if vc.start_from_recorded else None,
         allow_classes=cfg.allow_class,
     )
-    dqn = closed.summary["dqn"]
+    dqn = as_object(closed.summary["dqn"], "closed loop dqn")
     drive = partial(_drive, run, data, sel)
 
     swept, distinct, driven, table, chosen = _sweep(run, final, features, drive, dqn)
     saved = _saved(vc, chosen, info)
     tree = dict(swept)[chosen] if chosen is not None else dagger
-    cap = saved["depth"]
+    cap = as_int(saved["depth"], "viper depth")
     xs = data.x[:, sel.idx]
     plain = vp.fit_tree(xs[~test], y[~test], None, features, cap, cfg.seed)
     viper_drive, plain_drive = _drive_both(drive, distinct, driven, tree, plain)
@@ -104,7 +107,7 @@ def run(
     pred = np.asarray(flat.classes)[flat.predict(xs)]
     plain_flat = vp.flatten(plain, features, actions)
     plain_pred = np.asarray(plain_flat.classes)[plain_flat.predict(xs)]
-    summary = {
+    summary: JsonObject = {
         "depth": int(tree.get_depth()),
         "leaves": int(tree.get_n_leaves()),
         "features": list(features),
@@ -128,19 +131,19 @@ def run(
             "open_loop": open_loop(y[test], plain_pred[test], actions),
         },
         "forest_open_loop_accuracy": forest.open_loop["accuracy"],
-        "goal": _goal(int(tree.get_depth()), viper_drive, dqn),
+        "goal": dict(_goal(int(tree.get_depth()), viper_drive, dqn)),
         "depth_sweep": _sweep_record(run, table, chosen, len(final.y), len(distinct), dqn),
     }
     return Viper(summary)
 
 
-Drive = Callable[[Sequence[Tree], str], list[Driving]]
+Drive: TypeAlias = "Callable[[Sequence[Tree], str], list[Driving]]"
 """:func:`_drive` with its run, data and selection bound: trees and a bar's label."""
 
 
 def _sweep(
     run: Run, final: vp.Aggregated, features: Sequence[str], drive: Drive, dqn: Driving
-) -> tuple[list[tuple[int, Tree]], list[Tree], list[Driving], list[dict[str, Any]], int | None]:
+) -> tuple[list[tuple[int, Tree]], list[Tree], list[Driving], list[JsonObject], int | None]:
     """The depth sweep: one tree a depth of :data:`analyzer.viper.SWEEP_DEPTHS` fitted on
     Q-DAgger's ``final`` dataset, each distinct tree driven once; ``(swept, distinct,
     driven, table, chosen depth or None)``. Its time is ``timings.viper_depth_sweep_s``."""
@@ -171,7 +174,7 @@ def _drive_both(
     return (driven[known[0]] if known else got[0]), got[-1]
 
 
-def _saved(vc: vp.ViperConfig, chosen: int | None, info: dict[str, Any]) -> dict[str, Any]:
+def _saved(vc: vp.ViperConfig, chosen: int | None, info: JsonMapping) -> JsonObject:
     """``viper.saved``: which tree is saved (the sweep's, where a depth is within the goal,
     else Q-DAgger's) and why, in words."""
     if chosen is not None:
@@ -195,16 +198,24 @@ def _saved(vc: vp.ViperConfig, chosen: int | None, info: dict[str, Any]) -> dict
     }
 
 
+def _number(figures: JsonMapping, key: str) -> float | None:
+    """A driving figure, a number or null."""
+    value = figures[key]
+    return None if value is None else as_float(value, key)
+
+
 def _goal(depth: int, viper: Driving, dqn: Driving) -> dict[str, bool]:
     """The paper's goal for the tree: depth at most 6, the DQN's collision rate within one
     point, its mean return within 2 %, and 95 % agreement; ``met`` if all four hold."""
     goal = {
         "depth_at_most_6": depth <= 6,
         "collision_rate_within_1_point": vp.collisions_within(
-            viper["collision_rate"], dqn["collision_rate"]
+            _number(viper, "collision_rate"), _number(dqn, "collision_rate")
         ),
-        "mean_return_within_2_percent": vp.return_within(viper["mean_return"], dqn["mean_return"]),
-        "agreement_at_least_95_percent": (viper["agreement"] or 0.0) >= 0.95,
+        "mean_return_within_2_percent": vp.return_within(
+            _number(viper, "mean_return"), _number(dqn, "mean_return")
+        ),
+        "agreement_at_least_95_percent": (_number(viper, "agreement") or 0.0) >= 0.95,
     }
     goal["met"] = all(goal.values())
     return goal
@@ -212,16 +223,16 @@ def _goal(depth: int, viper: Driving, dqn: Driving) -> dict[str, bool]:
 
 def _sweep_record(
     run: Run,
-    table: list[dict[str, Any]],
+    table: list[JsonObject],
     chosen: int | None,
     states: int,
     trees: int,
     dqn: Driving,
-) -> dict[str, Any]:
+) -> JsonObject:
     """``viper.depth_sweep``: the table, the depth chosen, and the rule, in words."""
     cfg = run.cfg
     return {
-        "table": table,
+        "table": list(table),
         "chosen_depth": chosen,
         "choice": (
             f"depth {chosen}: the smallest within the goal"
@@ -259,8 +270,8 @@ def _sweep_table(
     distinct: Sequence[Tree],
     driven: Sequence[Driving],
     dqn: Driving,
-) -> list[dict[str, Any]]:
-    rows: list[dict[str, Any]] = []
+) -> list[JsonObject]:
+    rows: list[JsonObject] = []
     for d, t in swept:
         s = driven[_index(distinct, t)]
         first = next(e for e, u in swept if vp.same_tree(u, t))
@@ -280,8 +291,8 @@ def _sweep_table(
 
 
 def _drive(
-    run: Run, data: Ingested, sel: Selected, trees: Sequence[Any], label: str
-) -> list[dict[str, Any]]:
+    run: Run, data: Ingested, sel: Selected, trees: Sequence[Tree], label: str
+) -> list[Driving]:
     """Each tree on the analysis' seeded episodes, every tree's episodes in one pool (or as
     Ray tasks); the driving figures of each (:data:`DRIVING_KEYS`). An episode depends only
     on its tree and its seed, so the split does not change the results."""
@@ -314,10 +325,22 @@ def _drive(
         for npz in npzs:
             npz.unlink(missing_ok=True)
     summaries = [summarise([results[(i, seed)] for seed in seeds]) for i in range(len(trees))]
-    return [{k: s[k] for k in DRIVING_KEYS} for s in summaries]
+    return [{k: _figure(d[k], k) for k in DRIVING_KEYS} for d in map(dict, summaries)]
 
 
-def _episodes(job: tuple[Any, ...]) -> tuple[int, list[EpisodeStats]]:
+def _figure(value: object, key: str) -> JsonValue:
+    """One driving figure as :func:`recorder.evaluate.summarise` made it: a number, null,
+    or a map of numbers (by reward, by action)."""
+    if value is None or isinstance(value, bool | int | float | str):
+        return value
+    return as_object(value, key)
+
+
+EpisodesJob = tuple[int, str, str, tuple[int, ...], Sequence[int], JsonObject, str, tuple[str, ...]]
+"""(tree, its npz, the model, the selected columns, seeds, env config, env id, classes)"""
+
+
+def _episodes(job: EpisodesJob) -> tuple[int, list[EpisodeStats]]:
     """One chunk of one tree's episodes, in whatever process runs it."""
     i, npz, model, cols, seeds, config, env_id, allow = job
     factory = partial(ForestPolicy, npz, model, cols)

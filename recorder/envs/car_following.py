@@ -25,7 +25,7 @@ Conventions:
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Any, ClassVar, Final
+from typing import TYPE_CHECKING, ClassVar, Final
 
 import numpy as np
 from gymnasium import spaces
@@ -36,6 +36,9 @@ from recorder.envs.common import ShapdriveEnv, check_action, check_positive, che
 from recorder.reward import REWARD_VARIANTS, RewardConfig, reward_terms, total_reward
 from recorder.road import SENSOR_RANGE, leader_state, road_velocity
 from recorder.scenario import Bounds, FeatureSpec
+
+if TYPE_CHECKING:  # highway-env's alias of an action: int | np.ndarray (untyped)
+    from highway_env.envs.common.action import Action
 
 ENV_ID: Final[str] = "car-following-v0"
 
@@ -131,7 +134,7 @@ class CarFollowingEnv(ShapdriveEnv):
     OBSERVATION_KIND: ClassVar[str] = "car-following"
 
     @classmethod
-    def own_config(cls) -> dict[str, Any]:
+    def own_config(cls) -> dict[str, object]:
         return {
             "action": {
                 "type": "DiscreteMetaAction",
@@ -184,7 +187,7 @@ class CarFollowingEnv(ShapdriveEnv):
     def scenario_actions(self) -> tuple[str, ...]:
         return ACTIONS
 
-    def scenario_rows(self) -> dict[str, Any]:
+    def scenario_rows(self) -> dict[str, Vehicle | None]:
         """The vehicle each group of features describes now (None: no leader in range)."""
         _, _, leader = leader_state(self, float(self.config["sensor_range"]))
         return {"ego": self.vehicle, "leader": leader}
@@ -203,6 +206,6 @@ class CarFollowingEnv(ShapdriveEnv):
             )
         return out
 
-    def _terms(self, obs: np.ndarray, action: Any) -> dict[str, float]:
+    def _terms(self, obs: np.ndarray, action: Action | None) -> dict[str, float]:
         d, v = float(obs[0]), float(obs[1])
         return reward_terms(d, v, bool(self.vehicle.crashed), self.reward_config)

@@ -4,7 +4,7 @@ never a silent default."""
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, ClassVar, SupportsFloat
 
 import numpy as np
 from highway_env import utils
@@ -14,6 +14,9 @@ from highway_env.envs.highway_env import HighwayEnv
 
 from recorder.reward import RewardConfig, total_reward
 from recorder.scenario import check_keys
+
+if TYPE_CHECKING:  # highway-env's alias of an action: int | np.ndarray (untyped)
+    from highway_env.envs.common.action import Action
 
 REMOVED_KEYS = (
     "observation",
@@ -29,7 +32,7 @@ REMOVED_KEYS = (
 ACTION_CONFIG_KEYS = frozenset({"type", "longitudinal", "lateral", "target_speeds"})
 
 
-def check_reward_weights(weights: Mapping[str, Any], keys: Iterable[str]) -> None:
+def check_reward_weights(weights: Mapping[str, object], keys: Iterable[str]) -> None:
     keys = set(keys)
     if set(weights) != keys:
         raise ValueError(
@@ -38,7 +41,7 @@ def check_reward_weights(weights: Mapping[str, Any], keys: Iterable[str]) -> Non
         )
 
 
-def check_action(action: Mapping[str, Any], env_id: str, lateral: bool) -> None:
+def check_action(action: Mapping[str, object], env_id: str, lateral: bool) -> None:
     """A DiscreteMetaAction, with or without lane changes as the env needs, and target
     speeds that are at least 2, increasing and evenly spaced (highway-env assumes it)."""
     extra = set(action) - ACTION_CONFIG_KEYS
@@ -64,10 +67,11 @@ def check_action(action: Mapping[str, Any], env_id: str, lateral: bool) -> None:
         )
 
 
-def check_positive(config: Mapping[str, Any], *keys: str) -> None:
+def check_positive(config: Mapping[str, object], *keys: str) -> None:
     for key in keys:
-        if not float(config[key]) > 0:
-            raise ValueError(f"{key} must be > 0, got {config[key]}")
+        value = config[key]
+        if not (isinstance(value, SupportsFloat | str) and float(value) > 0):
+            raise ValueError(f"{key} must be > 0, got {value}")
 
 
 class ShapdriveEnv(HighwayEnv):  # type: ignore[misc, unused-ignore]  # highway-env: untyped
@@ -85,22 +89,25 @@ class ShapdriveEnv(HighwayEnv):  # type: ignore[misc, unused-ignore]  # highway-
     reward_config: RewardConfig
 
     @classmethod
-    def own_config(cls) -> dict[str, Any]:
+    def own_config(cls) -> dict[str, object]:
         raise NotImplementedError
 
     @classmethod
-    def default_config(cls) -> dict[str, Any]:
-        config: dict[str, Any] = super().default_config()
+    def default_config(cls) -> dict[str, object]:
+        config: dict[str, object] = super().default_config()
         for key in REMOVED_KEYS:
             config.pop(key, None)
         utils.update_config(config, cls.own_config())
         return config
 
-    def configure(self, config: dict[str, Any] | None) -> None:
+    def configure(self, config: dict[str, object] | None) -> None:
         if config:
             check_keys(self.ENV_ID, config, self.default_config())
             if "action" in config:  # a partial action dict refines the current one
-                config = {**config, "action": {**self.config["action"], **config["action"]}}
+                action = config["action"]
+                if not isinstance(action, Mapping):
+                    raise ValueError(f"action must be an object of action config keys: {action!r}")
+                config = {**config, "action": {**self.config["action"], **action}}
         super().configure(config)
         self._validate()
 
@@ -121,18 +128,18 @@ class ShapdriveEnv(HighwayEnv):  # type: ignore[misc, unused-ignore]  # highway-
         state: np.ndarray = self.observation_type.observe()
         return state
 
-    def _terms(self, obs: np.ndarray, action: Any) -> dict[str, float]:
+    def _terms(self, obs: np.ndarray, action: Action | None) -> dict[str, float]:
         raise NotImplementedError
 
-    def _rewards(self, action: Any) -> dict[str, float]:
+    def _rewards(self, action: Action | None) -> dict[str, float]:
         # step() has just observed the state after the action: reuse it
         obs = getattr(self.observation_type, "last", None)
         return self._terms(self.features() if obs is None else obs, action)
 
-    def _reward(self, action: Any) -> float:
+    def _reward(self, action: Action | None) -> float:
         return total_reward(self._rewards(action), self.reward_config)
 
-    def _info(self, obs: np.ndarray, action: Any = None) -> dict[str, Any]:
+    def _info(self, obs: np.ndarray, action: Action | None = None) -> dict[str, object]:
         terms = self._terms(obs, action)
         return {
             "speed": float(self.vehicle.speed),

@@ -27,7 +27,7 @@ docs/scenarios.md lists.
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, Final
+from typing import TYPE_CHECKING, ClassVar, Final
 
 import numpy as np
 from gymnasium import spaces
@@ -40,6 +40,10 @@ from recorder.envs.common import ShapdriveEnv, check_action, check_positive, che
 from recorder.reward import RewardConfig, lane_term, reward_terms
 from recorder.road import SENSOR_RANGE, gap_between, road_velocity
 from recorder.scenario import Bounds, FeatureSpec
+
+if TYPE_CHECKING:  # highway-env's aliases (untyped): (from, to, index) and int | np.ndarray
+    from highway_env.envs.common.action import Action
+    from highway_env.road.road import LaneIndex
 
 ENV_ID: Final[str] = "cut-in-v0"
 
@@ -143,7 +147,7 @@ class CutterVehicle(IDMVehicle):  # type: ignore[misc, unused-ignore]  # highway
     LANE_CHANGE_DELAY = 0.5  # [s]
     min_gap = 8.0
 
-    def mobil(self, lane_index: Any) -> bool:
+    def mobil(self, lane_index: LaneIndex) -> bool:
         new_preceding, new_following = self.road.neighbour_vehicles(self, lane_index)
         if new_following is not None:
             lane = self.road.network.get_lane(lane_index)
@@ -171,7 +175,7 @@ class CutInObservation(ObservationType):  # type: ignore[misc, unused-ignore]  #
     def space(self) -> spaces.Box:
         return spaces.Box(low=self.low, high=self.high, shape=(len(FEATURES),), dtype=np.float32)
 
-    def _front(self, lane_index: Any) -> Any:
+    def _front(self, lane_index: LaneIndex) -> Vehicle | None:
         """The nearest vehicle ahead in a lane, within the sensor range, or None."""
         env = self.env
         front, _ = env.road.neighbour_vehicles(env.vehicle, lane_index)
@@ -180,7 +184,7 @@ class CutInObservation(ObservationType):  # type: ignore[misc, unused-ignore]  #
             return None
         return front
 
-    def _rear(self, lane_index: Any) -> Any:
+    def _rear(self, lane_index: LaneIndex) -> Vehicle | None:
         """The nearest vehicle behind in a lane, within the sensor range, or None."""
         env = self.env
         _, rear = env.road.neighbour_vehicles(env.vehicle, lane_index)
@@ -189,11 +193,11 @@ class CutInObservation(ObservationType):  # type: ignore[misc, unused-ignore]  #
             return None
         return rear
 
-    def rows(self) -> dict[str, Any]:
+    def rows(self) -> dict[str, Vehicle | None]:
         """The vehicle each group of features describes (None: none in range, or no lane)."""
         env = self.env
         own = env.vehicle.lane_index
-        out = {"ego": env.vehicle, "front": self._front(own)}
+        out: dict[str, Vehicle | None] = {"ego": env.vehicle, "front": self._front(own)}
         for side, delta in (("left", -1), ("right", 1)):
             k = own[2] + delta
             inside = 0 <= k < int(env.config["lanes_count"])
@@ -202,7 +206,9 @@ class CutInObservation(ObservationType):  # type: ignore[misc, unused-ignore]  #
             out[f"{side}_rear"] = self._rear(idx) if inside else None
         return out
 
-    def _ahead(self, lane_index: Any, ego_v: float, sign: float) -> tuple[float, float, float]:
+    def _ahead(
+        self, lane_index: LaneIndex, ego_v: float, sign: float
+    ) -> tuple[float, float, float]:
         """(gap, relative speed, lateral speed towards the ego's lane) ahead in a lane."""
         env = self.env
         ego = env.vehicle
@@ -216,7 +222,7 @@ class CutInObservation(ObservationType):  # type: ignore[misc, unused-ignore]  #
         v = road_velocity(front, lane)
         return d, float(v[0] - ego_v), float(sign * v[1])
 
-    def _behind(self, lane_index: Any) -> float:
+    def _behind(self, lane_index: LaneIndex) -> float:
         env = self.env
         ego = env.vehicle
         lane = env.road.network.get_lane(lane_index)
@@ -268,7 +274,7 @@ class CutInEnv(ShapdriveEnv):
     OBSERVATION_KIND: ClassVar[str] = "cut-in"
 
     @classmethod
-    def own_config(cls) -> dict[str, Any]:
+    def own_config(cls) -> dict[str, object]:
         return {
             "action": {
                 "type": "DiscreteMetaAction",
@@ -327,7 +333,7 @@ class CutInEnv(ShapdriveEnv):
         def free(k: int, x: float, room: float = 12.0) -> bool:
             return all(lk != k or abs(lx - x) >= room for lk, lx in taken)
 
-        def add(cls: type, k: int, x: float, speed: float, **kw: Any) -> Any:
+        def add(cls: type[IDMVehicle], k: int, x: float, speed: float, **kw: object) -> IDMVehicle:
             lane = lane_of[k]
             v = cls(road, lane.position(x, 0.0), lane.heading_at(x), speed, **kw)
             road.vehicles.append(v)
@@ -378,12 +384,12 @@ class CutInEnv(ShapdriveEnv):
     def scenario_actions(self) -> tuple[str, ...]:
         return tuple(self.action_type.actions[i] for i in range(len(self.action_type.actions)))
 
-    def scenario_rows(self) -> dict[str, Any]:
+    def scenario_rows(self) -> dict[str, Vehicle | None]:
         """The vehicle each group of features describes now (see ``CutInObservation.rows``)."""
-        rows: dict[str, Any] = self.observation_type.rows()
+        rows: dict[str, Vehicle | None] = self.observation_type.rows()
         return rows
 
-    def _lane_change(self, action: Any) -> bool:
+    def _lane_change(self, action: Action | None) -> bool:
         if action is None:
             return False
         try:
@@ -391,7 +397,7 @@ class CutInEnv(ShapdriveEnv):
         except (KeyError, TypeError, ValueError):
             return False
 
-    def _terms(self, obs: np.ndarray, action: Any) -> dict[str, float]:
+    def _terms(self, obs: np.ndarray, action: Action | None) -> dict[str, float]:
         d, v = float(obs[FEATURES.index("front_d")]), float(obs[FEATURES.index("ego_vx")])
         terms = reward_terms(d, v, bool(self.vehicle.crashed), self.reward_config)
         terms["r_l"] = lane_term(self._lane_change(action))

@@ -5,14 +5,15 @@ uses both cores."""
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, cast
+from typing import cast
 
 from service.analysis import Analysis
-from service.compute.process import ProcessCompute
+from service.compute.process import ProcessCompute, _Worker
 from service.compute.protocol import ComputeError, Mode
 from service.compute.queue import run_here, settle
-from service.jobs import explain_items, join_batch
+from service.jobs import BatchArgs, explain_items, join_batch
 
 SPLIT_BATCH = 64
 """Batch requests at least this large are shared between the two cores."""
@@ -49,12 +50,14 @@ class HybridCompute(ProcessCompute):
         self.analysis = analysis
         self._draining = False
 
-    async def submit(self, kind: str, *args: Any) -> bytes:
+    async def submit(self, kind: str, *args: object) -> bytes:
         if not self._running:
             raise ComputeError("the compute process is not running")
         self._revive()
-        if kind == "batch" and len(args[0]) >= SPLIT_BATCH:
-            return await self._split_batch(*args)
+        if kind == "batch":
+            batch = cast(BatchArgs, args)  # explain_batch's arguments (service.jobs)
+            if len(batch[0]) >= SPLIT_BATCH:
+                return await self._split_batch(*batch)
         fut = asyncio.get_running_loop().create_future()
         self._q.add(kind, args, fut)
         self._kick()
@@ -65,7 +68,7 @@ class HybridCompute(ProcessCompute):
             self._draining = True
             asyncio.get_running_loop().call_soon(self._drain)  # after queued requests
 
-    def _on_reply(self, w: Any) -> None:
+    def _on_reply(self, w: _Worker) -> None:
         super()._on_reply(w)  # the process takes its share of what waits
         if self._q.pending():
             self._kick()  # and the loop the rest
@@ -84,14 +87,20 @@ class HybridCompute(ProcessCompute):
         if self._q.pending():
             self._kick()
 
-    async def _split_batch(self, states: list[list[float]], *options: Any) -> bytes:
+    async def _split_batch(
+        self,
+        states: Sequence[Sequence[float]],
+        baseline: tuple[float, ...] | None,
+        contrast: str | None,
+        counterfactual: bool,
+    ) -> bytes:
         """Half to the compute process, half on the event loop; the same items either way
         (the explainer is batch-invariant)."""
         half = len(states) // 2
         fut = asyncio.get_running_loop().create_future()
-        self._q.add("items", (states[:half], *options), fut)
+        self._q.add("items", (states[:half], baseline, contrast, counterfactual), fut)
         self._dispatch()
         if not self._workers:
             self._kick()  # no process now: the loop computes that half too
-        mine = explain_items(self.analysis, states[half:], *options)
+        mine = explain_items(self.analysis, states[half:], baseline, contrast, counterfactual)
         return join_batch([*cast(list[bytes], await fut), *mine])

@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Any, cast
+from typing import cast
 
 from service.analysis import Analysis
 from service.compute.protocol import BackendHealth
@@ -27,7 +27,7 @@ class InlineCompute:
     def health(self) -> BackendHealth:
         return {"mode": "inline", "processes": 0, "expected": 0, "restarts": 0}
 
-    async def submit(self, kind: str, *args: Any) -> bytes:
+    async def submit(self, kind: str, *args: object) -> bytes:
         loop = asyncio.get_running_loop()
         fut = loop.create_future()
         self._q.add(kind, args, fut)

@@ -29,7 +29,7 @@ from collections.abc import Callable
 from multiprocessing.connection import Connection
 from multiprocessing.process import BaseProcess
 from pathlib import Path
-from typing import Any, cast
+from typing import cast
 
 import scipy.linalg  # noqa: F401  (loads the BLAS that single_threaded_blas limits)
 from threadpoolctl import threadpool_limits
@@ -277,7 +277,7 @@ class ProcessCompute:
             if slot not in taken:
                 self._respawn(slot, None)
 
-    async def submit(self, kind: str, *args: Any) -> bytes:
+    async def submit(self, kind: str, *args: object) -> bytes:
         if not self._running:
             raise ComputeError("the compute process is not running")
         self._revive()

@@ -7,7 +7,7 @@ all the routes, the lifespan and the metrics use.
 
 from __future__ import annotations
 
-from typing import Any, Literal, Protocol, TypedDict, runtime_checkable
+from typing import Literal, Protocol, TypedDict, runtime_checkable
 
 JobKind = Literal["states", "recorded", "batch"]
 """What a request asks for, by :data:`service.jobs.JOBS`' names: one what-if state (its
@@ -45,7 +45,7 @@ class Compute(Protocol):
     def health(self) -> BackendHealth:
         """Its processes up, of those expected, and the losses so far."""
 
-    async def submit(self, kind: JobKind, *args: Any) -> bytes:
+    async def submit(self, kind: JobKind, *args: object) -> bytes:
         """The JSON answer of job ``kind`` on ``args`` (:data:`service.jobs.JOBS`); raise
         ComputeError (or ComputeUnavailable, with ``retry_after``) when it cannot."""
 

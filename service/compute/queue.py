@@ -9,7 +9,7 @@ from __future__ import annotations
 import asyncio
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import cast
 
 from service.analysis import Analysis
 from service.jobs import JOBS, Answer, StateJob
@@ -31,7 +31,7 @@ class Job:
     """One computation and the requests waiting for it."""
 
     kind: str
-    args: tuple[Any, ...]
+    args: tuple[object, ...]
     """The job function's arguments after the analysis (:data:`service.jobs.JOBS`)."""
     futures: list[Waiter]
     lost: int = 0
@@ -49,9 +49,9 @@ class Queue:
         self.others: list[Job] = []
         self.busy = False
 
-    def add(self, kind: str, args: tuple[Any, ...], fut: Waiter) -> None:
+    def add(self, kind: str, args: tuple[object, ...], fut: Waiter) -> None:
         if kind == "states":
-            self.states.append((args[0], fut))
+            self.states.append((cast(StateJob, args[0]), fut))  # a states job's one argument
         else:
             self.others.append(Job(kind, args, [fut]))
 

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import re
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
 from infra.ids import ID_PATTERN
+from infra.jsontypes import JsonObject
 from service import summary
 from service.catalogue import MAX_STEPS_PAGE, STEPS_PAGE, NotFound
 from service.deps import CatalogueDep, OverviewDep
@@ -63,7 +64,7 @@ async def drives(
         bool | None, Query(description="only the drives that ended in a collision, or not")
     ] = None,
     cursor: DriveCursor = None,
-) -> list[dict[str, Any]]:
+) -> list[JsonObject]:
     """A page of the drives sorted by id, with their outcome (collision, return):
     ``limit`` of them (1000 unless asked, at most 10,000) from ``cursor``, skipping
     ``offset``. The ``X-Total-Count`` header says how many there are, and
@@ -79,7 +80,7 @@ async def drive(
     drive_id: str = DriveId,
     cursor: StepCursor = None,
     limit: Limit = STEPS_PAGE,
-) -> dict[str, Any]:
+) -> JsonObject:
     """A page of a drive's steps (1000 unless asked, at most 10,000), with their actions,
     scores and SHAP values; ``next_cursor`` starts the next page."""
     try:
@@ -94,7 +95,7 @@ async def scene(
     drive_id: str = DriveId,
     cursor: StepCursor = None,
     limit: Limit = STEPS_PAGE,
-) -> dict[str, Any]:
+) -> JsonObject:
     """The vehicles of a page of a drive's steps (the page's top-down view): each one's id
     for the whole drive and, where the recording names the vehicle in each observation
     row, its SHAP value for every action and for the chosen one (``value``), which the

@@ -6,7 +6,6 @@ on the compute backend (see :mod:`service.compute`). The routes are made per app
 annotations`` here, since FastAPI reads the endpoints' annotations as objects."""
 
 from types import SimpleNamespace
-from typing import Any
 
 import orjson
 from fastapi import APIRouter, HTTPException, Response
@@ -38,7 +37,7 @@ def _values(
 ) -> list[list[float]]:
     """States in feature order; 422 naming the field for a value outside its range."""
     rows = [models.values(s) for s in states]
-    errors: list[dict[str, Any]] = []
+    errors: list[dict[str, object]] = []
     for i, row in enumerate(rows):
         for f, v in zip(models.features, row, strict=True):
             lo, hi = artefacts.ranges[f]
@@ -70,7 +69,7 @@ def _baseline(
     return tuple(_values([state], models, artefacts, ("body", "baseline", "reference"))[0])
 
 
-async def _submit(compute: Compute, kind: JobKind, *args: Any) -> bytes:
+async def _submit(compute: Compute, kind: JobKind, *args: object) -> bytes:
     try:
         return await compute.submit(kind, *args)
     except ComputeError as e:

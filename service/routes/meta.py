@@ -15,13 +15,13 @@ router = APIRouter(tags=["meta"])
 
 
 @router.get("/model")
-async def model(overview: OverviewDep) -> dict[str, Any]:
+async def model(overview: OverviewDep) -> dict[str, Any]:  # Any: FastAPI's response model
     """The manifest's summary: features, selection, importance, fidelity."""
     return overview.model
 
 
 @router.get("/compare")
-async def compare(result: ComparisonDep) -> dict[str, Any]:
+async def compare(result: ComparisonDep) -> dict[str, Any]:  # Any: as /model
     """How this analysis differs from the one given with ``--compare-with``: importance,
     selection, fidelity, the forests' thresholds and decision regions, driving."""
     if result is None:
@@ -32,7 +32,7 @@ async def compare(result: ComparisonDep) -> dict[str, Any]:
 
 
 @router.get("/healthz", response_model=Health, responses={503: {"model": Health}})
-async def healthz(artefacts: ArtefactsDep, compute: BackendHealthDep) -> Any:
+async def healthz(artefacts: ArtefactsDep, compute: BackendHealthDep) -> Health | JSONResponse:
     """Alive, with the compute processes' state: 503 when no request could be computed
     (process mode with every process down), so a load balancer sends traffic elsewhere."""
     status: Literal["ok", "degraded", "unavailable"] = "ok"

@@ -4,10 +4,9 @@ outcomes answers with an empty list and empty drives, not an error."""
 
 from __future__ import annotations
 
-from typing import Any
-
 from fastapi import APIRouter, HTTPException, Response
 
+from infra.jsontypes import JsonObject
 from service import summary
 from service.catalogue import NotFound
 from service.deps import CatalogueDep
@@ -23,7 +22,7 @@ async def crashes(
     response: Response,
     limit: DriveLimit = summary.DRIVES_PAGE,
     cursor: DriveCursor = None,
-) -> list[dict[str, Any]]:
+) -> list[JsonObject]:
     """A page of the crashed drives, by id (1000 unless asked, at most 10,000): each one's
     crash step, its critical step (the last at which another action avoids the crash), the
     action chosen there, the avoiding actions and whether the drive replayed exactly.
@@ -34,7 +33,7 @@ async def crashes(
 
 
 @router.get("/drives/{drive_id}/outcomes", response_model=DriveOutcomes)
-async def drive_outcomes(catalogue: CatalogueDep, drive_id: str = DriveId) -> dict[str, Any]:
+async def drive_outcomes(catalogue: CatalogueDep, drive_id: str = DriveId) -> JsonObject:
     """The drive's branch outcomes per step and action (``B(t, a)``: action a at step t,
     then the greedy DQN), and its outcome Shapley values per step."""
     try:

@@ -4,10 +4,11 @@ loaded: their size and time do not grow with the steps."""
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query
 
+from infra.jsontypes import JsonObject, as_object, as_str
 from service import summary
 from service.deps import ArtefactsDep, CatalogueDep, OverviewDep
 from service.schemas import AnalysisSummary, Dependence
@@ -16,7 +17,7 @@ router = APIRouter(tags=["summary"])
 
 
 @router.get("/summary", response_model=AnalysisSummary)
-async def analysis_summary(overview: OverviewDep) -> Any:
+async def analysis_summary(overview: OverviewDep) -> JsonObject:
     """Mean |SHAP| per feature and action, the interaction matrices, the surrogates'
     fidelity (open and closed loop), the faithfulness curves and the drives' outcomes."""
     return overview.summary
@@ -39,7 +40,7 @@ async def dependence(
     points: Annotated[
         int, Query(ge=1, le=summary.MAX_POINTS, description="at most this many points")
     ] = summary.DEFAULT_POINTS,
-) -> Any:
+) -> JsonObject:
     """Feature ``feature``'s SHAP value for ``action``'s score against its value at the
     steps the analysis' dependence figure draws, with the value of the feature it
     interacts with most (the colour)."""
@@ -47,7 +48,8 @@ async def dependence(
         raise HTTPException(
             404, f"unknown feature {feature!r}; the features are {list(artefacts.features)}"
         )
-    action = action or overview.summary["dependence"]["default_action"]
+    dependence = as_object(overview.summary["dependence"], "summary dependence")
+    action = action or as_str(dependence["default_action"], "default_action")
     if action not in artefacts.actions:
         raise HTTPException(
             422, f"unknown action {action!r}; the actions are {list(artefacts.actions)}"
