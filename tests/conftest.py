@@ -83,7 +83,28 @@ def vehicles_analysis_dir(tmp_path_factory: pytest.TempPathFactory, paper_model:
     return Path(made)
 
 
-SESSION_ANALYSES = frozenset({"analysis_dir", "vehicles_analysis_dir"})
+@pytest.fixture(scope="session")
+def v1_analysis_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """An analysis of the sample as first shipped (``tests/data/drives/sample_v1.mcap``,
+    schema version 1, no vehicle ids): what an old recording opens as. SHAP, the forest and
+    one timeline; no closed loop, VIPER or outcomes."""
+    from analyzer.pipeline import AnalyzeConfig, analyze
+
+    made = analyze(
+        AnalyzeConfig(
+            inputs=(ROOT / "tests" / "data" / "drives" / "sample_v1.mcap",),
+            out=tmp_path_factory.mktemp("v1") / "analysis",
+            background="40",
+            closed_loop_episodes=0,
+            viper=ViperConfig(enabled=False),
+            outcomes="none",
+            timelines="1",
+        )
+    )
+    return Path(made)
+
+
+SESSION_ANALYSES = frozenset({"analysis_dir", "vehicles_analysis_dir", "v1_analysis_dir"})
 """The fixtures above that analyse the 40-drive sample or record drives for minutes."""
 
 

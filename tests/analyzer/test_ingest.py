@@ -9,7 +9,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from analyzer.ingest import _read_python, load
+from analyzer.ingest import _read_python, _rows_as_null, load
 from recorder.envs.car_following import ACTIONS, FEATURES
 from recorder.reader import DriveFileError
 from recorder.reward import REWARD_TERMS
@@ -21,17 +21,27 @@ def sample() -> Path:
     return Path(__file__).resolve().parents[2] / "data" / "drives" / "sample.mcap"
 
 
-def test_rerun_reader_equals_protobuf_decoder(sample: Path) -> None:
+@pytest.fixture(scope="module")
+def sample_v1() -> Path:
+    """The sample as first shipped: schema version 1, no vehicle ids (kept to read old files)."""
+    return Path(__file__).resolve().parents[1] / "data" / "drives" / "sample_v1.mcap"
+
+
+@pytest.mark.parametrize(("name", "version"), [("sample", "4"), ("sample_v1", "1")])
+def test_rerun_reader_equals_protobuf_decoder(
+    name: str, version: str, request: pytest.FixtureRequest
+) -> None:
     """rerun's Rust reader and the protobuf classes decoded from the file's own embedded
-    schema give the same table, on the shipped version-1 sample."""
+    schema give the same table, on the shipped sample and on its version-1 recording."""
     from recorder.reader import read_raw
 
+    sample: Path = request.getfixturevalue(name)
     ds = load([sample])
     raw = read_raw(sample, topics=(STEP_TOPIC,))
     ours = _read_python(sample, STEP_TOPIC, raw, ds.spec)
-    ours = ours.sort_by([("drive", "ascending"), ("step", "ascending")])
+    ours = _rows_as_null(ours.sort_by([("drive", "ascending"), ("step", "ascending")]), ds.spec)
     assert ds.steps.equals(ours)
-    assert ds.sources[0].metadata["schema_version"] == "1"
+    assert ds.sources[0].metadata["schema_version"] == version
     assert [f.unit for f in ds.spec.features] == ["m", "m/s", "m/s", "m/s", "m/s"]
     assert ds.features == ("d", "ego_vx", "ego_vy", "front_vx", "front_vy")
     assert ds.actions == ("Slower", "Idle", "Faster")
@@ -181,9 +191,9 @@ def test_arrow_table_types(sample: Path) -> None:
 
 
 def test_version_1_and_3_files_hold_the_same_drives(
-    tmp_path: Path, sample: Path, paper_model: Path
+    tmp_path: Path, sample_v1: Path, paper_model: Path
 ) -> None:
-    """The shipped sample is a version-1 file; the same drives recorded today (version 4)
+    """The sample as first shipped is a version-1 file; the same drives recorded today (version 4)
     read back as the same table, with the same names, units and ranges and outputs, and
     beside them the vehicle in each observation row."""
     import pyarrow.compute as pc
@@ -191,7 +201,7 @@ def test_version_1_and_3_files_hold_the_same_drives(
     from recorder.record import RecordConfig, record
 
     (r,) = record(RecordConfig(model=paper_model, out=tmp_path, drives=2, seed=0))
-    v1, v2 = load([sample]), load([r.path])
+    v1, v2 = load([sample_v1]), load([r.path])
     assert v1.sources[0].metadata["schema_version"] == "1"
     assert v2.sources[0].metadata["schema_version"] == "4"
     assert v1.outputs == v2.outputs and v1.score_fields == [f"q_{a}" for a in v1.actions]
@@ -202,3 +212,13 @@ def test_version_1_and_3_files_hold_the_same_drives(
     assert v1.spec.vehicle_rows == () and v2.spec.vehicle_rows == ROWS
     drop_groups = [type(f)(**{**f.to_dict(), "group": None}) for f in v2.spec.features]
     assert v1.spec.features == tuple(drop_groups) and v1.spec.actions == v2.spec.actions
+
+
+def test_shipped_sample_is_its_version_1_drives_recorded_now(sample: Path, sample_v1: Path) -> None:
+    """``make sample`` re-recorded the version-1 sample: the same 40 drives, step for step,
+    with the vehicle in each observation row beside them."""
+    v1, now = load([sample_v1]), load([sample])
+    assert now.sources[0].metadata["schema_version"] == "4" and now.spec.vehicle_rows == ROWS
+    assert now.steps.num_rows == v1.steps.num_rows == 1564
+    assert v1.steps.equals(now.steps.select(v1.steps.column_names))
+    assert now.steps.column("vehicle_leader").null_count < now.steps.num_rows

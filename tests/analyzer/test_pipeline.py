@@ -30,6 +30,7 @@ from recorder.qnet import sha256_file
 from tests.conftest import DATA
 
 SAMPLE = DATA / "drives" / "sample.mcap"
+SAMPLE_V1 = DATA.parent / "tests" / "data" / "drives" / "sample_v1.mcap"
 
 ROOT = Path(__file__).resolve().parents[2]
 PIPELINE = ROOT / "analyzer" / "pipeline"
@@ -142,16 +143,19 @@ def test_a_stage_as_the_docs_write_it(tmp_path: Path, monkeypatch: pytest.Monkey
     assert sum(s["forest"] for s in result.shares.values()) == pytest.approx(1.0)
 
 
-def test_the_sample_keeps_its_analysis_id(tmp_path: Path) -> None:
-    """The id of the shipped sample's default analysis: it hashes the model, the input's
-    bytes and the settings that change a result, so it is the same on every machine; a
-    change orphans every analysis and cache made before. Issue 22's split of the analyzer
-    into stages kept it (24d24c2410e06cbc) and every hashed file's bytes; issue 23 added
-    ``--outcomes`` and ``--viper-depth-sweep`` to the settings (the outcome tables and the
-    depth sweep to the default analysis)."""
-    cfg = AnalyzeConfig(inputs=(SAMPLE,), out=tmp_path)
+@pytest.mark.parametrize(
+    ("sample", "expected"),
+    [(SAMPLE, "7815c5bc7dbcaffe"), (SAMPLE_V1, "fda657e1284c448b")],
+    ids=["sample", "sample_v1"],
+)
+def test_the_sample_keeps_its_analysis_id(tmp_path: Path, sample: Path, expected: str) -> None:
+    """The id of the default analysis of the shipped sample and of the sample as first
+    shipped: it hashes the model, the input's bytes and the settings that change a result,
+    so it is the same on every machine; a change orphans every analysis and cache made
+    before, so a refactor must keep it."""
+    cfg = AnalyzeConfig(inputs=(sample,), out=tmp_path)
     data = ingest.run(Run(cfg, tmp_path))
-    assert manifest.analysis_id(cfg, data) == "fda657e1284c448b"
+    assert manifest.analysis_id(cfg, data) == expected
 
 
 def test_the_runner_is_what_analyze_runs() -> None:

@@ -163,7 +163,8 @@ def test_diverging_scale_is_monotone_and_centred() -> None:
     assert (rgb[:10] == rgb[0]).all() and (rgb[-10:] == rgb[-1]).all()  # clipped past scale
 
 
-def test_old_recording_skips_vehicles_with_one_line(analysis_dir: Path) -> None:
+def test_old_recording_skips_vehicles_with_one_line(v1_analysis_dir: Path) -> None:
+    analysis_dir = v1_analysis_dir
     m = json.loads((analysis_dir / "manifest.json").read_text())
     assert m["vehicle_rows"] == [] and m["vehicles"]["table"] is None
     (line,) = [w for w in m["warnings"] if w.startswith("vehicles:")]

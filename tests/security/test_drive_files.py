@@ -15,6 +15,7 @@ from tests.security import harness
 from tests.security.craft import ROOT, chunk_bomb, drive_records, part_file
 
 SAMPLE = ROOT / "data" / "drives" / "sample.mcap"
+SAMPLE_V1 = ROOT / "tests" / "data" / "drives" / "sample_v1.mcap"
 BOMB = 256 << 20
 OVER = r"a chunk, uncompressed: 268,435,456 bytes, over the cap .*SHAPDRIVE_MAX_CHUNK_BYTES"
 
@@ -101,7 +102,8 @@ def _without(key: str, value: str | None = None):  # type: ignore[no-untyped-def
         ("seed", None, r"metadata record lacks \['seed'\]"),
         ("seed", "zero", "seed or model_sha256 is damaged"),
         ("env_config", "{not json", r"metadata record is damaged \(JSONDecodeError"),
-        ("features", '{"a": 1}', "a version-1 file with features other than car-following's"),
+        ("features", '{"a": 1}', "the metadata's feature_specs and features disagree"),
+        ("v1:features", '{"a": 1}', "a version-1 file with features other than car-following's"),
         ("actions", "7", "metadata record is damaged"),
     ],
 )
@@ -112,7 +114,10 @@ def test_a_damaged_metadata_record_is_refused(
     """Found by the fuzz test: a metadata record without its seed raised a KeyError."""
     from tests.security.craft import rewrite_mcap
 
-    mcap = rewrite_mcap(SAMPLE, tmp_path / "meta.mcap", metadata=_without(key, value))
+    source = SAMPLE
+    if key.startswith("v1:"):  # the sample as first shipped, without feature_specs
+        source, key = SAMPLE_V1, key.removeprefix("v1:")
+    mcap = rewrite_mcap(source, tmp_path / "meta.mcap", metadata=_without(key, value))
     out = tmp_path / "out"
     r = harness.run(command, mcap, *(["--out", out] if command == "analyze" else []))
     harness.assert_refused(r, r"meta\.mcap", message)

@@ -83,9 +83,10 @@ def test_a_scene_page_carries_its_own_steps_values(tiny_client: TestClient) -> N
         assert page["next_cursor"] == (k + 1 if k + 1 < n else None)
 
 
-def test_old_recording_scene_has_no_values(analysis_dir: Path) -> None:
+def test_old_recording_scene_has_no_values(v1_analysis_dir: Path) -> None:
     with TestClient(
-        create_app(Settings(analysis=analysis_dir, compute="inline")), base_url="http://127.0.0.1"
+        create_app(Settings(analysis=v1_analysis_dir, compute="inline")),
+        base_url="http://127.0.0.1",
     ) as c:
         drive = c.get("/drives").json()[0]["id"]
         body = c.get(f"/drives/{drive}/scene").json()
@@ -151,7 +152,7 @@ def test_page_colours_cars_by_their_values(vehicles_analysis_dir: Path, browser)
 def test_summary_says_which_car_mattered(
     client: TestClient,
     vehicles_analysis_dir: Path,
-    analysis_dir: Path,
+    v1_analysis_dir: Path,
     browser,  # noqa: F811
 ) -> None:
     """``GET /summary``'s ``vehicles`` and the Analysis view's table, against a recount
@@ -165,7 +166,8 @@ def test_summary_says_which_car_mattered(
         assert top["steps"] == top["counts"]["leader"] == g.step.size
         assert top["shares"]["leader"] == 1.0
     with TestClient(
-        create_app(Settings(analysis=analysis_dir, compute="inline")), base_url="http://127.0.0.1"
+        create_app(Settings(analysis=v1_analysis_dir, compute="inline")),
+        base_url="http://127.0.0.1",
     ) as c:
         assert c.get("/summary").json()["vehicles"] is None  # an older recording
     url, srv, thread = _serve(vehicles_analysis_dir)
