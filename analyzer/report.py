@@ -62,22 +62,7 @@ def summary(folder: Path | str, m: JsonMapping) -> list[str]:
         groups = shap["groups"]  # names by group (as written), or the names alone
         names = list(groups) if isinstance(groups, dict) else as_str_list(groups, "groups")
         lines.append(f"  groups: {', '.join(names)}")
-    vehicles = as_object(m.get("vehicles") or {}, "vehicles")
-    top = as_object(vehicles.get("most_influential") or {}, "most_influential")
-    if top:
-        classes = as_str_list(
-            vehicles.get("classes") or list(_section(_section(top, next(iter(top))), "counts")),
-            "vehicles.classes",
-        )
-        lines.append(
-            "  most influential other car: "
-            + "; ".join(
-                f"{a}: " + ", ".join(f"{k} {at(top, a, k):.0%}" for k in classes if at(top, a, k))
-                for a in as_str_list(m["actions"], "actions")
-                if a in top and at(top, a, "steps")
-            )
-            + f" (of steps with one; {vehicles['table']})"
-        )
+    lines += _most_influential(m)
     sel = _section(m, "selection")
     lines.append(f"  selected {sel['selected']} (dropped {sel['dropped']})")
     fid = _section(m, "fidelity")
@@ -102,17 +87,43 @@ def summary(folder: Path | str, m: JsonMapping) -> list[str]:
             f"  VIPER depth by outcome: {at(v, 'depth_sweep', 'choice')}; saved the {saved} tree "
             f"of depth {v['depth']}"
         )
-    oi = as_object(m.get("outcome_importance") or {}, "outcome_importance")
-    if oi:
-        collision = as_object(at(oi, "values", "collision"), "outcome_importance.values")
-        shares = [(p, as_float(v, p)) for p, v in collision.items()]
-        ranked = sorted(shares, key=lambda kv: -abs(kv[1]))[:3]
-        lines.append(
-            f"  outcome importance ({oi['episodes']} episodes, {oi['coalitions_driven']} "
-            "coalitions driven), share of the collision rate: "
-            + ", ".join(f"{p} {v:+.2f}" for p, v in ranked)
+    return lines + _outcome_importance(m)
+
+
+def _most_influential(m: JsonMapping) -> list[str]:
+    """How often each kind of other car (leader, adjacent, ...) mattered most, per action."""
+    vehicles = as_object(m.get("vehicles") or {}, "vehicles")
+    top = as_object(vehicles.get("most_influential") or {}, "most_influential")
+    if not top:
+        return []
+    classes = as_str_list(
+        vehicles.get("classes") or list(_section(_section(top, next(iter(top))), "counts")),
+        "vehicles.classes",
+    )
+    return [
+        "  most influential other car: "
+        + "; ".join(
+            f"{a}: " + ", ".join(f"{k} {at(top, a, k):.0%}" for k in classes if at(top, a, k))
+            for a in as_str_list(m["actions"], "actions")
+            if a in top and at(top, a, "steps")
         )
-    return lines
+        + f" (of steps with one; {vehicles['table']})"
+    ]
+
+
+def _outcome_importance(m: JsonMapping) -> list[str]:
+    """The three players with the largest share of the collision rate, if computed."""
+    oi = as_object(m.get("outcome_importance") or {}, "outcome_importance")
+    if not oi:
+        return []
+    collision = as_object(at(oi, "values", "collision"), "outcome_importance.values")
+    shares = [(p, as_float(v, p)) for p, v in collision.items()]
+    ranked = sorted(shares, key=lambda kv: -abs(kv[1]))[:3]
+    return [
+        f"  outcome importance ({oi['episodes']} episodes, {oi['coalitions_driven']} "
+        "coalitions driven), share of the collision rate: "
+        + ", ".join(f"{p} {v:+.2f}" for p, v in ranked)
+    ]
 
 
 def _section(m: JsonMapping, key: str) -> JsonObject:
