@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shlex
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -130,8 +131,6 @@ REMAKE = "shapdrive analyze {inputs} --out {folder}{flags} --overwrite"
 def remake_command(folder: Path) -> str:
     """The command that remakes ``folder``: with the recorded inputs and flags where its
     manifest still reads, else with ``DRIVES`` for the user to fill in."""
-    import shlex
-
     inputs, flags = "DRIVES", ""
     try:
         raw = json.loads((folder / MANIFEST).read_text())
@@ -401,7 +400,7 @@ class AnalysisFolder:
         """Every artefact the manifest lists has the sha256 it lists. Timelines are a cache
         (:data:`UNHASHED`): entries for them, which older manifests list, are ignored, and
         so are extra or rewritten ``.rrd`` files."""
-        from recorder.qnet import sha256_file
+        from recorder.qnet import sha256_file  # lazy: torch-free, but only to verify
 
         expected = self.manifest.model.artefacts
         if not expected:
@@ -429,7 +428,7 @@ class AnalysisFolder:
     ) -> pa.Table:
         """The steps table, or the rows that pass ``filters`` (pyarrow's DNF, e.g.
         ``[("drive", "=", ID)]``, applied while reading)."""
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # slow to import: only where a table is read
 
         return pq.read_table(
             self.require(STEPS),
@@ -438,7 +437,7 @@ class AnalysisFolder:
         )
 
     def read_scene(self, filters: Sequence[tuple[object, ...]] | None = None) -> pa.Table | None:
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # as in read_steps
 
         if not self.has(SCENE):
             return None
@@ -447,7 +446,7 @@ class AnalysisFolder:
     def read_vehicles(self, filters: Sequence[tuple[object, ...]] | None = None) -> pa.Table | None:
         """``vehicles.parquet`` (or the rows that pass ``filters``), or None where the
         recording named no vehicle per observation row."""
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # as in read_steps
 
         if not self.has(VEHICLES):
             return None
@@ -455,7 +454,7 @@ class AnalysisFolder:
 
     def drives(self) -> list[str]:
         """The drive ids, in the steps table's order."""
-        import pyarrow.compute as pc
+        import pyarrow.compute as pc  # slow to import, likewise
 
         ids = pc.unique(self.read_steps(columns=["drive"]).column("drive")).to_pylist()
         return [str(d) for d in ids]
@@ -475,7 +474,7 @@ class AnalysisFolder:
 
     def read_background(self) -> tuple[np.ndarray, np.ndarray]:
         """The SHAP baseline ``(states (B, M), weights (B,))`` in feature order."""
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # as in read_steps
 
         # ParquetFile, not read_table: one small file needs no pyarrow.dataset to import
         bg = pq.ParquetFile(self.require(BACKGROUND)).read()
@@ -489,7 +488,7 @@ class AnalysisFolder:
 
     def iter_table(self, name: str, columns: Sequence[str]) -> Iterator[pa.RecordBatch]:
         """Table ``name``'s record batches in row order (a file or a folder of parts)."""
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # as in read_steps
 
         path = self.require(name)
         for file in sorted(path.glob("part-*.parquet")) if path.is_dir() else [path]:
@@ -498,13 +497,13 @@ class AnalysisFolder:
             )
 
     def read_forest(self) -> FlatForest:
-        from analyzer.forest import FlatForest
+        from analyzer.forest import FlatForest  # its numba kernels are slow to import
 
         return FlatForest.load_npz(self.require(SURROGATE_TREES))
 
     def read_viper(self) -> FlatForest | None:
         """The VIPER tree, flattened (a one-tree :class:`FlatForest`), or None."""
-        from analyzer.forest import FlatForest
+        from analyzer.forest import FlatForest  # as in read_forest
 
         if not self.has(SURROGATE_VIPER_TREE):
             return None
@@ -528,7 +527,7 @@ class AnalysisFolder:
         return self._read_outcome_table(CRASHES, drive)
 
     def _read_outcome_table(self, name: str, drive: str | None) -> pa.Table | None:
-        import pyarrow.parquet as pq
+        import pyarrow.parquet as pq  # as in read_steps
 
         if not self.has(name):
             return None

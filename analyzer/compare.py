@@ -312,7 +312,7 @@ def _disagreement(
 
 def figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
     """Decision regions of both forests and where they differ, one row per feature pair."""
-    import matplotlib
+    import matplotlib  # slow to import: only where a figure is drawn
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -355,7 +355,7 @@ def figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
 
 def thresholds_figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
     """Histograms of the split thresholds each forest uses, per feature."""
-    import matplotlib
+    import matplotlib  # slow to import, likewise
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -382,7 +382,7 @@ def thresholds_figure(a_dir: str | Path, b_dir: str | Path, path: Path) -> Path:
 
 def importance_figure(result: JsonMapping, path: Path) -> Path:
     """Mean |SHAP| per feature and action, side by side for the two analyses."""
-    import matplotlib
+    import matplotlib  # slow to import, likewise
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -408,7 +408,7 @@ def importance_figure(result: JsonMapping, path: Path) -> Path:
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # slow to import, likewise
 
     try:
         with atomic_path(path, suffix=".png") as tmp:

@@ -60,7 +60,7 @@ class ReplayJob:
 @lru_cache(maxsize=4)
 def _greedy(model: str) -> Callable[[np.ndarray], int]:
     """The DQN's greedy action, as the recorder took it (one per worker process)."""
-    from recorder.qnet import load_qnet
+    from recorder.qnet import load_qnet  # lazy: in the worker process
 
     qnet = load_qnet(model).qnet
 
@@ -72,7 +72,7 @@ def _greedy(model: str) -> Callable[[np.ndarray], int]:
 
 def replay_job(job: ReplayJob) -> Replayed:
     """One drive's replay and branches, in whatever process runs it."""
-    from recorder.scenario import make_env
+    from recorder.scenario import make_env  # lazy: the simulator, in the worker
 
     env = make_env(job.env_id, job.env_config, allow_classes=job.allow_classes)
     try:
@@ -224,7 +224,7 @@ def branch_plan(
 
 
 def _gamma(data: Ingested) -> float:
-    from recorder.qnet import load_qnet
+    from recorder.qnet import load_qnet  # lazy: as in _greedy
 
     gamma = load_qnet(data.model_path).gamma
     return DEFAULT_GAMMA if gamma is None else gamma
