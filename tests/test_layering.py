@@ -228,3 +228,33 @@ def test_no_module_does_two_jobs_by_length() -> None:
         if (n := len(p.read_text().splitlines())) > MAX_LINES
     }
     assert not long, f"modules over {MAX_LINES} lines: {long}"
+
+
+def lazy_imports_without_a_reason(source: str) -> list[int]:
+    """The lines of imports inside a function with no comment between the function's
+    ``def`` and the import's last line: a lazy import must say why (start-up time, an
+    optional dependency, a worker process)."""
+    lines = source.splitlines()
+    bare = []
+    for fn in ast.walk(ast.parse(source)):
+        if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+            for node in ast.walk(fn):
+                if isinstance(node, ast.Import | ast.ImportFrom):
+                    said = lines[fn.lineno - 1 : node.end_lineno]
+                    if not any("#" in line for line in said):
+                        bare.append(node.lineno)
+    return sorted(set(bare))
+
+
+def test_every_lazy_import_says_why() -> None:
+    bare = [
+        f"{p.relative_to(ROOT)}:{n}"
+        for p in project_files()
+        for n in lazy_imports_without_a_reason(p.read_text())
+    ]
+    assert not bare, f"imports inside functions without a comment saying why: {bare}"
+
+
+def test_the_lazy_import_check_sees_one_without_a_reason() -> None:
+    source = "def f():\n    import json  # lazy: a reason\n    import re\ndef g():\n    import os\n"
+    assert lazy_imports_without_a_reason(source) == [5]
