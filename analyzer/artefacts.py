@@ -39,7 +39,7 @@ from analyzer.table_io import write_json as write_json
 from analyzer.table_io import write_parquet as write_parquet
 from infra.ids import validate_id
 from infra.jsontypes import JsonMapping, JsonObject, as_object, as_str
-from recorder.scenario import FeatureSpec
+from recorder.features import FeatureSpec
 from recorder.schema import policy_outputs, score_label
 
 if TYPE_CHECKING:

@@ -118,7 +118,7 @@ class Output(Section):
 
 
 class FeatureSpecModel(Section):
-    """One feature as the recording names it (:class:`recorder.scenario.FeatureSpec`)."""
+    """One feature as the recording names it (:class:`recorder.features.FeatureSpec`)."""
 
     name: str = _f("The feature's name (a Parquet column of steps.parquet).")
     unit: str = _f("Its unit ('1' for a dimensionless or normalised value).", default="1")

@@ -33,7 +33,7 @@ from analyzer.forest.flat import RuleStep
 if TYPE_CHECKING:
     from sklearn.tree import DecisionTreeClassifier
 
-    from recorder.scenario import FeatureSpec
+    from recorder.features import FeatureSpec
 
 LOW_INCLUSIVE = False
 """A merged lower bound is a ``>`` test: the row's value is strictly above it."""
@@ -53,7 +53,7 @@ onto, where the spec bounds no value (``clip`` off)."""
 class PhysicalScale:
     """A normalised feature's map back to physical units: the normalised value ``low``
     stands for ``physical_low`` [``unit``] and ``high`` for ``physical_high``, linearly
-    (:attr:`recorder.scenario.FeatureSpec.physical`)."""
+    (:attr:`recorder.features.FeatureSpec.physical`)."""
 
     unit: str
     low: float

@@ -52,7 +52,7 @@ if TYPE_CHECKING:
     import rerun as rr  # slow to import: at run time only where a timeline is drawn
     import rerun.blueprint as rrb
 
-    from recorder.scenario import FeatureSpec
+    from recorder.features import FeatureSpec
 
 log = logging.getLogger(__name__)
 

@@ -33,9 +33,9 @@ from highway_env.envs.common.observation import ObservationType
 from highway_env.vehicle.kinematics import Vehicle
 
 from recorder.envs.common import ShapdriveEnv, check_action, check_positive, check_reward_weights
+from recorder.features import Bounds, FeatureSpec
 from recorder.reward import REWARD_VARIANTS, RewardConfig, reward_terms, total_reward
 from recorder.road import SENSOR_RANGE, leader_state, road_velocity
-from recorder.scenario import Bounds, FeatureSpec
 
 if TYPE_CHECKING:  # highway-env's alias of an action: int | np.ndarray (untyped)
     from highway_env.envs.common.action import Action

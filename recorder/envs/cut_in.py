@@ -37,9 +37,9 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from recorder.envs.common import ShapdriveEnv, check_action, check_positive, check_reward_weights
+from recorder.features import Bounds, FeatureSpec
 from recorder.reward import RewardConfig, lane_term, reward_terms
 from recorder.road import SENSOR_RANGE, gap_between, road_velocity
-from recorder.scenario import Bounds, FeatureSpec
 
 if TYPE_CHECKING:  # highway-env's aliases (untyped): (from, to, index) and int | np.ndarray
     from highway_env.envs.common.action import Action

@@ -16,7 +16,7 @@ from analyzer.rules import (
     threshold_units,
     tree_path,
 )
-from recorder.scenario import FeatureSpec
+from recorder.features import FeatureSpec
 
 UNITS = {"d": "m", "ego_vx": "m/s", "front_vx": "m/s"}
 

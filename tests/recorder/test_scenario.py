@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from recorder.features import FeatureSpec
 from recorder.record import describe_env
-from recorder.scenario import FeatureSpec, ScenarioError, ScenarioSpec, check_names, make_env
+from recorder.scenario import ScenarioError, ScenarioSpec, check_names, make_env
 
 
 def test_kinematics_names_follow_sb3_flattening() -> None:
