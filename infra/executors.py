@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from functools import partial
@@ -116,6 +116,23 @@ def name_job(error: BaseException, index: int, jobs: Sequence[object]) -> None:
     if len(text) > 200:
         text = text[:200] + "..."
     error.add_note(f"in job {index + 1} of {len(jobs)}: {text}")
+
+
+def _in_order(
+    results: Iterator[R], jobs: Sequence[object], on_result: Callable[[R], None] | None
+) -> list[R]:
+    """``results`` (one a job, in job order) as a list, each handed to ``on_result`` as it
+    comes; a job's exception is raised with a note naming the job."""
+    out: list[R] = []
+    for i in range(len(jobs)):
+        try:
+            out.append(next(results))
+        except Exception as e:
+            name_job(e, i, jobs)
+            raise
+        if on_result is not None:
+            on_result(out[-1])
+    return out
 
 
 class ProgressPump:
@@ -248,16 +265,7 @@ class Executor:
         on_progress: ProgressFn | None,
     ) -> list[R]:
         channel = Channel(on_progress, self._stop)
-        out: list[R] = []
-        for i, job in enumerate(jobs):
-            try:
-                out.append(fn(job, channel))
-            except Exception as e:
-                name_job(e, i, jobs)
-                raise
-            if on_result is not None:
-                on_result(out[-1])
-        return out
+        return _in_order((fn(job, channel) for job in jobs), jobs, on_result)
 
     def _in_pool(
         self,
@@ -267,17 +275,8 @@ class Executor:
         on_progress: ProgressFn | None,
     ) -> list[R]:
         assert self._pool is not None and self._queue is not None
-        out: list[R] = []
         with ProgressPump(partial(_get, self._queue), on_progress):
-            results = self._pool.map(partial(_in_worker, fn), jobs)
-            for i in range(len(jobs)):
-                try:
-                    out.append(next(results))
-                except Exception as e:
-                    name_job(e, i, jobs)
-                    raise
-                if on_result is not None:
-                    on_result(out[-1])
+            out = _in_order(self._pool.map(partial(_in_worker, fn), jobs), jobs, on_result)
         return out
 
 
