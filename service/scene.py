@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 from analyzer.artefacts import AnalysisFolder
 from analyzer.columns import group_shap_column, vehicle_column
-from infra.jsontypes import JsonObject, JsonValue, as_list, as_object
+from infra.jsontypes import JsonObject, JsonValue
 
 SCENE_FIELDS = ("vehicle", "role", "x", "y", "heading", "length", "width", "speed")
 """A vehicle box of ``scene.parquet`` [m, rad, m/s], as ``GET /drives/{id}/scene`` gives it."""
@@ -41,20 +41,18 @@ def drive_scene(
     end = steps if limit is None else min(steps, first + int(limit))
     page = [("drive", "=", drive), ("step", ">=", first), ("step", "<", end)]
     table = store.read_scene(filters=page)
-    by_step: list[JsonValue] = [[] for _ in range(end - first)]
+    by_step: list[list[JsonObject]] = [[] for _ in range(end - first)]
     if table is not None:
         cols = {c: table.column(c).to_pylist() for c in SCENE_FIELDS}
         for i, step in enumerate(table.column("step").to_pylist()):
             if first <= int(step) < end:
-                as_list(by_step[int(step) - first], "scene").append(
-                    {k: cols[k][i] for k in SCENE_FIELDS}
-                )
+                by_step[int(step) - first].append({k: cols[k][i] for k in SCENE_FIELDS})
     out: JsonObject = {
         "id": drive,
         "first_step": first,
         "total_steps": steps,
         "next_cursor": end if end < steps else None,
-        "steps": by_step,
+        "steps": [list[JsonValue](boxes) for boxes in by_step],  # the same boxes
         "values": False,
         "scale": None,
     }
@@ -81,8 +79,7 @@ def drive_scene(
             vid = c[vehicle_column(r)][i]
             if vid is not None:
                 filled[vid] = (r, {a: c[group_shap_column(a, r)][i] for a in actions})
-        for b in as_list(by_step[int(step) - first], "scene"):
-            box = as_object(b, "scene box")
+        for box in by_step[int(step) - first]:
             row, values = filled.get(box["vehicle"], (None, None))
             box["row"] = row
             box["values"] = values
