@@ -116,11 +116,11 @@ def within_goal(drive: JsonMapping, dqn: JsonMapping) -> bool:
     """Both of the goal's closed-loop margins, for one driver's summary against the
     DQN's on the same episodes."""
     return collisions_within(
-        _number(drive, "collision_rate"), _number(dqn, "collision_rate")
-    ) and return_within(_number(drive, "mean_return"), _number(dqn, "mean_return"))
+        driving_number(drive, "collision_rate"), driving_number(dqn, "collision_rate")
+    ) and return_within(driving_number(drive, "mean_return"), driving_number(dqn, "mean_return"))
 
 
-def _number(summary: JsonMapping, key: str) -> float | None:
+def driving_number(summary: JsonMapping, key: str) -> float | None:
     """``summary[key]``, a number or null (a driver with no episodes)."""
     value = summary[key]
     return None if value is None else as_float(value, key)
@@ -342,6 +342,7 @@ __all__ = [
     "TreePolicy",
     "ViperConfig",
     "choose_depth",
+    "driving_number",
     "extract",
     "fit_tree",
     "flatten",

@@ -31,7 +31,7 @@ from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.stage import Run, stage
-from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_float, as_int, as_object
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_int, as_object
 from infra.seeding import episode_seeds
 from recorder.evaluate import EpisodeStats, run_episodes, summarise
 
@@ -198,24 +198,18 @@ def _saved(vc: vp.ViperConfig, chosen: int | None, info: JsonMapping) -> JsonObj
     }
 
 
-def _number(figures: JsonMapping, key: str) -> float | None:
-    """A driving figure, a number or null."""
-    value = figures[key]
-    return None if value is None else as_float(value, key)
-
-
 def _goal(depth: int, viper: Driving, dqn: Driving) -> dict[str, bool]:
     """The paper's goal for the tree: depth at most 6, the DQN's collision rate within one
     point, its mean return within 2 %, and 95 % agreement; ``met`` if all four hold."""
     goal = {
         "depth_at_most_6": depth <= 6,
         "collision_rate_within_1_point": vp.collisions_within(
-            _number(viper, "collision_rate"), _number(dqn, "collision_rate")
+            vp.driving_number(viper, "collision_rate"), vp.driving_number(dqn, "collision_rate")
         ),
         "mean_return_within_2_percent": vp.return_within(
-            _number(viper, "mean_return"), _number(dqn, "mean_return")
+            vp.driving_number(viper, "mean_return"), vp.driving_number(dqn, "mean_return")
         ),
-        "agreement_at_least_95_percent": (_number(viper, "agreement") or 0.0) >= 0.95,
+        "agreement_at_least_95_percent": (vp.driving_number(viper, "agreement") or 0.0) >= 0.95,
     }
     goal["met"] = all(goal.values())
     return goal
