@@ -24,13 +24,13 @@ import numpy as np
 
 from analyzer.artefacts import BACKGROUND, MANIFEST, SURROGATE_TREES, AnalysisFolder
 from analyzer.colors import action_colors, hex_color
-from analyzer.compare_markdown import at, markdown, score_label
+from analyzer.compare_markdown import markdown, score_label
 from analyzer.distill import DRIVING_KEYS
 from analyzer.manifest_schema import Fidelity
 from analyzer.rules import unit_suffix
 from analyzer.why import surrogate_rules
 from infra.files import atomic_dir, atomic_path
-from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_float, as_object
+from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_float, as_object, at
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure

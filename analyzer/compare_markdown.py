@@ -6,16 +6,7 @@ different things."""
 
 from __future__ import annotations
 
-from infra.jsontypes import JsonMapping, JsonValue, as_list, as_object
-
-
-def at(value: object, key: str, *more: str) -> JsonValue:
-    """``value[key][more[0]]...`` of the comparison's JSON, each step through an object
-    (a :class:`ValueError` naming the path where one is not)."""
-    out = as_object(value, "the comparison")[key]
-    for i, k in enumerate(more):
-        out = as_object(out, ".".join((key, *more[:i])))[k]
-    return out
+from infra.jsontypes import JsonMapping, JsonValue, as_list, as_object, at
 
 
 def _baseline_line(r: JsonMapping) -> str:

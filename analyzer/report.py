@@ -6,7 +6,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from analyzer.artefacts import POLICY_LABELS, AnalysisFolder
-from analyzer.compare_markdown import at
 from infra.jsontypes import (
     JsonMapping,
     JsonObject,
@@ -15,6 +14,7 @@ from infra.jsontypes import (
     as_object,
     as_str,
     as_str_list,
+    at,
 )
 from infra.progress import StageBars
 from recorder.schema import policy_outputs, score_label

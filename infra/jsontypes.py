@@ -58,3 +58,12 @@ def as_float(value: object, where: str) -> float:
 
 def as_str_list(value: object, where: str) -> list[str]:
     return [as_str(v, f"{where}[{i}]") for i, v in enumerate(as_list(value, where))]
+
+
+def at(value: object, key: str, *more: str) -> JsonValue:
+    """``value[key][more[0]]...``, each step through a JSON object (a :class:`ValueError`
+    naming the path where one is not; a missing key is a :class:`KeyError`)."""
+    out = as_object(value, "the document")[key]
+    for i, k in enumerate(more):
+        out = as_object(out, ".".join((key, *more[:i])))[k]
+    return out

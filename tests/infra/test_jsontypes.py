@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import pytest
 
-from infra.jsontypes import as_float, as_int, as_list, as_object, as_str, as_str_list
+from infra.jsontypes import as_float, as_int, as_list, as_object, as_str, as_str_list, at
 
 
 def test_each_accepts_its_kind() -> None:
@@ -39,3 +39,12 @@ def test_each_refuses_the_others_by_name(
     with pytest.raises(ValueError, match=r"^where") as err:
         check(value, "where")
     assert said in str(err.value)
+
+
+def test_at_walks_objects_and_names_the_path() -> None:
+    doc = {"a": {"b": {"c": 1}, "n": 2}}
+    assert at(doc, "a", "b", "c") == 1 and at(doc, "a") == {"b": {"c": 1}, "n": 2}
+    with pytest.raises(ValueError, match=r"^a\.n: expected a JSON object, found int"):
+        at(doc, "a", "n", "x")
+    with pytest.raises(ValueError, match=r"^the document: expected a JSON object"):
+        at([1], "a")
