@@ -29,7 +29,9 @@ if TYPE_CHECKING:
 class Explained:
     """``values`` and ``se`` ``(n, A, M)`` (se None when exact); ``group_values``
     ``(n, A, G)`` or None; ``interactions`` between the features (exact) and
-    ``group_interactions`` between the groups, when asked for."""
+    ``group_interactions`` between the groups, when asked for; sampled: ``rounds`` and
+    ``reached (n,)`` (whether a state's largest SE is at most ``target_se``, or it stopped
+    at the round limit), else None."""
 
     output: np.ndarray
     values: np.ndarray
@@ -41,6 +43,8 @@ class Explained:
     evaluations: int
     rounds: np.ndarray | None
     dummies: np.ndarray | None
+    reached: np.ndarray | None = None
+    target_se: float | None = None
 
 
 class ExplainerSettings(TypedDict):
@@ -165,8 +169,12 @@ class Explainer:
         interactions: bool = False,
         progress: Callable[[int], object] | None = None,
         workers: int = 1,
+        target_se: float | None = None,
     ) -> Explained:
-        se = rounds = inter = dummies = None
+        """The values of states ``x (n, M)``; ``target_se`` (sampled methods, in output
+        units) replaces the analysis' tolerance as the SE at which a state stops."""
+        se = rounds = inter = dummies = reached = None
+        tol: float | None = None
         groups: tuple[np.ndarray | None, np.ndarray | None, int] = (None, None, 0)
         if self.method == "exact":
             assert self.exact is not None
@@ -188,7 +196,9 @@ class Explainer:
             assert self.sampler is not None
             with one_blas_thread():  # every thread below, the whole time
                 pool = self._pool() if workers <= 1 and len(x) == 1 else None
-                s = self.sampler.explain(x, progress=progress, workers=workers, round_pool=pool)
+                s = self.sampler.explain(
+                    x, progress=progress, workers=workers, round_pool=pool, tolerance=target_se
+                )
                 if self.groups:
                     groups = self._dense_groups(x, interactions, progress, workers, pool)
             output, values, base, se, evals, rounds = (
@@ -199,6 +209,7 @@ class Explainer:
                 s.evaluations,
                 s.rounds,
             )
+            reached, tol = s.reached, s.tolerance
         group_values, group_inter, group_evals = groups
         return Explained(
             output,
@@ -211,6 +222,8 @@ class Explainer:
             int(evals + group_evals),
             rounds,
             dummies,
+            reached,
+            tol,
         )
 
     def _dense_groups(

@@ -82,7 +82,9 @@ class Sampled:
     """Sampled Shapley values for ``n`` states, ``A`` outputs, ``P`` players.
 
     ``values`` and ``se`` are ``(n, A, P)``; ``base (A,)``; ``output (n, A)`` = f(x);
-    ``rounds (n,)`` the rounds each state took; ``evaluations`` the network evaluations.
+    ``rounds (n,)`` the rounds each state took; ``evaluations`` the network evaluations;
+    ``reached (n,)`` whether a state's largest SE is at most the tolerance it was given
+    (False: it stopped at the round limit); ``tolerance`` that target SE [output units].
     """
 
     values: np.ndarray
@@ -91,6 +93,8 @@ class Sampled:
     output: np.ndarray
     rounds: np.ndarray
     evaluations: int
+    reached: np.ndarray
+    tolerance: float
 
     def residual(self) -> float:
         if len(self.values) == 0:
@@ -238,9 +242,12 @@ class PermutationSampler:
         progress: Callable[[int], object] | None = None,
         workers: int = 1,
         round_pool: Executor | None = None,
+        tolerance: float | None = None,
     ) -> Sampled:
         """Sampled values and standard errors for states ``x (n, M)``, of the features, or
         of ``players`` (lists of feature indexes partitioning them: the groups' game).
+        ``tolerance`` (absolute SE, default the sampler's) stops each state once its
+        largest SE is at most it, from ``min_rounds`` on.
 
         ``workers`` threads share the states; ``round_pool`` (an executor of 2 threads),
         given for one state, computes its two rounds of each pair at once. The values are
@@ -251,9 +258,12 @@ class PermutationSampler:
         n, a, p = len(x), out.shape[1], len(idx)
         values, se = np.zeros((n, a, p)), np.zeros((n, a, p))
         rounds = np.zeros(n, dtype=np.int64)
+        tol = self.tolerance if tolerance is None else float(tolerance)
+        if not np.isfinite(tol) or tol < 0:
+            raise ValueError(f"the target standard error must be a number >= 0, got {tol}")
 
         def run(i: int) -> tuple[np.ndarray, np.ndarray, int, int]:
-            return self._one(x[i], out[i], idx, round_pool if workers <= 1 else None)
+            return self._one(x[i], out[i], idx, round_pool if workers <= 1 else None, tol)
 
         with run_tasks(run, range(n), workers) as results:
             evals = n  # f(x) of each state
@@ -262,7 +272,8 @@ class PermutationSampler:
                 evals += k
                 if progress:
                     progress(1)
-        return Sampled(values, se, self.base, out, rounds, evals)
+        reached = se.reshape(n, -1).max(axis=1, initial=0.0) <= tol
+        return Sampled(values, se, self.base, out, rounds, evals, reached, tol)
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
         """A float32 scratch array reused by this thread: a fresh multi-MB array costs a
@@ -355,7 +366,12 @@ class PermutationSampler:
         return values, inter
 
     def _one(
-        self, x: np.ndarray, fx: np.ndarray, players: list[np.ndarray], pool: Executor | None = None
+        self,
+        x: np.ndarray,
+        fx: np.ndarray,
+        players: list[np.ndarray],
+        pool: Executor | None,
+        tolerance: float,
     ) -> tuple[np.ndarray, np.ndarray, int, int]:
         """One state: pairs of rounds until the stopping rule holds; returns the values,
         their standard errors, the rounds and the network evaluations. Each round's
@@ -395,7 +411,7 @@ class PermutationSampler:
             mean = reps.sum(axis=0) / r
             var = ((reps - mean) ** 2).sum(axis=0) / (r - 1)
             err = np.hypot(np.sqrt(var / r) * t_correction(r - 1), floor)
-            if err.max() <= self.tolerance or r >= self.max_rounds:
+            if err.max() <= tolerance or r >= self.max_rounds:
                 phi_all[:, active] = mean.T
                 se_all[:, active] = err.T
                 return phi_all, se_all, r, r * 2 * b_rows * (m - 1)
