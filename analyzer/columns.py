@@ -19,6 +19,14 @@ def shap_se_column(action: str, feature: str) -> str:
     return f"shap_se_{action}_{feature}"
 
 
+SHAP_ROUNDS = "shap_rounds"
+"""The sampling rounds a step's sampled values took (sampled analyses only)."""
+
+SHAP_SE_REACHED = "shap_se_reached"
+"""Whether every standard error of the step got to the target SE (False: it stopped at
+``--shap-rounds``); sampled analyses only."""
+
+
 def group_shap_column(action: str, group: str) -> str:
     """The exact Shapley value of a group of features (groups as players)."""
     return f"group_shap_{action}_{group}"

@@ -6,6 +6,7 @@ same numbers as a recorded step of the same state.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -14,7 +15,8 @@ from typing import TYPE_CHECKING, TypedDict
 import numpy as np
 
 from analyzer import manifest_schema as ms
-from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, PermutationSampler
+from analyzer.row_sampling import RowPermutationSampler
+from analyzer.sampling import PermutationSampler
 from analyzer.shapley import MLPShapley
 from infra.jsontypes import JsonMapping
 from infra.threads import one_blas_thread
@@ -45,6 +47,36 @@ class Explained:
     dummies: np.ndarray | None
     reached: np.ndarray | None = None
     target_se: float | None = None
+    sampled_evaluations: int = 0
+    """Network evaluations of the sampled per-feature values alone (groups excluded)."""
+    sampled_seconds: float = 0.0
+    """Their wall time [s]."""
+
+
+ESTIMATORS: dict[str, type[PermutationSampler]] = {
+    "row-permutation": RowPermutationSampler,
+    "permutation": PermutationSampler,
+}
+"""``--shap-estimator``'s choices: the default (:mod:`analyzer.row_sampling`) and the
+baseline every benchmark compares against (:mod:`analyzer.sampling`)."""
+
+DEFAULT_ESTIMATOR = "row-permutation"
+
+
+def estimator_class(name: str) -> type[PermutationSampler]:
+    """The sampler ``--shap-estimator name`` means; an unknown name lists the known ones."""
+    try:
+        return ESTIMATORS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown SHAP estimator {name!r}; the estimators are: {', '.join(ESTIMATORS)}"
+        ) from None
+
+
+def estimator_named(recorded: str | None) -> str | None:
+    """The ``--shap-estimator`` whose manifest name (``shap.sampling.estimator``) is
+    ``recorded``, None for one this shapdrive does not serve."""
+    return next((k for k, c in ESTIMATORS.items() if c.estimator == recorded), None)
 
 
 class ExplainerSettings(TypedDict):
@@ -57,6 +89,8 @@ class ExplainerSettings(TypedDict):
     max_rounds: int
     seed: int
     activation: str
+    estimator: str
+    """A key of :data:`ESTIMATORS`."""
 
 
 class Explainer:
@@ -74,10 +108,12 @@ class Explainer:
         groups: Sequence[Sequence[int]] = (),
         tolerance: float = 0.0,
         max_rounds: int = 64,
-        min_rounds: int = MIN_ROUNDS,
+        min_rounds: int | None = None,
         seed: int = 0,
         activation: str = "relu",
+        estimator: str = DEFAULT_ESTIMATOR,
     ) -> None:
+        sampler_class = estimator_class(estimator)
         if method not in ("exact", "sampled", "groups"):
             raise ValueError(f"unknown SHAP method {method!r}")
         self.method = method
@@ -92,7 +128,7 @@ class Explainer:
         self.sampler = (
             None
             if method == "exact"
-            else PermutationSampler(
+            else sampler_class(
                 layers,
                 background,
                 weights,
@@ -120,12 +156,13 @@ class Explainer:
         shap, features = m.shap, list(m.features)
         groups = [[features.index(f) for f in fs] for fs in shap.groups.values()]
         sampling = shap.sampling
-        if shap.method != "exact" and (sampling is None or sampling.estimator != ESTIMATOR):
-            found = sampling.estimator if sampling is not None else None
+        found = sampling.estimator if sampling is not None else None
+        estimator = estimator_named(found)
+        if shap.method != "exact" and estimator is None:
+            known = ", ".join(repr(c.estimator) for c in ESTIMATORS.values())
             raise ValueError(
                 "this sampled analysis was made by an earlier shapdrive, whose standard "
-                f"errors were too small (estimator {found or 'pooled rows'!r}, "
-                f"now {ESTIMATOR!r})"
+                f"errors were too small (estimator {found or 'pooled rows'!r}; served: {known})"
             )
         return cls(
             layers,
@@ -135,9 +172,10 @@ class Explainer:
             groups=groups,
             tolerance=float(sampling.tolerance_abs) if sampling else 0.0,
             max_rounds=sampling.max_rounds if sampling else 64,
-            min_rounds=sampling.min_rounds if sampling else MIN_ROUNDS,
+            min_rounds=sampling.min_rounds if sampling else None,
             seed=sampling.seed if sampling else m.seed,
             activation=activation,
+            estimator=estimator or DEFAULT_ESTIMATOR,
         )
 
     def _pool(self) -> Executor:
@@ -175,6 +213,7 @@ class Explainer:
         units) replaces the analysis' tolerance as the SE at which a state stops."""
         se = rounds = inter = dummies = reached = None
         tol: float | None = None
+        sampled: tuple[int, float] = (0, 0.0)
         groups: tuple[np.ndarray | None, np.ndarray | None, int] = (None, None, 0)
         if self.method == "exact":
             assert self.exact is not None
@@ -196,9 +235,11 @@ class Explainer:
             assert self.sampler is not None
             with one_blas_thread():  # every thread below, the whole time
                 pool = self._pool() if workers <= 1 and len(x) == 1 else None
+                started = time.perf_counter()
                 s = self.sampler.explain(
                     x, progress=progress, workers=workers, round_pool=pool, tolerance=target_se
                 )
+                seconds = time.perf_counter() - started
                 if self.groups:
                     groups = self._dense_groups(x, interactions, progress, workers, pool)
             output, values, base, se, evals, rounds = (
@@ -209,7 +250,7 @@ class Explainer:
                 s.evaluations,
                 s.rounds,
             )
-            reached, tol = s.reached, s.tolerance
+            reached, tol, sampled = s.reached, s.tolerance, (s.evaluations, seconds)
         group_values, group_inter, group_evals = groups
         return Explained(
             output,
@@ -224,6 +265,7 @@ class Explainer:
             dummies,
             reached,
             tol,
+            *sampled,
         )
 
     def _dense_groups(

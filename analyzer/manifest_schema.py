@@ -165,11 +165,27 @@ class Sampling(Section):
     tolerance: Num = _f("--shap-tolerance: the stopping SE as a share of q_range [1].")
     tolerance_of: str = _f("What the tolerance is a share of.")
     q_range: Num = _f("max - min of the recorded Q-values over steps and actions [Q].")
-    tolerance_abs: Num = _f("tolerance x q_range: a state stops below this SE [Q].")
+    tolerance_abs: Num = _f("The SE a state stops at: target_se, else tolerance x q_range [Q].")
+    target_se: Num | None = _f("--shap-target-se [Q]; absent: tolerance x q_range.", default=None)
     estimator: str | None = _f(
-        "The sampling estimator (analyzer.sampling.ESTIMATOR); absent: the pooled-rows "
-        "estimator of 2026-12-15, whose analyses the explainer refuses.",
+        "The sampling estimator (row-permutation/1: analyzer.row_sampling; rounds-t/1: "
+        "analyzer.sampling); absent: the pooled-rows estimator of 2026-12-15, whose "
+        "analyses the explainer refuses.",
         default=None,
+    )
+    estimator_flag: str | None = _f(
+        "--shap-estimator (absent before 2026-12-22: permutation).", default=None
+    )
+    evaluations: int | None = _f(
+        "Network evaluations (rows through the network) of the sampled per-feature values, "
+        "groups excluded (absent before 2026-12-22).",
+        default=None,
+    )
+    seconds: Num | None = _f(
+        "Wall time of the sampled per-feature values, summed over batches [s].", default=None
+    )
+    states_not_reached: int | None = _f(
+        "States that stopped at max_rounds with an SE above tolerance_abs.", default=None
     )
     standard_error: str | None = _f("How a value's standard error is computed.", default=None)
     stopping_rule: str | None = _f("When a state's sampling stops.", default=None)

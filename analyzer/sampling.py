@@ -156,8 +156,15 @@ class PermutationSampler:
     with ``activation`` (a key of :data:`ACTIVATIONS`) between them; the background
     ``(B, M)`` and its weights as in :class:`analyzer.shapley.MLPShapley`. ``tolerance``
     is absolute here (the caller scales it by the range of Q); ``min_rounds`` is at most
-    ``max_rounds``.
+    ``max_rounds`` (default :meth:`least_rounds`).
     """
+
+    estimator = ESTIMATOR
+    """The manifest's name of this estimator (``shap.sampling.estimator``)."""
+
+    def least_rounds(self) -> int:
+        """The fewest rounds before a standard error is trusted: :data:`MIN_ROUNDS`."""
+        return MIN_ROUNDS
 
     @on_one_blas_thread
     def __init__(
@@ -168,7 +175,7 @@ class PermutationSampler:
         *,
         tolerance: float = 0.0,
         max_rounds: int = 64,
-        min_rounds: int = MIN_ROUNDS,
+        min_rounds: int | None = None,
         seed: int = 0,
         activation: str = "relu",
     ) -> None:
@@ -188,7 +195,8 @@ class PermutationSampler:
         self.m: int = bg.shape[1]
         self.tolerance = float(tolerance)
         self.max_rounds, self.seed = int(max_rounds), int(seed)
-        self.min_rounds = min(int(min_rounds), self.max_rounds)
+        least = self.least_rounds() if min_rounds is None else min_rounds
+        self.min_rounds = min(int(least), self.max_rounds)
         if self.max_rounds < 2 or self.max_rounds % 2 or self.min_rounds % 2 or self.min_rounds < 2:
             raise ValueError(
                 f"rounds come in pairs: the cap ({self.max_rounds}) and the minimum "

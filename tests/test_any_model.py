@@ -272,8 +272,15 @@ def test_sampled_analysis_checks_its_own_error_bars(sampled: Path, tmp_path: Pat
     from service.analysis import Analysis, AnalysisError
 
     smp = json.loads((sampled / "manifest.json").read_text())["shap"]["sampling"]
-    assert smp["estimator"] == "rounds-t/1" and smp["min_rounds"] == 16
-    assert smp["rounds_mean"] >= 16
+    # 16 equal background rows: 80 walks / 16 rows = 5 rounds, rounded up to pairs
+    assert smp["estimator"] == "row-permutation/1" and smp["min_rounds"] == 6
+    assert smp["estimator_flag"] == "row-permutation" and smp["rounds_mean"] >= 6
+    steps = pq.read_table(sampled / "steps.parquet", columns=["shap_rounds", "shap_se_reached"])
+    rounds = steps.column("shap_rounds").to_numpy()
+    assert rounds.mean() == pytest.approx(smp["rounds_mean"]) and rounds.min() >= 6
+    reached = steps.column("shap_se_reached").to_numpy(zero_copy_only=False)
+    assert smp["states_not_reached"] == int((~reached).sum())
+    assert smp["evaluations"] > 0 and smp["seconds"] > 0
     cal = smp["calibration"]
     assert cal["checked"] and cal["players"] == "features" and cal["cells"] > 0
     assert cal["within_se"]["1"] <= cal["within_se"]["2"] <= cal["within_se"]["3"]
@@ -286,3 +293,9 @@ def test_sampled_analysis_checks_its_own_error_bars(sampled: Path, tmp_path: Pat
         AnalysisError, match=r"earlier shapdrive.*remake it with `shapdrive analyze"
     ):
         Analysis(old)
+    baseline = tmp_path / "baseline"
+    shutil.copytree(sampled, baseline)
+    m["shap"]["sampling"]["estimator"] = "rounds-t/1"  # made with --shap-estimator permutation
+    (baseline / "manifest.json").write_text(json.dumps(m))
+    sampler = Analysis(baseline).explanations.explainer(None)[1].sampler
+    assert type(sampler).__name__ == "PermutationSampler" and sampler.min_rounds == 6

@@ -3,6 +3,7 @@ nothing here computes."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -17,6 +18,9 @@ from infra.flags import NO_FLAG, changed_flags, flag
 from infra.jsontypes import JsonObject
 from infra.storage import path_or_uri
 from recorder.env_flags import ALLOW_CLASS_FLAG
+
+DEFAULT_SHAP_ESTIMATOR = "row-permutation"
+"""``--shap-estimator``'s default (``analyzer.explainer.ESTIMATORS``)."""
 
 PAPER_INSTANCE = {"d": 11.56, "ego_vx": 20.00, "front_vx": 21.17}
 """The instance whose path the paper's Fig. 6 follows (used where the features exist)."""
@@ -91,6 +95,17 @@ class AnalyzeConfig:
     shap_max_rounds: int = field(default=64, metadata=flag("--shap-rounds", metavar="N"))
     """The cap: at most N sampling rounds a state, each ``2 B (M - 1)`` network
     evaluations."""
+    shap_estimator: Literal["row-permutation", "permutation"] = "row-permutation"
+    """The sampled values' estimator: ``row-permutation`` (antithetic walks per background
+    row, each row's own dummies skipped, the standard error measured row by row, so that
+    2 rounds can be trusted with 100 background rows: :mod:`analyzer.row_sampling`) or
+    ``permutation`` (the same walks, the standard error from whole rounds, 16 at least:
+    :mod:`analyzer.sampling`, the baseline of ``bench/shap_speed.py``)."""
+    shap_target_se: float | None = field(default=None, metadata=flag(metavar="X"))
+    """Sampling stops once every standard error of a state is at most X, in the scores'
+    own units (Q), instead of ``--shap-tolerance`` times their range; a state that cannot
+    get there stops at ``--shap-rounds`` (counted in the manifest, flagged per step in
+    ``shap_se_reached``)."""
     selection: SelectionRule = field(default_factory=SelectionRule)
     """Which features D* keeps (the paper keeps d, ego_vx, front_vx)."""
     forest: ForestConfig = field(default_factory=ForestConfig)
@@ -145,6 +160,12 @@ class AnalyzeConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "timelines", timelines_policy(self.timelines))
         object.__setattr__(self, "outcomes", outcomes_policy(self.outcomes))
+        target = self.shap_target_se
+        if target is not None and not (math.isfinite(target) and target > 0):
+            raise ValueError(
+                f"--shap-target-se must be a positive number of Q units, got {target}; "
+                "e.g. --shap-target-se 0.01"
+            )
         if self.outcome_importance < 0:
             raise ValueError(
                 f"--outcome-importance must be >= 0 episodes, got {self.outcome_importance}"
@@ -172,4 +193,10 @@ class AnalyzeConfig:
             "outcomes": self.outcomes,
             # only when asked for: the ids of analyses without it stay as they were
             **({"outcome_importance": self.outcome_importance} if self.outcome_importance else {}),
+            **(
+                {"shap_estimator": self.shap_estimator}
+                if self.shap_estimator != DEFAULT_SHAP_ESTIMATOR
+                else {}
+            ),
+            **({"shap_target_se": self.shap_target_se} if self.shap_target_se is not None else {}),
         }

@@ -29,10 +29,11 @@ from analyzer.manifest_schema import (
     ShapSection,
 )
 from analyzer.manifest_schema import Shap as ShapModel
+from analyzer.pipeline.config import AnalyzeConfig
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.shap_sink import FIGURE_STEPS, ShapSink, SinkTotals
 from analyzer.pipeline.stage import Run, stage
-from analyzer.sampling import ESTIMATOR, MIN_ROUNDS, RESOLUTION
+from analyzer.sampling import RESOLUTION
 from infra.jsontypes import JsonObject
 from recorder.scenario import check_names
 
@@ -128,6 +129,14 @@ def choose_method(requested: str, m: int, rows: int, has_groups: bool) -> ShapMe
     return "groups" if requested == "groups" else "exact" if requested == "exact" else "sampled"
 
 
+def target_se(cfg: AnalyzeConfig, output_range: float) -> float:
+    """The SE at which a state stops [output units]: ``--shap-target-se``, else
+    ``--shap-tolerance`` times the range of the outputs explained."""
+    if cfg.shap_target_se is not None:
+        return float(cfg.shap_target_se)
+    return cfg.shap_tolerance * output_range
+
+
 @stage("shap")
 def run(run: Run, data: Ingested) -> Shap:
     """Explain every step in batches of :data:`BATCH_STEPS`, on this machine's threads or
@@ -142,10 +151,11 @@ def run(run: Run, data: Ingested) -> Shap:
     settings: ExplainerSettings = {
         "method": method,
         "groups": [[features.index(f) for f in fs] for fs in groups.values()],
-        "tolerance": cfg.shap_tolerance * q_range,
+        "tolerance": target_se(cfg, q_range),
         "max_rounds": cfg.shap_max_rounds,
         "seed": cfg.seed,
         "activation": data.qnet.activation,
+        "estimator": cfg.shap_estimator,
     }
     explainer = Explainer(data.qnet.linears(), bg.states, bg.weights, **settings)
     if not explainer.groups:
@@ -243,10 +253,17 @@ def _sampling(
     and the calibration the analysis measured itself."""
     cfg, sampler = run.cfg, explainer.sampler
     assert sampler is not None
-    if sampler.min_rounds < MIN_ROUNDS:
+    least = sampler.least_rounds()
+    if sampler.min_rounds < least:
         run.warn(
-            f"--shap-rounds {cfg.shap_max_rounds} is under the {MIN_ROUNDS} rounds a "
+            f"--shap-rounds {cfg.shap_max_rounds} is under the {least} rounds a "
             "standard error needs to be trusted: the error bars rest on few replicates"
+        )
+    if totals.states_not_reached:
+        run.warn(
+            f"{totals.states_not_reached} of {len(data.x)} states stopped at --shap-rounds "
+            f"{sampler.max_rounds} with a standard error above {sampler.tolerance:.3g} "
+            "(flagged in steps.parquet's shap_se_reached); raise --shap-rounds or the target"
         )
     calibration = calibrate(
         sampler, data.qnet.linears(), data.x, groups, cfg.seed, workers=cfg.workers
@@ -258,14 +275,17 @@ def _sampling(
         tolerance=cfg.shap_tolerance,
         tolerance_of="the range of the recorded Q-values (max - min over steps and actions)",
         q_range=q_range,
-        tolerance_abs=cfg.shap_tolerance * q_range,
-        estimator=ESTIMATOR,
-        standard_error="SE = sqrt((c(R-1) s / sqrt(R))^2 + (eps F)^2): s the "
-        "standard deviation of the R rounds' estimates (independent replicates), "
-        "c(nu) = t_{nu,0.975} / z_{0.975} the small-sample correction, eps F "
-        "float32's resolution times the state's largest |Q| or |base|",
+        tolerance_abs=sampler.tolerance,
+        target_se=cfg.shap_target_se,
+        estimator=sampler.estimator,
+        estimator_flag=cfg.shap_estimator,
+        standard_error=STANDARD_ERRORS[cfg.shap_estimator],
         stopping_rule="rounds in pairs; from min_rounds on, a state stops once "
-        "its largest SE is at most tolerance_abs, at the latest at max_rounds",
+        "its largest SE is at most tolerance_abs (--shap-target-se, else --shap-tolerance "
+        "x q_range), at the latest at max_rounds",
+        evaluations=totals.sampled_evaluations,
+        seconds=totals.sampled_seconds,
+        states_not_reached=totals.states_not_reached,
         resolution=RESOLUTION,
         min_rounds=sampler.min_rounds,
         max_rounds=sampler.max_rounds,
@@ -279,6 +299,19 @@ def _sampling(
         seed=cfg.seed,
         calibration=Calibration.model_validate(calibration),
     )
+
+
+STANDARD_ERRORS = {
+    "permutation": "SE = sqrt((c(R-1) s / sqrt(R))^2 + (eps F)^2): s the "
+    "standard deviation of the R rounds' estimates (independent replicates), "
+    "c(nu) = t_{nu,0.975} / z_{0.975} the small-sample correction, eps F "
+    "float32's resolution times the state's largest |Q| or |base|",
+    "row-permutation": "SE = sqrt(c(nu)^2 V + (eps F)^2), V = sum_b w_b^2 s_b^2 / R: s_b "
+    "the standard deviation of background row b's R walks (independent strata), nu "
+    "their Satterthwaite degrees of freedom, c(nu) = t_{nu,0.975} / z_{0.975}, eps F "
+    "float32's resolution times the state's largest |Q| or |base|",
+}
+"""``shap.sampling.standard_error`` for each ``--shap-estimator``."""
 
 
 def _section(

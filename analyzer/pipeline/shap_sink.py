@@ -51,6 +51,9 @@ class SinkTotals:
     rounds_mean: float
     rounds_max: int
     share_at_cap: float
+    states_not_reached: int
+    sampled_evaluations: int
+    sampled_seconds: float
 
 
 class ShapSink:
@@ -80,6 +83,7 @@ class ShapSink:
         self.evaluations = 0
         self.se_max = self.se_sum = 0.0
         self.rounds_sum, self.rounds_max, self.at_cap = 0.0, 0, 0
+        self.not_reached, self.sampled_evaluations, self.sampled_seconds = 0, 0, 0.0
         self.sample = figure_sample(n, seed)
         self.sampled: dict[str, list[np.ndarray]] = {"values": [], "inter": [], "groups": []}
         self.players: tuple[str, list[str]] | None = None
@@ -111,6 +115,10 @@ class ShapSink:
             self.rounds_max = max(self.rounds_max, int(e.rounds.max()))
             assert self.explainer.sampler is not None
             self.at_cap += int(np.sum(e.rounds >= self.explainer.sampler.max_rounds))
+        if e.reached is not None:
+            self.not_reached += int(np.sum(~e.reached))
+        self.sampled_evaluations += e.sampled_evaluations
+        self.sampled_seconds += e.sampled_seconds
         lo, hi = np.searchsorted(self.sample, [start, end])
         take = self.sample[lo:hi] - start
         self.sampled["values"].append(e.values[take])
@@ -133,6 +141,9 @@ class ShapSink:
             for k, a in enumerate(actions):
                 for j, f in enumerate(features):
                     cols[columns.shap_se_column(a, f)] = e.se[:, k, j]
+        if e.rounds is not None and e.reached is not None:
+            cols[columns.SHAP_ROUNDS] = e.rounds.astype(np.int32)
+            cols[columns.SHAP_SE_REACHED] = e.reached
         if e.group_values is not None:
             for k, a in enumerate(actions):
                 for j, g in enumerate(self.groups):
@@ -206,6 +217,9 @@ class ShapSink:
             rounds_mean=self.rounds_sum / n if n else 0.0,
             rounds_max=self.rounds_max,
             share_at_cap=self.at_cap / n if n else 0.0,
+            states_not_reached=self.not_reached,
+            sampled_evaluations=self.sampled_evaluations,
+            sampled_seconds=self.sampled_seconds,
         )
 
 

@@ -26,7 +26,7 @@ from analyzer.explainer import Explainer, ExplainerSettings
 from analyzer.manifest_schema import ValueShap as ValueShapModel
 from analyzer.manifest_schema import ValueShapSection
 from analyzer.pipeline.ingest import Ingested
-from analyzer.pipeline.shap import BATCH_STEPS, Shap
+from analyzer.pipeline.shap import BATCH_STEPS, Shap, target_se
 from analyzer.pipeline.stage import Run, stage
 from infra.jsontypes import JsonObject
 
@@ -48,7 +48,7 @@ def run(run: Run, data: Ingested, values: Shap) -> ValueShap | None:
     v_range = float(value.max() - value.min()) if n else 0.0
     settings: ExplainerSettings = {
         **values.settings,
-        "tolerance": cfg.shap_tolerance * v_range,
+        "tolerance": target_se(cfg, v_range),
         "activation": net.activation,
     }
     bg = values.background
