@@ -11,6 +11,13 @@ range), so no answer comes from a cache and the latency is the service's own.
 
 Goal (issue 12): p99 <= 25 ms a state for the quickstart network.
 
+Then (issue 37) each service answers recorded steps (``{"drive", "step"}``, the page's
+scrubbing) at 16 connections: ``wrk`` (``common/loadgen.py``) over recorded-step bodies
+drawn from every drive (``common/service_scale.py``'s), ``--wrk-runs`` runs of
+``--wrk-seconds`` after a warm-up, the largest p99 kept. Goal: the quickstart network's
+p99 <= 25 ms (a recorded step's answer is 11 to 13 KB of JSON, fixed for the analysis); the
+paper network's, measured the same way in the same run, is the baseline.
+
 Then (issue 25, ``common/summary_bench.py``, under ``summary_endpoints``): the Analysis
 view's ``GET /summary``, ``GET /dependence/{feature}`` and ``GET /drives`` at one
 connection on a replicated analysis of ``--summary-steps`` (1M) steps, each against
@@ -33,18 +40,28 @@ from pathlib import Path
 import numpy as np
 from common import summary_bench
 from common.figures import Figures, Row, div
-from common.procs import shapdrive_exe
+from common.loadgen import WRK_LUA, find_wrk, throughput_wrk
+from common.procs import Children, shapdrive_exe
 from common.servers import HOST, free_port, wait_ready
+from common.service_scale import bodies as scale_bodies
 
 ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "data" / "models"
 STARTUP_TIMEOUT = 120.0  # seconds for a service to answer GET /healthz
+CONNECTIONS = 16  # wrk's, for recorded steps
 GOALS: dict[str, dict[str, str | float]] = {
     "quickstart_p99_ms": {
         "op": "<=",
         "value": 25.0,
         "on": "measured",
         "what": "p99 of /explain at 1 connection, 25-feature quickstart network (issue 12)",
+    },
+    "quickstart_recorded_p99_16_ms": {
+        "op": "<=",
+        "value": 25.0,
+        "on": "measured",
+        "what": "p99 of /explain of recorded steps at 16 connections (wrk), largest of the "
+        "runs, 25-feature quickstart network (issue 37)",
     },
 }
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
@@ -67,6 +84,15 @@ def rows(f: Figures) -> list[Row]:
             f.get("quickstart_p50_ms"),
             f.get("paper_p50_ms"),
             div(f.get("quickstart_p50_ms"), f.get("paper_p50_ms")),
+            unit="ms",
+        ),
+        Row(
+            f"/explain of recorded steps, p99 at {CONNECTIONS} connections (wrk, largest of "
+            f"{len(f.get('quickstart_recorded_p99_16_runs_ms') or [])} runs), quickstart vs paper",
+            f.get("quickstart_recorded_p99_16_ms"),
+            f.get("paper_recorded_p99_16_ms"),
+            div(f.get("quickstart_recorded_p99_16_ms"), f.get("paper_recorded_p99_16_ms")),
+            f.goal("quickstart_recorded_p99_16_ms"),
             unit="ms",
         ),
     ]
@@ -110,7 +136,9 @@ def bodies(analysis: Path, n: int, seed: int = 0) -> list[bytes]:
     return out
 
 
-def latency(analysis: Path, requests: int) -> dict:
+def latency(analysis: Path, requests: int, wrk_seconds: int = 0, wrk_runs: int = 0) -> dict:
+    """p50 and p99 at 1 connection of what-if states; with ``wrk_runs``, then those of
+    recorded steps at :data:`CONNECTIONS` (:func:`recorded_at_16`), on the same server."""
     port = free_port()
     log = analysis.parent / "serve.log"
     with open(log, "wb") as out:
@@ -121,24 +149,62 @@ def latency(analysis: Path, requests: int) -> dict:
         )
     try:
         wait_ready(proc, port, STARTUP_TIMEOUT, log)
-        conn = http.client.HTTPConnection(HOST, port, timeout=60)
-        payloads = bodies(analysis, requests + 20)
-        headers = {"content-type": "application/json"}
-        times = []
-        for i, body in enumerate(payloads):
-            t0 = time.perf_counter()
-            conn.request("POST", "/explain", body=body, headers=headers)
-            r = conn.getresponse()
-            data = r.read()
-            dt = time.perf_counter() - t0
-            assert r.status == 200, data[:300]
-            if i >= 20:  # the first ones warm the caches
-                times.append(dt)
-        ms = np.asarray(times) * 1e3
-        return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
+        figures = one_connection(analysis, port, requests)
+        if wrk_runs:
+            figures |= recorded_at_16(analysis, port, wrk_seconds, wrk_runs)
+        return figures
     finally:
         proc.terminate()
         proc.wait(timeout=30)
+
+
+def recorded_at_16(analysis: Path, port: int, seconds: int, runs: int) -> dict:
+    """wrk at :data:`CONNECTIONS` connections over recorded-step bodies, after a 2-s
+    warm-up: each run's p50 and p99 and req/s, and the largest p99."""
+    wrk = find_wrk("wrk")
+    assert wrk is not None  # find_wrk("wrk") exits without it
+    work = analysis.parent
+    lua, path = work / "wrk.lua", work / "recorded.bodies"
+    lua.write_text(WRK_LUA)
+    path.write_bytes(b"\n".join(scale_bodies(analysis)["recorded"]) + b"\n")
+    children = Children(ROOT)
+    try:
+        throughput_wrk(children, wrk, port, path, lua, 2, CONNECTIONS)  # warm-up
+        got = [
+            throughput_wrk(children, wrk, port, path, lua, seconds, CONNECTIONS)
+            for _ in range(runs)
+        ]
+    finally:
+        children.stop_all()
+    bad = sum(r["errors"] for r in got)
+    if bad:
+        raise RuntimeError(f"recorded steps at {CONNECTIONS} connections: {bad} errors")
+    p99s = [r["latency_p99_ms"] for r in got]
+    return {
+        "recorded_p99_16_ms": max(p99s),
+        "recorded_p99_16_runs_ms": p99s,
+        "recorded_p50_16_runs_ms": [r["latency_p50_ms"] for r in got],
+        "recorded_req_per_s_16_runs": [r["req_per_s"] for r in got],
+    }
+
+
+def one_connection(analysis: Path, port: int, requests: int) -> dict:
+    """p50 and p99 of distinct what-if states, one after another on one connection."""
+    conn = http.client.HTTPConnection(HOST, port, timeout=60)
+    payloads = bodies(analysis, requests + 20)
+    headers = {"content-type": "application/json"}
+    times = []
+    for i, body in enumerate(payloads):
+        t0 = time.perf_counter()
+        conn.request("POST", "/explain", body=body, headers=headers)
+        r = conn.getresponse()
+        data = r.read()
+        dt = time.perf_counter() - t0
+        assert r.status == 200, data[:300]
+        if i >= 20:  # the first ones warm the caches
+            times.append(dt)
+    ms = np.asarray(times) * 1e3
+    return {"p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99))}
 
 
 def main() -> None:
@@ -153,6 +219,13 @@ def main() -> None:
         "/drives are timed (common/summary_bench.py); 0 skips them",
     )
     ap.add_argument("--summary-only", action="store_true", help="time only those, not /explain")
+    ap.add_argument(
+        "--wrk-runs",
+        type=int,
+        default=3,
+        help=f"wrk runs of recorded steps at {CONNECTIONS} connections per network; 0 skips",
+    )
+    ap.add_argument("--wrk-seconds", type=int, default=10, help="seconds a wrk run")
     args = ap.parse_args()
     quickstart = MODELS / "dqn_highway_fast.zip"
     if not args.summary_only and not quickstart.is_file():
@@ -193,14 +266,26 @@ def explain_figures(quickstart: Path, tmp: Path, args: argparse.Namespace) -> di
     from analyzer.artefacts import AnalysisFolder
 
     method = AnalysisFolder(qs).manifest.raw["shap"]["method"]
-    a = latency(qs, args.requests)
-    b = latency(paper, args.requests)
+    a = latency(qs, args.requests, args.wrk_seconds, args.wrk_runs)
+    b = latency(paper, args.requests, args.wrk_seconds, args.wrk_runs)
     print(
         f"quickstart network (25 features, SHAP {method}): p50 {a['p50_ms']:.2f} ms, "
         f"p99 {a['p99_ms']:.2f} ms at 1 connection\n"
         f"paper network (5 features, exact): p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms"
     )
+    recorded = {}
+    if args.wrk_runs:
+        print(
+            f"recorded steps at {CONNECTIONS} connections, p99 of each run: quickstart "
+            f"{a['recorded_p99_16_runs_ms']} ms, paper {b['recorded_p99_16_runs_ms']} ms"
+        )
+        for name, got in (("quickstart", a), ("paper", b)):
+            recorded |= {f"{name}_{k}": v for k, v in got.items() if k.startswith("recorded_")}
+        recorded["quickstart_vs_paper_recorded_p99_16"] = round(
+            a["recorded_p99_16_ms"] / b["recorded_p99_16_ms"], 2
+        )
     return {
+        **recorded,
         "quickstart_shap_method": method,
         "quickstart_p50_ms": round(a["p50_ms"], 2),
         "quickstart_p99_ms": round(a["p99_ms"], 2),

@@ -18,6 +18,7 @@ from prometheus_client import CollectorRegistry
 
 from infra.jsontypes import JsonObject
 from service.analysis import Analysis
+from service.answers import AnswerCache
 from service.artefacts import Artefacts
 from service.catalogue import DriveCatalogue
 from service.compute import BackendHealth, Compute
@@ -67,6 +68,12 @@ async def get_comparison(request: Request) -> JsonObject | None:
     return comparison
 
 
+async def get_answers(request: Request) -> AnswerCache:
+    """The recorded steps' answers the event loop keeps (:mod:`service.answers`)."""
+    answers: AnswerCache = request.app.state.answers
+    return answers
+
+
 async def get_registry(request: Request) -> CollectorRegistry:
     """The app's own Prometheus registry (one per app, so tests' apps do not mix)."""
     registry: CollectorRegistry = request.app.state.registry
@@ -81,3 +88,4 @@ ComputeDep = Annotated[Compute, Depends(get_compute)]
 BackendHealthDep = Annotated[BackendHealth | None, Depends(get_backend_health)]
 ComparisonDep = Annotated[JsonObject | None, Depends(get_comparison)]
 RegistryDep = Annotated[CollectorRegistry, Depends(get_registry)]
+AnswersDep = Annotated[AnswerCache, Depends(get_answers)]

@@ -45,6 +45,9 @@ class Computed:
     surrogate: np.ndarray  # (n,) action index
     se: np.ndarray | None = None  # (n, A, M): sampled values' standard errors
     group_phi: np.ndarray | None = None  # (n, A, G): the groups' exact values
+    rounds: np.ndarray | None = None  # (n,) sampling rounds; None: exact or not recorded
+    reached: np.ndarray | None = None  # (n,) largest SE <= target_se; None: exact
+    target_se: float | None = None  # the SE sampling stopped at [score]; None: exact
 
 
 def _finite(bound: tuple[float | None, float | None]) -> tuple[float, float]:
@@ -100,18 +103,38 @@ class Explanations:
         values = zip(self.artefacts.features, key, strict=True)
         return "reference (" + ", ".join(f"{f} = {v:g}" for f, v in values) + ")", ex
 
-    def compute(self, x: np.ndarray, explainer: Explainer) -> Computed:
-        """Q, SHAP (and the groups') and the forest's votes for states ``x (n, M)``."""
-        e = explainer.explain(x)
+    def compute(
+        self, x: np.ndarray, explainer: Explainer, target_se: float | None = None
+    ) -> Computed:
+        """Q, SHAP (and the groups') and the forest's votes for states ``x (n, M)``;
+        sampled values to ``target_se`` [score] if given, else to the analysis' tolerance."""
+        e = explainer.explain(x, target_se=None if explainer.sampler is None else target_se)
         votes = self.artefacts.forest.proba(x[:, self.artefacts.sel_idx])
         surrogate = self._classes[np.argmax(votes, axis=1)]
-        return Computed(x, e.output, e.values, e.base, votes, surrogate, e.se, e.group_values)
+        return Computed(
+            x,
+            e.output,
+            e.values,
+            e.base,
+            votes,
+            surrogate,
+            e.se,
+            e.group_values,
+            e.rounds,
+            e.reached,
+            e.target_se,
+        )
 
     def recorded_computed(self, rows: Sequence[int]) -> Computed:
         """The analyzer's own values for recorded rows (the default baseline)."""
         c, idx = self.catalogue, np.asarray(rows)
         x = c.x[idx]
         votes = self.artefacts.forest.proba(x[:, self.artefacts.sel_idx])
+        se = None if c.se is None else c.se[idx]
+        sampler = self._default.sampler
+        tol = None if se is None or sampler is None else sampler.tolerance
+        # the steps table keeps no rounds; whether a step reached the tolerance, its SEs say
+        reached = None if se is None or tol is None else se.reshape(len(idx), -1).max(1) <= tol
         return Computed(
             x,
             c.q[idx],
@@ -119,8 +142,11 @@ class Explanations:
             self.artefacts.base,
             votes,
             self._classes[np.argmax(votes, axis=1)],
-            None if c.se is None else c.se[idx],
+            se,
             None if c.group_phi is None else c.group_phi[idx],
+            None,
+            reached,
+            tol,
         )
 
     def rule(self, action: str, steps: Sequence[RuleStep]) -> JsonObject:
@@ -198,9 +224,16 @@ class Explanations:
         }
 
     def describe(
-        self, c: Computed, i: int, *, contrast: str | None = None, counterfactual: bool = True
+        self,
+        c: Computed,
+        i: int,
+        *,
+        contrast: str | None = None,
+        counterfactual: bool = True,
+        target_se: float | None = None,
     ) -> JsonObject:
-        """The JSON-ready explanation of row ``i`` of a computation."""
+        """The JSON-ready explanation of row ``i`` of a computation; ``target_se``: the SE
+        the request asked for, if it did (an exact analysis' answer says it does not apply)."""
         a = self.artefacts
         x, q = c.states[i], c.q[i]
         act = int(np.argmax(q))
@@ -216,6 +249,7 @@ class Explanations:
             "outputs": dict(self.other_outputs(x)),
             "shap": self._per_action(c.phi[i], a.features),
             "shap_se": None if c.se is None else self._per_action(c.se[i], a.features),
+            **self._precision(c, i, target_se),
             "group_shap": None
             if c.group_phi is None
             else self._per_action(c.group_phi[i], list(a.groups)),
@@ -226,6 +260,39 @@ class Explanations:
         }
         if counterfactual:
             out["counterfactual"] = self.counterfactuals(xs, int(c.surrogate[i]))
+        return out
+
+    def _precision(self, c: Computed, i: int, asked: float | None) -> JsonObject:
+        """How precise row ``i``'s values are: the method, the SE target, the rounds,
+        whether it was reached, and a warning if not (or if ``asked`` cannot apply)."""
+        method = self.artefacts.manifest.model.shap.method
+        if c.se is None or c.target_se is None:
+            exact = method == "exact" and asked is not None
+            return {
+                "shap_method": method,
+                "target_se": None,
+                "rounds": None,
+                "reached": None,
+                "warning": "the values are exact: target_se does not apply" if exact else None,
+            }
+        reached = None if c.reached is None else bool(c.reached[i])
+        rounds = None if c.rounds is None else int(c.rounds[i])
+        out: JsonObject = {
+            "shap_method": method,
+            "target_se": c.target_se,
+            "rounds": rounds,
+            "reached": reached,
+            "warning": None,
+        }
+        if reached is False:
+            sampler = self._default.sampler
+            cap = "" if sampler is None else f" ({sampler.max_rounds} rounds)"
+            out["warning"] = (
+                f"the standard error target {c.target_se:g} was not reached within the "
+                f"round limit{cap}: the largest standard error is {float(c.se[i].max()):.3g}; "
+                "these values are as precise as the limit allows (a larger target_se "
+                "answers sooner)"
+            )
         return out
 
     def other_outputs(self, x: np.ndarray) -> dict[str, float]:

@@ -11,12 +11,15 @@ import orjson
 
 from service.analysis import Analysis
 
-StateJob = tuple[Sequence[float], tuple[float, ...] | None, str | None, bool]
-"""(state in feature order, reference baseline or None, contrast action, counterfactual?)"""
+StateJob = tuple[Sequence[float], tuple[float, ...] | None, str | None, bool, float | None]
+"""(state in feature order, reference baseline or None, contrast action, counterfactual?,
+target SE [score] or None for the analysis' own)"""
 
-BatchArgs = tuple[Sequence[Sequence[float]], tuple[float, ...] | None, str | None, bool]
+BatchArgs = tuple[
+    Sequence[Sequence[float]], tuple[float, ...] | None, str | None, bool, float | None
+]
 """The arguments of a ``batch`` (and an ``items``) job after the analysis: (states in
-feature order, reference baseline or None, contrast action, counterfactual?)"""
+feature order, reference baseline or None, contrast action, counterfactual?, target SE)"""
 
 
 def _dumps(obj: object) -> bytes:
@@ -24,20 +27,21 @@ def _dumps(obj: object) -> bytes:
 
 
 def explain_states(analysis: Analysis, jobs: Sequence[StateJob]) -> list[bytes]:
-    """One JSON explanation per job; states that share a baseline are computed together."""
+    """One JSON explanation per job; states that share a baseline and a target SE are
+    computed together."""
     out: list[bytes | None] = [None] * len(jobs)
-    groups: dict[tuple[float, ...] | None, list[int]] = {}
-    for i, (_, baseline, _, _) in enumerate(jobs):
-        groups.setdefault(baseline, []).append(i)
+    groups: dict[tuple[tuple[float, ...] | None, float | None], list[int]] = {}
+    for i, (_, baseline, _, _, target_se) in enumerate(jobs):
+        groups.setdefault((baseline, target_se), []).append(i)
     e = analysis.explanations
     prov = e.provenance(None)
-    for baseline, idx in groups.items():
+    for (baseline, target_se), idx in groups.items():
         name, explainer = e.explainer(baseline)
         x = np.asarray([jobs[i][0] for i in idx], dtype=np.float64)
-        c = e.compute(x, explainer)
+        c = e.compute(x, explainer, target_se)
         for k, i in enumerate(idx):
-            _, _, contrast, cf = jobs[i]
-            d = e.describe(c, k, contrast=contrast, counterfactual=cf)
+            _, _, contrast, cf, _ = jobs[i]
+            d = e.describe(c, k, contrast=contrast, counterfactual=cf, target_se=target_se)
             d["baseline"] = name
             d["provenance"] = prov
             out[i] = _dumps(d)
@@ -50,14 +54,16 @@ def explain_recorded(
     baseline: tuple[float, ...] | None,
     contrast: str | None,
     counterfactual: bool,
+    target_se: float | None = None,
 ) -> bytes:
-    """A recorded step: with the default baseline, the analyzer's own stored values; with
-    the step's branch outcomes where the analysis has them (they do not depend on the
-    baseline)."""
+    """A recorded step: with the default baseline and SE, the analyzer's own stored values
+    (else computed as a what-if of its state); with the step's branch outcomes where the
+    analysis has them (they do not depend on the baseline)."""
     e, steps = analysis.explanations, analysis.catalogue
     name, explainer = e.explainer(baseline)
-    c = e.recorded_computed([row]) if baseline is None else e.compute(steps.x[[row]], explainer)
-    d = e.describe(c, 0, contrast=contrast, counterfactual=counterfactual)
+    stored = baseline is None and (target_se is None or explainer.sampler is None)
+    c = e.recorded_computed([row]) if stored else e.compute(steps.x[[row]], explainer, target_se)
+    d = e.describe(c, 0, contrast=contrast, counterfactual=counterfactual, target_se=target_se)
     d["baseline"] = name
     d["provenance"] = e.provenance(row)
     d["recorded"] = steps.recorded_context(row)
@@ -71,9 +77,11 @@ def explain_items(
     baseline: tuple[float, ...] | None,
     contrast: str | None,
     counterfactual: bool,
+    target_se: float | None = None,
 ) -> list[bytes]:
     """One JSON explanation per state, all with the same options."""
-    return explain_states(analysis, [(x, baseline, contrast, counterfactual) for x in states])
+    jobs = [(x, baseline, contrast, counterfactual, target_se) for x in states]
+    return explain_states(analysis, jobs)
 
 
 def join_batch(items: Sequence[bytes]) -> bytes:
@@ -87,9 +95,11 @@ def explain_batch(
     baseline: tuple[float, ...] | None,
     contrast: str | None,
     counterfactual: bool,
+    target_se: float | None = None,
 ) -> bytes:
     """The whole ``/explain/batch`` response, ``{"explanations": [...]}``."""
-    return join_batch(explain_items(analysis, states, baseline, contrast, counterfactual))
+    items = explain_items(analysis, states, baseline, contrast, counterfactual, target_se)
+    return join_batch(items)
 
 
 Answer = bytes | list[bytes]

@@ -19,6 +19,7 @@ from analyzer.artefacts import AnalysisFileError, AnalysisFolder, Manifest
 from analyzer.compare import compare
 from infra.heap import freeze_loaded
 from service.analysis import Analysis, AnalysisError
+from service.answers import AnswerCache
 from service.compute import Compute, InlineCompute, make_compute, single_threaded_blas
 from service.middleware import (
     ApiKey,
@@ -105,8 +106,10 @@ async def _serving(app: FastAPI, settings: Settings) -> AsyncIterator[None]:
 
 def _init_state(app: FastAPI, settings: Settings, analysis: Analysis | None) -> None:
     """What :mod:`service.deps` hands the routes: the settings, the analysis (None until
-    the lifespan loads it), the backend, the comparison and the metrics registry."""
+    the lifespan loads it), the backend, the comparison, the kept recorded answers and the
+    metrics registry."""
     app.state.settings = settings
+    app.state.answers = AnswerCache()
     app.state.analysis = analysis
     app.state.compute = None
     app.state.comparison = None

@@ -33,6 +33,8 @@ class ExplainBody(Protocol):
     """``"analysis"``, a ``Reference`` or None."""
     contrast: str | None
     counterfactual: bool
+    target_se: float | None
+    """The SE at which sampling stops [score units]; None: the analysis' own."""
 
 
 class ReferenceBody(Protocol):
@@ -48,6 +50,20 @@ class BatchBody(Protocol):
     baseline: object
     contrast: str | None
     counterfactual: bool
+    target_se: float | None
+
+
+TargetSe = Annotated[
+    float,
+    Field(
+        strict=True,
+        gt=0,
+        allow_inf_nan=False,
+        description="sampled analyses: sample each state until its largest standard error "
+        "is at most this [score units, as Q], in place of the analysis' own tolerance (at "
+        "most the analysis' round limit: see `reached`); ignored where the values are exact",
+    ),
+]
 
 
 @dataclass(frozen=True)
@@ -113,6 +129,7 @@ def build_models(manifest: Manifest, example_drive: str | None = None) -> ApiMod
         baseline: Literal["analysis"] | Reference | None = None
         contrast: action_name | None = None
         counterfactual: bool = True
+        target_se: TargetSe | None = None
 
         @model_validator(mode="after")
         def one_form(self) -> "ExplainRequest":
@@ -131,6 +148,7 @@ def build_models(manifest: Manifest, example_drive: str | None = None) -> ApiMod
         baseline: Literal["analysis"] | Reference | None = None
         contrast: action_name | None = None
         counterfactual: bool = False
+        target_se: TargetSe | None = None
 
     return ApiModels(
         tuple(features), tuple(actions), state_model, Reference, ExplainRequest, BatchRequest
@@ -310,6 +328,25 @@ class Explanation(BaseModel):
     shap: dict[str, dict[str, float]] = Field(description="phi of each action's score, by feature")
     shap_se: dict[str, dict[str, float]] | None = Field(
         description="standard errors of sampled phi (null when exact)"
+    )
+    shap_method: Literal["exact", "sampled", "groups"] = Field(
+        "exact", description="how phi was computed: exact values have no standard errors"
+    )
+    target_se: float | None = Field(
+        None,
+        description="the SE sampling stopped at [score units]: the request's target_se, or "
+        "the analysis' own tolerance; null when exact",
+    )
+    rounds: int | None = Field(
+        None, description="sampling rounds this state took; null when exact or not recorded"
+    )
+    reached: bool | None = Field(
+        None,
+        description="whether the largest SE is at most target_se (false: sampling stopped "
+        "at the round limit first); null when exact",
+    )
+    warning: str | None = Field(
+        None, description="why the answer is not as precise as asked for, if it is not"
     )
     group_shap: dict[str, dict[str, float]] | None = Field(
         description="exact Shapley values of each action's Q with groups of features as "

@@ -93,14 +93,16 @@ class HybridCompute(ProcessCompute):
         baseline: tuple[float, ...] | None,
         contrast: str | None,
         counterfactual: bool,
+        target_se: float | None = None,
     ) -> bytes:
         """Half to the compute process, half on the event loop; the same items either way
         (the explainer is batch-invariant)."""
         half = len(states) // 2
+        options = (baseline, contrast, counterfactual, target_se)
         fut = asyncio.get_running_loop().create_future()
-        self._q.add("items", (states[:half], baseline, contrast, counterfactual), fut)
+        self._q.add("items", (states[:half], *options), fut)
         self._dispatch()
         if not self._workers:
             self._kick()  # no process now: the loop computes that half too
-        mine = explain_items(self.analysis, states[half:], baseline, contrast, counterfactual)
+        mine = explain_items(self.analysis, states[half:], *options)
         return join_batch([*cast(list[bytes], await fut), *mine])

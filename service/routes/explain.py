@@ -5,6 +5,8 @@ on the compute backend (see :mod:`service.compute`). The routes are made per app
 (:func:`make_router`) from the analysis' request models; no ``from __future__ import
 annotations`` here, since FastAPI reads the endpoints' annotations as objects."""
 
+from collections.abc import Awaitable, Callable
+from functools import partial
 from types import SimpleNamespace
 
 import orjson
@@ -13,11 +15,12 @@ from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel
 
 from infra.ids import _ID
+from service.answers import AnswerCache
 from service.artefacts import Artefacts
 from service.asgi import ASGIApp, Message, Receive, Scope, Send
 from service.catalogue import DriveCatalogue, NotFound
 from service.compute import Compute, ComputeError, JobKind
-from service.deps import ArtefactsDep, CatalogueDep, ComputeDep, SettingsDep
+from service.deps import AnswersDep, ArtefactsDep, CatalogueDep, ComputeDep, SettingsDep
 from service.schemas import ApiModels, BatchBody, BatchResponse, ExplainBody, Explanation
 
 JSON = "application/json"
@@ -76,6 +79,27 @@ async def _submit(compute: Compute, kind: JobKind, *args: object) -> bytes:
         raise HTTPException(503, str(e), headers=_retry_after(e)) from None
 
 
+async def recorded_answer(
+    answers: AnswerCache,
+    submit: Callable[..., Awaitable[bytes]],
+    row: int,
+    baseline: object,
+    contrast: str | None,
+    counterfactual: bool,
+    target_se: float | None,
+) -> bytes:
+    """A recorded step's answer: with the analysis' baseline and SE, the bytes sent last
+    time if they are kept (:mod:`service.answers`), else ``submit``'s, kept."""
+    if baseline is not None or target_se is not None:
+        return await submit("recorded", row, baseline, contrast, counterfactual, target_se)
+    key = (row, contrast, counterfactual)
+    body = answers.get(key)
+    if body is None:
+        body = await submit("recorded", row, None, contrast, counterfactual, None)
+        answers.put(key, body)
+    return body
+
+
 def _retry_after(e: ComputeError) -> dict[str, str] | None:
     """``Retry-After`` when a compute process is being replaced: a retry then succeeds."""
     return None if e.retry_after is None else {"Retry-After": str(e.retry_after)}
@@ -93,13 +117,15 @@ def make_router(models: ApiModels) -> APIRouter:
         artefacts: ArtefactsDep,
         catalogue: CatalogueDep,
         compute: ComputeDep,
+        answers: AnswersDep,
     ) -> Response:
-        """Why the DQN chose its action here: Q-values, exact SHAP of every action's Q, the
+        """Why the DQN chose its action here: Q-values, SHAP of every action's Q (exact, or
+        sampled with standard errors to the analysis' tolerance or `target_se`), the
         surrogate forest's vote and rule, a contrast and counterfactuals, with provenance."""
         baseline = _baseline(req, models, artefacts)
         if req.state is not None:
             x = _values([req.state], models, artefacts, ("body", "state"))[0]
-            job = (x, baseline, req.contrast, req.counterfactual)
+            job = (x, baseline, req.contrast, req.counterfactual, req.target_se)
             body = await _submit(compute, "states", job)
         else:
             assert req.drive is not None and req.step is not None  # the model's validator
@@ -107,9 +133,8 @@ def make_router(models: ApiModels) -> APIRouter:
                 row = catalogue.recorded(req.drive, req.step)
             except NotFound as e:
                 raise HTTPException(404, str(e)) from None
-            body = await _submit(
-                compute, "recorded", row, baseline, req.contrast, req.counterfactual
-            )
+            options = (baseline, req.contrast, req.counterfactual, req.target_se)
+            body = await recorded_answer(answers, partial(_submit, compute), row, *options)
         return Response(body, media_type=JSON)
 
     async def explain_batch(
@@ -132,6 +157,7 @@ def make_router(models: ApiModels) -> APIRouter:
             _baseline(req, models, artefacts),
             req.contrast,
             req.counterfactual,
+            req.target_se,
         )
         return Response(body, media_type=JSON)
 
@@ -142,18 +168,19 @@ def make_router(models: ApiModels) -> APIRouter:
     return router
 
 
-Options = tuple[object, str | None, bool]
-"""(baseline, contrast, counterfactual) of an explain job."""
+Options = tuple[object, str | None, bool, float | None]
+"""(baseline, contrast, counterfactual, target SE) of an explain job."""
 
 
 def plain_options(models: ApiModels) -> Options:
-    """(baseline, contrast, counterfactual) of a body that gives only ``state``: the
-    route's defaults, taken from its model."""
+    """(baseline, contrast, counterfactual, target SE) of a body that gives only ``state``
+    (or a recorded step): the route's defaults, taken from its model."""
     fields = models.ExplainRequest.model_fields
     return (
         fields["baseline"].default,
         fields["contrast"].default,
         bool(fields["counterfactual"].default),
+        fields["target_se"].default,
     )
 
 
@@ -250,7 +277,8 @@ class FastExplain:
             if x is not None:
                 out = await state.compute.submit("states", (x, *self.options))
             else:
-                out = await state.compute.submit("recorded", row, *self.options)
+                assert row is not None  # x is None here
+                out = await recorded_answer(state.answers, state.compute.submit, row, *self.options)
         except ComputeError as e:
             status, out = 503, orjson.dumps({"detail": str(e)})
             extra = [(k.lower().encode(), v.encode()) for k, v in (_retry_after(e) or {}).items()]

@@ -12,6 +12,13 @@ function fmt(v, digits = 4) {
   return Number(v).toFixed(digits);
 }
 
+// A sampled value and its standard error, "+0.123 ± 0.004": at least 3 decimals, more
+// while the SE would show as 0 (at most 6).
+function withSe(v, se) {
+  const d = se > 0 ? Math.min(6, Math.max(3, Math.ceil(-Math.log10(se)))) : 3;
+  return `${v >= 0 ? "+" : ""}${fmt(v, d)} ± ${fmt(se, d)}`;
+}
+
 async function api(path, body) {
   const headers = { "Content-Type": "application/json" };
   const key = sessionStorage.getItem(KEY);
@@ -104,7 +111,8 @@ function whatIf() {
     const values = {};
     for (const input of $("sliders").querySelectorAll("input")) values[input.dataset.feature] = Number(input.value);
     document.body.classList.add("whatif");
-    await explain({ state: values });
+    const target = Number($("target-se").value);
+    await explain({ state: values, ...($("target-se").value && target > 0 ? { target_se: target } : {}) });
   }, 150);
 }
 
@@ -135,7 +143,8 @@ function render(e) {
     q.append(tr);
   }
   $("shap-action").textContent = `${S}(${e.action})`;
-  waterfall(e.shap[e.action], e.base_values[e.action], e.scores[e.action]);
+  waterfall(e.shap[e.action], e.base_values[e.action], e.scores[e.action], e.shap_se && e.shap_se[e.action]);
+  precisionNote(e);
   showRule("rule-forest", "Forest (tree 0 of the vote)", e.surrogate);
   showRule("rule-viper", "VIPER tree (this rule decides)", e.surrogate.viper);
   const cf = $("counterfactuals");
@@ -161,6 +170,18 @@ function render(e) {
   }
   renderOutcomes(e.outcomes || null);
   state.values = e.state;
+}
+
+// How precise the bars are: exact, or sampled to a standard error (and whether it got there).
+function precisionNote(e) {
+  const note = $("shap-note");
+  note.classList.toggle("warn", Boolean(e.warning));
+  if (e.warning) note.textContent = `Not as precise as asked: ${e.warning}.`;
+  else if (!e.shap_se) note.textContent = "Exact values.";
+  else {
+    const rounds = e.rounds === null || e.rounds === undefined ? "" : ` in ${e.rounds} rounds`;
+    note.textContent = `Sampled values ± their standard errors: each at most ${fmt(e.target_se, 4)}${rounds}.`;
+  }
 }
 
 // A rule as its merged intervals, with the tree's raw path behind a toggle (kept open
@@ -214,19 +235,22 @@ function renderOutcomes(o) {
     const top = Math.max(1e-12, ...players.map((p) => Math.abs(values[p])));
     svg.append(el("text", { x: 0, y: y + 14, "font-size": 12, "font-weight": 600 }, title));
     y += row;
+    const ses = cls === "outcome-phi" ? s.outcome_shap_se : s.crash_shap_se;
     for (const p of players) {
       const v = values[p], half = width / 2, w = (Math.abs(v) / top) * half;
+      const se = ses ? ses[p] : null;
       const g = el("g", { class: cls, "data-player": p, "data-value": v });
       g.append(el("text", { x: left - 6, y: y + 14, "text-anchor": "end", "font-size": 12 }, p));
       g.append(el("rect", { x: v >= 0 ? left + half : left + half - w, y: y + 4, width: Math.max(1, w), height: row - 8, fill: v >= 0 ? "#d9480f" : "#1971c2" }));
-      g.append(el("text", { x: left + width + 6, y: y + 14, "font-size": 12 }, `${v >= 0 ? "+" : ""}${fmt(v, 3)}`));
+      const text = se === null ? `${v >= 0 ? "+" : ""}${fmt(v, 3)}` : withSe(v, se);
+      g.append(el("text", { x: left + width + 6, y: y + 14, "font-size": 12 }, text), el("title", {}, `${p}: ${text}`));
       svg.append(g);
       y += row;
     }
     svg.append(el("line", { x1: left + width / 2, x2: left + width / 2, y1: y - players.length * row, y2: y, stroke: "#98a2b3", "stroke-width": 1 }));
     y += 6;
   }
-  svg.setAttribute("viewBox", `0 0 ${left + width + 70} ${y}`);
+  svg.setAttribute("viewBox", `0 0 ${left + width + (s.outcome_shap_se ? 130 : 70)} ${y}`);
   const none = s.action_seeing_none, all = s.action_seeing_all;
   $("outcome-sum").textContent = none && all
     ? `Seeing nothing, the ${state.model.policy || "DQN"} would choose ${none}; seeing everything, ${all}. The bars add up to ` +
@@ -276,7 +300,8 @@ function drawMarks() {
   }
 }
 
-function waterfall(phi, base, q) {
+// se: each feature's standard error (sampled values), or null (exact)
+function waterfall(phi, base, q, se) {
   const svg = $("waterfall");
   svg.replaceChildren();
   const items = Object.entries(phi).sort((a, b) => Math.abs(b[1]) - Math.abs(a[1]));
@@ -286,13 +311,17 @@ function waterfall(phi, base, q) {
   for (const [, p] of items) { run += p; ends.push(run); }
   const lo = Math.min(...ends), hi = Math.max(...ends);
   const x = (v) => left + ((v - lo) / (hi - lo || 1)) * width;
-  svg.setAttribute("viewBox", `0 0 ${left + width + 90} ${(items.length + 2) * row + 6}`);
+  svg.setAttribute("viewBox", `0 0 ${left + width + (se ? 150 : 90)} ${(items.length + 2) * row + 6}`);
   const bar = (i, from, to, label, value, cls) => {
     const g = el("g", { class: cls, "data-feature": label, "data-value": value });
+    const sampled = cls === "phi" && se;
+    const text = sampled ? withSe(value, se[label]) : `${value >= 0 && cls === "phi" ? "+" : ""}${fmt(value)}`;
+    if (sampled) g.setAttribute("data-se", se[label]);
     g.append(el("text", { x: left - 6, y: i * row + 15, "text-anchor": "end", "font-size": 12 }, label));
     g.append(el("rect", { x: Math.min(x(from), x(to)), y: i * row + 4, width: Math.max(1, Math.abs(x(to) - x(from))), height: row - 8,
       fill: cls === "phi" ? (value >= 0 ? "#d9480f" : "#1971c2") : "#98a2b3" }));
-    g.append(el("text", { x: left + width + 6, y: i * row + 15, "font-size": 12 }, `${value >= 0 && cls === "phi" ? "+" : ""}${fmt(value)}`));
+    g.append(el("text", { x: left + width + 6, y: i * row + 15, "font-size": 12 }, text));
+    g.append(el("title", {}, `${label}: ${text}${sampled ? " (value ± its standard error)" : ""}`));
     svg.append(g);
   };
   bar(0, lo, base, "base", base, "base");
@@ -436,6 +465,9 @@ async function main() {
     for (const n of document.querySelectorAll(".policy-label")) n.textContent = state.model.policy || "DQN";
     $("label").textContent = `${state.model.env_id}: ${state.model.features.length} features, ${state.model.actions.join(" / ")}`;
     buildSliders();
+    // a what-if's precision: sampled analyses only (exact values have none to choose)
+    $("precision").hidden = !state.model.shap || state.model.shap.method === "exact";
+    $("target-se").onchange = whatIf;
     const drives = await api("/drives");
     const menu = $("drive");
     menu.replaceChildren(...drives.map((d) => el("option", { value: d.id }, `${d.id} (${d.steps} steps${d.collision ? ", collision" : ""})`)));

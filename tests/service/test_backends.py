@@ -164,7 +164,7 @@ def test_the_hybrid_process_takes_its_share_and_the_loop_the_rest(
     """Twenty queued states: the free process takes ``PROCESS_SHARE`` of them as one batch
     and the same share of the rest as its second job, the loop computes what is left
     meanwhile, and every answer is the inline one."""
-    jobs = [(s, None, None, True) for s in _states(analysis, 20)]
+    jobs = [(s, None, None, True, None) for s in _states(analysis, 20)]
     want = explain_states(analysis, jobs)
     sent: list[int] = []
 

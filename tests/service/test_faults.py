@@ -35,7 +35,7 @@ def analysis(analysis_dir: Path) -> Analysis:
 
 
 def _job(analysis: Analysis, state: dict[str, float]) -> tuple:
-    return ([state[f] for f in analysis.artefacts.features], None, None, True)
+    return ([state[f] for f in analysis.artefacts.features], None, None, True, None)
 
 
 async def _until(cond: Callable[[], Any], what: str, timeout: float = 300.0) -> Any:

@@ -111,7 +111,7 @@ def test_overridden_dependencies_reach_the_routes(
     c = TestClient(app, base_url="http://127.0.0.1")
     r = c.post("/explain", json={"state": STATE, "counterfactual": True})
     assert r.status_code == 200 and r.json() == {"fake": True}
-    job = ([STATE[f] for f in analysis.artefacts.features], None, None, True)
+    job = ([STATE[f] for f in analysis.artefacts.features], None, None, True, None)
     assert fake.jobs == [("states", (job,))]
     assert c.post("/explain/batch", json={"states": [STATE]}).json() == {"fake": True}
     assert fake.jobs[-1][0] == "batch"
