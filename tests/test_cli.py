@@ -80,3 +80,27 @@ def test_executor_flags_are_checked_before_any_work(
     assert not out.exists() or not any(out.iterdir())
     assert main([*args, "--out", str(out), "--ray-address", "127.0.0.1:1"]) == 2
     assert "--ray-address needs --executor ray" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--shap-target-se", "-0.1"], "--shap-target-se must be a positive number"),
+        (["--shap-target-se", "nan"], "--shap-target-se must be a positive number"),
+        (["--shap-estimator", "kernel"], "choose from 'row-permutation', 'permutation'"),
+    ],
+)
+def test_bad_shap_flags_are_clear_and_write_nothing(
+    tiny_recording: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    flags: list[str],
+    message: str,
+) -> None:
+    argv = ["analyze", str(tiny_recording), "--out", str(tmp_path / "analysis"), *flags]
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse's own refusal of a choice
+        code = e.code
+    assert code == 2 and message in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
