@@ -18,13 +18,21 @@ a closed loop like the DQN's. So one tree per depth of :data:`SWEEP_DEPTHS` is f
 the final aggregated, Q-weighted dataset D (:class:`Aggregated`, no DAgger rerun per
 depth), each is driven, and :func:`choose_depth` picks the smallest depth whose collisions
 and return are within the goal's margins of the DQN's (:func:`within_goal`).
+
+What it costs is env steps (the simulator is nearly all of an episode's time), so the
+trees of the sweep drive each seed's episode together (:func:`drive_together`): one env
+while they agree, a copy of it where they first choose differently. The figures are those
+of each tree driving alone, to the bit; only the steps the trees share are not repeated.
+And Q-DAgger's episodes of one driver are independent, so :func:`extract` takes a
+:data:`Visit` that may spread them over processes.
 """
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import numpy as np
 
@@ -32,11 +40,13 @@ from analyzer.distill import ForestPolicy
 from infra.flags import NO_FLAG, flag
 from infra.jsontypes import JsonMapping, JsonObject, as_float, as_int
 from infra.seeding import episode_seeds
-from recorder.rollout import rollout
+from recorder.evaluate import EpisodeStats, episode_stats
+from recorder.rollout import Step, rollout
 from recorder.scenario import make_env
 
 if TYPE_CHECKING:
     import gymnasium as gym
+    from highway_env.envs.common.abstract import AbstractEnv
     from sklearn.tree import DecisionTreeClassifier
 
     from analyzer.forest import FlatForest
@@ -197,11 +207,25 @@ def fit_tree(
     return DecisionTreeClassifier(max_depth=depth, random_state=seed).fit(frame, y, sample_weight=w)
 
 
-def _visit(
-    env: gym.Env[np.ndarray, int], policy: _QPolicy | TreePolicy, seeds: Sequence[int], qnet: MLP
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``policy``'s episodes on ``seeds``: the visited states (float32), the DQN's Q-values
-    at them, each episode's return and the number of crashes (as a 1-array)."""
+class Visited(NamedTuple):
+    """One driver's episodes on a list of seeds: the states it visited (float32, every
+    feature, the episodes in seed order), each episode's return, and its crashed steps."""
+
+    x: np.ndarray
+    returns: np.ndarray
+    crashes: int
+
+
+Visit = Callable[["FlatForest | None", Sequence[Sequence[int]]], list["Visited"]]
+"""``visit(tree, [seeds, ...])``: the flattened tree's episodes (None: the DQN's) on each
+list of seeds, one :class:`Visited` a list. An episode depends only on its driver and its
+seed, so a visit may run them anywhere (:func:`visit_here`: in this process)."""
+
+
+def visit_episodes(
+    env: gym.Env[np.ndarray, int], policy: _QPolicy | TreePolicy, seeds: Sequence[int]
+) -> Visited:
+    """``policy``'s episodes on ``seeds``, in ``env``."""
     states: list[np.ndarray] = []
     returns, crashes = [], 0
     for seed in seeds:
@@ -211,9 +235,32 @@ def _visit(
             ret += s.reward
             crashes += bool(s.crashed)
         returns.append(ret)
-    x = np.asarray(states, dtype=np.float32)
-    q = qnet.outputs(x).astype(np.float64)
-    return x, q, np.asarray(returns), np.asarray([crashes])
+    x = np.asarray(states, dtype=np.float32).reshape(len(states), -1)
+    return Visited(x, np.asarray(returns), crashes)
+
+
+def driver(flat: FlatForest | None, qnet: MLP, columns: Sequence[int]) -> _QPolicy | TreePolicy:
+    """The flattened tree on ``columns`` (None: the DQN), reporting the DQN's Q."""
+    return _QPolicy(qnet) if flat is None else TreePolicy(flat, qnet, columns)
+
+
+def visit_here(env: gym.Env[np.ndarray, int], qnet: MLP, columns: Sequence[int]) -> Visit:
+    """A :data:`Visit` that drives every episode in ``env``, in this process."""
+
+    def visit(flat: FlatForest | None, groups: Sequence[Sequence[int]]) -> list[Visited]:
+        policy = driver(flat, qnet, columns)
+        return [visit_episodes(env, policy, seeds) for seeds in groups]
+
+    return visit
+
+
+def joined(parts: Sequence[Visited]) -> Visited:
+    """Visits of consecutive seeds as one visit of all of them."""
+    return Visited(
+        np.concatenate([p.x for p in parts]),
+        np.concatenate([p.returns for p in parts]),
+        sum(p.crashes for p in parts),
+    )
 
 
 @dataclass
@@ -266,14 +313,22 @@ def extract(
     progress: Callable[[int, int], None] | None = None,
     recorded: np.ndarray | None = None,
     allow_classes: tuple[str, ...] = (),
+    visit: Visit | None = None,
 ) -> tuple[DecisionTreeClassifier, JsonObject, Aggregated]:
     """Q-DAgger; returns the chosen tree, a JSON-ready account of the iterations, and the
     final aggregated dataset D (for the depth sweep). ``recorded`` states, if given, start
-    the dataset; ``allow_classes``: see :func:`recorder.scenario.make_env`.
+    the dataset; ``allow_classes``: see :func:`recorder.scenario.make_env`; ``visit``
+    drives the episodes (default :func:`visit_here`, in one env of this process).
+
+    Tree i is driven on the held-out seeds and on iteration i + 1's rollout seeds in one
+    visit, so that a visit that spreads episodes has 18 to spread, not 8 then 10.
 
     Rollout seeds are drawn from the root seed's stream at offsets that the analysis'
     closed-loop episodes (offset 0) never use."""
-    env = make_env(env_id, dict(env_config), allow_classes=allow_classes)
+    env = None
+    if visit is None:
+        env = make_env(env_id, dict(env_config), allow_classes=allow_classes)
+        visit = visit_here(env, qnet, columns)
     train_seeds = episode_seeds(seed + 7_919, cfg.iterations * cfg.rollouts)
     eval_seeds = episode_seeds(seed + 104_729, cfg.eval_episodes)
     cols = list(columns)
@@ -282,42 +337,196 @@ def extract(
     trees: list[DecisionTreeClassifier] = []
     mean_returns: list[float | None] = []  # each iteration's held_out_mean_return
     final = Aggregated(np.zeros((0, len(cols)), np.float32), np.zeros(0, np.int64), np.zeros(0))
-    policy: _QPolicy | TreePolicy = _QPolicy(qnet)
+
+    def rollout_seeds(it: int) -> list[int]:
+        return train_seeds[it * cfg.rollouts : (it + 1) * cfg.rollouts]
+
     if recorded is not None and len(recorded):
         # the recorded drives are the DQN's own rollouts: D starts with them
         x0 = np.asarray(recorded, dtype=np.float32)
         data.add(x0, qnet.outputs(x0).astype(np.float64))
     try:
+        (rolled,) = visit(None, [rollout_seeds(0)])  # iteration 1 rolls out the DQN
         for it in range(cfg.iterations):
-            seeds = train_seeds[it * cfg.rollouts : (it + 1) * cfg.rollouts]
-            x, q, _, _ = _visit(env, policy, seeds, qnet)
-            data.add(x, q)
+            data.add(rolled.x, qnet.outputs(rolled.x).astype(np.float64))
             final = data.aggregated(cols)
             tree = fit_tree(final.x, final.y, final.w, features, cfg.max_depth, seed)
-            policy = TreePolicy(flatten(tree, features, actions), qnet, cols)
-            _, _, returns, crashes = _visit(env, policy, eval_seeds, qnet)
+            more = [rollout_seeds(it + 1)] if it + 1 < cfg.iterations else []
+            held, *next_rolled = visit(flatten(tree, features, actions), [eval_seeds, *more])
             trees.append(tree)
+            returns = held.returns
             mean_returns.append(float(returns.mean()) if len(returns) else None)
             history.append(
                 {
                     "iteration": it + 1,
                     "rolled_out": "DQN" if it == 0 else f"tree {it}",
-                    "states_added": len(x),
+                    "states_added": len(rolled.x),
                     "dataset": len(final.y),
                     "depth": int(tree.get_depth()),
                     "leaves": int(tree.get_n_leaves()),
                     "held_out_mean_return": mean_returns[-1],
-                    "held_out_collisions": int(crashes[0]),
+                    "held_out_collisions": int(held.crashes),
                 }
             )
+            rolled = next_rolled[0] if next_rolled else rolled
             if progress:
                 progress(it + 1, cfg.iterations)
     finally:
-        env.close()
+        if env is not None:
+            env.close()
     scores = [r or -np.inf for r in mean_returns]
     best = int(np.argmax(scores))  # the first of equal returns
     n_recorded = 0 if recorded is None else len(recorded)
     return trees[best], _account(history, best, cfg, len(eval_seeds), n_recorded), final
+
+
+# -- the sweep's trees on the same seeds, together ------------------------------------------
+
+
+def drive_together(
+    env: gym.Env[np.ndarray, int],
+    trees: Sequence[FlatForest],
+    qnet: MLP,
+    columns: Sequence[int],
+    seeds: Sequence[int],
+    action_names: tuple[str, ...] = (),
+) -> list[list[EpisodeStats]]:
+    """``out[i][j]``: tree i's episode on ``seeds[j]``, as :func:`recorder.evaluate.run_episodes`
+    gives it, from one episode a seed that the trees share while they agree.
+
+    An episode's states follow from its seed and its actions alone, so trees that have
+    chosen the same actions so far are at the same state. They drive as one; at a state
+    where some choose another action, those go on from a ``copy.deepcopy`` of the env made
+    before the step (a copy branches a highway-env episode exactly, as
+    :mod:`analyzer.replay` relies on), and the steps before it are theirs too."""
+    out: list[list[EpisodeStats]] = [[] for _ in trees]
+    for seed in seeds:
+        for i, stats in enumerate(_together(env, trees, qnet, columns, seed, action_names)):
+            out[i].append(stats)
+    return out
+
+
+@dataclass
+class _Branch:
+    """Trees that chose the same action at every state of an episode so far: the env they
+    share (None: the episode's start, from ``reset``), the flat state it is at, and the
+    steps that led there."""
+
+    members: list[int]
+    env: gym.Env[np.ndarray, int] | None = None
+    state: np.ndarray | None = None
+    before: list[Step] = field(default_factory=list)
+    at: int = 0
+    """The step of the branch it came from at which it left it."""
+
+
+def _together(
+    env: gym.Env[np.ndarray, int],
+    trees: Sequence[FlatForest],
+    qnet: MLP,
+    columns: Sequence[int],
+    seed: int,
+    names: tuple[str, ...],
+) -> list[EpisodeStats]:
+    """Every tree's episode on ``seed`` (:func:`drive_together`), in tree order."""
+    got: dict[int, EpisodeStats] = {}
+    todo = [_Branch(list(range(len(trees))))]
+    while todo:
+        branch = todo.pop()
+        here = env if branch.env is None else branch.env
+        policy = _Together(trees, branch.members, qnet, columns, here)
+        driven = env if branch.state is None else _resumed(here, branch.state)
+        steps = list(rollout(driven, policy, seed))
+        for fork in policy.forks:
+            fork.before = branch.before + steps[: fork.at]
+        todo.extend(policy.forks)
+        stats = _episode(here, branch.before + steps, seed, names)
+        got.update(dict.fromkeys(policy.members, stats))
+    return [got[i] for i in range(len(trees))]
+
+
+class _Together:
+    """The trees of a branch drive as one; at a state where some choose another action,
+    each such action's trees become a new branch, from a copy of the env before the step."""
+
+    name = "viper"
+
+    def __init__(
+        self,
+        trees: Sequence[FlatForest],
+        members: list[int],
+        qnet: MLP,
+        columns: Sequence[int],
+        env: gym.Env[np.ndarray, int],
+    ) -> None:
+        self.trees, self.members, self.qnet = trees, members, qnet
+        self.columns, self.env = list(columns), env
+        self.forks: list[_Branch] = []
+        self.steps = 0
+
+    def reset(self, env: object, seed: int) -> None:
+        pass
+
+    def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
+        flat = np.asarray(obs, dtype=np.float32).reshape(-1)
+        x = flat.astype(np.float64)[self.columns][None, :]
+        # as ForestPolicy.act, tree by tree
+        chosen = {
+            m: int(self.trees[m].classes[int(self.trees[m].predict(x)[0])]) for m in self.members
+        }
+        action = chosen[self.members[0]]
+        for other in dict.fromkeys(a for a in chosen.values() if a != action):
+            group = [m for m in self.members if chosen[m] == other]
+            self.forks.append(_Branch(group, copy.deepcopy(self.env), flat.copy(), at=self.steps))
+        self.members = [m for m in self.members if chosen[m] == action]
+        self.steps += 1
+        return action, self.qnet.outputs(flat)
+
+
+class _Resumed:
+    """``env`` part-way through an episode, as :func:`recorder.rollout.rollout` drives it:
+    ``reset`` hands back the state it is at instead of starting again."""
+
+    def __init__(self, env: gym.Env[np.ndarray, int], state: np.ndarray) -> None:
+        self.env, self.state = env, state
+
+    @property
+    def unwrapped(self) -> object:
+        return self.env.unwrapped
+
+    @property
+    def action_space(self) -> object:
+        return self.env.action_space
+
+    def reset(self, *, seed: int | None = None) -> tuple[np.ndarray, dict[str, object]]:
+        return self.state, {}
+
+    def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, object]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return obs, float(reward), terminated, truncated, dict(info)
+
+
+def _resumed(env: gym.Env[np.ndarray, int], state: np.ndarray) -> gym.Env[np.ndarray, int]:
+    # rollout reads only reset, step, unwrapped and action_space: a gym.Env to it
+    return cast("gym.Env[np.ndarray, int]", _Resumed(env, state))
+
+
+def _episode(
+    env: gym.Env[np.ndarray, int], steps: list[Step], seed: int, names: tuple[str, ...]
+) -> EpisodeStats:
+    """One episode's figures from its steps and the env it ended in, as
+    :func:`recorder.evaluate.run_episodes` makes them (the speed floor from the ego's
+    target speeds, the env's rescoring)."""
+    base: AbstractEnv = env.unwrapped
+    ego = base.vehicle if hasattr(base, "vehicle") else None
+    speeds = getattr(ego, "target_speeds", None)
+    floor = (
+        ego is not None
+        and speeds is not None
+        and float(ego.target_speed) <= float(speeds[0]) + 1e-9
+    )
+    least = float(speeds[0]) if speeds is not None else None
+    return episode_stats(steps, seed, floor, least, getattr(base, "rescore", None), names)
 
 
 class _QPolicy:
@@ -341,12 +550,19 @@ __all__ = [
     "Aggregated",
     "TreePolicy",
     "ViperConfig",
+    "Visit",
+    "Visited",
     "choose_depth",
+    "drive_together",
+    "driver",
     "driving_number",
     "extract",
     "fit_tree",
     "flatten",
+    "joined",
     "q_weight",
     "same_tree",
+    "visit_episodes",
+    "visit_here",
     "within_goal",
 ]

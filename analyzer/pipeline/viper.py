@@ -10,10 +10,17 @@ a depth exists its tree is the one saved (and ``viper.saved`` says so); else Q-D
 tree of ``--viper-depth``, as before. The depth is chosen on the episodes it is reported
 on: the table is a sweep, not a held-out test. A tree equal to another (a cap past the
 depth a tree grows to) is driven once. The sweep's time is ``timings.viper_depth_sweep_s``.
+
+Speed (issue 37): the sweep's trees, Q-DAgger's and the plain tree drive each seed's
+episode together (:func:`analyzer.viper.drive_together`: one env while they agree, a copy
+where they part), and Q-DAgger's episodes are jobs on the run's executor, one pool for the
+stage. The figures are the same bits as each tree driving alone (:data:`APART`, the
+baseline bench/viper_speed.py times).
 """
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -31,13 +38,21 @@ from analyzer.pipeline.distill import Distilled
 from analyzer.pipeline.ingest import Ingested
 from analyzer.pipeline.selection import Selected
 from analyzer.pipeline.stage import Run, stage
+from infra.executors import Executor
+from infra.executors import plain as channel_free
 from infra.jsontypes import JsonMapping, JsonObject, JsonValue, as_int, as_object
 from infra.seeding import episode_seeds
 from recorder.evaluate import EpisodeStats, run_episodes, summarise
+from recorder.policies import env_action_names
+from recorder.qnet import load_qnet
+from recorder.scenario import make_env
 
 if TYPE_CHECKING:
     # a fitted tree; sklearn is slow to import (and ships no types)
+    import gymnasium as gym
     from sklearn.tree import DecisionTreeClassifier as Tree
+
+    from analyzer.forest import FlatForest
 
 CHUNK = 5
 """Episodes a job: small enough to keep the bar moving and the workers even."""
@@ -49,6 +64,22 @@ collision rate, mean return, agreement, gaps, ...)."""
 
 
 @dataclass(frozen=True)
+class Engine:
+    """How the stage drives its episodes, not what they give: the same seed gives the same
+    bits either way (tests/analyzer/test_viper.py), so it is no setting of the analysis."""
+
+    together: bool = True
+    """The sweep's trees, Q-DAgger's and the plain tree drive each seed's episode together
+    (:func:`analyzer.viper.drive_together`); False: each tree its own episodes."""
+    spread_fit: bool = True
+    """Q-DAgger's episodes are jobs on the run's executor; False: one after another, here."""
+
+
+APART = Engine(together=False, spread_fit=False)
+"""The stage as it was before issue 37 (each tree alone, Q-DAgger in this process)."""
+
+
+@dataclass(frozen=True)
 class Viper:
     summary: JsonObject
     """``fidelity.json``'s ``viper`` (written by the fidelity stage)."""
@@ -57,7 +88,12 @@ class Viper:
 
 @stage("viper")
 def run(
-    run: Run, data: Ingested, sel: Selected, forest: Distilled, closed: ClosedLoop | None
+    run: Run,
+    data: Ingested,
+    sel: Selected,
+    forest: Distilled,
+    closed: ClosedLoop | None,
+    engine: Engine = Engine(),
 ) -> Viper | None:
     """The VIPER tree (:mod:`analyzer.viper`), saved as ``surrogate_viper.skops`` and
     flattened, with its open-loop accuracy on the held-out drives and its closed loop
@@ -65,10 +101,26 @@ def run(
     recorded steps without DAgger), on the analysis' seeded episodes; and the depth sweep
     (module docstring). None where the closed loop did not run, or with ``--no-viper``."""
     cfg = run.cfg
-    tmp = run.folder
     vc = cfg.viper
     if not vc.enabled or closed is None:
         return None
+    with run.executor as ex:
+        return _run(run, ex, data, sel, forest, closed, engine)
+
+
+def _run(
+    run: Run,
+    ex: Executor,
+    data: Ingested,
+    sel: Selected,
+    forest: Distilled,
+    closed: ClosedLoop,
+    engine: Engine,
+) -> Viper:
+    """:func:`run`'s work, every episode on ``ex`` (one pool for the stage)."""
+    cfg = run.cfg
+    tmp = run.folder
+    vc = cfg.viper
     features, actions = sel.features, data.actions
     steps = data.ds.steps
     y = steps.column("action").to_numpy().astype(np.int64)
@@ -89,16 +141,23 @@ def run(
         on_iteration,
         recorded=data.x[~test] if vc.start_from_recorded else None,
         allow_classes=cfg.allow_class,
+        visit=partial(_visit, ex, data, sel, cfg.allow_class) if engine.spread_fit else None,
     )
     dqn = as_object(closed.summary["dqn"], "closed loop dqn")
-    drive = partial(_drive, run, data, sel)
+    drive = partial(_drive_together if engine.together else _drive, run, ex, data, sel)
+    xs = data.x[:, sel.idx]
 
-    swept, distinct, driven, table, chosen = _sweep(run, final, features, drive, dqn)
+    def plain_tree(depth: int) -> Tree:
+        return vp.fit_tree(xs[~test], y[~test], None, features, depth, cfg.seed)
+
+    # driven with the sweep's trees, where they share steps: the trees saved and compared
+    # unless a depth is within the goal (then the sweep's tree, and a plain one of its depth)
+    guess = [dagger, plain_tree(vc.max_depth)] if engine.together else []
+    swept, distinct, driven, table, chosen = _sweep(run, final, features, drive, dqn, guess)
     saved = _saved(vc, chosen, info)
     tree = dict(swept)[chosen] if chosen is not None else dagger
     cap = as_int(saved["depth"], "viper depth")
-    xs = data.x[:, sel.idx]
-    plain = vp.fit_tree(xs[~test], y[~test], None, features, cap, cfg.seed)
+    plain = guess[1] if guess and cap == vc.max_depth else plain_tree(cap)
     viper_drive, plain_drive = _drive_both(drive, distinct, driven, tree, plain)
 
     flat = vp.flatten(tree, features, actions)
@@ -132,7 +191,9 @@ def run(
         },
         "forest_open_loop_accuracy": forest.open_loop["accuracy"],
         "goal": dict(_goal(int(tree.get_depth()), viper_drive, dqn)),
-        "depth_sweep": _sweep_record(run, table, chosen, len(final.y), len(distinct), dqn),
+        "depth_sweep": _sweep_record(
+            run, table, chosen, len(final.y), len(_distinct([t for _, t in swept])), dqn
+        ),
     }
     return Viper(summary)
 
@@ -142,16 +203,22 @@ Drive: TypeAlias = "Callable[[Sequence[Tree], str], list[Driving]]"
 
 
 def _sweep(
-    run: Run, final: vp.Aggregated, features: Sequence[str], drive: Drive, dqn: Driving
+    run: Run,
+    final: vp.Aggregated,
+    features: Sequence[str],
+    drive: Drive,
+    dqn: Driving,
+    also: Sequence[Tree] = (),
 ) -> tuple[list[tuple[int, Tree]], list[Tree], list[Driving], list[JsonObject], int | None]:
     """The depth sweep: one tree a depth of :data:`analyzer.viper.SWEEP_DEPTHS` fitted on
-    Q-DAgger's ``final`` dataset, each distinct tree driven once; ``(swept, distinct,
-    driven, table, chosen depth or None)``. Its time is ``timings.viper_depth_sweep_s``."""
+    Q-DAgger's ``final`` dataset, each distinct tree driven once, with the trees ``also``
+    (driven beside them, not in the table); ``(swept, distinct, driven, table, chosen
+    depth or None)``. Its time is ``timings.viper_depth_sweep_s``."""
     t0 = time.perf_counter()
     cfg = run.cfg
     depths = vp.SWEEP_DEPTHS if cfg.viper.depth_sweep else ()
     swept = [(d, vp.fit_tree(final.x, final.y, final.w, features, d, cfg.seed)) for d in depths]
-    distinct = _distinct([t for _, t in swept])
+    distinct = _distinct([t for _, t in swept] + list(also))
     driven = drive(distinct, "viper depths")
     table = _sweep_table(swept, distinct, driven, dqn)
     chosen = vp.choose_depth(table)
@@ -166,12 +233,16 @@ def _drive_both(
     tree: Tree,
     plain: Tree,
 ) -> tuple[Driving, Driving]:
-    """The saved tree's and the plain tree's driving figures; a tree the sweep drove
-    already is not driven again."""
-    known = [i for i, t in enumerate(distinct) if vp.same_tree(t, tree)]
-    todo = [plain] if known else [tree, plain]
-    got = drive(todo, "viper closed loop")
-    return (driven[known[0]] if known else got[0]), got[-1]
+    """The saved tree's and the plain tree's driving figures; a tree driven already is not
+    driven again."""
+    known = [
+        next((driven[i] for i, u in enumerate(distinct) if vp.same_tree(u, t)), None)
+        for t in (tree, plain)
+    ]
+    todo = [t for t, k in zip((tree, plain), known, strict=True) if k is None]
+    got = iter(drive(todo, "viper closed loop"))
+    mine, theirs = (k if k is not None else next(got) for k in known)
+    return mine, theirs
 
 
 def _saved(vc: vp.ViperConfig, chosen: int | None, info: JsonMapping) -> JsonObject:
@@ -285,7 +356,7 @@ def _sweep_table(
 
 
 def _drive(
-    run: Run, data: Ingested, sel: Selected, trees: Sequence[Tree], label: str
+    run: Run, ex: Executor, data: Ingested, sel: Selected, trees: Sequence[Tree], label: str
 ) -> list[Driving]:
     """Each tree on the analysis' seeded episodes, every tree's episodes in one pool (or as
     Ray tasks); the driving figures of each (:data:`DRIVING_KEYS`). An episode depends only
@@ -314,11 +385,41 @@ def _drive(
         run.report(label, len(results), total)
 
     try:
-        run.map(_episodes, work, take)
+        ex.map(channel_free(_episodes), work, take)
     finally:
         for npz in npzs:
             npz.unlink(missing_ok=True)
-    summaries = [summarise([results[(i, seed)] for seed in seeds]) for i in range(len(trees))]
+    return _figures([[results[(i, seed)] for seed in seeds] for i in range(len(trees))])
+
+
+def _drive_together(
+    run: Run, ex: Executor, data: Ingested, sel: Selected, trees: Sequence[Tree], label: str
+) -> list[Driving]:
+    """:func:`_drive`'s figures, from each seed's episode driven by all ``trees`` together
+    (:func:`analyzer.viper.drive_together`), a job a chunk of seeds."""
+    if not trees:
+        return []
+    cfg = run.cfg
+    seeds = episode_seeds(cfg.seed, cfg.closed_loop_episodes)
+    flats = tuple(vp.flatten(t, sel.features, data.actions) for t in trees)
+    model, cols, config = str(data.model_path), tuple(sel.idx), dict(data.ds.env_config)
+    jobs: list[TogetherJob] = [
+        (flats, model, cols, tuple(seeds[j : j + CHUNK]), config, data.spec.env_id, cfg.allow_class)
+        for j in range(0, len(seeds), CHUNK)
+    ]
+    done = [0]
+
+    def take(out: list[list[EpisodeStats]]) -> None:
+        done[0] += sum(map(len, out))
+        run.report(label, done[0], len(trees) * len(seeds))
+
+    got = ex.map(channel_free(_together), jobs, take)
+    return _figures([[s for part in got for s in part[i]] for i in range(len(trees))])
+
+
+def _figures(episodes: Sequence[Sequence[EpisodeStats]]) -> list[Driving]:
+    """Each driver's :data:`DRIVING_KEYS`, from its episodes in seed order."""
+    summaries = [summarise(list(e)) for e in episodes]
     return [{k: _figure(d[k], k) for k in DRIVING_KEYS} for d in map(dict, summaries)]
 
 
@@ -339,3 +440,76 @@ def _episodes(job: EpisodesJob) -> tuple[int, list[EpisodeStats]]:
     i, npz, model, cols, seeds, config, env_id, allow = job
     factory = partial(ForestPolicy, npz, model, cols)
     return i, run_episodes(factory, list(seeds), config, env_id=env_id, allow_classes=allow)
+
+
+TogetherJob = tuple[
+    tuple["FlatForest", ...],
+    str,
+    tuple[int, ...],
+    tuple[int, ...],
+    JsonObject,
+    str,
+    tuple[str, ...],
+]
+"""(the flattened trees, the model, the selected columns, seeds, env config, env id, classes)"""
+
+
+_ENV: list[tuple[str, gym.Env[np.ndarray, int]]] = []
+"""This process's last env and its key: a new env's first ``reset`` takes about 150 ms, a
+job's episodes a second or less; an episode depends only on its seed, not on the env's past."""
+
+
+def _env(env_id: str, config: JsonObject, allow: tuple[str, ...]) -> gym.Env[np.ndarray, int]:
+    """An env of ``env_id`` and ``config``, this process's last one where it is the same."""
+    key = json.dumps([env_id, config, allow], sort_keys=True)
+    if not _ENV or _ENV[0][0] != key:
+        while _ENV:
+            _ENV.pop()[1].close()
+        _ENV.append((key, make_env(env_id, config, allow_classes=allow)))
+    return _ENV[0][1]
+
+
+def _together(job: TogetherJob) -> list[list[EpisodeStats]]:
+    """Every tree's episodes on one chunk of seeds, driven together, in whatever process."""
+    flats, model, cols, seeds, config, env_id, allow = job
+    env = _env(env_id, config, allow)
+    qnet = load_qnet(model).qnet
+    return vp.drive_together(env, flats, qnet, cols, seeds, env_action_names(env))
+
+
+VisitJob = tuple[
+    "FlatForest | None", str, tuple[int, ...], tuple[int, ...], JsonObject, str, tuple[str, ...]
+]
+"""(the flattened tree or None for the DQN, the model, the columns, seeds, env config, env
+id, classes)"""
+
+
+def _visit(
+    ex: Executor,
+    data: Ingested,
+    sel: Selected,
+    allow: tuple[str, ...],
+    flat: FlatForest | None,
+    groups: Sequence[Sequence[int]],
+) -> list[vp.Visited]:
+    """A :data:`analyzer.viper.Visit` on ``ex``: the seeds dealt round to one job a worker
+    (on a busy machine each job's round trip costs up to 0.1 s, an episode 0.2 to 0.4 s),
+    the visits in the order asked."""
+    config, env_id = dict(data.ds.env_config), data.spec.env_id
+    model, cols = str(data.model_path), tuple(sel.idx)
+    seeds = [s for group in groups for s in group]
+    n = max(1, min(ex.workers, len(seeds)))
+    jobs: list[VisitJob] = [
+        (flat, model, cols, tuple(seeds[k::n]), config, env_id, allow) for k in range(n)
+    ]
+    got = ex.map(channel_free(_visit_job), jobs)
+    episodes = iter([got[i % n][i // n] for i in range(len(seeds))])
+    return [vp.joined([next(episodes) for _ in group]) for group in groups]
+
+
+def _visit_job(job: VisitJob) -> list[vp.Visited]:
+    """One job of :func:`_visit`, in whatever process runs it: a visit an episode."""
+    flat, model, cols, seeds, config, env_id, allow = job
+    env = _env(env_id, config, allow)
+    policy = vp.driver(flat, load_qnet(model).qnet, cols)
+    return [vp.visit_episodes(env, policy, [seed]) for seed in seeds]

@@ -238,3 +238,132 @@ def test_the_depth_sweep_can_be_skipped(tmp_path: Path, tiny_recording: Path) ->
     on = dataclasses.replace(cfg, viper=SMALL_VIPER)
     assert cfg.id_settings() != on.id_settings()
     assert "--no-viper-depth-sweep" in cfg.flags()
+
+
+# -- speed (issue 37): the same bits, fewer env steps ----------------------------------------
+
+
+def _small_dataset() -> tuple:
+    """The paper model, and Q-DAgger's final dataset of a short run on three features."""
+    model = load_qnet(MODEL)
+    cfg = vp.ViperConfig(iterations=2, rollouts=2, eval_episodes=1, max_depth=3)
+    cols = [0, 1, 3]
+    sel = [FEATURES[c] for c in cols]
+    _, _, final = vp.extract(
+        model.qnet, "car-following-v0", model.meta["env_config"], cols, sel, ACTIONS, cfg, 0
+    )
+    return model, cols, sel, final
+
+
+def test_trees_driving_together_get_what_each_gets_alone() -> None:
+    """Each tree's episodes from :func:`drive_together` equal, field for field and to the
+    bit, those of :func:`recorder.evaluate.run_episodes` with the tree alone; and the trees
+    did part on the way (else nothing would be tested)."""
+    from functools import partial
+
+    from analyzer.distill import ForestPolicy
+    from recorder.evaluate import run_episodes
+    from recorder.policies import env_action_names
+    from recorder.scenario import make_env
+
+    model, cols, sel, final = _small_dataset()
+    flats = [
+        vp.flatten(vp.fit_tree(final.x, final.y, final.w, sel, d, 0), sel, ACTIONS)
+        for d in (1, 2, 4, 8)
+    ]
+    seeds = [11, 12, 13]
+    config = model.meta["env_config"]
+    env = make_env("car-following-v0", config)
+    together = vp.drive_together(env, flats, model.qnet, cols, seeds, env_action_names(env))
+    env.close()
+    for i, flat in enumerate(flats):
+        npz = ROOT / ".pytest_cache" / f"viper_together_{i}.npz"
+        npz.parent.mkdir(exist_ok=True)
+        flat.save_npz(npz)
+        alone = run_episodes(
+            partial(ForestPolicy, str(npz), str(MODEL), tuple(cols)), seeds, config
+        )
+        npz.unlink()
+        assert together[i] == alone, i
+    firsts = {tuple(e.actions[:1]) for per in together for e in per}
+    paths = {tuple(e.actions) for per in together for e in per}
+    assert len(paths) > len(seeds) and any(
+        a.actions[0] == b.actions[0] and a.actions != b.actions
+        for j in range(len(seeds))
+        for a, b in itertools.combinations([per[j] for per in together], 2)
+    ), (firsts, paths)
+
+
+def test_dagger_gives_the_same_tree_however_its_episodes_are_spread() -> None:
+    """A visit that drives every episode in a fresh env of its own (as a pool's jobs do)
+    gives Q-DAgger's tree, account and dataset of the visit in one env."""
+    from recorder.scenario import make_env
+
+    model = load_qnet(MODEL)
+    config = model.meta["env_config"]
+    cfg = vp.ViperConfig(iterations=3, rollouts=2, eval_episodes=2, max_depth=4)
+    cols = [0, 1, 3]
+    sel = [FEATURES[c] for c in cols]
+    asked: list[list[int]] = []
+
+    def spread(flat, groups):  # type: ignore[no-untyped-def]
+        asked.append([len(g) for g in groups])
+        return [
+            vp.joined(
+                [
+                    vp.visit_episodes(
+                        make_env("car-following-v0", config),
+                        vp.driver(flat, model.qnet, cols),
+                        [s],
+                    )
+                    for s in g
+                ]
+            )
+            for g in groups
+        ]
+
+    args = (model.qnet, "car-following-v0", config, cols, sel, ACTIONS, cfg, 0)
+    here, info, final = vp.extract(*args)
+    there, info2, final2 = vp.extract(*args, visit=spread)
+    assert vp.same_tree(here, there) and info == info2
+    assert all((a == b).all() for a, b in zip(final, final2, strict=True))
+    # the DQN's rollouts; then each tree's held-out episodes with the next rollouts
+    assert asked == [[2], [2, 2], [2, 2], [2]]
+
+
+@pytest.mark.slow  # an analysis up to the closed loop, then VIPER twice
+def test_the_stage_gives_the_same_bits_together_and_apart(
+    tmp_path: Path, tiny_recording: Path
+) -> None:
+    """The VIPER stage as it drives now (the sweep's trees together, Q-DAgger's episodes
+    spread) and as it drove before (:data:`APART`) writes the same ``viper`` section and
+    the same tree files."""
+    from analyzer import artefacts as art
+    from analyzer.pipeline import AnalyzeConfig, closed_loop, distill, ingest, selection, shap
+    from analyzer.pipeline import viper as stage
+    from analyzer.pipeline.stage import Run
+    from tests.conftest import SMALL_VIPER
+
+    cfg = AnalyzeConfig(
+        inputs=(tiny_recording,),
+        out=tmp_path / "a",
+        background="10",
+        closed_loop_episodes=6,
+        viper=SMALL_VIPER,
+    )
+    first = Run(cfg, tmp_path / "first")
+    first.folder.mkdir()
+    data = ingest.run(first)
+    chosen = selection.run(first, data, shap.run(first, data))
+    forest = distill.run(first, data, chosen)
+    driven = closed_loop.run(first, data, chosen, forest)
+    got = []
+    for name, engine in (("apart", stage.APART), ("together", stage.Engine())):
+        run = Run(cfg, tmp_path / name)
+        run.folder.mkdir()
+        result = stage.run(run, data, chosen, forest, driven, engine)
+        assert result is not None and run.timings["viper_depth_sweep_s"] > 0
+        files = [(run.folder / f).read_bytes() for f in (art.SURROGATE_VIPER_TREE,)]
+        got.append((json.dumps(result.summary, sort_keys=True), files))
+    assert got[0] == got[1]
+    assert json.loads(got[0][0])["depth_sweep"]["trees_driven"] >= 2
