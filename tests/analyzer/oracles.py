@@ -268,3 +268,42 @@ def group_brute_force(
                 wt = factorial(size) * factorial(g - size - 1) / factorial(g)
                 out[r, :, k] += wt * (vals[s | 1 << k] - vals[s])
     return out, base
+
+
+CALIBRATION_NETS = (
+    # sizes, activation, background rows, uneven (k-means-like) weights
+    ((8, 64, 64, 5), "relu", 10, True),
+    ((8, 32, 3), "tanh", 24, False),
+    ((8, 96, 96, 4), "elu", 10, True),
+    ((8, 48, 48, 5), "leaky_relu", 16, True),
+)
+
+
+def trained(sizes: tuple[int, ...], activation: str, seed: int = 0) -> list[Any]:
+    """An MLP fitted for 300 Adam steps to a non-additive function of its inputs, so that
+    its Shapley values depend on the order the features enter in."""
+    import torch  # slow to import: only the calibration tests train
+    from torch import nn
+
+    torch.manual_seed(seed)
+    layers = [nn.Linear(a, b) for a, b in itertools.pairwise(sizes)]
+    act = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
+    mods: list[nn.Module] = []
+    for i, layer in enumerate(layers):
+        mods += [layer] if i == len(layers) - 1 else [layer, act[activation]()]
+    net = nn.Sequential(*mods)
+    x = torch.randn(1500, sizes[0], generator=torch.Generator().manual_seed(seed))
+    targets = [
+        torch.sin(2 * x[:, 0]) * x[:, 1],
+        torch.relu(x[:, 2] - x[:, 3]) * x[:, 4],
+        x[:, 5] * x[:, 6] + x[:, 7] ** 2,
+        torch.tanh(x[:, 0] + x[:, 2] * x[:, 5]),
+        (x[:, 1] > 0).float() * x[:, 3],
+    ]
+    y = torch.stack(targets[: sizes[-1]], 1)
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    for _ in range(300):
+        opt.zero_grad()
+        ((net(x) - y) ** 2).mean().backward()
+        opt.step()
+    return layers

@@ -12,12 +12,8 @@ from analyzer.explainer import ESTIMATORS, Explainer, estimator_class, estimator
 from analyzer.row_sampling import ROW_WALKS, RowPermutationSampler, row_se
 from analyzer.sampling import MIN_ROUNDS, PermutationSampler
 from analyzer.shapley import MLPShapley
-from tests.analyzer.oracles import exact_values, mlp64
-from tests.analyzer.test_sampling import (  # noqa: F401  (a fixture, found by name)
-    calibration_cases,
-    network,
-    shares,
-)
+from tests.analyzer.oracles import exact_values, mlp64, trained
+from tests.analyzer.test_sampling import network, shares
 
 
 @pytest.fixture(scope="module")
@@ -200,15 +196,11 @@ def test_standard_errors_cover_the_exact_values(calibration_cases: list[tuple]) 
 def test_two_rounds_are_calibrated_over_a_hundred_rows(activation: str) -> None:
     """With the default background (100 equal rows) a state may stop after 2 rounds: the
     SEs must hold there, on every activation."""
-    from tests.analyzer.test_sampling import trained
-
     layers = trained((8, 48, 48, 4), activation, seed=3)
     rng = np.random.default_rng(5)
     x, bg = rng.normal(size=(100, 8)), rng.normal(size=(100, 8))
     truth = exact_values(mlp64(layers, activation), x, bg)
-    sampler = RowPermutationSampler(
-        layers, bg, tolerance=0.0, max_rounds=2, activation=activation
-    )
+    sampler = RowPermutationSampler(layers, bg, tolerance=0.0, max_rounds=2, activation=activation)
     s = sampler.explain(x)
     two, three = shares(s.values, s.se, truth)
     assert (s.rounds == 2).all() and two >= 0.94 and three >= 0.99, (two, three)
@@ -227,9 +219,9 @@ def test_the_quickstart_shaped_case_is_calibrated() -> None:
     f = mlp64(layers, "relu")
     q = f(x)
     tol = 0.01 * float(q.max() - q.min())
-    exact = MLPShapley(
-        layers, bg.astype(np.float32).astype(np.float64), dtype=np.float64
-    ).explain(x.astype(np.float32).astype(np.float64))
+    exact = MLPShapley(layers, bg.astype(np.float32).astype(np.float64), dtype=np.float64).explain(
+        x.astype(np.float32).astype(np.float64)
+    )
     s = RowPermutationSampler(layers, bg, tolerance=tol).explain(x)
     two, three = shares(s.values, s.se, exact.values)
     assert two >= 0.94 and three >= 0.99, (two, three)

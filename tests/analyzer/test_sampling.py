@@ -14,7 +14,7 @@ import torch
 from analyzer.sampling import MIN_ROUNDS, PermutationSampler, t_correction
 from analyzer.shapley import MLPShapley
 from recorder.qnet import MLP
-from tests.analyzer.oracles import exact_values, mlp64
+from tests.analyzer.oracles import exact_values, mlp64, trained
 
 
 def network(sizes: tuple[int, ...], seed: int = 0) -> MLP:
@@ -299,58 +299,6 @@ def test_group_halves_on_two_threads_give_the_same_bits(case: tuple) -> None:
 
 
 # -- calibration: do the standard errors cover the exact values? ------------------------
-
-CALIBRATION_NETS = (
-    # sizes, activation, background rows, uneven (k-means-like) weights
-    ((8, 64, 64, 5), "relu", 10, True),
-    ((8, 32, 3), "tanh", 24, False),
-    ((8, 96, 96, 4), "elu", 10, True),
-    ((8, 48, 48, 5), "leaky_relu", 16, True),
-)
-
-
-def trained(sizes: tuple[int, ...], activation: str, seed: int = 0) -> list[torch.nn.Linear]:
-    """An MLP fitted for 300 Adam steps to a non-additive function of its inputs, so that
-    its Shapley values depend on the order the features enter in."""
-    from torch import nn
-
-    torch.manual_seed(seed)
-    layers = [nn.Linear(a, b) for a, b in itertools.pairwise(sizes)]
-    act = {"relu": nn.ReLU, "tanh": nn.Tanh, "elu": nn.ELU, "leaky_relu": nn.LeakyReLU}
-    mods: list[nn.Module] = []
-    for i, layer in enumerate(layers):
-        mods += [layer] if i == len(layers) - 1 else [layer, act[activation]()]
-    net = nn.Sequential(*mods)
-    x = torch.randn(1500, sizes[0], generator=torch.Generator().manual_seed(seed))
-    targets = [
-        torch.sin(2 * x[:, 0]) * x[:, 1],
-        torch.relu(x[:, 2] - x[:, 3]) * x[:, 4],
-        x[:, 5] * x[:, 6] + x[:, 7] ** 2,
-        torch.tanh(x[:, 0] + x[:, 2] * x[:, 5]),
-        (x[:, 1] > 0).float() * x[:, 3],
-    ]
-    y = torch.stack(targets[: sizes[-1]], 1)
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
-    for _ in range(300):
-        opt.zero_grad()
-        ((net(x) - y) ** 2).mean().backward()
-        opt.step()
-    return layers
-
-
-@pytest.fixture(scope="module")
-def calibration_cases() -> list[tuple]:
-    rng = np.random.default_rng(0)
-    cases = []
-    for sizes, activation, rows, weighted in CALIBRATION_NETS:
-        layers = trained(sizes, activation)
-        x, bg = rng.normal(size=(150, sizes[0])), rng.normal(size=(rows, sizes[0]))
-        w = rng.dirichlet(np.ones(rows)) if weighted else None
-        f = mlp64(layers, activation)
-        q = f(x)
-        tolerance = 0.01 * float(q.max() - q.min())  # the analyzer's default
-        cases.append((layers, activation, x, bg, w, exact_values(f, x, bg, w), tolerance))
-    return cases
 
 
 def shares(values: np.ndarray, se: np.ndarray, truth: np.ndarray) -> tuple[float, float]:
