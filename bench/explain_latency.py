@@ -9,7 +9,11 @@ Each service runs as ``shapdrive serve`` in its own process; one client sends di
 what-if states one after another (each a recorded state with one feature moved within its
 range), so no answer comes from a cache and the latency is the service's own.
 
-Goal (issue 12): p99 <= 25 ms a state for the quickstart network.
+Goal (issue 12): p99 <= 25 ms a state for the quickstart network; (issue 37) p50 <= 25
+ms. The quickstart drives are analysed twice, with the default estimator and with
+``--shap-estimator permutation`` (the one before issue 37), served one after the other:
+p50 and p99 at one connection and what-ifs/s at 4 connections (wrk, ``--whatif-seconds``)
+of each, the goal 4x the permutation analysis' throughput.
 
 Then (issue 37) each service answers recorded steps (``{"drive", "step"}``, the page's
 scrubbing) at 16 connections: ``wrk`` (``common/loadgen.py``) over recorded-step bodies
@@ -49,12 +53,26 @@ ROOT = Path(__file__).resolve().parents[1]
 MODELS = ROOT / "data" / "models"
 STARTUP_TIMEOUT = 120.0  # seconds for a service to answer GET /healthz
 CONNECTIONS = 16  # wrk's, for recorded steps
+WHATIF_CONNECTIONS = 4  # wrk's, for what-ifs (issue 37)
 GOALS: dict[str, dict[str, str | float]] = {
     "quickstart_p99_ms": {
         "op": "<=",
         "value": 25.0,
         "on": "measured",
         "what": "p99 of /explain at 1 connection, 25-feature quickstart network (issue 12)",
+    },
+    "quickstart_p50_ms": {
+        "op": "<=",
+        "value": 25.0,
+        "on": "measured",
+        "what": "p50 of what-if /explain at 1 connection, 25-feature quickstart network (issue 37)",
+    },
+    "whatif_throughput_4_vs_permutation": {
+        "op": ">=",
+        "value": 4.0,
+        "on": "ratio",
+        "what": "what-ifs/s at 4 connections, quickstart network, against the same analysis "
+        "made with --shap-estimator permutation (issue 37)",
     },
     "quickstart_recorded_p99_16_ms": {
         "op": "<=",
@@ -84,7 +102,32 @@ def rows(f: Figures) -> list[Row]:
             f.get("quickstart_p50_ms"),
             f.get("paper_p50_ms"),
             div(f.get("quickstart_p50_ms"), f.get("paper_p50_ms")),
+            f.goal("quickstart_p50_ms"),
             unit="ms",
+        ),
+        *(
+            [
+                Row(
+                    "what-if /explain p50 at 1 connection, quickstart: the default estimator "
+                    "vs --shap-estimator permutation (ratio = permutation's / new)",
+                    f.get("quickstart_p50_ms"),
+                    f.get("permutation_p50_ms"),
+                    f.get("quickstart_p50_vs_permutation"),
+                    unit="ms",
+                ),
+                Row(
+                    f"what-ifs at {WHATIF_CONNECTIONS} connections (wrk), quickstart: the "
+                    "default estimator vs --shap-estimator permutation (ratio = new / "
+                    "permutation's)",
+                    f.get("quickstart_whatif_req_per_s_4"),
+                    f.get("permutation_whatif_req_per_s_4"),
+                    f.get("whatif_throughput_4_vs_permutation"),
+                    f.goal("whatif_throughput_4_vs_permutation"),
+                    unit="req/s",
+                ),
+            ]
+            if "whatif_throughput_4_vs_permutation" in f.data
+            else []
         ),
         Row(
             f"/explain of recorded steps, p99 at {CONNECTIONS} connections (wrk, largest of "
@@ -98,19 +141,26 @@ def rows(f: Figures) -> list[Row]:
     ]
 
 
-def make_analysis(model: Path, env: str | None, out: Path, drives: int) -> Path:
+def make_analysis(
+    model: Path, env: str | None, out: Path, drives: int, estimator: str = "row-permutation"
+) -> Path:
+    """Record ``drives`` drives (once per ``out``) and analyse them with ``estimator``."""
     from analyzer.pipeline import AnalyzeConfig, analyze
     from recorder.record import RecordConfig, record
 
-    record(
-        RecordConfig(model=model, out=out / "drives", drives=drives, seed=0, workers=2, env_id=env)
-    )
+    if not (out / "drives").exists():
+        record(
+            RecordConfig(
+                model=model, out=out / "drives", drives=drives, seed=0, workers=2, env_id=env
+            )
+        )
     return analyze(
         AnalyzeConfig(
             inputs=(out / "drives",),
-            out=out / "analysis",
+            out=out / f"analysis-{estimator}",
             closed_loop_episodes=0,
             timelines="none",
+            shap_estimator=estimator,  # type: ignore[arg-type]  # one of the Literal's
         )
     )
 
@@ -136,9 +186,16 @@ def bodies(analysis: Path, n: int, seed: int = 0) -> list[bytes]:
     return out
 
 
-def latency(analysis: Path, requests: int, wrk_seconds: int = 0, wrk_runs: int = 0) -> dict:
+def latency(
+    analysis: Path,
+    requests: int,
+    wrk_seconds: int = 0,
+    wrk_runs: int = 0,
+    whatif_seconds: int = 0,
+) -> dict:
     """p50 and p99 at 1 connection of what-if states; with ``wrk_runs``, then those of
-    recorded steps at :data:`CONNECTIONS` (:func:`recorded_at_16`), on the same server."""
+    recorded steps at :data:`CONNECTIONS` (:func:`recorded_at_16`); with
+    ``whatif_seconds``, what-ifs at :data:`WHATIF_CONNECTIONS`; on the same server."""
     port = free_port()
     log = analysis.parent / "serve.log"
     with open(log, "wb") as out:
@@ -152,6 +209,8 @@ def latency(analysis: Path, requests: int, wrk_seconds: int = 0, wrk_runs: int =
         figures = one_connection(analysis, port, requests)
         if wrk_runs:
             figures |= recorded_at_16(analysis, port, wrk_seconds, wrk_runs)
+        if whatif_seconds:
+            figures |= whatifs_at_4(analysis, port, whatif_seconds)
         return figures
     finally:
         proc.terminate()
@@ -185,6 +244,30 @@ def recorded_at_16(analysis: Path, port: int, seconds: int, runs: int) -> dict:
         "recorded_p99_16_runs_ms": p99s,
         "recorded_p50_16_runs_ms": [r["latency_p50_ms"] for r in got],
         "recorded_req_per_s_16_runs": [r["req_per_s"] for r in got],
+    }
+
+
+def whatifs_at_4(analysis: Path, port: int, seconds: int) -> dict:
+    """wrk at :data:`WHATIF_CONNECTIONS` connections over distinct what-if bodies (a few
+    people at the page), after a 2-s warm-up: req/s, p50 and p99."""
+    wrk = find_wrk("wrk")
+    assert wrk is not None
+    work = analysis.parent
+    lua, path = work / "wrk.lua", work / f"{analysis.name}.whatif.bodies"
+    lua.write_text(WRK_LUA)
+    path.write_bytes(b"\n".join(bodies(analysis, 2000, seed=1)) + b"\n")
+    children = Children(ROOT)
+    try:
+        throughput_wrk(children, wrk, port, path, lua, 2, WHATIF_CONNECTIONS)
+        got = throughput_wrk(children, wrk, port, path, lua, seconds, WHATIF_CONNECTIONS)
+    finally:
+        children.stop_all()
+    if got["errors"]:
+        raise RuntimeError(f"what-ifs at {WHATIF_CONNECTIONS} connections: {got['errors']} errors")
+    return {
+        "whatif_req_per_s_4": got["req_per_s"],
+        "whatif_p50_4_ms": got["latency_p50_ms"],
+        "whatif_p99_4_ms": got["latency_p99_ms"],
     }
 
 
@@ -226,6 +309,13 @@ def main() -> None:
         help=f"wrk runs of recorded steps at {CONNECTIONS} connections per network; 0 skips",
     )
     ap.add_argument("--wrk-seconds", type=int, default=10, help="seconds a wrk run")
+    ap.add_argument(
+        "--whatif-seconds",
+        type=int,
+        default=10,
+        help=f"seconds of what-ifs at {WHATIF_CONNECTIONS} connections per quickstart "
+        "analysis (the default estimator's and --shap-estimator permutation's); 0 skips",
+    )
     args = ap.parse_args()
     quickstart = MODELS / "dqn_highway_fast.zip"
     if not args.summary_only and not quickstart.is_file():
@@ -262,15 +352,19 @@ def main() -> None:
 
 def explain_figures(quickstart: Path, tmp: Path, args: argparse.Namespace) -> dict:
     qs = make_analysis(quickstart, "highway-fast-v0", tmp / "qs", args.drives)
+    before = make_analysis(quickstart, "highway-fast-v0", tmp / "qs", args.drives, "permutation")
     paper = make_analysis(MODELS / "dqn_paper.zip", None, tmp / "paper", args.drives)
     from analyzer.artefacts import AnalysisFolder
 
     method = AnalysisFolder(qs).manifest.raw["shap"]["method"]
-    a = latency(qs, args.requests, args.wrk_seconds, args.wrk_runs)
+    seconds = args.whatif_seconds
+    a = latency(qs, args.requests, args.wrk_seconds, args.wrk_runs, seconds)
+    old = latency(before, args.requests, whatif_seconds=seconds)
     b = latency(paper, args.requests, args.wrk_seconds, args.wrk_runs)
     print(
         f"quickstart network (25 features, SHAP {method}): p50 {a['p50_ms']:.2f} ms, "
-        f"p99 {a['p99_ms']:.2f} ms at 1 connection\n"
+        f"p99 {a['p99_ms']:.2f} ms at 1 connection; with --shap-estimator permutation "
+        f"p50 {old['p50_ms']:.2f} ms, p99 {old['p99_ms']:.2f} ms\n"
         f"paper network (5 features, exact): p50 {b['p50_ms']:.2f} ms, p99 {b['p99_ms']:.2f} ms"
     )
     recorded = {}
@@ -284,11 +378,26 @@ def explain_figures(quickstart: Path, tmp: Path, args: argparse.Namespace) -> di
         recorded["quickstart_vs_paper_recorded_p99_16"] = round(
             a["recorded_p99_16_ms"] / b["recorded_p99_16_ms"], 2
         )
+    whatifs = {}
+    if seconds:
+        print(
+            f"what-ifs at {WHATIF_CONNECTIONS} connections: {a['whatif_req_per_s_4']} req/s, "
+            f"with --shap-estimator permutation {old['whatif_req_per_s_4']} req/s"
+        )
+        whatifs = {f"quickstart_{k}": v for k, v in a.items() if k.startswith("whatif_")}
+        whatifs |= {f"permutation_{k}": v for k, v in old.items() if k.startswith("whatif_")}
+        whatifs["whatif_throughput_4_vs_permutation"] = round(
+            a["whatif_req_per_s_4"] / old["whatif_req_per_s_4"], 2
+        )
     return {
         **recorded,
+        **whatifs,
         "quickstart_shap_method": method,
         "quickstart_p50_ms": round(a["p50_ms"], 2),
         "quickstart_p99_ms": round(a["p99_ms"], 2),
+        "permutation_p50_ms": round(old["p50_ms"], 2),
+        "permutation_p99_ms": round(old["p99_ms"], 2),
+        "quickstart_p50_vs_permutation": round(old["p50_ms"] / a["p50_ms"], 2),
         "paper_p50_ms": round(b["p50_ms"], 2),
         "paper_p99_ms": round(b["p99_ms"], 2),
         "quickstart_vs_paper_p99": round(a["p99_ms"] / b["p99_ms"], 2),

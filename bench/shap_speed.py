@@ -43,6 +43,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from common.estimators import GOALS as ESTIMATOR_GOALS
+from common.estimators import estimator_figures, estimator_rows, estimator_text
 from common.figures import Figures, Row, div, num
 from common.torch_net import torch_forward
 
@@ -96,6 +98,7 @@ GOALS: dict[str, dict[str, str | float]] = {
         "what": "exact SHAP a state of a 5-feature 64x64 Tanh actor (PPO's default) against "
         "the ReLU DQN of the same shape (issue 24)",
     },
+    **ESTIMATOR_GOALS,
 }
 """The goals in the JSON line, as bench/report.py reads them (the one place they are set)."""
 
@@ -236,6 +239,7 @@ def rows(f: Figures) -> list[Row]:
             if (fixed := f.data.get("fixed_order_sampled_ratio")) is not None
             else []
         )
+        + estimator_rows(f)
     )
 
 
@@ -600,7 +604,10 @@ def main() -> None:
         f"{b['sampled_ratio_vs_permutation']}x\n"
         f"exact values of 5 groups: {b['groups_ms_per_state']} ms/state"
     )
-    o = blas_order_figures(*b.pop("_inputs"))
+    inputs = b.pop("_inputs")
+    e = estimator_figures(inputs[0], inputs[1], inputs[2])
+    print(estimator_text(e))
+    o = blas_order_figures(*inputs)
     print(
         f"GEMM {o['gemm_shape']}: OpenBLAS 1 thread {o['blas_1_thread_ms']} ms, a fixed-order "
         f"GEMM {o['fixed_order_gemm_ms']} ms ({o['fixed_order_gemm_ratio']}x; the sampled row "
@@ -624,6 +631,7 @@ def main() -> None:
                 **a,
                 **b,
                 **o,
+                **e,
                 **g,
                 "goals": GOALS,
             }
