@@ -40,13 +40,12 @@ from analyzer.distill import ForestPolicy
 from infra.flags import NO_FLAG, flag
 from infra.jsontypes import JsonMapping, JsonObject, as_float, as_int
 from infra.seeding import episode_seeds
-from recorder.evaluate import EpisodeStats, episode_stats
+from recorder.evaluate import EpisodeStats, episode_stats, speed_floor
 from recorder.rollout import Step, rollout
 from recorder.scenario import make_env
 
 if TYPE_CHECKING:
     import gymnasium as gym
-    from highway_env.envs.common.abstract import AbstractEnv
     from sklearn.tree import DecisionTreeClassifier
 
     from analyzer.forest import FlatForest
@@ -517,16 +516,8 @@ def _episode(
     """One episode's figures from its steps and the env it ended in, as
     :func:`recorder.evaluate.run_episodes` makes them (the speed floor from the ego's
     target speeds, the env's rescoring)."""
-    base: AbstractEnv = env.unwrapped
-    ego = base.vehicle if hasattr(base, "vehicle") else None
-    speeds = getattr(ego, "target_speeds", None)
-    floor = (
-        ego is not None
-        and speeds is not None
-        and float(ego.target_speed) <= float(speeds[0]) + 1e-9
-    )
-    least = float(speeds[0]) if speeds is not None else None
-    return episode_stats(steps, seed, floor, least, getattr(base, "rescore", None), names)
+    rescore = getattr(env.unwrapped, "rescore", None)
+    return episode_stats(steps, seed, *speed_floor(env), rescore, names)
 
 
 class _QPolicy:

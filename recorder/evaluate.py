@@ -29,6 +29,7 @@ from recorder.rollout import Driver, Step, rollout
 from recorder.scenario import make_env
 
 if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
+    import gymnasium as gym
     from highway_env.envs.common.abstract import AbstractEnv
 
 DEFAULT_ENV = "car-following-v0"
@@ -153,27 +154,22 @@ def run_episodes(
     out = []
     for seed in seeds:
         steps = list(rollout(env, policy, seed))
-        ego = base.vehicle if hasattr(base, "vehicle") else None
-        speeds = getattr(ego, "target_speeds", None)
-        floor = (
-            ego is not None
-            and speeds is not None
-            and float(ego.target_speed) <= float(speeds[0]) + 1e-9
-        )
-        out.append(
-            episode_stats(
-                steps,
-                seed,
-                floor,
-                float(speeds[0]) if speeds is not None else None,
-                rescore,
-                names,
-            )
-        )
+        out.append(episode_stats(steps, seed, *speed_floor(env), rescore, names))
         if progress:
             progress(1)
     env.close()
     return out
+
+
+def speed_floor(env: gym.Env[np.ndarray, int]) -> tuple[bool, float | None]:
+    """Where an episode ended: whether the ego's target speed is at its lowest target
+    speed (it slowed to the floor), and that lowest speed [m/s] (None: no targets)."""
+    base: AbstractEnv = env.unwrapped
+    ego = base.vehicle if hasattr(base, "vehicle") else None
+    speeds = getattr(ego, "target_speeds", None)
+    lowest = float(speeds[0]) if speeds is not None else None
+    floor = ego is not None and lowest is not None and float(ego.target_speed) <= lowest + 1e-9
+    return floor, lowest
 
 
 ChunkJob = tuple[PolicySpec, list[int], JsonObject, str, tuple[str, ...]]
