@@ -253,7 +253,9 @@ def estimator_rows(f: Figures) -> list[Row]:
                 f.get(f"{pre}_row_permutation_evaluations"),
                 f.get(f"{pre}_permutation_evaluations"),
                 f.get(f"estimator_evals_ratio_equal_error_{name}"),
-                f.goal(f"estimator_evals_ratio_equal_error_{name}"),
+                f.goal(key)
+                if (key := f"estimator_evals_ratio_equal_error_{name}") in GOALS
+                else None,
                 unit="evaluations",
             )
         )
@@ -263,7 +265,9 @@ def estimator_rows(f: Figures) -> list[Row]:
                 f.get(f"{pre}_row_permutation_seconds"),
                 f.get(f"{pre}_permutation_seconds"),
                 f.get(f"estimator_seconds_ratio_equal_error_{name}"),
-                f.goal(f"estimator_seconds_ratio_equal_error_{name}"),
+                f.goal(key)
+                if (key := f"estimator_seconds_ratio_equal_error_{name}") in GOALS
+                else None,
                 unit="s",
             )
         )
@@ -294,7 +298,7 @@ def estimator_rows(f: Figures) -> list[Row]:
                 f.get("estimator_default_quickstart25_row_permutation_seconds"),
                 f.get(f"estimator_shap_{key}_seconds"),
                 f.get(f"estimator_vs_shap_{key}"),
-                f.goal(f"estimator_vs_shap_{key}"),
+                f.goal(goal) if (goal := f"estimator_vs_shap_{key}") in GOALS else None,
                 unit="s",
             )
         )
