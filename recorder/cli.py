@@ -93,7 +93,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         env_config["action"] = {**action, **given, "target_speeds": list(opts.target_speeds)}
     cfg = from_args(EvalConfig, args, env_config=env_config)
     for spec in opts.policy:  # fail before any work on a bad name or file
-        make_policy(spec)
+        make_policy(spec, cfg.policy_code)
     results = {}
     for spec in opts.policy:
         name = Path(spec).stem if spec.endswith(".zip") else spec

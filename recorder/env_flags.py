@@ -85,3 +85,15 @@ ALLOW_CLASS_FLAG = flag(
 )
 """``--allow-class``, the flag of each config's ``allow_class``: it changes what may run,
 not what is computed, so no manifest or file records it (``result=False``)."""
+
+
+POLICY_CODE_FLAG = flag(
+    repeat=True,
+    metavar="MODULE_OR_FILE",
+    result=False,
+    help="the Python module or .py file that defines the model's own feature extractor "
+    "(repeatable; recorder.policy_code): its class is looked up there by the name the "
+    "zip's JSON gives, and nothing the zip pickled is loaded",
+)
+"""``--policy-code``: like ``--allow-class``, it says what code may run, not what is
+computed (``result=False``)."""

@@ -24,7 +24,7 @@ import numpy as np
 from infra.executors import Channel, Executor
 from infra.jsontypes import JsonMapping, JsonObject, JsonValue
 from infra.seeding import episode_seeds
-from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG
+from recorder.env_flags import ALLOW_CLASS_FLAG, ENV_CONFIG_FLAG, ENV_ID_FLAG, POLICY_CODE_FLAG
 from recorder.rollout import Driver, Step, rollout
 from recorder.scenario import make_env
 
@@ -55,6 +55,8 @@ class EvalConfig:
     """Class paths the env config may name beyond highway-env's and shapdrive's vehicles
     and lanes (``--allow-class mypkg.MyVehicle``, repeatable); given here only, never read
     from a file."""
+    policy_code: tuple[str, ...] = field(default_factory=tuple, metadata=POLICY_CODE_FLAG)
+    """The code of a model's own feature extractor (:mod:`recorder.policy_code`)."""
 
 
 @dataclass
@@ -140,14 +142,17 @@ def run_episodes(
     progress: Callable[[int], None] | None = None,
     env_id: str = DEFAULT_ENV,
     allow_classes: Sequence[str] = (),
+    policy_code: Sequence[str] = (),
 ) -> list[EpisodeStats]:
     """Run ``policy_spec`` on each seed in this process; ``allow_classes``: see
-    :func:`recorder.scenario.make_env`."""
+    :func:`recorder.scenario.make_env`; ``policy_code``: :mod:`recorder.policy_code`."""
     # lazy: recorder.qnet compiles with numba, seconds the CLI's start-up would pay
     from recorder.policies import env_action_names, make_policy
 
     env = make_env(env_id, env_config, allow_classes=allow_classes)
-    policy = make_policy(policy_spec) if isinstance(policy_spec, str) else policy_spec()
+    policy = (
+        make_policy(policy_spec, policy_code) if isinstance(policy_spec, str) else policy_spec()
+    )
     base: AbstractEnv = env.unwrapped
     names = env_action_names(env)
     rescore = getattr(base, "rescore", None)
@@ -172,9 +177,9 @@ def speed_floor(env: gym.Env[np.ndarray, int]) -> tuple[bool, float | None]:
     return floor, lowest
 
 
-ChunkJob = tuple[PolicySpec, list[int], JsonObject, str, tuple[str, ...]]
-"""One job of an evaluation: the policy, its seeds, the env config, env id and allowed
-classes."""
+ChunkJob = tuple[PolicySpec, list[int], JsonObject, str, tuple[str, ...], tuple[str, ...]]
+"""One job of an evaluation: the policy, its seeds, the env config, env id, allowed
+classes and the policy's code."""
 
 CHUNK = 5
 """Episodes a job when the episodes are spread: small jobs balance the workers."""
@@ -182,7 +187,7 @@ CHUNK = 5
 
 def _chunk_worker(job: ChunkJob, channel: Channel) -> list[EpisodeStats]:
     """One job's episodes, in whatever process runs it; a report each episode."""
-    spec, seeds, config, env_id, allow = job
+    spec, seeds, config, env_id, allow, code = job
     return run_episodes(
         spec,
         seeds,
@@ -190,6 +195,7 @@ def _chunk_worker(job: ChunkJob, channel: Channel) -> list[EpisodeStats]:
         progress=lambda k: channel.progress(k, k),
         env_id=env_id,
         allow_classes=allow,
+        policy_code=code,
     )
 
 
@@ -214,7 +220,7 @@ def evaluate_policy(
     remote = executor is not None and executor.ray is not None
     spread = remote or (cfg.workers > 1 and cfg.episodes >= 4)
     jobs: list[ChunkJob] = [
-        (policy_spec, c, dict(cfg.env_config), cfg.env_id, cfg.allow_class)
+        (policy_spec, c, dict(cfg.env_config), cfg.env_id, cfg.allow_class, cfg.policy_code)
         for c in (_chunks(seeds, max(1, cfg.workers)) if spread else [list(seeds)])
     ]
     if len(jobs) > 1:  # refuse a bad id or config here, not in every job

@@ -7,18 +7,22 @@ changes where the env's actions include lane changes), the rule-based anchor.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
+from recorder.policy_code import build_policy, extractor_class_path, find_class, load_modules
 from recorder.qnet import check_sizes, load_qnet
 from recorder.rollout import Driver, action_count
+from recorder.sb3_zip import read_zip
 from recorder.scenario import action_names
 
 if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
     import gymnasium as gym
     from highway_env.envs.common.abstract import AbstractEnv
+    from stable_baselines3.common.policies import BasePolicy
 
 CONSTANT_POLICIES = ("idle", "slower", "faster")
 BUILTIN_POLICIES = ("idm", "random", *CONSTANT_POLICIES)
@@ -60,6 +64,38 @@ class ModelPolicy:
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:
         q = self.model.qnet.outputs(np.asarray(obs, dtype=np.float32).reshape(-1))
         return int(np.argmax(q)), q
+
+
+class ExtractorPolicy:
+    """Greedy on an SB3 model whose policy has its own feature extractor (the user's code
+    named by ``--policy-code``, or SB3's NatureCNN): SB3's own ``predict(deterministic=
+    True)`` on the policy :mod:`recorder.policy_code` builds for the env's spaces."""
+
+    def __init__(self, path: str | Path, policy_code: Sequence[str] = ()) -> None:
+        self.zip = read_zip(path, extractor=True)
+        self.policy_code = tuple(policy_code)
+        self.name = Path(path).stem
+        self.policy: BasePolicy | None = None
+        named = extractor_class_path(self.zip)
+        if named is not None:  # a missing class is said now, before any episode
+            find_class(named, load_modules(self.policy_code), self.zip.path)
+
+    def reset(self, env: gym.Env[np.ndarray, int], seed: int) -> None:
+        if self.policy is None:
+            self.policy = build_policy(
+                self.zip, env.observation_space, env.action_space, self.policy_code
+            )
+
+    def act(self, obs: np.ndarray) -> tuple[int, None]:
+        assert self.policy is not None  # reset first, as rollout does
+        shape = self.policy.observation_space.shape or (-1,)
+        action, _ = self.policy.predict(np.reshape(obs, shape), deterministic=True)
+        return int(np.asarray(action).reshape(-1)[0]), None
+
+
+def has_extractor(path: str | Path) -> bool:
+    """Whether the model zip's policy has a feature extractor with weights."""
+    return any("features_extractor." in k for k in read_zip(path, extractor=True).state)
 
 
 class ConstantPolicy:
@@ -121,8 +157,9 @@ class IDMPolicy:
         return None, None
 
 
-def make_policy(spec: str) -> Policy:
-    """``idm``, ``random``, ``idle``, ``slower``, ``faster``, or the path of an SB3 zip."""
+def make_policy(spec: str, policy_code: Sequence[str] = ()) -> Policy:
+    """``idm``, ``random``, ``idle``, ``slower``, ``faster``, or the path of an SB3 zip
+    (one with its own feature extractor built from ``policy_code``)."""
     key = spec.lower()
     if key == "idm":
         return IDMPolicy()
@@ -131,6 +168,8 @@ def make_policy(spec: str) -> Policy:
     if key in CONSTANT_POLICIES:
         return ConstantPolicy(key)
     if spec.endswith(".zip") or Path(spec).exists():
+        if Path(spec).is_file() and has_extractor(spec):
+            return ExtractorPolicy(spec, policy_code)
         return ModelPolicy(spec)
     raise ValueError(
         f"unknown policy {spec!r}: give an SB3 model .zip path or one of {list(BUILTIN_POLICIES)}"

@@ -212,9 +212,10 @@ _EXPECTED = {
 }
 
 
-def read_zip(path: str | Path) -> Sb3Zip:
+def read_zip(path: str | Path, *, extractor: bool = False) -> Sb3Zip:
     """Read and identify a model zip. Raises :class:`ModelFileError` with what is wrong and
-    what to do."""
+    what to do. A policy with a feature extractor is refused unless ``extractor``
+    (:mod:`recorder.policy_code` builds those)."""
     path = Path(path)
     if not path.is_file():
         raise ModelFileError(
@@ -261,12 +262,15 @@ def read_zip(path: str | Path) -> Sb3Zip:
                 f"supported: {supported()}"
             )
         activation = found
-    extractor = [k for k in state if "features_extractor." in k]
-    if extractor:
+    weights = [k for k in state if "features_extractor." in k]
+    if weights and not extractor:
+        named = kwargs.get("features_extractor_class") if isinstance(kwargs, dict) else None
+        shown = str(named)[:120] if named is not None else "NatureCNN (a CnnPolicy)"
         raise ModelFileError(
-            f"{path} has a feature extractor with weights ({extractor[0]}, e.g. a CnnPolicy "
-            "or a custom extractor); shapdrive explains an MlpPolicy, whose inputs are the "
-            f"flattened observation. Supported: {SUPPORTED}"
+            f"{path} has a feature extractor with weights ({weights[0]}): {shown}; "
+            "shapdrive records and explains an MlpPolicy, whose inputs are the flattened "
+            "observation (`shapdrive evaluate` drives this one with --policy-code "
+            f"MODULE_OR_FILE naming the extractor's code). Supported: {SUPPORTED}"
         )
     return Sb3Zip(
         path=path,

@@ -92,6 +92,7 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--json": (None, None, None, False, None, "store"),
         "--markdown": (None, None, None, False, None, "store"),
         "--allow-class": (None, None, None, False, "CLASS_PATH", "append"),
+        "--policy-code": (None, None, None, False, "MODULE_OR_FILE", "append"),
     },
     "record": {
         "--model": (None, None, None, True, None, "store"),
