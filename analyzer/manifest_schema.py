@@ -408,6 +408,26 @@ class Vehicles(Section):
     most_influential_description: str | None = _f("The classes in words.", default=None)
 
 
+class SceneShap(Section):
+    """The world-level vehicle game (:mod:`analyzer.scene_game`, ``--scene-shap``)."""
+
+    policy: str = _f("--scene-shap: crashes, all, or N.")
+    players: int = _f("--scene-players K: the other cars nearest the ego, enumerated.")
+    table: str | None = _f("scene_shap.parquet; null: skipped.")
+    skipped: str | None = _f("Why the game was not played (else absent).", default=None)
+    observation: str | None = _f("The observation type, and how it is re-made.", default=None)
+    outputs: list[str] = _f("The explained outputs (the table's output).", default=[])
+    replays: dict[str, str] = _f("Each replayed drive's status (exact: values).", default={})
+    covered: dict[str, list[int]] = _f("The steps with values, by drive.", default={})
+    fewer_players: int = _f("Steps with fewer than K other cars (K: those there).", default=0)
+    max_efficiency_residual: Num | None = _f("max |sum phi - (v(all) - v(none))|.", default=None)
+    definitions: dict[str, str] = _f("Players, v(C), values, tau, in words.", default={})
+    kendall_tau: dict[str, dict[str, Num | None]] | None = _f(
+        "Per drive, per step: tau against vehicles.parquet (null: not comparable).", default=None
+    )
+    mean_kendall_tau: Num | None = _f("Mean of the non-null taus.", default=None)
+
+
 class Timelines(Section):
     """The Rerun timelines: a cache outside the hashes."""
 
@@ -532,6 +552,12 @@ class VehiclesSection(Section):
     vehicles: Vehicles | None = _f("SHAP per vehicle (recordings that name them).", default=None)
 
 
+class SceneShapSection(Section):
+    """The scene game stage's key (:mod:`analyzer.pipeline.scene_shap`)."""
+
+    scene_shap: SceneShap | None = _f("Cars' values by removal (absent: none).", default=None)
+
+
 class TimelinesSection(Section):
     """The timelines stage's key (:mod:`analyzer.pipeline.timelines`)."""
 
@@ -540,6 +566,7 @@ class TimelinesSection(Section):
 
 class Manifest(
     TimelinesSection,
+    SceneShapSection,
     VehiclesSection,
     TablesSection,
     FidelitySection,
@@ -570,6 +597,7 @@ SECTIONS: tuple[type[Section], ...] = (
     FidelitySection,
     TablesSection,
     VehiclesSection,
+    SceneShapSection,
     TimelinesSection,
 )
 """The manifest's sections in the order the stages write them (:class:`Manifest`'s bases)."""

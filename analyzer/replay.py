@@ -101,6 +101,11 @@ class Replayed:
 Greedy = Callable[[np.ndarray], int]
 """The policy followed after the branching action: flattened observation -> action."""
 
+Visit = Callable[["gym.Env[np.ndarray, int]", int], None]
+"""``visit(env, t)``: called with the replayed env at decision ``t`` (its state checked
+against the recording, the recorded action not yet applied); it must leave the env as it
+found it."""
+
 
 def _flat(obs: npt.ArrayLike) -> np.ndarray:
     return np.asarray(obs, dtype=np.float32).reshape(-1)
@@ -150,10 +155,13 @@ def replay(
     gamma: float,
     steps: Collection[int] = (),
     tolerance: float = TOLERANCE,
+    visit: Visit | None = None,
 ) -> Replayed:
     """Re-simulate ``record`` in ``env`` (made by ``make_env`` for the recording's env and
     config) and branch every action at each step in ``steps``. Branches are kept only if
-    the whole drive replays exactly."""
+    the whole drive replays exactly. ``visit(env, t)``, if given, is called at every
+    decision whose state matched (:mod:`analyzer.pipeline.scene_shap`); what it saw
+    counts only if the whole drive replays exactly, as the branches."""
     if record.seed is None:
         return Replayed(record.drive, "not replayable: the recording has no seed", None, {})
     obs, _ = env.reset(seed=int(record.seed))
@@ -170,6 +178,8 @@ def replay(
         worst = max(worst, diff)
         if not diff <= tolerance:
             return Replayed(record.drive, f"diverged at step {t}", worst, {})
+        if visit is not None:
+            visit(env, t)
         if t in wanted:
             branches[t] = tuple(branch(env, t, a, greedy, gamma) for a in range(n_actions))
         obs, _, terminated, truncated, _ = env.step(int(record.actions[t]))

@@ -53,6 +53,8 @@ EXPECTED: dict[str, dict[str, tuple]] = {
         "--viper-depth-sweep": (True, None, 0, False, None, "negatable"),
         "--outcomes": ("crashes", None, None, False, "crashes|all|none|N", "store"),
         "--outcome-importance": (0, None, None, False, "K", "store"),
+        "--scene-shap": ("crashes", None, None, False, "crashes|all|none|N", "store"),
+        "--scene-players": (8, None, None, False, "K", "store"),
         "--workers": (2, None, None, False, None, "store"),
         "--executor": ("local", ("local", "ray"), None, False, None, "store"),
         "--ray-address": (None, None, None, False, "ADDR", "store"),

@@ -54,6 +54,24 @@ def outcomes_policy(value: str | int) -> str | int:
     )
 
 
+def scene_shap_policy(value: str | int) -> str | int:
+    """``--scene-shap``: as ``--outcomes`` (:func:`outcomes_policy`), N counting steps."""
+    try:
+        return outcomes_policy(value)
+    except ValueError:
+        raise ValueError(
+            f"--scene-shap must be one of {list(OUTCOMES_CHOICES)} or a number of steps "
+            f"N >= 0, got {value!r}"
+        ) from None
+
+
+DEFAULT_SCENE_PLAYERS = 8
+"""``--scene-players``' default: the nearest 8 other cars, 2^8 = 256 observations a step."""
+
+MAX_SCENE_PLAYERS = 12
+"""Exact enumeration stops here (2^12 = 4,096 observations a step; no sampling yet)."""
+
+
 @dataclass(frozen=True)
 class AnalyzeConfig:
     """One analysis. Defaults follow the paper where it says, and say so where it doesn't.
@@ -129,6 +147,17 @@ class AnalyzeConfig:
     skips it. It costs 2^P x K episodes (P players: exact up to 6, sampled beyond).
 
     Not in the paper; Beechey, Smith and Simsek (ICML 2023)."""
+    scene_shap: str | int = field(
+        default="crashes", metadata=flag(parse=scene_shap_policy, metavar="crashes|all|none|N")
+    )
+    """Which steps get the world-level vehicle game (:mod:`analyzer.scene_game`): each of
+    the ``--scene-players`` nearest cars as a player, removed from the replayed world when
+    outside a coalition, for any observation type; ``crashes`` (every step of every crashed
+    drive), ``all``, ``none``, or ``N`` (the crashes' steps plus N seeded random steps of
+    the other drives), as ``--outcomes``. Not in the paper."""
+    scene_players: int = field(default=DEFAULT_SCENE_PLAYERS, metadata=flag(metavar="K"))
+    """The scene game's players: the K other vehicles nearest the ego (centre distance),
+    enumerated exactly (2^K observations a step, K at most 12)."""
     workers: int = field(default=2, metadata=flag(result=False))
     """Threads for SHAP and ingest, processes for the closed loop (2 cores here)."""
     executor: str = field(default="local", metadata=EXECUTOR_FLAG)
@@ -160,6 +189,19 @@ class AnalyzeConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "timelines", timelines_policy(self.timelines))
         object.__setattr__(self, "outcomes", outcomes_policy(self.outcomes))
+        object.__setattr__(self, "scene_shap", scene_shap_policy(self.scene_shap))
+        k = self.scene_players
+        if not 1 <= k <= MAX_SCENE_PLAYERS:
+            raise ValueError(
+                f"--scene-players must be 1 to {MAX_SCENE_PLAYERS}, got {k}"
+                + (
+                    f": {k} players would cost 2^{k} = {2**k:,} observations and network "
+                    f"rows a step, exactly enumerated ({MAX_SCENE_PLAYERS}: "
+                    f"{2**MAX_SCENE_PLAYERS:,}); the scene game has no sampling yet"
+                    if k > MAX_SCENE_PLAYERS
+                    else ""
+                )
+            )
         target = self.shap_target_se
         if target is not None and not (math.isfinite(target) and target > 0):
             raise ValueError(
@@ -199,4 +241,10 @@ class AnalyzeConfig:
                 else {}
             ),
             **({"shap_target_se": self.shap_target_se} if self.shap_target_se is not None else {}),
+            **({"scene_shap": self.scene_shap} if self.scene_shap != "crashes" else {}),
+            **(
+                {"scene_players": self.scene_players}
+                if self.scene_players != DEFAULT_SCENE_PLAYERS
+                else {}
+            ),
         }

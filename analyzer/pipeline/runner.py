@@ -27,6 +27,7 @@ from analyzer.pipeline import (
     manifest,
     outcome_importance,
     outcomes,
+    scene_shap,
     selection,
     shap,
     tables,
@@ -56,7 +57,8 @@ def build(run: Run) -> None:
     tree = viper.run(run, data, chosen, forest, driven)
     fidelity.run(run, forest, driven, tree)
     written = tables.run(run, data, values, chosen, forest)
-    vehicles.run(run, data, values, written)
+    cars = vehicles.run(run, data, values, written)
+    scene_shap.run(run, data, cars)
     timelines.run(run, data, written, aid)
     figures.run(run, data, values, chosen, forest, faith, importance)
     manifest.write(run, aid)
