@@ -11,7 +11,7 @@ from fastapi import APIRouter, HTTPException, Path, Query
 from infra.jsontypes import JsonObject, as_object, as_str
 from service import summary
 from service.deps import ArtefactsDep, CatalogueDep, OverviewDep
-from service.schemas import AnalysisSummary, Dependence
+from service.summary_schemas import AnalysisSummary, Dependence
 
 router = APIRouter(tags=["summary"])
 
