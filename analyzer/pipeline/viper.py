@@ -119,30 +119,11 @@ def _run(
 ) -> Viper:
     """:func:`run`'s work, every episode on ``ex`` (one pool for the stage)."""
     cfg = run.cfg
-    tmp = run.folder
     vc = cfg.viper
     features, actions = sel.features, data.actions
-    steps = data.ds.steps
-    y = steps.column("action").to_numpy().astype(np.int64)
+    y = data.ds.steps.column("action").to_numpy().astype(np.int64)
     test = forest.test
-
-    def on_iteration(done: int, total: int) -> None:
-        run.report("viper", done, total)
-
-    dagger, info, final = vp.extract(
-        data.qnet,
-        data.spec.env_id,
-        data.ds.env_config,
-        sel.idx,
-        features,
-        actions,
-        vc,
-        cfg.seed,
-        on_iteration,
-        recorded=data.x[~test] if vc.start_from_recorded else None,
-        allow_classes=cfg.allow_class,
-        visit=partial(_visit, ex, data, sel, cfg.allow_class) if engine.spread_fit else None,
-    )
+    dagger, info, final = _extract(run, ex, data, sel, test, engine)
     dqn = as_object(closed.summary["dqn"], "closed loop dqn")
     drive = partial(_drive_together if engine.together else _drive, run, ex, data, sel)
     xs = data.x[:, sel.idx]
@@ -160,12 +141,10 @@ def _run(
     plain = guess[1] if guess and cap == vc.max_depth else plain_tree(cap)
     viper_drive, plain_drive = _drive_both(drive, distinct, driven, tree, plain)
 
+    save_tree_skops(tree, run.folder / art.SURROGATE_VIPER)
     flat = vp.flatten(tree, features, actions)
-    save_tree_skops(tree, tmp / art.SURROGATE_VIPER)
-    flat.save_npz(tmp / art.SURROGATE_VIPER_TREE)
-    pred = np.asarray(flat.classes)[flat.predict(xs)]
-    plain_flat = vp.flatten(plain, features, actions)
-    plain_pred = np.asarray(plain_flat.classes)[plain_flat.predict(xs)]
+    flat.save_npz(run.folder / art.SURROGATE_VIPER_TREE)
+    pred, plain_pred = _predict(flat, xs), _predict(vp.flatten(plain, features, actions), xs)
     summary: JsonObject = {
         "depth": int(tree.get_depth()),
         "leaves": int(tree.get_n_leaves()),
@@ -196,6 +175,38 @@ def _run(
         ),
     }
     return Viper(summary)
+
+
+def _extract(
+    run: Run, ex: Executor, data: Ingested, sel: Selected, test: np.ndarray, engine: Engine
+) -> tuple[Tree, JsonObject, vp.Aggregated]:
+    """Q-DAgger's tree of ``--viper-depth``, its record and its final dataset, its
+    episodes on ``ex`` where the engine spreads them."""
+    cfg = run.cfg
+
+    def on_iteration(done: int, total: int) -> None:
+        run.report("viper", done, total)
+
+    return vp.extract(
+        data.qnet,
+        data.spec.env_id,
+        data.ds.env_config,
+        sel.idx,
+        sel.features,
+        data.actions,
+        cfg.viper,
+        cfg.seed,
+        on_iteration,
+        recorded=data.x[~test] if cfg.viper.start_from_recorded else None,
+        allow_classes=cfg.allow_class,
+        visit=partial(_visit, ex, data, sel, cfg.allow_class) if engine.spread_fit else None,
+    )
+
+
+def _predict(flat: FlatForest, xs: np.ndarray) -> np.ndarray:
+    """A flattened tree's action at each of the selected-feature states ``xs``."""
+    chosen: np.ndarray = np.asarray(flat.classes)[flat.predict(xs)]
+    return chosen
 
 
 Drive: TypeAlias = "Callable[[Sequence[Tree], str], list[Driving]]"
