@@ -175,17 +175,6 @@ class RowPermutationSampler(PermutationSampler):
         half = np.ceil(ROW_WALKS / effective / 2 - 1e-9)  # 1e-9: 40 equal rows are 40
         return int(min(BASELINE_ROUNDS, max(2, 2 * half)))
 
-    def _packed_hidden(self, h: np.ndarray) -> np.ndarray:
-        """:meth:`_hidden` in buffers of the largest walk's size, sliced: the packed rows'
-        count changes from state to state, and a fresh buffer costs page faults."""
-        cap = max(2 * len(self.background) * (self.m - 1), len(h))
-        for j, (w, b) in enumerate(self._mid):
-            if j:
-                self._act_np(h)
-            h = np.matmul(h, w, out=self._buffer(f"rh{j}", (cap, w.shape[1]))[: len(h)])
-            h += b
-        return h
-
     def _one(
         self,
         x: np.ndarray,
@@ -221,12 +210,11 @@ class RowPermutationSampler(PermutationSampler):
             perm = row_permutations(self.seed, key, k, live)
             walks = np.empty((b_rows, p, a))
             if rows_per_round:
-                cap = max(2 * b_rows * (self.m - 1), rows_per_round)
-                pre = self._buffer("rpre", (cap, contrib.shape[2]))[:rows_per_round]
+                pre = self._buffer("rpre", (rows_per_round, contrib.shape[2]))
                 _row_chains(contrib, perm, m_b, offsets, self._y0, relu, pre)
                 if not relu:
                     self._act_np(pre)
-                vals = self._packed_hidden(pre)
+                vals = self._hidden(pre, "rh")
             else:
                 vals = np.zeros((0, a), dtype=np.float32)
             _row_walks(vals, perm, m_b, offsets, self.f_bg, fx, walks)

@@ -284,13 +284,16 @@ class PermutationSampler:
         return Sampled(values, se, self.base, out, rounds, evals, reached, tol)
 
     def _buffer(self, name: str, shape: tuple[int, ...]) -> np.ndarray:
-        """A float32 scratch array reused by this thread: a fresh multi-MB array costs a
-        page fault a page on first touch."""
+        """A float32 scratch array of ``shape`` reused by this thread: a view of the
+        largest one asked for under ``name`` (a fresh multi-MB array costs a page fault a
+        page on first touch, and the rows a state needs change from state to state)."""
         buffers: dict[str, np.ndarray] = self._local.__dict__.setdefault("buffers", {})
+        size = int(np.prod(shape))
         buf = buffers.get(name)
-        if buf is None or buf.shape != shape:
-            buf = buffers[name] = np.empty(shape, dtype=np.float32)
-        return buf
+        if buf is None or buf.size < size:
+            buf = buffers[name] = np.empty(size, dtype=np.float32)
+        view: np.ndarray = buf[:size].reshape(shape)
+        return view
 
     def _hidden(self, h: np.ndarray, prefix: str) -> np.ndarray:
         """The layers after the first, on first-layer activations ``h (rows, H1)``, in place

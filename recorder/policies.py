@@ -16,7 +16,7 @@ import numpy as np
 from recorder.policy_code import build_policy, extractor_class_path, find_class, load_modules
 from recorder.qnet import check_sizes, load_qnet
 from recorder.rollout import Driver, action_count
-from recorder.sb3_zip import read_zip
+from recorder.sb3_zip import ExtractorRefused, read_zip
 from recorder.scenario import action_names
 
 if TYPE_CHECKING:  # lazy: the simulator (highway-env's classes are untyped)
@@ -93,11 +93,6 @@ class ExtractorPolicy:
         return int(np.asarray(action).reshape(-1)[0]), None
 
 
-def has_extractor(path: str | Path) -> bool:
-    """Whether the model zip's policy has a feature extractor with weights."""
-    return any("features_extractor." in k for k in read_zip(path, extractor=True).state)
-
-
 class ConstantPolicy:
     """Always the same action, found by name (case-insensitive) among the env's actions."""
 
@@ -168,9 +163,10 @@ def make_policy(spec: str, policy_code: Sequence[str] = ()) -> Policy:
     if key in CONSTANT_POLICIES:
         return ConstantPolicy(key)
     if spec.endswith(".zip") or Path(spec).exists():
-        if Path(spec).is_file() and has_extractor(spec):
+        try:
+            return ModelPolicy(spec)
+        except ExtractorRefused:  # read again, with its extractor: the rare case
             return ExtractorPolicy(spec, policy_code)
-        return ModelPolicy(spec)
     raise ValueError(
         f"unknown policy {spec!r}: give an SB3 model .zip path or one of {list(BUILTIN_POLICIES)}"
     )

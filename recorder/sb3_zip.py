@@ -45,6 +45,11 @@ class ModelFileError(ValueError):
     what is supported."""
 
 
+class ExtractorRefused(ModelFileError):
+    """The policy has a feature extractor with weights, and the caller did not ask for one
+    (:mod:`recorder.policy_code` builds those)."""
+
+
 @dataclass(frozen=True)
 class Sb3Zip:
     """What a model zip holds, read safely."""
@@ -266,7 +271,7 @@ def read_zip(path: str | Path, *, extractor: bool = False) -> Sb3Zip:
     if weights and not extractor:
         named = kwargs.get("features_extractor_class") if isinstance(kwargs, dict) else None
         shown = str(named)[:120] if named is not None else "NatureCNN (a CnnPolicy)"
-        raise ModelFileError(
+        raise ExtractorRefused(
             f"{path} has a feature extractor with weights ({weights[0]}): {shown}; "
             "shapdrive records and explains an MlpPolicy, whose inputs are the flattened "
             "observation (`shapdrive evaluate` drives this one with --policy-code "
