@@ -235,16 +235,11 @@ def play(
 
 
 def kendall_tau(a: Sequence[float], b: Sequence[float]) -> float | None:
-    """Kendall's tau-b of two rankings of the same cars (as ``scipy.stats.kendalltau``);
-    None with fewer than 2 cars or where either side ties every pair."""
-    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    if len(x) < 2:
+    """Kendall's tau-b of two rankings of the same cars (``scipy.stats.kendalltau``); None
+    with fewer than 2 cars or where either side ties every pair."""
+    from scipy.stats import kendalltau  # slow to import: once, at the first step compared
+
+    if len(a) < 2:
         return None
-    iu = np.triu_indices(len(x), 1)
-    dx = np.sign(x[:, None] - x[None, :])[iu]
-    dy = np.sign(y[:, None] - y[None, :])[iu]
-    pairs = len(dx)
-    denom = float(np.sqrt(float(pairs - np.sum(dx == 0)) * float(pairs - np.sum(dy == 0))))
-    if denom == 0.0:
-        return None
-    return float(np.sum(dx * dy)) / denom
+    tau = float(kendalltau(np.asarray(a, np.float64), np.asarray(b, np.float64)).statistic)
+    return None if np.isnan(tau) else tau
